@@ -1,0 +1,34 @@
+# Two entry points: `make run` (the paper scenario, distributed, with diagnosis and plots)
+# and `make test` (linters, type checks, the whole test suite). Both create .venv first.
+VENV    ?= .venv
+PYTHON  ?= python3
+BIN      = $(VENV)/bin
+STAMP    = $(VENV)/.installed-stamp
+
+.PHONY: run sim test lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/fdi sim scenarios/paper.toml --plots runs/paper-sim
+
+sim: $(STAMP)
+	$(BIN)/fdi sim scenarios/paper.toml --plots runs/paper-sim
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+
+test: lint
+	$(BIN)/pytest -q -ra --durations=15
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/false_alarms.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,178 @@
+"""One robot's whole step: sense, estimate, decide, act, and report residuals.
+
+:class:`RobotCore` is the single place where a robot's maths runs. The in-process
+reference simulator (``fdi.sim``) and the Zenoh agent process (``agents.process``)
+both feed it neighbour messages and carry away what it returns, so the two cannot
+drift apart. It holds no clock and does no I/O: time is the step index ``k``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from agents import model
+from agents.consensus import NeighbourView, consensus_reference
+from agents.controller import Gains, control
+from agents.ekf import EkfTuning, UnicycleEkf
+from agents.faults import (
+    Fault,
+    SensorFaultState,
+    apply_actuator_faults,
+    apply_sensor_faults,
+    silenced,
+)
+from agents.model import Array
+from agents.residuals import _vec4, residual
+from agents.trajectory import Reference, Sinusoid
+from protocol.messages import Residual, State, Truth, Vec2, Vec4
+
+COUPLINGS = ("sensed", "communicated")
+
+#: Steps of sensor and plant noise drawn at once from a robot's generator.
+NOISE_BLOCK = 1000
+
+
+@dataclass(frozen=True, slots=True)
+class RobotParams:
+    """Everything fixed about one robot for a run.
+
+    ``neighbours`` are the ids of its in-neighbours (row ``i`` of the adjacency
+    matrix), ``neighbour_offsets`` their formation offsets in the same order.
+    """
+
+    id: str
+    index: int
+    x0: Vec4
+    offset: Vec2
+    te: float
+    path: Sinusoid
+    gains: Gains
+    tuning: EkfTuning
+    process_std: float
+    measurement_std: float
+    relative_std: float
+    coupling: str
+    neighbours: tuple[str, ...]
+    neighbour_offsets: tuple[Vec2, ...]
+    faults: tuple[Fault, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutput:
+    """The three messages a robot publishes for one step."""
+
+    truth: Truth
+    state: State
+    residual: Residual
+
+
+NeighbourMsg = Truth | State
+
+
+def robot_seed(seed: int, index: int) -> list[int]:
+    """Seed material of robot ``index``'s generator, identical in every shell."""
+    return [seed, index]
+
+
+class RobotCore:
+    """The deterministic state machine of one robot.
+
+    Parameters
+    ----------
+    params : the robot's fixed description.
+    seed : scenario seed; the robot draws from ``default_rng([seed, index])``.
+    """
+
+    def __init__(self, params: RobotParams, seed: int) -> None:
+        self.params = params
+        self._rng = np.random.default_rng(robot_seed(seed, params.index))
+        self._x = np.array(params.x0, dtype=float)
+        self._u_prev = np.zeros(2)
+        self._ekf = UnicycleEkf(self._x, params.tuning, params.te)
+        self._sensor_memory = SensorFaultState(stuck={})
+        self._block: Array = np.empty((0, 6))
+        self._block_used = 0
+        self._offset = np.array(params.offset, dtype=float)
+        self._nb_offsets = {
+            nb: np.array(o, dtype=float) for nb, o in zip(params.neighbours, params.neighbour_offsets, strict=True)
+        }
+
+    @property
+    def faults(self) -> tuple[Fault, ...]:
+        return self.params.faults
+
+    def consumes(self, out: StepOutput) -> NeighbourMsg:
+        """The message of a neighbour's step this robot uses: Truth (sensed) or State."""
+        return out.truth if self.params.coupling == "sensed" else out.state
+
+    def inject(self, fault: Fault) -> None:
+        """Add a fault at run time (the command key of a deployment)."""
+        self.params = replace(self.params, faults=(*self.params.faults, fault))
+
+    def clear_faults(self) -> None:
+        """Remove every fault from now on."""
+        self.params = replace(self.params, faults=())
+
+    def is_silenced(self, k: int) -> bool:
+        """Whether a crash or hang keeps this robot from stepping at ``k``."""
+        return silenced(k * self.params.te, self.params.faults)
+
+    def step(self, k: int, inputs: Mapping[str, NeighbourMsg]) -> StepOutput | None:
+        """Run step ``k`` with the latest message held from each in-neighbour.
+
+        Returns None while a process fault silences the robot (nothing moves).
+        """
+        p = self.params
+        t = k * p.te
+        if silenced(t, p.faults):
+            return None
+        rng = self._rng
+        x_true = self._x
+        noise = self._standard_normals()
+        z = model.h(x_true) + p.measurement_std * noise[:2]
+        z_faulty = apply_sensor_faults(z, t, p.faults, self._sensor_memory, rng) if p.faults else z
+        est = self._ekf.step(z_faulty, self._u_prev)
+        ref = self._reference(t, est.x_post, inputs)
+        u = control(est.x_post, ref, p.gains)
+        u_applied = apply_actuator_faults(u, t, p.faults) if p.faults else u
+        out = StepOutput(
+            truth=Truth(p.id, k, t, _vec4(x_true), (float(u_applied[0]), float(u_applied[1]))),
+            state=State(p.id, k, t, _vec4(est.x_post), (float(u[0]), float(u[1]))),
+            residual=residual(p.id, k, t, est, p.path.nominal_state(t, self._offset), x_true),
+        )
+        self._x = model.f(t, x_true, u_applied, p.te) + p.process_std * noise[2:]
+        self._u_prev = u
+        return out
+
+    def _standard_normals(self) -> Array:
+        """Six N(0, 1) draws for one step (2 sensor, 4 plant), drawn in blocks for speed."""
+        if self._block_used >= len(self._block):
+            self._block = self._rng.standard_normal((NOISE_BLOCK, 6))
+            self._block_used = 0
+        row: Array = self._block[self._block_used]
+        self._block_used += 1
+        return row
+
+    def _reference(self, t: float, x_hat: Array, inputs: Mapping[str, NeighbourMsg]) -> Reference:
+        p = self.params
+        if not p.neighbours:
+            ref = p.path.at(t)
+            return Reference(ref.p + self._offset, ref.pdot, ref.pddot)
+        views = []
+        for nb in p.neighbours:
+            msg = inputs.get(nb)
+            if msg is None:
+                continue
+            x_nb = np.array(msg.x if isinstance(msg, Truth) else msg.x_hat, dtype=float)
+            if p.coupling == "sensed" and p.relative_std > 0.0:
+                x_nb[:2] += self._rng.normal(0.0, p.relative_std, 2)
+            views.append(NeighbourView(x=x_nb, u=np.array(msg.u, dtype=float), offset=self._nb_offsets[nb]))
+        if not views:
+            # Nothing heard yet (step 0): hold course, no correction.
+            v = x_hat[3]
+            heading = np.array([np.cos(x_hat[2]), np.sin(x_hat[2])])
+            return Reference(x_hat[:2].copy(), v * heading, np.zeros(2))
+        return consensus_reference(views, self._offset)

@@ -1,0 +1,1 @@
+"""Central diagnoser: thresholds, detectors, the signature table and the isolation decision."""

@@ -1,0 +1,103 @@
+"""Residual evaluation: per robot, turn each residual sample into channel alarms.
+
+Three detectors, selected by ``[diagnoser] detector``:
+
+``paper``
+    The paper's literal rule: a channel is in alarm on every sample where
+    ``|r - mean| > 3 std``. At 100 Hz this raises false alarms on fault-free runs
+    (measured in ``benchmarks/false_alarms.py``); it is kept for comparison.
+``persistence``
+    The same band, but a channel alarms only after ``persistence`` consecutive
+    samples beyond it.
+``cusum`` (default)
+    Reference residuals: a two-sided CUSUM of the excess beyond the 3-sigma band,
+    ``g = max(0, g + |z| - 3)`` with ``z = (r - mean) / std``, alarm at
+    ``g >= cusum_h``. Innovations: chi-square test on the NIS summed over the last
+    ``nis_window`` samples (``2 n`` degrees of freedom, false-alarm probability
+    ``nis_alpha``), plus ``dropout`` consecutive missing measurements.
+
+Notes
+-----
+Fault-free reference residuals of the paper scenario are strongly correlated
+(lag-1 s autocorrelation ~0.4) and reach 5 sigma; a per-sample rule cannot be
+quiet on them, whereas the CUSUM only accumulates excess, so a 0.5 m offset
+(~25 sigma) trips it in one or two samples.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from scipy.stats import chi2
+
+from diagnoser.channels import INNOVATION, NIS, REFERENCE, values
+from diagnoser.settings import DiagnoserSettings
+from diagnoser.thresholds import Thresholds
+from protocol.messages import Residual
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelState:
+    """Whether a channel is in alarm after a sample, and the statistic it used."""
+
+    channel: str
+    alarm: bool
+    statistic: float
+
+
+class RobotDetector:
+    """Channel alarms of one robot, sample by sample."""
+
+    def __init__(self, robot: str, thresholds: Thresholds, settings: DiagnoserSettings) -> None:
+        self.robot = robot
+        self.settings = settings
+        self.bands = {c: thresholds.band(robot, c) for c in (*REFERENCE, *INNOVATION, NIS)}
+        self.kind = settings.detector
+        self._run: dict[str, int] = dict.fromkeys(REFERENCE + INNOVATION, 0)
+        self._cusum: dict[str, float] = dict.fromkeys(REFERENCE, 0.0)
+        self._cusum_alarm: dict[str, bool] = dict.fromkeys(REFERENCE, False)
+        self._nis: deque[float] = deque(maxlen=settings.nis_window)
+        self._nis_limit = float(chi2.ppf(1.0 - settings.nis_alpha, 2 * settings.nis_window))
+        self._missing = 0
+
+    def update(self, msg: Residual) -> list[ChannelState]:
+        """Evaluate one sample; return the state of every channel."""
+        vals = values(msg)
+        s = self.settings
+        out: list[ChannelState] = []
+        if self.kind == "cusum":
+            for c in REFERENCE:
+                z = abs(vals[c] - self.bands[c].mean) / self.bands[c].std
+                g = min(self._cusum[c] + z - s.sigma, 2.0 * s.cusum_h)
+                g = max(0.0, g)
+                self._cusum[c] = g
+                # Raised at h, held until the excess has drained back to zero.
+                alarm = g >= s.cusum_h or (self._cusum_alarm[c] and g > 0.0)
+                self._cusum_alarm[c] = alarm
+                out.append(ChannelState(c, alarm, g))
+            out.append(self._nis_test(msg))
+            return out
+        for c in (*REFERENCE, *INNOVATION):
+            v = vals[c]
+            beyond = math.isfinite(v) and abs(v - self.bands[c].mean) > s.sigma * self.bands[c].std
+            self._run[c] = self._run[c] + 1 if beyond else 0
+            need = 1 if self.kind == "paper" else s.persistence
+            out.append(ChannelState(c, self._run[c] >= need, abs(v - self.bands[c].mean) / self.bands[c].std))
+        out.append(self._dropout(msg))
+        return out
+
+    def _dropout(self, msg: Residual) -> ChannelState:
+        self._missing = 0 if msg.measured else self._missing + 1
+        return ChannelState("dropout", self._missing >= self.settings.dropout, float(self._missing))
+
+    def _nis_test(self, msg: Residual) -> ChannelState:
+        drop = self._dropout(msg)
+        if drop.alarm:
+            return ChannelState(NIS, True, math.inf)
+        if msg.measured and math.isfinite(msg.nis):
+            self._nis.append(msg.nis)
+        total = sum(self._nis)
+        full = len(self._nis) == self._nis.maxlen
+        return ChannelState(NIS, full and total > self._nis_limit, total)

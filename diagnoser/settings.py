@@ -1,0 +1,48 @@
+"""Tunable settings of the diagnoser, read from a scenario's ``[diagnoser]`` table."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: Selectable detectors; see ``diagnoser.detectors`` for what each one does.
+DETECTORS = ("paper", "persistence", "cusum")
+
+
+@dataclass(frozen=True, slots=True)
+class DiagnoserSettings:
+    """Detector, decision and calibration parameters.
+
+    Parameters
+    ----------
+    detector : ``paper`` (the paper's per-sample 3-sigma rule), ``persistence``
+        (k consecutive samples beyond 3 sigma) or ``cusum`` (the default: CUSUM of
+        the excess beyond 3 sigma on reference residuals, chi-square test of the
+        windowed NIS on innovations).
+    warmup : seconds skipped at the start, by calibration and by detection.
+    decision_window : seconds alarms are latched after the first one before the
+        pattern is matched against the signature table.
+    clear_after : seconds every residual must stay quiet before ``cleared``.
+    persistence : consecutive samples beyond threshold that raise an alarm.
+    cusum_h : alarm level of the CUSUM, in sigma-samples of excess beyond ``sigma``.
+    dropout : consecutive steps without a measurement that fire the innovation.
+    nis_window, nis_alpha : window length (samples) and false-alarm probability
+        of the chi-square test on the summed NIS.
+    calibration_runs, calibration_seed : fault-free runs (seeds
+        ``calibration_seed + i``) the thresholds are computed from.
+    sigma : threshold multiplier (3 as in the paper).
+    silence : seconds without residuals from a robot before it is declared silent.
+    """
+
+    detector: str = "cusum"
+    warmup: float = 5.0
+    decision_window: float = 2.0
+    clear_after: float = 2.0
+    persistence: int = 5
+    cusum_h: float = 40.0
+    dropout: int = 10
+    nis_window: int = 10
+    nis_alpha: float = 1e-6
+    calibration_runs: int = 5
+    calibration_seed: int = 1000
+    sigma: float = 3.0
+    silence: float = 0.5

@@ -1,0 +1,136 @@
+"""Thresholds: per robot and channel, the mean and sigma of fault-free residuals.
+
+Calibration (paper sec. 3.1) runs the scenario without faults, drops the first
+``warmup`` seconds and takes the mean and standard deviation of each channel; the
+detectors use ``mean +- sigma * std`` (3 sigma by default). Thresholds are a JSON
+file tied to the fleet and the scenario they were computed from.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diagnoser.channels import CHANNELS, values
+from fdi.errors import ThresholdsError
+from protocol.messages import Residual
+
+FORMAT = "fdi-thresholds/1"
+
+
+@dataclass(frozen=True, slots=True)
+class Band:
+    """Fault-free statistics of one channel."""
+
+    mean: float
+    std: float
+
+
+@dataclass(frozen=True, slots=True)
+class Thresholds:
+    """Calibrated bands for every robot and channel."""
+
+    scenario: str
+    robots: tuple[str, ...]
+    bands: Mapping[str, Mapping[str, Band]]
+    warmup: float
+    runs: int
+    seeds: tuple[int, ...] = ()
+
+    def band(self, robot: str, channel: str) -> Band:
+        return self.bands[robot][channel]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "scenario": self.scenario,
+            "robots": list(self.robots),
+            "warmup": self.warmup,
+            "runs": self.runs,
+            "seeds": list(self.seeds),
+            "channels": {
+                r: {c: {"mean": b.mean, "std": b.std} for c, b in chans.items()} for r, chans in self.bands.items()
+            },
+        }
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_json(), indent=2) + "\n")
+
+
+def channel_samples(
+    residuals: Iterable[Residual], robots: tuple[str, ...], warmup: float
+) -> dict[str, NDArray[np.float64]]:
+    """Per robot, an ``(n, len(CHANNELS))`` array of channel values after ``warmup``."""
+    rows: dict[str, list[list[float]]] = {r: [] for r in robots}
+    for msg in residuals:
+        if msg.t >= warmup and msg.robot in rows:
+            v = values(msg)
+            rows[msg.robot].append([v[c] for c in CHANNELS])
+    return {r: np.asarray(x, dtype=float).reshape(-1, len(CHANNELS)) for r, x in rows.items()}
+
+
+def calibrate(
+    runs: Iterable[Mapping[str, NDArray[np.float64]]],
+    robots: tuple[str, ...],
+    warmup: float,
+    scenario: str,
+    seeds: tuple[int, ...] = (),
+) -> Thresholds:
+    """Mean and std of every channel over fault-free runs (from :func:`channel_samples`)."""
+    per_robot: dict[str, list[NDArray[np.float64]]] = {r: [] for r in robots}
+    n_runs = 0
+    for run in runs:
+        n_runs += 1
+        for r in robots:
+            per_robot[r].append(run[r])
+    bands: dict[str, dict[str, Band]] = {}
+    for r in robots:
+        data = np.concatenate(per_robot[r]) if per_robot[r] else np.empty((0, len(CHANNELS)))
+        bands[r] = {}
+        for j, c in enumerate(CHANNELS):
+            xs = data[:, j]
+            xs = xs[np.isfinite(xs)]
+            if xs.size < 2:
+                raise ThresholdsError(f"calibration: robot {r!r} channel {c!r} has no fault-free samples after warmup")
+            bands[r][c] = Band(float(xs.mean()), max(float(xs.std()), 1e-12))
+    return Thresholds(scenario, robots, bands, warmup, n_runs, seeds)
+
+
+def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
+    """Read a thresholds file; with ``robots``, check it covers exactly that fleet."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except OSError as e:
+        raise ThresholdsError(f"{p}: cannot read thresholds: {e.strerror}") from e
+    except json.JSONDecodeError as e:
+        raise ThresholdsError(f"{p}: not JSON: {e}") from e
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise ThresholdsError(
+            f"{p}: format: expected {FORMAT!r}, got {data.get('format') if isinstance(data, dict) else data!r}"
+        )
+    try:
+        fleet = tuple(str(r) for r in data["robots"])
+        bands = {
+            r: {c: Band(float(data["channels"][r][c]["mean"]), float(data["channels"][r][c]["std"])) for c in CHANNELS}
+            for r in fleet
+        }
+        th = Thresholds(
+            scenario=str(data["scenario"]),
+            robots=fleet,
+            bands=bands,
+            warmup=float(data["warmup"]),
+            runs=int(data["runs"]),
+            seeds=tuple(int(s) for s in data.get("seeds", [])),
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise ThresholdsError(f"{p}: missing or malformed entry {e}") from e
+    if robots is not None and tuple(robots) != fleet:
+        raise ThresholdsError(f"{p}: robots: thresholds are for {list(fleet)}, the scenario has {list(robots)}")
+    return th

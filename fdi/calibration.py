@@ -1,0 +1,80 @@
+"""Calibrating thresholds by running the scenario fault-free in the simulator.
+
+The runs use seeds ``calibration_seed + i``, distinct from the scenario's seed, so a
+run is never diagnosed with thresholds learnt from its own noise. Network
+impairments stay in: delay changes the nominal residuals, so thresholds are tied
+to the conditions they were computed under.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from multiprocessing.context import BaseContext
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diagnoser.thresholds import Thresholds, calibrate, channel_samples
+from fdi.scenario import Scenario
+from fdi.sim import simulate
+from fdi.trace import Trace
+
+log = logging.getLogger(__name__)
+
+
+def _fault_free_samples(args: tuple[Scenario, int]) -> dict[str, NDArray[np.float64]]:
+    scenario, seed = args
+    residuals = simulate(scenario, seed=seed).residuals_in_order()
+    return channel_samples(residuals, scenario.ids, scenario.diagnoser.warmup)
+
+
+def _context() -> BaseContext:
+    """``fork`` (workers inherit the imports, ~1 s saved each) unless Zenoh is loaded.
+
+    A child forked after a Zenoh session is open hangs in ``zenoh.open``, so a
+    process that has imported zenoh gets ``spawn`` workers instead.
+    """
+    if "zenoh" in sys.modules or sys.platform != "linux":
+        return get_context("spawn")
+    return get_context("fork")
+
+
+def calibration_seeds(scenario: Scenario, runs: int | None = None) -> tuple[int, ...]:
+    n = scenario.diagnoser.calibration_runs if runs is None else runs
+    return tuple(scenario.diagnoser.calibration_seed + i for i in range(n))
+
+
+def calibrate_scenario(scenario: Scenario, runs: int | None = None, workers: int | None = None) -> Thresholds:
+    """Thresholds of ``scenario`` from fault-free simulator runs (in parallel processes)."""
+    return calibrate_and_simulate(scenario, runs, workers, simulate_too=False)[0]
+
+
+def calibrate_and_simulate(
+    scenario: Scenario, runs: int | None = None, workers: int | None = None, simulate_too: bool = True
+) -> tuple[Thresholds, Trace | None]:
+    """Calibrate and, in the same process pool, simulate the scenario itself.
+
+    The fault-free runs and the scenario's own run are independent, so on a
+    two-core machine they share the cores instead of queueing.
+    """
+    clean = scenario.without_faults()
+    seeds = calibration_seeds(scenario, runs)
+    workers = workers if workers is not None else min(len(seeds), os.cpu_count() or 1, 4)
+    log.info("calibrating %s on %d fault-free runs (seeds %s)", scenario.name, len(seeds), list(seeds))
+    jobs = [(clean, s) for s in seeds]
+    trace: Trace | None = None
+    if workers <= 1:
+        results = [_fault_free_samples(j) for j in jobs]
+        if simulate_too:
+            trace = simulate(scenario)
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=_context()) as pool:
+            pending = pool.map(_fault_free_samples, jobs)
+            # The scenario's own run happens here meanwhile: no pickling of its trace.
+            trace = simulate(scenario) if simulate_too else None
+            results = list(pending)
+    return calibrate(results, scenario.ids, scenario.diagnoser.warmup, scenario.name, seeds), trace

@@ -1,0 +1,148 @@
+"""Figures of a run, equivalent to the paper's: trajectories, x/y against time,
+control inputs, and residuals with their threshold bands and the fault onset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+from agents.faults import Fault
+from agents.trajectory import Sinusoid
+from diagnoser.thresholds import Thresholds
+from fdi.trace import Trace
+
+COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink")
+
+
+def _desired(path: Sinusoid, t: np.ndarray) -> np.ndarray:
+    return np.array([path.at(float(s)).p for s in t]).reshape(-1, 2)
+
+
+def _mark_faults(ax: Axes, faults: tuple[Fault, ...], robot: str | None = None) -> None:
+    for f in faults:
+        if robot is None or f.robot == robot:
+            ax.axvline(f.start, color="k", ls="--", lw=0.8)
+
+
+def plot_all(
+    trace: Trace,
+    path: Sinusoid,
+    faults: tuple[Fault, ...],
+    outdir: str | Path,
+    thresholds: Thresholds | None = None,
+    sigma: float = 3.0,
+    title: str = "",
+) -> list[Path]:
+    """Write every figure as a PNG under ``outdir``; return the files."""
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    ids = list(trace.robots)
+    files: list[Path] = []
+    suffix = f" ({title})" if title else ""
+    any_t = next((rt.t() for rt in trace.robots.values() if rt.truth), np.zeros(1))
+    pd = _desired(path, any_t)
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    ax.plot(pd[:, 0], pd[:, 1], "k--", lw=1.2, label="desired")
+    for i, r in enumerate(ids):
+        x = trace.robots[r].x()
+        if len(x):
+            ax.plot(x[:, 0], x[:, 1], color=COLOURS[i % len(COLOURS)], lw=1, label=r)
+    for f in faults:
+        rt = trace.robots.get(f.robot)
+        if rt is not None and rt.truth:
+            t = rt.t()
+            k = int(np.searchsorted(t, f.start))
+            if k < len(t):
+                p = rt.x()[k]
+                ax.plot(p[0], p[1], "kx", ms=8)
+                ax.annotate(f"{f.kind} on {f.robot}", (p[0], p[1]), textcoords="offset points", xytext=(5, 8))
+    ax.set(xlabel="x (m)", ylabel="y (m)", title="Trajectories: desired, master and slaves" + suffix)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    files.append(_save(fig, out / "trajectories.png"))
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for c, (ax, name) in enumerate(zip(axes, ("x", "y"), strict=True)):
+        ax.plot(any_t, pd[:, c], "k--", lw=1.2, label="desired")
+        for i, r in enumerate(ids):
+            rt = trace.robots[r]
+            if rt.truth:
+                ax.plot(rt.t(), rt.x()[:, c], color=COLOURS[i % len(COLOURS)], lw=1, label=r)
+        _mark_faults(ax, faults)
+        ax.set(ylabel=f"{name} (m)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(ncol=len(ids) + 1, fontsize=8)
+    axes[0].set_title("Position against time" + suffix)
+    axes[1].set_xlabel("t (s)")
+    files.append(_save(fig, out / "positions.png"))
+
+    fig, axes = plt.subplots(len(ids), 1, figsize=(9, 2.4 * len(ids)), sharex=True, squeeze=False)
+    for i, r in enumerate(ids):
+        ax = axes[i, 0]
+        rt = trace.robots[r]
+        if rt.state:
+            u = rt.u()
+            ax.plot(rt.u_t(), u[:, 0], lw=1, label="omega (rad/s)")
+            ax.plot(rt.u_t(), u[:, 1], lw=1, label="a (m/s²)")
+        _mark_faults(ax, faults)
+        ax.set(ylabel=r)
+        ax.set_ylim(*_robust_limits(rt.u() if rt.state else np.zeros((1, 2))))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[0, 0].set_title("Control inputs" + suffix)
+    axes[-1, 0].set_xlabel("t (s)")
+    files.append(_save(fig, out / "controls.png"))
+
+    labels = ("r_x (m)", "r_y (m)", "r_theta (rad)", "r_v (m/s)")
+    chans = ("ref_x", "ref_y", "ref_theta", "ref_v")
+    fig, axes = plt.subplots(5, len(ids), figsize=(4.2 * len(ids), 10), sharex=True, squeeze=False)
+    for i, r in enumerate(ids):
+        rt = trace.robots[r]
+        if not rt.residual:
+            continue
+        t, ref, nis = rt.r_t(), rt.ref(), rt.nis()
+        for c in range(4):
+            ax = axes[c, i]
+            ax.plot(t, ref[:, c], color=COLOURS[i % len(COLOURS)], lw=0.8)
+            if thresholds is not None and r in thresholds.bands:
+                b = thresholds.band(r, chans[c])
+                ax.axhspan(b.mean - sigma * b.std, b.mean + sigma * b.std, color="0.85", zorder=0)
+            _mark_faults(ax, faults)
+            ax.set_ylabel(labels[c])
+            ax.set_ylim(*_robust_limits(ref[:, c : c + 1]))
+            ax.grid(alpha=0.3)
+        ax = axes[4, i]
+        ax.semilogy(t, np.maximum(nis, 1e-3), color=COLOURS[i % len(COLOURS)], lw=0.6)
+        _mark_faults(ax, faults)
+        ax.set_ylabel("NIS")
+        ax.set_xlabel("t (s)")
+        ax.grid(alpha=0.3)
+        axes[0, i].set_title(f"residuals of {r}")
+    fig.suptitle("Residuals, 3-sigma bands (grey) and fault onset (dashed)" + suffix)
+    files.append(_save(fig, out / "residuals.png"))
+    return files
+
+
+def _robust_limits(a: np.ndarray) -> tuple[float, float]:
+    """Axis limits that ignore the start-up transient's spike."""
+    finite = a[np.isfinite(a)]
+    if finite.size == 0:
+        return (-1.0, 1.0)
+    lo, hi = np.percentile(finite, [0.2, 99.8])
+    pad = 0.15 * (hi - lo) + 1e-3
+    return (float(lo - pad), float(hi + pad))
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

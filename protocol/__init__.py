@@ -1,0 +1,1 @@
+"""Wire protocol of the fleet: key expressions, message types, codec and link emulation."""

@@ -1,0 +1,112 @@
+"""Message types exchanged by robots, the diagnoser and the recorder.
+
+Every message is a frozen value object. The robot core produces them, the shells
+(the in-process simulator and the Zenoh agent) carry them, and the diagnoser and
+the recorder consume them, so a message means the same thing everywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+SCHEMA_VERSION = 1
+
+Vec2 = tuple[float, float]
+Vec4 = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Truth:
+    """The robot's simulated plant at step ``k``: what another robot's sensor sees.
+
+    ``x`` is the true state ``[x, y, theta, v]`` at ``t = k Te`` and ``u`` the
+    input ``[omega, a]`` actually applied at that step (after actuator faults).
+    """
+
+    robot: str
+    k: int
+    t: float
+    x: Vec4
+    u: Vec2
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """The robot's own belief at step ``k``: EKF posterior and commanded input."""
+
+    robot: str
+    k: int
+    t: float
+    x_hat: Vec4
+    u: Vec2
+
+
+@dataclass(frozen=True, slots=True)
+class Residual:
+    """Both residual families of one robot at step ``k``.
+
+    ``ref`` is the reference residual ``X_hat - X_ref`` (theta wrapped),
+    ``innov`` the innovation ``z - C X_prior`` (NaN when no measurement came),
+    ``nis`` its normalised square, ``measured`` whether a measurement was used.
+    ``truth_err`` is ``X_hat - X`` for evaluation only; the diagnoser never reads it.
+    """
+
+    robot: str
+    k: int
+    t: float
+    ref: Vec4
+    innov: Vec2
+    nis: float
+    measured: bool
+    truth_err: Vec4
+
+
+EventKind = Literal["alarm", "detected", "isolated", "ambiguous", "cleared", "silent"]
+CommandAction = Literal["inject", "clear", "stop"]
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """A diagnosis event; ``t`` is simulation time, ``wall`` the wall clock (0 offline)."""
+
+    kind: EventKind
+    t: float
+    robot: str | None = None
+    candidates: tuple[str, ...] = ()
+    signature: tuple[int, ...] = ()
+    channel: str | None = None
+    wall: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A run-time command to one robot: inject or clear a fault.
+
+    ``fault`` holds the same keys as a ``[[faults]]`` table of a scenario.
+    """
+
+    robot: str
+    action: CommandAction
+    fault: dict[str, object] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class Summary:
+    """The diagnoser's final summary of a run: any JSON-able dict."""
+
+    fleet: str
+    data: dict[str, object]
+
+
+@dataclass(frozen=True, slots=True)
+class Progress:
+    """A service's heartbeat: simulation time ``t``, step ``k`` and alarms raised so far."""
+
+    service: str
+    t: float
+    k: int
+    alarms: int
+
+
+Message = Truth | State | Residual | Event | Command | Summary | Progress

@@ -1,0 +1,80 @@
+"""The ``fdi`` command as a user runs it: sim (text and JSON), calibrate, plot, errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from .conftest import PAPER, ROOT
+
+
+def fdi(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run(
+        [sys.executable, "-m", "fdi.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+@pytest.mark.parametrize(
+    ("option", "expected"), [((), "m"), (("--fault-on", "s1"), "s1"), (("--fault-on", "s2"), "s2")]
+)
+def test_sim_json_isolates_the_faulty_robot(
+    paper_thresholds_file: Path, option: tuple[str, ...], expected: str
+) -> None:
+    out = json.loads(fdi("sim", str(PAPER), "--json", "--thresholds", str(paper_thresholds_file), *option).stdout)
+    assert out["robots"] == ["m", "s1", "s2"]
+    assert out["signature_table"] == {"m": [1, 1, 1], "s1": [0, 1, 1], "s2": [0, 0, 1]}
+    assert out["isolated"] == [expected]
+    assert out["faults"] == [{"robot": expected, "kind": "offset", "target": "x", "magnitude": 0.5, "start": 15.0}]
+    assert out["false_alarms"] == []
+    kinds = [e["kind"] for e in out["events"]]
+    assert kinds[:2] == ["detected", "isolated"]
+    assert all({"kind", "t"} <= e.keys() and ("robot" in e or "candidates" in e) for e in out["events"])
+    assert out["detection_delay_s"][expected] <= 0.2
+
+
+def test_sim_without_faults_has_no_events(paper_thresholds_file: Path) -> None:
+    out = json.loads(fdi("sim", str(PAPER), "--json", "--no-faults", "--thresholds", str(paper_thresholds_file)).stdout)
+    assert out["events"] == [] and out["faults"] == [] and out["isolated"] == []
+    assert all(v is None for v in out["detection_delay_s"].values())
+
+
+def test_sim_calibrates_itself_and_says_so() -> None:
+    proc = fdi("sim", str(PAPER), "--seed", "7")
+    assert "calibrating on 5 fault-free runs" in proc.stderr
+    assert "result: isolated m (injected on m)" in proc.stdout
+    assert "fault on" in proc.stdout and "events:" in proc.stdout
+
+
+def test_calibrate_then_plot(tmp_path: Path) -> None:
+    th = tmp_path / "th.json"
+    fdi("calibrate", str(PAPER), "-o", str(th), "--runs", "2")
+    data = json.loads(th.read_text())
+    assert data["runs"] == 2 and set(data["channels"]) == {"m", "s1", "s2"}
+    out = fdi("plot", str(PAPER), "-o", str(tmp_path / "plots"), "--thresholds", str(th)).stdout.split()
+    names = sorted(Path(p).name for p in out)
+    assert names == ["controls.png", "positions.png", "residuals.png", "trajectories.png"]
+    assert all(Path(p).stat().st_size > 20_000 for p in out)
+
+
+def test_errors_name_the_problem(tmp_path: Path) -> None:
+    proc = fdi("sim", str(PAPER), "--fault-on", "s7", check=False)
+    assert proc.returncode == 2 and "unknown robot 's7'" in proc.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PAPER.read_text().replace("measurement = 0.02", "measurement = -1"))
+    proc = fdi("sim", str(bad), check=False)
+    assert proc.returncode == 2 and "noise.measurement: expected a number >= 0, got -1" in proc.stderr
+    proc = fdi("sim", str(PAPER), "--thresholds", str(tmp_path / "missing.json"), check=False)
+    assert proc.returncode == 2 and "cannot read thresholds" in proc.stderr
+
+
+def test_help_teaches() -> None:
+    out = fdi("--help").stdout
+    assert "examples:" in out and "fdi sim scenarios/paper.toml" in out
+    assert "--fault-on" in fdi("sim", "--help").stdout

@@ -1,0 +1,186 @@
+"""Detectors and the decision logic on synthetic residual streams."""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import replace
+
+import pytest
+
+from diagnoser.channels import CHANNELS
+from diagnoser.decision import Diagnoser
+from diagnoser.detectors import RobotDetector
+from diagnoser.settings import DiagnoserSettings
+from diagnoser.signatures import SignatureTable
+from diagnoser.thresholds import Band, Thresholds, load
+from fdi.errors import ThresholdsError
+from protocol.messages import Residual
+
+IDS = ("m", "s1", "s2")
+CHAIN = ((0, 0, 0), (1, 0, 0), (0, 1, 0))
+TE = 0.01
+
+
+def unit_thresholds(ids: tuple[str, ...] = IDS) -> Thresholds:
+    bands = {r: {c: Band(0.0, 1.0 if c != "nis" else 2.0) for c in CHANNELS} for r in ids}
+    return Thresholds("synthetic", ids, bands, warmup=0.0, runs=1)
+
+
+def res(robot: str, k: int, ref: float = 0.0, nis: float = 1.0, measured: bool = True, innov: float = 0.0) -> Residual:
+    nan = math.nan
+    return Residual(
+        robot,
+        k,
+        k * TE,
+        (ref, 0.0, 0.0, 0.0),
+        (innov, 0.0) if measured else (nan, nan),
+        nis if measured else nan,
+        measured,
+        (0.0, 0.0, 0.0, 0.0),
+    )
+
+
+def settings(**kw: object) -> DiagnoserSettings:
+    return replace(DiagnoserSettings(warmup=0.0, decision_window=0.5, clear_after=0.2), **kw)  # type: ignore[arg-type]
+
+
+def alarms(det: RobotDetector, msgs: list[Residual]) -> list[set[str]]:
+    return [{s.channel for s in det.update(m) if s.alarm} for m in msgs]
+
+
+def test_paper_rule_fires_on_a_single_sample_beyond_3_sigma() -> None:
+    det = RobotDetector("m", unit_thresholds(), settings(detector="paper"))
+    out = alarms(det, [res("m", 0, 2.9), res("m", 1, 3.1), res("m", 2, 0.0)])
+    assert out == [set(), {"ref_x"}, set()]
+
+
+def test_persistence_needs_k_consecutive_samples() -> None:
+    det = RobotDetector("m", unit_thresholds(), settings(detector="persistence", persistence=3))
+    out = alarms(det, [res("m", k, v) for k, v in enumerate([4, 4, 0, 4, 4, 4])])
+    assert ["ref_x" in a for a in out] == [False, False, False, False, False, True]
+
+
+def test_cusum_accumulates_only_the_excess_beyond_3_sigma() -> None:
+    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_h=10.0))
+    # 3.5 sigma forever: excess 0.5 per sample -> alarm at the 20th sample.
+    out = alarms(det, [res("m", k, 3.5) for k in range(25)])
+    first = next(i for i, a in enumerate(out) if "ref_x" in a)
+    assert first == 19
+    # A large fault trips it at once.
+    det2 = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_h=10.0))
+    assert "ref_x" in alarms(det2, [res("m", 0, 25.0)])[0]
+
+
+def test_cusum_alarm_holds_until_the_excess_drains() -> None:
+    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_h=10.0))
+    out = alarms(det, [res("m", 0, 20.0)] + [res("m", k, 0.0) for k in range(1, 10)])
+    # g = 17 after the spike, drains by 3 per quiet sample -> quiet after 6 more samples.
+    assert ["ref_x" in a for a in out] == [True] * 6 + [False] * 4
+
+
+def test_nis_chi_square_window() -> None:
+    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", nis_window=5, nis_alpha=1e-3))
+    quiet = alarms(det, [res("m", k, nis=2.0) for k in range(20)])
+    assert not any("nis" in a for a in quiet)
+    loud = alarms(det, [res("m", 20, nis=200.0)])
+    assert "nis" in loud[0]
+
+
+def test_dropout_fires_the_innovation_channel() -> None:
+    for kind, channel in (("cusum", "nis"), ("paper", "dropout")):
+        det = RobotDetector("m", unit_thresholds(), settings(detector=kind, dropout=4))
+        out = alarms(det, [res("m", k, measured=False) for k in range(5)])
+        assert [channel in a for a in out] == [False, False, False, True, True]
+
+
+def diagnose(msgs: list[Residual], **kw: object) -> Diagnoser:
+    d = Diagnoser(SignatureTable.from_adjacency(IDS, CHAIN), unit_thresholds(), settings(detector="paper", **kw))
+    for m in msgs:
+        d.push(m)
+    d.finish()
+    return d
+
+
+def fleet_stream(n: int, faulty: dict[str, tuple[int, float, float]]) -> list[Residual]:
+    """Residuals of the chain; ``faulty[robot] = (from_step, ref value, nis value)``."""
+    out = []
+    for k in range(n):
+        for r in IDS:
+            start, ref, nis = faulty.get(r, (n + 1, 0.0, 1.0))
+            out.append(
+                res(r, k, ref if k >= start else 0.0, nis if k >= start else 1.0, innov=nis if k >= start else 0)
+            )
+    return out
+
+
+def test_master_fault_pattern_is_isolated() -> None:
+    stream = fleet_stream(200, {"m": (50, 5.0, 50.0), "s1": (60, 5.0, 1.0), "s2": (70, 5.0, 1.0)})
+    d = diagnose(stream)
+    kinds = [(e.kind, e.robot) for e in d.events if e.kind != "alarm"]
+    assert kinds[:2] == [("detected", "m"), ("isolated", "m")]
+    iso = next(e for e in d.events if e.kind == "isolated")
+    assert iso.signature == (1, 1, 1, 1, 0, 0)
+    assert iso.t == pytest.approx(0.5 + 0.5)
+
+
+def test_arrival_order_does_not_change_the_events() -> None:
+    stream = fleet_stream(300, {"s1": (100, 6.0, 40.0), "s2": (120, 6.0, 1.0)})
+    reference = [(e.kind, e.t, e.robot, e.signature) for e in diagnose(stream).events]
+    shuffled = stream[:]
+    random.Random(4).shuffle(shuffled)
+    # Delivery reorders across robots but keeps each robot's own order (one Zenoh publisher per key).
+    per_robot = {r: [m for m in stream if m.robot == r] for r in IDS}
+    interleaved = [per_robot[m.robot].pop(0) for m in shuffled]
+    assert [(e.kind, e.t, e.robot, e.signature) for e in diagnose(interleaved).events] == reference
+    assert ("isolated", "s1") in [(e.kind, e.robot) for e in diagnose(interleaved).events]
+
+
+def test_ambiguous_pattern_reports_candidates() -> None:
+    # Only the master's reference residual fires: no exact signature.
+    d = diagnose(fleet_stream(200, {"m": (50, 5.0, 1.0)}))
+    amb = next(e for e in d.events if e.kind in ("isolated", "ambiguous"))
+    assert amb.kind == "ambiguous" and "m" in amb.candidates
+
+
+def test_cleared_after_quiet_period() -> None:
+    stream = []
+    for k in range(300):
+        for r in IDS:
+            stream.append(
+                res(
+                    r,
+                    k,
+                    5.0 if (r == "s2" and 50 <= k < 80) else 0.0,
+                    50.0 if (r == "s2" and 50 <= k < 80) else 1.0,
+                    innov=0,
+                )
+            )
+    events = [e.kind for e in diagnose(stream).events if e.kind != "alarm"]
+    assert events == ["detected", "isolated", "cleared"]
+
+
+def test_silent_robot_is_declared_and_counts_as_fired() -> None:
+    stream = [m for m in fleet_stream(300, {}) if not (m.robot == "s1" and m.k >= 100)]
+    # s1 stops talking; s2's reference drifts (it holds a frozen neighbour).
+    stream = [replace(m, ref=(5.0, 0, 0, 0)) if m.robot == "s2" and m.k >= 130 else m for m in stream]
+    d = diagnose(stream, silence=0.2)
+    silent = [e for e in d.events if e.kind == "silent"]
+    assert [e.robot for e in silent] == ["s1"]
+    iso = next(e for e in d.events if e.kind in ("isolated", "ambiguous"))
+    assert (iso.kind, iso.robot) == ("isolated", "s1")
+
+
+def test_thresholds_round_trip_and_fleet_check(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    th = unit_thresholds()
+    p = tmp_path / "t.json"
+    th.save(p)
+    back = load(p, IDS)
+    assert back.band("s1", "ref_v") == th.band("s1", "ref_v")
+    with pytest.raises(
+        ThresholdsError, match=r"robots: thresholds are for \['m', 's1', 's2'\], the scenario has \['a'\]"
+    ):
+        load(p, ("a",))
+    p.write_text("{}")
+    with pytest.raises(ThresholdsError, match="format: expected 'fdi-thresholds/1'"):
+        load(p)

@@ -1,0 +1,79 @@
+"""The paper, reproduced: Table 1 with the fault on each robot, quiet fault-free runs.
+
+Each case is a full 30 s simulation of the paper scenario; runs are spread over the
+machine's cores with a process pool.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from multiprocessing import get_context
+from typing import Any
+
+import pytest
+
+from diagnoser.decision import diagnose_stream
+from diagnoser.signatures import SignatureTable
+from diagnoser.thresholds import Thresholds
+from fdi.report import summarize
+from fdi.scenario import Scenario
+from fdi.sim import simulate
+
+pytestmark = pytest.mark.slow
+
+SEEDS = (1, 2, 3, 4, 5)
+CLEAN_SEEDS = tuple(range(101, 111))
+
+
+def _run(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
+    scenario, thresholds, seed = args
+    scenario = scenario.with_seed(seed)
+    trace = simulate(scenario)
+    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+    d = diagnose_stream(trace.residuals_in_order(), table, thresholds, scenario.diagnoser)
+    return summarize(table, scenario.faults, d.events, d.alarm_onsets)
+
+
+def run_many(jobs: list[tuple[Scenario, Thresholds, int]]) -> list[dict[str, Any]]:
+    with ProcessPoolExecutor(max_workers=2, mp_context=get_context("fork")) as pool:
+        return list(pool.map(_run, jobs))
+
+
+@pytest.mark.parametrize("faulty", ["m", "s1", "s2"])
+def test_table_1_fault_is_isolated_at_its_source(paper: Scenario, paper_thresholds: Thresholds, faulty: str) -> None:
+    scenario = paper.with_faults_on(faulty)
+    table = SignatureTable.from_adjacency(paper.ids, paper.adjacency)
+    for seed, out in zip(SEEDS, run_many([(scenario, paper_thresholds, s) for s in SEEDS]), strict=True):
+        assert out["isolated"] == [faulty], f"seed {seed}: {out['events']}"
+        assert out["false_alarms"] == [], f"seed {seed}"
+        isolated = next(e for e in out["events"] if e["kind"] == "isolated")
+        n = len(paper.ids)
+        # The fired reference pattern is the table's row for the faulty robot (Table 1).
+        assert isolated["signature"][:n] == list(table.reference[paper.ids.index(faulty)])
+        # Detection at the source within 0.2 s of the onset.
+        assert out["detection_delay_s"][faulty] is not None and out["detection_delay_s"][faulty] <= 0.2
+
+
+def test_default_detector_has_no_false_alarms_on_fault_free_runs(paper: Scenario, paper_thresholds: Thresholds) -> None:
+    clean = paper.without_faults()
+    outs = run_many([(clean, paper_thresholds, s) for s in CLEAN_SEEDS])
+    for seed, out in zip(CLEAN_SEEDS, outs, strict=True):
+        assert out["events"] == [] and out["alarms"] == [], f"seed {seed}: {out['alarms'][:3]}"
+
+
+def test_paper_rule_false_alarm_rate_is_measured(
+    paper: Scenario, paper_thresholds: Thresholds, record_property: pytest.RecordProperty
+) -> None:
+    clean = replace(paper.without_faults(), diagnoser=replace(paper.diagnoser, detector="paper"))
+    seeds = CLEAN_SEEDS[:4]
+    outs = run_many([(clean, paper_thresholds, s) for s in seeds])
+    onsets = sum(len(o["alarms"]) for o in outs)
+    robot_hours = len(seeds) * len(paper.ids) * (paper.duration - paper.diagnoser.warmup) / 3600.0
+    rate = onsets / robot_hours
+    record_property("paper_rule_false_alarms_per_robot_hour", rate)
+    print(
+        f"\npaper 3-sigma rule: {onsets} false alarm onsets in {len(seeds)} fault-free runs = {rate:.0f} per robot-hour"
+    )
+    # Reported, not required to be zero; the summary must classify them as false alarms.
+    assert all(len(o["false_alarms"]) == len(o["alarms"]) for o in outs)

@@ -1,0 +1,130 @@
+"""Scenario files: the paper scenario loads; every invalid input is named in the error."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from fdi.errors import ScenarioError
+from fdi.scenario import load, loads
+
+from .conftest import PAPER, ROOT
+
+BASE = """
+name = "t"
+[[robots]]
+id = "m"
+[[robots]]
+id = "s1"
+"""
+
+
+def test_paper_scenario_has_the_designs_defaults() -> None:
+    s = load(PAPER)
+    assert s.ids == ("m", "s1", "s2")
+    assert s.adjacency == ((0, 0, 0), (1, 0, 0), (0, 1, 0))
+    assert s.te == 0.01 and s.duration == 30.0 and s.steps == 3000
+    assert s.coupling == "sensed"
+    assert s.noise.measurement == 0.02 and s.noise.process == 0.001
+    assert s.tuning.q == 1e-4 and s.tuning.r == pytest.approx(0.02**2) and s.tuning.p0 == 0.1
+    (f,) = s.faults
+    assert (f.robot, f.kind, f.target, f.magnitude, f.start, math.isinf(f.end)) == ("m", "offset", "x", 0.5, 15.0, True)
+    assert [r.initial for r in s.robots] == [(0, 0, 0, 0.5), (-0.3, 0, 0, 0.5), (-0.6, 0, 0, 0.5)]
+    assert s.in_neighbours("s2") == ("s1",) and s.in_neighbours("m") == ()
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "scenarios").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_scenario_loads(path: Path) -> None:
+    assert load(path).robots
+
+
+def test_paper_preset_is_unit_covariances() -> None:
+    s = loads(BASE + "[ekf]\npreset = 'paper'\n")
+    assert (s.tuning.q, s.tuning.r) == (1.0, 1.0)
+
+
+def test_default_graph_is_a_chain() -> None:
+    assert loads(BASE).adjacency == ((0, 0), (1, 0))
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ("speed_of_light = 3\n", r"x\.toml: speed_of_light: unknown key"),
+        ("[noise]\nmeasurment = 0.1\n", r"noise\.measurment: unknown key"),
+        ("[noise]\nmeasurement = -0.1\n", r"noise\.measurement: expected a number >= 0, got -0\.1"),
+        ("[noise]\nprocess = 'big'\n", r"noise\.process: expected a number >= 0, got 'big'"),
+        ("duration = -5\n", r"duration: expected a number > 0, got -5"),
+        ("te = 0\n", r"te: expected a number > 0, got 0"),
+        ("coupling = 'telepathy'\n", r"coupling: expected one of 'sensed', 'communicated', got 'telepathy'"),
+        ("[graph]\nadjacency = [[0,0],[1,0],[0,1]]\n", r"graph\.adjacency: expected a 2x2 matrix"),
+        ("[graph]\nadjacency = [[0,0,0],[1,0,0]]\n", r"graph\.adjacency: expected a 2x2 matrix"),
+        ("[graph]\nadjacency = [[0,2],[1,0]]\n", r"graph\.adjacency\[0\]\[1\]: expected 0 or 1, got 2"),
+        ("[graph]\nadjacency = [[1,0],[1,0]]\n", r"graph\.adjacency\[0\]\[0\]: expected 0 \(a robot is not its own"),
+        (
+            "[[faults]]\nrobot = 's9'\nkind = 'offset'\nmagnitude = 1\n",
+            r"faults\[0\]\.robot: expected one of 'm', 's1', got 's9'",
+        ),
+        ("[[faults]]\nrobot = 'm'\nkind = 'gremlin'\n", r"faults\[0\]\.kind: expected one of .*got 'gremlin'"),
+        ("[[faults]]\nrobot = 'm'\nkind = 'offset'\n", r"faults\[0\]\.magnitude: required key is missing"),
+        (
+            "[[faults]]\nrobot = 'm'\nkind = 'offset'\nmagnitude = 1\nstart = -1\n",
+            r"faults\[0\]\.start: expected a number >= 0, got -1",
+        ),
+        (
+            "[[faults]]\nrobot = 'm'\nkind = 'offset'\nmagnitude = 1\nstart = 5\nend = 2\n",
+            r"faults\[0\]\.end: expected a time after start",
+        ),
+        (
+            "[[faults]]\nrobot = 'm'\nkind = 'offset'\ntarget = 'z'\nmagnitude = 1\n",
+            r"faults\[0\]\.target: expected one of 'x', 'y'",
+        ),
+        ("[[faults]]\nrobot = 'm'\nkind = 'noise'\nmagnitude = -1\n", r"faults\[0\]\.magnitude: expected a number > 0"),
+        ("[[links]]\nfrom = 'm'\nto = 's1'\ndelay = -0.1\n", r"links\[0\]\.delay: expected a number >= 0, got -0\.1"),
+        (
+            "[[links]]\nfrom = 'm'\nto = 's1'\nloss = 1.5\n",
+            r"links\[0\]\.loss: expected a number >= 0 and <= 1, got 1\.5",
+        ),
+        ("[[links]]\nfrom = 'm'\nto = 'x'\n", r"links\[0\]\.to: expected one of 'm', 's1', 'diagnoser', got 'x'"),
+        ("[diagnoser]\ndetector = 'oracle'\n", r"diagnoser\.detector: expected one of 'paper', 'persistence', 'cusum'"),
+        ("[deploy]\nclock = 'sundial'\n", r"deploy\.clock: expected one of 'realtime', 'lockstep'"),
+    ],
+)
+def test_invalid_values_are_named(extra: str, message: str) -> None:
+    text = BASE + extra if extra.startswith("[") else extra + BASE  # top-level keys go before tables
+    with pytest.raises(ScenarioError, match=message):
+        loads(text, source="x.toml")
+
+
+def test_robot_errors() -> None:
+    with pytest.raises(ScenarioError, match=r"robots\[1\]\.id: expected an id not used by another robot, got 'm'"):
+        loads("[[robots]]\nid='m'\n[[robots]]\nid='m'\n")
+    with pytest.raises(ScenarioError, match=r"robots: expected at least one"):
+        loads("name = 'empty'\n")
+    with pytest.raises(ScenarioError, match=r"robots\[0\]\.initial: expected a list of 4 finite numbers"):
+        loads("[[robots]]\nid='m'\ninitial=[0,0]\n")
+    with pytest.raises(ScenarioError, match=r"robots\[0\]\.id: expected a name without '/'"):
+        loads("[[robots]]\nid='a/b'\n")
+
+
+def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match=r"nope\.toml: cannot read scenario file"):
+        load(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n")
+    with pytest.raises(ScenarioError, match=r"bad\.toml: not valid TOML"):
+        load(bad)
+
+
+def test_fault_on_unknown_robot_is_rejected() -> None:
+    with pytest.raises(ScenarioError, match=r"--fault-on: unknown robot 'zz'; the fleet is m, s1, s2"):
+        load(PAPER).with_faults_on("zz")
+
+
+def test_variants() -> None:
+    s = load(PAPER)
+    assert s.without_faults().faults == ()
+    assert [f.robot for f in s.with_faults_on("s2").faults] == ["s2"]
+    assert s.with_seed(9).seed == 9
