@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fdi.errors import ScenarioError, ThresholdsError
+from fdi.errors import ScenarioError, ThresholdsError, UserError
 
 log = logging.getLogger("fdi")
 
@@ -203,6 +203,217 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _clock_speed(args: argparse.Namespace, scenario: Any) -> tuple[str, float]:
+    clock = args.clock or scenario.deploy.clock
+    speed = args.speed if args.speed is not None else scenario.deploy.speed
+    if speed <= 0:
+        raise ScenarioError(f"--speed: expected a number > 0, got {speed:g}")
+    return clock, speed
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from agents.process import main as agent_main
+
+    scenario = _scenario(args)
+    clock, speed = _clock_speed(args, scenario)
+    return agent_main(scenario, args.robot, args.router, args.fleet, clock, speed, t0=args.t0)
+
+
+def cmd_diagnoser(args: argparse.Namespace) -> int:
+    from diagnoser.process import main as diagnoser_main
+
+    scenario = _scenario(args)
+    clock, speed = _clock_speed(args, scenario)
+    thresholds = _thresholds(scenario, args.thresholds)
+    return diagnoser_main(
+        scenario, thresholds, args.router, args.fleet, clock, speed, Path(args.output) if args.output else None
+    )
+
+
+def cmd_recorder(args: argparse.Namespace) -> int:
+    from recorder.process import main as recorder_main
+
+    scenario = _scenario(args)
+    text = Path(args.scenario).read_text()
+    return recorder_main(args.router, args.fleet, Path(args.output), text, scenario.seed, scenario.faults)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from deploy.router import main as router_main
+
+    return router_main(args.listen, args.fleet)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from deploy.compose import UpOptions, up
+
+    scenario = _scenario(args)
+    clock, speed = _clock_speed(args, scenario)
+    options = UpOptions(
+        scenario_path=Path(args.scenario),
+        seed=args.seed,
+        fault_on=args.fault_on,
+        no_faults=args.no_faults,
+        clock=clock,
+        speed=speed,
+        thresholds=Path(args.thresholds) if args.thresholds else None,
+        runs_dir=Path(args.runs_dir),
+        run_dir=Path(args.run_dir) if args.run_dir else None,
+        progress=not args.json,
+    )
+    if args.detach:
+        return _up_detached(args, scenario, options)
+    code, dep = up(scenario, options)
+    summary = dep.summary
+    if summary is not None:
+        summary["run_dir"] = str(dep.run_dir)
+        summary["services"] = {
+            s.name: {"pid": s.child.pid if s.child else None, "exit_code": s.exit_code, "restarts": s.restarts}
+            for s in dep.services
+        }
+        summary["recorded"] = dep.recorder_report.get("counts", {})
+        (dep.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if args.plots:
+            _plot_recording(dep.run_dir)
+        if args.json:
+            _out(json.dumps(summary))
+        else:
+            _out(format_summary(summary, scenario))
+            _out(f"run folder: {dep.run_dir} (recording.mcap, summary.json, logs/)")
+    return code
+
+
+def _plot_recording(run_dir: Path) -> None:
+    from fdi.plots import plot_all
+    from recorder.reader import read_recording
+
+    rec = read_recording(run_dir / "recording.mcap")
+    from diagnoser import thresholds as th
+
+    path = run_dir / "thresholds.json"
+    bands = th.load(path, rec.scenario.ids) if path.exists() else None
+    plot_all(
+        rec.trace,
+        rec.scenario.path,
+        rec.faults,
+        run_dir / "plots",
+        bands,
+        rec.scenario.diagnoser.sigma,
+        f"{rec.scenario.name}, distributed",
+    )
+
+
+def _up_detached(args: argparse.Namespace, scenario: Any, options: Any) -> int:
+    from deploy import processes
+    from deploy.compose import STATE_FILE, new_run_dir
+
+    run_dir = new_run_dir(options.runs_dir, scenario.name)
+    argv = [
+        sys.executable,
+        "-m",
+        "fdi.cli",
+        "up",
+        *options.scenario_args(),
+        "--clock",
+        options.clock,
+        "--speed",
+        f"{options.speed:g}",
+        "--run-dir",
+        str(run_dir),
+        "--runs-dir",
+        str(options.runs_dir),
+    ]
+    if options.thresholds:
+        argv += ["--thresholds", str(options.thresholds)]
+    child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
+    deadline = time.monotonic() + 60
+    while not (run_dir / STATE_FILE).exists():
+        if child.poll() is not None:
+            sys.stderr.write(f"fdi up -d: supervisor exited with code {child.poll()}; see {run_dir}/logs/deploy.log\n")
+            return 1
+        if time.monotonic() > deadline:
+            sys.stderr.write("fdi up -d: supervisor did not write its state within 60 s\n")
+            return 1
+        time.sleep(0.1)  # waiting for another process's file: polling is the only signal
+    _out(f"started {scenario.name} in the background (supervisor pid {child.pid})")
+    _out(f"run folder: {run_dir}")
+    _out("see it with `fdi ps`, `fdi logs [SERVICE]`; stop it with `fdi down`")
+    return 0
+
+
+def cmd_ps(args: argparse.Namespace) -> int:
+    from deploy.control import find_run, ps
+
+    _out(ps(find_run(args.run, Path(args.runs_dir))))
+    return 0
+
+
+def cmd_logs(args: argparse.Namespace) -> int:
+    from deploy.control import find_run, logs
+
+    _out(logs(find_run(args.run, Path(args.runs_dir)), args.service, args.tail))
+    return 0
+
+
+def cmd_down(args: argparse.Namespace) -> int:
+    from deploy.control import down, find_run
+
+    _out(down(find_run(args.run, Path(args.runs_dir))))
+    return 0
+
+
+def cmd_inject(args: argparse.Namespace) -> int:
+    from deploy.control import find_run, inject
+
+    fault: dict[str, object] = {"kind": args.kind}
+    for key in ("target", "magnitude", "start", "end", "period", "duty"):
+        value = getattr(args, key)
+        if value is not None:
+            fault[key] = value
+    _out(inject(find_run(args.run, Path(args.runs_dir)), args.robot, fault, "clear" if args.clear else "inject"))
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from diagnoser.decision import diagnose_stream
+    from diagnoser.signatures import SignatureTable
+    from fdi.report import summarize
+    from recorder.reader import read_recording
+
+    rec = read_recording(args.recording)
+    scenario = rec.scenario
+    if args.detector:
+        scenario = replace(scenario, diagnoser=replace(scenario.diagnoser, detector=args.detector))
+    thresholds = _thresholds(scenario, args.thresholds)
+    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+    diag = diagnose_stream(rec.trace.residuals_in_order(), table, thresholds, scenario.diagnoser)
+    summary = summarize(table, rec.faults, diag.events, diag.alarm_onsets)
+    summary.update(
+        scenario=scenario.name,
+        seed=scenario.seed,
+        detector=scenario.diagnoser.detector,
+        coupling=scenario.coupling,
+        recording=str(args.recording),
+        messages=rec.trace.counts(),
+    )
+    _out(json.dumps(summary) if args.json else format_summary(summary, scenario))
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from recorder.recover import recover
+
+    dst = Path(args.output) if args.output else Path(args.recording).with_suffix(".recovered.mcap")
+    rep = recover(args.recording, dst)
+    _out(
+        f"wrote {dst}: {rep.messages} messages on {rep.channels} channels from {rep.chunks_ok} complete chunks "
+        f"({rep.truncated_bytes} bytes of an unfinished record dropped)"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fdi",
@@ -259,6 +470,115 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--fault-on", metavar="ROBOT")
     g.add_argument("--no-faults", action="store_true")
     sp.set_defaults(func=cmd_plot)
+
+    def clock_opts(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--clock", choices=("realtime", "lockstep"), help="override [deploy] clock")
+        sp.add_argument("--speed", type=float, help="realtime speed factor (override [deploy] speed)")
+
+    sp = sub.add_parser(
+        "up",
+        help="deploy the scenario: router, one process per robot, diagnoser, recorder",
+        description="Start a Zenoh router, the recorder, the diagnoser and one OS process per "
+        "robot; wait until all are ready, run to the scenario's end, print the diagnosis, write "
+        "runs/<name>-<timestamp>/ (recording.mcap, summary.json, logs/, plots/) and shut "
+        "everything down. Ctrl-C at any time shuts down cleanly. Exit 0 on a completed run.",
+    )
+    scenario_opts(sp)
+    clock_opts(sp)
+    sp.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate first)")
+    sp.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    sp.add_argument("-d", "--detach", action="store_true", help="run in the background (see ps, logs, down)")
+    sp.add_argument("--no-plots", dest="plots", action="store_false", help="do not draw plots from the recording")
+    sp.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
+    sp.add_argument("--run-dir", help=argparse.SUPPRESS)
+    sp.set_defaults(func=cmd_up)
+
+    for name, func, text in (
+        ("ps", cmd_ps, "list the services of a deployment"),
+        ("down", cmd_down, "stop a detached deployment cleanly"),
+    ):
+        sp = sub.add_parser(name, help=text, description=text + " (default: runs/latest)")
+        sp.add_argument("run", nargs="?", help="run folder or name (default: the latest)")
+        sp.add_argument("--runs-dir", default="runs")
+        sp.set_defaults(func=func)
+
+    sp = sub.add_parser(
+        "logs",
+        help="print a deployment's logs",
+        description="Print one service's log, or every log prefixed by its service name.",
+    )
+    sp.add_argument("service", nargs="?", help="router, recorder, diagnoser, a robot id or deploy")
+    sp.add_argument("--run", help="run folder or name (default: the latest)")
+    sp.add_argument("--runs-dir", default="runs")
+    sp.add_argument("-n", "--tail", type=int, help="only the last N lines")
+    sp.set_defaults(func=cmd_logs)
+
+    sp = sub.add_parser(
+        "inject",
+        help="inject a fault into a running deployment",
+        description="Send a fault to ROBOT over its command key, e.g. "
+        "`fdi inject s1 --kind offset --target x --magnitude 0.5`. Without --start the fault "
+        "starts at the robot's current time.",
+    )
+    sp.add_argument("robot")
+    sp.add_argument("--kind", default="offset", help="fault kind (see docs/scenario.md), default offset")
+    sp.add_argument("--target", help="x/y (sensor) or omega/a (actuator)")
+    sp.add_argument("--magnitude", type=float)
+    sp.add_argument("--start", type=float, help="simulation time (s); default: now")
+    sp.add_argument("--end", type=float)
+    sp.add_argument("--period", type=float)
+    sp.add_argument("--duty", type=float)
+    sp.add_argument("--clear", action="store_true", help="clear the robot's faults instead")
+    sp.add_argument("--run", help="run folder or name (default: the latest)")
+    sp.add_argument("--runs-dir", default="runs")
+    sp.set_defaults(func=cmd_inject)
+
+    sp = sub.add_parser(
+        "diagnose",
+        help="re-run the diagnoser on a recording",
+        description="Read RECORDING.mcap (scenario, faults and residuals are in it) and "
+        "diagnose it again, possibly with other thresholds or another detector.",
+    )
+    sp.add_argument("recording")
+    sp.add_argument("--thresholds", metavar="FILE")
+    sp.add_argument("--detector", choices=("paper", "persistence", "cusum"))
+    sp.add_argument("--json", action="store_true")
+    sp.set_defaults(func=cmd_diagnose)
+
+    sp = sub.add_parser("recover", help="rebuild a valid MCAP file from a killed recorder's file")
+    sp.add_argument("recording")
+    sp.add_argument("-o", "--output", help="default: RECORDING.recovered.mcap")
+    sp.set_defaults(func=cmd_recover)
+
+    # Services started by `fdi up`; runnable by hand for debugging.
+    def service_opts(sp: argparse.ArgumentParser) -> None:
+        scenario_opts(sp)
+        sp.add_argument("--router", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+        sp.add_argument("--fleet", required=True, help="fleet name of the key expressions")
+
+    sp = sub.add_parser("agent", help="(service) one robot process")
+    service_opts(sp)
+    clock_opts(sp)
+    sp.add_argument("--robot", required=True)
+    sp.add_argument("--t0", type=float, help="wall-clock start (restart of a realtime robot)")
+    sp.set_defaults(func=cmd_agent)
+
+    sp = sub.add_parser("diagnoser", help="(service) the central diagnoser process")
+    service_opts(sp)
+    clock_opts(sp)
+    sp.add_argument("--thresholds", metavar="FILE")
+    sp.add_argument("-o", "--output", help="write the summary JSON here")
+    sp.set_defaults(func=cmd_diagnoser)
+
+    sp = sub.add_parser("recorder", help="(service) the MCAP recorder process")
+    service_opts(sp)
+    sp.add_argument("-o", "--output", required=True)
+    sp.set_defaults(func=cmd_recorder)
+
+    sp = sub.add_parser("router", help="(service) the Zenoh router")
+    sp.add_argument("--listen", required=True, metavar="ENDPOINT")
+    sp.add_argument("--fleet", required=True)
+    sp.set_defaults(func=cmd_router)
     return p
 
 
@@ -271,7 +591,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except (ScenarioError, ThresholdsError) as e:
+    except (ScenarioError, ThresholdsError, UserError) as e:
         sys.stderr.write(f"fdi: error: {e}\n")
         return 2
     except KeyboardInterrupt:

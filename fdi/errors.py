@@ -7,3 +7,7 @@ class ScenarioError(ValueError):
 
 class ThresholdsError(ValueError):
     """A thresholds file is missing a channel, malformed, or belongs to another fleet."""
+
+
+class UserError(RuntimeError):
+    """Any other error a user can fix (no such run, recording unreadable); printed without a traceback."""

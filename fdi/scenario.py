@@ -22,6 +22,8 @@ from agents.robot import COUPLINGS, RobotParams
 from agents.trajectory import Sinusoid
 from diagnoser.settings import DETECTORS, DiagnoserSettings
 from fdi.errors import ScenarioError
+from protocol.codec import ProtocolError
+from protocol.keys import check_robot_name
 from protocol.links import DIAGNOSER, LinkSpec
 from protocol.messages import Vec2, Vec4
 
@@ -364,8 +366,12 @@ def _robots(top: _Table) -> tuple[RobotSpec, ...]:
     out: list[RobotSpec] = []
     for rt in tables:
         rid = rt.string("id")
-        if rid == DIAGNOSER or "/" in rid or "*" in rid or "$" in rid or "?" in rid or "#" in rid:
-            raise rt.fail("id", "a name without '/', '*', '$', '?', '#' and not 'diagnoser'", rid)
+        try:
+            check_robot_name(rid)
+        except ProtocolError as e:
+            raise rt.fail("id", f"a name usable in key expressions ({e})", rid) from None
+        if rid == DIAGNOSER:
+            raise rt.fail("id", "a name other than 'diagnoser' (the diagnoser end of links)", rid)
         if any(r.id == rid for r in out):
             raise rt.fail("id", "an id not used by another robot", rid)
         initial = rt.vector("initial", 4, (0.0, 0.0, 0.0, 0.5))

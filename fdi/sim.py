@@ -11,54 +11,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from agents.robot import NeighbourMsg, RobotCore, StepOutput
+from agents.inbox import Inbox
+from agents.robot import RobotCore, StepOutput
 from fdi.scenario import Scenario
 from fdi.trace import Trace
-from protocol.links import LinkModel, delay_steps
-
-
-class Inbox:
-    """What one robot holds of one in-neighbour, fed in the sender's step order.
-
-    Parameters
-    ----------
-    link : the impairment draws of this link (receiver side).
-    te : step length, to turn delays into whole steps.
-    """
-
-    def __init__(self, link: LinkModel, te: float) -> None:
-        self.link = link
-        self.te = te
-        self._pending: list[tuple[int, int, NeighbourMsg]] = []  # (usable_from, k, msg)
-        self.latest: NeighbourMsg | None = None
-        self.lost = 0
-
-    def offer(self, msg: NeighbourMsg) -> None:
-        """A message of the neighbour arrived (in step order)."""
-        extra = self.link.extra_delay(msg.t)
-        if extra is None:
-            self.lost += 1
-            return
-        self._pending.append((msg.k + 1 + delay_steps(extra, self.te), msg.k, msg))
-
-    def at(self, k: int) -> NeighbourMsg | None:
-        """The newest message usable at step ``k`` (sample and hold)."""
-        if not self._pending:
-            return self.latest
-        if self._pending[-1][0] <= k and len(self._pending) == 1:
-            usable, mk, msg = self._pending.pop()
-            if self.latest is None or mk > self.latest.k:
-                self.latest = msg
-            return self.latest
-        keep = []
-        for usable, mk, msg in self._pending:
-            if usable <= k:
-                if self.latest is None or mk > self.latest.k:
-                    self.latest = msg
-            else:
-                keep.append((usable, mk, msg))
-        self._pending = keep
-        return self.latest
+from protocol.links import LinkModel
 
 
 def inboxes_for(scenario: Scenario, robot: str, seed: int) -> dict[str, Inbox]:

@@ -109,4 +109,20 @@ class Progress:
     alarms: int
 
 
-Message = Truth | State | Residual | Event | Command | Summary | Progress
+@dataclass(frozen=True, slots=True)
+class Start:
+    """The deployment's start signal: the common wall-clock origin ``t0`` of step 0."""
+
+    t0: float
+    clock: str
+
+
+@dataclass(frozen=True, slots=True)
+class Report:
+    """A service's end-of-run (or periodic) report: counts and measured latencies."""
+
+    service: str
+    data: dict[str, object]
+
+
+Message = Truth | State | Residual | Event | Command | Summary | Progress | Start | Report

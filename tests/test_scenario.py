@@ -105,8 +105,10 @@ def test_robot_errors() -> None:
         loads("name = 'empty'\n")
     with pytest.raises(ScenarioError, match=r"robots\[0\]\.initial: expected a list of 4 finite numbers"):
         loads("[[robots]]\nid='m'\ninitial=[0,0]\n")
-    with pytest.raises(ScenarioError, match=r"robots\[0\]\.id: expected a name without '/'"):
+    with pytest.raises(ScenarioError, match=r"robots\[0\]\.id: expected a name usable in key expressions"):
         loads("[[robots]]\nid='a/b'\n")
+    with pytest.raises(ScenarioError, match=r"robots\[0\]\.id: .*reserved"):
+        loads("[[robots]]\nid='cmd'\n")
 
 
 def test_unreadable_and_malformed_files(tmp_path: Path) -> None:

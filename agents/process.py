@@ -1,0 +1,309 @@
+"""The robot process: one :class:`~agents.robot.RobotCore` behind a Zenoh client session.
+
+It subscribes only to its in-neighbours' keys (``truth`` under sensed coupling,
+``state`` under communicated) and to its command key, waits for the deployment's
+start signal, then steps the core on one of two clocks:
+
+``realtime``
+    step ``k`` runs at wall time ``t0 + k Te / speed``; each neighbour's newest
+    usable message is used (sample and hold), after the link's emulated delay.
+``lockstep``
+    step ``k`` runs once every in-neighbour's message of step ``k - 1`` has
+    arrived; impairments are applied in whole steps exactly as in ``fdi sim``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import zenoh
+
+from agents.inbox import Inbox, RealtimeInbox
+from agents.robot import NeighbourMsg, RobotCore, StepOutput
+from fdi.errors import ScenarioError
+from fdi.scenario import Scenario, parse_fault
+from protocol import keys
+from protocol.codec import ProtocolError, RejectCounter, decode, encode
+from protocol.links import LinkModel
+from protocol.messages import Command, Progress, Report, Start, State, Truth
+from protocol.stats import LatencyStats
+from protocol.transport import client_config, open_session
+
+log = logging.getLogger("fdi.agent")
+
+#: Exit code of a robot whose ``crash`` fault fired (deploy does not restart it).
+CRASH_EXIT = 70
+
+#: How long a lockstep step waits for a neighbour before the run is declared stuck.
+LOCKSTEP_TIMEOUT_S = 20.0
+
+
+@dataclass(slots=True)
+class _Edge:
+    """One in-edge: the inbox and what was measured on it."""
+
+    lockstep: Inbox
+    realtime: RealtimeInbox
+    latency: LatencyStats = field(default_factory=LatencyStats)
+    received: int = 0
+
+
+class Agent:
+    """The shell around one robot core: subscriptions, clock, publications."""
+
+    def __init__(
+        self, scenario: Scenario, robot: str, session: zenoh.Session, fleet: str, clock: str, speed: float
+    ) -> None:
+        if robot not in scenario.ids:
+            raise ScenarioError(f"--robot: unknown robot {robot!r}; the fleet is {', '.join(scenario.ids)}")
+        self.scenario = scenario
+        self.robot = robot
+        self.fleet = fleet
+        self.clock = clock
+        self.speed = speed
+        self.session = session
+        params = next(p for p in scenario.robot_params() if p.id == robot)
+        self.core = RobotCore(params, scenario.seed)
+        self.rejects = RejectCounter(logger=log)
+        self.cond = threading.Condition()
+        self.stop = threading.Event()
+        self.started = threading.Event()
+        self.t0 = 0.0
+        self.commands: deque[Command] = deque()
+        self.sent = {"truth": 0, "state": 0, "residual": 0}
+        self.overruns = 0
+        self.edges: dict[str, _Edge] = {}
+        topic = keys.truth if params.coupling == "sensed" else keys.state
+        cong = zenoh.CongestionControl.BLOCK
+        self._pubs = {
+            "truth": session.declare_publisher(keys.truth(fleet, robot), congestion_control=cong),
+            "state": session.declare_publisher(keys.state(fleet, robot), congestion_control=cong),
+            "residual": session.declare_publisher(keys.residual(fleet, robot), congestion_control=cong),
+        }
+        self._subs = []
+        for nb in params.neighbours:
+            link = scenario.link(nb, robot)
+            self.edges[nb] = _Edge(
+                Inbox(LinkModel(link, scenario.seed, nb, robot), scenario.te),
+                RealtimeInbox(LinkModel(link, scenario.seed, nb, robot), speed),
+            )
+            self._subs.append(session.declare_subscriber(topic(fleet, nb), self._on_neighbour))
+        self._subs.append(session.declare_subscriber(keys.command(fleet, robot), self._on_command))
+        self._subs.append(session.declare_subscriber(keys.start(fleet), self._on_start))
+        # Declared last: once deploy sees this token, every subscription above exists.
+        self._token = session.liveliness().declare_token(keys.liveliness(fleet, robot))
+
+    # ------------------------------------------------------------ callbacks (Zenoh threads)
+
+    def _on_neighbour(self, sample: zenoh.Sample) -> None:
+        arrived = time.time()
+        key = str(sample.key_expr)
+        try:
+            env = decode(sample.payload.to_bytes())
+            msg = env.msg
+            if not isinstance(msg, Truth | State) or msg.robot not in self.edges:
+                raise ProtocolError(f"unexpected {type(msg).__name__} from {getattr(msg, 'robot', '?')}")
+        except ProtocolError as e:
+            self.rejects.reject(key, e)
+            return
+        edge = self.edges[msg.robot]
+        with self.cond:
+            edge.received += 1
+            if self.clock == "lockstep":
+                edge.lockstep.offer(msg)
+                extra: float | None = 0.0
+            else:
+                extra = edge.realtime.offer(msg, arrived)
+            if extra is not None:
+                edge.latency.add(arrived - env.send_time, extra)
+            self.cond.notify_all()
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes()).msg
+            if not isinstance(msg, Command) or msg.robot != self.robot:
+                raise ProtocolError("expected a Command for this robot")
+        except ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), e)
+            return
+        with self.cond:
+            self.commands.append(msg)
+            self.cond.notify_all()
+        if msg.action == "stop":
+            self.stop.set()
+
+    def _on_start(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes()).msg
+            if not isinstance(msg, Start):
+                raise ProtocolError("expected a Start message")
+        except ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), e)
+            return
+        self.t0 = msg.t0
+        self.started.set()
+
+    # ------------------------------------------------------------ main thread
+
+    def _apply_commands(self, k: int) -> None:
+        while self.commands:
+            cmd = self.commands.popleft()
+            if cmd.action == "inject":
+                fault = dict(cmd.fault)
+                fault.setdefault("robot", self.robot)
+                fault.setdefault("start", k * self.scenario.te)
+                try:
+                    f = parse_fault(fault, self.scenario.ids, source=f"command to {self.robot}")
+                except ScenarioError as e:
+                    log.error("rejected fault command: %s", e)
+                    continue
+                log.info("injecting %s at t = %.2f s", f, k * self.scenario.te)
+                self.core.inject(f)
+            elif cmd.action == "clear":
+                log.info("clearing faults at t = %.2f s", k * self.scenario.te)
+                self.core.clear_faults()
+
+    def _publish(self, out: StepOutput) -> None:
+        now = time.time()
+        k = out.truth.k
+        self._pubs["truth"].put(encode(out.truth, k, now))
+        self._pubs["state"].put(encode(out.state, k, now))
+        self._pubs["residual"].put(encode(out.residual, k, now))
+        for name in self.sent:
+            self.sent[name] += 1
+
+    def _inputs(self, k: int) -> dict[str, NeighbourMsg] | None:
+        """Neighbour messages for step ``k``; None if the run must stop."""
+        with self.cond:
+            if self.clock == "lockstep":
+                deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
+                while not self.stop.is_set():
+                    if all(e.lockstep.newest_k >= k - 1 for e in self.edges.values()):
+                        break
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        late = [nb for nb, e in self.edges.items() if e.lockstep.newest_k < k - 1]
+                        raise TimeoutError(
+                            f"lockstep step {k}: nothing from {', '.join(late)} for {LOCKSTEP_TIMEOUT_S:g} s"
+                        )
+                    self.cond.wait(min(left, 0.5))
+                if self.stop.is_set():
+                    return None
+                return {nb: m for nb, e in self.edges.items() if (m := e.lockstep.at(k)) is not None}
+            now = time.time()
+            return {nb: m for nb, e in self.edges.items() if (m := e.realtime.at(now)) is not None}
+
+    def run(self, t0: float | None = None) -> int:
+        """Wait for the start signal, step to the end, report; return the exit code.
+
+        With ``t0`` (a restarted realtime robot) it joins the running clock at once,
+        from its initial state, at the step the wall clock has reached.
+        """
+        progress = self.session.declare_publisher(keys.progress(self.fleet))
+        te = self.scenario.te
+        k0 = 0
+        if t0 is not None:
+            self.t0 = t0
+            k0 = max(0, math.ceil((time.time() - t0) * self.speed / te))
+            log.warning("%s: restarted, joining at step %d (t = %.2f s)", self.robot, k0, k0 * te)
+        else:
+            while not self.started.wait(0.2):
+                if self.stop.is_set():
+                    return 0
+        log.info("%s: start (clock %s, speed %g)", self.robot, self.clock, self.speed)
+        every = max(1, round(0.5 / te))
+        crashed = False
+        for k in range(k0, self.scenario.steps):
+            if self.stop.is_set():
+                break
+            if self.clock == "realtime":
+                target = self.t0 + k * te / self.speed
+                delay = target - time.time()
+                if delay > 0:
+                    if self.stop.wait(delay):
+                        break
+                elif delay < -te / self.speed:
+                    self.overruns += 1
+            with self.cond:
+                self._apply_commands(k)
+            inputs = self._inputs(k)
+            if inputs is None:
+                break
+            if self.core.is_silenced(k):
+                if any(f.kind == "crash" for f in self.core.faults if f.start <= k * te):
+                    crashed = True
+                    log.warning("%s: simulated crash at t = %.2f s", self.robot, k * te)
+                    break
+                continue
+            out = self.core.step(k, inputs)
+            if out is not None:
+                self._publish(out)
+            if k % every == 0:
+                progress.put(encode(Progress(self.robot, k * te, k, 0), k, time.time()))
+        self._report(crashed)
+        if crashed:
+            return CRASH_EXIT
+        # Stay connected until deploy says stop, so nothing in flight is cut off.
+        self.stop.wait(60.0)
+        return 0
+
+    def _report(self, crashed: bool) -> None:
+        with self.cond:
+            edges = {
+                f"{nb}->{self.robot}": e.latency.summary()
+                | {"received": e.received, "lost": e.lockstep.lost + e.realtime.lost}
+                for nb, e in self.edges.items()
+            }
+        data: dict[str, object] = {
+            "robot": self.robot,
+            "sent": dict(self.sent),
+            "edges": edges,
+            "overruns": self.overruns,
+            "rejected": self.rejects.counts(),
+            "crashed": crashed,
+            "clock": self.clock,
+        }
+        pub = self.session.declare_publisher(
+            keys.report(self.fleet, self.robot), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        pub.put(encode(Report(self.robot, data), 0, time.time()))
+        log.info("%s: done, sent %s, overruns %d", self.robot, self.sent, self.overruns)
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` instead of raising in the middle of a step."""
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def main(
+    scenario: Scenario, robot: str, endpoint: str, fleet: str, clock: str, speed: float, t0: float | None = None
+) -> int:
+    """Entry point of ``fdi agent``."""
+    with open_session(client_config(endpoint)) as session:
+        agent = Agent(scenario, robot, session, fleet, clock, speed)
+        install_stop_handlers(agent.stop)
+        log.info("%s ready (pid %d), in-neighbours %s", robot, os.getpid(), list(agent.edges) or "none")
+        try:
+            return agent.run(t0)
+        except TimeoutError as e:
+            log.error("%s", e)
+            return 3
+        finally:
+            agent.close()

@@ -1,0 +1,121 @@
+"""``fdi ps``, ``fdi logs``, ``fdi down`` and ``fdi inject``: talking to a running deployment.
+
+A deployment is found through its run folder's ``state.json`` (``runs/latest`` by
+default), which the supervisor rewrites whenever a service starts or stops.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+from deploy.compose import STATE_FILE
+from deploy.processes import pid_alive
+from fdi.errors import UserError
+
+
+class ControlError(UserError):
+    """No such run, or the run is not in a state the command can act on."""
+
+
+def find_run(run: str | None, runs_dir: Path = Path("runs")) -> Path:
+    """The run folder named ``run`` (a path or a name under ``runs_dir``), or the latest one."""
+    if run:
+        p = Path(run)
+        if not p.exists():
+            p = runs_dir / run
+    else:
+        p = runs_dir / "latest"
+    if not (p / STATE_FILE).exists():
+        where = p if run else f"{runs_dir}/latest"
+        raise ControlError(f"no deployment at {where} (no {STATE_FILE}); start one with `fdi up -d SCENARIO`")
+    return p.resolve()
+
+
+def read_state(run_dir: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((run_dir / STATE_FILE).read_text())
+    return data
+
+
+def ps(run_dir: Path) -> str:
+    """A table of the run's services."""
+    st = read_state(run_dir)
+    sup = st["supervisor_pid"]
+    sup_state = "running" if pid_alive(sup) else "gone"
+    lines = [
+        f"run {run_dir}  ({st['status']}, supervisor pid {sup} {sup_state}, router {st['router']}, "
+        f"clock {st['clock']})",
+        f"{'SERVICE':<12}{'KIND':<11}{'PID':>8}  {'STATUS':<14}{'RESTARTS':>8}  LOG",
+    ]
+    for s in st["services"]:
+        pid = s["pid"]
+        if pid is None:
+            status = "not started"
+        elif pid_alive(pid):
+            status = "running"
+        else:
+            status = f"exited ({s['exit_code']})" if s["exit_code"] is not None else "exited"
+        lines.append(f"{s['name']:<12}{s['kind']:<11}{pid or '-':>8}  {status:<14}{s['restarts']:>8}  {s['log']}")
+    return "\n".join(lines)
+
+
+def logs(run_dir: Path, service: str | None, tail: int | None = None) -> str:
+    """The log of one service, or of all of them prefixed by service name."""
+    st = read_state(run_dir)
+    names = [s["name"] for s in st["services"]]
+    extra = ["deploy"] if (run_dir / "logs" / "deploy.log").exists() else []
+    if service is not None and service not in names + extra:
+        raise ControlError(f"unknown service {service!r}; this run has {', '.join(names + extra)}")
+    chosen = [service] if service else extra + names
+    out: list[str] = []
+    for name in chosen:
+        path = run_dir / "logs" / f"{name}.log"
+        text = path.read_text(errors="replace").splitlines() if path.exists() else []
+        if tail is not None:
+            text = text[-tail:]
+        out.extend(line if service else f"{name:<10}| {line}" for line in text)
+    return "\n".join(out)
+
+
+def down(run_dir: Path, timeout: float = 40.0) -> str:
+    """Ask the supervisor to shut the run down (SIGINT) and wait until it has."""
+    st = read_state(run_dir)
+    pid = int(st["supervisor_pid"])
+    if not pid_alive(pid):
+        return f"run {run_dir} is not running (status {st['status']})"
+    os.kill(pid, signal.SIGINT)
+    deadline = time.monotonic() + timeout
+    while pid_alive(pid):
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGTERM)
+            raise ControlError(f"supervisor pid {pid} still running after {timeout:g} s; sent SIGTERM")
+        time.sleep(0.1)  # polling another process's exit: no readiness signal exists for it
+    return f"run {run_dir} stopped (status {read_state(run_dir)['status']})"
+
+
+def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "inject") -> str:
+    """Send a fault command to one robot of a running deployment over its command key."""
+    import zenoh
+
+    from protocol import keys
+    from protocol.codec import encode
+    from protocol.messages import Command
+    from protocol.transport import client_config, open_session
+
+    st = read_state(run_dir)
+    if st["status"] != "running":
+        raise ControlError(f"run {run_dir} is {st['status']}, not running")
+    robots = [s["name"] for s in st["services"] if s["kind"] == "robot"]
+    if robot not in robots:
+        raise ControlError(f"unknown robot {robot!r}; the fleet is {', '.join(robots)}")
+    with open_session(client_config(st["router"])) as session:
+        pub = session.declare_publisher(
+            keys.command(st["fleet"], robot), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        pub.put(encode(Command(robot, action, fault), 0, time.time()))  # type: ignore[arg-type]
+        pub.undeclare()
+    return f"sent {action} {fault} to {robot} on {keys.command(st['fleet'], robot)}"

@@ -1,0 +1,146 @@
+"""The one subprocess helper, for deploy and for tests.
+
+Every child gets its own process group (``start_new_session``) so it and anything
+it starts can be signalled together; stopping escalates SIGINT -> SIGTERM ->
+SIGKILL with timeouts, and a child is always reaped: never an orphan.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(slots=True)
+class Child:
+    """A started process and where its output goes."""
+
+    name: str
+    argv: tuple[str, ...]
+    popen: subprocess.Popen[bytes]
+    log_path: Path | None = None
+    started: float = field(default_factory=time.monotonic)
+    restarts: int = 0
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def poll(self) -> int | None:
+        return self.popen.poll()
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+
+def start(
+    name: str,
+    argv: Sequence[str],
+    log_path: Path | None = None,
+    env: dict[str, str] | None = None,
+    cwd: str | Path | None = None,
+) -> Child:
+    """Start ``argv`` in a new process group, stdout and stderr to ``log_path``."""
+    out: IO[bytes] | int
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        out = open(log_path, "ab")  # noqa: SIM115 - the child owns it; closed below after fork
+    else:
+        out = subprocess.DEVNULL
+    full_env = dict(os.environ)
+    full_env.setdefault("PYTHONUNBUFFERED", "1")
+    if env:
+        full_env.update(env)
+    try:
+        popen = subprocess.Popen(
+            list(argv),
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=full_env,
+            cwd=cwd,
+        )
+    finally:
+        if not isinstance(out, int):
+            out.close()
+    log.debug("started %s (pid %d): %s", name, popen.pid, " ".join(argv))
+    return Child(name, tuple(argv), popen, log_path)
+
+
+def _signal_group(child: Child, sig: signal.Signals) -> None:
+    try:
+        os.killpg(child.pid, sig)
+    except ProcessLookupError:
+        pass
+    except PermissionError:  # the group is gone and the id reused: signal only our child
+        child.popen.send_signal(sig)
+
+
+def stop(child: Child, timeouts: tuple[float, float, float] = (5.0, 3.0, 2.0)) -> int | None:
+    """Stop a child and its group: SIGINT, then SIGTERM, then SIGKILL; return its exit code."""
+    for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts, strict=True):
+        if child.poll() is not None:
+            break
+        _signal_group(child, sig)
+        try:
+            child.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("%s (pid %d) ignored %s", child.name, child.pid, sig.name)
+    # Whatever the leader did, leave nothing of its group behind.
+    _signal_group(child, signal.SIGKILL)
+    return child.poll()
+
+
+def stop_all(children: Sequence[Child], timeouts: tuple[float, float, float] = (5.0, 3.0, 2.0)) -> None:
+    """Stop several children at once: each escalation step is applied to all before waiting."""
+    for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts, strict=True):
+        running = [c for c in children if c.poll() is None]
+        if not running:
+            break
+        for c in running:
+            _signal_group(c, sig)
+        deadline = time.monotonic() + timeout
+        for c in running:
+            try:
+                c.popen.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s (pid %d) ignored %s", c.name, c.pid, sig.name)
+    for c in children:
+        _signal_group(c, signal.SIGKILL)
+        c.poll()
+
+
+def group_alive(pgid: int) -> bool:
+    """Whether any process of group ``pgid`` still exists."""
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # A zombie still answers kill(0); read its state.
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"

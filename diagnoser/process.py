@@ -1,0 +1,209 @@
+"""The diagnoser process: every robot's residuals over Zenoh into the diagnoser core.
+
+It subscribes to ``fdi/<fleet>/*/residual``, applies the robot -> diagnoser link
+impairments, feeds :class:`~diagnoser.decision.Diagnoser` (the same core as
+``fdi sim``), publishes each event on ``fdi/<fleet>/diagnosis`` and logs it as it
+happens. When every robot has finished it publishes the run summary (the
+``fdi sim --json`` schema plus latency and message counts) and writes it to a file.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from diagnoser.decision import Diagnoser
+from diagnoser.signatures import SignatureTable
+from diagnoser.thresholds import Thresholds
+from fdi.report import summarize
+from fdi.scenario import Scenario
+from protocol import keys
+from protocol.codec import ProtocolError, RejectCounter, decode, encode
+from protocol.links import DIAGNOSER, LinkModel
+from protocol.messages import Event, Report, Residual, Summary
+from protocol.stats import LatencyStats
+from protocol.transport import client_config, open_session
+
+log = logging.getLogger("fdi.diagnoser")
+
+
+class DiagnoserShell:
+    """Subscriptions, link emulation and publication around the diagnoser core."""
+
+    def __init__(
+        self, scenario: Scenario, thresholds: Thresholds, session: zenoh.Session, fleet: str, clock: str, speed: float
+    ) -> None:
+        self.scenario = scenario
+        self.fleet = fleet
+        self.clock = clock
+        self.speed = speed
+        settings = scenario.diagnoser
+        if clock == "lockstep":
+            # Robots run as fast as their inputs allow, so simulation times drift apart:
+            # lag says nothing about silence there.
+            settings = replace(settings, silence=math.inf)
+        self.table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time)
+        self.session = session
+        self.rejects = RejectCounter(logger=log)
+        self.cond = threading.Condition()
+        self.stop = threading.Event()
+        self._pending: list[tuple[float, int, Residual]] = []  # (release wall time, order, msg)
+        self._order = 0
+        self.links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
+        self.latency = {r: LatencyStats() for r in scenario.ids}
+        self.received = dict.fromkeys(scenario.ids, 0)
+        self.lost = dict.fromkeys(scenario.ids, 0)
+        self.last_k = dict.fromkeys(scenario.ids, -1)
+        self.reports: dict[str, dict[str, Any]] = {}
+        self._events_pub = session.declare_publisher(
+            keys.diagnosis(fleet), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._seq = 0
+        self._subs = [
+            session.declare_subscriber(keys.residual_all(fleet), self._on_residual),
+            session.declare_subscriber(keys.report_all(fleet), self._on_report),
+        ]
+        self._token = session.liveliness().declare_token(keys.liveliness(fleet, "diagnoser"))
+
+    def _on_residual(self, sample: zenoh.Sample) -> None:
+        arrived = time.time()
+        key = str(sample.key_expr)
+        try:
+            env = decode(sample.payload.to_bytes())
+            msg = env.msg
+            if not isinstance(msg, Residual) or msg.robot not in self.links:
+                raise ProtocolError(f"expected a Residual of a fleet robot, got {type(msg).__name__}")
+        except ProtocolError as e:
+            self.rejects.reject(key, e)
+            return
+        with self.cond:
+            self.received[msg.robot] += 1
+            self.last_k[msg.robot] = max(self.last_k[msg.robot], msg.k)
+            extra = self.links[msg.robot].extra_delay(msg.t)
+            if extra is None:
+                self.lost[msg.robot] += 1
+            else:
+                self.latency[msg.robot].add(arrived - env.send_time, extra)
+                release = arrived + (extra / self.speed if self.clock == "realtime" else 0.0)
+                heapq.heappush(self._pending, (release, self._order, msg))
+                self._order += 1
+            self.cond.notify_all()
+
+    def _on_report(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes()).msg
+            if not isinstance(msg, Report):
+                raise ProtocolError("expected a Report")
+        except ProtocolError as e:
+            self.rejects.reject(str(sample.key_expr), e)
+            return
+        with self.cond:
+            self.reports[msg.service] = dict(msg.data)
+            self.cond.notify_all()
+
+    def _publish(self, events: list[Event]) -> None:
+        for e in events:
+            self._events_pub.put(encode(e, self._seq, time.time()))
+            self._seq += 1
+            if e.kind == "alarm":
+                log.info("t = %7.3f s  alarm     %s %s", e.t, e.robot, e.channel)
+            else:
+                who = e.robot or "{" + ", ".join(e.candidates) + "}"
+                log.warning("t = %7.3f s  %-9s %s %s", e.t, e.kind, who, list(e.signature) if e.signature else "")
+
+    def _finished(self) -> bool:
+        last = self.scenario.steps - 1
+        for r in self.scenario.ids:
+            rep = self.reports.get(r)
+            if rep is None:
+                return False
+            if not rep.get("crashed") and self.last_k[r] < last and self.received[r] < int(rep["sent"]["residual"]):
+                return False
+        return not self._pending
+
+    def run(self, timeout: float) -> dict[str, Any]:
+        """Diagnose until every robot has reported; return the summary."""
+        deadline = time.monotonic() + timeout
+        while not self.stop.is_set():
+            with self.cond:
+                now = time.time()
+                ready = []
+                while self._pending and self._pending[0][0] <= now:
+                    ready.append(heapq.heappop(self._pending)[2])
+                if not ready:
+                    if self._finished():
+                        break
+                    wait = self._pending[0][0] - now if self._pending else 0.2
+                    self.cond.wait(min(max(wait, 0.0), 0.2))
+            for msg in ready:
+                self._publish(self.core.push(msg))
+            if time.monotonic() > deadline:
+                log.error("timed out after %.0f s waiting for the robots' reports", timeout)
+                break
+        self._publish(self.core.finish())
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        s = summarize(self.table, self.scenario.faults, self.core.events, self.core.alarm_onsets)
+        latency: dict[str, Any] = {}
+        for rep in self.reports.values():
+            for edge, st in rep.get("edges", {}).items():
+                latency[edge] = st
+        for r, st in self.latency.items():
+            latency[f"{r}->diagnoser"] = st.summary() | {"received": self.received[r], "lost": self.lost[r]}
+        s.update(
+            scenario=self.scenario.name,
+            seed=self.scenario.seed,
+            detector=self.scenario.diagnoser.detector,
+            coupling=self.scenario.coupling,
+            clock=self.clock,
+            speed=self.speed,
+            latency_ms=latency,
+            messages={r: self.reports[r].get("sent", {}) for r in self.scenario.ids if r in self.reports},
+            diagnoser_received=dict(self.received),
+            rejected=self.rejects.counts(),
+            late=self.core.late_messages(),
+            crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
+        )
+        return s
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def main(
+    scenario: Scenario, thresholds: Thresholds, endpoint: str, fleet: str, clock: str, speed: float, output: Path | None
+) -> int:
+    """Entry point of ``fdi diagnoser``."""
+    from agents.process import install_stop_handlers
+
+    with open_session(client_config(endpoint)) as session:
+        shell = DiagnoserShell(scenario, thresholds, session, fleet, clock, speed)
+        install_stop_handlers(shell.stop)
+        log.info("diagnoser ready: %d robots, detector %s", len(scenario.ids), scenario.diagnoser.detector)
+        try:
+            timeout = scenario.duration / speed * (20 if clock == "lockstep" else 1) + 60.0
+            summary = shell.run(timeout)
+            if output is not None:
+                output.write_text(json.dumps(summary, indent=2) + "\n")
+            pub = session.declare_publisher(keys.summary(fleet), congestion_control=zenoh.CongestionControl.BLOCK)
+            pub.put(encode(Summary(fleet, summary), 0, time.time()))
+            log.info("summary: isolated %s, %d false alarms", summary["isolated"], len(summary["false_alarms"]))
+            for e in summary["events"]:
+                log.info("event %s", json.dumps(e))
+            shell.stop.wait(60.0)
+        finally:
+            shell.close()
+    return 0

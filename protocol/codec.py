@@ -1,0 +1,433 @@
+"""The msgpack codec: every payload on the wire is packed and strictly checked here.
+
+A payload is one msgpack map::
+
+    {"v": SCHEMA_VERSION, "type": "truth", "seq": 12, "ts": 1712.5, "body": {...}}
+
+``type`` is one of :data:`TYPES`, ``seq`` the sender's message counter (>= 0),
+``ts`` the sender's clock (s, finite) when it sent the message and ``body`` the fields of the
+message dataclass by name, vectors as arrays. :func:`decode` accepts nothing else:
+any other version, type, field set or field type raises :class:`ProtocolError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final, get_args
+
+import msgpack
+
+from protocol.messages import (
+    SCHEMA_VERSION,
+    Command,
+    CommandAction,
+    Event,
+    EventKind,
+    Message,
+    Progress,
+    Report,
+    Residual,
+    Start,
+    State,
+    Summary,
+    Truth,
+)
+
+__all__ = ["SCHEMA_VERSION", "TYPES", "Envelope", "ProtocolError", "RejectCounter", "decode", "encode"]
+
+
+class ProtocolError(ValueError):
+    """A payload or key expression does not follow the protocol; the message says what is wrong."""
+
+
+@dataclass(frozen=True, slots=True)
+class Envelope:
+    """A decoded payload: schema version, sender's counter and send time, and the message."""
+
+    version: int
+    seq: int
+    send_time: float
+    msg: Message
+
+
+# --------------------------------------------------------------------------- field checks
+
+
+class _Mismatch(Exception):
+    """A value does not have the expected type; ``expected`` says what was wanted."""
+
+    def __init__(self, expected: str) -> None:
+        super().__init__(expected)
+        self.expected = expected
+
+
+_Check = Callable[[object], object]
+
+
+def _float(v: object) -> float:
+    if type(v) is float:
+        return v
+    if isinstance(v, float):
+        return float(v)
+    if isinstance(v, int) and not isinstance(v, bool):
+        return float(v)
+    raise _Mismatch("a float")
+
+
+def _int(v: object) -> int:
+    if isinstance(v, int) and not isinstance(v, bool):
+        return int(v)
+    raise _Mismatch("an int")
+
+
+def _bool(v: object) -> bool:
+    if isinstance(v, bool):
+        return v
+    raise _Mismatch("a bool")
+
+
+def _str(v: object) -> str:
+    if isinstance(v, str):
+        return v
+    raise _Mismatch("a string")
+
+
+def _opt_str(v: object) -> str | None:
+    if v is None or isinstance(v, str):
+        return v
+    raise _Mismatch("a string or nil")
+
+
+def _vec(n: int) -> _Check:
+    expected = f"an array of {n} floats"
+
+    def check(v: object) -> tuple[float, ...]:
+        if not isinstance(v, list | tuple) or len(v) != n:
+            raise _Mismatch(expected)
+        if all(type(e) is float for e in v):
+            return tuple(v)
+        try:
+            return tuple(_float(e) for e in v)
+        except _Mismatch:
+            raise _Mismatch(expected) from None
+
+    return check
+
+
+def _seq_of(item: Callable[[object], object], expected: str) -> _Check:
+    def check(v: object) -> tuple[object, ...]:
+        if not isinstance(v, list | tuple):
+            raise _Mismatch(expected)
+        try:
+            return tuple(item(e) for e in v)
+        except _Mismatch:
+            raise _Mismatch(expected) from None
+
+    return check
+
+
+def _choice(options: tuple[str, ...]) -> _Check:
+    expected = "one of " + ", ".join(repr(o) for o in options)
+
+    def check(v: object) -> str:
+        if isinstance(v, str) and v in options:
+            return v
+        raise _Mismatch(expected)
+
+    return check
+
+
+def _json_value(v: object, where: str) -> None:
+    if v is None or isinstance(v, bool | int | str):
+        return
+    if isinstance(v, float):
+        return
+    if isinstance(v, list | tuple):
+        for i, e in enumerate(v):
+            _json_value(e, f"{where}[{i}]")
+        return
+    if isinstance(v, dict):
+        for k, e in v.items():
+            if not isinstance(k, str):
+                raise _Mismatch(f"a map with string keys at {where}, got key {_show(k)}")
+            _json_value(e, f"{where}.{k}")
+        return
+    raise _Mismatch(f"JSON-like data (nil, bool, int, float, string, array, map) at {where}, got {_show(v)}")
+
+
+def _json_dict(v: object) -> dict[str, object]:
+    if not isinstance(v, dict):
+        raise _Mismatch("a map")
+    _json_value(v, "")
+    return v
+
+
+def _show(v: object) -> str:
+    text = repr(v)
+    if len(text) > 60:
+        text = text[:57] + "..."
+    return f"{type(v).__name__} {text}"
+
+
+@dataclass(frozen=True, slots=True)
+class _Spec:
+    """How one message type travels: its class and its body fields in order."""
+
+    name: str
+    make: Callable[..., Message]
+    fields: tuple[tuple[str, _Check], ...]
+    names: frozenset[str]
+
+
+def _spec(name: str, make: Callable[..., Message], *fields: tuple[str, _Check]) -> _Spec:
+    return _Spec(name, make, fields, frozenset(f for f, _ in fields))
+
+
+_VEC2, _VEC4 = _vec(2), _vec(4)
+
+_SPECS: Final[dict[str, _Spec]] = {
+    s.name: s
+    for s in (
+        _spec("truth", Truth, ("robot", _str), ("k", _int), ("t", _float), ("x", _VEC4), ("u", _VEC2)),
+        _spec("state", State, ("robot", _str), ("k", _int), ("t", _float), ("x_hat", _VEC4), ("u", _VEC2)),
+        _spec(
+            "residual",
+            Residual,
+            ("robot", _str),
+            ("k", _int),
+            ("t", _float),
+            ("ref", _VEC4),
+            ("innov", _VEC2),
+            ("nis", _float),
+            ("measured", _bool),
+            ("truth_err", _VEC4),
+        ),
+        _spec(
+            "event",
+            Event,
+            ("kind", _choice(get_args(EventKind))),
+            ("t", _float),
+            ("robot", _opt_str),
+            ("candidates", _seq_of(_str, "an array of strings")),
+            ("signature", _seq_of(_int, "an array of ints")),
+            ("channel", _opt_str),
+            ("wall", _float),
+        ),
+        _spec(
+            "command",
+            Command,
+            ("robot", _str),
+            ("action", _choice(get_args(CommandAction))),
+            ("fault", _json_dict),
+        ),
+        _spec("summary", Summary, ("fleet", _str), ("data", _json_dict)),
+        _spec("progress", Progress, ("service", _str), ("t", _float), ("k", _int), ("alarms", _int)),
+        _spec("start", Start, ("t0", _float), ("clock", _choice(("realtime", "lockstep")))),
+        _spec("report", Report, ("service", _str), ("data", _json_dict)),
+    )
+}
+
+#: The message type names on the wire.
+TYPES: Final = tuple(_SPECS)
+
+_TYPE_OF: Final[dict[type, str]] = {
+    Truth: "truth",
+    State: "state",
+    Residual: "residual",
+    Event: "event",
+    Command: "command",
+    Summary: "summary",
+    Progress: "progress",
+    Start: "start",
+    Report: "report",
+}
+
+_TOP_KEYS: Final = frozenset({"v", "type", "seq", "ts", "body"})
+
+
+def _check_body(spec: _Spec, body: dict[object, object], verb: str) -> list[object]:
+    keys = body.keys()
+    if keys != spec.names:
+        missing = sorted(spec.names - keys)
+        extra = sorted(repr(k) for k in keys - spec.names)
+        parts = []
+        if missing:
+            parts.append("missing field(s) " + ", ".join(repr(m) for m in missing))
+        if extra:
+            parts.append("unexpected field(s) " + ", ".join(extra))
+        raise ProtocolError(f"cannot {verb} {spec.name} message: {'; '.join(parts)}")
+    values: list[object] = []
+    for name, check in spec.fields:
+        v = body[name]
+        try:
+            values.append(check(v))
+        except _Mismatch as e:
+            raise ProtocolError(
+                f"cannot {verb} {spec.name} message: field {name!r}: expected {e.expected}, got {_show(v)}"
+            ) from None
+    return values
+
+
+def _check_seq(seq: object, verb: str) -> int:
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise ProtocolError(f"cannot {verb} message: seq: expected an int >= 0, got {_show(seq)}")
+    return int(seq)
+
+
+def _check_ts(ts: object, verb: str) -> float:
+    try:
+        out = _float(ts)
+    except _Mismatch:
+        out = math.nan
+    if not math.isfinite(out):
+        raise ProtocolError(f"cannot {verb} message: ts: expected a finite float, got {_show(ts)}")
+    return out
+
+
+# --------------------------------------------------------------------------- codec
+
+
+def encode(msg: Message, seq: int, send_time: float) -> bytes:
+    """Pack a message into one payload.
+
+    Parameters
+    ----------
+    msg : the message (any member of :data:`protocol.messages.Message`).
+    seq : the sender's message counter, >= 0.
+    send_time : the sender's clock (s, finite) when it sends the message.
+
+    Returns
+    -------
+    bytes
+        The msgpack payload; :func:`decode` gives back an equal message.
+
+    Notes
+    -----
+    Fields go through the same checks as in :func:`decode` (numpy floats become
+    floats), so whatever ``encode`` accepts, ``decode`` accepts.
+    """
+    name = _TYPE_OF.get(type(msg))
+    if name is None:
+        raise ProtocolError(f"cannot encode {type(msg).__name__}: not a protocol message")
+    spec = _SPECS[name]
+    values = _check_body(spec, {f: getattr(msg, f) for f in spec.names}, "encode")
+    body = {f: v for (f, _), v in zip(spec.fields, values, strict=True)}
+    top = {
+        "v": SCHEMA_VERSION,
+        "type": name,
+        "seq": _check_seq(seq, "encode"),
+        "ts": _check_ts(send_time, "encode"),
+        "body": body,
+    }
+    try:
+        out: bytes = msgpack.packb(top, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ProtocolError(f"cannot encode {name} message: {e}") from e
+    return out
+
+
+def decode(payload: bytes | bytearray | memoryview) -> Envelope:
+    """Unpack and validate one payload.
+
+    Parameters
+    ----------
+    payload : the bytes received.
+
+    Returns
+    -------
+    Envelope
+        Version, counter, send time and the message (vectors as tuples, ints
+        accepted where floats are expected, NaN kept).
+
+    Raises
+    ------
+    ProtocolError
+        On anything but a complete, valid payload of this schema version.
+    """
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise ProtocolError(f"cannot decode payload: expected bytes, got {type(payload).__name__}")
+    try:
+        obj = msgpack.unpackb(payload, raw=False, use_list=True, strict_map_key=True)
+    except Exception as e:  # msgpack documents that unpackb may raise anything on bad input
+        raise ProtocolError(f"cannot decode payload ({len(payload)} bytes): not valid msgpack: {e}") from e
+    if not isinstance(obj, dict):
+        raise ProtocolError(f"cannot decode payload: expected a msgpack map, got {_show(obj)}")
+    version = obj.get("v")
+    if not isinstance(version, int) or isinstance(version, bool) or version != SCHEMA_VERSION:
+        raise ProtocolError(f"cannot decode payload: schema version {version!r} is not {SCHEMA_VERSION}")
+    keys = obj.keys()
+    if keys != _TOP_KEYS:
+        missing = ", ".join(repr(k) for k in sorted(_TOP_KEYS - keys))
+        extra = ", ".join(sorted(repr(k) for k in keys - _TOP_KEYS))
+        detail = "; ".join(p for p in (missing and f"missing {missing}", extra and f"unexpected {extra}") if p)
+        raise ProtocolError(f"cannot decode payload: top-level keys: {detail}")
+    kind = obj["type"]
+    spec = _SPECS.get(kind) if isinstance(kind, str) else None
+    if spec is None:
+        raise ProtocolError(f"cannot decode payload: unknown message type {kind!r} (known: {', '.join(TYPES)})")
+    seq = _check_seq(obj["seq"], "decode")
+    ts = _check_ts(obj["ts"], "decode")
+    body = obj["body"]
+    if not isinstance(body, dict):
+        raise ProtocolError(f"cannot decode {spec.name} message: body: expected a map, got {_show(body)}")
+    return Envelope(SCHEMA_VERSION, seq, ts, spec.make(*_check_body(spec, body, "decode")))
+
+
+def same_message(a: Message, b: Message) -> bool:
+    """Whether two messages are equal, NaN equal to NaN (for round-trip checks)."""
+    if type(a) is not type(b):
+        return False
+    spec = _SPECS[_TYPE_OF[type(a)]]
+    return all(_same(getattr(a, f), getattr(b, f)) for f, _ in spec.fields)
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    if isinstance(a, tuple | list) and isinstance(b, tuple | list):
+        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    return type(a) is type(b) and a == b
+
+
+# --------------------------------------------------------------------------- rejects
+
+_log = logging.getLogger(__name__)
+
+
+class RejectCounter:
+    """Counts rejected payloads per key expression and logs them without flooding.
+
+    The first rejection on a key is logged at WARNING, then every ``every``-th.
+
+    Parameters
+    ----------
+    every : log one rejection in this many per key after the first.
+    logger : where to log (this module's logger by default).
+    """
+
+    def __init__(self, every: int = 100, logger: logging.Logger | None = None) -> None:
+        if every < 1:
+            raise ValueError(f"every: expected an int >= 1, got {every!r}")
+        self._every = every
+        self._log = logger if logger is not None else _log
+        self._counts: dict[str, int] = {}
+
+    def reject(self, key: str, err: ProtocolError) -> None:
+        """Count one rejected payload received on ``key``."""
+        n = self._counts.get(key, 0) + 1
+        self._counts[key] = n
+        if n == 1 or n % self._every == 0:
+            self._log.warning("rejected payload #%d on %s: %s", n, key, err)
+
+    def counts(self) -> dict[str, int]:
+        """Rejections so far, per key (a copy)."""
+        return dict(self._counts)
+
+    @property
+    def total(self) -> int:
+        return sum(self._counts.values())

@@ -1,0 +1,250 @@
+"""Zenoh key expressions of the fleet: the one place that formats and parses them.
+
+Every key lives under ``fdi/<fleet>/``::
+
+    fdi/<fleet>/<robot>/truth       plant state (evaluation and sensed coupling)
+    fdi/<fleet>/<robot>/state       EKF posterior and input
+    fdi/<fleet>/<robot>/residual    residuals for the diagnoser
+    fdi/<fleet>/diagnosis           diagnosis events
+    fdi/<fleet>/cmd/<robot>         run-time commands to one robot
+    fdi/<fleet>/summary             the diagnoser's final summary
+    fdi/<fleet>/progress            heartbeats of the services
+    fdi/<fleet>/start               the deployment's start signal
+    fdi/<fleet>/report/<service>    a service's report (counts, latencies)
+    fdi/<fleet>/alive/<service>     liveliness tokens
+
+Names may not be empty, contain ``/ * $ ? #`` or whitespace; a robot may not be
+called ``cmd``, ``alive`` or ``report`` (its keys would read as one of those).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Final
+
+from protocol.codec import ProtocolError
+from protocol.messages import Command, Event, Message, Progress, Report, Residual, Start, State, Summary, Truth
+
+__all__ = [
+    "PREFIX",
+    "ROBOT_TOPICS",
+    "TOPICS",
+    "KeyInfo",
+    "ProtocolError",
+    "alive_all",
+    "all_keys",
+    "check",
+    "check_robot_name",
+    "command",
+    "diagnosis",
+    "liveliness",
+    "parse",
+    "progress",
+    "report",
+    "report_all",
+    "residual",
+    "residual_all",
+    "start",
+    "state",
+    "summary",
+    "truth",
+]
+
+PREFIX: Final = "fdi"
+#: Topics published by a robot under ``fdi/<fleet>/<robot>/``.
+ROBOT_TOPICS: Final = ("truth", "state", "residual")
+#: Topics of the whole fleet under ``fdi/<fleet>/``.
+FLEET_TOPICS: Final = ("diagnosis", "summary", "progress", "start")
+#: Every topic :func:`parse` can return.
+TOPICS: Final = (*ROBOT_TOPICS, *FLEET_TOPICS, "cmd", "alive", "report")
+
+#: The message type each topic carries (``alive`` carries none: it is a liveliness token).
+TOPIC_TYPES: Final[dict[str, type]] = {
+    "truth": Truth,
+    "state": State,
+    "residual": Residual,
+    "diagnosis": Event,
+    "cmd": Command,
+    "summary": Summary,
+    "progress": Progress,
+    "start": Start,
+    "report": Report,
+}
+
+_FORBIDDEN: Final = frozenset("/*$?#")
+_RESERVED_ROBOTS: Final = frozenset({"cmd", "alive", "report"})
+
+
+@dataclass(frozen=True, slots=True)
+class KeyInfo:
+    """What a key expression names: fleet, robot (or service for ``alive``) and topic."""
+
+    fleet: str
+    robot: str | None
+    topic: str
+
+    @property
+    def service(self) -> str | None:
+        """The service of an ``alive`` key (None for other topics)."""
+        return self.robot if self.topic == "alive" else None
+
+
+def _name(value: object, what: str) -> str:
+    if not isinstance(value, str):
+        raise ProtocolError(f"invalid {what} name {value!r}: expected a string")
+    if not value:
+        raise ProtocolError(f"invalid {what} name {value!r}: empty")
+    bad = sorted({c for c in value if c in _FORBIDDEN or c.isspace()})
+    if bad:
+        shown = ", ".join(repr(c) for c in bad)
+        raise ProtocolError(f"invalid {what} name {value!r}: contains {shown} (no '/', '*', '$', '?', '#', whitespace)")
+    return value
+
+
+def _fleet(fleet: str) -> str:
+    return _name(fleet, "fleet")
+
+
+def _robot(robot: str) -> str:
+    _name(robot, "robot")
+    if robot in _RESERVED_ROBOTS:
+        raise ProtocolError(f"invalid robot name {robot!r}: reserved for keys ({', '.join(sorted(_RESERVED_ROBOTS))})")
+    return robot
+
+
+def truth(fleet: str, robot: str) -> str:
+    """``fdi/<fleet>/<robot>/truth``."""
+    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/truth"
+
+
+def state(fleet: str, robot: str) -> str:
+    """``fdi/<fleet>/<robot>/state``."""
+    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/state"
+
+
+def residual(fleet: str, robot: str) -> str:
+    """``fdi/<fleet>/<robot>/residual``."""
+    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/residual"
+
+
+def diagnosis(fleet: str) -> str:
+    """``fdi/<fleet>/diagnosis``."""
+    return f"{PREFIX}/{_fleet(fleet)}/diagnosis"
+
+
+def command(fleet: str, robot: str) -> str:
+    """``fdi/<fleet>/cmd/<robot>``."""
+    return f"{PREFIX}/{_fleet(fleet)}/cmd/{_robot(robot)}"
+
+
+def summary(fleet: str) -> str:
+    """``fdi/<fleet>/summary``: the diagnoser's final summary."""
+    return f"{PREFIX}/{_fleet(fleet)}/summary"
+
+
+def progress(fleet: str) -> str:
+    """``fdi/<fleet>/progress``."""
+    return f"{PREFIX}/{_fleet(fleet)}/progress"
+
+
+def liveliness(fleet: str, service: str) -> str:
+    """``fdi/<fleet>/alive/<service>``: the liveliness token of one service."""
+    return f"{PREFIX}/{_fleet(fleet)}/alive/{_name(service, 'service')}"
+
+
+def start(fleet: str) -> str:
+    """``fdi/<fleet>/start``: the deployment's start signal."""
+    return f"{PREFIX}/{_fleet(fleet)}/start"
+
+
+def report(fleet: str, service: str) -> str:
+    """``fdi/<fleet>/report/<service>``: one service's report."""
+    return f"{PREFIX}/{_fleet(fleet)}/report/{_name(service, 'service')}"
+
+
+def report_all(fleet: str) -> str:
+    """``fdi/<fleet>/report/*``: every service's report."""
+    return f"{PREFIX}/{_fleet(fleet)}/report/*"
+
+
+def residual_all(fleet: str) -> str:
+    """``fdi/<fleet>/*/residual``: every robot's residuals (what the diagnoser subscribes to)."""
+    return f"{PREFIX}/{_fleet(fleet)}/*/residual"
+
+
+def check_robot_name(robot: str) -> str:
+    """Return ``robot`` if it can be used in key expressions, else raise ProtocolError."""
+    return _robot(robot)
+
+
+def all_keys(fleet: str) -> str:
+    """``fdi/<fleet>/**``: everything of one fleet (what the recorder subscribes to)."""
+    return f"{PREFIX}/{_fleet(fleet)}/**"
+
+
+def alive_all(fleet: str) -> str:
+    """``fdi/<fleet>/alive/*``: every liveliness token of one fleet."""
+    return f"{PREFIX}/{_fleet(fleet)}/alive/*"
+
+
+@lru_cache(maxsize=4096)
+def parse(key: str) -> KeyInfo:
+    """Invert the formatters above.
+
+    Parameters
+    ----------
+    key : a concrete key expression (no wildcards).
+
+    Returns
+    -------
+    KeyInfo
+        ``robot`` is None for fleet topics and holds the service for ``alive``.
+
+    Raises
+    ------
+    ProtocolError
+        If ``key`` is not one the formatters produce.
+    """
+    if not isinstance(key, str):
+        raise ProtocolError(f"invalid key {key!r}: expected a string")
+    parts = key.split("/")
+    if len(parts) not in (3, 4) or parts[0] != PREFIX:
+        raise ProtocolError(f"invalid key {key!r}: expected {PREFIX}/<fleet>/<topic> or {PREFIX}/<fleet>/<a>/<b>")
+    try:
+        fleet = _fleet(parts[1])
+        if len(parts) == 3:
+            if parts[2] not in FLEET_TOPICS:
+                raise ProtocolError(f"unknown fleet topic {parts[2]!r} (known: {', '.join(FLEET_TOPICS)})")
+            return KeyInfo(fleet, None, parts[2])
+        a, b = parts[2], parts[3]
+        if a == "cmd":
+            return KeyInfo(fleet, _robot(b), "cmd")
+        if a == "alive":
+            return KeyInfo(fleet, _name(b, "service"), "alive")
+        if a == "report":
+            return KeyInfo(fleet, _name(b, "service"), "report")
+        if b not in ROBOT_TOPICS:
+            raise ProtocolError(f"unknown robot topic {b!r} (known: {', '.join(ROBOT_TOPICS)})")
+        return KeyInfo(fleet, _robot(a), b)
+    except ProtocolError as e:
+        raise ProtocolError(f"invalid key {key!r}: {e}") from None
+
+
+def check(key: str, msg: Message) -> KeyInfo:
+    """Parse ``key`` and check that ``msg`` belongs on it (type, and robot for robot keys).
+
+    Raises
+    ------
+    ProtocolError
+        If the key is invalid or carries another kind of message or robot.
+    """
+    info = parse(key)
+    expected = TOPIC_TYPES.get(info.topic)
+    if expected is None or not isinstance(msg, expected):
+        wanted = expected.__name__ if expected is not None else "no message"
+        raise ProtocolError(f"key {key!r} carries {wanted}, got {type(msg).__name__}")
+    robot = getattr(msg, "robot", None) if info.robot is not None else None
+    if robot is not None and robot != info.robot:
+        raise ProtocolError(f"key {key!r} is robot {info.robot!r}'s, got a message of robot {robot!r}")
+    return info

@@ -1,0 +1,264 @@
+"""Recordings: write and read back, survive a writer killed with SIGKILL, recover a cut file."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from agents.faults import Fault
+from protocol import keys
+from protocol.codec import encode
+from protocol.messages import Command, Event, Progress, Residual, State, Summary, Truth
+from recorder.mcap_io import RecordingError, RecordingWriter, has_footer, write_run_header
+from recorder.reader import RecordedMessage, iter_messages, read_recording
+from recorder.recover import recover
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper.toml"
+FLEET = "f1"
+ROBOTS = ("m", "s1", "s2")
+FAULTS = [Fault("m", "offset", "x", 0.5, 15.0), Fault("s1", "drift", "y", 0.1, 5.0, 8.0)]
+T0 = 1_700_000_000_000_000_000  # ns
+
+
+def _robot_messages(k: int) -> list[tuple[str, bytes]]:
+    """The three payloads each robot publishes at step ``k``."""
+    t = k * 0.01
+    out = []
+    for r in ROBOTS:
+        x = (t, math.sin(t), 0.1 * k, 0.5)
+        out.append((keys.truth(FLEET, r), encode(Truth(r, k, t, x, (0.0, 0.1)), 3 * k, t)))
+        out.append((keys.state(FLEET, r), encode(State(r, k, t, x, (0.0, 0.1)), 3 * k + 1, t)))
+        innov = (math.nan, math.nan) if k % 7 == 0 else (0.01, -0.02)
+        res = Residual(r, k, t, (0.0, 0.0, 0.0, 0.0), innov, 0.5, k % 7 != 0, (0.0, 0.0, 0.0, 0.0))
+        out.append((keys.residual(FLEET, r), encode(res, 3 * k + 2, t)))
+    return out
+
+
+def _open(path: Path, **kw: int | None) -> RecordingWriter:
+    w = RecordingWriter(path, **kw)  # type: ignore[arg-type]
+    write_run_header(w, FLEET, PAPER.read_text(), 3, [f.as_dict() for f in FAULTS])
+    return w
+
+
+def _count_with_make_reader(path: Path) -> int:
+    with open(path, "rb") as f:
+        return sum(1 for _ in make_reader(f).iter_messages())
+
+
+# --------------------------------------------------------------------------- closed files
+
+
+@pytest.fixture()
+def closed(tmp_path: Path) -> tuple[Path, list[RecordedMessage]]:
+    """A properly closed recording and what was written to it, in order."""
+    path = tmp_path / "run.mcap"
+    written: list[RecordedMessage] = []
+
+    def put(key: str, payload: bytes, i: int) -> None:
+        item = RecordedMessage(key, T0 + i * 1_000_000, T0 + i * 1_000_000 - 250, 1000 + i, payload)
+        w.write(item.key, item.payload, item.log_time, item.publish_time, item.sequence)
+        written.append(item)
+
+    with _open(path) as w:
+        for k in range(40):
+            for key, payload in _robot_messages(k):
+                put(key, payload, len(written))
+            if k % 10 == 0:
+                put(keys.progress(FLEET), encode(Progress("diagnoser", k * 0.01, k, k // 10), k, 0.0), len(written))
+        put(keys.command(FLEET, "m"), encode(Command("m", "inject", FAULTS[0].as_dict()), 0, 0.0), len(written))
+        for i, kind in enumerate(("alarm", "detected", "isolated")):
+            event = Event(kind, 0.2 + i * 0.01, "m", ("m",), (1, 0), "innov_x", 0.0)  # type: ignore[arg-type]
+            put(keys.diagnosis(FLEET), encode(event, i, 0.0), len(written))
+        put(keys.diagnosis(FLEET), b"\x81\xa1v\x02", len(written))  # not a message of this schema
+        stray = encode(State("m", 0, 0.0, (0.0, 0.0, 0.0, 0.0), (0.0, 0.0)), 0, 0.0)
+        put(keys.truth(FLEET, "m"), stray, len(written))  # a State on a truth key
+        put(keys.summary(FLEET), encode(Summary(FLEET, {"detected": False}), 0, 0.0), len(written))
+        put(keys.summary(FLEET), encode(Summary(FLEET, {"detected": True, "delay": 0.21}), 1, 0.0), len(written))
+    return path, written
+
+
+def test_round_trip_of_a_closed_recording(closed: tuple[Path, list[RecordedMessage]]) -> None:
+    path, written = closed
+    assert has_footer(path)
+    assert list(iter_messages(path)) == written  # keys, times, sequences and payloads, in order
+    assert _count_with_make_reader(path) == len(written)
+
+    rec = read_recording(path)
+    assert rec.complete and rec.truncated_bytes == 0
+    expected: dict[str, int] = {}
+    for item in written:
+        expected[item.key] = expected.get(item.key, 0) + 1
+    assert rec.messages == expected
+    assert rec.total == len(written) > 300
+    assert rec.rejected == 2
+    assert rec.fleet == FLEET and rec.seed == 3
+    assert rec.scenario.name == "paper" and rec.scenario.ids == ROBOTS
+    assert rec.scenario.source == str(path)
+    assert rec.faults == tuple(FAULTS)
+    assert rec.metadata["fdi"]["scenario_name"] == "paper"
+    assert rec.trace.counts() == {r: {"truth": 40, "state": 40, "residual": 40} for r in ROBOTS}
+    m = rec.trace.robots["m"]
+    assert [t.k for t in m.truth] == list(range(40))
+    assert math.isnan(m.residual[0].innov[0]) and not m.residual[0].measured
+    assert [e.kind for e in rec.events] == ["alarm", "detected", "isolated"]
+    assert rec.summary == {"detected": True, "delay": 0.21}
+
+
+def test_writer_counters_and_sequence_wrap(tmp_path: Path) -> None:
+    path = tmp_path / "w.mcap"
+    payload = encode(Progress("p", 0.0, 0, 0), 0, 0.0)
+    with RecordingWriter(path, max_chunk_age_ns=100) as w:
+        w.write("fdi/f1/progress", payload, 0, 0, 2**32 + 5)
+        assert (w.messages, w.durable_messages, w.chunks) == (1, 0, 0)
+        w.write("fdi/f1/progress", payload, 100, 100, 1)  # a chunk 100 ns old is finished
+        assert (w.messages, w.durable_messages, w.chunks) == (2, 2, 1)
+        assert w.channels == {"fdi/f1/progress": 1}
+    assert [m.sequence for m in iter_messages(path)] == [5, 1]
+    with pytest.raises(RecordingError, match="recording is closed"):
+        w.write("fdi/f1/progress", payload, 0, 0, 0)
+
+
+def test_writer_finishes_the_file_when_the_block_raises(tmp_path: Path) -> None:
+    path = tmp_path / "e.mcap"
+    with pytest.raises(RuntimeError, match="boom"), _open(path) as w:
+        for key, payload in _robot_messages(0):
+            w.write(key, payload, T0, T0, 0)
+        raise RuntimeError("boom")
+    assert has_footer(path)
+    assert read_recording(path).total == 9
+
+
+def test_not_a_recording(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"hello, this is not MCAP at all")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        read_recording(junk)
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        recover(junk, tmp_path / "out.mcap")
+    assert not (tmp_path / "out.mcap").exists()
+    bare = tmp_path / "bare.mcap"
+    with RecordingWriter(bare) as w:
+        w.write("fdi/f1/progress", encode(Progress("p", 0.0, 0, 0), 0, 0.0), 0, 0, 0)
+    with pytest.raises(RecordingError, match=r"no attachment 'scenario\.toml'"):
+        read_recording(bare)
+    with pytest.raises(RecordingError, match="overwrite its source"):
+        recover(bare, bare)
+
+
+# --------------------------------------------------------------------------- cut files
+
+
+def test_cut_files_are_read_and_recovered(closed: tuple[Path, list[RecordedMessage]], tmp_path: Path) -> None:
+    _, written = closed
+    # Rewrite the same messages in small chunks so the cuts fall between many chunks.
+    small = tmp_path / "small.mcap"
+    with _open(small, chunk_size=2048) as w:
+        for item in written:
+            w.write(item.key, item.payload, item.log_time, item.publish_time, item.sequence)
+    data = small.read_bytes()
+    previous = -1
+    for cut in range(len(data) // 10, len(data), len(data) // 10):
+        broken = tmp_path / f"cut{cut}.mcap"
+        broken.write_bytes(data[:cut])
+        assert not has_footer(broken)
+        rec = read_recording(broken)
+        assert not rec.complete
+        assert rec.total >= previous  # a longer prefix never gives less
+        previous = rec.total
+        assert 0 <= rec.truncated_bytes < 4096
+        fixed = tmp_path / f"fixed{cut}.mcap"
+        report = recover(broken, fixed)
+        assert report.messages == rec.total
+        assert report.truncated_bytes == rec.truncated_bytes
+        assert (report.attachments, report.metadata) == (1, 1)
+        assert has_footer(fixed)
+        assert _count_with_make_reader(fixed) == rec.total
+        again = read_recording(fixed)
+        assert again.complete and again.messages == rec.messages and again.faults == tuple(FAULTS)
+    assert previous > len(written) * 0.8
+
+
+# --------------------------------------------------------------------------- SIGKILL
+
+CHILD = """
+import sys
+from pathlib import Path
+
+sys.path.insert(0, sys.argv[3])
+from tests.test_recording import T0, _open, _robot_messages
+
+w = _open(Path(sys.argv[1]))
+k = 0
+extra = int(sys.argv[2])
+while w.chunks < 3 or extra > 0:
+    if w.chunks >= 3:
+        extra -= 1
+    for key, payload in _robot_messages(k):
+        w.write(key, payload, T0 + k * 10_000_000, T0 + k * 10_000_000 - 1000, k)
+    k += 1
+print(w.messages, w.durable_messages, w.chunks, flush=True)
+sys.stdin.read()  # block until killed
+"""
+
+
+@pytest.mark.timeout(60)
+def test_recording_survives_sigkill(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(path), "20", str(ROOT)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()  # the writer is ready: 3 chunks are on disk, one is in progress
+        if not line:
+            assert proc.stderr is not None
+            pytest.fail(f"writer exited early: {proc.stderr.read()}")
+        written, durable, chunks = (int(v) for v in line.split())
+        os.killpg(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+        for pipe in (proc.stdin, proc.stdout, proc.stderr):
+            if pipe is not None:
+                pipe.close()
+    assert chunks == 3 and 0.7 * written < durable < written
+
+    # The footer is gone: mcap's indexed reader cannot use the file.
+    assert not has_footer(path)
+    with open(path, "rb") as f, pytest.raises((McapError, struct.error, ValueError, OSError)):
+        list(make_reader(f).iter_messages())
+
+    # Streaming gives back every finished chunk, header included, and nothing half written.
+    rec = read_recording(path)
+    assert not rec.complete
+    assert rec.total == durable and rec.rejected == 0
+    assert rec.truncated_bytes == 0  # each finished chunk was flushed whole
+    assert rec.scenario.name == "paper" and rec.seed == 3 and rec.faults == tuple(FAULTS)
+    assert sum(n for robot in rec.trace.counts().values() for n in robot.values()) == durable
+    assert [t.k for t in rec.trace.robots["m"].truth] == list(range(len(rec.trace.robots["m"].truth)))
+
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(path, fixed)
+    assert report.messages == rec.total
+    assert report.chunks_ok == chunks
+    assert report.channels == 9
+    assert report.truncated_bytes == 0
+    assert _count_with_make_reader(fixed) == rec.total
+    assert read_recording(fixed).trace.counts() == rec.trace.counts()
