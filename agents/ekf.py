@@ -14,19 +14,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from agents import model
 from agents.model import Array
+from agents.params import PAPER_TUNING, EkfTuning
 
-
-@dataclass(frozen=True, slots=True)
-class EkfTuning:
-    """Noise covariances of the filter: ``Q = q I4``, ``R = r I2``, ``P0 = p0 I4``."""
-
-    q: float = 1e-4
-    r: float = 0.02**2
-    p0: float = 0.1
-
-
-#: The paper's tuning (``Q = I4``, ``R = I2``), selectable as ``ekf.preset = "paper"``.
-PAPER_TUNING = EkfTuning(q=1.0, r=1.0, p0=0.1)
+__all__ = ["PAPER_TUNING", "EkfStep", "EkfTuning", "UnicycleEkf"]
 
 
 @dataclass(frozen=True, slots=True)

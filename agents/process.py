@@ -87,6 +87,7 @@ class Agent:
             "state": session.declare_publisher(keys.state(fleet, robot), congestion_control=cong),
             "residual": session.declare_publisher(keys.residual(fleet, robot), congestion_control=cong),
         }
+        self._report_pub = session.declare_publisher(keys.report(fleet, robot), congestion_control=cong)
         self._subs = []
         for nb in params.neighbours:
             link = scenario.link(nb, robot)
@@ -166,6 +167,8 @@ class Agent:
                     continue
                 log.info("injecting %s at t = %.2f s", f, k * self.scenario.te)
                 self.core.inject(f)
+                # Tell the diagnoser: a fault injected at run time is ground truth too.
+                self._report_pub.put(encode(Report(self.robot, {"injected": f.as_dict()}), k, time.time()))
             elif cmd.action == "clear":
                 log.info("clearing faults at t = %.2f s", k * self.scenario.te)
                 self.core.clear_faults()
@@ -270,10 +273,7 @@ class Agent:
             "crashed": crashed,
             "clock": self.clock,
         }
-        pub = self.session.declare_publisher(
-            keys.report(self.fleet, self.robot), congestion_control=zenoh.CongestionControl.BLOCK
-        )
-        pub.put(encode(Report(self.robot, data), 0, time.time()))
+        self._report_pub.put(encode(Report(self.robot, data), 0, time.time()))
         log.info("%s: done, sent %s, overruns %d", self.robot, self.sent, self.overruns)
 
     def close(self) -> None:

@@ -15,8 +15,8 @@ import numpy as np
 
 from agents import model
 from agents.consensus import NeighbourView, consensus_reference
-from agents.controller import Gains, control
-from agents.ekf import EkfTuning, UnicycleEkf
+from agents.controller import control
+from agents.ekf import UnicycleEkf
 from agents.faults import (
     Fault,
     SensorFaultState,
@@ -25,39 +25,15 @@ from agents.faults import (
     silenced,
 )
 from agents.model import Array
+from agents.params import COUPLINGS, RobotParams
 from agents.residuals import _vec4, residual
-from agents.trajectory import Reference, Sinusoid
-from protocol.messages import Residual, State, Truth, Vec2, Vec4
+from agents.trajectory import Reference
+from protocol.messages import Residual, State, Truth
 
-COUPLINGS = ("sensed", "communicated")
+__all__ = ["COUPLINGS", "NOISE_BLOCK", "NeighbourMsg", "RobotCore", "RobotParams", "StepOutput"]
 
 #: Steps of sensor and plant noise drawn at once from a robot's generator.
 NOISE_BLOCK = 1000
-
-
-@dataclass(frozen=True, slots=True)
-class RobotParams:
-    """Everything fixed about one robot for a run.
-
-    ``neighbours`` are the ids of its in-neighbours (row ``i`` of the adjacency
-    matrix), ``neighbour_offsets`` their formation offsets in the same order.
-    """
-
-    id: str
-    index: int
-    x0: Vec4
-    offset: Vec2
-    te: float
-    path: Sinusoid
-    gains: Gains
-    tuning: EkfTuning
-    process_std: float
-    measurement_std: float
-    relative_std: float
-    coupling: str
-    neighbours: tuple[str, ...]
-    neighbour_offsets: tuple[Vec2, ...]
-    faults: tuple[Fault, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)

@@ -131,6 +131,7 @@ class Deployment:
         self.alarms = 0
         self.events: list[Event] = []
         self._last_line = 0.0
+        self.status = "starting"
 
     # ------------------------------------------------------------------ services
 
@@ -181,7 +182,11 @@ class Deployment:
         svc.child = processes.start(svc.name, argv, self.run_dir / "logs" / f"{svc.name}.log", cwd=os.getcwd())
         self.write_state()
 
-    def write_state(self, status: str = "running") -> None:
+    def write_state(self, status: str | None = None) -> None:
+        """Rewrite ``state.json``: ``starting``, ``running``, then ``stopped`` or ``failed``."""
+        if status is not None:
+            self.status = status
+        status = self.status
         state = {
             "status": status,
             "supervisor_pid": os.getpid(),
@@ -362,8 +367,8 @@ class Deployment:
                         sub.undeclare()
         except DeployError as e:
             sys.stderr.write(f"fdi up: error: {e}\n")
+            self.status = "failed"
             self.shutdown()
-            self.write_state("failed")
             return EXIT_FAILED
         finally:
             self.shutdown()
@@ -381,6 +386,7 @@ class Deployment:
         log.info("all %d processes ready (%s)", len(self.services), pids)
         self._t0 = time.time() + 0.2
         session.put(keys.start(self.fleet), encode(Start(self._t0, self.options.clock), 0, time.time()))
+        self.write_state("running")
         limit = self.scenario.duration / self.options.speed * (20 if self.options.clock == "lockstep" else 1) + 90
         deadline = time.monotonic() + limit
         with self.cond:
@@ -432,7 +438,7 @@ class Deployment:
         for svc in self.services:
             if svc.child is not None and svc.exit_code is None:
                 svc.exit_code = svc.child.poll()
-        self.write_state("stopped")
+        self.write_state("failed" if self.status == "failed" else "stopped")
 
 
 def up(scenario: Scenario, options: UpOptions) -> tuple[int, Deployment]:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.compose import STATE_FILE
-from deploy.processes import pid_alive
+from deploy.processes import pid_alive, wait_pid_exit
 from fdi.errors import UserError
 
 
@@ -88,12 +88,9 @@ def down(run_dir: Path, timeout: float = 40.0) -> str:
     if not pid_alive(pid):
         return f"run {run_dir} is not running (status {st['status']})"
     os.kill(pid, signal.SIGINT)
-    deadline = time.monotonic() + timeout
-    while pid_alive(pid):
-        if time.monotonic() > deadline:
-            os.kill(pid, signal.SIGTERM)
-            raise ControlError(f"supervisor pid {pid} still running after {timeout:g} s; sent SIGTERM")
-        time.sleep(0.1)  # polling another process's exit: no readiness signal exists for it
+    if not wait_pid_exit(pid, timeout):
+        os.kill(pid, signal.SIGTERM)
+        raise ControlError(f"supervisor pid {pid} still running after {timeout:g} s; sent SIGTERM")
     return f"run {run_dir} stopped (status {read_state(run_dir)['status']})"
 
 

@@ -120,6 +120,25 @@ def stop_all(children: Sequence[Child], timeouts: tuple[float, float, float] = (
         c.poll()
 
 
+def wait_pid_exit(pid: int, timeout: float) -> bool:
+    """Wait until process ``pid`` (not necessarily our child) has exited; False on timeout.
+
+    Uses a pidfd, which becomes readable when the process exits: no polling loop.
+    """
+    import select
+
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True
+    try:
+        poller = select.poll()
+        poller.register(fd, select.POLLIN)
+        return bool(poller.poll(timeout * 1000.0))
+    finally:
+        os.close(fd)
+
+
 def group_alive(pgid: int) -> bool:
     """Whether any process of group ``pgid`` still exists."""
     try:

@@ -30,8 +30,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from scipy.stats import chi2
-
+from diagnoser import chi2
 from diagnoser.channels import INNOVATION, NIS, REFERENCE, values
 from diagnoser.settings import DiagnoserSettings
 from diagnoser.thresholds import Thresholds
@@ -59,7 +58,7 @@ class RobotDetector:
         self._cusum: dict[str, float] = dict.fromkeys(REFERENCE, 0.0)
         self._cusum_alarm: dict[str, bool] = dict.fromkeys(REFERENCE, False)
         self._nis: deque[float] = deque(maxlen=settings.nis_window)
-        self._nis_limit = float(chi2.ppf(1.0 - settings.nis_alpha, 2 * settings.nis_window))
+        self._nis_limit = chi2.quantile(1.0 - settings.nis_alpha, 2 * settings.nis_window)
         self._missing = 0
 
     def update(self, msg: Residual) -> list[ChannelState]:

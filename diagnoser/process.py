@@ -21,11 +21,13 @@ from typing import Any
 
 import zenoh
 
+from agents.faults import Fault
 from diagnoser.decision import Diagnoser
 from diagnoser.signatures import SignatureTable
 from diagnoser.thresholds import Thresholds
+from fdi.errors import ScenarioError
 from fdi.report import summarize
-from fdi.scenario import Scenario
+from fdi.scenario import Scenario, parse_fault
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, decode, encode
 from protocol.links import DIAGNOSER, LinkModel
@@ -65,6 +67,7 @@ class DiagnoserShell:
         self.lost = dict.fromkeys(scenario.ids, 0)
         self.last_k = dict.fromkeys(scenario.ids, -1)
         self.reports: dict[str, dict[str, Any]] = {}
+        self.injected: list[Fault] = []
         self._events_pub = session.declare_publisher(
             keys.diagnosis(fleet), congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -108,7 +111,17 @@ class DiagnoserShell:
             self.rejects.reject(str(sample.key_expr), e)
             return
         with self.cond:
-            self.reports[msg.service] = dict(msg.data)
+            injected = msg.data.get("injected")
+            if isinstance(injected, dict):
+                try:
+                    fault = parse_fault(injected, self.scenario.ids, source=f"fault injected into {msg.service}")
+                except ScenarioError as e:
+                    log.error("ignoring malformed injected fault: %s", e)
+                    return
+                log.warning("ground truth: %s injected at run time", fault)
+                self.injected.append(fault)
+            else:
+                self.reports[msg.service] = dict(msg.data)
             self.cond.notify_all()
 
     def _publish(self, events: list[Event]) -> None:
@@ -154,7 +167,8 @@ class DiagnoserShell:
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
-        s = summarize(self.table, self.scenario.faults, self.core.events, self.core.alarm_onsets)
+        faults = self.scenario.faults + tuple(self.injected)
+        s = summarize(self.table, faults, self.core.events, self.core.alarm_onsets)
         latency: dict[str, Any] = {}
         for rep in self.reports.values():
             for edge, st in rep.get("edges", {}).items():

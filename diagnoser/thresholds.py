@@ -117,10 +117,20 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
         )
     try:
         fleet = tuple(str(r) for r in data["robots"])
-        bands = {
-            r: {c: Band(float(data["channels"][r][c]["mean"]), float(data["channels"][r][c]["std"])) for c in CHANNELS}
-            for r in fleet
-        }
+    except (KeyError, TypeError) as e:
+        raise ThresholdsError(f"{p}: robots: expected a list of robot ids") from e
+    if robots is not None and tuple(robots) != fleet:
+        raise ThresholdsError(f"{p}: robots: thresholds are for {list(fleet)}, the scenario has {list(robots)}")
+    bands: dict[str, dict[str, Band]] = {}
+    for r in fleet:
+        bands[r] = {}
+        for c in CHANNELS:
+            try:
+                entry = data["channels"][r][c]
+                bands[r][c] = Band(float(entry["mean"]), float(entry["std"]))
+            except (KeyError, TypeError, ValueError) as e:
+                raise ThresholdsError(f"{p}: channels.{r}.{c}: expected {{mean, std}} numbers ({e!r})") from e
+    try:
         th = Thresholds(
             scenario=str(data["scenario"]),
             robots=fleet,
@@ -131,6 +141,4 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
         )
     except (KeyError, TypeError, ValueError) as e:
         raise ThresholdsError(f"{p}: missing or malformed entry {e}") from e
-    if robots is not None and tuple(robots) != fleet:
-        raise ThresholdsError(f"{p}: robots: thresholds are for {list(fleet)}, the scenario has {list(robots)}")
     return th

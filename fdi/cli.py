@@ -326,15 +326,23 @@ def _up_detached(args: argparse.Namespace, scenario: Any, options: Any) -> int:
     if options.thresholds:
         argv += ["--thresholds", str(options.thresholds)]
     child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
-    deadline = time.monotonic() + 60
-    while not (run_dir / STATE_FILE).exists():
-        if child.poll() is not None:
+    deadline = time.monotonic() + 120
+    state: dict[str, Any] = {}
+    while state.get("status") not in ("running", "failed", "stopped"):
+        if child.poll() is not None and not (run_dir / STATE_FILE).exists():
             sys.stderr.write(f"fdi up -d: supervisor exited with code {child.poll()}; see {run_dir}/logs/deploy.log\n")
             return 1
         if time.monotonic() > deadline:
-            sys.stderr.write("fdi up -d: supervisor did not write its state within 60 s\n")
+            sys.stderr.write(f"fdi up -d: not running after 120 s; see {run_dir}/logs/deploy.log\n")
             return 1
-        time.sleep(0.1)  # waiting for another process's file: polling is the only signal
+        time.sleep(0.1)  # another process's file is the only signal here; the supervisor is detached
+        try:
+            state = json.loads((run_dir / STATE_FILE).read_text())
+        except (OSError, json.JSONDecodeError):
+            state = {}
+    if state["status"] != "running":
+        sys.stderr.write(f"fdi up -d: deployment {state['status']}; see {run_dir}/logs/deploy.log\n")
+        return 1
     _out(f"started {scenario.name} in the background (supervisor pid {child.pid})")
     _out(f"run folder: {run_dir}")
     _out("see it with `fdi ps`, `fdi logs [SERVICE]`; stop it with `fdi down`")

@@ -16,9 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from agents.controller import Gains
-from agents.ekf import PAPER_TUNING, EkfTuning
 from agents.faults import ACTUATOR_KINDS, ACTUATOR_TARGETS, KINDS, SENSOR_KINDS, SENSOR_TARGETS, Fault
-from agents.robot import COUPLINGS, RobotParams
+from agents.params import COUPLINGS, PAPER_TUNING, EkfTuning, RobotParams
 from agents.trajectory import Sinusoid
 from diagnoser.settings import DETECTORS, DiagnoserSettings
 from fdi.errors import ScenarioError

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -22,7 +22,7 @@ from fdi.scenario import Scenario, loads, parse_fault
 from fdi.trace import Trace
 from protocol.codec import ProtocolError, RejectCounter, decode
 from protocol.keys import check
-from protocol.messages import Event, Residual, State, Summary, Truth
+from protocol.messages import Event, Report, Residual, State, Summary, Truth
 from recorder.mcap_io import (
     RUN_METADATA,
     SCENARIO_ATTACHMENT,
@@ -192,6 +192,7 @@ def read_recording(path: str | Path) -> Recording:
         rec = Recording(p, fleet, scenario, seed, faults, Trace.empty(scenario.ids), complete=indexed is not None)
         rec.metadata = {m.name: dict(m.metadata) for m in metadata}
         rejects = RejectCounter()
+        injected: list[Fault] = []
         if indexed is not None:
             source: Iterator[RecordedMessage] = (
                 RecordedMessage(c.topic, m.log_time, m.publish_time, m.sequence, m.data) for c, m in indexed.messages()
@@ -212,9 +213,17 @@ def read_recording(path: str | Path) -> Recording:
                 rec.events.append(msg)
             elif isinstance(msg, Summary):
                 rec.summary = msg.data
+            elif isinstance(msg, Report) and isinstance(raw := msg.data.get("injected"), dict):
+                try:
+                    injected.append(parse_fault(raw, scenario.ids, source=f"{p}: {item.key}"))
+                except ScenarioError as e:
+                    _log.warning("ignoring a malformed injected fault: %s", e)
     finally:
         if indexed is not None:
             indexed.close()
+    # The scenario as it was run: the run's seed, its faults and those injected at run time.
+    rec.faults = rec.faults + tuple(injected)
+    rec.scenario = replace(rec.scenario, seed=rec.seed, faults=rec.faults)
     rec.trace.sort()
     rec.rejected = rejects.total
     rec.truncated_bytes = stats.truncated_bytes if indexed is None else 0

@@ -184,3 +184,12 @@ def test_thresholds_round_trip_and_fleet_check(tmp_path) -> None:  # type: ignor
     p.write_text("{}")
     with pytest.raises(ThresholdsError, match="format: expected 'fdi-thresholds/1'"):
         load(p)
+
+
+@pytest.mark.parametrize(("p", "dof"), [(0.95, 2), (1 - 1e-6, 20), (0.5, 10), (0.999, 4)])
+def test_chi2_quantile_matches_scipy(p: float, dof: int) -> None:
+    from scipy.stats import chi2 as scipy_chi2
+
+    from diagnoser import chi2
+
+    assert chi2.quantile(p, dof) == pytest.approx(float(scipy_chi2.ppf(p, dof)), rel=1e-9)

@@ -1,0 +1,313 @@
+"""Multiprocess tests: the scenario deployed as real processes talking over Zenoh on loopback.
+
+Every test starts `fdi up` (router, recorder, diagnoser, one process per robot),
+waits on real readiness signals (the process's own exit, its stderr line, Zenoh
+liveliness), and checks afterwards that every process it started is gone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from deploy.processes import group_alive, pid_alive, wait_pid_exit
+from fdi.sim import simulate
+from recorder.mcap_io import has_footer
+from recorder.reader import read_recording
+
+from .conftest import PAPER, ROOT
+
+pytestmark = pytest.mark.multiprocess
+
+SPEED = "3"
+
+
+def fdi(*args: str, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run(
+        [sys.executable, "-m", "fdi.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        start_new_session=True,
+    )
+    if check:
+        assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+def run_dirs(runs: Path) -> list[Path]:
+    return sorted(p for p in runs.iterdir() if p.is_dir() and not p.is_symlink())
+
+
+def assert_all_gone(run_dir: Path) -> None:
+    state = json.loads((run_dir / "state.json").read_text())
+    assert state["status"] in ("stopped", "failed")
+    pids = [s["pid"] for s in state["services"] if s["pid"]]
+    assert pids, "no service was started"
+    for pid in pids:
+        assert not pid_alive(pid), f"process {pid} is still running"
+        assert not group_alive(pid), f"process group {pid} still has members"
+    assert not pid_alive(state["supervisor_pid"]) or state["supervisor_pid"] == os.getpid()
+
+
+def up_json(runs: Path, thresholds: Path, *extra: str) -> tuple[dict[str, Any], Path]:
+    proc = fdi(
+        "up",
+        str(PAPER),
+        "--json",
+        "--speed",
+        SPEED,
+        "--runs-dir",
+        str(runs),
+        "--thresholds",
+        str(thresholds),
+        "--no-plots",
+        *extra,
+    )
+    (run_dir,) = run_dirs(runs)
+    assert_all_gone(run_dir)
+    return json.loads(proc.stdout), run_dir
+
+
+@pytest.mark.parametrize("faulty", ["m", "s1", "s2"])
+def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Path, faulty: str) -> None:
+    extra = ("--fault-on", faulty) if faulty != "m" else ()
+    out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, *extra)
+    assert out["isolated"] == [faulty], out["events"]
+    assert out["false_alarms"] == []
+    # The same schema as `fdi sim --json`, plus latency and counts.
+    for key in ("robots", "signature_table", "faults", "events", "isolated", "false_alarms", "detection_delay_s"):
+        assert key in out
+    assert out["signature_table"] == {"m": [1, 1, 1], "s1": [0, 1, 1], "s2": [0, 0, 1]}
+    iso = next(e for e in out["events"] if e["kind"] == "isolated")
+    assert 16.5 <= iso["t"] <= 17.5  # fault at 15 s, decision window 2 s
+    # Six separate OS processes, each ended cleanly.
+    services = out["services"]
+    assert set(services) == {"router", "recorder", "diagnoser", "m", "s1", "s2"}
+    assert len({s["pid"] for s in services.values()}) == 6
+    assert all(s["exit_code"] == 0 for s in services.values()), services
+    # Measured per-edge latency is reported for every link that carries messages.
+    assert {"m->s1", "s1->s2", "m->diagnoser", "s1->diagnoser", "s2->diagnoser"} <= set(out["latency_ms"])
+    assert out["latency_ms"]["m->s1"]["n"] > 2900
+    # The recording holds every message the robots sent.
+    rec = read_recording(run_dir / "recording.mcap")
+    assert rec.complete
+    for robot, sent in out["messages"].items():
+        for topic, n in sent.items():
+            assert n == 3000
+            assert rec.messages[f"fdi/{rec.fleet}/{robot}/{topic}"] == n
+    assert rec.faults == tuple(f for f in rec.scenario.faults)
+    assert [f.robot for f in rec.faults] == [faulty]
+
+
+def test_recording_is_read_by_diagnose_and_plot(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, "--fault-on", "s1")
+    rec_path = run_dir / "recording.mcap"
+    again = json.loads(fdi("diagnose", str(rec_path), "--thresholds", str(paper_thresholds_file), "--json").stdout)
+    assert again["isolated"] == ["s1"]
+    assert [(e["kind"], e["t"]) for e in again["events"]] == [(e["kind"], e["t"]) for e in out["events"]]
+    files = fdi(
+        "plot", str(rec_path), "-o", str(tmp_path / "plots"), "--thresholds", str(paper_thresholds_file)
+    ).stdout.split()
+    assert sorted(Path(f).name for f in files) == ["controls.png", "positions.png", "residuals.png", "trajectories.png"]
+    # A recorder killed mid-file leaves chunks that `fdi recover` turns into a valid file.
+    cut = tmp_path / "cut.mcap"
+    data = rec_path.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    assert not has_footer(cut)
+    msg = fdi("recover", str(cut), "-o", str(tmp_path / "fixed.mcap")).stdout
+    assert "messages" in msg and has_footer(tmp_path / "fixed.mcap")
+    fixed = read_recording(tmp_path / "fixed.mcap")
+    assert fixed.complete and 0 < fixed.total < read_recording(rec_path).total
+
+
+def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, "--clock", "lockstep", "--seed", "3")
+    rec = read_recording(run_dir / "recording.mcap")
+    sim = simulate(rec.scenario)
+    assert rec.scenario.seed == 3
+    for robot in rec.scenario.ids:
+        a, b = rec.trace.robots[robot], sim.robots[robot]
+        assert len(a.residual) == len(b.residual) == 3000
+        np.testing.assert_array_equal(a.ref(), b.ref())
+        np.testing.assert_array_equal(a.innov(), b.innov())
+        np.testing.assert_array_equal(a.x(), b.x())
+        np.testing.assert_array_equal(a.u(), b.u())
+    sim_out = json.loads(
+        fdi("sim", str(PAPER), "--seed", "3", "--json", "--thresholds", str(paper_thresholds_file)).stdout
+    )
+
+    def offline(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return [{k: v for k, v in e.items() if k != "wall"} for e in events]  # wall clock: distributed only
+
+    assert offline(out["events"]) == sim_out["events"]
+    assert offline(out["alarms"]) == sim_out["alarms"]
+
+
+def test_link_delay_delays_the_downstream_alarm(tmp_path: Path) -> None:
+    base = PAPER.read_text()
+    delayed = tmp_path / "delayed.toml"
+    delayed.write_text(base + '\n[[links]]\nfrom = "m"\nto = "s1"\ndelay = 0.1\n')
+    runs = tmp_path / "runs"
+    outs = {}
+    for name, scenario in (("base", PAPER), ("delayed", delayed)):
+        proc = fdi("up", str(scenario), "--json", "--speed", SPEED, "--runs-dir", str(runs / name), "--no-plots")
+        outs[name] = json.loads(proc.stdout)
+        (run_dir,) = run_dirs(runs / name)
+        assert_all_gone(run_dir)
+    d0, d1 = outs["base"]["detection_delay_s"], outs["delayed"]["detection_delay_s"]
+    assert outs["delayed"]["isolated"] == ["m"] and outs["delayed"]["false_alarms"] == []
+    shift = d1["s1"] - d0["s1"]
+    print(f"\ns1 alarm: {d0['s1']:.3f} s -> {d1['s1']:.3f} s after the onset with 100 ms on m->s1 (+{shift:.3f} s)")
+    assert d1["m"] == pytest.approx(d0["m"], abs=0.02)
+    assert 0.07 <= shift <= 0.25
+    assert d1["s2"] - d0["s2"] >= 0.07
+    emulated = outs["delayed"]["latency_ms"]["m->s1"]
+    assert emulated["emulated_mean_ms"] == pytest.approx(100.0)
+    assert emulated["p50"] >= 100.0
+
+
+def test_ctrl_c_shuts_down_cleanly_with_a_finished_recording(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "fdi.cli",
+            "up",
+            str(PAPER),
+            "--speed",
+            "1",
+            "--runs-dir",
+            str(runs),
+            "--thresholds",
+            str(paper_thresholds_file),
+            "--no-plots",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:  # readiness: the supervisor's own announcement
+            if "processes ready" in line:
+                break
+        else:
+            pytest.fail("fdi up never became ready")
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130
+    (run_dir,) = run_dirs(runs)
+    assert_all_gone(run_dir)
+    assert has_footer(run_dir / "recording.mcap")
+    assert read_recording(run_dir / "recording.mcap").complete
+
+
+def test_process_that_fails_to_start_gives_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "other-fleet.json"
+    bad.write_text(
+        json.dumps(
+            {"format": "fdi-thresholds/1", "scenario": "x", "robots": ["a"], "warmup": 5, "runs": 1, "channels": {}}
+        )
+    )
+    runs = tmp_path / "runs"
+    proc = fdi("up", str(PAPER), "--runs-dir", str(runs), "--thresholds", str(bad), check=False, timeout=120)
+    assert proc.returncode == 1
+    assert "diagnoser exited with code 2 before it was ready" in proc.stderr
+    (run_dir,) = run_dirs(runs)
+    assert "thresholds are for ['a']" in (run_dir / "logs" / "diagnoser.log").read_text()
+    assert_all_gone(run_dir)
+
+
+def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    import zenoh
+
+    from protocol import keys
+    from protocol.codec import decode
+    from protocol.messages import Event
+    from protocol.transport import client_config, open_session
+
+    runs = tmp_path / "runs"
+    restartable = tmp_path / "restart.toml"
+    restartable.write_text(PAPER.read_text() + '\n[deploy]\nrestart = "on-failure"\nmax_restarts = 2\n')
+    out = fdi(
+        "up",
+        "-d",
+        str(restartable),
+        "--no-faults",
+        "--speed",
+        "1",
+        "--runs-dir",
+        str(runs),
+        "--thresholds",
+        str(paper_thresholds_file),
+        timeout=120,
+    ).stdout
+    assert "started paper in the background" in out
+    run_dir = (runs / "latest").resolve()
+    state = json.loads((run_dir / "state.json").read_text())
+    try:
+        table = fdi("ps", "--runs-dir", str(runs)).stdout
+        for name in ("router", "recorder", "diagnoser", "m", "s1", "s2"):
+            assert any(line.startswith(name) and "running" in line for line in table.splitlines()), table
+        assert "ready" in fdi("logs", "m", "--runs-dir", str(runs)).stdout
+
+        isolated = threading.Event()
+        seen: list[Event] = []
+        restarted = threading.Event()
+
+        def on_event(sample: zenoh.Sample) -> None:
+            msg = decode(sample.payload.to_bytes()).msg
+            if isinstance(msg, Event):
+                seen.append(msg)
+                if msg.kind == "isolated":
+                    isolated.set()
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            if str(sample.key_expr).endswith("/s2") and sample.kind == zenoh.SampleKind.PUT:
+                restarted.set()
+
+        with open_session(client_config(state["router"])) as session:
+            sub = session.declare_subscriber(keys.diagnosis(state["fleet"]), on_event)
+            # The restart policy: a robot killed from outside is started again.
+            s2 = next(s for s in state["services"] if s["name"] == "s2")
+            live = session.liveliness().declare_subscriber(keys.alive_all(state["fleet"]), on_alive)
+            os.killpg(s2["pid"], signal.SIGKILL)
+            assert restarted.wait(30), "s2 was not restarted"
+            live.undeclare()
+            msg = fdi(
+                "inject", "s1", "--kind", "offset", "--target", "x", "--magnitude", "0.5", "--runs-dir", str(runs)
+            ).stdout
+            assert "sent inject" in msg
+            assert isolated.wait(40), [e.kind for e in seen]
+            sub.undeclare()
+        iso = next(e for e in seen if e.kind == "isolated")
+        assert iso.robot == "s1"
+        assert "stopped" in fdi("down", "--runs-dir", str(runs)).stdout
+    finally:
+        if pid_alive(state["supervisor_pid"]):
+            os.kill(state["supervisor_pid"], signal.SIGINT)
+            wait_pid_exit(state["supervisor_pid"], 60)
+    assert_all_gone(run_dir)
+    final = json.loads((run_dir / "state.json").read_text())
+    assert next(s for s in final["services"] if s["name"] == "s2")["restarts"] == 1
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])
+    assert has_footer(run_dir / "recording.mcap")
