@@ -153,9 +153,8 @@ class Agent:
 
     # ------------------------------------------------------------ main thread
 
-    def _apply_commands(self, k: int) -> None:
-        while self.commands:
-            cmd = self.commands.popleft()
+    def _apply_commands(self, k: int, commands: list[Command]) -> None:
+        for cmd in commands:
             if cmd.action == "inject":
                 fault = dict(cmd.fault)
                 fault.setdefault("robot", self.robot)
@@ -235,7 +234,9 @@ class Agent:
                 elif delay < -te / self.speed:
                     self.overruns += 1
             with self.cond:
-                self._apply_commands(k)
+                commands = list(self.commands)
+                self.commands.clear()
+            self._apply_commands(k, commands)
             inputs = self._inputs(k)
             if inputs is None:
                 break
@@ -251,11 +252,9 @@ class Agent:
             if k % every == 0:
                 progress.put(encode(Progress(self.robot, k * te, k, 0), k, time.time()))
         self._report(crashed)
-        if crashed:
-            return CRASH_EXIT
-        # Stay connected until deploy says stop, so nothing in flight is cut off.
+        # Stay connected (and silent) until deploy says stop, so nothing in flight is cut off.
         self.stop.wait(60.0)
-        return 0
+        return CRASH_EXIT if crashed else 0
 
     def _report(self, crashed: bool) -> None:
         with self.cond:

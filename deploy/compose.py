@@ -46,6 +46,10 @@ class DeployError(RuntimeError):
     """A service failed to start, to become ready, or died beyond its restart policy."""
 
 
+class Interrupted(Exception):
+    """Ctrl-C or SIGTERM arrived: shut down cleanly, exit 130."""
+
+
 @dataclass(frozen=True, slots=True)
 class UpOptions:
     """What ``fdi up`` was asked for, passed on to every service."""
@@ -221,6 +225,8 @@ class Deployment:
         deadline = time.monotonic() + timeout
         router = self.services[0]
         while True:
+            if self.interrupted.is_set():
+                raise Interrupted
             if router.child is not None and router.child.poll() is not None:
                 raise DeployError(
                     f"router exited with code {router.child.poll()} before listening; "
@@ -232,12 +238,14 @@ class Deployment:
             except OSError:
                 if time.monotonic() > deadline:
                     raise DeployError(f"router did not listen on {self.endpoint} within {timeout:g} s") from None
-                self.interrupted.wait(0.05)
+                time.sleep(0.05)  # a TCP connect probe: the router has no other way to say it listens
 
     def _wait_ready(self, names: list[str], timeout: float) -> None:
         deadline = time.monotonic() + timeout
         with self.cond:
             while not set(names) <= self.alive:
+                if self.interrupted.is_set():
+                    raise Interrupted
                 for s in self.services:
                     if s.name in names and s.child is not None and s.child.poll() is not None:
                         raise DeployError(
@@ -245,7 +253,7 @@ class Deployment:
                             f"see {self.run_dir / 'logs' / (s.name + '.log')}"
                         )
                 left = deadline - time.monotonic()
-                if left <= 0 or self.interrupted.is_set():
+                if left <= 0:
                     missing = sorted(set(names) - self.alive)
                     raise DeployError(
                         f"not ready within {timeout:g} s: {', '.join(missing)} (logs in {self.run_dir / 'logs'})"
@@ -345,6 +353,10 @@ class Deployment:
             log.info("calibrating thresholds on fault-free runs (once, before any process starts)")
             thresholds = self.run_dir / "thresholds.json"
             calibrate_scenario(self.scenario).save(thresholds)
+        if self.interrupted.is_set():
+            log.warning("interrupted during calibration: nothing was started")
+            self.write_state("stopped")
+            return EXIT_INTERRUPTED
         self.services = self.plan(thresholds)
         self._t0 = 0.0
         timeout = self.scenario.deploy.ready_timeout
@@ -365,6 +377,9 @@ class Deployment:
                 finally:
                     for sub in subs:
                         sub.undeclare()
+        except Interrupted:
+            log.warning("interrupted during start-up: shutting down")
+            return EXIT_INTERRUPTED
         except DeployError as e:
             sys.stderr.write(f"fdi up: error: {e}\n")
             self.status = "failed"
@@ -387,7 +402,7 @@ class Deployment:
         self._t0 = time.time() + 0.2
         session.put(keys.start(self.fleet), encode(Start(self._t0, self.options.clock), 0, time.time()))
         self.write_state("running")
-        limit = self.scenario.duration / self.options.speed * (20 if self.options.clock == "lockstep" else 1) + 90
+        limit = self.scenario.wall_limit(self.options.clock, self.options.speed) + 30
         deadline = time.monotonic() + limit
         with self.cond:
             while self.summary is None:
@@ -406,6 +421,9 @@ class Deployment:
         if sys.stderr.isatty() and self.options.progress:
             sys.stderr.write("\n")
         self._await_recording(timeout=10.0)
+        if self.summary.get("complete") is False:
+            sys.stderr.write(f"fdi up: error: the run did not complete: {self.summary.get('incomplete_reason')}\n")
+            return EXIT_FAILED
         return EXIT_OK
 
     def _await_recording(self, timeout: float) -> None:
@@ -446,6 +464,13 @@ def up(scenario: Scenario, options: UpOptions) -> tuple[int, Deployment]:
     dep = Deployment(scenario, options)
 
     def on_signal(signum: int, frame: object) -> None:
+        if dep.interrupted.is_set():
+            # A second Ctrl-C: the user will not wait for the graceful path.
+            sys.stderr.write("fdi up: second interrupt, killing every service\n")
+            for svc in dep.services:
+                if svc.child is not None:
+                    processes.kill_group(svc.child)
+            return
         dep.interrupted.set()
         with dep.cond:
             dep.cond.notify_all()

@@ -81,11 +81,22 @@ def logs(run_dir: Path, service: str | None, tail: int | None = None) -> str:
     return "\n".join(out)
 
 
-def down(run_dir: Path, timeout: float = 40.0) -> str:
+def _supervisor_alive(pid: int) -> bool:
+    """Whether ``pid`` is alive *and* still an ``fdi up`` supervisor (pids get reused)."""
+    if not pid_alive(pid):
+        return False
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return b"fdi.cli" in cmdline and b"up" in cmdline
+
+
+def down(run_dir: Path, timeout: float = 90.0) -> str:
     """Ask the supervisor to shut the run down (SIGINT) and wait until it has."""
     st = read_state(run_dir)
     pid = int(st["supervisor_pid"])
-    if not pid_alive(pid):
+    if not _supervisor_alive(pid):
         return f"run {run_dir} is not running (status {st['status']})"
     os.kill(pid, signal.SIGINT)
     if not wait_pid_exit(pid, timeout):
@@ -98,21 +109,32 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
     """Send a fault command to one robot of a running deployment over its command key."""
     import zenoh
 
+    from fdi.errors import ScenarioError
+    from fdi.scenario import parse_fault
     from protocol import keys
     from protocol.codec import encode
     from protocol.messages import Command
     from protocol.transport import client_config, open_session
 
     st = read_state(run_dir)
-    if st["status"] != "running":
-        raise ControlError(f"run {run_dir} is {st['status']}, not running")
+    if st["status"] != "running" or not _supervisor_alive(int(st["supervisor_pid"])):
+        raise ControlError(f"run {run_dir} is not running (status {st['status']})")
     robots = [s["name"] for s in st["services"] if s["kind"] == "robot"]
     if robot not in robots:
         raise ControlError(f"unknown robot {robot!r}; the fleet is {', '.join(robots)}")
-    with open_session(client_config(st["router"])) as session:
-        pub = session.declare_publisher(
-            keys.command(st["fleet"], robot), congestion_control=zenoh.CongestionControl.BLOCK
-        )
-        pub.put(encode(Command(robot, action, fault), 0, time.time()))  # type: ignore[arg-type]
-        pub.undeclare()
+    if action == "inject":
+        # Validate here, so a bad fault is an error for the user, not a line in the robot's log.
+        try:
+            parse_fault({"robot": robot, "start": 0.0, **fault}, tuple(robots), source="fdi inject")
+        except ScenarioError as e:
+            raise ControlError(str(e).replace("fault.", "--", 1)) from None
+    try:
+        with open_session(client_config(st["router"])) as session:
+            pub = session.declare_publisher(
+                keys.command(st["fleet"], robot), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            pub.put(encode(Command(robot, action, fault), 0, time.time()))  # type: ignore[arg-type]
+            pub.undeclare()
+    except zenoh.ZError as e:
+        raise ControlError(f"cannot reach the deployment's router {st['router']}: {e}") from e
     return f"sent {action} {fault} to {robot} on {keys.command(st['fleet'], robot)}"

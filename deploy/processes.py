@@ -86,6 +86,11 @@ def _signal_group(child: Child, sig: signal.Signals) -> None:
         child.popen.send_signal(sig)
 
 
+def kill_group(child: Child) -> None:
+    """SIGKILL the child's whole process group at once (no grace)."""
+    _signal_group(child, signal.SIGKILL)
+
+
 def stop(child: Child, timeouts: tuple[float, float, float] = (5.0, 3.0, 2.0)) -> int | None:
     """Stop a child and its group: SIGINT, then SIGTERM, then SIGKILL; return its exit code."""
     for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts, strict=True):

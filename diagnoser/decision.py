@@ -96,8 +96,6 @@ class Diagnoser:
         if msg.k > stream.newest_k:
             stream.newest_k, stream.newest_t = msg.k, msg.t
         new: list[Event] = []
-        if stream.silent:
-            stream.silent = False
         self._check_silence(new)
         self._drain(self._watermark(), new)
         return new
@@ -118,11 +116,21 @@ class Diagnoser:
         return min(talking) if talking else -1
 
     def _check_silence(self, new: list[Event]) -> None:
+        """Declare a robot silent once it lags the newest robot by ``silence`` seconds.
+
+        Hysteresis: it speaks again only once its lag is back under half of that,
+        so a robot hovering at the limit raises one ``silent`` event, not one per message.
+        """
+        limit = self.settings.silence
         newest = max(s.newest_t for s in self._streams.values())
         for r, s in self._streams.items():
-            if not s.silent and newest - s.newest_t > self.settings.silence and newest >= self.settings.warmup:
+            lag = newest - (s.newest_t if s.newest_k >= 0 else 0.0)
+            if s.silent:
+                if lag < limit / 2.0:
+                    s.silent = False
+            elif lag > limit and newest >= self.settings.warmup + limit:
                 s.silent = True
-                t = s.newest_t + self.settings.silence
+                t = max(self.settings.warmup, (s.newest_t if s.newest_k >= 0 else 0.0) + limit)
                 self._emit(new, Event("silent", t, robot=r))
                 self._fire(new, r, "silence", t)
 

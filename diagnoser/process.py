@@ -63,6 +63,7 @@ class DiagnoserShell:
         self._order = 0
         self.links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
         self.latency = {r: LatencyStats() for r in scenario.ids}
+        self._last_release = dict.fromkeys(scenario.ids, 0.0)
         self.received = dict.fromkeys(scenario.ids, 0)
         self.lost = dict.fromkeys(scenario.ids, 0)
         self.last_k = dict.fromkeys(scenario.ids, -1)
@@ -98,6 +99,9 @@ class DiagnoserShell:
             else:
                 self.latency[msg.robot].add(arrived - env.send_time, extra)
                 release = arrived + (extra / self.speed if self.clock == "realtime" else 0.0)
+                # One link is FIFO (as TCP is): jitter delays a message, never reorders one robot's stream.
+                release = max(release, self._last_release[msg.robot])
+                self._last_release[msg.robot] = release
                 heapq.heappush(self._pending, (release, self._order, msg))
                 self._order += 1
             self.cond.notify_all()
@@ -146,6 +150,7 @@ class DiagnoserShell:
 
     def run(self, timeout: float) -> dict[str, Any]:
         """Diagnose until every robot has reported; return the summary."""
+        self.incomplete: str | None = None
         deadline = time.monotonic() + timeout
         while not self.stop.is_set():
             with self.cond:
@@ -161,7 +166,9 @@ class DiagnoserShell:
             for msg in ready:
                 self._publish(self.core.push(msg))
             if time.monotonic() > deadline:
-                log.error("timed out after %.0f s waiting for the robots' reports", timeout)
+                missing = [r for r in self.scenario.ids if r not in self.reports]
+                self.incomplete = f"timed out after {timeout:.0f} s; no final report from {', '.join(missing) or '-'}"
+                log.error("%s", self.incomplete)
                 break
         self._publish(self.core.finish())
         return self.summary()
@@ -188,7 +195,10 @@ class DiagnoserShell:
             rejected=self.rejects.counts(),
             late=self.core.late_messages(),
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
+            complete=getattr(self, "incomplete", None) is None,
         )
+        if getattr(self, "incomplete", None):
+            s["incomplete_reason"] = self.incomplete
         return s
 
     def close(self) -> None:
@@ -208,8 +218,7 @@ def main(
         install_stop_handlers(shell.stop)
         log.info("diagnoser ready: %d robots, detector %s", len(scenario.ids), scenario.diagnoser.detector)
         try:
-            timeout = scenario.duration / speed * (20 if clock == "lockstep" else 1) + 60.0
-            summary = shell.run(timeout)
+            summary = shell.run(scenario.wall_limit(clock, speed))
             if output is not None:
                 output.write_text(json.dumps(summary, indent=2) + "\n")
             pub = session.declare_publisher(keys.summary(fleet), congestion_control=zenoh.CongestionControl.BLOCK)

@@ -16,14 +16,15 @@ class DiagnoserSettings:
     ----------
     detector : ``paper`` (the paper's per-sample 3-sigma rule), ``persistence``
         (k consecutive samples beyond 3 sigma) or ``cusum`` (the default: CUSUM of
-        the excess beyond 3 sigma on reference residuals, chi-square test of the
+        the excess beyond ``cusum_nu`` sigma on reference residuals, chi-square test of the
         windowed NIS on innovations).
     warmup : seconds skipped at the start, by calibration and by detection.
     decision_window : seconds alarms are latched after the first one before the
         pattern is matched against the signature table.
     clear_after : seconds every residual must stay quiet before ``cleared``.
     persistence : consecutive samples beyond threshold that raise an alarm.
-    cusum_h : alarm level of the CUSUM, in sigma-samples of excess beyond ``sigma``.
+    cusum_nu, cusum_h : reference value (in sigmas) and alarm level (in sigma-samples
+        of accumulated excess) of the CUSUM on reference residuals.
     dropout : consecutive steps without a measurement that fire the innovation.
     nis_window, nis_alpha : window length (samples) and false-alarm probability
         of the chi-square test on the summed NIS.
@@ -38,6 +39,7 @@ class DiagnoserSettings:
     decision_window: float = 2.0
     clear_after: float = 2.0
     persistence: int = 5
+    cusum_nu: float = 4.0
     cusum_h: float = 40.0
     dropout: int = 10
     nis_window: int = 10

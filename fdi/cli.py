@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.errors import ScenarioError, ThresholdsError, UserError
+from recorder.mcap_io import RecordingError
 
 log = logging.getLogger("fdi")
 
@@ -74,7 +75,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from diagnoser.decision import diagnose_stream
     from diagnoser.signatures import SignatureTable
     from fdi.report import summarize
-    from fdi.sim import simulate
+    from fdi.sim import diagnoser_feed, simulate
 
     scenario = _scenario(args)
     started = time.perf_counter()
@@ -89,7 +90,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         assert own is not None
         trace = own
     table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    diag = diagnose_stream(trace.residuals_in_order(), table, thresholds, scenario.diagnoser)
+    diag = diagnose_stream(diagnoser_feed(scenario, trace.residuals_in_order()), table, thresholds, scenario.diagnoser)
     summary = summarize(table, scenario.faults, diag.events, diag.alarm_onsets)
     summary.update(
         scenario=scenario.name,
@@ -155,10 +156,16 @@ def format_summary(summary: dict[str, Any], scenario: Any) -> str:
         f"result: isolated {', '.join(summary['isolated']) or 'nothing'}"
         + (f" (injected on {', '.join(truth)})" if truth else "")
     )
-    for key, label in (("latency_ms", "edge latency"),):
-        if key in summary:
-            for edge, st in summary[key].items():
-                lines.append(f"{label} {edge}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms, n {st['n']}")
+    for edge, st in summary.get("latency_ms", {}).items():
+        if not st.get("n"):
+            lines.append(f"edge latency {edge}: no messages arrived")
+            continue
+        lines.append(
+            f"edge latency {edge}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms "
+            f"(transport p50 {st['transport_p50_ms']:.2f} ms + emulated {st['emulated_mean_ms']:.1f} ms), n {st['n']}"
+        )
+    if summary.get("complete") is False:
+        lines.append("WARNING: the run did not complete: " + str(summary.get("incomplete_reason", "")))
     if "plots" in summary:
         lines.append("plots: " + ", ".join(summary["plots"]))
     return "\n".join(lines)
@@ -211,11 +218,24 @@ def _clock_speed(args: argparse.Namespace, scenario: Any) -> tuple[str, float]:
     return clock, speed
 
 
+def _check_clock(scenario: Any, clock: str) -> None:
+    if clock == "lockstep":
+        silent = [f"{f.kind} on {f.robot}" for f in scenario.faults if f.is_process]
+        if silent:
+            raise ScenarioError(
+                f"--clock lockstep: {', '.join(silent)} needs the realtime clock "
+                "(a silent robot would stall its out-neighbours, which wait for its every step)"
+            )
+
+
 def cmd_agent(args: argparse.Namespace) -> int:
     from agents.process import main as agent_main
 
     scenario = _scenario(args)
     clock, speed = _clock_speed(args, scenario)
+    _check_clock(scenario, clock)
+    if args.t0 is not None and clock != "realtime":
+        raise ScenarioError("--t0: a robot can join a running clock only with --clock realtime")
     return agent_main(scenario, args.robot, args.router, args.fleet, clock, speed, t0=args.t0)
 
 
@@ -249,6 +269,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     scenario = _scenario(args)
     clock, speed = _clock_speed(args, scenario)
+    _check_clock(scenario, clock)
     options = UpOptions(
         scenario_path=Path(args.scenario),
         seed=args.seed,
@@ -333,15 +354,17 @@ def _up_detached(args: argparse.Namespace, scenario: Any, options: Any) -> int:
             sys.stderr.write(f"fdi up -d: supervisor exited with code {child.poll()}; see {run_dir}/logs/deploy.log\n")
             return 1
         if time.monotonic() > deadline:
-            sys.stderr.write(f"fdi up -d: not running after 120 s; see {run_dir}/logs/deploy.log\n")
+            processes.stop(child)
+            sys.stderr.write(f"fdi up -d: not running after 120 s, stopped it; see {run_dir}/logs/deploy.log\n")
             return 1
         time.sleep(0.1)  # another process's file is the only signal here; the supervisor is detached
         try:
             state = json.loads((run_dir / STATE_FILE).read_text())
         except (OSError, json.JSONDecodeError):
             state = {}
-    if state["status"] != "running":
-        sys.stderr.write(f"fdi up -d: deployment {state['status']}; see {run_dir}/logs/deploy.log\n")
+    if state.get("status") != "running":
+        processes.stop(child)
+        sys.stderr.write(f"fdi up -d: deployment {state.get('status', 'not running')}; see {run_dir}/logs/deploy.log\n")
         return 1
     _out(f"started {scenario.name} in the background (supervisor pid {child.pid})")
     _out(f"run folder: {run_dir}")
@@ -388,6 +411,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     from diagnoser.decision import diagnose_stream
     from diagnoser.signatures import SignatureTable
     from fdi.report import summarize
+    from fdi.sim import diagnoser_feed
     from recorder.reader import read_recording
 
     rec = read_recording(args.recording)
@@ -396,7 +420,9 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         scenario = replace(scenario, diagnoser=replace(scenario.diagnoser, detector=args.detector))
     thresholds = _thresholds(scenario, args.thresholds)
     table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    diag = diagnose_stream(rec.trace.residuals_in_order(), table, thresholds, scenario.diagnoser)
+    diag = diagnose_stream(
+        diagnoser_feed(scenario, rec.trace.residuals_in_order()), table, thresholds, scenario.diagnoser
+    )
     summary = summarize(table, rec.faults, diag.events, diag.alarm_onsets)
     summary.update(
         scenario=scenario.name,
@@ -599,7 +625,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except (ScenarioError, ThresholdsError, UserError) as e:
+    except (ScenarioError, ThresholdsError, UserError, RecordingError) as e:
         sys.stderr.write(f"fdi: error: {e}\n")
         return 2
     except KeyboardInterrupt:

@@ -90,6 +90,12 @@ class Scenario:
         """Number of steps in the run, ``round(duration / te)``."""
         return round(self.duration / self.te)
 
+    def wall_limit(self, clock: str, speed: float) -> float:
+        """Generous wall-clock seconds a deployed run may take (paced by ``speed`` only in realtime)."""
+        if clock == "lockstep":
+            return 5.0 * self.duration + 60.0
+        return self.duration / speed + 60.0
+
     def in_neighbours(self, robot: str) -> tuple[str, ...]:
         """Ids the robot receives from (row ``i`` of the adjacency matrix)."""
         i = self.ids.index(robot)
@@ -458,6 +464,7 @@ def _diagnoser(dt: _Table) -> DiagnoserSettings:
         decision_window=dt.number("decision_window", d.decision_window, strict=True),
         clear_after=dt.number("clear_after", d.clear_after, strict=True),
         persistence=dt.integer("persistence", d.persistence, minimum=1),
+        cusum_nu=dt.number("cusum_nu", d.cusum_nu, strict=True),
         cusum_h=dt.number("cusum_h", d.cusum_h, strict=True),
         dropout=dt.integer("dropout", d.dropout, minimum=1),
         nis_window=dt.integer("nis_window", d.nis_window, minimum=1),

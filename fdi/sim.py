@@ -9,13 +9,14 @@ lockstep clock reproduces exactly this.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 from agents.inbox import Inbox
 from agents.robot import RobotCore, StepOutput
 from fdi.scenario import Scenario
 from fdi.trace import Trace
-from protocol.links import LinkModel
+from protocol.links import DIAGNOSER, LinkModel
+from protocol.messages import Residual
 
 
 def inboxes_for(scenario: Scenario, robot: str, seed: int) -> dict[str, Inbox]:
@@ -54,3 +55,15 @@ def simulate(
         if on_step is not None:
             on_step(k, outputs)
     return trace
+
+
+def diagnoser_feed(scenario: Scenario, residuals: Iterable[Residual], seed: int | None = None) -> list[Residual]:
+    """The residuals as the diagnoser receives them over its robot -> diagnoser links.
+
+    Loss is drawn per message in each robot's step order, exactly as the
+    diagnoser process draws it on arrival. Delay and jitter only change when a
+    message arrives, which a watermark-ordered diagnosis does not see.
+    """
+    seed = scenario.seed if seed is None else seed
+    links = {r: LinkModel(scenario.link(r, DIAGNOSER), seed, r, DIAGNOSER) for r in scenario.ids}
+    return [m for m in residuals if links[m.robot].extra_delay(m.t) is not None]

@@ -78,3 +78,39 @@ def test_help_teaches() -> None:
     out = fdi("--help").stdout
     assert "examples:" in out and "fdi sim scenarios/paper.toml" in out
     assert "--fault-on" in fdi("sim", "--help").stdout
+
+
+def test_lockstep_refuses_process_faults(tmp_path: Path) -> None:
+    crash = tmp_path / "crash.toml"
+    head = PAPER.read_text().split("[[faults]]")[0]
+    crash.write_text(head + '[[faults]]\nrobot = "m"\nkind = "crash"\nstart = 15.0\n')
+    proc = fdi("up", str(crash), "--clock", "lockstep", "--runs-dir", str(tmp_path / "runs"), check=False)
+    assert proc.returncode == 2 and "crash on m needs the realtime clock" in proc.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_summary_with_an_edge_that_carried_nothing() -> None:
+    from fdi.cli import format_summary
+    from fdi.scenario import load
+
+    s = load(PAPER)
+    summary = json.loads(
+        json.dumps(
+            {
+                "robots": list(s.ids),
+                "faults": [],
+                "signature_table": {r: [0, 0, 0] for r in s.ids},
+                "events": [],
+                "detection_delay_s": dict.fromkeys(s.ids),
+                "false_alarms": [],
+                "isolated": [],
+                "latency_ms": {"m->s1": {"n": 0}},
+            }
+        )
+    )
+    assert "edge latency m->s1: no messages arrived" in format_summary(summary, s)
+
+
+def test_recording_errors_are_messages_not_tracebacks(tmp_path: Path) -> None:
+    proc = fdi("diagnose", str(tmp_path / "nothing.mcap"), check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "nothing.mcap" in proc.stderr

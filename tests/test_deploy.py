@@ -131,8 +131,42 @@ def test_recording_is_read_by_diagnose_and_plot(tmp_path: Path, paper_thresholds
     assert fixed.complete and 0 < fixed.total < read_recording(rec_path).total
 
 
+IMPAIRED = """
+[[links]]
+from = "m"
+to = "s1"
+delay = 0.03
+jitter = 0.02
+loss = 0.2
+
+[[links]]
+from = "s2"
+to = "diagnoser"
+loss = 0.1
+"""
+
+
 def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds_file: Path) -> None:
-    out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, "--clock", "lockstep", "--seed", "3")
+    # Impaired links too: delay, jitter and loss are drawn identically in both.
+    scenario = tmp_path / "impaired.toml"
+    scenario.write_text(PAPER.read_text() + IMPAIRED)
+    proc = fdi(
+        "up",
+        str(scenario),
+        "--json",
+        "--clock",
+        "lockstep",
+        "--seed",
+        "3",
+        "--runs-dir",
+        str(tmp_path / "runs"),
+        "--thresholds",
+        str(paper_thresholds_file),
+        "--no-plots",
+    )
+    out = json.loads(proc.stdout)
+    (run_dir,) = run_dirs(tmp_path / "runs")
+    assert_all_gone(run_dir)
     rec = read_recording(run_dir / "recording.mcap")
     sim = simulate(rec.scenario)
     assert rec.scenario.seed == 3
@@ -144,8 +178,9 @@ def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds
         np.testing.assert_array_equal(a.x(), b.x())
         np.testing.assert_array_equal(a.u(), b.u())
     sim_out = json.loads(
-        fdi("sim", str(PAPER), "--seed", "3", "--json", "--thresholds", str(paper_thresholds_file)).stdout
+        fdi("sim", str(scenario), "--seed", "3", "--json", "--thresholds", str(paper_thresholds_file)).stdout
     )
+    assert out["diagnoser_received"]["s2"] == 3000 and out["latency_ms"]["s2->diagnoser"]["lost"] > 200
 
     def offline(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
         return [{k: v for k, v in e.items() if k != "wall"} for e in events]  # wall clock: distributed only
@@ -292,6 +327,8 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
             os.killpg(s2["pid"], signal.SIGKILL)
             assert restarted.wait(30), "s2 was not restarted"
             live.undeclare()
+            bad = fdi("inject", "s1", "--kind", "offset", "--runs-dir", str(runs), check=False)
+            assert bad.returncode == 2 and "magnitude: required key is missing" in bad.stderr
             msg = fdi(
                 "inject", "s1", "--kind", "offset", "--target", "x", "--magnitude", "0.5", "--runs-dir", str(runs)
             ).stdout

@@ -61,19 +61,19 @@ def test_persistence_needs_k_consecutive_samples() -> None:
     assert ["ref_x" in a for a in out] == [False, False, False, False, False, True]
 
 
-def test_cusum_accumulates_only_the_excess_beyond_3_sigma() -> None:
-    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_h=10.0))
+def test_cusum_accumulates_only_the_excess_beyond_nu() -> None:
+    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_nu=3.0, cusum_h=10.0))
     # 3.5 sigma forever: excess 0.5 per sample -> alarm at the 20th sample.
     out = alarms(det, [res("m", k, 3.5) for k in range(25)])
     first = next(i for i, a in enumerate(out) if "ref_x" in a)
     assert first == 19
     # A large fault trips it at once.
-    det2 = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_h=10.0))
+    det2 = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_nu=3.0, cusum_h=10.0))
     assert "ref_x" in alarms(det2, [res("m", 0, 25.0)])[0]
 
 
 def test_cusum_alarm_holds_until_the_excess_drains() -> None:
-    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_h=10.0))
+    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_nu=3.0, cusum_h=10.0))
     out = alarms(det, [res("m", 0, 20.0)] + [res("m", k, 0.0) for k in range(1, 10)])
     # g = 17 after the spike, drains by 3 per quiet sample -> quiet after 6 more samples.
     assert ["ref_x" in a for a in out] == [True] * 6 + [False] * 4
@@ -193,3 +193,31 @@ def test_chi2_quantile_matches_scipy(p: float, dof: int) -> None:
     from diagnoser import chi2
 
     assert chi2.quantile(p, dof) == pytest.approx(float(scipy_chi2.ppf(p, dof)), rel=1e-9)
+
+
+def test_a_robot_hovering_at_the_silence_limit_is_declared_once() -> None:
+    # m's residuals lag 0.25-0.35 s behind the others, around the 0.3 s limit.
+    stream = []
+    for k in range(600):
+        for r in ("s1", "s2"):
+            stream.append(res(r, k))
+        lag = 25 + (k // 7) % 11
+        if k >= lag:
+            stream.append(res("m", k - lag))
+    d = diagnose(stream, silence=0.3)
+    assert [e.robot for e in d.events if e.kind == "silent"] == ["m"]
+
+
+def test_diagnoser_feed_applies_loss_deterministically() -> None:
+    from fdi.scenario import load
+    from fdi.sim import diagnoser_feed
+    from protocol.links import LinkSpec
+
+    from .conftest import PAPER
+
+    s = load(PAPER).with_link(LinkSpec("s1", "diagnoser", loss=0.25))
+    msgs = [res(r, k) for k in range(2000) for r in IDS]
+    a, b = diagnoser_feed(s, msgs), diagnoser_feed(s, msgs)
+    assert a == b
+    kept = sum(m.robot == "s1" for m in a)
+    assert 1350 < kept < 1650 and sum(m.robot == "m" for m in a) == 2000

@@ -18,7 +18,7 @@ from diagnoser.signatures import SignatureTable
 from diagnoser.thresholds import Thresholds
 from fdi.report import summarize
 from fdi.scenario import Scenario
-from fdi.sim import simulate
+from fdi.sim import diagnoser_feed, simulate
 
 pytestmark = pytest.mark.slow
 
@@ -31,7 +31,7 @@ def _run(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
     scenario = scenario.with_seed(seed)
     trace = simulate(scenario)
     table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    d = diagnose_stream(trace.residuals_in_order(), table, thresholds, scenario.diagnoser)
+    d = diagnose_stream(diagnoser_feed(scenario, trace.residuals_in_order()), table, thresholds, scenario.diagnoser)
     return summarize(table, scenario.faults, d.events, d.alarm_onsets)
 
 
