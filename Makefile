@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/fdi sim scenarios/paper.toml --plots runs/paper-sim
+	$(BIN)/fdi up scenarios/paper.toml
 
 sim: $(STAMP)
 	$(BIN)/fdi sim scenarios/paper.toml --plots runs/paper-sim
@@ -29,6 +29,8 @@ test: lint
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/false_alarms.py
+	$(BIN)/python benchmarks/delay_sweep.py
+	$(BIN)/python benchmarks/signatures.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -35,7 +35,7 @@ def main() -> None:
         sc = replace(base, coupling=coupling)
         th = calibrate_scenario(sc)
         print(f"\ncoupling {coupling}: fired reference residuals (structural in brackets), isolation outcome")
-        print("  fault on " + "".join(f"{r:>6}" for r in base.ids) + "   outcome")
+        print("  fault on" + "".join(f"{r:>9}" for r in base.ids) + "   outcome")
         structural = reachability(sc.adjacency)
         for j, robot in enumerate(base.ids):
             outs = run_all([(sc.with_faults_on(robot).with_seed(s), th) for s in range(5000, 5000 + args.seeds)])

@@ -352,7 +352,8 @@ class Deployment:
         else:
             log.info("calibrating thresholds on fault-free runs (once, before any process starts)")
             thresholds = self.run_dir / "thresholds.json"
-            calibrate_scenario(self.scenario).save(thresholds)
+            # No Zenoh session is open yet, so forked workers are safe here.
+            calibrate_scenario(self.scenario, fork=True).save(thresholds)
         if self.interrupted.is_set():
             log.warning("interrupted during calibration: nothing was started")
             self.write_state("stopped")

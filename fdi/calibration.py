@@ -48,13 +48,24 @@ def calibration_seeds(scenario: Scenario, runs: int | None = None) -> tuple[int,
     return tuple(scenario.diagnoser.calibration_seed + i for i in range(n))
 
 
-def calibrate_scenario(scenario: Scenario, runs: int | None = None, workers: int | None = None) -> Thresholds:
-    """Thresholds of ``scenario`` from fault-free simulator runs (in parallel processes)."""
-    return calibrate_and_simulate(scenario, runs, workers, simulate_too=False)[0]
+def calibrate_scenario(
+    scenario: Scenario, runs: int | None = None, workers: int | None = None, fork: bool | None = None
+) -> Thresholds:
+    """Thresholds of ``scenario`` from fault-free simulator runs (in parallel processes).
+
+    ``fork=True`` promises that no Zenoh session is open in this process (forked
+    workers then skip re-importing numpy and filterpy); None decides by whether
+    zenoh is imported at all.
+    """
+    return calibrate_and_simulate(scenario, runs, workers, simulate_too=False, fork=fork)[0]
 
 
 def calibrate_and_simulate(
-    scenario: Scenario, runs: int | None = None, workers: int | None = None, simulate_too: bool = True
+    scenario: Scenario,
+    runs: int | None = None,
+    workers: int | None = None,
+    simulate_too: bool = True,
+    fork: bool | None = None,
 ) -> tuple[Thresholds, Trace | None]:
     """Calibrate and, in the same process pool, simulate the scenario itself.
 
@@ -72,7 +83,8 @@ def calibrate_and_simulate(
         if simulate_too:
             trace = simulate(scenario)
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=_context()) as pool:
+        context = _context() if fork is None else get_context("fork" if fork else "spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
             pending = pool.map(_fault_free_samples, jobs)
             # The scenario's own run happens here meanwhile: no pickling of its trace.
             trace = simulate(scenario) if simulate_too else None
