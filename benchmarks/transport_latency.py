@@ -60,7 +60,9 @@ def subscriber(endpoint: str, mode: str, n: int) -> None:
         done.wait(60)
         sub.undeclare()
     a = np.asarray(lat) * 1e3
-    sys.stdout.write(json.dumps({"n": len(a), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}) + "\n")
+    sys.stdout.write(
+        json.dumps({"n": len(a), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}) + "\n"
+    )
 
 
 def _peer(listen: str | None = None, connect: str | None = None):  # type: ignore[no-untyped-def]
@@ -82,9 +84,13 @@ def measure(topology: str, n: int) -> dict[str, float]:
     started = []
     try:
         if topology == "router":
-            router = subprocess.Popen([sys.executable, "-m", "fdi.cli", "router", "--listen", ep, "--fleet", "bench"],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                      start_new_session=True)
+            router = subprocess.Popen(
+                [sys.executable, "-m", "fdi.cli", "router", "--listen", ep, "--fleet", "bench"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                start_new_session=True,
+            )
             started.append(router)
             assert router.stderr is not None
             for line in router.stderr:
@@ -92,13 +98,22 @@ def measure(topology: str, n: int) -> dict[str, float]:
                     break
         mode = "client" if topology == "router" else "peer"
         me = [sys.executable, __file__]
-        pub = subprocess.Popen([*me, "--role", "pub", "--endpoint", ep, "--mode", mode, "--messages", str(n)],
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True)
+        pub = subprocess.Popen(
+            [*me, "--role", "pub", "--endpoint", ep, "--mode", mode, "--messages", str(n)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
         started.append(pub)
         assert pub.stdout is not None and pub.stdin is not None
         assert pub.stdout.readline().strip() == "ready"
-        sub = subprocess.Popen([*me, "--role", "sub", "--endpoint", ep, "--mode", mode, "--messages", str(n)],
-                               stdout=subprocess.PIPE, text=True, start_new_session=True)
+        sub = subprocess.Popen(
+            [*me, "--role", "sub", "--endpoint", ep, "--mode", mode, "--messages", str(n)],
+            stdout=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
         started.append(sub)
         assert sub.stdout is not None
         assert sub.stdout.readline().strip() == "ready"

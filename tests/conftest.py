@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -12,6 +15,20 @@ from fdi.scenario import Scenario, load
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_left_behind(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """After the whole suite, every service of every deployment a test ran is gone."""
+    yield
+    from deploy.processes import pid_alive
+
+    left = []
+    for state in tmp_path_factory.getbasetemp().rglob("state.json"):
+        data = json.loads(state.read_text())
+        pids = [data["supervisor_pid"]] + [s["pid"] for s in data["services"] if s["pid"]]
+        left += [f"{state.parent.name}: pid {pid}" for pid in pids if pid != os.getpid() and pid_alive(pid)]
+    assert not left, f"processes left behind: {left}"
 
 
 @pytest.fixture(scope="session")

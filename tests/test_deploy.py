@@ -321,6 +321,9 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
 
         with open_session(client_config(state["router"])) as session:
             sub = session.declare_subscriber(keys.diagnosis(state["fleet"]), on_event)
+            # Malformed payloads are rejected, counted and logged; nobody crashes.
+            session.put(keys.residual(state["fleet"], "m"), b"\x93garbage")
+            session.put(keys.command(state["fleet"], "s1"), b"\x81\xa1v\x07")
             # The restart policy: a robot killed from outside is started again.
             s2 = next(s for s in state["services"] if s["name"] == "s2")
             live = session.liveliness().declare_subscriber(keys.alive_all(state["fleet"]), on_alive)
@@ -347,4 +350,6 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     assert next(s for s in final["services"] if s["name"] == "s2")["restarts"] == 1
     summary = json.loads((run_dir / "summary.json").read_text())
     assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])
+    assert summary["rejected"] == {f"fdi/{state['fleet']}/m/residual": 1}
+    assert "rejected payload #1 on fdi/" in (run_dir / "logs" / "s1.log").read_text()
     assert has_footer(run_dir / "recording.mcap")
