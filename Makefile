@@ -31,6 +31,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/false_alarms.py
 	$(BIN)/python benchmarks/delay_sweep.py
 	$(BIN)/python benchmarks/signatures.py
+	$(BIN)/python benchmarks/fault_size.py
+	$(BIN)/python benchmarks/transport_latency.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

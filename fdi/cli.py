@@ -23,6 +23,11 @@ examples:
   fdi sim scenarios/paper.toml --json          # one JSON object (schema in README)
   fdi calibrate scenarios/paper.toml -o paper.thresholds.json
   fdi plot scenarios/paper.toml -o plots/      # the paper's figures as PNGs
+  fdi up scenarios/paper.toml                  # distributed: router, 3 robot processes, diagnoser, recorder
+  fdi up scenarios/paper.toml --clock lockstep # deterministic, equal to `fdi sim`
+  fdi up -d scenarios/paper.toml --no-faults   # in the background; then:
+  fdi ps; fdi inject s1 --kind offset --magnitude 0.5; fdi logs diagnoser; fdi down
+  fdi diagnose runs/latest/recording.mcap --detector paper
 """
 
 
