@@ -16,7 +16,8 @@ from agents.model import Array, wrap_angle
 from protocol.messages import Residual, Vec2, Vec4
 
 
-def _vec4(a: Array) -> Vec4:
+def vec4(a: Array) -> Vec4:
+    """A 4-vector as the tuple a message carries."""
     return (float(a[0]), float(a[1]), float(a[2]), float(a[3]))
 
 
@@ -44,4 +45,4 @@ def residual(robot: str, k: int, t: float, est: EkfStep, x_nominal: Array, x_tru
     )
 
 
-__all__ = ["_vec4", "residual", "state_error"]
+__all__ = ["residual", "state_error", "vec4"]

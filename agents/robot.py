@@ -26,7 +26,7 @@ from agents.faults import (
 )
 from agents.model import Array
 from agents.params import COUPLINGS, RobotParams
-from agents.residuals import _vec4, residual
+from agents.residuals import residual, vec4
 from agents.trajectory import Reference
 from protocol.messages import Residual, State, Truth
 
@@ -115,8 +115,8 @@ class RobotCore:
         u = control(est.x_post, ref, p.gains)
         u_applied = apply_actuator_faults(u, t, p.faults) if p.faults else u
         out = StepOutput(
-            truth=Truth(p.id, k, t, _vec4(x_true), (float(u_applied[0]), float(u_applied[1]))),
-            state=State(p.id, k, t, _vec4(est.x_post), (float(u[0]), float(u[1]))),
+            truth=Truth(p.id, k, t, vec4(x_true), (float(u_applied[0]), float(u_applied[1]))),
+            state=State(p.id, k, t, vec4(est.x_post), (float(u[0]), float(u[1]))),
             residual=residual(p.id, k, t, est, p.path.nominal_state(t, self._offset), x_true),
         )
         self._x = model.f(t, x_true, u_applied, p.te) + p.process_std * noise[2:]

@@ -136,6 +136,8 @@ class Deployment:
         self.events: list[Event] = []
         self._last_line = 0.0
         self.status = "starting"
+        self._shut = False
+        self._t0 = 0.0
 
     # ------------------------------------------------------------------ services
 
@@ -359,7 +361,6 @@ class Deployment:
             self.write_state("stopped")
             return EXIT_INTERRUPTED
         self.services = self.plan(thresholds)
-        self._t0 = 0.0
         timeout = self.scenario.deploy.ready_timeout
         log.info("run %s: router %s, fleet %s", self.run_dir, self.endpoint, self.fleet)
         try:
@@ -444,7 +445,7 @@ class Deployment:
 
     def shutdown(self) -> None:
         """Stop everything: robots and diagnoser, then the recorder (file finished), then the router."""
-        if getattr(self, "_shut", False):
+        if self._shut:
             return
         self._shut = True
         by_kind = {

@@ -76,7 +76,6 @@ class Diagnoser:
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
         self._clock = clock
         self._episode: _Episode | None = None
-        self._now = 0.0
         self.events: list[Event] = []
         self.alarm_onsets: list[Event] = []
         self.received = 0
@@ -150,7 +149,6 @@ class Diagnoser:
             self._evaluate(msg, new)
 
     def _evaluate(self, msg: Residual, new: list[Event]) -> None:
-        self._now = max(self._now, msg.t)
         if msg.t < self.settings.warmup:
             return
         states = self._detectors[msg.robot].update(msg)

@@ -68,6 +68,7 @@ class DiagnoserShell:
         self.lost = dict.fromkeys(scenario.ids, 0)
         self.last_k = dict.fromkeys(scenario.ids, -1)
         self.reports: dict[str, dict[str, Any]] = {}
+        self.incomplete: str | None = None
         self.injected: list[Fault] = []
         self._events_pub = session.declare_publisher(
             keys.diagnosis(fleet), congestion_control=zenoh.CongestionControl.BLOCK
@@ -150,7 +151,7 @@ class DiagnoserShell:
 
     def run(self, timeout: float) -> dict[str, Any]:
         """Diagnose until every robot has reported; return the summary."""
-        self.incomplete: str | None = None
+        self.incomplete = None
         deadline = time.monotonic() + timeout
         while not self.stop.is_set():
             with self.cond:
@@ -195,9 +196,9 @@ class DiagnoserShell:
             rejected=self.rejects.counts(),
             late=self.core.late_messages(),
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
-            complete=getattr(self, "incomplete", None) is None,
+            complete=self.incomplete is None,
         )
-        if getattr(self, "incomplete", None):
+        if self.incomplete:
             s["incomplete_reason"] = self.incomplete
         return s
 
