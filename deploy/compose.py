@@ -32,7 +32,7 @@ from deploy.processes import Child
 from fdi.scenario import Scenario
 from protocol import keys
 from protocol.codec import ProtocolError, decode, encode
-from protocol.messages import Event, Progress, Report, Start, Summary
+from protocol.messages import Command, Event, Progress, Report, Start, Summary
 from protocol.transport import client_config, endpoint_address, free_endpoint, open_session
 
 log = logging.getLogger("fdi.up")
@@ -136,6 +136,8 @@ class Deployment:
         self.events: list[Event] = []
         self._last_line = 0.0
         self.status = "starting"
+        self.injected: dict[str, list[dict[str, object]]] = {}
+        self.reinject: set[str] = set()
         self._shut = False
         self._t0 = 0.0
 
@@ -283,6 +285,8 @@ class Deployment:
                 self.summary = dict(msg.data)
             elif isinstance(msg, Report) and msg.service == "recorder":
                 self.recorder_report = dict(msg.data)
+            elif isinstance(msg, Report) and isinstance(fault := msg.data.get("injected"), dict):
+                self.injected.setdefault(msg.service, []).append(dict(fault))
             elif isinstance(msg, Progress):
                 self.progress[msg.service] = msg.t
             elif isinstance(msg, Event):
@@ -339,6 +343,9 @@ class Deployment:
                 svc.history.append(code)
                 log.warning("%s exited with code %d: restart %d/%d", svc.name, code, svc.restarts, svc.max_restarts)
                 self._start(svc, ["--t0", repr(self._t0)])
+                with self.cond:
+                    self.alive.discard(svc.name)
+                    self.reinject.add(svc.name)
                 continue
             svc.exit_code = code
             raise DeployError(
@@ -372,7 +379,7 @@ class Deployment:
                     session.declare_subscriber(keys.diagnosis(self.fleet), self._on_message),
                     session.declare_subscriber(keys.summary(self.fleet), self._on_message),
                     session.declare_subscriber(keys.progress(self.fleet), self._on_message),
-                    session.declare_subscriber(keys.report(self.fleet, "recorder"), self._on_message),
+                    session.declare_subscriber(keys.report_all(self.fleet), self._on_message),
                 ]
                 try:
                     return self._run_session(session, timeout)
@@ -417,6 +424,7 @@ class Deployment:
                 try:
                     self._check_children()
                     self._show_progress()
+                    self._reinject(session)
                 finally:
                     self.cond.acquire()
                 self.cond.wait(0.2)
@@ -427,6 +435,16 @@ class Deployment:
             sys.stderr.write(f"fdi up: error: the run did not complete: {self.summary.get('incomplete_reason')}\n")
             return EXIT_FAILED
         return EXIT_OK
+
+    def _reinject(self, session: zenoh.Session) -> None:
+        """Send a restarted robot, once it is ready again, the faults injected into it at run time."""
+        with self.cond:
+            ready = {r for r in self.reinject if r in self.alive}
+            self.reinject -= ready
+            todo = [(r, f) for r in sorted(ready) for f in self.injected.get(r, [])]
+        for robot, fault in todo:
+            log.warning("re-injecting %s into restarted %s", fault, robot)
+            session.put(keys.command(self.fleet, robot), encode(Command(robot, "inject", fault), 0, time.time()))
 
     def _await_recording(self, timeout: float) -> None:
         """Let the recorder catch up with every message the robots reported sending."""

@@ -123,8 +123,9 @@ class DiagnoserShell:
                 except ScenarioError as e:
                     log.error("ignoring malformed injected fault: %s", e)
                     return
-                log.warning("ground truth: %s injected at run time", fault)
-                self.injected.append(fault)
+                if fault not in self.injected:  # a restarted robot gets its faults again
+                    log.warning("ground truth: %s injected at run time", fault)
+                    self.injected.append(fault)
             else:
                 self.reports[msg.service] = dict(msg.data)
             self.cond.notify_all()

@@ -319,6 +319,8 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
             if str(sample.key_expr).endswith("/s2") and sample.kind == zenoh.SampleKind.PUT:
                 restarted.set()
 
+        # A fault injected into s2 late in the run must survive s2's restart below.
+        fdi("inject", "s2", "--kind", "offset", "--magnitude", "0.3", "--start", "29.5", "--runs-dir", str(runs))
         with open_session(client_config(state["router"])) as session:
             sub = session.declare_subscriber(keys.diagnosis(state["fleet"]), on_event)
             # Malformed payloads are rejected, counted and logged; nobody crashes.
@@ -351,5 +353,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     summary = json.loads((run_dir / "summary.json").read_text())
     assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])
     assert summary["rejected"] == {f"fdi/{state['fleet']}/m/residual": 1}
+    s2_log = (run_dir / "logs" / "s2.log").read_text()
+    assert s2_log.count("injecting Fault(robot='s2', kind='offset'") == 2, s2_log  # before and after the restart
     assert "rejected payload #1 on fdi/" in (run_dir / "logs" / "s1.log").read_text()
     assert has_footer(run_dir / "recording.mcap")
