@@ -276,7 +276,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
 
     from protocol import keys
     from protocol.codec import decode
-    from protocol.messages import Event
+    from protocol.messages import Event, Report
     from protocol.transport import client_config, open_session
 
     runs = tmp_path / "runs"
@@ -304,7 +304,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
             assert any(line.startswith(name) and "running" in line for line in table.splitlines()), table
         assert "ready" in fdi("logs", "m", "--runs-dir", str(runs)).stdout
 
-        isolated = threading.Event()
+        decided = threading.Event()
         seen: list[Event] = []
         restarted = threading.Event()
 
@@ -312,8 +312,8 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
             msg = decode(sample.payload.to_bytes()).msg
             if isinstance(msg, Event):
                 seen.append(msg)
-                if msg.kind == "isolated":
-                    isolated.set()
+                if msg.kind in ("isolated", "ambiguous"):
+                    decided.set()
 
         def on_alive(sample: zenoh.Sample) -> None:
             if str(sample.key_expr).endswith("/s2") and sample.kind == zenoh.SampleKind.PUT:
@@ -326,22 +326,34 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
             # Malformed payloads are rejected, counted and logged; nobody crashes.
             session.put(keys.residual(state["fleet"], "m"), b"\x93garbage")
             session.put(keys.command(state["fleet"], "s1"), b"\x81\xa1v\x07")
-            # The restart policy: a robot killed from outside is started again.
-            s2 = next(s for s in state["services"] if s["name"] == "s2")
-            live = session.liveliness().declare_subscriber(keys.alive_all(state["fleet"]), on_alive)
-            os.killpg(s2["pid"], signal.SIGKILL)
-            assert restarted.wait(30), "s2 was not restarted"
-            live.undeclare()
             bad = fdi("inject", "s1", "--kind", "offset", "--runs-dir", str(runs), check=False)
             assert bad.returncode == 2 and "magnitude: required key is missing" in bad.stderr
             msg = fdi(
                 "inject", "s1", "--kind", "offset", "--target", "x", "--magnitude", "0.5", "--runs-dir", str(runs)
             ).stdout
             assert "sent inject" in msg
-            assert isolated.wait(40), [e.kind for e in seen]
-            sub.undeclare()
-        iso = next(e for e in seen if e.kind == "isolated")
-        assert iso.robot == "s1"
+            assert decided.wait(40), [e.kind for e in seen]
+            # The first decision is about the injected fault, before anything else happens.
+            first = next(e for e in seen if e.kind in ("isolated", "ambiguous"))
+            assert (first.kind, first.robot) == ("isolated", "s1")
+            # The restart policy: a robot killed from outside is started again (from its initial
+            # state, which the diagnoser may well flag: a rebooted robot is off its path).
+            s2 = next(s for s in state["services"] if s["name"] == "s2")
+            live = session.liveliness().declare_subscriber(keys.alive_all(state["fleet"]), on_alive)
+            reinjected = threading.Event()
+
+            def on_report(sample: zenoh.Sample) -> None:
+                msg = decode(sample.payload.to_bytes()).msg
+                if isinstance(msg, Report) and "injected" in msg.data and restarted.is_set():
+                    reinjected.set()
+
+            reports = session.declare_subscriber(keys.report(state["fleet"], "s2"), on_report)
+            os.killpg(s2["pid"], signal.SIGKILL)
+            assert restarted.wait(30), "s2 was not restarted"
+            # Deploy sends the restarted s2 the fault injected into it before; s2 confirms it.
+            assert reinjected.wait(30), "the restarted s2 did not get its fault back"
+            for z in (live, reports, sub):
+                z.undeclare()
         assert "stopped" in fdi("down", "--runs-dir", str(runs)).stdout
     finally:
         if pid_alive(state["supervisor_pid"]):
@@ -357,3 +369,35 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     assert s2_log.count("injecting Fault(robot='s2', kind='offset'") == 2, s2_log  # before and after the restart
     assert "rejected payload #1 on fdi/" in (run_dir / "logs" / "s1.log").read_text()
     assert has_footer(run_dir / "recording.mcap")
+
+
+def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    crash = tmp_path / "crash.toml"
+    crash.write_text(
+        PAPER.read_text().split("[[faults]]")[0] + '[[faults]]\nrobot = "s1"\nkind = "crash"\nstart = 15.0\n'
+    )
+    runs = tmp_path / "runs"
+    proc = fdi(
+        "up",
+        str(crash),
+        "--json",
+        "--speed",
+        SPEED,
+        "--runs-dir",
+        str(runs),
+        "--thresholds",
+        str(paper_thresholds_file),
+        "--no-plots",
+    )
+    out = json.loads(proc.stdout)
+    (run_dir,) = run_dirs(runs)
+    assert_all_gone(run_dir)
+    assert [(e["kind"], e.get("robot")) for e in out["events"]][:3] == [
+        ("silent", "s1"),
+        ("detected", "s1"),
+        ("isolated", "s1"),
+    ]
+    assert out["crashed"] == ["s1"]
+    assert out["services"]["s1"]["exit_code"] == 70
+    assert all(s["exit_code"] == 0 for name, s in out["services"].items() if name != "s1")
+    assert out["messages"]["s1"]["residual"] == 1500

@@ -77,3 +77,21 @@ def test_paper_rule_false_alarm_rate_is_measured(
     )
     # Reported, not required to be zero; the summary must classify them as false alarms.
     assert all(len(o["false_alarms"]) == len(o["alarms"]) for o in outs)
+
+
+def process_fault(paper: Scenario, robot: str, kind: str, end: float | None = None) -> Scenario:
+    from agents.faults import Fault
+
+    return replace(paper, faults=(Fault(robot, kind, start=15.0, end=end if end is not None else float("inf")),))
+
+
+@pytest.mark.parametrize(("robot", "kind", "end"), [("s1", "crash", None), ("m", "hang", 16.0)])
+def test_a_silent_robot_is_isolated(
+    paper: Scenario, paper_thresholds: Thresholds, robot: str, kind: str, end: float | None
+) -> None:
+    out = _run((process_fault(paper, robot, kind, end), paper_thresholds, 1))
+    kinds = [(e["kind"], e.get("robot")) for e in out["events"]]
+    assert kinds[:3] == [("silent", robot), ("detected", robot), ("isolated", robot)]
+    # Silence is declared `silence` (0.5 s) after the robot's last residual.
+    assert out["events"][0]["t"] == pytest.approx(15.0 + paper.diagnoser.silence, abs=0.02)
+    assert out["false_alarms"] == []
