@@ -30,7 +30,7 @@ from agents.robot import NeighbourMsg, RobotCore, StepOutput
 from fdi.errors import ScenarioError
 from fdi.scenario import Scenario, parse_fault
 from protocol import keys
-from protocol.codec import ProtocolError, RejectCounter, decode, encode
+from protocol.codec import RejectCounter, encode
 from protocol.links import LinkModel
 from protocol.messages import Command, Progress, Report, Start, State, Truth
 from protocol.stats import LatencyStats
@@ -105,14 +105,9 @@ class Agent:
 
     def _on_neighbour(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
-        key = str(sample.key_expr)
-        try:
-            env = decode(sample.payload.to_bytes())
-            msg = env.msg
-            if not isinstance(msg, Truth | State) or msg.robot not in self.edges:
-                raise ProtocolError(f"unexpected {type(msg).__name__} from {getattr(msg, 'robot', '?')}")
-        except ProtocolError as e:
-            self.rejects.reject(key, e)
+        # Subscribed to in-neighbours' keys only, and receive() checks the robot matches its key.
+        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        if env is None or not isinstance(msg := env.msg, Truth | State):
             return
         edge = self.edges[msg.robot]
         with self.cond:
@@ -127,12 +122,8 @@ class Agent:
             self.cond.notify_all()
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode(sample.payload.to_bytes()).msg
-            if not isinstance(msg, Command) or msg.robot != self.robot:
-                raise ProtocolError("expected a Command for this robot")
-        except ProtocolError as e:
-            self.rejects.reject(str(sample.key_expr), e)
+        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        if env is None or not isinstance(msg := env.msg, Command):
             return
         with self.cond:
             self.commands.append(msg)
@@ -141,12 +132,8 @@ class Agent:
             self.stop.set()
 
     def _on_start(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode(sample.payload.to_bytes()).msg
-            if not isinstance(msg, Start):
-                raise ProtocolError("expected a Start message")
-        except ProtocolError as e:
-            self.rejects.reject(str(sample.key_expr), e)
+        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        if env is None or not isinstance(msg := env.msg, Start):
             return
         self.t0 = msg.t0
         self.started.set()

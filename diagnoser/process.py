@@ -29,7 +29,7 @@ from fdi.errors import ScenarioError
 from fdi.report import summarize
 from fdi.scenario import Scenario, parse_fault
 from protocol import keys
-from protocol.codec import ProtocolError, RejectCounter, decode, encode
+from protocol.codec import ProtocolError, RejectCounter, encode
 from protocol.links import DIAGNOSER, LinkModel
 from protocol.messages import Event, Report, Residual, Summary
 from protocol.stats import LatencyStats
@@ -83,13 +83,11 @@ class DiagnoserShell:
     def _on_residual(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
         key = str(sample.key_expr)
-        try:
-            env = decode(sample.payload.to_bytes())
-            msg = env.msg
-            if not isinstance(msg, Residual) or msg.robot not in self.links:
-                raise ProtocolError(f"expected a Residual of a fleet robot, got {type(msg).__name__}")
-        except ProtocolError as e:
-            self.rejects.reject(key, e)
+        env = keys.receive(key, sample.payload.to_bytes(), self.rejects)
+        if env is None or not isinstance(msg := env.msg, Residual):
+            return
+        if msg.robot not in self.links:  # the subscription is */residual: anyone may publish there
+            self.rejects.reject(key, ProtocolError(f"residual of {msg.robot!r}, not a robot of this fleet"))
             return
         with self.cond:
             self.received[msg.robot] += 1
@@ -108,12 +106,8 @@ class DiagnoserShell:
             self.cond.notify_all()
 
     def _on_report(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode(sample.payload.to_bytes()).msg
-            if not isinstance(msg, Report):
-                raise ProtocolError("expected a Report")
-        except ProtocolError as e:
-            self.rejects.reject(str(sample.key_expr), e)
+        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        if env is None or not isinstance(msg := env.msg, Report):
             return
         with self.cond:
             injected = msg.data.get("injected")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Final
 
-from protocol.codec import ProtocolError
+from protocol.codec import Envelope, ProtocolError, RejectCounter, decode
 from protocol.messages import Command, Event, Message, Progress, Report, Residual, Start, State, Summary, Truth
 
 __all__ = [
@@ -41,6 +41,7 @@ __all__ = [
     "liveliness",
     "parse",
     "progress",
+    "receive",
     "report",
     "report_all",
     "residual",
@@ -248,3 +249,18 @@ def check(key: str, msg: Message) -> KeyInfo:
     if robot is not None and robot != info.robot:
         raise ProtocolError(f"key {key!r} is robot {info.robot!r}'s, got a message of robot {robot!r}")
     return info
+
+
+def receive(key: str, payload: bytes, rejects: RejectCounter) -> Envelope | None:
+    """Decode a payload that arrived on ``key`` and check it belongs there (:func:`check`).
+
+    What fails is counted and logged with its key by ``rejects`` and None is
+    returned: a malformed message never reaches, nor crashes, its receiver.
+    """
+    try:
+        env = decode(payload)
+        check(key, env.msg)
+    except ProtocolError as e:
+        rejects.reject(key, e)
+        return None
+    return env

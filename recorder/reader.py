@@ -20,8 +20,8 @@ from agents.faults import Fault
 from fdi.errors import ScenarioError
 from fdi.scenario import Scenario, loads, parse_fault
 from fdi.trace import Trace
-from protocol.codec import ProtocolError, RejectCounter, decode
-from protocol.keys import check
+from protocol.codec import RejectCounter
+from protocol.keys import receive
 from protocol.messages import Event, Report, Residual, State, Summary, Truth
 from recorder.mcap_io import (
     RUN_METADATA,
@@ -201,12 +201,10 @@ def read_recording(path: str | Path) -> Recording:
             source = _scanned_messages(p, stats)
         for item in source:
             rec.messages[item.key] = rec.messages.get(item.key, 0) + 1
-            try:
-                msg = decode(item.payload).msg
-                check(item.key, msg)
-            except ProtocolError as e:
-                rejects.reject(item.key, e)
+            env = receive(item.key, item.payload, rejects)
+            if env is None:
                 continue
+            msg = env.msg
             if isinstance(msg, Truth | State | Residual):
                 rec.trace.add(msg)
             elif isinstance(msg, Event):

@@ -60,10 +60,11 @@ def assert_all_gone(run_dir: Path) -> None:
     assert not pid_alive(state["supervisor_pid"]) or state["supervisor_pid"] == os.getpid()
 
 
-def up_json(runs: Path, thresholds: Path, *extra: str) -> tuple[dict[str, Any], Path]:
+def up_json(runs: Path, thresholds: Path, *extra: str, scenario: Path = PAPER) -> tuple[dict[str, Any], Path]:
+    """`fdi up --json` at SPEED into an empty runs folder; checks everything it started is gone."""
     proc = fdi(
         "up",
-        str(PAPER),
+        str(scenario),
         "--json",
         "--speed",
         SPEED,
@@ -150,23 +151,9 @@ def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds
     # Impaired links too: delay, jitter and loss are drawn identically in both.
     scenario = tmp_path / "impaired.toml"
     scenario.write_text(PAPER.read_text() + IMPAIRED)
-    proc = fdi(
-        "up",
-        str(scenario),
-        "--json",
-        "--clock",
-        "lockstep",
-        "--seed",
-        "3",
-        "--runs-dir",
-        str(tmp_path / "runs"),
-        "--thresholds",
-        str(paper_thresholds_file),
-        "--no-plots",
+    out, run_dir = up_json(
+        tmp_path / "runs", paper_thresholds_file, "--clock", "lockstep", "--seed", "3", scenario=scenario
     )
-    out = json.loads(proc.stdout)
-    (run_dir,) = run_dirs(tmp_path / "runs")
-    assert_all_gone(run_dir)
     rec = read_recording(run_dir / "recording.mcap")
     sim = simulate(rec.scenario)
     assert rec.scenario.seed == 3
@@ -376,22 +363,7 @@ def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_t
     crash.write_text(
         PAPER.read_text().split("[[faults]]")[0] + '[[faults]]\nrobot = "s1"\nkind = "crash"\nstart = 15.0\n'
     )
-    runs = tmp_path / "runs"
-    proc = fdi(
-        "up",
-        str(crash),
-        "--json",
-        "--speed",
-        SPEED,
-        "--runs-dir",
-        str(runs),
-        "--thresholds",
-        str(paper_thresholds_file),
-        "--no-plots",
-    )
-    out = json.loads(proc.stdout)
-    (run_dir,) = run_dirs(runs)
-    assert_all_gone(run_dir)
+    out, _ = up_json(tmp_path / "runs", paper_thresholds_file, scenario=crash)
     assert [(e["kind"], e.get("robot")) for e in out["events"]][:3] == [
         ("silent", "s1"),
         ("detected", "s1"),

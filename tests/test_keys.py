@@ -113,3 +113,18 @@ def test_check_matches_messages_to_their_keys() -> None:
         check(keys.liveliness("f1", "m"), truth)
     with pytest.raises(ProtocolError, match=r"robot 'm''s"):
         check(keys.command("f1", "m"), Command("s1", "stop"))
+
+
+def test_receive_checks_payload_against_its_key_and_counts_rejections() -> None:
+    from protocol.codec import RejectCounter, encode
+    from protocol.keys import receive, residual, truth
+    from protocol.messages import Truth
+
+    rejects = RejectCounter()
+    msg = Truth("m", 1, 0.01, (0.0, 0.0, 0.0, 0.5), (0.0, 0.0))
+    env = receive(truth("f", "m"), encode(msg, 1, 2.0), rejects)
+    assert env is not None and env.msg == msg and env.send_time == 2.0
+    assert receive(residual("f", "m"), encode(msg, 1, 2.0), rejects) is None  # a Truth on a residual key
+    assert receive(truth("f", "s1"), encode(msg, 1, 2.0), rejects) is None  # m's message on s1's key
+    assert receive(truth("f", "m"), b"\x00garbage", rejects) is None
+    assert rejects.counts() == {residual("f", "m"): 1, truth("f", "s1"): 1, truth("f", "m"): 1}
