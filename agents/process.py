@@ -17,7 +17,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import signal
 import threading
 import time
 from collections import deque
@@ -29,6 +28,7 @@ from agents.inbox import Inbox, RealtimeInbox
 from agents.robot import NeighbourMsg, RobotCore, StepOutput
 from fdi.errors import ScenarioError
 from fdi.scenario import Scenario, parse_fault
+from fdi.signals import install_stop_handlers
 from protocol import keys
 from protocol.codec import RejectCounter, encode
 from protocol.links import LinkModel
@@ -266,16 +266,6 @@ class Agent:
         self._token.undeclare()
         for sub in self._subs:
             sub.undeclare()
-
-
-def install_stop_handlers(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop`` instead of raising in the middle of a step."""
-
-    def handler(signum: int, frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 def main(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 
+from fdi.signals import install_stop_handlers
 from protocol import keys
 from protocol.transport import open_session, router_config
 
@@ -13,7 +14,6 @@ log = logging.getLogger("fdi.router")
 
 def main(endpoint: str, fleet: str) -> int:
     """Entry point of ``fdi router``: listen on ``endpoint`` until SIGINT or SIGTERM."""
-    from agents.process import install_stop_handlers
 
     stop = threading.Event()
     install_stop_handlers(stop)

@@ -28,6 +28,7 @@ from diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError
 from fdi.report import summarize
 from fdi.scenario import Scenario, parse_fault
+from fdi.signals import install_stop_handlers
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, encode
 from protocol.links import DIAGNOSER, LinkModel
@@ -207,7 +208,6 @@ def main(
     scenario: Scenario, thresholds: Thresholds, endpoint: str, fleet: str, clock: str, speed: float, output: Path | None
 ) -> int:
     """Entry point of ``fdi diagnoser``."""
-    from agents.process import install_stop_handlers
 
     with open_session(client_config(endpoint)) as session:
         shell = DiagnoserShell(scenario, thresholds, session, fleet, clock, speed)

@@ -18,6 +18,7 @@ from pathlib import Path
 import zenoh
 
 from agents.faults import Fault
+from fdi.signals import install_stop_handlers
 from protocol import keys
 from protocol.codec import ProtocolError, RejectCounter, decode, encode
 from protocol.messages import Report
@@ -90,7 +91,6 @@ class Recorder:
 
 def main(endpoint: str, fleet: str, output: Path, scenario_text: str, seed: int, faults: tuple[Fault, ...]) -> int:
     """Entry point of ``fdi recorder``."""
-    from agents.process import install_stop_handlers
 
     output.parent.mkdir(parents=True, exist_ok=True)
     with RecordingWriter(output) as writer:
