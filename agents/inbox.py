@@ -41,11 +41,6 @@ class Inbox:
         """The newest message usable at step ``k`` (sample and hold)."""
         if not self._pending:
             return self.latest
-        if self._pending[-1][0] <= k and len(self._pending) == 1:
-            usable, mk, msg = self._pending.pop()
-            if self.latest is None or mk > self.latest.k:
-                self.latest = msg
-            return self.latest
         keep = []
         for usable, mk, msg in self._pending:
             if usable <= k:
