@@ -1,86 +1,90 @@
-"""What a robot holds of each in-neighbour: emulated link, then sample and hold.
+"""What a robot holds of each in-neighbour: the emulated link, then a causal sample and hold.
 
-:class:`Inbox` works in whole steps (the simulator and the lockstep clock);
-:class:`RealtimeInbox` in wall-clock time (the realtime clock). Both draw the
-link's impairments in the sender's step order, at the receiving end.
+One :class:`Inbox` serves every shell (the simulator, lockstep and realtime). It
+works in whole steps: a message of step ``j`` whose link draws an extra delay
+``e`` is usable from step ``j + 1 + ceil(e / Te)`` on, and at step ``k`` the robot
+uses the newest message usable at ``k``. That is causal by construction: at step
+``k`` nothing newer than step ``k - 1`` is ever used, however late the robot runs
+and whatever has already arrived. In realtime a message must also have *arrived*
+(been offered) by the time the robot computes step ``k``; if it has not, the
+robot holds an older one and the staleness is measured (:class:`~agents.robot.StepTiming`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from dataclasses import dataclass
+
 from agents.robot import NeighbourMsg
-from protocol.links import LinkModel, delay_steps
+from agents.timing import StepTiming
+from protocol.links import Link, delay_steps
+
+
+@dataclass(frozen=True, slots=True)
+class Held:
+    """A neighbour message as the inbox holds it.
+
+    ``usable`` is the first step it may be used at (``k + 1 + delay steps``),
+    ``sent`` the sender's wall clock when it was published (0 in the simulator).
+    """
+
+    msg: NeighbourMsg
+    usable: int
+    sent: float = 0.0
 
 
 class Inbox:
-    """What one robot holds of one in-neighbour, fed in the sender's step order.
+    """What one robot holds of one in-neighbour, offered in the sender's step order.
 
     Parameters
     ----------
-    link : the impairment draws of this link (receiver side).
+    link : the impairment draws of this link (receiver side, drawn in offer order).
     te : step length, to turn delays into whole steps.
     """
 
-    def __init__(self, link: LinkModel, te: float) -> None:
+    def __init__(self, link: Link, te: float) -> None:
         self.link = link
         self.te = te
-        self._pending: list[tuple[int, int, NeighbourMsg]] = []  # (usable_from, k, msg)
-        self.latest: NeighbourMsg | None = None
+        self._pending: list[Held] = []
+        self.latest: Held | None = None
         self.lost = 0
         self.newest_k = -1
 
-    def offer(self, msg: NeighbourMsg) -> None:
-        """A message of the neighbour arrived (in step order)."""
-        self.newest_k = max(self.newest_k, msg.k)
-        extra = self.link.extra_delay(msg.t)
-        if extra is None:
-            self.lost += 1
-            return
-        self._pending.append((msg.k + 1 + delay_steps(extra, self.te), msg.k, msg))
-
-    def at(self, k: int) -> NeighbourMsg | None:
-        """The newest message usable at step ``k`` (sample and hold)."""
-        if not self._pending:
-            return self.latest
-        keep = []
-        for usable, mk, msg in self._pending:
-            if usable <= k:
-                if self.latest is None or mk > self.latest.k:
-                    self.latest = msg
-            else:
-                keep.append((usable, mk, msg))
-        self._pending = keep
-        return self.latest
-
-
-class RealtimeInbox:
-    """Wall-clock inbox: a message becomes usable ``extra_delay / speed`` seconds after it arrived."""
-
-    def __init__(self, link: LinkModel, speed: float) -> None:
-        self.link = link
-        self.speed = speed
-        self._pending: list[tuple[float, NeighbourMsg]] = []  # (usable_at_wall, msg)
-        self.latest: NeighbourMsg | None = None
-        self.lost = 0
-        self.newest_k = -1
-
-    def offer(self, msg: NeighbourMsg, arrived: float) -> float | None:
-        """A message arrived at wall time ``arrived``; return its emulated extra delay (None if lost)."""
+    def offer(self, msg: NeighbourMsg, sent: float = 0.0) -> float | None:
+        """A message of the neighbour arrived; return its emulated extra delay (s), None if lost."""
         self.newest_k = max(self.newest_k, msg.k)
         extra = self.link.extra_delay(msg.t)
         if extra is None:
             self.lost += 1
             return None
-        self._pending.append((arrived + extra / self.speed, msg))
+        self._pending.append(Held(msg, msg.k + 1 + delay_steps(extra, self.te), sent))
         return extra
 
-    def at(self, now: float) -> NeighbourMsg | None:
-        """The newest message usable at wall time ``now`` (sample and hold)."""
+    def at(self, k: int) -> Held | None:
+        """The newest message usable at step ``k`` (sample and hold), None if none yet."""
+        if not self._pending:
+            return self.latest
         keep = []
-        for usable, msg in self._pending:
-            if usable <= now:
-                if self.latest is None or msg.k > self.latest.k:
-                    self.latest = msg
+        latest = self.latest
+        for held in self._pending:
+            if held.usable <= k:
+                if latest is None or held.msg.k > latest.msg.k:
+                    latest = held
             else:
-                keep.append((usable, msg))
+                keep.append(held)
         self._pending = keep
-        return self.latest
+        self.latest = latest
+        return latest
+
+
+def step_timing(k: int, held: Iterable[Held], te: float) -> StepTiming:
+    """Age and staleness of step ``k``'s inputs on the step clock (``age_ms = age Te``, no lag).
+
+    This is what the simulator and the lockstep clock report; the realtime clock
+    measures ``age_ms`` and ``lag_ms`` on the wall clock instead.
+    """
+    age = stale = 0
+    for h in held:
+        age = max(age, k - h.msg.k)
+        stale = max(stale, k - h.usable)
+    return StepTiming(age, stale, age * te * 1e3, 0.0)

@@ -2,11 +2,19 @@
 
 It subscribes only to its in-neighbours' keys (``truth`` under sensed coupling,
 ``state`` under communicated) and to its command key, waits for the deployment's
-start signal, then steps the core on one of two clocks:
+start signal, then steps the core on one of two clocks. Both feed the core from
+the same causal :class:`~agents.inbox.Inbox`: at step ``k`` a neighbour's newest
+message of step ``<= k - 1`` that its link allows, never one from the robot's
+own future.
 
 ``realtime``
-    step ``k`` runs at wall time ``t0 + k Te / speed``; each neighbour's newest
-    usable message is used (sample and hold), after the link's emulated delay.
+    step ``k`` is due at wall time ``t0 + k Te / speed``. A robot that is behind
+    its schedule (descheduled, stopped, starved) never skips a step, because its
+    plant is simulated here and a skipped step would change its physics and lose
+    messages: it runs the steps it owes back to back, each with the inputs that
+    were causal for it, and measures how late each one started (``lag_ms``) and
+    how stale its inputs were (``age``, ``stale``, ``age_ms``). A tick that starts
+    more than one period late counts as a late tick (:class:`~protocol.stats.TickStats`).
 ``lockstep``
     step ``k`` runs once every in-neighbour's message of step ``k - 1`` has
     arrived; impairments are applied in whole steps exactly as in ``fdi sim``.
@@ -24,8 +32,9 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from agents.inbox import Inbox, RealtimeInbox
-from agents.robot import NeighbourMsg, RobotCore, StepOutput
+from agents.inbox import Held, Inbox, step_timing
+from agents.robot import RobotCore, StepOutput
+from agents.timing import StepTiming
 from fdi.errors import ScenarioError
 from fdi.scenario import Scenario, parse_fault
 from fdi.signals import install_stop_handlers
@@ -33,7 +42,7 @@ from protocol import keys
 from protocol.codec import RejectCounter, encode
 from protocol.links import LinkModel
 from protocol.messages import Command, Progress, Report, Start, State, Truth
-from protocol.stats import LatencyStats
+from protocol.stats import LatencyStats, TickStats
 from protocol.transport import client_config, open_session
 
 log = logging.getLogger("fdi.agent")
@@ -49,8 +58,7 @@ LOCKSTEP_TIMEOUT_S = 20.0
 class _Edge:
     """One in-edge: the inbox and what was measured on it."""
 
-    lockstep: Inbox
-    realtime: RealtimeInbox
+    inbox: Inbox
     latency: LatencyStats = field(default_factory=LatencyStats)
     received: int = 0
 
@@ -78,7 +86,7 @@ class Agent:
         self.t0 = 0.0
         self.commands: deque[Command] = deque()
         self.sent = {"truth": 0, "state": 0, "residual": 0}
-        self.overruns = 0
+        self.ticks = TickStats(scenario.te / speed)
         self.edges: dict[str, _Edge] = {}
         topic = keys.truth if params.coupling == "sensed" else keys.state
         cong = zenoh.CongestionControl.BLOCK
@@ -91,10 +99,7 @@ class Agent:
         self._subs = []
         for nb in params.neighbours:
             link = scenario.link(nb, robot)
-            self.edges[nb] = _Edge(
-                Inbox(LinkModel(link, scenario.seed, nb, robot), scenario.te),
-                RealtimeInbox(LinkModel(link, scenario.seed, nb, robot), speed),
-            )
+            self.edges[nb] = _Edge(Inbox(LinkModel(link, scenario.seed, nb, robot), scenario.te))
             self._subs.append(session.declare_subscriber(topic(fleet, nb), self._on_neighbour))
         self._subs.append(session.declare_subscriber(keys.command(fleet, robot), self._on_command))
         self._subs.append(session.declare_subscriber(keys.start(fleet), self._on_start))
@@ -112,11 +117,7 @@ class Agent:
         edge = self.edges[msg.robot]
         with self.cond:
             edge.received += 1
-            if self.clock == "lockstep":
-                edge.lockstep.offer(msg)
-                extra: float | None = 0.0
-            else:
-                extra = edge.realtime.offer(msg, arrived)
+            extra = edge.inbox.offer(msg, env.send_time)
             if extra is not None:
                 edge.latency.add(arrived - env.send_time, extra)
             self.cond.notify_all()
@@ -168,26 +169,41 @@ class Agent:
         for name in self.sent:
             self.sent[name] += 1
 
-    def _inputs(self, k: int) -> dict[str, NeighbourMsg] | None:
-        """Neighbour messages for step ``k``; None if the run must stop."""
+    def _inputs(self, k: int) -> list[Held] | None:
+        """Neighbour messages for step ``k`` (lockstep waits for them); None if the run must stop."""
         with self.cond:
             if self.clock == "lockstep":
                 deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
                 while not self.stop.is_set():
-                    if all(e.lockstep.newest_k >= k - 1 for e in self.edges.values()):
+                    if all(e.inbox.newest_k >= k - 1 for e in self.edges.values()):
                         break
                     left = deadline - time.monotonic()
                     if left <= 0:
-                        late = [nb for nb, e in self.edges.items() if e.lockstep.newest_k < k - 1]
+                        late = [nb for nb, e in self.edges.items() if e.inbox.newest_k < k - 1]
                         raise TimeoutError(
                             f"lockstep step {k}: nothing from {', '.join(late)} for {LOCKSTEP_TIMEOUT_S:g} s"
                         )
                     self.cond.wait(min(left, 0.5))
                 if self.stop.is_set():
                     return None
-                return {nb: m for nb, e in self.edges.items() if (m := e.lockstep.at(k)) is not None}
-            now = time.time()
-            return {nb: m for nb, e in self.edges.items() if (m := e.realtime.at(now)) is not None}
+            return [h for e in self.edges.values() if (h := e.inbox.at(k)) is not None]
+
+    def _wait_tick(self, k: int) -> float | None:
+        """Sleep until step ``k`` is due (realtime); return how late it starts (s), None on stop."""
+        target = self.t0 + k * self.scenario.te / self.speed
+        delay = target - time.time()
+        if delay > 0.0 and self.stop.wait(delay):
+            return None
+        return max(0.0, time.time() - target)
+
+    def _timing(self, k: int, held: list[Held], lag: float) -> StepTiming:
+        """The step's timing: on the step clock in lockstep, on the wall clock in realtime."""
+        on_steps = step_timing(k, held, self.scenario.te)
+        if self.clock == "lockstep":
+            return on_steps
+        now = time.time()
+        age_ms = max(((now - h.sent) * 1e3 for h in held), default=0.0)
+        return StepTiming(on_steps.age, on_steps.stale, age_ms, lag * 1e3)
 
     def run(self, t0: float | None = None) -> int:
         """Wait for the start signal, step to the end, report; return the exit code.
@@ -212,20 +228,18 @@ class Agent:
         for k in range(k0, self.scenario.steps):
             if self.stop.is_set():
                 break
+            lag = 0.0
             if self.clock == "realtime":
-                target = self.t0 + k * te / self.speed
-                delay = target - time.time()
-                if delay > 0:
-                    if self.stop.wait(delay):
-                        break
-                elif delay < -te / self.speed:
-                    self.overruns += 1
+                waited = self._wait_tick(k)
+                if waited is None:
+                    break
+                lag = waited
             with self.cond:
                 commands = list(self.commands)
                 self.commands.clear()
             self._apply_commands(k, commands)
-            inputs = self._inputs(k)
-            if inputs is None:
+            held = self._inputs(k)
+            if held is None:
                 break
             if self.core.is_silenced(k):
                 if any(f.kind == "crash" for f in self.core.faults if f.start <= k * te):
@@ -233,11 +247,13 @@ class Agent:
                     log.warning("%s: simulated crash at t = %.2f s", self.robot, k * te)
                     break
                 continue
-            out = self.core.step(k, inputs)
+            timing = self._timing(k, held, lag)
+            self.ticks.add(lag, timing.stale)
+            out = self.core.step(k, {h.msg.robot: h.msg for h in held}, timing)
             if out is not None:
                 self._publish(out)
             if k % every == 0:
-                progress.put(encode(Progress(self.robot, k * te, k, 0), k, time.time()))
+                progress.put(encode(Progress(self.robot, k * te, k, 0, self.ticks.late), k, time.time()))
         self._report(crashed)
         # Stay connected (and silent) until deploy says stop, so nothing in flight is cut off.
         self.stop.wait(60.0)
@@ -246,21 +262,20 @@ class Agent:
     def _report(self, crashed: bool) -> None:
         with self.cond:
             edges = {
-                f"{nb}->{self.robot}": e.latency.summary()
-                | {"received": e.received, "lost": e.lockstep.lost + e.realtime.lost}
+                f"{nb}->{self.robot}": e.latency.summary() | {"received": e.received, "lost": e.inbox.lost}
                 for nb, e in self.edges.items()
             }
         data: dict[str, object] = {
             "robot": self.robot,
             "sent": dict(self.sent),
             "edges": edges,
-            "overruns": self.overruns,
+            "timing": self.ticks.summary(),
             "rejected": self.rejects.counts(),
             "crashed": crashed,
             "clock": self.clock,
         }
         self._report_pub.put(encode(Report(self.robot, data), 0, time.time()))
-        log.info("%s: done, sent %s, overruns %d", self.robot, self.sent, self.overruns)
+        log.info("%s: done, sent %s, timing %s", self.robot, self.sent, data["timing"])
 
     def close(self) -> None:
         self._token.undeclare()

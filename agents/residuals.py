@@ -13,6 +13,7 @@ import math
 
 from agents.ekf import EkfStep
 from agents.model import Array, wrap_angle
+from agents.timing import StepTiming
 from protocol.messages import Residual, Vec2, Vec4
 
 
@@ -27,8 +28,10 @@ def state_error(x_hat: Array, x_other: Array) -> Vec4:
     return (float(d[0]), float(d[1]), wrap_angle(float(d[2])), float(d[3]))
 
 
-def residual(robot: str, k: int, t: float, est: EkfStep, x_nominal: Array, x_true: Array) -> Residual:
-    """Both residual families for one step; ``x_true`` only feeds ``truth_err``."""
+def residual(
+    robot: str, k: int, t: float, est: EkfStep, x_nominal: Array, x_true: Array, timing: StepTiming
+) -> Residual:
+    """Both residual families for one step; ``x_true`` only feeds ``truth_err``, ``timing`` is copied."""
     if est.innovation is None:
         innov: Vec2 = (math.nan, math.nan)
     else:
@@ -42,6 +45,10 @@ def residual(robot: str, k: int, t: float, est: EkfStep, x_nominal: Array, x_tru
         nis=est.nis,
         measured=est.innovation is not None,
         truth_err=state_error(est.x_post, x_true),
+        age=timing.age,
+        stale=timing.stale,
+        age_ms=timing.age_ms,
+        lag_ms=timing.lag_ms,
     )
 
 

@@ -27,10 +27,11 @@ from agents.faults import (
 from agents.model import Array
 from agents.params import COUPLINGS, RobotParams
 from agents.residuals import residual, vec4
+from agents.timing import NO_TIMING, StepTiming
 from agents.trajectory import Reference
 from protocol.messages import Residual, State, Truth
 
-__all__ = ["COUPLINGS", "NOISE_BLOCK", "NeighbourMsg", "RobotCore", "RobotParams", "StepOutput"]
+__all__ = ["COUPLINGS", "NOISE_BLOCK", "NeighbourMsg", "RobotCore", "RobotParams", "StepOutput", "StepTiming"]
 
 #: Steps of sensor and plant noise drawn at once from a robot's generator.
 NOISE_BLOCK = 1000
@@ -96,10 +97,12 @@ class RobotCore:
         """Whether a crash or hang keeps this robot from stepping at ``k``."""
         return silenced(k * self.params.te, self.params.faults)
 
-    def step(self, k: int, inputs: Mapping[str, NeighbourMsg]) -> StepOutput | None:
+    def step(self, k: int, inputs: Mapping[str, NeighbourMsg], timing: StepTiming = NO_TIMING) -> StepOutput | None:
         """Run step ``k`` with the latest message held from each in-neighbour.
 
-        Returns None while a process fault silences the robot (nothing moves).
+        ``timing`` (measured by the shell) only travels into the Residual; it
+        never changes the maths. Returns None while a process fault silences the
+        robot (nothing moves).
         """
         p = self.params
         t = k * p.te
@@ -117,7 +120,7 @@ class RobotCore:
         out = StepOutput(
             truth=Truth(p.id, k, t, vec4(x_true), (float(u_applied[0]), float(u_applied[1]))),
             state=State(p.id, k, t, vec4(est.x_post), (float(u[0]), float(u[1]))),
-            residual=residual(p.id, k, t, est, p.path.nominal_state(t, self._offset), x_true),
+            residual=residual(p.id, k, t, est, p.path.nominal_state(t, self._offset), x_true, timing),
         )
         self._x = model.f(t, x_true, u_applied, p.te) + p.process_std * noise[2:]
         self._u_prev = u

@@ -132,6 +132,7 @@ class Deployment:
         self.summary: dict[str, Any] | None = None
         self.recorder_report: dict[str, Any] = {}
         self.progress: dict[str, float] = {}
+        self.late_ticks: dict[str, int] = {}
         self.alarms = 0
         self.events: list[Event] = []
         self._last_line = 0.0
@@ -289,6 +290,7 @@ class Deployment:
                 self.injected.setdefault(msg.service, []).append(dict(fault))
             elif isinstance(msg, Progress):
                 self.progress[msg.service] = msg.t
+                self.late_ticks[msg.service] = msg.late
             elif isinstance(msg, Event):
                 if msg.kind == "alarm":
                     self.alarms += 1
@@ -311,7 +313,7 @@ class Deployment:
         t = min(self.progress.values())
         line = (
             f"t = {t:6.2f} / {self.scenario.duration:g} s  robots {len(self.progress)}  "
-            f"alarms {self.alarms}  events {len(self.events)}"
+            f"late ticks {sum(self.late_ticks.values())}  alarms {self.alarms}  events {len(self.events)}"
         )
         if sys.stderr.isatty():
             sys.stderr.write("\r\x1b[K" + line)

@@ -1,25 +1,53 @@
-"""The diagnoser's decision logic: alarms -> detected -> isolated / ambiguous -> cleared.
+"""The diagnoser's decision logic: alarms -> detected -> isolated / ambiguous -> cleared, and timing.
 
 :class:`Diagnoser` takes residual messages in any arrival order, buffers them per
-robot and evaluates them in simulation-time order up to a *watermark* (the oldest
-newest step among the robots still talking), so a distributed run and the
-in-process simulator reach the same events. A robot that falls ``silence``
-seconds behind the others is declared silent and treated as fired.
+robot and evaluates them in simulation-time order (step, then fleet order) up to a
+*watermark*, the oldest newest step among the robots still talking. A distributed
+run and the in-process simulator therefore reach the same events from the same
+residuals, whatever order they arrive in.
 
 Notes
 -----
-Decision: the first alarm (after ``warmup``) opens an episode; every channel that
-alarms within ``decision_window`` seconds is latched; then the latched pattern
-(reference fired per robot, innovation fired per robot) is matched against the
-signature table. The episode is ``cleared`` once every channel has been quiet for
-``clear_after`` seconds.
+**Faults.** The first alarm (after ``warmup``) opens an episode; every channel
+that alarms within ``decision_window`` seconds is latched; then the latched
+pattern (reference fired per robot, innovation fired per robot) is matched
+against the signature table, robots whose residuals were not judged during the
+window counting as unknown bits. The episode is ``cleared`` once every channel
+has been quiet, and no timing condition active, for ``clear_after`` seconds.
+
+**Timing conditions** are never blamed as sensor or actuator faults:
+
+``late``
+    a sample whose step started more than ``late_lag`` s after its tick, or whose
+    inputs were staler than calibration saw by more than ``late_stale`` steps (or
+    by ``late_stale_mean`` on average over ``late_window`` s). Stale inputs move a
+    robot's real body, and everything downstream follows it, so the robot and
+    every robot reachable from it are not judged until the condition has ended
+    and their reference residuals have settled (under ``cusum_nu`` sigma for
+    ``late_settle`` s, or at the latest ``late_settle_max`` s after); their
+    detectors then start afresh, and a ``resumed`` event ends the condition.
+``silent``
+    a robot whose residuals lag the fleet's by ``silence`` s leaves the watermark
+    (the others are judged without waiting for it). Its samples that come after
+    the evaluation has passed them are dropped (counted per robot); it rejoins,
+    with ``resumed``, as soon as one of its samples is ahead of the evaluation.
+``lost``
+    a robot still silent ``lost_after`` s after its last residual is a fault of
+    that robot: it fires its whole signature and goes to the decision.
+
+**Order of events.** :func:`event_order` sorts by simulation time, then by kind
+in :data:`EVENT_KINDS` order, then by fleet order. ``silent`` and ``lost`` take
+the time derived from the robot's last residual (``t + silence``,
+``t + lost_after``), not the moment they were noticed, so the order is defined.
 """
 
 from __future__ import annotations
 
 import heapq
-from collections.abc import Callable
-from dataclasses import dataclass, field
+import math
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
 
 from diagnoser.channels import family
 from diagnoser.detectors import RobotDetector
@@ -28,12 +56,23 @@ from diagnoser.signatures import SignatureTable
 from diagnoser.thresholds import Thresholds
 from protocol.messages import Event, Residual
 
+#: Event kinds in the order that breaks ties at equal simulation time.
+EVENT_KINDS = ("silent", "late", "lost", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared")
+
+
+def event_order(events: Iterable[Event], robots: tuple[str, ...]) -> list[Event]:
+    """Events sorted by simulation time, then kind (:data:`EVENT_KINDS`), then fleet order."""
+    rank = {k: i for i, k in enumerate(EVENT_KINDS)}
+    index = {r: i for i, r in enumerate(robots)}
+    return sorted(events, key=lambda e: (e.t, rank.get(e.kind, len(rank)), index.get(e.robot or "", -1)))
+
 
 @dataclass(slots=True)
 class _Episode:
     start: float
     reference: list[int]
     innovation: list[int]
+    unknown: set[int] = field(default_factory=set)
     decided: bool = False
     quiet_since: float | None = None
     verdict: tuple[str | None, tuple[str, ...]] = (None, ())
@@ -41,12 +80,35 @@ class _Episode:
 
 @dataclass(slots=True)
 class _Stream:
-    heap: list[tuple[int, Residual]] = field(default_factory=list)
+    heap: list[tuple[int, int, Residual]] = field(default_factory=list)  # (k, arrival order, msg)
     newest_k: int = -1
     newest_t: float = 0.0
-    done_k: int = -1
     silent: bool = False
-    late: int = 0
+    epoch: int = 0  # counts silences, so a timer of an earlier one never acts on a later one
+    dropped: int = 0
+    recent_stale: deque[tuple[float, int]] = field(default_factory=deque)
+    stale_sum: int = 0
+    quiet_since: float | None = None  # reference residuals under cusum_nu since this time
+
+
+@dataclass(slots=True)
+class _Late:
+    """A timing condition at ``source`` and the robots it keeps from being judged."""
+
+    source: str
+    masked: frozenset[str]
+    ended: float | None = None
+
+
+@dataclass(order=True, slots=True)
+class _Timer:
+    """A timing event due at simulation time ``t``, acted on when the evaluation reaches it."""
+
+    t: float
+    seq: int
+    kind: str = field(compare=False)
+    robot: str = field(compare=False)
+    epoch: int = field(compare=False)
 
 
 class Diagnoser:
@@ -55,9 +117,12 @@ class Diagnoser:
     Parameters
     ----------
     table : the signature table of the fleet.
-    thresholds : calibrated bands for every robot and channel.
-    settings : detector and decision parameters.
+    thresholds : calibrated bands (and staleness) for every robot and channel.
+    settings : detector, decision and timing parameters.
     clock : wall clock for the events' ``wall`` field (0 offline).
+    own_silence : declare silence from the residuals alone (offline: the fleet's
+        clock is its newest residual). A live shell passes False and calls
+        :meth:`declare_silent` itself once a robot has lagged long enough on the wall clock.
     """
 
     def __init__(
@@ -66,15 +131,28 @@ class Diagnoser:
         thresholds: Thresholds,
         settings: DiagnoserSettings,
         clock: Callable[[], float] | None = None,
+        own_silence: bool = True,
     ) -> None:
         self.table = table
         self.settings = settings
+        self.thresholds = thresholds
         self.robots = table.robots
         self._index = {r: i for i, r in enumerate(self.robots)}
+        self._reach = {
+            r: frozenset(self.robots[i] for i, bit in enumerate(table.reference[j]) if bit)
+            for j, r in enumerate(self.robots)
+        }
         self._detectors = {r: RobotDetector(r, thresholds, settings) for r in self.robots}
         self._streams = {r: _Stream() for r in self.robots}
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
+        self._late: dict[str, _Late] = {}
+        self._timers: list[_Timer] = []
+        self._timer_seq = 0
+        self._order = 0
+        self._cursor: tuple[int, int] = (-1, -1)
+        self._last_t = -math.inf
         self._clock = clock
+        self._own_silence = own_silence
         self._episode: _Episode | None = None
         self.events: list[Event] = []
         self.alarm_onsets: list[Event] = []
@@ -88,15 +166,40 @@ class Diagnoser:
         if stream is None:
             return []
         self.received += 1
-        if msg.k <= stream.done_k:
-            stream.late += 1
+        if (msg.k, self._index[msg.robot]) <= self._cursor:
+            stream.dropped += 1  # the evaluation has moved past it (a silent robot catching up)
             return []
-        heapq.heappush(stream.heap, (msg.k, msg))
+        self._order += 1
+        heapq.heappush(stream.heap, (msg.k, self._order, msg))
         if msg.k > stream.newest_k:
             stream.newest_k, stream.newest_t = msg.k, msg.t
+        if stream.silent:
+            stream.silent = False
+            self._schedule(msg.t, "resumed", msg.robot)
         new: list[Event] = []
-        self._check_silence(new)
+        if self._own_silence:
+            for r in self.lagging(self.fleet_time()):
+                self._silence(r)
         self._drain(self._watermark(), new)
+        return new
+
+    def fleet_time(self) -> float:
+        """The simulation time of the newest residual from any robot."""
+        return max(s.newest_t for s in self._streams.values())
+
+    def lagging(self, now: float) -> list[str]:
+        """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``."""
+        limit = self.settings.silence
+        if now < self.settings.warmup + limit:
+            return []
+        return [r for r, s in self._streams.items() if not s.silent and now - s.newest_t > limit]
+
+    def declare_silent(self, robot: str) -> list[Event]:
+        """Take ``robot`` out of the evaluation order (a live shell decides when); return the events due."""
+        new: list[Event] = []
+        if not self._streams[robot].silent:
+            self._silence(robot)
+            self._drain(self._watermark(), new)
         return new
 
     def finish(self) -> list[Event]:
@@ -108,30 +211,22 @@ class Diagnoser:
             self._decide(new)
         return new
 
-    # ---------------------------------------------------------------- internals
+    # ---------------------------------------------------------------- order
 
     def _watermark(self) -> int:
         talking = [s.newest_k for s in self._streams.values() if not s.silent]
         return min(talking) if talking else -1
 
-    def _check_silence(self, new: list[Event]) -> None:
-        """Declare a robot silent once it lags the newest robot by ``silence`` seconds.
+    def _schedule(self, t: float, kind: str, robot: str) -> None:
+        self._timer_seq += 1
+        heapq.heappush(self._timers, _Timer(t, self._timer_seq, kind, robot, self._streams[robot].epoch))
 
-        Hysteresis: it speaks again only once its lag is back under half of that,
-        so a robot hovering at the limit raises one ``silent`` event, not one per message.
-        """
-        limit = self.settings.silence
-        newest = max(s.newest_t for s in self._streams.values())
-        for r, s in self._streams.items():
-            lag = newest - (s.newest_t if s.newest_k >= 0 else 0.0)
-            if s.silent:
-                if lag < limit / 2.0:
-                    s.silent = False
-            elif lag > limit and newest >= self.settings.warmup + limit:
-                s.silent = True
-                t = max(self.settings.warmup, (s.newest_t if s.newest_k >= 0 else 0.0) + limit)
-                self._emit(new, Event("silent", t, robot=r))
-                self._fire(new, r, "silence", t)
+    def _silence(self, robot: str) -> None:
+        s = self._streams[robot]
+        s.silent = True
+        s.epoch += 1
+        self._schedule(s.newest_t + self.settings.silence, "silent", robot)
+        self._schedule(s.newest_t + self.settings.lost_after, "lost", robot)
 
     def _drain(self, upto: int, new: list[Event]) -> None:
         while True:
@@ -144,22 +239,102 @@ class Diagnoser:
             if best is None:
                 return
             stream = self._streams[best[2]]
-            _, msg = heapq.heappop(stream.heap)
-            stream.done_k = msg.k
+            _, _, msg = heapq.heappop(stream.heap)
+            self._run_timers(msg.t, new)
+            self._cursor = (msg.k, best[1])
+            self._last_t = msg.t
             self._evaluate(msg, new)
+
+    def _run_timers(self, upto: float, new: list[Event]) -> None:
+        while self._timers and self._timers[0].t <= upto:
+            timer = heapq.heappop(self._timers)
+            s = self._streams[timer.robot]
+            current = s.silent and timer.epoch == s.epoch
+            if timer.kind == "silent" and current:
+                self._emit(new, Event("silent", timer.t, robot=timer.robot))
+            elif timer.kind == "lost" and current:
+                self._emit(new, Event("lost", timer.t, robot=timer.robot))
+                self._fire(new, timer.robot, "silence", timer.t)
+            elif timer.kind == "resumed":
+                self._emit(new, Event("resumed", timer.t, robot=timer.robot, channel="silence"))
+
+    # ---------------------------------------------------------------- evaluation
 
     def _evaluate(self, msg: Residual, new: list[Event]) -> None:
         if msg.t < self.settings.warmup:
             return
-        states = self._detectors[msg.robot].update(msg)
-        alarming = self._alarming[msg.robot]
-        for st in states:
-            if st.alarm and st.channel not in alarming:
-                alarming.add(st.channel)
-                self._fire(new, msg.robot, st.channel, msg.t)
-            elif not st.alarm:
-                alarming.discard(st.channel)
+        r = msg.robot
+        self._track_lateness(msg, new)
+        detector = self._detectors[r]
+        stream = self._streams[r]
+        if detector.reference_z(msg) < self.settings.cusum_nu:
+            if stream.quiet_since is None:
+                stream.quiet_since = msg.t
+        else:
+            stream.quiet_since = None
+        if self._masked(r):
+            self._alarming[r].clear()
+        else:
+            alarming = self._alarming[r]
+            for st in detector.update(msg):
+                if st.alarm and st.channel not in alarming:
+                    alarming.add(st.channel)
+                    self._fire(new, r, st.channel, msg.t)
+                elif not st.alarm:
+                    alarming.discard(st.channel)
+        self._release_settled(msg.t, new)
         self._tick(msg.t, new)
+
+    def _track_lateness(self, msg: Residual, new: list[Event]) -> None:
+        """Open, extend or end the timing condition of ``msg``'s robot from its own sample."""
+        s = self.settings
+        stream = self._streams[msg.robot]
+        recent = stream.recent_stale
+        recent.append((msg.t, msg.stale))
+        stream.stale_sum += msg.stale
+        while recent[0][0] <= msg.t - s.late_window:
+            stream.stale_sum -= recent.popleft()[1]
+        calibrated = self.thresholds.stale(msg.robot)
+        reason = None
+        if msg.lag_ms > s.late_lag * 1e3:
+            reason = "lag"
+        elif (
+            msg.stale > calibrated.max + s.late_stale
+            or stream.stale_sum / len(recent) > calibrated.mean_max + s.late_stale_mean
+        ):
+            reason = "stale"
+        late = self._late.get(msg.robot)
+        if reason is not None:
+            if late is None:
+                self._late[msg.robot] = _Late(msg.robot, self._reach[msg.robot])
+                self._emit(new, Event("late", msg.t, robot=msg.robot, channel=reason))
+                ep = self._episode
+                if ep is not None and not ep.decided:
+                    ep.unknown |= {self._index[m] for m in self._reach[msg.robot]}
+            else:
+                late.ended = None
+        elif late is not None and late.ended is None:
+            late.ended = msg.t
+
+    def _masked(self, robot: str) -> bool:
+        return any(robot in late.masked for late in self._late.values())
+
+    def _settled(self, robot: str, t: float, ended: float) -> bool:
+        """Whether ``robot``'s reference residuals have stayed quiet for ``late_settle`` s since ``ended``."""
+        since = self._streams[robot].quiet_since
+        return since is not None and t - max(since, ended) >= self.settings.late_settle
+
+    def _release_settled(self, t: float, new: list[Event]) -> None:
+        for source, late in list(self._late.items()):
+            ended = late.ended
+            if ended is None:
+                continue
+            if t - ended >= self.settings.late_settle_max or all(self._settled(m, t, ended) for m in late.masked):
+                del self._late[source]
+                self._emit(new, Event("resumed", t, robot=source, channel="late"))
+                for m in late.masked:
+                    if not self._masked(m):
+                        self._detectors[m].reset()
 
     def _fire(self, new: list[Event], robot: str, channel: str, t: float) -> None:
         onset = Event("alarm", t, robot=robot, channel=channel)
@@ -168,13 +343,17 @@ class Diagnoser:
         ep = self._episode
         if ep is None:
             n = len(self.robots)
-            ep = self._episode = _Episode(t, [0] * n, [0] * n)
+            masked = {self._index[m] for late in self._late.values() for m in late.masked}
+            ep = self._episode = _Episode(t, [0] * n, [0] * n, masked)
             self._emit(new, Event("detected", t, robot=robot, channel=channel))
         if ep.decided:
             return
         i = self._index[robot]
         if channel == "silence":
-            ep.reference[i] = ep.innovation[i] = 1
+            # A lost robot explains everything downstream of it: its whole (sensor) signature.
+            for m in self._reach[robot]:
+                ep.reference[self._index[m]] = 1
+            ep.innovation[i] = 1
         elif family(channel) == "reference":
             ep.reference[i] = 1
         else:
@@ -187,7 +366,11 @@ class Diagnoser:
         if not ep.decided and t >= ep.start + self.settings.decision_window:
             self._decide(new)
         if ep.decided:
-            quiet = not any(self._alarming.values()) and not any(s.silent for s in self._streams.values())
+            quiet = (
+                not any(self._alarming.values())
+                and not any(s.silent for s in self._streams.values())
+                and not self._late
+            )
             if not quiet:
                 ep.quiet_since = None
             elif ep.quiet_since is None:
@@ -202,7 +385,7 @@ class Diagnoser:
         assert ep is not None
         ep.decided = True
         ref, innov = tuple(ep.reference), tuple(ep.innovation)
-        m = self.table.match(ref, innov)
+        m = self.table.match(ref, innov, frozenset(ep.unknown))
         t = ep.start + self.settings.decision_window
         ep.verdict = (m.isolated, m.candidates)
         if m.isolated is not None:
@@ -212,16 +395,19 @@ class Diagnoser:
 
     def _emit(self, new: list[Event], event: Event) -> None:
         if self._clock is not None:
-            event = Event(
-                event.kind, event.t, event.robot, event.candidates, event.signature, event.channel, self._clock()
-            )
+            event = replace(event, wall=self._clock())
         self.events.append(event)
         new.append(event)
 
     # ---------------------------------------------------------------- reporting
 
-    def late_messages(self) -> dict[str, int]:
-        return {r: s.late for r, s in self._streams.items()}
+    def ordered_events(self) -> list[Event]:
+        """Every event so far in the defined order (:func:`event_order`)."""
+        return event_order(self.events, self.robots)
+
+    def dropped(self) -> dict[str, int]:
+        """Per robot, residuals that arrived after the evaluation had moved past them."""
+        return {r: s.dropped for r, s in self._streams.items()}
 
 
 def diagnose_stream(

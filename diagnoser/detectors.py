@@ -62,6 +62,19 @@ class RobotDetector:
         self._nis_limit = chi2.quantile(1.0 - settings.nis_alpha, 2 * settings.nis_window)
         self._missing = 0
 
+    def reset(self) -> None:
+        """Forget every accumulated statistic (after a stretch of samples that were not judged)."""
+        self._run = dict.fromkeys(REFERENCE + INNOVATION, 0)
+        self._cusum = dict.fromkeys(REFERENCE, 0.0)
+        self._cusum_alarm = dict.fromkeys(REFERENCE, False)
+        self._nis.clear()
+        self._missing = 0
+
+    def reference_z(self, msg: Residual) -> float:
+        """The largest ``|r - mean| / std`` over the reference channels of one sample."""
+        vals = values(msg)
+        return max(abs(vals[c] - self.bands[c].mean) / self.bands[c].std for c in REFERENCE)
+
     def update(self, msg: Residual) -> list[ChannelState]:
         """Evaluate one sample; return the state of every channel."""
         vals = values(msg)

@@ -4,7 +4,14 @@ It subscribes to ``fdi/<fleet>/*/residual``, applies the robot -> diagnoser link
 impairments, feeds :class:`~diagnoser.decision.Diagnoser` (the same core as
 ``fdi sim``), publishes each event on ``fdi/<fleet>/diagnosis`` and logs it as it
 happens. When every robot has finished it publishes the run summary (the
-``fdi sim --json`` schema plus latency and message counts) and writes it to a file.
+``fdi sim --json`` schema plus latency, timing and message counts) and writes it
+to a file.
+
+Silence is decided here, on the wall clock: a robot is declared silent once its
+residuals have lagged the fleet's by ``silence`` seconds *continuously for*
+:data:`SILENCE_GRACE` seconds. When this process itself was descheduled, the
+backlog of every robot arrives within milliseconds, in any interleaving; the
+grace keeps such a burst from reading as a silent robot.
 """
 
 from __future__ import annotations
@@ -38,6 +45,9 @@ from protocol.transport import client_config, open_session
 
 log = logging.getLogger("fdi.diagnoser")
 
+#: Wall-clock seconds a robot must keep lagging by ``silence`` before it is declared silent.
+SILENCE_GRACE = 0.25
+
 
 class DiagnoserShell:
     """Subscriptions, link emulation and publication around the diagnoser core."""
@@ -55,7 +65,8 @@ class DiagnoserShell:
             # lag says nothing about silence there.
             settings = replace(settings, silence=math.inf)
         self.table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time)
+        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False)
+        self._lagging_since: dict[str, float] = {}
         self.session = session
         self.rejects = RejectCounter(logger=log)
         self.cond = threading.Condition()
@@ -162,6 +173,7 @@ class DiagnoserShell:
                     self.cond.wait(min(max(wait, 0.0), 0.2))
             for msg in ready:
                 self._publish(self.core.push(msg))
+            self._check_silence()
             if time.monotonic() > deadline:
                 missing = [r for r in self.scenario.ids if r not in self.reports]
                 self.incomplete = f"timed out after {timeout:.0f} s; no final report from {', '.join(missing) or '-'}"
@@ -169,6 +181,19 @@ class DiagnoserShell:
                 break
         self._publish(self.core.finish())
         return self.summary()
+
+    def _check_silence(self) -> None:
+        """Declare silent the robots that have lagged the fleet for longer than the grace."""
+        now = time.monotonic()
+        lagging = set(self.core.lagging(self.core.fleet_time()))
+        for r in list(self._lagging_since):
+            if r not in lagging:
+                del self._lagging_since[r]
+        for r in sorted(lagging):
+            since = self._lagging_since.setdefault(r, now)
+            if now - since >= SILENCE_GRACE:
+                del self._lagging_since[r]
+                self._publish(self.core.declare_silent(r))
 
     def summary(self) -> dict[str, Any]:
         faults = self.scenario.faults + tuple(self.injected)
@@ -190,7 +215,8 @@ class DiagnoserShell:
             messages={r: self.reports[r].get("sent", {}) for r in self.scenario.ids if r in self.reports},
             diagnoser_received=dict(self.received),
             rejected=self.rejects.counts(),
-            late=self.core.late_messages(),
+            timing={r: self.reports[r].get("timing", {}) for r in self.scenario.ids if r in self.reports},
+            dropped=self.core.dropped(),
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
             complete=self.incomplete is None,
         )

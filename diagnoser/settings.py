@@ -31,7 +31,21 @@ class DiagnoserSettings:
     calibration_runs, calibration_seed : fault-free runs (seeds
         ``calibration_seed + i``) the thresholds are computed from.
     sigma : threshold multiplier (3 as in the paper).
-    silence : seconds without residuals from a robot before it is declared silent.
+    silence : seconds a robot's residuals may lag the fleet's before it is declared
+        ``silent`` (a timing condition: it leaves the evaluation order, nothing is blamed).
+    lost_after : seconds after its last residual that a silent robot is declared
+        ``lost``; a lost robot is a fault of that robot and goes to the decision.
+    late_lag : wall-clock seconds a robot's step may start after its tick before
+        the robot is ``late`` (``lag``).
+    late_stale : steps a sample's inputs may be staler than calibration saw before
+        the robot is ``late`` (``stale``).
+    late_stale_mean : the same for the mean staleness over ``late_window`` seconds
+        (a sustained extra age moves the reference residual; isolated spikes do not).
+    late_window : seconds of that mean.
+    late_settle : after a late condition ends, seconds every robot it affected
+        must keep its reference residuals under ``cusum_nu`` sigma before they are
+        judged again (the condition then ends with ``resumed``).
+    late_settle_max : they are judged again at the latest this long after it ended.
     """
 
     detector: str = "cusum"
@@ -48,3 +62,10 @@ class DiagnoserSettings:
     calibration_seed: int = 1000
     sigma: float = 3.0
     silence: float = 0.5
+    lost_after: float = 2.0
+    late_lag: float = 0.1
+    late_stale: int = 10
+    late_stale_mean: float = 1.5
+    late_window: float = 1.0
+    late_settle: float = 0.5
+    late_settle_max: float = 10.0

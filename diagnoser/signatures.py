@@ -82,10 +82,18 @@ class SignatureTable:
         """``{fault_robot: [0|1 per robot]}`` of the reference family (the paper's Table 1)."""
         return {r: list(self.reference[j]) for j, r in enumerate(self.robots)}
 
-    def match(self, reference: Signature, innovation: Signature) -> Match:
-        """Exact match -> isolated; otherwise the robots of the nearest signatures."""
+    def match(self, reference: Signature, innovation: Signature, unknown: frozenset[int] = frozenset()) -> Match:
+        """Exact match -> isolated; otherwise the robots of the nearest signatures.
+
+        ``unknown`` holds the indices of robots whose residuals were not judged
+        (a timing condition): both of their bits match anything.
+        """
         fired = reference + innovation
-        scored = [(sum(a != b for a, b in zip(h.pattern, fired, strict=True)), h) for h in self.hypotheses()]
+        n = len(self.robots)
+        known = [i % n not in unknown for i in range(2 * n)]
+        scored = [
+            (sum(a != b for a, b, ok in zip(h.pattern, fired, known, strict=True) if ok), h) for h in self.hypotheses()
+        ]
         best = min(d for d, _ in scored)
         robots = tuple(dict.fromkeys(h.robot for d, h in scored if d == best))
         isolated = robots[0] if best == 0 and len(robots) == 1 else None

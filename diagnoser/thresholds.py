@@ -2,15 +2,18 @@
 
 Calibration (paper sec. 3.1) runs the scenario without faults, drops the first
 ``warmup`` seconds and takes the mean and standard deviation of each channel; the
-detectors use ``mean +- sigma * std`` (3 sigma by default). Thresholds are a JSON
-file tied to the fleet and the scenario they were computed from.
+detectors use ``mean +- sigma * std`` (3 sigma by default). Calibration also keeps
+how stale the robots' inputs were (:class:`Staleness`): the diagnoser declares a
+robot ``late`` only beyond that, plus a measured margin. Thresholds are a JSON file
+tied to the fleet and the scenario they were computed from.
 """
 
 from __future__ import annotations
 
 import json
+from collections import deque
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +24,7 @@ from diagnoser.channels import CHANNELS, values
 from fdi.errors import ThresholdsError
 from protocol.messages import Residual
 
-FORMAT = "fdi-thresholds/1"
+FORMAT = "fdi-thresholds/2"
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,8 +36,21 @@ class Band:
 
 
 @dataclass(frozen=True, slots=True)
+class Staleness:
+    """The input staleness (``Residual.stale``, steps) one robot had in the calibration runs.
+
+    ``max`` is the largest single sample, ``mean_max`` the largest mean over a
+    window of ``late_window`` seconds. Both are 0 on unimpaired links; loss and
+    jitter make a robot hold older messages, and the thresholds were learnt so.
+    """
+
+    max: int = 0
+    mean_max: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
 class Thresholds:
-    """Calibrated bands for every robot and channel."""
+    """Calibrated bands for every robot and channel, and the staleness they were learnt under."""
 
     scenario: str
     robots: tuple[str, ...]
@@ -42,9 +58,14 @@ class Thresholds:
     warmup: float
     runs: int
     seeds: tuple[int, ...] = ()
+    staleness: Mapping[str, Staleness] = field(default_factory=dict)
 
     def band(self, robot: str, channel: str) -> Band:
         return self.bands[robot][channel]
+
+    def stale(self, robot: str) -> Staleness:
+        """The calibrated staleness of ``robot`` (none if the file did not record it)."""
+        return self.staleness.get(robot, Staleness())
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -57,6 +78,7 @@ class Thresholds:
             "channels": {
                 r: {c: {"mean": b.mean, "std": b.std} for c, b in chans.items()} for r, chans in self.bands.items()
             },
+            "staleness": {r: {"max": self.stale(r).max, "mean_max": self.stale(r).mean_max} for r in self.robots},
         }
 
     def save(self, path: str | Path) -> None:
@@ -75,20 +97,52 @@ def channel_samples(
     return {r: np.asarray(x, dtype=float).reshape(-1, len(CHANNELS)) for r, x in rows.items()}
 
 
+def staleness(
+    residuals: Iterable[Residual], robots: tuple[str, ...], warmup: float, window: float
+) -> dict[str, Staleness]:
+    """Per robot, the largest staleness and the largest mean over ``window`` seconds after ``warmup``.
+
+    ``residuals`` must come in step order per robot (as a trace gives them).
+    """
+    recent: dict[str, deque[tuple[float, int]]] = {r: deque() for r in robots}
+    total = dict.fromkeys(robots, 0)
+    top = dict.fromkeys(robots, 0)
+    top_mean = dict.fromkeys(robots, 0.0)
+    for msg in residuals:
+        r = msg.robot
+        if msg.t < warmup or r not in recent:
+            continue
+        q = recent[r]
+        q.append((msg.t, msg.stale))
+        total[r] += msg.stale
+        while q[0][0] <= msg.t - window:
+            total[r] -= q.popleft()[1]
+        top[r] = max(top[r], msg.stale)
+        top_mean[r] = max(top_mean[r], total[r] / len(q))
+    return {r: Staleness(top[r], round(top_mean[r], 6)) for r in robots}
+
+
+#: What calibration takes from one fault-free run: channel samples and staleness, per robot.
+RunSamples = tuple[Mapping[str, NDArray[np.float64]], Mapping[str, Staleness]]
+
+
 def calibrate(
-    runs: Iterable[Mapping[str, NDArray[np.float64]]],
+    runs: Iterable[RunSamples],
     robots: tuple[str, ...],
     warmup: float,
     scenario: str,
     seeds: tuple[int, ...] = (),
 ) -> Thresholds:
-    """Mean and std of every channel over fault-free runs (from :func:`channel_samples`)."""
+    """Mean and std of every channel over fault-free runs (:func:`channel_samples`, :func:`staleness`)."""
     per_robot: dict[str, list[NDArray[np.float64]]] = {r: [] for r in robots}
+    stale = {r: Staleness() for r in robots}
     n_runs = 0
-    for run in runs:
+    for samples, run_stale in runs:
         n_runs += 1
         for r in robots:
-            per_robot[r].append(run[r])
+            per_robot[r].append(samples[r])
+            got = run_stale.get(r, Staleness())
+            stale[r] = Staleness(max(stale[r].max, got.max), max(stale[r].mean_max, got.mean_max))
     bands: dict[str, dict[str, Band]] = {}
     for r in robots:
         data = np.concatenate(per_robot[r]) if per_robot[r] else np.empty((0, len(CHANNELS)))
@@ -99,7 +153,7 @@ def calibrate(
             if xs.size < 2:
                 raise ThresholdsError(f"calibration: robot {r!r} channel {c!r} has no fault-free samples after warmup")
             bands[r][c] = Band(float(xs.mean()), max(float(xs.std()), 1e-12))
-    return Thresholds(scenario, robots, bands, warmup, n_runs, seeds)
+    return Thresholds(scenario, robots, bands, warmup, n_runs, seeds, stale)
 
 
 def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
@@ -112,9 +166,9 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
     except json.JSONDecodeError as e:
         raise ThresholdsError(f"{p}: not JSON: {e}") from e
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise ThresholdsError(
-            f"{p}: format: expected {FORMAT!r}, got {data.get('format') if isinstance(data, dict) else data!r}"
-        )
+        got = data.get("format") if isinstance(data, dict) else data
+        hint = " (an older file: calibrate again with `fdi calibrate`)" if got == "fdi-thresholds/1" else ""
+        raise ThresholdsError(f"{p}: format: expected {FORMAT!r}, got {got!r}{hint}")
     try:
         fleet = tuple(str(r) for r in data["robots"])
     except (KeyError, TypeError) as e:
@@ -130,6 +184,13 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
                 bands[r][c] = Band(float(entry["mean"]), float(entry["std"]))
             except (KeyError, TypeError, ValueError) as e:
                 raise ThresholdsError(f"{p}: channels.{r}.{c}: expected {{mean, std}} numbers ({e!r})") from e
+    stale: dict[str, Staleness] = {}
+    for r in fleet:
+        try:
+            entry = data["staleness"][r]
+            stale[r] = Staleness(int(entry["max"]), float(entry["mean_max"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ThresholdsError(f"{p}: staleness.{r}: expected {{max, mean_max}} numbers ({e!r})") from e
     try:
         th = Thresholds(
             scenario=str(data["scenario"]),
@@ -138,6 +199,7 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
             warmup=float(data["warmup"]),
             runs=int(data["runs"]),
             seeds=tuple(int(s) for s in data.get("seeds", [])),
+            staleness=stale,
         )
     except (KeyError, TypeError, ValueError) as e:
         raise ThresholdsError(f"{p}: missing or malformed entry {e}") from e

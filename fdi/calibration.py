@@ -15,10 +15,7 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from multiprocessing.context import BaseContext
 
-import numpy as np
-from numpy.typing import NDArray
-
-from diagnoser.thresholds import Thresholds, calibrate, channel_samples
+from diagnoser.thresholds import RunSamples, Thresholds, calibrate, channel_samples, staleness
 from fdi.scenario import Scenario
 from fdi.sim import simulate
 from fdi.trace import Trace
@@ -26,10 +23,13 @@ from fdi.trace import Trace
 log = logging.getLogger(__name__)
 
 
-def _fault_free_samples(args: tuple[Scenario, int]) -> dict[str, NDArray[np.float64]]:
+def _fault_free_samples(args: tuple[Scenario, int]) -> RunSamples:
     scenario, seed = args
     residuals = simulate(scenario, seed=seed).residuals_in_order()
-    return channel_samples(residuals, scenario.ids, scenario.diagnoser.warmup)
+    d = scenario.diagnoser
+    return channel_samples(residuals, scenario.ids, d.warmup), staleness(
+        residuals, scenario.ids, d.warmup, d.late_window
+    )
 
 
 def _context() -> BaseContext:

@@ -2,8 +2,9 @@
 
 Keys: ``robots``, ``signature_table`` (``{fault_robot: [0|1 per robot]}``, reference
 family, structural), ``innovation_signature_table``, ``isolability``, ``faults``
-(injected ground truth), ``events``, ``alarms``, ``isolated``, ``false_alarms``,
-``detection_delay_s``, plus whatever the caller adds (latency, message counts).
+(injected ground truth), ``events`` and ``alarms`` (in the diagnoser's defined
+order: simulation time, kind, fleet order), ``isolated``, ``false_alarms``,
+``detection_delay_s``, plus whatever the caller adds (latency, timing, counts).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from agents.faults import Fault
+from diagnoser.decision import event_order
 from diagnoser.signatures import SignatureTable
 from protocol.messages import Event
 
@@ -47,8 +49,8 @@ def summarize(
 ) -> dict[str, Any]:
     """Summary of a diagnosed run against its ground truth."""
     faults = tuple(faults)
-    events = [e for e in events if e.kind != "alarm"]
-    alarms = list(alarms)
+    events = event_order((e for e in events if e.kind != "alarm"), table.robots)
+    alarms = event_order(alarms, table.robots)
     false_alarms = [a for a in alarms if not any(_explains(f, a.robot or "", a.t, table) for f in faults)]
     delays: dict[str, float | None] = {}
     for r in table.robots:

@@ -473,7 +473,20 @@ def _diagnoser(dt: _Table) -> DiagnoserSettings:
         calibration_seed=dt.integer("calibration_seed", d.calibration_seed),
         sigma=dt.number("sigma", d.sigma, strict=True),
         silence=dt.number("silence", d.silence, strict=True),
+        lost_after=dt.number("lost_after", d.lost_after, strict=True),
+        late_lag=dt.number("late_lag", d.late_lag, strict=True),
+        late_stale=dt.integer("late_stale", d.late_stale),
+        late_stale_mean=dt.number("late_stale_mean", d.late_stale_mean),
+        late_window=dt.number("late_window", d.late_window, strict=True),
+        late_settle=dt.number("late_settle", d.late_settle),
+        late_settle_max=dt.number("late_settle_max", d.late_settle_max, strict=True),
     )
+    if out.lost_after < out.silence:
+        raise dt.fail("lost_after", f"a time no shorter than silence ({out.silence:g} s)", out.lost_after)
+    if out.late_settle_max < out.late_settle:
+        raise dt.fail(
+            "late_settle_max", f"a time no shorter than late_settle ({out.late_settle:g} s)", out.late_settle_max
+        )
     dt.finish()
     return out
 

@@ -4,44 +4,56 @@ Every robot is a :class:`~agents.robot.RobotCore`; messages travel through
 in-memory links that apply the scenario's impairments in whole steps. A message
 of step ``k`` is usable from step ``k + 1 + ceil(delay / Te)`` on; a robot uses the
 newest usable message of each in-neighbour (sample and hold). The distributed
-lockstep clock reproduces exactly this.
+lockstep clock reproduces exactly this, and the realtime clock too whenever every
+message arrives before the tick that may use it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 
-from agents.inbox import Inbox
+from agents.inbox import Inbox, step_timing
 from agents.robot import RobotCore, StepOutput
 from fdi.scenario import Scenario
 from fdi.trace import Trace
-from protocol.links import DIAGNOSER, LinkModel
+from protocol.links import DIAGNOSER, Link, LinkModel
 from protocol.messages import Residual
 
+#: Builds the link ``src -> dst`` of a run with the given seed.
+LinkFactory = Callable[[Scenario, str, str, int], Link]
 
-def inboxes_for(scenario: Scenario, robot: str, seed: int) -> dict[str, Inbox]:
+
+def scenario_link(scenario: Scenario, src: str, dst: str, seed: int) -> Link:
+    """The scenario's own impairment of ``src -> dst`` (the default :data:`LinkFactory`)."""
+    return LinkModel(scenario.link(src, dst), seed, src, dst)
+
+
+def inboxes_for(scenario: Scenario, robot: str, seed: int, links: LinkFactory = scenario_link) -> dict[str, Inbox]:
     """One inbox per in-neighbour of ``robot``, with that link's impairment."""
-    return {
-        nb: Inbox(LinkModel(scenario.link(nb, robot), seed, nb, robot), scenario.te)
-        for nb in scenario.in_neighbours(robot)
-    }
+    return {nb: Inbox(links(scenario, nb, robot, seed), scenario.te) for nb in scenario.in_neighbours(robot)}
 
 
 def simulate(
     scenario: Scenario,
     seed: int | None = None,
     on_step: Callable[[int, dict[str, StepOutput]], None] | None = None,
+    links: LinkFactory = scenario_link,
 ) -> Trace:
-    """Run the scenario to its end and return every message the robots produced."""
+    """Run the scenario to its end and return every message the robots produced.
+
+    ``links`` replaces the scenario's link model, e.g. to replay the staleness a
+    realtime run measured (``benchmarks/input_age.py``).
+    """
     seed = scenario.seed if seed is None else seed
     cores = {p.id: RobotCore(p, seed) for p in scenario.robot_params()}
-    inboxes = {rid: inboxes_for(scenario, rid, seed) for rid in cores}
+    inboxes = {rid: inboxes_for(scenario, rid, seed, links) for rid in cores}
     trace = Trace.empty(cores)
+    te = scenario.te
     for k in range(scenario.steps):
         outputs: dict[str, StepOutput] = {}
         for rid, core in cores.items():
-            inputs = {nb: m for nb, box in inboxes[rid].items() if (m := box.at(k)) is not None}
-            out = core.step(k, inputs)
+            held = [h for box in inboxes[rid].values() if (h := box.at(k)) is not None]
+            out = core.step(k, {h.msg.robot: h.msg for h in held}, step_timing(k, held, te))
             if out is not None:
                 outputs[rid] = out
         for out in outputs.values():

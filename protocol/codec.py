@@ -204,6 +204,10 @@ _SPECS: Final[dict[str, _Spec]] = {
             ("nis", _float),
             ("measured", _bool),
             ("truth_err", _VEC4),
+            ("age", _int),
+            ("stale", _int),
+            ("age_ms", _float),
+            ("lag_ms", _float),
         ),
         _spec(
             "event",
@@ -224,7 +228,7 @@ _SPECS: Final[dict[str, _Spec]] = {
             ("fault", _json_dict),
         ),
         _spec("summary", Summary, ("fleet", _str), ("data", _json_dict)),
-        _spec("progress", Progress, ("service", _str), ("t", _float), ("k", _int), ("alarms", _int)),
+        _spec("progress", Progress, ("service", _str), ("t", _float), ("k", _int), ("alarms", _int), ("late", _int)),
         _spec("start", Start, ("t0", _float), ("clock", _choice(("realtime", "lockstep")))),
         _spec("report", Report, ("service", _str), ("data", _json_dict)),
     )

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import zlib
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -36,6 +37,12 @@ class LinkSpec:
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
+
+
+class Link(Protocol):
+    """What a receiver needs of a link: each message's extra delay (s) in arrival order, None if lost."""
+
+    def extra_delay(self, t: float) -> float | None: ...
 
 
 class LinkModel:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 Vec2 = tuple[float, float]
 Vec4 = tuple[float, float, float, float]
@@ -50,6 +50,24 @@ class Residual:
     ``innov`` the innovation ``z - C X_prior`` (NaN when no measurement came),
     ``nis`` its normalised square, ``measured`` whether a measurement was used.
     ``truth_err`` is ``X_hat - X`` for evaluation only; the diagnoser never reads it.
+
+    Timing of the step (how fresh its inputs were, how late it ran):
+
+    ``age``
+        steps between this step and the newest neighbour message it used,
+        ``k - k_used``, the largest over its in-neighbours (0 for a robot without
+        any, or before it heard one). The ideal link gives 1.
+    ``stale``
+        steps by which that message is older than its link allowed:
+        ``k - k_used - 1 - d`` with ``d`` the link's emulated delay in steps. Always
+        0 in the simulator and in lockstep on unimpaired links; in realtime it
+        counts what scheduling and transport added.
+    ``age_ms``
+        the same age in milliseconds: measured on the wall clock in realtime
+        (use time minus send time), ``age Te`` in the simulator and lockstep.
+    ``lag_ms``
+        wall-clock milliseconds the step started after its tick (0 in the
+        simulator and lockstep).
     """
 
     robot: str
@@ -60,9 +78,13 @@ class Residual:
     nis: float
     measured: bool
     truth_err: Vec4
+    age: int = 0
+    stale: int = 0
+    age_ms: float = 0.0
+    lag_ms: float = 0.0
 
 
-EventKind = Literal["alarm", "detected", "isolated", "ambiguous", "cleared", "silent"]
+EventKind = Literal["alarm", "detected", "isolated", "ambiguous", "cleared", "silent", "late", "lost", "resumed"]
 CommandAction = Literal["inject", "clear", "stop"]
 
 
@@ -101,12 +123,13 @@ class Summary:
 
 @dataclass(frozen=True, slots=True)
 class Progress:
-    """A service's heartbeat: simulation time ``t``, step ``k`` and alarms raised so far."""
+    """A service's heartbeat: simulation time ``t``, step ``k``, alarms and late ticks so far."""
 
     service: str
     t: float
     k: int
     alarms: int
+    late: int = 0
 
 
 @dataclass(frozen=True, slots=True)

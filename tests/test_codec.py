@@ -47,7 +47,7 @@ json_dicts = st.dictionaries(st.text(max_size=8), json_values, max_size=5)
 messages: st.SearchStrategy[Message] = st.one_of(
     st.builds(Truth, names, ints, floats, vec4, vec2),
     st.builds(State, names, ints, floats, vec4, vec2),
-    st.builds(Residual, names, ints, floats, vec4, vec2, floats, st.booleans(), vec4),
+    st.builds(Residual, names, ints, floats, vec4, vec2, floats, st.booleans(), vec4, ints, ints, floats, floats),
     st.builds(
         Event,
         st.sampled_from(get_args(EventKind)),
@@ -60,13 +60,13 @@ messages: st.SearchStrategy[Message] = st.one_of(
     ),
     st.builds(Command, names, st.sampled_from(get_args(CommandAction)), json_dicts),
     st.builds(Summary, names, json_dicts),
-    st.builds(Progress, names, floats, ints, ints),
+    st.builds(Progress, names, floats, ints, ints, ints),
 )
 
 EXAMPLES: list[Message] = [
     Truth("m", 3, 0.03, (0.1, 0.2, 0.3, 0.5), (0.0, 1.0)),
     State("s1", 4, 0.04, (0.1, 0.2, 0.3, 0.5), (0.0, 1.0)),
-    Residual("s2", 5, 0.05, (0.1, -0.2, 0.3, 0.0), (math.nan, math.nan), 0.0, False, (0.0, 0.0, 0.0, 0.0)),
+    Residual("s2", 5, 0.05, (0.1, -0.2, 0.3, 0.0), (math.nan, math.nan), 0.0, False, (0.0,) * 4, 3, 2, 31.5, 4.25),
     Event("isolated", 15.2, "m", ("m",), (1, 0, 1), "ref_x", 1712.5),
     Command("m", "inject", {"kind": "offset", "target": "x", "magnitude": 0.5, "start": 15.0}),
     Summary("f1", {"detected": True, "delay": 0.31, "events": [{"kind": "alarm", "t": 15.1}]}),
@@ -149,12 +149,12 @@ def test_encode_rejects_what_decode_would_reject() -> None:
 
 
 def test_wrong_version_is_rejected() -> None:
-    with pytest.raises(ProtocolError, match=r"schema version 2 is not 1"):
-        decode(_raw(v=2))
-    with pytest.raises(ProtocolError, match=r"schema version True is not 1"):
+    with pytest.raises(ProtocolError, match=r"schema version 1 is not 2"):
+        decode(_raw(v=1))  # the version before the Residual carried its timing
+    with pytest.raises(ProtocolError, match=r"schema version True is not 2"):
         decode(_raw(v=True))
-    with pytest.raises(ProtocolError, match=r"schema version 1.0 is not 1"):
-        decode(_raw(v=1.0))
+    with pytest.raises(ProtocolError, match=r"schema version 2.0 is not 2"):
+        decode(_raw(v=2.0))
 
 
 def test_unknown_type_is_rejected() -> None:
@@ -213,6 +213,10 @@ GOOD_BODIES: dict[str, dict[str, Any]] = {
         "nis": 0.0,
         "measured": True,
         "truth_err": [0.0] * 4,
+        "age": 1,
+        "stale": 0,
+        "age_ms": 10.0,
+        "lag_ms": 0.0,
     },
     "event": {
         "kind": "alarm",
@@ -225,7 +229,7 @@ GOOD_BODIES: dict[str, dict[str, Any]] = {
     },
     "command": {"robot": "m", "action": "inject", "fault": {}},
     "summary": {"fleet": "f", "data": {}},
-    "progress": {"service": "diagnoser", "t": 1.0, "k": 100, "alarms": 0},
+    "progress": {"service": "diagnoser", "t": 1.0, "k": 100, "alarms": 0, "late": 0},
 }
 
 
@@ -247,6 +251,8 @@ GOOD_BODIES: dict[str, dict[str, Any]] = {
         ("residual", "measured", 1, "field 'measured': expected a bool, got int"),
         ("residual", "nis", [1.0], "field 'nis': expected a float"),
         ("residual", "innov", [1.0, 2.0, 3.0], "field 'innov': expected an array of 2 floats"),
+        ("residual", "age", 1.0, "field 'age': expected an int, got float"),
+        ("residual", "lag_ms", "0", "field 'lag_ms': expected a float, got str"),
         ("event", "kind", "panic", "field 'kind': expected one of 'alarm'"),
         ("event", "candidates", ["m", 1], "field 'candidates': expected an array of strings"),
         ("event", "signature", [1, 0.5], "field 'signature': expected an array of ints"),

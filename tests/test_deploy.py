@@ -246,7 +246,7 @@ def test_process_that_fails_to_start_gives_a_clear_error(tmp_path: Path) -> None
     bad = tmp_path / "other-fleet.json"
     bad.write_text(
         json.dumps(
-            {"format": "fdi-thresholds/1", "scenario": "x", "robots": ["a"], "warmup": 5, "runs": 1, "channels": {}}
+            {"format": "fdi-thresholds/2", "scenario": "x", "robots": ["a"], "warmup": 5, "runs": 1, "channels": {}}
         )
     )
     runs = tmp_path / "runs"
@@ -315,8 +315,20 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
             session.put(keys.command(state["fleet"], "s1"), b"\x81\xa1v\x07")
             bad = fdi("inject", "s1", "--kind", "offset", "--runs-dir", str(runs), check=False)
             assert bad.returncode == 2 and "magnitude: required key is missing" in bad.stderr
+            # Timed after the warmup (5 s): a fault during the warmup would be judged only from its aftermath.
             msg = fdi(
-                "inject", "s1", "--kind", "offset", "--target", "x", "--magnitude", "0.5", "--runs-dir", str(runs)
+                "inject",
+                "s1",
+                "--kind",
+                "offset",
+                "--target",
+                "x",
+                "--magnitude",
+                "0.5",
+                "--start",
+                "6",
+                "--runs-dir",
+                str(runs),
             ).stdout
             assert "sent inject" in msg
             assert decided.wait(40), [e.kind for e in seen]
@@ -364,11 +376,15 @@ def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_t
         PAPER.read_text().split("[[faults]]")[0] + '[[faults]]\nrobot = "s1"\nkind = "crash"\nstart = 15.0\n'
     )
     out, _ = up_json(tmp_path / "runs", paper_thresholds_file, scenario=crash)
-    assert [(e["kind"], e.get("robot")) for e in out["events"]][:3] == [
+    events = [(e["kind"], e.get("robot")) for e in out["events"]]
+    # In the defined order: s2's inputs go stale (late), s1 is silent, then lost and blamed.
+    assert [ev for ev in events if ev[0] != "late"][:4] == [
         ("silent", "s1"),
+        ("lost", "s1"),
         ("detected", "s1"),
         ("isolated", "s1"),
     ]
+    assert ("late", "s2") in events and not any(a["robot"] == "s2" for a in out["alarms"])
     assert out["crashed"] == ["s1"]
     assert out["services"]["s1"]["exit_code"] == 70
     assert all(s["exit_code"] == 0 for name, s in out["services"].items() if name != "s1")

@@ -160,15 +160,46 @@ def test_cleared_after_quiet_period() -> None:
     assert events == ["detected", "isolated", "cleared"]
 
 
-def test_silent_robot_is_declared_and_counts_as_fired() -> None:
-    stream = [m for m in fleet_stream(300, {}) if not (m.robot == "s1" and m.k >= 100)]
-    # s1 stops talking; s2's reference drifts (it holds a frozen neighbour).
-    stream = [replace(m, ref=(5.0, 0, 0, 0)) if m.robot == "s2" and m.k >= 130 else m for m in stream]
-    d = diagnose(stream, silence=0.2)
-    silent = [e for e in d.events if e.kind == "silent"]
-    assert [e.robot for e in silent] == ["s1"]
-    iso = next(e for e in d.events if e.kind in ("isolated", "ambiguous"))
-    assert (iso.kind, iso.robot) == ("isolated", "s1")
+def crashed_s1(n: int = 300, stop: int = 100) -> list[Residual]:
+    """s1 stops talking at step ``stop``; s2 holds its last message (staler every step) and drifts off."""
+    out = []
+    for m in fleet_stream(n, {}):
+        if m.robot == "s1" and m.k >= stop:
+            continue
+        if m.robot == "s2" and m.k >= stop:
+            m = replace(m, stale=m.k - stop + 1, ref=(5.0, 0, 0, 0) if m.k >= stop + 30 else m.ref)
+        out.append(m)
+    return out
+
+
+def test_a_lost_robot_is_isolated_and_its_stale_follower_is_not_blamed() -> None:
+    d = diagnose(crashed_s1(), silence=0.2, lost_after=0.6)
+    kinds = [(e.kind, e.robot, e.t) for e in d.ordered_events() if e.kind != "alarm"]
+    # s2 is late (stale inputs) long before its drift; s1 is silent, then lost: s1 is blamed.
+    assert [(k, r) for k, r, _ in kinds[:5]] == [
+        ("late", "s2"),
+        ("silent", "s1"),
+        ("lost", "s1"),
+        ("detected", "s1"),
+        ("isolated", "s1"),
+    ]
+    assert kinds[1][2] == pytest.approx(0.99 + 0.2) and kinds[2][2] == pytest.approx(0.99 + 0.6)
+    assert not any(a.robot == "s2" for a in d.alarm_onsets)
+
+
+def test_a_robot_silent_for_less_than_lost_after_is_never_blamed() -> None:
+    # s1 is stopped from step 100 to 205 (SIGSTOP), then runs the steps it owes back to back:
+    # its backlog arrives in one burst, in its own order, once the others have reached step 205.
+    stream = fleet_stream(400, {})
+    burst = [m for m in stream if m.robot == "s1" and 100 <= m.k <= 205]
+    others = [m for m in stream if m not in burst]
+    others = [replace(m, stale=m.k - 99) if m.robot == "s2" and 100 <= m.k <= 205 else m for m in others]
+    cut = next(i for i, m in enumerate(others) if m.k == 206)
+    d = diagnose(others[:cut] + burst + others[cut:], silence=0.2, lost_after=1.5, late_settle=0.1)
+    kinds = [(e.kind, e.robot) for e in d.ordered_events()]
+    assert kinds == [("late", "s2"), ("silent", "s1"), ("resumed", "s1"), ("resumed", "s2")]
+    # The backlog came after the evaluation had passed it: dropped and counted, never judged.
+    assert d.dropped()["s1"] == len(burst)
 
 
 def test_thresholds_round_trip_and_fleet_check(tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -182,7 +213,10 @@ def test_thresholds_round_trip_and_fleet_check(tmp_path) -> None:  # type: ignor
     ):
         load(p, ("a",))
     p.write_text("{}")
-    with pytest.raises(ThresholdsError, match="format: expected 'fdi-thresholds/1'"):
+    with pytest.raises(ThresholdsError, match="format: expected 'fdi-thresholds/2'"):
+        load(p)
+    p.write_text('{"format": "fdi-thresholds/1"}')
+    with pytest.raises(ThresholdsError, match="an older file: calibrate again"):
         load(p)
 
 

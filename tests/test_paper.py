@@ -90,8 +90,22 @@ def test_a_silent_robot_is_isolated(
     paper: Scenario, paper_thresholds: Thresholds, robot: str, kind: str, end: float | None
 ) -> None:
     out = _run((process_fault(paper, robot, kind, end), paper_thresholds, 1))
-    kinds = [(e["kind"], e.get("robot")) for e in out["events"]]
-    assert kinds[:3] == [("silent", robot), ("detected", robot), ("isolated", robot)]
-    # Silence is declared `silence` (0.5 s) after the robot's last residual.
-    assert out["events"][0]["t"] == pytest.approx(15.0 + paper.diagnoser.silence, abs=0.02)
+    events = out["events"]
+    decided = [(e["kind"], e.get("robot")) for e in events if e["kind"] in ("detected", "isolated", "ambiguous")]
+    assert decided[:2] == [("detected", robot), ("isolated", robot)]
+    # Silence is declared `silence` (0.5 s) after the robot's last residual, before anything is blamed.
+    silent = next(e for e in events if e["kind"] == "silent")
+    assert silent["robot"] == robot
+    assert silent["t"] == pytest.approx(15.0 + paper.diagnoser.silence, abs=0.02)
+    assert events.index(silent) < next(i for i, e in enumerate(events) if e["kind"] == "detected")
+    # Its follower holds stale inputs: a timing condition, never an alarm of its own.
+    follower = {"m": "s1", "s1": "s2"}[robot]
+    assert ("late", follower) in [(e["kind"], e.get("robot")) for e in events]
+    assert not any(a["robot"] == follower for a in out["alarms"])
+    lost = [e for e in events if e["kind"] == "lost"]
+    if kind == "crash":  # silent for good: lost `lost_after` after its last residual, and blamed for it
+        assert [e["robot"] for e in lost] == [robot]
+        assert lost[0]["t"] == pytest.approx(15.0 + paper.diagnoser.lost_after, abs=0.02)
+    else:  # back after 1 s: never lost, blamed because its body stood still for that second
+        assert lost == [] and ("resumed", robot) in [(e["kind"], e.get("robot")) for e in events]
     assert out["false_alarms"] == []
