@@ -15,6 +15,15 @@ own future.
     were causal for it, and measures how late each one started (``lag_ms``) and
     how stale its inputs were (``age``, ``stale``, ``age_ms``). A tick that starts
     more than one period late counts as a late tick (:class:`~protocol.stats.TickStats`).
+
+    A step waits for an in-neighbour's message of step ``k - 1`` while that
+    neighbour is still talking: up to :data:`INPUT_WAIT` after the step began or
+    after the neighbour's last message, whichever is later. A fleet that was
+    frozen together (this machine's hypervisor stops every process for up to
+    0.2 s about once a second) therefore catches up with fresh inputs and computes
+    exactly what the simulator computes; only a neighbour that has stopped
+    talking costs one wait, and is then held (sample and hold) until it speaks
+    again, its staleness counted.
 ``lockstep``
     step ``k`` runs once every in-neighbour's message of step ``k - 1`` has
     arrived; impairments are applied in whole steps exactly as in ``fdi sim``.
@@ -53,6 +62,9 @@ CRASH_EXIT = 70
 #: How long a lockstep step waits for a neighbour before the run is declared stuck.
 LOCKSTEP_TIMEOUT_S = 20.0
 
+#: Wall-clock seconds a realtime step waits for a neighbour that is still talking (see the module notes).
+INPUT_WAIT = 0.25
+
 
 @dataclass(slots=True)
 class _Edge:
@@ -61,6 +73,8 @@ class _Edge:
     inbox: Inbox
     latency: LatencyStats = field(default_factory=LatencyStats)
     received: int = 0
+    last_arrival: float = 0.0
+    quiet: bool = False  # a step gave up waiting for it; no more waits until it speaks again
 
 
 class Agent:
@@ -117,6 +131,8 @@ class Agent:
         edge = self.edges[msg.robot]
         with self.cond:
             edge.received += 1
+            edge.last_arrival = arrived
+            edge.quiet = False
             extra = edge.inbox.offer(msg, env.send_time)
             if extra is not None:
                 edge.latency.add(arrived - env.send_time, extra)
@@ -186,7 +202,20 @@ class Agent:
                     self.cond.wait(min(left, 0.5))
                 if self.stop.is_set():
                     return None
+            else:
+                self._await_talking(k)
             return [h for e in self.edges.values() if (h := e.inbox.at(k)) is not None]
+
+    def _await_talking(self, k: int) -> None:
+        """Realtime: wait for each in-neighbour's step ``k - 1`` while it is still talking (lock held)."""
+        began = time.time()
+        for e in self.edges.values():
+            while e.inbox.newest_k < k - 1 and not e.quiet and not self.stop.is_set():
+                left = max(began, e.last_arrival) + INPUT_WAIT - time.time()
+                if left <= 0.0:
+                    e.quiet = True
+                    break
+                self.cond.wait(left)
 
     def _wait_tick(self, k: int) -> float | None:
         """Sleep until step ``k`` is due (realtime); return how late it starts (s), None on stop."""

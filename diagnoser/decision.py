@@ -21,11 +21,16 @@ has been quiet, and no timing condition active, for ``clear_after`` seconds.
     a sample whose step started more than ``late_lag`` s after its tick, or whose
     inputs were staler than calibration saw by more than ``late_stale`` steps (or
     by ``late_stale_mean`` on average over ``late_window`` s). Stale inputs move a
-    robot's real body, and everything downstream follows it, so the robot and
-    every robot reachable from it are not judged until the condition has ended
-    and their reference residuals have settled (under ``cusum_nu`` sigma for
-    ``late_settle`` s, or at the latest ``late_settle_max`` s after); their
-    detectors then start afresh, and a ``resumed`` event ends the condition.
+    robot's real body, and everything downstream follows it, so the *reference*
+    residuals of the robot and of every robot reachable from it are not judged
+    until the condition has ended and they have settled (under ``cusum_nu`` sigma
+    for ``late_settle`` s, or at the latest ``late_settle_max`` s after); their
+    reference statistics then start afresh, and a ``resumed`` event ends the
+    condition. The innovations stay judged: they compare a robot's own
+    measurement with its own prediction from its own commanded input, which its
+    filter knows, so stale neighbour data cannot move them, and a sensor fault
+    during a timing condition is still found. In the decision the masked
+    reference bits are unknown.
 ``silent``
     a robot whose residuals lag the fleet's by ``silence`` s leaves the watermark
     (the others are judged without waiting for it). Its samples that come after
@@ -86,6 +91,7 @@ class _Stream:
     silent: bool = False
     epoch: int = 0  # counts silences, so a timer of an earlier one never acts on a later one
     dropped: int = 0
+    first_t: float | None = None
     recent_stale: deque[tuple[float, int]] = field(default_factory=deque)
     stale_sum: int = 0
     quiet_since: float | None = None  # reference residuals under cusum_nu since this time
@@ -261,10 +267,11 @@ class Diagnoser:
     # ---------------------------------------------------------------- evaluation
 
     def _evaluate(self, msg: Residual, new: list[Event]) -> None:
+        mean_stale = self._stale_mean(msg)
         if msg.t < self.settings.warmup:
             return
         r = msg.robot
-        self._track_lateness(msg, new)
+        self._track_lateness(msg, mean_stale, new)
         detector = self._detectors[r]
         stream = self._streams[r]
         if detector.reference_z(msg) < self.settings.cusum_nu:
@@ -272,36 +279,40 @@ class Diagnoser:
                 stream.quiet_since = msg.t
         else:
             stream.quiet_since = None
-        if self._masked(r):
-            self._alarming[r].clear()
-        else:
-            alarming = self._alarming[r]
-            for st in detector.update(msg):
-                if st.alarm and st.channel not in alarming:
-                    alarming.add(st.channel)
-                    self._fire(new, r, st.channel, msg.t)
-                elif not st.alarm:
-                    alarming.discard(st.channel)
+        judge_reference = not self._masked(r)
+        alarming = self._alarming[r]
+        if not judge_reference:
+            alarming.difference_update([c for c in alarming if family(c) == "reference"])
+        for st in detector.update(msg, reference=judge_reference):
+            if st.alarm and st.channel not in alarming:
+                alarming.add(st.channel)
+                self._fire(new, r, st.channel, msg.t)
+            elif not st.alarm:
+                alarming.discard(st.channel)
         self._release_settled(msg.t, new)
         self._tick(msg.t, new)
 
-    def _track_lateness(self, msg: Residual, new: list[Event]) -> None:
-        """Open, extend or end the timing condition of ``msg``'s robot from its own sample."""
-        s = self.settings
+    def _stale_mean(self, msg: Residual) -> float:
+        """Mean staleness of the robot's last ``late_window`` seconds (0 until it has a full window)."""
+        window = self.settings.late_window
         stream = self._streams[msg.robot]
+        if stream.first_t is None:
+            stream.first_t = msg.t
         recent = stream.recent_stale
         recent.append((msg.t, msg.stale))
         stream.stale_sum += msg.stale
-        while recent[0][0] <= msg.t - s.late_window:
+        while recent[0][0] <= msg.t - window:
             stream.stale_sum -= recent.popleft()[1]
+        return stream.stale_sum / len(recent) if msg.t - stream.first_t >= window else 0.0
+
+    def _track_lateness(self, msg: Residual, mean_stale: float, new: list[Event]) -> None:
+        """Open, extend or end the timing condition of ``msg``'s robot from its own sample."""
+        s = self.settings
         calibrated = self.thresholds.stale(msg.robot)
         reason = None
         if msg.lag_ms > s.late_lag * 1e3:
             reason = "lag"
-        elif (
-            msg.stale > calibrated.max + s.late_stale
-            or stream.stale_sum / len(recent) > calibrated.mean_max + s.late_stale_mean
-        ):
+        elif msg.stale > calibrated.max + s.late_stale or mean_stale > calibrated.mean_max + s.late_stale_mean:
             reason = "stale"
         late = self._late.get(msg.robot)
         if reason is not None:
@@ -310,7 +321,7 @@ class Diagnoser:
                 self._emit(new, Event("late", msg.t, robot=msg.robot, channel=reason))
                 ep = self._episode
                 if ep is not None and not ep.decided:
-                    ep.unknown |= {self._index[m] for m in self._reach[msg.robot]}
+                    ep.unknown |= {self._index[m] for m in self._reach[msg.robot]}  # reference bits
             else:
                 late.ended = None
         elif late is not None and late.ended is None:
@@ -334,7 +345,7 @@ class Diagnoser:
                 self._emit(new, Event("resumed", t, robot=source, channel="late"))
                 for m in late.masked:
                     if not self._masked(m):
-                        self._detectors[m].reset()
+                        self._detectors[m].reset_reference()
 
     def _fire(self, new: list[Event], robot: str, channel: str, t: float) -> None:
         onset = Event("alarm", t, robot=robot, channel=channel)

@@ -62,26 +62,30 @@ class RobotDetector:
         self._nis_limit = chi2.quantile(1.0 - settings.nis_alpha, 2 * settings.nis_window)
         self._missing = 0
 
-    def reset(self) -> None:
-        """Forget every accumulated statistic (after a stretch of samples that were not judged)."""
-        self._run = dict.fromkeys(REFERENCE + INNOVATION, 0)
-        self._cusum = dict.fromkeys(REFERENCE, 0.0)
-        self._cusum_alarm = dict.fromkeys(REFERENCE, False)
-        self._nis.clear()
-        self._missing = 0
+    def reset_reference(self) -> None:
+        """Forget what the reference channels accumulated (after a stretch they were not judged)."""
+        for c in REFERENCE:
+            self._run[c] = 0
+            self._cusum[c] = 0.0
+            self._cusum_alarm[c] = False
 
     def reference_z(self, msg: Residual) -> float:
         """The largest ``|r - mean| / std`` over the reference channels of one sample."""
         vals = values(msg)
         return max(abs(vals[c] - self.bands[c].mean) / self.bands[c].std for c in REFERENCE)
 
-    def update(self, msg: Residual) -> list[ChannelState]:
-        """Evaluate one sample; return the state of every channel."""
+    def update(self, msg: Residual, reference: bool = True) -> list[ChannelState]:
+        """Evaluate one sample; return the state of every channel judged.
+
+        With ``reference=False`` the reference channels are neither judged nor
+        accumulated (their inputs were stale); the innovation channels are.
+        """
         vals = values(msg)
         s = self.settings
         out: list[ChannelState] = []
+        refs = REFERENCE if reference else ()
         if self.kind == "cusum":
-            for c in REFERENCE:
+            for c in refs:
                 z = abs(vals[c] - self.bands[c].mean) / self.bands[c].std
                 g = min(self._cusum[c] + z - s.cusum_nu, 2.0 * s.cusum_h)
                 g = max(0.0, g)
@@ -92,7 +96,7 @@ class RobotDetector:
                 out.append(ChannelState(c, alarm, g))
             out.append(self._nis_test(msg))
             return out
-        for c in (*REFERENCE, *INNOVATION):
+        for c in (*refs, *INNOVATION):
             v = vals[c]
             beyond = math.isfinite(v) and abs(v - self.bands[c].mean) > s.sigma * self.bands[c].std
             self._run[c] = self._run[c] + 1 if beyond else 0

@@ -36,7 +36,8 @@ class DiagnoserSettings:
     lost_after : seconds after its last residual that a silent robot is declared
         ``lost``; a lost robot is a fault of that robot and goes to the decision.
     late_lag : wall-clock seconds a robot's step may start after its tick before
-        the robot is ``late`` (``lag``).
+        the robot is ``late`` (``lag``). A late step with fresh inputs computes what
+        the simulator computes, so this only marks a fleet that no longer keeps real time.
     late_stale : steps a sample's inputs may be staler than calibration saw before
         the robot is ``late`` (``stale``).
     late_stale_mean : the same for the mean staleness over ``late_window`` seconds
@@ -63,7 +64,7 @@ class DiagnoserSettings:
     sigma: float = 3.0
     silence: float = 0.5
     lost_after: float = 2.0
-    late_lag: float = 0.1
+    late_lag: float = 1.0
     late_stale: int = 10
     late_stale_mean: float = 1.5
     late_window: float = 1.0

@@ -85,12 +85,12 @@ class SignatureTable:
     def match(self, reference: Signature, innovation: Signature, unknown: frozenset[int] = frozenset()) -> Match:
         """Exact match -> isolated; otherwise the robots of the nearest signatures.
 
-        ``unknown`` holds the indices of robots whose residuals were not judged
-        (a timing condition): both of their bits match anything.
+        ``unknown`` holds the indices of robots whose reference residuals were not
+        judged (a timing condition): their reference bits match anything.
         """
         fired = reference + innovation
         n = len(self.robots)
-        known = [i % n not in unknown for i in range(2 * n)]
+        known = [i >= n or i not in unknown for i in range(2 * n)]
         scored = [
             (sum(a != b for a, b, ok in zip(h.pattern, fired, known, strict=True) if ok), h) for h in self.hypotheses()
         ]

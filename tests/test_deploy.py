@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -20,11 +21,13 @@ import numpy as np
 import pytest
 
 from deploy.processes import group_alive, pid_alive, wait_pid_exit
+from diagnoser import thresholds as th
 from fdi.sim import simulate
 from recorder.mcap_io import has_footer
 from recorder.reader import read_recording
 
 from .conftest import PAPER, ROOT
+from .test_paper import _run as sim_summary
 
 pytestmark = pytest.mark.multiprocess
 
@@ -80,12 +83,43 @@ def up_json(runs: Path, thresholds: Path, *extra: str, scenario: Path = PAPER) -
     return json.loads(proc.stdout), run_dir
 
 
+def offline(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in e.items() if k != "wall"} for e in events]  # wall clock: distributed only
+
+
+def assert_realtime_equals_the_simulator(out: dict[str, Any], run_dir: Path, thresholds: Path) -> None:
+    """What the timing model guarantees: until a robot holds a stale input, realtime is the simulator.
+
+    Every robot computes step k from its neighbours' messages of step k - 1 (it waits for them
+    while they are talking), so its residuals are bitwise those of ``fdi sim`` with the same seed;
+    a robot that had to hold an older message says so (``stale``) in every residual it sent.
+    """
+    rec = read_recording(run_dir / "recording.mcap")
+    sim = simulate(rec.scenario)
+    stale = [m.k for rt in rec.trace.robots.values() for m in rt.residual if m.stale > 0]
+    upto = min(stale, default=rec.scenario.steps)
+    for robot in rec.scenario.ids:
+        a, b = rec.trace.robots[robot], sim.robots[robot]
+        np.testing.assert_array_equal(a.x()[:upto], b.x()[:upto])
+        np.testing.assert_array_equal(a.ref()[:upto], b.ref()[:upto])
+        assert out["timing"][robot]["ticks"] == rec.scenario.steps
+        assert out["timing"][robot]["stale_ticks"] == sum(m.stale > 0 for m in a.residual)
+    if not stale:  # the whole run was the simulator's: so is its diagnosis
+        expected = sim_summary((rec.scenario, th.load(thresholds), rec.scenario.seed))
+        assert offline(out["events"]) == expected["events"]
+        assert offline(out["alarms"]) == expected["alarms"]
+
+
 @pytest.mark.parametrize("faulty", ["m", "s1", "s2"])
 def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Path, faulty: str) -> None:
     extra = ("--fault-on", faulty) if faulty != "m" else ()
     out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, *extra)
+    assert_realtime_equals_the_simulator(out, run_dir, paper_thresholds_file)
     assert out["isolated"] == [faulty], out["events"]
     assert out["false_alarms"] == []
+    # Every robot reports how late its ticks ran.
+    for robot in ("m", "s1", "s2"):
+        assert {"ticks", "late_ticks", "lag_ms_p50", "lag_ms_p99", "lag_ms_max"} <= set(out["timing"][robot])
     # The same schema as `fdi sim --json`, plus latency and counts.
     for key in ("robots", "signature_table", "faults", "events", "isolated", "false_alarms", "detection_delay_s"):
         assert key in out
@@ -168,9 +202,6 @@ def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds
         fdi("sim", str(scenario), "--seed", "3", "--json", "--thresholds", str(paper_thresholds_file)).stdout
     )
     assert out["diagnoser_received"]["s2"] == 3000 and out["latency_ms"]["s2->diagnoser"]["lost"] > 200
-
-    def offline(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        return [{k: v for k, v in e.items() if k != "wall"} for e in events]  # wall clock: distributed only
 
     assert offline(out["events"]) == sim_out["events"]
     assert offline(out["alarms"]) == sim_out["alarms"]
@@ -389,3 +420,69 @@ def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_t
     assert out["services"]["s1"]["exit_code"] == 70
     assert all(s["exit_code"] == 0 for name, s in out["services"].items() if name != "s1")
     assert out["messages"]["s1"]["residual"] == 1500
+
+
+def test_a_robot_stopped_for_a_second_is_late_and_not_blamed(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    import zenoh
+
+    from protocol import keys
+    from protocol.codec import decode
+    from protocol.messages import Progress
+    from protocol.transport import client_config, open_session
+
+    short = tmp_path / "short.toml"
+    short.write_text(PAPER.read_text().split("[[faults]]")[0].replace("duration = 30.0", "duration = 16.0"))
+    runs = tmp_path / "runs"
+    argv = ["up", str(short), "--json", "--speed", "1", "--runs-dir", str(runs)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fdi.cli", *argv, "--thresholds", str(paper_thresholds_file), "--no-plots"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    s1_pid = None
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:  # readiness: the supervisor's own announcement
+            if "processes ready" in line:
+                break
+        else:
+            pytest.fail("fdi up never became ready")
+        state = json.loads(((runs / "latest").resolve() / "state.json").read_text())
+        s1_pid = next(s["pid"] for s in state["services"] if s["name"] == "s1")
+        reached = threading.Event()
+
+        def on_progress(sample: zenoh.Sample) -> None:
+            msg = decode(sample.payload.to_bytes()).msg
+            if isinstance(msg, Progress) and msg.service == "s1" and msg.t >= 7.0:
+                reached.set()
+
+        with open_session(client_config(state["router"])) as session:
+            sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
+            assert reached.wait(60), "s1 never reached t = 7 s"
+            sub.undeclare()
+        os.kill(s1_pid, signal.SIGSTOP)
+        time.sleep(1.0)  # the experiment itself: s1's process is stopped for one second
+        os.kill(s1_pid, signal.SIGCONT)
+        stdout, _ = proc.communicate(timeout=120)
+    finally:
+        if s1_pid is not None and pid_alive(s1_pid):
+            os.kill(s1_pid, signal.SIGCONT)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0
+    out = json.loads(stdout)
+    kinds = [(e["kind"], e.get("robot")) for e in out["events"]]
+    # Timing conditions, reported as such: s1 fell silent, s2 held s1's stale state meanwhile.
+    assert ("silent", "s1") in kinds and ("resumed", "s1") in kinds, kinds
+    assert ("late", "s2") in kinds, kinds
+    # Nobody is blamed: no alarm, no detection, no false alarm.
+    assert out["alarms"] == [] and out["false_alarms"] == [] and out["isolated"] == []
+    assert not any(k in ("detected", "isolated", "ambiguous", "lost") for k, _ in kinds)
+    assert out["timing"]["s1"]["lag_ms_max"] >= 900.0
+    assert out["timing"]["s1"]["ticks"] == 1600 and out["complete"] is True
+    (run_dir,) = run_dirs(runs)
+    assert_all_gone(run_dir)

@@ -1,0 +1,224 @@
+"""The timing model: a causal inbox, measured staleness, and timing conditions in the diagnoser."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.inbox import Inbox, step_timing
+from diagnoser.decision import EVENT_KINDS, Diagnoser, event_order
+from diagnoser.signatures import SignatureTable
+from diagnoser.thresholds import Staleness, Thresholds, staleness
+from fdi.scenario import Scenario
+from fdi.sim import simulate
+from protocol.links import LinkSpec
+from protocol.messages import Event, Truth
+
+from .test_diagnoser import CHAIN, IDS, fleet_stream, unit_thresholds
+from .test_diagnoser import settings as diag_settings
+
+TE = 0.01
+
+
+def truth(k: int) -> Truth:
+    return Truth("m", k, k * TE, (float(k), 0.0, 0.0, 0.5), (0.0, 0.0))
+
+
+class FixedDelay:
+    """A link that delays every message by ``steps`` steps and loses those in ``lost``."""
+
+    def __init__(self, steps: int = 0, lost: frozenset[int] = frozenset()) -> None:
+        self.steps = steps
+        self.lost = lost
+
+    def extra_delay(self, t: float) -> float | None:
+        return None if round(t / TE) in self.lost else self.steps * TE
+
+
+def test_a_late_robot_never_sees_its_own_future() -> None:
+    # The neighbour is 100 steps ahead (everything arrived); the robot catches up from step 10.
+    box = Inbox(FixedDelay(), TE)
+    for k in range(100):
+        box.offer(truth(k), sent=float(k))
+    for k in range(10, 60):
+        held = box.at(k)
+        assert held is not None and held.msg.k == k - 1
+        assert step_timing(k, [held], TE).stale == 0
+
+
+def test_link_delay_and_loss_give_age_and_staleness() -> None:
+    box = Inbox(FixedDelay(steps=3, lost=frozenset({20})), TE)
+    for k in range(40):
+        box.offer(truth(k))
+    # Delay 3: at step 30 the newest usable is step 26 (age 4, as the link allows: stale 0).
+    h30 = box.at(30)
+    assert h30 is not None and (h30.msg.k, step_timing(30, [h30], TE).age) == (26, 4)
+    assert step_timing(30, [h30], TE).stale == 0
+    # Step 20 was lost: at step 24 the robot still holds step 19, one step staler than the link allows.
+    box2 = Inbox(FixedDelay(steps=3, lost=frozenset({20})), TE)
+    for k in range(40):
+        box2.offer(truth(k))
+    h24 = box2.at(24)
+    assert h24 is not None and h24.msg.k == 19
+    timing = step_timing(24, [h24], TE)
+    assert (timing.age, timing.stale, timing.age_ms) == (5, 1, pytest.approx(50.0))
+
+
+def test_a_message_that_has_not_arrived_is_held_and_counted_stale() -> None:
+    box = Inbox(FixedDelay(), TE)
+    for k in range(10):
+        box.offer(truth(k))
+    held = box.at(15)  # steps 10-14 have not arrived yet
+    assert held is not None and held.msg.k == 9
+    assert step_timing(15, [held], TE).stale == 5
+    for k in range(10, 15):
+        box.offer(truth(k))
+    later = box.at(15)
+    assert later is not None and later.msg.k == 14
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    delays=st.lists(st.integers(0, 6), min_size=30, max_size=30),
+    arrived=st.integers(0, 30),
+    k=st.integers(0, 40),
+)
+def test_inbox_is_causal_for_any_jitter(delays: list[int], arrived: int, k: int) -> None:
+    class Jitter:
+        def extra_delay(self, t: float) -> float:
+            return delays[round(t / TE)] * TE
+
+    box = Inbox(Jitter(), TE)
+    for j in range(arrived):
+        box.offer(truth(j))
+    held = box.at(k)
+    usable = [j for j in range(arrived) if j + 1 + delays[j] <= k]
+    if not usable:
+        assert held is None
+    else:
+        assert held is not None and held.msg.k == max(usable) <= k - 1
+
+
+def test_simulator_residuals_carry_the_step_clock_timing(paper: Scenario) -> None:
+    short = replace(paper.without_faults(), duration=1.0).with_link(LinkSpec("m", "s1", delay=0.03))
+    trace = simulate(short)
+    s1 = trace.robots["s1"].residual
+    assert {m.age for m in s1[5:]} == {4} and {m.stale for m in s1} == {0}
+    assert s1[10].age_ms == pytest.approx(40.0) and s1[10].lag_ms == 0.0
+    m = trace.robots["m"].residual
+    assert {r.age for r in m} == {0}  # no in-neighbours
+
+
+def test_calibration_records_the_staleness_of_lossy_links(paper: Scenario) -> None:
+    lossy = replace(paper.without_faults(), duration=8.0).with_link(LinkSpec("m", "s1", loss=0.3))
+    got = staleness(simulate(lossy).residuals_in_order(), lossy.ids, 5.0, 1.0)
+    assert got["m"] == Staleness() and got["s2"] == Staleness()
+    assert got["s1"].max >= 2 and 0.2 < got["s1"].mean_max < 1.5
+
+
+# --------------------------------------------------------------------------- the diagnoser
+
+
+def diagnoser(th: Thresholds | None = None, **kw: object) -> Diagnoser:
+    return Diagnoser(SignatureTable.from_adjacency(IDS, CHAIN), th or unit_thresholds(), diag_settings(**kw))
+
+
+def run(d: Diagnoser, msgs: list) -> Diagnoser:  # type: ignore[type-arg]
+    for m in msgs:
+        d.push(m)
+    d.finish()
+    return d
+
+
+def test_a_sensor_fault_during_stale_inputs_is_still_isolated() -> None:
+    # s1's inputs go stale at step 40 (its leader stalls) and its reference drifts off; at step 60 its
+    # own x sensor fails: the innovation still judges it, the reference bits of s1 and s2 are unknown.
+    stream = []
+    for m in fleet_stream(300, {"s1": (60, 0.0, 60.0)}):
+        if m.robot == "s1" and m.k >= 40:
+            m = replace(m, stale=30, ref=(8.0, 0.0, 0.0, 0.0))
+        if m.robot == "s2" and m.k >= 45:
+            m = replace(m, ref=(8.0, 0.0, 0.0, 0.0))
+        stream.append(m)
+    d = run(diagnoser(detector="cusum", cusum_nu=4.0, cusum_h=10.0, nis_window=3, nis_alpha=1e-3), stream)
+    kinds = [(e.kind, e.robot) for e in d.ordered_events() if e.kind != "alarm"]
+    assert kinds[:3] == [("late", "s1"), ("detected", "s1"), ("isolated", "s1")]
+    assert {a.channel for a in d.alarm_onsets} == {"nis"}  # no reference alarm while masked
+
+
+def test_stale_inputs_alone_are_never_blamed() -> None:
+    stream = []
+    for m in fleet_stream(400, {}):
+        if m.robot == "s1" and 100 <= m.k < 150:
+            m = replace(m, stale=m.k - 99)
+        if m.robot in ("s1", "s2") and 110 <= m.k < 250:  # the physical after-effect, downstream too
+            m = replace(m, ref=(6.0, 0.0, 0.0, 0.0))
+        stream.append(m)
+    d = run(diagnoser(detector="paper", late_settle=0.2), stream)
+    kinds = [(e.kind, e.robot, e.channel) for e in d.ordered_events()]
+    assert kinds == [("late", "s1", "stale"), ("resumed", "s1", "late")]
+    resumed = d.ordered_events()[-1]
+    assert resumed.t == pytest.approx(2.50 + 0.2)  # quiet from step 250 on, settled 0.2 s later
+    assert d.alarm_onsets == []
+
+
+def test_a_sustained_small_staleness_is_late_and_isolated_spikes_are_not() -> None:
+    spikes = [replace(m, stale=8) if m.robot == "s2" and m.k % 50 == 0 else m for m in fleet_stream(300, {})]
+    assert run(diagnoser(detector="paper"), spikes).events == []
+    sustained = [replace(m, stale=2) if m.robot == "s2" and m.k >= 100 else m for m in fleet_stream(300, {})]
+    d = run(diagnoser(detector="paper"), sustained)
+    assert [(e.kind, e.robot, e.channel) for e in d.events] == [("late", "s2", "stale")]
+
+
+def test_staleness_within_calibration_is_not_late() -> None:
+    base = unit_thresholds()
+    calibrated = replace(base, staleness={"s1": Staleness(max=5, mean_max=0.8)})
+    stream = [replace(m, stale=5 if m.k % 3 == 0 else 0) if m.robot == "s1" else m for m in fleet_stream(300, {})]
+    assert run(diagnoser(calibrated, detector="paper"), stream).events == []
+    assert [e.kind for e in run(diagnoser(base, detector="paper"), stream).events] == ["late"]
+
+
+def test_a_step_that_starts_too_late_is_late_by_lag() -> None:
+    stream = [replace(m, lag_ms=1500.0) if m.robot == "m" and m.k == 120 else m for m in fleet_stream(200, {})]
+    d = run(diagnoser(detector="paper"), stream)
+    assert [(e.kind, e.robot, e.channel) for e in d.events][:1] == [("late", "m", "lag")]
+
+
+def test_events_are_ordered_by_time_then_kind_then_fleet() -> None:
+    events = [
+        Event("isolated", 2.0, robot="s1"),
+        Event("detected", 1.0, robot="s1"),
+        Event("alarm", 1.0, robot="s2"),
+        Event("alarm", 1.0, robot="m"),
+        Event("silent", 1.0, robot="s2"),
+    ]
+    got = [(e.kind, e.robot) for e in event_order(events, IDS)]
+    assert got == [("silent", "s2"), ("alarm", "m"), ("alarm", "s2"), ("detected", "s1"), ("isolated", "s1")]
+    assert EVENT_KINDS.index("silent") < EVENT_KINDS.index("detected")
+
+
+def test_unknown_reference_bits_match_anything() -> None:
+    table = SignatureTable.from_adjacency(IDS, CHAIN)
+    # s1's sensor fault, with s1's and s2's reference residuals not judged.
+    m = table.match((0, 0, 0), (0, 1, 0), frozenset({1, 2}))
+    assert m.isolated == "s1"
+    # Without the mask the same pattern is not an exact signature.
+    assert table.match((0, 0, 0), (0, 1, 0)).isolated is None
+    # Innovation bits are never unknown.
+    assert table.match((0, 0, 0), (0, 0, 0), frozenset({0, 1, 2})).isolated is None
+
+
+def test_silence_timers_of_an_earlier_silence_never_fire_later() -> None:
+    # s1 goes silent twice; the first silence ends before lost_after, the second lasts.
+    stream = []
+    for m in fleet_stream(700, {}):
+        if m.robot == "s1" and (100 <= m.k < 170 or m.k >= 300):
+            continue
+        stream.append(m)
+    d = run(diagnoser(detector="paper", silence=0.3, lost_after=1.0), stream)
+    lost = [e for e in d.events if e.kind == "lost"]
+    # The first silence (from step 100, back at 170) would have been lost at 1.99 s: it never is.
+    assert [(e.robot, round(e.t, 2)) for e in lost] == [("s1", 3.99)]
