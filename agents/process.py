@@ -64,6 +64,38 @@ LOCKSTEP_TIMEOUT_S = 20.0
 
 #: Wall-clock seconds a realtime step waits for a neighbour that is still talking (see the module notes).
 INPUT_WAIT = 0.25
+#: A wait that wakes this much past its deadline was frozen, and starts again.
+FREEZE = 0.05
+
+
+def input_wait(now: float, began: float, last_arrival: float) -> tuple[float | None, float]:
+    """How much longer a realtime step may wait for a neighbour's step ``k - 1``.
+
+    Parameters
+    ----------
+    now : the wall clock.
+    began : when the step began waiting.
+    last_arrival : when the neighbour's last message arrived.
+
+    Returns
+    -------
+    (seconds, began)
+        Seconds still to wait, or None to give up (the neighbour has stopped
+        talking), and the begin time to use from now on.
+
+    Notes
+    -----
+    The deadline is :data:`INPUT_WAIT` after ``began`` or ``last_arrival``,
+    whichever is later. A wait that wakes more than :data:`FREEZE` past its
+    deadline was a freeze of this process or of the machine, not a silence of the
+    neighbour (whose backlog is still on its way): the wait starts afresh.
+    """
+    deadline = max(began, last_arrival) + INPUT_WAIT
+    if now < deadline:
+        return deadline - now, began
+    if now - deadline > FREEZE:
+        return INPUT_WAIT, now
+    return None, began
 
 
 @dataclass(slots=True)
@@ -211,8 +243,8 @@ class Agent:
         began = time.time()
         for e in self.edges.values():
             while e.inbox.newest_k < k - 1 and not e.quiet and not self.stop.is_set():
-                left = max(began, e.last_arrival) + INPUT_WAIT - time.time()
-                if left <= 0.0:
+                left, began = input_wait(time.time(), began, e.last_arrival)
+                if left is None:
                     e.quiet = True
                     break
                 self.cond.wait(left)

@@ -67,6 +67,7 @@ class DiagnoserShell:
         self.table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
         self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False)
         self._lagging_since: dict[str, float] = {}
+        self._last_check = time.monotonic()
         self.session = session
         self.rejects = RejectCounter(logger=log)
         self.cond = threading.Condition()
@@ -183,8 +184,16 @@ class DiagnoserShell:
         return self.summary()
 
     def _check_silence(self) -> None:
-        """Declare silent the robots that have lagged the fleet for longer than the grace."""
+        """Declare silent the robots that have lagged the fleet for longer than the grace.
+
+        After a gap of more than :data:`SILENCE_GRACE` between two checks this
+        process was frozen: every robot's backlog is still on its way, so the
+        lagging robots start their grace afresh.
+        """
         now = time.monotonic()
+        if now - self._last_check > SILENCE_GRACE:
+            self._lagging_since.clear()
+        self._last_check = now
         lagging = set(self.core.lagging(self.core.fleet_time()))
         for r in list(self._lagging_since):
             if r not in lagging:

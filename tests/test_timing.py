@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.inbox import Inbox, step_timing
+from agents.process import FREEZE, INPUT_WAIT, input_wait
 from diagnoser.decision import EVENT_KINDS, Diagnoser, event_order
 from diagnoser.signatures import SignatureTable
 from diagnoser.thresholds import Staleness, Thresholds, staleness
@@ -117,6 +118,23 @@ def test_calibration_records_the_staleness_of_lossy_links(paper: Scenario) -> No
     got = staleness(simulate(lossy).residuals_in_order(), lossy.ids, 5.0, 1.0)
     assert got["m"] == Staleness() and got["s2"] == Staleness()
     assert got["s1"].max >= 2 and 0.2 < got["s1"].mean_max < 1.5
+
+
+def test_a_step_waits_for_a_talking_neighbour_and_gives_up_on_a_quiet_one() -> None:
+    # The neighbour spoke 10 ms before the step began: wait up to INPUT_WAIT after the step began.
+    left, began = input_wait(now=100.0, began=100.0, last_arrival=99.99)
+    assert (left, began) == (pytest.approx(INPUT_WAIT), 100.0)
+    # A message arrived meanwhile (still not step k - 1): the deadline moves with it.
+    left, _ = input_wait(now=100.2, began=100.0, last_arrival=100.15)
+    assert left == pytest.approx(INPUT_WAIT - 0.05)
+    # Nothing for INPUT_WAIT, woken on time: the neighbour has stopped talking.
+    assert input_wait(now=100.0 + INPUT_WAIT + FREEZE / 2, began=100.0, last_arrival=99.99)[0] is None
+
+
+def test_a_frozen_wait_starts_afresh() -> None:
+    # The whole machine froze for 0.4 s while the step waited: that is no silence of the neighbour.
+    left, began = input_wait(now=100.4 + INPUT_WAIT, began=100.0, last_arrival=99.99)
+    assert (left, began) == (INPUT_WAIT, pytest.approx(100.4 + INPUT_WAIT))
 
 
 # --------------------------------------------------------------------------- the diagnoser
