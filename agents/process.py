@@ -18,12 +18,14 @@ own future.
 
     A step waits for an in-neighbour's message of step ``k - 1`` while that
     neighbour is still talking: up to :data:`INPUT_WAIT` after the step began or
-    after the neighbour's last message, whichever is later. A fleet that was
-    frozen together (this machine's hypervisor stops every process for up to
-    0.2 s about once a second) therefore catches up with fresh inputs and computes
-    exactly what the simulator computes; only a neighbour that has stopped
-    talking costs one wait, and is then held (sample and hold) until it speaks
-    again, its staleness counted.
+    after the neighbour's last message, whichever is later. A pause of a process
+    shorter than that is treated as an artifact of the host, not as a network
+    event: this machine's hypervisor stops the processes for 0.1-0.4 s every few
+    seconds, mostly all together but not always (measured: wake-ups up to 70 ms
+    apart), and the fleet then catches up with fresh inputs and computes exactly
+    what the simulator computes. A neighbour that stays quiet longer has stopped:
+    it costs one wait, then it is held (sample and hold) until it speaks again,
+    and the staleness is counted in every residual.
 ``lockstep``
     step ``k`` runs once every in-neighbour's message of step ``k - 1`` has
     arrived; impairments are applied in whole steps exactly as in ``fdi sim``.
@@ -63,7 +65,7 @@ CRASH_EXIT = 70
 LOCKSTEP_TIMEOUT_S = 20.0
 
 #: Wall-clock seconds a realtime step waits for a neighbour that is still talking (see the module notes).
-INPUT_WAIT = 0.25
+INPUT_WAIT = 0.5
 #: A wait that wakes this much past its deadline was frozen, and starts again.
 FREEZE = 0.05
 
