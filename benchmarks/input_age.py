@@ -1,7 +1,9 @@
 """How stale neighbour data moves the residuals, and whether a predictor earns its place.
 
-The in-process simulator replays patterns of staleness on every robot -> robot link
-(fault-free paper scenario, thresholds from seeds 1000..1004):
+The in-process simulator replays patterns of late *arrival* on every robot -> robot
+link (fault-free paper scenario, thresholds from seeds 1000..1004): a message that
+has not arrived by the step that may use it is not there, so the robot holds an
+older one and counts it stale, exactly as a realtime robot does:
 
 - sustained: every message arrives ``n`` steps late;
 - hiccups: a random fraction of messages arrives ``n`` steps late;
@@ -34,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import fdi.sim
 from agents import model
 from agents.inbox import Held, Inbox
+from agents.robot import NeighbourMsg
 from diagnoser.channels import REFERENCE
 from diagnoser.decision import Diagnoser
 from diagnoser.detectors import RobotDetector
@@ -46,18 +49,26 @@ from protocol.messages import Truth
 Pattern = Callable[[int], int]  # sender's step -> extra steps late
 
 
-class Stale:
-    """A link on which the message of step ``j`` arrives ``pattern(j)`` steps late."""
+class LateInbox(Inbox):
+    """An inbox whose messages arrive ``pattern(j)`` steps after the step they were due at."""
 
-    def __init__(self, pattern: Pattern, te: float) -> None:
-        self.pattern = pattern
-        self.te = te
+    pattern: Pattern = staticmethod(lambda j: 0)
 
-    def extra_delay(self, t: float) -> float:
-        return self.pattern(round(t / self.te)) * self.te
+    def __init__(self, link: fdi.sim.Link, te: float) -> None:
+        super().__init__(link, te)
+        self._in_flight: list[tuple[int, Truth]] = []
+
+    def offer(self, msg: NeighbourMsg, sent: float = 0.0) -> float | None:
+        self._in_flight.append((msg.k + 1 + self.pattern(msg.k), msg))  # type: ignore[arg-type]
+        return 0.0
+
+    def at(self, k: int) -> Held | None:
+        while self._in_flight and self._in_flight[0][0] <= k:
+            super().offer(self._in_flight.pop(0)[1])
+        return super().at(k)
 
 
-class PredictingInbox(Inbox):
+class PredictingInbox(LateInbox):
     """Prototype predictor, for this measurement only: extrapolate a stale neighbour to ``k - 1``."""
 
     def at(self, k: int) -> Held | None:
@@ -71,13 +82,9 @@ class PredictingInbox(Inbox):
         return replace(held, msg=replace(held.msg, x=vec))
 
 
-def measure(scenario: Scenario, th: Thresholds, pattern: Pattern | None, seed: int) -> tuple[float, float, bool]:
+def measure(scenario: Scenario, th: Thresholds, seed: int) -> tuple[float, float, bool]:
     """Largest reference CUSUM statistic and |z| over the fleet, and whether anyone was declared late."""
-
-    def links(sc: Scenario, src: str, dst: str, s: int) -> fdi.sim.Link:
-        return Stale(pattern, sc.te) if pattern is not None else fdi.sim.scenario_link(sc, src, dst, s)
-
-    trace = fdi.sim.simulate(scenario, seed=seed, links=links)
+    trace = fdi.sim.simulate(scenario, seed=seed)
     g_max = z_max = 0.0
     for r in scenario.ids:
         det = RobotDetector(r, th, scenario.diagnoser)
@@ -93,7 +100,7 @@ def measure(scenario: Scenario, th: Thresholds, pattern: Pattern | None, seed: i
     return g_max, z_max, any(e.kind == "late" for e in d.events)
 
 
-def cases(rng: np.random.Generator) -> dict[str, Pattern | None]:
+def cases(rng: np.random.Generator) -> dict[str, Pattern]:
     def stall(n: int) -> Pattern:
         return lambda j: 1000 + n - j if 1000 <= j < 1000 + n else 0
 
@@ -101,7 +108,7 @@ def cases(rng: np.random.Generator) -> dict[str, Pattern | None]:
         draws = rng.random(3000) < p
         return lambda j: n if draws[j % 3000] else 0
 
-    out: dict[str, Pattern | None] = {"none (as calibrated)": None}
+    out: dict[str, Pattern] = {"none (as calibrated)": lambda j: 0}
     for n in (1, 2, 3, 5):
         out[f"sustained +{n}"] = lambda j, n=n: n  # type: ignore[misc]
     out["hiccups 1 % x 5"] = hiccup(0.01, 5)
@@ -121,7 +128,7 @@ def main() -> None:
     started = time.perf_counter()
     th = calibrate_scenario(scenario)
     seeds = range(1, args.seeds + 1)
-    variants = [("hold", Inbox), ("predictor", PredictingInbox)] if args.predictor else [("hold", Inbox)]
+    variants = [("hold", LateInbox), ("predictor", PredictingInbox)] if args.predictor else [("hold", LateInbox)]
     print(f"{scenario.name}, fault-free, seeds {list(seeds)}; CUSUM alarm at {scenario.diagnoser.cusum_h:g}\n")
     print(f"{'staleness':<22}" + "".join(f"{name + ': g max':>18}{'|z| max':>9}{'late':>6}" for name, _ in variants))
     original = fdi.sim.Inbox
@@ -129,8 +136,9 @@ def main() -> None:
         for label, pattern in cases(np.random.default_rng(0)).items():
             line = f"{label:<22}"
             for _, inbox in variants:
+                inbox.pattern = staticmethod(pattern)  # type: ignore[assignment]
                 fdi.sim.Inbox = inbox  # type: ignore[misc]
-                got = [measure(scenario, th, pattern, s) for s in seeds]
+                got = [measure(scenario, th, s) for s in seeds]
                 line += f"{max(g for g, _, _ in got):>18.1f}{max(z for _, z, _ in got):>9.1f}"
                 line += f"{sum(late for _, _, late in got):>4}/{len(got)}"
             print(line, flush=True)
