@@ -40,6 +40,11 @@ has been quiet, and no timing condition active, for ``clear_after`` seconds.
     a robot still silent ``lost_after`` s after its last residual is a fault of
     that robot: it fires its whole signature and goes to the decision.
 
+Silence and loss are pauses of a process, which happen on the wall clock: a
+realtime run at ``speed`` x passes ``timing_scale = speed`` and both spans are
+then ``speed`` times longer in simulation time (the same wall-clock seconds at
+every speed). Offline the scale is 1.
+
 **Order of events.** :func:`event_order` sorts by simulation time, then by kind
 in :data:`EVENT_KINDS` order, then by fleet order. ``silent`` and ``lost`` take
 the time derived from the robot's last residual (``t + silence``,
@@ -129,6 +134,8 @@ class Diagnoser:
     own_silence : declare silence from the residuals alone (offline: the fleet's
         clock is its newest residual). A live shell passes False and calls
         :meth:`declare_silent` itself once a robot has lagged long enough on the wall clock.
+    timing_scale : simulation seconds per wall-clock second of the run (the
+        realtime speed; 1 offline): ``silence`` and ``lost_after`` are scaled by it.
     """
 
     def __init__(
@@ -138,6 +145,7 @@ class Diagnoser:
         settings: DiagnoserSettings,
         clock: Callable[[], float] | None = None,
         own_silence: bool = True,
+        timing_scale: float = 1.0,
     ) -> None:
         self.table = table
         self.settings = settings
@@ -159,6 +167,8 @@ class Diagnoser:
         self._last_t = -math.inf
         self._clock = clock
         self._own_silence = own_silence
+        self._silence_s = settings.silence * timing_scale
+        self._lost_s = settings.lost_after * timing_scale
         self._episode: _Episode | None = None
         self.events: list[Event] = []
         self.alarm_onsets: list[Event] = []
@@ -195,7 +205,7 @@ class Diagnoser:
 
     def lagging(self, now: float) -> list[str]:
         """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``."""
-        limit = self.settings.silence
+        limit = self._silence_s
         if now < self.settings.warmup + limit:
             return []
         return [r for r, s in self._streams.items() if not s.silent and now - s.newest_t > limit]
@@ -231,8 +241,8 @@ class Diagnoser:
         s = self._streams[robot]
         s.silent = True
         s.epoch += 1
-        self._schedule(s.newest_t + self.settings.silence, "silent", robot)
-        self._schedule(s.newest_t + self.settings.lost_after, "lost", robot)
+        self._schedule(s.newest_t + self._silence_s, "silent", robot)
+        self._schedule(s.newest_t + self._lost_s, "lost", robot)
 
     def _drain(self, upto: int, new: list[Event]) -> None:
         while True:

@@ -8,10 +8,11 @@ happens. When every robot has finished it publishes the run summary (the
 to a file.
 
 Silence is decided here, on the wall clock: a robot is declared silent once its
-residuals have lagged the fleet's by ``silence`` seconds *continuously for*
-:data:`SILENCE_GRACE` seconds. When this process itself was descheduled, the
-backlog of every robot arrives within milliseconds, in any interleaving; the
-grace keeps such a burst from reading as a silent robot.
+residuals have lagged the fleet's by ``silence`` wall-clock seconds (``silence x
+speed`` of simulation time) *continuously for* :data:`SILENCE_GRACE` seconds.
+When this process itself was descheduled, the backlog of every robot arrives
+within milliseconds, in any interleaving; the grace keeps such a burst from
+reading as a silent robot.
 """
 
 from __future__ import annotations
@@ -65,7 +66,8 @@ class DiagnoserShell:
             # lag says nothing about silence there.
             settings = replace(settings, silence=math.inf)
         self.table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False)
+        scale = speed if clock == "realtime" else 1.0
+        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale)
         self._lagging_since: dict[str, float] = {}
         self._last_check = time.monotonic()
         self.session = session

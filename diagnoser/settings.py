@@ -32,9 +32,11 @@ class DiagnoserSettings:
         ``calibration_seed + i``) the thresholds are computed from.
     sigma : threshold multiplier (3 as in the paper).
     silence : seconds a robot's residuals may lag the fleet's before it is declared
-        ``silent`` (a timing condition: it leaves the evaluation order, nothing is blamed).
+        ``silent`` (a timing condition: it leaves the evaluation order, nothing is
+        blamed). Wall-clock seconds in a realtime run, simulation seconds offline.
     lost_after : seconds after its last residual that a silent robot is declared
         ``lost``; a lost robot is a fault of that robot and goes to the decision.
+        Wall-clock seconds in a realtime run, simulation seconds offline.
     late_lag : wall-clock seconds a robot's step may start after its tick before
         the robot is ``late`` (``lag``). A late step with fresh inputs computes what
         the simulator computes, so this only marks a fleet that no longer keeps real time.

@@ -229,6 +229,21 @@ def test_unknown_reference_bits_match_anything() -> None:
     assert table.match((0, 0, 0), (0, 0, 0), frozenset({0, 1, 2})).isolated is None
 
 
+def test_silence_is_a_wall_clock_span_at_any_speed() -> None:
+    from .test_diagnoser import crashed_s1
+
+    # At speed 3, 0.2 s of silence on the wall clock is 0.6 s of simulation time.
+    d = Diagnoser(
+        SignatureTable.from_adjacency(IDS, CHAIN),
+        unit_thresholds(),
+        diag_settings(silence=0.2, lost_after=0.6),
+        timing_scale=3.0,
+    )
+    run(d, crashed_s1(n=600))
+    times = {e.kind: e.t for e in d.events if e.kind in ("silent", "lost")}
+    assert times == {"silent": pytest.approx(0.99 + 0.6), "lost": pytest.approx(0.99 + 1.8)}
+
+
 def test_silence_timers_of_an_earlier_silence_never_fire_later() -> None:
     # s1 goes silent twice; the first silence ends before lost_after, the second lasts.
     stream = []
