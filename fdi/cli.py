@@ -169,6 +169,13 @@ def format_summary(summary: dict[str, Any], scenario: Any) -> str:
             f"edge latency {edge}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms "
             f"(transport p50 {st['transport_p50_ms']:.2f} ms + emulated {st['emulated_mean_ms']:.1f} ms), n {st['n']}"
         )
+    for robot, t in summary.get("timing", {}).items():
+        if not t.get("ticks"):
+            continue
+        lines.append(
+            f"timing {robot}: {t['ticks']} ticks, {t['late_ticks']} late, lag p50 {t['lag_ms_p50']:.1f} ms "
+            f"p99 {t['lag_ms_p99']:.1f} ms max {t['lag_ms_max']:.0f} ms, {t['stale_ticks']} with stale inputs"
+        )
     if summary.get("complete") is False:
         lines.append("WARNING: the run did not complete: " + str(summary.get("incomplete_reason", "")))
     if "plots" in summary:
