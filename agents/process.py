@@ -66,8 +66,8 @@ LOCKSTEP_TIMEOUT_S = 20.0
 
 #: Wall-clock seconds a realtime step waits for a neighbour that is still talking (see the module notes).
 INPUT_WAIT = 0.5
-#: A wait that wakes this much past its deadline was frozen, and starts again.
-FREEZE = 0.05
+#: A wait that wakes this much past its deadline was frozen; the neighbour gets as long again to speak.
+FREEZE = 0.1
 
 
 def input_wait(now: float, began: float, last_arrival: float) -> tuple[float | None, float]:
@@ -90,13 +90,14 @@ def input_wait(now: float, began: float, last_arrival: float) -> tuple[float | N
     The deadline is :data:`INPUT_WAIT` after ``began`` or ``last_arrival``,
     whichever is later. A wait that wakes more than :data:`FREEZE` past its
     deadline was a freeze of this process or of the machine, not a silence of the
-    neighbour (whose backlog is still on its way): the wait starts afresh.
+    neighbour, whose backlog may still be on its way: it gets :data:`FREEZE`
+    more to arrive (not a whole new wait, so freezes never add up to a stall).
     """
     deadline = max(began, last_arrival) + INPUT_WAIT
     if now < deadline:
         return deadline - now, began
     if now - deadline > FREEZE:
-        return INPUT_WAIT, now
+        return FREEZE, now + FREEZE - INPUT_WAIT
     return None, began
 
 

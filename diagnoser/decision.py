@@ -204,11 +204,20 @@ class Diagnoser:
         return max(s.newest_t for s in self._streams.values())
 
     def lagging(self, now: float) -> list[str]:
-        """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``."""
+        """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``.
+
+        A robot downstream of one that is silent or lagging is not: it is waiting for
+        that one's messages (and says so, as staleness, once it stops waiting).
+        """
         limit = self._silence_s
         if now < self.settings.warmup + limit:
             return []
-        return [r for r, s in self._streams.items() if not s.silent and now - s.newest_t > limit]
+        behind = {r for r, s in self._streams.items() if s.silent or now - s.newest_t > limit}
+        return [
+            r
+            for r in self.robots
+            if r in behind and not self._streams[r].silent and not any(r in self._reach[j] for j in behind if j != r)
+        ]
 
     def declare_silent(self, robot: str) -> list[Event]:
         """Take ``robot`` out of the evaluation order (a live shell decides when); return the events due."""

@@ -131,10 +131,14 @@ def test_a_step_waits_for_a_talking_neighbour_and_gives_up_on_a_quiet_one() -> N
     assert input_wait(now=100.0 + INPUT_WAIT + FREEZE / 2, began=100.0, last_arrival=99.99)[0] is None
 
 
-def test_a_frozen_wait_starts_afresh() -> None:
+def test_a_frozen_wait_gives_the_backlog_time_to_arrive() -> None:
     # The whole machine froze for 0.4 s while the step waited: that is no silence of the neighbour.
-    left, began = input_wait(now=100.4 + INPUT_WAIT, began=100.0, last_arrival=99.99)
-    assert (left, began) == (INPUT_WAIT, pytest.approx(100.4 + INPUT_WAIT))
+    now = 100.4 + INPUT_WAIT
+    left, began = input_wait(now=now, began=100.0, last_arrival=99.99)
+    assert left == FREEZE
+    # Its backlog gets FREEZE to arrive; then the neighbour is quiet (freezes never add up).
+    assert input_wait(now=now + FREEZE / 2, began=began, last_arrival=99.99)[0] == pytest.approx(FREEZE / 2)
+    assert input_wait(now=now + FREEZE * 1.5, began=began, last_arrival=99.99)[0] is None
 
 
 # --------------------------------------------------------------------------- the diagnoser
@@ -227,6 +231,23 @@ def test_unknown_reference_bits_match_anything() -> None:
     assert table.match((0, 0, 0), (0, 1, 0)).isolated is None
     # Innovation bits are never unknown.
     assert table.match((0, 0, 0), (0, 0, 0), frozenset({0, 1, 2})).isolated is None
+
+
+def test_a_follower_waiting_for_a_silent_robot_is_not_silent() -> None:
+    # s1 stops at step 100; s2 waits for it (no residuals) for 60 steps, then holds it stale.
+    stream = []
+    for m in fleet_stream(400, {}):
+        if m.robot == "s1" and m.k >= 100:
+            continue
+        if m.robot == "s2" and m.k >= 100:
+            m = replace(m, stale=m.k - 99)
+        stream.append(m)
+    s2_waits = [m for m in stream if m.robot == "s2" and 100 <= m.k < 160]
+    others = [m for m in stream if m not in s2_waits]
+    cut = next(i for i, m in enumerate(others) if m.robot == "m" and m.k == 160)
+    d = run(diagnoser(detector="paper", silence=0.3, lost_after=3.0), others[:cut] + s2_waits + others[cut:])
+    # s2 lagged as long as s1, but waiting for s1: only s1 is silent.
+    assert [e.robot for e in d.events if e.kind == "silent"] == ["s1"]
 
 
 def test_silence_is_a_wall_clock_span_at_any_speed() -> None:
