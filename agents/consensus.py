@@ -23,8 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.model import Array
-from agents.trajectory import Reference
+from fdi.base.path import Array, Reference
 
 
 @dataclass(frozen=True, slots=True)

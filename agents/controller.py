@@ -15,21 +15,11 @@ paper's gains (kp = 1, kd = 2) the error obeys ``e + 2 e' + e'' = 0``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-from agents.model import Array
-from agents.trajectory import Reference
-
-
-@dataclass(frozen=True, slots=True)
-class Gains:
-    """Controller gains and the singularity guard."""
-
-    kp: float = 1.0
-    kd: float = 2.0
-    v_min: float = 0.05
+from fdi.base.path import Array, Reference
+from fdi.base.scenario import Gains
 
 
 def control(x_hat: Array, ref: Reference, gains: Gains) -> Array:

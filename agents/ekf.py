@@ -12,11 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from agents import model
-from agents.model import Array
-from agents.params import PAPER_TUNING, EkfTuning
+from fdi.agents import model
+from fdi.base.path import Array
+from fdi.base.scenario import EkfTuning
 
-__all__ = ["PAPER_TUNING", "EkfStep", "EkfTuning", "UnicycleEkf"]
+__all__ = ["EkfStep", "UnicycleEkf"]
 
 
 @dataclass(frozen=True, slots=True)

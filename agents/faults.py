@@ -1,90 +1,20 @@
 """Fault models: what a faulty sensor, actuator or process does to one robot.
 
-A :class:`Fault` is a frozen description (kind, target, size, active interval).
-Sensor faults act on the measurement ``z``, actuator faults on the input ``u``
-before it reaches the plant, process faults silence the robot. Network faults
-(delay, jitter, loss) are not here: they belong to the links (``protocol.links``).
+A :class:`~fdi.base.scenario.Fault` is the frozen description (kind, target, size,
+active interval) a scenario or a run-time command gives. Here sensor faults act on
+the measurement ``z``, actuator faults on the input ``u`` before it reaches the
+plant, process faults silence the robot. Network faults (delay, jitter, loss) are
+not here: they belong to the links (``fdi.protocol.links``).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Final
 
 import numpy as np
 from numpy.typing import NDArray
 
-SENSOR_KINDS: Final = ("offset", "drift", "stuck", "noise", "dropout", "intermittent")
-ACTUATOR_KINDS: Final = ("actuator_loss", "actuator_bias")
-PROCESS_KINDS: Final = ("crash", "hang")
-KINDS: Final = SENSOR_KINDS + ACTUATOR_KINDS + PROCESS_KINDS
-
-SENSOR_TARGETS: Final = {"x": 0, "y": 1}
-ACTUATOR_TARGETS: Final = {"omega": 0, "a": 1}
-
-
-@dataclass(frozen=True, slots=True)
-class Fault:
-    """One injected fault.
-
-    Parameters
-    ----------
-    robot : id of the faulty robot.
-    kind : one of :data:`KINDS`.
-    target : ``x``/``y`` for sensor faults, ``omega``/``a`` for actuator faults,
-        empty for process faults.
-    magnitude : offset (m), drift rate (m/s), noise std (m), loss fraction (0-1)
-        or actuator bias (rad/s or m/s^2), depending on ``kind``.
-    start, end : active interval in simulation seconds (``end`` may be ``inf``).
-    period, duty : on/off switching of an ``intermittent`` offset: on during the
-        first ``duty`` fraction of every ``period`` seconds after ``start``.
-    """
-
-    robot: str
-    kind: str
-    target: str = ""
-    magnitude: float = 0.0
-    start: float = 0.0
-    end: float = math.inf
-    period: float = 1.0
-    duty: float = 0.5
-
-    def active(self, t: float) -> bool:
-        """Whether the fault acts at simulation time ``t``."""
-        if not self.start <= t < self.end:
-            return False
-        if self.kind == "intermittent":
-            phase = ((t - self.start) % self.period) / self.period
-            return phase < self.duty
-        return True
-
-    @property
-    def is_sensor(self) -> bool:
-        return self.kind in SENSOR_KINDS
-
-    @property
-    def is_actuator(self) -> bool:
-        return self.kind in ACTUATOR_KINDS
-
-    @property
-    def is_process(self) -> bool:
-        return self.kind in PROCESS_KINDS
-
-    def as_dict(self) -> dict[str, object]:
-        """The fault as the keys of a scenario ``[[faults]]`` table."""
-        out: dict[str, object] = {"robot": self.robot, "kind": self.kind}
-        if self.target:
-            out["target"] = self.target
-        if self.kind not in ("dropout", "crash", "hang", "stuck"):
-            out["magnitude"] = self.magnitude
-        out["start"] = self.start
-        if math.isfinite(self.end):
-            out["end"] = self.end
-        if self.kind == "intermittent":
-            out["period"] = self.period
-            out["duty"] = self.duty
-        return out
+from fdi.base.scenario import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault
 
 
 @dataclass(slots=True)

@@ -7,7 +7,7 @@ uses the newest message usable at ``k``. That is causal by construction: at step
 ``k`` nothing newer than step ``k - 1`` is ever used, however late the robot runs
 and whatever has already arrived. In realtime a message must also have *arrived*
 (been offered) by the time the robot computes step ``k``; if it has not, the
-robot holds an older one and the staleness is measured (:class:`~agents.robot.StepTiming`).
+robot holds an older one and the staleness is measured (:class:`~fdi.agents.robot.StepTiming`).
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from agents.robot import NeighbourMsg
-from agents.timing import StepTiming
-from protocol.links import Link, delay_steps
+from fdi.agents.robot import NeighbourMsg
+from fdi.agents.timing import StepTiming
+from fdi.protocol.links import Link, delay_steps
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,32 +1,15 @@
-"""Fixed parameters of a robot: EKF tuning and the robot's whole description.
+"""Fixed parameters of one robot, read off the scenario: everything its core needs for a run.
 
-Plain value objects with no numerical dependencies, so the scenario loader (and
-the diagnoser and recorder processes that read scenarios) never import filterpy.
+A plain value object with no numerical dependencies, so building it never imports filterpy.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agents.controller import Gains
-from agents.faults import Fault
-from agents.trajectory import Sinusoid
-from protocol.messages import Vec2, Vec4
-
-COUPLINGS = ("sensed", "communicated")
-
-
-@dataclass(frozen=True, slots=True)
-class EkfTuning:
-    """Noise covariances of the filter: ``Q = q I4``, ``R = r I2``, ``P0 = p0 I4``."""
-
-    q: float = 1e-4
-    r: float = 0.02**2
-    p0: float = 0.1
-
-
-#: The paper's tuning (``Q = I4``, ``R = I2``), selectable as ``ekf.preset = "paper"``.
-PAPER_TUNING = EkfTuning(q=1.0, r=1.0, p0=0.1)
+from fdi.base.path import Sinusoid
+from fdi.base.scenario import EkfTuning, Fault, Gains, Scenario
+from fdi.protocol.messages import Vec2, Vec4
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,3 +35,31 @@ class RobotParams:
     neighbours: tuple[str, ...]
     neighbour_offsets: tuple[Vec2, ...]
     faults: tuple[Fault, ...] = ()
+
+
+def robot_params(scenario: Scenario) -> tuple[RobotParams, ...]:
+    """The fixed description of every robot, in fleet order."""
+    offsets = {r.id: r.offset for r in scenario.robots}
+    out = []
+    for i, r in enumerate(scenario.robots):
+        nbs = scenario.in_neighbours(r.id)
+        out.append(
+            RobotParams(
+                id=r.id,
+                index=i,
+                x0=r.initial,
+                offset=r.offset,
+                te=scenario.te,
+                path=scenario.path,
+                gains=scenario.gains,
+                tuning=scenario.tuning,
+                process_std=scenario.noise.process,
+                measurement_std=scenario.noise.measurement,
+                relative_std=scenario.noise.relative,
+                coupling=scenario.coupling,
+                neighbours=nbs,
+                neighbour_offsets=tuple(offsets[n] for n in nbs),
+                faults=tuple(f for f in scenario.faults if f.robot == r.id),
+            )
+        )
+    return tuple(out)

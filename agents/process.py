@@ -1,9 +1,9 @@
-"""The robot process: one :class:`~agents.robot.RobotCore` behind a Zenoh client session.
+"""The robot process: one :class:`~fdi.agents.robot.RobotCore` behind a Zenoh client session.
 
 It subscribes only to its in-neighbours' keys (``truth`` under sensed coupling,
 ``state`` under communicated) and to its command key, waits for the deployment's
 start signal, then steps the core on one of two clocks. Both feed the core from
-the same causal :class:`~agents.inbox.Inbox`: at step ``k`` a neighbour's newest
+the same causal :class:`~fdi.agents.inbox.Inbox`: at step ``k`` a neighbour's newest
 message of step ``<= k - 1`` that its link allows, never one from the robot's
 own future.
 
@@ -14,7 +14,7 @@ own future.
     messages: it runs the steps it owes back to back, each with the inputs that
     were causal for it, and measures how late each one started (``lag_ms``) and
     how stale its inputs were (``age``, ``stale``, ``age_ms``). A tick that starts
-    more than one period late counts as a late tick (:class:`~protocol.stats.TickStats`).
+    more than one period late counts as a late tick (:class:`~fdi.protocol.stats.TickStats`).
 
     A step waits for an in-neighbour's message of step ``k - 1`` while that
     neighbour is still talking: up to :data:`INPUT_WAIT` after the step began or
@@ -43,23 +43,23 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from agents.inbox import Held, Inbox, step_timing
-from agents.robot import RobotCore, StepOutput
-from agents.timing import StepTiming
+from fdi.agents.inbox import Held, Inbox, step_timing
+from fdi.agents.params import robot_params
+from fdi.agents.robot import RobotCore, StepOutput
+from fdi.agents.timing import StepTiming
+from fdi.base.loader import parse_fault
+from fdi.base.scenario import Scenario
+from fdi.base.service import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, install_stop_handlers
 from fdi.errors import ScenarioError
-from fdi.scenario import Scenario, parse_fault
-from fdi.signals import install_stop_handlers
-from protocol import keys
-from protocol.codec import RejectCounter, encode
-from protocol.links import LinkModel
-from protocol.messages import Command, Progress, Report, Start, State, Truth
-from protocol.stats import LatencyStats, TickStats
-from protocol.transport import client_config, open_session
+from fdi.protocol import keys
+from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.links import LinkModel
+from fdi.protocol.messages import Command, Progress, Report, Start, State, Truth
+from fdi.protocol.receive import receive
+from fdi.protocol.stats import LatencyStats, TickStats
+from fdi.protocol.transport import client_config, open_session
 
 log = logging.getLogger("fdi.agent")
-
-#: Exit code of a robot whose ``crash`` fault fired (deploy does not restart it).
-CRASH_EXIT = 70
 
 #: How long a lockstep step waits for a neighbour before the run is declared stuck.
 LOCKSTEP_TIMEOUT_S = 20.0
@@ -126,7 +126,7 @@ class Agent:
         self.clock = clock
         self.speed = speed
         self.session = session
-        params = next(p for p in scenario.robot_params() if p.id == robot)
+        params = next(p for p in robot_params(scenario) if p.id == robot)
         self.core = RobotCore(params, scenario.seed)
         self.rejects = RejectCounter(logger=log)
         self.cond = threading.Condition()
@@ -160,7 +160,7 @@ class Agent:
     def _on_neighbour(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
         # Subscribed to in-neighbours' keys only, and receive() checks the robot matches its key.
-        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
         if env is None or not isinstance(msg := env.msg, Truth | State):
             return
         edge = self.edges[msg.robot]
@@ -174,7 +174,7 @@ class Agent:
             self.cond.notify_all()
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
         if env is None or not isinstance(msg := env.msg, Command):
             return
         with self.cond:
@@ -184,7 +184,7 @@ class Agent:
             self.stop.set()
 
     def _on_start(self, sample: zenoh.Sample) -> None:
-        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
         if env is None or not isinstance(msg := env.msg, Start):
             return
         self.t0 = msg.t0
@@ -321,7 +321,7 @@ class Agent:
         self._report(crashed)
         # Stay connected (and silent) until deploy says stop, so nothing in flight is cut off.
         self.stop.wait(60.0)
-        return CRASH_EXIT if crashed else 0
+        return EXIT_CRASHED if crashed else EXIT_OK
 
     def _report(self, crashed: bool) -> None:
         with self.cond:
@@ -359,6 +359,6 @@ def main(
             return agent.run(t0)
         except TimeoutError as e:
             log.error("%s", e)
-            return 3
+            return EXIT_STUCK
         finally:
             agent.close()

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import math
 
-from agents.ekf import EkfStep
-from agents.model import Array, wrap_angle
-from agents.timing import StepTiming
-from protocol.messages import Residual, Vec2, Vec4
+from fdi.agents.ekf import EkfStep
+from fdi.agents.model import wrap_angle
+from fdi.agents.timing import StepTiming
+from fdi.base.path import Array
+from fdi.protocol.messages import Residual, Vec2, Vec4
 
 
 def vec4(a: Array) -> Vec4:

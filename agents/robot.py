@@ -1,7 +1,7 @@
 """One robot's whole step: sense, estimate, decide, act, and report residuals.
 
 :class:`RobotCore` is the single place where a robot's maths runs. The in-process
-reference simulator (``fdi.sim``) and the Zenoh agent process (``agents.process``)
+reference simulator (``fdi.agents.sim``) and the Zenoh agent process (``fdi.agents.process``)
 both feed it neighbour messages and carry away what it returns, so the two cannot
 drift apart. It holds no clock and does no I/O: time is the step index ``k``.
 """
@@ -13,25 +13,19 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agents import model
-from agents.consensus import NeighbourView, consensus_reference
-from agents.controller import control
-from agents.ekf import UnicycleEkf
-from agents.faults import (
-    Fault,
-    SensorFaultState,
-    apply_actuator_faults,
-    apply_sensor_faults,
-    silenced,
-)
-from agents.model import Array
-from agents.params import COUPLINGS, RobotParams
-from agents.residuals import residual, vec4
-from agents.timing import NO_TIMING, StepTiming
-from agents.trajectory import Reference
-from protocol.messages import Residual, State, Truth
+from fdi.agents import model
+from fdi.agents.consensus import NeighbourView, consensus_reference
+from fdi.agents.controller import control
+from fdi.agents.ekf import UnicycleEkf
+from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
+from fdi.agents.params import RobotParams
+from fdi.agents.residuals import residual, vec4
+from fdi.agents.timing import NO_TIMING, StepTiming
+from fdi.base.path import Array, Reference
+from fdi.base.scenario import Fault
+from fdi.protocol.messages import Residual, State, Truth
 
-__all__ = ["COUPLINGS", "NOISE_BLOCK", "NeighbourMsg", "RobotCore", "RobotParams", "StepOutput", "StepTiming"]
+__all__ = ["NOISE_BLOCK", "NeighbourMsg", "RobotCore", "StepOutput"]
 
 #: Steps of sensor and plant noise drawn at once from a robot's generator.
 NOISE_BLOCK = 1000

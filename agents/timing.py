@@ -9,8 +9,8 @@ from dataclasses import dataclass
 class StepTiming:
     """How fresh a step's inputs were and how late it ran; copied into its Residual.
 
-    See :class:`protocol.messages.Residual` for the meaning of each field. The
-    shells measure it (``agents.inbox.step_timing`` on the step clock, the agent's
+    See :class:`fdi.protocol.messages.Residual` for the meaning of each field. The
+    shells measure it (``fdi.agents.inbox.step_timing`` on the step clock, the agent's
     realtime loop on the wall clock); the core never reads a clock.
     """
 

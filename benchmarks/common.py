@@ -7,21 +7,16 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from typing import Any
 
-from diagnoser.decision import diagnose_stream
-from diagnoser.signatures import SignatureTable
-from diagnoser.thresholds import Thresholds
-from fdi.report import summarize
-from fdi.scenario import Scenario
-from fdi.sim import diagnoser_feed, simulate
+from fdi.agents.sim import simulate
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.pipeline import diagnose
+from fdi.diagnoser.thresholds import Thresholds
 
 
 def diagnosed(args: tuple[Scenario, Thresholds]) -> dict[str, Any]:
     """One simulated, diagnosed run: the summary dict of ``fdi sim --json``."""
     scenario, thresholds = args
-    trace = simulate(scenario)
-    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    d = diagnose_stream(diagnoser_feed(scenario, trace.residuals_in_order()), table, thresholds, scenario.diagnoser)
-    return summarize(table, scenario.faults, d.events, d.alarm_onsets)
+    return diagnose(scenario, simulate(scenario).residuals_in_order(), thresholds)[1]
 
 
 def run_all(jobs: list[tuple[Scenario, Thresholds]]) -> list[dict[str, Any]]:

@@ -18,9 +18,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import run_all
 
-from fdi.calibration import calibrate_scenario
-from fdi.scenario import load
-from protocol.links import LinkSpec
+from fdi.base.loader import load
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.protocol.links import LinkSpec
 
 
 def main() -> None:

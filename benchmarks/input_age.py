@@ -33,18 +33,19 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import fdi.sim
-from agents import model
-from agents.inbox import Held, Inbox
-from agents.robot import NeighbourMsg
-from diagnoser.channels import REFERENCE
-from diagnoser.decision import Diagnoser
-from diagnoser.detectors import RobotDetector
-from diagnoser.signatures import SignatureTable
-from diagnoser.thresholds import Thresholds
-from fdi.calibration import calibrate_scenario
-from fdi.scenario import Scenario, load
-from protocol.messages import Truth
+import fdi.agents.sim
+from fdi.agents import model
+from fdi.agents.inbox import Held, Inbox
+from fdi.agents.robot import NeighbourMsg
+from fdi.base.loader import load
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.diagnoser.channels import REFERENCE
+from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.detectors import RobotDetector
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Truth
 
 Pattern = Callable[[int], int]  # sender's step -> extra steps late
 
@@ -54,7 +55,7 @@ class LateInbox(Inbox):
 
     pattern: Pattern = staticmethod(lambda j: 0)
 
-    def __init__(self, link: fdi.sim.Link, te: float) -> None:
+    def __init__(self, link: fdi.agents.sim.Link, te: float) -> None:
         super().__init__(link, te)
         self._in_flight: list[tuple[int, Truth]] = []
 
@@ -84,7 +85,7 @@ class PredictingInbox(LateInbox):
 
 def measure(scenario: Scenario, th: Thresholds, seed: int) -> tuple[float, float, bool]:
     """Largest reference CUSUM statistic and |z| over the fleet, and whether anyone was declared late."""
-    trace = fdi.sim.simulate(scenario, seed=seed)
+    trace = fdi.agents.sim.simulate(scenario, seed=seed)
     g_max = z_max = 0.0
     for r in scenario.ids:
         det = RobotDetector(r, th, scenario.diagnoser)
@@ -131,19 +132,19 @@ def main() -> None:
     variants = [("hold", LateInbox), ("predictor", PredictingInbox)] if args.predictor else [("hold", LateInbox)]
     print(f"{scenario.name}, fault-free, seeds {list(seeds)}; CUSUM alarm at {scenario.diagnoser.cusum_h:g}\n")
     print(f"{'staleness':<22}" + "".join(f"{name + ': g max':>18}{'|z| max':>9}{'late':>6}" for name, _ in variants))
-    original = fdi.sim.Inbox
+    original = fdi.agents.sim.Inbox
     try:
         for label, pattern in cases(np.random.default_rng(0)).items():
             line = f"{label:<22}"
             for _, inbox in variants:
                 inbox.pattern = staticmethod(pattern)  # type: ignore[assignment]
-                fdi.sim.Inbox = inbox  # type: ignore[misc]
+                fdi.agents.sim.Inbox = inbox  # type: ignore[misc]
                 got = [measure(scenario, th, s) for s in seeds]
                 line += f"{max(g for g, _, _ in got):>18.1f}{max(z for _, z, _ in got):>9.1f}"
                 line += f"{sum(late for _, _, late in got):>4}/{len(got)}"
             print(line, flush=True)
     finally:
-        fdi.sim.Inbox = original  # type: ignore[misc]
+        fdi.agents.sim.Inbox = original  # type: ignore[misc]
     print(f"\n({time.perf_counter() - started:.0f} s)")
 
 

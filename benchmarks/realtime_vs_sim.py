@@ -35,10 +35,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import diagnosed
 
-from fdi.calibration import calibrate_scenario
-from fdi.scenario import Scenario, load
-from fdi.sim import simulate
-from recorder.reader import read_recording
+from fdi.agents.sim import simulate
+from fdi.base.loader import load
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.recorder.reader import read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 TIMING = ("silent", "late", "lost", "resumed")

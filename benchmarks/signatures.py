@@ -19,9 +19,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import run_all
 
-from diagnoser.signatures import reachability
-from fdi.calibration import calibrate_scenario
-from fdi.scenario import load
+from fdi.base.loader import load
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.diagnoser.signatures import reachability
 
 
 def main() -> None:

@@ -22,9 +22,9 @@ import numpy as np
 
 
 def publisher(endpoint: str, mode: str, n: int) -> None:
-    from protocol.codec import encode
-    from protocol.messages import Residual
-    from protocol.transport import client_config, open_session, router_config
+    from fdi.protocol.codec import encode
+    from fdi.protocol.messages import Residual
+    from fdi.protocol.transport import client_config, open_session, router_config
 
     conf = client_config(endpoint) if mode == "client" else router_config(endpoint)
     if mode == "peer":
@@ -41,8 +41,8 @@ def publisher(endpoint: str, mode: str, n: int) -> None:
 
 
 def subscriber(endpoint: str, mode: str, n: int) -> None:
-    from protocol.codec import decode
-    from protocol.transport import client_config, open_session
+    from fdi.protocol.codec import decode
+    from fdi.protocol.transport import client_config, open_session
 
     lat: list[float] = []
     done = threading.Event()
@@ -77,8 +77,8 @@ def _peer(listen: str | None = None, connect: str | None = None):  # type: ignor
 
 
 def measure(topology: str, n: int) -> dict[str, float]:
-    from deploy import processes
-    from protocol.transport import free_endpoint
+    from fdi.deploy import processes
+    from fdi.protocol.transport import free_endpoint
 
     ep = free_endpoint()
     started = []

@@ -6,15 +6,13 @@ default), which the supervisor rewrites whenever a service starts or stops.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import time
 from pathlib import Path
-from typing import Any
 
-from deploy.compose import STATE_FILE
-from deploy.processes import pid_alive, wait_pid_exit
+from fdi.deploy.processes import pid_alive, wait_pid_exit
+from fdi.deploy.state import STATE_FILE, read_state
 from fdi.errors import UserError
 
 
@@ -34,11 +32,6 @@ def find_run(run: str | None, runs_dir: Path = Path("runs")) -> Path:
         where = p if run else f"{runs_dir}/latest"
         raise ControlError(f"no deployment at {where} (no {STATE_FILE}); start one with `fdi up -d SCENARIO`")
     return p.resolve()
-
-
-def read_state(run_dir: Path) -> dict[str, Any]:
-    data: dict[str, Any] = json.loads((run_dir / STATE_FILE).read_text())
-    return data
 
 
 def ps(run_dir: Path) -> str:
@@ -109,12 +102,12 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
     """Send a fault command to one robot of a running deployment over its command key."""
     import zenoh
 
+    from fdi.base.loader import parse_fault
     from fdi.errors import ScenarioError
-    from fdi.scenario import parse_fault
-    from protocol import keys
-    from protocol.codec import encode
-    from protocol.messages import Command
-    from protocol.transport import client_config, open_session
+    from fdi.protocol import keys
+    from fdi.protocol.codec import encode
+    from fdi.protocol.messages import Command
+    from fdi.protocol.transport import client_config, open_session
 
     st = read_state(run_dir)
     if st["status"] != "running" or not _supervisor_alive(int(st["supervisor_pid"])):

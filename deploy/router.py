@@ -5,9 +5,9 @@ from __future__ import annotations
 import logging
 import threading
 
-from fdi.signals import install_stop_handlers
-from protocol import keys
-from protocol.transport import open_session, router_config
+from fdi.base.service import install_stop_handlers
+from fdi.protocol import keys
+from fdi.protocol.transport import open_session, router_config
 
 log = logging.getLogger("fdi.router")
 

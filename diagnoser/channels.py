@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Final
 
-from protocol.messages import Residual
+from fdi.protocol.messages import Residual
 
 REFERENCE: Final = ("ref_x", "ref_y", "ref_theta", "ref_v")
 INNOVATION: Final = ("innov_x", "innov_y")

@@ -59,12 +59,12 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
-from diagnoser.channels import family
-from diagnoser.detectors import RobotDetector
-from diagnoser.settings import DiagnoserSettings
-from diagnoser.signatures import SignatureTable
-from diagnoser.thresholds import Thresholds
-from protocol.messages import Event, Residual
+from fdi.base.scenario import DiagnoserSettings
+from fdi.diagnoser.channels import family
+from fdi.diagnoser.detectors import RobotDetector
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Event, Residual
 
 #: Event kinds in the order that breaks ties at equal simulation time.
 EVENT_KINDS = ("silent", "late", "lost", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared")

@@ -31,11 +31,11 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from diagnoser import chi2
-from diagnoser.channels import INNOVATION, NIS, REFERENCE, values
-from diagnoser.settings import DiagnoserSettings
-from diagnoser.thresholds import Thresholds
-from protocol.messages import Residual
+from fdi.base.scenario import DiagnoserSettings
+from fdi.diagnoser import chi2
+from fdi.diagnoser.channels import INNOVATION, NIS, REFERENCE, values
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Residual
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,7 +1,7 @@
 """The diagnoser process: every robot's residuals over Zenoh into the diagnoser core.
 
 It subscribes to ``fdi/<fleet>/*/residual``, applies the robot -> diagnoser link
-impairments, feeds :class:`~diagnoser.decision.Diagnoser` (the same core as
+impairments, feeds :class:`~fdi.diagnoser.decision.Diagnoser` (the same core as
 ``fdi sim``), publishes each event on ``fdi/<fleet>/diagnosis`` and logs it as it
 happens. When every robot has finished it publishes the run summary (the
 ``fdi sim --json`` schema plus latency, timing and message counts) and writes it
@@ -29,20 +29,21 @@ from typing import Any
 
 import zenoh
 
-from agents.faults import Fault
-from diagnoser.decision import Diagnoser
-from diagnoser.signatures import SignatureTable
-from diagnoser.thresholds import Thresholds
-from fdi.errors import ScenarioError
-from fdi.report import summarize
-from fdi.scenario import Scenario, parse_fault
-from fdi.signals import install_stop_handlers
-from protocol import keys
-from protocol.codec import ProtocolError, RejectCounter, encode
-from protocol.links import DIAGNOSER, LinkModel
-from protocol.messages import Event, Report, Residual, Summary
-from protocol.stats import LatencyStats
-from protocol.transport import client_config, open_session
+from fdi.base.loader import parse_fault
+from fdi.base.scenario import Fault, Scenario
+from fdi.base.service import install_stop_handlers
+from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.summary import run_fields, summarize
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.errors import ProtocolError, ScenarioError
+from fdi.protocol import keys
+from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.links import DIAGNOSER, LinkModel
+from fdi.protocol.messages import Event, Report, Residual, Summary
+from fdi.protocol.receive import receive
+from fdi.protocol.stats import LatencyStats
+from fdi.protocol.transport import client_config, open_session
 
 log = logging.getLogger("fdi.diagnoser")
 
@@ -98,7 +99,7 @@ class DiagnoserShell:
     def _on_residual(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
         key = str(sample.key_expr)
-        env = keys.receive(key, sample.payload.to_bytes(), self.rejects)
+        env = receive(key, sample.payload.to_bytes(), self.rejects)
         if env is None or not isinstance(msg := env.msg, Residual):
             return
         if msg.robot not in self.links:  # the subscription is */residual: anyone may publish there
@@ -121,7 +122,7 @@ class DiagnoserShell:
             self.cond.notify_all()
 
     def _on_report(self, sample: zenoh.Sample) -> None:
-        env = keys.receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
         if env is None or not isinstance(msg := env.msg, Report):
             return
         with self.cond:
@@ -215,11 +216,8 @@ class DiagnoserShell:
                 latency[edge] = st
         for r, st in self.latency.items():
             latency[f"{r}->diagnoser"] = st.summary() | {"received": self.received[r], "lost": self.lost[r]}
+        s.update(run_fields(self.scenario))
         s.update(
-            scenario=self.scenario.name,
-            seed=self.scenario.seed,
-            detector=self.scenario.diagnoser.detector,
-            coupling=self.scenario.coupling,
             clock=self.clock,
             speed=self.speed,
             latency_ms=latency,

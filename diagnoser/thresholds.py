@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from diagnoser.channels import CHANNELS, values
+from fdi.diagnoser.channels import CHANNELS, values
 from fdi.errors import ThresholdsError
-from protocol.messages import Residual
+from fdi.protocol.messages import Residual
 
 FORMAT = "fdi-thresholds/2"
 

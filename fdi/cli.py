@@ -1,4 +1,8 @@
-"""The ``fdi`` command line: argument parsing only; every command calls a ``main``-style function."""
+"""The ``fdi`` command line: argument parsing and dispatch; each command calls the package that does the work.
+
+Imports are made inside the commands, so ``fdi --help`` and the light services
+(router, recorder) start without numpy-heavy modules they do not need.
+"""
 
 from __future__ import annotations
 
@@ -11,8 +15,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fdi.errors import ScenarioError, ThresholdsError, UserError
-from recorder.mcap_io import RecordingError
+from fdi.base.scenario import CLOCKS, DETECTORS
+from fdi.base.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from fdi.errors import DeployError, FdiError, ScenarioError
+from fdi.protocol.messages import Clock
 
 log = logging.getLogger("fdi")
 
@@ -36,9 +42,9 @@ def _out(text: str = "") -> None:
 
 
 def _scenario(args: argparse.Namespace) -> Any:
-    from fdi import scenario as sc
+    from fdi.base.loader import load
 
-    s = sc.load(args.scenario)
+    s = load(args.scenario)
     if getattr(args, "seed", None) is not None:
         s = s.with_seed(args.seed)
     if getattr(args, "no_faults", False):
@@ -46,15 +52,13 @@ def _scenario(args: argparse.Namespace) -> Any:
     elif getattr(args, "fault_on", None):
         s = s.with_faults_on(args.fault_on)
     if getattr(args, "detector", None):
-        from dataclasses import replace
-
-        s = replace(s, diagnoser=replace(s.diagnoser, detector=args.detector))
+        s = s.with_detector(args.detector)
     return s
 
 
 def _thresholds(scenario: Any, path: str | None) -> Any:
-    from diagnoser import thresholds as th
-    from fdi.calibration import calibrate_scenario
+    from fdi.diagnoser import thresholds as th
+    from fdi.diagnoser.calibration import calibrate_scenario
 
     if path:
         return th.load(path, scenario.ids)
@@ -63,7 +67,7 @@ def _thresholds(scenario: Any, path: str | None) -> Any:
 
 
 def _announce_calibration(scenario: Any) -> None:
-    from fdi.calibration import calibration_seeds
+    from fdi.diagnoser.calibration import calibration_seeds
 
     seeds = calibration_seeds(scenario)
     log.warning(
@@ -77,10 +81,9 @@ def _announce_calibration(scenario: Any) -> None:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from diagnoser.decision import diagnose_stream
-    from diagnoser.signatures import SignatureTable
-    from fdi.report import summarize
-    from fdi.sim import diagnoser_feed, simulate
+    from fdi.agents.sim import simulate
+    from fdi.diagnoser.pipeline import diagnose
+    from fdi.diagnoser.summary import format_summary
 
     scenario = _scenario(args)
     started = time.perf_counter()
@@ -88,23 +91,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
         thresholds = _thresholds(scenario, args.thresholds)
         trace = simulate(scenario)
     else:
-        from fdi.calibration import calibrate_and_simulate
+        from fdi.diagnoser.calibration import calibrate_and_simulate
 
         _announce_calibration(scenario)
         thresholds, own = calibrate_and_simulate(scenario)
         assert own is not None
         trace = own
-    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    diag = diagnose_stream(diagnoser_feed(scenario, trace.residuals_in_order()), table, thresholds, scenario.diagnoser)
-    summary = summarize(table, scenario.faults, diag.events, diag.alarm_onsets)
-    summary.update(
-        scenario=scenario.name,
-        seed=scenario.seed,
-        detector=scenario.diagnoser.detector,
-        coupling=scenario.coupling,
-        messages=trace.counts(),
-        wall_s=round(time.perf_counter() - started, 3),
-    )
+    _, summary = diagnose(scenario, trace.residuals_in_order(), thresholds)
+    summary.update(messages=trace.counts(), wall_s=round(time.perf_counter() - started, 3))
     if args.plots:
         from fdi.plots import plot_all
 
@@ -112,79 +106,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
             trace, scenario.path, scenario.faults, args.plots, thresholds, scenario.diagnoser.sigma, scenario.name
         )
         summary["plots"] = [str(f) for f in files]
-    if args.json:
-        _out(json.dumps(summary))
-    else:
-        _out(format_summary(summary, scenario))
-    return 0
-
-
-def format_summary(summary: dict[str, Any], scenario: Any) -> str:
-    """The human-readable run summary (what ``fdi sim`` and ``fdi up`` print)."""
-    ids = summary["robots"]
-    lines = [
-        f"scenario {summary.get('scenario', scenario.name)}: {len(ids)} robots ({', '.join(ids)}), "
-        f"{scenario.duration:g} s at {1 / scenario.te:g} Hz, seed {summary.get('seed', scenario.seed)}, "
-        f"coupling {scenario.coupling}, detector {summary.get('detector', scenario.diagnoser.detector)}",
-    ]
-    if summary["faults"]:
-        for f in summary["faults"]:
-            what = f"{f['kind']} {f.get('magnitude', '')} on {f['robot']}" + (
-                f".{f['target']}" if "target" in f else ""
-            )
-            span = f"from t = {f['start']:g} s" + (f" to {f['end']:g} s" if "end" in f else "")
-            lines.append(f"injected: {what} {span}")
-    else:
-        lines.append("injected: no faults")
-    lines.append("signature table (reference residuals a fault fires):")
-    width = max(len(r) for r in ids) + 2
-    lines.append("  " + "fault on".ljust(10) + "".join(r.rjust(width) for r in ids))
-    for r, row in summary["signature_table"].items():
-        lines.append("  " + r.ljust(10) + "".join(str(v).rjust(width) for v in row))
-    if not summary["events"]:
-        lines.append("events: none")
-    else:
-        lines.append("events:")
-        for e in summary["events"]:
-            who = e.get("robot") or ("{" + ", ".join(e.get("candidates", [])) + "}" if e.get("candidates") else "")
-            extra = f"  channel {e['channel']}" if "channel" in e else ""
-            if "signature" in e:
-                n = len(ids)
-                sig = e["signature"]
-                extra += f"  reference {sig[:n]} innovation {sig[n:]}"
-            lines.append(f"  t = {e['t']:7.3f} s  {e['kind']:<9} {who}{extra}")
-    delays = ", ".join(f"{r} {d:.2f} s" if d is not None else f"{r} -" for r, d in summary["detection_delay_s"].items())
-    lines.append(f"detection delay: {delays}")
-    lines.append(f"false alarms: {len(summary['false_alarms'])}")
-    truth = sorted({f["robot"] for f in summary["faults"]})
-    lines.append(
-        f"result: isolated {', '.join(summary['isolated']) or 'nothing'}"
-        + (f" (injected on {', '.join(truth)})" if truth else "")
-    )
-    for edge, st in summary.get("latency_ms", {}).items():
-        if not st.get("n"):
-            lines.append(f"edge latency {edge}: no messages arrived")
-            continue
-        lines.append(
-            f"edge latency {edge}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms "
-            f"(transport p50 {st['transport_p50_ms']:.2f} ms + emulated {st['emulated_mean_ms']:.1f} ms), n {st['n']}"
-        )
-    for robot, t in summary.get("timing", {}).items():
-        if not t.get("ticks"):
-            continue
-        lines.append(
-            f"timing {robot}: {t['ticks']} ticks, {t['late_ticks']} late, lag p50 {t['lag_ms_p50']:.1f} ms "
-            f"p99 {t['lag_ms_p99']:.1f} ms max {t['lag_ms_max']:.0f} ms, {t['stale_ticks']} with stale inputs"
-        )
-    if summary.get("complete") is False:
-        lines.append("WARNING: the run did not complete: " + str(summary.get("incomplete_reason", "")))
-    if "plots" in summary:
-        lines.append("plots: " + ", ".join(summary["plots"]))
-    return "\n".join(lines)
+    _out(json.dumps(summary) if args.json else format_summary(summary, scenario))
+    return EXIT_OK
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from fdi.calibration import calibrate_scenario
+    from fdi.diagnoser.calibration import calibrate_scenario
 
     scenario = _scenario(args)
     th = calibrate_scenario(scenario, runs=args.runs)
@@ -201,14 +128,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     src = Path(args.source)
     if src.suffix == ".mcap":
-        from recorder.reader import read_recording
+        from fdi.recorder.reader import read_recording
 
         rec = read_recording(src)
         scenario = rec.scenario
         trace = rec.trace
         faults = rec.faults
     else:
-        from fdi.sim import simulate
+        from fdi.agents.sim import simulate
 
         scenario = _scenario(
             argparse.Namespace(scenario=args.source, seed=args.seed, fault_on=args.fault_on, no_faults=args.no_faults)
@@ -222,7 +149,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _clock_speed(args: argparse.Namespace, scenario: Any) -> tuple[str, float]:
+def _clock_speed(args: argparse.Namespace, scenario: Any) -> tuple[Clock, float]:
     clock = args.clock or scenario.deploy.clock
     speed = args.speed if args.speed is not None else scenario.deploy.speed
     if speed <= 0:
@@ -230,29 +157,19 @@ def _clock_speed(args: argparse.Namespace, scenario: Any) -> tuple[str, float]:
     return clock, speed
 
 
-def _check_clock(scenario: Any, clock: str) -> None:
-    if clock == "lockstep":
-        silent = [f"{f.kind} on {f.robot}" for f in scenario.faults if f.is_process]
-        if silent:
-            raise ScenarioError(
-                f"--clock lockstep: {', '.join(silent)} needs the realtime clock "
-                "(a silent robot would stall its out-neighbours, which wait for its every step)"
-            )
-
-
 def cmd_agent(args: argparse.Namespace) -> int:
-    from agents.process import main as agent_main
+    from fdi.agents.process import main as agent_main
 
     scenario = _scenario(args)
     clock, speed = _clock_speed(args, scenario)
-    _check_clock(scenario, clock)
+    scenario.check_clock(clock)
     if args.t0 is not None and clock != "realtime":
         raise ScenarioError("--t0: a robot can join a running clock only with --clock realtime")
     return agent_main(scenario, args.robot, args.router, args.fleet, clock, speed, t0=args.t0)
 
 
 def cmd_diagnoser(args: argparse.Namespace) -> int:
-    from diagnoser.process import main as diagnoser_main
+    from fdi.diagnoser.process import main as diagnoser_main
 
     scenario = _scenario(args)
     clock, speed = _clock_speed(args, scenario)
@@ -263,7 +180,7 @@ def cmd_diagnoser(args: argparse.Namespace) -> int:
 
 
 def cmd_recorder(args: argparse.Namespace) -> int:
-    from recorder.process import main as recorder_main
+    from fdi.recorder.process import main as recorder_main
 
     scenario = _scenario(args)
     text = Path(args.scenario).read_text()
@@ -271,17 +188,17 @@ def cmd_recorder(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from deploy.router import main as router_main
+    from fdi.deploy.router import main as router_main
 
     return router_main(args.listen, args.fleet)
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from deploy.compose import UpOptions, up
+    from fdi.deploy.plan import UpOptions
 
     scenario = _scenario(args)
     clock, speed = _clock_speed(args, scenario)
-    _check_clock(scenario, clock)
+    scenario.check_clock(clock)
     options = UpOptions(
         scenario_path=Path(args.scenario),
         seed=args.seed,
@@ -295,19 +212,23 @@ def cmd_up(args: argparse.Namespace) -> int:
         progress=not args.json,
     )
     if args.detach:
-        return _up_detached(args, scenario, options)
+        from fdi.deploy.detach import up_detached
+
+        run_dir, pid = up_detached(scenario, options)
+        _out(f"started {scenario.name} in the background (supervisor pid {pid})")
+        _out(f"run folder: {run_dir}")
+        _out("see it with `fdi ps`, `fdi logs [SERVICE]`; stop it with `fdi down`")
+        return EXIT_OK
+    from fdi.deploy.supervisor import up
+    from fdi.diagnoser.summary import format_summary
+
     code, dep = up(scenario, options)
-    summary = dep.summary
+    summary = dep.final_summary()
     if summary is not None:
-        summary["run_dir"] = str(dep.run_dir)
-        summary["services"] = {
-            s.name: {"pid": s.child.pid if s.child else None, "exit_code": s.exit_code, "restarts": s.restarts}
-            for s in dep.services
-        }
-        summary["recorded"] = dep.recorder_report.get("counts", {})
-        (dep.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         if args.plots:
-            _plot_recording(dep.run_dir)
+            from fdi.plots import plot_run
+
+            plot_run(dep.run_dir)
         if args.json:
             _out(json.dumps(summary))
         else:
@@ -316,97 +237,29 @@ def cmd_up(args: argparse.Namespace) -> int:
     return code
 
 
-def _plot_recording(run_dir: Path) -> None:
-    from fdi.plots import plot_all
-    from recorder.reader import read_recording
-
-    rec = read_recording(run_dir / "recording.mcap")
-    from diagnoser import thresholds as th
-
-    path = run_dir / "thresholds.json"
-    bands = th.load(path, rec.scenario.ids) if path.exists() else None
-    plot_all(
-        rec.trace,
-        rec.scenario.path,
-        rec.faults,
-        run_dir / "plots",
-        bands,
-        rec.scenario.diagnoser.sigma,
-        f"{rec.scenario.name}, distributed",
-    )
-
-
-def _up_detached(args: argparse.Namespace, scenario: Any, options: Any) -> int:
-    from deploy import processes
-    from deploy.compose import STATE_FILE, new_run_dir
-
-    run_dir = new_run_dir(options.runs_dir, scenario.name)
-    argv = [
-        sys.executable,
-        "-m",
-        "fdi.cli",
-        "up",
-        *options.scenario_args(),
-        "--clock",
-        options.clock,
-        "--speed",
-        f"{options.speed:g}",
-        "--run-dir",
-        str(run_dir),
-        "--runs-dir",
-        str(options.runs_dir),
-    ]
-    if options.thresholds:
-        argv += ["--thresholds", str(options.thresholds)]
-    child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
-    deadline = time.monotonic() + 120
-    state: dict[str, Any] = {}
-    while state.get("status") not in ("running", "failed", "stopped"):
-        if child.poll() is not None and not (run_dir / STATE_FILE).exists():
-            sys.stderr.write(f"fdi up -d: supervisor exited with code {child.poll()}; see {run_dir}/logs/deploy.log\n")
-            return 1
-        if time.monotonic() > deadline:
-            processes.stop(child)
-            sys.stderr.write(f"fdi up -d: not running after 120 s, stopped it; see {run_dir}/logs/deploy.log\n")
-            return 1
-        time.sleep(0.1)  # another process's file is the only signal here; the supervisor is detached
-        try:
-            state = json.loads((run_dir / STATE_FILE).read_text())
-        except (OSError, json.JSONDecodeError):
-            state = {}
-    if state.get("status") != "running":
-        processes.stop(child)
-        sys.stderr.write(f"fdi up -d: deployment {state.get('status', 'not running')}; see {run_dir}/logs/deploy.log\n")
-        return 1
-    _out(f"started {scenario.name} in the background (supervisor pid {child.pid})")
-    _out(f"run folder: {run_dir}")
-    _out("see it with `fdi ps`, `fdi logs [SERVICE]`; stop it with `fdi down`")
-    return 0
-
-
 def cmd_ps(args: argparse.Namespace) -> int:
-    from deploy.control import find_run, ps
+    from fdi.deploy.control import find_run, ps
 
     _out(ps(find_run(args.run, Path(args.runs_dir))))
     return 0
 
 
 def cmd_logs(args: argparse.Namespace) -> int:
-    from deploy.control import find_run, logs
+    from fdi.deploy.control import find_run, logs
 
     _out(logs(find_run(args.run, Path(args.runs_dir)), args.service, args.tail))
     return 0
 
 
 def cmd_down(args: argparse.Namespace) -> int:
-    from deploy.control import down, find_run
+    from fdi.deploy.control import down, find_run
 
     _out(down(find_run(args.run, Path(args.runs_dir))))
     return 0
 
 
 def cmd_inject(args: argparse.Namespace) -> int:
-    from deploy.control import find_run, inject
+    from fdi.deploy.control import find_run, inject
 
     fault: dict[str, object] = {"kind": args.kind}
     for key in ("target", "magnitude", "start", "end", "period", "duty"):
@@ -418,38 +271,21 @@ def cmd_inject(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    from diagnoser.decision import diagnose_stream
-    from diagnoser.signatures import SignatureTable
-    from fdi.report import summarize
-    from fdi.sim import diagnoser_feed
-    from recorder.reader import read_recording
+    from fdi.diagnoser.pipeline import diagnose
+    from fdi.diagnoser.summary import format_summary
+    from fdi.recorder.reader import read_recording
 
     rec = read_recording(args.recording)
-    scenario = rec.scenario
-    if args.detector:
-        scenario = replace(scenario, diagnoser=replace(scenario.diagnoser, detector=args.detector))
+    scenario = rec.scenario.with_detector(args.detector) if args.detector else rec.scenario
     thresholds = _thresholds(scenario, args.thresholds)
-    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    diag = diagnose_stream(
-        diagnoser_feed(scenario, rec.trace.residuals_in_order()), table, thresholds, scenario.diagnoser
-    )
-    summary = summarize(table, rec.faults, diag.events, diag.alarm_onsets)
-    summary.update(
-        scenario=scenario.name,
-        seed=scenario.seed,
-        detector=scenario.diagnoser.detector,
-        coupling=scenario.coupling,
-        recording=str(args.recording),
-        messages=rec.trace.counts(),
-    )
+    _, summary = diagnose(scenario, rec.trace.residuals_in_order(), thresholds, rec.faults)
+    summary.update(recording=str(args.recording), messages=rec.trace.counts())
     _out(json.dumps(summary) if args.json else format_summary(summary, scenario))
-    return 0
+    return EXIT_OK
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from recorder.recover import recover
+    from fdi.recorder.recover import recover
 
     dst = Path(args.output) if args.output else Path(args.recording).with_suffix(".recovered.mcap")
     rep = recover(args.recording, dst)
@@ -486,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     scenario_opts(sp)
     sp.add_argument("--thresholds", metavar="FILE", help="thresholds from `fdi calibrate`")
-    sp.add_argument("--detector", choices=("paper", "persistence", "cusum"), help="override [diagnoser] detector")
+    sp.add_argument("--detector", choices=DETECTORS, help="override [diagnoser] detector")
     sp.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     sp.add_argument("--plots", metavar="DIR", help="also write the figures to DIR")
     sp.set_defaults(func=cmd_sim)
@@ -518,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_plot)
 
     def clock_opts(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--clock", choices=("realtime", "lockstep"), help="override [deploy] clock")
+        sp.add_argument("--clock", choices=CLOCKS, help="override [deploy] clock")
         sp.add_argument("--speed", type=float, help="realtime speed factor (override [deploy] speed)")
 
     sp = sub.add_parser(
@@ -587,7 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("recording")
     sp.add_argument("--thresholds", metavar="FILE")
-    sp.add_argument("--detector", choices=("paper", "persistence", "cusum"))
+    sp.add_argument("--detector", choices=DETECTORS)
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_diagnose)
 
@@ -637,12 +473,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except (ScenarioError, ThresholdsError, UserError, RecordingError) as e:
+    except FdiError as e:
         sys.stderr.write(f"fdi: error: {e}\n")
-        return 2
+        return EXIT_FAILED if isinstance(e, DeployError) else EXIT_USAGE
     except KeyboardInterrupt:
         sys.stderr.write("fdi: interrupted\n")
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

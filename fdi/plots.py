@@ -13,10 +13,10 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from agents.faults import Fault
-from agents.trajectory import Sinusoid
-from diagnoser.thresholds import Thresholds
-from fdi.trace import Trace
+from fdi.base.path import Sinusoid
+from fdi.base.scenario import Fault
+from fdi.base.trace import Trace
+from fdi.diagnoser.thresholds import Thresholds
 
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink")
 
@@ -146,3 +146,22 @@ def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_run(run_dir: Path) -> list[Path]:
+    """The figures of a deployed run, drawn from its recording (and its thresholds, if saved)."""
+    from fdi.diagnoser import thresholds as th
+    from fdi.recorder.reader import read_recording
+
+    rec = read_recording(run_dir / "recording.mcap")
+    path = run_dir / "thresholds.json"
+    bands = th.load(path, rec.scenario.ids) if path.exists() else None
+    return plot_all(
+        rec.trace,
+        rec.scenario.path,
+        rec.faults,
+        run_dir / "plots",
+        bands,
+        rec.scenario.diagnoser.sigma,
+        f"{rec.scenario.name}, distributed",
+    )

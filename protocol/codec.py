@@ -20,8 +20,10 @@ from typing import Final, get_args
 
 import msgpack
 
-from protocol.messages import (
+from fdi.errors import ProtocolError
+from fdi.protocol.messages import (
     SCHEMA_VERSION,
+    Clock,
     Command,
     CommandAction,
     Event,
@@ -37,10 +39,6 @@ from protocol.messages import (
 )
 
 __all__ = ["SCHEMA_VERSION", "TYPES", "Envelope", "ProtocolError", "RejectCounter", "decode", "encode"]
-
-
-class ProtocolError(ValueError):
-    """A payload or key expression does not follow the protocol; the message says what is wrong."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,7 +227,7 @@ _SPECS: Final[dict[str, _Spec]] = {
         ),
         _spec("summary", Summary, ("fleet", _str), ("data", _json_dict)),
         _spec("progress", Progress, ("service", _str), ("t", _float), ("k", _int), ("alarms", _int), ("late", _int)),
-        _spec("start", Start, ("t0", _float), ("clock", _choice(("realtime", "lockstep")))),
+        _spec("start", Start, ("t0", _float), ("clock", _choice(get_args(Clock)))),
         _spec("report", Report, ("service", _str), ("data", _json_dict)),
     )
 }
@@ -299,7 +297,7 @@ def encode(msg: Message, seq: int, send_time: float) -> bytes:
 
     Parameters
     ----------
-    msg : the message (any member of :data:`protocol.messages.Message`).
+    msg : the message (any member of :data:`fdi.protocol.messages.Message`).
     seq : the sender's message counter, >= 0.
     send_time : the sender's clock (s, finite) when it sends the message.
 

@@ -23,25 +23,21 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Final
 
-from protocol.codec import Envelope, ProtocolError, RejectCounter, decode
-from protocol.messages import Command, Event, Message, Progress, Report, Residual, Start, State, Summary, Truth
+from fdi.errors import ProtocolError
 
 __all__ = [
     "PREFIX",
     "ROBOT_TOPICS",
     "TOPICS",
     "KeyInfo",
-    "ProtocolError",
     "alive_all",
     "all_keys",
-    "check",
     "check_robot_name",
     "command",
     "diagnosis",
     "liveliness",
     "parse",
     "progress",
-    "receive",
     "report",
     "report_all",
     "residual",
@@ -59,19 +55,6 @@ ROBOT_TOPICS: Final = ("truth", "state", "residual")
 FLEET_TOPICS: Final = ("diagnosis", "summary", "progress", "start")
 #: Every topic :func:`parse` can return.
 TOPICS: Final = (*ROBOT_TOPICS, *FLEET_TOPICS, "cmd", "alive", "report")
-
-#: The message type each topic carries (``alive`` carries none: it is a liveliness token).
-TOPIC_TYPES: Final[dict[str, type]] = {
-    "truth": Truth,
-    "state": State,
-    "residual": Residual,
-    "diagnosis": Event,
-    "cmd": Command,
-    "summary": Summary,
-    "progress": Progress,
-    "start": Start,
-    "report": Report,
-}
 
 _FORBIDDEN: Final = frozenset("/*$?#")
 _RESERVED_ROBOTS: Final = frozenset({"cmd", "alive", "report"})
@@ -230,37 +213,3 @@ def parse(key: str) -> KeyInfo:
         return KeyInfo(fleet, _robot(a), b)
     except ProtocolError as e:
         raise ProtocolError(f"invalid key {key!r}: {e}") from None
-
-
-def check(key: str, msg: Message) -> KeyInfo:
-    """Parse ``key`` and check that ``msg`` belongs on it (type, and robot for robot keys).
-
-    Raises
-    ------
-    ProtocolError
-        If the key is invalid or carries another kind of message or robot.
-    """
-    info = parse(key)
-    expected = TOPIC_TYPES.get(info.topic)
-    if expected is None or not isinstance(msg, expected):
-        wanted = expected.__name__ if expected is not None else "no message"
-        raise ProtocolError(f"key {key!r} carries {wanted}, got {type(msg).__name__}")
-    robot = getattr(msg, "robot", None) if info.robot is not None else None
-    if robot is not None and robot != info.robot:
-        raise ProtocolError(f"key {key!r} is robot {info.robot!r}'s, got a message of robot {robot!r}")
-    return info
-
-
-def receive(key: str, payload: bytes, rejects: RejectCounter) -> Envelope | None:
-    """Decode a payload that arrived on ``key`` and check it belongs there (:func:`check`).
-
-    What fails is counted and logged with its key by ``rejects`` and None is
-    returned: a malformed message never reaches, nor crashes, its receiver.
-    """
-    try:
-        env = decode(payload)
-        check(key, env.msg)
-    except ProtocolError as e:
-        rejects.reject(key, e)
-        return None
-    return env

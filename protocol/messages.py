@@ -84,6 +84,8 @@ class Residual:
     lag_ms: float = 0.0
 
 
+#: The clocks a deployment runs on: paced by the wall clock, or step by step in lockstep.
+Clock = Literal["realtime", "lockstep"]
 EventKind = Literal["alarm", "detected", "isolated", "ambiguous", "cleared", "silent", "late", "lost", "resumed"]
 CommandAction = Literal["inject", "clear", "stop"]
 
@@ -137,7 +139,7 @@ class Start:
     """The deployment's start signal: the common wall-clock origin ``t0`` of step 0."""
 
     t0: float
-    clock: str
+    clock: Clock
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,13 +17,14 @@ from pathlib import Path
 
 import zenoh
 
-from agents.faults import Fault
-from fdi.signals import install_stop_handlers
-from protocol import keys
-from protocol.codec import ProtocolError, RejectCounter, decode, encode
-from protocol.messages import Report
-from protocol.transport import client_config, open_session
-from recorder.mcap_io import RecordingWriter, write_run_header
+from fdi.base.scenario import Fault
+from fdi.base.service import install_stop_handlers
+from fdi.protocol import keys
+from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.messages import Report
+from fdi.protocol.receive import receive
+from fdi.protocol.transport import client_config, open_session
+from fdi.recorder.writer import RecordingWriter, write_run_header
 
 log = logging.getLogger("fdi.recorder")
 
@@ -55,12 +56,11 @@ class Recorder:
     def _drain(self) -> None:
         while self.queue:
             key, payload, recv_ns = self.queue.popleft()
-            try:
-                env = decode(payload)
-                publish_ns, seq = int(env.send_time * 1e9), env.seq
-            except ProtocolError as e:
-                self.rejects.reject(key, e)
+            env = receive(key, payload, self.rejects)
+            if env is None:
                 publish_ns, seq = recv_ns, 0  # kept as received: the file holds what was on the wire
+            else:
+                publish_ns, seq = int(env.send_time * 1e9), env.seq
             self.writer.write(key, payload, recv_ns, publish_ns, seq)
             self.counts[key] = self.counts.get(key, 0) + 1
 

@@ -1,8 +1,9 @@
 """Reading a recording back: its scenario, faults, per-robot trace, events and summary.
 
-A properly closed file is read through its index (``mcap.reader.make_reader``); a
-file without a footer (its writer was killed) is streamed record by record and
-gives back every finished chunk. Both paths give the same messages in file order.
+A properly closed file is read through its index (:class:`IndexedReader`, on
+``mcap.reader.make_reader``); a file without a footer (its writer was killed) is
+streamed record by record (``fdi.recorder.scanner``) and gives back every
+finished chunk. Both paths give the same messages in file order.
 """
 
 from __future__ import annotations
@@ -12,30 +13,85 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import NamedTuple
+from types import TracebackType
+from typing import BinaryIO, NamedTuple
 
+from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata
 
-from agents.faults import Fault
-from fdi.errors import ScenarioError
-from fdi.scenario import Scenario, loads, parse_fault
-from fdi.trace import Trace
-from protocol.codec import RejectCounter
-from protocol.keys import receive
-from protocol.messages import Event, Report, Residual, State, Summary, Truth
-from recorder.mcap_io import (
-    RUN_METADATA,
-    SCENARIO_ATTACHMENT,
-    IndexedReader,
-    RecordingError,
-    ScanStats,
-    has_footer,
-    scan,
-)
+from fdi.base.loader import loads, parse_fault
+from fdi.base.scenario import Fault, Scenario
+from fdi.base.trace import Trace
+from fdi.errors import RecordingError, ScenarioError
+from fdi.protocol.codec import RejectCounter
+from fdi.protocol.messages import Event, Report, Residual, State, Summary, Truth
+from fdi.protocol.receive import receive
+from fdi.recorder.format import RUN_METADATA, SCENARIO_ATTACHMENT
+from fdi.recorder.scanner import DAMAGE, ScanStats, has_footer, scan
 
-__all__ = ["RecordedMessage", "Recording", "RecordingError", "iter_messages", "read_recording"]
+__all__ = ["IndexedReader", "RecordedMessage", "Recording", "iter_messages", "read_recording"]
 
 _log = logging.getLogger(__name__)
+
+
+class IndexedReader:
+    """A properly closed recording, read through its summary and index (``mcap.reader.make_reader``).
+
+    Raises
+    ------
+    RecordingError
+        If the reader cannot use the file's end (no footer, no summary, damage).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self._file: BinaryIO = open(self.path, "rb")  # noqa: SIM115  (closed by close())
+        except OSError as e:
+            raise RecordingError(f"{self.path}: cannot read: {e.strerror}") from e
+        try:
+            self._reader = make_reader(self._file)
+            if self._reader.get_summary() is None:
+                raise RecordingError(f"{self.path}: has no summary section")
+        except BaseException as e:
+            self._file.close()
+            if isinstance(e, DAMAGE) and not isinstance(e, RecordingError):
+                raise self._error(e) from e
+            raise
+
+    def _error(self, e: BaseException) -> RecordingError:
+        return RecordingError(f"{self.path}: mcap reader failed: {type(e).__name__}: {e}")
+
+    def __enter__(self) -> IndexedReader:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._file.close()
+
+    def messages(self) -> Iterator[tuple[Channel, Message]]:
+        """Every message with its channel, in file order."""
+        try:
+            for _, channel, message in self._reader.iter_messages(log_time_order=False):
+                yield channel, message
+        except DAMAGE as e:
+            raise self._error(e) from e
+
+    def attachments(self) -> list[Attachment]:
+        try:
+            return list(self._reader.iter_attachments())
+        except DAMAGE as e:
+            raise self._error(e) from e
+
+    def metadata(self) -> list[Metadata]:
+        try:
+            return list(self._reader.iter_metadata())
+        except DAMAGE as e:
+            raise self._error(e) from e
 
 
 class RecordedMessage(NamedTuple):

@@ -11,7 +11,9 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, Header, McapRecord, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from recorder.mcap_io import CHUNK_SIZE, LIBRARY, RecordingError, ScanStats, scan
+from fdi.errors import RecordingError
+from fdi.recorder.format import CHUNK_SIZE, LIBRARY
+from fdi.recorder.scanner import ScanStats, scan
 
 __all__ = ["RecoverReport", "recover"]
 

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from diagnoser.thresholds import Thresholds
-from fdi.calibration import calibrate_scenario
-from fdi.scenario import Scenario, load
+from fdi.base.loader import load
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.diagnoser.thresholds import Thresholds
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -21,7 +22,7 @@ PAPER = ROOT / "scenarios" / "paper.toml"
 def no_process_left_behind(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """After the whole suite, every service of every deployment a test ran is gone."""
     yield
-    from deploy.processes import pid_alive
+    from fdi.deploy.processes import pid_alive
 
     left = []
     for state in tmp_path_factory.getbasetemp().rglob("state.json"):

@@ -90,8 +90,8 @@ def test_lockstep_refuses_process_faults(tmp_path: Path) -> None:
 
 
 def test_summary_with_an_edge_that_carried_nothing() -> None:
-    from fdi.cli import format_summary
-    from fdi.scenario import load
+    from fdi.base.loader import load
+    from fdi.diagnoser.summary import format_summary
 
     s = load(PAPER)
     summary = json.loads(

@@ -13,8 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.codec import TYPES, Envelope, ProtocolError, RejectCounter, decode, encode, same_message
-from protocol.messages import (
+from fdi.errors import ProtocolError
+from fdi.protocol.codec import TYPES, Envelope, RejectCounter, decode, encode, same_message
+from fdi.protocol.messages import (
     SCHEMA_VERSION,
     Command,
     CommandAction,

@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from agents import model
-from agents.consensus import NeighbourView, consensus_reference
-from agents.controller import Gains, control
-from agents.trajectory import Reference, Sinusoid
+from fdi.agents import model
+from fdi.agents.consensus import NeighbourView, consensus_reference
+from fdi.agents.controller import control
+from fdi.base.path import Reference, Sinusoid
+from fdi.base.scenario import Gains
 
 
 @pytest.mark.parametrize(

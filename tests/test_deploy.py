@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deploy.processes import group_alive, pid_alive, wait_pid_exit
-from diagnoser import thresholds as th
-from fdi.sim import simulate
-from recorder.mcap_io import has_footer
-from recorder.reader import read_recording
+from fdi.agents.sim import simulate
+from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
+from fdi.diagnoser import thresholds as th
+from fdi.recorder.reader import read_recording
+from fdi.recorder.scanner import has_footer
 
 from .conftest import PAPER, ROOT
 from .test_paper import _run as sim_summary
@@ -299,10 +299,10 @@ def test_process_that_fails_to_start_gives_a_clear_error(tmp_path: Path) -> None
 def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Path) -> None:
     import zenoh
 
-    from protocol import keys
-    from protocol.codec import decode
-    from protocol.messages import Event, Report
-    from protocol.transport import client_config, open_session
+    from fdi.protocol import keys
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Event, Report
+    from fdi.protocol.transport import client_config, open_session
 
     runs = tmp_path / "runs"
     restartable = tmp_path / "restart.toml"
@@ -432,10 +432,10 @@ def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_t
 def test_a_robot_stopped_for_a_second_is_late_and_not_blamed(tmp_path: Path, paper_thresholds_file: Path) -> None:
     import zenoh
 
-    from protocol import keys
-    from protocol.codec import decode
-    from protocol.messages import Progress
-    from protocol.transport import client_config, open_session
+    from fdi.protocol import keys
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Progress
+    from fdi.protocol.transport import client_config, open_session
 
     short = tmp_path / "short.toml"
     short.write_text(PAPER.read_text().split("[[faults]]")[0].replace("duration = 30.0", "duration = 16.0"))

@@ -8,14 +8,14 @@ from dataclasses import replace
 
 import pytest
 
-from diagnoser.channels import CHANNELS
-from diagnoser.decision import Diagnoser
-from diagnoser.detectors import RobotDetector
-from diagnoser.settings import DiagnoserSettings
-from diagnoser.signatures import SignatureTable
-from diagnoser.thresholds import Band, Thresholds, load
+from fdi.base.scenario import DiagnoserSettings
+from fdi.diagnoser.channels import CHANNELS
+from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.detectors import RobotDetector
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Band, Thresholds, load
 from fdi.errors import ThresholdsError
-from protocol.messages import Residual
+from fdi.protocol.messages import Residual
 
 IDS = ("m", "s1", "s2")
 CHAIN = ((0, 0, 0), (1, 0, 0), (0, 1, 0))
@@ -224,7 +224,7 @@ def test_thresholds_round_trip_and_fleet_check(tmp_path) -> None:  # type: ignor
 def test_chi2_quantile_matches_scipy(p: float, dof: int) -> None:
     from scipy.stats import chi2 as scipy_chi2
 
-    from diagnoser import chi2
+    from fdi.diagnoser import chi2
 
     assert chi2.quantile(p, dof) == pytest.approx(float(scipy_chi2.ppf(p, dof)), rel=1e-9)
 
@@ -243,9 +243,9 @@ def test_a_robot_hovering_at_the_silence_limit_is_declared_once() -> None:
 
 
 def test_diagnoser_feed_applies_loss_deterministically() -> None:
-    from fdi.scenario import load
-    from fdi.sim import diagnoser_feed
-    from protocol.links import LinkSpec
+    from fdi.base.loader import load
+    from fdi.diagnoser.pipeline import diagnoser_feed
+    from fdi.protocol.links import LinkSpec
 
     from .conftest import PAPER
 

@@ -6,8 +6,9 @@ import math
 
 import numpy as np
 
-from agents import model
-from agents.ekf import EkfTuning, UnicycleEkf
+from fdi.agents import model
+from fdi.agents.ekf import UnicycleEkf
+from fdi.base.scenario import EkfTuning
 
 
 def plain_ekf(x0: np.ndarray, zs: np.ndarray, us: np.ndarray, tuning: EkfTuning, te: float):

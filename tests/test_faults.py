@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from agents.faults import Fault, SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
+from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
+from fdi.base.scenario import Fault
 
 
 def sensed(fault: Fault, t: float, z=(1.0, 2.0), memory: SensorFaultState | None = None):
@@ -66,7 +67,7 @@ def test_process_faults_silence() -> None:
 
 
 def test_as_dict_round_trips_through_the_scenario_parser() -> None:
-    from fdi.scenario import parse_fault
+    from fdi.base.loader import parse_fault
 
     f = Fault("s1", "intermittent", "y", 0.3, start=1.0, end=9.0, period=0.5, duty=0.3)
     assert parse_fault(f.as_dict(), ("m", "s1")) == f

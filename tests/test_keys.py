@@ -8,10 +8,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol import keys
-from protocol.codec import ProtocolError
-from protocol.keys import KeyInfo, check, parse
-from protocol.messages import Command, Event, Progress, Summary, Truth
+from fdi.errors import ProtocolError
+from fdi.protocol import keys
+from fdi.protocol.keys import KeyInfo, parse
+from fdi.protocol.messages import Command, Event, Progress, Summary, Truth
+from fdi.protocol.receive import check
 
 FORBIDDEN = "/*$?#"
 good_names = st.text(
@@ -116,9 +117,10 @@ def test_check_matches_messages_to_their_keys() -> None:
 
 
 def test_receive_checks_payload_against_its_key_and_counts_rejections() -> None:
-    from protocol.codec import RejectCounter, encode
-    from protocol.keys import receive, residual, truth
-    from protocol.messages import Truth
+    from fdi.protocol.codec import RejectCounter, encode
+    from fdi.protocol.keys import residual, truth
+    from fdi.protocol.messages import Truth
+    from fdi.protocol.receive import receive
 
     rejects = RejectCounter()
     msg = Truth("m", 1, 0.01, (0.0, 0.0, 0.0, 0.5), (0.0, 0.0))

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from agents import model
+from fdi.agents import model
 
 finite = st.floats(-10, 10, allow_nan=False)
 state = st.tuples(finite, finite, st.floats(-math.pi, math.pi), st.floats(-3, 3))

@@ -13,12 +13,11 @@ from typing import Any
 
 import pytest
 
-from diagnoser.decision import diagnose_stream
-from diagnoser.signatures import SignatureTable
-from diagnoser.thresholds import Thresholds
-from fdi.report import summarize
-from fdi.scenario import Scenario
-from fdi.sim import diagnoser_feed, simulate
+from fdi.agents.sim import simulate
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.pipeline import diagnose
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Thresholds
 
 pytestmark = pytest.mark.slow
 
@@ -29,10 +28,7 @@ CLEAN_SEEDS = tuple(range(101, 111))
 def _run(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
     scenario, thresholds, seed = args
     scenario = scenario.with_seed(seed)
-    trace = simulate(scenario)
-    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    d = diagnose_stream(diagnoser_feed(scenario, trace.residuals_in_order()), table, thresholds, scenario.diagnoser)
-    return summarize(table, scenario.faults, d.events, d.alarm_onsets)
+    return diagnose(scenario, simulate(scenario).residuals_in_order(), thresholds)[1]
 
 
 def run_many(jobs: list[tuple[Scenario, Thresholds, int]]) -> list[dict[str, Any]]:
@@ -80,7 +76,7 @@ def test_paper_rule_false_alarm_rate_is_measured(
 
 
 def process_fault(paper: Scenario, robot: str, kind: str, end: float | None = None) -> Scenario:
-    from agents.faults import Fault
+    from fdi.base.scenario import Fault
 
     return replace(paper, faults=(Fault(robot, kind, start=15.0, end=end if end is not None else float("inf")),))
 

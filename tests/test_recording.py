@@ -14,13 +14,15 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from agents.faults import Fault
-from protocol import keys
-from protocol.codec import encode
-from protocol.messages import Command, Event, Progress, Residual, State, Summary, Truth
-from recorder.mcap_io import RecordingError, RecordingWriter, has_footer, write_run_header
-from recorder.reader import RecordedMessage, iter_messages, read_recording
-from recorder.recover import recover
+from fdi.base.scenario import Fault
+from fdi.errors import RecordingError
+from fdi.protocol import keys
+from fdi.protocol.codec import encode
+from fdi.protocol.messages import Command, Event, Progress, Residual, State, Summary, Truth
+from fdi.recorder.reader import RecordedMessage, iter_messages, read_recording
+from fdi.recorder.recover import recover
+from fdi.recorder.scanner import has_footer
+from fdi.recorder.writer import RecordingWriter, write_run_header
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from fdi.base.loader import load, loads
 from fdi.errors import ScenarioError
-from fdi.scenario import load, loads
 
 from .conftest import PAPER, ROOT
 

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from diagnoser.signatures import SignatureTable, reachability
+from fdi.diagnoser.signatures import SignatureTable, reachability
 
 CHAIN = ((0, 0, 0), (1, 0, 0), (0, 1, 0))
 

@@ -8,15 +8,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.inbox import Inbox, step_timing
-from agents.process import FREEZE, INPUT_WAIT, input_wait
-from diagnoser.decision import EVENT_KINDS, Diagnoser, event_order
-from diagnoser.signatures import SignatureTable
-from diagnoser.thresholds import Staleness, Thresholds, staleness
-from fdi.scenario import Scenario
-from fdi.sim import simulate
-from protocol.links import LinkSpec
-from protocol.messages import Event, Truth
+from fdi.agents.inbox import Inbox, step_timing
+from fdi.agents.process import FREEZE, INPUT_WAIT, input_wait
+from fdi.agents.sim import simulate
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.decision import EVENT_KINDS, Diagnoser, event_order
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Staleness, Thresholds, staleness
+from fdi.protocol.links import LinkSpec
+from fdi.protocol.messages import Event, Truth
 
 from .test_diagnoser import CHAIN, IDS, fleet_stream, unit_thresholds
 from .test_diagnoser import settings as diag_settings

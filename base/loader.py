@@ -1,9 +1,8 @@
-"""Scenario files: the one description of a run (fleet, graph, noise, faults, links).
+"""Loading scenario files: TOML text validated into a frozen :class:`~fdi.base.scenario.Scenario`.
 
 A scenario is a TOML file (see ``docs/scenario.md`` for every key). :func:`load`
-parses and validates it into a frozen :class:`Scenario`; any unknown key or
-invalid value raises :class:`~fdi.errors.ScenarioError` naming the file, the key
-and what was expected.
+parses and validates it; any unknown key or invalid value raises
+:class:`~fdi.errors.ScenarioError` naming the file, the key and what was expected.
 """
 
 from __future__ import annotations
@@ -11,146 +10,37 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
-from agents.controller import Gains
-from agents.faults import ACTUATOR_KINDS, ACTUATOR_TARGETS, KINDS, SENSOR_KINDS, SENSOR_TARGETS, Fault
-from agents.params import COUPLINGS, PAPER_TUNING, EkfTuning, RobotParams
-from agents.trajectory import Sinusoid
-from diagnoser.settings import DETECTORS, DiagnoserSettings
-from fdi.errors import ScenarioError
-from protocol.codec import ProtocolError
-from protocol.keys import check_robot_name
-from protocol.links import DIAGNOSER, LinkSpec
-from protocol.messages import Vec2, Vec4
+from fdi.base.path import Sinusoid
+from fdi.base.scenario import (
+    ACTUATOR_KINDS,
+    ACTUATOR_TARGETS,
+    CLOCKS,
+    COUPLINGS,
+    DETECTORS,
+    KINDS,
+    NO_MAGNITUDE,
+    PAPER_TUNING,
+    RESTART_POLICIES,
+    SENSOR_KINDS,
+    SENSOR_TARGETS,
+    DeploySettings,
+    DiagnoserSettings,
+    EkfTuning,
+    Fault,
+    Gains,
+    Noise,
+    RobotSpec,
+    Scenario,
+)
+from fdi.errors import ProtocolError, ScenarioError
+from fdi.protocol.keys import check_robot_name
+from fdi.protocol.links import DIAGNOSER, LinkSpec
+from fdi.protocol.messages import Clock
 
-CLOCKS = ("realtime", "lockstep")
-RESTART_POLICIES = ("no", "on-failure")
-
-
-@dataclass(frozen=True, slots=True)
-class RobotSpec:
-    """A robot of the fleet: id, initial state ``[x, y, theta, v]`` and formation offset."""
-
-    id: str
-    initial: Vec4
-    offset: Vec2 = (0.0, 0.0)
-
-
-@dataclass(frozen=True, slots=True)
-class Noise:
-    """Standard deviations: plant disturbance per step, position sensor, relative sensing."""
-
-    process: float = 1e-3
-    measurement: float = 0.02
-    relative: float = 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class DeploySettings:
-    """How ``fdi up`` runs the scenario."""
-
-    clock: str = "realtime"
-    speed: float = 1.0
-    restart: str = "no"
-    max_restarts: int = 3
-    ready_timeout: float = 30.0
-
-
-@dataclass(frozen=True, slots=True)
-class Scenario:
-    """A validated scenario. Derive variants with the ``with_*`` methods."""
-
-    name: str
-    robots: tuple[RobotSpec, ...]
-    adjacency: tuple[tuple[int, ...], ...]
-    seed: int = 1
-    duration: float = 30.0
-    te: float = 0.01
-    coupling: str = "sensed"
-    path: Sinusoid = Sinusoid()
-    noise: Noise = Noise()
-    tuning: EkfTuning = EkfTuning()
-    gains: Gains = Gains()
-    faults: tuple[Fault, ...] = ()
-    links: tuple[LinkSpec, ...] = ()
-    diagnoser: DiagnoserSettings = DiagnoserSettings()
-    deploy: DeploySettings = DeploySettings()
-    source: str = "<memory>"
-    raw: Mapping[str, Any] = field(default_factory=dict, compare=False, hash=False)
-
-    @property
-    def ids(self) -> tuple[str, ...]:
-        return tuple(r.id for r in self.robots)
-
-    @property
-    def steps(self) -> int:
-        """Number of steps in the run, ``round(duration / te)``."""
-        return round(self.duration / self.te)
-
-    def wall_limit(self, clock: str, speed: float) -> float:
-        """Generous wall-clock seconds a deployed run may take (paced by ``speed`` only in realtime)."""
-        if clock == "lockstep":
-            return 5.0 * self.duration + 60.0
-        return self.duration / speed + 60.0
-
-    def in_neighbours(self, robot: str) -> tuple[str, ...]:
-        """Ids the robot receives from (row ``i`` of the adjacency matrix)."""
-        i = self.ids.index(robot)
-        return tuple(self.ids[j] for j, a in enumerate(self.adjacency[i]) if a)
-
-    def link(self, src: str, dst: str) -> LinkSpec | None:
-        """The impairment of ``src -> dst`` if the scenario sets one."""
-        for spec in self.links:
-            if spec.src == src and spec.dst == dst:
-                return spec
-        return None
-
-    def robot_params(self) -> tuple[RobotParams, ...]:
-        """The fixed description of every robot, in fleet order."""
-        offsets = {r.id: r.offset for r in self.robots}
-        out = []
-        for i, r in enumerate(self.robots):
-            nbs = self.in_neighbours(r.id)
-            out.append(
-                RobotParams(
-                    id=r.id,
-                    index=i,
-                    x0=r.initial,
-                    offset=r.offset,
-                    te=self.te,
-                    path=self.path,
-                    gains=self.gains,
-                    tuning=self.tuning,
-                    process_std=self.noise.process,
-                    measurement_std=self.noise.measurement,
-                    relative_std=self.noise.relative,
-                    coupling=self.coupling,
-                    neighbours=nbs,
-                    neighbour_offsets=tuple(offsets[n] for n in nbs),
-                    faults=tuple(f for f in self.faults if f.robot == r.id),
-                )
-            )
-        return tuple(out)
-
-    def with_seed(self, seed: int) -> Scenario:
-        return replace(self, seed=seed)
-
-    def without_faults(self) -> Scenario:
-        return replace(self, faults=())
-
-    def with_faults_on(self, robot: str) -> Scenario:
-        """The same faults, moved to ``robot``."""
-        if robot not in self.ids:
-            raise ScenarioError(f"--fault-on: unknown robot {robot!r}; the fleet is {', '.join(self.ids)}")
-        return replace(self, faults=tuple(replace(f, robot=robot) for f in self.faults))
-
-    def with_link(self, spec: LinkSpec) -> Scenario:
-        """The scenario with ``spec`` replacing any impairment on the same link."""
-        others = tuple(s for s in self.links if (s.src, s.dst) != (spec.src, spec.dst))
-        return replace(self, links=(*others, spec))
+__all__ = ["from_dict", "load", "loads", "parse_fault"]
 
 
 # --------------------------------------------------------------------------- parsing
@@ -417,7 +307,7 @@ def parse_fault(ft: _Table | Mapping[str, Any], ids: tuple[str, ...], source: st
         target = ft.string("target", "a", choices=tuple(ACTUATOR_TARGETS))
     else:
         target = ""
-    needs_magnitude = kind not in ("dropout", "stuck", "crash", "hang")
+    needs_magnitude = kind not in NO_MAGNITUDE
     if kind == "actuator_loss":
         magnitude = ft.number("magnitude", None, maximum=1.0)
     elif kind == "noise":
@@ -494,7 +384,7 @@ def _diagnoser(dt: _Table) -> DiagnoserSettings:
 def _deploy(dt: _Table) -> DeploySettings:
     d = DeploySettings()
     out = DeploySettings(
-        clock=dt.string("clock", d.clock, choices=CLOCKS),
+        clock=cast(Clock, dt.string("clock", d.clock, choices=CLOCKS)),
         speed=dt.number("speed", d.speed, strict=True),
         restart=dt.string("restart", d.restart, choices=RESTART_POLICIES),
         max_restarts=dt.integer("max_restarts", d.max_restarts),

@@ -1,6 +1,6 @@
 """The in-process reference simulator: the whole fleet, one process, lockstep.
 
-Every robot is a :class:`~agents.robot.RobotCore`; messages travel through
+Every robot is a :class:`~fdi.agents.robot.RobotCore`; messages travel through
 in-memory links that apply the scenario's impairments in whole steps. A message
 of step ``k`` is usable from step ``k + 1 + ceil(delay / Te)`` on; a robot uses the
 newest usable message of each in-neighbour (sample and hold). The distributed
@@ -10,14 +10,14 @@ message arrives before the tick that may use it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 
-from agents.inbox import Inbox, step_timing
-from agents.robot import RobotCore, StepOutput
-from fdi.scenario import Scenario
-from fdi.trace import Trace
-from protocol.links import DIAGNOSER, Link, LinkModel
-from protocol.messages import Residual
+from fdi.agents.inbox import Inbox, step_timing
+from fdi.agents.params import robot_params
+from fdi.agents.robot import RobotCore, StepOutput
+from fdi.base.scenario import Scenario
+from fdi.base.trace import Trace
+from fdi.protocol.links import Link, LinkModel
 
 #: Builds the link ``src -> dst`` of a run with the given seed.
 LinkFactory = Callable[[Scenario, str, str, int], Link]
@@ -45,7 +45,7 @@ def simulate(
     realtime run measured (``benchmarks/input_age.py``).
     """
     seed = scenario.seed if seed is None else seed
-    cores = {p.id: RobotCore(p, seed) for p in scenario.robot_params()}
+    cores = {p.id: RobotCore(p, seed) for p in robot_params(scenario)}
     inboxes = {rid: inboxes_for(scenario, rid, seed, links) for rid in cores}
     trace = Trace.empty(cores)
     te = scenario.te
@@ -67,15 +67,3 @@ def simulate(
         if on_step is not None:
             on_step(k, outputs)
     return trace
-
-
-def diagnoser_feed(scenario: Scenario, residuals: Iterable[Residual], seed: int | None = None) -> list[Residual]:
-    """The residuals as the diagnoser receives them over its robot -> diagnoser links.
-
-    Loss is drawn per message in each robot's step order, exactly as the
-    diagnoser process draws it on arrival. Delay and jitter only change when a
-    message arrives, which a watermark-ordered diagnosis does not see.
-    """
-    seed = scenario.seed if seed is None else seed
-    links = {r: LinkModel(scenario.link(r, DIAGNOSER), seed, r, DIAGNOSER) for r in scenario.ids}
-    return [m for m in residuals if links[m.robot].extra_delay(m.t) is not None]

@@ -15,10 +15,10 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from multiprocessing.context import BaseContext
 
-from diagnoser.thresholds import RunSamples, Thresholds, calibrate, channel_samples, staleness
-from fdi.scenario import Scenario
-from fdi.sim import simulate
-from fdi.trace import Trace
+from fdi.agents.sim import simulate
+from fdi.base.scenario import Scenario
+from fdi.base.trace import Trace
+from fdi.diagnoser.thresholds import RunSamples, Thresholds, calibrate, channel_samples, staleness
 
 log = logging.getLogger(__name__)
 

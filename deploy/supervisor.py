@@ -1,12 +1,13 @@
-"""``fdi up``: a compose-like deployment of one scenario as separate OS processes.
+"""``fdi up``'s supervisor: start every service of a run, watch it, stop it.
 
 Order of start: the router (a zenoh-python session in router mode), the recorder
-and the diagnoser, then one process per robot. Each is its own process group with
-its log under ``runs/<name>-<timestamp>/logs/``. Readiness is each process's Zenoh
-liveliness token (declared after its subscriptions). Then one ``start`` message
-with a common wall-clock origin, progress until the diagnoser's summary, and a
-shutdown in reverse order (SIGINT, SIGTERM, SIGKILL), the recorder last but the
-router so the recording is finished.
+and the diagnoser, then one process per robot (``fdi.deploy.plan``). Each is its
+own process group with its log under ``runs/<name>-<timestamp>/logs/``. Readiness
+is each process's Zenoh liveliness token (declared after its subscriptions). Then
+one ``start`` message with a common wall-clock origin, progress until the
+diagnoser's summary, and a shutdown in reverse order (SIGINT, SIGTERM, SIGKILL),
+the recorder last but the router so the recording is finished. The run folder's
+``state.json`` (``fdi.deploy.state``) says at every moment what runs.
 """
 
 from __future__ import annotations
@@ -20,99 +21,30 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
-from datetime import datetime
-from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from deploy import processes
-from deploy.processes import Child
-from fdi.scenario import Scenario
-from protocol import keys
-from protocol.codec import ProtocolError, decode, encode
-from protocol.messages import Command, Event, Progress, Report, Start, Summary
-from protocol.transport import client_config, endpoint_address, free_endpoint, open_session
+from fdi.base.scenario import Scenario
+from fdi.base.service import EXIT_CRASHED, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from fdi.deploy import processes
+from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan
+from fdi.deploy.processes import Child
+from fdi.deploy.state import new_run_dir, write_state
+from fdi.errors import DeployError
+from fdi.protocol import keys
+from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.messages import Command, Event, Progress, Report, Start, Summary
+from fdi.protocol.receive import receive
+from fdi.protocol.transport import client_config, endpoint_address, free_endpoint, open_session
+
+__all__ = ["Deployment", "up"]
 
 log = logging.getLogger("fdi.up")
-
-STATE_FILE = "state.json"
-#: Exit codes of ``fdi up``.
-EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
-
-
-class DeployError(RuntimeError):
-    """A service failed to start, to become ready, or died beyond its restart policy."""
 
 
 class Interrupted(Exception):
     """Ctrl-C or SIGTERM arrived: shut down cleanly, exit 130."""
-
-
-@dataclass(frozen=True, slots=True)
-class UpOptions:
-    """What ``fdi up`` was asked for, passed on to every service."""
-
-    scenario_path: Path
-    seed: int | None = None
-    fault_on: str | None = None
-    no_faults: bool = False
-    clock: str = "realtime"
-    speed: float = 1.0
-    thresholds: Path | None = None
-    runs_dir: Path = Path("runs")
-    run_dir: Path | None = None
-    progress: bool = True
-
-    def scenario_args(self) -> list[str]:
-        args = [str(self.scenario_path.resolve())]
-        if self.seed is not None:
-            args += ["--seed", str(self.seed)]
-        if self.no_faults:
-            args.append("--no-faults")
-        elif self.fault_on:
-            args += ["--fault-on", self.fault_on]
-        return args
-
-
-@dataclass(slots=True)
-class Service:
-    """One process of the deployment, as started and restarted."""
-
-    name: str
-    kind: str  # router | recorder | diagnoser | robot
-    argv: list[str]
-    restart: str = "no"
-    max_restarts: int = 0
-    child: Child | None = None
-    restarts: int = 0
-    exit_code: int | None = None
-    history: list[int] = field(default_factory=list)
-
-
-def new_run_dir(runs_dir: Path, name: str) -> Path:
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = runs_dir / f"{name}-{stamp}"
-    path, i = base, 1
-    while path.exists():
-        path = base.with_name(f"{base.name}-{i}")
-        i += 1
-    (path / "logs").mkdir(parents=True)
-    latest = runs_dir / "latest"
-    try:
-        if latest.is_symlink() or latest.exists():
-            latest.unlink()
-        latest.symlink_to(path.name)
-    except OSError:
-        pass
-    return path
-
-
-def fleet_name(scenario: Scenario, run_dir: Path) -> str:
-    """A fleet name unique to the run, so two deployments never share keys."""
-    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in scenario.name)
-    return f"{safe}-{run_dir.name.rsplit('-', 1)[-1]}-{os.getpid()}"
 
 
 class Deployment:
@@ -126,6 +58,8 @@ class Deployment:
         self.fleet = fleet_name(scenario, self.run_dir)
         self.endpoint = free_endpoint()
         self.services: list[Service] = []
+        self.children: dict[str, Child] = {}
+        self.rejects = RejectCounter(logger=log)
         self.interrupted = threading.Event()
         self.alive: set[str] = set()
         self.cond = threading.Condition()
@@ -144,97 +78,58 @@ class Deployment:
 
     # ------------------------------------------------------------------ services
 
-    def _fdi(self, *args: str) -> list[str]:
-        return [sys.executable, "-m", "fdi.cli", *args]
-
-    def plan(self, thresholds: Path) -> list[Service]:
-        o = self.options
-        common = ["--router", self.endpoint, "--fleet", self.fleet]
-        clock = ["--clock", o.clock, "--speed", f"{o.speed:g}"]
-        restart = self.scenario.deploy.restart if o.clock == "realtime" else "no"
-        out = [
-            Service("router", "router", self._fdi("router", "--listen", self.endpoint, "--fleet", self.fleet)),
-            Service(
-                "recorder",
-                "recorder",
-                self._fdi("recorder", *o.scenario_args(), *common, "-o", str(self.run_dir / "recording.mcap")),
-            ),
-            Service(
-                "diagnoser",
-                "diagnoser",
-                self._fdi(
-                    "diagnoser",
-                    *o.scenario_args(),
-                    *common,
-                    *clock,
-                    "--thresholds",
-                    str(thresholds),
-                    "-o",
-                    str(self.run_dir / "summary.json"),
-                ),
-            ),
-        ]
-        for rid in self.scenario.ids:
-            out.append(
-                Service(
-                    rid,
-                    "robot",
-                    self._fdi("agent", *o.scenario_args(), *common, *clock, "--robot", rid),
-                    restart=restart,
-                    max_restarts=self.scenario.deploy.max_restarts,
-                )
-            )
-        return out
-
     def _start(self, svc: Service, extra: list[str] | None = None) -> None:
         argv = svc.argv + (extra or [])
-        svc.child = processes.start(svc.name, argv, self.run_dir / "logs" / f"{svc.name}.log", cwd=os.getcwd())
+        log_path = self.run_dir / "logs" / f"{svc.name}.log"
+        self.children[svc.name] = processes.start(svc.name, argv, log_path, cwd=os.getcwd())
         self.write_state()
 
     def write_state(self, status: str | None = None) -> None:
         """Rewrite ``state.json``: ``starting``, ``running``, then ``stopped`` or ``failed``."""
         if status is not None:
             self.status = status
-        status = self.status
-        state = {
-            "status": status,
-            "supervisor_pid": os.getpid(),
-            "scenario": str(self.options.scenario_path),
-            "fleet": self.fleet,
-            "router": self.endpoint,
-            "run_dir": str(self.run_dir),
-            "clock": self.options.clock,
-            "speed": self.options.speed,
-            "services": [
+        services = []
+        for s in self.services:
+            child = self.children.get(s.name)
+            services.append(
                 {
                     "name": s.name,
                     "kind": s.kind,
-                    "pid": s.child.pid if s.child else None,
-                    "running": bool(s.child and s.child.alive()),
-                    "exit_code": s.child.poll() if s.child else None,
+                    "pid": child.pid if child else None,
+                    "running": bool(child and child.alive()),
+                    "exit_code": child.poll() if child else None,
                     "restarts": s.restarts,
                     "log": f"logs/{s.name}.log",
                     "command": shlex.join(s.argv),
                 }
-                for s in self.services
-            ],
-        }
-        tmp = self.run_dir / (STATE_FILE + ".tmp")
-        tmp.write_text(json.dumps(state, indent=2) + "\n")
-        tmp.replace(self.run_dir / STATE_FILE)
+            )
+        write_state(
+            self.run_dir,
+            {
+                "status": self.status,
+                "supervisor_pid": os.getpid(),
+                "scenario": str(self.options.scenario_path),
+                "fleet": self.fleet,
+                "router": self.endpoint,
+                "run_dir": str(self.run_dir),
+                "clock": self.options.clock,
+                "speed": self.options.speed,
+                "services": services,
+            },
+        )
 
     # ------------------------------------------------------------------ readiness
 
     def _wait_port(self, timeout: float) -> None:
         host, port = endpoint_address(self.endpoint)
         deadline = time.monotonic() + timeout
-        router = self.services[0]
+        router = self.children["router"]
         while True:
             if self.interrupted.is_set():
                 raise Interrupted
-            if router.child is not None and router.child.poll() is not None:
+            if router.poll() is not None:
                 raise DeployError(
-                    f"router exited with code {router.child.poll()} before listening; "
+                    f"router exited with code {router.poll()} before listening; "
                     f"see {self.run_dir / 'logs' / 'router.log'}"
                 )
             try:
@@ -251,11 +146,12 @@ class Deployment:
             while not set(names) <= self.alive:
                 if self.interrupted.is_set():
                     raise Interrupted
-                for s in self.services:
-                    if s.name in names and s.child is not None and s.child.poll() is not None:
+                for name in names:
+                    child = self.children.get(name)
+                    if child is not None and child.poll() is not None:
                         raise DeployError(
-                            f"{s.name} exited with code {s.child.poll()} before it was ready; "
-                            f"see {self.run_dir / 'logs' / (s.name + '.log')}"
+                            f"{name} exited with code {child.poll()} before it was ready; "
+                            f"see {self.run_dir / 'logs' / (name + '.log')}"
                         )
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -277,10 +173,10 @@ class Deployment:
             self.cond.notify_all()
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode(sample.payload.to_bytes()).msg
-        except ProtocolError:
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        if env is None:
             return
+        msg = env.msg
         with self.cond:
             if isinstance(msg, Summary):
                 self.summary = dict(msg.data)
@@ -326,16 +222,16 @@ class Deployment:
 
     def _check_children(self) -> None:
         for svc in self.services:
-            c = svc.child
+            c = self.children.get(svc.name)
             if c is None or c.poll() is None:
                 continue
             code = c.poll()
             assert code is not None
             if svc.kind == "robot" and code == 0:
                 continue
-            if svc.kind == "robot" and code == 70:  # agents.process.CRASH_EXIT: the injected crash
+            if svc.kind == "robot" and code == EXIT_CRASHED:  # the scenario's crash fault
                 if svc.exit_code is None:
-                    log.warning("%s crashed as injected (exit 70)", svc.name)
+                    log.warning("%s crashed as injected (exit %d)", svc.name, code)
                     svc.exit_code = code
                 continue
             if svc.exit_code is not None:
@@ -355,7 +251,7 @@ class Deployment:
             )
 
     def run(self) -> int:
-        from fdi.calibration import calibrate_scenario
+        from fdi.diagnoser.calibration import calibrate_scenario
 
         o = self.options
         if o.thresholds is not None:
@@ -369,7 +265,7 @@ class Deployment:
             log.warning("interrupted during calibration: nothing was started")
             self.write_state("stopped")
             return EXIT_INTERRUPTED
-        self.services = self.plan(thresholds)
+        self.services = plan(self.scenario, o, self.endpoint, self.fleet, self.run_dir, thresholds)
         timeout = self.scenario.deploy.ready_timeout
         log.info("run %s: router %s, fleet %s", self.run_dir, self.endpoint, self.fleet)
         try:
@@ -401,14 +297,15 @@ class Deployment:
 
     def _run_session(self, session: zenoh.Session, timeout: float) -> int:
         self._wait_ready(["router"], timeout)
-        for svc in self.services[1:3]:
-            self._start(svc)
+        for svc in self.services:
+            if svc.kind in ("recorder", "diagnoser"):
+                self._start(svc)
         self._wait_ready(["recorder", "diagnoser"], timeout)
         robots = [s for s in self.services if s.kind == "robot"]
         for svc in robots:
             self._start(svc)
         self._wait_ready([s.name for s in robots], timeout)
-        pids = ", ".join(f"{s.name} {s.child.pid}" for s in self.services if s.child)
+        pids = ", ".join(f"{name} {c.pid}" for name, c in self.children.items())
         log.info("all %d processes ready (%s)", len(self.services), pids)
         self._t0 = time.time() + 0.2
         session.put(keys.start(self.fleet), encode(Start(self._t0, self.options.clock), 0, time.time()))
@@ -437,6 +334,28 @@ class Deployment:
             sys.stderr.write(f"fdi up: error: the run did not complete: {self.summary.get('incomplete_reason')}\n")
             return EXIT_FAILED
         return EXIT_OK
+
+    def final_summary(self) -> dict[str, Any] | None:
+        """The diagnoser's summary with what only the supervisor knows, written to ``summary.json``.
+
+        Adds ``run_dir``, ``services`` (pid, exit code and restarts of each) and
+        ``recorded`` (the recorder's count per key). None if no summary came.
+        """
+        if self.summary is None:
+            return None
+        summary = dict(self.summary)
+        summary["run_dir"] = str(self.run_dir)
+        summary["services"] = {
+            s.name: {
+                "pid": self.children[s.name].pid if s.name in self.children else None,
+                "exit_code": s.exit_code,
+                "restarts": s.restarts,
+            }
+            for s in self.services
+        }
+        summary["recorded"] = self.recorder_report.get("counts", {})
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
 
     def _reinject(self, session: zenoh.Session) -> None:
         """Send a restarted robot, once it is ready again, the faults injected into it at run time."""
@@ -469,15 +388,15 @@ class Deployment:
             return
         self._shut = True
         by_kind = {
-            k: [s.child for s in self.services if s.kind == k and s.child]
-            for k in ("robot", "diagnoser", "recorder", "router")
+            k: [self.children[s.name] for s in self.services if s.kind == k and s.name in self.children] for k in KINDS
         }
-        processes.stop_all([c for c in by_kind["robot"] + by_kind["diagnoser"] if c])
-        processes.stop_all([c for c in by_kind["recorder"] if c], timeouts=(15.0, 5.0, 2.0))
-        processes.stop_all([c for c in by_kind["router"] if c])
+        processes.stop_all(by_kind["robot"] + by_kind["diagnoser"])
+        processes.stop_all(by_kind["recorder"], timeouts=(15.0, 5.0, 2.0))
+        processes.stop_all(by_kind["router"])
         for svc in self.services:
-            if svc.child is not None and svc.exit_code is None:
-                svc.exit_code = svc.child.poll()
+            child = self.children.get(svc.name)
+            if child is not None and svc.exit_code is None:
+                svc.exit_code = child.poll()
         self.write_state("failed" if self.status == "failed" else "stopped")
 
 
@@ -489,9 +408,8 @@ def up(scenario: Scenario, options: UpOptions) -> tuple[int, Deployment]:
         if dep.interrupted.is_set():
             # A second Ctrl-C: the user will not wait for the graceful path.
             sys.stderr.write("fdi up: second interrupt, killing every service\n")
-            for svc in dep.services:
-                if svc.child is not None:
-                    processes.kill_group(svc.child)
+            for child in dep.children.values():
+                processes.kill_group(child)
             return
         dep.interrupted.set()
         with dep.cond:

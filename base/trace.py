@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.messages import Residual, State, Truth
+from fdi.protocol.messages import Residual, State, Truth
 
 Array = NDArray[np.float64]
 

@@ -9,8 +9,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
-from agents.model import Array
+#: A float array (states, inputs, positions).
+Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,322 @@
+"""The scenario model: every part of a run's description, as frozen values.
+
+A scenario file (TOML, read by :mod:`fdi.base.loader`; every key in
+``docs/scenario.md``) describes the fleet and its graph, the noise, the EKF tuning,
+the controller gains, the faults to inject, the link impairments, and how the
+diagnoser and the deployment run. These are the values; the packages above give
+them behaviour (``fdi.agents.faults`` what a fault does, ``fdi.diagnoser.detectors``
+what each detector does).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any, Final, get_args
+
+from fdi.base.path import Sinusoid
+from fdi.errors import ScenarioError
+from fdi.protocol.links import LinkSpec
+from fdi.protocol.messages import Clock, Vec2, Vec4
+
+#: The clocks a deployment runs on (``realtime`` or ``lockstep``).
+CLOCKS: Final = get_args(Clock)
+#: Restart policies of robot services.
+RESTART_POLICIES: Final = ("no", "on-failure")
+#: How a follower sees its neighbour: its sensed true pose, or its published estimate.
+COUPLINGS: Final = ("sensed", "communicated")
+
+
+# --------------------------------------------------------------------------- faults
+
+
+SENSOR_KINDS: Final = ("offset", "drift", "stuck", "noise", "dropout", "intermittent")
+ACTUATOR_KINDS: Final = ("actuator_loss", "actuator_bias")
+PROCESS_KINDS: Final = ("crash", "hang")
+KINDS: Final = SENSOR_KINDS + ACTUATOR_KINDS + PROCESS_KINDS
+
+SENSOR_TARGETS: Final = {"x": 0, "y": 1}
+ACTUATOR_TARGETS: Final = {"omega": 0, "a": 1}
+#: Fault kinds that take no ``magnitude``.
+NO_MAGNITUDE: Final = ("dropout", "stuck", "crash", "hang")
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """One injected fault.
+
+    Parameters
+    ----------
+    robot : id of the faulty robot.
+    kind : one of :data:`KINDS`.
+    target : ``x``/``y`` for sensor faults, ``omega``/``a`` for actuator faults,
+        empty for process faults.
+    magnitude : offset (m), drift rate (m/s), noise std (m), loss fraction (0-1)
+        or actuator bias (rad/s or m/s^2), depending on ``kind``.
+    start, end : active interval in simulation seconds (``end`` may be ``inf``).
+    period, duty : on/off switching of an ``intermittent`` offset: on during the
+        first ``duty`` fraction of every ``period`` seconds after ``start``.
+    """
+
+    robot: str
+    kind: str
+    target: str = ""
+    magnitude: float = 0.0
+    start: float = 0.0
+    end: float = math.inf
+    period: float = 1.0
+    duty: float = 0.5
+
+    def active(self, t: float) -> bool:
+        """Whether the fault acts at simulation time ``t``."""
+        if not self.start <= t < self.end:
+            return False
+        if self.kind == "intermittent":
+            phase = ((t - self.start) % self.period) / self.period
+            return phase < self.duty
+        return True
+
+    @property
+    def is_sensor(self) -> bool:
+        return self.kind in SENSOR_KINDS
+
+    @property
+    def is_actuator(self) -> bool:
+        return self.kind in ACTUATOR_KINDS
+
+    @property
+    def is_process(self) -> bool:
+        return self.kind in PROCESS_KINDS
+
+    def as_dict(self) -> dict[str, object]:
+        """The fault as the keys of a scenario ``[[faults]]`` table."""
+        out: dict[str, object] = {"robot": self.robot, "kind": self.kind}
+        if self.target:
+            out["target"] = self.target
+        if self.kind not in NO_MAGNITUDE:
+            out["magnitude"] = self.magnitude
+        out["start"] = self.start
+        if math.isfinite(self.end):
+            out["end"] = self.end
+        if self.kind == "intermittent":
+            out["period"] = self.period
+            out["duty"] = self.duty
+        return out
+
+
+# --------------------------------------------------------------------------- robots
+
+
+@dataclass(frozen=True, slots=True)
+class Gains:
+    """Controller gains and the singularity guard."""
+
+    kp: float = 1.0
+    kd: float = 2.0
+    v_min: float = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class EkfTuning:
+    """Noise covariances of the filter: ``Q = q I4``, ``R = r I2``, ``P0 = p0 I4``."""
+
+    q: float = 1e-4
+    r: float = 0.02**2
+    p0: float = 0.1
+
+
+#: The paper's tuning (``Q = I4``, ``R = I2``), selectable as ``ekf.preset = "paper"``.
+PAPER_TUNING: Final = EkfTuning(q=1.0, r=1.0, p0=0.1)
+
+
+@dataclass(frozen=True, slots=True)
+class RobotSpec:
+    """A robot of the fleet: id, initial state ``[x, y, theta, v]`` and formation offset."""
+
+    id: str
+    initial: Vec4
+    offset: Vec2 = (0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class Noise:
+    """Standard deviations: plant disturbance per step, position sensor, relative sensing."""
+
+    process: float = 1e-3
+    measurement: float = 0.02
+    relative: float = 0.0
+
+
+# --------------------------------------------------------------------------- diagnoser and deployment
+
+
+#: Selectable detectors; ``fdi.diagnoser.detectors`` says what each one does.
+DETECTORS: Final = ("paper", "persistence", "cusum")
+
+
+@dataclass(frozen=True, slots=True)
+class DiagnoserSettings:
+    """Detector, decision and calibration parameters.
+
+    Parameters
+    ----------
+    detector : ``paper`` (the paper's per-sample 3-sigma rule), ``persistence``
+        (k consecutive samples beyond 3 sigma) or ``cusum`` (the default: CUSUM of
+        the excess beyond ``cusum_nu`` sigma on reference residuals, chi-square test of the
+        windowed NIS on innovations).
+    warmup : seconds skipped at the start, by calibration and by detection.
+    decision_window : seconds alarms are latched after the first one before the
+        pattern is matched against the signature table.
+    clear_after : seconds every residual must stay quiet before ``cleared``.
+    persistence : consecutive samples beyond threshold that raise an alarm.
+    cusum_nu, cusum_h : reference value (in sigmas) and alarm level (in sigma-samples
+        of accumulated excess) of the CUSUM on reference residuals.
+    dropout : consecutive steps without a measurement that fire the innovation.
+    nis_window, nis_alpha : window length (samples) and false-alarm probability
+        of the chi-square test on the summed NIS.
+    calibration_runs, calibration_seed : fault-free runs (seeds
+        ``calibration_seed + i``) the thresholds are computed from.
+    sigma : threshold multiplier (3 as in the paper).
+    silence : seconds a robot's residuals may lag the fleet's before it is declared
+        ``silent`` (a timing condition: it leaves the evaluation order, nothing is
+        blamed). Wall-clock seconds in a realtime run, simulation seconds offline.
+    lost_after : seconds after its last residual that a silent robot is declared
+        ``lost``; a lost robot is a fault of that robot and goes to the decision.
+        Wall-clock seconds in a realtime run, simulation seconds offline.
+    late_lag : wall-clock seconds a robot's step may start after its tick before
+        the robot is ``late`` (``lag``). A late step with fresh inputs computes what
+        the simulator computes, so this only marks a fleet that no longer keeps real time.
+    late_stale : steps a sample's inputs may be staler than calibration saw before
+        the robot is ``late`` (``stale``).
+    late_stale_mean : the same for the mean staleness over ``late_window`` seconds
+        (a sustained extra age moves the reference residual; isolated spikes do not).
+    late_window : seconds of that mean.
+    late_settle : after a late condition ends, seconds every robot it affected
+        must keep its reference residuals under ``cusum_nu`` sigma before they are
+        judged again (the condition then ends with ``resumed``).
+    late_settle_max : they are judged again at the latest this long after it ended.
+    """
+
+    detector: str = "cusum"
+    warmup: float = 5.0
+    decision_window: float = 2.0
+    clear_after: float = 2.0
+    persistence: int = 5
+    cusum_nu: float = 4.0
+    cusum_h: float = 40.0
+    dropout: int = 10
+    nis_window: int = 10
+    nis_alpha: float = 1e-6
+    calibration_runs: int = 5
+    calibration_seed: int = 1000
+    sigma: float = 3.0
+    silence: float = 0.5
+    lost_after: float = 2.0
+    late_lag: float = 1.0
+    late_stale: int = 10
+    late_stale_mean: float = 1.5
+    late_window: float = 1.0
+    late_settle: float = 0.5
+    late_settle_max: float = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class DeploySettings:
+    """How ``fdi up`` runs the scenario."""
+
+    clock: Clock = "realtime"
+    speed: float = 1.0
+    restart: str = "no"
+    max_restarts: int = 3
+    ready_timeout: float = 30.0
+
+
+# --------------------------------------------------------------------------- the scenario
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    """A validated scenario. Derive variants with the ``with_*`` methods."""
+
+    name: str
+    robots: tuple[RobotSpec, ...]
+    adjacency: tuple[tuple[int, ...], ...]
+    seed: int = 1
+    duration: float = 30.0
+    te: float = 0.01
+    coupling: str = "sensed"
+    path: Sinusoid = Sinusoid()
+    noise: Noise = Noise()
+    tuning: EkfTuning = EkfTuning()
+    gains: Gains = Gains()
+    faults: tuple[Fault, ...] = ()
+    links: tuple[LinkSpec, ...] = ()
+    diagnoser: DiagnoserSettings = DiagnoserSettings()
+    deploy: DeploySettings = DeploySettings()
+    source: str = "<memory>"
+    raw: Mapping[str, Any] = field(default_factory=dict, compare=False, hash=False)
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(r.id for r in self.robots)
+
+    @property
+    def steps(self) -> int:
+        """Number of steps in the run, ``round(duration / te)``."""
+        return round(self.duration / self.te)
+
+    def wall_limit(self, clock: str, speed: float) -> float:
+        """Generous wall-clock seconds a deployed run may take (paced by ``speed`` only in realtime)."""
+        if clock == "lockstep":
+            return 5.0 * self.duration + 60.0
+        return self.duration / speed + 60.0
+
+    def in_neighbours(self, robot: str) -> tuple[str, ...]:
+        """Ids the robot receives from (row ``i`` of the adjacency matrix)."""
+        i = self.ids.index(robot)
+        return tuple(self.ids[j] for j, a in enumerate(self.adjacency[i]) if a)
+
+    def link(self, src: str, dst: str) -> LinkSpec | None:
+        """The impairment of ``src -> dst`` if the scenario sets one."""
+        for spec in self.links:
+            if spec.src == src and spec.dst == dst:
+                return spec
+        return None
+
+    def check_clock(self, clock: str) -> None:
+        """Raise :class:`ScenarioError` if the scenario cannot run on ``clock``.
+
+        Lockstep refuses crash and hang faults: a silent robot would stall its
+        out-neighbours, which wait for its every step.
+        """
+        if clock == "lockstep":
+            silent = [f"{f.kind} on {f.robot}" for f in self.faults if f.is_process]
+            if silent:
+                raise ScenarioError(
+                    f"--clock lockstep: {', '.join(silent)} needs the realtime clock "
+                    "(a silent robot would stall its out-neighbours, which wait for its every step)"
+                )
+
+    def with_seed(self, seed: int) -> Scenario:
+        return replace(self, seed=seed)
+
+    def without_faults(self) -> Scenario:
+        return replace(self, faults=())
+
+    def with_faults_on(self, robot: str) -> Scenario:
+        """The same faults, moved to ``robot``."""
+        if robot not in self.ids:
+            raise ScenarioError(f"--fault-on: unknown robot {robot!r}; the fleet is {', '.join(self.ids)}")
+        return replace(self, faults=tuple(replace(f, robot=robot) for f in self.faults))
+
+    def with_detector(self, detector: str) -> Scenario:
+        """The scenario diagnosed with another detector (one of :data:`DETECTORS`)."""
+        if detector not in DETECTORS:
+            raise ScenarioError(f"--detector: expected one of {', '.join(DETECTORS)}, got {detector!r}")
+        return replace(self, diagnoser=replace(self.diagnoser, detector=detector))
+
+    def with_link(self, spec: LinkSpec) -> Scenario:
+        """The scenario with ``spec`` replacing any impairment on the same link."""
+        others = tuple(s for s in self.links if (s.src, s.dst) != (spec.src, spec.dst))
+        return replace(self, links=(*others, spec))

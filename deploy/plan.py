@@ -1,0 +1,114 @@
+"""Planning a deployment: which processes a run has, in which order, with which command lines.
+
+Pure: it reads the scenario and the options and returns :class:`Service` values;
+nothing is started here (``fdi.deploy.supervisor`` does that).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fdi.base.scenario import Scenario
+from fdi.protocol.messages import Clock
+
+__all__ = ["KINDS", "Service", "UpOptions", "fleet_name", "plan"]
+
+#: Service kinds, in start order (the router first, the robots last).
+KINDS = ("router", "recorder", "diagnoser", "robot")
+
+
+@dataclass(frozen=True, slots=True)
+class UpOptions:
+    """What ``fdi up`` was asked for, passed on to every service."""
+
+    scenario_path: Path
+    seed: int | None = None
+    fault_on: str | None = None
+    no_faults: bool = False
+    clock: Clock = "realtime"
+    speed: float = 1.0
+    thresholds: Path | None = None
+    runs_dir: Path = Path("runs")
+    run_dir: Path | None = None
+    progress: bool = True
+
+    def scenario_args(self) -> list[str]:
+        """The scenario and its overrides, as every service's command line repeats them."""
+        args = [str(self.scenario_path.resolve())]
+        if self.seed is not None:
+            args += ["--seed", str(self.seed)]
+        if self.no_faults:
+            args.append("--no-faults")
+        elif self.fault_on:
+            args += ["--fault-on", self.fault_on]
+        return args
+
+
+@dataclass(slots=True)
+class Service:
+    """One process of the deployment, as planned (and then started and restarted)."""
+
+    name: str
+    kind: str  # one of KINDS
+    argv: list[str]
+    restart: str = "no"
+    max_restarts: int = 0
+    restarts: int = 0
+    exit_code: int | None = None
+    history: list[int] = field(default_factory=list)
+
+
+def fleet_name(scenario: Scenario, run_dir: Path, pid: int | None = None) -> str:
+    """A fleet name unique to the run, so two deployments never share keys."""
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in scenario.name)
+    return f"{safe}-{run_dir.name.rsplit('-', 1)[-1]}-{os.getpid() if pid is None else pid}"
+
+
+def _fdi(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fdi.cli", *args]
+
+
+def plan(
+    scenario: Scenario, options: UpOptions, endpoint: str, fleet: str, run_dir: Path, thresholds: Path
+) -> list[Service]:
+    """Every service of the run, in start order: router, recorder, diagnoser, then one per robot.
+
+    Restarts apply to robots under the realtime clock only: a lockstep robot that
+    rejoined would stall its out-neighbours.
+    """
+    common = ["--router", endpoint, "--fleet", fleet]
+    clock = ["--clock", options.clock, "--speed", f"{options.speed:g}"]
+    restart = scenario.deploy.restart if options.clock == "realtime" else "no"
+    args = options.scenario_args()
+    out = [
+        Service("router", "router", _fdi("router", "--listen", endpoint, "--fleet", fleet)),
+        Service("recorder", "recorder", _fdi("recorder", *args, *common, "-o", str(run_dir / "recording.mcap"))),
+        Service(
+            "diagnoser",
+            "diagnoser",
+            _fdi(
+                "diagnoser",
+                *args,
+                *common,
+                *clock,
+                "--thresholds",
+                str(thresholds),
+                "-o",
+                str(run_dir / "summary.json"),
+            ),
+        ),
+    ]
+    for rid in scenario.ids:
+        out.append(
+            Service(
+                rid,
+                "robot",
+                _fdi("agent", *args, *common, *clock, "--robot", rid),
+                restart=restart,
+                max_restarts=scenario.deploy.max_restarts,
+            )
+        )
+    return out

@@ -1,0 +1,59 @@
+"""The one diagnose pipeline: residuals as the diagnoser receives them, diagnosed, summarised.
+
+``fdi sim`` (the simulator's residuals), ``fdi diagnose`` (a recording's) and the
+benchmarks call :func:`diagnose`; the diagnoser process feeds the same core one
+message at a time and closes with the same :func:`~fdi.diagnoser.summary.summarize`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+from fdi.base.scenario import Fault, Scenario
+from fdi.diagnoser.decision import Diagnoser, diagnose_stream
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.summary import run_fields, summarize
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.links import DIAGNOSER, LinkModel
+from fdi.protocol.messages import Residual
+
+__all__ = ["diagnose", "diagnoser_feed"]
+
+
+def diagnoser_feed(scenario: Scenario, residuals: Iterable[Residual], seed: int | None = None) -> list[Residual]:
+    """The residuals as the diagnoser receives them over its robot -> diagnoser links.
+
+    Loss is drawn per message in each robot's step order, exactly as the
+    diagnoser process draws it on arrival. Delay and jitter only change when a
+    message arrives, which a watermark-ordered diagnosis does not see.
+    """
+    seed = scenario.seed if seed is None else seed
+    links = {r: LinkModel(scenario.link(r, DIAGNOSER), seed, r, DIAGNOSER) for r in scenario.ids}
+    return [m for m in residuals if links[m.robot].extra_delay(m.t) is not None]
+
+
+def diagnose(
+    scenario: Scenario,
+    residuals: Iterable[Residual],
+    thresholds: Thresholds,
+    faults: tuple[Fault, ...] | None = None,
+) -> tuple[Diagnoser, dict[str, Any]]:
+    """Diagnose a finished stream of residuals (in step order) against the run's ground truth.
+
+    Parameters
+    ----------
+    scenario : the run (its graph, links, diagnoser settings, seed).
+    residuals : every residual the robots sent, in step then fleet order.
+    thresholds : the calibrated bands.
+    faults : the injected ground truth (default: the scenario's own faults).
+
+    Returns
+    -------
+    (Diagnoser, dict)
+        The diagnoser after the run, and the summary (``fdi sim --json``'s schema).
+    """
+    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+    d = diagnose_stream(diagnoser_feed(scenario, residuals), table, thresholds, scenario.diagnoser)
+    truth = scenario.faults if faults is None else faults
+    return d, summarize(table, truth, d.events, d.alarm_onsets) | run_fields(scenario)

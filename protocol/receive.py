@@ -1,0 +1,64 @@
+"""Receiving a payload: decode it and check that it belongs on the key it came on.
+
+Every Zenoh callback of every process goes through :func:`receive`, so a malformed
+or misplaced message is counted, logged with its key, and never reaches (nor
+crashes) its receiver.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+from fdi.errors import ProtocolError
+from fdi.protocol.codec import Envelope, RejectCounter, decode
+from fdi.protocol.keys import KeyInfo, parse
+from fdi.protocol.messages import Command, Event, Message, Progress, Report, Residual, Start, State, Summary, Truth
+
+__all__ = ["TOPIC_TYPES", "check", "receive"]
+
+#: The message type each topic carries (``alive`` carries none: it is a liveliness token).
+TOPIC_TYPES: Final[dict[str, type]] = {
+    "truth": Truth,
+    "state": State,
+    "residual": Residual,
+    "diagnosis": Event,
+    "cmd": Command,
+    "summary": Summary,
+    "progress": Progress,
+    "start": Start,
+    "report": Report,
+}
+
+
+def check(key: str, msg: Message) -> KeyInfo:
+    """Parse ``key`` and check that ``msg`` belongs on it (type, and robot for robot keys).
+
+    Raises
+    ------
+    ProtocolError
+        If the key is invalid or carries another kind of message or robot.
+    """
+    info = parse(key)
+    expected = TOPIC_TYPES.get(info.topic)
+    if expected is None or not isinstance(msg, expected):
+        wanted = expected.__name__ if expected is not None else "no message"
+        raise ProtocolError(f"key {key!r} carries {wanted}, got {type(msg).__name__}")
+    robot = getattr(msg, "robot", None) if info.robot is not None else None
+    if robot is not None and robot != info.robot:
+        raise ProtocolError(f"key {key!r} is robot {info.robot!r}'s, got a message of robot {robot!r}")
+    return info
+
+
+def receive(key: str, payload: bytes, rejects: RejectCounter) -> Envelope | None:
+    """Decode a payload that arrived on ``key`` and check it belongs there (:func:`check`).
+
+    What fails is counted and logged with its key by ``rejects`` and None is
+    returned: a malformed message never reaches, nor crashes, its receiver.
+    """
+    try:
+        env = decode(payload)
+        check(key, env.msg)
+    except ProtocolError as e:
+        rejects.reject(key, e)
+        return None
+    return env
