@@ -2,7 +2,17 @@
 
 filterpy's class propagates the state linearly (``F x + B u``); here
 ``predict_x`` is overridden with the nonlinear unicycle ``f`` and ``F`` is set to
-its Jacobian at the current estimate before each prediction.
+its Jacobian at the current estimate before each prediction (filterpy's
+``predict`` then propagates the covariance).
+
+The correction is filterpy's ``update`` written out for this measurement: ``z``
+is the position, ``H = C`` selects it and ``R`` is diagonal, so the innovation
+covariance is 2 x 2 and inverted in closed form. filterpy's general ``update``
+spends most of its time in scipy's ``inv`` and a ``deepcopy`` of ``z`` (41 of
+the 66 us of a robot step, measured); the equations, the Joseph form of the
+covariance update and the attributes it leaves (``y``, ``S``, ``SI``, ``K``,
+``z``, ``x_post``, ``P_post``) are the same. The class is imported without
+scipy (``fdi.agents.lean_filterpy``).
 """
 
 from __future__ import annotations
@@ -10,9 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from fdi.agents import model
+from fdi.agents.lean_filterpy import extended_kalman_filter
 from fdi.base.path import Array
 from fdi.base.scenario import EkfTuning
 
@@ -32,7 +42,10 @@ class EkfStep:
     nis: float
 
 
-class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc]
+ExtendedKalmanFilter = extended_kalman_filter()
+
+
+class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
     """EKF for the unicycle with position measurements."""
 
     def __init__(self, x0: Array, tuning: EkfTuning, te: float) -> None:
@@ -61,12 +74,30 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         P_prior = self.P.copy()
         if z is None:
             return EkfStep(x_prior, P_prior, x_prior, P_prior, None, None, float("nan"))
-        self.update(z.reshape(2, 1), HJacobian=model.jacobian_h, Hx=_hx)
+        self.update_position(z)
         nu = self.y[:, 0].copy()
-        S = self.S.copy()
         nis = float(nu @ self.SI @ nu)
-        return EkfStep(x_prior, P_prior, self.x[:, 0].copy(), self.P.copy(), nu, S, nis)
+        return EkfStep(x_prior, P_prior, self.x[:, 0].copy(), self.P.copy(), nu, self.S.copy(), nis)
 
+    def update_position(self, z: Array) -> None:
+        """filterpy's ``update`` for ``z = C x + v``, ``v ~ N(0, R)``: the 2 x 2 innovation inverted in closed form.
 
-def _hx(x: Array) -> Array:
-    return model.h(x[:, 0]).reshape(2, 1)
+        Notes
+        -----
+        ``S = C P C^T + R``, ``K = P C^T S^-1``, ``y = z - C x``, ``x += K y``,
+        ``P = (I - K C) P (I - K C)^T + K R K^T`` (Joseph form, as filterpy).
+        """
+        P = self.P
+        S = P[:2, :2] + self.R
+        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+        SI = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
+        K = P[:, :2] @ SI
+        y = z.reshape(2, 1) - self.x[:2]
+        self.x = self.x + K @ y
+        I_KH = self._I.copy()
+        I_KH[:, :2] -= K
+        self.P = I_KH @ P @ I_KH.T + K @ self.R @ K.T
+        self.S, self.SI, self.K, self.y = S, SI, K, y
+        self.z = z.reshape(2, 1).copy()
+        self.x_post = self.x.copy()
+        self.P_post = self.P.copy()

@@ -88,3 +88,32 @@ def test_estimates_unmeasured_heading_and_speed() -> None:
         x_true = model.f(0.0, x_true, u, te)
     assert abs(step.x_post[2] - 0.7) < 0.05
     assert abs(step.x_post[3] - 1.2) < 0.05
+
+
+def test_closed_form_update_equals_filterpys_general_update() -> None:
+    rng = np.random.default_rng(5)
+    ekf = UnicycleEkf(np.array([0.0, 0.0, 0.3, 0.5]), EkfTuning(q=1e-3, r=0.02**2, p0=0.1), 0.01)
+    general = UnicycleEkf(np.array([0.0, 0.0, 0.3, 0.5]), EkfTuning(q=1e-3, r=0.02**2, p0=0.1), 0.01)
+    for _ in range(50):
+        u = rng.normal(0.0, 0.5, 2)
+        for f in (ekf, general):
+            f.F = model.jacobian_f(f.x[:, 0], f.te)
+            f.predict(u=u)
+        z = ekf.x[:2, 0] + rng.normal(0.0, 0.05, 2)
+        ekf.update_position(z)
+        # filterpy's own, general update, with scipy's inverse
+        general.update(z.reshape(2, 1), HJacobian=model.jacobian_h, Hx=lambda x: model.h(x[:, 0]).reshape(2, 1))
+        for name in ("x", "P", "S", "SI", "K", "y"):
+            np.testing.assert_allclose(getattr(ekf, name), getattr(general, name), rtol=1e-10, atol=1e-14)
+
+
+def test_the_robot_process_imports_filterpys_ekf_without_scipy() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, fdi.agents.process as p, fdi.agents.ekf as e\n"
+        "print('scipy' in sys.modules, e.UnicycleEkf.__mro__[1].__module__, e.UnicycleEkf.__mro__[1].__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "filterpy.kalman.EKF", "ExtendedKalmanFilter"]
