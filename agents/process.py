@@ -1,7 +1,10 @@
 """The robot process: one :class:`~fdi.agents.robot.RobotCore` behind a Zenoh client session.
 
-It subscribes only to its in-neighbours' keys (``truth`` under sensed coupling,
-``state`` under communicated) and to its command key, waits for the deployment's
+Every step it publishes a :class:`~fdi.protocol.messages.Pose` (if it has
+followers) and every ``[deploy] batch`` steps a batch of
+:class:`~fdi.protocol.messages.Steps` for the diagnoser and the recorder. It
+subscribes only to its in-neighbours' poses (using their truth under sensed
+coupling, their state under communicated) and to its command key, waits for the deployment's
 start signal, then steps the core on one of two clocks. Both feed the core from
 the same causal :class:`~fdi.agents.inbox.Inbox`: at step ``k`` a neighbour's newest
 message of step ``<= k - 1`` that its link allows, never one from the robot's
@@ -54,7 +57,7 @@ from fdi.errors import ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import LinkModel
-from fdi.protocol.messages import Command, Progress, Report, Start, State, Truth
+from fdi.protocol.messages import Command, Pose, Progress, Report, Start, Step, Steps
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
 from fdi.protocol.transport import client_config, open_session
@@ -134,22 +137,26 @@ class Agent:
         self.started = threading.Event()
         self.t0 = 0.0
         self.commands: deque[Command] = deque()
-        self.sent = {"truth": 0, "state": 0, "residual": 0}
+        self.sent = {"pose": 0, "steps": 0}
+        self.residuals = 0
+        self._batch: list[Step] = []
+        self._batch_size = scenario.deploy.batch
         self.ticks = TickStats(scenario.te / speed)
         self.edges: dict[str, _Edge] = {}
-        topic = keys.truth if params.coupling == "sensed" else keys.state
+        self._sensed = params.coupling == "sensed"
         cong = zenoh.CongestionControl.BLOCK
-        self._pubs = {
-            "truth": session.declare_publisher(keys.truth(fleet, robot), congestion_control=cong),
-            "state": session.declare_publisher(keys.state(fleet, robot), congestion_control=cong),
-            "residual": session.declare_publisher(keys.residual(fleet, robot), congestion_control=cong),
-        }
+        # Poses only from a robot that has followers: nobody else would read them.
+        followed = any(robot in scenario.in_neighbours(r) for r in scenario.ids)
+        self._pose_pub = (
+            session.declare_publisher(keys.pose(fleet, robot), congestion_control=cong) if followed else None
+        )
+        self._steps_pub = session.declare_publisher(keys.steps(fleet, robot), congestion_control=cong)
         self._report_pub = session.declare_publisher(keys.report(fleet, robot), congestion_control=cong)
         self._subs = []
         for nb in params.neighbours:
             link = scenario.link(nb, robot)
             self.edges[nb] = _Edge(Inbox(LinkModel(link, scenario.seed, nb, robot), scenario.te))
-            self._subs.append(session.declare_subscriber(topic(fleet, nb), self._on_neighbour))
+            self._subs.append(session.declare_subscriber(keys.pose(fleet, nb), self._on_neighbour))
         self._subs.append(session.declare_subscriber(keys.command(fleet, robot), self._on_command))
         self._subs.append(session.declare_subscriber(keys.start(fleet), self._on_start))
         # Declared last: once deploy sees this token, every subscription above exists.
@@ -161,8 +168,10 @@ class Agent:
         arrived = time.time()
         # Subscribed to in-neighbours' keys only, and receive() checks the robot matches its key.
         env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
-        if env is None or not isinstance(msg := env.msg, Truth | State):
+        if env is None or not isinstance(pose := env.msg, Pose):
             return
+        # What a follower uses of its neighbour: the sensed body (Truth) or the published estimate (State).
+        msg = pose.truth() if self._sensed else pose.state()
         edge = self.edges[msg.robot]
         with self.cond:
             edge.received += 1
@@ -212,13 +221,23 @@ class Agent:
                 self.core.clear_faults()
 
     def _publish(self, out: StepOutput) -> None:
-        now = time.time()
-        k = out.truth.k
-        self._pubs["truth"].put(encode(out.truth, k, now))
-        self._pubs["state"].put(encode(out.state, k, now))
-        self._pubs["residual"].put(encode(out.residual, k, now))
-        for name in self.sent:
-            self.sent[name] += 1
+        step = Step.of(out.truth, out.state, out.residual)
+        if self._pose_pub is not None:
+            self._pose_pub.put(encode(step.pose(), step.k, time.time()))
+            self.sent["pose"] += 1
+        self._batch.append(step)
+        if len(self._batch) >= self._batch_size:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Send the steps not sent yet as one batch."""
+        if not self._batch:
+            return
+        batch = Steps(self.robot, tuple(self._batch))
+        self._steps_pub.put(encode(batch, batch.steps[0].k, time.time()))
+        self.sent["steps"] += 1
+        self.residuals += len(batch.steps)
+        self._batch.clear()
 
     def _inputs(self, k: int) -> list[Held] | None:
         """Neighbour messages for step ``k`` (lockstep waits for them); None if the run must stop."""
@@ -324,6 +343,7 @@ class Agent:
         return EXIT_CRASHED if crashed else EXIT_OK
 
     def _report(self, crashed: bool) -> None:
+        self._flush()
         with self.cond:
             edges = {
                 f"{nb}->{self.robot}": e.latency.summary() | {"received": e.received, "lost": e.inbox.lost}
@@ -332,6 +352,7 @@ class Agent:
         data: dict[str, object] = {
             "robot": self.robot,
             "sent": dict(self.sent),
+            "residuals": self.residuals,
             "edges": edges,
             "timing": self.ticks.summary(),
             "rejected": self.rejects.counts(),

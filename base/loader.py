@@ -389,6 +389,7 @@ def _deploy(dt: _Table) -> DeploySettings:
         restart=dt.string("restart", d.restart, choices=RESTART_POLICIES),
         max_restarts=dt.integer("max_restarts", d.max_restarts),
         ready_timeout=dt.number("ready_timeout", d.ready_timeout, strict=True),
+        batch=dt.integer("batch", d.batch, minimum=1),
     )
     dt.finish()
     return out

@@ -223,13 +223,18 @@ class DiagnoserSettings:
 
 @dataclass(frozen=True, slots=True)
 class DeploySettings:
-    """How ``fdi up`` runs the scenario."""
+    """How ``fdi up`` runs the scenario.
+
+    ``batch`` is the number of steps a robot sends the diagnoser and the recorder
+    in one message (they see a step at most ``batch`` steps later).
+    """
 
     clock: Clock = "realtime"
     speed: float = 1.0
     restart: str = "no"
     max_restarts: int = 3
     ready_timeout: float = 30.0
+    batch: int = 10
 
 
 # --------------------------------------------------------------------------- the scenario

@@ -1,7 +1,7 @@
 """Zenoh transport latency on this machine: through the router versus peer to peer.
 
 Starts real processes (a router, a publisher, a subscriber) on loopback and sends
-a fleet-sized payload (an encoded Residual, ~200 bytes) at 100 Hz; prints the
+a robot's per-step payload (an encoded Pose) at 100 Hz; prints the
 p50/p99 one-way latency of both topologies and their ratio. This is the baseline
 for the per-edge latencies ``fdi up`` reports (which add Python work and a busy
 2-core machine running six processes).
@@ -23,19 +23,20 @@ import numpy as np
 
 def publisher(endpoint: str, mode: str, n: int) -> None:
     from fdi.protocol.codec import encode
-    from fdi.protocol.messages import Residual
+    from fdi.protocol.messages import Pose
     from fdi.protocol.transport import client_config, open_session, router_config
 
     conf = client_config(endpoint) if mode == "client" else router_config(endpoint)
     if mode == "peer":
         conf = _peer(listen=endpoint)
     with open_session(conf) as s:
-        pub = s.declare_publisher("bench/residual")
+        pub = s.declare_publisher("bench/step")
         sys.stdout.write("ready\n")
         sys.stdout.flush()
         sys.stdin.readline()  # the subscriber is up
         for k in range(n):
-            msg = Residual("m", k, k * 0.01, (0.1, 0.2, 0.3, 0.4), (0.01, 0.02), 1.5, True, (0.0, 0.0, 0.0, 0.0))
+            x = (0.1, 0.2, 0.3, 0.4)
+            msg = Pose("m", k, k * 0.01, x, (0.0, 0.1), x, (0.0, 0.1))
             pub.put(encode(msg, k, time.time()))
             time.sleep(0.01)  # pacing at 100 Hz, like a robot
 
@@ -54,7 +55,7 @@ def subscriber(endpoint: str, mode: str, n: int) -> None:
 
     conf = client_config(endpoint) if mode == "client" else _peer(connect=endpoint)
     with open_session(conf) as s:
-        sub = s.declare_subscriber("bench/residual", on)
+        sub = s.declare_subscriber("bench/step", on)
         sys.stdout.write("ready\n")
         sys.stdout.flush()
         done.wait(60)

@@ -370,12 +370,12 @@ class Deployment:
     def _await_recording(self, timeout: float) -> None:
         """Let the recorder catch up with every message the robots reported sending."""
         assert self.summary is not None
-        sent = sum(int(n) for counts in self.summary.get("messages", {}).values() for n in counts.values())
+        sent = sum(int(counts.get("steps", 0)) for counts in self.summary.get("messages", {}).values())
         deadline = time.monotonic() + timeout
         with self.cond:
             while True:
                 counts = self.recorder_report.get("counts", {})
-                got = sum(int(n) for k, n in counts.items() if k.rsplit("/", 1)[-1] in ("truth", "state", "residual"))
+                got = sum(int(n) for k, n in counts.items() if k.rsplit("/", 1)[-1] == "steps")
                 if got >= sent or time.monotonic() > deadline:
                     if got < sent:
                         log.warning("recorder has %d of %d robot messages after %g s", got, sent, timeout)

@@ -90,7 +90,6 @@ class _Episode:
 
 @dataclass(slots=True)
 class _Stream:
-    heap: list[tuple[int, int, Residual]] = field(default_factory=list)  # (k, arrival order, msg)
     newest_k: int = -1
     newest_t: float = 0.0
     silent: bool = False
@@ -160,6 +159,8 @@ class Diagnoser:
         self._streams = {r: _Stream() for r in self.robots}
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
         self._late: dict[str, _Late] = {}
+        self._heap: list[tuple[int, int, int, Residual]] = []  # (k, fleet index, arrival order, msg)
+        self._fleet_t = 0.0
         self._timers: list[_Timer] = []
         self._timer_seq = 0
         self._order = 0
@@ -186,9 +187,10 @@ class Diagnoser:
             stream.dropped += 1  # the evaluation has moved past it (a silent robot catching up)
             return []
         self._order += 1
-        heapq.heappush(stream.heap, (msg.k, self._order, msg))
+        heapq.heappush(self._heap, (msg.k, self._index[msg.robot], self._order, msg))
         if msg.k > stream.newest_k:
             stream.newest_k, stream.newest_t = msg.k, msg.t
+            self._fleet_t = max(self._fleet_t, msg.t)
         if stream.silent:
             stream.silent = False
             self._schedule(msg.t, "resumed", msg.robot)
@@ -201,7 +203,7 @@ class Diagnoser:
 
     def fleet_time(self) -> float:
         """The simulation time of the newest residual from any robot."""
-        return max(s.newest_t for s in self._streams.values())
+        return self._fleet_t
 
     def lagging(self, now: float) -> list[str]:
         """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``.
@@ -254,19 +256,11 @@ class Diagnoser:
         self._schedule(s.newest_t + self._lost_s, "lost", robot)
 
     def _drain(self, upto: int, new: list[Event]) -> None:
-        while True:
-            best: tuple[int, int, str] | None = None
-            for r, s in self._streams.items():
-                if s.heap and s.heap[0][0] <= upto:
-                    cand = (s.heap[0][0], self._index[r], r)
-                    if best is None or cand < best:
-                        best = cand
-            if best is None:
-                return
-            stream = self._streams[best[2]]
-            _, _, msg = heapq.heappop(stream.heap)
+        heap = self._heap
+        while heap and heap[0][0] <= upto:
+            k, index, _, msg = heapq.heappop(heap)
             self._run_timers(msg.t, new)
-            self._cursor = (msg.k, best[1])
+            self._cursor = (k, index)
             self._last_t = msg.t
             self._evaluate(msg, new)
 

@@ -1,11 +1,11 @@
 """The diagnoser process: every robot's residuals over Zenoh into the diagnoser core.
 
-It subscribes to ``fdi/<fleet>/*/residual``, applies the robot -> diagnoser link
-impairments, feeds :class:`~fdi.diagnoser.decision.Diagnoser` (the same core as
-``fdi sim``), publishes each event on ``fdi/<fleet>/diagnosis`` and logs it as it
-happens. When every robot has finished it publishes the run summary (the
-``fdi sim --json`` schema plus latency, timing and message counts) and writes it
-to a file.
+It subscribes to ``fdi/<fleet>/*/steps`` (the robots' batches of steps, whose
+residuals it judges), applies the robot -> diagnoser link impairments, feeds
+:class:`~fdi.diagnoser.decision.Diagnoser` (the same core as ``fdi sim``),
+publishes each event on ``fdi/<fleet>/diagnosis`` and logs it as it happens.
+When every robot has finished it publishes the run summary (the ``fdi sim
+--json`` schema plus latency, timing and message counts) and writes it to a file.
 
 Silence is decided here, on the wall clock: a robot is declared silent once its
 residuals have lagged the fleet's by ``silence`` wall-clock seconds (``silence x
@@ -40,7 +40,7 @@ from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import DIAGNOSER, LinkModel
-from fdi.protocol.messages import Event, Report, Residual, Summary
+from fdi.protocol.messages import Event, Report, Residual, Steps, Summary
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats
 from fdi.protocol.transport import client_config, open_session
@@ -49,6 +49,10 @@ log = logging.getLogger("fdi.diagnoser")
 
 #: Wall-clock seconds a robot must keep lagging by ``silence`` before it is declared silent.
 SILENCE_GRACE = 0.25
+#: Seconds between two batches of the main loop: residuals are judged this much after they arrive,
+#: at most, and no thread is woken per message (1,000 wake-ups a second at 10 robots, measured 157 us
+#: of CPU per residual with them).
+BATCH_S = 0.02
 
 
 class DiagnoserShell:
@@ -91,35 +95,39 @@ class DiagnoserShell:
         )
         self._seq = 0
         self._subs = [
-            session.declare_subscriber(keys.residual_all(fleet), self._on_residual),
+            session.declare_subscriber(keys.steps_all(fleet), self._on_steps),
             session.declare_subscriber(keys.report_all(fleet), self._on_report),
         ]
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, "diagnoser"))
 
-    def _on_residual(self, sample: zenoh.Sample) -> None:
+    def _on_steps(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
         key = str(sample.key_expr)
         env = receive(key, sample.payload.to_bytes(), self.rejects)
-        if env is None or not isinstance(msg := env.msg, Residual):
+        if env is None or not isinstance(batch := env.msg, Steps):
             return
-        if msg.robot not in self.links:  # the subscription is */residual: anyone may publish there
-            self.rejects.reject(key, ProtocolError(f"residual of {msg.robot!r}, not a robot of this fleet"))
+        if batch.robot not in self.links:  # the subscription is */steps: anyone may publish there
+            self.rejects.reject(key, ProtocolError(f"steps of {batch.robot!r}, not a robot of this fleet"))
             return
+        r = batch.robot
         with self.cond:
-            self.received[msg.robot] += 1
-            self.last_k[msg.robot] = max(self.last_k[msg.robot], msg.k)
-            extra = self.links[msg.robot].extra_delay(msg.t)
-            if extra is None:
-                self.lost[msg.robot] += 1
-            else:
-                self.latency[msg.robot].add(arrived - env.send_time, extra)
+            link = self.links[r]
+            for step in batch.steps:
+                msg = step.residual()
+                self.received[r] += 1
+                self.last_k[r] = max(self.last_k[r], msg.k)
+                extra = link.extra_delay(msg.t)
+                if extra is None:
+                    self.lost[r] += 1
+                    continue
+                self.latency[r].add(arrived - env.send_time, extra)
                 release = arrived + (extra / self.speed if self.clock == "realtime" else 0.0)
                 # One link is FIFO (as TCP is): jitter delays a message, never reorders one robot's stream.
-                release = max(release, self._last_release[msg.robot])
-                self._last_release[msg.robot] = release
+                release = max(release, self._last_release[r])
+                self._last_release[r] = release
                 heapq.heappush(self._pending, (release, self._order, msg))
                 self._order += 1
-            self.cond.notify_all()
+            # No wake-up per message: the main loop drains in batches (BATCH_S).
 
     def _on_report(self, sample: zenoh.Sample) -> None:
         env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
@@ -156,7 +164,7 @@ class DiagnoserShell:
             rep = self.reports.get(r)
             if rep is None:
                 return False
-            if not rep.get("crashed") and self.last_k[r] < last and self.received[r] < int(rep["sent"]["residual"]):
+            if not rep.get("crashed") and self.last_k[r] < last and self.received[r] < int(rep["residuals"]):
                 return False
         return not self._pending
 
@@ -173,8 +181,8 @@ class DiagnoserShell:
                 if not ready:
                     if self._finished():
                         break
-                    wait = self._pending[0][0] - now if self._pending else 0.2
-                    self.cond.wait(min(max(wait, 0.0), 0.2))
+                    wait = self._pending[0][0] - now if self._pending else BATCH_S
+                    self.cond.wait(min(max(wait, 0.0), BATCH_S))
             for msg in ready:
                 self._publish(self.core.push(msg))
             self._check_silence()

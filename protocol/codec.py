@@ -2,12 +2,14 @@
 
 A payload is one msgpack map::
 
-    {"v": SCHEMA_VERSION, "type": "truth", "seq": 12, "ts": 1712.5, "body": {...}}
+    {"v": SCHEMA_VERSION, "type": "pose", "seq": 12, "ts": 1712.5, "body": {...}}
 
 ``type`` is one of :data:`TYPES`, ``seq`` the sender's message counter (>= 0),
 ``ts`` the sender's clock (s, finite) when it sent the message and ``body`` the fields of the
-message dataclass by name, vectors as arrays. :func:`decode` accepts nothing else:
-any other version, type, field set or field type raises :class:`ProtocolError`.
+message dataclass by name, vectors as arrays. A batch of :class:`Steps` carries its
+steps as rows (arrays of :data:`STEP_ROW` values, in that order), without field
+names: a tenth of the bytes. :func:`decode` accepts nothing else: any other
+version, type, field set, field type or row shape raises :class:`ProtocolError`.
 """
 
 from __future__ import annotations
@@ -29,13 +31,13 @@ from fdi.protocol.messages import (
     Event,
     EventKind,
     Message,
+    Pose,
     Progress,
     Report,
-    Residual,
     Start,
-    State,
+    Step,
+    Steps,
     Summary,
-    Truth,
 )
 
 __all__ = ["SCHEMA_VERSION", "TYPES", "Envelope", "ProtocolError", "RejectCounter", "decode", "encode"]
@@ -170,6 +172,53 @@ def _show(v: object) -> str:
     return f"{type(v).__name__} {text}"
 
 
+#: The fields of a :class:`Step` in a row of a :class:`Steps` batch (the robot is the batch's).
+STEP_ROW: Final = (
+    "k", "t", "x", "u_applied", "x_hat", "u", "ref", "innov", "nis", "measured", "truth_err",
+    "age", "stale", "age_ms", "lag_ms",
+)  # fmt: skip
+
+
+def _row_checks() -> tuple[_Check, ...]:
+    v2, v4 = _vec(2), _vec(4)
+    kinds = {"k": _int, "age": _int, "stale": _int, "measured": _bool, "u_applied": v2, "u": v2, "innov": v2}
+    kinds |= {"x": v4, "x_hat": v4, "ref": v4, "truth_err": v4}
+    return tuple(kinds.get(name, _float) for name in STEP_ROW)
+
+
+_ROW_CHECKS: Final = _row_checks()
+
+
+def _step_rows(v: object) -> tuple[tuple[object, ...], ...]:
+    """Steps (to encode) or rows (decoded) -> checked rows, one tuple of :data:`STEP_ROW` values each."""
+    if not isinstance(v, list | tuple):
+        raise _Mismatch("an array of step rows")
+    rows = []
+    for i, row in enumerate(v):
+        if isinstance(row, Step):
+            row = tuple(getattr(row, name) for name in STEP_ROW)
+        if not isinstance(row, list | tuple) or len(row) != len(STEP_ROW):
+            raise _Mismatch(f"step rows of {len(STEP_ROW)} values ({', '.join(STEP_ROW)}); row {i} is {_show(row)}")
+        try:
+            rows.append(tuple(check(e) for check, e in zip(_ROW_CHECKS, row, strict=True)))
+        except _Mismatch as e:
+            name = next(n for n, c, e2 in zip(STEP_ROW, _ROW_CHECKS, row, strict=True) if not _passes(c, e2))
+            raise _Mismatch(f"step rows; row {i}, {name!r}: {e.expected}") from None
+    return tuple(rows)
+
+
+def _passes(check: _Check, value: object) -> bool:
+    try:
+        check(value)
+    except _Mismatch:
+        return False
+    return True
+
+
+def _make_steps(robot: str, rows: tuple[tuple[object, ...], ...]) -> Steps:
+    return Steps(robot, tuple(Step(robot, *row) for row in rows))  # type: ignore[arg-type]
+
+
 @dataclass(frozen=True, slots=True)
 class _Spec:
     """How one message type travels: its class and its body fields in order."""
@@ -189,24 +238,18 @@ _VEC2, _VEC4 = _vec(2), _vec(4)
 _SPECS: Final[dict[str, _Spec]] = {
     s.name: s
     for s in (
-        _spec("truth", Truth, ("robot", _str), ("k", _int), ("t", _float), ("x", _VEC4), ("u", _VEC2)),
-        _spec("state", State, ("robot", _str), ("k", _int), ("t", _float), ("x_hat", _VEC4), ("u", _VEC2)),
         _spec(
-            "residual",
-            Residual,
+            "pose",
+            Pose,
             ("robot", _str),
             ("k", _int),
             ("t", _float),
-            ("ref", _VEC4),
-            ("innov", _VEC2),
-            ("nis", _float),
-            ("measured", _bool),
-            ("truth_err", _VEC4),
-            ("age", _int),
-            ("stale", _int),
-            ("age_ms", _float),
-            ("lag_ms", _float),
+            ("x", _VEC4),
+            ("u_applied", _VEC2),
+            ("x_hat", _VEC4),
+            ("u", _VEC2),
         ),
+        _spec("steps", _make_steps, ("robot", _str), ("steps", _step_rows)),
         _spec(
             "event",
             Event,
@@ -236,9 +279,8 @@ _SPECS: Final[dict[str, _Spec]] = {
 TYPES: Final = tuple(_SPECS)
 
 _TYPE_OF: Final[dict[type, str]] = {
-    Truth: "truth",
-    State: "state",
-    Residual: "residual",
+    Pose: "pose",
+    Steps: "steps",
     Event: "event",
     Command: "command",
     Summary: "summary",
@@ -393,6 +435,8 @@ def _same(a: object, b: object) -> bool:
         return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, Step) and isinstance(b, Step):
+        return all(_same(getattr(a, f), getattr(b, f)) for f in Step.__slots__)
     return type(a) is type(b) and a == b
 
 

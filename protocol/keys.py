@@ -2,9 +2,8 @@
 
 Every key lives under ``fdi/<fleet>/``::
 
-    fdi/<fleet>/<robot>/truth       plant state (evaluation and sensed coupling)
-    fdi/<fleet>/<robot>/state       EKF posterior and input
-    fdi/<fleet>/<robot>/residual    residuals for the diagnoser
+    fdi/<fleet>/<robot>/pose        every step: what followers use (true and estimated state)
+    fdi/<fleet>/<robot>/steps       every few steps: a batch of whole steps (diagnoser, recorder)
     fdi/<fleet>/diagnosis           diagnosis events
     fdi/<fleet>/cmd/<robot>         run-time commands to one robot
     fdi/<fleet>/summary             the diagnoser's final summary
@@ -37,20 +36,20 @@ __all__ = [
     "diagnosis",
     "liveliness",
     "parse",
+    "pose",
     "progress",
+    "recorded",
     "report",
     "report_all",
-    "residual",
-    "residual_all",
     "start",
-    "state",
+    "steps",
+    "steps_all",
     "summary",
-    "truth",
 ]
 
 PREFIX: Final = "fdi"
 #: Topics published by a robot under ``fdi/<fleet>/<robot>/``.
-ROBOT_TOPICS: Final = ("truth", "state", "residual")
+ROBOT_TOPICS: Final = ("pose", "steps")
 #: Topics of the whole fleet under ``fdi/<fleet>/``.
 FLEET_TOPICS: Final = ("diagnosis", "summary", "progress", "start")
 #: Every topic :func:`parse` can return.
@@ -97,19 +96,14 @@ def _robot(robot: str) -> str:
     return robot
 
 
-def truth(fleet: str, robot: str) -> str:
-    """``fdi/<fleet>/<robot>/truth``."""
-    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/truth"
+def pose(fleet: str, robot: str) -> str:
+    """``fdi/<fleet>/<robot>/pose``: one robot's pose of every step, for its followers."""
+    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/pose"
 
 
-def state(fleet: str, robot: str) -> str:
-    """``fdi/<fleet>/<robot>/state``."""
-    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/state"
-
-
-def residual(fleet: str, robot: str) -> str:
-    """``fdi/<fleet>/<robot>/residual``."""
-    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/residual"
+def steps(fleet: str, robot: str) -> str:
+    """``fdi/<fleet>/<robot>/steps``: one robot's batches of whole steps."""
+    return f"{PREFIX}/{_fleet(fleet)}/{_robot(robot)}/steps"
 
 
 def diagnosis(fleet: str) -> str:
@@ -152,9 +146,20 @@ def report_all(fleet: str) -> str:
     return f"{PREFIX}/{_fleet(fleet)}/report/*"
 
 
-def residual_all(fleet: str) -> str:
-    """``fdi/<fleet>/*/residual``: every robot's residuals (what the diagnoser subscribes to)."""
-    return f"{PREFIX}/{_fleet(fleet)}/*/residual"
+def steps_all(fleet: str) -> str:
+    """``fdi/<fleet>/*/steps``: every robot's batches (what the diagnoser subscribes to)."""
+    return f"{PREFIX}/{_fleet(fleet)}/*/steps"
+
+
+def recorded(fleet: str) -> tuple[str, ...]:
+    """What the recorder subscribes to: everything of the fleet but the poses (the batches hold them)."""
+    f = _fleet(fleet)
+    return (
+        steps_all(f),
+        *(f"{PREFIX}/{f}/{topic}" for topic in FLEET_TOPICS),
+        f"{PREFIX}/{f}/cmd/*",
+        report_all(f),
+    )
 
 
 def check_robot_name(robot: str) -> str:

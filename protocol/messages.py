@@ -3,6 +3,12 @@
 Every message is a frozen value object. The robot core produces them, the shells
 (the in-process simulator and the Zenoh agent) carry them, and the diagnoser and
 the recorder consume them, so a message means the same thing everywhere.
+
+A robot's :class:`Truth`, :class:`State` and :class:`Residual` of one step are one
+:class:`Step`. On the wire each receiver gets only what it needs: followers a
+:class:`Pose` every step, the diagnoser and the recorder a batch of :class:`Steps`
+every few steps (measured: receiving a message costs a Python process about 35 us
+of CPU whatever its size, so a 50-robot fleet could not afford three per step).
 """
 
 from __future__ import annotations
@@ -10,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 Vec2 = tuple[float, float]
 Vec4 = tuple[float, float, float, float]
@@ -86,6 +92,95 @@ class Residual:
 
 #: The clocks a deployment runs on: paced by the wall clock, or step by step in lockstep.
 Clock = Literal["realtime", "lockstep"]
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """One robot's whole step: its :class:`Truth`, :class:`State` and :class:`Residual` in one value.
+
+    ``x`` and ``u_applied`` are the truth's, ``x_hat`` and ``u`` the state's, and
+    the rest the residual's (with its timing). :meth:`of` packs the three,
+    :meth:`truth`, :meth:`state` and :meth:`residual` give them back. Steps
+    travel in batches (:class:`Steps`).
+    """
+
+    robot: str
+    k: int
+    t: float
+    x: Vec4
+    u_applied: Vec2
+    x_hat: Vec4
+    u: Vec2
+    ref: Vec4
+    innov: Vec2
+    nis: float
+    measured: bool
+    truth_err: Vec4
+    age: int = 0
+    stale: int = 0
+    age_ms: float = 0.0
+    lag_ms: float = 0.0
+
+    @classmethod
+    def of(cls, truth: Truth, state: State, residual: Residual) -> Step:
+        """The three messages of one step of one robot, as one."""
+        r = residual
+        return cls(
+            r.robot, r.k, r.t, truth.x, truth.u, state.x_hat, state.u, r.ref, r.innov, r.nis, r.measured,
+            r.truth_err, r.age, r.stale, r.age_ms, r.lag_ms,
+        )  # fmt: skip
+
+    def pose(self) -> Pose:
+        return Pose(self.robot, self.k, self.t, self.x, self.u_applied, self.x_hat, self.u)
+
+    def truth(self) -> Truth:
+        return Truth(self.robot, self.k, self.t, self.x, self.u_applied)
+
+    def state(self) -> State:
+        return State(self.robot, self.k, self.t, self.x_hat, self.u)
+
+    def residual(self) -> Residual:
+        return Residual(
+            self.robot, self.k, self.t, self.ref, self.innov, self.nis, self.measured, self.truth_err,
+            self.age, self.stale, self.age_ms, self.lag_ms,
+        )  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """What a follower uses of its neighbour at step ``k``: the truth (sensed) and the state (communicated).
+
+    Published every step, and only by a robot that has followers.
+    """
+
+    robot: str
+    k: int
+    t: float
+    x: Vec4
+    u_applied: Vec2
+    x_hat: Vec4
+    u: Vec2
+
+    def truth(self) -> Truth:
+        return Truth(self.robot, self.k, self.t, self.x, self.u_applied)
+
+    def state(self) -> State:
+        return State(self.robot, self.k, self.t, self.x_hat, self.u)
+
+
+@dataclass(frozen=True, slots=True)
+class Steps:
+    """A batch of one robot's consecutive steps, for the diagnoser and the recorder.
+
+    A robot publishes one every ``[deploy] batch`` steps (and what is left when
+    it stops), so the receivers that need every step handle a tenth of the
+    messages; each step's own timing travels in it.
+    """
+
+    robot: str
+    steps: tuple[Step, ...]
+
+
 EventKind = Literal["alarm", "detected", "isolated", "ambiguous", "cleared", "silent", "late", "lost", "resumed"]
 CommandAction = Literal["inject", "clear", "stop"]
 
@@ -150,4 +245,5 @@ class Report:
     data: dict[str, object]
 
 
-Message = Truth | State | Residual | Event | Command | Summary | Progress | Start | Report
+#: What travels on the wire (Truth, State and Residual travel inside a Pose or the Steps of a batch).
+Message = Pose | Steps | Event | Command | Summary | Progress | Start | Report

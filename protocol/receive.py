@@ -12,15 +12,14 @@ from typing import Final
 from fdi.errors import ProtocolError
 from fdi.protocol.codec import Envelope, RejectCounter, decode
 from fdi.protocol.keys import KeyInfo, parse
-from fdi.protocol.messages import Command, Event, Message, Progress, Report, Residual, Start, State, Summary, Truth
+from fdi.protocol.messages import Command, Event, Message, Pose, Progress, Report, Start, Steps, Summary
 
 __all__ = ["TOPIC_TYPES", "check", "receive"]
 
 #: The message type each topic carries (``alive`` carries none: it is a liveliness token).
 TOPIC_TYPES: Final[dict[str, type]] = {
-    "truth": Truth,
-    "state": State,
-    "residual": Residual,
+    "pose": Pose,
+    "steps": Steps,
     "diagnosis": Event,
     "cmd": Command,
     "summary": Summary,

@@ -1,4 +1,4 @@
-"""The recorder process: everything under ``fdi/<fleet>/**`` into one MCAP file.
+"""The recorder process: everything of the fleet (but the poses, which its batches hold) into one MCAP file.
 
 Payloads are stored exactly as they travelled (msgpack), one channel per key
 expression, with ``log_time`` = receive time, ``publish_time`` = the sender's
@@ -28,6 +28,9 @@ from fdi.recorder.writer import RecordingWriter, write_run_header
 
 log = logging.getLogger("fdi.recorder")
 
+#: Seconds between two batches written: no thread is woken per message.
+BATCH_S = 0.05
+
 
 class Recorder:
     """Subscription on the whole fleet; a single thread writes the file."""
@@ -37,11 +40,10 @@ class Recorder:
         self.fleet = fleet
         self.writer = writer
         self.queue: deque[tuple[str, bytes, int]] = deque()
-        self.wake = threading.Event()
         self.stop = threading.Event()
         self.rejects = RejectCounter(logger=log)
         self.counts: dict[str, int] = {}
-        self._sub = session.declare_subscriber(keys.all_keys(fleet), self._on_sample)
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys.recorded(fleet)]
         self._report_key = keys.report(fleet, "recorder")
         self._pub = session.declare_publisher(self._report_key)
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, "recorder"))
@@ -51,7 +53,6 @@ class Recorder:
         if key == self._report_key:
             return
         self.queue.append((key, sample.payload.to_bytes(), time.time_ns()))
-        self.wake.set()
 
     def _drain(self) -> None:
         while self.queue:
@@ -74,14 +75,13 @@ class Recorder:
 
     def run(self) -> None:
         last_report = time.monotonic()
-        while not self.stop.is_set():
-            self.wake.wait(0.2)
-            self.wake.clear()
+        while not self.stop.wait(BATCH_S):
             self._drain()
             if time.monotonic() - last_report >= 0.5:
                 self._report()
                 last_report = time.monotonic()
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
         self._drain()
         self._report()
 

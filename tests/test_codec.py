@@ -6,6 +6,7 @@ import contextlib
 import logging
 import math
 import re
+from dataclasses import replace
 from typing import Any, get_args
 
 import msgpack
@@ -22,11 +23,14 @@ from fdi.protocol.messages import (
     Event,
     EventKind,
     Message,
+    Pose,
     Progress,
     Report,
     Residual,
     Start,
     State,
+    Step,
+    Steps,
     Summary,
     Truth,
 )
@@ -46,9 +50,31 @@ json_values = st.recursive(
 json_dicts = st.dictionaries(st.text(max_size=8), json_values, max_size=5)
 
 messages: st.SearchStrategy[Message] = st.one_of(
-    st.builds(Truth, names, ints, floats, vec4, vec2),
-    st.builds(State, names, ints, floats, vec4, vec2),
-    st.builds(Residual, names, ints, floats, vec4, vec2, floats, st.booleans(), vec4, ints, ints, floats, floats),
+    st.builds(Pose, names, ints, floats, vec4, vec2, vec4, vec2),
+    names.flatmap(
+        lambda robot: st.lists(
+            st.builds(
+                Step,
+                st.just(robot),
+                ints,
+                floats,
+                vec4,
+                vec2,
+                vec4,
+                vec2,
+                vec4,
+                vec2,
+                floats,
+                st.booleans(),
+                vec4,
+                ints,
+                ints,
+                floats,
+                floats,
+            ),
+            max_size=4,
+        ).map(lambda steps: Steps(robot, tuple(steps)))
+    ),
     st.builds(
         Event,
         st.sampled_from(get_args(EventKind)),
@@ -64,23 +90,41 @@ messages: st.SearchStrategy[Message] = st.one_of(
     st.builds(Progress, names, floats, ints, ints, ints),
 )
 
+STEP = Step(
+    "s2",
+    5,
+    0.05,
+    (0.1, 0.2, 0.3, 0.5),
+    (0.0, 1.0),
+    (0.1, 0.2, 0.3, 0.4),
+    (0.0, 0.9),
+    (0.1, -0.2, 0.3, 0.0),
+    (math.nan, math.nan),
+    0.0,
+    False,
+    (0.0,) * 4,
+    3,
+    2,
+    31.5,
+    4.25,
+)
+
 EXAMPLES: list[Message] = [
-    Truth("m", 3, 0.03, (0.1, 0.2, 0.3, 0.5), (0.0, 1.0)),
-    State("s1", 4, 0.04, (0.1, 0.2, 0.3, 0.5), (0.0, 1.0)),
-    Residual("s2", 5, 0.05, (0.1, -0.2, 0.3, 0.0), (math.nan, math.nan), 0.0, False, (0.0,) * 4, 3, 2, 31.5, 4.25),
+    Pose("s1", 4, 0.04, (0.1, 0.2, 0.3, 0.5), (0.0, 1.0), (0.1, 0.2, 0.3, 0.4), (0.0, 0.9)),
+    Steps("s2", (STEP, replace(STEP, k=6, t=0.06, measured=True, nis=1.25))),
     Event("isolated", 15.2, "m", ("m",), (1, 0, 1), "ref_x", 1712.5),
     Command("m", "inject", {"kind": "offset", "target": "x", "magnitude": 0.5, "start": 15.0}),
     Summary("f1", {"detected": True, "delay": 0.31, "events": [{"kind": "alarm", "t": 15.1}]}),
     Progress("diagnoser", 12.5, 1250, 2),
     Start(1712.25, "lockstep"),
-    Report("m", {"sent": {"truth": 3000}, "edges": {}, "crashed": False}),
+    Report("m", {"sent": {"pose": 3000, "steps": 300}, "edges": {}, "crashed": False}),
 ]
 
 
-def _raw(kind: str = "truth", body: dict[str, Any] | None = None, **top: Any) -> bytes:
+def _raw(kind: str = "pose", body: dict[str, Any] | None = None, **top: Any) -> bytes:
     """A payload packed by hand, to say things ``encode`` never would."""
     if body is None:
-        body = {"robot": "m", "k": 1, "t": 0.01, "x": [0.0, 0.0, 0.0, 0.5], "u": [0.0, 0.0]}
+        body = dict(GOOD_BODIES["pose"])
     obj: dict[str, Any] = {"v": SCHEMA_VERSION, "type": kind, "seq": 1, "ts": 2.0, "body": body}
     obj.update(top)
     out: bytes = msgpack.packb(obj)
@@ -105,43 +149,72 @@ def test_examples_round_trip_with_tuples_and_nan(msg: Message) -> None:
     env = decode(encode(msg, 7, 1.5))
     assert env == Envelope(SCHEMA_VERSION, 7, 1.5, env.msg)
     assert same_message(env.msg, msg)
-    for name in ("x", "u", "x_hat", "ref", "innov", "truth_err", "candidates", "signature"):
+    for name in ("x", "u", "u_applied", "x_hat", "candidates", "signature", "steps"):
         if hasattr(msg, name):
             assert type(getattr(env.msg, name)) is tuple
 
 
 def test_every_type_has_an_example() -> None:
-    assert sorted(TYPES) == sorted(
-        {"truth", "state", "residual", "event", "command", "summary", "progress", "start", "report"}
-    )
+    assert sorted(TYPES) == sorted({"pose", "steps", "event", "command", "summary", "progress", "start", "report"})
     assert len({type(m) for m in EXAMPLES}) == len(TYPES)
 
 
 def test_ints_are_accepted_where_floats_are_expected() -> None:
-    body = {"robot": "m", "k": 1, "t": 1, "x": [0, 1, 2, 3], "u": [4, 5]}
+    body = dict(GOOD_BODIES["pose"], t=1, x=[0, 1, 2, 3], u_applied=[4, 5])
     env = decode(_raw(body=body, ts=3))
-    assert env.msg == Truth("m", 1, 1.0, (0.0, 1.0, 2.0, 3.0), (4.0, 5.0))
-    assert isinstance(env.msg, Truth)
-    assert all(type(v) is float for v in (*env.msg.x, *env.msg.u, env.msg.t, env.send_time))
+    assert isinstance(env.msg, Pose)
+    assert env.msg.truth() == Truth("m", 1, 1.0, (0.0, 1.0, 2.0, 3.0), (4.0, 5.0))
+    assert all(type(v) is float for v in (*env.msg.x, *env.msg.u_applied, env.msg.t, env.send_time))
+
+
+def test_a_step_carries_its_truth_state_and_residual() -> None:
+    truth = Truth("s1", 7, 0.07, (1.0, 2.0, 0.3, 0.5), (0.1, 0.2))
+    state = State("s1", 7, 0.07, (1.1, 2.1, 0.31, 0.49), (0.11, 0.21))
+    residual = Residual("s1", 7, 0.07, (0.1, 0.2, 0.0, 0.0), (0.01, -0.01), 1.5, True, (0.1,) * 4, 1, 0, 10.0, 0.5)
+    step = Step.of(truth, state, residual)
+    batch = decode(encode(Steps("s1", (step,)), 7, 1.0)).msg
+    assert isinstance(batch, Steps) and batch.steps == (step,)
+    back = batch.steps[0]
+    assert (back.truth(), back.state(), back.residual()) == (truth, state, residual)
+    pose = decode(encode(step.pose(), 7, 1.0)).msg
+    assert isinstance(pose, Pose) and (pose.truth(), pose.state()) == (truth, state)
+
+
+def test_step_rows_are_checked_one_by_one() -> None:
+    row = [1, 0.01, [0.0] * 4, [0.0, 0.0], [0.0] * 4, [0.0, 0.0], [0.0] * 4, [0.0, 0.0], 1.0, True, [0.0] * 4, 1, 0]
+    good = [*row, 10.0, 0.0]
+    decode(_raw("steps", {"robot": "m", "steps": [good, good]}))
+    for rows, expected in (
+        ([good, row], "row 1 is list"),
+        ([good, [*row, 10.0, "0"]], "row 1, 'lag_ms': a float"),
+        ([[*good[:9], 1, *good[10:]]], "row 0, 'measured': a bool"),
+        ([[*good[:2], [0.0] * 3, *good[3:]]], "row 0, 'x': an array of 4 floats"),
+        ({"k": 1}, "an array of step rows"),
+    ):
+        with pytest.raises(ProtocolError, match=re.escape(expected)):
+            decode(_raw("steps", {"robot": "m", "steps": rows}))
 
 
 def test_encode_normalises_float_subclasses() -> None:
     class F(float):
         pass
 
-    msg = Truth("m", 1, F(0.5), (F(1.0), 2.0, 3.0, 4.0), (0.0, 0.0))
+    msg = replace(EXAMPLES[0], t=F(0.5), x=(F(1.0), 2.0, 3.0, 4.0))
     env = decode(encode(msg, 0, 0.0))
-    assert isinstance(env.msg, Truth)
+    assert isinstance(env.msg, Pose)
     assert type(env.msg.t) is float and env.msg.t == 0.5
 
 
 def test_encode_rejects_what_decode_would_reject() -> None:
-    with pytest.raises(ProtocolError, match=r"truth message: field 'x': expected an array of 4 floats"):
-        encode(Truth("m", 1, 0.0, (1.0, 2.0, 3.0), (0.0, 0.0)), 0, 0.0)  # type: ignore[arg-type]
+    with pytest.raises(ProtocolError, match=r"pose message: field 'x': expected an array of 4 floats"):
+        encode(replace(EXAMPLES[0], x=(1.0, 2.0, 3.0)), 0, 0.0)
+    with pytest.raises(ProtocolError, match=r"not a protocol message"):
+        # A Truth travels only inside a Pose or a Steps batch.
+        encode(Truth("m", 1, 0.0, (1.0, 2.0, 3.0, 4.0), (0.0, 0.0)), 0, 0.0)  # type: ignore[arg-type]
     with pytest.raises(ProtocolError, match=r"seq: expected an int >= 0"):
         encode(EXAMPLES[0], -1, 0.0)
     with pytest.raises(ProtocolError, match=r"not a protocol message"):
-        encode("truth", 0, 0.0)  # type: ignore[arg-type]
+        encode("pose", 0, 0.0)  # type: ignore[arg-type]
     with pytest.raises(ProtocolError, match=r"field 'fault': expected JSON-like data"):
         encode(Command("m", "inject", {"kind": object()}), 0, 0.0)
 
@@ -150,17 +223,17 @@ def test_encode_rejects_what_decode_would_reject() -> None:
 
 
 def test_wrong_version_is_rejected() -> None:
-    with pytest.raises(ProtocolError, match=r"schema version 1 is not 2"):
-        decode(_raw(v=1))  # the version before the Residual carried its timing
-    with pytest.raises(ProtocolError, match=r"schema version True is not 2"):
+    with pytest.raises(ProtocolError, match=r"schema version 2 is not 3"):
+        decode(_raw(v=2))  # the version with a message per topic instead of poses and batches
+    with pytest.raises(ProtocolError, match=r"schema version True is not 3"):
         decode(_raw(v=True))
-    with pytest.raises(ProtocolError, match=r"schema version 2.0 is not 2"):
-        decode(_raw(v=2.0))
+    with pytest.raises(ProtocolError, match=r"schema version 3.0 is not 3"):
+        decode(_raw(v=3.0))
 
 
 def test_unknown_type_is_rejected() -> None:
-    with pytest.raises(ProtocolError, match=r"unknown message type 'pose'"):
-        decode(_raw("pose"))
+    with pytest.raises(ProtocolError, match=r"unknown message type 'residual'"):
+        decode(_raw("residual"))  # a version-2 type: residuals now travel inside steps
     with pytest.raises(ProtocolError, match=r"unknown message type 3"):
         decode(_raw(3))  # type: ignore[arg-type]
 
@@ -192,32 +265,27 @@ def test_wrong_envelope_field_types(field: str, value: Any, expected: str) -> No
 
 
 def test_missing_body_field_is_rejected() -> None:
-    body = {"robot": "m", "k": 1, "t": 0.01, "x": [0.0, 0.0, 0.0, 0.5]}
-    with pytest.raises(ProtocolError, match=r"truth message: missing field\(s\) 'u'"):
+    body = dict(GOOD_BODIES["pose"])
+    del body["u"]
+    with pytest.raises(ProtocolError, match=r"pose message: missing field\(s\) 'u'"):
         decode(_raw(body=body))
 
 
 def test_extra_body_field_is_rejected() -> None:
-    body = {"robot": "m", "k": 1, "t": 0.01, "x": [0.0, 0.0, 0.0, 0.5], "u": [0.0, 0.0], "z": 1}
-    with pytest.raises(ProtocolError, match=r"truth message: unexpected field\(s\) 'z'"):
+    body = dict(GOOD_BODIES["pose"], z=1)
+    with pytest.raises(ProtocolError, match=r"pose message: unexpected field\(s\) 'z'"):
         decode(_raw(body=body))
 
 
 GOOD_BODIES: dict[str, dict[str, Any]] = {
-    "truth": {"robot": "m", "k": 1, "t": 0.01, "x": [0.0, 0.0, 0.0, 0.5], "u": [0.0, 0.0]},
-    "residual": {
+    "pose": {
         "robot": "m",
         "k": 1,
         "t": 0.01,
-        "ref": [0.0] * 4,
-        "innov": [0.0, 0.0],
-        "nis": 0.0,
-        "measured": True,
-        "truth_err": [0.0] * 4,
-        "age": 1,
-        "stale": 0,
-        "age_ms": 10.0,
-        "lag_ms": 0.0,
+        "x": [0.0, 0.0, 0.0, 0.5],
+        "u_applied": [0.0, 0.0],
+        "x_hat": [0.0, 0.0, 0.0, 0.5],
+        "u": [0.0, 0.0],
     },
     "event": {
         "kind": "alarm",
@@ -237,23 +305,18 @@ GOOD_BODIES: dict[str, dict[str, Any]] = {
 @pytest.mark.parametrize(
     ("kind", "field", "value", "expected"),
     [
-        ("truth", "t", "0.01", "field 't': expected a float, got str '0.01'"),
-        ("truth", "t", None, "field 't': expected a float"),
-        ("truth", "k", 1.0, "field 'k': expected an int, got float"),
-        ("truth", "k", True, "field 'k': expected an int, got bool"),
-        ("truth", "robot", 1, "field 'robot': expected a string"),
-        ("truth", "robot", b"m", "field 'robot': expected a string, got bytes"),
-        ("truth", "x", [0.0, 0.0, 0.0], "field 'x': expected an array of 4 floats"),
-        ("truth", "x", [0.0, 0.0, 0.0, 0.0, 0.0], "field 'x': expected an array of 4 floats"),
-        ("truth", "x", [0.0, 0.0, "a", 0.0], "field 'x': expected an array of 4 floats"),
-        ("truth", "x", [0.0, 0.0, True, 0.0], "field 'x': expected an array of 4 floats"),
-        ("truth", "u", [0.0], "field 'u': expected an array of 2 floats"),
-        ("truth", "u", {"a": 1}, "field 'u': expected an array of 2 floats"),
-        ("residual", "measured", 1, "field 'measured': expected a bool, got int"),
-        ("residual", "nis", [1.0], "field 'nis': expected a float"),
-        ("residual", "innov", [1.0, 2.0, 3.0], "field 'innov': expected an array of 2 floats"),
-        ("residual", "age", 1.0, "field 'age': expected an int, got float"),
-        ("residual", "lag_ms", "0", "field 'lag_ms': expected a float, got str"),
+        ("pose", "t", "0.01", "field 't': expected a float, got str '0.01'"),
+        ("pose", "t", None, "field 't': expected a float"),
+        ("pose", "k", 1.0, "field 'k': expected an int, got float"),
+        ("pose", "k", True, "field 'k': expected an int, got bool"),
+        ("pose", "robot", 1, "field 'robot': expected a string"),
+        ("pose", "robot", b"m", "field 'robot': expected a string, got bytes"),
+        ("pose", "x", [0.0, 0.0, 0.0], "field 'x': expected an array of 4 floats"),
+        ("pose", "x", [0.0, 0.0, 0.0, 0.0, 0.0], "field 'x': expected an array of 4 floats"),
+        ("pose", "x", [0.0, 0.0, "a", 0.0], "field 'x': expected an array of 4 floats"),
+        ("pose", "x", [0.0, 0.0, True, 0.0], "field 'x': expected an array of 4 floats"),
+        ("pose", "u", [0.0], "field 'u': expected an array of 2 floats"),
+        ("pose", "u", {"a": 1}, "field 'u': expected an array of 2 floats"),
         ("event", "kind", "panic", "field 'kind': expected one of 'alarm'"),
         ("event", "candidates", ["m", 1], "field 'candidates': expected an array of strings"),
         ("event", "signature", [1, 0.5], "field 'signature': expected an array of ints"),

@@ -138,13 +138,16 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
     # Measured per-edge latency is reported for every link that carries messages.
     assert {"m->s1", "s1->s2", "m->diagnoser", "s1->diagnoser", "s2->diagnoser"} <= set(out["latency_ms"])
     assert out["latency_ms"]["m->s1"]["n"] > 2900
-    # The recording holds every message the robots sent.
+    # A pose every step from the robots that have followers, a batch of 10 steps for the diagnoser.
+    assert out["messages"] == {"m": {"pose": 3000, "steps": 300}, "s1": {"pose": 3000, "steps": 300},
+                               "s2": {"pose": 0, "steps": 300}}  # fmt: skip
+    # The recording holds every batch the robots sent, so every step (the poses repeat them).
     rec = read_recording(run_dir / "recording.mcap")
     assert rec.complete
     for robot, sent in out["messages"].items():
-        for topic, n in sent.items():
-            assert n == 3000
-            assert rec.messages[f"fdi/{rec.fleet}/{robot}/{topic}"] == n
+        assert rec.messages[f"fdi/{rec.fleet}/{robot}/steps"] == sent["steps"]
+        assert f"fdi/{rec.fleet}/{robot}/pose" not in rec.messages
+    assert rec.trace.counts() == {r: {"truth": 3000, "state": 3000, "residual": 3000} for r in ("m", "s1", "s2")}
     assert rec.faults == tuple(f for f in rec.scenario.faults)
     assert [f.robot for f in rec.faults] == [faulty]
 
@@ -349,7 +352,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
         with open_session(client_config(state["router"])) as session:
             sub = session.declare_subscriber(keys.diagnosis(state["fleet"]), on_event)
             # Malformed payloads are rejected, counted and logged; nobody crashes.
-            session.put(keys.residual(state["fleet"], "m"), b"\x93garbage")
+            session.put(keys.steps(state["fleet"], "m"), b"\x93garbage")
             session.put(keys.command(state["fleet"], "s1"), b"\x81\xa1v\x07")
             bad = fdi("inject", "s1", "--kind", "offset", "--runs-dir", str(runs), check=False)
             assert bad.returncode == 2 and "magnitude: required key is missing" in bad.stderr
@@ -401,7 +404,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     assert next(s for s in final["services"] if s["name"] == "s2")["restarts"] == 1
     summary = json.loads((run_dir / "summary.json").read_text())
     assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])
-    assert summary["rejected"] == {f"fdi/{state['fleet']}/m/residual": 1}
+    assert summary["rejected"] == {f"fdi/{state['fleet']}/m/steps": 1}
     s2_log = (run_dir / "logs" / "s2.log").read_text()
     assert s2_log.count("injecting Fault(robot='s2', kind='offset'") == 2, s2_log  # before and after the restart
     assert "rejected payload #1 on fdi/" in (run_dir / "logs" / "s1.log").read_text()
@@ -426,7 +429,7 @@ def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_t
     assert out["crashed"] == ["s1"]
     assert out["services"]["s1"]["exit_code"] == 70
     assert all(s["exit_code"] == 0 for name, s in out["services"].items() if name != "s1")
-    assert out["messages"]["s1"]["residual"] == 1500
+    assert out["messages"]["s1"]["pose"] == 1500  # a pose every step until it crashed
 
 
 def test_a_robot_stopped_for_a_second_is_late_and_not_blamed(tmp_path: Path, paper_thresholds_file: Path) -> None:

@@ -18,7 +18,7 @@ from fdi.base.scenario import Fault
 from fdi.errors import RecordingError
 from fdi.protocol import keys
 from fdi.protocol.codec import encode
-from fdi.protocol.messages import Command, Event, Progress, Residual, State, Summary, Truth
+from fdi.protocol.messages import Command, Event, Progress, Residual, State, Step, Steps, Summary, Truth
 from fdi.recorder.reader import RecordedMessage, iter_messages, read_recording
 from fdi.recorder.recover import recover
 from fdi.recorder.scanner import has_footer
@@ -30,20 +30,23 @@ FLEET = "f1"
 ROBOTS = ("m", "s1", "s2")
 FAULTS = [Fault("m", "offset", "x", 0.5, 15.0), Fault("s1", "drift", "y", 0.1, 5.0, 8.0)]
 T0 = 1_700_000_000_000_000_000  # ns
+STEPS = 400  # per robot, in batches of 10
 
 
-def _robot_messages(k: int) -> list[tuple[str, bytes]]:
-    """The three payloads each robot publishes at step ``k``."""
+def _step(r: str, k: int) -> Step:
     t = k * 0.01
-    out = []
-    for r in ROBOTS:
-        x = (t, math.sin(t), 0.1 * k, 0.5)
-        out.append((keys.truth(FLEET, r), encode(Truth(r, k, t, x, (0.0, 0.1)), 3 * k, t)))
-        out.append((keys.state(FLEET, r), encode(State(r, k, t, x, (0.0, 0.1)), 3 * k + 1, t)))
-        innov = (math.nan, math.nan) if k % 7 == 0 else (0.01, -0.02)
-        res = Residual(r, k, t, (0.0, 0.0, 0.0, 0.0), innov, 0.5, k % 7 != 0, (0.0, 0.0, 0.0, 0.0))
-        out.append((keys.residual(FLEET, r), encode(res, 3 * k + 2, t)))
-    return out
+    x = (t, math.sin(t), 0.1 * k, 0.5)
+    innov = (math.nan, math.nan) if k % 7 == 0 else (0.01, -0.02)
+    res = Residual(r, k, t, (0.0, 0.0, 0.0, 0.0), innov, 0.5, k % 7 != 0, (0.0, 0.0, 0.0, 0.0))
+    return Step.of(Truth(r, k, t, x, (0.0, 0.1)), State(r, k, t, x, (0.0, 0.1)), res)
+
+
+def _robot_messages(k: int, n: int = 1) -> list[tuple[str, bytes]]:
+    """The batch each robot publishes after steps ``k`` to ``k + n - 1``."""
+    return [
+        (keys.steps(FLEET, r), encode(Steps(r, tuple(_step(r, j) for j in range(k, k + n))), k, k * 0.01))
+        for r in ROBOTS
+    ]
 
 
 def _open(path: Path, **kw: int | None) -> RecordingWriter:
@@ -72,18 +75,17 @@ def closed(tmp_path: Path) -> tuple[Path, list[RecordedMessage]]:
         written.append(item)
 
     with _open(path) as w:
-        for k in range(40):
-            for key, payload in _robot_messages(k):
+        for k in range(0, STEPS, 10):
+            for key, payload in _robot_messages(k, 10):
                 put(key, payload, len(written))
-            if k % 10 == 0:
-                put(keys.progress(FLEET), encode(Progress("diagnoser", k * 0.01, k, k // 10), k, 0.0), len(written))
+            put(keys.progress(FLEET), encode(Progress("diagnoser", k * 0.01, k, k // 10), k, 0.0), len(written))
         put(keys.command(FLEET, "m"), encode(Command("m", "inject", FAULTS[0].as_dict()), 0, 0.0), len(written))
         for i, kind in enumerate(("alarm", "detected", "isolated")):
             event = Event(kind, 0.2 + i * 0.01, "m", ("m",), (1, 0), "innov_x", 0.0)  # type: ignore[arg-type]
             put(keys.diagnosis(FLEET), encode(event, i, 0.0), len(written))
         put(keys.diagnosis(FLEET), b"\x81\xa1v\x02", len(written))  # not a message of this schema
-        stray = encode(State("m", 0, 0.0, (0.0, 0.0, 0.0, 0.0), (0.0, 0.0)), 0, 0.0)
-        put(keys.truth(FLEET, "m"), stray, len(written))  # a State on a truth key
+        stray = encode(Progress("m", 0.0, 0, 0), 0, 0.0)
+        put(keys.steps(FLEET, "m"), stray, len(written))  # a Progress on a steps key
         put(keys.summary(FLEET), encode(Summary(FLEET, {"detected": False}), 0, 0.0), len(written))
         put(keys.summary(FLEET), encode(Summary(FLEET, {"detected": True, "delay": 0.21}), 1, 0.0), len(written))
     return path, written
@@ -101,16 +103,16 @@ def test_round_trip_of_a_closed_recording(closed: tuple[Path, list[RecordedMessa
     for item in written:
         expected[item.key] = expected.get(item.key, 0) + 1
     assert rec.messages == expected
-    assert rec.total == len(written) > 300
+    assert rec.total == len(written) > 150
     assert rec.rejected == 2
     assert rec.fleet == FLEET and rec.seed == 3
     assert rec.scenario.name == "paper" and rec.scenario.ids == ROBOTS
     assert rec.scenario.source == str(path)
     assert rec.faults == tuple(FAULTS)
     assert rec.metadata["fdi"]["scenario_name"] == "paper"
-    assert rec.trace.counts() == {r: {"truth": 40, "state": 40, "residual": 40} for r in ROBOTS}
+    assert rec.trace.counts() == {r: {"truth": STEPS, "state": STEPS, "residual": STEPS} for r in ROBOTS}
     m = rec.trace.robots["m"]
-    assert [t.k for t in m.truth] == list(range(40))
+    assert [t.k for t in m.truth] == list(range(STEPS))
     assert math.isnan(m.residual[0].innov[0]) and not m.residual[0].measured
     assert [e.kind for e in rec.events] == ["alarm", "detected", "isolated"]
     assert rec.summary == {"detected": True, "delay": 0.21}
@@ -137,7 +139,7 @@ def test_writer_finishes_the_file_when_the_block_raises(tmp_path: Path) -> None:
             w.write(key, payload, T0, T0, 0)
         raise RuntimeError("boom")
     assert has_footer(path)
-    assert read_recording(path).total == 9
+    assert read_recording(path).total == 3
 
 
 def test_not_a_recording(tmp_path: Path) -> None:
@@ -253,14 +255,15 @@ def test_recording_survives_sigkill(tmp_path: Path) -> None:
     assert rec.total == durable and rec.rejected == 0
     assert rec.truncated_bytes == 0  # each finished chunk was flushed whole
     assert rec.scenario.name == "paper" and rec.seed == 3 and rec.faults == tuple(FAULTS)
-    assert sum(n for robot in rec.trace.counts().values() for n in robot.values()) == durable
+    # A batch of one Step per robot and step: a truth, a state and a residual each.
+    assert sum(n for robot in rec.trace.counts().values() for n in robot.values()) == 3 * durable
     assert [t.k for t in rec.trace.robots["m"].truth] == list(range(len(rec.trace.robots["m"].truth)))
 
     fixed = tmp_path / "fixed.mcap"
     report = recover(path, fixed)
     assert report.messages == rec.total
     assert report.chunks_ok == chunks
-    assert report.channels == 9
+    assert report.channels == 3  # one steps key per robot
     assert report.truncated_bytes == 0
     assert _count_with_make_reader(fixed) == rec.total
     assert read_recording(fixed).trace.counts() == rec.trace.counts()
