@@ -18,6 +18,8 @@ EXIT_STUCK: Final = 3
 EXIT_CRASHED: Final = 70
 #: Interrupted by Ctrl-C or SIGTERM, shut down cleanly.
 EXIT_INTERRUPTED: Final = 130
+#: Exit status when stdout was closed by its reader (128 + SIGPIPE, as a shell reports it).
+EXIT_BROKEN_PIPE: Final = 141
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
@@ -31,6 +33,7 @@ def install_stop_handlers(stop: threading.Event) -> None:
 
 
 __all__ = [
+    "EXIT_BROKEN_PIPE",
     "EXIT_CRASHED",
     "EXIT_FAILED",
     "EXIT_INTERRUPTED",

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -16,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.base.scenario import CLOCKS, DETECTORS
-from fdi.base.service import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
+from fdi.base.service import EXIT_BROKEN_PIPE, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from fdi.errors import DeployError, FdiError, ScenarioError
 from fdi.protocol.messages import Clock
 
@@ -28,6 +29,7 @@ examples:
   fdi sim scenarios/paper.toml --fault-on s1   # same fault, moved to the first slave
   fdi sim scenarios/paper.toml --json          # one JSON object (schema in README)
   fdi calibrate scenarios/paper.toml -o paper.thresholds.json
+  fdi generate star 50 -o star50.toml          # a 50-robot star from the paper's settings
   fdi plot scenarios/paper.toml -o plots/      # the paper's figures as PNGs
   fdi up scenarios/paper.toml                  # distributed: router, 3 robot processes, diagnoser, recorder
   fdi up scenarios/paper.toml --clock lockstep # deterministic, equal to `fdi sim`
@@ -107,6 +109,30 @@ def cmd_sim(args: argparse.Namespace) -> int:
         )
         summary["plots"] = [str(f) for f in files]
     _out(json.dumps(summary) if args.json else format_summary(summary, scenario))
+    return EXIT_OK
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    import tomllib
+
+    from fdi.base.fleets import fleet_toml
+    from fdi.base.loader import loads
+
+    base = Path(args.base)
+    try:
+        parsed = tomllib.loads(base.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ScenarioError(f"{base}: cannot read the base scenario: {e}") from e
+    try:
+        text = fleet_toml(parsed, args.topology, args.robots, args.name)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from e
+    scenario = loads(text, source=args.output or "<generated>")  # what we write must load
+    if args.output:
+        Path(args.output).write_text(text)
+        _out(f"wrote {args.output}: {scenario.name}, {len(scenario.ids)} robots ({args.topology})")
+    else:
+        sys.stdout.write(text)
     return EXIT_OK
 
 
@@ -328,6 +354,20 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_sim)
 
     sp = sub.add_parser(
+        "generate",
+        help="write a scenario with a generated fleet: chain, star, tree or ring of N robots",
+        description="Take a base scenario (noise, tuning, faults, diagnoser and deploy settings) and "
+        "replace its robots and graph with N robots on a chain, a star, a binary tree or a ring. "
+        "Robot m leads, r1 ... r<N-1> follow. Example: `fdi generate star 50 -o star50.toml`.",
+    )
+    sp.add_argument("topology", choices=("chain", "star", "tree", "ring"))
+    sp.add_argument("robots", type=int, help="number of robots, the leader included")
+    sp.add_argument("--from", dest="base", default="scenarios/paper.toml", help="base scenario (default: paper)")
+    sp.add_argument("--name", help="scenario name (default: <topology><N>)")
+    sp.add_argument("-o", "--output", metavar="FILE", help="write here (default: stdout)")
+    sp.set_defaults(func=cmd_generate)
+
+    sp = sub.add_parser(
         "calibrate",
         help="compute 3-sigma thresholds from fault-free runs",
         description="Run the scenario without faults (seeds calibration_seed + i), skip the "
@@ -479,6 +519,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("fdi: interrupted\n")
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader went away (`fdi calibrate ... | head`): stop quietly, as a Unix tool does.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":
