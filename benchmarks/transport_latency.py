@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import struct
 import subprocess
 import sys
 import threading
@@ -21,7 +22,7 @@ import time
 import numpy as np
 
 
-def publisher(endpoint: str, mode: str, n: int) -> None:
+def publisher(endpoint: str, mode: str, n: int, raw_bytes: int = 0) -> None:
     from fdi.protocol.codec import encode
     from fdi.protocol.messages import Pose
     from fdi.protocol.transport import client_config, open_session, router_config
@@ -34,14 +35,18 @@ def publisher(endpoint: str, mode: str, n: int) -> None:
         sys.stdout.write("ready\n")
         sys.stdout.flush()
         sys.stdin.readline()  # the subscriber is up
+        pad = b"\0" * max(0, raw_bytes - 8)
         for k in range(n):
-            x = (0.1, 0.2, 0.3, 0.4)
-            msg = Pose("m", k, k * 0.01, x, (0.0, 0.1), x, (0.0, 0.1))
-            pub.put(encode(msg, k, time.time()))
+            if raw_bytes:  # bare zenoh: the send time in 8 bytes, then padding to the size asked for
+                pub.put(struct.pack("<d", time.time()) + pad)
+            else:
+                x = (0.1, 0.2, 0.3, 0.4)
+                msg = Pose("m", k, k * 0.01, x, (0.0, 0.1), x, (0.0, 0.1))
+                pub.put(encode(msg, k, time.time()))
             time.sleep(0.01)  # pacing at 100 Hz, like a robot
 
 
-def subscriber(endpoint: str, mode: str, n: int) -> None:
+def subscriber(endpoint: str, mode: str, n: int, raw_bytes: int = 0) -> None:
     from fdi.protocol.codec import decode
     from fdi.protocol.transport import client_config, open_session
 
@@ -49,7 +54,9 @@ def subscriber(endpoint: str, mode: str, n: int) -> None:
     done = threading.Event()
 
     def on(sample) -> None:  # type: ignore[no-untyped-def]
-        lat.append(time.time() - decode(sample.payload.to_bytes()).send_time)
+        data = sample.payload.to_bytes()
+        sent = struct.unpack_from("<d", data)[0] if raw_bytes else decode(data).send_time
+        lat.append(time.time() - sent)
         if len(lat) >= n:
             done.set()
 
@@ -77,7 +84,7 @@ def _peer(listen: str | None = None, connect: str | None = None):  # type: ignor
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
-def measure(topology: str, n: int) -> dict[str, float]:
+def measure(topology: str, n: int, raw_bytes: int = 0) -> dict[str, float]:
     from fdi.deploy import processes
     from fdi.protocol.transport import free_endpoint
 
@@ -98,9 +105,9 @@ def measure(topology: str, n: int) -> dict[str, float]:
                 if "router ready" in line:
                     break
         mode = "client" if topology == "router" else "peer"
-        me = [sys.executable, __file__]
+        me = [sys.executable, __file__, "--endpoint", ep, "--mode", mode, "--raw-bytes", str(raw_bytes)]
         pub = subprocess.Popen(
-            [*me, "--role", "pub", "--endpoint", ep, "--mode", mode, "--messages", str(n)],
+            [*me, "--role", "pub", "--messages", str(n)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
@@ -110,7 +117,7 @@ def measure(topology: str, n: int) -> dict[str, float]:
         assert pub.stdout is not None and pub.stdin is not None
         assert pub.stdout.readline().strip() == "ready"
         sub = subprocess.Popen(
-            [*me, "--role", "sub", "--endpoint", ep, "--mode", mode, "--messages", str(n)],
+            [*me, "--role", "sub", "--messages", str(n)],
             stdout=subprocess.PIPE,
             text=True,
             start_new_session=True,
@@ -131,15 +138,23 @@ def measure(topology: str, n: int) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--messages", type=int, default=1000)
+    ap.add_argument("--raw-bytes", type=int, default=0, help="bare zenoh payloads of this size, no codec")
+    ap.add_argument("--topology", choices=("both", "router", "peer"), default="both")
+    ap.add_argument("--json", action="store_true", help="print {p50, p99, n} of the one topology asked for")
     ap.add_argument("--role", choices=("pub", "sub"), help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
     ap.add_argument("--mode", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.role == "pub":
-        publisher(args.endpoint, args.mode, args.messages)
+        publisher(args.endpoint, args.mode, args.messages, args.raw_bytes)
         return
     if args.role == "sub":
-        subscriber(args.endpoint, args.mode, args.messages)
+        subscriber(args.endpoint, args.mode, args.messages, args.raw_bytes)
+        return
+    if args.json:
+        if args.topology == "both":
+            ap.error("--json needs --topology router or peer")
+        print(json.dumps(measure(args.topology, args.messages, args.raw_bytes)))
         return
     p2p = measure("peer", args.messages)
     rtr = measure("router", args.messages)

@@ -23,6 +23,9 @@ from fdi.protocol.messages import Clock
 
 log = logging.getLogger("fdi")
 
+#: The paper's scenario in this checkout (where ``fdi generate`` starts from).
+PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+
 EPILOG = """\
 examples:
   fdi sim scenarios/paper.toml                 # the paper's run, diagnosis printed
@@ -30,6 +33,7 @@ examples:
   fdi sim scenarios/paper.toml --json          # one JSON object (schema in README)
   fdi calibrate scenarios/paper.toml -o paper.thresholds.json
   fdi generate star 50 -o star50.toml          # a 50-robot star from the paper's settings
+  fdi bench --quick                            # speed, cost and scale against same-run baselines
   fdi plot scenarios/paper.toml -o plots/      # the paper's figures as PNGs
   fdi up scenarios/paper.toml                  # distributed: router, 3 robot processes, diagnoser, recorder
   fdi up scenarios/paper.toml --clock lockstep # deterministic, equal to `fdi sim`
@@ -134,6 +138,20 @@ def cmd_generate(args: argparse.Namespace) -> int:
     else:
         sys.stdout.write(text)
     return EXIT_OK
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import subprocess
+
+    script = PAPER.parent.parent / "benchmarks" / "bench.py"
+    if not script.is_file():
+        raise DeployError(f"fdi bench runs {script}, which is not there: it needs a checkout of the repository")
+    argv = [sys.executable, str(script), *(["--quick"] if args.quick else []), *(["--json"] if args.json else [])]
+    if args.only:
+        argv += ["--only", args.only]
+    if args.output:
+        argv += ["--output", str(Path(args.output).resolve())]
+    return subprocess.call(argv, cwd=script.parent.parent)
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -362,10 +380,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("topology", choices=("chain", "star", "tree", "ring"))
     sp.add_argument("robots", type=int, help="number of robots, the leader included")
-    sp.add_argument("--from", dest="base", default="scenarios/paper.toml", help="base scenario (default: paper)")
+    sp.add_argument(
+        "--from", dest="base", default=str(PAPER), help="base scenario (default: this checkout's scenarios/paper.toml)"
+    )
     sp.add_argument("--name", help="scenario name (default: <topology><N>)")
     sp.add_argument("-o", "--output", metavar="FILE", help="write here (default: stdout)")
     sp.set_defaults(func=cmd_generate)
+
+    sp = sub.add_parser(
+        "bench",
+        help="measure speed, cost and scale, each against a baseline measured in the same run",
+        description="Run benchmarks/bench.py: the core step against a bare filterpy EKF, robot -> diagnoser "
+        "latency against a raw zenoh pair, the largest real-time star and chain, per-process CPU and RSS "
+        "against a zenoh skeleton, diagnoser and recorder throughput, the simulator's speed. Prints a table "
+        "and writes benchmarks/results.json. Progress goes to stderr.",
+    )
+    sp.add_argument("--quick", action="store_true", help="shorter runs: under 5 minutes on a 2-core machine")
+    sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    sp.add_argument("--only", metavar="NAMES", help="comma-separated subset (see benchmarks/bench.py --help)")
+    sp.add_argument("-o", "--output", metavar="FILE", help="write the results here (default: benchmarks/results.json)")
+    sp.set_defaults(func=cmd_bench)
 
     sp = sub.add_parser(
         "calibrate",

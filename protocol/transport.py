@@ -18,6 +18,9 @@ def _base(mode: str) -> dict[str, Any]:
     return {
         "mode": mode,
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        # Off: an idle client's network thread used 0.4-0.8 % of a core with it (0 % without), and no
+        # message of ours is large enough (3 kB) for zenoh to put it in shared memory anyway.
+        "transport": {"shared_memory": {"enabled": False}},
     }
 
 
