@@ -6,13 +6,14 @@ default), which the supervisor rewrites whenever a service starts or stops.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
 from pathlib import Path
 
 from fdi.deploy.processes import pid_alive, wait_pid_exit
-from fdi.deploy.state import STATE_FILE, read_state
+from fdi.deploy.state import STATE_FILE, read_state, write_state
 from fdi.errors import UserError
 
 
@@ -85,11 +86,51 @@ def _supervisor_alive(pid: int) -> bool:
     return b"fdi.cli" in cmdline and b"up" in cmdline
 
 
+def _our_service(pid: int, fleet: str) -> bool:
+    """Whether ``pid`` is alive *and* still a service of ``fleet`` (not a reused pid)."""
+    if not pid_alive(pid):
+        return False
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return b"fdi.cli" in cmdline and fleet.encode() in cmdline
+
+
+def _stop_orphans(st: dict[str, object], grace: float = 10.0) -> list[str]:
+    """SIGTERM the process group of every service of the run still alive, SIGKILL it after ``grace``."""
+    fleet = str(st["fleet"])
+    alive: list[tuple[str, int]] = []
+    for s in st["services"]:  # type: ignore[attr-defined]
+        if s.get("pid") and _our_service(int(s["pid"]), fleet):
+            alive.append((str(s["name"]), int(s["pid"])))
+    for _, pid in alive:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    for _, pid in alive:
+        if not wait_pid_exit(pid, max(0.0, deadline - time.monotonic())):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(pid, signal.SIGKILL)
+            wait_pid_exit(pid, 5.0)
+    return [name for name, _ in alive]
+
+
 def down(run_dir: Path, timeout: float = 90.0) -> str:
-    """Ask the supervisor to shut the run down (SIGINT) and wait until it has."""
+    """Ask the supervisor to shut the run down (SIGINT) and wait until it has.
+
+    If the supervisor is gone (killed), stop the services ``state.json`` lists
+    that are still running, and mark the run stopped.
+    """
     st = read_state(run_dir)
     pid = int(st["supervisor_pid"])
     if not _supervisor_alive(pid):
+        stopped = _stop_orphans(st)
+        if st["status"] == "running":
+            st["status"] = "stopped"
+            write_state(run_dir, st)
+        if stopped:
+            return f"run {run_dir}: supervisor pid {pid} was gone; stopped {', '.join(stopped)}"
         return f"run {run_dir} is not running (status {st['status']})"
     os.kill(pid, signal.SIGINT)
     if not wait_pid_exit(pid, timeout):

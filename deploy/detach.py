@@ -39,6 +39,8 @@ def up_detached(scenario: Scenario, options: UpOptions) -> tuple[Path, int]:
     argv += ["--run-dir", str(run_dir), "--runs-dir", str(options.runs_dir)]
     if options.thresholds:
         argv += ["--thresholds", str(options.thresholds)]
+    if not options.plots:
+        argv += ["--no-plots"]
     child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
     log = run_dir / "logs" / "deploy.log"
     deadline = time.monotonic() + START_TIMEOUT

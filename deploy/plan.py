@@ -34,6 +34,7 @@ class UpOptions:
     runs_dir: Path = Path("runs")
     run_dir: Path | None = None
     progress: bool = True
+    plots: bool = True
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from fdi.base.service import PARENT_ENV
+
 log = logging.getLogger(__name__)
 
 
@@ -58,6 +60,7 @@ def start(
         out = subprocess.DEVNULL
     full_env = dict(os.environ)
     full_env.setdefault("PYTHONUNBUFFERED", "1")
+    full_env[PARENT_ENV] = str(os.getpid())  # the service stops if this process dies (no orphans)
     if env:
         full_env.update(env)
     try:

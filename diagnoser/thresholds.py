@@ -11,6 +11,7 @@ tied to the fleet and the scenario they were computed from.
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -181,9 +182,15 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
         for c in CHANNELS:
             try:
                 entry = data["channels"][r][c]
-                bands[r][c] = Band(float(entry["mean"]), float(entry["std"]))
+                band = Band(float(entry["mean"]), float(entry["std"]))
             except (KeyError, TypeError, ValueError) as e:
                 raise ThresholdsError(f"{p}: channels.{r}.{c}: expected {{mean, std}} numbers ({e!r})") from e
+            if not (math.isfinite(band.mean) and math.isfinite(band.std) and band.std > 0.0):
+                raise ThresholdsError(
+                    f"{p}: channels.{r}.{c}: expected a finite mean and a finite std > 0, "
+                    f"got {band.mean!r}, {band.std!r}"
+                )
+            bands[r][c] = band
     stale: dict[str, Staleness] = {}
     for r in fleet:
         try:

@@ -254,7 +254,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         runs_dir=Path(args.runs_dir),
         run_dir=Path(args.run_dir) if args.run_dir else None,
         progress=not args.json,
+        plots=args.plots,
     )
+    if options.thresholds is not None:
+        from fdi.diagnoser.thresholds import load as load_thresholds
+
+        load_thresholds(options.thresholds, robots=scenario.ids)  # a bad file is named here, not in a log
     if args.detach:
         from fdi.deploy.detach import up_detached
 

@@ -283,7 +283,11 @@ def test_ctrl_c_shuts_down_cleanly_with_a_finished_recording(tmp_path: Path, pap
     assert read_recording(run_dir / "recording.mcap").complete
 
 
-def test_process_that_fails_to_start_gives_a_clear_error(tmp_path: Path) -> None:
+def test_process_that_fails_to_start_gives_a_clear_error(tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    from fdi.base.loader import load
+    from fdi.deploy.plan import UpOptions
+    from fdi.deploy.supervisor import up
+
     bad = tmp_path / "other-fleet.json"
     bad.write_text(
         json.dumps(
@@ -291,9 +295,15 @@ def test_process_that_fails_to_start_gives_a_clear_error(tmp_path: Path) -> None
         )
     )
     runs = tmp_path / "runs"
+    # `fdi up` reads the file before it starts anything, and names it.
     proc = fdi("up", str(PAPER), "--runs-dir", str(runs), "--thresholds", str(bad), check=False, timeout=120)
-    assert proc.returncode == 1
-    assert "diagnoser exited with code 2 before it was ready" in proc.stderr
+    assert proc.returncode == 2
+    assert f"{bad}: robots: thresholds are for ['a'], the scenario has ['m', 's1', 's2']" in proc.stderr
+    assert not runs.exists()  # nothing was started
+    # A service that fails before it is ready (the same file, past the CLI) stops the run with its log named.
+    code, _ = up(load(PAPER), UpOptions(scenario_path=PAPER, thresholds=bad, runs_dir=runs, progress=False))
+    assert code == 1
+    assert "diagnoser exited with code 2 before it was ready" in capfd.readouterr().err
     (run_dir,) = run_dirs(runs)
     assert "thresholds are for ['a']" in (run_dir / "logs" / "diagnoser.log").read_text()
     assert_all_gone(run_dir)
@@ -321,6 +331,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
         str(runs),
         "--thresholds",
         str(paper_thresholds_file),
+        "--no-plots",
         timeout=120,
     ).stdout
     assert "started paper in the background" in out
@@ -409,6 +420,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     assert s2_log.count("injecting Fault(robot='s2', kind='offset'") == 2, s2_log  # before and after the restart
     assert "rejected payload #1 on fdi/" in (run_dir / "logs" / "s1.log").read_text()
     assert has_footer(run_dir / "recording.mcap")
+    assert not (run_dir / "plots").exists()  # --no-plots reaches the detached supervisor
 
 
 def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_thresholds_file: Path) -> None:
@@ -496,3 +508,62 @@ def test_a_robot_stopped_for_a_second_is_late_and_not_blamed(tmp_path: Path, pap
     assert out["timing"]["s1"]["ticks"] == 1600 and out["complete"] is True
     (run_dir,) = run_dirs(runs)
     assert_all_gone(run_dir)
+
+
+def test_a_killed_supervisor_leaves_no_orphans(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    runs = tmp_path / "runs"
+    out = fdi("up", "-d", str(PAPER), "--no-faults", "--runs-dir", str(runs), "--thresholds",
+              str(paper_thresholds_file), timeout=120).stdout  # fmt: skip
+    assert "started paper in the background" in out
+    run_dir = (runs / "latest").resolve()
+    state = json.loads((run_dir / "state.json").read_text())
+    pids = {s["name"]: s["pid"] for s in state["services"]}
+    assert set(pids) == {"router", "recorder", "diagnoser", "m", "s1", "s2"} and all(pids.values())
+    try:
+        os.kill(state["supervisor_pid"], signal.SIGKILL)
+        # Each service notices within PARENT_POLL_S that its parent is gone and shuts down cleanly.
+        for name, pid in pids.items():
+            assert wait_pid_exit(pid, 15.0), f"{name} (pid {pid}) outlived its supervisor"
+            # An exited orphan stays a zombie (its group "alive") until init reaps it: no signal for that.
+            deadline = time.monotonic() + 10.0
+            while group_alive(pid) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert not group_alive(pid), f"{name}'s process group outlived its supervisor"
+        assert "supervisor pid" in (run_dir / "logs" / "m.log").read_text()
+        # `fdi down` still finds the run, stops nothing more and marks it stopped.
+        msg = fdi("down", "--runs-dir", str(runs)).stdout
+        assert "is not running" in msg
+        assert json.loads((run_dir / "state.json").read_text())["status"] == "stopped"
+    finally:
+        for pid in pids.values():
+            if pid_alive(pid):
+                os.killpg(pid, signal.SIGKILL)
+
+
+def test_down_stops_the_listed_services_when_the_supervisor_is_gone(tmp_path: Path) -> None:
+    from fdi.deploy.control import down
+    from fdi.deploy.state import write_state
+
+    fleet = "orphans-1"
+    # Stand-ins for services that ignore their parent: fdi.cli and the fleet on their command line.
+    sleepers = [
+        subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "fdi.cli", "--fleet", fleet],
+                         start_new_session=True)
+        for _ in range(2)
+    ]  # fmt: skip
+    stranger = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], start_new_session=True)
+    try:
+        services = [{"name": f"r{i}", "kind": "robot", "pid": p.pid} for i, p in enumerate(sleepers)]
+        services.append({"name": "reused", "kind": "robot", "pid": stranger.pid})  # a pid reused by someone else
+        write_state(tmp_path, {"status": "running", "supervisor_pid": os.getpid(), "fleet": fleet,
+                               "services": services})  # fmt: skip
+        msg = down(tmp_path)
+        assert "was gone; stopped r0, r1" in msg
+        assert all(p.wait(timeout=15) == -signal.SIGTERM for p in sleepers)
+        assert stranger.poll() is None  # not ours: left alone
+        assert json.loads((tmp_path / "state.json").read_text())["status"] == "stopped"
+    finally:
+        for p in [*sleepers, stranger]:
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=10)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import random
 from dataclasses import replace
@@ -218,6 +219,15 @@ def test_thresholds_round_trip_and_fleet_check(tmp_path) -> None:  # type: ignor
     p.write_text('{"format": "fdi-thresholds/1"}')
     with pytest.raises(ThresholdsError, match="an older file: calibrate again"):
         load(p)
+    # A band of zero width would divide by zero in every detector: refused with its place named.
+    th.save(p)
+    data = json.loads(p.read_text())
+    for bad, shown in ((0.0, "0.0"), (float("nan"), "nan"), (-1.0, "-1.0")):
+        data["channels"]["s1"]["innov_x"]["std"] = bad
+        p.write_text(json.dumps(data))
+        expected = rf"channels\.s1\.innov_x: expected a finite mean and a finite std > 0, got .*{shown}"
+        with pytest.raises(ThresholdsError, match=expected):
+            load(p)
 
 
 @pytest.mark.parametrize(("p", "dof"), [(0.95, 2), (1 - 1e-6, 20), (0.5, 10), (0.999, 4)])
