@@ -53,10 +53,11 @@ from fdi.agents.timing import StepTiming
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Scenario
 from fdi.base.service import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, install_stop_handlers
-from fdi.errors import ScenarioError
+from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import LinkModel
+from fdi.protocol.meaning import RunBounds
 from fdi.protocol.messages import Command, Pose, Progress, Report, Start, Step, Steps
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
@@ -69,6 +70,9 @@ LOCKSTEP_TIMEOUT_S = 20.0
 
 #: Wall-clock seconds a realtime step waits for a neighbour that is still talking (see the module notes).
 INPUT_WAIT = 0.5
+#: A realtime neighbour's pose more than this many steps ahead of the wall clock is refused (it
+#: cannot have been sent yet: a forged or replayed message).
+AHEAD_STEPS = 100
 #: A wait that wakes this much past its deadline was frozen; the neighbour gets as long again to speak.
 FREEZE = 0.1
 
@@ -132,6 +136,7 @@ class Agent:
         params = next(p for p in robot_params(scenario) if p.id == robot)
         self.core = RobotCore(params, scenario.seed)
         self.rejects = RejectCounter(logger=log)
+        self.bounds = RunBounds(scenario.te, scenario.steps)  # what a neighbour's message can be
         self.cond = threading.Condition()
         self.stop = threading.Event()
         self.started = threading.Event()
@@ -167,9 +172,15 @@ class Agent:
     def _on_neighbour(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
         # Subscribed to in-neighbours' keys only, and receive() checks the robot matches its key.
-        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        key = str(sample.key_expr)
+        env = receive(key, sample.payload.to_bytes(), self.rejects, self.bounds)
         if env is None or not isinstance(pose := env.msg, Pose):
             return
+        if self.clock == "realtime" and self.started.is_set():
+            due = (arrived - self.t0) * self.speed / self.scenario.te  # the step the wall clock is at
+            if pose.k > due + AHEAD_STEPS:
+                self.rejects.reject(key, ProtocolError(f"step {pose.k} is ahead of the fleet's clock (step {due:.0f})"))
+                return
         # What a follower uses of its neighbour: the sensed body (Truth) or the published estimate (State).
         msg = pose.truth() if self._sensed else pose.state()
         edge = self.edges[msg.robot]
@@ -193,8 +204,8 @@ class Agent:
             self.stop.set()
 
     def _on_start(self, sample: zenoh.Sample) -> None:
-        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
-        if env is None or not isinstance(msg := env.msg, Start):
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds)
+        if env is None or not isinstance(msg := env.msg, Start) or self.started.is_set():
             return
         self.t0 = msg.t0
         self.started.set()

@@ -40,6 +40,7 @@ from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import DIAGNOSER, LinkModel
+from fdi.protocol.meaning import RunBounds
 from fdi.protocol.messages import Event, Report, Residual, Steps, Summary
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats
@@ -77,6 +78,7 @@ class DiagnoserShell:
         self._last_check = time.monotonic()
         self.session = session
         self.rejects = RejectCounter(logger=log)
+        self.bounds = RunBounds(scenario.te, scenario.steps)  # what a robot's batch can be
         self.cond = threading.Condition()
         self.stop = threading.Event()
         self._pending: list[tuple[float, int, Residual]] = []  # (release wall time, order, msg)
@@ -103,7 +105,7 @@ class DiagnoserShell:
     def _on_steps(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
         key = str(sample.key_expr)
-        env = receive(key, sample.payload.to_bytes(), self.rejects)
+        env = receive(key, sample.payload.to_bytes(), self.rejects, self.bounds)
         if env is None or not isinstance(batch := env.msg, Steps):
             return
         if batch.robot not in self.links:  # the subscription is */steps: anyone may publish there
@@ -130,7 +132,7 @@ class DiagnoserShell:
             # No wake-up per message: the main loop drains in batches (BATCH_S).
 
     def _on_report(self, sample: zenoh.Sample) -> None:
-        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds, self.scenario.ids)
         if env is None or not isinstance(msg := env.msg, Report):
             return
         with self.cond:
@@ -232,6 +234,9 @@ class DiagnoserShell:
             messages={r: self.reports[r].get("sent", {}) for r in self.scenario.ids if r in self.reports},
             diagnoser_received=dict(self.received),
             rejected=self.rejects.counts(),
+            # Every process's rejections: the diagnoser's own, and those each robot reported.
+            rejected_by={"diagnoser": self.rejects.counts()}
+            | {r: dict(rep.get("rejected", {})) for r, rep in self.reports.items() if r in self.scenario.ids},
             timing={r: self.reports[r].get("timing", {}) for r in self.scenario.ids if r in self.reports},
             dropped=self.core.dropped(),
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],

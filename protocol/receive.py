@@ -7,11 +7,13 @@ crashes) its receiver.
 
 from __future__ import annotations
 
+import time
 from typing import Final
 
 from fdi.errors import ProtocolError
 from fdi.protocol.codec import Envelope, RejectCounter, decode
 from fdi.protocol.keys import KeyInfo, parse
+from fdi.protocol.meaning import RunBounds, problem
 from fdi.protocol.messages import Command, Event, Message, Pose, Progress, Report, Start, Steps, Summary
 
 __all__ = ["TOPIC_TYPES", "check", "receive"]
@@ -48,15 +50,26 @@ def check(key: str, msg: Message) -> KeyInfo:
     return info
 
 
-def receive(key: str, payload: bytes, rejects: RejectCounter) -> Envelope | None:
+def receive(
+    key: str,
+    payload: bytes,
+    rejects: RejectCounter,
+    bounds: RunBounds | None = None,
+    robots: tuple[str, ...] = (),
+) -> Envelope | None:
     """Decode a payload that arrived on ``key`` and check it belongs there (:func:`check`).
 
-    What fails is counted and logged with its key by ``rejects`` and None is
-    returned: a malformed message never reaches, nor crashes, its receiver.
+    With ``bounds`` (the receiver's run) it is also checked by meaning
+    (:func:`fdi.protocol.meaning.problem`: finite values, a step inside the run,
+    a plausible start time, a robot's report with its counts). What fails is
+    counted and logged with its key by ``rejects`` and None is returned: a
+    malformed or impossible message never reaches, nor crashes, its receiver.
     """
     try:
         env = decode(payload)
         check(key, env.msg)
+        if bounds is not None and (why := problem(env.msg, bounds, time.time(), robots)) is not None:
+            raise ProtocolError(why)
     except ProtocolError as e:
         rejects.reject(key, e)
         return None

@@ -567,3 +567,72 @@ def test_down_stops_the_listed_services_when_the_supervisor_is_gone(tmp_path: Pa
             if p.poll() is None:
                 p.kill()
             p.wait(timeout=10)
+
+
+def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    import math
+
+    import zenoh
+
+    from fdi.protocol import keys
+    from fdi.protocol.codec import encode
+    from fdi.protocol.messages import Pose, Report, Start, Step, Steps
+    from fdi.protocol.transport import client_config, open_session
+
+    runs = tmp_path / "runs"
+    out = fdi("up", "-d", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
+              str(paper_thresholds_file), "--no-plots", timeout=120).stdout  # fmt: skip
+    assert "started paper in the background" in out
+    launched = time.time()  # the fleet's step 0 is at about this time or later
+    run_dir = (runs / "latest").resolve()
+    state = json.loads((run_dir / "state.json").read_text())
+    fleet, sup = state["fleet"], state["supervisor_pid"]
+    x = (0.1, 0.2, 0.3, 0.5)
+    nan4 = (math.nan,) * 4
+
+    def step(r: str, k: int, **kw: Any) -> Step:
+        s = Step(r, k, k * 0.01, x, (0.0, 0.1), x, (0.0, 0.1), x, (0.0, 0.0), 1.0, True, x)
+        return Step(**{f: kw.get(f, getattr(s, f)) for f in Step.__slots__})  # type: ignore[arg-type]
+
+    sent = 0
+    try:
+        with open_session(client_config(state["router"])) as session:
+            block = zenoh.CongestionControl.BLOCK  # every message delivered, so every one is counted
+
+            def put(key: str, msg: Any, i: int) -> None:
+                session.put(key, encode(msg, i, 0.0), congestion_control=block)
+
+            for i in range(200):
+                k = 10 + i
+                for r in ("m", "s1"):  # what followers read: NaN poses, steps from beyond the run or the future
+                    u = (0.0, 0.0)
+                    # At least 5 s (1,500 steps at speed 3) ahead of the fleet's clock, but inside the run.
+                    ahead = min(2999, int((time.time() - launched) * 300) + 1500)
+                    put(keys.pose(fleet, r), Pose(r, k, k * 0.01, nan4, u, x, u), i)
+                    put(keys.pose(fleet, r), Pose(r, 10**9, 1e7, x, u, x, u), i)
+                    put(keys.pose(fleet, r), Pose(r, ahead, ahead * 0.01, x, u, x, u), i)
+                for r in ("m", "s1", "s2"):  # what the diagnoser reads: residuals that cannot be
+                    bad = Steps(r, (step(r, k, ref=nan4), step(r, k + 1)))
+                    gap = Steps(r, (step(r, k), step(r, k + 5)))
+                    put(keys.steps(fleet, r), bad, i)
+                    put(keys.steps(fleet, r), gap, i)
+                    put(keys.steps(fleet, r), Steps(r, (step(r, 10**6),)), i)
+                put(keys.start(fleet), Start(time.time() + 3600, "realtime"), i)
+                put(keys.report(fleet, "s2"), Report("s2", {"sent": {}}), i)  # no counts
+                sent += 15
+        assert wait_pid_exit(sup, 120), "the run did not end"
+    finally:
+        if pid_alive(sup):
+            os.kill(sup, signal.SIGINT)
+            wait_pid_exit(sup, 60)
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["complete"] and summary["isolated"] == ["m"] and summary["false_alarms"] == []
+    assert not [e for e in summary["events"] if e["kind"] in ("late", "silent", "lost")]
+    final = json.loads((run_dir / "state.json").read_text())
+    assert all(s["exit_code"] == 0 for s in final["services"]), final["services"]
+    # Every refusal is counted where it happened, by key; together they are every message sent.
+    by = summary["rejected_by"]
+    assert by["s1"][keys.pose(fleet, "m")] == 600 and by["s2"][keys.pose(fleet, "s1")] == 600
+    assert sum(by["diagnoser"].values()) == 3 * 600 + 200
+    assert sum(n for counts in by.values() for n in counts.values()) >= sent - 200  # robots refuse the starts too

@@ -1,0 +1,123 @@
+"""Checks by meaning: what the codec accepts can still be impossible.
+
+The codec (:mod:`fdi.protocol.codec`) checks shapes and types: a Pose of four
+floats passes even when they are NaN, and a step of 10^9 is an int. A receiver
+that knows its run (the tick ``te`` and the number of steps) checks here that a
+message could have come from it: finite poses and inputs, a step inside the run
+whose time is ``k * te``, residuals that are NaN only where nothing was
+measured, batches of consecutive steps, a start time within reach of now, and
+reports with the fields their readers use. :func:`problem` names the first
+thing wrong, or returns None; :func:`~fdi.protocol.receive.receive` turns that
+into a counted rejection.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from fdi.protocol.messages import Message, Pose, Report, Start, Step, Steps
+
+__all__ = ["START_WINDOW_S", "RunBounds", "problem"]
+
+#: How far from the receiver's clock a start time may be (s): a deployment starts within seconds.
+START_WINDOW_S = 60.0
+
+
+@dataclass(frozen=True, slots=True)
+class RunBounds:
+    """What a receiver knows of its run: the tick ``te`` (s) and the number of steps."""
+
+    te: float
+    steps: int
+
+
+def _finite(values: Iterable[float]) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _step_place(k: int, t: float, b: RunBounds) -> str | None:
+    if not 0 <= k < b.steps:
+        return f"step {k} outside the run's 0..{b.steps - 1}"
+    if not math.isfinite(t) or abs(t - k * b.te) > 1e-6 * max(1.0, abs(k * b.te)):
+        return f"step {k} at t = {t!r}, not k * te = {k * b.te:g}"
+    return None
+
+
+def _pose(p: Pose, b: RunBounds) -> str | None:
+    if (why := _step_place(p.k, p.t, b)) is not None:
+        return why
+    if not _finite((*p.x, *p.u_applied, *p.x_hat, *p.u)):
+        return f"step {p.k}: a pose or input that is not finite"
+    return None
+
+
+def _step(s: Step, b: RunBounds) -> str | None:
+    if (why := _step_place(s.k, s.t, b)) is not None:
+        return why
+    if not _finite((*s.x, *s.u_applied, *s.x_hat, *s.u, *s.ref, *s.truth_err)):
+        return f"step {s.k}: a state, input or reference residual that is not finite"
+    if s.measured and not (_finite(s.innov) and math.isfinite(s.nis) and s.nis >= 0.0):
+        return f"step {s.k}: measured, but the innovation or NIS is not a finite (non-negative) number"
+    if s.age < 0 or s.stale < 0 or not (_finite((s.age_ms, s.lag_ms)) and s.age_ms >= 0.0 and s.lag_ms >= 0.0):
+        return f"step {s.k}: negative or non-finite timing"
+    return None
+
+
+def _steps(batch: Steps, b: RunBounds) -> str | None:
+    if not batch.steps:
+        return "an empty batch"
+    k0 = batch.steps[0].k
+    for i, s in enumerate(batch.steps):
+        if s.k != k0 + i:
+            return f"a batch from step {k0} whose step {i} is {s.k}, not {k0 + i} (steps must be consecutive)"
+        if (why := _step(s, b)) is not None:
+            return why
+    return None
+
+
+def _start(s: Start, now: float) -> str | None:
+    if not math.isfinite(s.t0) or abs(s.t0 - now) > START_WINDOW_S:
+        return f"start time {s.t0!r} is not within {START_WINDOW_S:g} s of now ({now:.3f})"
+    return None
+
+
+#: The fields a robot's report must carry, with their types (the diagnoser and deploy read them).
+_ROBOT_REPORT = {"sent": dict, "residuals": int, "edges": dict, "timing": dict, "rejected": dict}
+
+
+def _report(r: Report, robots: tuple[str, ...]) -> str | None:
+    if r.service not in robots or "injected" in r.data:
+        return None  # other services' reports and fault confirmations are read field by field
+    for name, kind in _ROBOT_REPORT.items():
+        value = r.data.get(name)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            return f"report of {r.service!r}: {name}: expected {kind.__name__}, got {type(value).__name__}"
+    residuals = r.data["residuals"]
+    if not isinstance(residuals, int) or residuals < 0:
+        return f"report of {r.service!r}: residuals: expected a count >= 0, got {residuals!r}"
+    if not isinstance(r.data.get("crashed", False), bool):
+        return f"report of {r.service!r}: crashed: expected a bool"
+    return None
+
+
+def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...] = ()) -> str | None:
+    """What makes ``msg`` impossible in this run, or None if it is plausible.
+
+    Parameters
+    ----------
+    msg : a decoded message (already checked against its key).
+    bounds : the receiver's run.
+    now : the receiver's wall clock (s since the epoch), for start times.
+    robots : the fleet, for reports that must carry a robot's counts.
+    """
+    if isinstance(msg, Pose):
+        return _pose(msg, bounds)
+    if isinstance(msg, Steps):
+        return _steps(msg, bounds)
+    if isinstance(msg, Start):
+        return _start(msg, now)
+    if isinstance(msg, Report):
+        return _report(msg, robots)
+    return None

@@ -1,0 +1,118 @@
+"""Checks by meaning: messages the codec accepts but no run could have sent are named and refused."""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import replace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fdi.protocol import keys
+from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.meaning import RunBounds, problem
+from fdi.protocol.messages import Pose, Report, Start, Step, Steps
+from fdi.protocol.receive import receive
+
+B = RunBounds(te=0.01, steps=3000)
+X = (0.1, 0.2, 0.3, 0.5)
+
+
+def step(k: int = 5, **kw: object) -> Step:
+    s = Step("m", k, k * 0.01, X, (0.0, 0.1), X, (0.0, 0.1), X, (0.01, -0.02), 1.5, True, X, 1, 0, 10.0, 0.5)
+    return replace(s, **kw)  # type: ignore[arg-type]
+
+
+def pose(k: int = 5, **kw: object) -> Pose:
+    return replace(step(k).pose(), **kw)  # type: ignore[arg-type]
+
+
+def report(**data: object) -> Report:
+    base: dict[str, object] = {"sent": {"pose": 1}, "residuals": 3, "edges": {}, "timing": {}, "rejected": {}}
+    return Report("s1", {**base, **data})
+
+
+def test_plausible_messages_pass() -> None:
+    now = time.time()
+    assert problem(pose(), B, now) is None
+    assert problem(Steps("m", (step(5), step(6), step(7))), B, now) is None
+    # Not measured: NaN innovation and NIS are how that is said.
+    assert problem(Steps("m", (step(8, innov=(math.nan, math.nan), nis=math.nan, measured=False),)), B, now) is None
+    assert problem(Start(now + 2.0, "realtime"), B, now) is None
+    assert problem(report(), B, now, ("m", "s1")) is None
+    assert problem(Report("recorder", {"anything": 1}), B, now, ("m", "s1")) is None
+
+
+@pytest.mark.parametrize(
+    ("msg", "reason"),
+    [
+        (pose(x=(math.nan, 0.0, 0.0, 0.5)), "not finite"),
+        (pose(u=(math.inf, 0.0)), "not finite"),
+        (pose(x_hat=(1e308 * 10, 0.0, 0.0, 0.5)), "not finite"),
+        (pose(k=10**9, t=10**7), "step 1000000000 outside the run's 0..2999"),
+        (pose(k=-1, t=-0.01), "step -1 outside"),
+        (pose(k=5, t=math.nan), "not k \\* te"),
+        (pose(k=5, t=0.5), "step 5 at t = 0.5, not k \\* te = 0.05"),
+        (Steps("m", ()), "an empty batch"),
+        (Steps("m", (step(5), step(7))), "step 1 is 7, not 6"),
+        (Steps("m", (step(5), step(5))), "must be consecutive"),
+        (Steps("m", (step(5, ref=(math.nan, 0, 0, 0)),)), "reference residual that is not finite"),
+        (Steps("m", (step(5, nis=-1.0),)), "measured, but"),
+        (Steps("m", (step(5, innov=(math.nan, 0.0)),)), "measured, but"),
+        (Steps("m", (step(5, age=-3),)), "negative or non-finite timing"),
+        (Steps("m", (step(5, lag_ms=math.inf),)), "negative or non-finite timing"),
+        (Start(time.time() + 3600, "realtime"), "not within 60 s of now"),
+        (Start(math.nan, "realtime"), "start time nan"),
+    ],
+)
+def test_impossible_messages_are_named(msg: object, reason: str) -> None:
+    why = problem(msg, B, time.time())  # type: ignore[arg-type]
+    assert why is not None and re.search(reason, why), why
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        ({"residuals": None}, "residuals: expected int, got NoneType"),
+        ({"residuals": True}, "residuals: expected int, got bool"),
+        ({"residuals": -4}, "expected a count >= 0"),
+        ({"sent": [1, 2]}, "sent: expected dict, got list"),
+        ({"crashed": "yes"}, "crashed: expected a bool"),
+    ],
+)
+def test_a_robots_report_must_carry_its_counts(data: dict[str, object], reason: str) -> None:
+    why = problem(report(**data), B, time.time(), ("m", "s1"))
+    assert why is not None and reason in why, why
+
+
+def test_a_report_missing_a_field_is_named() -> None:
+    r = report()
+    del r.data["residuals"]
+    why = problem(r, B, time.time(), ("m", "s1"))
+    assert why == "report of 's1': residuals: expected int, got NoneType"
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6)
+bad = st.sampled_from([math.nan, math.inf, -math.inf])
+
+
+@given(st.lists(finite, min_size=12, max_size=12), st.integers(0, 11), bad, st.integers(0, 2999))
+@settings(max_examples=200, deadline=None, derandomize=True)
+def test_one_non_finite_value_anywhere_in_a_pose_is_refused(vals: list[float], where: int, v: float, k: int) -> None:
+    p = Pose("m", k, k * 0.01, tuple(vals[:4]), tuple(vals[4:6]), tuple(vals[6:10]), tuple(vals[10:]))  # type: ignore[arg-type]
+    assert problem(p, B, 0.0) is None
+    vals[where] = v
+    p = Pose("m", k, k * 0.01, tuple(vals[:4]), tuple(vals[4:6]), tuple(vals[6:10]), tuple(vals[10:]))  # type: ignore[arg-type]
+    assert problem(p, B, 0.0) is not None
+
+
+def test_receive_counts_what_it_refuses_by_meaning() -> None:
+    rejects = RejectCounter()
+    key = keys.pose("f", "m")
+    assert receive(key, encode(pose(), 1, 0.0), rejects, B) is not None
+    assert receive(key, encode(pose(x=(math.nan,) * 4), 1, 0.0), rejects, B) is None
+    assert receive(key, encode(pose(x=(math.nan,) * 4), 1, 0.0), rejects) is not None  # without bounds: shape only
+    assert rejects.counts() == {key: 1}
