@@ -57,7 +57,7 @@ from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import LinkModel
-from fdi.protocol.meaning import RunBounds
+from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
 from fdi.protocol.messages import Command, Pose, Progress, Report, Start, Step, Steps
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
@@ -70,9 +70,6 @@ LOCKSTEP_TIMEOUT_S = 20.0
 
 #: Wall-clock seconds a realtime step waits for a neighbour that is still talking (see the module notes).
 INPUT_WAIT = 0.5
-#: A realtime neighbour's pose more than this many steps ahead of the wall clock is refused (it
-#: cannot have been sent yet: a forged or replayed message).
-AHEAD_STEPS = 100
 #: A wait that wakes this much past its deadline was frozen; the neighbour gets as long again to speak.
 FREEZE = 0.1
 
@@ -136,7 +133,7 @@ class Agent:
         params = next(p for p in robot_params(scenario) if p.id == robot)
         self.core = RobotCore(params, scenario.seed)
         self.rejects = RejectCounter(logger=log)
-        self.bounds = RunBounds(scenario.te, scenario.steps)  # what a neighbour's message can be
+        self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)  # what a neighbour's message can be
         self.cond = threading.Condition()
         self.stop = threading.Event()
         self.started = threading.Event()
@@ -177,14 +174,17 @@ class Agent:
         if env is None or not isinstance(pose := env.msg, Pose):
             return
         if self.clock == "realtime" and self.started.is_set():
-            due = (arrived - self.t0) * self.speed / self.scenario.te  # the step the wall clock is at
-            if pose.k > due + AHEAD_STEPS:
-                self.rejects.reject(key, ProtocolError(f"step {pose.k} is ahead of the fleet's clock (step {due:.0f})"))
+            why = ahead_of_clock(pose.k, arrived, self.t0, self.speed, self.scenario.te)
+            if why is not None:
+                self.rejects.reject(key, ProtocolError(why))
                 return
         # What a follower uses of its neighbour: the sensed body (Truth) or the published estimate (State).
         msg = pose.truth() if self._sensed else pose.state()
         edge = self.edges[msg.robot]
         with self.cond:
+            if msg.k <= edge.inbox.newest_k:  # one link is in order: this one was replayed or forged
+                self.rejects.reject(key, ProtocolError(f"step {msg.k} again (newest {edge.inbox.newest_k})"))
+                return
             edge.received += 1
             edge.last_arrival = arrived
             edge.quiet = False

@@ -87,6 +87,10 @@ class RobotDetector:
         if self.kind == "cusum":
             for c in refs:
                 z = abs(vals[c] - self.bands[c].mean) / self.bands[c].std
+                if not math.isfinite(z):
+                    # No evidence either way: hold what was accumulated (max(0, nan) would reset it).
+                    out.append(ChannelState(c, self._cusum_alarm[c], self._cusum[c]))
+                    continue
                 g = min(self._cusum[c] + z - s.cusum_nu, 2.0 * s.cusum_h)
                 g = max(0.0, g)
                 self._cusum[c] = g
@@ -98,9 +102,13 @@ class RobotDetector:
             return out
         for c in (*refs, *INNOVATION):
             v = vals[c]
+            need = 1 if self.kind == "paper" else s.persistence
+            if not math.isfinite(v) and c in REFERENCE:
+                # A reference residual is always computed: a non-finite one is no sample, not a quiet one.
+                out.append(ChannelState(c, self._run[c] >= need, math.nan))
+                continue
             beyond = math.isfinite(v) and abs(v - self.bands[c].mean) > s.sigma * self.bands[c].std
             self._run[c] = self._run[c] + 1 if beyond else 0
-            need = 1 if self.kind == "paper" else s.persistence
             out.append(ChannelState(c, self._run[c] >= need, abs(v - self.bands[c].mean) / self.bands[c].std))
         out.append(self._dropout(msg))
         return out

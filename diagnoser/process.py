@@ -40,8 +40,8 @@ from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import DIAGNOSER, LinkModel
-from fdi.protocol.meaning import RunBounds
-from fdi.protocol.messages import Event, Report, Residual, Steps, Summary
+from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
+from fdi.protocol.messages import Event, Report, Residual, Start, Steps, Summary
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats
 from fdi.protocol.transport import client_config, open_session
@@ -78,7 +78,8 @@ class DiagnoserShell:
         self._last_check = time.monotonic()
         self.session = session
         self.rejects = RejectCounter(logger=log)
-        self.bounds = RunBounds(scenario.te, scenario.steps)  # what a robot's batch can be
+        self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)  # what a robot's batch can be
+        self.t0: float | None = None  # the Start's, once it came
         self.cond = threading.Condition()
         self.stop = threading.Event()
         self._pending: list[tuple[float, int, Residual]] = []  # (release wall time, order, msg)
@@ -99,6 +100,7 @@ class DiagnoserShell:
         self._subs = [
             session.declare_subscriber(keys.steps_all(fleet), self._on_steps),
             session.declare_subscriber(keys.report_all(fleet), self._on_report),
+            session.declare_subscriber(keys.start(fleet), self._on_start),
         ]
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, "diagnoser"))
 
@@ -112,7 +114,17 @@ class DiagnoserShell:
             self.rejects.reject(key, ProtocolError(f"steps of {batch.robot!r}, not a robot of this fleet"))
             return
         r = batch.robot
+        why = None
+        if self.clock == "realtime" and self.t0 is not None:
+            why = ahead_of_clock(batch.steps[-1].k, arrived, self.t0, self.speed, self.scenario.te)
+        if why is not None:
+            self.rejects.reject(key, ProtocolError(why))
+            return
         with self.cond:
+            first, newest = batch.steps[0].k, self.last_k[r]
+            if first <= newest:  # one robot's batches come in order: replayed or forged
+                self.rejects.reject(key, ProtocolError(f"steps from {first} again (newest {newest})"))
+                return
             link = self.links[r]
             for step in batch.steps:
                 msg = step.residual()
@@ -130,6 +142,12 @@ class DiagnoserShell:
                 heapq.heappush(self._pending, (release, self._order, msg))
                 self._order += 1
             # No wake-up per message: the main loop drains in batches (BATCH_S).
+
+    def _on_start(self, sample: zenoh.Sample) -> None:
+        """The fleet's step 0 on the wall clock (the first plausible one), to refuse steps from the future."""
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds)
+        if env is not None and isinstance(msg := env.msg, Start) and self.t0 is None:
+            self.t0 = msg.t0
 
     def _on_report(self, sample: zenoh.Sample) -> None:
         env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds, self.scenario.ids)

@@ -19,18 +19,30 @@ from dataclasses import dataclass
 
 from fdi.protocol.messages import Message, Pose, Report, Start, Step, Steps
 
-__all__ = ["START_WINDOW_S", "RunBounds", "problem"]
+__all__ = ["AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "problem", "stale_send"]
 
 #: How far from the receiver's clock a start time may be (s): a deployment starts within seconds.
 START_WINDOW_S = 60.0
+#: How many steps a realtime message may be ahead of the step the receiver's wall clock is at.
+#: Every process steps on the same clock from the same start, so a real message is never ahead
+#: (only behind, by its delay); the margin covers rounding. More is a forged or replayed message.
+AHEAD_STEPS = 10
+
+
+#: How old a message may be when it arrives (s of wall time since its sender stamped it). Every
+#: process of a fleet shares one machine's clock; more is a replay (or a receiver frozen that long,
+#: which the diagnoser has declared lost by then).
+FRESH_S = 5.0
 
 
 @dataclass(frozen=True, slots=True)
 class RunBounds:
-    """What a receiver knows of its run: the tick ``te`` (s) and the number of steps."""
+    """What a receiver knows of its run: the tick ``te`` (s), the number of steps and, if it
+    refuses old messages, how old one may be on arrival (``fresh_s``)."""
 
     te: float
     steps: int
+    fresh_s: float | None = None
 
 
 def _finite(values: Iterable[float]) -> bool:
@@ -99,6 +111,23 @@ def _report(r: Report, robots: tuple[str, ...]) -> str | None:
         return f"report of {r.service!r}: residuals: expected a count >= 0, got {residuals!r}"
     if not isinstance(r.data.get("crashed", False), bool):
         return f"report of {r.service!r}: crashed: expected a bool"
+    return None
+
+
+def stale_send(send_time: float, now: float, bounds: RunBounds) -> str | None:
+    """Why a message stamped ``send_time`` is too old (or from the future) at ``now``, or None."""
+    if bounds.fresh_s is None:
+        return None
+    if not abs(now - send_time) <= bounds.fresh_s:
+        return f"sent {now - send_time:.3f} s before it arrived (more than {bounds.fresh_s:g} s: a replay?)"
+    return None
+
+
+def ahead_of_clock(k: int, now: float, t0: float, speed: float, te: float) -> str | None:
+    """Why step ``k`` cannot have been sent yet at wall time ``now`` of a realtime run, or None."""
+    due = (now - t0) * speed / te
+    if k > due + AHEAD_STEPS:
+        return f"step {k} is ahead of the fleet's clock (step {max(0.0, due):.0f})"
     return None
 
 

@@ -13,7 +13,7 @@ from typing import Final
 from fdi.errors import ProtocolError
 from fdi.protocol.codec import Envelope, RejectCounter, decode
 from fdi.protocol.keys import KeyInfo, parse
-from fdi.protocol.meaning import RunBounds, problem
+from fdi.protocol.meaning import RunBounds, problem, stale_send
 from fdi.protocol.messages import Command, Event, Message, Pose, Progress, Report, Start, Steps, Summary
 
 __all__ = ["TOPIC_TYPES", "check", "receive"]
@@ -61,15 +61,19 @@ def receive(
 
     With ``bounds`` (the receiver's run) it is also checked by meaning
     (:func:`fdi.protocol.meaning.problem`: finite values, a step inside the run,
-    a plausible start time, a robot's report with its counts). What fails is
+    a plausible start time, a robot's report with its counts) and, if the bounds
+    say so, refused when older than ``bounds.fresh_s`` on arrival (a replay). What fails is
     counted and logged with its key by ``rejects`` and None is returned: a
     malformed or impossible message never reaches, nor crashes, its receiver.
     """
     try:
         env = decode(payload)
         check(key, env.msg)
-        if bounds is not None and (why := problem(env.msg, bounds, time.time(), robots)) is not None:
-            raise ProtocolError(why)
+        if bounds is not None:
+            now = time.time()
+            why = stale_send(env.send_time, now, bounds) or problem(env.msg, bounds, now, robots)
+            if why is not None:
+                raise ProtocolError(why)
     except ProtocolError as e:
         rejects.reject(key, e)
         return None

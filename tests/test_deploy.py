@@ -600,7 +600,23 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
             block = zenoh.CongestionControl.BLOCK  # every message delivered, so every one is counted
 
             def put(key: str, msg: Any, i: int) -> None:
-                session.put(key, encode(msg, i, 0.0), congestion_control=block)
+                session.put(key, encode(msg, i, time.time()), congestion_control=block)
+
+            # Real messages, kept to be replayed verbatim later.
+            real: dict[str, list[bytes]] = {keys.pose(fleet, "m"): [], keys.steps(fleet, "s2"): []}
+            got_real = threading.Event()
+
+            def keep(sample: zenoh.Sample) -> None:
+                kept = real[str(sample.key_expr)]
+                if len(kept) < 20:
+                    kept.append(sample.payload.to_bytes())
+                if all(len(v) == 20 for v in real.values()):
+                    got_real.set()
+
+            taps = [session.declare_subscriber(key, keep) for key in real]
+            assert got_real.wait(30), "no real messages to replay"
+            for tap in taps:
+                tap.undeclare()
 
             for i in range(200):
                 k = 10 + i
@@ -620,6 +636,9 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
                 put(keys.start(fleet), Start(time.time() + 3600, "realtime"), i)
                 put(keys.report(fleet, "s2"), Report("s2", {"sent": {}}), i)  # no counts
                 sent += 15
+            for key, payloads in real.items():  # replayed: steps the robots are already past
+                for payload in payloads:
+                    session.put(key, payload, congestion_control=block)
         assert wait_pid_exit(sup, 120), "the run did not end"
     finally:
         if pid_alive(sup):
@@ -633,6 +652,12 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
     assert all(s["exit_code"] == 0 for s in final["services"]), final["services"]
     # Every refusal is counted where it happened, by key; together they are every message sent.
     by = summary["rejected_by"]
-    assert by["s1"][keys.pose(fleet, "m")] == 600 and by["s2"][keys.pose(fleet, "s1")] == 600
-    assert sum(by["diagnoser"].values()) == 3 * 600 + 200
+    assert by["s1"][keys.pose(fleet, "m")] == 600 + 20 and by["s2"][keys.pose(fleet, "s1")] == 600
+    assert by["diagnoser"] == {
+        keys.steps(fleet, "m"): 600,
+        keys.steps(fleet, "s1"): 600,
+        keys.steps(fleet, "s2"): 600 + 20,  # and the replayed batches
+        keys.start(fleet): 200,
+        keys.report(fleet, "s2"): 200,
+    }
     assert sum(n for counts in by.values() for n in counts.values()) >= sent - 200  # robots refuse the starts too

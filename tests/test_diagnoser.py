@@ -73,6 +73,18 @@ def test_cusum_accumulates_only_the_excess_beyond_nu() -> None:
     assert "ref_x" in alarms(det2, [res("m", 0, 25.0)])[0]
 
 
+def test_a_non_finite_reference_residual_holds_what_was_accumulated() -> None:
+    # Offline files or a faulty robot can carry NaN: it must not reset CUSUM (a fault would move downstream).
+    det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_nu=3.0, cusum_h=10.0))
+    stream = [res("m", k, 3.5) for k in range(10)] + [res("m", 10, math.nan), res("m", 11, math.inf)]
+    stream += [res("m", k, 3.5) for k in range(12, 22)]
+    out = alarms(det, stream)
+    assert next(i for i, a in enumerate(out) if "ref_x" in a) == 21  # 20 samples of excess 0.5, NaNs skipped
+    per = RobotDetector("m", unit_thresholds(), settings(detector="persistence", persistence=3))
+    seen = alarms(per, [res("m", 0, 4), res("m", 1, 4), res("m", 2, math.nan), res("m", 3, 4)])
+    assert ["ref_x" in a for a in seen] == [False, False, False, True]
+
+
 def test_cusum_alarm_holds_until_the_excess_drains() -> None:
     det = RobotDetector("m", unit_thresholds(), settings(detector="cusum", cusum_nu=3.0, cusum_h=10.0))
     out = alarms(det, [res("m", 0, 20.0)] + [res("m", k, 0.0) for k in range(1, 10)])

@@ -109,6 +109,18 @@ def test_one_non_finite_value_anywhere_in_a_pose_is_refused(vals: list[float], w
     assert problem(p, B, 0.0) is not None
 
 
+def test_old_messages_are_refused_as_replays() -> None:
+    fresh = RunBounds(0.01, 3000, fresh_s=5.0)
+    rejects = RejectCounter()
+    key = keys.pose("f", "m")
+    now = time.time()
+    assert receive(key, encode(pose(), 1, now - 1.0), rejects, fresh) is not None
+    assert receive(key, encode(pose(), 1, now - 60.0), rejects, fresh) is None  # recorded a minute ago
+    assert receive(key, encode(pose(), 1, now + 60.0), rejects, fresh) is None  # stamped in the future
+    assert receive(key, encode(pose(), 1, now - 60.0), rejects, B) is not None  # no freshness asked for
+    assert rejects.counts() == {key: 2}
+
+
 def test_receive_counts_what_it_refuses_by_meaning() -> None:
     rejects = RejectCounter()
     key = keys.pose("f", "m")
