@@ -25,7 +25,7 @@ from typing import Any
 
 import zenoh
 
-from fdi.base.scenario import Scenario
+from fdi.base.scenario import Fault, Scenario
 from fdi.base.service import EXIT_CRASHED, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from fdi.deploy import processes
 from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan
@@ -73,6 +73,9 @@ class Deployment:
         self.status = "starting"
         self.injected: dict[str, list[dict[str, object]]] = {}
         self.reinject: set[str] = set()
+        #: Robots that died for good mid-run: (name, exit code), and those deploy has reported for.
+        self.dead: list[tuple[str, int]] = []
+        self._dead_reported: set[str] = set()
         self._shut = False
         self._t0 = 0.0
 
@@ -246,6 +249,15 @@ class Deployment:
                     self.reinject.add(svc.name)
                 continue
             svc.exit_code = code
+            if svc.kind == "robot":
+                # A process fault is diagnosed, not fatal: the diagnoser declares the robot silent, then lost,
+                # and its followers hold its last pose. Deploy reports for it (it cannot), so the run can end.
+                log.error(
+                    "%s (pid %d) exited with code %d; the run goes on without it (see %s)",
+                    svc.name, c.pid, code, self.run_dir / "logs" / (svc.name + ".log"),
+                )  # fmt: skip
+                self.dead.append((svc.name, code))
+                continue
             raise DeployError(
                 f"{svc.name} (pid {c.pid}) exited with code {code}; see {self.run_dir / 'logs' / (svc.name + '.log')}"
             )
@@ -324,12 +336,17 @@ class Deployment:
                     self._check_children()
                     self._show_progress()
                     self._reinject(session)
+                    self._report_dead(session)
                 finally:
                     self.cond.acquire()
                 self.cond.wait(0.2)
         if sys.stderr.isatty() and self.options.progress:
             sys.stderr.write("\n")
         self._await_recording(timeout=10.0)
+        if self.dead:
+            who = ", ".join(f"{r} (exit {code})" for r, code in self.dead)
+            sys.stderr.write(f"fdi up: error: the run went on without {who}; see the diagnosis\n")
+            return EXIT_FAILED
         if self.summary.get("complete") is False:
             sys.stderr.write(f"fdi up: error: the run did not complete: {self.summary.get('incomplete_reason')}\n")
             return EXIT_FAILED
@@ -354,8 +371,26 @@ class Deployment:
             for s in self.services
         }
         summary["recorded"] = self.recorder_report.get("counts", {})
+        if self.dead:
+            died = "; ".join(f"{r} exited with code {code}" for r, code in self.dead)
+            summary["complete"] = False
+            summary["incomplete_reason"] = "; ".join(filter(None, [summary.get("incomplete_reason"), died]))
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return summary
+
+    def _report_dead(self, session: zenoh.Session) -> None:
+        """Publish, for each robot that died, the report it could not send: nothing more will come."""
+        for robot, code in self.dead:
+            if robot in self._dead_reported:
+                continue
+            self._dead_reported.add(robot)
+            # Ground truth: the robot crashed about now (to within the 0.2 s this loop polls).
+            t = round(max(0.0, (time.time() - self._t0) * self.options.speed), 2)
+            truth = Report(robot, {"injected": Fault(robot, "crash", start=t).as_dict()})
+            session.put(keys.report(self.fleet, robot), encode(truth, 0, time.time()))
+            data = {"sent": {}, "residuals": 0, "edges": {}, "timing": {}, "rejected": {}, "crashed": True,
+                    "killed": code, "by": "deploy"}  # fmt: skip
+            session.put(keys.report(self.fleet, robot), encode(Report(robot, data), 0, time.time()))
 
     def _reinject(self, session: zenoh.Session) -> None:
         """Send a restarted robot, once it is ready again, the faults injected into it at run time."""

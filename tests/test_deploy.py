@@ -661,3 +661,52 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
         keys.report(fleet, "s2"): 200,
     }
     assert sum(n for counts in by.values() for n in counts.values()) >= sent - 200  # robots refuse the starts too
+
+
+def test_a_robot_killed_mid_run_is_diagnosed_and_the_run_goes_on(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    import zenoh
+
+    from fdi.protocol import keys
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Progress
+    from fdi.protocol.transport import client_config, open_session
+
+    runs = tmp_path / "runs"
+    out = fdi("up", "-d", str(PAPER), "--no-faults", "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
+              str(paper_thresholds_file), "--no-plots", timeout=120).stdout  # fmt: skip
+    assert "started paper in the background" in out
+    run_dir = (runs / "latest").resolve()
+    state = json.loads((run_dir / "state.json").read_text())
+    sup = state["supervisor_pid"]
+    s1 = next(s["pid"] for s in state["services"] if s["name"] == "s1")
+    midway = threading.Event()
+
+    def on_progress(sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes()).msg
+        if isinstance(msg, Progress) and msg.service == "s1" and msg.t >= 6.0:
+            midway.set()
+
+    try:
+        with open_session(client_config(state["router"])) as session:
+            sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
+            assert midway.wait(60), "s1 never reached t = 6 s"
+            sub.undeclare()
+        os.killpg(s1, signal.SIGKILL)  # restart = "no": nobody brings it back
+        assert wait_pid_exit(sup, 120), "the run did not end"
+    finally:
+        if pid_alive(sup):
+            os.kill(sup, signal.SIGINT)
+            wait_pid_exit(sup, 60)
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    # The run went to its end, said honestly that it is incomplete, and diagnosed the crash.
+    assert summary["complete"] is False and summary["incomplete_reason"] == "s1 exited with code -9"
+    (crash,) = summary["faults"]
+    assert crash["robot"] == "s1" and crash["kind"] == "crash" and 6.0 <= crash["start"] <= 15.0
+    kinds = [(e["kind"], e.get("robot")) for e in summary["events"]]
+    assert ("silent", "s1") in kinds and ("lost", "s1") in kinds
+    assert summary["isolated"] == ["s1"] and summary["false_alarms"] == []
+    assert {n: s["exit_code"] for n, s in summary["services"].items()} == {
+        "router": 0, "recorder": 0, "diagnoser": 0, "m": 0, "s1": -9, "s2": 0,
+    }  # fmt: skip
+    assert read_recording(run_dir / "recording.mcap").complete
