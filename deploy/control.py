@@ -162,8 +162,14 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
             parse_fault({"robot": robot, "start": 0.0, **fault}, tuple(robots), source="fdi inject")
         except ScenarioError as e:
             raise ControlError(str(e).replace("fault.", "--", 1)) from None
+    user = password = None
+    if st.get("secure"):  # deploy's own credentials, readable only by the user who started the run
+        from fdi.deploy.plan import secrets_dir
+        from fdi.protocol.security import DEPLOY_USER, load_credentials
+
+        user, password = DEPLOY_USER, load_credentials(secrets_dir(run_dir))[DEPLOY_USER]
     try:
-        with open_session(client_config(st["router"])) as session:
+        with open_session(client_config(st["router"], user, password)) as session:
             pub = session.declare_publisher(
                 keys.command(st["fleet"], robot), congestion_control=zenoh.CongestionControl.BLOCK
             )

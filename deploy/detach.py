@@ -41,6 +41,8 @@ def up_detached(scenario: Scenario, options: UpOptions) -> tuple[Path, int]:
         argv += ["--thresholds", str(options.thresholds)]
     if not options.plots:
         argv += ["--no-plots"]
+    if options.secure:
+        argv += ["--secure"]
     child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
     log = run_dir / "logs" / "deploy.log"
     deadline = time.monotonic() + START_TIMEOUT

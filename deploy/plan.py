@@ -35,6 +35,7 @@ class UpOptions:
     run_dir: Path | None = None
     progress: bool = True
     plots: bool = True
+    secure: bool = False
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""
@@ -72,6 +73,11 @@ def _fdi(*args: str) -> list[str]:
     return [sys.executable, "-m", "fdi.cli", *args]
 
 
+def secrets_dir(run_dir: Path) -> Path:
+    """Where a secure run keeps its users, passwords and access control (mode 0700)."""
+    return run_dir / "secrets"
+
+
 def plan(
     scenario: Scenario, options: UpOptions, endpoint: str, fleet: str, run_dir: Path, thresholds: Path
 ) -> list[Service]:
@@ -85,7 +91,18 @@ def plan(
     restart = scenario.deploy.restart if options.clock == "realtime" else "no"
     args = options.scenario_args()
     out = [
-        Service("router", "router", _fdi("router", "--listen", endpoint, "--fleet", fleet)),
+        Service(
+            "router",
+            "router",
+            _fdi(
+                "router",
+                "--listen",
+                endpoint,
+                "--fleet",
+                fleet,
+                *(["--secure", str(secrets_dir(run_dir))] if options.secure else []),
+            ),
+        ),
         Service("recorder", "recorder", _fdi("recorder", *args, *common, "-o", str(run_dir / "recording.mcap"))),
         Service(
             "diagnoser",

@@ -28,7 +28,7 @@ import zenoh
 from fdi.base.scenario import Fault, Scenario
 from fdi.base.service import EXIT_CRASHED, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from fdi.deploy import processes
-from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan
+from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan, secrets_dir
 from fdi.deploy.processes import Child
 from fdi.deploy.state import new_run_dir, write_state
 from fdi.errors import DeployError
@@ -36,7 +36,8 @@ from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.messages import Command, Event, Progress, Report, Start, Summary
 from fdi.protocol.receive import receive
-from fdi.protocol.transport import client_config, endpoint_address, free_endpoint, open_session
+from fdi.protocol.security import DEPLOY_USER, access_control, make_credentials
+from fdi.protocol.transport import PASSWORD_ENV, USER_ENV, client_config, endpoint_address, free_endpoint, open_session
 
 __all__ = ["Deployment", "up"]
 
@@ -75,6 +76,8 @@ class Deployment:
         self.reinject: set[str] = set()
         #: Robots that died for good mid-run: (name, exit code), and those deploy has reported for.
         self.dead: list[tuple[str, int]] = []
+        #: Secure mode: the Zenoh user and password of every service and of deploy.
+        self.credentials: dict[str, str] = {}
         self._dead_reported: set[str] = set()
         self._shut = False
         self._t0 = 0.0
@@ -84,7 +87,8 @@ class Deployment:
     def _start(self, svc: Service, extra: list[str] | None = None) -> None:
         argv = svc.argv + (extra or [])
         log_path = self.run_dir / "logs" / f"{svc.name}.log"
-        self.children[svc.name] = processes.start(svc.name, argv, log_path, cwd=os.getcwd())
+        env = {USER_ENV: svc.name, PASSWORD_ENV: self.credentials[svc.name]} if svc.name in self.credentials else None
+        self.children[svc.name] = processes.start(svc.name, argv, log_path, env=env, cwd=os.getcwd())
         self.write_state()
 
     def write_state(self, status: str | None = None) -> None:
@@ -116,6 +120,7 @@ class Deployment:
                 "router": self.endpoint,
                 "run_dir": str(self.run_dir),
                 "clock": self.options.clock,
+                "secure": self.options.secure,
                 "speed": self.options.speed,
                 "services": services,
             },
@@ -278,12 +283,18 @@ class Deployment:
             self.write_state("stopped")
             return EXIT_INTERRUPTED
         self.services = plan(self.scenario, o, self.endpoint, self.fleet, self.run_dir, thresholds)
+        if o.secure:
+            folder = secrets_dir(self.run_dir)
+            self.credentials = make_credentials([s.name for s in self.services], folder)
+            (folder / "acl.json").write_text(json.dumps(access_control(self.fleet, self.scenario.ids), indent=2))
+            log.info("secure mode: %d Zenoh users, access control in %s", len(self.credentials), folder)
         timeout = self.scenario.deploy.ready_timeout
         log.info("run %s: router %s, fleet %s", self.run_dir, self.endpoint, self.fleet)
         try:
             self._start(self.services[0])
             self._wait_port(timeout)
-            with open_session(client_config(self.endpoint)) as session:
+            me = self.credentials.get(DEPLOY_USER)
+            with open_session(client_config(self.endpoint, DEPLOY_USER if me else None, me)) as session:
                 subs = [
                     session.liveliness().declare_subscriber(keys.alive_all(self.fleet), self._on_alive, history=True),
                     session.declare_subscriber(keys.diagnosis(self.fleet), self._on_message),

@@ -234,7 +234,7 @@ def cmd_recorder(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     from fdi.deploy.router import main as router_main
 
-    return router_main(args.listen, args.fleet)
+    return router_main(args.listen, args.fleet, Path(args.secure) if args.secure else None)
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -255,6 +255,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         run_dir=Path(args.run_dir) if args.run_dir else None,
         progress=not args.json,
         plots=args.plots,
+        secure=args.secure,
     )
     if options.thresholds is not None:
         from fdi.diagnoser.thresholds import load as load_thresholds
@@ -450,6 +451,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     sp.add_argument("-d", "--detach", action="store_true", help="run in the background (see ps, logs, down)")
     sp.add_argument("--no-plots", dest="plots", action="store_false", help="do not draw plots from the recording")
+    sp.add_argument(
+        "--secure",
+        action="store_true",
+        help="a Zenoh user and password per process, and a router that lets each publish only its own keys",
+    )
     sp.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     sp.add_argument("--run-dir", help=argparse.SUPPRESS)
     sp.set_defaults(func=cmd_up)
@@ -539,6 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("router", help="(service) the Zenoh router")
     sp.add_argument("--listen", required=True, metavar="ENDPOINT")
     sp.add_argument("--fleet", required=True)
+    sp.add_argument("--secure", metavar="DIR", help="users.txt and acl.json: only those users, each with its rights")
     sp.set_defaults(func=cmd_router)
     return p
 

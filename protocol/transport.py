@@ -8,6 +8,7 @@ is always off and only loopback endpoints are used.
 from __future__ import annotations
 
 import json
+import os
 import socket
 from typing import Any
 
@@ -24,17 +25,39 @@ def _base(mode: str) -> dict[str, Any]:
     }
 
 
-def router_config(endpoint: str) -> zenoh.Config:
-    """A router listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``)."""
+#: The environment variables a secure-mode service finds its Zenoh user and password in.
+USER_ENV, PASSWORD_ENV = "FDI_ZENOH_USER", "FDI_ZENOH_PASSWORD"
+
+
+def router_config(
+    endpoint: str, users_file: str | None = None, access_control: dict[str, Any] | None = None
+) -> zenoh.Config:
+    """A router listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``).
+
+    With ``users_file`` (``user:password`` lines) only those users may connect, and
+    ``access_control`` (see :mod:`fdi.protocol.security`) says what each may publish.
+    """
     conf = _base("router")
     conf["listen"] = {"endpoints": [endpoint]}
+    if users_file is not None:
+        conf["transport"]["auth"] = {"usrpwd": {"dictionary_file": users_file}}
+    if access_control is not None:
+        conf["access_control"] = access_control
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
-def client_config(endpoint: str) -> zenoh.Config:
-    """A client that connects only to the router at ``endpoint``."""
+def client_config(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Config:
+    """A client that connects only to the router at ``endpoint``.
+
+    Its credentials are ``user``/``password`` if given, else ``$FDI_ZENOH_USER`` and
+    ``$FDI_ZENOH_PASSWORD`` if set (secure mode: deploy sets them per service).
+    """
     conf = _base("client")
     conf["connect"] = {"endpoints": [endpoint]}
+    user = user if user is not None else os.environ.get(USER_ENV)
+    password = password if password is not None else os.environ.get(PASSWORD_ENV)
+    if user and password:
+        conf["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
     return zenoh.Config.from_json5(json.dumps(conf))
 
 

@@ -710,3 +710,54 @@ def test_a_robot_killed_mid_run_is_diagnosed_and_the_run_goes_on(tmp_path: Path,
         "router": 0, "recorder": 0, "diagnoser": 0, "m": 0, "s1": -9, "s2": 0,
     }  # fmt: skip
     assert read_recording(run_dir / "recording.mcap").complete
+
+
+def test_secure_mode_lets_each_process_publish_only_its_own_keys(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    import zenoh
+
+    from fdi.protocol import keys
+    from fdi.protocol.codec import encode
+    from fdi.protocol.messages import Command, Pose, Start, Summary
+    from fdi.protocol.transport import client_config, open_session
+
+    runs = tmp_path / "runs"
+    out = fdi("up", "-d", "--secure", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
+              str(paper_thresholds_file), "--no-plots", timeout=120).stdout  # fmt: skip
+    assert "started paper in the background" in out
+    run_dir = (runs / "latest").resolve()
+    state = json.loads((run_dir / "state.json").read_text())
+    fleet, sup, router = state["fleet"], state["supervisor_pid"], state["router"]
+    secrets = run_dir / "secrets"
+    assert all((secrets / f).stat().st_mode & 0o077 == 0 for f in ("users.txt", "users.json"))
+    creds = json.loads((secrets / "users.json").read_text())
+    try:
+        # Without credentials, or with a wrong password, nobody connects.
+        for user, password in ((None, None), ("m", "not-the-password")):
+            with pytest.raises(zenoh.ZError):
+                open_session(client_config(router, user, password)).close()
+        # An authenticated robot publishes plausible lies on keys that are not its own: the router drops them.
+        with open_session(client_config(router, "m", creds["m"])) as session:
+            x, u = (0.0, 3.0, 0.0, 0.5), (0.0, 0.0)
+            block = zenoh.CongestionControl.BLOCK
+            for i in range(100):
+                k = 300 + i  # were it let through, s2 would refuse (and count) these as steps gone by
+                session.put(keys.pose(fleet, "s1"), encode(Pose("s1", k, k * 0.01, x, u, x, u), i, time.time()),
+                            congestion_control=block)  # fmt: skip
+            session.put(keys.command(fleet, "s2"), encode(Command("s2", "stop"), 0, time.time()))
+            session.put(keys.start(fleet), encode(Start(time.time() + 1.0, "realtime"), 0, time.time()))
+            session.put(keys.summary(fleet), encode(Summary(fleet, {"forged": True}), 0, time.time()))
+        assert "sent inject" in fdi("inject", "s1", "--kind", "offset", "--target", "y", "--magnitude", "0.001",
+                                    "--start", "25", "--runs-dir", str(runs)).stdout  # deploy may  # fmt: skip
+        assert wait_pid_exit(sup, 120), "the run did not end"
+    finally:
+        if pid_alive(sup):
+            os.kill(sup, signal.SIGINT)
+            wait_pid_exit(sup, 60)
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert "forged" not in summary and summary["complete"]
+    assert summary["isolated"] == ["m"] and summary["false_alarms"] == []
+    assert summary["messages"]["s2"]["steps"] == 300  # not stopped by the forged command
+    assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])  # fdi inject got through
+    # The forgeries never reached anyone: nothing had to be refused by meaning.
+    assert summary["rejected_by"] == {"diagnoser": {}, "m": {}, "s1": {}, "s2": {}}
