@@ -295,7 +295,9 @@ def _raw_latency(n: int, size: int) -> dict[str, float]:
     return result
 
 
-def _up(scenario: Path, thresholds: Path, runs: Path, sample_s: float | None) -> tuple[dict[str, Any], dict[str, Any]]:
+def _up(
+    scenario: Path, thresholds: Path, runs: Path, sample_s: float | None, extra: tuple[str, ...] = ()
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """One ``fdi up --no-faults`` run; the summary and, if asked, CPU and RSS per service sampled mid-run."""
     cmd = [
         PY,
@@ -310,6 +312,7 @@ def _up(scenario: Path, thresholds: Path, runs: Path, sample_s: float | None) ->
         str(runs),
         "--no-plots",
         "--json",
+        *extra,
     ]
     samples: dict[str, Any] = {}
     proc = subprocess.Popen(
