@@ -34,6 +34,7 @@ from fdi.deploy.state import new_run_dir, write_state
 from fdi.errors import DeployError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.meaning import FRESH_S, RunBounds
 from fdi.protocol.messages import Command, Event, Progress, Report, Start, Summary
 from fdi.protocol.receive import receive
 from fdi.protocol.security import DEPLOY_USER, access_control, make_credentials
@@ -181,13 +182,15 @@ class Deployment:
             self.cond.notify_all()
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        bounds = RunBounds(self.scenario.te, self.scenario.steps, FRESH_S)
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, bounds, self.scenario.ids)
         if env is None:
             return
         msg = env.msg
         with self.cond:
             if isinstance(msg, Summary):
-                self.summary = dict(msg.data)
+                if self.summary is None:  # the diagnoser sends one; anything after it is not
+                    self.summary = dict(msg.data)
             elif isinstance(msg, Report) and msg.service == "recorder":
                 self.recorder_report = dict(msg.data)
             elif isinstance(msg, Report) and isinstance(fault := msg.data.get("injected"), dict):

@@ -6,7 +6,7 @@ that knows its run (the tick ``te`` and the number of steps) checks here that a
 message could have come from it: finite poses and inputs, a step inside the run
 whose time is ``k * te``, residuals that are NaN only where nothing was
 measured, batches of consecutive steps, a start time within reach of now, and
-reports with the fields their readers use. :func:`problem` names the first
+reports and summaries with the fields their readers use. :func:`problem` names the first
 thing wrong, or returns None; :func:`~fdi.protocol.receive.receive` turns that
 into a counted rejection.
 """
@@ -17,7 +17,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from fdi.protocol.messages import Message, Pose, Report, Start, Step, Steps
+from fdi.protocol.messages import Message, Pose, Report, Start, Step, Steps, Summary
 
 __all__ = ["AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "problem", "stale_send"]
 
@@ -131,6 +131,22 @@ def ahead_of_clock(k: int, now: float, t0: float, speed: float, te: float) -> st
     return None
 
 
+#: What a run summary must hold, with the types its readers (deploy, the CLI's text) rely on.
+_SUMMARY = {
+    "robots": list, "faults": list, "signature_table": dict, "events": list, "alarms": list,
+    "isolated": list, "false_alarms": list, "detection_delay_s": dict, "complete": bool,
+}  # fmt: skip
+
+
+def _summary(s: Summary, robots: tuple[str, ...]) -> str | None:
+    for name, kind in _SUMMARY.items():
+        if not isinstance(s.data.get(name), kind):
+            return f"summary: {name}: expected {kind.__name__}, got {type(s.data.get(name)).__name__}"
+    if robots and tuple(s.data["robots"]) != robots:  # type: ignore[arg-type]
+        return f"summary: robots: expected {list(robots)}, got {s.data['robots']!r}"
+    return None
+
+
 def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...] = ()) -> str | None:
     """What makes ``msg`` impossible in this run, or None if it is plausible.
 
@@ -149,4 +165,6 @@ def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...]
         return _start(msg, now)
     if isinstance(msg, Report):
         return _report(msg, robots)
+    if isinstance(msg, Summary):
+        return _summary(msg, robots)
     return None

@@ -576,7 +576,7 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
 
     from fdi.protocol import keys
     from fdi.protocol.codec import encode
-    from fdi.protocol.messages import Pose, Report, Start, Step, Steps
+    from fdi.protocol.messages import Pose, Report, Start, Step, Steps, Summary
     from fdi.protocol.transport import client_config, open_session
 
     runs = tmp_path / "runs"
@@ -635,6 +635,7 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
                     put(keys.steps(fleet, r), Steps(r, (step(r, 10**6),)), i)
                 put(keys.start(fleet), Start(time.time() + 3600, "realtime"), i)
                 put(keys.report(fleet, "s2"), Report("s2", {"sent": {}}), i)  # no counts
+                put(keys.summary(fleet), Summary(fleet, {"forged": True}), i)  # would have ended the run
                 sent += 15
             for key, payloads in real.items():  # replayed: steps the robots are already past
                 for payload in payloads:
@@ -647,6 +648,7 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
     assert_all_gone(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["complete"] and summary["isolated"] == ["m"] and summary["false_alarms"] == []
+    assert "forged" not in summary  # the supervisor took the diagnoser's summary, not the 200 forged ones
     assert not [e for e in summary["events"] if e["kind"] in ("late", "silent", "lost")]
     final = json.loads((run_dir / "state.json").read_text())
     assert all(s["exit_code"] == 0 for s in final["services"]), final["services"]

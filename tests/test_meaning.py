@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.meaning import RunBounds, problem
-from fdi.protocol.messages import Pose, Report, Start, Step, Steps
+from fdi.protocol.messages import Pose, Report, Start, Step, Steps, Summary
 from fdi.protocol.receive import receive
 
 B = RunBounds(te=0.01, steps=3000)
@@ -128,3 +128,17 @@ def test_receive_counts_what_it_refuses_by_meaning() -> None:
     assert receive(key, encode(pose(x=(math.nan,) * 4), 1, 0.0), rejects, B) is None
     assert receive(key, encode(pose(x=(math.nan,) * 4), 1, 0.0), rejects) is not None  # without bounds: shape only
     assert rejects.counts() == {key: 1}
+
+
+def test_a_summary_must_be_a_summary_of_this_fleet() -> None:
+    good: dict[str, object] = {
+        "robots": ["m", "s1"], "faults": [], "signature_table": {}, "events": [], "alarms": [], "isolated": [],
+        "false_alarms": [], "detection_delay_s": {}, "complete": True,
+    }  # fmt: skip
+    assert problem(Summary("f", good), B, time.time(), ("m", "s1")) is None
+    assert problem(Summary("f", {"forged": True}), B, time.time(), ("m", "s1")) == (
+        "summary: robots: expected list, got NoneType"
+    )
+    other = problem(Summary("f", {**good, "robots": ["a"]}), B, time.time(), ("m", "s1"))
+    assert other == "summary: robots: expected ['m', 's1'], got ['a']"
+    assert "complete: expected bool" in str(problem(Summary("f", {**good, "complete": 1}), B, time.time()))
