@@ -1,48 +1,102 @@
-"""Measured statistics the services report: link latency, and the timing of a robot's ticks."""
+"""Measured statistics the services report: link latency, and the timing of a robot's ticks.
+
+Both are bounded: a service that runs for hours keeps a fixed-size histogram,
+not a list of samples (a list grew the diagnoser by about 24 KB/s at 100 Hz).
+"""
 
 from __future__ import annotations
 
-from array import array
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+__all__ = ["LatencyStats", "LogHistogram", "TickStats"]
+
+
+class LogHistogram:
+    """Counts of positive values in log-spaced bins: fixed memory, percentiles within 1.2 %.
+
+    Bins are ``BINS_PER_DECADE`` to a decade from ``lo`` to ``hi``; a value below
+    ``lo`` (zero included) counts in the first bin, one above ``hi`` in the last.
+    A percentile is read as the geometric middle of its bin, so it is within half
+    a bin (1.16 %) of the exact one for values inside the range. The exact
+    minimum, maximum, sum and count are kept besides.
+    """
+
+    BINS_PER_DECADE = 100
+
+    def __init__(self, lo: float = 1e-6, hi: float = 1e3) -> None:
+        self.lo = lo
+        self._log_lo = math.log10(lo)
+        self.n_bins = math.ceil((math.log10(hi) - self._log_lo) * self.BINS_PER_DECADE) + 1
+        self.counts = np.zeros(self.n_bins, dtype=np.int64)
+        self.n = 0
+        self.total = 0.0
+        self.max = -math.inf
+        self.min = math.inf
+
+    def _bin(self, value: float) -> int:
+        if not value > self.lo:  # zero, negative and NaN go in the first bin
+            return 0
+        b = int((math.log10(value) - self._log_lo) * self.BINS_PER_DECADE) + 1
+        return min(b, self.n_bins - 1)
+
+    def add(self, value: float) -> None:
+        self.counts[self._bin(value)] += 1
+        self.n += 1
+        self.total += value
+        self.max = max(self.max, value)
+        self.min = min(self.min, value)
+
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile (0-100), clamped to the exact minimum and maximum."""
+        if self.n == 0:
+            return math.nan
+        if q <= 0 or q >= 100:
+            return self.min if q <= 0 else self.max
+        rank = q / 100.0 * (self.n - 1)
+        b = int(np.searchsorted(np.cumsum(self.counts), rank + 1, side="left"))
+        if b == 0:
+            return self.min  # at most lo: the exact minimum is as good as any
+        value = 10 ** (self._log_lo + (b - 0.5) / self.BINS_PER_DECADE)
+        return min(max(value, self.min), self.max)
+
 
 @dataclass(slots=True)
 class LatencyStats:
-    """Samples of ``transport`` (receive wall time - send wall time, s) and ``emulated`` (s)."""
+    """``transport`` (receive wall time - send wall time, s) and ``emulated`` (s) per message, binned."""
 
-    transport: list[float] = field(default_factory=list)
-    emulated: list[float] = field(default_factory=list)
+    transport: LogHistogram = field(default_factory=LogHistogram)
+    total: LogHistogram = field(default_factory=LogHistogram)
+    emulated_sum: float = 0.0
 
     def add(self, transport: float, emulated: float) -> None:
-        self.transport.append(transport)
-        self.emulated.append(emulated)
+        self.transport.add(transport)
+        self.total.add(transport + emulated)
+        self.emulated_sum += emulated
 
     def summary(self) -> dict[str, float | int]:
-        """Percentiles in milliseconds; ``total`` = transport + emulated per message."""
-        if not self.transport:
+        """Percentiles in milliseconds; ``p50``/``p99`` are of transport + emulated per message."""
+        n = self.transport.n
+        if n == 0:
             return {"n": 0}
-        tr = np.asarray(self.transport) * 1e3
-        em = np.asarray(self.emulated) * 1e3
-        tot = tr + em
         return {
-            "n": int(tr.size),
-            "transport_p50_ms": round(float(np.percentile(tr, 50)), 4),
-            "transport_p99_ms": round(float(np.percentile(tr, 99)), 4),
-            "emulated_mean_ms": round(float(em.mean()), 4),
-            "p50": round(float(np.percentile(tot, 50)), 4),
-            "p99": round(float(np.percentile(tot, 99)), 4),
+            "n": n,
+            "transport_p50_ms": round(self.transport.percentile(50) * 1e3, 4),
+            "transport_p99_ms": round(self.transport.percentile(99) * 1e3, 4),
+            "emulated_mean_ms": round(self.emulated_sum / n * 1e3, 4),
+            "p50": round(self.total.percentile(50) * 1e3, 4),
+            "p99": round(self.total.percentile(99) * 1e3, 4),
         }
 
 
 @dataclass(slots=True)
 class TickStats:
-    """How late a robot's ticks ran and how stale their inputs were.
+    """How late a robot's ticks ran and how stale their inputs were, in fixed memory.
 
     A tick is *late* when its step started more than one tick period after its
-    scheduled wall time (it ran after the next tick was already due). One float
-    and one small int per tick are kept: 12 bytes, 36 kB for a 30 s run at 100 Hz.
+    scheduled wall time (it ran after the next tick was already due).
 
     Parameters
     ----------
@@ -50,30 +104,31 @@ class TickStats:
     """
 
     period: float
-    lags: array[float] = field(default_factory=lambda: array("d"))
-    stales: array[int] = field(default_factory=lambda: array("i"))
+    lags: LogHistogram = field(default_factory=LogHistogram)
     late: int = 0
+    stale_ticks: int = 0
+    stale_max: int = 0
 
     def add(self, lag: float, stale: int) -> None:
         """One tick that started ``lag`` seconds after its schedule with inputs ``stale`` steps old."""
-        self.lags.append(lag)
-        self.stales.append(stale)
+        self.lags.add(lag)
         if lag > self.period:
             self.late += 1
+        if stale:
+            self.stale_ticks += 1
+            self.stale_max = max(self.stale_max, stale)
 
     def summary(self) -> dict[str, float | int]:
         """``ticks``, ``late_ticks``, lag percentiles (ms) and staleness (steps)."""
-        n = len(self.lags)
+        n = self.lags.n
         if n == 0:
             return {"ticks": 0, "late_ticks": 0}
-        lag = np.frombuffer(self.lags, dtype=np.float64) * 1e3
-        stale = np.frombuffer(self.stales, dtype=np.int32)
         return {
             "ticks": n,
             "late_ticks": self.late,
-            "lag_ms_p50": round(float(np.percentile(lag, 50)), 3),
-            "lag_ms_p99": round(float(np.percentile(lag, 99)), 3),
-            "lag_ms_max": round(float(lag.max()), 3),
-            "stale_ticks": int(np.count_nonzero(stale)),
-            "stale_max": int(stale.max()),
+            "lag_ms_p50": round(self.lags.percentile(50) * 1e3, 3),
+            "lag_ms_p99": round(self.lags.percentile(99) * 1e3, 3),
+            "lag_ms_max": round(self.lags.max * 1e3, 3),
+            "stale_ticks": self.stale_ticks,
+            "stale_max": self.stale_max,
         }
