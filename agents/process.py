@@ -54,8 +54,8 @@ from fdi.base.loader import parse_fault
 from fdi.base.scenario import Scenario
 from fdi.base.service import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, install_stop_handlers
 from fdi.errors import ProtocolError, ScenarioError
-from fdi.protocol import keys
-from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol import history, keys
+from fdi.protocol.codec import RejectCounter, decode, encode
 from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
 from fdi.protocol.messages import Command, Pose, Progress, Report, Start, Step, Steps
@@ -103,6 +103,10 @@ def input_wait(now: float, began: float, last_arrival: float) -> tuple[float | N
     if now - deadline > FREEZE:
         return FREEZE, now + FREEZE - INPUT_WAIT
     return None, began
+
+
+def _count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 @dataclass(slots=True)
@@ -303,15 +307,22 @@ class Agent:
         """Wait for the start signal, step to the end, report; return the exit code.
 
         With ``t0`` (a restarted realtime robot) it joins the running clock at once,
-        from its initial state, at the step the wall clock has reached.
+        at the step the wall clock has reached, from its last published state if the
+        recorder has it (:meth:`_resume`), else from its initial state.
         """
         progress = self.session.declare_publisher(keys.progress(self.fleet))
         te = self.scenario.te
         k0 = 0
         if t0 is not None:
             self.t0 = t0
+            last = self._last_published()
             k0 = max(0, math.ceil((time.time() - t0) * self.speed / te))
-            log.warning("%s: restarted, joining at step %d (t = %.2f s)", self.robot, k0, k0 * te)
+            if last is not None:
+                self.core.resume(last.truth(), last.state(), k0)
+                log.warning("%s: restarted, resuming from its step %d at step %d (t = %.2f s)",
+                            self.robot, last.k, k0, k0 * te)  # fmt: skip
+            else:
+                log.warning("%s: restarted from its initial state at step %d (t = %.2f s)", self.robot, k0, k0 * te)
         else:
             while not self.started.wait(0.2):
                 if self.stop.is_set():
@@ -352,6 +363,37 @@ class Agent:
         # Stay connected (and silent) until deploy says stop, so nothing in flight is cut off.
         self.stop.wait(60.0)
         return EXIT_CRASHED if crashed else EXIT_OK
+
+    def _last_published(self) -> Step | None:
+        """Ask the recorder for this robot's newest recorded step, and take over its counts.
+
+        The answers are checked like any message (on the keys they first travelled
+        on); what was recorded of the earlier process is added to this one's counts,
+        so a run's totals add up across restarts.
+        """
+        bounds = RunBounds(self.scenario.te, self.scenario.steps)  # recorded earlier: no freshness
+        last: Step | None = None
+        for payload in history.ask(self.session, self.fleet, self.robot):
+            try:
+                msg = decode(payload).msg
+            except ProtocolError as e:
+                self.rejects.reject(keys.history(self.fleet, self.robot), e)
+                continue
+            if isinstance(msg, Steps):
+                env = receive(keys.steps(self.fleet, self.robot), payload, self.rejects, bounds)
+                if env is not None and isinstance(env.msg, Steps):
+                    last = env.msg.steps[-1]
+            elif isinstance(msg, Report):
+                env = receive(keys.report(self.fleet, "recorder"), payload, self.rejects)
+                counted = env.msg.data if env is not None and isinstance(env.msg, Report) else {}
+                steps, residuals = counted.get("steps"), counted.get("residuals")
+                if counted.get("robot") == self.robot and _count(steps) and _count(residuals):
+                    assert isinstance(steps, int) and isinstance(residuals, int)
+                    self.sent["steps"] += steps
+                    self.residuals += residuals
+                    if self._pose_pub is not None:  # one pose per step, as the batches hold
+                        self.sent["pose"] += residuals
+        return last
 
     def _report(self, crashed: bool) -> None:
         self._flush()

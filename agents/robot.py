@@ -83,6 +83,24 @@ class RobotCore:
         """Add a fault at run time (the command key of a deployment)."""
         self.params = replace(self.params, faults=(*self.params.faults, fault))
 
+    def resume(self, truth: Truth, state: State, k: int) -> None:
+        """Go on at step ``k`` from a step this robot published before its process restarted.
+
+        The body has coasted since ``truth.k`` with the input it last applied (no
+        process noise: nobody simulated it meanwhile), and so has the estimate with
+        the last command; the filter restarts from that estimate with its initial
+        covariance. Faults and the noise generator start afresh.
+        """
+        p = self.params
+        x, x_hat = np.array(truth.x, dtype=float), np.array(state.x_hat, dtype=float)
+        u_applied, u = np.array(truth.u, dtype=float), np.array(state.u, dtype=float)
+        for j in range(truth.k, k):
+            x = model.f(j * p.te, x, u_applied, p.te)
+            x_hat = model.f(j * p.te, x_hat, u, p.te)
+        self._x = x
+        self._u_prev = u
+        self._ekf = UnicycleEkf(x_hat, p.tuning, p.te)
+
     def clear_faults(self) -> None:
         """Remove every fault from now on."""
         self.params = replace(self.params, faults=())

@@ -83,13 +83,15 @@ def plan(
 ) -> list[Service]:
     """Every service of the run, in start order: router, recorder, diagnoser, then one per robot.
 
-    Restarts apply to robots under the realtime clock only: a lockstep robot that
-    rejoined would stall its out-neighbours.
+    The scenario's restart policy (``[deploy] restart``) applies to every service
+    under the realtime clock only: a lockstep robot that rejoined would stall its
+    out-neighbours, and a lockstep diagnoser could not take up where it was.
     """
     common = ["--router", endpoint, "--fleet", fleet]
     clock = ["--clock", options.clock, "--speed", f"{options.speed:g}"]
     restart = scenario.deploy.restart if options.clock == "realtime" else "no"
     args = options.scenario_args()
+    most = scenario.deploy.max_restarts
     out = [
         Service(
             "router",
@@ -102,8 +104,16 @@ def plan(
                 fleet,
                 *(["--secure", str(secrets_dir(run_dir))] if options.secure else []),
             ),
+            restart=restart,
+            max_restarts=most,
         ),
-        Service("recorder", "recorder", _fdi("recorder", *args, *common, "-o", str(run_dir / "recording.mcap"))),
+        Service(
+            "recorder",
+            "recorder",
+            _fdi("recorder", *args, *common, "-o", str(run_dir / "recording.mcap")),
+            restart=restart,
+            max_restarts=most,
+        ),
         Service(
             "diagnoser",
             "diagnoser",
@@ -117,6 +127,8 @@ def plan(
                 "-o",
                 str(run_dir / "summary.json"),
             ),
+            restart=restart,
+            max_restarts=most,
         ),
     ]
     for rid in scenario.ids:
@@ -126,7 +138,7 @@ def plan(
                 "robot",
                 _fdi("agent", *args, *common, *clock, "--robot", rid),
                 restart=restart,
-                max_restarts=scenario.deploy.max_restarts,
+                max_restarts=most,
             )
         )
     return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import signal
 import subprocess
 import time
@@ -156,6 +157,31 @@ def group_alive(pgid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt): ")
+
+
+def cause(log_path: Path, tail_bytes: int = 16_384) -> str | None:
+    """Why a service failed, in one line from the end of its log, or None if it does not say.
+
+    The last ``fdi: error: ...`` line (what ``fdi`` prints for errors it understands),
+    else the last line of a traceback (``SomethingError: ...``).
+    """
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - tail_bytes))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith("fdi: error: "):
+            return line.removeprefix("fdi: error: ").strip()
+    for line in reversed(lines):
+        if _EXCEPTION_LINE.match(line):
+            return line.strip()
+    return None
 
 
 def pid_alive(pid: int) -> bool:

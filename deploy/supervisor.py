@@ -31,6 +31,7 @@ from fdi.deploy import processes
 from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan, secrets_dir
 from fdi.deploy.processes import Child
 from fdi.deploy.state import new_run_dir, write_state
+from fdi.diagnoser.summary import event_dict
 from fdi.errors import DeployError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
@@ -80,6 +81,12 @@ class Deployment:
         #: Secure mode: the Zenoh user and password of every service and of deploy.
         self.credentials: dict[str, str] = {}
         self._dead_reported: set[str] = set()
+        #: Restarts mid-run: {"service", "exit_code", "from", "to"} in scenario seconds ("to" once it is back).
+        self.gaps: list[dict[str, Any]] = []
+        #: Services other than robots that stopped for good while the run went on: (name, exit code, t).
+        self.lost_services: list[tuple[str, int, float]] = []
+        #: Why the run stopped early (a DeployError), for the summary deploy writes when none came.
+        self.failure: str | None = None
         self._shut = False
         self._t0 = 0.0
 
@@ -127,6 +134,12 @@ class Deployment:
             },
         )
 
+    def _failed(self, name: str, what: str) -> str:
+        """One line for a service that failed: what happened, the cause its log gives, and where the log is."""
+        log_path = self.run_dir / "logs" / f"{name}.log"
+        why = processes.cause(log_path)
+        return f"{name} {what}" + (f": {why}" if why else "") + f" (log: {log_path})"
+
     # ------------------------------------------------------------------ readiness
 
     def _wait_port(self, timeout: float) -> None:
@@ -137,10 +150,7 @@ class Deployment:
             if self.interrupted.is_set():
                 raise Interrupted
             if router.poll() is not None:
-                raise DeployError(
-                    f"router exited with code {router.poll()} before listening; "
-                    f"see {self.run_dir / 'logs' / 'router.log'}"
-                )
+                raise DeployError(self._failed("router", f"exited with code {router.poll()} before listening"))
             try:
                 with socket.create_connection((host, port), timeout=0.2):
                     return
@@ -158,10 +168,7 @@ class Deployment:
                 for name in names:
                     child = self.children.get(name)
                     if child is not None and child.poll() is not None:
-                        raise DeployError(
-                            f"{name} exited with code {child.poll()} before it was ready; "
-                            f"see {self.run_dir / 'logs' / (name + '.log')}"
-                        )
+                        raise DeployError(self._failed(name, f"exited with code {child.poll()} before it was ready"))
                 left = deadline - time.monotonic()
                 if left <= 0:
                     missing = sorted(set(names) - self.alive)
@@ -231,6 +238,10 @@ class Deployment:
 
     # ------------------------------------------------------------------ lifecycle
 
+    def _scenario_time(self) -> float:
+        """Scenario seconds since the start (0 before it)."""
+        return round(max(0.0, (time.time() - self._t0) * self.options.speed), 2) if self._t0 else 0.0
+
     def _check_children(self) -> None:
         for svc in self.services:
             c = self.children.get(svc.name)
@@ -247,28 +258,46 @@ class Deployment:
                 continue
             if svc.exit_code is not None:
                 continue
+            where = self.run_dir / "logs" / (svc.name + ".log")
             if svc.restart == "on-failure" and svc.restarts < svc.max_restarts:
                 svc.restarts += 1
                 svc.history.append(code)
                 log.warning("%s exited with code %d: restart %d/%d", svc.name, code, svc.restarts, svc.max_restarts)
-                self._start(svc, ["--t0", repr(self._t0)])
+                self.gaps.append({"service": svc.name, "exit_code": code, "from": self._scenario_time(), "to": None})
                 with self.cond:
                     self.alive.discard(svc.name)
-                    self.reinject.add(svc.name)
+                    if svc.kind == "robot":
+                        self.reinject.add(svc.name)
+                # A restarted service joins the running clock (the router has no clock).
+                self._start(svc, [] if svc.kind == "router" else ["--t0", repr(self._t0)])
                 continue
             svc.exit_code = code
             if svc.kind == "robot":
                 # A process fault is diagnosed, not fatal: the diagnoser declares the robot silent, then lost,
                 # and its followers hold its last pose. Deploy reports for it (it cannot), so the run can end.
-                log.error(
-                    "%s (pid %d) exited with code %d; the run goes on without it (see %s)",
-                    svc.name, c.pid, code, self.run_dir / "logs" / (svc.name + ".log"),
-                )  # fmt: skip
+                log.error("%s (pid %d) exited with code %d; the run goes on without it (see %s)",
+                          svc.name, c.pid, code, where)  # fmt: skip
                 self.dead.append((svc.name, code))
                 continue
-            raise DeployError(
-                f"{svc.name} (pid {c.pid}) exited with code {code}; see {self.run_dir / 'logs' / (svc.name + '.log')}"
-            )
+            if svc.kind == "recorder":
+                log.error(
+                    "recorder (pid %d) exited with code %d; the run goes on unrecorded (see %s)", c.pid, code, where
+                )
+                self.lost_services.append((svc.name, code, self._scenario_time()))
+                continue
+            raise DeployError(self._failed(svc.name, f"(pid {c.pid}) exited with code {code}"))
+
+    def _close_gaps(self) -> None:
+        """A restart's gap ends once the service is back; the router's, once every service is back."""
+        with self.cond:
+            running = {s.name for s in self.services if s.exit_code is None}
+            for gap in self.gaps:
+                if gap["to"] is not None:
+                    continue
+                needed = running if gap["service"] == "router" else {gap["service"]}
+                if needed <= self.alive:
+                    gap["to"] = self._scenario_time()
+                    log.warning("%s is back: gap t = %.2f-%.2f s", gap["service"], gap["from"], gap["to"])
 
     def run(self) -> int:
         from fdi.diagnoser.calibration import calibrate_scenario
@@ -314,6 +343,7 @@ class Deployment:
             log.warning("interrupted during start-up: shutting down")
             return EXIT_INTERRUPTED
         except DeployError as e:
+            self.failure = str(e)
             sys.stderr.write(f"fdi up: error: {e}\n")
             self.status = "failed"
             self.shutdown()
@@ -348,6 +378,7 @@ class Deployment:
                 self.cond.release()
                 try:
                     self._check_children()
+                    self._close_gaps()
                     self._show_progress()
                     self._reinject(session)
                     self._report_dead(session)
@@ -357,8 +388,9 @@ class Deployment:
         if sys.stderr.isatty() and self.options.progress:
             sys.stderr.write("\n")
         self._await_recording(timeout=10.0)
-        if self.dead:
+        if self.dead or self.lost_services:
             who = ", ".join(f"{r} (exit {code})" for r, code in self.dead)
+            who = ", ".join(filter(None, [who, *(f"{n} (exit {code})" for n, code, _ in self.lost_services)]))
             sys.stderr.write(f"fdi up: error: the run went on without {who}; see the diagnosis\n")
             return EXIT_FAILED
         if self.summary.get("complete") is False:
@@ -373,6 +405,7 @@ class Deployment:
         ``recorded`` (the recorder's count per key). None if no summary came.
         """
         if self.summary is None:
+            self._write_fallback_summary()
             return None
         summary = dict(self.summary)
         summary["run_dir"] = str(self.run_dir)
@@ -385,12 +418,39 @@ class Deployment:
             for s in self.services
         }
         summary["recorded"] = self.recorder_report.get("counts", {})
-        if self.dead:
-            died = "; ".join(f"{r} exited with code {code}" for r, code in self.dead)
+        # The rejections of every process: the diagnoser's and the robots' (in its summary), the recorder's, deploy's.
+        by = dict(summary.get("rejected_by", {}))
+        by["recorder"] = dict(self.recorder_report.get("rejected", {}))
+        by["deploy"] = self.rejects.counts()
+        summary["rejected_by"] = by
+        summary["gaps"] = [dict(g) for g in self.gaps]
+        died = [f"{r} exited with code {code}" for r, code in self.dead]
+        died += [f"{name} exited with code {code} at t = {t:g} s" for name, code, t in self.lost_services]
+        if died:
             summary["complete"] = False
-            summary["incomplete_reason"] = "; ".join(filter(None, [summary.get("incomplete_reason"), died]))
+            summary["incomplete_reason"] = "; ".join(filter(None, [summary.get("incomplete_reason"), *died]))
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return summary
+
+    def _write_fallback_summary(self) -> None:
+        """No diagnoser summary came (it or the router died for good): write what deploy itself knows."""
+        if not self._t0 or self.failure is None:
+            return
+        summary = {
+            "complete": False,
+            "incomplete_reason": "; ".join(
+                [f"{self.failure}; no diagnosis summary"]
+                + [f"{name} exited with code {code} at t = {t:g} s" for name, code, t in self.lost_services]
+            ),
+            "scenario": self.scenario.name,
+            "robots": list(self.scenario.ids),
+            "events": [event_dict(e) for e in self.events],
+            "alarms_seen": self.alarms,
+            "gaps": [dict(g) for g in self.gaps],
+            "services": {s.name: {"exit_code": s.exit_code, "restarts": s.restarts} for s in self.services},
+            "run_dir": str(self.run_dir),
+        }
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
     def _report_dead(self, session: zenoh.Session) -> None:
         """Publish, for each robot that died, the report it could not send: nothing more will come."""
@@ -419,6 +479,10 @@ class Deployment:
     def _await_recording(self, timeout: float) -> None:
         """Let the recorder catch up with every message the robots reported sending."""
         assert self.summary is not None
+        if any(name == "recorder" for name, _, _ in self.lost_services):
+            return
+        if self.gaps:  # what was sent during a gap never reached the recorder: wait only for what is on its way
+            timeout = min(timeout, 2.0)
         sent = sum(int(counts.get("steps", 0)) for counts in self.summary.get("messages", {}).values())
         deadline = time.monotonic() + timeout
         with self.cond:

@@ -229,6 +229,35 @@ class Diagnoser:
             self._drain(self._watermark(), new)
         return new
 
+    def remember(self, events: Iterable[Event]) -> None:
+        """Take over the events an earlier diagnoser of this run published (a restart).
+
+        They count in the summary as this diagnoser's own, and the episode they leave
+        open goes on: a decided one keeps its verdict until it is cleared (so a fault
+        still on is not detected and isolated a second time), an undecided one is
+        decided when its window closes, with the alarms it had. The detectors'
+        statistics are not restored: they start afresh.
+        """
+        n = len(self.robots)
+        ep: _Episode | None = None
+        for e in events:
+            if e.robot is not None and e.robot not in self._index:
+                continue
+            self.events.append(e)
+            if e.kind == "alarm":
+                self.alarm_onsets.append(e)
+                if ep is not None and not ep.decided and e.robot is not None and e.channel is not None:
+                    self._mark(ep, e.robot, e.channel)
+            elif e.kind == "detected":  # it names the alarm that opened it (published just before it)
+                ep = _Episode(e.t, [0] * n, [0] * n)
+                if e.robot is not None and e.channel is not None:
+                    self._mark(ep, e.robot, e.channel)
+            elif e.kind in ("isolated", "ambiguous") and ep is not None:
+                ep.decided, ep.verdict = True, (e.robot, e.candidates)
+            elif e.kind == "cleared":
+                ep = None
+        self._episode = ep
+
     def finish(self) -> list[Event]:
         """Evaluate everything still buffered and close an open decision."""
         new: list[Event] = []
@@ -370,8 +399,11 @@ class Diagnoser:
             masked = {self._index[m] for late in self._late.values() for m in late.masked}
             ep = self._episode = _Episode(t, [0] * n, [0] * n, masked)
             self._emit(new, Event("detected", t, robot=robot, channel=channel))
-        if ep.decided:
-            return
+        if not ep.decided:
+            self._mark(ep, robot, channel)
+
+    def _mark(self, ep: _Episode, robot: str, channel: str) -> None:
+        """Put an alarm of ``robot`` on ``channel`` into the episode's signature."""
         i = self._index[robot]
         if channel == "silence":
             # A lost robot explains everything downstream of it: its whole (sensor) signature.

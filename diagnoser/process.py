@@ -37,7 +37,7 @@ from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ProtocolError, ScenarioError
-from fdi.protocol import keys
+from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import DIAGNOSER, LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
@@ -168,6 +168,25 @@ class DiagnoserShell:
                 self.reports[msg.service] = dict(msg.data)
             self.cond.notify_all()
 
+    def resume(self, t0: float) -> int:
+        """A restart: join the run started at ``t0`` and take over the events published so far.
+
+        The recorder answers with every diagnosis event it recorded; each is checked
+        on the diagnosis key as any message is. Returns how many were taken over.
+        """
+        self.t0 = t0
+        bounds = RunBounds(self.scenario.te, self.scenario.steps)  # recorded earlier: no freshness
+        key = keys.diagnosis(self.fleet)
+        events = []
+        for payload in history.ask(self.session, self.fleet, keys.HISTORY_DIAGNOSIS):
+            env = receive(key, payload, self.rejects, bounds)
+            if env is not None and isinstance(env.msg, Event):
+                events.append(env.msg)
+        with self.cond:
+            self.core.remember(events)
+            self._seq = len(events)
+        return len(events)
+
     def _publish(self, events: list[Event]) -> None:
         for e in events:
             self._events_pub.put(encode(e, self._seq, time.time()))
@@ -271,13 +290,23 @@ class DiagnoserShell:
 
 
 def main(
-    scenario: Scenario, thresholds: Thresholds, endpoint: str, fleet: str, clock: str, speed: float, output: Path | None
+    scenario: Scenario,
+    thresholds: Thresholds,
+    endpoint: str,
+    fleet: str,
+    clock: str,
+    speed: float,
+    output: Path | None,
+    t0: float | None = None,
 ) -> int:
-    """Entry point of ``fdi diagnoser``."""
+    """Entry point of ``fdi diagnoser``; ``t0``: a restart into the run that started then."""
 
     with open_session(client_config(endpoint)) as session:
         shell = DiagnoserShell(scenario, thresholds, session, fleet, clock, speed)
         install_stop_handlers(shell.stop)
+        if t0 is not None:
+            n = shell.resume(t0)
+            log.warning("diagnoser restarted: %d events of the run so far taken over from the recorder", n)
         log.info("diagnoser ready: %d robots, detector %s", len(scenario.ids), scenario.diagnoser.detector)
         try:
             summary = shell.run(scenario.wall_limit(clock, speed))

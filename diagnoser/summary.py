@@ -144,6 +144,12 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
             f"timing {robot}: {t['ticks']} ticks, {t['late_ticks']} late, lag p50 {t['lag_ms_p50']:.1f} ms "
             f"p99 {t['lag_ms_p99']:.1f} ms max {t['lag_ms_max']:.0f} ms, {t['stale_ticks']} with stale inputs"
         )
+    for gap in summary.get("gaps", []):
+        end = f"{gap['to']:g} s" if gap.get("to") is not None else "the end"
+        lines.append(
+            f"gap: {gap['service']} exited with code {gap['exit_code']} at t = {gap['from']:g} s, "
+            f"restarted, back at {end}: what it would have sent or received meanwhile is missing"
+        )
     if summary.get("complete") is False:
         lines.append("WARNING: the run did not complete: " + str(summary.get("incomplete_reason", "")))
     if "plots" in summary:

@@ -218,9 +218,10 @@ def cmd_diagnoser(args: argparse.Namespace) -> int:
     scenario = _scenario(args)
     clock, speed = _clock_speed(args, scenario)
     thresholds = _thresholds(scenario, args.thresholds)
-    return diagnoser_main(
-        scenario, thresholds, args.router, args.fleet, clock, speed, Path(args.output) if args.output else None
-    )
+    if args.t0 is not None and clock != "realtime":
+        raise ScenarioError("--t0: the diagnoser can join a running clock only with --clock realtime")
+    output = Path(args.output) if args.output else None
+    return diagnoser_main(scenario, thresholds, args.router, args.fleet, clock, speed, output, t0=args.t0)
 
 
 def cmd_recorder(args: argparse.Namespace) -> int:
@@ -228,7 +229,9 @@ def cmd_recorder(args: argparse.Namespace) -> int:
 
     scenario = _scenario(args)
     text = Path(args.scenario).read_text()
-    return recorder_main(args.router, args.fleet, Path(args.output), text, scenario.seed, scenario.faults)
+    return recorder_main(
+        args.router, args.fleet, Path(args.output), text, scenario.seed, scenario.faults, resume=args.t0 is not None
+    )
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -535,11 +538,13 @@ def build_parser() -> argparse.ArgumentParser:
     clock_opts(sp)
     sp.add_argument("--thresholds", metavar="FILE")
     sp.add_argument("-o", "--output", help="write the summary JSON here")
+    sp.add_argument("--t0", type=float, help="wall-clock start of a running run: a restart, which asks the recorder")
     sp.set_defaults(func=cmd_diagnoser)
 
     sp = sub.add_parser("recorder", help="(service) the MCAP recorder process")
     service_opts(sp)
     sp.add_argument("-o", "--output", required=True)
+    sp.add_argument("--t0", type=float, help="wall-clock start of a running run: a restart, which takes over -o first")
     sp.set_defaults(func=cmd_recorder)
 
     sp = sub.add_parser("router", help="(service) the Zenoh router")

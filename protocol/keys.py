@@ -11,9 +11,10 @@ Every key lives under ``fdi/<fleet>/``::
     fdi/<fleet>/start               the deployment's start signal
     fdi/<fleet>/report/<service>    a service's report (counts, latencies)
     fdi/<fleet>/alive/<service>     liveliness tokens
+    fdi/<fleet>/history/<name>      the recorder's queryable: a robot's last steps, or the diagnosis
 
 Names may not be empty, contain ``/ * $ ? #`` or whitespace; a robot may not be
-called ``cmd``, ``alive`` or ``report`` (its keys would read as one of those).
+called ``cmd``, ``alive``, ``report``, ``history`` or ``diagnosis`` (its keys would read as one of those).
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ from typing import Final
 from fdi.errors import ProtocolError
 
 __all__ = [
+    "HISTORY_DIAGNOSIS",
     "PREFIX",
+    "RESERVED_ROBOTS",
     "ROBOT_TOPICS",
     "TOPICS",
     "KeyInfo",
@@ -34,6 +37,8 @@ __all__ = [
     "check_robot_name",
     "command",
     "diagnosis",
+    "history",
+    "history_all",
     "liveliness",
     "parse",
     "pose",
@@ -53,10 +58,12 @@ ROBOT_TOPICS: Final = ("pose", "steps")
 #: Topics of the whole fleet under ``fdi/<fleet>/``.
 FLEET_TOPICS: Final = ("diagnosis", "summary", "progress", "start")
 #: Every topic :func:`parse` can return.
-TOPICS: Final = (*ROBOT_TOPICS, *FLEET_TOPICS, "cmd", "alive", "report")
+TOPICS: Final = (*ROBOT_TOPICS, *FLEET_TOPICS, "cmd", "alive", "report", "history")
+#: ``history/<name>`` for the diagnosis events (any other name is a robot).
+HISTORY_DIAGNOSIS: Final = "diagnosis"
 
 _FORBIDDEN: Final = frozenset("/*$?#")
-_RESERVED_ROBOTS: Final = frozenset({"cmd", "alive", "report"})
+RESERVED_ROBOTS: Final = frozenset({"cmd", "alive", "report", "history", HISTORY_DIAGNOSIS})
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,8 +98,8 @@ def _fleet(fleet: str) -> str:
 
 def _robot(robot: str) -> str:
     _name(robot, "robot")
-    if robot in _RESERVED_ROBOTS:
-        raise ProtocolError(f"invalid robot name {robot!r}: reserved for keys ({', '.join(sorted(_RESERVED_ROBOTS))})")
+    if robot in RESERVED_ROBOTS:
+        raise ProtocolError(f"invalid robot name {robot!r}: reserved for keys ({', '.join(sorted(RESERVED_ROBOTS))})")
     return robot
 
 
@@ -139,6 +146,20 @@ def start(fleet: str) -> str:
 def report(fleet: str, service: str) -> str:
     """``fdi/<fleet>/report/<service>``: one service's report."""
     return f"{PREFIX}/{_fleet(fleet)}/report/{_name(service, 'service')}"
+
+
+def history(fleet: str, name: str) -> str:
+    """``fdi/<fleet>/history/<name>``: what the recorder answers a restarted service with.
+
+    ``name`` is a robot (its newest batch of steps and what was recorded of it) or
+    :data:`HISTORY_DIAGNOSIS` (every diagnosis event so far).
+    """
+    return f"{PREFIX}/{_fleet(fleet)}/history/{_name(name, 'history')}"
+
+
+def history_all(fleet: str) -> str:
+    """``fdi/<fleet>/history/*``: the recorder's queryable."""
+    return f"{PREFIX}/{_fleet(fleet)}/history/*"
 
 
 def report_all(fleet: str) -> str:
@@ -213,6 +234,8 @@ def parse(key: str) -> KeyInfo:
             return KeyInfo(fleet, _name(b, "service"), "alive")
         if a == "report":
             return KeyInfo(fleet, _name(b, "service"), "report")
+        if a == "history":
+            return KeyInfo(fleet, _name(b, "history"), "history")
         if b not in ROBOT_TOPICS:
             raise ProtocolError(f"unknown robot topic {b!r} (known: {', '.join(ROBOT_TOPICS)})")
         return KeyInfo(fleet, _robot(a), b)

@@ -9,7 +9,9 @@ then allows:
   they subscribed to, and to declare its own liveliness token;
 - a robot to publish its pose, its steps, its report and progress;
 - the diagnoser to publish the diagnosis, the summary, its report and progress;
-- the recorder to publish its report;
+- the recorder to publish its report, and to answer ``history/*`` (what a
+  restarted robot or diagnoser asks for);
+- a robot to ask ``history/<itself>``, the diagnoser ``history/diagnosis``;
 - deploy (``fdi up`` and ``fdi inject``) to publish the start, commands, and the
   reports of robots that died.
 
@@ -91,12 +93,20 @@ def access_control(fleet: str, robots: tuple[str, ...]) -> dict[str, Any]:
     }
     for r in robots:
         own[r] = [keys.pose(fleet, r), keys.steps(fleet, r), keys.report(fleet, r), keys.progress(fleet)]
+    # The history a restarted service asks the recorder for (its queryable answers everyone's).
+    asks = {"diagnoser": [keys.history(fleet, keys.HISTORY_DIAGNOSIS)]} | {r: [keys.history(fleet, r)] for r in robots}
+    rules.append(_rule("recorder-history", ["declare_queryable", "reply"], ["ingress"], [keys.history_all(fleet)]))
     for name, exprs in own.items():
         rules.append(_rule(f"{name}-alive", ["liveliness_token"], ["ingress"], [keys.liveliness(fleet, name)]))
         names = [f"{name}-alive"]
         if exprs:
             rules.append(_rule(f"{name}-put", ["put"], ["ingress"], exprs))
             names.append(f"{name}-put")
+        if name in asks:
+            rules.append(_rule(f"{name}-ask", ["query"], ["ingress"], asks[name]))
+            names.append(f"{name}-ask")
+        if name == "recorder":
+            names.append("recorder-history")
         policies.append({"rules": names, "subjects": [name]})
     subjects = [{"id": name, "usernames": [name]} for name in everyone]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

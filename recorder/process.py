@@ -5,11 +5,21 @@ expression, with ``log_time`` = receive time, ``publish_time`` = the sender's
 send time and ``sequence`` = the sender's counter, both read from the envelope.
 SIGINT and SIGTERM finish the file (footer, summary, index); after SIGKILL
 ``fdi recover`` rebuilds a valid file from the finished chunks.
+
+A recorder restarted mid-run (``--resume``) first copies what its killed
+predecessor's file holds into the new one, so a run keeps one recording whose
+only hole is the time no recorder ran.
+
+It also answers, on ``fdi/<fleet>/history/<name>`` (a Zenoh queryable), the
+services that restart: a robot gets its newest recorded batch of steps (it resumes
+from its last published state) and a :class:`Report` of what was recorded of it
+(its counts go on from there); the diagnoser gets every diagnosis event so far.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -21,15 +31,19 @@ from fdi.base.scenario import Fault
 from fdi.base.service import install_stop_handlers
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
-from fdi.protocol.messages import Report
+from fdi.protocol.messages import Report, Steps
 from fdi.protocol.receive import receive
 from fdi.protocol.transport import client_config, open_session
+from fdi.recorder.reader import iter_messages
+from fdi.recorder.scanner import ScanStats
 from fdi.recorder.writer import RecordingWriter, write_run_header
 
 log = logging.getLogger("fdi.recorder")
 
 #: Seconds between two batches written: no thread is woken per message.
 BATCH_S = 0.05
+#: Diagnosis events kept for a restarted diagnoser (a run with more has bigger problems).
+MAX_EVENTS = 100_000
 
 
 class Recorder:
@@ -43,9 +57,16 @@ class Recorder:
         self.stop = threading.Event()
         self.rejects = RejectCounter(logger=log)
         self.counts: dict[str, int] = {}
+        # What a restarted service asks for (guarded by _lock: queries come on Zenoh's threads).
+        self._lock = threading.Lock()
+        self._last_steps: dict[str, tuple[int, bytes]] = {}  # robot -> (first step, payload) of its newest batch
+        self._residuals: dict[str, int] = {}
+        self._events: list[bytes] = []
+        self._diagnosis_key = keys.diagnosis(fleet)
         self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys.recorded(fleet)]
         self._report_key = keys.report(fleet, "recorder")
         self._pub = session.declare_publisher(self._report_key)
+        self._queryable = session.declare_queryable(keys.history_all(fleet), self._on_query)
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, "recorder"))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -62,8 +83,51 @@ class Recorder:
                 publish_ns, seq = recv_ns, 0  # kept as received: the file holds what was on the wire
             else:
                 publish_ns, seq = int(env.send_time * 1e9), env.seq
+                self._remember(key, payload, env.msg)
             self.writer.write(key, payload, recv_ns, publish_ns, seq)
             self.counts[key] = self.counts.get(key, 0) + 1
+
+    def _remember(self, key: str, payload: bytes, msg: object) -> None:
+        """Keep what a restarted robot or diagnoser will ask for."""
+        with self._lock:
+            if isinstance(msg, Steps):
+                first = msg.steps[0].k
+                if first > self._last_steps.get(msg.robot, (-1, b""))[0]:
+                    self._last_steps[msg.robot] = (first, payload)
+                self._residuals[msg.robot] = self._residuals.get(msg.robot, 0) + len(msg.steps)
+            elif key == self._diagnosis_key and len(self._events) < MAX_EVENTS:
+                self._events.append(payload)
+
+    def resume(self, killed: Path) -> int:
+        """Copy every message a killed recorder's file holds into this one; return how many."""
+        stats = ScanStats()
+        n = 0
+        for m in iter_messages(killed, stats):
+            if m.key == self._report_key:
+                continue
+            env = receive(m.key, m.payload, self.rejects)
+            if env is not None:
+                self._remember(m.key, m.payload, env.msg)
+            self.writer.write(m.key, m.payload, m.log_time, m.publish_time, m.sequence)
+            self.counts[m.key] = self.counts.get(m.key, 0) + 1
+            n += 1
+        return n
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """``history/<robot>``: its newest batch, then what was recorded of it; ``history/diagnosis``: events."""
+        key = str(query.key_expr)
+        name = key.rsplit("/", 1)[-1]
+        with self._lock:
+            if name == keys.HISTORY_DIAGNOSIS:
+                replies = list(self._events)
+            elif name in self._last_steps:
+                counted = {"robot": name, "steps": self.counts.get(keys.steps(self.fleet, name), 0),
+                           "residuals": self._residuals.get(name, 0)}  # fmt: skip
+                replies = [self._last_steps[name][1], encode(Report("recorder", counted), 0, time.time())]
+            else:
+                replies = []
+        for payload in replies:
+            query.reply(key, payload)
 
     def _report(self) -> None:
         data: dict[str, object] = {
@@ -87,17 +151,35 @@ class Recorder:
 
     def close(self) -> None:
         self._token.undeclare()
+        self._queryable.undeclare()
 
 
-def main(endpoint: str, fleet: str, output: Path, scenario_text: str, seed: int, faults: tuple[Fault, ...]) -> int:
-    """Entry point of ``fdi recorder``."""
+def main(
+    endpoint: str,
+    fleet: str,
+    output: Path,
+    scenario_text: str,
+    seed: int,
+    faults: tuple[Fault, ...],
+    resume: bool = False,
+) -> int:
+    """Entry point of ``fdi recorder``; ``resume``: a restart, which takes over the killed file first."""
 
     output.parent.mkdir(parents=True, exist_ok=True)
+    killed = None
+    if resume and output.exists():
+        killed = output.with_name(output.name + f".killed-{os.getpid()}")
+        output.rename(killed)
     with RecordingWriter(output) as writer:
         write_run_header(writer, fleet, scenario_text, seed, [f.as_dict() for f in faults])
         with open_session(client_config(endpoint)) as session:
             rec = Recorder(session, fleet, writer)
             install_stop_handlers(rec.stop)
+            if killed is not None:
+                # Subscribed already: what arrives meanwhile waits in the queue, after the old messages.
+                n = rec.resume(killed)
+                killed.unlink()
+                log.warning("recorder restarted: %d messages taken over from the killed recorder's file", n)
             log.info("recorder ready: %s -> %s", keys.all_keys(fleet), output)
             try:
                 rec.run()

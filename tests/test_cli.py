@@ -114,3 +114,16 @@ def test_summary_with_an_edge_that_carried_nothing() -> None:
 def test_recording_errors_are_messages_not_tracebacks(tmp_path: Path) -> None:
     proc = fdi("diagnose", str(tmp_path / "nothing.mcap"), check=False)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "nothing.mcap" in proc.stderr
+
+
+def test_a_failed_service_cause_is_read_from_the_end_of_its_log(tmp_path: Path) -> None:
+    from fdi.deploy.processes import cause
+
+    log = tmp_path / "x.log"
+    log.write_text("2026 fdi.agent INFO: ready\nfdi: error: thresholds.json: std must be > 0\n")
+    assert cause(log) == "thresholds.json: std must be > 0"
+    log.write_text("Traceback (most recent call last):\n  File 'x.py', line 1\nzenoh.ZError: cannot connect\n")
+    assert cause(log) == "zenoh.ZError: cannot connect"
+    log.write_text("2026 fdi.agent INFO: nothing wrong said here\n")
+    assert cause(log) is None
+    assert cause(tmp_path / "missing.log") is None

@@ -300,11 +300,16 @@ def test_process_that_fails_to_start_gives_a_clear_error(tmp_path: Path, capfd: 
     assert proc.returncode == 2
     assert f"{bad}: robots: thresholds are for ['a'], the scenario has ['m', 's1', 's2']" in proc.stderr
     assert not runs.exists()  # nothing was started
-    # A service that fails before it is ready (the same file, past the CLI) stops the run with its log named.
+    # A service that fails before it is ready (the same file, past the CLI) stops the run: one line
+    # with the cause its log gives and the log's place.
     code, _ = up(load(PAPER), UpOptions(scenario_path=PAPER, thresholds=bad, runs_dir=runs, progress=False))
     assert code == 1
-    assert "diagnoser exited with code 2 before it was ready" in capfd.readouterr().err
     (run_dir,) = run_dirs(runs)
+    (line,) = [ln for ln in capfd.readouterr().err.splitlines() if ln.startswith("fdi up: error:")]
+    assert line == (
+        f"fdi up: error: diagnoser exited with code 2 before it was ready: {bad}: robots: thresholds are for "
+        f"['a'], the scenario has ['m', 's1', 's2'] (log: {run_dir / 'logs' / 'diagnoser.log'})"
+    )
     assert "thresholds are for ['a']" in (run_dir / "logs" / "diagnoser.log").read_text()
     assert_all_gone(run_dir)
 
@@ -569,6 +574,10 @@ def test_down_stops_the_listed_services_when_the_supervisor_is_gone(tmp_path: Pa
             p.wait(timeout=10)
 
 
+#: Rounds of the fuzz test below: 20 bogus messages each (and 40 replays), 10,040 in all.
+ROUNDS = 500
+
+
 def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_thresholds_file: Path) -> None:
     import math
 
@@ -618,7 +627,8 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
             for tap in taps:
                 tap.undeclare()
 
-            for i in range(200):
+            garbage = np.random.default_rng(7)
+            for i in range(ROUNDS):
                 k = 10 + i
                 for r in ("m", "s1"):  # what followers read: NaN poses, steps from beyond the run or the future
                     u = (0.0, 0.0)
@@ -636,7 +646,15 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
                 put(keys.start(fleet), Start(time.time() + 3600, "realtime"), i)
                 put(keys.report(fleet, "s2"), Report("s2", {"sent": {}}), i)  # no counts
                 put(keys.summary(fleet), Summary(fleet, {"forged": True}), i)  # would have ended the run
-                sent += 15
+                for key in (
+                    keys.pose(fleet, "m"),
+                    keys.pose(fleet, "s1"),
+                    *(keys.steps(fleet, r) for r in ["m", "s1", "s2"]),
+                ):
+                    # Bytes that are no message at all (random lengths, random content).
+                    junk = garbage.bytes(int(garbage.integers(0, 300)))
+                    session.put(key, junk, congestion_control=block)
+                sent += 20
             for key, payloads in real.items():  # replayed: steps the robots are already past
                 for payload in payloads:
                     session.put(key, payload, congestion_control=block)
@@ -654,15 +672,20 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
     assert all(s["exit_code"] == 0 for s in final["services"]), final["services"]
     # Every refusal is counted where it happened, by key; together they are every message sent.
     by = summary["rejected_by"]
-    assert by["s1"][keys.pose(fleet, "m")] == 600 + 20 and by["s2"][keys.pose(fleet, "s1")] == 600
+    n = ROUNDS
+    assert sent >= 10_000
+    assert by["s1"][keys.pose(fleet, "m")] == 4 * n + 20 and by["s2"][keys.pose(fleet, "s1")] == 4 * n
     assert by["diagnoser"] == {
-        keys.steps(fleet, "m"): 600,
-        keys.steps(fleet, "s1"): 600,
-        keys.steps(fleet, "s2"): 600 + 20,  # and the replayed batches
-        keys.start(fleet): 200,
-        keys.report(fleet, "s2"): 200,
+        keys.steps(fleet, "m"): 4 * n,
+        keys.steps(fleet, "s1"): 4 * n,
+        keys.steps(fleet, "s2"): 4 * n + 20,  # and the replayed batches
+        keys.start(fleet): n,
+        keys.report(fleet, "s2"): n,
     }
-    assert sum(n for counts in by.values() for n in counts.values()) >= sent - 200  # robots refuse the starts too
+    # The recorder keeps what it cannot decode as it came (it records the wire), and counts it.
+    assert by["recorder"][keys.steps(fleet, "m")] >= n
+    assert by["deploy"][keys.summary(fleet)] == n  # the supervisor refused every forged summary
+    assert sum(n for counts in by.values() for n in counts.values()) >= sent - n  # robots refuse the starts too
 
 
 def test_a_robot_killed_mid_run_is_diagnosed_and_the_run_goes_on(tmp_path: Path, paper_thresholds_file: Path) -> None:
@@ -762,4 +785,130 @@ def test_secure_mode_lets_each_process_publish_only_its_own_keys(tmp_path: Path,
     assert summary["messages"]["s2"]["steps"] == 300  # not stopped by the forged command
     assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])  # fdi inject got through
     # The forgeries never reached anyone: nothing had to be refused by meaning.
-    assert summary["rejected_by"] == {"diagnoser": {}, "m": {}, "s1": {}, "s2": {}}
+    assert summary["rejected_by"] == dict.fromkeys(["diagnoser", "m", "s1", "s2", "recorder", "deploy"], {})
+
+
+def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tmp_path: Path) -> None:
+    """`restart = "on-failure"`: the recorder, the diagnoser, a robot and the router killed in turn.
+
+    Each comes back into the running clock: the recorder takes over its killed
+    file, the diagnoser the events published before (from the recorder), the robot
+    its last published state and counts. The fault on m is isolated once, before
+    the kills, and the summary keeps it; each gap is reported.
+    """
+    import zenoh
+
+    from fdi.protocol import keys
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Progress
+    from fdi.protocol.transport import client_config, open_session
+    from fdi.recorder.reader import iter_messages
+
+    text = PAPER.read_text().replace("duration = 30.0", "duration = 24.0").replace("start = 15.0", "start = 5.5")
+    scenario = tmp_path / "restarts.toml"
+    scenario.write_text(text + '\n[deploy]\nrestart = "on-failure"\nmax_restarts = 1\n')
+    runs = tmp_path / "runs"
+    fdi("up", "-d", str(scenario), "--speed", "2", "--runs-dir", str(runs), "--no-plots", timeout=120)
+    run_dir = (runs / "latest").resolve()
+    state_file = run_dir / "state.json"
+    sup = json.loads(state_file.read_text())["supervisor_pid"]
+    kills = [(9.0, "recorder"), (11.0, "diagnoser"), (14.0, "s1"), (17.0, "router")]
+    reached = {t: threading.Event() for t, _ in kills}
+
+    def on_progress(sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes()).msg
+        if isinstance(msg, Progress) and msg.service == "m":
+            for t, event in reached.items():
+                if msg.t >= t:
+                    event.set()
+
+    def pid_of(name: str) -> int:
+        state = json.loads(state_file.read_text())
+        return int(next(s["pid"] for s in state["services"] if s["name"] == name))
+
+    killed: list[int] = []
+    try:
+        state = json.loads(state_file.read_text())
+        with open_session(client_config(state["router"])) as session:
+            sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
+            for t, name in kills:
+                assert reached[t].wait(60), f"m never reached t = {t} s"
+                killed.append(pid_of(name))
+                os.killpg(killed[-1], signal.SIGKILL)
+            sub.undeclare()
+        assert wait_pid_exit(sup, 120), "the run did not end"
+    finally:
+        if pid_alive(sup):
+            os.kill(sup, signal.SIGINT)
+            wait_pid_exit(sup, 60)
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert [g["service"] for g in summary["gaps"]] == [name for _, name in kills]
+    for gap, (t, _) in zip(summary["gaps"], kills, strict=True):
+        assert gap["exit_code"] == -9 and t - 1 <= gap["from"] <= gap["to"] <= gap["from"] + 8, gap
+    assert all(summary["services"][name]["restarts"] == 1 for _, name in kills)
+    assert summary["complete"] is True  # every service reached the end (gaps are reported apart)
+    # The isolation at t = 7.5 s was made by the first diagnoser; the second took it over from the recorder.
+    isolated = [e for e in summary["events"] if e["kind"] == "isolated"]
+    assert isolated and isolated[0]["robot"] == "m" and isolated[0]["t"] < 9.0, summary["events"]
+    assert summary["isolated"] == ["m"] and summary["false_alarms"] == []
+    assert "events of the run so far taken over" in (run_dir / "logs" / "diagnoser.log").read_text()
+    # s1 resumed from its last published step, and its counts go on from what was recorded of it.
+    assert "resuming from its step" in (run_dir / "logs" / "s1.log").read_text()
+    steps = round(24.0 / 0.01)
+    assert summary["messages"]["s1"]["pose"] > 0.8 * steps, summary["messages"]
+    # One recording with the killed recorder's messages in it, from step 0 to the end.
+    first_k = [
+        decode(m.payload).msg.steps[0].k for m in iter_messages(run_dir / "recording.mcap") if m.key.endswith("m/steps")
+    ]
+    assert first_k[0] == 0 and first_k[-1] >= steps - 20 and len(first_k) == len(set(first_k))
+    assert read_recording(run_dir / "recording.mcap").complete
+
+
+def test_without_restarts_a_killed_recorder_or_diagnoser_ends_in_an_honest_summary(tmp_path: Path) -> None:
+    """`restart = "no"`: the run goes on unrecorded after the recorder dies; the diagnoser's death ends it."""
+    import zenoh
+
+    from fdi.protocol import keys
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Progress
+    from fdi.protocol.transport import client_config, open_session
+
+    runs = tmp_path / "runs"
+    fdi("up", "-d", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--no-plots", timeout=120)
+    run_dir = (runs / "latest").resolve()
+    state = json.loads((run_dir / "state.json").read_text())
+    sup = state["supervisor_pid"]
+    pids = {s["name"]: s["pid"] for s in state["services"]}
+    reached = {4.0: threading.Event(), 8.0: threading.Event()}
+
+    def on_progress(sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes()).msg
+        if isinstance(msg, Progress) and msg.service == "m":
+            for t, event in reached.items():
+                if msg.t >= t:
+                    event.set()
+
+    try:
+        with open_session(client_config(state["router"])) as session:
+            sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
+            assert reached[4.0].wait(60)
+            os.killpg(pids["recorder"], signal.SIGKILL)
+            assert reached[8.0].wait(60), "the run did not go on without its recorder"
+            sub.undeclare()
+        os.killpg(pids["diagnoser"], signal.SIGKILL)
+        assert wait_pid_exit(sup, 60), "the run did not end"
+    finally:
+        if pid_alive(sup):
+            os.kill(sup, signal.SIGINT)
+            wait_pid_exit(sup, 60)
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["complete"] is False
+    reason = summary["incomplete_reason"]
+    assert reason.startswith("diagnoser (pid ") and "exited with code -9" in reason and "no diagnosis summary" in reason
+    assert "recorder exited with code -9 at t = " in reason
+    assert summary["services"]["recorder"]["exit_code"] == -9 and summary["services"]["diagnoser"]["exit_code"] == -9
+    assert json.loads((run_dir / "state.json").read_text())["status"] == "failed"
+    # What the recorder wrote before it died is still readable (recovered on the fly by the reader).
+    assert read_recording(run_dir / "recording.mcap").total > 0

@@ -277,3 +277,41 @@ def test_diagnoser_feed_applies_loss_deterministically() -> None:
     assert a == b
     kept = sum(m.robot == "s1" for m in a)
     assert 1350 < kept < 1650 and sum(m.robot == "m" for m in a) == 2000
+
+
+def test_a_restarted_diagnoser_keeps_the_verdict_it_takes_over() -> None:
+    """A fault still on after a restart is neither detected nor isolated a second time."""
+    stream = fleet_stream(400, {"m": (50, 5.0, 50.0), "s1": (60, 5.0, 1.0), "s2": (70, 5.0, 1.0)})
+    first = diagnose([m for m in stream if m.k < 200])
+    before = list(first.events)
+    assert [(e.kind, e.robot) for e in before if e.kind != "alarm"] == [("detected", "m"), ("isolated", "m")]
+    # Only s1 and s2 still fire after the restart (m's filter has absorbed its bias): alone they read as s1.
+    after = [m for m in fleet_stream(400, {"s1": (0, 5.0, 1.0), "s2": (0, 5.0, 1.0)}) if m.k >= 250]
+
+    table = SignatureTable.from_adjacency(IDS, CHAIN)
+
+    def restarted(remember: bool) -> list[tuple[str, str | None]]:
+        d = Diagnoser(table, unit_thresholds(), settings(detector="paper"), own_silence=False)  # as a live shell
+        if remember:
+            d.remember(before)
+        for m in after:
+            d.push(m)
+        d.finish()
+        return [(e.kind, e.robot) for e in d.events if e.kind != "alarm"]
+
+    assert ("isolated", "s1") in restarted(remember=False)  # what a diagnoser with no past concludes
+    assert restarted(remember=True) == [("detected", "m"), ("isolated", "m")]
+
+
+def test_a_restarted_diagnoser_decides_the_window_it_took_over_open() -> None:
+    stream = fleet_stream(400, {"m": (50, 5.0, 50.0), "s1": (60, 5.0, 1.0), "s2": (70, 5.0, 1.0)})
+    first = diagnose([m for m in stream if m.k < 80])  # detected at 0.5 s, window open until 1.0 s
+    assert [e.kind for e in first.events if e.kind != "alarm"][:1] == ["detected"]
+    table = SignatureTable.from_adjacency(IDS, CHAIN)
+    d = Diagnoser(table, unit_thresholds(), settings(detector="paper"), own_silence=False)
+    d.remember([e for e in first.events if e.kind != "isolated" and e.t < 0.8])
+    for m in fleet_stream(400, {})[3 * 90 :]:
+        d.push(m)
+    d.finish()
+    iso = [e for e in d.events if e.kind == "isolated"]
+    assert [(e.robot, e.signature) for e in iso] == [("m", (1, 1, 1, 1, 0, 0))]

@@ -20,7 +20,7 @@ good_names = st.text(
     min_size=1,
     max_size=12,
 ).filter(lambda s: not any(c.isspace() for c in s))
-robots = good_names.filter(lambda s: s not in ("cmd", "alive"))
+robots = good_names.filter(lambda s: s not in keys.RESERVED_ROBOTS)
 
 
 def test_formats() -> None:
@@ -64,7 +64,7 @@ def test_bad_names_are_rejected_by_name(bad: str) -> None:
         keys.liveliness("f1", bad)
 
 
-@pytest.mark.parametrize("reserved", ["cmd", "alive"])
+@pytest.mark.parametrize("reserved", sorted(keys.RESERVED_ROBOTS))
 def test_reserved_robot_names_are_rejected(reserved: str) -> None:
     with pytest.raises(ProtocolError, match=rf"invalid robot name '{reserved}': reserved"):
         keys.pose("f1", reserved)

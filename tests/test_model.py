@@ -53,3 +53,26 @@ def test_wrap_angle_range(a: float) -> None:
     assert -math.pi < w <= math.pi
     assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9)
     assert math.isclose(math.sin(w), math.sin(a), abs_tol=1e-9)
+
+
+def test_a_resumed_robot_goes_on_from_its_published_step_not_from_its_start() -> None:
+    from fdi.agents.params import robot_params
+    from fdi.agents.robot import RobotCore
+    from fdi.base.loader import load
+
+    from .conftest import PAPER
+
+    params = robot_params(load(PAPER))[0]  # the master: no inputs needed
+    original = RobotCore(params, seed=1)
+    outs = [original.step(k, {}) for k in range(400)]
+    published = outs[300]
+    assert published is not None
+    resumed = RobotCore(params, seed=1)
+    resumed.resume(published.truth, published.state, 320)  # 0.2 s later, as a restarted process
+    after = resumed.step(320, {})
+    expected = outs[320]
+    assert after is not None and expected is not None
+    # It coasted from where it was (the body moves about 0.2 m meanwhile), not from x0 at (0, 0).
+    assert np.hypot(*np.subtract(after.truth.x[:2], expected.truth.x[:2])) < 0.05
+    assert np.hypot(*np.subtract(after.state.x_hat[:2], expected.state.x_hat[:2])) < 0.1
+    assert after.truth.x[0] > 2.5
