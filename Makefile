@@ -5,7 +5,7 @@ PYTHON  ?= python3
 BIN      = $(VENV)/bin
 STAMP    = $(VENV)/.installed-stamp
 
-.PHONY: run sim test lint bench clean
+.PHONY: run sim test lint bench soak clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,9 @@ lint: $(STAMP)
 
 test: lint
 	$(BIN)/pytest -q -ra --durations=15
+
+soak: $(STAMP)
+	$(BIN)/pytest -q -ra -m soak
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/false_alarms.py

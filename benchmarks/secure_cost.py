@@ -21,7 +21,7 @@ from bench import PAPER, _up  # benchmarks/bench.py, beside this file
 
 
 def one(secure: bool, speed: float, thresholds: Path, tmp: Path, i: int) -> dict[str, float]:
-    extra = ("--secure",) if secure else ()
+    extra = ("--secure",) if secure else ("--no-secure",)
     summary, procs = _up(PAPER, thresholds, tmp / f"runs-{i}", 8.0, extra=(*extra, "--speed", f"{speed:g}"))
     lat = [v for k, v in summary["latency_ms"].items() if k.endswith("->diagnoser")]
     robots = [v["cpu_pct"] for k, v in procs.items() if k in ("m", "s1", "s2")]

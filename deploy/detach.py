@@ -41,8 +41,7 @@ def up_detached(scenario: Scenario, options: UpOptions) -> tuple[Path, int]:
         argv += ["--thresholds", str(options.thresholds)]
     if not options.plots:
         argv += ["--no-plots"]
-    if options.secure:
-        argv += ["--secure"]
+    argv += ["--secure" if options.secure else "--no-secure"]
     child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
     log = run_dir / "logs" / "deploy.log"
     deadline = time.monotonic() + START_TIMEOUT

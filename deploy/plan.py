@@ -35,7 +35,7 @@ class UpOptions:
     run_dir: Path | None = None
     progress: bool = True
     plots: bool = True
-    secure: bool = False
+    secure: bool = True
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""

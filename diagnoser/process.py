@@ -230,6 +230,12 @@ class DiagnoserShell:
                 self.incomplete = f"timed out after {timeout:.0f} s; no final report from {', '.join(missing) or '-'}"
                 log.error("%s", self.incomplete)
                 break
+        if self.stop.is_set() and self.incomplete is None and not self._finished():
+            self.incomplete = (
+                f"stopped at t = {self.core.fleet_time():.2f} s of {self.scenario.duration:g} s, before every robot "
+                "had finished (interrupted, or its supervisor is gone)"
+            )
+            log.error("%s", self.incomplete)
         self._publish(self.core.finish())
         return self.summary()
 

@@ -456,8 +456,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--no-plots", dest="plots", action="store_false", help="do not draw plots from the recording")
     sp.add_argument(
         "--secure",
-        action="store_true",
-        help="a Zenoh user and password per process, and a router that lets each publish only its own keys",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="a Zenoh user and password per process, and a router that lets each publish only its own keys "
+        "(default; --no-secure: plain TCP, any local process may publish, messages are still checked by meaning)",
     )
     sp.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     sp.add_argument("--run-dir", help=argparse.SUPPRESS)

@@ -48,6 +48,17 @@ def fdi(*args: str, timeout: float = 240, check: bool = True) -> subprocess.Comp
     return proc
 
 
+def fleet_session(state: dict[str, Any]) -> Any:
+    """A Zenoh session on a run's router; as deploy, with its credentials, when the run is secure (the default)."""
+    from fdi.protocol.security import DEPLOY_USER, load_credentials
+    from fdi.protocol.transport import client_config, open_session
+
+    if state.get("secure"):
+        password = load_credentials(Path(state["run_dir"]) / "secrets")[DEPLOY_USER]
+        return open_session(client_config(state["router"], DEPLOY_USER, password))
+    return open_session(client_config(state["router"]))
+
+
 def run_dirs(runs: Path) -> list[Path]:
     return sorted(p for p in runs.iterdir() if p.is_dir() and not p.is_symlink())
 
@@ -328,6 +339,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     out = fdi(
         "up",
         "-d",
+        "--no-secure",  # its probes below publish where only deploy or a robot may in a secure run
         str(restartable),
         "--no-faults",
         "--speed",
@@ -455,7 +467,6 @@ def test_a_robot_stopped_for_a_second_is_late_and_not_blamed(tmp_path: Path, pap
     from fdi.protocol import keys
     from fdi.protocol.codec import decode
     from fdi.protocol.messages import Progress
-    from fdi.protocol.transport import client_config, open_session
 
     short = tmp_path / "short.toml"
     short.write_text(PAPER.read_text().split("[[faults]]")[0].replace("duration = 30.0", "duration = 16.0"))
@@ -486,7 +497,7 @@ def test_a_robot_stopped_for_a_second_is_late_and_not_blamed(tmp_path: Path, pap
             if isinstance(msg, Progress) and msg.service == "s1" and msg.t >= 7.0:
                 reached.set()
 
-        with open_session(client_config(state["router"])) as session:
+        with fleet_session(state) as session:
             sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
             assert reached.wait(60), "s1 never reached t = 7 s"
             sub.undeclare()
@@ -535,6 +546,9 @@ def test_a_killed_supervisor_leaves_no_orphans(tmp_path: Path, paper_thresholds_
                 time.sleep(0.05)
             assert not group_alive(pid), f"{name}'s process group outlived its supervisor"
         assert "supervisor pid" in (run_dir / "logs" / "m.log").read_text()
+        # The diagnoser's own summary says the run was cut short.
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["complete"] is False and "its supervisor is gone" in summary["incomplete_reason"]
         # `fdi down` still finds the run, stops nothing more and marks it stopped.
         msg = fdi("down", "--runs-dir", str(runs)).stdout
         assert "is not running" in msg
@@ -589,7 +603,8 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
     from fdi.protocol.transport import client_config, open_session
 
     runs = tmp_path / "runs"
-    out = fdi("up", "-d", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
+    # Plain mode: what is tested is that the checks by meaning hold without authentication.
+    out = fdi("up", "-d", "--no-secure", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
               str(paper_thresholds_file), "--no-plots", timeout=120).stdout  # fmt: skip
     assert "started paper in the background" in out
     launched = time.time()  # the fleet's step 0 is at about this time or later
@@ -694,7 +709,6 @@ def test_a_robot_killed_mid_run_is_diagnosed_and_the_run_goes_on(tmp_path: Path,
     from fdi.protocol import keys
     from fdi.protocol.codec import decode
     from fdi.protocol.messages import Progress
-    from fdi.protocol.transport import client_config, open_session
 
     runs = tmp_path / "runs"
     out = fdi("up", "-d", str(PAPER), "--no-faults", "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
@@ -712,7 +726,7 @@ def test_a_robot_killed_mid_run_is_diagnosed_and_the_run_goes_on(tmp_path: Path,
             midway.set()
 
     try:
-        with open_session(client_config(state["router"])) as session:
+        with fleet_session(state) as session:
             sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
             assert midway.wait(60), "s1 never reached t = 6 s"
             sub.undeclare()
@@ -785,7 +799,7 @@ def test_secure_mode_lets_each_process_publish_only_its_own_keys(tmp_path: Path,
     assert summary["messages"]["s2"]["steps"] == 300  # not stopped by the forged command
     assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])  # fdi inject got through
     # The forgeries never reached anyone: nothing had to be refused by meaning.
-    assert summary["rejected_by"] == dict.fromkeys(["diagnoser", "m", "s1", "s2", "recorder", "deploy"], {})
+    assert summary["rejected_by"] == {key: {} for key in ["diagnoser", "m", "s1", "s2", "recorder", "deploy"]}
 
 
 def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tmp_path: Path) -> None:
@@ -801,7 +815,6 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     from fdi.protocol import keys
     from fdi.protocol.codec import decode
     from fdi.protocol.messages import Progress
-    from fdi.protocol.transport import client_config, open_session
     from fdi.recorder.reader import iter_messages
 
     text = PAPER.read_text().replace("duration = 30.0", "duration = 24.0").replace("start = 15.0", "start = 5.5")
@@ -829,7 +842,7 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     killed: list[int] = []
     try:
         state = json.loads(state_file.read_text())
-        with open_session(client_config(state["router"])) as session:
+        with fleet_session(state) as session:
             sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
             for t, name in kills:
                 assert reached[t].wait(60), f"m never reached t = {t} s"
@@ -872,7 +885,6 @@ def test_without_restarts_a_killed_recorder_or_diagnoser_ends_in_an_honest_summa
     from fdi.protocol import keys
     from fdi.protocol.codec import decode
     from fdi.protocol.messages import Progress
-    from fdi.protocol.transport import client_config, open_session
 
     runs = tmp_path / "runs"
     fdi("up", "-d", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--no-plots", timeout=120)
@@ -890,7 +902,7 @@ def test_without_restarts_a_killed_recorder_or_diagnoser_ends_in_an_honest_summa
                     event.set()
 
     try:
-        with open_session(client_config(state["router"])) as session:
+        with fleet_session(state) as session:
             sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
             assert reached[4.0].wait(60)
             os.killpg(pids["recorder"], signal.SIGKILL)
