@@ -154,6 +154,55 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return subprocess.call(argv, cwd=script.parent.parent)
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from fdi.base.loader import load
+    from fdi.experiments.progress import Progress
+    from fdi.experiments.sweep import SweepSpec, graph_edges, parse_delays, parse_edge, plot_sweep, run_sweep, table
+
+    base = load(args.scenario)
+    if args.all_edges:
+        edges = tuple(graph_edges(base))
+    else:
+        edges = (parse_edge(args.edge, base),) if args.edge else tuple(graph_edges(base)[:1])
+    if not edges:
+        raise ScenarioError(f"{args.scenario}: the graph has no edge to sweep")
+    if args.seeds < 1:
+        raise ScenarioError(f"--seeds: expected a count >= 1, got {args.seeds}")
+    if not 0.0 <= args.loss <= 1.0 or not args.jitter >= 0.0:
+        raise ScenarioError("--jitter: expected ms >= 0; --loss: expected a probability 0-1")
+    if args.speed <= 0:
+        raise ScenarioError(f"--speed: expected a number > 0, got {args.speed:g}")
+    out = Path(args.output) if args.output else Path(args.runs_dir) / f"sweep-{base.name}-{args.backend}"
+    spec = SweepSpec(
+        scenario_path=Path(args.scenario).resolve(),
+        delays_ms=parse_delays(args.delays),
+        seeds=tuple(base.seed + i for i in range(args.seeds)),
+        edges=edges,
+        out=out,
+        jitter_ms=args.jitter,
+        loss=args.loss,
+        backend=args.backend,
+        speed=args.speed,
+    )
+    total = len(spec.delays_ms) * len(spec.seeds)
+    shown = ", ".join(f"{a}->{b}" for a, b in edges)
+    sys.stderr.write(f"fdi sweep: {total} points ({args.backend} backend), delay on {shown}, into {out}\n")
+    with Progress(total, "points") as bar:
+
+        def on_point(point: dict[str, Any], done: int, total: int) -> None:
+            verdict = "+".join(point["rows"][0]["isolated"]) or "nothing"
+            bar.advance(done, f"delay {point['delay_ms']:g} ms, seed {point['seed']}: isolated {verdict}")
+
+        rows = run_sweep(spec, base, resume=args.resume, on_point=on_point)
+    figure = plot_sweep(rows, base.ids, out)
+    if args.json:
+        _out(json.dumps({"rows": rows}))
+    else:
+        _out(table(rows, base.ids))
+        _out(f"tables: {out / 'rows.csv'}, {out / 'rows.json'}; figure: {figure}")
+    return EXIT_OK
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from fdi.diagnoser.calibration import calibrate_scenario
 
@@ -409,6 +458,35 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--only", metavar="NAMES", help="comma-separated subset (see benchmarks/bench.py --help)")
     sp.add_argument("-o", "--output", metavar="FILE", help="write the results here (default: benchmarks/results.json)")
     sp.set_defaults(func=cmd_bench)
+
+    sp = sub.add_parser(
+        "sweep",
+        help="link delay against detection, isolation, false alarms and tracking (real processes or simulator)",
+        description="Run the scenario for every combination of a link delay and a seed, with thresholds "
+        "calibrated under each delay, and write one row per (delay, seed, robot): detection delay, isolation, "
+        "false alarms, measured edge latency, tracking error. The deploy backend (default) runs real "
+        "deployments (fdi up), the sim backend the in-process simulator. Finished points are kept in "
+        "OUT/points.jsonl: --resume goes on after an interrupt. Writes OUT/rows.csv, OUT/rows.json, "
+        "OUT/sweep.png.",
+        epilog="example: fdi sweep scenarios/paper.toml --delays 0,50,100,200 --seeds 3",
+    )
+    sp.add_argument("scenario", help="scenario TOML file")
+    sp.add_argument("--delays", default="0,50,100,200", metavar="MS,MS,...", help="link delays in ms")
+    sp.add_argument(
+        "--seeds", type=int, default=3, metavar="N", help="seeds per delay: the scenario's seed and the N-1 next"
+    )
+    which = sp.add_mutually_exclusive_group()
+    which.add_argument("--edge", metavar="SRC->DST", help="the edge to delay (default: the graph's first, m->s1)")
+    which.add_argument("--all-edges", action="store_true", help="delay every edge of the graph")
+    sp.add_argument("--jitter", type=float, default=0.0, metavar="MS", help="std of an extra half-normal delay")
+    sp.add_argument("--loss", type=float, default=0.0, metavar="P", help="probability a message is dropped")
+    sp.add_argument("--backend", choices=("deploy", "sim"), default="deploy")
+    sp.add_argument("--speed", type=float, default=1.0, help="realtime speed of the deploy backend")
+    sp.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/sweep-<scenario>-<backend>")
+    sp.add_argument("--runs-dir", default="runs")
+    sp.add_argument("--resume", action="store_true", help="go on with the finished points in the output folder")
+    sp.add_argument("--json", action="store_true", help='print {"rows": [...]}, one row per (delay, seed, robot)')
+    sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser(
         "calibrate",

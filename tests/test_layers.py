@@ -9,7 +9,8 @@ Layers, bottom to top (a module may import its own layer and those below):
     4  fdi.diagnoser                   detection, isolation, calibration, the diagnoser process
     5  fdi.recorder                    MCAP recordings
     6  fdi.deploy                      fdi up and its tools
-    7  fdi.cli, fdi.plots, fdi         the command line and its figures
+    7  fdi.experiments                 sweeps over many runs (they run fdi up as child processes)
+    8  fdi.cli, fdi.plots, fdi         the command line and its figures
 """
 
 from __future__ import annotations
@@ -32,9 +33,10 @@ LAYERS = (
     ("fdi.diagnoser",),
     ("fdi.recorder",),
     ("fdi.deploy",),
+    ("fdi.experiments",),
     ("fdi.cli", "fdi.plots", "fdi"),
 )
-PACKAGES = ("agents", "base", "deploy", "diagnoser", "protocol", "recorder")
+PACKAGES = ("agents", "base", "deploy", "diagnoser", "experiments", "protocol", "recorder")
 
 
 def layer_of(module: str) -> int:

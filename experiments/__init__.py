@@ -1,0 +1,1 @@
+"""Experiments over many runs: delay sweeps (``fdi sweep``) on real processes or in the simulator."""

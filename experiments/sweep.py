@@ -1,0 +1,401 @@
+"""``fdi sweep``: link delay against detection, isolation, false alarms and tracking.
+
+Every combination of a delay and a seed is one *point*: the scenario with the
+delay (and ``jitter``, ``loss``) on the swept edges, thresholds calibrated under
+that delay (a delay changes the nominal residuals, DESIGN.md), one run, and one
+row per robot. Two backends run a point:
+
+``deploy`` (the default)
+    a real deployment, ``fdi up --json`` as a child process: robots, diagnoser,
+    recorder and router as processes, messages that really travel, the latency
+    measured on each edge;
+``sim``
+    the in-process simulator, where a delay holds a message back whole steps.
+
+Points are appended to ``OUT/points.jsonl`` as they finish, so an interrupted
+sweep goes on with ``--resume``; the tables (``rows.csv``, ``rows.json``) and the
+figure (``sweep.png``) are written from every finished point at the end.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import statistics
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdi.agents.params import robot_params
+from fdi.base.scenario import Scenario
+from fdi.base.trace import Trace
+from fdi.errors import ScenarioError
+from fdi.protocol.links import LinkSpec
+
+__all__ = ["ROW_FIELDS", "SweepSpec", "parse_delays", "parse_edge", "run_sweep", "tracking_rmse"]
+
+log = logging.getLogger("fdi.sweep")
+
+BACKENDS = ("deploy", "sim")
+#: The fields of a row, one per (delay, seed, robot), in the CSV's column order.
+ROW_FIELDS = (
+    "delay_ms", "seed", "robot", "detection_delay_s", "isolated", "correct", "false_alarms",
+    "measured_latency_ms", "tracking_rmse_m", "backend",
+)  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class SweepSpec:
+    """What ``fdi sweep`` was asked for."""
+
+    scenario_path: Path
+    delays_ms: tuple[float, ...]
+    seeds: tuple[int, ...]
+    edges: tuple[tuple[str, str], ...]
+    out: Path
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+    backend: str = "deploy"
+    speed: float = 1.0
+    workers: int = 2
+
+
+def parse_delays(text: str) -> tuple[float, ...]:
+    """``"0,50,100"`` -> ``(0.0, 50.0, 100.0)`` milliseconds; each finite and >= 0."""
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ScenarioError(f"--delays: expected milliseconds separated by commas, got {text!r}") from None
+    if not values or any(not math.isfinite(v) or v < 0 for v in values):
+        raise ScenarioError(f"--delays: expected milliseconds >= 0 separated by commas, got {text!r}")
+    return values
+
+
+def parse_edge(text: str, scenario: Scenario) -> tuple[str, str]:
+    """``"m->s1"`` -> ``("m", "s1")``, an edge of the scenario's graph."""
+    src, sep, dst = text.partition("->")
+    edges = graph_edges(scenario)
+    if not sep or (src.strip(), dst.strip()) not in edges:
+        shown = ", ".join(f"{a}->{b}" for a, b in edges)
+        raise ScenarioError(f"--edge: {text!r} is not an edge of the graph (edges: {shown})")
+    return src.strip(), dst.strip()
+
+
+def graph_edges(scenario: Scenario) -> list[tuple[str, str]]:
+    """Every communication edge ``src -> dst`` (a_ij = 1: i receives from j), in fleet order."""
+    return [(src, dst) for dst in scenario.ids for src in scenario.in_neighbours(dst)]
+
+
+def swept(base: Scenario, spec: SweepSpec, delay_ms: float) -> Scenario:
+    """``base`` with ``delay_ms`` (and the spec's jitter and loss) on every swept edge."""
+    out = base
+    for src, dst in spec.edges:
+        out = out.with_link(LinkSpec(src, dst, delay=delay_ms / 1e3, jitter=spec.jitter_ms / 1e3, loss=spec.loss))
+    return out
+
+
+def links_toml(spec: SweepSpec, delay_ms: float) -> str:
+    """The ``[[links]]`` tables of one point, for a deployment's scenario file."""
+    blocks = [
+        f'\n[[links]]\nfrom = "{src}"\nto = "{dst}"\ndelay = {delay_ms / 1e3!r}\n'
+        f"jitter = {spec.jitter_ms / 1e3!r}\nloss = {spec.loss!r}\n"
+        for src, dst in spec.edges
+    ]
+    return "".join(blocks)
+
+
+def tracking_rmse(scenario: Scenario, trace: Trace) -> dict[str, float | None]:
+    """Per robot: RMS distance (m) of its body from its place on the path, after the warm-up."""
+    out: dict[str, float | None] = {}
+    warmup = scenario.diagnoser.warmup
+    for p in robot_params(scenario):
+        rt = trace.robots.get(p.id)
+        if rt is None or not rt.truth:
+            out[p.id] = None
+            continue
+        t, x = rt.t(), rt.x()
+        keep = t >= warmup
+        if not keep.any():
+            out[p.id] = None
+            continue
+        offset = np.array(p.offset, dtype=float)
+        nominal = np.array([p.path.nominal_state(float(ti), offset)[:2] for ti in t[keep]])
+        out[p.id] = round(float(np.sqrt(np.mean(np.sum((x[keep, :2] - nominal) ** 2, axis=1)))), 6)
+    return out
+
+
+def rows_of(
+    scenario: Scenario,
+    delay_ms: float,
+    seed: int,
+    summary: dict[str, Any],
+    tracking: dict[str, float | None],
+    backend: str,
+    swept_edges: Iterable[tuple[str, str]],
+) -> list[dict[str, Any]]:
+    """One row per robot of one finished point."""
+    truth = sorted({f["robot"] for f in summary.get("faults", [])})
+    isolated = list(summary.get("isolated", []))
+    edges = list(swept_edges)
+    rows = []
+    for r in scenario.ids:
+        latency = None
+        stats = [summary.get("latency_ms", {}).get(f"{src}->{dst}", {}) for src, dst in edges if dst == r]
+        p50s = [st["p50"] for st in stats if st.get("n")]
+        if p50s:
+            latency = round(max(p50s), 4)
+        rows.append(
+            {
+                "delay_ms": delay_ms,
+                "seed": seed,
+                "robot": r,
+                "detection_delay_s": summary.get("detection_delay_s", {}).get(r),
+                "isolated": isolated,
+                "correct": isolated == truth,
+                "false_alarms": sum(1 for a in summary.get("false_alarms", []) if a.get("robot") == r),
+                "measured_latency_ms": latency,
+                "tracking_rmse_m": tracking.get(r),
+                "backend": backend,
+            }
+        )
+    return rows
+
+
+# --------------------------------------------------------------------------- backends
+
+
+def _sim_point(args: tuple[Scenario, Path, float, int, str, tuple[tuple[str, str], ...]]) -> dict[str, Any]:
+    from fdi.agents.sim import simulate
+    from fdi.diagnoser.pipeline import diagnose
+    from fdi.diagnoser.thresholds import load
+
+    scenario, thresholds, delay_ms, seed, backend, edges = args
+    sc = scenario.with_seed(seed)
+    trace = simulate(sc)
+    _, summary = diagnose(sc, trace.residuals_in_order(), load(thresholds, robots=sc.ids))
+    return {
+        "delay_ms": delay_ms,
+        "seed": seed,
+        "rows": rows_of(sc, delay_ms, seed, summary, tracking_rmse(sc, trace), backend, edges),
+    }
+
+
+def _deploy_point(spec: SweepSpec, scenario: Scenario, delay_ms: float, seed: int, thresholds: Path) -> dict[str, Any]:
+    from fdi.recorder.reader import read_recording
+
+    points = spec.out / "scenarios"
+    points.mkdir(parents=True, exist_ok=True)
+    toml = points / f"delay-{delay_ms:g}ms.toml"
+    toml.write_text(spec.scenario_path.read_text() + links_toml(spec, delay_ms))
+    argv = [sys.executable, "-m", "fdi.cli", "up", str(toml), "--seed", str(seed), "--thresholds", str(thresholds),
+            "--json", "--no-plots", "--speed", f"{spec.speed:g}", "--runs-dir", str(spec.out / "runs")]  # fmt: skip
+    limit = scenario.duration / spec.speed + 180
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.run(argv, stdout=subprocess.PIPE, stderr=err, text=True, timeout=limit)
+        if not proc.stdout.strip():
+            err.seek(0)
+            tail = err.read()[-2000:]
+            raise RuntimeError(f"fdi up (delay {delay_ms:g} ms, seed {seed}) exited {proc.returncode}:\n{tail}")
+    summary = json.loads(proc.stdout.splitlines()[-1])
+    sc = scenario.with_seed(seed)
+    tracking = tracking_rmse(sc, read_recording(Path(summary["run_dir"]) / "recording.mcap").trace)
+    rows = rows_of(sc, delay_ms, seed, summary, tracking, "deploy", spec.edges)
+    return {"delay_ms": delay_ms, "seed": seed, "rows": rows, "run_dir": summary["run_dir"],
+            "complete": summary.get("complete")}  # fmt: skip
+
+
+# --------------------------------------------------------------------------- the sweep
+
+
+def _finished(points_file: Path) -> dict[tuple[float, int], dict[str, Any]]:
+    done: dict[tuple[float, int], dict[str, Any]] = {}
+    if points_file.exists():
+        for line in points_file.read_text().splitlines():
+            try:
+                point = json.loads(line)
+                done[(float(point["delay_ms"]), int(point["seed"]))] = point
+            except (ValueError, KeyError, TypeError):
+                log.warning("%s: a line that is no finished point (cut by an interrupt?) ignored", points_file)
+    return done
+
+
+def thresholds_for(scenario: Scenario, delay_ms: float, out: Path) -> Path:
+    """Thresholds calibrated under the point's delay, once per delay (kept in ``OUT/thresholds``)."""
+    from fdi.diagnoser.calibration import calibrate_scenario
+
+    folder = out / "thresholds"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"delay-{delay_ms:g}ms.json"
+    if not path.exists():
+        calibrate_scenario(scenario, fork=True).save(path)
+    return path
+
+
+def run_sweep(
+    spec: SweepSpec,
+    base: Scenario,
+    resume: bool = False,
+    on_point: Callable[[dict[str, Any], int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every (delay, seed) point not finished yet; return every row, in (delay, seed, robot) order.
+
+    ``on_point(point, done, total)`` is called after each point (progress).
+    """
+    if spec.backend not in BACKENDS:
+        raise ScenarioError(f"--backend: expected one of {', '.join(BACKENDS)}, got {spec.backend!r}")
+    spec.out.mkdir(parents=True, exist_ok=True)
+    points_file = spec.out / "points.jsonl"
+    done = _finished(points_file)
+    if done and not resume:
+        raise ScenarioError(
+            f"{spec.out}: holds a sweep already ({len(done)} points); "
+            "--resume goes on with it, -o chooses another folder"
+        )
+    todo = [(d, s) for d in spec.delays_ms for s in spec.seeds if (d, s) not in done]
+    total = len(spec.delays_ms) * len(spec.seeds)
+    count = total - len(todo)
+    if count:
+        log.info("resuming: %d of %d points are done already", count, total)
+    with points_file.open("a") as sink:
+        for point in _run_points(spec, base, todo):
+            sink.write(json.dumps(point) + "\n")
+            sink.flush()
+            done[(point["delay_ms"], point["seed"])] = point
+            count += 1
+            if on_point is not None:
+                on_point(point, count, total)
+    rows = [row for d in spec.delays_ms for s in spec.seeds if (d, s) in done for row in done[(d, s)]["rows"]]
+    write_tables(rows, spec.out)
+    return rows
+
+
+def _run_points(spec: SweepSpec, base: Scenario, todo: list[tuple[float, int]]) -> Iterator[dict[str, Any]]:
+    by_delay: dict[float, list[int]] = {}
+    for d, s in todo:
+        by_delay.setdefault(d, []).append(s)
+    for d, seeds in by_delay.items():
+        scenario = swept(base, spec, d)
+        thresholds = thresholds_for(scenario, d, spec.out)
+        if spec.backend == "deploy":
+            for s in seeds:
+                yield _deploy_point(spec, scenario, d, s, thresholds)
+            continue
+        jobs = [(scenario, thresholds, d, s, "sim", spec.edges) for s in seeds]
+        if spec.workers <= 1 or len(jobs) == 1:
+            yield from map(_sim_point, jobs)
+            continue
+        with ProcessPoolExecutor(max_workers=spec.workers, mp_context=get_context("fork")) as pool:
+            yield from pool.map(_sim_point, jobs)
+
+
+# --------------------------------------------------------------------------- tables and figure
+
+
+def write_tables(rows: list[dict[str, Any]], out: Path) -> None:
+    """``rows.json`` (``{"rows": [...]}``) and ``rows.csv`` (``isolated`` joined with ``+``)."""
+    (out / "rows.json").write_text(json.dumps({"rows": rows}, indent=1) + "\n")
+    with (out / "rows.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=ROW_FIELDS)
+        w.writeheader()
+        for row in rows:
+            w.writerow({**row, "isolated": "+".join(row["isolated"])})
+
+
+def _median(values: Iterable[float | None]) -> float | None:
+    got = [v for v in values if v is not None]
+    return statistics.median(got) if got else None
+
+
+def table(rows: list[dict[str, Any]], robots: tuple[str, ...]) -> str:
+    """The sweep as text: one line per delay, medians over the seeds."""
+    delays = sorted({r["delay_ms"] for r in rows})
+    head = f"{'delay ms':>9}" + "".join(f"{'detect ' + r + ' s':>12}" for r in robots)
+    head += f"{'isolated':>10}{'false al.':>10}{'track rms m':>12}{'latency ms':>11}"
+    lines = [head]
+    for d in delays:
+        at = [r for r in rows if r["delay_ms"] == d]
+        cells = []
+        for robot in robots:
+            v = _median(r["detection_delay_s"] for r in at if r["robot"] == robot)
+            cells.append(f"{v:>12.3f}" if v is not None else f"{'-':>12}")
+        seeds = sorted({r["seed"] for r in at})
+        correct = sum(next(r["correct"] for r in at if r["seed"] == s) for s in seeds)
+        fa = sum(r["false_alarms"] for r in at)
+        track = _median(r["tracking_rmse_m"] for r in at)
+        lat = _median(r["measured_latency_ms"] for r in at)
+        line = f"{d:>9g}" + "".join(cells) + f"{f'{correct}/{len(seeds)}':>10}{fa:>10}"
+        line += f"{track:>12.4f}" if track is not None else f"{'-':>12}"
+        line += f"{lat:>11.1f}" if lat is not None else f"{'-':>11}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def plot_sweep(rows: list[dict[str, Any]], robots: tuple[str, ...], out: Path) -> Path:
+    """``sweep.png``: detection delay, isolation, false alarms, tracking and measured latency against delay."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    delays = sorted({r["delay_ms"] for r in rows})
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
+    ax = axes[0][0]
+    for robot in robots:
+        med, lo, hi = [], [], []
+        for d in delays:
+            vals = [r["detection_delay_s"] for r in rows if r["delay_ms"] == d and r["robot"] == robot]
+            got = [v for v in vals if v is not None]
+            med.append(statistics.median(got) if got else np.nan)
+            lo.append(min(got) if got else np.nan)
+            hi.append(max(got) if got else np.nan)
+        ax.errorbar(delays, med, yerr=[np.subtract(med, lo), np.subtract(hi, med)], marker="o", capsize=3, label=robot)
+    ax.set(title="detection delay (median, min-max over seeds)", xlabel="link delay (ms)", ylabel="s")
+    ax.legend()
+    ax = axes[0][1]
+    frac = []
+    for d in delays:
+        seeds = {r["seed"]: r["correct"] for r in rows if r["delay_ms"] == d}
+        frac.append(sum(seeds.values()) / len(seeds))
+    ax.plot(delays, frac, marker="o")
+    ax.set(
+        title="isolated at the faulty robot", xlabel="link delay (ms)", ylabel="fraction of seeds", ylim=(-0.05, 1.05)
+    )
+    ax = axes[0][2]
+    for robot in robots:
+        ax.plot(delays, [sum(r["false_alarms"] for r in rows if r["delay_ms"] == d and r["robot"] == robot)
+                         for d in delays], marker="o", label=robot)  # fmt: skip
+    ax.set(title="false alarms (sum over seeds)", xlabel="link delay (ms)", ylabel="count")
+    ax.legend()
+    ax = axes[1][0]
+    for robot in robots:
+        ax.plot(delays, [_median(r["tracking_rmse_m"] for r in rows if r["delay_ms"] == d and r["robot"] == robot)
+                         or np.nan for d in delays], marker="o", label=robot)  # fmt: skip
+    ax.set(title="tracking error after warm-up, faults included (RMS, median)", xlabel="link delay (ms)", ylabel="m")
+    ax.legend()
+    ax = axes[1][1]
+    lat = [(r["delay_ms"], r["measured_latency_ms"]) for r in rows if r["measured_latency_ms"] is not None]
+    if lat:
+        ax.plot(*zip(*lat, strict=True), "o", alpha=0.6, label="measured p50 per run")
+        ax.plot(delays, delays, "k--", lw=1, label="configured delay")
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, "sim backend: no measured latency", ha="center", va="center", transform=ax.transAxes)
+    ax.set(title="swept edge latency", xlabel="link delay (ms)", ylabel="ms")
+    axes[1][2].axis("off")
+    backend = rows[0]["backend"] if rows else "?"
+    fig.suptitle(f"fdi sweep ({backend} backend, {len({r['seed'] for r in rows})} seeds per delay)")
+    fig.tight_layout()
+    path = out / "sweep.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

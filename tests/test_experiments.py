@@ -1,0 +1,99 @@
+"""Experiments at a tiny size: the sweep on the simulator and on real processes, and its resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fdi.base.loader import load
+from fdi.errors import ScenarioError
+from fdi.experiments.sweep import ROW_FIELDS, SweepSpec, run_sweep
+
+from .conftest import PAPER, ROOT
+
+
+def short_paper(tmp_path: Path) -> Path:
+    """The paper scenario in 16 s, its fault on m at t = 9 s."""
+    path = tmp_path / "short.toml"
+    path.write_text(
+        PAPER.read_text().replace("duration = 30.0", "duration = 16.0").replace("start = 15.0", "start = 9.0")
+    )
+    return path
+
+
+def median_delay(rows: list[dict[str, Any]], delay: float, robot: str) -> float:
+    vals = [r["detection_delay_s"] for r in rows if r["delay_ms"] == delay and r["robot"] == robot]
+    assert all(v is not None for v in vals), (delay, robot, vals)
+    return statistics.median(vals)
+
+
+def test_sim_sweep_detection_delay_grows_with_the_link_delay(tmp_path: Path) -> None:
+    scenario = short_paper(tmp_path)
+    out = tmp_path / "sweep"
+    proc = subprocess.run(
+        [sys.executable, "-m", "fdi.cli", "sweep", str(scenario), "--backend", "sim", "--delays", "0,200",
+         "--seeds", "2", "-o", str(out), "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads(proc.stdout)["rows"]
+    assert len(rows) == 2 * 2 * 3 and {tuple(sorted(r)) for r in rows} == {tuple(sorted(ROW_FIELDS))}
+    assert "[2/4 points]" in proc.stderr  # progress, one line per point off a terminal
+    # The fault on m reaches s1 and s2 later when m -> s1 is slower; m itself does not wait.
+    for robot in ("s1", "s2"):
+        assert median_delay(rows, 200, robot) > median_delay(rows, 0, robot) + 0.1
+    assert median_delay(rows, 200, "m") == median_delay(rows, 0, "m")
+    assert all(r["correct"] and r["isolated"] == ["m"] for r in rows if r["delay_ms"] == 0)
+    assert all(r["measured_latency_ms"] is None for r in rows)  # the simulator measures no latency
+    assert all(0.0 < r["tracking_rmse_m"] < 1.0 for r in rows)
+    with (out / "rows.csv").open() as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 12 and table[0]["isolated"] in ("m", "")
+    assert (out / "sweep.png").stat().st_size > 10_000
+
+
+def test_an_interrupted_sweep_resumes_without_redoing_finished_points(tmp_path: Path) -> None:
+    path = short_paper(tmp_path)
+    base = load(path)
+    out = tmp_path / "sweep"
+
+    def spec(delays: tuple[float, ...]) -> SweepSpec:
+        return SweepSpec(path, delays, (1, 2), (("m", "s1"),), out, backend="sim", workers=1)
+
+    first = run_sweep(spec((0.0,)), base)
+    assert len(first) == 6
+    with pytest.raises(ScenarioError, match=r"holds a sweep already \(2 points\); --resume"):
+        run_sweep(spec((0.0, 100.0)), base)
+    ran: list[tuple[float, int]] = []
+    rows = run_sweep(
+        spec((0.0, 100.0)), base, resume=True, on_point=lambda p, done, total: ran.append((p["delay_ms"], p["seed"]))
+    )
+    assert ran == [(100.0, 1), (100.0, 2)]  # only the points not finished before
+    assert len(rows) == 12 and rows[:6] == first
+    # A point cut in the middle of its line (an interrupt while writing) is simply run again.
+    with (out / "points.jsonl").open("a") as f:
+        f.write('{"delay_ms": 200.0, "se')
+    ran.clear()
+    run_sweep(spec((0.0, 100.0, 200.0)), base, resume=True, on_point=lambda p, done, total: ran.append(p["seed"]))
+    assert ran == [1, 2]
+
+
+@pytest.mark.multiprocess
+def test_deploy_sweep_measures_the_delay_on_real_processes(tmp_path: Path) -> None:
+    path = short_paper(tmp_path)
+    base = load(path)
+    spec = SweepSpec(path, (0.0, 150.0), (1,), (("m", "s1"),), tmp_path / "sweep", backend="deploy", speed=2.0)
+    rows = run_sweep(spec, base)
+    s1 = {r["delay_ms"]: r for r in rows if r["robot"] == "s1"}
+    # What s1 measured on m -> s1: the transport (about a millisecond) plus the emulated 150 ms.
+    assert s1[0.0]["measured_latency_ms"] < 20 and 145 <= s1[150.0]["measured_latency_ms"] < 250
+    assert s1[150.0]["detection_delay_s"] > s1[0.0]["detection_delay_s"]
+    assert all(r["backend"] == "deploy" and r["isolated"] == ["m"] for r in rows)
+    assert [r["measured_latency_ms"] for r in rows if r["robot"] == "m"] == [None, None]  # nothing is swept into m
