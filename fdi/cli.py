@@ -203,6 +203,53 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_mc(args: argparse.Namespace) -> int:
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.mc import calibrate_batch, check_supported, run_batch
+    from fdi.experiments.progress import Progress
+
+    scenario = _scenario(args)
+    check_supported(scenario)
+    if args.runs < 1:
+        raise ScenarioError(f"--runs: expected a count >= 1, got {args.runs}")
+    if args.thresholds:
+        thresholds = _thresholds(scenario, args.thresholds)
+    else:
+        seeds = calibration_seeds(scenario)
+        sys.stderr.write(f"fdi mc: calibrating on {len(seeds)} fault-free batch runs (seeds {seeds[0]}-{seeds[-1]})\n")
+        thresholds = calibrate_batch(scenario, seeds)
+    with Progress(args.runs, "runs") as bar:
+        result = run_batch(
+            scenario,
+            thresholds,
+            args.runs,
+            first_seed=args.first_seed,
+            on_chunk=lambda done, total: bar.advance(done, f"{done} of {total} runs simulated and judged"),
+        )
+    out = result.as_dict() | {
+        "scenario": scenario.name,
+        "detector": scenario.diagnoser.detector,
+        "faults": [f.as_dict() for f in scenario.faults],
+        "first_seed": args.first_seed,
+    }
+    if args.json:
+        _out(json.dumps(out))
+        return EXIT_OK
+    last = args.first_seed + args.runs - 1
+    _out(f"{out['runs']} runs of {scenario.name} ({scenario.duration:g} s, {len(scenario.ids)} robots), "
+         f"seeds {args.first_seed}-{last}: {out['robot_hours']:.2f} robot-hours judged")  # fmt: skip
+    _out(f"false alarms: {out['false_alarms']} ({out['false_alarms_per_robot_hour']:g} per robot-hour)")
+    if scenario.faults:
+        _out(f"isolated at the faulty robot: {out['isolated_fraction']:.1%} of runs (first episode)")
+        delays = ", ".join(
+            f"{r} {d:.2f} s" if d is not None else f"{r} -" for r, d in out["detection_delay_s_median"].items()
+        )
+        _out(f"detection delay (median): {delays}; missed: {out['missed']}")
+    _out(f"speed: {out['robot_steps_per_s']:,} robot-steps/s, {out['speedup']}x the scalar simulator "
+         f"({out['scalar_robot_steps_per_s']:,}/s, measured now); {out['wall_s']:.1f} s")  # fmt: skip
+    return EXIT_OK
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from fdi.diagnoser.calibration import calibrate_scenario
 
@@ -409,9 +456,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def scenario_opts(sp: argparse.ArgumentParser) -> None:
+    def scenario_opts(sp: argparse.ArgumentParser, seed: bool = True) -> None:
         sp.add_argument("scenario", help="scenario TOML file (see docs/scenario.md)")
-        sp.add_argument("--seed", type=int, help="override the scenario's seed")
+        if seed:
+            sp.add_argument("--seed", type=int, help="override the scenario's seed")
         g = sp.add_mutually_exclusive_group()
         g.add_argument("--fault-on", metavar="ROBOT", help="move the scenario's faults to ROBOT")
         g.add_argument("--no-faults", action="store_true", help="remove every fault")
@@ -487,6 +535,22 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--resume", action="store_true", help="go on with the finished points in the output folder")
     sp.add_argument("--json", action="store_true", help='print {"rows": [...]}, one row per (delay, seed, robot)')
     sp.set_defaults(func=cmd_sweep)
+
+    sp = sub.add_parser(
+        "mc",
+        help="Monte-Carlo: many runs at once, vectorised over runs; false alarms per robot-hour, isolation",
+        description="Simulate RUNS runs of the scenario at once (numpy over the runs; each run follows the "
+        "scalar simulator with its seed), judge them with the default detector, and report false alarms per "
+        "robot-hour, isolation and detection delays, and the speed against the scalar simulator measured in "
+        "the same run. Thresholds: calibrated on batch runs (the scalar calibration's seeds) unless given.",
+        epilog="example: fdi mc scenarios/paper.toml --no-faults --runs 1200   (10 robot-hours and more)",
+    )
+    scenario_opts(sp, seed=False)
+    sp.add_argument("--runs", type=int, default=400, help="runs to simulate (default 400)")
+    sp.add_argument("--first-seed", type=int, default=10_000, help="seed of the first run (default 10000)")
+    sp.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate on batch runs)")
+    sp.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    sp.set_defaults(func=cmd_mc)
 
     sp = sub.add_parser(
         "calibrate",

@@ -97,3 +97,84 @@ def test_deploy_sweep_measures_the_delay_on_real_processes(tmp_path: Path) -> No
     assert s1[150.0]["detection_delay_s"] > s1[0.0]["detection_delay_s"]
     assert all(r["backend"] == "deploy" and r["isolated"] == ["m"] for r in rows)
     assert [r["measured_latency_ms"] for r in rows if r["robot"] == "m"] == [None, None]  # nothing is swept into m
+
+
+# --------------------------------------------------------------------------- the Monte-Carlo batch
+
+
+def scenario_text(coupling: str = "sensed") -> str:
+    return PAPER.read_text().replace('coupling = "sensed"', f'coupling = "{coupling}"')
+
+
+@pytest.mark.parametrize("coupling", ["sensed", "communicated"])
+def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coupling: str) -> None:
+    import numpy as np
+
+    from fdi.agents.sim import simulate
+    from fdi.experiments.mc import Batch
+
+    path = tmp_path / "paper.toml"
+    path.write_text(scenario_text(coupling))
+    scenario = load(path)
+    seeds = [1, 2, 7]
+    batch = Batch(scenario, seeds, trajectories=True)
+    for _ in range(scenario.steps):
+        batch.step()
+    assert batch.trajectories is not None
+    traj = np.stack(batch.trajectories)  # (steps, runs, robots, 4)
+    for i, seed in enumerate(seeds):
+        trace = simulate(scenario.with_seed(seed))
+        for j, robot in enumerate(scenario.ids):
+            assert np.abs(trace.robots[robot].x() - traj[:, i, j]).max() < 1e-9, (seed, robot)
+    assert np.abs(traj[:, 0] - traj[:, 1]).max() > 1e-3  # different seeds, different runs
+
+
+def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any) -> None:
+    from fdi.agents.sim import simulate
+    from fdi.diagnoser.calibration import calibrate_scenario, calibration_seeds
+    from fdi.diagnoser.pipeline import diagnose
+    from fdi.experiments.mc import calibrate_batch, run_batch
+
+    thresholds = calibrate_scenario(paper, fork=True)
+    batch_thresholds = calibrate_batch(paper, calibration_seeds(paper))
+    for r in paper.ids:
+        for c, band in thresholds.bands[r].items():
+            other = batch_thresholds.band(r, c)
+            assert abs(other.mean - band.mean) <= 1e-9 * band.std and abs(other.std / band.std - 1) < 1e-9
+    for scenario in (paper, paper.with_faults_on("s1")):
+        result = run_batch(scenario, thresholds, 6, first_seed=500, chunk=4)  # two chunks
+        alarms = isolated = false = 0
+        for seed in range(500, 506):
+            run = scenario.with_seed(seed)
+            _, summary = diagnose(run, simulate(run).residuals_in_order(), thresholds)
+            alarms += len(summary["alarms"])
+            false += len(summary["false_alarms"])
+            isolated += summary["isolated"] == [scenario.faults[0].robot]
+        assert result.alarm_onsets == alarms > 0
+        assert result.false_alarms == false
+        assert result.isolated == isolated
+
+
+def test_fdi_mc_reports_false_alarms_per_robot_hour() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "24", "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    assert out["runs"] == 24 and out["robot_hours"] == pytest.approx(24 * 3 * 25 / 3600, abs=1e-3)
+    assert out["false_alarms_per_robot_hour"] == pytest.approx(out["false_alarms"] / out["robot_hours"], rel=1e-3)
+    assert out["isolated_fraction"] is None  # no faults
+    assert out["robot_steps_per_s"] > out["scalar_robot_steps_per_s"] > 0
+
+
+def test_what_the_batch_does_not_model_is_refused_by_name(tmp_path: Path) -> None:
+    from fdi.experiments.mc import check_supported
+
+    path = tmp_path / "delayed.toml"
+    path.write_text(PAPER.read_text() + '\n[[links]]\nfrom = "m"\nto = "s1"\ndelay = 0.1\n')
+    with pytest.raises(ScenarioError, match=r"link impairments \(\[\[links\]\]\) are not batched"):
+        check_supported(load(path))
+    path.write_text(PAPER.read_text().replace('kind = "offset"', 'kind = "drift"'))
+    with pytest.raises(ScenarioError, match=r"fault drift on m\.x is not batched"):
+        check_supported(load(path))
