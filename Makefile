@@ -32,7 +32,7 @@ soak: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/false_alarms.py
-	$(BIN)/python benchmarks/delay_sweep.py
+	$(BIN)/fdi sweep scenarios/paper.toml --backend sim -o runs/bench-sweep --resume
 	$(BIN)/python benchmarks/signatures.py
 	$(BIN)/python benchmarks/fault_size.py
 	$(BIN)/python benchmarks/transport_latency.py
