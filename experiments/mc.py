@@ -10,16 +10,15 @@ order, every run is advanced at once: sensor, EKF (predict, closed-form 2x2
 update in Joseph form), reference (path or consensus over the in-neighbours'
 step ``k - 1``), controller, residuals and plant.
 
-The default detector (CUSUM of the reference residuals, windowed chi-square of
-the NIS) runs over the batch online, on the same bands as the scalar diagnoser,
-and counts channel alarm onsets after the warm-up, as the diagnoser's ``alarm``
-events. Nothing per step is kept, so a batch of thousands of runs fits in memory.
+The scenario's detector (``cusum``, ``persistence`` or ``paper``) runs over the
+batch online, on the same bands as the scalar diagnoser, and counts channel
+alarm onsets after the warm-up, as the diagnoser's ``alarm`` events. Nothing
+per step is kept, so a batch of thousands of runs fits in memory.
 
 Limits (refused with a message, use ``fdi sim`` for them): link impairments,
-relative sensing noise, and faults other than sensor offsets; detectors other
-than ``cusum``. Isolation is the first episode's verdict: the signature of the
-channels that fired within ``decision_window`` of the first alarm, matched
-against the table.
+relative sensing noise, and faults other than sensor offsets. Isolation is the
+first episode's verdict: the signature of the channels that fired within
+``decision_window`` of the first alarm, matched against the table.
 """
 
 from __future__ import annotations
@@ -33,15 +32,15 @@ import numpy as np
 
 from fdi.agents.params import RobotParams, robot_params
 from fdi.agents.robot import NOISE_BLOCK, robot_seed
-from fdi.base.scenario import Scenario
+from fdi.base.scenario import DiagnoserSettings, Scenario
 from fdi.diagnoser import chi2
-from fdi.diagnoser.channels import CHANNELS, NIS, REFERENCE
+from fdi.diagnoser.channels import CHANNELS, INNOVATION, NIS, REFERENCE
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import AFTERMATH_S
 from fdi.diagnoser.thresholds import Band, Thresholds
 from fdi.errors import ScenarioError
 
-__all__ = ["Batch", "BatchResult", "calibrate_batch", "check_supported", "run_batch", "scalar_speed"]
+__all__ = ["Batch", "BatchResult", "calibrate_batch", "check_supported", "run_batch", "run_variants", "scalar_speed"]
 
 Array = np.ndarray
 
@@ -52,8 +51,6 @@ def check_supported(scenario: Scenario) -> None:
         raise ScenarioError("fdi mc: link impairments ([[links]]) are not batched; use fdi sim or fdi sweep")
     if scenario.noise.relative > 0.0:
         raise ScenarioError("fdi mc: [noise] relative > 0 is not batched; use fdi sim")
-    if scenario.diagnoser.detector != "cusum":
-        raise ScenarioError(f"fdi mc: detector {scenario.diagnoser.detector!r} is not batched (only cusum)")
     for f in scenario.faults:
         if f.kind != "offset" or f.target not in ("x", "y"):
             raise ScenarioError(
@@ -257,36 +254,56 @@ class BatchResult:
 
 
 class _Detector:
-    """The default detector (``cusum``) of every robot over the batch, fed step by step."""
+    """The scenario's detector for every robot over the batch, fed step by step (``fdi.diagnoser.detectors``).
 
-    def __init__(self, scenario: Scenario, thresholds: Thresholds, n: int) -> None:
-        s = scenario.diagnoser
+    ``cusum``: the CUSUM of each reference channel and the windowed chi-square of the
+    NIS (channels ``ref_x, ref_y, ref_theta, ref_v, nis``). ``paper`` and
+    ``persistence``: the band rule on the reference and innovation channels
+    (``ref_*, innov_x, innov_y``), in alarm after 1 or ``persistence`` samples beyond it.
+    Every measurement is present in the batch, so the dropout channel never fires.
+    """
+
+    def __init__(self, scenario: Scenario, settings: DiagnoserSettings, thresholds: Thresholds, n: int) -> None:
+        s = settings
         self.settings = s
+        self.kind = s.detector
         ids = scenario.ids
-        self.mean = np.array([[thresholds.band(r, c).mean for c in REFERENCE] for r in ids])  # (R, 4)
-        self.std = np.array([[thresholds.band(r, c).std for c in REFERENCE] for r in ids])
-        self.g = np.zeros((n, len(ids), len(REFERENCE)))
-        self.alarm = np.zeros((n, len(ids), len(REFERENCE) + 1), dtype=bool)  # the 4 reference channels, then NIS
+        self.channels = (*REFERENCE, NIS) if self.kind == "cusum" else (*REFERENCE, *INNOVATION)
+        judged = REFERENCE if self.kind == "cusum" else (*REFERENCE, *INNOVATION)
+        self.mean = np.array([[thresholds.band(r, c).mean for c in judged] for r in ids])  # (R, C)
+        self.std = np.array([[thresholds.band(r, c).std for c in judged] for r in ids])
+        self.g = np.zeros((n, len(ids), len(judged)))
+        self.runs = np.zeros((n, len(ids), len(judged)), dtype=np.int64)
+        self.alarm = np.zeros((n, len(ids), len(self.channels)), dtype=bool)
         self.window = np.zeros((n, len(ids), s.nis_window))
         self.filled = 0
         self.limit = chi2.quantile(1.0 - s.nis_alpha, 2 * s.nis_window)
-        self.channels = (*REFERENCE, NIS)
+        self.need = 1 if self.kind == "paper" else s.persistence
 
-    def update(self, ref: Array, nis: Array) -> Array:
-        """``ref`` (N, R, 4), ``nis`` (N, R); return the alarm onsets (N, R, 5) of this step."""
+    def update(self, ref: Array, innov: Array, nis: Array) -> Array:
+        """``ref`` (N, R, 4), ``innov`` (N, R, 2), ``nis`` (N, R); return this step's alarm onsets (N, R, C)."""
         s = self.settings
-        z = np.abs(ref - self.mean) / self.std
-        g = np.clip(self.g + z - s.cusum_nu, 0.0, 2.0 * s.cusum_h)
-        self.g = g
-        ref_alarm = (g >= s.cusum_h) | (self.alarm[:, :, :4] & (g > 0.0))
-        self.window[:, :, self.filled % s.nis_window] = nis
-        self.filled += 1
-        full = self.filled >= s.nis_window
-        nis_alarm = (self.window.sum(axis=2) > self.limit) & full
-        now = np.concatenate([ref_alarm, nis_alarm[:, :, None]], axis=2)
+        if self.kind == "cusum":
+            z = np.abs(ref - self.mean) / self.std
+            g = np.clip(self.g + z - s.cusum_nu, 0.0, 2.0 * s.cusum_h)
+            self.g = g
+            ref_alarm = (g >= s.cusum_h) | (self.alarm[:, :, :4] & (g > 0.0))
+            self.window[:, :, self.filled % s.nis_window] = nis
+            self.filled += 1
+            nis_alarm = (self.window.sum(axis=2) > self.limit) & (self.filled >= s.nis_window)
+            now = np.concatenate([ref_alarm, nis_alarm[:, :, None]], axis=2)
+        else:
+            v = np.concatenate([ref, innov], axis=2)
+            beyond = np.abs(v - self.mean) > s.sigma * self.std
+            self.runs = np.where(beyond, self.runs + 1, 0)
+            now = self.runs >= self.need
         onsets = now & ~self.alarm
         self.alarm = now
         return onsets
+
+    def family(self, channel: int) -> int:
+        """0 for a reference channel of :attr:`channels`, 1 for an innovation (or NIS) one."""
+        return 0 if channel < len(REFERENCE) else 1
 
 
 def scalar_speed(scenario: Scenario) -> float:
@@ -306,11 +323,25 @@ def run_batch(
     chunk: int | None = None,
     on_chunk: Any = None,
 ) -> BatchResult:
-    """Simulate and judge ``runs`` runs (seeds ``first_seed`` ...), ``chunk`` at a time.
+    """Simulate and judge ``runs`` runs (seeds ``first_seed`` ...) with the scenario's detector."""
+    return run_variants(scenario, thresholds, runs, [scenario.diagnoser], first_seed, chunk, on_chunk)[0]
 
-    The default chunk keeps about 2,400 robot-runs in memory at once (800 runs of
-    3 robots: their noise blocks take 115 MB); measured on the paper scenario, 800
-    runs at a time step 1.5 times faster than 200.
+
+def run_variants(
+    scenario: Scenario,
+    thresholds: Thresholds,
+    runs: int,
+    variants: list[DiagnoserSettings],
+    first_seed: int = 10_000,
+    chunk: int | None = None,
+    on_chunk: Any = None,
+) -> list[BatchResult]:
+    """Simulate ``runs`` runs once and judge them with every detector setting of ``variants``.
+
+    Every variant sees the same residual streams. Runs go ``chunk`` at a time: the
+    default keeps about 2,400 robot-runs in memory at once (800 runs of 3 robots:
+    their noise blocks take 115 MB); measured on the paper scenario, 800 runs at a
+    time step 1.5 times faster than 200.
     """
     check_supported(scenario)
     chunk = chunk or max(16, 2400 // len(scenario.ids))
@@ -318,43 +349,51 @@ def run_batch(
     ids = scenario.ids
     reach = [[bool(table.reference[j][i]) for i in range(len(ids))] for j in range(len(ids))]
     faults = scenario.faults
-    window = scenario.diagnoser.decision_window
     warmup = scenario.diagnoser.warmup
     index = {r: j for j, r in enumerate(ids)}
     reached = tuple(r for j, r in enumerate(ids) if any(reach[index[f.robot]][j] for f in faults))
-    result = BatchResult(runs, len(ids), scenario.duration, warmup, 0, 0, bool(faults), {r: [] for r in ids}, 0,
-                         0.0, scalar_speed(scenario), reached)  # fmt: skip
+    scalar = scalar_speed(scenario)
+    results = [
+        BatchResult(runs, len(ids), scenario.duration, warmup, 0, 0, bool(faults), {r: [] for r in ids}, 0, 0.0,
+                    scalar, reached)
+        for _ in variants
+    ]  # fmt: skip
     t0 = time.perf_counter()
     done = 0
     while done < runs:
         seeds = list(range(first_seed + done, first_seed + min(runs, done + chunk)))
         n = len(seeds)
         batch = Batch(scenario, seeds)
-        det = _Detector(scenario, thresholds, n)
-        events: list[list[tuple[float, int, int]]] = [[] for _ in range(n)]  # (t, robot, channel) onsets
+        dets = [_Detector(scenario, settings, thresholds, n) for settings in variants]
+        events: list[list[list[tuple[float, int, int]]]] = [[[] for _ in range(n)] for _ in variants]
         for k in range(scenario.steps):
             out = batch.step()
             t = k * scenario.te
             if t < warmup:
                 continue
             ref = np.stack([out[r][0] for r in ids], axis=1)
+            innov = np.stack([out[r][1] for r in ids], axis=1)
             nis = np.stack([out[r][2] for r in ids], axis=1)
-            onsets = det.update(ref, nis)
-            if onsets.any():
-                for run, robot, channel in zip(*np.nonzero(onsets), strict=True):
-                    events[run].append((t, int(robot), int(channel)))
-        for run_events in events:
-            _judge(result, run_events, faults, ids, reach, table, window)
+            for det, found in zip(dets, events, strict=True):
+                onsets = det.update(ref, innov, nis)
+                if onsets.any():
+                    for run, robot, channel in zip(*np.nonzero(onsets), strict=True):
+                        found[run].append((t, int(robot), det.family(int(channel))))
+        for result, found, settings in zip(results, events, variants, strict=True):
+            for run_events in found:
+                _judge(result, run_events, faults, ids, reach, table, settings.decision_window)
         done += n
         if on_chunk is not None:
             on_chunk(done, runs)
-    result.wall_s = time.perf_counter() - t0
-    return result
+    wall = time.perf_counter() - t0
+    for result in results:
+        result.wall_s = wall
+    return results
 
 
 def _judge(
     result: BatchResult,
-    events: list[tuple[float, int, int]],
+    events: list[tuple[float, int, int]],  # (t, robot, family: 0 reference, 1 innovation)
     faults: tuple[Any, ...],
     ids: tuple[str, ...],
     reach: list[list[bool]],
@@ -385,7 +424,7 @@ def _judge(
     for t, robot, channel in events:
         if t > first + window:
             break
-        if channel < len(REFERENCE):
+        if channel == 0:  # the reference family
             ref_bits[robot] = 1
         else:
             innov_bits[robot] = 1

@@ -250,6 +250,63 @@ def cmd_mc(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from fdi.base.loader import load
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.detectors import compare, format_comparison, plot_comparison
+    from fdi.experiments.mc import calibrate_batch, check_supported
+    from fdi.experiments.progress import Progress
+
+    scenario = load(args.scenario)
+    check_supported(scenario)
+    clean, faulty = (200, 50) if args.quick else (args.runs, args.faulty_runs)
+    if clean < 1 or faulty < 1:
+        raise ScenarioError("--runs and --faulty-runs: expected counts >= 1")
+    thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
+    out = Path(args.output) if args.output else Path(args.runs_dir) / f"compare-{scenario.name}"
+    out.mkdir(parents=True, exist_ok=True)
+    with Progress(2 + 7, "batches") as bar:
+        result = compare(scenario, thresholds, clean, faulty, on_step=lambda done, total, what: bar.advance(done, what))
+    figure = plot_comparison(result, out)
+    if args.json:
+        _out(json.dumps(result))
+    else:
+        _out(format_comparison(result))
+        _out(f"results: {out / 'compare.json'}; figure: {figure}")
+    return EXIT_OK
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from fdi.experiments.campaign import KINDS, TOPOLOGIES, CampaignSpec, format_campaign, run_campaign, save
+    from fdi.experiments.progress import Progress
+
+    topologies = (
+        tuple(args.topologies.split(","))
+        if args.topologies
+        else (("chain", "star") if args.quick else tuple(TOPOLOGIES))
+    )
+    kinds = tuple(args.kinds.split(",")) if args.kinds else tuple(KINDS)
+    for t in topologies:
+        if t not in TOPOLOGIES:
+            raise ScenarioError(f"--topologies: {t!r} is not one of {', '.join(TOPOLOGIES)}")
+    for k in kinds:
+        if k not in KINDS:
+            raise ScenarioError(f"--kinds: {k!r} is not one of {', '.join(KINDS)}")
+    seeds = tuple(range(1, (1 if args.quick else args.seeds) + 1))
+    spec = CampaignSpec(Path(args.base), topologies=topologies, kinds=kinds, seeds=seeds)
+    cases = len(topologies) * len(spec.couplings)
+    with Progress(cases, "cases") as bar:
+        result = run_campaign(spec, on_case=lambda done, total, what: bar.advance(done, what))
+    out = Path(args.output) if args.output else Path(args.runs_dir) / "campaign"
+    path = save(result, out)
+    if args.json:
+        _out(json.dumps(result))
+    else:
+        _out(format_campaign(result))
+        _out(f"results: {path}")
+    return EXIT_OK
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from fdi.diagnoser.calibration import calibrate_scenario
 
@@ -547,10 +604,50 @@ def build_parser() -> argparse.ArgumentParser:
     )
     scenario_opts(sp, seed=False)
     sp.add_argument("--runs", type=int, default=400, help="runs to simulate (default 400)")
+    sp.add_argument("--detector", choices=DETECTORS, help="override [diagnoser] detector")
     sp.add_argument("--first-seed", type=int, default=10_000, help="seed of the first run (default 10000)")
     sp.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate on batch runs)")
     sp.add_argument("--json", action="store_true", help="print the result as one JSON object")
     sp.set_defaults(func=cmd_mc)
+
+    sp = sub.add_parser(
+        "compare",
+        help="compare the detectors on the same Monte-Carlo runs: false alarms, delay, ROC, smallest offset",
+        description="With the Monte-Carlo batch (fdi mc), judge the same runs with the paper's per-sample rule, "
+        "persistence and the default CUSUM: false alarms per robot-hour (fault-free runs), detection delay, "
+        "misses and isolation (the scenario's sensor offset), detection probability within 1 s against the "
+        "offset's size (0.02-0.5 m) and the smallest offset detected in 95 %% of runs, and ROC curves traced by "
+        "each detector's threshold. Writes OUT/compare.json and OUT/compare.png.",
+        epilog="example: fdi compare scenarios/paper.toml --quick   (about a minute)",
+    )
+    sp.add_argument("scenario", help="scenario TOML file with a sensor offset fault")
+    sp.add_argument("--runs", type=int, default=1200, help="fault-free runs (default 1200: 25 robot-hours)")
+    sp.add_argument("--faulty-runs", type=int, default=200, help="runs per faulty case (default 200)")
+    sp.add_argument("--quick", action="store_true", help="200 fault-free and 50 faulty runs per case")
+    sp.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/compare-<scenario>")
+    sp.add_argument("--runs-dir", default="runs")
+    sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    sp.set_defaults(func=cmd_compare)
+
+    sp = sub.add_parser(
+        "campaign",
+        help="fault-injection campaign: measured signature tables and confusion matrices",
+        description="Inject every fault kind (offset, drift, stuck, noise burst, actuator loss and bias, crash) "
+        "into every robot of a chain of 3, a star of 4, a ring of 5 and a tree of 4 (generated from the base "
+        "scenario), under sensed and communicated coupling; simulate and diagnose each. Prints the confusion "
+        "matrix of each topology and coupling and where the measured signature table differs from the "
+        "structural one; writes OUT/campaign.json.",
+        epilog="example: fdi campaign --quick   (chain and star, one seed: a few minutes)",
+    )
+    sp.add_argument("--base", default=str(PAPER), help="the scenario the fleets are generated from")
+    sp.add_argument("--topologies", metavar="T,T", help="a subset of chain,star,ring,tree")
+    sp.add_argument("--kinds", metavar="K,K", help="a subset of the fault kinds")
+    sp.add_argument("--seeds", type=int, default=2, help="seeds per fault (default 2)")
+    sp.add_argument("--quick", action="store_true", help="chain and star only, one seed")
+    sp.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/campaign")
+    sp.add_argument("--runs-dir", default="runs")
+    sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    sp.set_defaults(func=cmd_campaign)
 
     sp = sub.add_parser(
         "calibrate",

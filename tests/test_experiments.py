@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import statistics
 import subprocess
@@ -129,19 +130,25 @@ def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coup
     assert np.abs(traj[:, 0] - traj[:, 1]).max() > 1e-3  # different seeds, different runs
 
 
-def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any) -> None:
-    from fdi.agents.sim import simulate
-    from fdi.diagnoser.calibration import calibrate_scenario, calibration_seeds
-    from fdi.diagnoser.pipeline import diagnose
-    from fdi.experiments.mc import calibrate_batch, run_batch
+def test_batch_calibration_gives_the_scalar_bands(paper: Any, paper_thresholds: Any) -> None:
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.mc import calibrate_batch
 
-    thresholds = calibrate_scenario(paper, fork=True)
     batch_thresholds = calibrate_batch(paper, calibration_seeds(paper))
     for r in paper.ids:
-        for c, band in thresholds.bands[r].items():
+        for c, band in paper_thresholds.bands[r].items():
             other = batch_thresholds.band(r, c)
             assert abs(other.mean - band.mean) <= 1e-9 * band.std and abs(other.std / band.std - 1) < 1e-9
-    for scenario in (paper, paper.with_faults_on("s1")):
+
+
+@pytest.mark.parametrize("detector", ["cusum", "persistence", "paper"])
+def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: Any, detector: str) -> None:
+    from fdi.agents.sim import simulate
+    from fdi.diagnoser.pipeline import diagnose
+    from fdi.experiments.mc import run_batch
+
+    thresholds = paper_thresholds
+    for scenario in (paper.with_detector(detector), paper.with_detector(detector).with_faults_on("s1")):
         result = run_batch(scenario, thresholds, 6, first_seed=500, chunk=4)  # two chunks
         alarms = isolated = false = 0
         for seed in range(500, 506):
@@ -152,7 +159,10 @@ def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any) -> None:
             isolated += summary["isolated"] == [scenario.faults[0].robot]
         assert result.alarm_onsets == alarms > 0
         assert result.false_alarms == false
-        assert result.isolated == isolated
+        if detector == "cusum":
+            # The batch's verdict is the first episode's; the scalar summary lists every episode's. They agree
+            # where no false alarm opens an episode of its own (the noisier rules do, many times a run).
+            assert result.isolated == isolated
 
 
 def test_fdi_mc_reports_false_alarms_per_robot_hour() -> None:
@@ -178,3 +188,54 @@ def test_what_the_batch_does_not_model_is_refused_by_name(tmp_path: Path) -> Non
     path.write_text(PAPER.read_text().replace('kind = "offset"', 'kind = "drift"'))
     with pytest.raises(ScenarioError, match=r"fault drift on m\.x is not batched"):
         check_supported(load(path))
+
+
+def test_compare_ranks_the_detectors_on_the_same_runs(tmp_path: Path) -> None:
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.detectors import DETECTORS, OFFSETS, ROC, compare
+    from fdi.experiments.mc import calibrate_batch
+
+    path = tmp_path / "short.toml"
+    path.write_text(
+        PAPER.read_text().replace("duration = 30.0", "duration = 9.0").replace("start = 15.0", "start = 6.0")
+    )
+    scenario = load(path)
+    c = compare(scenario, calibrate_batch(scenario, calibration_seeds(scenario)), clean_runs=24, faulty_runs=12)
+    d = c["detectors"]
+    assert list(d) == list(DETECTORS)
+    # The per-sample rule is the noisiest, the CUSUM the quietest (measured on the same fault-free runs).
+    assert d["paper"]["false_alarms_per_robot_hour"] > d["persistence"]["false_alarms_per_robot_hour"] > 0
+    assert d["cusum"]["false_alarms_per_robot_hour"] < d["persistence"]["false_alarms_per_robot_hour"]
+    cusum = d["cusum"]["detected_in_time_by_offset"]
+    assert len(cusum) == len(OFFSETS) and cusum[0] == 0.0 and cusum[-1] == 1.0
+    assert d["cusum"]["minimum_detectable_offset_m"] in OFFSETS
+    assert d["cusum"]["isolated_fraction"] == 1.0 and d["cusum"]["missed"]["m"] == 0
+    for det, (_, values) in ROC.items():
+        points = c["roc"][det]["points"]
+        assert [p["value"] for p in points] == list(values)
+    # A higher CUSUM level never raises more false alarms, nor detects more.
+    h = sorted(c["roc"]["cusum"]["points"], key=lambda p: p["value"])
+    assert all(a["false_alarms_per_robot_hour"] >= b["false_alarms_per_robot_hour"] for a, b in itertools.pairwise(h))
+    assert all(a["detected_in_time"] >= b["detected_in_time"] for a, b in itertools.pairwise(h))
+
+
+def test_the_campaign_confusion_of_the_paper_offsets_is_diagonal(tmp_path: Path) -> None:
+    from fdi.experiments.campaign import CampaignSpec, run_campaign
+
+    base = tmp_path / "paper20.toml"
+    base.write_text(PAPER.read_text().replace("duration = 30.0", "duration = 20.0"))
+    spec = CampaignSpec(base, topologies=("chain",), couplings=("sensed", "communicated"),
+                        kinds=("offset", "crash"), seeds=(1,))  # fmt: skip
+    sensed, communicated = run_campaign(spec)["cases"]
+    ids = sensed["robots"]
+    assert ids == ["m", "r1", "r2"]
+    for r in ids:  # every offset isolated at its robot, and so is every crash
+        assert sensed["confusion"][r] == {c: (2 if c == r else 0) for c in [*ids, "ambiguous", "none"]}
+    assert sensed["measured"]["offset"] == {r: [float(b) for b in row] for r, row in sensed["structural"].items()}
+    assert not [d for d in sensed["differences"] if d["kind"] == "offset"]
+    # A crash shows as its robot lost; its followers wait (stale inputs, masked): a difference, reported.
+    assert sensed["measured"]["crash"]["m"] == [1.0, 0.0, 0.0]
+    assert {(d["fault_on"], d["robot"]) for d in sensed["differences"]} == {("m", "r1"), ("m", "r2"), ("r1", "r2")}
+    # Communicated coupling: a sensor offset fires only its own robot, so m's and r1's are ambiguous.
+    assert communicated["measured"]["offset"]["m"] == [1.0, 0.0, 0.0]
+    assert communicated["confusion"]["m"]["ambiguous"] == 1

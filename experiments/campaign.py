@@ -1,0 +1,187 @@
+"""``fdi campaign``: a fault-injection campaign, the measured signature tables and the confusion matrices.
+
+Every fault kind (:data:`KINDS`) is injected into every robot of every topology
+(the paper's chain of 3, a star of 4, a ring of 5, a binary tree of 4, generated
+from the paper scenario by ``fdi generate``), under both couplings, for a few
+seeds. Each run is the scalar simulator and the default diagnoser, with
+thresholds calibrated once per topology and coupling. What is reported:
+
+- the **measured signature table** of each topology, coupling and kind: for the
+  fault on robot ``j``, the fraction of runs in which robot ``i``'s reference
+  residual fired after the onset (or robot ``i`` was declared ``lost``), beside the structural table derived from the
+  graph, and every entry where the two disagree (the majority of runs against
+  the structure);
+- the **confusion matrix** of each topology and coupling: the faulty robot against
+  the diagnosis (the robot isolated first, ``ambiguous`` or ``none``).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from fdi.base.fleets import fleet_toml
+from fdi.base.loader import loads
+from fdi.base.scenario import Fault, Scenario
+from fdi.diagnoser.channels import family
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Thresholds
+
+__all__ = ["KINDS", "TOPOLOGIES", "CampaignSpec", "format_campaign", "run_campaign", "topology_scenario"]
+
+#: The injected faults: kind -> (target, magnitude, end); onset at ``ONSET_S``.
+KINDS: dict[str, tuple[str, float, float | None]] = {
+    "offset": ("x", 0.5, None),
+    "drift": ("x", 0.1, None),
+    "stuck": ("x", 0.0, None),
+    "noise": ("x", 0.2, 20.0),  # a noise burst: 5 s of 0.2 m extra noise
+    "actuator_loss": ("a", 0.8, None),
+    "actuator_bias": ("a", 0.3, None),
+    "crash": ("", 0.0, None),
+}
+#: Topology -> robots; the chain of 3 is the paper scenario itself.
+TOPOLOGIES: dict[str, int] = {"chain": 3, "star": 4, "ring": 5, "tree": 4}
+COUPLINGS = ("sensed", "communicated")
+ONSET_S = 15.0
+
+
+@dataclass(frozen=True, slots=True)
+class CampaignSpec:
+    base: Path
+    topologies: tuple[str, ...] = tuple(TOPOLOGIES)
+    couplings: tuple[str, ...] = COUPLINGS
+    kinds: tuple[str, ...] = tuple(KINDS)
+    seeds: tuple[int, ...] = (1, 2)
+    workers: int = 2
+
+
+def topology_scenario(base: Path, topology: str, coupling: str) -> Scenario:
+    """The base scenario on ``topology`` (its robots from :data:`TOPOLOGIES`) under ``coupling``, without faults."""
+    parsed = tomllib.loads(base.read_text())
+    parsed["coupling"] = coupling
+    text = fleet_toml(parsed, topology, TOPOLOGIES[topology], f"{topology}{TOPOLOGIES[topology]}-{coupling}")
+    return loads(text, source=f"<{topology} {coupling}>").without_faults()
+
+
+def _fault(robot: str, kind: str) -> Fault:
+    target, magnitude, end = KINDS[kind]
+    return Fault(robot, kind, target, magnitude, ONSET_S, end if end is not None else float("inf"))
+
+
+def _run(args: tuple[Scenario, Thresholds, str, str, int]) -> dict[str, Any]:
+    from fdi.agents.sim import simulate
+    from fdi.diagnoser.pipeline import diagnose
+
+    clean, thresholds, robot, kind, seed = args
+    scenario = replace(clean, faults=(_fault(robot, kind),)).with_seed(seed)
+    _, summary = diagnose(scenario, simulate(scenario).residuals_in_order(), thresholds)
+    reference = {r: False for r in scenario.ids}
+    innovation = {r: False for r in scenario.ids}
+    for a in summary["alarms"]:
+        if a["t"] >= ONSET_S and a.get("robot") in reference:
+            (reference if family(a.get("channel", "")) == "reference" else innovation)[a["robot"]] = True
+    for e in summary["events"]:  # a robot declared lost shows itself so, not by its residuals
+        if e["kind"] == "lost" and e.get("robot") in reference:
+            reference[e["robot"]] = True
+    decided = [e for e in summary["events"] if e["kind"] in ("isolated", "ambiguous") and e["t"] >= ONSET_S]
+    diagnosis = "none"  # the first decision after the onset, if any
+    if decided:
+        diagnosis = decided[0]["robot"] if decided[0]["kind"] == "isolated" else "ambiguous"
+    return {"robot": robot, "kind": kind, "seed": seed, "reference": reference, "innovation": innovation,
+            "diagnosis": diagnosis, "false_alarms": len(summary["false_alarms"])}  # fmt: skip
+
+
+def run_campaign(spec: CampaignSpec, on_case: Any = None) -> dict[str, Any]:
+    """Every topology and coupling: calibrate, run every (robot, kind, seed), tabulate."""
+    from fdi.diagnoser.calibration import calibrate_scenario
+
+    cases = [(t, c) for t in spec.topologies for c in spec.couplings]
+    out: dict[str, Any] = {"kinds": {k: list(KINDS[k][:2]) for k in spec.kinds}, "onset_s": ONSET_S,
+                           "seeds": list(spec.seeds), "cases": []}  # fmt: skip
+    for i, (topology, coupling) in enumerate(cases):
+        clean = topology_scenario(spec.base, topology, coupling)
+        thresholds = calibrate_scenario(clean, fork=True)
+        jobs = [(clean, thresholds, r, k, s) for r in clean.ids for k in spec.kinds for s in spec.seeds]
+        with ProcessPoolExecutor(max_workers=spec.workers, mp_context=get_context("fork")) as pool:
+            runs = list(pool.map(_run, jobs))
+        out["cases"].append(_tabulate(clean, topology, coupling, spec.kinds, runs))
+        if on_case is not None:
+            on_case(i + 1, len(cases), f"{topology} {coupling}: {len(runs)} runs")
+    return out
+
+
+def _tabulate(
+    clean: Scenario, topology: str, coupling: str, kinds: tuple[str, ...], runs: list[dict[str, Any]]
+) -> dict[str, Any]:
+    ids = clean.ids
+    table = SignatureTable.from_adjacency(ids, clean.adjacency)
+    structural = {r: list(table.reference[j]) for j, r in enumerate(ids)}
+    measured: dict[str, dict[str, list[float]]] = {}
+    differences = []
+    for kind in kinds:
+        measured[kind] = {}
+        for j, r in enumerate(ids):
+            mine = [run for run in runs if run["robot"] == r and run["kind"] == kind]
+            row = [round(sum(run["reference"][i] for run in mine) / len(mine), 3) for i in ids]
+            measured[kind][r] = row
+            for i, frac in enumerate(row):
+                if (frac >= 0.5) != bool(table.reference[j][i]):
+                    differences.append({"kind": kind, "fault_on": r, "robot": ids[i], "fired": frac,
+                                        "structural": table.reference[j][i]})  # fmt: skip
+    columns = [*ids, "ambiguous", "none"]
+    confusion = {r: dict.fromkeys(columns, 0) for r in ids}
+    by_kind: dict[str, dict[str, int]] = {k: {"correct": 0, "runs": 0} for k in kinds}
+    for run in runs:
+        confusion[run["robot"]][run["diagnosis"]] += 1
+        by_kind[run["kind"]]["runs"] += 1
+        by_kind[run["kind"]]["correct"] += run["diagnosis"] == run["robot"]
+    return {
+        "topology": topology,
+        "coupling": coupling,
+        "robots": list(ids),
+        "structural": structural,
+        "measured": measured,
+        "differences": differences,
+        "confusion": confusion,
+        "accuracy_by_kind": {k: round(v["correct"] / v["runs"], 3) for k, v in by_kind.items()},
+        "false_alarms": sum(run["false_alarms"] for run in runs),
+        "runs": len(runs),
+    }
+
+
+def format_campaign(c: dict[str, Any]) -> str:
+    lines = []
+    for case in c["cases"]:
+        ids = case["robots"]
+        lines.append(f"== {case['topology']} of {len(ids)}, {case['coupling']} coupling: {case['runs']} runs, "
+                     f"{case['false_alarms']} false alarms")  # fmt: skip
+        lines.append("confusion (rows: the faulty robot; columns: the diagnosis):")
+        cols = [*ids, "ambiguous", "none"]
+        lines.append("  " + "fault on".ljust(10) + "".join(col.rjust(10) for col in cols))
+        for r in ids:
+            lines.append("  " + r.ljust(10) + "".join(str(case["confusion"][r][col]).rjust(10) for col in cols))
+        acc = ", ".join(f"{k} {v:.0%}" for k, v in case["accuracy_by_kind"].items())
+        lines.append(f"isolated at the faulty robot, by kind: {acc}")
+        if case["differences"]:
+            shown = "; ".join(
+                f"{d['kind']} on {d['fault_on']}: {d['robot']} fired in {d['fired']:.0%} (structure {d['structural']})"
+                for d in case["differences"][:12]
+            )
+            more = len(case["differences"]) - 12
+            lines.append(f"measured vs structural signature: {len(case['differences'])} differences: {shown}"
+                         + (f"; and {more} more" if more > 0 else ""))  # fmt: skip
+        else:
+            lines.append("measured signature = the structural table for every kind")
+    return "\n".join(lines)
+
+
+def save(c: dict[str, Any], out: Path) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "campaign.json"
+    path.write_text(json.dumps(c, indent=1) + "\n")
+    return path

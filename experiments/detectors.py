@@ -1,0 +1,185 @@
+"""``fdi compare``: the detectors on the same residual streams, with the Monte-Carlo batch.
+
+For each detector (the paper's per-sample 3-sigma rule, persistence, the default
+CUSUM with chi-square): false alarms per robot-hour on fault-free runs, detection
+delay, missed detections and isolation with the scenario's fault, the detection
+probability against the offset's size, the minimum detectable offset (the smallest
+offset detected at the faulty robot in 95 % of runs within 1 s), and an ROC curve
+(false alarms per robot-hour against that detection probability at 0.1 m) traced by
+each detector's own threshold parameter. Every detector judges the same batch
+runs (:func:`fdi.experiments.mc.run_variants`): the comparison is paired.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from fdi.base.scenario import DiagnoserSettings, Fault, Scenario
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.errors import ScenarioError
+from fdi.experiments.mc import BatchResult, run_variants
+
+__all__ = ["DETECTORS", "OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
+
+DETECTORS = ("paper", "persistence", "cusum")
+#: Offsets (m) of the detection-probability curve.
+OFFSETS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5)
+#: Each detector's threshold parameter and the values its ROC curve goes through.
+ROC: dict[str, tuple[str, tuple[float, ...]]] = {
+    "paper": ("sigma", (3.0, 3.5, 4.0, 4.5, 5.0, 6.0)),
+    "persistence": ("persistence", (1, 2, 3, 5, 8, 13, 21)),
+    "cusum": ("cusum_h", (5.0, 10.0, 20.0, 40.0, 80.0, 160.0)),
+}
+#: Detected "in time": at the faulty robot within this many seconds of the onset.
+IN_TIME_S = 1.0
+#: The offset (m) the ROC curves are traced at.
+ROC_OFFSET = 0.1
+
+
+def _variants(base: DiagnoserSettings) -> list[tuple[str, float | None, DiagnoserSettings]]:
+    """(detector, ROC value or None for its default, settings) for every detector and ROC point."""
+    out: list[tuple[str, float | None, DiagnoserSettings]] = []
+    for det in DETECTORS:
+        out.append((det, None, replace(base, detector=det)))
+        param, values = ROC[det]
+        for v in values:
+            value = int(v) if param == "persistence" else float(v)
+            out.append((det, float(v), replace(base, detector=det, **{param: value})))  # type: ignore[arg-type]
+    return out
+
+
+def _in_time(result: BatchResult, robot: str) -> float:
+    return sum(1 for d in result.detection_delays[robot] if d <= IN_TIME_S) / result.runs
+
+
+def compare(
+    scenario: Scenario,
+    thresholds: Thresholds,
+    clean_runs: int = 1200,
+    faulty_runs: int = 200,
+    on_step: Any = None,
+) -> dict[str, Any]:
+    """Run the comparison; return ``{"detectors": {name: {...}}, "roc": {...}, "offsets": [...], ...}``."""
+    if not scenario.faults:
+        raise ScenarioError("fdi compare: the scenario needs a fault (a sensor offset) to measure detection with")
+    fault = scenario.faults[0]
+    if fault.kind != "offset" or fault.target not in ("x", "y"):
+        raise ScenarioError(f"fdi compare: the scenario's fault must be a sensor offset, not {fault.kind}")
+    variants = _variants(scenario.diagnoser)
+    settings = [v[2] for v in variants]
+    steps = 2 + len(OFFSETS)
+    done = 0
+
+    def step(what: str) -> None:
+        nonlocal done
+        done += 1
+        if on_step is not None:
+            on_step(done, steps, what)
+
+    clean = run_variants(scenario.without_faults(), thresholds, clean_runs, settings, first_seed=20_000)
+    step(f"{clean_runs} fault-free runs")
+    faulty = run_variants(scenario, thresholds, faulty_runs, settings, first_seed=30_000)
+    step(f"{faulty_runs} runs with {fault.kind} {fault.magnitude:g} on {fault.robot}.{fault.target}")
+    by_offset: dict[float, list[BatchResult]] = {}
+    for offset in OFFSETS:
+        sized = replace(scenario, faults=(Fault(fault.robot, "offset", fault.target, offset, fault.start),))
+        by_offset[offset] = run_variants(sized, thresholds, faulty_runs, settings, first_seed=40_000)
+        step(f"offset {offset:g} m: {faulty_runs} runs")
+    out: dict[str, Any] = {
+        "scenario": scenario.name,
+        "fault": fault.as_dict(),
+        "clean_runs": clean_runs,
+        "faulty_runs": faulty_runs,
+        "robot_hours": round(clean[0].robot_hours, 3),
+        "in_time_s": IN_TIME_S,
+        "offsets": list(OFFSETS),
+        "detectors": {},
+        "roc": {},
+    }
+    for i, (det, roc_value, _) in enumerate(variants):
+        fa = clean[i].false_alarms / clean[i].robot_hours
+        p_roc = _in_time(by_offset[ROC_OFFSET][i], fault.robot)
+        if roc_value is not None:
+            out["roc"].setdefault(det, {"parameter": ROC[det][0], "points": []})["points"].append(
+                {"value": roc_value, "false_alarms_per_robot_hour": round(fa, 4), "detected_in_time": p_roc}
+            )
+            continue
+        curve = [_in_time(by_offset[o][i], fault.robot) for o in OFFSETS]
+        mdo = next((o for o, p in zip(OFFSETS, curve, strict=True) if p >= 0.95), None)
+        d = faulty[i].as_dict()
+        out["detectors"][det] = {
+            "false_alarms": clean[i].false_alarms,
+            "false_alarms_per_robot_hour": round(fa, 4),
+            "detection_delay_s_median": d["detection_delay_s_median"],
+            "missed": d["missed"],
+            "isolated_fraction": d["isolated_fraction"],
+            "detected_in_time_by_offset": curve,
+            "minimum_detectable_offset_m": mdo,
+        }
+    return out
+
+
+def format_comparison(c: dict[str, Any]) -> str:
+    f = c["fault"]
+    lines = [
+        f"{c['scenario']}: {c['clean_runs']} fault-free runs ({c['robot_hours']:.1f} robot-hours), "
+        f"{c['faulty_runs']} runs per faulty case; fault {f['kind']} {f.get('magnitude', '')} on {f['robot']}."
+        f"{f.get('target', '')} at t = {f['start']:g} s",
+        f"{'detector':<12}{'false al./rh':>13}{'delay at ' + f['robot']:>12}{'missed':>8}{'isolated':>10}"
+        f"{'MDO (95 %, 1 s)':>17}",
+    ]
+    for det, d in c["detectors"].items():
+        delay = d["detection_delay_s_median"].get(f["robot"])
+        mdo = d["minimum_detectable_offset_m"]
+        iso = d["isolated_fraction"]
+        lines.append(
+            f"{det:<12}{d['false_alarms_per_robot_hour']:>13.3f}"
+            + (f"{delay:>11.2f}s" if delay is not None else f"{'-':>12}")
+            + f"{d['missed'].get(f['robot'], 0):>8}"
+            + (f"{iso:>10.1%}" if iso is not None else f"{'-':>10}")
+            + (f"{mdo:>15g} m" if mdo is not None else f"{'> ' + str(max(c['offsets'])) + ' m':>17}")
+        )
+    lines.append("detected at " + f["robot"] + f" within {c['in_time_s']:g} s, by offset (m): "
+                 + "  ".join(f"{o:g}" for o in c["offsets"]))  # fmt: skip
+    for det, d in c["detectors"].items():
+        lines.append(f"  {det:<12}" + "  ".join(f"{p:.0%}" for p in d["detected_in_time_by_offset"]))
+    return "\n".join(lines)
+
+
+def plot_comparison(c: dict[str, Any], out: Path) -> Path:
+    """``compare.png``: ROC curves and detection probability against the offset."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (roc, size) = plt.subplots(1, 2, figsize=(12, 4.8))
+    for det, curve in c["roc"].items():
+        pts = sorted(curve["points"], key=lambda p: p["false_alarms_per_robot_hour"])
+        xs = [max(p["false_alarms_per_robot_hour"], 1e-3) for p in pts]
+        ys = [p["detected_in_time"] for p in pts]
+        roc.plot(xs, ys, marker="o", label=f"{det} ({curve['parameter']})")
+        for p, x, y in zip(pts, xs, ys, strict=True):
+            roc.annotate(f"{p['value']:g}", (x, y), textcoords="offset points", xytext=(3, 3), fontsize=7)
+    roc.set_xscale("log")
+    roc.set(title=f"ROC at a {ROC_OFFSET:g} m offset (0 false alarms drawn at 1e-3)",
+            xlabel="false alarms per robot-hour", ylabel=f"detected within {c['in_time_s']:g} s")  # fmt: skip
+    roc.legend()
+    for det, d in c["detectors"].items():
+        size.plot(c["offsets"], d["detected_in_time_by_offset"], marker="o", label=det)
+    size.axhline(0.95, color="k", ls="--", lw=1)
+    size.set_xscale("log")
+    size.set_xticks(c["offsets"], [f"{o:g}" for o in c["offsets"]])
+    size.minorticks_off()
+    size.set(title="detection probability against offset (defaults)", xlabel="offset (m)",
+             ylabel=f"detected at the faulty robot within {c['in_time_s']:g} s")  # fmt: skip
+    size.legend()
+    fig.tight_layout()
+    path = out / "compare.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    (out / "compare.json").write_text(json.dumps(c, indent=1) + "\n")
+    return path
