@@ -307,6 +307,17 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from fdi.experiments.report import ReportSpec, write_report
+
+    def say(what: str) -> None:
+        sys.stderr.write(f"fdi report: {what}\n")
+
+    index = write_report(ReportSpec(Path(args.scenario), Path(args.output), "quick" if args.quick else "thorough"), say)
+    _out(f"wrote {index}")
+    return EXIT_OK
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from fdi.diagnoser.calibration import calibrate_scenario
 
@@ -648,6 +659,19 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--runs-dir", default="runs")
     sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
     sp.set_defaults(func=cmd_campaign)
+
+    sp = sub.add_parser(
+        "report",
+        help="run the standard experiments and write report/index.md with their tables and figures",
+        description="Run the delay sweep (real deployments; the simulator with --quick), the Monte-Carlo false "
+        "alarms, the detector comparison and the fault-injection campaign, and write OUT/index.md: each "
+        "number beside the command that produced it, the figures and raw results beside it.",
+        epilog="example: fdi report --quick   (a few minutes; the default takes about half an hour)",
+    )
+    sp.add_argument("scenario", nargs="?", default=str(PAPER), help="scenario TOML (default: the paper's)")
+    sp.add_argument("--quick", action="store_true", help="smaller sizes and the simulator for the sweep")
+    sp.add_argument("-o", "--output", default="report", metavar="DIR", help="default: report")
+    sp.set_defaults(func=cmd_report)
 
     sp = sub.add_parser(
         "calibrate",

@@ -239,3 +239,24 @@ def test_the_campaign_confusion_of_the_paper_offsets_is_diagonal(tmp_path: Path)
     # Communicated coupling: a sensor offset fires only its own robot, so m's and r1's are ambiguous.
     assert communicated["measured"]["offset"]["m"] == [1.0, 0.0, 0.0]
     assert communicated["confusion"]["m"]["ambiguous"] == 1
+
+
+def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path) -> None:
+    from fdi.experiments.report import ReportSpec, write_report
+
+    base = tmp_path / "paper20.toml"
+    base.write_text(PAPER.read_text().replace("duration = 30.0", "duration = 20.0"))
+    index = write_report(ReportSpec(base, tmp_path / "report", size="tiny"))
+    text = index.read_text()
+    for heading in ("## Link delay on m->s1 (sim backend)", "## False alarms of the default detector",
+                    "## Detectors compared on the same runs", "## Fault-injection campaign"):  # fmt: skip
+        assert heading in text
+    for command in ("`fdi sweep ", "`fdi mc ", "`fdi compare ", "`fdi campaign"):
+        assert command in text
+    for figure in ("sweep/sweep.png", "compare.png"):
+        assert f"]({figure})" in text and (index.parent / figure).stat().st_size > 10_000
+    assert json.loads((index.parent / "campaign.json").read_text())["cases"][0]["topology"] == "chain"
+    # The sweep's rows say what the table says: the fault reaches s1 later at 100 ms.
+    rows = json.loads((index.parent / "sweep" / "rows.json").read_text())["rows"]
+    s1 = {r["delay_ms"]: r["detection_delay_s"] for r in rows if r["robot"] == "s1"}
+    assert s1[100.0] > s1[0.0]

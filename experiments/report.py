@@ -1,0 +1,288 @@
+"""``fdi report``: the standard experiments at a chosen size, written up as ``report/index.md``.
+
+The set: a delay sweep on m->s1 (real deployments by default, the simulator with
+``--quick``), the false alarms of the default detector over many robot-hours
+(``fdi mc``), the detector comparison (``fdi compare``) and the fault-injection
+campaign (``fdi campaign``). Each section gives the command that reproduces it,
+its table and its figure; the raw results sit beside ``index.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from fdi.base.loader import load
+
+__all__ = ["ReportSpec", "write_report"]
+
+
+@dataclass(frozen=True, slots=True)
+class ReportSpec:
+    """Where and how big: ``size`` is ``thorough`` (the default), ``quick``, or ``tiny`` (the tests')."""
+
+    scenario: Path
+    out: Path
+    size: str = "thorough"
+
+    @property
+    def quick(self) -> bool:
+        return self.size != "thorough"
+
+    @property
+    def sweep_backend(self) -> str:
+        return "deploy" if self.size == "thorough" else "sim"
+
+    @property
+    def sweep_delays(self) -> tuple[float, ...]:
+        return (0.0, 100.0) if self.size == "tiny" else (0.0, 50.0, 100.0, 200.0)
+
+    @property
+    def sweep_seeds(self) -> int:
+        return {"thorough": 3, "quick": 2, "tiny": 1}[self.size]
+
+    @property
+    def mc_runs(self) -> int:
+        return {"thorough": 1200, "quick": 200, "tiny": 16}[self.size]
+
+    @property
+    def compare_runs(self) -> tuple[int, int]:
+        return {"thorough": (1200, 200), "quick": (200, 50), "tiny": (16, 8)}[self.size]
+
+    @property
+    def campaign(self) -> tuple[tuple[str, ...], tuple[str, ...] | None, tuple[int, ...]]:
+        """Topologies, kinds (None: all) and seeds of the campaign."""
+        if self.size == "tiny":
+            return ("chain",), ("offset", "crash"), (1,)
+        if self.size == "quick":
+            return ("chain", "star"), None, (1,)
+        return ("chain", "star", "ring", "tree"), None, (1, 2)
+
+
+def _md_table(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _fmt(v: float | None, spec: str = ".2f", unit: str = "") -> str:
+    return "-" if v is None else f"{v:{spec}}{unit}"
+
+
+def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) -> Path:
+    """Run the standard set; return the path of ``index.md``."""
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.campaign import CampaignSpec, run_campaign
+    from fdi.experiments.campaign import save as save_campaign
+    from fdi.experiments.detectors import compare, plot_comparison
+    from fdi.experiments.mc import calibrate_batch, run_batch
+    from fdi.experiments.sweep import SweepSpec, graph_edges, plot_sweep, run_sweep
+
+    out = spec.out
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = load(spec.scenario)
+    name = str(spec.scenario)
+    started = time.monotonic()
+    sections = [
+        f"# fdi report: {scenario.name}",
+        "",
+        f"{spec.size.capitalize()} run of the standard experiments on `{name}` "
+        f"({len(scenario.ids)} robots, {scenario.duration:g} s at {1 / scenario.te:g} Hz), "
+        f"{time.strftime('%Y-%m-%d %H:%M')}, Python {platform.python_version()} on {platform.machine()}. "
+        f"Reproduce all of it with `fdi report{' --quick' if spec.quick else ''} {name}`.",
+    ]
+
+    # 1. Delay sweep
+    say("1/4 delay sweep")
+    edge = graph_edges(scenario)[:1]
+    sweep_dir = out / "sweep"
+    if sweep_dir.exists():
+        shutil.rmtree(sweep_dir)
+    sw = SweepSpec(
+        spec.scenario.resolve(),
+        spec.sweep_delays,
+        tuple(scenario.seed + i for i in range(spec.sweep_seeds)),
+        tuple(edge),
+        sweep_dir,
+        backend=spec.sweep_backend,
+    )
+    rows = run_sweep(sw, scenario)
+    plot_sweep(rows, scenario.ids, sweep_dir)
+    table_rows = []
+    for d in sw.delays_ms:
+        at = [r for r in rows if r["delay_ms"] == d]
+
+        def med(robot: str, field: str, at: list[dict[str, Any]] = at) -> float | None:
+            vals = sorted(v for r in at if r["robot"] == robot and (v := r[field]) is not None)
+            return vals[len(vals) // 2] if vals else None
+
+        verdicts = {r["seed"]: r["correct"] for r in at}
+        table_rows.append(
+            [
+                f"{d:g} ms",
+                *(_fmt(med(r, "detection_delay_s"), ".2f", " s") for r in scenario.ids),
+                f"{sum(verdicts.values())}/{len(verdicts)}",
+                sum(r["false_alarms"] for r in at),
+                _fmt(med(edge[0][1], "measured_latency_ms"), ".1f", " ms"),
+            ]
+        )
+    src, dst = edge[0]
+    delays = ",".join(f"{d:g}" for d in spec.sweep_delays)
+    sections += [
+        "",
+        f"## Link delay on {src}->{dst} ({spec.sweep_backend} backend)",
+        "",
+        f"`fdi sweep {name} --delays {delays} --seeds {spec.sweep_seeds} --backend {spec.sweep_backend}`: "
+        "medians over the seeds, thresholds calibrated under each delay.",
+        "",
+        _md_table(
+            [
+                "delay",
+                *(f"detection {r}" for r in scenario.ids),
+                "isolated",
+                "false alarms",
+                f"latency measured at {dst}",
+            ],
+            table_rows,
+        ),
+        "",
+        "![sweep](sweep/sweep.png)",
+    ]
+
+    # 2. False alarms over many robot-hours
+    say("2/4 Monte-Carlo false alarms")
+    thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
+    clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs).as_dict()
+    faulty = run_batch(scenario, thresholds, max(100, spec.mc_runs // 4)).as_dict() if scenario.faults else None
+    (out / "mc.json").write_text(json.dumps({"fault_free": clean, "faulty": faulty}, indent=1) + "\n")
+    mc_rows = [
+        [
+            "fault-free",
+            clean["runs"],
+            clean["robot_hours"],
+            clean["false_alarms"],
+            clean["false_alarms_per_robot_hour"],
+            "-",
+            f"{clean['speedup']}x",
+        ]
+    ]
+    if faulty is not None:
+        mc_rows.append(
+            [
+                "the scenario's faults",
+                faulty["runs"],
+                faulty["robot_hours"],
+                faulty["false_alarms"],
+                faulty["false_alarms_per_robot_hour"],
+                f"{faulty['isolated_fraction']:.1%}",
+                f"{faulty['speedup']}x",
+            ]
+        )
+    sections += [
+        "",
+        "## False alarms of the default detector (Monte-Carlo)",
+        "",
+        f"`fdi mc {name} --no-faults --runs {spec.mc_runs}` and `fdi mc {name} --runs {max(100, spec.mc_runs // 4)}`"
+        " (seeds from 10000; thresholds from the batch calibration).",
+        "",
+        _md_table(
+            ["runs", "count", "robot-hours", "false alarms", "per robot-hour", "isolated", "speed vs scalar"], mc_rows
+        ),
+    ]
+
+    # 3. Detector comparison
+    say("3/4 detector comparison")
+    c_runs, f_runs = spec.compare_runs
+    comparison = compare(scenario, thresholds, c_runs, f_runs) if scenario.faults else None
+    if comparison is not None:
+        plot_comparison(comparison, out)
+        fault_robot = comparison["fault"]["robot"]
+        det_rows = [
+            [
+                det,
+                d["false_alarms_per_robot_hour"],
+                _fmt(d["detection_delay_s_median"].get(fault_robot), ".2f", " s"),
+                d["missed"].get(fault_robot, 0),
+                _fmt(d["isolated_fraction"], ".1%"),
+                _fmt(d["minimum_detectable_offset_m"], "g", " m"),
+                " ".join(f"{p:.0%}" for p in d["detected_in_time_by_offset"]),
+            ]
+            for det, d in comparison["detectors"].items()
+        ]
+        sections += [
+            "",
+            "## Detectors compared on the same runs",
+            "",
+            f"`fdi compare {name}{' --quick' if spec.quick else ''}`: {c_runs} fault-free runs "
+            f"({comparison['robot_hours']:.1f} robot-hours), {f_runs} runs per faulty case. Detection: an alarm at "
+            f"{fault_robot} within 1 s of the onset (for a noisy rule this includes chance alarms).",
+            "",
+            _md_table(
+                [
+                    "detector",
+                    "false alarms per robot-hour",
+                    "detection delay",
+                    "missed",
+                    "isolated",
+                    "smallest offset found in 95 %",
+                    "found within 1 s at " + ", ".join(f"{o:g}" for o in comparison["offsets"]) + " m",
+                ],
+                det_rows,
+            ),
+            "",
+            "![detectors](compare.png)",
+        ]
+
+    # 4. Campaign
+    say("4/4 fault-injection campaign")
+    topologies, kinds, camp_seeds = spec.campaign
+    camp = CampaignSpec(spec.scenario, topologies=topologies, seeds=camp_seeds)
+    campaign = run_campaign(camp if kinds is None else replace(camp, kinds=kinds))
+    save_campaign(campaign, out)
+    camp_rows = []
+    for case in campaign["cases"]:
+        correct = sum(case["confusion"][r][r] for r in case["robots"])
+        camp_rows.append(
+            [
+                case["topology"],
+                case["coupling"],
+                case["runs"],
+                f"{correct / case['runs']:.0%}",
+                ", ".join(f"{k} {v:.0%}" for k, v in case["accuracy_by_kind"].items()),
+                len(case["differences"]),
+                case["false_alarms"],
+            ]
+        )
+    sections += [
+        "",
+        "## Fault-injection campaign",
+        "",
+        f"`fdi campaign{' --quick' if spec.quick else ''} --base {name}`: every fault kind on every robot, "
+        f"{len(camp_seeds)} seed(s); the confusion matrices and measured signature tables are in `campaign.json`.",
+        "",
+        _md_table(
+            [
+                "topology",
+                "coupling",
+                "runs",
+                "isolated at the faulty robot",
+                "by kind",
+                "measured-vs-structural differences",
+                "false alarms",
+            ],
+            camp_rows,
+        ),
+        "",
+        "Not measured yet: the delay margin of consensus (issue 10, item 5).",
+        "",
+        f"Written in {time.monotonic() - started:.0f} s.",
+    ]
+    index = out / "index.md"
+    index.write_text("\n".join(sections) + "\n")
+    return index
