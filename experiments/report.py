@@ -2,9 +2,10 @@
 
 The set: a delay sweep on m->s1 (real deployments by default, the simulator with
 ``--quick``), the false alarms of the default detector over many robot-hours
-(``fdi mc``), the detector comparison (``fdi compare``) and the fault-injection
-campaign (``fdi campaign``). Each section gives the command that reproduces it,
-its table and its figure; the raw results sit beside ``index.md``.
+(``fdi mc``), the detector comparison (``fdi compare``), the fault-injection
+campaign (``fdi campaign``) and the delay margin of consensus (``fdi margin``).
+Each section gives the command that reproduces it, its table and its figure; the
+raw results sit beside ``index.md``.
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     ]
 
     # 1. Delay sweep
-    say("1/4 delay sweep")
+    say("1/5 delay sweep")
     edge = graph_edges(scenario)[:1]
     sweep_dir = out / "sweep"
     if sweep_dir.exists():
@@ -156,7 +157,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     ]
 
     # 2. False alarms over many robot-hours
-    say("2/4 Monte-Carlo false alarms")
+    say("2/5 Monte-Carlo false alarms")
     thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
     clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs).as_dict()
     faulty = run_batch(scenario, thresholds, max(100, spec.mc_runs // 4)).as_dict() if scenario.faults else None
@@ -197,7 +198,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     ]
 
     # 3. Detector comparison
-    say("3/4 detector comparison")
+    say("3/5 detector comparison")
     c_runs, f_runs = spec.compare_runs
     comparison = compare(scenario, thresholds, c_runs, f_runs) if scenario.faults else None
     if comparison is not None:
@@ -239,8 +240,46 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
             "![detectors](compare.png)",
         ]
 
-    # 4. Campaign
-    say("4/4 fault-injection campaign")
+    # 4. Delay margin (its section goes after the campaign's)
+    say("4/5 delay margin")
+    from fdi.experiments.margin import measure_margin
+
+    tiny = spec.size == "tiny"
+    margin_delays = (0.0, 200.0, 400.0) if tiny else (0.0, 100.0, 200.0, 300.0, 400.0, 600.0, 800.0, 1000.0, 1500.0)
+    deploy_at = () if spec.quick else (200.0, 600.0)
+    margin = measure_margin(spec.scenario, ("chain",) if tiny else ("chain", "star"), margin_delays, 0.5, deploy_at)
+    (out / "margin.json").write_text(json.dumps(margin, indent=1) + "\n")
+    margin_rows = []
+    for topology, f in margin["fleets"].items():
+        deepest = f["deepest"]
+        for row in f["rows"]:
+            real = row.get("deployed", {}).get(deepest)
+            margin_rows.append(
+                [
+                    topology,
+                    f"{row['delay_ms']:g} ms",
+                    f"{row['simulated'][deepest]:.3f} m",
+                    f"{row['predicted'][deepest]:.3f} m",
+                    "-" if real is None else f"{real:.3f} m",
+                ]
+            )
+    margins = "; ".join(
+        f"{t}: {f['margin_ms_simulated']} ms simulated, {f['margin_ms_predicted_exact']} ms by the theory"
+        for t, f in margin["fleets"].items()
+    )
+    margin_section = [
+        "## Consensus under delay: the delay margin",
+        "",
+        f"`fdi margin{' --deploy-at 200,600' if deploy_at else ''}`: the same delay on every edge; the deepest "
+        "follower's RMS distance from its place on the path after the warm-up, simulated, predicted (it runs its "
+        "depth times a message's age late: ceil(delay / te) + 1 steps) and, where given, deployed. A follower stops "
+        f"tracking beyond {margin['criterion_m']:g} m. Margins: {margins}.",
+        "",
+        _md_table(["fleet", "delay", "simulated", "theory", "real deployment"], margin_rows),
+    ]
+
+    # 5. Campaign
+    say("5/5 fault-injection campaign")
     topologies, kinds, camp_seeds = spec.campaign
     camp = CampaignSpec(spec.scenario, topologies=topologies, seeds=camp_seeds)
     campaign = run_campaign(camp if kinds is None else replace(camp, kinds=kinds))
@@ -279,7 +318,8 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
             camp_rows,
         ),
         "",
-        "Not measured yet: the delay margin of consensus (issue 10, item 5).",
+        "",
+        *margin_section,
         "",
         f"Written in {time.monotonic() - started:.0f} s.",
     ]

@@ -307,6 +307,32 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_margin(args: argparse.Namespace) -> int:
+    from fdi.experiments.margin import DELAYS_MS, FLEETS, format_margin, measure_margin
+    from fdi.experiments.sweep import parse_delays
+
+    topologies = tuple(args.topologies.split(",")) if args.topologies else tuple(FLEETS)
+    for t in topologies:
+        if t not in FLEETS:
+            raise ScenarioError(f"--topologies: {t!r} is not one of {', '.join(FLEETS)} (graphs without cycles)")
+    delays = parse_delays(args.delays) if args.delays else DELAYS_MS
+    deploy_at = parse_delays(args.deploy_at) if args.deploy_at else ()
+    if not set(deploy_at) <= set(delays):
+        raise ScenarioError("--deploy-at: every delay must also be in --delays")
+    if not args.criterion > 0:
+        raise ScenarioError(f"--criterion: expected metres > 0, got {args.criterion:g}")
+
+    def on_point(topology: str, delay: float) -> None:
+        real = " (and a real deployment)" if delay in deploy_at else ""
+        sys.stderr.write(f"fdi margin: {topology}, {delay:g} ms on every edge{real}\n")
+
+    m = measure_margin(Path(args.base), topologies, delays, args.criterion, deploy_at, args.speed, on_point)
+    if args.output:
+        Path(args.output).write_text(json.dumps(m, indent=1) + "\n")
+    _out(json.dumps(m) if args.json else format_margin(m))
+    return EXIT_OK
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from fdi.experiments.report import ReportSpec, write_report
 
@@ -659,6 +685,26 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--runs-dir", default="runs")
     sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
     sp.set_defaults(func=cmd_campaign)
+
+    sp = sub.add_parser(
+        "margin",
+        help="consensus under delay: tracking error against delay, simulated, predicted and real; the delay margin",
+        description="Put the same delay on every edge of a chain of 3 and a star of 4 (generated from the base "
+        "scenario, fault-free) and measure each follower's RMS distance from its place on the path, in the "
+        "simulator and, at --deploy-at, in real deployments, beside the theory for this controller (the follower "
+        "runs its depth times a message's age late). The delay margin is the delay at which the deepest follower "
+        "exceeds --criterion.",
+        epilog="example: fdi margin --deploy-at 200,600",
+    )
+    sp.add_argument("--base", default=str(PAPER), help="the scenario the fleets are generated from")
+    sp.add_argument("--topologies", metavar="T,T", help="a subset of chain,star")
+    sp.add_argument("--delays", metavar="MS,MS,...", help="default 0,100,200,300,400,600,800,1000,1500")
+    sp.add_argument("--deploy-at", metavar="MS,MS", help="also run real deployments at these delays")
+    sp.add_argument("--criterion", type=float, default=0.5, metavar="M", help="tracking RMS that means lost (m)")
+    sp.add_argument("--speed", type=float, default=1.0, help="realtime speed of the deployments")
+    sp.add_argument("-o", "--output", metavar="FILE", help="write the results as JSON here")
+    sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    sp.set_defaults(func=cmd_margin)
 
     sp = sub.add_parser(
         "report",

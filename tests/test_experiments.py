@@ -249,9 +249,10 @@ def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path
     index = write_report(ReportSpec(base, tmp_path / "report", size="tiny"))
     text = index.read_text()
     for heading in ("## Link delay on m->s1 (sim backend)", "## False alarms of the default detector",
-                    "## Detectors compared on the same runs", "## Fault-injection campaign"):  # fmt: skip
+                    "## Detectors compared on the same runs", "## Fault-injection campaign",
+                    "## Consensus under delay: the delay margin"):  # fmt: skip
         assert heading in text
-    for command in ("`fdi sweep ", "`fdi mc ", "`fdi compare ", "`fdi campaign"):
+    for command in ("`fdi sweep ", "`fdi mc ", "`fdi compare ", "`fdi campaign", "`fdi margin"):
         assert command in text
     for figure in ("sweep/sweep.png", "compare.png"):
         assert f"]({figure})" in text and (index.parent / figure).stat().st_size > 10_000
@@ -260,3 +261,27 @@ def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path
     rows = json.loads((index.parent / "sweep" / "rows.json").read_text())["rows"]
     s1 = {r["delay_ms"]: r["detection_delay_s"] for r in rows if r["robot"] == "s1"}
     assert s1[100.0] > s1[0.0]
+
+
+def test_the_delay_margin_matches_the_theory_of_a_late_message(tmp_path: Path) -> None:
+    from fdi.experiments.margin import depths, measure_margin
+
+    base = tmp_path / "paper12.toml"
+    base.write_text(PAPER.read_text().replace("duration = 30.0", "duration = 12.0"))
+    m = measure_margin(base, ("chain",), (0.0, 200.0, 400.0), criterion=0.5, deploy_at=(200.0,), speed=2.0)
+    chain = m["fleets"]["chain"]
+    assert chain["depth"] == {"m": 0, "r1": 1, "r2": 2}
+    by = {row["delay_ms"]: row for row in chain["rows"]}
+    for d in (200.0, 400.0):  # the follower at depth 2 runs two message ages late: twice r1's error
+        sim, theory = by[d]["simulated"], by[d]["predicted"]
+        for r in ("r1", "r2"):
+            assert abs(sim[r] / theory[r] - 1) < 0.1, (d, r, sim, theory)
+        assert sim["r2"] > 1.8 * sim["r1"]
+    assert by[400.0]["simulated"]["r2"] > 2 * by[200.0]["simulated"]["r2"] * 0.9  # linear in the delay
+    # A real deployment at 200 ms tracks as the simulator says.
+    real = by[200.0]["deployed"]
+    assert abs(real["r2"] / by[200.0]["simulated"]["r2"] - 1) < 0.1
+    # The margin: between 0 and 400 ms for r2 at 0.5 m, where the theory puts it.
+    assert 150 < chain["margin_ms_simulated"] < 400
+    assert abs(chain["margin_ms_simulated"] - chain["margin_ms_predicted_exact"]) < 40
+    assert depths(load(PAPER)) == {"m": 0, "s1": 1, "s2": 2}
