@@ -1,0 +1,207 @@
+"""The fleet simulated for many runs at once: :class:`~fdi.agents.robot.RobotCore` written over arrays.
+
+Run ``i`` of a :class:`Batch` is the scenario with seed ``seeds[i]``, and every
+robot of it draws its noise from the same generator, in the same blocks, as the
+scalar core (``default_rng([seed, index])``, ``NOISE_BLOCK`` steps at a time). So
+a run of the batch follows the scalar simulator's trajectory to rounding
+(``tests/test_experiments.py`` checks 1e-9). Each step, for each robot in fleet
+order, every run is advanced at once: sensor, EKF (predict, closed-form 2x2
+update in Joseph form), reference (path or consensus over the in-neighbours'
+step ``k - 1``), controller, residuals and plant.
+
+It models what the paper scenario needs; :func:`check_supported` names what it
+does not (link impairments, relative sensing noise, faults other than sensor
+offsets). ``fdi mc`` (``fdi.experiments.mc``) judges batches, and calibration
+(``fdi.diagnoser.calibration``) learns its bands from them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fdi.agents.params import RobotParams, robot_params
+from fdi.agents.robot import NOISE_BLOCK, robot_seed
+from fdi.base.scenario import Scenario
+from fdi.errors import ScenarioError
+
+__all__ = ["Array", "Batch", "check_supported", "supported"]
+
+Array = np.ndarray
+
+
+def supported(scenario: Scenario) -> bool:
+    """Whether :class:`Batch` models ``scenario``."""
+    try:
+        check_supported(scenario)
+    except ScenarioError:
+        return False
+    return True
+
+
+def check_supported(scenario: Scenario) -> None:
+    """Raise ScenarioError naming what the batch simulator does not model."""
+    if scenario.links:
+        raise ScenarioError("fdi mc: link impairments ([[links]]) are not batched; use fdi sim or fdi sweep")
+    if scenario.noise.relative > 0.0:
+        raise ScenarioError("fdi mc: [noise] relative > 0 is not batched; use fdi sim")
+    for f in scenario.faults:
+        if f.kind != "offset" or f.target not in ("x", "y"):
+            raise ScenarioError(
+                f"fdi mc: fault {f.kind} on {f.robot}.{f.target} is not batched (only sensor offsets on x or y)"
+            )
+
+
+@dataclass(slots=True)
+class _Robot:
+    """The state of one robot over every run of the batch."""
+
+    p: RobotParams
+    gens: list[np.random.Generator]
+    x: Array  # (N, 4) true state
+    xh: Array  # (N, 4) estimate
+    P: Array  # (N, 4, 4)
+    u: Array  # (N, 2) last command (the EKF's predict input)
+    block: Array  # (N, NOISE_BLOCK, 6)
+    used: int
+    #: What the step published: true state (before the plant moved), applied input, estimate, command.
+    out: tuple[Array, Array, Array, Array] | None = None
+
+
+class Batch:
+    """Every run of the batch, stepped together; ``trajectories=True`` keeps each step's true state."""
+
+    def __init__(self, scenario: Scenario, seeds: list[int], trajectories: bool = False) -> None:
+        check_supported(scenario)
+        self.scenario = scenario
+        self.seeds = seeds
+        self.n = len(seeds)
+        self.params = robot_params(scenario)
+        self.index = {p.id: i for i, p in enumerate(self.params)}
+        self.robots = [self._robot(p) for p in self.params]
+        self._Q = [np.eye(4) * p.tuning.q for p in self.params]
+        self.k = 0
+        self.trajectories: list[Array] | None = [] if trajectories else None
+
+    def _robot(self, p: RobotParams) -> _Robot:
+        n = self.n
+        x0 = np.tile(np.array(p.x0, dtype=float), (n, 1))
+        gens = [np.random.default_rng(robot_seed(s, p.index)) for s in self.seeds]
+        P0 = np.tile(np.eye(4) * p.tuning.p0, (n, 1, 1))
+        return _Robot(p, gens, x0.copy(), x0.copy(), P0, np.zeros((n, 2)), np.empty((n, 0, 6)), 0)
+
+    def _noise(self, r: _Robot) -> Array:
+        if r.used >= r.block.shape[1]:
+            r.block = np.stack([g.standard_normal((NOISE_BLOCK, 6)) for g in r.gens])
+            r.used = 0
+        row = r.block[:, r.used]
+        r.used += 1
+        return row
+
+    def step(self) -> dict[str, tuple[Array, Array, Array]]:
+        """Advance every run one step; return per robot ``(ref (N, 4), innov (N, 2), nis (N,))``."""
+        k, sc = self.k, self.scenario
+        te = sc.te
+        t = k * te
+        previous = [r.out for r in self.robots] if k else None  # every robot's step k - 1
+        out = {}
+        for r in self.robots:
+            out[r.p.id] = self._step_robot(r, k, t, previous)
+        if self.trajectories is not None:
+            self.trajectories.append(np.stack([r.out[0] for r in self.robots if r.out is not None], axis=1))
+        self.k += 1
+        return out
+
+    def _step_robot(self, r: _Robot, k: int, t: float, previous: list[Any] | None) -> tuple[Array, Array, Array]:
+        p = r.p
+        te = p.te
+        noise = self._noise(r)
+        z = r.x[:, :2] + p.measurement_std * noise[:, :2]
+        for f in p.faults:
+            if f.start <= t < f.end:
+                z[:, 0 if f.target == "x" else 1] += f.magnitude
+        # EKF: predict with the last command (not at the very first step), then the position update.
+        if k > 0:
+            th, v = r.xh[:, 2], r.xh[:, 3]
+            s, c = np.sin(th), np.cos(th)
+            # F P F^T + Q with F = I + E, E nonzero only at (0, 2), (0, 3), (1, 2), (1, 3): rows, then columns.
+            e02, e03, e12, e13 = -te * v * s, te * c, te * v * c, te * s
+            P = r.P.copy()
+            P[:, 0, :] += e02[:, None] * P[:, 2, :] + e03[:, None] * P[:, 3, :]
+            P[:, 1, :] += e12[:, None] * P[:, 2, :] + e13[:, None] * P[:, 3, :]
+            P[:, :, 0] += e02[:, None] * P[:, :, 2] + e03[:, None] * P[:, :, 3]
+            P[:, :, 1] += e12[:, None] * P[:, :, 2] + e13[:, None] * P[:, :, 3]
+            P += self._Q[r.p.index]
+            r.xh = _f(r.xh, r.u, te)
+            r.P = P
+        P = r.P
+        R = p.tuning.r
+        S00, S01, S10, S11 = P[:, 0, 0] + R, P[:, 0, 1], P[:, 1, 0], P[:, 1, 1] + R
+        det = S00 * S11 - S01 * S10
+        SI = np.empty((self.n, 2, 2))
+        SI[:, 0, 0], SI[:, 0, 1], SI[:, 1, 0], SI[:, 1, 1] = S11 / det, -S01 / det, -S10 / det, S00 / det
+        K = P[:, :, 0, None] * SI[:, None, 0, :] + P[:, :, 1, None] * SI[:, None, 1, :]  # P C^T S^-1, (N, 4, 2)
+        y = z - r.xh[:, :2]
+        r.xh = r.xh + K[:, :, 0] * y[:, 0, None] + K[:, :, 1] * y[:, 1, None]
+        # Joseph form with C = [I 0]: A = I - K C, A P = P - K P[:2], (A P) A^T = A P - (A P)[:, :2] K^T, + K R K^T.
+        AP = P - (K[:, :, 0, None] * P[:, None, 0, :] + K[:, :, 1, None] * P[:, None, 1, :])
+        APA = AP - (AP[:, :, 0, None] * K[:, None, :, 0] + AP[:, :, 1, None] * K[:, None, :, 1])
+        r.P = APA + R * (K[:, :, 0, None] * K[:, None, :, 0] + K[:, :, 1, None] * K[:, None, :, 1])
+        nis = y[:, 0] * (SI[:, 0, 0] * y[:, 0] + SI[:, 0, 1] * y[:, 1]) + y[:, 1] * (
+            SI[:, 1, 0] * y[:, 0] + SI[:, 1, 1] * y[:, 1]
+        )
+        ref_p, ref_v, ref_a = self._reference(r, t, previous)
+        u = _control(r.xh, ref_p, ref_v, ref_a, p.gains.kp, p.gains.kd, p.gains.v_min)
+        nominal = np.array(p.path.nominal_state(t, np.array(p.offset, dtype=float)))
+        ref = r.xh - nominal
+        ref[:, 2] = _wrap(ref[:, 2])
+        r.out = (r.x, u, r.xh, u)  # no actuator faults in the batch: applied = commanded
+        r.x = _f(r.x, u, te) + p.process_std * noise[:, 2:]
+        r.u = u
+        return ref, y, nis
+
+    def _reference(self, r: _Robot, t: float, previous: list[Any] | None) -> tuple[Array, Array, Array]:
+        p = r.p
+        n = self.n
+        if not p.neighbours:
+            ref = p.path.at(t)
+            return (np.tile(ref.p + np.array(p.offset), (n, 1)), np.tile(ref.pdot, (n, 1)), np.tile(ref.pddot, (n, 1)))
+        if previous is None:  # nothing heard yet (step 0): hold course
+            th, v = r.xh[:, 2], r.xh[:, 3]
+            return r.xh[:, :2].copy(), v[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1), np.zeros((n, 2))
+        own = np.array(p.offset, dtype=float)
+        pos, vel, acc = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2))
+        for nb, off in zip(p.neighbours, p.neighbour_offsets, strict=True):
+            x_t, u_t, x_h, u_c = previous[self.index[nb]]
+            x, u = (x_t, u_t) if p.coupling == "sensed" else (x_h, u_c)
+            th, v = x[:, 2], x[:, 3]
+            omega, a = u[:, 0], u[:, 1]
+            c, s = np.cos(th), np.sin(th)
+            pos += x[:, :2] - np.array(off, dtype=float) + own
+            vel += np.stack([v * c, v * s], axis=1)
+            acc += np.stack([a * c - v * omega * s, a * s + v * omega * c], axis=1)
+        m = float(len(p.neighbours))
+        return pos / m, vel / m, acc / m
+
+
+def _f(x: Array, u: Array, te: float) -> Array:
+    th, v = x[:, 2], x[:, 3]
+    return np.stack([x[:, 0] + te * v * np.cos(th), x[:, 1] + te * v * np.sin(th), th + te * u[:, 0], v + te * u[:, 1]],
+                    axis=1)  # fmt: skip
+
+
+def _wrap(a: Array) -> Array:
+    w = np.remainder(a + math.pi, 2.0 * math.pi) - math.pi
+    return np.where(w == -math.pi, math.pi, w)
+
+
+def _control(xh: Array, p: Array, pdot: Array, pddot: Array, kp: float, kd: float, v_min: float) -> Array:
+    th, v = xh[:, 2], xh[:, 3]
+    c, s = np.cos(th), np.sin(th)
+    ax = pddot[:, 0] + kd * (pdot[:, 0] - v * c) + kp * (p[:, 0] - xh[:, 0])
+    ay = pddot[:, 1] + kd * (pdot[:, 1] - v * s) + kp * (p[:, 1] - xh[:, 1])
+    v_safe = np.where(np.abs(v) >= v_min, v, np.copysign(v_min, np.where(v == 0.0, 1.0, v)))
+    return np.stack([(c * ay - s * ax) / v_safe, c * ax + s * ay], axis=1)
