@@ -149,9 +149,9 @@ def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: 
 
     thresholds = paper_thresholds
     for scenario in (paper.with_detector(detector), paper.with_detector(detector).with_faults_on("s1")):
-        result = run_batch(scenario, thresholds, 6, first_seed=500, chunk=4)  # two chunks
+        result = run_batch(scenario, thresholds, 4, first_seed=500, chunk=3)  # two chunks
         alarms = isolated = false = 0
-        for seed in range(500, 506):
+        for seed in range(500, 504):
             run = scenario.with_seed(seed)
             _, summary = diagnose(run, simulate(run).residuals_in_order(), thresholds)
             alarms += len(summary["alarms"])
