@@ -10,6 +10,7 @@ import contextlib
 import os
 import signal
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from fdi.deploy.processes import pid_alive, wait_pid_exit
@@ -73,6 +74,41 @@ def logs(run_dir: Path, service: str | None, tail: int | None = None) -> str:
             text = text[-tail:]
         out.extend(line if service else f"{name:<10}| {line}" for line in text)
     return "\n".join(out)
+
+
+def follow(run_dir: Path, service: str | None, tail: int | None = 10, poll_s: float = 0.2) -> Iterator[str]:
+    """``fdi logs -f``: the last ``tail`` lines, then every line written, until the run has stopped.
+
+    Like ``tail -f`` on one service's log (or on all of them, prefixed by service). The
+    files are read as they grow; once ``state.json`` says the run stopped or failed, what
+    is left is read and the iteration ends.
+    """
+    first = logs(run_dir, service, tail)  # checks the service name
+    if first:
+        yield from first.split("\n")
+    st = read_state(run_dir)
+    names = [service] if service else [*(["deploy"] if (run_dir / "logs" / "deploy.log").exists() else []),
+                                       *(s["name"] for s in st["services"])]  # fmt: skip
+    offsets = {n: (p.stat().st_size if (p := run_dir / "logs" / f"{n}.log").exists() else 0) for n in names}
+    partial = dict.fromkeys(names, "")
+    while True:
+        ended = read_state(run_dir).get("status") in ("stopped", "failed")
+        for n in names:
+            path = run_dir / "logs" / f"{n}.log"
+            if not path.exists() or path.stat().st_size <= offsets[n]:
+                continue
+            with open(path, "rb") as f:
+                f.seek(offsets[n])
+                chunk = f.read()
+            offsets[n] += len(chunk)
+            *lines, partial[n] = (partial[n] + chunk.decode(errors="replace")).split("\n")
+            yield from (line if service else f"{n:<10}| {line}" for line in lines)
+        if ended:
+            for n, rest in partial.items():
+                if rest:
+                    yield rest if service else f"{n:<10}| {rest}"
+            return
+        time.sleep(poll_s)
 
 
 def _supervisor_alive(pid: int) -> bool:

@@ -40,6 +40,12 @@ examples:
   fdi up -d scenarios/paper.toml --no-faults   # in the background; then:
   fdi ps; fdi inject s1 --kind offset --magnitude 0.5; fdi logs diagnoser; fdi down
   fdi diagnose runs/latest/recording.mcap --detector paper
+  fdi sweep scenarios/paper.toml --delays 0,50,100,200 --seeds 3   # real deployments per delay
+  fdi mc scenarios/paper.toml --no-faults --runs 1200  # false alarms over 25 robot-hours, in seconds
+  fdi compare scenarios/paper.toml --quick     # the three detectors on the same runs
+  fdi campaign --quick                         # fault kinds x robots x topologies: confusion matrices
+  fdi margin --deploy-at 200                   # tracking error against delay, with the theory
+  fdi report --quick                           # all of the above, written to report/index.md
 """
 
 
@@ -488,9 +494,18 @@ def cmd_ps(args: argparse.Namespace) -> int:
 
 
 def cmd_logs(args: argparse.Namespace) -> int:
-    from fdi.deploy.control import find_run, logs
+    from fdi.deploy.control import find_run, follow, logs
 
-    _out(logs(find_run(args.run, Path(args.runs_dir)), args.service, args.tail))
+    run_dir = find_run(args.run, Path(args.runs_dir))
+    if not args.follow:
+        _out(logs(run_dir, args.service, args.tail))
+        return 0
+    try:
+        for line in follow(run_dir, args.service, 10 if args.tail is None else args.tail):
+            _out(line)
+            sys.stdout.flush()
+    except KeyboardInterrupt:
+        pass  # Ctrl-C ends following, as with tail -f; the run goes on
     return 0
 
 
@@ -653,7 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="With the Monte-Carlo batch (fdi mc), judge the same runs with the paper's per-sample rule, "
         "persistence and the default CUSUM: false alarms per robot-hour (fault-free runs), detection delay, "
         "misses and isolation (the scenario's sensor offset), detection probability within 1 s against the "
-        "offset's size (0.02-0.5 m) and the smallest offset detected in 95 %% of runs, and ROC curves traced by "
+        "offset's size (0.02-0.5 m) and the smallest offset detected in 95 % of runs, and ROC curves traced by "
         "each detector's threshold. Writes OUT/compare.json and OUT/compare.png.",
         epilog="example: fdi compare scenarios/paper.toml --quick   (about a minute)",
     )
@@ -786,12 +801,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser(
         "logs",
         help="print a deployment's logs",
-        description="Print one service's log, or every log prefixed by its service name.",
+        description="Print one service's log, or every log prefixed by its service name; -f follows them "
+        "(as tail -f) until the run stops or Ctrl-C.",
     )
     sp.add_argument("service", nargs="?", help="router, recorder, diagnoser, a robot id or deploy")
     sp.add_argument("--run", help="run folder or name (default: the latest)")
     sp.add_argument("--runs-dir", default="runs")
-    sp.add_argument("-n", "--tail", type=int, help="only the last N lines")
+    sp.add_argument("-n", "--tail", type=int, help="only the last N lines (with -f: 10 unless given)")
+    sp.add_argument("-f", "--follow", action="store_true", help="keep printing new lines until the run stops")
     sp.set_defaults(func=cmd_logs)
 
     sp = sub.add_parser(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -127,3 +128,39 @@ def test_a_failed_service_cause_is_read_from_the_end_of_its_log(tmp_path: Path) 
     log.write_text("2026 fdi.agent INFO: nothing wrong said here\n")
     assert cause(log) is None
     assert cause(tmp_path / "missing.log") is None
+
+
+def test_logs_follow_prints_what_is_written_until_the_run_stops(tmp_path: Path) -> None:
+    import threading
+
+    from fdi.deploy.control import follow
+    from fdi.deploy.state import write_state
+
+    run = tmp_path / "run"
+    (run / "logs").mkdir(parents=True)
+    # No process of its own: the suite's last check skips this pid and services without one.
+    services = [{"name": "m", "pid": None}, {"name": "s1", "pid": None}]
+    state = {"status": "running", "supervisor_pid": os.getpid(), "services": services}
+    write_state(run, state)
+    (run / "logs" / "m.log").write_text("old 1\nold 2\n")
+    (run / "logs" / "s1.log").write_text("")
+    started = threading.Event()
+
+    def service() -> None:
+        started.wait(10)
+        with (run / "logs" / "s1.log").open("a") as f:
+            f.write("new line\nhalf a li")
+            f.flush()
+            f.write("ne\n")
+        write_state(run, state | {"status": "stopped"})
+
+    writer = threading.Thread(target=service)
+    writer.start()
+    got = []
+    for line in follow(run, None, tail=1, poll_s=0.01):
+        got.append(line)
+        started.set()
+    writer.join()
+    assert got == ["m         | old 2", "s1        | new line", "s1        | half a line"]
+    with pytest.raises(Exception, match="unknown service 'x'"):
+        list(follow(run, "x"))
