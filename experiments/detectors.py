@@ -20,7 +20,7 @@ from typing import Any
 from fdi.base.scenario import DiagnoserSettings, Fault, Scenario
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError
-from fdi.experiments.mc import BatchResult, run_variants
+from fdi.experiments.mc import BatchResult, run_variants, scalar_speed
 
 __all__ = ["DETECTORS", "OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
 
@@ -79,14 +79,15 @@ def compare(
         if on_step is not None:
             on_step(done, steps, what)
 
-    clean = run_variants(scenario.without_faults(), thresholds, clean_runs, settings, first_seed=20_000)
+    scalar = scalar_speed(scenario)  # once: every batch below is compared with the same scalar run
+    clean = run_variants(scenario.without_faults(), thresholds, clean_runs, settings, first_seed=20_000, scalar=scalar)
     step(f"{clean_runs} fault-free runs")
-    faulty = run_variants(scenario, thresholds, faulty_runs, settings, first_seed=30_000)
+    faulty = run_variants(scenario, thresholds, faulty_runs, settings, first_seed=30_000, scalar=scalar)
     step(f"{faulty_runs} runs with {fault.kind} {fault.magnitude:g} on {fault.robot}.{fault.target}")
     by_offset: dict[float, list[BatchResult]] = {}
     for offset in OFFSETS:
         sized = replace(scenario, faults=(Fault(fault.robot, "offset", fault.target, offset, fault.start),))
-        by_offset[offset] = run_variants(sized, thresholds, faulty_runs, settings, first_seed=40_000)
+        by_offset[offset] = run_variants(sized, thresholds, faulty_runs, settings, first_seed=40_000, scalar=scalar)
         step(f"offset {offset:g} m: {faulty_runs} runs")
     out: dict[str, Any] = {
         "scenario": scenario.name,

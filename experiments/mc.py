@@ -59,6 +59,8 @@ class BatchResult:
     scalar_robot_steps_per_s: float
     #: The robots a fault reaches (whose detection is expected).
     reached: tuple[str, ...] = ()
+    #: Steps of one run (``scenario.steps``).
+    steps_per_run: int = 0
 
     @property
     def robot_hours(self) -> float:
@@ -66,7 +68,7 @@ class BatchResult:
         return self.runs * self.robots * (self.duration_s - self.warmup_s) / 3600.0
 
     def as_dict(self) -> dict[str, Any]:
-        steps = self.runs * self.robots * round(self.duration_s / 0.01)
+        steps = self.runs * self.robots * self.steps_per_run
         speed = steps / self.wall_s if self.wall_s > 0 else math.inf
         delays = {r: (round(float(np.median(v)), 4) if v else None) for r, v in self.detection_delays.items()}
         return {
@@ -154,9 +156,10 @@ def run_batch(
     first_seed: int = 10_000,
     chunk: int | None = None,
     on_chunk: Any = None,
+    scalar: float | None = None,
 ) -> BatchResult:
     """Simulate and judge ``runs`` runs (seeds ``first_seed`` ...) with the scenario's detector."""
-    return run_variants(scenario, thresholds, runs, [scenario.diagnoser], first_seed, chunk, on_chunk)[0]
+    return run_variants(scenario, thresholds, runs, [scenario.diagnoser], first_seed, chunk, on_chunk, scalar)[0]
 
 
 def run_variants(
@@ -167,8 +170,12 @@ def run_variants(
     first_seed: int = 10_000,
     chunk: int | None = None,
     on_chunk: Any = None,
+    scalar: float | None = None,
 ) -> list[BatchResult]:
     """Simulate ``runs`` runs once and judge them with every detector setting of ``variants``.
+
+    ``scalar`` is the scalar simulator's robot-steps per second to compare with;
+    measured here (one scalar run) when not given.
 
     Every variant sees the same residual streams. Runs go ``chunk`` at a time: the
     default keeps about 2,400 robot-runs in memory at once (800 runs of 3 robots:
@@ -184,10 +191,10 @@ def run_variants(
     warmup = scenario.diagnoser.warmup
     index = {r: j for j, r in enumerate(ids)}
     reached = tuple(r for j, r in enumerate(ids) if any(reach[index[f.robot]][j] for f in faults))
-    scalar = scalar_speed(scenario)
+    scalar = scalar_speed(scenario) if scalar is None else scalar
     results = [
         BatchResult(runs, len(ids), scenario.duration, warmup, 0, 0, bool(faults), {r: [] for r in ids}, 0, 0.0,
-                    scalar, reached)
+                    scalar, reached, scenario.steps)
         for _ in variants
     ]  # fmt: skip
     t0 = time.perf_counter()

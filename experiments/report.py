@@ -82,8 +82,8 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     from fdi.experiments.campaign import CampaignSpec, run_campaign
     from fdi.experiments.campaign import save as save_campaign
     from fdi.experiments.detectors import compare, plot_comparison
-    from fdi.experiments.mc import calibrate_batch, run_batch
-    from fdi.experiments.sweep import SweepSpec, graph_edges, plot_sweep, run_sweep
+    from fdi.experiments.mc import calibrate_batch, run_batch, scalar_speed
+    from fdi.experiments.sweep import SweepSpec, graph_edges, median_of, plot_sweep, run_sweep
 
     out = spec.out
     out.mkdir(parents=True, exist_ok=True)
@@ -120,8 +120,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
         at = [r for r in rows if r["delay_ms"] == d]
 
         def med(robot: str, field: str, at: list[dict[str, Any]] = at) -> float | None:
-            vals = sorted(v for r in at if r["robot"] == robot and (v := r[field]) is not None)
-            return vals[len(vals) // 2] if vals else None
+            return median_of(r[field] for r in at if r["robot"] == robot)
 
         verdicts = {r["seed"]: r["correct"] for r in at}
         table_rows.append(
@@ -159,8 +158,10 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     # 2. False alarms over many robot-hours
     say("2/5 Monte-Carlo false alarms")
     thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
-    clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs).as_dict()
-    faulty = run_batch(scenario, thresholds, max(100, spec.mc_runs // 4)).as_dict() if scenario.faults else None
+    scalar = scalar_speed(scenario)
+    clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs, scalar=scalar).as_dict()
+    faulty_runs = max(100, spec.mc_runs // 4)
+    faulty = run_batch(scenario, thresholds, faulty_runs, scalar=scalar).as_dict() if scenario.faults else None
     (out / "mc.json").write_text(json.dumps({"fault_free": clean, "faulty": faulty}, indent=1) + "\n")
     mc_rows = [
         [
@@ -189,7 +190,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
         "",
         "## False alarms of the default detector (Monte-Carlo)",
         "",
-        f"`fdi mc {name} --no-faults --runs {spec.mc_runs}` and `fdi mc {name} --runs {max(100, spec.mc_runs // 4)}`"
+        f"`fdi mc {name} --no-faults --runs {spec.mc_runs}` and `fdi mc {name} --runs {faulty_runs}`"
         " (seeds from 10000; thresholds from the batch calibration).",
         "",
         _md_table(
