@@ -69,14 +69,18 @@ def message_age_s(delay_ms: float, te: float) -> float:
     return (math.ceil(round(delay_ms / 1e3 / te, 9)) + 1) * te
 
 
-def predicted_rmse(scenario: Scenario, depth: int, delay_ms: float) -> float:
-    """RMS of ``|p(t) - p(t - lag)|`` after the warm-up, ``lag = depth * message age``: the theory's error."""
-    lag = depth * message_age_s(delay_ms, scenario.te)
+def lag_rmse(scenario: Scenario, lag: float) -> float:
+    """RMS over the run after the warm-up of ``|p(t) - p(t - lag)|``: the path followed ``lag`` seconds late."""
     t = np.arange(scenario.diagnoser.warmup, scenario.duration, scenario.te)
     path = scenario.path
     now = np.array([path.at(float(x)).p for x in t])
     then = np.array([path.at(float(x - lag)).p for x in t])
     return float(np.sqrt(np.mean(np.sum((now - then) ** 2, axis=1))))
+
+
+def predicted_rmse(scenario: Scenario, depth: int, delay_ms: float) -> float:
+    """The theory's tracking error of a follower at ``depth``: :func:`lag_rmse` of depth message ages."""
+    return lag_rmse(scenario, depth * message_age_s(delay_ms, scenario.te))
 
 
 def fleet(base: Path, topology: str) -> tuple[str, Scenario]:
@@ -172,15 +176,10 @@ def crossing(rows: list[dict[str, Any]], kind: str, robot: str, criterion: float
 
 def _solve(scenario: Scenario, depth: int, criterion: float) -> float | None:
     """The delay (ms) at which the predicted RMS of a follower at ``depth`` reaches ``criterion`` (continuous lag)."""
-    te = scenario.te
     lo, hi = 0.0, 5000.0
 
     def err(delay_ms: float) -> float:
-        lag = depth * (delay_ms / 1e3 + te)  # the continuous version of the message age
-        t = np.arange(scenario.diagnoser.warmup, scenario.duration, te)
-        now = np.array([scenario.path.at(float(x)).p for x in t])
-        then = np.array([scenario.path.at(float(x - lag)).p for x in t])
-        return float(np.sqrt(np.mean(np.sum((now - then) ** 2, axis=1))))
+        return lag_rmse(scenario, depth * (delay_ms / 1e3 + scenario.te))  # the message age, continuous
 
     if err(hi) < criterion:
         return None

@@ -42,7 +42,7 @@ from fdi.base.trace import Trace
 from fdi.errors import ScenarioError
 from fdi.protocol.links import LinkSpec
 
-__all__ = ["ROW_FIELDS", "SweepSpec", "parse_delays", "parse_edge", "run_sweep", "tracking_rmse"]
+__all__ = ["ROW_FIELDS", "SweepSpec", "median_of", "parse_delays", "parse_edge", "run_sweep", "tracking_rmse"]
 
 log = logging.getLogger("fdi.sweep")
 
@@ -311,7 +311,8 @@ def write_tables(rows: list[dict[str, Any]], out: Path) -> None:
             w.writerow({**row, "isolated": "+".join(row["isolated"])})
 
 
-def _median(values: Iterable[float | None]) -> float | None:
+def median_of(values: Iterable[float | None]) -> float | None:
+    """The median of the values that are not None (None if none is)."""
     got = [v for v in values if v is not None]
     return statistics.median(got) if got else None
 
@@ -326,13 +327,13 @@ def table(rows: list[dict[str, Any]], robots: tuple[str, ...]) -> str:
         at = [r for r in rows if r["delay_ms"] == d]
         cells = []
         for robot in robots:
-            v = _median(r["detection_delay_s"] for r in at if r["robot"] == robot)
+            v = median_of(r["detection_delay_s"] for r in at if r["robot"] == robot)
             cells.append(f"{v:>12.3f}" if v is not None else f"{'-':>12}")
         seeds = sorted({r["seed"] for r in at})
         correct = sum(next(r["correct"] for r in at if r["seed"] == s) for s in seeds)
         fa = sum(r["false_alarms"] for r in at)
-        track = _median(r["tracking_rmse_m"] for r in at)
-        lat = _median(r["measured_latency_ms"] for r in at)
+        track = median_of(r["tracking_rmse_m"] for r in at)
+        lat = median_of(r["measured_latency_ms"] for r in at)
         line = f"{d:>9g}" + "".join(cells) + f"{f'{correct}/{len(seeds)}':>10}{fa:>10}"
         line += f"{track:>12.4f}" if track is not None else f"{'-':>12}"
         line += f"{lat:>11.1f}" if lat is not None else f"{'-':>11}"
@@ -378,7 +379,7 @@ def plot_sweep(rows: list[dict[str, Any]], robots: tuple[str, ...], out: Path) -
     ax.legend()
     ax = axes[1][0]
     for robot in robots:
-        ax.plot(delays, [_median(r["tracking_rmse_m"] for r in rows if r["delay_ms"] == d and r["robot"] == robot)
+        ax.plot(delays, [median_of(r["tracking_rmse_m"] for r in rows if r["delay_ms"] == d and r["robot"] == robot)
                          or np.nan for d in delays], marker="o", label=robot)  # fmt: skip
     ax.set(title="tracking error after warm-up, faults included (RMS, median)", xlabel="link delay (ms)", ylabel="m")
     ax.legend()
