@@ -459,7 +459,7 @@ class Deployment:
                 continue
             self._dead_reported.add(robot)
             # Ground truth: the robot crashed about now (to within the 0.2 s this loop polls).
-            t = round(max(0.0, (time.time() - self._t0) * self.options.speed), 2)
+            t = self._scenario_time()
             truth = Report(robot, {"injected": Fault(robot, "crash", start=t).as_dict()})
             session.put(keys.report(self.fleet, robot), encode(truth, 0, time.time()))
             data = {"sent": {}, "residuals": 0, "edges": {}, "timing": {}, "rejected": {}, "crashed": True,
