@@ -179,7 +179,7 @@ class DiagnoserShell:
         key = keys.diagnosis(self.fleet)
         events = []
         for payload in history.ask(self.session, self.fleet, keys.HISTORY_DIAGNOSIS):
-            env = receive(key, payload, self.rejects, bounds)
+            env = receive(key, payload, self.rejects, bounds, self.scenario.ids)
             if env is not None and isinstance(env.msg, Event):
                 events.append(env.msg)
         with self.cond:

@@ -17,7 +17,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from fdi.protocol.messages import Message, Pose, Report, Start, Step, Steps, Summary
+from fdi.protocol.messages import Event, Message, Pose, Report, Start, Step, Steps, Summary
 
 __all__ = ["AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "problem", "stale_send"]
 
@@ -147,6 +147,20 @@ def _summary(s: Summary, robots: tuple[str, ...]) -> str | None:
     return None
 
 
+def _event(e: Event, robots: tuple[str, ...]) -> str | None:
+    # No upper bound on t: a decision window opened near the end closes after it.
+    if not math.isfinite(e.t) or e.t < 0.0:
+        return f"event at t = {e.t!r}"
+    if not math.isfinite(e.wall):
+        return f"event with wall = {e.wall!r}"
+    if robots:
+        named = ([e.robot] if e.robot is not None else []) + list(e.candidates)
+        strangers = sorted({r for r in named if r not in robots})
+        if strangers:
+            return f"event about {', '.join(strangers)}, not a robot of this fleet"
+    return None
+
+
 def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...] = ()) -> str | None:
     """What makes ``msg`` impossible in this run, or None if it is plausible.
 
@@ -155,7 +169,7 @@ def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...]
     msg : a decoded message (already checked against its key).
     bounds : the receiver's run.
     now : the receiver's wall clock (s since the epoch), for start times.
-    robots : the fleet, for reports that must carry a robot's counts.
+    robots : the fleet, for reports that must carry a robot's counts and events that name robots.
     """
     if isinstance(msg, Pose):
         return _pose(msg, bounds)
@@ -167,4 +181,6 @@ def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...]
         return _report(msg, robots)
     if isinstance(msg, Summary):
         return _summary(msg, robots)
+    if isinstance(msg, Event):
+        return _event(msg, robots)
     return None

@@ -142,3 +142,20 @@ def test_a_summary_must_be_a_summary_of_this_fleet() -> None:
     other = problem(Summary("f", {**good, "robots": ["a"]}), B, time.time(), ("m", "s1"))
     assert other == "summary: robots: expected ['m', 's1'], got ['a']"
     assert "complete: expected bool" in str(problem(Summary("f", {**good, "complete": 1}), B, time.time()))
+
+
+def test_events_must_have_a_finite_time_and_name_robots_of_the_fleet() -> None:
+    from fdi.protocol.meaning import RunBounds, problem
+    from fdi.protocol.messages import Event
+
+    b, now, fleet = RunBounds(0.01, 3000), 0.0, ("m", "s1", "s2")
+    assert problem(Event("isolated", 31.5, robot="m"), b, now, fleet) is None  # a window may close after the end
+    assert problem(Event("ambiguous", 3.0, candidates=("m", "s1")), b, now, fleet) is None
+    assert problem(Event("alarm", math.nan, robot="m"), b, now, fleet) == "event at t = nan"
+    assert problem(Event("alarm", -1.0, robot="m"), b, now, fleet) == "event at t = -1.0"
+    assert problem(Event("alarm", 1.0, robot="m", wall=math.inf), b, now, fleet) == "event with wall = inf"
+    assert problem(Event("isolated", 1.0, robot="x9"), b, now, fleet) == "event about x9, not a robot of this fleet"
+    assert problem(Event("ambiguous", 1.0, candidates=("m", "zz")), b, now, fleet) == (
+        "event about zz, not a robot of this fleet"
+    )
+    assert problem(Event("isolated", 1.0, robot="x9"), b, now) is None  # a receiver that does not know the fleet
