@@ -7,6 +7,7 @@ liveliness), and checks afterwards that every process it started is gone.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,50 @@ def fleet_session(state: dict[str, Any]) -> Any:
         password = load_credentials(Path(state["run_dir"]) / "secrets")[DEPLOY_USER]
         return open_session(client_config(state["router"], DEPLOY_USER, password))
     return open_session(client_config(state["router"]))
+
+
+@contextlib.contextmanager
+def supervisor_stopped_after(sup: int) -> Iterator[None]:
+    """Whatever happens inside, the supervisor ``sup`` is gone afterwards (SIGINT, then a bounded wait)."""
+    try:
+        yield
+    finally:
+        if pid_alive(sup):
+            os.kill(sup, signal.SIGINT)
+            wait_pid_exit(sup, 60)
+
+
+def kill_as_it_runs(run_dir: Path, robot: str, kills: list[tuple[float, str]]) -> None:
+    """SIGKILL each ``(t, service)`` of ``kills`` in turn once ``robot``'s progress has reached scenario time ``t``.
+
+    The pid is read from ``state.json`` at each kill, so a service restarted meanwhile is killed as it is now.
+    """
+    import zenoh
+
+    from fdi.protocol import keys
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Progress
+
+    state_file = run_dir / "state.json"
+    state = json.loads(state_file.read_text())
+    reached = {t: threading.Event() for t, _ in kills}
+
+    def on_progress(sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes()).msg
+        if isinstance(msg, Progress) and msg.service == robot:
+            for t, event in reached.items():
+                if msg.t >= t:
+                    event.set()
+
+    with fleet_session(state) as session:
+        sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
+        try:
+            for t, name in kills:
+                assert reached[t].wait(60), f"{robot} never reached t = {t} s"
+                services = json.loads(state_file.read_text())["services"]
+                os.killpg(next(int(x["pid"]) for x in services if x["name"] == name), signal.SIGKILL)
+        finally:
+            sub.undeclare()
 
 
 def run_dirs(runs: Path) -> list[Path]:
@@ -619,7 +665,7 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
         return Step(**{f: kw.get(f, getattr(s, f)) for f in Step.__slots__})  # type: ignore[arg-type]
 
     sent = 0
-    try:
+    with supervisor_stopped_after(sup):
         with open_session(client_config(state["router"])) as session:
             block = zenoh.CongestionControl.BLOCK  # every message delivered, so every one is counted
 
@@ -674,10 +720,6 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
                 for payload in payloads:
                     session.put(key, payload, congestion_control=block)
         assert wait_pid_exit(sup, 120), "the run did not end"
-    finally:
-        if pid_alive(sup):
-            os.kill(sup, signal.SIGINT)
-            wait_pid_exit(sup, 60)
     assert_all_gone(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["complete"] and summary["isolated"] == ["m"] and summary["false_alarms"] == []
@@ -704,38 +746,15 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
 
 
 def test_a_robot_killed_mid_run_is_diagnosed_and_the_run_goes_on(tmp_path: Path, paper_thresholds_file: Path) -> None:
-    import zenoh
-
-    from fdi.protocol import keys
-    from fdi.protocol.codec import decode
-    from fdi.protocol.messages import Progress
-
     runs = tmp_path / "runs"
     out = fdi("up", "-d", str(PAPER), "--no-faults", "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
               str(paper_thresholds_file), "--no-plots", timeout=120).stdout  # fmt: skip
     assert "started paper in the background" in out
     run_dir = (runs / "latest").resolve()
-    state = json.loads((run_dir / "state.json").read_text())
-    sup = state["supervisor_pid"]
-    s1 = next(s["pid"] for s in state["services"] if s["name"] == "s1")
-    midway = threading.Event()
-
-    def on_progress(sample: zenoh.Sample) -> None:
-        msg = decode(sample.payload.to_bytes()).msg
-        if isinstance(msg, Progress) and msg.service == "s1" and msg.t >= 6.0:
-            midway.set()
-
-    try:
-        with fleet_session(state) as session:
-            sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
-            assert midway.wait(60), "s1 never reached t = 6 s"
-            sub.undeclare()
-        os.killpg(s1, signal.SIGKILL)  # restart = "no": nobody brings it back
+    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    with supervisor_stopped_after(sup):
+        kill_as_it_runs(run_dir, "s1", [(6.0, "s1")])  # restart = "no": nobody brings it back
         assert wait_pid_exit(sup, 120), "the run did not end"
-    finally:
-        if pid_alive(sup):
-            os.kill(sup, signal.SIGINT)
-            wait_pid_exit(sup, 60)
     assert_all_gone(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     # The run went to its end, said honestly that it is incomplete, and diagnosed the crash.
@@ -769,7 +788,7 @@ def test_secure_mode_lets_each_process_publish_only_its_own_keys(tmp_path: Path,
     secrets = run_dir / "secrets"
     assert all((secrets / f).stat().st_mode & 0o077 == 0 for f in ("users.txt", "users.json"))
     creds = json.loads((secrets / "users.json").read_text())
-    try:
+    with supervisor_stopped_after(sup):
         # Without credentials, or with a wrong password, nobody connects.
         for user, password in ((None, None), ("m", "not-the-password")):
             with pytest.raises(zenoh.ZError):
@@ -788,10 +807,6 @@ def test_secure_mode_lets_each_process_publish_only_its_own_keys(tmp_path: Path,
         assert "sent inject" in fdi("inject", "s1", "--kind", "offset", "--target", "y", "--magnitude", "0.001",
                                     "--start", "25", "--runs-dir", str(runs)).stdout  # deploy may  # fmt: skip
         assert wait_pid_exit(sup, 120), "the run did not end"
-    finally:
-        if pid_alive(sup):
-            os.kill(sup, signal.SIGINT)
-            wait_pid_exit(sup, 60)
     assert_all_gone(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert "forged" not in summary and summary["complete"]
@@ -810,11 +825,7 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     its last published state and counts. The fault on m is isolated once, before
     the kills, and the summary keeps it; each gap is reported.
     """
-    import zenoh
-
-    from fdi.protocol import keys
     from fdi.protocol.codec import decode
-    from fdi.protocol.messages import Progress
     from fdi.recorder.reader import iter_messages
 
     text = PAPER.read_text().replace("duration = 30.0", "duration = 24.0").replace("start = 15.0", "start = 5.5")
@@ -823,37 +834,11 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     runs = tmp_path / "runs"
     fdi("up", "-d", str(scenario), "--speed", "2", "--runs-dir", str(runs), "--no-plots", timeout=120)
     run_dir = (runs / "latest").resolve()
-    state_file = run_dir / "state.json"
-    sup = json.loads(state_file.read_text())["supervisor_pid"]
+    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
     kills = [(9.0, "recorder"), (11.0, "diagnoser"), (14.0, "s1"), (17.0, "router")]
-    reached = {t: threading.Event() for t, _ in kills}
-
-    def on_progress(sample: zenoh.Sample) -> None:
-        msg = decode(sample.payload.to_bytes()).msg
-        if isinstance(msg, Progress) and msg.service == "m":
-            for t, event in reached.items():
-                if msg.t >= t:
-                    event.set()
-
-    def pid_of(name: str) -> int:
-        state = json.loads(state_file.read_text())
-        return int(next(s["pid"] for s in state["services"] if s["name"] == name))
-
-    killed: list[int] = []
-    try:
-        state = json.loads(state_file.read_text())
-        with fleet_session(state) as session:
-            sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
-            for t, name in kills:
-                assert reached[t].wait(60), f"m never reached t = {t} s"
-                killed.append(pid_of(name))
-                os.killpg(killed[-1], signal.SIGKILL)
-            sub.undeclare()
+    with supervisor_stopped_after(sup):
+        kill_as_it_runs(run_dir, "m", kills)
         assert wait_pid_exit(sup, 120), "the run did not end"
-    finally:
-        if pid_alive(sup):
-            os.kill(sup, signal.SIGINT)
-            wait_pid_exit(sup, 60)
     assert_all_gone(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert [g["service"] for g in summary["gaps"]] == [name for _, name in kills]
@@ -880,40 +865,14 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
 
 def test_without_restarts_a_killed_recorder_or_diagnoser_ends_in_an_honest_summary(tmp_path: Path) -> None:
     """`restart = "no"`: the run goes on unrecorded after the recorder dies; the diagnoser's death ends it."""
-    import zenoh
-
-    from fdi.protocol import keys
-    from fdi.protocol.codec import decode
-    from fdi.protocol.messages import Progress
-
     runs = tmp_path / "runs"
     fdi("up", "-d", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--no-plots", timeout=120)
     run_dir = (runs / "latest").resolve()
-    state = json.loads((run_dir / "state.json").read_text())
-    sup = state["supervisor_pid"]
-    pids = {s["name"]: s["pid"] for s in state["services"]}
-    reached = {4.0: threading.Event(), 8.0: threading.Event()}
-
-    def on_progress(sample: zenoh.Sample) -> None:
-        msg = decode(sample.payload.to_bytes()).msg
-        if isinstance(msg, Progress) and msg.service == "m":
-            for t, event in reached.items():
-                if msg.t >= t:
-                    event.set()
-
-    try:
-        with fleet_session(state) as session:
-            sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
-            assert reached[4.0].wait(60)
-            os.killpg(pids["recorder"], signal.SIGKILL)
-            assert reached[8.0].wait(60), "the run did not go on without its recorder"
-            sub.undeclare()
-        os.killpg(pids["diagnoser"], signal.SIGKILL)
+    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    with supervisor_stopped_after(sup):
+        # m reaching t = 8 s after the recorder's death at 4 s: the run went on without its recorder.
+        kill_as_it_runs(run_dir, "m", [(4.0, "recorder"), (8.0, "diagnoser")])
         assert wait_pid_exit(sup, 60), "the run did not end"
-    finally:
-        if pid_alive(sup):
-            os.kill(sup, signal.SIGINT)
-            wait_pid_exit(sup, 60)
     assert_all_gone(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["complete"] is False
