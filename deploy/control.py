@@ -58,16 +58,19 @@ def ps(run_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def logs(run_dir: Path, service: str | None, tail: int | None = None) -> str:
-    """The log of one service, or of all of them prefixed by service name."""
-    st = read_state(run_dir)
-    names = [s["name"] for s in st["services"]]
+def _log_names(run_dir: Path, service: str | None) -> list[str]:
+    """The services whose logs ``fdi logs [SERVICE]`` shows: ``service``, or deploy and every service."""
+    names = [s["name"] for s in read_state(run_dir)["services"]]
     extra = ["deploy"] if (run_dir / "logs" / "deploy.log").exists() else []
     if service is not None and service not in names + extra:
         raise ControlError(f"unknown service {service!r}; this run has {', '.join(names + extra)}")
-    chosen = [service] if service else extra + names
+    return [service] if service else extra + names
+
+
+def logs(run_dir: Path, service: str | None, tail: int | None = None) -> str:
+    """The log of one service, or of all of them prefixed by service name."""
     out: list[str] = []
-    for name in chosen:
+    for name in _log_names(run_dir, service):
         path = run_dir / "logs" / f"{name}.log"
         text = path.read_text(errors="replace").splitlines() if path.exists() else []
         if tail is not None:
@@ -79,18 +82,15 @@ def logs(run_dir: Path, service: str | None, tail: int | None = None) -> str:
 def follow(run_dir: Path, service: str | None, tail: int | None = 10, poll_s: float = 0.2) -> Iterator[str]:
     """``fdi logs -f``: the last ``tail`` lines, then every line written, until the run has stopped.
 
-    Like ``tail -f`` on one service's log (or on all of them, prefixed by service). The
-    files are read as they grow; once ``state.json`` says the run stopped or failed, what
-    is left is read and the iteration ends.
+    Like ``tail -f`` on one service's log (or on all of them, prefixed by service). Each
+    file is read from where the last read ended, so no line is lost or repeated; once
+    ``state.json`` says the run stopped or failed, what is left is read and the
+    iteration ends.
     """
-    first = logs(run_dir, service, tail)  # checks the service name
-    if first:
-        yield from first.split("\n")
-    st = read_state(run_dir)
-    names = [service] if service else [*(["deploy"] if (run_dir / "logs" / "deploy.log").exists() else []),
-                                       *(s["name"] for s in st["services"])]  # fmt: skip
-    offsets = {n: (p.stat().st_size if (p := run_dir / "logs" / f"{n}.log").exists() else 0) for n in names}
+    names = _log_names(run_dir, service)
+    offsets = dict.fromkeys(names, 0)
     partial = dict.fromkeys(names, "")
+    first = True
     while True:
         ended = read_state(run_dir).get("status") in ("stopped", "failed")
         for n in names:
@@ -102,7 +102,10 @@ def follow(run_dir: Path, service: str | None, tail: int | None = 10, poll_s: fl
                 chunk = f.read()
             offsets[n] += len(chunk)
             *lines, partial[n] = (partial[n] + chunk.decode(errors="replace")).split("\n")
+            if first and tail is not None:
+                lines = lines[-tail:] if tail > 0 else []
             yield from (line if service else f"{n:<10}| {line}" for line in lines)
+        first = False
         if ended:
             for n, rest in partial.items():
                 if rest:
