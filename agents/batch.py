@@ -11,7 +11,7 @@ step ``k - 1``), controller, residuals and plant.
 
 It models what the paper scenario needs; :func:`check_supported` names what it
 does not (link impairments, relative sensing noise, faults other than sensor
-offsets). ``fdi mc`` (``fdi.experiments.mc``) judges batches, and calibration
+offsets and actuator loss or bias). ``fdi mc`` (``fdi.experiments.mc``) judges batches, and calibration
 (``fdi.diagnoser.calibration``) learns its bands from them.
 """
 
@@ -25,12 +25,15 @@ import numpy as np
 
 from fdi.agents.params import RobotParams, robot_params
 from fdi.agents.robot import NOISE_BLOCK, robot_seed
-from fdi.base.scenario import Scenario
+from fdi.base.scenario import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault, Scenario
 from fdi.errors import ScenarioError
 
-__all__ = ["Array", "Batch", "check_supported", "supported"]
+__all__ = ["BATCHED_FAULTS", "Array", "Batch", "check_supported", "supported"]
 
 Array = np.ndarray
+
+#: Fault kinds the batch models (as ``fdi.agents.faults`` does): sensor offsets, actuator loss and bias.
+BATCHED_FAULTS = ("offset", "actuator_loss", "actuator_bias")
 
 
 def supported(scenario: Scenario) -> bool:
@@ -49,9 +52,10 @@ def check_supported(scenario: Scenario) -> None:
     if scenario.noise.relative > 0.0:
         raise ScenarioError("fdi mc: [noise] relative > 0 is not batched; use fdi sim")
     for f in scenario.faults:
-        if f.kind != "offset" or f.target not in ("x", "y"):
+        if f.kind not in BATCHED_FAULTS:
             raise ScenarioError(
-                f"fdi mc: fault {f.kind} on {f.robot}.{f.target} is not batched (only sensor offsets on x or y)"
+                f"fdi mc: fault {f.kind} on {f.robot}.{f.target} is not batched"
+                f" (only {', '.join(BATCHED_FAULTS)}); use fdi sim"
             )
 
 
@@ -121,8 +125,8 @@ class Batch:
         noise = self._noise(r)
         z = r.x[:, :2] + p.measurement_std * noise[:, :2]
         for f in p.faults:
-            if f.start <= t < f.end:
-                z[:, 0 if f.target == "x" else 1] += f.magnitude
+            if f.is_sensor and f.active(t):
+                z[:, SENSOR_TARGETS[f.target]] += f.magnitude
         # EKF: predict with the last command (not at the very first step), then the position update.
         if k > 0:
             th, v = r.xh[:, 2], r.xh[:, 3]
@@ -158,8 +162,9 @@ class Batch:
         nominal = np.array(p.path.nominal_state(t, np.array(p.offset, dtype=float)))
         ref = r.xh - nominal
         ref[:, 2] = _wrap(ref[:, 2])
-        r.out = (r.x, u, r.xh, u)  # no actuator faults in the batch: applied = commanded
-        r.x = _f(r.x, u, te) + p.process_std * noise[:, 2:]
+        applied = _actuate(u, t, p.faults)
+        r.out = (r.x, applied, r.xh, u)
+        r.x = _f(r.x, applied, te) + p.process_std * noise[:, 2:]
         r.u = u
         return ref, y, nis
 
@@ -185,6 +190,21 @@ class Batch:
             acc += np.stack([a * c - v * omega * s, a * s + v * omega * c], axis=1)
         m = float(len(p.neighbours))
         return pos / m, vel / m, acc / m
+
+
+def _actuate(u: Array, t: float, faults: tuple[Fault, ...]) -> Array:
+    """The input the plants receive: ``fdi.agents.faults.apply_actuator_faults`` over the batch."""
+    active = [f for f in faults if f.is_actuator and f.active(t)]
+    if not active:
+        return u
+    out = u.copy()
+    for f in active:
+        c = ACTUATOR_TARGETS[f.target]
+        if f.kind == "actuator_loss":
+            out[:, c] *= 1.0 - f.magnitude
+        else:
+            out[:, c] += f.magnitude
+    return out
 
 
 def _f(x: Array, u: Array, te: float) -> Array:

@@ -19,6 +19,7 @@ from fdi.base.scenario import (
     ACTUATOR_TARGETS,
     CLOCKS,
     COUPLINGS,
+    DECISIONS,
     DETECTORS,
     KINDS,
     NO_MAGNITUDE,
@@ -350,12 +351,17 @@ def _diagnoser(dt: _Table) -> DiagnoserSettings:
     d = DiagnoserSettings()
     out = DiagnoserSettings(
         detector=dt.string("detector", d.detector, choices=DETECTORS),
+        decision=dt.string("decision", d.decision, choices=DECISIONS),
         warmup=dt.number("warmup", d.warmup),
         decision_window=dt.number("decision_window", d.decision_window, strict=True),
+        decision_window_max=dt.number("decision_window_max", d.decision_window_max, strict=True),
         clear_after=dt.number("clear_after", d.clear_after, strict=True),
         persistence=dt.integer("persistence", d.persistence, minimum=1),
         cusum_nu=dt.number("cusum_nu", d.cusum_nu, strict=True),
         cusum_h=dt.number("cusum_h", d.cusum_h, strict=True),
+        isum_window=dt.integer("isum_window", d.isum_window, minimum=2),
+        isum_nu=dt.number("isum_nu", d.isum_nu, strict=True),
+        isum_h=dt.number("isum_h", d.isum_h, strict=True),
         dropout=dt.integer("dropout", d.dropout, minimum=1),
         nis_window=dt.integer("nis_window", d.nis_window, minimum=1),
         nis_alpha=dt.number("nis_alpha", d.nis_alpha, strict=True, maximum=0.5),
@@ -373,6 +379,12 @@ def _diagnoser(dt: _Table) -> DiagnoserSettings:
     )
     if out.lost_after < out.silence:
         raise dt.fail("lost_after", f"a time no shorter than silence ({out.silence:g} s)", out.lost_after)
+    if out.decision_window_max < out.decision_window:
+        raise dt.fail(
+            "decision_window_max",
+            f"a time no shorter than decision_window ({out.decision_window:g} s)",
+            out.decision_window_max,
+        )
     if out.late_settle_max < out.late_settle:
         raise dt.fail(
             "late_settle_max", f"a time no shorter than late_settle ({out.late_settle:g} s)", out.late_settle_max

@@ -152,7 +152,9 @@ class Noise:
 
 
 #: Selectable detectors; ``fdi.diagnoser.detectors`` says what each one does.
-DETECTORS: Final = ("paper", "persistence", "cusum")
+DETECTORS: Final = ("paper", "persistence", "cusum", "isum")
+#: Selectable decision rules; ``fdi.diagnoser.decision`` says what each one does.
+DECISIONS: Final = ("local", "table")
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,16 +164,26 @@ class DiagnoserSettings:
     Parameters
     ----------
     detector : ``paper`` (the paper's per-sample 3-sigma rule), ``persistence``
-        (k consecutive samples beyond 3 sigma) or ``cusum`` (the default: CUSUM of
-        the excess beyond ``cusum_nu`` sigma on reference residuals, chi-square test of the
-        windowed NIS on innovations).
+        (k consecutive samples beyond 3 sigma), ``cusum`` (CUSUM of the excess beyond
+        ``cusum_nu`` sigma on reference residuals, chi-square test of the windowed NIS
+        on innovations) or ``isum`` (the default: ``cusum`` plus a CUSUM on each
+        innovation component summed over ``isum_window`` samples).
+    decision : ``local`` (the default: an innovation alarm isolates its own robot at
+        once; reference alarms no local alarm explains go to the table) or ``table``
+        (the whole pattern of the window matched against the signature table).
     warmup : seconds skipped at the start, by calibration and by detection.
     decision_window : seconds alarms are latched after the first one before the
         pattern is matched against the signature table.
+    decision_window_max : with ``decision = "local"``, how long a pattern of reference
+        alarms alone waits for a local alarm while a robot upstream of it could still
+        explain it (a fault that shows downstream first).
     clear_after : seconds every residual must stay quiet before ``cleared``.
     persistence : consecutive samples beyond threshold that raise an alarm.
     cusum_nu, cusum_h : reference value (in sigmas) and alarm level (in sigma-samples
         of accumulated excess) of the CUSUM on reference residuals.
+    isum_window, isum_nu, isum_h : samples each innovation component is summed over,
+        and the reference value and alarm level (in sigmas of the calibrated sum) of
+        the two one-sided CUSUMs on that sum (``isum`` detector).
     dropout : consecutive steps without a measurement that fire the innovation.
     nis_window, nis_alpha : window length (samples) and false-alarm probability
         of the chi-square test on the summed NIS.
@@ -198,13 +210,18 @@ class DiagnoserSettings:
     late_settle_max : they are judged again at the latest this long after it ended.
     """
 
-    detector: str = "cusum"
+    detector: str = "isum"
+    decision: str = "local"
     warmup: float = 5.0
     decision_window: float = 2.0
+    decision_window_max: float = 5.0
     clear_after: float = 2.0
     persistence: int = 5
     cusum_nu: float = 4.0
     cusum_h: float = 40.0
+    isum_window: int = 100
+    isum_nu: float = 3.0
+    isum_h: float = 20.0
     dropout: int = 10
     nis_window: int = 10
     nis_alpha: float = 1e-6
@@ -320,6 +337,12 @@ class Scenario:
         if detector not in DETECTORS:
             raise ScenarioError(f"--detector: expected one of {', '.join(DETECTORS)}, got {detector!r}")
         return replace(self, diagnoser=replace(self.diagnoser, detector=detector))
+
+    def with_decision(self, decision: str) -> Scenario:
+        """The scenario diagnosed with another decision rule (one of :data:`DECISIONS`)."""
+        if decision not in DECISIONS:
+            raise ScenarioError(f"--decision: expected one of {', '.join(DECISIONS)}, got {decision!r}")
+        return replace(self, diagnoser=replace(self.diagnoser, decision=decision))
 
     def with_link(self, spec: LinkSpec) -> Scenario:
         """The scenario with ``spec`` replacing any impairment on the same link."""

@@ -1,8 +1,8 @@
 """Measured against structural signature tables: sensed and communicated coupling.
 
 For each fault location, the reference residuals that actually fired (the
-decision's latched pattern) over several seeds, beside the table derived from
-the graph. Under ``communicated`` coupling a biased sensor barely moves the
+decision's latched pattern, so under the ``table`` decision rule) over several
+seeds, beside the table derived from the graph. Under ``communicated`` coupling a biased sensor barely moves the
 published estimate, so the fault propagates much less.
 
     .venv/bin/python benchmarks/signatures.py [--seeds 5]
@@ -32,7 +32,7 @@ def main() -> None:
     base = load(args.scenario)
     n = len(base.ids)
     for coupling in ("sensed", "communicated"):
-        sc = replace(base, coupling=coupling)
+        sc = replace(base, coupling=coupling).with_decision("table")
         th = calibrate_scenario(sc)
         print(f"\ncoupling {coupling}: fired reference residuals (structural in brackets), isolation outcome")
         print("  fault on" + "".join(f"{r:>9}" for r in base.ids) + "   outcome")

@@ -26,7 +26,7 @@ from fdi.agents.batch import Array, Batch, check_supported, supported
 from fdi.agents.sim import simulate
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
-from fdi.diagnoser.channels import CHANNELS
+from fdi.diagnoser.channels import CHANNELS, ISUM, WindowSums
 from fdi.diagnoser.thresholds import Band, RunSamples, Staleness, Thresholds, calibrate, channel_samples, staleness
 from fdi.errors import ScenarioError
 
@@ -37,7 +37,7 @@ def _fault_free_samples(args: tuple[Scenario, int]) -> RunSamples:
     scenario, seed = args
     residuals = simulate(scenario, seed=seed).residuals_in_order()
     d = scenario.diagnoser
-    return channel_samples(residuals, scenario.ids, d.warmup), staleness(
+    return channel_samples(residuals, scenario.ids, d.warmup, d.isum_window), staleness(
         residuals, scenario.ids, d.warmup, d.late_window
     )
 
@@ -103,7 +103,8 @@ def calibrate_and_simulate(
             # The scenario's own run happens here meanwhile: no pickling of its trace.
             trace = simulate(scenario) if simulate_too else None
             results = list(pending)
-    return calibrate(results, scenario.ids, scenario.diagnoser.warmup, scenario.name, seeds), trace
+    d = scenario.diagnoser
+    return calibrate(results, scenario.ids, d.warmup, scenario.name, seeds, d.isum_window), trace
 
 
 def calibrate_batch(scenario: Scenario, seeds: tuple[int, ...]) -> Thresholds:
@@ -116,33 +117,60 @@ def calibrate_batch(scenario: Scenario, seeds: tuple[int, ...]) -> Thresholds:
     clean = scenario.without_faults()
     check_supported(clean)
     ids = clean.ids
+    window = clean.diagnoser.isum_window
     batch = Batch(clean, list(seeds))
-    n_ch = len(CHANNELS)
-    shift: Array | None = None
-    total = np.zeros((len(ids), n_ch))
-    squares = np.zeros((len(ids), n_ch))
-    count = 0
+    plain, summed = _Moments(), _Moments()
+    sums = WindowSums((len(seeds), len(ids), len(ISUM)), window)
     for k in range(clean.steps):
         out = batch.step()
         if k * clean.te < clean.diagnoser.warmup:
             continue
         # (N, R, 7): ref_x, ref_y, ref_theta, ref_v, innov_x, innov_y, nis
         v = np.stack([np.concatenate([out[r][0], out[r][1], out[r][2][:, None]], axis=1) for r in ids], axis=1)
-        if shift is None:
-            shift = v[0].copy()
-        d = v - shift
-        total += d.sum(axis=0)
-        squares += (d * d).sum(axis=0)
-        count += v.shape[0]
-    if shift is None or count < 2:
-        raise ScenarioError("fdi mc: no fault-free samples after the warm-up to calibrate on")
-    mean_d = total / count
-    var = np.maximum(squares / count - mean_d**2, 0.0)
+        plain.add(v)
+        total = sums.push(v[:, :, 4:6])
+        if sums.full:
+            summed.add(total)
+    if plain.count < 2 or summed.count < 2:
+        raise ScenarioError("fdi mc: too few fault-free samples after the warm-up to calibrate on")
+    columns = (*CHANNELS, *ISUM)
+    mean = np.concatenate([plain.mean(), summed.mean()], axis=1)
+    std = np.concatenate([plain.std(), summed.std()], axis=1)
     bands = {
-        r: {c: Band(float(shift[i, j] + mean_d[i, j]), max(float(np.sqrt(var[i, j])), 1e-12))
-            for j, c in enumerate(CHANNELS)}
+        r: {c: Band(float(mean[i, j]), max(float(std[i, j]), 1e-12)) for j, c in enumerate(columns)}
         for i, r in enumerate(ids)
-    }  # fmt: skip
+    }
     # Links are unimpaired in a batch: no robot ever holds a stale input.
     return Thresholds(clean.name, ids, bands, clean.diagnoser.warmup, len(seeds), tuple(seeds),
-                      {r: Staleness() for r in ids})  # fmt: skip
+                      {r: Staleness() for r in ids}, window)  # fmt: skip
+
+
+class _Moments:
+    """Mean and std over runs and steps, accumulated about the first sample (no precision lost to large means)."""
+
+    def __init__(self) -> None:
+        self.shift: Array | None = None
+        self.total: Array | None = None
+        self.squares: Array | None = None
+        self.count = 0
+
+    def add(self, v: Array) -> None:
+        """Add one step: ``v`` is (N, R, C)."""
+        if self.shift is None:
+            self.shift = v[0].copy()
+            self.total = np.zeros_like(self.shift)
+            self.squares = np.zeros_like(self.shift)
+        assert self.total is not None and self.squares is not None
+        d = v - self.shift
+        self.total += d.sum(axis=0)
+        self.squares += (d * d).sum(axis=0)
+        self.count += v.shape[0]
+
+    def mean(self) -> Array:
+        assert self.shift is not None and self.total is not None
+        return self.shift + self.total / self.count
+
+    def std(self) -> Array:
+        assert self.total is not None and self.squares is not None
+        mean_d = self.total / self.count
+        return np.sqrt(np.maximum(self.squares / self.count - mean_d**2, 0.0))

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import math
+from collections import deque
+from collections.abc import Iterable
 from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
 
 from fdi.protocol.messages import Residual
 
@@ -10,6 +16,10 @@ REFERENCE: Final = ("ref_x", "ref_y", "ref_theta", "ref_v")
 INNOVATION: Final = ("innov_x", "innov_y")
 NIS: Final = "nis"
 CHANNELS: Final = (*REFERENCE, *INNOVATION, NIS)
+#: Each innovation component summed over the last ``isum_window`` samples (the ``isum`` detector).
+ISUM: Final = ("isum_x", "isum_y")
+#: Every channel calibration gives a band to.
+CALIBRATED: Final = (*CHANNELS, *ISUM)
 
 
 def values(msg: Residual) -> dict[str, float]:
@@ -23,6 +33,65 @@ def values(msg: Residual) -> dict[str, float]:
         "innov_y": msg.innov[1],
         "nis": msg.nis,
     }
+
+
+class WindowSum:
+    """The sum of the last ``window`` values pushed, kept incrementally.
+
+    A non-finite value (no measurement) counts as 0. The batch simulator keeps its
+    sums the same way, operation for operation, so both give the same floats.
+    """
+
+    def __init__(self, window: int) -> None:
+        self.window = window
+        self._values: deque[float] = deque()
+        self.total = 0.0
+
+    @property
+    def full(self) -> bool:
+        return len(self._values) == self.window
+
+    def push(self, value: float) -> float:
+        v = value if math.isfinite(value) else 0.0
+        self._values.append(v)
+        self.total = self.total + v
+        if len(self._values) > self.window:
+            self.total = self.total - self._values.popleft()
+        return self.total
+
+
+class WindowSums:
+    """:class:`WindowSum` over arrays, one sum per element, with the same operations in the same order."""
+
+    def __init__(self, shape: tuple[int, ...], window: int) -> None:
+        self.window = window
+        self._values = np.zeros((window, *shape))
+        self._count = 0
+        self.total = np.zeros(shape)
+
+    @property
+    def full(self) -> bool:
+        return self._count >= self.window
+
+    def push(self, value: NDArray[np.float64]) -> NDArray[np.float64]:
+        v = np.where(np.isfinite(value), value, 0.0)
+        slot = self._count % self.window
+        self.total = self.total + v
+        if self._count >= self.window:
+            self.total = self.total - self._values[slot]
+        self._values[slot] = v
+        self._count += 1
+        return self.total
+
+
+def window_sums(values: Iterable[float], window: int) -> list[float]:
+    """The trailing ``window`` sum after every value (NaN until the window is full)."""
+    acc = WindowSum(window)
+    out = []
+    for v in values:
+        total = acc.push(v)
+        out.append(total if acc.full else math.nan)
+    return out
 
 
 def family(channel: str) -> str:

@@ -8,12 +8,41 @@ residuals, whatever order they arrive in.
 
 Notes
 -----
-**Faults.** The first alarm (after ``warmup``) opens an episode; every channel
-that alarms within ``decision_window`` seconds is latched; then the latched
-pattern (reference fired per robot, innovation fired per robot) is matched
-against the signature table, robots whose residuals were not judged during the
-window counting as unknown bits. The episode is ``cleared`` once every channel
-has been quiet, and no timing condition active, for ``clear_after`` seconds.
+**Faults.** The first alarm (after ``warmup``) opens an episode (``detected``);
+every channel that alarms in it is marked in its pattern (reference fired per
+robot, innovation fired per robot). Two decision rules (``[diagnoser] decision``):
+
+``table``
+    The pattern of the first ``decision_window`` seconds is matched against the
+    signature table, robots whose residuals were not judged during the window
+    counting as unknown bits: an exact match is ``isolated``, anything else
+    ``ambiguous`` with the nearest signatures' robots as candidates.
+``local`` (default)
+    The innovation family is local (a robot's own measurement against its own
+    prediction from its own command): an innovation alarm of robot ``j`` isolates
+    ``j`` at once, in any episode and for every robot it happens to (two faults at
+    once are two isolations). Reference alarms propagate, so they are only
+    decided if no isolated robot explains them: ``decision_window`` s after the
+    first alarm, the reference bits outside the reach of every isolated robot are
+    explained by the robots whose reach covers them. While one of those has not
+    itself fired, the pattern waits for it, up to ``decision_window_max`` s (a
+    fault that shows downstream first). Then the one covering robot that fired is
+    ``isolated``; otherwise the verdict is ``ambiguous``, its candidates the
+    covering robots, or, when no single robot covers the bits, the most upstream
+    fired robots (a multiple-fault hypothesis). A run that ends while a pattern
+    waits leaves it ``ambiguous``, its candidates the covering robots.
+
+**Cleared.** An episode is ``cleared`` once every channel has been quiet, and no
+timing condition active, for ``clear_after`` seconds, and, with ``local``, no
+isolated robot still holds a *latched* step. A sensor bias that stays on is
+absorbed by the filter within a second: the innovations go quiet while the fault
+is still there. So an ``isum`` alarm latches the side it crossed on; only the
+other side crossing on the same channel (the reverse transient of the bias
+ending) releases it. ``cleared`` therefore means: every fault of the episode
+has been seen to end, and nothing has alarmed for ``clear_after`` s since. An
+actuator fault shows only while its robot is commanded to accelerate or turn, on
+alternating sides: one whose evidence pauses for ``clear_after`` s can be
+cleared, and is detected again when the evidence returns.
 
 **Timing conditions** are never blamed as sensor or actuator faults:
 
@@ -60,8 +89,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 from fdi.base.scenario import DiagnoserSettings
-from fdi.diagnoser.channels import family
-from fdi.diagnoser.detectors import RobotDetector
+from fdi.diagnoser.channels import ISUM, family
+from fdi.diagnoser.detectors import ChannelState, RobotDetector
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Event, Residual
@@ -86,6 +115,12 @@ class _Episode:
     decided: bool = False
     quiet_since: float | None = None
     verdict: tuple[str | None, tuple[str, ...]] = (None, ())
+    #: ``local``: robots isolated by their own innovation alarms, in order.
+    isolated: list[str] = field(default_factory=list)
+    #: ``local``: per isolated robot, the ``isum`` channels holding a step (channel -> side; 0 either).
+    latched: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: ``local``: when each robot was isolated (its steps latch for ``decision_window`` s after).
+    isolated_at: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(slots=True)
@@ -252,6 +287,12 @@ class Diagnoser:
                 ep = _Episode(e.t, [0] * n, [0] * n)
                 if e.robot is not None and e.channel is not None:
                     self._mark(ep, e.robot, e.channel)
+            elif e.kind == "isolated" and ep is not None and e.channel is not None and e.robot is not None:
+                # A local isolation (it names its alarm): its step latched, released by either side.
+                ep.isolated.append(e.robot)
+                ep.isolated_at[e.robot] = e.t
+                if e.channel in ISUM:
+                    ep.latched.setdefault(e.robot, {})[e.channel] = 0
             elif e.kind in ("isolated", "ambiguous") and ep is not None:
                 ep.decided, ep.verdict = True, (e.robot, e.candidates)
             elif e.kind == "cleared":
@@ -264,7 +305,10 @@ class Diagnoser:
         self._drain(max((s.newest_k for s in self._streams.values()), default=-1), new)
         ep = self._episode
         if ep is not None and not ep.decided:
-            self._decide(new)
+            if self.settings.decision == "local":
+                self._decide_reference(ep, max(self._last_t, ep.start), new, force=True)
+            else:
+                self._decide(new)
         return new
 
     # ---------------------------------------------------------------- order
@@ -326,11 +370,14 @@ class Diagnoser:
         if not judge_reference:
             alarming.difference_update([c for c in alarming if family(c) == "reference"])
         for st in detector.update(msg, reference=judge_reference):
-            if st.alarm and st.channel not in alarming:
+            onset = st.alarm and st.channel not in alarming
+            if onset:
                 alarming.add(st.channel)
                 self._fire(new, r, st.channel, msg.t)
             elif not st.alarm:
                 alarming.discard(st.channel)
+            if st.direction:
+                self._latch(r, st, msg.t, onset)
         self._release_settled(msg.t, new)
         self._tick(msg.t, new)
 
@@ -399,8 +446,37 @@ class Diagnoser:
             masked = {self._index[m] for late in self._late.values() for m in late.masked}
             ep = self._episode = _Episode(t, [0] * n, [0] * n, masked)
             self._emit(new, Event("detected", t, robot=robot, channel=channel))
-        if not ep.decided:
+        if not ep.decided or self.settings.decision == "local":
             self._mark(ep, robot, channel)
+        local = family(channel) == "innovation" or channel == "silence"
+        if self.settings.decision == "local" and local and robot not in ep.isolated:
+            ep.isolated.append(robot)
+            ep.isolated_at[robot] = t
+            signature = tuple(ep.reference) + tuple(ep.innovation)
+            self._emit(new, Event("isolated", t, robot=robot, channel=channel, candidates=(robot,),
+                                  signature=signature))  # fmt: skip
+
+    def _latch(self, robot: str, st: ChannelState, t: float, onset: bool) -> None:
+        """Hold an isolated robot's ``isum`` step until the bias is seen to end.
+
+        The step latches the side it first crossed on within ``decision_window`` s of the
+        robot's isolation. A bias step's own response has a reverse lobe (the filter
+        first takes part of the jump for velocity, then overshoots back), so only a
+        later *new* alarm on the other side of the same channel releases it: the
+        transient of the bias ending. A bias that ends within ``decision_window`` s
+        of its isolation therefore stays latched.
+        """
+        ep = self._episode
+        if ep is None or robot not in ep.isolated or self.settings.decision != "local":
+            return
+        held = ep.latched.setdefault(robot, {})
+        side = held.get(st.channel)
+        latching = t <= ep.isolated_at.get(robot, -math.inf) + self.settings.decision_window
+        if side is None:
+            if latching:
+                held[st.channel] = st.direction
+        elif onset and not latching and side in (0, -st.direction):
+            del held[st.channel]
 
     def _mark(self, ep: _Episode, robot: str, channel: str) -> None:
         """Put an alarm of ``robot`` on ``channel`` into the episode's signature."""
@@ -419,13 +495,18 @@ class Diagnoser:
         ep = self._episode
         if ep is None:
             return
+        local = self.settings.decision == "local"
         if not ep.decided and t >= ep.start + self.settings.decision_window:
-            self._decide(new)
+            if not local:
+                self._decide(new)
+            else:
+                self._decide_reference(ep, t, new)
         if ep.decided:
             quiet = (
                 not any(self._alarming.values())
                 and not any(s.silent for s in self._streams.values())
                 and not self._late
+                and not any(ep.latched.values())
             )
             if not quiet:
                 ep.quiet_since = None
@@ -433,6 +514,9 @@ class Diagnoser:
                 ep.quiet_since = t
             elif t - ep.quiet_since >= self.settings.clear_after:
                 robot, candidates = ep.verdict
+                if local:
+                    blamed = tuple(dict.fromkeys((*ep.isolated, *([robot] if robot else []), *candidates)))
+                    robot, candidates = (blamed[0] if len(blamed) == 1 else None), blamed
                 self._emit(new, Event("cleared", t, robot=robot, candidates=candidates))
                 self._episode = None
 
@@ -448,6 +532,33 @@ class Diagnoser:
             self._emit(new, Event("isolated", t, robot=m.isolated, candidates=m.candidates, signature=ref + innov))
         else:
             self._emit(new, Event("ambiguous", t, candidates=m.candidates, signature=ref + innov))
+
+    def _decide_reference(self, ep: _Episode, t: float, new: list[Event], force: bool = False) -> None:
+        """``local``: decide the reference bits no isolated robot explains (or wait for a robot upstream)."""
+        index = self._index
+        explained = {m for j in ep.isolated for m in self._reach[j]}
+        unexplained = {r for i, r in enumerate(self.robots) if ep.reference[i] and r not in explained}
+        if not unexplained:
+            ep.decided = True
+            return
+        fired = {r for i, r in enumerate(self.robots) if ep.reference[i] or ep.innovation[i]}
+        covering = [j for j in self.robots if unexplained <= self._reach[j]]
+        waiting = any(j not in fired for j in covering) and t < ep.start + self.settings.decision_window_max
+        if waiting and not force:
+            return
+        ep.decided = True
+        signature = tuple(ep.reference) + tuple(ep.innovation)
+        sources = [j for j in covering if j in unexplained]
+        if len(sources) == 1 and not waiting:  # (a run that ends while it waits leaves it ambiguous)
+            ep.verdict = (sources[0], (sources[0],))
+            self._emit(new, Event("isolated", t, robot=sources[0], candidates=(sources[0],), signature=signature))
+            return
+        if not covering:  # no single robot explains it: the most upstream robots that fired, together
+            covering = [r for r in self.robots if r in unexplained and not any(
+                r in self._reach[o] for o in unexplained if o != r)]  # fmt: skip
+        candidates = tuple(sorted(covering, key=index.__getitem__))
+        ep.verdict = (None, candidates)
+        self._emit(new, Event("ambiguous", t, candidates=candidates, signature=signature))
 
     def _emit(self, new: list[Event], event: Event) -> None:
         if self._clock is not None:

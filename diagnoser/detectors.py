@@ -9,15 +9,35 @@ Three detectors, selected by ``[diagnoser] detector``:
 ``persistence``
     The same band, but a channel alarms only after ``persistence`` consecutive
     samples beyond it.
-``cusum`` (default)
+``cusum``
     Reference residuals: a two-sided CUSUM of the excess beyond ``cusum_nu``
     sigmas, ``g = max(0, g + |z| - nu)`` with ``z = (r - mean) / std``, alarm at
     ``g >= cusum_h`` (defaults nu = 4, h = 40). Innovations: chi-square test on the NIS summed over the last
     ``nis_window`` samples (``2 n`` degrees of freedom, false-alarm probability
     ``nis_alpha``), plus ``dropout`` consecutive missing measurements.
+``isum`` (default)
+    ``cusum``'s channels, plus ``isum_x`` and ``isum_y``. The reference CUSUMs
+    start once the robot has settled from its start (every reference channel
+    under ``cusum_nu`` sigma for ``isum_window`` samples in a row after the warm-up:
+    at the end of the paper chain the start transient can outlast the 5 s warm-up).
+    The sums: each innovation component
+    summed over the last ``isum_window`` samples, ``z = (sum - mean) / std`` with the
+    sum's calibrated band, and two one-sided CUSUMs on it, ``g+ = max(0, g+ + z - nu)``
+    and ``g- = max(0, g- - z - nu)``, alarm at ``isum_h`` (defaults 100 samples,
+    nu = 3, h = 20). The channel reports which side crossed (``direction``): a
+    sensor bias that starts gives one side, the same bias ending gives the other.
 
 Notes
 -----
+The filter's Q (1e-4 per step) is a hundred times the plant's process noise, so
+its innovations are anti-correlated (lag-1 autocorrelation -0.19): a sum of 100 has
+a standard deviation of 0.044 m where white innovations would give 0.22 m. A 0.1 m
+bias step adds about 0.25 m to the sum within 10 samples, and an actuator fault a
+steady drift, so the sum sees both far above its noise, while the NIS (which
+squares each sample) does not. Measured on 400 fault-free batch runs (8.3
+robot-hours), the largest ``isum`` CUSUM statistic was 7.7 (h = 20), and 0.1 m
+offsets on any robot of the paper chain crossed it within 1 s in 99 % of runs.
+
 Fault-free reference residuals of the paper scenario are strongly correlated
 (lag-1 s autocorrelation ~0.4) and reach 5 sigma; a per-sample rule cannot be
 quiet on them. Measured over 60 fault-free seeds (180 robot-runs), the largest
@@ -33,7 +53,7 @@ from dataclasses import dataclass
 
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser import chi2
-from fdi.diagnoser.channels import INNOVATION, NIS, REFERENCE, values
+from fdi.diagnoser.channels import INNOVATION, ISUM, NIS, REFERENCE, WindowSum, values
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Residual
 
@@ -45,6 +65,8 @@ class ChannelState:
     channel: str
     alarm: bool
     statistic: float
+    #: For a one-sided pair of tests (``isum_*``): +1 or -1 for the side at or above its level, else 0.
+    direction: int = 0
 
 
 class RobotDetector:
@@ -53,14 +75,22 @@ class RobotDetector:
     def __init__(self, robot: str, thresholds: Thresholds, settings: DiagnoserSettings) -> None:
         self.robot = robot
         self.settings = settings
-        self.bands = {c: thresholds.band(robot, c) for c in (*REFERENCE, *INNOVATION, NIS)}
         self.kind = settings.detector
+        summed = ISUM if self.kind == "isum" else ()
+        if summed:
+            thresholds.check_isum(settings.isum_window)
+        self.bands = {c: thresholds.band(robot, c) for c in (*REFERENCE, *INNOVATION, NIS, *summed)}
         self._run: dict[str, int] = dict.fromkeys(REFERENCE + INNOVATION, 0)
         self._cusum: dict[str, float] = dict.fromkeys(REFERENCE, 0.0)
         self._cusum_alarm: dict[str, bool] = dict.fromkeys(REFERENCE, False)
         self._nis: deque[float] = deque(maxlen=settings.nis_window)
         self._nis_limit = chi2.quantile(1.0 - settings.nis_alpha, 2 * settings.nis_window)
         self._missing = 0
+        self._sums = {c: WindowSum(settings.isum_window) for c in summed}
+        self._sides = {c: (0.0, 0.0) for c in summed}
+        self._sum_alarm = dict.fromkeys(summed, False)
+        self._settled = False
+        self._quiet = 0
 
     def reset_reference(self) -> None:
         """Forget what the reference channels accumulated (after a stretch they were not judged)."""
@@ -84,8 +114,16 @@ class RobotDetector:
         s = self.settings
         out: list[ChannelState] = []
         refs = REFERENCE if reference else ()
-        if self.kind == "cusum":
+        if self.kind in ("cusum", "isum"):
+            if self.kind == "isum" and not self._settled and refs:
+                # The reference CUSUMs start once the robot has settled from its start: every channel under
+                # nu for isum_window samples in a row.
+                self._quiet = self._quiet + 1 if self.reference_z(msg) < s.cusum_nu else 0
+                self._settled = self._quiet >= s.isum_window
             for c in refs:
+                if self.kind == "isum" and not self._settled:
+                    out.append(ChannelState(c, False, 0.0))
+                    continue
                 z = abs(vals[c] - self.bands[c].mean) / self.bands[c].std
                 if not math.isfinite(z):
                     # No evidence either way: hold what was accumulated (max(0, nan) would reset it).
@@ -99,6 +137,8 @@ class RobotDetector:
                 self._cusum_alarm[c] = alarm
                 out.append(ChannelState(c, alarm, g))
             out.append(self._nis_test(msg))
+            for c, component in zip(ISUM, INNOVATION, strict=True) if self.kind == "isum" else ():
+                out.append(self._sum_test(c, vals[component]))
             return out
         for c in (*refs, *INNOVATION):
             v = vals[c]
@@ -112,6 +152,25 @@ class RobotDetector:
             out.append(ChannelState(c, self._run[c] >= need, abs(v - self.bands[c].mean) / self.bands[c].std))
         out.append(self._dropout(msg))
         return out
+
+    def _sum_test(self, channel: str, innovation: float) -> ChannelState:
+        """The two one-sided CUSUMs on one innovation component's window sum."""
+        acc = self._sums[channel]
+        total = acc.push(innovation)
+        if not acc.full:
+            return ChannelState(channel, False, 0.0)
+        s = self.settings
+        band = self.bands[channel]
+        z = (total - band.mean) / band.std
+        up, down = self._sides[channel]
+        up = max(0.0, min(up + z - s.isum_nu, 2.0 * s.isum_h))
+        down = max(0.0, min(down - z - s.isum_nu, 2.0 * s.isum_h))
+        self._sides[channel] = (up, down)
+        direction = 1 if up >= s.isum_h else -1 if down >= s.isum_h else 0
+        # Raised at h on either side, held until both have drained back to zero.
+        alarm = direction != 0 or (self._sum_alarm[channel] and (up > 0.0 or down > 0.0))
+        self._sum_alarm[channel] = alarm
+        return ChannelState(channel, alarm, max(up, down), direction)
 
     def _dropout(self, msg: Residual) -> ChannelState:
         self._missing = 0 if msg.measured else self._missing + 1

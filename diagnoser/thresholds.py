@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fdi.diagnoser.channels import CHANNELS, values
+from fdi.diagnoser.channels import CHANNELS, INNOVATION, ISUM, values, window_sums
 from fdi.errors import ThresholdsError
 from fdi.protocol.messages import Residual
 
@@ -60,9 +60,20 @@ class Thresholds:
     runs: int
     seeds: tuple[int, ...] = ()
     staleness: Mapping[str, Staleness] = field(default_factory=dict)
+    #: Samples the ``isum_*`` bands were summed over (0: the file has none).
+    isum_window: int = 0
 
     def band(self, robot: str, channel: str) -> Band:
         return self.bands[robot][channel]
+
+    def check_isum(self, window: int) -> None:
+        """Raise ThresholdsError unless the ``isum_*`` bands were calibrated over ``window`` samples."""
+        if self.isum_window != window:
+            got = f"over {self.isum_window} samples" if self.isum_window else "without isum bands"
+            raise ThresholdsError(
+                f"thresholds of {self.scenario!r} were calibrated {got}, the scenario's [diagnoser] "
+                f"isum_window is {window}: calibrate again (fdi calibrate) or set isum_window = {self.isum_window}"
+            )
 
     def stale(self, robot: str) -> Staleness:
         """The calibrated staleness of ``robot`` (none if the file did not record it)."""
@@ -80,6 +91,7 @@ class Thresholds:
                 r: {c: {"mean": b.mean, "std": b.std} for c, b in chans.items()} for r, chans in self.bands.items()
             },
             "staleness": {r: {"max": self.stale(r).max, "mean_max": self.stale(r).mean_max} for r in self.robots},
+            "isum_window": self.isum_window,
         }
 
     def save(self, path: str | Path) -> None:
@@ -87,15 +99,29 @@ class Thresholds:
 
 
 def channel_samples(
-    residuals: Iterable[Residual], robots: tuple[str, ...], warmup: float
+    residuals: Iterable[Residual], robots: tuple[str, ...], warmup: float, isum_window: int
 ) -> dict[str, NDArray[np.float64]]:
-    """Per robot, an ``(n, len(CHANNELS))`` array of channel values after ``warmup``."""
+    """Per robot, an ``(n, len(CHANNELS) + 2)`` array of channel values after ``warmup``.
+
+    The last two columns are the innovation components summed over the last
+    ``isum_window`` samples after the warm-up (NaN until the window is full), as
+    the ``isum`` detector sums them.
+    """
     rows: dict[str, list[list[float]]] = {r: [] for r in robots}
     for msg in residuals:
         if msg.t >= warmup and msg.robot in rows:
             v = values(msg)
             rows[msg.robot].append([v[c] for c in CHANNELS])
-    return {r: np.asarray(x, dtype=float).reshape(-1, len(CHANNELS)) for r, x in rows.items()}
+    out = {}
+    for r, x in rows.items():
+        a = np.asarray(x, dtype=float).reshape(-1, len(CHANNELS))
+        sums = [window_sums(a[:, CHANNELS.index(c)].tolist(), isum_window) for c in INNOVATION]
+        out[r] = (
+            np.column_stack([a, *[np.asarray(s_, dtype=float) for s_ in sums]])
+            if len(a)
+            else np.empty((0, len(CHANNELS) + len(ISUM)))
+        )
+    return out
 
 
 def staleness(
@@ -133,8 +159,12 @@ def calibrate(
     warmup: float,
     scenario: str,
     seeds: tuple[int, ...] = (),
+    isum_window: int = 0,
 ) -> Thresholds:
-    """Mean and std of every channel over fault-free runs (:func:`channel_samples`, :func:`staleness`)."""
+    """Mean and std of every channel over fault-free runs (:func:`channel_samples`, :func:`staleness`).
+
+    ``isum_window`` is the window the samples' sums were taken over.
+    """
     per_robot: dict[str, list[NDArray[np.float64]]] = {r: [] for r in robots}
     stale = {r: Staleness() for r in robots}
     n_runs = 0
@@ -146,15 +176,16 @@ def calibrate(
             stale[r] = Staleness(max(stale[r].max, got.max), max(stale[r].mean_max, got.mean_max))
     bands: dict[str, dict[str, Band]] = {}
     for r in robots:
-        data = np.concatenate(per_robot[r]) if per_robot[r] else np.empty((0, len(CHANNELS)))
+        columns = (*CHANNELS, *ISUM)
+        data = np.concatenate(per_robot[r]) if per_robot[r] else np.empty((0, len(columns)))
         bands[r] = {}
-        for j, c in enumerate(CHANNELS):
+        for j, c in enumerate(columns):
             xs = data[:, j]
             xs = xs[np.isfinite(xs)]
             if xs.size < 2:
                 raise ThresholdsError(f"calibration: robot {r!r} channel {c!r} has no fault-free samples after warmup")
             bands[r][c] = Band(float(xs.mean()), max(float(xs.std()), 1e-12))
-    return Thresholds(scenario, robots, bands, warmup, n_runs, seeds, stale)
+    return Thresholds(scenario, robots, bands, warmup, n_runs, seeds, stale, isum_window)
 
 
 def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
@@ -176,10 +207,14 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
         raise ThresholdsError(f"{p}: robots: expected a list of robot ids") from e
     if robots is not None and tuple(robots) != fleet:
         raise ThresholdsError(f"{p}: robots: thresholds are for {list(fleet)}, the scenario has {list(robots)}")
+    try:
+        isum_window = int(data.get("isum_window", 0))
+    except (TypeError, ValueError) as e:
+        raise ThresholdsError(f"{p}: isum_window: expected a whole number of samples ({e!r})") from e
     bands: dict[str, dict[str, Band]] = {}
     for r in fleet:
         bands[r] = {}
-        for c in CHANNELS:
+        for c in (*CHANNELS, *ISUM) if isum_window else CHANNELS:
             try:
                 entry = data["channels"][r][c]
                 band = Band(float(entry["mean"]), float(entry["std"]))
@@ -207,6 +242,7 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
             runs=int(data["runs"]),
             seeds=tuple(int(s) for s in data.get("seeds", [])),
             staleness=stale,
+            isum_window=isum_window,
         )
     except (KeyError, TypeError, ValueError) as e:
         raise ThresholdsError(f"{p}: missing or malformed entry {e}") from e

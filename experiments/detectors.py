@@ -1,7 +1,8 @@
 """``fdi compare``: the detectors on the same residual streams, with the Monte-Carlo batch.
 
-For each detector (the paper's per-sample 3-sigma rule, persistence, the default
-CUSUM with chi-square): false alarms per robot-hour on fault-free runs, detection
+For each detector (the paper's per-sample 3-sigma rule, persistence, CUSUM with
+chi-square, and the default ``isum``, CUSUM with chi-square and window sums of the
+innovations), under the scenario's decision rule: false alarms per robot-hour on fault-free runs, detection
 delay, missed detections and isolation with the scenario's fault, the detection
 probability against the offset's size, the minimum detectable offset (the smallest
 offset detected at the faulty robot in 95 % of runs within 1 s), and an ROC curve
@@ -24,7 +25,7 @@ from fdi.experiments.mc import BatchResult, run_variants, scalar_speed
 
 __all__ = ["DETECTORS", "OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
 
-DETECTORS = ("paper", "persistence", "cusum")
+DETECTORS = ("paper", "persistence", "cusum", "isum")
 #: Offsets (m) of the detection-probability curve.
 OFFSETS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5)
 #: Each detector's threshold parameter and the values its ROC curve goes through.
@@ -32,6 +33,7 @@ ROC: dict[str, tuple[str, tuple[float, ...]]] = {
     "paper": ("sigma", (3.0, 3.5, 4.0, 4.5, 5.0, 6.0)),
     "persistence": ("persistence", (1, 2, 3, 5, 8, 13, 21)),
     "cusum": ("cusum_h", (5.0, 10.0, 20.0, 40.0, 80.0, 160.0)),
+    "isum": ("isum_h", (5.0, 10.0, 15.0, 20.0, 30.0, 40.0)),
 }
 #: Detected "in time": at the faulty robot within this many seconds of the onset.
 IN_TIME_S = 1.0

@@ -186,7 +186,8 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
         assert key in out
     assert out["signature_table"] == {"m": [1, 1, 1], "s1": [0, 1, 1], "s2": [0, 0, 1]}
     iso = next(e for e in out["events"] if e["kind"] == "isolated")
-    assert 16.5 <= iso["t"] <= 17.5  # fault at 15 s, decision window 2 s
+    # Fault at 15 s: the local rule isolates at the faulty robot's own innovation alarm, at once.
+    assert iso["robot"] == faulty and 15.0 <= iso["t"] <= 15.5
     # Six separate OS processes, each ended cleanly.
     services = out["services"]
     assert set(services) == {"router", "recorder", "diagnoser", "m", "s1", "s2"}

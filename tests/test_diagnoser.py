@@ -10,7 +10,7 @@ from dataclasses import replace
 import pytest
 
 from fdi.base.scenario import DiagnoserSettings
-from fdi.diagnoser.channels import CHANNELS
+from fdi.diagnoser.channels import CALIBRATED, CHANNELS, window_sums
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.signatures import SignatureTable
@@ -43,7 +43,15 @@ def res(robot: str, k: int, ref: float = 0.0, nis: float = 1.0, measured: bool =
 
 
 def settings(**kw: object) -> DiagnoserSettings:
-    return replace(DiagnoserSettings(warmup=0.0, decision_window=0.5, clear_after=0.2), **kw)  # type: ignore[arg-type]
+    """Short windows; the ``cusum`` detector and the ``table`` rule unless ``kw`` picks others."""
+    base = DiagnoserSettings(warmup=0.0, decision_window=0.5, clear_after=0.2, detector="cusum", decision="table")
+    return replace(base, **kw)  # type: ignore[arg-type]
+
+
+def isum_thresholds(window: int, ids: tuple[str, ...] = IDS) -> Thresholds:
+    """Unit bands on every channel, the window sums' included (as if calibrated over ``window`` samples)."""
+    bands = {r: {c: Band(0.0, 1.0 if c != "nis" else 2.0) for c in CALIBRATED} for r in ids}
+    return Thresholds("synthetic", ids, bands, warmup=0.0, runs=1, isum_window=window)
 
 
 def alarms(det: RobotDetector, msgs: list[Residual]) -> list[set[str]]:
@@ -107,8 +115,106 @@ def test_dropout_fires_the_innovation_channel() -> None:
         assert [channel in a for a in out] == [False, False, False, True, True]
 
 
+def test_window_sums_count_a_missing_value_as_zero() -> None:
+    out = window_sums([1.0, 2.0, math.nan, 4.0, 5.0], 3)
+    assert math.isnan(out[0]) and math.isnan(out[1]) and out[2:] == [3.0, 6.0, 9.0]
+
+
+def test_isum_crosses_on_the_side_of_the_step_and_holds_until_both_sides_drain() -> None:
+    s = settings(detector="isum", isum_window=4, isum_nu=3.0, isum_h=10.0)
+    det = RobotDetector("m", isum_thresholds(4), s)
+    # A +1 step on innov_x: the 4-sample sum climbs to 4 (z = 4 with a unit band), 1 of excess per sample.
+    states = [next(c for c in det.update(res("m", k, innov=1.0 if k >= 10 else 0.0)) if c.channel == "isum_x")
+              for k in range(40)]  # fmt: skip
+    first = next(k for k, c in enumerate(states) if c.alarm)
+    # Sums 1, 2, 3 add nothing above nu = 3, then 1 per sample: 10 reached at the 10th sample with sum 4.
+    assert first == 10 + 3 + 9 and states[first].direction == 1
+    assert not any(c.alarm for c in states[:first])
+    # The same step negated crosses on the other side.
+    neg = RobotDetector("m", isum_thresholds(4), s)
+    down = [next(c for c in neg.update(res("m", k, innov=-1.0)) if c.channel == "isum_x") for k in range(30)]
+    assert {c.direction for c in down if c.alarm} == {-1}
+    # A window calibrated over another length is refused by name.
+    with pytest.raises(ThresholdsError, match="isum_window is 4: calibrate again"):
+        RobotDetector("m", isum_thresholds(8), s)
+
+
+def local_diagnose(msgs: list[Residual], adjacency: tuple[tuple[int, ...], ...] = CHAIN, **kw: object) -> Diagnoser:
+    s = settings(detector="isum", decision="local", isum_window=4, isum_nu=3.0, isum_h=10.0, **kw)
+    d = Diagnoser(SignatureTable.from_adjacency(IDS, adjacency), isum_thresholds(4), s)
+    for m in msgs:
+        d.push(m)
+    d.finish()
+    return d
+
+
+def stream(n: int, ref: dict[str, tuple[int, int, float]], innov: dict[str, tuple[int, int, float]]) -> list[Residual]:
+    """The chain for ``n`` steps; ``ref[robot] = (from, to, value)`` and ``innov`` the same, NIS quiet."""
+
+    def at(table: dict[str, tuple[int, int, float]], r: str, k: int) -> float:
+        start, end, value = table.get(r, (n, n, 0.0))
+        return value if start <= k < end else 0.0
+
+    return [res(r, k, at(ref, r, k), innov=at(innov, r, k)) for k in range(n) for r in IDS]
+
+
+def verdicts(d: Diagnoser) -> list[tuple[str, str | None]]:
+    return [(e.kind, e.robot) for e in d.ordered_events() if e.kind not in ("alarm",)]
+
+
+def test_local_an_innovation_alarm_isolates_its_robot_at_once() -> None:
+    d = local_diagnose(stream(300, ref={"m": (50, 300, 6.0)}, innov={"m": (50, 300, 2.0)}))
+    iso = next(e for e in d.events if e.kind == "isolated")
+    assert (iso.robot, iso.channel) == ("m", "isum_x")
+    assert iso.t < 0.5 + 0.2  # at the alarm, not at the end of the 0.5 s decision window
+    assert [k for k, _ in verdicts(d)] == ["detected", "isolated"]
+
+
+def test_local_two_faults_at_once_are_both_isolated() -> None:
+    d = local_diagnose(stream(300, ref={}, innov={"m": (50, 300, 2.0), "s2": (80, 300, -2.0)}))
+    assert [(k, r) for k, r in verdicts(d) if k == "isolated"] == [("isolated", "m"), ("isolated", "s2")]
+
+
+def test_local_a_pattern_that_shows_downstream_first_waits_for_its_source() -> None:
+    # s2's reference fires first, s1's only 1.2 s later (an actuator fault of s1): no innovation at all.
+    faulty = stream(800, ref={"s2": (100, 800, 6.0), "s1": (220, 800, 6.0)}, innov={})
+    local = local_diagnose(faulty, decision_window_max=2.0)
+    assert [e.robot for e in local.events if e.kind == "isolated"] == ["s1"]
+    opened = next(e for e in local.events if e.kind == "detected")
+    assert opened.robot == "s2"
+    assert next(e for e in local.events if e.kind == "isolated").t == pytest.approx(opened.t + 2.0, abs=0.011)
+    # Without the wait (the table rule, or a window that cannot grow) s2 takes the blame.
+    table = diagnose(faulty, decision="table", detector="cusum")
+    assert [e.robot for e in table.events if e.kind == "isolated"] == ["s2"]
+    short = local_diagnose(faulty, decision_window_max=0.5)
+    assert [e.robot for e in short.events if e.kind == "isolated"] == ["s2"]
+
+
+def test_local_reference_alarms_no_single_robot_explains_name_the_upstream_ones() -> None:
+    star = ((0, 0, 0), (1, 0, 0), (1, 0, 0))  # m -> s1, m -> s2
+    d = local_diagnose(stream(800, ref={"s1": (100, 800, 6.0), "s2": (100, 800, 6.0)}, innov={}), star,
+                       decision_window_max=1.0)  # fmt: skip
+    amb = next(e for e in d.events if e.kind in ("isolated", "ambiguous"))
+    assert amb.kind == "ambiguous" and amb.candidates == ("m",)  # m explains both; or s1 and s2 together
+
+
+def test_local_a_step_that_persists_is_never_cleared_and_one_that_ends_is() -> None:
+    # The step's own response: +2 for a while, then a reverse lobe (-2) within the window; the fault then holds.
+    lobe = {"s2": (50, 70, 2.0)}
+    reverse = [res("s2", k, innov=-2.0) for k in range(70, 80)]
+    held = stream(600, ref={}, innov=lobe)
+    held = [m for m in held if not (m.robot == "s2" and 70 <= m.k < 80)] + reverse
+    held.sort(key=lambda m: (m.k, IDS.index(m.robot)))
+    assert [k for k, _ in verdicts(local_diagnose(held))] == ["detected", "isolated"]
+    # The bias ends at step 300: a new alarm on the other side releases the step, and the episode clears.
+    ended = [m if not (m.robot == "s2" and 300 <= m.k < 320) else replace(m, innov=(-2.0, 0.0)) for m in held]
+    assert [k for k, _ in verdicts(local_diagnose(ended))] == ["detected", "isolated", "cleared"]
+    cleared = next(e for e in local_diagnose(ended).events if e.kind == "cleared")
+    assert cleared.robot == "s2" and cleared.t > 3.2
+
+
 def diagnose(msgs: list[Residual], **kw: object) -> Diagnoser:
-    d = Diagnoser(SignatureTable.from_adjacency(IDS, CHAIN), unit_thresholds(), settings(detector="paper", **kw))
+    d = Diagnoser(SignatureTable.from_adjacency(IDS, CHAIN), unit_thresholds(), settings(**{"detector": "paper", **kw}))
     for m in msgs:
         d.push(m)
     d.finish()

@@ -107,16 +107,22 @@ def scenario_text(coupling: str = "sensed") -> str:
     return PAPER.read_text().replace('coupling = "sensed"', f'coupling = "{coupling}"')
 
 
-@pytest.mark.parametrize("coupling", ["sensed", "communicated"])
+@pytest.mark.parametrize("coupling", ["sensed", "communicated", "actuator faults"])
 def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coupling: str) -> None:
+    from dataclasses import replace
+
     import numpy as np
 
     from fdi.agents.sim import simulate
+    from fdi.base.scenario import Fault
     from fdi.experiments.mc import Batch
 
     path = tmp_path / "paper.toml"
-    path.write_text(scenario_text(coupling))
+    path.write_text(scenario_text("sensed" if coupling == "actuator faults" else coupling))
     scenario = load(path)
+    if coupling == "actuator faults":  # a loss on s1's acceleration, a bias on s2's turn rate that ends
+        faults = (Fault("s1", "actuator_loss", "a", 0.8, 10.0), Fault("s2", "actuator_bias", "omega", 0.3, 12.0, 20.0))
+        scenario = replace(scenario, faults=faults)
     seeds = [1, 2, 7]
     batch = Batch(scenario, seeds, trajectories=True)
     for _ in range(scenario.steps):
@@ -141,7 +147,7 @@ def test_batch_calibration_gives_the_scalar_bands(paper: Any, paper_thresholds: 
             assert abs(other.mean - band.mean) <= 1e-9 * band.std and abs(other.std / band.std - 1) < 1e-9
 
 
-@pytest.mark.parametrize("detector", ["cusum", "persistence", "paper"])
+@pytest.mark.parametrize("detector", ["isum", "cusum", "persistence", "paper"])
 def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: Any, detector: str) -> None:
     from fdi.agents.sim import simulate
     from fdi.diagnoser.pipeline import diagnose
@@ -159,7 +165,7 @@ def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: 
             isolated += summary["isolated"] == [scenario.faults[0].robot]
         assert result.alarm_onsets == alarms > 0
         assert result.false_alarms == false
-        if detector == "cusum":
+        if detector in ("cusum", "isum"):
             # The batch's verdict is the first episode's; the scalar summary lists every episode's. They agree
             # where no false alarm opens an episode of its own (the noisier rules do, many times a run).
             assert result.isolated == isolated
@@ -236,9 +242,10 @@ def test_the_campaign_confusion_of_the_paper_offsets_is_diagonal(tmp_path: Path)
     # A crash shows as its robot lost; its followers wait (stale inputs, masked): a difference, reported.
     assert sensed["measured"]["crash"]["m"] == [1.0, 0.0, 0.0]
     assert {(d["fault_on"], d["robot"]) for d in sensed["differences"]} == {("m", "r1"), ("m", "r2"), ("r1", "r2")}
-    # Communicated coupling: a sensor offset fires only its own robot, so m's and r1's are ambiguous.
+    # Communicated coupling: a sensor offset fires only its own robot's reference residual. The table rule
+    # calls that pattern ambiguous; the local rule isolates the robot by its own innovation.
     assert communicated["measured"]["offset"]["m"] == [1.0, 0.0, 0.0]
-    assert communicated["confusion"]["m"]["ambiguous"] == 1
+    assert communicated["confusion"]["m"]["m"] == 2 and communicated["confusion"]["m"]["ambiguous"] == 0
 
 
 def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path) -> None:

@@ -38,7 +38,9 @@ def run_many(jobs: list[tuple[Scenario, Thresholds, int]]) -> list[dict[str, Any
 
 @pytest.mark.parametrize("faulty", ["m", "s1", "s2"])
 def test_table_1_fault_is_isolated_at_its_source(paper: Scenario, paper_thresholds: Thresholds, faulty: str) -> None:
-    scenario = paper.with_faults_on(faulty)
+    # The table rule matches the whole pattern of the decision window: the paper's Table 1 row.
+    # (The default local rule isolates at the first innovation alarm: tests/test_detection.py.)
+    scenario = paper.with_faults_on(faulty).with_decision("table")
     table = SignatureTable.from_adjacency(paper.ids, paper.adjacency)
     for seed, out in zip(SEEDS, run_many([(scenario, paper_thresholds, s) for s in SEEDS]), strict=True):
         assert out["isolated"] == [faulty], f"seed {seed}: {out['events']}"
