@@ -17,7 +17,7 @@ from fdi.protocol.messages import Clock
 __all__ = ["KINDS", "Service", "UpOptions", "fleet_name", "plan"]
 
 #: Service kinds, in start order (the router first, the robots last).
-KINDS = ("router", "recorder", "diagnoser", "robot")
+KINDS = ("router", "recorder", "diagnoser", "foxglove", "robot")
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,6 +36,8 @@ class UpOptions:
     progress: bool = True
     plots: bool = True
     secure: bool = True
+    #: The Foxglove bridge's WebSocket port (on 127.0.0.1); None: no bridge.
+    foxglove: int | None = None
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""
@@ -81,7 +83,10 @@ def secrets_dir(run_dir: Path) -> Path:
 def plan(
     scenario: Scenario, options: UpOptions, endpoint: str, fleet: str, run_dir: Path, thresholds: Path
 ) -> list[Service]:
-    """Every service of the run, in start order: router, recorder, diagnoser, then one per robot.
+    """Every service of the run, in start order: router, recorder, diagnoser, Foxglove bridge, then one per robot.
+
+    The Foxglove bridge (``fdi foxglove``) is there only with ``options.foxglove``,
+    with the diagnoser's thresholds for its bands.
 
     The scenario's restart policy (``[deploy] restart``) applies to every service
     under the realtime clock only: a lockstep robot that rejoined would stall its
@@ -131,6 +136,16 @@ def plan(
             max_restarts=most,
         ),
     ]
+    if options.foxglove is not None:
+        out.append(
+            Service(
+                "foxglove",
+                "foxglove",
+                _fdi("foxglove", *args, *common, "--port", str(options.foxglove), "--thresholds", str(thresholds)),
+                restart=restart,
+                max_restarts=most,
+            )
+        )
     for rid in scenario.ids:
         out.append(
             Service(

@@ -1,13 +1,14 @@
 """``fdi up``'s supervisor: start every service of a run, watch it, stop it.
 
 Order of start: the router (a zenoh-python session in router mode), the recorder
-and the diagnoser, then one process per robot (``fdi.deploy.plan``). Each is its
-own process group with its log under ``runs/<name>-<timestamp>/logs/``. Readiness
-is each process's Zenoh liveliness token (declared after its subscriptions). Then
-one ``start`` message with a common wall-clock origin, progress until the
-diagnoser's summary, and a shutdown in reverse order (SIGINT, SIGTERM, SIGKILL),
-the recorder last but the router so the recording is finished. The run folder's
-``state.json`` (``fdi.deploy.state``) says at every moment what runs.
+and the diagnoser (and the Foxglove bridge with ``--foxglove``), then one process
+per robot (``fdi.deploy.plan``). Each is its own process group with its log under
+``runs/<name>-<timestamp>/logs/``. Readiness is each process's Zenoh liveliness
+token (declared after its subscriptions). Then one ``start`` message with a common
+wall-clock origin, progress until the diagnoser's summary, and a shutdown in reverse
+order (SIGINT, SIGTERM, SIGKILL), the recorder last but the router so the recording
+is finished. The run folder's ``state.json`` (``fdi.deploy.state``) says at every
+moment what runs.
 """
 
 from __future__ import annotations
@@ -279,6 +280,9 @@ class Deployment:
                           svc.name, c.pid, code, where)  # fmt: skip
                 self.dead.append((svc.name, code))
                 continue
+            if svc.kind == "foxglove":  # a viewer's bridge: the run goes on, recorded and diagnosed, without it
+                log.error("foxglove bridge (pid %d) exited with code %d; the run goes on (see %s)", c.pid, code, where)
+                continue
             if svc.kind == "recorder":
                 log.error(
                     "recorder (pid %d) exited with code %d; the run goes on unrecorded (see %s)", c.pid, code, where
@@ -318,7 +322,10 @@ class Deployment:
         if o.secure:
             folder = secrets_dir(self.run_dir)
             self.credentials = make_credentials([s.name for s in self.services], folder)
-            (folder / "acl.json").write_text(json.dumps(access_control(self.fleet, self.scenario.ids), indent=2))
+            acl = access_control(self.fleet, self.scenario.ids)
+            for viewer in (s.name for s in self.services if s.kind == "foxglove"):
+                acl = _with_viewer(acl, self.fleet, viewer)
+            (folder / "acl.json").write_text(json.dumps(acl, indent=2))
             log.info("secure mode: %d Zenoh users, access control in %s", len(self.credentials), folder)
         timeout = self.scenario.deploy.ready_timeout
         log.info("run %s: router %s, fleet %s", self.run_dir, self.endpoint, self.fleet)
@@ -353,10 +360,11 @@ class Deployment:
 
     def _run_session(self, session: zenoh.Session, timeout: float) -> int:
         self._wait_ready(["router"], timeout)
+        middle = [s.name for s in self.services if s.kind in ("recorder", "diagnoser", "foxglove")]
         for svc in self.services:
-            if svc.kind in ("recorder", "diagnoser"):
+            if svc.name in middle:
                 self._start(svc)
-        self._wait_ready(["recorder", "diagnoser"], timeout)
+        self._wait_ready(middle, timeout)
         robots = [s for s in self.services if s.kind == "robot"]
         for svc in robots:
             self._start(svc)
@@ -503,7 +511,7 @@ class Deployment:
         by_kind = {
             k: [self.children[s.name] for s in self.services if s.kind == k and s.name in self.children] for k in KINDS
         }
-        processes.stop_all(by_kind["robot"] + by_kind["diagnoser"])
+        processes.stop_all(by_kind["robot"] + by_kind["diagnoser"] + by_kind["foxglove"])
         processes.stop_all(by_kind["recorder"], timeouts=(15.0, 5.0, 2.0))
         processes.stop_all(by_kind["router"])
         for svc in self.services:
@@ -511,6 +519,24 @@ class Deployment:
             if child is not None and svc.exit_code is None:
                 svc.exit_code = child.poll()
         self.write_state("failed" if self.status == "failed" else "stopped")
+
+
+def _with_viewer(acl: dict[str, Any], fleet: str, name: str) -> dict[str, Any]:
+    """``acl`` (:func:`access_control`) with one more user that may only read: the Foxglove bridge.
+
+    It joins the policy that subscribes and receives, and may declare its own
+    liveliness token (its readiness); it may publish nothing.
+    """
+    rule = f"{name}-alive"
+    acl["rules"].append(
+        {"id": rule, "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [keys.liveliness(fleet, name)]}
+    )  # fmt: skip
+    reading = next(p for p in acl["policies"] if "read" in p["rules"])
+    reading["subjects"].append(name)
+    acl["policies"].append({"rules": [rule], "subjects": [name]})
+    acl["subjects"].append({"id": name, "usernames": [name]})
+    return acl
 
 
 def up(scenario: Scenario, options: UpOptions) -> tuple[int, Deployment]:

@@ -16,9 +16,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fdi.base.scenario import CLOCKS, DETECTORS
+from fdi.base.scenario import CLOCKS, DECISIONS, DETECTORS
 from fdi.base.service import EXIT_BROKEN_PIPE, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
-from fdi.errors import DeployError, FdiError, ScenarioError
+from fdi.errors import DeployError, FdiError, ScenarioError, UserError
 from fdi.protocol.messages import Clock
 
 log = logging.getLogger("fdi")
@@ -42,7 +42,7 @@ examples:
   fdi diagnose runs/latest/recording.mcap --detector paper
   fdi sweep scenarios/paper.toml --delays 0,50,100,200 --seeds 3   # real deployments per delay
   fdi mc scenarios/paper.toml --no-faults --runs 1200  # false alarms over 25 robot-hours, in seconds
-  fdi compare scenarios/paper.toml --quick     # the three detectors on the same runs
+  fdi compare scenarios/paper.toml --quick     # the four detectors on the same runs
   fdi campaign --quick                         # fault kinds x robots x topologies: confusion matrices
   fdi margin --deploy-at 200                   # tracking error against delay, with the theory
   fdi report --quick                           # all of the above, written to report/index.md
@@ -65,6 +65,8 @@ def _scenario(args: argparse.Namespace) -> Any:
         s = s.with_faults_on(args.fault_on)
     if getattr(args, "detector", None):
         s = s.with_detector(args.detector)
+    if getattr(args, "decision", None):
+        s = s.with_decision(args.decision)
     return s
 
 
@@ -257,13 +259,12 @@ def cmd_mc(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from fdi.base.loader import load
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.detectors import compare, format_comparison, plot_comparison
     from fdi.experiments.mc import calibrate_batch, check_supported
     from fdi.experiments.progress import Progress
 
-    scenario = load(args.scenario)
+    scenario = _scenario(args)
     check_supported(scenario)
     clean, faulty = (200, 50) if args.quick else (args.runs, args.faulty_runs)
     if clean < 1 or faulty < 1:
@@ -430,6 +431,16 @@ def cmd_recorder(args: argparse.Namespace) -> int:
     )
 
 
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    from fdi.foxglove_bridge.channels import bands_of
+    from fdi.foxglove_bridge.live import main as foxglove_main
+
+    scenario = _scenario(args)
+    sigma = scenario.diagnoser.sigma
+    bands = bands_of(_thresholds(scenario, args.thresholds), sigma) if args.thresholds else None
+    return foxglove_main(args.router, args.fleet, scenario.ids, args.host, args.port, bands, sigma)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from fdi.deploy.router import main as router_main
 
@@ -455,7 +466,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         progress=not args.json,
         plots=args.plots,
         secure=args.secure,
+        foxglove=args.foxglove,
     )
+    if args.foxglove is not None and not 0 < args.foxglove < 65536:
+        raise UserError(f"--foxglove: expected a TCP port 1-65535, got {args.foxglove}")
+    if args.detach and args.foxglove is not None:
+        raise UserError("--foxglove: not with -d (the background supervisor does not pass it on); run it in front")
     if options.thresholds is not None:
         from fdi.diagnoser.thresholds import load as load_thresholds
 
@@ -535,10 +551,26 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
     rec = read_recording(args.recording)
     scenario = rec.scenario.with_detector(args.detector) if args.detector else rec.scenario
+    scenario = scenario.with_decision(args.decision) if args.decision else scenario
     thresholds = _thresholds(scenario, args.thresholds)
     _, summary = diagnose(scenario, rec.trace.residuals_in_order(), thresholds, rec.faults)
     summary.update(recording=str(args.recording), messages=rec.trace.counts())
     _out(json.dumps(summary) if args.json else format_summary(summary, scenario))
+    return EXIT_OK
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from fdi.foxglove_bridge.export import default_output, export
+
+    src = Path(args.recording)
+    dst = Path(args.output) if args.output else default_output(src)
+    result = export(src, dst, args.thresholds)
+    bands = f"bands from {result.thresholds}" if result.thresholds else "no thresholds given or beside it: no bands"
+    _out(
+        f"wrote {dst}: {result.messages} messages on {len(result.topics)} Foxglove channels from "
+        f"{sum(result.source.values())} recorded payloads ({result.rejected} that did not decode left out; {bands}) "
+        f"in {result.seconds:.2f} s"
+    )
     return EXIT_OK
 
 
@@ -582,6 +614,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_opts(sp)
     sp.add_argument("--thresholds", metavar="FILE", help="thresholds from `fdi calibrate`")
     sp.add_argument("--detector", choices=DETECTORS, help="override [diagnoser] detector")
+    sp.add_argument("--decision", choices=DECISIONS, help="override [diagnoser] decision (local or table)")
     sp.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     sp.add_argument("--plots", metavar="DIR", help="also write the figures to DIR")
     sp.set_defaults(func=cmd_sim)
@@ -657,6 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_opts(sp, seed=False)
     sp.add_argument("--runs", type=int, default=400, help="runs to simulate (default 400)")
     sp.add_argument("--detector", choices=DETECTORS, help="override [diagnoser] detector")
+    sp.add_argument("--decision", choices=DECISIONS, help="override [diagnoser] decision (local or table)")
     sp.add_argument("--first-seed", type=int, default=10_000, help="seed of the first run (default 10000)")
     sp.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate on batch runs)")
     sp.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -666,7 +700,8 @@ def build_parser() -> argparse.ArgumentParser:
         "compare",
         help="compare the detectors on the same Monte-Carlo runs: false alarms, delay, ROC, smallest offset",
         description="With the Monte-Carlo batch (fdi mc), judge the same runs with the paper's per-sample rule, "
-        "persistence and the default CUSUM: false alarms per robot-hour (fault-free runs), detection delay, "
+        "persistence, CUSUM and the default isum (CUSUM plus window sums of the innovations), under the "
+        "scenario's decision rule: false alarms per robot-hour (fault-free runs), detection delay, "
         "misses and isolation (the scenario's sensor offset), detection probability within 1 s against the "
         "offset's size (0.02-0.5 m) and the smallest offset detected in 95 % of runs, and ROC curves traced by "
         "each detector's threshold. Writes OUT/compare.json and OUT/compare.png.",
@@ -676,6 +711,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--runs", type=int, default=1200, help="fault-free runs (default 1200: 25 robot-hours)")
     sp.add_argument("--faulty-runs", type=int, default=200, help="runs per faulty case (default 200)")
     sp.add_argument("--quick", action="store_true", help="200 fault-free and 50 faulty runs per case")
+    sp.add_argument("--fault-on", metavar="ROBOT", help="move the scenario's fault to ROBOT")
+    sp.add_argument("--decision", choices=DECISIONS, help="override [diagnoser] decision (local or table)")
     sp.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/compare-<scenario>")
     sp.add_argument("--runs-dir", default="runs")
     sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
@@ -785,6 +822,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="a Zenoh user and password per process, and a router that lets each publish only its own keys "
         "(default; --no-secure: plain TCP, any local process may publish, messages are still checked by meaning)",
     )
+    sp.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=int,
+        const=8765,
+        metavar="PORT",
+        help="also serve the fleet live to the Foxglove app on ws://127.0.0.1:PORT (default port 8765): "
+        "poses, residuals, bands, diagnosis (see README, Foxglove)",
+    )
     sp.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     sp.add_argument("--run-dir", help=argparse.SUPPRESS)
     sp.set_defaults(func=cmd_up)
@@ -840,8 +886,25 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("recording")
     sp.add_argument("--thresholds", metavar="FILE")
     sp.add_argument("--detector", choices=DETECTORS)
+    sp.add_argument("--decision", choices=DECISIONS, help="override [diagnoser] decision (local or table)")
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_diagnose)
+
+    sp = sub.add_parser(
+        "export",
+        help="rewrite a recording for the Foxglove app: poses, residuals, bands, diagnosis",
+        description="Read RECORDING.mcap (msgpack, which Foxglove does not decode) and write OUT.mcap with "
+        "Foxglove's own schemas for the poses (FrameTransform and PoseInFrame per robot, true and estimated) "
+        "and JSON channels with JSON schemas for the residuals, the calibrated bands, the diagnosis events "
+        "(also as Log messages) and every other message, at the recording's log times.",
+        epilog="example: fdi export runs/latest/recording.mcap -o paper.foxglove.mcap   (then open it in Foxglove)",
+    )
+    sp.add_argument("recording")
+    sp.add_argument("-o", "--output", metavar="OUT", help="default: RECORDING.foxglove.mcap beside it")
+    sp.add_argument(
+        "--thresholds", metavar="FILE", help="thresholds for the bands (default: thresholds.json beside the recording)"
+    )
+    sp.set_defaults(func=cmd_export)
 
     sp = sub.add_parser("recover", help="rebuild a valid MCAP file from a killed recorder's file")
     sp.add_argument("recording")
@@ -874,6 +937,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("-o", "--output", required=True)
     sp.add_argument("--t0", type=float, help="wall-clock start of a running run: a restart, which takes over -o first")
     sp.set_defaults(func=cmd_recorder)
+
+    sp = sub.add_parser("foxglove", help="(service) the Foxglove bridge: the fleet live on a WebSocket")
+    service_opts(sp)
+    sp.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0: any free port)")
+    sp.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: loopback only)")
+    sp.add_argument("--thresholds", metavar="FILE", help="thresholds for the bands (default: no bands)")
+    sp.add_argument("--t0", type=float, help="wall-clock start of a running run (a restart; not needed here)")
+    sp.set_defaults(func=cmd_foxglove)
 
     sp = sub.add_parser("router", help="(service) the Zenoh router")
     sp.add_argument("--listen", required=True, metavar="ENDPOINT")

@@ -8,7 +8,7 @@ Layers, bottom to top (a module may import its own layer and those below):
     3  fdi.agents                      the robot core, the simulator, the robot process
     4  fdi.diagnoser                   detection, isolation, calibration, the diagnoser process
     5  fdi.recorder                    MCAP recordings
-    6  fdi.deploy                      fdi up and its tools
+    6  fdi.deploy, fdi.foxglove_bridge fdi up and its tools; recordings and live runs for Foxglove
     7  fdi.experiments                 sweeps over many runs (they run fdi up as child processes)
     8  fdi.cli, fdi.plots, fdi         the command line and its figures
 """
@@ -32,11 +32,11 @@ LAYERS = (
     ("fdi.agents",),
     ("fdi.diagnoser",),
     ("fdi.recorder",),
-    ("fdi.deploy",),
+    ("fdi.deploy", "fdi.foxglove_bridge"),
     ("fdi.experiments",),
     ("fdi.cli", "fdi.plots", "fdi"),
 )
-PACKAGES = ("agents", "base", "deploy", "diagnoser", "experiments", "protocol", "recorder")
+PACKAGES = ("agents", "base", "deploy", "diagnoser", "experiments", "foxglove_bridge", "protocol", "recorder")
 
 
 def layer_of(module: str) -> int:
