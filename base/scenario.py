@@ -218,7 +218,7 @@ class DiagnoserSettings:
     clear_after: float = 2.0
     persistence: int = 5
     cusum_nu: float = 4.0
-    cusum_h: float = 40.0
+    cusum_h: float = 80.0
     isum_window: int = 100
     isum_nu: float = 3.0
     isum_h: float = 20.0

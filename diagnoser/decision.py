@@ -450,11 +450,10 @@ class Diagnoser:
             self._mark(ep, robot, channel)
         local = family(channel) == "innovation" or channel == "silence"
         if self.settings.decision == "local" and local and robot not in ep.isolated:
+            # The evidence is the robot's own alarm (its channel), not a pattern of the fleet.
             ep.isolated.append(robot)
             ep.isolated_at[robot] = t
-            signature = tuple(ep.reference) + tuple(ep.innovation)
-            self._emit(new, Event("isolated", t, robot=robot, channel=channel, candidates=(robot,),
-                                  signature=signature))  # fmt: skip
+            self._emit(new, Event("isolated", t, robot=robot, channel=channel, candidates=(robot,)))
 
     def _latch(self, robot: str, st: ChannelState, t: float, onset: bool) -> None:
         """Hold an isolated robot's ``isum`` step until the bias is seen to end.

@@ -12,7 +12,7 @@ Three detectors, selected by ``[diagnoser] detector``:
 ``cusum``
     Reference residuals: a two-sided CUSUM of the excess beyond ``cusum_nu``
     sigmas, ``g = max(0, g + |z| - nu)`` with ``z = (r - mean) / std``, alarm at
-    ``g >= cusum_h`` (defaults nu = 4, h = 40). Innovations: chi-square test on the NIS summed over the last
+    ``g >= cusum_h`` (defaults nu = 4, h = 80). Innovations: chi-square test on the NIS summed over the last
     ``nis_window`` samples (``2 n`` degrees of freedom, false-alarm probability
     ``nis_alpha``), plus ``dropout`` consecutive missing measurements.
 ``isum`` (default)
@@ -41,8 +41,11 @@ offsets on any robot of the paper chain crossed it within 1 s in 99 % of runs.
 Fault-free reference residuals of the paper scenario are strongly correlated
 (lag-1 s autocorrelation ~0.4) and reach 5 sigma; a per-sample rule cannot be
 quiet on them. Measured over 60 fault-free seeds (180 robot-runs), the largest
-CUSUM statistic was 159 with nu = 3 but 3.5 with nu = 4, so nu = 4, h = 40 leaves
-a tenfold margin, while a 0.5 m offset (~20-25 sigma) trips it in 2-4 samples.
+CUSUM statistic was 159 with nu = 3 but 3.5 with nu = 4. Over 100 robot-hours of
+batch runs, though, h = 40 raised 4 false alarms (mid-run tails of the reference
+residuals), h = 60 two and h = 80 none, while a 0.5 m offset (~20-25 sigma) still
+trips it in 3-5 samples (s1's median delay 0.17 s at h = 40, 0.22 s at h = 80). The
+innovation sums find the small faults now, so h = 80 is the default.
 """
 
 from __future__ import annotations
