@@ -2,22 +2,31 @@
 
 Pure: it reads the scenario and the options and returns :class:`Service` values;
 nothing is started here (``fdi.deploy.supervisor`` does that).
+
+A fleet may be split over several ``fdi up``s, on one machine or several, joined
+to one router (``--only``, ``--except``, ``--connect``): :func:`started_here` says
+which services this one starts and refuses the splits that cannot work, before
+anything starts.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from fdi.base.scenario import Scenario
+from fdi.errors import UserError
 from fdi.protocol.messages import Clock
 
-__all__ = ["KINDS", "Service", "UpOptions", "fleet_name", "plan"]
+__all__ = ["KINDS", "SERVICES", "Service", "UpOptions", "fleet_name", "plan", "service_names", "started_here"]
 
 #: Service kinds, in start order (the router first, the robots last).
 KINDS = ("router", "recorder", "diagnoser", "foxglove", "robot")
+#: The services of a fleet besides its robots, as ``--only`` and ``--except`` name them.
+SERVICES = ("router", "recorder", "diagnoser", "foxglove")
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,6 +47,21 @@ class UpOptions:
     secure: bool = True
     #: The Foxglove bridge's WebSocket port (on 127.0.0.1); None: no bridge.
     foxglove: int | None = None
+    #: Plain progress lines even on a terminal (no live dashboard).
+    plain: bool = False
+    #: The services ``--only`` names (None: every one) and those ``--except`` leaves out.
+    only: tuple[str, ...] | None = None
+    except_: tuple[str, ...] = ()
+    #: ``--fleet``: the key expressions' fleet name, the same on every part of a split fleet (None: one per run).
+    fleet: str | None = None
+    #: ``--connect``: the router to join instead of starting one.
+    connect: str | None = None
+    #: ``--listen``: the endpoint of the router started here (None: a free port on 127.0.0.1).
+    listen: str | None = None
+    #: ``--zenoh-config``: a Zenoh JSON5 file that every session of the run starts from.
+    zenoh_config: Path | None = None
+    #: ``--secrets``: a secure fleet's users and passwords, one folder shared by its parts (None: the run's own).
+    secrets: Path | None = None
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""
@@ -65,6 +89,73 @@ class Service:
     history: list[int] = field(default_factory=list)
 
 
+def service_names(scenario: Scenario) -> tuple[str, ...]:
+    """Every name ``--only`` and ``--except`` take: the services, then the robots."""
+    return (*SERVICES, *scenario.ids)
+
+
+#: What a ``--fleet`` name may hold: it is one level of every key expression.
+_FLEET_NAME = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _named(flag: str, given: tuple[str, ...], names: tuple[str, ...]) -> set[str]:
+    for name in given:
+        if name not in names:
+            raise UserError(f"{flag}: unknown service {name!r}; the services are {', '.join(names)}")
+    return set(given)
+
+
+def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
+    """The services this ``fdi up`` starts: the whole fleet, or the part ``--only`` or ``--except`` say.
+
+    The router is started here exactly when ``--connect`` is not given (naming it must
+    agree); the Foxglove bridge only with ``--foxglove``. A part that leaves out any
+    other service is a split fleet: every part needs the same ``--fleet`` and, in
+    secure mode, the same ``--secrets`` folder (the passwords the router knows).
+
+    Raises
+    ------
+    UserError
+        An unknown name (listing the valid ones), nothing to start, or a combination
+        that cannot work, with the option to fix.
+    """
+    names = service_names(scenario)
+    only = None if options.only is None else _named("--only", options.only, names)
+    left_out = _named("--except", options.except_, names)
+    here = set(names) - left_out if only is None else only
+    if options.foxglove is None:
+        if only is not None and "foxglove" in only:
+            raise UserError("--only foxglove: the Foxglove bridge runs only with --foxglove PORT")
+        here.discard("foxglove")
+    if options.connect is not None:
+        if only is not None and "router" in only:
+            raise UserError("--only router: with --connect this fdi up joins that router and starts none")
+        if options.listen is not None:
+            raise UserError("--listen: the router listens only where one is started, not with --connect")
+        here.discard("router")
+    elif "router" in left_out:
+        raise UserError("--except router: a fleet part without a router of its own needs --connect tcp/HOST:PORT")
+    else:
+        here.add("router")
+    if not here:
+        raise UserError("--only/--except: nothing left to start")
+    split = bool(set(names) - {"router", "foxglove"} - here)
+    if options.fleet is not None and not _FLEET_NAME.fullmatch(options.fleet):
+        raise UserError(f"--fleet: expected letters, digits, '-' and '_', got {options.fleet!r}")
+    if split and options.fleet is None:
+        raise UserError(
+            "--only/--except: a fleet split over several fdi up's needs --fleet NAME, the same on each of them"
+        )
+    if options.secrets is not None and not options.secure:
+        raise UserError("--secrets: only in secure mode (it holds the fleet's passwords); drop --no-secure")
+    if options.secure and (split or options.connect is not None) and options.secrets is None:
+        raise UserError(
+            "secure mode: the parts of a split fleet (or a fleet on a router it joins) must share one "
+            "--secrets DIR (the first fdi up makes it; copy it to the other hosts), or all run with --no-secure"
+        )
+    return frozenset(here)
+
+
 def fleet_name(scenario: Scenario, run_dir: Path, pid: int | None = None) -> str:
     """A fleet name unique to the run, so two deployments never share keys."""
     safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in scenario.name)
@@ -83,7 +174,10 @@ def secrets_dir(run_dir: Path) -> Path:
 def plan(
     scenario: Scenario, options: UpOptions, endpoint: str, fleet: str, run_dir: Path, thresholds: Path
 ) -> list[Service]:
-    """Every service of the run, in start order: router, recorder, diagnoser, Foxglove bridge, then one per robot.
+    """Every service of the fleet, in start order: router, recorder, diagnoser, Foxglove bridge, then one per robot.
+
+    ``endpoint`` is where the services reach the router (:func:`started_here` says
+    which of them this ``fdi up`` starts).
 
     The Foxglove bridge (``fdi foxglove``) is there only with ``options.foxglove``,
     with the diagnoser's thresholds for its bands.
@@ -104,7 +198,7 @@ def plan(
             _fdi(
                 "router",
                 "--listen",
-                endpoint,
+                options.listen or endpoint,  # everywhere (0.0.0.0) with --listen; the others reach it on endpoint
                 "--fleet",
                 fleet,
                 *(["--secure", str(secrets_dir(run_dir))] if options.secure else []),

@@ -9,6 +9,14 @@ wall-clock origin, progress until the diagnoser's summary, and a shutdown in rev
 order (SIGINT, SIGTERM, SIGKILL), the recorder last but the router so the recording
 is finished. The run folder's ``state.json`` (``fdi.deploy.state``) says at every
 moment what runs.
+
+A fleet split over several ``fdi up``s (``--only``, ``--except``, ``--connect``; on one
+host or several, joined to one router and one ``--fleet``): each starts, waits for,
+watches and stops only its own services, then waits until the other parts' services
+have joined (their liveliness tokens). The part that runs the diagnoser sends the
+``start``; the others take its origin from it, and end with the summary the
+diagnoser publishes. The part that runs the router stops it last, once the other
+parts' services have gone.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import socket
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -29,22 +38,41 @@ import zenoh
 from fdi.base.scenario import Fault, Scenario
 from fdi.base.service import EXIT_CRASHED, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from fdi.deploy import processes
-from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan, secrets_dir
+from fdi.deploy.dashboard import Dashboard
+from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan, secrets_dir, started_here
 from fdi.deploy.processes import Child
 from fdi.deploy.state import new_run_dir, write_state
 from fdi.diagnoser.summary import event_dict
-from fdi.errors import DeployError
+from fdi.diagnoser.thresholds import load as load_thresholds
+from fdi.errors import DeployError, ThresholdsError, UserError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.meaning import FRESH_S, RunBounds
-from fdi.protocol.messages import Command, Event, Progress, Report, Start, Summary
+from fdi.protocol.messages import Command, Event, Progress, Report, Start, Steps, Summary
 from fdi.protocol.receive import receive
-from fdi.protocol.security import DEPLOY_USER, access_control, make_credentials
-from fdi.protocol.transport import PASSWORD_ENV, USER_ENV, client_config, endpoint_address, free_endpoint, open_session
+from fdi.protocol.security import DEPLOY_USER, access_control, load_credentials, make_credentials
+from fdi.protocol.transport import (
+    CONFIG_ENV,
+    PASSWORD_ENV,
+    USER_ENV,
+    client_config,
+    endpoint_address,
+    error_text,
+    free_endpoint,
+    local_endpoint,
+    open_session,
+)
 
 __all__ = ["Deployment", "up"]
 
 log = logging.getLogger("fdi.up")
+
+#: Seconds a part of a split fleet waits for the other parts to join (they are started by hand, maybe elsewhere).
+JOIN_TIMEOUT = 300.0
+#: Seconds the diagnoser may be gone from the bus before a part without it stops waiting for its summary.
+GONE_S = 10.0
+#: Seconds the part that runs the router waits, at the end, for the other parts to stop their services.
+LEAVE_S = 15.0
 
 
 class Interrupted(Exception):
@@ -57,11 +85,18 @@ class Deployment:
     def __init__(self, scenario: Scenario, options: UpOptions) -> None:
         self.scenario = scenario
         self.options = options
+        #: The services this ``fdi up`` starts: the whole fleet, or its part of a split one.
+        self.here = started_here(scenario, options)
         self.run_dir = options.run_dir or new_run_dir(options.runs_dir, scenario.name)
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
-        self.fleet = fleet_name(scenario, self.run_dir)
-        self.endpoint = free_endpoint()
+        self.fleet = options.fleet or fleet_name(scenario, self.run_dir)
+        #: Where this host's sessions reach the router: the one started here, or the one ``--connect`` joins.
+        self.endpoint = options.connect or (local_endpoint(options.listen) if options.listen else free_endpoint())
+        #: Every service of the fleet, this part's and the other parts'; ``services`` are the ones started here.
+        self.fleet_services: list[Service] = []
         self.services: list[Service] = []
+        #: Since when (monotonic) the diagnoser of another part has been gone from the bus.
+        self._gone_since: float | None = None
         self.children: dict[str, Child] = {}
         self.rejects = RejectCounter(logger=log)
         self.interrupted = threading.Event()
@@ -90,14 +125,18 @@ class Deployment:
         self.failure: str | None = None
         self._shut = False
         self._t0 = 0.0
+        #: The live terminal view (``fdi.deploy.dashboard``), while one is shown.
+        self.dashboard: Dashboard | None = None
 
     # ------------------------------------------------------------------ services
 
     def _start(self, svc: Service, extra: list[str] | None = None) -> None:
         argv = svc.argv + (extra or [])
         log_path = self.run_dir / "logs" / f"{svc.name}.log"
-        env = {USER_ENV: svc.name, PASSWORD_ENV: self.credentials[svc.name]} if svc.name in self.credentials else None
-        self.children[svc.name] = processes.start(svc.name, argv, log_path, env=env, cwd=os.getcwd())
+        env = {USER_ENV: svc.name, PASSWORD_ENV: self.credentials[svc.name]} if svc.name in self.credentials else {}
+        if self.options.zenoh_config is not None:  # every session of the run starts from it (fdi.protocol.transport)
+            env[CONFIG_ENV] = str(self.options.zenoh_config.resolve())
+        self.children[svc.name] = processes.start(svc.name, argv, log_path, env=env or None, cwd=os.getcwd())
         self.write_state()
 
     def write_state(self, status: str | None = None) -> None:
@@ -144,19 +183,25 @@ class Deployment:
     # ------------------------------------------------------------------ readiness
 
     def _wait_port(self, timeout: float) -> None:
+        """Until the router's TCP port answers: the one started here, or the one ``--connect`` joins."""
         host, port = endpoint_address(self.endpoint)
         deadline = time.monotonic() + timeout
-        router = self.children["router"]
+        router = self.children.get("router")
         while True:
             if self.interrupted.is_set():
                 raise Interrupted
-            if router.poll() is not None:
+            if router is not None and router.poll() is not None:
                 raise DeployError(self._failed("router", f"exited with code {router.poll()} before listening"))
             try:
                 with socket.create_connection((host, port), timeout=0.2):
                     return
-            except OSError:
+            except OSError as e:
                 if time.monotonic() > deadline:
+                    if router is None:
+                        raise DeployError(
+                            f"--connect: no router answers on {self.endpoint} within {timeout:g} s "
+                            f"({e.strerror or e}); start the fdi up that runs the router first, and open its TCP port"
+                        ) from None
                     raise DeployError(f"router did not listen on {self.endpoint} within {timeout:g} s") from None
                 time.sleep(0.05)  # a TCP connect probe: the router has no other way to say it listens
 
@@ -178,7 +223,96 @@ class Deployment:
                     )
                 self.cond.wait(min(left, 0.2))
 
+    def _refuse_taken(self, session: zenoh.Session) -> None:
+        """A part joining a router: none of its services may run in the fleet already (two m's would both step)."""
+        replies = session.liveliness().get(keys.alive_all(self.fleet), timeout=2.0)
+        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+        taken = sorted(alive & (self.here - {"router"}))
+        if taken:
+            raise DeployError(
+                f"{', '.join(taken)} already running in fleet {self.fleet} at {self.endpoint} (another fdi up "
+                "started them): leave them out of this one (--only/--except), or pick another --fleet"
+            )
+
+    def _wait_others(self) -> None:
+        """Until the services of the other parts of a split fleet have joined and, without the diagnoser, the start.
+
+        Their liveliness tokens say they are there; a local service that exits meanwhile
+        fails the run. The part that runs the diagnoser sends the start once this returns.
+        """
+        needed = ("recorder", "diagnoser", "robot")  # not a router (a zenohd has no token), nor a viewer
+        others = [s.name for s in self.fleet_services if s.name not in self.here and s.kind in needed]
+        starts = "diagnoser" in self.here
+        if not others:
+            return
+        log.info("waiting up to %g s for %s (another fdi up's) to join fleet %s at %s",
+                 JOIN_TIMEOUT, ", ".join(others), self.fleet, self.endpoint)  # fmt: skip
+        deadline = time.monotonic() + JOIN_TIMEOUT
+        with self.cond:
+            while not (set(others) <= self.alive and (starts or self._t0)):
+                if self.interrupted.is_set():
+                    raise Interrupted
+                for svc in self.services:
+                    child = self.children.get(svc.name)
+                    if child is not None and child.poll() is not None:
+                        raise DeployError(self._failed(svc.name, f"exited with code {child.poll()} before the start"))
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = sorted(set(others) - self.alive) or ["the start (sent by the fdi up with the diagnoser)"]
+                    raise DeployError(
+                        f"fleet {self.fleet}: {', '.join(missing)} did not come within {JOIN_TIMEOUT:g} s; start the "
+                        f"other parts with fdi up --fleet {self.fleet} --connect and --only/--except"
+                    )
+                self.cond.wait(min(left, 0.2))
+        log.info("fleet %s complete: %s joined", self.fleet, ", ".join(others))
+
+    def _check_parts(self) -> None:
+        """A part without the diagnoser: stop waiting for the summary once it cannot come.
+
+        It cannot once the diagnoser (another part's) has been gone from the bus for
+        :data:`GONE_S`, or once every robot of this part has finished and left without
+        it (a robot waits 60 s for its stop). A robot that died is the diagnoser's to
+        judge: its summary is still to come.
+        """
+        if "diagnoser" in self.here or self.summary is not None:
+            return
+        with self.cond:
+            gone = "diagnoser" not in self.alive
+        now = time.monotonic()
+        self._gone_since = (self._gone_since or now) if gone else None
+        if self._gone_since is not None and now - self._gone_since > GONE_S:
+            raise DeployError(f"the diagnoser (another fdi up's) has been gone for {GONE_S:g} s: no summary will come")
+        robots = [self.children[s.name] for s in self.services if s.kind == "robot" and s.name in self.children]
+        if robots and all(c.poll() == 0 for c in robots):
+            raise DeployError("every robot of this part has finished, and no summary came from the diagnoser")
+
+    def _let_others_leave(self) -> None:
+        """The part that runs the router stops it last: once the other parts' services have gone (at most LEAVE_S)."""
+        if "router" not in self.here:
+            return
+        others = {s.name for s in self.fleet_services if s.name not in self.here and s.kind != "router"}
+        deadline = time.monotonic() + LEAVE_S
+        with self.cond:
+            while others & self.alive and not self.interrupted.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    log.warning("%s still on the bus after %g s; stopping the router anyway",
+                                ", ".join(sorted(others & self.alive)), LEAVE_S)  # fmt: skip
+                    return
+                self.cond.wait(min(left, 0.2))
+
     # ------------------------------------------------------------------ Zenoh callbacks
+
+    def _on_start(self, sample: zenoh.Sample) -> None:
+        """The fleet's start, from the part that runs the diagnoser (or this one): its wall-clock origin."""
+        bounds = RunBounds(self.scenario.te, self.scenario.steps, FRESH_S)
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, bounds)
+        if env is None or not isinstance(msg := env.msg, Start):
+            return
+        with self.cond:
+            if not self._t0:
+                self._t0 = msg.t0
+            self.cond.notify_all()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -187,6 +321,8 @@ class Deployment:
                 self.alive.add(name)
             else:
                 self.alive.discard(name)
+            if self.dashboard is not None:
+                self.dashboard.alive(name, sample.kind == zenoh.SampleKind.PUT)
             self.cond.notify_all()
 
     def _on_message(self, sample: zenoh.Sample) -> None:
@@ -206,15 +342,23 @@ class Deployment:
             elif isinstance(msg, Progress):
                 self.progress[msg.service] = msg.t
                 self.late_ticks[msg.service] = msg.late
+                if self.dashboard is not None:
+                    self.dashboard.progress(msg.service, msg.t, msg.k, msg.late)
             elif isinstance(msg, Event):
+                if self.dashboard is not None:
+                    self.dashboard.event(msg)
                 if msg.kind == "alarm":
                     self.alarms += 1
                 else:
                     self.events.append(msg)
                     self._print_event(msg)
+            elif isinstance(msg, Steps) and self.dashboard is not None and msg.steps:
+                self.dashboard.step(msg.steps[-1])
             self.cond.notify_all()
 
     def _print_event(self, e: Event) -> None:
+        if self.dashboard is not None:
+            return  # the dashboard shows it
         who = e.robot or "{" + ", ".join(e.candidates) + "}"
         sys.stderr.write(
             f"\r\x1b[K[t = {e.t:7.3f} s] {e.kind} {who}\n"
@@ -223,7 +367,7 @@ class Deployment:
         )
 
     def _show_progress(self) -> None:
-        if not self.options.progress or not self.progress:
+        if not self.options.progress or not self.progress or self.dashboard is not None:
             return
         t = min(self.progress.values())
         line = (
@@ -262,6 +406,8 @@ class Deployment:
             where = self.run_dir / "logs" / (svc.name + ".log")
             if svc.restart == "on-failure" and svc.restarts < svc.max_restarts:
                 svc.restarts += 1
+                if self.dashboard is not None:
+                    self.dashboard.restarted(svc.name)
                 svc.history.append(code)
                 log.warning("%s exited with code %d: restart %d/%d", svc.name, code, svc.restarts, svc.max_restarts)
                 self.gaps.append({"service": svc.name, "exit_code": code, "from": self._scenario_time(), "to": None})
@@ -290,6 +436,7 @@ class Deployment:
                 self.lost_services.append((svc.name, code, self._scenario_time()))
                 continue
             raise DeployError(self._failed(svc.name, f"(pid {c.pid}) exited with code {code}"))
+        self._check_parts()
 
     def _close_gaps(self) -> None:
         """A restart's gap ends once the service is back; the router's, once every service is back."""
@@ -309,6 +456,8 @@ class Deployment:
         o = self.options
         if o.thresholds is not None:
             thresholds = o.thresholds
+        elif not self.here & {"diagnoser", "foxglove"}:
+            thresholds = self.run_dir / "thresholds.json"  # nothing started here reads thresholds: none made
         else:
             log.info("calibrating thresholds on fault-free runs (once, before any process starts)")
             thresholds = self.run_dir / "thresholds.json"
@@ -318,32 +467,38 @@ class Deployment:
             log.warning("interrupted during calibration: nothing was started")
             self.write_state("stopped")
             return EXIT_INTERRUPTED
-        self.services = plan(self.scenario, o, self.endpoint, self.fleet, self.run_dir, thresholds)
+        self.fleet_services = plan(self.scenario, o, self.endpoint, self.fleet, self.run_dir, thresholds)
+        self.services = [s for s in self.fleet_services if s.name in self.here]
         if o.secure:
-            folder = secrets_dir(self.run_dir)
-            self.credentials = make_credentials([s.name for s in self.services], folder)
-            acl = access_control(self.fleet, self.scenario.ids)
-            for viewer in (s.name for s in self.services if s.kind == "foxglove"):
-                acl = _with_viewer(acl, self.fleet, viewer)
-            (folder / "acl.json").write_text(json.dumps(acl, indent=2))
-            log.info("secure mode: %d Zenoh users, access control in %s", len(self.credentials), folder)
+            self.credentials = self._credentials()
+            log.info("secure mode: %d Zenoh users, in %s", len(self.credentials), secrets_dir(self.run_dir).resolve())
         timeout = self.scenario.deploy.ready_timeout
         log.info("run %s: router %s, fleet %s", self.run_dir, self.endpoint, self.fleet)
+        if len(self.services) < len(self.fleet_services):
+            log.info("this fdi up starts %s of the fleet", ", ".join(s.name for s in self.services))
         try:
-            self._start(self.services[0])
+            if "router" in self.here:
+                self._start(self.services[0])
             self._wait_port(timeout)
-            me = self.credentials.get(DEPLOY_USER)
-            with open_session(client_config(self.endpoint, DEPLOY_USER if me else None, me)) as session:
+            with self._open_session() as session:
                 subs = [
+                    session.declare_subscriber(keys.start(self.fleet), self._on_start),
                     session.liveliness().declare_subscriber(keys.alive_all(self.fleet), self._on_alive, history=True),
                     session.declare_subscriber(keys.diagnosis(self.fleet), self._on_message),
                     session.declare_subscriber(keys.summary(self.fleet), self._on_message),
                     session.declare_subscriber(keys.progress(self.fleet), self._on_message),
                     session.declare_subscriber(keys.report_all(self.fleet), self._on_message),
                 ]
+                if self._wants_dashboard():
+                    self.dashboard = self._dashboard(thresholds)
+                    subs.append(session.declare_subscriber(keys.steps_all(self.fleet), self._on_message))
                 try:
-                    return self._run_session(session, timeout)
+                    if self.dashboard is None:
+                        return self._run_session(session, timeout)
+                    with self.dashboard:
+                        return self._run_session(session, timeout)
                 finally:
+                    self.dashboard = None
                     for sub in subs:
                         sub.undeclare()
         except Interrupted:
@@ -358,8 +513,63 @@ class Deployment:
         finally:
             self.shutdown()
 
-    def _run_session(self, session: zenoh.Session, timeout: float) -> int:
-        self._wait_ready(["router"], timeout)
+    def _wants_dashboard(self) -> bool:
+        """The live view: progress on, not ``--plain``, and stderr a terminal."""
+        return self.options.progress and not self.options.plain and sys.stderr.isatty()
+
+    def _dashboard(self, thresholds: Path) -> Dashboard:
+        try:
+            bands = load_thresholds(thresholds, self.scenario.ids)
+        except ThresholdsError as e:  # the diagnoser will say so too; the view goes on without bands
+            log.warning("dashboard without bands: %s", e)
+            bands = None
+        return Dashboard(self.scenario.ids, self.scenario.duration, bands, self.scenario.diagnoser.sigma)
+
+    def _open_session(self) -> zenoh.Session:
+        """Deploy's own session on the router (as ``deploy`` in secure mode)."""
+        me = self.credentials.get(DEPLOY_USER)
+        conf = client_config(self.endpoint, DEPLOY_USER if me else None, me, self.options.zenoh_config)
+        try:
+            return open_session(conf)
+        except zenoh.ZError as e:
+            hint = " (secure mode: are its --secrets the router's?)" if me and "router" not in self.here else ""
+            raise DeployError(f"cannot join the router at {self.endpoint}: {error_text(e)}{hint}") from None
+
+    def _credentials(self) -> dict[str, str]:
+        """Secure mode: the password of every service of the fleet and deploy's; the router's access control.
+
+        A whole fleet makes them in its run folder's ``secrets/``. The parts of a split
+        fleet share ``--secrets DIR``: the first ``fdi up`` makes it (for every service,
+        the Foxglove bridge's too), the others read it, and each run folder's
+        ``secrets`` links to it (where the router and ``fdi inject`` look).
+        """
+        folder = secrets_dir(self.run_dir)
+        names = [s.name for s in self.fleet_services]
+        if self.options.secrets is None:
+            creds = make_credentials(names, folder)
+        else:
+            shared = self.options.secrets.resolve()
+            names += [] if "foxglove" in names else ["foxglove"]
+            exists = (shared / "users.json").exists()
+            creds = _shared_credentials(shared, names) if exists else make_credentials(names, shared)
+            folder.symlink_to(shared, target_is_directory=True)
+        if "router" in self.here:  # only the router reads it, when it starts
+            acl = access_control(self.fleet, self.scenario.ids)
+            for viewer in (n for n in names if n == "foxglove"):
+                acl = _with_viewer(acl, self.fleet, viewer)
+            (folder / "acl.json").write_text(json.dumps(acl, indent=2))
+        return creds
+
+    def _start_part(self, session: zenoh.Session, timeout: float) -> None:
+        """Start this part's services, each kind once the one before is ready; then the fleet's start.
+
+        The start (the common wall-clock origin) is sent by the part that runs the
+        diagnoser, once the whole fleet is there; the other parts wait for it.
+        """
+        if "router" in self.here:
+            self._wait_ready(["router"], timeout)
+        else:
+            self._refuse_taken(session)
         middle = [s.name for s in self.services if s.kind in ("recorder", "diagnoser", "foxglove")]
         for svc in self.services:
             if svc.name in middle:
@@ -371,8 +581,13 @@ class Deployment:
         self._wait_ready([s.name for s in robots], timeout)
         pids = ", ".join(f"{name} {c.pid}" for name, c in self.children.items())
         log.info("all %d processes ready (%s)", len(self.services), pids)
-        self._t0 = time.time() + 0.2
-        session.put(keys.start(self.fleet), encode(Start(self._t0, self.options.clock), 0, time.time()))
+        self._wait_others()
+        if "diagnoser" in self.here:
+            self._t0 = time.time() + 0.2
+            session.put(keys.start(self.fleet), encode(Start(self._t0, self.options.clock), 0, time.time()))
+
+    def _run_session(self, session: zenoh.Session, timeout: float) -> int:
+        self._start_part(session, timeout)
         self.write_state("running")
         limit = self.scenario.wall_limit(self.options.clock, self.options.speed) + 30
         deadline = time.monotonic() + limit
@@ -393,9 +608,12 @@ class Deployment:
                 finally:
                     self.cond.acquire()
                 self.cond.wait(0.2)
-        if sys.stderr.isatty() and self.options.progress:
+        if self.dashboard is not None:
+            self.dashboard.finished()
+        elif sys.stderr.isatty() and self.options.progress:
             sys.stderr.write("\n")
         self._await_recording(timeout=10.0)
+        self._let_others_leave()
         if self.dead or self.lost_services:
             who = ", ".join(f"{r} (exit {code})" for r, code in self.dead)
             who = ", ".join(filter(None, [who, *(f"{n} (exit {code})" for n, code, _ in self.lost_services)]))
@@ -537,6 +755,21 @@ def _with_viewer(acl: dict[str, Any], fleet: str, name: str) -> dict[str, Any]:
     acl["policies"].append({"rules": [rule], "subjects": [name]})
     acl["subjects"].append({"id": name, "usernames": [name]})
     return acl
+
+
+def _shared_credentials(folder: Path, names: list[str]) -> dict[str, str]:
+    """The passwords another part of the fleet made in ``folder``; every service of this fleet must have one."""
+    try:
+        creds = load_credentials(folder)
+    except (OSError, ValueError) as e:
+        raise UserError(f"--secrets: {folder / 'users.json'}: cannot read it: {e}") from None
+    missing = [n for n in [*names, DEPLOY_USER] if n not in creds]
+    if missing:
+        raise UserError(
+            f"--secrets: {folder / 'users.json'} has no password for {', '.join(missing)}: made for another "
+            "fleet? Give every part a copy of the same folder, or remove it to make a new one"
+        )
+    return creds
 
 
 def up(scenario: Scenario, options: UpOptions) -> tuple[int, Deployment]:

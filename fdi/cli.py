@@ -447,6 +447,41 @@ def cmd_router(args: argparse.Namespace) -> int:
     return router_main(args.listen, args.fleet, Path(args.secure) if args.secure else None)
 
 
+def _service_list(text: str | None) -> tuple[str, ...] | None:
+    """``--only``/``--except``: comma-separated service names (None when the option was not given)."""
+    return None if text is None else tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _check_fleet_options(scenario: Any, options: Any, detach: bool) -> None:
+    """``fdi up``'s router, fleet and Zenoh options, checked before anything starts; each error names its option."""
+    from fdi.deploy.plan import started_here
+    from fdi.protocol.transport import client_config, endpoint_address, router_config
+
+    for flag, endpoint in (("--connect", options.connect), ("--listen", options.listen)):
+        if endpoint is not None:
+            try:
+                endpoint_address(endpoint)
+            except ValueError as e:
+                raise UserError(f"{flag}: {e}") from None
+    started_here(scenario, options)
+    if options.zenoh_config is not None:  # Zenoh's own check of the file, then of fdi's settings over it
+        endpoint = options.connect or options.listen or "tcp/127.0.0.1:7447"
+        router_config(endpoint, base=options.zenoh_config)
+        client_config(endpoint, "user", "password", base=options.zenoh_config)
+    fleet_opts = {
+        "--only": options.only,
+        "--except": options.except_ or None,
+        "--fleet": options.fleet,
+        "--connect": options.connect,
+        "--listen": options.listen,
+        "--zenoh-config": options.zenoh_config,
+        "--secrets": options.secrets,
+    }
+    given = [flag for flag, value in fleet_opts.items() if value is not None]
+    if detach and given:
+        raise UserError(f"{given[0]}: not with -d yet (the background supervisor does not pass it on); run it in front")
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     from fdi.deploy.plan import UpOptions
 
@@ -467,7 +502,16 @@ def cmd_up(args: argparse.Namespace) -> int:
         plots=args.plots,
         secure=args.secure,
         foxglove=args.foxglove,
+        plain=args.plain,
+        only=_service_list(args.only),
+        except_=_service_list(args.except_) or (),
+        fleet=args.fleet,
+        connect=args.connect,
+        listen=args.listen,
+        zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None,
+        secrets=Path(args.secrets) if args.secrets else None,
     )
+    _check_fleet_options(scenario, options, args.detach)
     if args.foxglove is not None and not 0 < args.foxglove < 65536:
         raise UserError(f"--foxglove: expected a TCP port 1-65535, got {args.foxglove}")
     if args.detach and args.foxglove is not None:
@@ -489,8 +533,9 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     code, dep = up(scenario, options)
     summary = dep.final_summary()
+    recorded = (dep.run_dir / "recording.mcap").exists()  # not in a part of a split fleet without the recorder
     if summary is not None:
-        if args.plots:
+        if args.plots and recorded:
             from fdi.plots import plot_run
 
             plot_run(dep.run_dir)
@@ -498,7 +543,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             _out(json.dumps(summary))
         else:
             _out(format_summary(summary, scenario))
-            _out(f"run folder: {dep.run_dir} (recording.mcap, summary.json, logs/)")
+            _out(f"run folder: {dep.run_dir} ({'recording.mcap, ' if recorded else ''}summary.json, logs/)")
     return code
 
 
@@ -813,6 +858,11 @@ def build_parser() -> argparse.ArgumentParser:
     clock_opts(sp)
     sp.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate first)")
     sp.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    sp.add_argument(
+        "--plain",
+        action="store_true",
+        help="plain progress lines instead of the live dashboard (the default off a terminal)",
+    )
     sp.add_argument("-d", "--detach", action="store_true", help="run in the background (see ps, logs, down)")
     sp.add_argument("--no-plots", dest="plots", action="store_false", help="do not draw plots from the recording")
     sp.add_argument(
@@ -830,6 +880,45 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="also serve the fleet live to the Foxglove app on ws://127.0.0.1:PORT (default port 8765): "
         "poses, residuals, bands, diagnosis (see README, Foxglove)",
+    )
+    part = sp.add_mutually_exclusive_group()
+    part.add_argument(
+        "--only",
+        metavar="SERVICES",
+        help="start only these (comma-separated: router, recorder, diagnoser, foxglove, robot ids); the rest of "
+        "the fleet is started by other fdi up's joined to the same router and --fleet (see README, Fleets across "
+        "machines)",
+    )
+    part.add_argument("--except", dest="except_", metavar="SERVICES", help="start all but these (as --only)")
+    sp.add_argument(
+        "--fleet",
+        metavar="NAME",
+        help="the fleet's name in every key expression (default: one per run); a split fleet needs the same on "
+        "every fdi up",
+    )
+    router = sp.add_mutually_exclusive_group()
+    router.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="join the router at tcp/HOST:PORT (a zenohd, or another fdi up's) instead of starting one",
+    )
+    router.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="the router started here listens on tcp/HOST:PORT (default: a free port on 127.0.0.1; "
+        "tcp/0.0.0.0:PORT for every interface)",
+    )
+    sp.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh JSON5 config every session starts from (TLS, timeouts); fdi sets the mode, endpoints, "
+        "scouting and credentials over it",
+    )
+    sp.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help="secure mode of a split fleet: the users and passwords, one folder for every fdi up of the fleet "
+        "(the first makes it; copy it to the other hosts)",
     )
     sp.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     sp.add_argument("--run-dir", help=argparse.SUPPRESS)

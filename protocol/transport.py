@@ -1,18 +1,52 @@
 """Zenoh session configuration: the one place that builds configs and opens sessions.
 
 Every process of a deployment is a Zenoh ``client`` of one router (a zenoh-python
-session in ``router`` mode: no ``zenohd`` is installable here). Multicast scouting
-is always off and only loopback endpoints are used.
+session in ``router`` mode started by ``fdi up``, or any router it joins with
+``--connect``, a ``zenohd`` included). Multicast scouting and gossip are always off:
+a client talks to the router it was given and to nothing it discovers. Endpoints are
+``tcp/HOST:PORT`` (loopback by default) or ``tls/HOST:PORT``.
+
+A run may start every session from a Zenoh JSON5 configuration file of its own
+(``fdi up --zenoh-config FILE``: TLS certificates, timeouts, anything Zenoh reads),
+named to every service by ``$FDI_ZENOH_CONFIG``. What fdi needs is then written over
+that file, leaf by leaf: the mode, the endpoints, scouting off, shared memory off and,
+in secure mode, the credentials and access control. The file's other settings stay as
+they are.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import socket
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import zenoh
+
+from fdi.errors import UserError
+
+__all__ = [
+    "CONFIG_ENV",
+    "PASSWORD_ENV",
+    "USER_ENV",
+    "client_config",
+    "endpoint_address",
+    "error_text",
+    "free_endpoint",
+    "load_config",
+    "local_endpoint",
+    "open_session",
+    "router_config",
+]
+
+#: The environment variable naming the Zenoh JSON5 file every session of a run starts from.
+CONFIG_ENV = "FDI_ZENOH_CONFIG"
+
+#: The endpoint protocols fdi accepts (TCP, and TLS over TCP: a router's port is a TCP port either way).
+PROTOCOLS = ("tcp", "tls")
 
 
 def _base(mode: str) -> dict[str, Any]:
@@ -25,17 +59,82 @@ def _base(mode: str) -> dict[str, Any]:
     }
 
 
+def _leaves(conf: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """``("transport/shared_memory/enabled", False)``, ...: every value of ``conf`` that is not a mapping.
+
+    ``transport/auth/usrpwd`` and ``access_control`` are written whole: a file's own
+    users or rules must not survive under fdi's.
+    """
+    for key, value in conf.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and path not in ("transport/auth/usrpwd", "access_control"):
+            yield from _leaves(value, path + "/")
+        else:
+            yield path, value
+
+
+#: What Zenoh's configuration errors look like: the Rust source place they end with, a serde error, a JSON5 one.
+_RUST_PLACE = re.compile(r"\s+at /\S+\.rs:\d+\.?\s*$")
+_JSON_ERROR = re.compile(
+    r'JSON error: Message \{ msg: "(.*)", location: Some\(Location \{ line: (\d+), column: (\d+) \}\) \}'
+)
+_SYNTAX_ERROR = re.compile(r"-->\s*(\d+):(\d+)\n.*\n\s*=\s*([^\n]+)", re.DOTALL)
+
+
+def error_text(e: Exception) -> str:
+    """Zenoh's error text without the Rust source location it ends with; a JSON error as ``line L, column C: ...``."""
+    text = _RUST_PLACE.sub("", str(e)).strip()
+    if m := _JSON_ERROR.fullmatch(text):
+        return f"line {m[2]}, column {m[3]}: {m[1]}"
+    if m := _SYNTAX_ERROR.fullmatch(text):  # the JSON5 parser's drawing of the place, in one line
+        return f"line {m[1]}, column {m[2]}: {m[3]}"
+    return text
+
+
+def load_config(path: str | Path) -> zenoh.Config:
+    """Zenoh's own parse and check of a JSON5 (or JSON, YAML) configuration file.
+
+    Raises
+    ------
+    UserError
+        Naming the file and what Zenoh found wrong in it (unreadable, not JSON5, an
+        unknown key, a value of the wrong type).
+    """
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as e:
+        raise UserError(f"{path}: not a Zenoh configuration: {error_text(e)}") from None
+
+
+def _config(conf: dict[str, Any], base: str | Path | None) -> zenoh.Config:
+    """``conf`` alone, or written over the file ``base`` (default: ``$FDI_ZENOH_CONFIG``, if set)."""
+    base = base if base is not None else os.environ.get(CONFIG_ENV) or None
+    if base is None:
+        return zenoh.Config.from_json5(json.dumps(conf))
+    out = load_config(base)
+    for key, value in _leaves(conf):
+        try:
+            out.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as e:
+            raise UserError(f"{base}: cannot set {key} over it: {error_text(e)}") from None
+    return out
+
+
 #: The environment variables a secure-mode service finds its Zenoh user and password in.
 USER_ENV, PASSWORD_ENV = "FDI_ZENOH_USER", "FDI_ZENOH_PASSWORD"
 
 
 def router_config(
-    endpoint: str, users_file: str | None = None, access_control: dict[str, Any] | None = None
+    endpoint: str,
+    users_file: str | None = None,
+    access_control: dict[str, Any] | None = None,
+    base: str | Path | None = None,
 ) -> zenoh.Config:
     """A router listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``).
 
     With ``users_file`` (``user:password`` lines) only those users may connect, and
     ``access_control`` (see :mod:`fdi.protocol.security`) says what each may publish.
+    ``base``: a Zenoh configuration file to start from (default ``$FDI_ZENOH_CONFIG``).
     """
     conf = _base("router")
     conf["listen"] = {"endpoints": [endpoint]}
@@ -43,14 +142,17 @@ def router_config(
         conf["transport"]["auth"] = {"usrpwd": {"dictionary_file": users_file}}
     if access_control is not None:
         conf["access_control"] = access_control
-    return zenoh.Config.from_json5(json.dumps(conf))
+    return _config(conf, base)
 
 
-def client_config(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Config:
+def client_config(
+    endpoint: str, user: str | None = None, password: str | None = None, base: str | Path | None = None
+) -> zenoh.Config:
     """A client that connects only to the router at ``endpoint``.
 
     Its credentials are ``user``/``password`` if given, else ``$FDI_ZENOH_USER`` and
     ``$FDI_ZENOH_PASSWORD`` if set (secure mode: deploy sets them per service).
+    ``base``: a Zenoh configuration file to start from (default ``$FDI_ZENOH_CONFIG``).
     """
     conf = _base("client")
     conf["connect"] = {"endpoints": [endpoint]}
@@ -58,7 +160,7 @@ def client_config(endpoint: str, user: str | None = None, password: str | None =
     password = password if password is not None else os.environ.get(PASSWORD_ENV)
     if user and password:
         conf["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
-    return zenoh.Config.from_json5(json.dumps(conf))
+    return _config(conf, base)
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
@@ -70,12 +172,24 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
 
 
 def endpoint_address(endpoint: str) -> tuple[str, int]:
-    """``tcp/HOST:PORT`` -> ``(HOST, PORT)``."""
+    """``tcp/HOST:PORT`` or ``tls/HOST:PORT`` -> ``(HOST, PORT)`` (an IPv6 host without its brackets)."""
     proto, _, rest = endpoint.partition("/")
     host, _, port = rest.rpartition(":")
-    if proto != "tcp" or not host or not port.isdigit():
-        raise ValueError(f"endpoint: expected tcp/HOST:PORT, got {endpoint!r}")
-    return host, int(port)
+    if proto not in PROTOCOLS or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"expected tcp/HOST:PORT or tls/HOST:PORT (port 1-65535), got {endpoint!r}")
+    return host.removeprefix("[").removesuffix("]"), int(port)
+
+
+def local_endpoint(endpoint: str) -> str:
+    """Where a process on the router's own host reaches a router listening on ``endpoint``.
+
+    A router on every interface (``0.0.0.0`` or ``[::]``) is reached on loopback;
+    any other endpoint is itself.
+    """
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.rpartition(":")
+    loopback = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}.get(host)
+    return f"{proto}/{loopback}:{port}" if loopback else endpoint
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

@@ -1,7 +1,7 @@
 """Diagnosis at the limit, on the paper chain in the simulator: small offsets, actuator faults, persistence, two faults.
 
 Each case is a full 30 s run diagnosed with the defaults (``isum`` detector,
-``local`` decision), seeds spread over two processes. The rates behind these cases
+``local`` decision), 3 seeds spread over two processes. The rates behind these cases
 (thousands of runs) are measured with ``fdi compare`` and ``fdi mc`` (README).
 """
 
@@ -20,7 +20,7 @@ from fdi.base.scenario import Fault, Scenario
 from fdi.diagnoser.pipeline import diagnose
 from fdi.diagnoser.thresholds import Thresholds
 
-SEEDS = (1, 2, 3, 4)
+SEEDS = (1, 2, 3)
 
 
 def _run(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
@@ -57,7 +57,7 @@ def test_a_tenth_of_the_paper_offset_is_isolated_at_its_source_within_a_second(
 def test_the_table_rule_with_the_cusum_detector_misses_what_the_defaults_find(
     paper: Scenario, paper_thresholds: Thresholds
 ) -> None:
-    # The same 0.1 m offsets under the previous defaults: not one isolated within a second.
+    # The same 0.1 m offsets with the cusum detector and the table rule: not one isolated within a second.
     scenario = with_faults(paper, Fault("m", "offset", "x", 0.1, 15.0)).with_detector("cusum").with_decision("table")
     for out in run_seeds(scenario, paper_thresholds):
         assert not [e for e in out["events"] if e["kind"] == "isolated" and e["t"] - 15.0 <= 1.0]

@@ -171,11 +171,12 @@ def watch(port: int, done: threading.Event, seen: Seen, deadline: float) -> None
                 for c in new:
                     seen.channels[c["id"]] = c
                     subscribed[c["id"]] = c["topic"]  # one subscription per channel, with the channel's id
-                ws.send(
-                    json.dumps(
-                        {"op": "subscribe", "subscriptions": [{"id": c["id"], "channelId": c["id"]} for c in new]}
-                    )
-                )
+                request = {"op": "subscribe", "subscriptions": [{"id": c["id"], "channelId": c["id"]} for c in new]}
+                try:
+                    ws.send(json.dumps(request))
+                except (ConnectionClosed, TimeoutError):
+                    # A channel advertised as the run ends (the summary's) can race the server's close.
+                    return
 
 
 def short_scenario(folder: Path) -> Path:

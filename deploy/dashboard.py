@@ -1,0 +1,241 @@
+"""``fdi up``'s live terminal dashboard (rich): one row per robot, the events as they come, the scenario's progress.
+
+The supervisor feeds it what it already receives (liveliness, progress
+heartbeats, diagnosis events, restarts) and, while it is shown, every robot's
+step batches (the same key the diagnoser reads). It keeps only the newest value
+of each field, so it holds constant memory whatever the run's length, and it
+draws at most ``refresh`` times a second from its own thread (rich's ``Live``):
+a slow terminal never slows the fleet. Without a terminal (CI, a pipe) or with
+``fdi up --plain`` the supervisor prints its plain log lines instead.
+
+Per robot:
+
+``state``
+    ``starting`` until its liveliness token appears, then ``alive``; ``late`` or
+    ``silent`` while the diagnoser says so (until ``resumed``); ``restarted`` once
+    the supervisor has restarted it (with the count); ``exited`` when it ended.
+``tick rate``
+    steps per wall-clock second over the last heartbeats (100 Hz x ``speed`` when
+    it keeps time).
+``late ticks``, ``input age``
+    ticks that started late, and the age in ms of the newest neighbour input of its
+    newest step.
+``reference``, ``innovation``
+    the largest ``|r - mean| / std`` over each family's channels in the newest
+    step, against the calibrated band (``sigma``): red beyond it.
+``alarms``
+    alarm onsets of the robot so far, and the channel of the newest.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.progress_bar import ProgressBar
+from rich.table import Table
+from rich.text import Text
+
+from fdi.diagnoser.channels import INNOVATION, REFERENCE
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Event, Step
+
+__all__ = ["Dashboard", "RobotRow", "describe"]
+
+#: Diagnosis events kept on screen.
+EVENTS_SHOWN = 8
+
+
+@dataclass(slots=True)
+class RobotRow:
+    """What the dashboard shows of one robot (the newest of everything)."""
+
+    state: str = "starting"
+    restarts: int = 0
+    condition: str | None = None  # "late" or "silent" while the diagnoser says so
+    beats: deque[tuple[float, int]] = field(default_factory=lambda: deque(maxlen=5))  # (wall, k)
+    t: float = 0.0
+    late_ticks: int = 0
+    age_ms: float | None = None
+    ref_z: float | None = None
+    innov_z: float | None = None
+    alarms: int = 0
+    last_alarm: str = ""
+
+    def rate(self) -> float | None:
+        """Steps per wall-clock second over the heartbeats kept."""
+        if len(self.beats) < 2:
+            return None
+        (w0, k0), (w1, k1) = self.beats[0], self.beats[-1]
+        return (k1 - k0) / (w1 - w0) if w1 > w0 else None
+
+
+class Dashboard:
+    """The live view of one deployment.
+
+    Parameters
+    ----------
+    robots : the fleet, in order.
+    duration : the scenario's length in seconds (the progress bar's end).
+    thresholds : the calibrated bands the residual columns are measured against.
+    sigma : the band half-width in standard deviations (``[diagnoser] sigma``).
+    console : where to draw (default: stderr).
+    """
+
+    def __init__(
+        self,
+        robots: tuple[str, ...],
+        duration: float,
+        thresholds: Thresholds | None,
+        sigma: float,
+        console: Console | None = None,
+        refresh: float = 4.0,
+    ) -> None:
+        self.robots = robots
+        self.duration = duration
+        self.thresholds = thresholds
+        self.sigma = sigma
+        self.rows = {r: RobotRow() for r in robots}
+        self.events: deque[Event] = deque(maxlen=EVENTS_SHOWN)
+        self.t = 0.0
+        self.console = console or Console(stderr=True)
+        self._live = Live(self, console=self.console, refresh_per_second=refresh, transient=False)
+
+    # ------------------------------------------------------------------ feeding
+
+    def alive(self, service: str, up: bool) -> None:
+        row = self.rows.get(service)
+        if row is not None and row.state in ("starting", "alive", "restarted") and up:
+            row.state = "restarted" if row.restarts else "alive"
+
+    def restarted(self, service: str) -> None:
+        row = self.rows.get(service)
+        if row is not None:
+            row.restarts += 1
+            row.state = "restarted"
+
+    def exited(self, service: str) -> None:
+        row = self.rows.get(service)
+        if row is not None:
+            row.state = "exited"
+
+    def progress(self, service: str, t: float, k: int, late: int, wall: float | None = None) -> None:
+        row = self.rows.get(service)
+        if row is None:
+            return
+        row.beats.append((time.monotonic() if wall is None else wall, k))
+        row.late_ticks = late
+        row.t = t
+        self.t = min(r.t for r in self.rows.values() if r.beats)  # the fleet is as far as its slowest robot
+
+    def step(self, step: Step) -> None:
+        """The newest step of a robot: its input age and residuals."""
+        row = self.rows.get(step.robot)
+        if row is None:
+            return
+        row.age_ms = step.age_ms
+        if self.thresholds is not None:
+            values = {"ref_x": step.ref[0], "ref_y": step.ref[1], "ref_theta": step.ref[2], "ref_v": step.ref[3],
+                      "innov_x": step.innov[0], "innov_y": step.innov[1]}  # fmt: skip
+            row.ref_z = self._largest_z(step.robot, values, REFERENCE)
+            row.innov_z = self._largest_z(step.robot, values, INNOVATION) if step.measured else None
+
+    def event(self, e: Event) -> None:
+        if e.kind == "alarm":
+            row = self.rows.get(e.robot or "")
+            if row is not None:
+                row.alarms += 1
+                row.last_alarm = e.channel or ""
+            return
+        self.events.append(e)
+        row = self.rows.get(e.robot or "")
+        if row is None:
+            return
+        if e.kind in ("late", "silent"):
+            row.condition = e.kind
+        elif e.kind == "resumed":
+            row.condition = None
+
+    def finished(self) -> None:
+        """The run's summary has come: the scenario has run to its end."""
+        self.t = self.duration
+
+    def _largest_z(self, robot: str, values: dict[str, float], channels: tuple[str, ...]) -> float | None:
+        assert self.thresholds is not None
+        zs = []
+        for c in channels:
+            band = self.thresholds.band(robot, c)
+            zs.append(abs(values[c] - band.mean) / band.std)
+        finite = [z for z in zs if z == z]
+        return max(finite) if finite else None
+
+    # ------------------------------------------------------------------ drawing
+
+    def __enter__(self) -> Dashboard:
+        self._live.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._live.stop()
+
+    def __rich__(self) -> Group:
+        return self.render()
+
+    def render(self) -> Group:
+        """The whole view: the robots' table, the newest events and the progress bar."""
+        table = Table(title="fleet", expand=False, header_style="bold")
+        for name, justify in (("robot", "left"), ("state", "left"), ("tick rate", "right"), ("late ticks", "right"),
+                              ("input age", "right"), (f"reference (/{self.sigma:g}σ)", "right"),
+                              (f"innovation (/{self.sigma:g}σ)", "right"), ("alarms", "right")):  # fmt: skip
+            table.add_column(name, justify=justify)  # type: ignore[arg-type]
+        for robot, row in self.rows.items():
+            rate = row.rate()
+            table.add_row(
+                robot,
+                self._state(row),
+                f"{rate:.0f} Hz" if rate is not None else "-",
+                str(row.late_ticks),
+                f"{row.age_ms:.0f} ms" if row.age_ms is not None else "-",
+                self._z(row.ref_z),
+                self._z(row.innov_z),
+                f"{row.alarms}" + (f" ({row.last_alarm})" if row.last_alarm else ""),
+            )
+        events = Text()
+        for e in self.events:
+            who = e.robot or "{" + ", ".join(e.candidates) + "}"
+            style = {"isolated": "bold red", "ambiguous": "yellow", "cleared": "green"}.get(e.kind, "")
+            events.append(f"t = {e.t:7.3f} s  {e.kind:<9} {who}" + (f"  {e.channel}" if e.channel else "") + "\n",
+                          style=style)  # fmt: skip
+        if not self.events:
+            events.append("no diagnosis events yet\n", style="dim")
+        bar = ProgressBar(total=self.duration, completed=min(self.t, self.duration), width=50)
+        status = Text(f" t = {self.t:6.2f} / {self.duration:g} s")
+        grid = Table.grid()
+        grid.add_row(bar, status)
+        return Group(table, Text("diagnosis", style="bold"), events, grid)
+
+    @staticmethod
+    def _state(row: RobotRow) -> Text:
+        if row.state == "exited":
+            return Text("exited", style="dim")
+        if row.condition is not None:
+            return Text(row.condition, style="yellow")
+        if row.state == "restarted":
+            return Text(f"restarted ({row.restarts})", style="magenta")
+        return Text(row.state, style="green" if row.state == "alive" else "dim")
+
+    def _z(self, z: float | None) -> Text:
+        if z is None:
+            return Text("-")
+        return Text(f"{z:5.2f}", style="bold red" if z > self.sigma else "")
+
+
+def describe(dashboard: Dashboard) -> dict[str, Any]:
+    """The dashboard's data as plain values (for tests and ``--json`` consumers)."""
+    rows = dashboard.rows.items()
+    robots = {r: {"state": row.state, "condition": row.condition, "alarms": row.alarms} for r, row in rows}
+    return {"t": dashboard.t, "robots": robots, "events": [(e.kind, e.robot) for e in dashboard.events]}

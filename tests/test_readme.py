@@ -1,0 +1,205 @@
+"""Every shell command of the README works as written: run here at a small size, or named with the test that runs it.
+
+A *command* is a line of a ``sh`` block, or an inline code span that starts with
+``make``, ``time``, ``CI=``, ``pytest``, ``.venv/bin/`` or ``fdi <subcommand>`` with a
+positional argument (``fdi sim`` alone names a command, it does not run one). Each
+must be classified below: run (in a sandbox with a shortened paper scenario and
+smaller sizes), covered by a named test of this suite (it runs the same command, at
+a size or with probes this file cannot), a Makefile target (checked to exist and to
+run what the README says), or a benchmark script (its ``--help`` must work: its
+numbers take minutes and are reproduced by hand). A README command that is none of
+these fails the test, so a new command cannot go in untried.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from .conftest import PAPER, ROOT
+
+README = ROOT / "README.md"
+BIN = Path(sys.executable).parent
+
+MULTIHOST = "tests/test_multihost.py::"
+SPLIT = MULTIHOST + "test_the_paper_fleet_split_over_three_network_namespaces"
+CLOCK = MULTIHOST + "test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so"
+ZENOH_CLI = MULTIHOST + "test_two_fdi_ups_on_loopback_over_tls_seen_by_zenoh_cli"
+#: Commands another test runs, with that test (file::function), and why not here.
+COVERED = {
+    "make test": "the CI itself (.ci/run runs it on a fresh clone)",
+    "CI=true make test": "the CI itself (.ci/run)",
+    "pytest tests/test_deploy.py -k delay -s": "tests/test_deploy.py::test_link_delay_delays_the_downstream_alarm",
+    "fdi up scenarios/paper.toml --foxglove 8765": "tests/test_foxglove.py (a free port instead of 8765)",
+    "fdi sweep scenarios/paper.toml --delays 0,50,100,200 --seeds 3":
+        "tests/test_experiments.py::test_deploy_sweep_measures_the_delay_on_real_processes",
+    "fdi margin --deploy-at 200,600":
+        "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
+    "fdi report --quick": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
+    "fdi campaign": "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
+    "fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
+    "fdi margin": "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
+    "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
+    ".venv/bin/fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
+    "fdi bench --quick": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
+    # Fleets across machines: two hosts, a clock shifted on one of them, zenoh-cli watching.
+    ".venv/bin/fdi up scenarios/paper.toml --fleet paper-1 --only m,diagnoser,recorder --listen tcp/0.0.0.0:7447"
+    " --secrets fleet-secrets": SPLIT,
+    ".venv/bin/fdi up scenarios/paper.toml --fleet paper-1 --only s1,s2 --connect tcp/10.0.0.1:7447"
+    " --secrets fleet-secrets": SPLIT,
+    "mkdir -p /tmp/skew && printf 'import os, time\\n_t = time.time\\ntime.time = lambda: _t() + "
+    "float(os.environ[\"FDI_CLOCK_OFFSET\"])\\n' > /tmp/skew/sitecustomize.py":
+        CLOCK,
+    ".venv/bin/fdi up scenarios/paper.toml --no-secure --fleet skew --except s1,s2 --listen tcp/127.0.0.1:7447 &":
+        CLOCK,
+    "PYTHONPATH=/tmp/skew FDI_CLOCK_OFFSET=0.03 .venv/bin/fdi up scenarios/paper.toml --no-secure --fleet skew"
+    " --only s1,s2 --connect tcp/127.0.0.1:7447": CLOCK,
+    ".venv/bin/zenoh --mode client --connect tcp/127.0.0.1:7447 --cfg scouting/multicast/enabled:false liveliness get"
+    " -k 'fdi/skew/alive/*'": ZENOH_CLI,
+    ".venv/bin/zenoh --mode client --connect tcp/127.0.0.1:7447 --cfg scouting/multicast/enabled:false subscribe"
+    " -k 'fdi/skew/diagnosis' --line '{key} {value}'": ZENOH_CLI,
+}  # fmt: skip
+#: Makefile targets the README names, and the recipe line each must contain.
+MAKE = {"make run": "fdi up scenarios/paper.toml", "make bench": "benchmarks/", "make soak": "pytest -q -ra -m soak"}
+#: Smaller sizes: (pattern, replacement) applied to a command before it runs.
+SHRINK = (
+    (r"--runs \d+", "--runs 12"),
+    (r"--faulty-runs \d+", "--faulty-runs 6"),
+    (r"--seeds \d+", "--seeds 1"),
+    (r"--delays [\d,]+", "--delays 0,100"),
+    (r"--repeat \d+", "--repeat 1"),
+)
+#: Options added where a command relies on a long default: subcommand -> (option, value) pairs.
+SMALL_DEFAULTS = {
+    "compare": (("--runs", "12"), ("--faulty-runs", "6")),
+    "sweep": (("--delays", "0,100"), ("--seeds", "1")),
+    "up": (("--speed", "4"), ("--no-plots", None)),
+}
+#: Subcommands that take no positional argument: their spans with options are commands too.
+NO_POSITIONAL = ("bench", "campaign", "margin", "report", "ps", "down", "logs")
+
+
+def readme_commands() -> list[str]:
+    """Every command of the README, in order, each once."""
+    text = README.read_text()
+    found: list[str] = []
+    for lang, body in re.findall(r"```(\w*)\n(.*?)```", text, re.S):
+        if lang == "sh":
+            lines = (re.split(r"\s#\s", line)[0].strip() for line in body.splitlines())
+            found += [line for line in lines if line]
+    prose = re.sub(r"```.*?```", "", text, flags=re.S)
+    for span in re.findall(r"`([^`\n]+)`", prose):
+        span = re.sub(r"\s*\[[^\]]*\]", "", span)  # optional parts: `fdi compare X [--fault-on R]`
+        for part in (p.strip() for p in span.split(";")):
+            words = part.split()
+            shell = re.match(r"(make |time |CI=|pytest |\.venv/bin/)", part) is not None
+            if shell or (words[:1] == ["fdi"] and len(words) > 1 and _runs_something(words)):
+                found.append(part)
+    return list(dict.fromkeys(found))
+
+
+def _runs_something(words: list[str]) -> bool:
+    """``fdi SUB`` with a positional argument, or a subcommand that needs none (``fdi sim`` alone only names one)."""
+    if words[1] in NO_POSITIONAL:
+        return len(words) == 2 or not words[2].startswith(("[", "<"))
+    return len(words) > 2 and not words[2].startswith(("-", "[", "<"))
+
+
+def kind(command: str) -> str:
+    plain = command.removeprefix("time ").strip()
+    if command in COVERED:
+        return "covered"
+    if command in MAKE:
+        return "make"
+    if re.match(r"(\.venv/bin/)?python benchmarks/", plain):
+        return "benchmark"
+    if re.match(r"(\.venv/bin/)?fdi ", plain):
+        return "run"
+    return "unknown"
+
+
+def test_every_readme_command_is_classified() -> None:
+    commands = readme_commands()
+    assert len(commands) > 25  # the extraction still finds the README's commands
+    unknown = [c for c in commands if kind(c) == "unknown"]
+    assert not unknown, f"README commands no test runs: {unknown}"
+    for command, test in COVERED.items():
+        assert command in commands, f"{command!r} is no longer in the README: drop it from COVERED"
+        path, _, function = test.split(" ")[0].partition("::")
+        if path.startswith("tests/"):
+            assert (ROOT / path).exists(), test
+            assert not function or f"def {function}(" in (ROOT / path).read_text(), test
+    makefile = (ROOT / "Makefile").read_text()
+    for command, recipe in MAKE.items():
+        target = command.split()[1]
+        body = re.search(rf"^{target}:.*\n((?:\t.*\n)+)", makefile, re.M)
+        assert body and recipe in body.group(1), f"Makefile target {target!r} does not run {recipe!r}"
+
+
+def test_the_benchmarks_the_readme_names_exist_and_explain_themselves() -> None:
+    scripts = sorted({re.search(r"benchmarks/\S+\.py", c).group(0) for c in readme_commands()  # type: ignore[union-attr]
+                      if kind(c) == "benchmark"})  # fmt: skip
+    assert scripts
+    for script in scripts:
+        proc = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0 and "usage" in proc.stdout, (script, proc.stderr[-1000:])
+
+
+def sandbox(tmp_path: Path) -> Path:
+    """A working directory like the checkout's, with a 9 s paper scenario (fault at t = 6 s)."""
+    box = tmp_path / "box"
+    (box / "scenarios").mkdir(parents=True)
+    for path in (ROOT / "scenarios").glob("*.toml"):
+        shutil.copy(path, box / "scenarios" / path.name)
+    short = PAPER.read_text().replace("duration = 30.0", "duration = 9.0").replace("start = 15.0", "start = 6.0")
+    (box / "scenarios" / "paper.toml").write_text(short)
+    return box
+
+
+def runnable(command: str) -> list[str]:
+    """The command as it runs here: smaller sizes, realtime runs at 4x, this interpreter's ``fdi``."""
+    for pattern, small in SHRINK:
+        command = re.sub(pattern, small, command)
+    words = shlex.split(command.removeprefix("time ").removeprefix(".venv/bin/"))
+    sub = words[1]
+    for option, value in SMALL_DEFAULTS.get(sub, ()):
+        if option not in words:
+            words += [option] if value is None else [option, value]
+    return [sys.executable, "-m", "fdi.cli", *words[1:]]
+
+
+@pytest.mark.multiprocess
+def test_the_readme_commands_run_as_written(tmp_path: Path) -> None:
+    box = sandbox(tmp_path)
+    env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ['PATH']}", PYTHONPATH=str(ROOT))
+    ran: list[str] = []
+    done: set[tuple[str, ...]] = set()
+    try:
+        for command in readme_commands():
+            if kind(command) != "run":
+                continue
+            argv = runnable(command)
+            if tuple(argv) in done:  # the same command once shrunk (`--runs 400` and `--runs 1200`): run once
+                ran.append(command)
+                continue
+            done.add(tuple(argv))
+            t0 = time.monotonic()
+            proc = subprocess.run(argv, cwd=box, env=env, capture_output=True, text=True, timeout=240)
+            print(f"{time.monotonic() - t0:5.1f} s  {command}")
+            assert proc.returncode == 0, f"{command}\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
+            ran.append(command)
+            if command == "fdi sim scenarios/paper.toml":
+                assert "result: isolated m (injected on m)" in proc.stdout
+    finally:
+        # Whatever failed, nothing the tour started in the background is left running.
+        subprocess.run([sys.executable, "-m", "fdi.cli", "down"], cwd=box, env=env, capture_output=True, timeout=60)
+    assert "fdi inject s1 --kind offset --target x --magnitude 0.3" in ran and "fdi down" in ran
+    assert (box / "run.foxglove.mcap").stat().st_size > 10_000
