@@ -50,7 +50,8 @@ COVERED = {
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
     ".venv/bin/fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
     "fdi bench --quick": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
-    # Fleets across machines: two hosts, a clock shifted on one of them, zenoh-cli watching.
+    # Fleets across machines: the namespace test, two hosts, a clock shifted on one of them, zenoh-cli watching.
+    ".venv/bin/pytest tests/test_multihost.py -k namespaces": SPLIT,
     ".venv/bin/fdi up scenarios/paper.toml --fleet paper-1 --only m,diagnoser,recorder --listen tcp/0.0.0.0:7447"
     " --secrets fleet-secrets": SPLIT,
     ".venv/bin/fdi up scenarios/paper.toml --fleet paper-1 --only s1,s2 --connect tcp/10.0.0.1:7447"
