@@ -36,9 +36,9 @@ robot, innovation fired per robot). Two decision rules (``[diagnoser] decision``
 timing condition active, for ``clear_after`` seconds, and, with ``local``, no
 isolated robot still holds a *latched* step. A sensor bias that stays on is
 absorbed by the filter within a second: the innovations go quiet while the fault
-is still there. So an ``isum`` alarm latches the side it crossed on; only the
-other side crossing on the same channel (the reverse transient of the bias
-ending) releases it. ``cleared`` therefore means: every fault of the episode
+is still there. So an ``isum`` alarm latches the side it crossed on; only a
+later, new alarm on the other side of the same channel (the reverse transient of
+the bias ending) releases it (see :meth:`Diagnoser._latch`). ``cleared`` therefore means: every fault of the episode
 has been seen to end, and nothing has alarmed for ``clear_after`` s since. An
 actuator fault shows only while its robot is commanded to accelerate or turn, on
 alternating sides: one whose evidence pauses for ``clear_after`` s can be
