@@ -41,7 +41,7 @@ def up_detached(scenario: Scenario, options: UpOptions) -> tuple[Path, int]:
         argv += ["--thresholds", str(options.thresholds)]
     if not options.plots:
         argv += ["--no-plots"]
-    argv += ["--secure" if options.secure else "--no-secure"]
+    argv += ["--secure" if options.secure else "--no-secure", *options.background_args()]
     child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
     log = run_dir / "logs" / "deploy.log"
     deadline = time.monotonic() + START_TIMEOUT

@@ -74,6 +74,13 @@ class UpOptions:
             args += ["--fault-on", self.fault_on]
         return args
 
+    def background_args(self) -> list[str]:
+        """What a background supervisor (``fdi up -d``) is also told: the Foxglove bridge and Zenoh's config."""
+        args = ["--foxglove", str(self.foxglove)] if self.foxglove is not None else []
+        if self.zenoh_config is not None:
+            args += ["--zenoh-config", str(self.zenoh_config.resolve())]
+        return args
+
 
 @dataclass(slots=True)
 class Service:

@@ -474,12 +474,13 @@ def _check_fleet_options(scenario: Any, options: Any, detach: bool) -> None:
         "--fleet": options.fleet,
         "--connect": options.connect,
         "--listen": options.listen,
-        "--zenoh-config": options.zenoh_config,
         "--secrets": options.secrets,
     }
     given = [flag for flag, value in fleet_opts.items() if value is not None]
     if detach and given:
-        raise UserError(f"{given[0]}: not with -d yet (the background supervisor does not pass it on); run it in front")
+        raise UserError(
+            f"{given[0]}: not with -d yet (a part of a split fleet waits in front for the others); run it in front"
+        )
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -514,8 +515,6 @@ def cmd_up(args: argparse.Namespace) -> int:
     _check_fleet_options(scenario, options, args.detach)
     if args.foxglove is not None and not 0 < args.foxglove < 65536:
         raise UserError(f"--foxglove: expected a TCP port 1-65535, got {args.foxglove}")
-    if args.detach and args.foxglove is not None:
-        raise UserError("--foxglove: not with -d (the background supervisor does not pass it on); run it in front")
     if options.thresholds is not None:
         from fdi.diagnoser.thresholds import load as load_thresholds
 

@@ -437,10 +437,27 @@ def test_export_refuses_to_overwrite_its_recording(tmp_path: Path) -> None:
         export(src, src)
 
 
-def test_up_refuses_foxglove_in_the_background(tmp_path: Path) -> None:
-    done = subprocess.run(
-        [sys.executable, "-m", "fdi.cli", "up", str(PAPER), "-d", "--foxglove", "--runs-dir", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=60,
+@pytest.mark.multiprocess
+def test_a_background_run_serves_foxglove_too(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    from websockets.sync.client import connect
+
+    port = free_port()
+    runs = tmp_path / "runs"
+    fdi = [sys.executable, "-m", "fdi.cli"]
+    up = subprocess.run(
+        [*fdi, "up", str(PAPER), "-d", "--no-faults", "--foxglove", str(port), "--runs-dir", str(runs),
+         "--thresholds", str(paper_thresholds_file), "--no-plots"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
-    assert done.returncode == 2 and "--foxglove: not with -d" in done.stderr
-    assert not any(tmp_path.iterdir())
+    assert up.returncode == 0, up.stderr[-3000:]
+    try:
+        table = subprocess.run([*fdi, "ps", "--runs-dir", str(runs)], cwd=ROOT, capture_output=True, text=True,
+                               timeout=60).stdout  # fmt: skip
+        assert any(line.startswith("foxglove") and "running" in line for line in table.splitlines()), table
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:
+            first = json.loads(ws.recv(timeout=10))
+            assert first["op"] == "serverInfo"
+    finally:
+        down = subprocess.run([*fdi, "down", "--runs-dir", str(runs)], cwd=ROOT, capture_output=True, text=True,
+                              timeout=120)  # fmt: skip
+    assert down.returncode == 0, down.stderr[-2000:]

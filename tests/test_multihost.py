@@ -459,3 +459,12 @@ def test_the_paper_fleet_split_over_three_network_namespaces(
         assert state["router"] == f"tcp/{router_at}:7447" and state["secure"]
         assert (run_dir / "secrets").resolve() == secrets.resolve()
     assert wall < 60
+
+
+def test_a_background_supervisor_is_passed_the_zenoh_config_and_the_bridge(tmp_path: Path) -> None:
+    config = tmp_path / "z.json5"
+    args = UpOptions(PAPER, foxglove=8765, zenoh_config=config).background_args()
+    assert args == ["--foxglove", "8765", "--zenoh-config", str(config.resolve())]
+    assert UpOptions(PAPER).background_args() == []
+    relative = UpOptions(PAPER, zenoh_config=Path("z.json5")).background_args()
+    assert relative == ["--zenoh-config", str(Path.cwd() / "z.json5")]  # the child may start elsewhere
