@@ -40,7 +40,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
-from fdi.diagnoser.channels import INNOVATION, REFERENCE
+from fdi.diagnoser.channels import INNOVATION, REFERENCE, values
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Event, Step
 
@@ -139,10 +139,9 @@ class Dashboard:
             return
         row.age_ms = step.age_ms
         if self.thresholds is not None:
-            values = {"ref_x": step.ref[0], "ref_y": step.ref[1], "ref_theta": step.ref[2], "ref_v": step.ref[3],
-                      "innov_x": step.innov[0], "innov_y": step.innov[1]}  # fmt: skip
-            row.ref_z = self._largest_z(step.robot, values, REFERENCE)
-            row.innov_z = self._largest_z(step.robot, values, INNOVATION) if step.measured else None
+            vals = values(step.residual())
+            row.ref_z = self._largest_z(step.robot, vals, REFERENCE)
+            row.innov_z = self._largest_z(step.robot, vals, INNOVATION) if step.measured else None
 
     def event(self, e: Event) -> None:
         if e.kind == "alarm":
@@ -164,12 +163,12 @@ class Dashboard:
         """The run's summary has come: the scenario has run to its end."""
         self.t = self.duration
 
-    def _largest_z(self, robot: str, values: dict[str, float], channels: tuple[str, ...]) -> float | None:
+    def _largest_z(self, robot: str, vals: dict[str, float], channels: tuple[str, ...]) -> float | None:
         assert self.thresholds is not None
         zs = []
         for c in channels:
             band = self.thresholds.band(robot, c)
-            zs.append(abs(values[c] - band.mean) / band.std)
+            zs.append(abs(vals[c] - band.mean) / band.std)
         finite = [z for z in zs if z == z]
         return max(finite) if finite else None
 
@@ -235,7 +234,7 @@ class Dashboard:
 
 
 def describe(dashboard: Dashboard) -> dict[str, Any]:
-    """The dashboard's data as plain values (for tests and ``--json`` consumers)."""
+    """The dashboard's data as plain values (what the tests read)."""
     rows = dashboard.rows.items()
     robots = {r: {"state": row.state, "condition": row.condition, "alarms": row.alarms} for r, row in rows}
     return {"t": dashboard.t, "robots": robots, "events": [(e.kind, e.robot) for e in dashboard.events]}

@@ -186,10 +186,7 @@ class Diagnoser:
         self.thresholds = thresholds
         self.robots = table.robots
         self._index = {r: i for i, r in enumerate(self.robots)}
-        self._reach = {
-            r: frozenset(self.robots[i] for i, bit in enumerate(table.reference[j]) if bit)
-            for j, r in enumerate(self.robots)
-        }
+        self._reach = {r: table.reach(r) for r in self.robots}
         self._detectors = {r: RobotDetector(r, thresholds, settings) for r in self.robots}
         self._streams = {r: _Stream() for r in self.robots}
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
@@ -534,28 +531,24 @@ class Diagnoser:
 
     def _decide_reference(self, ep: _Episode, t: float, new: list[Event], force: bool = False) -> None:
         """``local``: decide the reference bits no isolated robot explains (or wait for a robot upstream)."""
-        index = self._index
-        explained = {m for j in ep.isolated for m in self._reach[j]}
-        unexplained = {r for i, r in enumerate(self.robots) if ep.reference[i] and r not in explained}
-        if not unexplained:
+        fired = [r for i, r in enumerate(self.robots) if ep.reference[i] or ep.innovation[i]]
+        cover = self.table.cover((r for i, r in enumerate(self.robots) if ep.reference[i]), ep.isolated, fired)
+        if not cover.unexplained:
             ep.decided = True
             return
-        fired = {r for i, r in enumerate(self.robots) if ep.reference[i] or ep.innovation[i]}
-        covering = [j for j in self.robots if unexplained <= self._reach[j]]
-        waiting = any(j not in fired for j in covering) and t < ep.start + self.settings.decision_window_max
+        waiting = cover.upstream_silent and t < ep.start + self.settings.decision_window_max
         if waiting and not force:
             return
         ep.decided = True
         signature = tuple(ep.reference) + tuple(ep.innovation)
-        sources = [j for j in covering if j in unexplained]
-        if len(sources) == 1 and not waiting:  # (a run that ends while it waits leaves it ambiguous)
-            ep.verdict = (sources[0], (sources[0],))
-            self._emit(new, Event("isolated", t, robot=sources[0], candidates=(sources[0],), signature=signature))
+        if cover.source is not None and not waiting:  # (a run that ends while it waits leaves it ambiguous)
+            ep.verdict = (cover.source, (cover.source,))
+            self._emit(new, Event("isolated", t, robot=cover.source, candidates=(cover.source,), signature=signature))
             return
-        if not covering:  # no single robot explains it: the most upstream robots that fired, together
-            covering = [r for r in self.robots if r in unexplained and not any(
-                r in self._reach[o] for o in unexplained if o != r)]  # fmt: skip
-        candidates = tuple(sorted(covering, key=index.__getitem__))
+        candidates = cover.covering
+        if not candidates:  # no single robot explains it: the most upstream robots that fired, together
+            candidates = tuple(r for r in self.robots if r in cover.unexplained and not any(
+                r in self._reach[o] for o in cover.unexplained if o != r))  # fmt: skip
         ep.verdict = (None, candidates)
         self._emit(new, Event("ambiguous", t, candidates=candidates, signature=signature))
 

@@ -8,7 +8,7 @@ is the paper's Table 1.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 Signature = tuple[int, ...]
@@ -55,6 +55,28 @@ class Match:
 
 
 @dataclass(frozen=True, slots=True)
+class Cover:
+    """Reference alarms that no isolated robot explains, and the robots that could (the ``local`` rule)."""
+
+    unexplained: frozenset[str]
+    #: Robots whose reach covers every unexplained alarm, in fleet order.
+    covering: tuple[str, ...]
+    #: Robots that fired anything in the episode.
+    fired: frozenset[str]
+
+    @property
+    def upstream_silent(self) -> bool:
+        """Whether a covering robot has not fired yet (it may still show its own fault)."""
+        return any(j not in self.fired for j in self.covering)
+
+    @property
+    def source(self) -> str | None:
+        """The one covering robot whose own reference residual fired, if there is exactly one."""
+        sources = [j for j in self.covering if j in self.unexplained]
+        return sources[0] if len(sources) == 1 else None
+
+
+@dataclass(frozen=True, slots=True)
 class SignatureTable:
     """Structural signatures of every fault hypothesis of a fleet."""
 
@@ -77,6 +99,18 @@ class SignatureTable:
             out.append(Hypothesis(r, "sensor", self.reference[j], self.innovation(j)))
             out.append(Hypothesis(r, "actuator", self.reference[j], zero))
         return tuple(out)
+
+    def reach(self, robot: str) -> frozenset[str]:
+        """The robots a fault at ``robot`` fires the reference residual of (``robot`` included)."""
+        row = self.reference[self.robots.index(robot)]
+        return frozenset(r for r, bit in zip(self.robots, row, strict=True) if bit)
+
+    def cover(self, reference: Iterable[str], isolated: Iterable[str], fired: Iterable[str]) -> Cover:
+        """Which fired reference residuals the ``isolated`` robots leave unexplained, and who covers them."""
+        explained = {m for j in isolated for m in self.reach(j)}
+        unexplained = frozenset(r for r in reference if r not in explained)
+        covering = tuple(j for j in self.robots if unexplained <= self.reach(j)) if unexplained else ()
+        return Cover(unexplained, covering, frozenset(fired))
 
     def as_dict(self) -> dict[str, list[int]]:
         """``{fault_robot: [0|1 per robot]}`` of the reference family (the paper's Table 1)."""

@@ -298,7 +298,7 @@ def _judge(
     if not faults or not events:
         return
     if settings.decision == "local":
-        verdict = _local_verdict(events, ids, reach, settings)
+        verdict = _local_verdict(events, ids, table, settings)
     else:
         verdict = _table_verdict(events, ids, table, settings.decision_window)
     if verdict and verdict == {f.robot for f in faults}:
@@ -323,30 +323,27 @@ def _table_verdict(
 
 
 def _local_verdict(
-    events: list[tuple[float, int, int]], ids: tuple[str, ...], reach: list[list[bool]], settings: DiagnoserSettings
+    events: list[tuple[float, int, int]], ids: tuple[str, ...], table: SignatureTable, settings: DiagnoserSettings
 ) -> set[str]:
     """``decision = "local"`` (``fdi.diagnoser.decision``) on the first episode, taken as its first
     ``decision_window_max`` seconds: every robot with an innovation alarm, and the robot that
-    explains the reference alarms none of them explains, decided as the diagnoser decides it."""
+    explains the reference alarms none of them explains (:meth:`SignatureTable.cover`, as the
+    diagnoser decides it)."""
     first = events[0][0]
     end = first + settings.decision_window_max
     in_episode = [e for e in events if e[0] <= end]
-    local = {robot for _, robot, family in in_episode if family == 1}
-    n = len(ids)
+    local = {ids[robot] for _, robot, family in in_episode if family == 1}
 
     def decide(upto: float, force: bool) -> set[str] | None:
         seen = [e for e in in_episode if e[0] <= upto]
-        isolated = {robot for _, robot, family in seen if family == 1}
-        fired = {robot for _, robot, _ in seen}
-        explained = {i for j in isolated for i in range(n) if reach[j][i]}
-        unexplained = {r for _, r, family in seen if family == 0} - explained
-        if not unexplained:
+        isolated = [ids[robot] for _, robot, family in seen if family == 1]
+        reference = [ids[robot] for _, robot, family in seen if family == 0]
+        cover = table.cover(reference, isolated, (ids[robot] for _, robot, _ in seen))
+        if not cover.unexplained:
             return set()
-        covering = [j for j in range(n) if all(reach[j][i] for i in unexplained)]
-        if not force and any(j not in fired for j in covering):
+        if not force and cover.upstream_silent:
             return None  # waiting for an upstream robot
-        sources = [j for j in covering if j in unexplained]
-        return {ids[sources[0]]} if len(sources) == 1 else set()
+        return {cover.source} if cover.source is not None else set()
 
     checks = sorted({first + settings.decision_window, *(t for t, _, _ in in_episode
                      if first + settings.decision_window < t < end)})  # fmt: skip
@@ -357,4 +354,4 @@ def _local_verdict(
             break
     if decided is None:
         decided = decide(end, force=True) or set()
-    return {ids[j] for j in local} | decided
+    return local | decided

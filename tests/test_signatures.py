@@ -86,3 +86,18 @@ def test_inexact_pattern_gives_nearest_candidates() -> None:
     assert m.isolated is None and m.candidates == ("m",) and m.distance == 2
     # Actuator fault at s1: reference pattern only.
     assert table.match((0, 1, 1), (0, 0, 0)).isolated == "s1"
+
+
+def test_cover_names_who_explains_the_reference_alarms_the_isolated_robots_leave() -> None:
+    chain = SignatureTable.from_adjacency(("m", "s1", "s2"), [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    assert chain.reach("s1") == frozenset({"s1", "s2"})
+    # s1 and s2 fired, nobody isolated: m or s1 explains them; s1 fired itself, m has not fired yet.
+    c = chain.cover(["s1", "s2"], [], ["s1", "s2"])
+    assert (c.unexplained, c.covering, c.source, c.upstream_silent) == ({"s1", "s2"}, ("m", "s1"), "s1", True)
+    assert chain.cover(["s1", "s2"], [], ["m", "s1", "s2"]).upstream_silent is False
+    # m isolated by its innovation: everything downstream of it is explained.
+    assert chain.cover(["m", "s1", "s2"], ["m"], ["m", "s1", "s2"]).unexplained == frozenset()
+    # A star's two leaves: only the centre covers both, and neither leaf alone is the source.
+    star = SignatureTable.from_adjacency(("m", "a", "b"), [[0, 0, 0], [1, 0, 0], [1, 0, 0]])
+    c = star.cover(["a", "b"], [], ["a", "b"])
+    assert c.covering == ("m",) and c.source is None
