@@ -32,11 +32,12 @@ Notes
 The filter's Q (1e-4 per step) is a hundred times the plant's process noise, so
 its innovations are anti-correlated (lag-1 autocorrelation -0.19): a sum of 100 has
 a standard deviation of 0.044 m where white innovations would give 0.22 m. A 0.1 m
-bias step adds about 0.25 m to the sum within 10 samples, and an actuator fault a
-steady drift, so the sum sees both far above its noise, while the NIS (which
-squares each sample) does not. Measured on 400 fault-free batch runs (8.3
-robot-hours), the largest ``isum`` CUSUM statistic was 7.7 (h = 20), and 0.1 m
-offsets on any robot of the paper chain crossed it within 1 s in 99 % of runs.
+bias step adds 0.23 m (5.3 sigma of the sum) within 10 samples, and an actuator
+fault a steady drift, so the sum sees both far above its noise, while the NIS
+(which squares each sample) does not. On 400 fault-free batch runs (8.3
+robot-hours) the largest ``isum`` CUSUM statistic was 7.9 against h = 20
+(``benchmarks/innovation_sums.py`` measures all of these); ``fdi compare`` finds
+0.1 m offsets on m, s1 and s2 within 1 s in 97-98 % of runs.
 
 Fault-free reference residuals of the paper scenario are strongly correlated
 (lag-1 s autocorrelation ~0.4) and reach 5 sigma; a per-sample rule cannot be
