@@ -52,8 +52,8 @@ from fdi.agents.robot import RobotCore, StepOutput
 from fdi.agents.timing import StepTiming
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Scenario
-from fdi.base.service import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, install_stop_handlers
-from fdi.errors import ProtocolError, ScenarioError
+from fdi.base.service import install_stop_handlers
+from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
 from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, decode, encode
 from fdi.protocol.links import LinkModel

@@ -36,7 +36,7 @@ from fdi.base.scenario import (
     RobotSpec,
     Scenario,
 )
-from fdi.errors import ProtocolError, ScenarioError
+from fdi.errors import ProtocolError, ScenarioError, shown
 from fdi.protocol.keys import check_robot_name
 from fdi.protocol.links import DIAGNOSER, LinkSpec
 from fdi.protocol.messages import Clock
@@ -52,7 +52,7 @@ class _Table:
 
     def __init__(self, data: Any, where: str, source: str) -> None:
         if not isinstance(data, dict):
-            raise ScenarioError(f"{source}: {where or 'top level'}: expected a table, got {_show(data)}")
+            raise ScenarioError(f"{source}: {where or 'top level'}: expected a table, got {shown(data)}")
         self.data: dict[str, Any] = data
         self.where = where
         self.source = source
@@ -62,7 +62,7 @@ class _Table:
         return f"{self.where}.{name}" if self.where else name
 
     def fail(self, name: str, expected: str, value: Any) -> ScenarioError:
-        return ScenarioError(f"{self.source}: {self.key(name)}: expected {expected}, got {_show(value)}")
+        return ScenarioError(f"{self.source}: {self.key(name)}: expected {expected}, got {shown(value)}")
 
     def has(self, name: str) -> bool:
         return name in self.data
@@ -151,11 +151,6 @@ class _Table:
         if unknown:
             known = ", ".join(sorted(self.seen))
             raise ScenarioError(f"{self.source}: {self.key(unknown[0])}: unknown key (known keys here: {known})")
-
-
-def _show(v: Any) -> str:
-    text = repr(v)
-    return text if len(text) < 80 else text[:77] + "..."
 
 
 def load(path: str | Path) -> Scenario:

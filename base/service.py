@@ -1,4 +1,4 @@
-"""The service shell every process of a deployment shares: stop handlers and exit codes."""
+"""The service shell every process of a deployment shares: stop handlers and the watch on the parent."""
 
 from __future__ import annotations
 
@@ -9,23 +9,9 @@ import threading
 import time
 from typing import Final
 
+from fdi.errors import EXIT_INTERRUPTED
+
 log = logging.getLogger("fdi.service")
-
-#: Exit codes of ``fdi`` commands and of the services ``fdi up`` starts.
-EXIT_OK: Final = 0
-#: A run that failed (a service died, no summary, an incomplete run).
-EXIT_FAILED: Final = 1
-#: A user error: bad scenario, thresholds, recording or arguments (the message says which).
-EXIT_USAGE: Final = 2
-#: A lockstep robot whose neighbour stopped sending.
-EXIT_STUCK: Final = 3
-#: A robot whose scenario ``crash`` fault fired; deploy does not restart it.
-EXIT_CRASHED: Final = 70
-#: Interrupted by Ctrl-C or SIGTERM, shut down cleanly.
-EXIT_INTERRUPTED: Final = 130
-#: Exit status when stdout was closed by its reader (128 + SIGPIPE, as a shell reports it).
-EXIT_BROKEN_PIPE: Final = 141
-
 
 #: The pid of the process that started a service (deploy sets it in the service's environment).
 PARENT_ENV: Final = "FDI_PARENT_PID"
@@ -75,16 +61,4 @@ def watch_parent(stop: threading.Event, parent: int) -> threading.Thread:
     return thread
 
 
-__all__ = [
-    "EXIT_BROKEN_PIPE",
-    "EXIT_CRASHED",
-    "EXIT_FAILED",
-    "EXIT_INTERRUPTED",
-    "EXIT_OK",
-    "EXIT_STUCK",
-    "EXIT_USAGE",
-    "ORPHAN_EXIT_S",
-    "PARENT_ENV",
-    "install_stop_handlers",
-    "watch_parent",
-]
+__all__ = ["ORPHAN_EXIT_S", "PARENT_ENV", "install_stop_handlers", "watch_parent"]

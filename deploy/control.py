@@ -15,11 +15,7 @@ from pathlib import Path
 
 from fdi.deploy.processes import pid_alive, wait_pid_exit
 from fdi.deploy.state import STATE_FILE, read_state, write_state
-from fdi.errors import UserError
-
-
-class ControlError(UserError):
-    """No such run, or the run is not in a state the command can act on."""
+from fdi.errors import ControlError
 
 
 def find_run(run: str | None, runs_dir: Path = Path("runs")) -> Path:

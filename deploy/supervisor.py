@@ -36,7 +36,6 @@ from typing import Any
 import zenoh
 
 from fdi.base.scenario import Fault, Scenario
-from fdi.base.service import EXIT_CRASHED, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from fdi.deploy import processes
 from fdi.deploy.dashboard import Dashboard
 from fdi.deploy.plan import KINDS, Service, UpOptions, fleet_name, plan, secrets_dir, started_here
@@ -44,7 +43,7 @@ from fdi.deploy.processes import Child
 from fdi.deploy.state import new_run_dir, write_state
 from fdi.diagnoser.summary import event_dict
 from fdi.diagnoser.thresholds import load as load_thresholds
-from fdi.errors import DeployError, ThresholdsError, UserError
+from fdi.errors import EXIT_CRASHED, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, DeployError, ThresholdsError, UserError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.meaning import FRESH_S, RunBounds

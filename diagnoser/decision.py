@@ -93,10 +93,7 @@ from fdi.diagnoser.channels import ISUM, family
 from fdi.diagnoser.detectors import ChannelState, RobotDetector
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.protocol.messages import Event, Residual
-
-#: Event kinds in the order that breaks ties at equal simulation time.
-EVENT_KINDS = ("silent", "late", "lost", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared")
+from fdi.protocol.messages import EVENT_KINDS, Event, Residual
 
 
 def event_order(events: Iterable[Event], robots: tuple[str, ...]) -> list[Event]:

@@ -17,8 +17,17 @@ from pathlib import Path
 from typing import Any
 
 from fdi.base.scenario import CLOCKS, DECISIONS, DETECTORS
-from fdi.base.service import EXIT_BROKEN_PIPE, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
-from fdi.errors import DeployError, FdiError, ScenarioError, UserError
+from fdi.errors import (
+    EXIT_BROKEN_PIPE,
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_USAGE,
+    DeployError,
+    FdiError,
+    ScenarioError,
+    UserError,
+)
 from fdi.protocol.messages import Clock
 
 log = logging.getLogger("fdi")

@@ -22,14 +22,14 @@ from typing import Final, get_args
 
 import msgpack
 
-from fdi.errors import ProtocolError
+from fdi.errors import ProtocolError, shown
 from fdi.protocol.messages import (
+    EVENT_KINDS,
     SCHEMA_VERSION,
     Clock,
     Command,
     CommandAction,
     Event,
-    EventKind,
     Message,
     Pose,
     Progress,
@@ -152,10 +152,10 @@ def _json_value(v: object, where: str) -> None:
     if isinstance(v, dict):
         for k, e in v.items():
             if not isinstance(k, str):
-                raise _Mismatch(f"a map with string keys at {where}, got key {_show(k)}")
+                raise _Mismatch(f"a map with string keys at {where}, got key {_shown(k)}")
             _json_value(e, f"{where}.{k}")
         return
-    raise _Mismatch(f"JSON-like data (nil, bool, int, float, string, array, map) at {where}, got {_show(v)}")
+    raise _Mismatch(f"JSON-like data (nil, bool, int, float, string, array, map) at {where}, got {_shown(v)}")
 
 
 def _json_dict(v: object) -> dict[str, object]:
@@ -165,11 +165,8 @@ def _json_dict(v: object) -> dict[str, object]:
     return v
 
 
-def _show(v: object) -> str:
-    text = repr(v)
-    if len(text) > 60:
-        text = text[:57] + "..."
-    return f"{type(v).__name__} {text}"
+def _shown(v: object) -> str:
+    return shown(v, 60, kind=True)
 
 
 #: The fields of a :class:`Step` in a row of a :class:`Steps` batch (the robot is the batch's).
@@ -198,7 +195,7 @@ def _step_rows(v: object) -> tuple[tuple[object, ...], ...]:
         if isinstance(row, Step):
             row = tuple(getattr(row, name) for name in STEP_ROW)
         if not isinstance(row, list | tuple) or len(row) != len(STEP_ROW):
-            raise _Mismatch(f"step rows of {len(STEP_ROW)} values ({', '.join(STEP_ROW)}); row {i} is {_show(row)}")
+            raise _Mismatch(f"step rows of {len(STEP_ROW)} values ({', '.join(STEP_ROW)}); row {i} is {_shown(row)}")
         try:
             rows.append(tuple(check(e) for check, e in zip(_ROW_CHECKS, row, strict=True)))
         except _Mismatch as e:
@@ -253,7 +250,7 @@ _SPECS: Final[dict[str, _Spec]] = {
         _spec(
             "event",
             Event,
-            ("kind", _choice(get_args(EventKind))),
+            ("kind", _choice(EVENT_KINDS)),
             ("t", _float),
             ("robot", _opt_str),
             ("candidates", _seq_of(_str, "an array of strings")),
@@ -310,14 +307,14 @@ def _check_body(spec: _Spec, body: dict[object, object], verb: str) -> list[obje
             values.append(check(v))
         except _Mismatch as e:
             raise ProtocolError(
-                f"cannot {verb} {spec.name} message: field {name!r}: expected {e.expected}, got {_show(v)}"
+                f"cannot {verb} {spec.name} message: field {name!r}: expected {e.expected}, got {_shown(v)}"
             ) from None
     return values
 
 
 def _check_seq(seq: object, verb: str) -> int:
     if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        raise ProtocolError(f"cannot {verb} message: seq: expected an int >= 0, got {_show(seq)}")
+        raise ProtocolError(f"cannot {verb} message: seq: expected an int >= 0, got {_shown(seq)}")
     return int(seq)
 
 
@@ -327,7 +324,7 @@ def _check_ts(ts: object, verb: str) -> float:
     except _Mismatch:
         out = math.nan
     if not math.isfinite(out):
-        raise ProtocolError(f"cannot {verb} message: ts: expected a finite float, got {_show(ts)}")
+        raise ProtocolError(f"cannot {verb} message: ts: expected a finite float, got {_shown(ts)}")
     return out
 
 
@@ -398,7 +395,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Envelope:
     except Exception as e:  # msgpack documents that unpackb may raise anything on bad input
         raise ProtocolError(f"cannot decode payload ({len(payload)} bytes): not valid msgpack: {e}") from e
     if not isinstance(obj, dict):
-        raise ProtocolError(f"cannot decode payload: expected a msgpack map, got {_show(obj)}")
+        raise ProtocolError(f"cannot decode payload: expected a msgpack map, got {_shown(obj)}")
     version = obj.get("v")
     if not isinstance(version, int) or isinstance(version, bool) or version != SCHEMA_VERSION:
         raise ProtocolError(f"cannot decode payload: schema version {version!r} is not {SCHEMA_VERSION}")
@@ -416,7 +413,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Envelope:
     ts = _check_ts(obj["ts"], "decode")
     body = obj["body"]
     if not isinstance(body, dict):
-        raise ProtocolError(f"cannot decode {spec.name} message: body: expected a map, got {_show(body)}")
+        raise ProtocolError(f"cannot decode {spec.name} message: body: expected a map, got {_shown(body)}")
     return Envelope(SCHEMA_VERSION, seq, ts, spec.make(*_check_body(spec, body, "decode")))
 
 

@@ -14,7 +14,7 @@ of CPU whatever its size, so a 50-robot fleet could not afford three per step).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Final, Literal, get_args
 
 SCHEMA_VERSION = 3
 
@@ -181,7 +181,10 @@ class Steps:
     steps: tuple[Step, ...]
 
 
-EventKind = Literal["alarm", "detected", "isolated", "ambiguous", "cleared", "silent", "late", "lost", "resumed"]
+#: Diagnosis event kinds, in the order that breaks ties at equal simulation time: the timing
+#: conditions, then alarms, then verdicts (``fdi.diagnoser.decision`` says what each means).
+EventKind = Literal["silent", "late", "lost", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared"]
+EVENT_KINDS: Final = get_args(EventKind)
 CommandAction = Literal["inject", "clear", "stop"]
 
 

@@ -317,7 +317,7 @@ GOOD_BODIES: dict[str, dict[str, Any]] = {
         ("pose", "x", [0.0, 0.0, True, 0.0], "field 'x': expected an array of 4 floats"),
         ("pose", "u", [0.0], "field 'u': expected an array of 2 floats"),
         ("pose", "u", {"a": 1}, "field 'u': expected an array of 2 floats"),
-        ("event", "kind", "panic", "field 'kind': expected one of 'alarm'"),
+        ("event", "kind", "panic", "field 'kind': expected one of 'silent'"),
         ("event", "candidates", ["m", 1], "field 'candidates': expected an array of strings"),
         ("event", "signature", [1, 0.5], "field 'signature': expected an array of ints"),
         ("event", "signature", [True], "field 'signature': expected an array of ints"),

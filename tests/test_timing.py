@@ -12,11 +12,11 @@ from fdi.agents.inbox import Inbox, step_timing
 from fdi.agents.process import FREEZE, INPUT_WAIT, input_wait
 from fdi.agents.sim import simulate
 from fdi.base.scenario import Scenario
-from fdi.diagnoser.decision import EVENT_KINDS, Diagnoser, event_order
+from fdi.diagnoser.decision import Diagnoser, event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Staleness, Thresholds, staleness
 from fdi.protocol.links import LinkSpec
-from fdi.protocol.messages import Event, Truth
+from fdi.protocol.messages import EVENT_KINDS, Event, Truth
 
 from .test_diagnoser import CHAIN, IDS, fleet_stream, unit_thresholds
 from .test_diagnoser import settings as diag_settings
