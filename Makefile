@@ -1,11 +1,13 @@
 # Two entry points: `make run` (the paper scenario, distributed, with diagnosis and plots)
 # and `make test` (linters, type checks, the whole test suite). Both create .venv first.
+# `make test-fast` is the minute-long loop (unit and in-process tests); `make results`
+# regenerates docs/results.md from `fdi report` (about half an hour).
 VENV    ?= .venv
 PYTHON  ?= python3
 BIN      = $(VENV)/bin
 STAMP    = $(VENV)/.installed-stamp
 
-.PHONY: run sim test lint bench soak clean
+.PHONY: run sim test test-fast lint bench soak results clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +29,9 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/pytest -q -ra --durations=15
 
+test-fast: $(STAMP)
+	$(BIN)/pytest -q -ra -m 'not multiprocess and not slow and not soak'
+
 soak: $(STAMP)
 	$(BIN)/pytest -q -ra -m soak
 
@@ -35,7 +40,10 @@ bench: $(STAMP)
 	$(BIN)/fdi sweep scenarios/paper.toml --backend sim -o runs/bench-sweep --resume
 	$(BIN)/python benchmarks/signatures.py
 	$(BIN)/python benchmarks/fault_size.py
-	$(BIN)/python benchmarks/transport_latency.py
+	$(BIN)/python -m fdi.bench.transport
+
+results: $(STAMP)
+	$(BIN)/fdi report --page docs/results.md -o docs/results
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -58,7 +58,7 @@ from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, decode, encode
 from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
-from fdi.protocol.messages import Command, Pose, Progress, Report, Start, Step, Steps
+from fdi.protocol.messages import Command, Pose, Progress, Report, Start, Step, Steps, robot_report
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
 from fdi.protocol.transport import client_config, open_session
@@ -127,7 +127,7 @@ class Agent:
         self, scenario: Scenario, robot: str, session: zenoh.Session, fleet: str, clock: str, speed: float
     ) -> None:
         if robot not in scenario.ids:
-            raise ScenarioError(f"--robot: unknown robot {robot!r}; the fleet is {', '.join(scenario.ids)}")
+            raise ScenarioError(f"unknown robot {robot!r}; the fleet is {', '.join(scenario.ids)}")
         self.scenario = scenario
         self.robot = robot
         self.fleet = fleet
@@ -402,18 +402,20 @@ class Agent:
                 f"{nb}->{self.robot}": e.latency.summary() | {"received": e.received, "lost": e.inbox.lost}
                 for nb, e in self.edges.items()
             }
-        data: dict[str, object] = {
-            "robot": self.robot,
-            "sent": dict(self.sent),
-            "residuals": self.residuals,
-            "edges": edges,
-            "timing": self.ticks.summary(),
-            "rejected": self.rejects.counts(),
-            "crashed": crashed,
-            "clock": self.clock,
-        }
-        self._report_pub.put(encode(Report(self.robot, data), 0, time.time()))
-        log.info("%s: done, sent %s, timing %s", self.robot, self.sent, data["timing"])
+        timing = self.ticks.summary()
+        report = robot_report(
+            self.robot,
+            sent=self.sent,
+            residuals=self.residuals,
+            edges=edges,
+            timing=timing,
+            rejected=self.rejects.counts(),
+            crashed=crashed,
+            robot=self.robot,
+            clock=self.clock,
+        )
+        self._report_pub.put(encode(report, 0, time.time()))
+        log.info("%s: done, sent %s, timing %s", self.robot, self.sent, timing)
 
     def close(self) -> None:
         self._token.undeclare()

@@ -7,9 +7,10 @@ parses and validates it; any unknown key or invalid value raises
 
 from __future__ import annotations
 
-import math
+import re
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
+from importlib import resources
 from pathlib import Path
 from typing import Any, cast
 
@@ -20,6 +21,7 @@ from fdi.base.scenario import (
     CLOCKS,
     COUPLINGS,
     DECISIONS,
+    DEFAULT_TARGETS,
     DETECTORS,
     KINDS,
     NO_MAGNITUDE,
@@ -36,126 +38,54 @@ from fdi.base.scenario import (
     RobotSpec,
     Scenario,
 )
-from fdi.errors import ProtocolError, ScenarioError, shown
+from fdi.base.tables import Table
+from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol.keys import check_robot_name
 from fdi.protocol.links import DIAGNOSER, LinkSpec
 from fdi.protocol.messages import Clock
 
-__all__ = ["from_dict", "load", "loads", "parse_fault"]
+__all__ = ["edited", "from_dict", "load", "loads", "parse_fault", "scenario_path", "shipped", "shipped_table"]
 
 
-# --------------------------------------------------------------------------- parsing
+def shipped() -> dict[str, Path]:
+    """The scenarios that ship with the package, by name (``paper``, ``star``, ...), in name order."""
+    folder = resources.files("fdi") / "scenarios"
+    return {Path(f.name).stem: Path(str(f)) for f in sorted(folder.iterdir(), key=lambda f: f.name)
+            if f.name.endswith(".toml")}  # fmt: skip
 
 
-class _Table:
-    """A TOML table being read: typed getters, and unknown keys rejected at the end."""
-
-    def __init__(self, data: Any, where: str, source: str) -> None:
-        if not isinstance(data, dict):
-            raise ScenarioError(f"{source}: {where or 'top level'}: expected a table, got {shown(data)}")
-        self.data: dict[str, Any] = data
-        self.where = where
-        self.source = source
-        self.seen: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.where}.{name}" if self.where else name
-
-    def fail(self, name: str, expected: str, value: Any) -> ScenarioError:
-        return ScenarioError(f"{self.source}: {self.key(name)}: expected {expected}, got {shown(value)}")
-
-    def has(self, name: str) -> bool:
-        return name in self.data
-
-    def raw(self, name: str) -> Any:
-        self.seen.add(name)
-        return self.data.get(name)
-
-    def number(
-        self,
-        name: str,
-        default: float | None = None,
-        *,
-        minimum: float | None = 0.0,
-        strict: bool = False,
-        maximum: float | None = None,
-    ) -> float:
-        self.seen.add(name)
-        if name not in self.data:
-            if default is None:
-                raise ScenarioError(f"{self.source}: {self.key(name)}: required key is missing")
-            return default
-        v = self.data[name]
-        bound = ""
-        if minimum is not None:
-            bound = f" > {minimum:g}" if strict else f" >= {minimum:g}"
-        if maximum is not None:
-            bound += f" and <= {maximum:g}"
-        if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v):
-            raise self.fail(name, f"a number{bound}", v)
-        if minimum is not None and (v < minimum or (strict and v == minimum)):
-            raise self.fail(name, f"a number{bound}", v)
-        if maximum is not None and v > maximum:
-            raise self.fail(name, f"a number{bound}", v)
-        return float(v)
-
-    def integer(self, name: str, default: int, *, minimum: int = 0) -> int:
-        self.seen.add(name)
-        v = self.data.get(name, default)
-        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-            raise self.fail(name, f"an integer >= {minimum}", v)
-        return v
-
-    def string(self, name: str, default: str | None = None, *, choices: Iterable[str] | None = None) -> str:
-        self.seen.add(name)
-        if name not in self.data:
-            if default is None:
-                raise ScenarioError(f"{self.source}: {self.key(name)}: required key is missing")
-            return default
-        v = self.data[name]
-        options = tuple(choices) if choices is not None else None
-        if not isinstance(v, str) or not v or (options is not None and v not in options):
-            expected = f"one of {', '.join(repr(c) for c in options)}" if options else "a non-empty string"
-            raise self.fail(name, expected, v)
-        return v
-
-    def vector(self, name: str, n: int, default: tuple[float, ...] | None = None) -> tuple[float, ...]:
-        self.seen.add(name)
-        if name not in self.data:
-            if default is None:
-                raise ScenarioError(f"{self.source}: {self.key(name)}: required key is missing")
-            return default
-        v = self.data[name]
-        ok = (
-            isinstance(v, list)
-            and len(v) == n
-            and all(isinstance(e, int | float) and not isinstance(e, bool) and math.isfinite(e) for e in v)
-        )
-        if not ok:
-            raise self.fail(name, f"a list of {n} finite numbers", v)
-        return tuple(float(e) for e in v)
-
-    def table(self, name: str) -> _Table:
-        self.seen.add(name)
-        return _Table(self.data.get(name, {}), self.key(name), self.source)
-
-    def tables(self, name: str) -> list[_Table]:
-        self.seen.add(name)
-        v = self.data.get(name, [])
-        if not isinstance(v, list):
-            raise self.fail(name, "an array of tables ([[...]])", v)
-        return [_Table(e, f"{self.key(name)}[{i}]", self.source) for i, e in enumerate(v)]
-
-    def finish(self) -> None:
-        unknown = sorted(set(self.data) - self.seen)
-        if unknown:
-            known = ", ".join(sorted(self.seen))
-            raise ScenarioError(f"{self.source}: {self.key(unknown[0])}: unknown key (known keys here: {known})")
+def shipped_table(paths: bool = False) -> str:
+    """The shipped scenarios, one line each: name, robots, what it is for (and where, with ``paths``)."""
+    rows = []
+    for name, path in shipped().items():
+        s = load(path)
+        rows.append(f"{name:<14} {len(s.ids):>3} robots  {s.description}" + (f"\n{'':<14} {path}" if paths else ""))
+    return "\n".join(rows)
 
 
-def load(path: str | Path) -> Scenario:
-    """Read and validate a scenario file."""
-    p = Path(path)
+def scenario_path(name_or_path: str | Path) -> Path:
+    """The file of a scenario given by path, or by the name of a shipped one (a file of that name wins).
+
+    Raises
+    ------
+    ScenarioError
+        Neither a file nor a shipped scenario's name; the message lists the names.
+    """
+    p = Path(name_or_path)
+    if p.exists() or p.suffix == ".toml" or len(p.parts) > 1:
+        return p
+    ours = shipped()
+    if str(name_or_path) in ours:
+        return ours[str(name_or_path)]
+    raise ScenarioError(
+        f"{name_or_path}: no such scenario file, and no shipped scenario of that name "
+        f"(shipped: {', '.join(ours)}; `fdi scenarios` describes them)"
+    )
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    """Read and validate a scenario file, or a shipped scenario by name (:func:`shipped`)."""
+    p = scenario_path(name_or_path)
     try:
         text = p.read_text()
     except OSError as e:
@@ -173,29 +103,36 @@ def loads(text: str, source: str = "<string>") -> Scenario:
 
 
 def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
-    """Validate an already parsed scenario (the TOML document as a dict)."""
-    top = _Table(dict(data), "", source)
+    """Validate an already parsed scenario (the TOML document as a dict).
+
+    Every default is the dataclasses' own (``fdi.base.scenario``): a key left out
+    takes the value the model declares for it.
+    """
+    top = Table(dict(data), "", source)
     name = top.string("name", Path(source).stem if source.endswith(".toml") else "scenario")
-    seed = top.integer("seed", 1)
-    duration = top.number("duration", 30.0, strict=True)
-    te = top.number("te", 0.01, strict=True)
+    description = top.string("description", _DEFAULT.description)
+    seed = top.integer("seed", _DEFAULT.seed)
+    duration = top.number("duration", _DEFAULT.duration, strict=True)
+    te = top.number("te", _DEFAULT.te, strict=True)
     if te > duration:
         raise top.fail("te", f"a step no longer than duration ({duration:g} s)", te)
-    coupling = top.string("coupling", "sensed", choices=COUPLINGS)
+    coupling = top.string("coupling", _DEFAULT.coupling, choices=COUPLINGS)
 
     pt = top.table("path")
+    d_path = Sinusoid()
     path = Sinusoid(
-        speed=pt.number("speed", 1.0, minimum=None),
-        amplitude=pt.number("amplitude", 1.0, minimum=None),
-        frequency=pt.number("frequency", 1.0, minimum=None),
+        speed=pt.number("speed", d_path.speed, minimum=None),
+        amplitude=pt.number("amplitude", d_path.amplitude, minimum=None),
+        frequency=pt.number("frequency", d_path.frequency, minimum=None),
     )
     pt.finish()
 
     nt = top.table("noise")
+    d_noise = Noise()
     noise = Noise(
-        process=nt.number("process", 1e-3),
-        measurement=nt.number("measurement", 0.02),
-        relative=nt.number("relative", 0.0),
+        process=nt.number("process", d_noise.process),
+        measurement=nt.number("measurement", d_noise.measurement),
+        relative=nt.number("relative", d_noise.relative),
     )
     nt.finish()
 
@@ -210,10 +147,11 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     et.finish()
 
     ct = top.table("controller")
+    d_gains = Gains()
     gains = Gains(
-        kp=ct.number("kp", 1.0, strict=True),
-        kd=ct.number("kd", 2.0, strict=True),
-        v_min=ct.number("v_min", 0.05, strict=True),
+        kp=ct.number("kp", d_gains.kp, strict=True),
+        kd=ct.number("kd", d_gains.kd, strict=True),
+        v_min=ct.number("v_min", d_gains.v_min, strict=True),
     )
     ct.finish()
 
@@ -233,6 +171,7 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         name=name,
         robots=robots,
         adjacency=adjacency,
+        description=description,
         seed=seed,
         duration=duration,
         te=te,
@@ -246,11 +185,66 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         diagnoser=diagnoser,
         deploy=deploy,
         source=source,
-        raw=dict(data),
     )
 
 
-def _robots(top: _Table) -> tuple[RobotSpec, ...]:
+def edited(scenario: Scenario, changes: Mapping[str, Any]) -> Scenario:
+    """``scenario`` with ``changes`` (dotted, indexed scenario keys) set, and checked (:meth:`Scenario.replace`)."""
+    doc = scenario.as_dict()
+    for key, value in changes.items():
+        _set(doc, key, _plain(value))
+    return from_dict(doc, scenario.source)
+
+
+#: One step of a scenario key: a name, maybe indexed into an array of tables (``faults[0]``).
+_SEGMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?")
+
+
+def _set(doc: dict[str, Any], key: str, value: Any) -> None:
+    """Set ``key`` (``diagnoser.detector``, ``faults[0].start``) in the document ``doc``."""
+    node: Any = doc
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        m = _SEGMENT.fullmatch(part)
+        if m is None or not isinstance(node, dict):
+            raise ScenarioError(
+                f"{key}: not a scenario key (keys look like duration, diagnoser.detector, faults[0].start)"
+            )
+        name, index, last = m.group(1), m.group(2), i == len(parts) - 1
+        if index is None:
+            if last:
+                node[name] = value
+            else:
+                node = node.setdefault(name, {})
+            continue
+        entries = node.get(name)
+        if not isinstance(entries, list) or int(index) >= len(entries):
+            have = len(entries) if isinstance(entries, list) else 0
+            raise ScenarioError(f"{key}: the scenario has {have} {name} (indices from 0)")
+        if last:
+            entries[int(index)] = value
+        else:
+            node = entries[int(index)]
+
+
+def _plain(value: Any) -> Any:
+    """Tuples as the lists TOML parses to (a vector, an adjacency matrix), recursively."""
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+#: A scenario with every default (its robots and graph are the loader's to fill).
+_DEFAULT = Scenario(name="", robots=(), adjacency=())
+
+
+#: A robot with every default.
+_ROBOT = RobotSpec("")
+
+
+def _robots(top: Table) -> tuple[RobotSpec, ...]:
     tables = top.tables("robots")
     if not tables:
         raise ScenarioError(f"{top.source}: robots: expected at least one [[robots]] table, got none")
@@ -265,14 +259,14 @@ def _robots(top: _Table) -> tuple[RobotSpec, ...]:
             raise rt.fail("id", "a name other than 'diagnoser' (the diagnoser end of links)", rid)
         if any(r.id == rid for r in out):
             raise rt.fail("id", "an id not used by another robot", rid)
-        initial = rt.vector("initial", 4, (0.0, 0.0, 0.0, 0.5))
-        offset = rt.vector("offset", 2, (0.0, 0.0))
+        initial = rt.vector("initial", 4, _ROBOT.initial)
+        offset = rt.vector("offset", 2, _ROBOT.offset)
         rt.finish()
         out.append(RobotSpec(rid, (initial[0], initial[1], initial[2], initial[3]), (offset[0], offset[1])))
     return tuple(out)
 
 
-def _adjacency(gt: _Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+def _adjacency(gt: Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
     if not gt.has("adjacency"):
         # Default: a chain, robot i receives from robot i - 1.
         return tuple(tuple(1 if j == i - 1 else 0 for j in range(n)) for i in range(n))
@@ -291,16 +285,20 @@ def _adjacency(gt: _Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...
     return tuple(rows)
 
 
-def parse_fault(ft: _Table | Mapping[str, Any], ids: tuple[str, ...], source: str = "<command>") -> Fault:
+#: A fault with every default.
+_FAULT = Fault("", "")
+
+
+def parse_fault(ft: Table | Mapping[str, Any], ids: tuple[str, ...], source: str = "<command>") -> Fault:
     """Validate one fault table (a scenario's ``[[faults]]`` entry or a run-time command)."""
-    if not isinstance(ft, _Table):
-        ft = _Table(dict(ft), "fault", source)
+    if not isinstance(ft, Table):
+        ft = Table(dict(ft), "fault", source)
     robot = ft.string("robot", choices=ids)
     kind = ft.string("kind", choices=KINDS)
     if kind in SENSOR_KINDS:
-        target = ft.string("target", "x", choices=tuple(SENSOR_TARGETS))
+        target = ft.string("target", DEFAULT_TARGETS["sensor"], choices=tuple(SENSOR_TARGETS))
     elif kind in ACTUATOR_KINDS:
-        target = ft.string("target", "a", choices=tuple(ACTUATOR_TARGETS))
+        target = ft.string("target", DEFAULT_TARGETS["actuator"], choices=tuple(ACTUATOR_TARGETS))
     else:
         target = ""
     needs_magnitude = kind not in NO_MAGNITUDE
@@ -312,37 +310,39 @@ def parse_fault(ft: _Table | Mapping[str, Any], ids: tuple[str, ...], source: st
         magnitude = ft.number("magnitude", None, minimum=None)
     else:
         magnitude = 0.0
-    start = ft.number("start", 0.0)
-    end = ft.number("end", math.inf)
+    d = _FAULT
+    start = ft.number("start", d.start)
+    end = ft.number("end", d.end)
     if end <= start:
         raise ft.fail("end", f"a time after start ({start:g} s)", end)
-    period, duty = 1.0, 0.5
+    period, duty = d.period, d.duty
     if kind == "intermittent":
-        period = ft.number("period", 1.0, strict=True)
-        duty = ft.number("duty", 0.5, strict=True, maximum=1.0)
+        period = ft.number("period", d.period, strict=True)
+        duty = ft.number("duty", d.duty, strict=True, maximum=1.0)
     ft.finish()
     return Fault(robot, kind, target, magnitude, start, end, period, duty)
 
 
-def _link(lt: _Table, ids: tuple[str, ...]) -> LinkSpec:
+def _link(lt: Table, ids: tuple[str, ...]) -> LinkSpec:
     src = lt.string("from", choices=ids)
     dst = lt.string("to", choices=(*ids, DIAGNOSER))
     if src == dst:
         raise lt.fail("to", "a robot other than 'from'", dst)
+    d = LinkSpec(src, dst)
     spec = LinkSpec(
         src=src,
         dst=dst,
-        delay=lt.number("delay", 0.0),
-        jitter=lt.number("jitter", 0.0),
-        loss=lt.number("loss", 0.0, maximum=1.0),
-        start=lt.number("start", 0.0),
-        end=lt.number("end", math.inf),
+        delay=lt.number("delay", d.delay),
+        jitter=lt.number("jitter", d.jitter),
+        loss=lt.number("loss", d.loss, maximum=1.0),
+        start=lt.number("start", d.start),
+        end=lt.number("end", d.end),
     )
     lt.finish()
     return spec
 
 
-def _diagnoser(dt: _Table) -> DiagnoserSettings:
+def _diagnoser(dt: Table) -> DiagnoserSettings:
     d = DiagnoserSettings()
     out = DiagnoserSettings(
         detector=dt.string("detector", d.detector, choices=DETECTORS),
@@ -388,7 +388,7 @@ def _diagnoser(dt: _Table) -> DiagnoserSettings:
     return out
 
 
-def _deploy(dt: _Table) -> DeploySettings:
+def _deploy(dt: Table) -> DeploySettings:
     d = DeploySettings()
     out = DeploySettings(
         clock=cast(Clock, dt.string("clock", d.clock, choices=CLOCKS)),

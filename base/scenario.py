@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
-from typing import Any, Final, get_args
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Final, cast, get_args
 
 from fdi.base.path import Sinusoid
 from fdi.errors import ScenarioError
@@ -38,6 +38,8 @@ KINDS: Final = SENSOR_KINDS + ACTUATOR_KINDS + PROCESS_KINDS
 
 SENSOR_TARGETS: Final = {"x": 0, "y": 1}
 ACTUATOR_TARGETS: Final = {"omega": 0, "a": 1}
+#: The target of a sensor or actuator fault that names none.
+DEFAULT_TARGETS: Final = {"sensor": "x", "actuator": "a"}
 #: Fault kinds that take no ``magnitude``.
 NO_MAGNITUDE: Final = ("dropout", "stuck", "crash", "hang")
 
@@ -135,7 +137,7 @@ class RobotSpec:
     """A robot of the fleet: id, initial state ``[x, y, theta, v]`` and formation offset."""
 
     id: str
-    initial: Vec4
+    initial: Vec4 = (0.0, 0.0, 0.0, 0.5)
     offset: Vec2 = (0.0, 0.0)
 
 
@@ -264,6 +266,8 @@ class Scenario:
     name: str
     robots: tuple[RobotSpec, ...]
     adjacency: tuple[tuple[int, ...], ...]
+    #: One line on what the scenario is for (``fdi scenarios`` lists it).
+    description: str = ""
     seed: int = 1
     duration: float = 30.0
     te: float = 0.01
@@ -276,8 +280,8 @@ class Scenario:
     links: tuple[LinkSpec, ...] = ()
     diagnoser: DiagnoserSettings = DiagnoserSettings()
     deploy: DeploySettings = DeploySettings()
-    source: str = "<memory>"
-    raw: Mapping[str, Any] = field(default_factory=dict, compare=False, hash=False)
+    #: Where it was read from (messages name it; two scenarios that differ only there are equal).
+    source: str = field(default="<memory>", compare=False)
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -306,19 +310,78 @@ class Scenario:
                 return spec
         return None
 
-    def check_clock(self, clock: str) -> None:
-        """Raise :class:`ScenarioError` if the scenario cannot run on ``clock``.
+    def pace(self, clock: str | None = None, speed: float | None = None) -> tuple[Clock, float]:
+        """The clock and speed a deployment runs on: those given, else ``[deploy]``'s; checked.
 
-        Lockstep refuses crash and hang faults: a silent robot would stall its
-        out-neighbours, which wait for its every step.
+        Raises
+        ------
+        ScenarioError
+            A speed that is not > 0, or a clock the scenario cannot run on: lockstep
+            refuses crash and hang faults (a silent robot would stall its
+            out-neighbours, which wait for its every step).
         """
-        if clock == "lockstep":
+        pace_clock = cast(Clock, clock or self.deploy.clock)
+        pace_speed = self.deploy.speed if speed is None else speed
+        if clock is not None and clock not in CLOCKS:
+            raise ScenarioError(f"deploy.clock: expected one of {', '.join(CLOCKS)}, got {clock!r}")
+        if not pace_speed > 0:
+            raise ScenarioError(f"deploy.speed: expected a number > 0, got {pace_speed:g}")
+        if pace_clock == "lockstep":
             silent = [f"{f.kind} on {f.robot}" for f in self.faults if f.is_process]
             if silent:
                 raise ScenarioError(
-                    f"--clock lockstep: {', '.join(silent)} needs the realtime clock "
+                    f"deploy.clock = lockstep: {', '.join(silent)} needs the realtime clock "
                     "(a silent robot would stall its out-neighbours, which wait for its every step)"
                 )
+        return pace_clock, pace_speed
+
+    def replace(self, changes: Mapping[str, Any] | None = None, /, **keys: Any) -> Scenario:
+        """This scenario with some keys changed, checked as a scenario file is.
+
+        Keys are the scenario file's (``docs/scenario.md``), dotted into tables and
+        indexed into arrays of tables: ``duration``, ``diagnoser.detector``,
+        ``faults[0].start``, ``robots[1].initial``; a whole table or array may be given
+        too (``faults=[]``). Top-level keys may be keywords.
+
+        Raises
+        ------
+        ScenarioError
+            A key the scenario format does not have, an index past its array, or a
+            value the loader refuses; the message names the key.
+
+        Examples
+        --------
+        >>> from fdi.base.loader import load
+        >>> short = load("paper").replace({"faults[0].start": 6.0}, duration=9.0)
+        >>> short.duration, short.faults[0].start
+        (9.0, 6.0)
+        """
+        from fdi.base.loader import edited  # the loader checks the result; it imports this module
+
+        return edited(self, {**(changes or {}), **keys})
+
+    def as_dict(self) -> dict[str, Any]:
+        """The scenario as a scenario file's document, every key explicit (:meth:`to_toml` writes it).
+
+        Loading it back (``fdi.base.loader.from_dict``) gives an equal scenario.
+        """
+        doc: dict[str, Any] = {"name": self.name}
+        if self.description:
+            doc["description"] = self.description
+        doc |= {"seed": self.seed, "duration": self.duration, "te": self.te, "coupling": self.coupling}
+        doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning),
+                "controller": asdict(self.gains), "graph": {"adjacency": [list(row) for row in self.adjacency]},
+                "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy)}  # fmt: skip
+        doc["robots"] = [{"id": r.id, "initial": list(r.initial), "offset": list(r.offset)} for r in self.robots]
+        doc["faults"] = [f.as_dict() for f in self.faults]
+        doc["links"] = [_link_dict(spec) for spec in self.links]
+        return doc
+
+    def to_toml(self) -> str:
+        """The scenario as the text of a scenario file (every key explicit)."""
+        from fdi.base.tomlout import dumps
+
+        return dumps(self.as_dict())
 
     def with_seed(self, seed: int) -> Scenario:
         return replace(self, seed=seed)
@@ -329,22 +392,31 @@ class Scenario:
     def with_faults_on(self, robot: str) -> Scenario:
         """The same faults, moved to ``robot``."""
         if robot not in self.ids:
-            raise ScenarioError(f"--fault-on: unknown robot {robot!r}; the fleet is {', '.join(self.ids)}")
+            raise ScenarioError(f"faults.robot: unknown robot {robot!r}; the fleet is {', '.join(self.ids)}")
         return replace(self, faults=tuple(replace(f, robot=robot) for f in self.faults))
 
     def with_detector(self, detector: str) -> Scenario:
         """The scenario diagnosed with another detector (one of :data:`DETECTORS`)."""
         if detector not in DETECTORS:
-            raise ScenarioError(f"--detector: expected one of {', '.join(DETECTORS)}, got {detector!r}")
+            raise ScenarioError(f"diagnoser.detector: expected one of {', '.join(DETECTORS)}, got {detector!r}")
         return replace(self, diagnoser=replace(self.diagnoser, detector=detector))
 
     def with_decision(self, decision: str) -> Scenario:
         """The scenario diagnosed with another decision rule (one of :data:`DECISIONS`)."""
         if decision not in DECISIONS:
-            raise ScenarioError(f"--decision: expected one of {', '.join(DECISIONS)}, got {decision!r}")
+            raise ScenarioError(f"diagnoser.decision: expected one of {', '.join(DECISIONS)}, got {decision!r}")
         return replace(self, diagnoser=replace(self.diagnoser, decision=decision))
 
     def with_link(self, spec: LinkSpec) -> Scenario:
         """The scenario with ``spec`` replacing any impairment on the same link."""
         others = tuple(s for s in self.links if (s.src, s.dst) != (spec.src, spec.dst))
         return replace(self, links=(*others, spec))
+
+
+def _link_dict(spec: LinkSpec) -> dict[str, object]:
+    """A link impairment as the keys of a scenario's ``[[links]]`` table."""
+    out: dict[str, object] = {"from": spec.src, "to": spec.dst, "delay": spec.delay, "jitter": spec.jitter,
+                              "loss": spec.loss, "start": spec.start}  # fmt: skip
+    if math.isfinite(spec.end):
+        out["end"] = spec.end
+    return out

@@ -14,12 +14,10 @@ Three measurements, none of them of fdi's own processes:
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench import bare_loops  # benchmarks/bench.py, beside this file
+from fdi.bench.fleet import bare_loops
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -10,19 +10,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench import PAPER, _up  # benchmarks/bench.py, beside this file
+from fdi.bench.common import paper
+from fdi.bench.fleet import up_once
 
 
 def one(secure: bool, speed: float, thresholds: Path, tmp: Path, i: int) -> dict[str, float]:
     extra = ("--secure",) if secure else ("--no-secure",)
-    summary, procs = _up(PAPER, thresholds, tmp / f"runs-{i}", 8.0, extra=(*extra, "--speed", f"{speed:g}"))
+    summary, procs = up_once(paper(), thresholds, tmp / f"runs-{i}", 8.0, extra=(*extra, "--speed", f"{speed:g}"))
     lat = [v for k, v in summary["latency_ms"].items() if k.endswith("->diagnoser")]
     robots = [v["cpu_pct"] for k, v in procs.items() if k in ("m", "s1", "s2")]
     return {
@@ -46,7 +45,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
         th = tmp / "th.json"
-        calibrate_scenario(load(PAPER), fork=True).save(th)
+        calibrate_scenario(load("paper"), fork=True).save(th)
         for i in range(args.pairs):
             for mode in ("plain", "secure"):
                 results[mode].append(one(mode == "secure", args.speed, th, tmp, 2 * i + (mode == "secure")))

@@ -33,7 +33,7 @@ def up_detached(scenario: Scenario, options: UpOptions) -> tuple[Path, int]:
     DeployError
         If the supervisor exits, fails or is not running within :data:`START_TIMEOUT`.
     """
-    run_dir = new_run_dir(options.runs_dir, scenario.name)
+    run_dir = options.run_dir or new_run_dir(options.runs_dir, scenario.name)
     argv = [sys.executable, "-m", "fdi.cli", "up", *options.scenario_args()]
     argv += ["--clock", options.clock, "--speed", f"{options.speed:g}"]
     argv += ["--run-dir", str(run_dir), "--runs-dir", str(options.runs_dir)]

@@ -14,14 +14,24 @@ from __future__ import annotations
 import os
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from fdi.base.scenario import Scenario
 from fdi.errors import UserError
 from fdi.protocol.messages import Clock
 
-__all__ = ["KINDS", "SERVICES", "Service", "UpOptions", "fleet_name", "plan", "service_names", "started_here"]
+__all__ = [
+    "KINDS",
+    "SERVICES",
+    "Service",
+    "UpOptions",
+    "check_options",
+    "fleet_name",
+    "plan",
+    "service_names",
+    "started_here",
+]
 
 #: Service kinds, in start order (the router first, the robots last).
 KINDS = ("router", "recorder", "diagnoser", "foxglove", "robot")
@@ -82,18 +92,15 @@ class UpOptions:
         return args
 
 
-@dataclass(slots=True)
+@dataclass(frozen=True, slots=True)
 class Service:
-    """One process of the deployment, as planned (and then started and restarted)."""
+    """One process of the deployment, as planned (``fdi.deploy.services`` starts, watches and restarts it)."""
 
     name: str
     kind: str  # one of KINDS
     argv: list[str]
     restart: str = "no"
     max_restarts: int = 0
-    restarts: int = 0
-    exit_code: int | None = None
-    history: list[int] = field(default_factory=list)
 
 
 def service_names(scenario: Scenario) -> tuple[str, ...]:
@@ -161,6 +168,40 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
             "--secrets DIR (the first fdi up makes it; copy it to the other hosts), or all run with --no-secure"
         )
     return frozenset(here)
+
+
+def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) -> None:
+    """Every refusal ``fdi up`` makes before it starts anything; each error names its option.
+
+    The router and fleet options (:func:`started_here`), the endpoints, Zenoh's own
+    check of ``--zenoh-config`` and fdi's settings over it, the Foxglove port, the
+    thresholds file, and the options a background run (``-d``) cannot take.
+    """
+    from fdi.diagnoser.thresholds import load as load_thresholds
+    from fdi.protocol.transport import client_config, endpoint_address, router_config
+
+    for flag, endpoint in (("--connect", options.connect), ("--listen", options.listen)):
+        if endpoint is not None:
+            try:
+                endpoint_address(endpoint)
+            except ValueError as e:
+                raise UserError(f"{flag}: {e}") from None
+    started_here(scenario, options)
+    if options.zenoh_config is not None:  # Zenoh's own check of the file, then of fdi's settings over it
+        endpoint = options.connect or options.listen or "tcp/127.0.0.1:7447"
+        router_config(endpoint, base=options.zenoh_config)
+        client_config(endpoint, "user", "password", base=options.zenoh_config)
+    split = {"--only": options.only, "--except": options.except_ or None, "--fleet": options.fleet,
+             "--connect": options.connect, "--listen": options.listen, "--secrets": options.secrets}  # fmt: skip
+    given = [flag for flag, value in split.items() if value is not None]
+    if detach and given:
+        raise UserError(
+            f"{given[0]}: not with -d yet (a part of a split fleet waits in front for the others); run it in front"
+        )
+    if options.foxglove is not None and not 0 < options.foxglove < 65536:
+        raise UserError(f"--foxglove: expected a TCP port 1-65535, got {options.foxglove}")
+    if options.thresholds is not None:
+        load_thresholds(options.thresholds, robots=scenario.ids)  # a bad file is named here, not in a log
 
 
 def fleet_name(scenario: Scenario, run_dir: Path, pid: int | None = None) -> str:

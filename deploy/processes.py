@@ -163,21 +163,27 @@ _EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt): ")
 
 
 def cause(log_path: Path, tail_bytes: int = 16_384) -> str | None:
-    """Why a service failed, in one line from the end of its log, or None if it does not say.
-
-    The last ``fdi: error: ...`` line (what ``fdi`` prints for errors it understands),
-    else the last line of a traceback (``SomethingError: ...``).
-    """
+    """Why a service failed, in one line from the end of its log, or None if it does not say (:func:`cause_in`)."""
     try:
         with open(log_path, "rb") as f:
             f.seek(0, os.SEEK_END)
             f.seek(max(0, f.tell() - tail_bytes))
-            lines = f.read().decode(errors="replace").splitlines()
+            return cause_in(f.read().decode(errors="replace"))
     except OSError:
         return None
+
+
+def cause_in(text: str) -> str | None:
+    """Why a process failed, in one line of its output, or None if it does not say.
+
+    The last ``fdi: error: ...`` or ``fdi up: error: ...`` line (what ``fdi`` prints for
+    errors it understands), else the last line of a traceback (``SomethingError: ...``).
+    """
+    lines = text.splitlines()
     for line in reversed(lines):
-        if line.startswith("fdi: error: "):
-            return line.removeprefix("fdi: error: ").strip()
+        for prefix in ("fdi: error: ", "fdi up: error: "):
+            if line.startswith(prefix):
+                return line.removeprefix(prefix).strip()
     for line in reversed(lines):
         if _EXCEPTION_LINE.match(line):
             return line.strip()

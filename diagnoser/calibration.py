@@ -19,6 +19,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from multiprocessing.context import BaseContext
+from pathlib import Path
 
 import numpy as np
 
@@ -174,3 +175,12 @@ class _Moments:
         assert self.total is not None and self.squares is not None
         mean_d = self.total / self.count
         return np.sqrt(np.maximum(self.squares / self.count - mean_d**2, 0.0))
+
+
+def format_calibration(th: Thresholds, path: str | Path) -> str:
+    """What ``fdi calibrate`` prints: where the thresholds went, and each robot's 3-sigma bands."""
+    lines = [f"wrote {path}: {len(th.robots)} robots, {th.runs} fault-free runs, warmup {th.warmup:g} s"]
+    for r in th.robots:
+        bands = ", ".join(f"{c} {3 * b.std:.4f}" for c, b in th.bands[r].items() if c != "nis")
+        lines.append(f"  {r}: 3 sigma = {bands}")
+    return "\n".join(lines)

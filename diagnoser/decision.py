@@ -38,11 +38,12 @@ isolated robot still holds a *latched* step. A sensor bias that stays on is
 absorbed by the filter within a second: the innovations go quiet while the fault
 is still there. So an ``isum`` alarm latches the side it crossed on; only a
 later, new alarm on the other side of the same channel (the reverse transient of
-the bias ending) releases it (see :meth:`Diagnoser._latch`). ``cleared`` therefore means: every fault of the episode
-has been seen to end, and nothing has alarmed for ``clear_after`` s since. An
-actuator fault shows only while its robot is commanded to accelerate or turn, on
-alternating sides: one whose evidence pauses for ``clear_after`` s can be
-cleared, and is detected again when the evidence returns.
+the bias ending) releases it (``fdi.diagnoser.episode.Episode.latch``).
+``cleared`` therefore means: every fault of the episode has been seen to end, and
+nothing has alarmed for ``clear_after`` s since. An actuator fault shows only
+while its robot is commanded to accelerate or turn, on alternating sides: one
+whose evidence pauses for ``clear_after`` s can be cleared, and is detected again
+when the evidence returns.
 
 **Timing conditions** are never blamed as sensor or actuator faults:
 
@@ -89,8 +90,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 from fdi.base.scenario import DiagnoserSettings
-from fdi.diagnoser.channels import ISUM, family
-from fdi.diagnoser.detectors import ChannelState, RobotDetector
+from fdi.diagnoser.channels import family
+from fdi.diagnoser.detectors import RobotDetector
+from fdi.diagnoser.episode import Episode
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import EVENT_KINDS, Event, Residual
@@ -101,23 +103,6 @@ def event_order(events: Iterable[Event], robots: tuple[str, ...]) -> list[Event]
     rank = {k: i for i, k in enumerate(EVENT_KINDS)}
     index = {r: i for i, r in enumerate(robots)}
     return sorted(events, key=lambda e: (e.t, rank.get(e.kind, len(rank)), index.get(e.robot or "", -1)))
-
-
-@dataclass(slots=True)
-class _Episode:
-    start: float
-    reference: list[int]
-    innovation: list[int]
-    unknown: set[int] = field(default_factory=set)
-    decided: bool = False
-    quiet_since: float | None = None
-    verdict: tuple[str | None, tuple[str, ...]] = (None, ())
-    #: ``local``: robots isolated by their own innovation alarms, in order.
-    isolated: list[str] = field(default_factory=list)
-    #: ``local``: per isolated robot, the ``isum`` channels holding a step (channel -> side; 0 either).
-    latched: dict[str, dict[str, int]] = field(default_factory=dict)
-    #: ``local``: when each robot was isolated (its steps latch for ``decision_window`` s after).
-    isolated_at: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(slots=True)
@@ -199,7 +184,7 @@ class Diagnoser:
         self._own_silence = own_silence
         self._silence_s = settings.silence * timing_scale
         self._lost_s = settings.lost_after * timing_scale
-        self._episode: _Episode | None = None
+        self._episode: Episode | None = None
         self.events: list[Event] = []
         self.alarm_onsets: list[Event] = []
         self.received = 0
@@ -267,8 +252,7 @@ class Diagnoser:
         decided when its window closes, with the alarms it had. The detectors'
         statistics are not restored: they start afresh.
         """
-        n = len(self.robots)
-        ep: _Episode | None = None
+        ep: Episode | None = None
         for e in events:
             if e.robot is not None and e.robot not in self._index:
                 continue
@@ -276,17 +260,13 @@ class Diagnoser:
             if e.kind == "alarm":
                 self.alarm_onsets.append(e)
                 if ep is not None and not ep.decided and e.robot is not None and e.channel is not None:
-                    self._mark(ep, e.robot, e.channel)
+                    ep.mark(self.table, e.robot, e.channel)
             elif e.kind == "detected":  # it names the alarm that opened it (published just before it)
-                ep = _Episode(e.t, [0] * n, [0] * n)
+                ep = Episode.opened(e.t, len(self.robots))
                 if e.robot is not None and e.channel is not None:
-                    self._mark(ep, e.robot, e.channel)
+                    ep.mark(self.table, e.robot, e.channel)
             elif e.kind == "isolated" and ep is not None and e.channel is not None and e.robot is not None:
-                # A local isolation (it names its alarm): its step latched, released by either side.
-                ep.isolated.append(e.robot)
-                ep.isolated_at[e.robot] = e.t
-                if e.channel in ISUM:
-                    ep.latched.setdefault(e.robot, {})[e.channel] = 0
+                ep.remember_isolation(e.robot, e.channel, e.t)  # a local isolation (it names its alarm)
             elif e.kind in ("isolated", "ambiguous") and ep is not None:
                 ep.decided, ep.verdict = True, (e.robot, e.candidates)
             elif e.kind == "cleared":
@@ -299,10 +279,7 @@ class Diagnoser:
         self._drain(max((s.newest_k for s in self._streams.values()), default=-1), new)
         ep = self._episode
         if ep is not None and not ep.decided:
-            if self.settings.decision == "local":
-                self._decide_reference(ep, max(self._last_t, ep.start), new, force=True)
-            else:
-                self._decide(new)
+            self._decide(ep, max(self._last_t, ep.start), new, force=True)
         return new
 
     # ---------------------------------------------------------------- order
@@ -370,8 +347,9 @@ class Diagnoser:
                 self._fire(new, r, st.channel, msg.t)
             elif not st.alarm:
                 alarming.discard(st.channel)
-            if st.direction:
-                self._latch(r, st, msg.t, onset)
+            ep = self._episode
+            if st.direction and ep is not None and self.settings.decision == "local":
+                ep.latch(r, st, msg.t, onset, self.settings.decision_window)
         self._release_settled(msg.t, new)
         self._tick(msg.t, new)
 
@@ -436,118 +414,46 @@ class Diagnoser:
         self._emit(new, onset)
         ep = self._episode
         if ep is None:
-            n = len(self.robots)
             masked = {self._index[m] for late in self._late.values() for m in late.masked}
-            ep = self._episode = _Episode(t, [0] * n, [0] * n, masked)
+            ep = self._episode = Episode.opened(t, len(self.robots), masked)
             self._emit(new, Event("detected", t, robot=robot, channel=channel))
         if not ep.decided or self.settings.decision == "local":
-            self._mark(ep, robot, channel)
+            ep.mark(self.table, robot, channel)
         local = family(channel) == "innovation" or channel == "silence"
-        if self.settings.decision == "local" and local and robot not in ep.isolated:
-            # The evidence is the robot's own alarm (its channel), not a pattern of the fleet.
-            ep.isolated.append(robot)
-            ep.isolated_at[robot] = t
-            self._emit(new, Event("isolated", t, robot=robot, channel=channel, candidates=(robot,)))
-
-    def _latch(self, robot: str, st: ChannelState, t: float, onset: bool) -> None:
-        """Hold an isolated robot's ``isum`` step until the bias is seen to end.
-
-        The step latches the side it first crossed on within ``decision_window`` s of the
-        robot's isolation. A bias step's own response has a reverse lobe (the filter
-        first takes part of the jump for velocity, then overshoots back), so only a
-        later *new* alarm on the other side of the same channel releases it: the
-        transient of the bias ending. A bias that ends within ``decision_window`` s
-        of its isolation therefore stays latched.
-        """
-        ep = self._episode
-        if ep is None or robot not in ep.isolated or self.settings.decision != "local":
-            return
-        held = ep.latched.setdefault(robot, {})
-        side = held.get(st.channel)
-        latching = t <= ep.isolated_at.get(robot, -math.inf) + self.settings.decision_window
-        if side is None:
-            if latching:
-                held[st.channel] = st.direction
-        elif onset and not latching and side in (0, -st.direction):
-            del held[st.channel]
-
-    def _mark(self, ep: _Episode, robot: str, channel: str) -> None:
-        """Put an alarm of ``robot`` on ``channel`` into the episode's signature."""
-        i = self._index[robot]
-        if channel == "silence":
-            # A lost robot explains everything downstream of it: its whole (sensor) signature.
-            for m in self._reach[robot]:
-                ep.reference[self._index[m]] = 1
-            ep.innovation[i] = 1
-        elif family(channel) == "reference":
-            ep.reference[i] = 1
-        else:
-            ep.innovation[i] = 1
+        # ``local``: the evidence is the robot's own alarm (its channel), not a pattern of the fleet.
+        if self.settings.decision == "local" and local and (isolated := ep.isolate(robot, channel, t)) is not None:
+            self._emit(new, isolated)
 
     def _tick(self, t: float, new: list[Event]) -> None:
         ep = self._episode
         if ep is None:
             return
-        local = self.settings.decision == "local"
         if not ep.decided and t >= ep.start + self.settings.decision_window:
-            if not local:
-                self._decide(new)
-            else:
-                self._decide_reference(ep, t, new)
+            self._decide(ep, t, new)
         if ep.decided:
             quiet = (
                 not any(self._alarming.values())
                 and not any(s.silent for s in self._streams.values())
                 and not self._late
-                and not any(ep.latched.values())
+                and not ep.holds_a_step()
             )
             if not quiet:
                 ep.quiet_since = None
             elif ep.quiet_since is None:
                 ep.quiet_since = t
             elif t - ep.quiet_since >= self.settings.clear_after:
-                robot, candidates = ep.verdict
-                if local:
-                    blamed = tuple(dict.fromkeys((*ep.isolated, *([robot] if robot else []), *candidates)))
-                    robot, candidates = (blamed[0] if len(blamed) == 1 else None), blamed
-                self._emit(new, Event("cleared", t, robot=robot, candidates=candidates))
+                self._emit(new, ep.cleared(t, self.settings.decision == "local"))
                 self._episode = None
 
-    def _decide(self, new: list[Event]) -> None:
-        ep = self._episode
-        assert ep is not None
-        ep.decided = True
-        ref, innov = tuple(ep.reference), tuple(ep.innovation)
-        m = self.table.match(ref, innov, frozenset(ep.unknown))
-        t = ep.start + self.settings.decision_window
-        ep.verdict = (m.isolated, m.candidates)
-        if m.isolated is not None:
-            self._emit(new, Event("isolated", t, robot=m.isolated, candidates=m.candidates, signature=ref + innov))
+    def _decide(self, ep: Episode, t: float, new: list[Event], force: bool = False) -> None:
+        """The episode's decision by the scenario's rule (``force``: the run is over)."""
+        s = self.settings
+        if s.decision == "local":
+            verdict = ep.decide_reference(self.table, t, t >= ep.start + s.decision_window_max, force)
         else:
-            self._emit(new, Event("ambiguous", t, candidates=m.candidates, signature=ref + innov))
-
-    def _decide_reference(self, ep: _Episode, t: float, new: list[Event], force: bool = False) -> None:
-        """``local``: decide the reference bits no isolated robot explains (or wait for a robot upstream)."""
-        fired = [r for i, r in enumerate(self.robots) if ep.reference[i] or ep.innovation[i]]
-        cover = self.table.cover((r for i, r in enumerate(self.robots) if ep.reference[i]), ep.isolated, fired)
-        if not cover.unexplained:
-            ep.decided = True
-            return
-        waiting = cover.upstream_silent and t < ep.start + self.settings.decision_window_max
-        if waiting and not force:
-            return
-        ep.decided = True
-        signature = tuple(ep.reference) + tuple(ep.innovation)
-        if cover.source is not None and not waiting:  # (a run that ends while it waits leaves it ambiguous)
-            ep.verdict = (cover.source, (cover.source,))
-            self._emit(new, Event("isolated", t, robot=cover.source, candidates=(cover.source,), signature=signature))
-            return
-        candidates = cover.covering
-        if not candidates:  # no single robot explains it: the most upstream robots that fired, together
-            candidates = tuple(r for r in self.robots if r in cover.unexplained and not any(
-                r in self._reach[o] for o in cover.unexplained if o != r))  # fmt: skip
-        ep.verdict = (None, candidates)
-        self._emit(new, Event("ambiguous", t, candidates=candidates, signature=signature))
+            verdict = ep.decide_table(self.table, ep.start + s.decision_window)
+        if verdict is not None:
+            self._emit(new, verdict)
 
     def _emit(self, new: list[Event], event: Event) -> None:
         if self._clock is not None:

@@ -1,6 +1,6 @@
 """``fdi campaign``: a fault-injection campaign, the measured signature tables and the confusion matrices.
 
-Every fault kind (:data:`KINDS`) is injected into every robot of every topology
+Every fault kind (:data:`FAULTS`) is injected into every robot of every topology
 (the paper's chain of 3, a star of 4, a ring of 5, a binary tree of 4, generated
 from the paper scenario by ``fdi generate``), under both couplings, for a few
 seeds. Each run is the scalar simulator and the default diagnoser, with
@@ -18,7 +18,6 @@ thresholds calibrated once per topology and coupling. What is reported:
 from __future__ import annotations
 
 import json
-import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from multiprocessing import get_context
@@ -27,15 +26,16 @@ from typing import Any
 
 from fdi.base.fleets import fleet_toml
 from fdi.base.loader import loads
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.scenario import COUPLINGS, Fault, Scenario
 from fdi.diagnoser.channels import family
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.errors import UserError
 
-__all__ = ["KINDS", "TOPOLOGIES", "CampaignSpec", "format_campaign", "run_campaign", "topology_scenario"]
+__all__ = ["FAULTS", "FLEETS", "CampaignSpec", "format_campaign", "run_campaign", "topology_scenario"]
 
 #: The injected faults: kind -> (target, magnitude, end); onset at ``ONSET_S``.
-KINDS: dict[str, tuple[str, float, float | None]] = {
+FAULTS: dict[str, tuple[str, float, float | None]] = {
     "offset": ("x", 0.5, None),
     "drift": ("x", 0.1, None),
     "stuck": ("x", 0.0, None),
@@ -44,32 +44,45 @@ KINDS: dict[str, tuple[str, float, float | None]] = {
     "actuator_bias": ("a", 0.3, None),
     "crash": ("", 0.0, None),
 }
-#: Topology -> robots; the chain of 3 is the paper scenario itself.
-TOPOLOGIES: dict[str, int] = {"chain": 3, "star": 4, "ring": 5, "tree": 4}
-COUPLINGS = ("sensed", "communicated")
+#: The fleets (topology -> robots); the chain of 3 is the paper scenario itself.
+FLEETS: dict[str, int] = {"chain": 3, "star": 4, "ring": 5, "tree": 4}
 ONSET_S = 15.0
 
 
 @dataclass(frozen=True, slots=True)
 class CampaignSpec:
-    base: Path
-    topologies: tuple[str, ...] = tuple(TOPOLOGIES)
+    """What ``fdi campaign`` runs, checked when made: the base scenario, fleets, couplings, fault kinds, seeds."""
+
+    base: Scenario
+    topologies: tuple[str, ...] = tuple(FLEETS)
     couplings: tuple[str, ...] = COUPLINGS
-    kinds: tuple[str, ...] = tuple(KINDS)
+    kinds: tuple[str, ...] = tuple(FAULTS)
     seeds: tuple[int, ...] = (1, 2)
     workers: int = 2
 
+    def __post_init__(self) -> None:
+        for name, given, known in (("topologies", self.topologies, FLEETS), ("couplings", self.couplings, COUPLINGS),
+                                   ("kinds", self.kinds, FAULTS)):  # fmt: skip
+            for value in given:
+                if value not in known:
+                    raise UserError(f"{name}: {value!r} is not one of {', '.join(known)}")
+            if not given:
+                raise UserError(f"{name}: expected at least one of {', '.join(known)}")
+        if not self.seeds:
+            raise UserError("seeds: expected a count >= 1, got 0")
+        if self.workers < 1:
+            raise UserError(f"workers: expected a count >= 1, got {self.workers}")
 
-def topology_scenario(base: Path, topology: str, coupling: str) -> Scenario:
-    """The base scenario on ``topology`` (its robots from :data:`TOPOLOGIES`) under ``coupling``, without faults."""
-    parsed = tomllib.loads(base.read_text())
-    parsed["coupling"] = coupling
-    text = fleet_toml(parsed, topology, TOPOLOGIES[topology], f"{topology}{TOPOLOGIES[topology]}-{coupling}")
-    return loads(text, source=f"<{topology} {coupling}>").without_faults()
+
+def topology_scenario(base: Scenario, topology: str, coupling: str) -> Scenario:
+    """The base scenario on ``topology`` (its robots from :data:`FLEETS`) under ``coupling``, without faults."""
+    doc = base.without_faults().as_dict() | {"coupling": coupling}
+    text = fleet_toml(doc, topology, FLEETS[topology], f"{topology}{FLEETS[topology]}-{coupling}")
+    return loads(text, source=f"<{topology} {coupling}>")
 
 
 def _fault(robot: str, kind: str) -> Fault:
-    target, magnitude, end = KINDS[kind]
+    target, magnitude, end = FAULTS[kind]
     return Fault(robot, kind, target, magnitude, ONSET_S, end if end is not None else float("inf"))
 
 
@@ -101,7 +114,7 @@ def run_campaign(spec: CampaignSpec, on_case: Any = None) -> dict[str, Any]:
     from fdi.diagnoser.calibration import calibrate_scenario
 
     cases = [(t, c) for t in spec.topologies for c in spec.couplings]
-    out: dict[str, Any] = {"kinds": {k: list(KINDS[k][:2]) for k in spec.kinds}, "onset_s": ONSET_S,
+    out: dict[str, Any] = {"kinds": {k: list(FAULTS[k][:2]) for k in spec.kinds}, "onset_s": ONSET_S,
                            "seeds": list(spec.seeds), "cases": []}  # fmt: skip
     for i, (topology, coupling) in enumerate(cases):
         clean = topology_scenario(spec.base, topology, coupling)

@@ -18,14 +18,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from fdi.base.scenario import DiagnoserSettings, Fault, Scenario
+from fdi.base.scenario import DETECTORS, DiagnoserSettings, Fault, Scenario
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.errors import ScenarioError
+from fdi.errors import ScenarioError, UserError
 from fdi.experiments.mc import BatchResult, run_variants, scalar_speed
 
-__all__ = ["DETECTORS", "OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
+__all__ = ["OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
 
-DETECTORS = ("paper", "persistence", "cusum", "isum")
 #: Offsets (m) of the detection-probability curve.
 OFFSETS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5)
 #: Each detector's threshold parameter and the values its ROC curve goes through.
@@ -65,6 +64,8 @@ def compare(
     on_step: Any = None,
 ) -> dict[str, Any]:
     """Run the comparison; return ``{"detectors": {name: {...}}, "roc": {...}, "offsets": [...], ...}``."""
+    if clean_runs < 1 or faulty_runs < 1:
+        raise UserError(f"runs, faulty_runs: expected counts >= 1, got {clean_runs} and {faulty_runs}")
     if not scenario.faults:
         raise ScenarioError("fdi compare: the scenario needs a fault (a sensor offset) to measure detection with")
     fault = scenario.faults[0]

@@ -22,12 +22,9 @@ The *delay margin* is the smallest delay at which a follower stops tracking.
 from __future__ import annotations
 
 import itertools
-import json
 import math
-import subprocess
-import sys
 import tempfile
-import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +33,20 @@ import numpy as np
 from fdi.base.fleets import fleet_toml
 from fdi.base.loader import loads
 from fdi.base.scenario import Scenario
+from fdi.errors import UserError
 from fdi.experiments.sweep import graph_edges, tracking_rmse
 from fdi.protocol.links import LinkSpec
 
-__all__ = ["DELAYS_MS", "crossing", "depths", "format_margin", "measure_margin", "predicted_rmse"]
+__all__ = [
+    "DELAYS_MS",
+    "FLEETS",
+    "MarginSpec",
+    "crossing",
+    "depths",
+    "format_margin",
+    "measure_margin",
+    "predicted_rmse",
+]
 
 DELAYS_MS = (0.0, 100.0, 200.0, 300.0, 400.0, 600.0, 800.0, 1000.0, 1500.0)
 #: Topology -> robots of the margin's fleets (generated from the base scenario, without faults).
@@ -83,12 +90,10 @@ def predicted_rmse(scenario: Scenario, depth: int, delay_ms: float) -> float:
     return lag_rmse(scenario, depth * message_age_s(delay_ms, scenario.te))
 
 
-def fleet(base: Path, topology: str) -> tuple[str, Scenario]:
-    """The TOML text and the scenario of a fault-free ``topology`` fleet generated from ``base``."""
-    parsed = tomllib.loads(base.read_text())
-    parsed.pop("faults", None)
-    text = fleet_toml(parsed, topology, FLEETS[topology], f"{topology}{FLEETS[topology]}")
-    return text, loads(text, source=f"<{topology}>")
+def fleet(base: Scenario, topology: str) -> Scenario:
+    """The fault-free ``topology`` fleet of :data:`FLEETS` generated from ``base``."""
+    doc = base.without_faults().as_dict()
+    return loads(fleet_toml(doc, topology, FLEETS[topology], f"{topology}{FLEETS[topology]}"), source=f"<{topology}>")
 
 
 def _delayed(scenario: Scenario, delay_ms: float) -> Scenario:
@@ -98,45 +103,57 @@ def _delayed(scenario: Scenario, delay_ms: float) -> Scenario:
     return out
 
 
-def _deployed_rmse(text: str, scenario: Scenario, delay_ms: float, speed: float) -> dict[str, float | None]:
-    """Tracking RMS per robot of one real deployment of the fleet with ``delay_ms`` on every edge."""
+def _deployed_rmse(scenario: Scenario, speed: float) -> dict[str, float | None]:
+    """Tracking RMS per robot of one real deployment of ``scenario`` (its links delayed)."""
+    from fdi.deploy.child import up_child
     from fdi.recorder.reader import read_recording
 
     with tempfile.TemporaryDirectory(prefix="fdi-margin-") as tmp:
         toml = Path(tmp) / "fleet.toml"
-        links = "".join(
-            f'\n[[links]]\nfrom = "{a}"\nto = "{b}"\ndelay = {delay_ms / 1e3!r}\n' for a, b in graph_edges(scenario)
-        )
-        toml.write_text(text + links)
-        argv = [sys.executable, "-m", "fdi.cli", "up", str(toml), "--json", "--no-plots", "--speed", f"{speed:g}",
-                "--runs-dir", str(Path(tmp) / "runs")]  # fmt: skip
-        proc = subprocess.run(argv, capture_output=True, text=True, timeout=scenario.duration / speed + 180)
-        if not proc.stdout.strip():
-            raise RuntimeError(f"fdi up (delay {delay_ms:g} ms) exited {proc.returncode}: {proc.stderr[-1500:]}")
-        summary = json.loads(proc.stdout.splitlines()[-1])
+        toml.write_text(scenario.to_toml())
+        delay = max((spec.delay for spec in scenario.links), default=0.0)
+        args = ["--no-plots", "--speed", f"{speed:g}", "--runs-dir", str(Path(tmp) / "runs")]
+        summary = up_child(toml, args, scenario.duration / speed + 180, f"{scenario.name}, delay {delay * 1e3:g} ms")
         trace = read_recording(Path(summary["run_dir"]) / "recording.mcap").trace
         return tracking_rmse(scenario, trace)
 
 
-def measure_margin(
-    base: Path,
-    topologies: tuple[str, ...] = tuple(FLEETS),
-    delays_ms: tuple[float, ...] = DELAYS_MS,
-    criterion: float = 0.5,
-    deploy_at: tuple[float, ...] = (),
-    speed: float = 1.0,
-    on_point: Any = None,
-) -> dict[str, Any]:
+@dataclass(frozen=True, slots=True)
+class MarginSpec:
+    """What ``fdi margin`` measures, checked when made: fleets, delays, the criterion, where to deploy."""
+
+    topologies: tuple[str, ...] = tuple(FLEETS)
+    delays_ms: tuple[float, ...] = DELAYS_MS
+    criterion: float = 0.5
+    deploy_at: tuple[float, ...] = ()
+    speed: float = 1.0
+
+    def __post_init__(self) -> None:
+        for t in self.topologies:
+            if t not in FLEETS:
+                raise UserError(f"topologies: {t!r} is not one of {', '.join(FLEETS)} (graphs without cycles)")
+        if not self.delays_ms or any(not math.isfinite(d) or d < 0 for d in self.delays_ms):
+            raise UserError(f"delays: expected milliseconds >= 0, got {list(self.delays_ms)}")
+        if not set(self.deploy_at) <= set(self.delays_ms):
+            raise UserError("deploy_at: every delay must also be one of the delays")
+        if not self.criterion > 0:
+            raise UserError(f"criterion: expected metres > 0, got {self.criterion:g}")
+        if not self.speed > 0:
+            raise UserError(f"speed: expected a number > 0, got {self.speed:g}")
+
+
+def measure_margin(base: Scenario, spec: MarginSpec = MarginSpec(), on_point: Any = None) -> dict[str, Any]:
     """Tracking error against delay for each fleet, simulated and predicted; margins; deployments at ``deploy_at``."""
     from fdi.agents.sim import simulate
 
-    out: dict[str, Any] = {"criterion_m": criterion, "delays_ms": list(delays_ms), "fleets": {}}
-    for topology in topologies:
-        text, scenario = fleet(base, topology)
+    criterion = spec.criterion
+    out: dict[str, Any] = {"criterion_m": criterion, "delays_ms": list(spec.delays_ms), "fleets": {}}
+    for topology in spec.topologies:
+        scenario = fleet(base, topology)
         depth = depths(scenario)
         followers = [r for r in scenario.ids if depth[r] > 0]
         rows = []
-        for d in delays_ms:
+        for d in spec.delays_ms:
             sc = _delayed(scenario, d)
             measured = tracking_rmse(sc, simulate(sc))
             row: dict[str, Any] = {
@@ -145,8 +162,8 @@ def measure_margin(
                 "simulated": {r: measured[r] for r in followers},
                 "predicted": {r: round(predicted_rmse(scenario, depth[r], d), 6) for r in followers},
             }
-            if d in deploy_at:
-                deployed = _deployed_rmse(text, scenario, d, speed)
+            if d in spec.deploy_at:
+                deployed = _deployed_rmse(sc, spec.speed)
                 row["deployed"] = {r: deployed[r] for r in followers}
             rows.append(row)
             if on_point is not None:

@@ -42,8 +42,19 @@ from fdi.diagnoser.channels import INNOVATION, ISUM, NIS, REFERENCE, WindowSums
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import AFTERMATH_S
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.errors import UserError
 
-__all__ = ["Batch", "BatchResult", "calibrate_batch", "check_supported", "run_batch", "run_variants", "scalar_speed"]
+__all__ = [
+    "Batch",
+    "BatchResult",
+    "calibrate_batch",
+    "check_supported",
+    "format_mc",
+    "mc_summary",
+    "run_batch",
+    "run_variants",
+    "scalar_speed",
+]
 
 
 @dataclass(slots=True)
@@ -222,6 +233,8 @@ def run_variants(
     time step 1.5 times faster than 200.
     """
     check_supported(scenario)
+    if runs < 1:
+        raise UserError(f"runs: expected a count >= 1, got {runs}")
     chunk = chunk or max(16, 2400 // len(scenario.ids))
     table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
     ids = scenario.ids
@@ -355,3 +368,36 @@ def _local_verdict(
     if decided is None:
         decided = decide(end, force=True) or set()
     return local | decided
+
+
+def mc_summary(scenario: Scenario, result: BatchResult, first_seed: int) -> dict[str, Any]:
+    """``fdi mc --json``: the batch's figures with the scenario, detector, faults and first seed they are for."""
+    return result.as_dict() | {
+        "scenario": scenario.name,
+        "robots": len(scenario.ids),
+        "duration_s": scenario.duration,
+        "detector": scenario.diagnoser.detector,
+        "faults": [f.as_dict() for f in scenario.faults],
+        "first_seed": first_seed,
+    }
+
+
+def format_mc(out: dict[str, Any]) -> str:
+    """What ``fdi mc`` prints of :func:`mc_summary`."""
+    last = out["first_seed"] + out["runs"] - 1
+    lines = [
+        f"{out['runs']} runs of {out['scenario']} ({out['duration_s']:g} s, {out['robots']} robots), "
+        f"seeds {out['first_seed']}-{last}: {out['robot_hours']:.2f} robot-hours judged",
+        f"false alarms: {out['false_alarms']} ({out['false_alarms_per_robot_hour']:g} per robot-hour)",
+    ]
+    if out["faults"]:
+        lines.append(f"isolated at the faulty robot: {out['isolated_fraction']:.1%} of runs (first episode)")
+        delays = ", ".join(
+            f"{r} {d:.2f} s" if d is not None else f"{r} -" for r, d in out["detection_delay_s_median"].items()
+        )
+        lines.append(f"detection delay (median): {delays}; missed: {out['missed']}")
+    lines.append(
+        f"speed: {out['robot_steps_per_s']:,} robot-steps/s, {out['speedup']}x the scalar simulator "
+        f"({out['scalar_robot_steps_per_s']:,}/s, measured now); {out['wall_s']:.1f} s"
+    )
+    return "\n".join(lines)

@@ -10,7 +10,11 @@ __all__ = ["Progress"]
 
 
 class Progress:
-    """``with Progress(total, "points") as bar: bar.advance(done, "what just finished")``."""
+    """``with Progress(total, "points") as bar: bar.advance(done, "what just finished")``.
+
+    A bar is also the callback ``fdi.api``'s experiments take, ``bar(done, total, what)``:
+    ``total`` may be unknown until the work starts.
+    """
 
     def __init__(self, total: int, unit: str) -> None:
         self.total = total
@@ -32,9 +36,13 @@ class Progress:
             self._task = self._rich.add_task(self.unit, total=self.total)
         return self
 
+    def __call__(self, done: int, total: int, what: str) -> None:
+        self.total = total
+        self.advance(done, what)
+
     def advance(self, done: int, what: str) -> None:
         if self._rich is not None and self._task is not None:
-            self._rich.update(self._task, completed=done)
+            self._rich.update(self._task, completed=done, total=self.total)
             self._rich.console.print(f"  {what}", highlight=False)
         else:
             sys.stderr.write(f"[{done}/{self.total} {self.unit}] {what}\n")

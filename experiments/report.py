@@ -11,6 +11,7 @@ raw results sit beside ``index.md``.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shutil
 import time
@@ -20,17 +21,28 @@ from pathlib import Path
 from typing import Any
 
 from fdi.base.loader import load
+from fdi.errors import UserError
 
 __all__ = ["ReportSpec", "write_report"]
 
 
 @dataclass(frozen=True, slots=True)
 class ReportSpec:
-    """Where and how big: ``size`` is ``thorough`` (the default), ``quick``, or ``tiny`` (the tests')."""
+    """What and how big, and where.
 
-    scenario: Path
+    ``scenario`` is a file or a shipped scenario's name; ``size`` is ``thorough`` (the
+    default), ``quick``, or ``tiny`` (the tests'). The figures and raw results go to
+    ``out``; the page to ``page`` (default ``out/index.md``), its links relative to it.
+    """
+
+    scenario: str | Path
     out: Path
     size: str = "thorough"
+    page: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.size not in ("thorough", "quick", "tiny"):
+            raise UserError(f"size: expected thorough, quick or tiny, got {self.size!r}")
 
     @property
     def quick(self) -> bool:
@@ -77,7 +89,7 @@ def _fmt(v: float | None, spec: str = ".2f", unit: str = "") -> str:
 
 
 def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) -> Path:
-    """Run the standard set; return the path of ``index.md``."""
+    """Run the standard set; return the path of the page written."""
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.campaign import CampaignSpec, run_campaign
     from fdi.experiments.campaign import save as save_campaign
@@ -87,6 +99,12 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
 
     out = spec.out
     out.mkdir(parents=True, exist_ok=True)
+    index = spec.page or out / "index.md"
+    index.parent.mkdir(parents=True, exist_ok=True)
+
+    def link(path: str) -> str:  # a file under ``out``, as the page links it
+        return os.path.relpath(out / path, index.parent)
+
     scenario = load(spec.scenario)
     name = str(spec.scenario)
     started = time.monotonic()
@@ -106,7 +124,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     if sweep_dir.exists():
         shutil.rmtree(sweep_dir)
     sw = SweepSpec(
-        spec.scenario.resolve(),
+        Path(scenario.source).resolve(),
         spec.sweep_delays,
         tuple(scenario.seed + i for i in range(spec.sweep_seeds)),
         tuple(edge),
@@ -152,7 +170,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
             table_rows,
         ),
         "",
-        "![sweep](sweep/sweep.png)",
+        f"![sweep]({link('sweep/sweep.png')})",
     ]
 
     # 2. False alarms over many robot-hours
@@ -238,17 +256,18 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
                 det_rows,
             ),
             "",
-            "![detectors](compare.png)",
+            f"![detectors]({link('compare.png')})",
         ]
 
     # 4. Delay margin (its section goes after the campaign's)
     say("4/5 delay margin")
-    from fdi.experiments.margin import measure_margin
+    from fdi.experiments.margin import MarginSpec, measure_margin
 
     tiny = spec.size == "tiny"
     margin_delays = (0.0, 200.0, 400.0) if tiny else (0.0, 100.0, 200.0, 300.0, 400.0, 600.0, 800.0, 1000.0, 1500.0)
     deploy_at = () if spec.quick else (200.0, 600.0)
-    margin = measure_margin(spec.scenario, ("chain",) if tiny else ("chain", "star"), margin_delays, 0.5, deploy_at)
+    fleets = ("chain",) if tiny else ("chain", "star")
+    margin = measure_margin(scenario, MarginSpec(fleets, margin_delays, 0.5, deploy_at))
     (out / "margin.json").write_text(json.dumps(margin, indent=1) + "\n")
     margin_rows = []
     for topology, f in margin["fleets"].items():
@@ -282,7 +301,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     # 5. Campaign
     say("5/5 fault-injection campaign")
     topologies, kinds, camp_seeds = spec.campaign
-    camp = CampaignSpec(spec.scenario, topologies=topologies, seeds=camp_seeds)
+    camp = CampaignSpec(scenario, topologies=topologies, seeds=camp_seeds)
     campaign = run_campaign(camp if kinds is None else replace(camp, kinds=kinds))
     save_campaign(campaign, out)
     camp_rows = []
@@ -324,6 +343,5 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
         "",
         f"Written in {time.monotonic() - started:.0f} s.",
     ]
-    index = out / "index.md"
     index.write_text("\n".join(sections) + "\n")
     return index

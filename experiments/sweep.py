@@ -24,9 +24,6 @@ import json
 import logging
 import math
 import statistics
-import subprocess
-import sys
-import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -39,7 +36,7 @@ import numpy as np
 from fdi.agents.params import robot_params
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
-from fdi.errors import ScenarioError
+from fdi.errors import UserError
 from fdi.protocol.links import LinkSpec
 
 __all__ = ["ROW_FIELDS", "SweepSpec", "median_of", "parse_delays", "parse_edge", "run_sweep", "tracking_rmse"]
@@ -56,7 +53,7 @@ ROW_FIELDS = (
 
 @dataclass(frozen=True, slots=True)
 class SweepSpec:
-    """What ``fdi sweep`` was asked for."""
+    """What ``fdi sweep`` was asked for, checked when made (the messages name each parameter)."""
 
     scenario_path: Path
     delays_ms: tuple[float, ...]
@@ -69,15 +66,55 @@ class SweepSpec:
     speed: float = 1.0
     workers: int = 2
 
+    def __post_init__(self) -> None:
+        if not self.delays_ms or any(not math.isfinite(d) or d < 0 for d in self.delays_ms):
+            raise UserError(f"delays: expected milliseconds >= 0, got {list(self.delays_ms)}")
+        if not self.seeds:
+            raise UserError("seeds: expected a count >= 1, got 0")
+        if not self.edges:
+            raise UserError(f"edges: {self.scenario_path}: the graph has no edge to sweep")
+        if not (math.isfinite(self.jitter_ms) and self.jitter_ms >= 0.0):
+            raise UserError(f"jitter: expected ms >= 0, got {self.jitter_ms:g}")
+        if not 0.0 <= self.loss <= 1.0:
+            raise UserError(f"loss: expected a probability 0-1, got {self.loss:g}")
+        if self.backend not in BACKENDS:
+            raise UserError(f"backend: expected one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if not self.speed > 0:
+            raise UserError(f"speed: expected a number > 0, got {self.speed:g}")
+        if self.workers < 1:
+            raise UserError(f"workers: expected a count >= 1, got {self.workers}")
+
+    @classmethod
+    def of(
+        cls,
+        base: Scenario,
+        out: Path,
+        delays: str = "0,50,100,200",
+        seeds: int = 3,
+        edge: str | None = None,
+        all_edges: bool = False,
+        **rest: Any,
+    ) -> SweepSpec:
+        """A sweep of ``base`` as the command line gives it: delays as text, a seed count, an edge as ``SRC->DST``.
+
+        The seeds are the scenario's and the ``seeds - 1`` next; the edge is the graph's
+        first unless ``edge`` or ``all_edges`` say otherwise.
+        """
+        if seeds < 1:
+            raise UserError(f"seeds: expected a count >= 1, got {seeds}")
+        edges = graph_edges(base) if all_edges else [parse_edge(edge, base)] if edge else graph_edges(base)[:1]
+        path = Path(base.source).resolve()
+        return cls(path, parse_delays(delays), tuple(base.seed + i for i in range(seeds)), tuple(edges), out, **rest)
+
 
 def parse_delays(text: str) -> tuple[float, ...]:
     """``"0,50,100"`` -> ``(0.0, 50.0, 100.0)`` milliseconds; each finite and >= 0."""
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise ScenarioError(f"--delays: expected milliseconds separated by commas, got {text!r}") from None
+        raise UserError(f"delays: expected milliseconds separated by commas, got {text!r}") from None
     if not values or any(not math.isfinite(v) or v < 0 for v in values):
-        raise ScenarioError(f"--delays: expected milliseconds >= 0 separated by commas, got {text!r}")
+        raise UserError(f"delays: expected milliseconds >= 0 separated by commas, got {text!r}")
     return values
 
 
@@ -87,7 +124,7 @@ def parse_edge(text: str, scenario: Scenario) -> tuple[str, str]:
     edges = graph_edges(scenario)
     if not sep or (src.strip(), dst.strip()) not in edges:
         shown = ", ".join(f"{a}->{b}" for a, b in edges)
-        raise ScenarioError(f"--edge: {text!r} is not an edge of the graph (edges: {shown})")
+        raise UserError(f"edge: {text!r} is not an edge of the graph (edges: {shown})")
     return src.strip(), dst.strip()
 
 
@@ -102,16 +139,6 @@ def swept(base: Scenario, spec: SweepSpec, delay_ms: float) -> Scenario:
     for src, dst in spec.edges:
         out = out.with_link(LinkSpec(src, dst, delay=delay_ms / 1e3, jitter=spec.jitter_ms / 1e3, loss=spec.loss))
     return out
-
-
-def links_toml(spec: SweepSpec, delay_ms: float) -> str:
-    """The ``[[links]]`` tables of one point, for a deployment's scenario file."""
-    blocks = [
-        f'\n[[links]]\nfrom = "{src}"\nto = "{dst}"\ndelay = {delay_ms / 1e3!r}\n'
-        f"jitter = {spec.jitter_ms / 1e3!r}\nloss = {spec.loss!r}\n"
-        for src, dst in spec.edges
-    ]
-    return "".join(blocks)
 
 
 def tracking_rmse(scenario: Scenario, trace: Trace) -> dict[str, float | None]:
@@ -191,22 +218,17 @@ def _sim_point(args: tuple[Scenario, Path, float, int, str, tuple[tuple[str, str
 
 
 def _deploy_point(spec: SweepSpec, scenario: Scenario, delay_ms: float, seed: int, thresholds: Path) -> dict[str, Any]:
+    from fdi.deploy.child import up_child
     from fdi.recorder.reader import read_recording
 
     points = spec.out / "scenarios"
     points.mkdir(parents=True, exist_ok=True)
     toml = points / f"delay-{delay_ms:g}ms.toml"
-    toml.write_text(spec.scenario_path.read_text() + links_toml(spec, delay_ms))
-    argv = [sys.executable, "-m", "fdi.cli", "up", str(toml), "--seed", str(seed), "--thresholds", str(thresholds),
-            "--json", "--no-plots", "--speed", f"{spec.speed:g}", "--runs-dir", str(spec.out / "runs")]  # fmt: skip
+    toml.write_text(scenario.to_toml())
+    args = ["--seed", str(seed), "--thresholds", str(thresholds), "--no-plots", "--speed", f"{spec.speed:g}",
+            "--runs-dir", str(spec.out / "runs")]  # fmt: skip
     limit = scenario.duration / spec.speed + 180
-    with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.run(argv, stdout=subprocess.PIPE, stderr=err, text=True, timeout=limit)
-        if not proc.stdout.strip():
-            err.seek(0)
-            tail = err.read()[-2000:]
-            raise RuntimeError(f"fdi up (delay {delay_ms:g} ms, seed {seed}) exited {proc.returncode}:\n{tail}")
-    summary = json.loads(proc.stdout.splitlines()[-1])
+    summary = up_child(toml, args, limit, f"delay {delay_ms:g} ms, seed {seed}")
     sc = scenario.with_seed(seed)
     tracking = tracking_rmse(sc, read_recording(Path(summary["run_dir"]) / "recording.mcap").trace)
     rows = rows_of(sc, delay_ms, seed, summary, tracking, "deploy", spec.edges)
@@ -251,15 +273,13 @@ def run_sweep(
 
     ``on_point(point, done, total)`` is called after each point (progress).
     """
-    if spec.backend not in BACKENDS:
-        raise ScenarioError(f"--backend: expected one of {', '.join(BACKENDS)}, got {spec.backend!r}")
     spec.out.mkdir(parents=True, exist_ok=True)
     points_file = spec.out / "points.jsonl"
     done = _finished(points_file)
     if done and not resume:
-        raise ScenarioError(
+        raise UserError(
             f"{spec.out}: holds a sweep already ({len(done)} points); "
-            "--resume goes on with it, -o chooses another folder"
+            "resume (--resume) goes on with it, another output folder (-o) starts afresh"
         )
     todo = [(d, s) for d in spec.delays_ms for s in spec.seeds if (d, s) not in done]
     total = len(spec.delays_ms) * len(spec.seeds)

@@ -1,14 +1,16 @@
 """Figures of a run, equivalent to the paper's: trajectories, x/y against time,
-control inputs, and residuals with their threshold bands and the fault onset."""
+control inputs, and residuals with their threshold bands and the fault onset.
+
+Figures are made with matplotlib's object API (``Figure``, no pyplot), so writing
+them never changes the backend of a caller's session (a notebook keeps its own);
+:func:`draw_residual` draws on an ``Axes`` the caller passes in.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
@@ -17,6 +19,11 @@ from fdi.base.path import Sinusoid
 from fdi.base.scenario import Fault
 from fdi.base.trace import Trace
 from fdi.diagnoser.thresholds import Thresholds
+
+if TYPE_CHECKING:
+    from fdi.results import RobotRun
+
+__all__ = ["draw_residual", "plot_all", "plot_run"]
 
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink")
 
@@ -49,7 +56,8 @@ def plot_all(
     any_t = next((rt.t() for rt in trace.robots.values() if rt.truth), np.zeros(1))
     pd = _desired(path, any_t)
 
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig = Figure(figsize=(9, 4.5))
+    ax = fig.subplots()
     ax.plot(pd[:, 0], pd[:, 1], "k--", lw=1.2, label="desired")
     for i, r in enumerate(ids):
         x = trace.robots[r].x()
@@ -69,7 +77,8 @@ def plot_all(
     ax.grid(alpha=0.3)
     files.append(_save(fig, out / "trajectories.png"))
 
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig = Figure(figsize=(9, 6))
+    axes = fig.subplots(2, 1, sharex=True)
     for c, (ax, name) in enumerate(zip(axes, ("x", "y"), strict=True)):
         ax.plot(any_t, pd[:, c], "k--", lw=1.2, label="desired")
         for i, r in enumerate(ids):
@@ -84,7 +93,8 @@ def plot_all(
     axes[1].set_xlabel("t (s)")
     files.append(_save(fig, out / "positions.png"))
 
-    fig, axes = plt.subplots(len(ids), 1, figsize=(9, 2.4 * len(ids)), sharex=True, squeeze=False)
+    fig = Figure(figsize=(9, 2.4 * len(ids)))
+    axes = fig.subplots(len(ids), 1, sharex=True, squeeze=False)
     for i, r in enumerate(ids):
         ax = axes[i, 0]
         rt = trace.robots[r]
@@ -103,7 +113,8 @@ def plot_all(
 
     labels = ("r_x (m)", "r_y (m)", "r_theta (rad)", "r_v (m/s)")
     chans = ("ref_x", "ref_y", "ref_theta", "ref_v")
-    fig, axes = plt.subplots(5, len(ids), figsize=(4.2 * len(ids), 10), sharex=True, squeeze=False)
+    fig = Figure(figsize=(4.2 * len(ids), 10))
+    axes = fig.subplots(5, len(ids), sharex=True, squeeze=False)
     for i, r in enumerate(ids):
         rt = trace.robots[r]
         if not rt.residual:
@@ -144,8 +155,35 @@ def _robust_limits(a: np.ndarray) -> tuple[float, float]:
 def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
+
+
+#: Each residual channel's column in :class:`~fdi.results.RobotRun` and its axis label.
+_CHANNELS = {
+    "ref_x": ("reference", 0, "r_x (m)"),
+    "ref_y": ("reference", 1, "r_y (m)"),
+    "ref_theta": ("reference", 2, "r_theta (rad)"),
+    "ref_v": ("reference", 3, "r_v (m/s)"),
+    "innov_x": ("innovation", 0, "nu_x (m)"),
+    "innov_y": ("innovation", 1, "nu_y (m)"),
+}
+
+
+def draw_residual(
+    ax: Axes, run: RobotRun, channel: str, band: tuple[float, float] | None, faults: tuple[Fault, ...] = ()
+) -> Axes:
+    """One robot's residual ``channel`` against time on ``ax``, its band shaded, the faults' onsets dashed."""
+    if channel not in _CHANNELS:
+        raise ValueError(f"channel: expected one of {', '.join(_CHANNELS)}, got {channel!r}")
+    family, column, label = _CHANNELS[channel]
+    values = getattr(run, family)[:, column]
+    (line,) = ax.plot(run.t, values, lw=0.8, label=run.robot)
+    if band is not None:
+        ax.axhspan(band[0], band[1], color=line.get_color(), alpha=0.12, zorder=0)
+    _mark_faults(ax, faults, run.robot)
+    ax.set(xlabel="t (s)", ylabel=label)
+    ax.legend(fontsize=8)
+    return ax
 
 
 def plot_run(run_dir: Path) -> list[Path]:

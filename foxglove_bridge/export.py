@@ -60,6 +60,15 @@ class ExportResult:
     def messages(self) -> int:
         return sum(self.topics.values())
 
+    def describe(self) -> str:
+        """One line on what was written (``fdi export`` prints it)."""
+        bands = f"bands from {self.thresholds}" if self.thresholds else "no thresholds given or beside it: no bands"
+        return (
+            f"wrote {self.output}: {self.messages} messages on {len(self.topics)} Foxglove channels from "
+            f"{sum(self.source.values())} recorded payloads ({self.rejected} that did not decode left out; {bands}) "
+            f"in {self.seconds:.2f} s"
+        )
+
 
 def default_output(recording: Path) -> Path:
     """``run/recording.mcap`` -> ``run/recording.foxglove.mcap``."""

@@ -17,7 +17,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from fdi.protocol.messages import Event, Message, Pose, Report, Start, Step, Steps, Summary
+from fdi.protocol.messages import ROBOT_REPORT_FIELDS, Event, Message, Pose, Report, Start, Step, Steps, Summary
 
 __all__ = ["AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "problem", "stale_send"]
 
@@ -95,14 +95,10 @@ def _start(s: Start, now: float) -> str | None:
     return None
 
 
-#: The fields a robot's report must carry, with their types (the diagnoser and deploy read them).
-_ROBOT_REPORT = {"sent": dict, "residuals": int, "edges": dict, "timing": dict, "rejected": dict}
-
-
 def _report(r: Report, robots: tuple[str, ...]) -> str | None:
     if r.service not in robots or "injected" in r.data:
         return None  # other services' reports and fault confirmations are read field by field
-    for name, kind in _ROBOT_REPORT.items():
+    for name, kind in ROBOT_REPORT_FIELDS.items():
         value = r.data.get(name)
         if not isinstance(value, kind) or isinstance(value, bool):
             return f"report of {r.service!r}: {name}: expected {kind.__name__}, got {type(value).__name__}"

@@ -13,6 +13,7 @@ of CPU whatever its size, so a 50-robot fleet could not afford three per step).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Final, Literal, get_args
 
@@ -246,6 +247,33 @@ class Report:
 
     service: str
     data: dict[str, object]
+
+
+#: The counts every robot's end-of-run report carries, with their types (the diagnoser and deploy
+#: read them; ``fdi.protocol.meaning`` refuses a robot's report without them).
+ROBOT_REPORT_FIELDS: Final = {"sent": dict, "residuals": int, "edges": dict, "timing": dict, "rejected": dict}
+
+
+def robot_report(
+    name: str,
+    /,
+    *,
+    sent: Mapping[str, int],
+    residuals: int,
+    edges: Mapping[str, object],
+    timing: Mapping[str, object],
+    rejected: Mapping[str, int],
+    crashed: bool,
+    **extra: object,
+) -> Report:
+    """A robot's end-of-run report: what it sent, each in-edge's latency, its timing and rejections.
+
+    ``crashed`` says the robot did not finish its run (its ``crash`` fault, or deploy
+    reporting for a robot that died); ``extra`` fields travel as they are.
+    """
+    data: dict[str, object] = {"sent": dict(sent), "residuals": residuals, "edges": dict(edges),
+                               "timing": dict(timing), "rejected": dict(rejected), "crashed": crashed}  # fmt: skip
+    return Report(name, data | extra)
 
 
 #: What travels on the wire (Truth, State and Residual travel inside a Pose or the Steps of a batch).

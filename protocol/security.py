@@ -15,8 +15,12 @@ then allows:
 - deploy (``fdi up`` and ``fdi inject``) to publish the start, commands, and the
   reports of robots that died.
 
+A viewer (the Foxglove bridge) may only read: :func:`with_viewer` adds it.
+
 A process without credentials cannot connect, and a robot cannot publish
 another robot's pose, a command, a start or a summary (the router drops it).
+A fleet split over several ``fdi up``s shares one folder of passwords
+(:func:`fleet_credentials`): the router knows only the users it was given.
 """
 
 from __future__ import annotations
@@ -27,12 +31,25 @@ import secrets
 from pathlib import Path
 from typing import Any
 
+from fdi.errors import UserError
 from fdi.protocol import keys
 
-__all__ = ["DEPLOY_USER", "Credentials", "access_control", "load_credentials", "make_credentials"]
+__all__ = [
+    "DEPLOY_USER",
+    "VIEWERS",
+    "Credentials",
+    "access_control",
+    "fleet_credentials",
+    "load_credentials",
+    "make_credentials",
+    "with_viewer",
+]
 
 #: The Zenoh user of ``fdi up`` itself and of ``fdi inject``.
 DEPLOY_USER = "deploy"
+
+#: The services that may only read the fleet's keys.
+VIEWERS = ("foxglove",)
 
 Credentials = dict[str, str]  # user -> password
 
@@ -110,3 +127,65 @@ def access_control(fleet: str, robots: tuple[str, ...]) -> dict[str, Any]:
         policies.append({"rules": names, "subjects": [name]})
     subjects = [{"id": name, "usernames": [name]} for name in everyone]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def with_viewer(acl: dict[str, Any], fleet: str, name: str) -> dict[str, Any]:
+    """``acl`` (:func:`access_control`) with one more user that may only read (a viewer such as the Foxglove bridge).
+
+    It joins the policy that subscribes and receives, and may declare its own
+    liveliness token (its readiness); it may publish nothing.
+    """
+    rule = f"{name}-alive"
+    acl["rules"].append(_rule(rule, ["liveliness_token"], ["ingress"], [keys.liveliness(fleet, name)]))
+    reading = next(p for p in acl["policies"] if "read" in p["rules"])
+    reading["subjects"].append(name)
+    acl["policies"].append({"rules": [rule], "subjects": [name]})
+    acl["subjects"].append({"id": name, "usernames": [name]})
+    return acl
+
+
+def fleet_credentials(
+    folder: Path, services: list[str], fleet: str, robots: tuple[str, ...], shared: Path | None, router: bool
+) -> Credentials:
+    """The password of every service of a fleet and deploy's, and (where the router runs) its access control.
+
+    A whole fleet makes them in ``folder`` (its run folder's ``secrets/``). The parts of a
+    split fleet share one folder, ``shared``: the first part makes it, for every service
+    and every viewer, the others read it, and ``folder`` links to it (where the router
+    and ``fdi inject`` look). With ``router``, ``acl.json`` is written beside them: the
+    router reads it when it starts.
+
+    Raises
+    ------
+    UserError
+        ``shared`` cannot be read, or lacks a password for a service of this fleet.
+    """
+    names = list(services)
+    if shared is None:
+        creds = make_credentials(names, folder)
+    else:
+        names += [v for v in VIEWERS if v not in names]
+        exists = (shared / "users.json").exists()
+        creds = _shared_credentials(shared, names) if exists else make_credentials(names, shared)
+        folder.symlink_to(shared, target_is_directory=True)
+    if router:
+        acl = access_control(fleet, robots)
+        for viewer in (n for n in names if n in VIEWERS):
+            acl = with_viewer(acl, fleet, viewer)
+        (folder / "acl.json").write_text(json.dumps(acl, indent=2))
+    return creds
+
+
+def _shared_credentials(folder: Path, names: list[str]) -> Credentials:
+    """The passwords another part of the fleet made in ``folder``; every service of this fleet must have one."""
+    try:
+        creds = load_credentials(folder)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{folder / 'users.json'}: cannot read it: {e}") from None
+    missing = [n for n in [*names, DEPLOY_USER] if n not in creds]
+    if missing:
+        raise UserError(
+            f"{folder / 'users.json'} has no password for {', '.join(missing)}: made for another "
+            "fleet? Give every part a copy of the same folder, or remove it to make a new one"
+        )
+    return creds

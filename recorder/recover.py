@@ -30,6 +30,13 @@ class RecoverReport:
     attachments: int = 0
     metadata: int = 0
 
+    def describe(self, dst: Path) -> str:
+        """One line on what was kept in ``dst`` (``fdi recover`` prints it)."""
+        return (
+            f"wrote {dst}: {self.messages} messages on {self.channels} channels from {self.chunks_ok} complete chunks "
+            f"({self.truncated_bytes} bytes of an unfinished record dropped)"
+        )
+
 
 def recover(src: str | Path, dst: str | Path, *, chunk_size: int = CHUNK_SIZE) -> RecoverReport:
     """Rewrite every complete record of ``src`` into a new, properly closed ``dst``.

@@ -14,8 +14,7 @@ from fdi.base.scenario import Scenario
 from fdi.diagnoser.calibration import calibrate_scenario
 from fdi.diagnoser.thresholds import Thresholds
 
-ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "scenarios" / "paper.toml"
+from .helpers import PAPER
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -7,10 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 FIELDS = {"figure", "baseline", "ratio", "unit", "command", "baseline_is", "detail"}
 
 
+@pytest.mark.slow
 def test_bench_prints_figures_with_same_run_baselines(tmp_path: Path) -> None:
     out = tmp_path / "results.json"
     only = "step_us,sim_robot_steps_per_s,diagnoser_msgs_per_s"
@@ -38,4 +41,4 @@ def test_bench_refuses_an_unknown_figure() -> None:
         [sys.executable, "-m", "fdi.cli", "bench", "--only", "warp_speed"],
         capture_output=True, text=True, timeout=60, cwd=ROOT,
     )  # fmt: skip
-    assert done.returncode == 2 and "--only: unknown warp_speed" in done.stderr
+    assert done.returncode == 2 and "only: unknown warp_speed; expected step_us" in done.stderr

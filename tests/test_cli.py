@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import PAPER, ROOT
+from .helpers import PAPER, ROOT, scenario_file
 
 
 def fdi(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -46,6 +46,7 @@ def test_sim_without_faults_has_no_events(paper_thresholds_file: Path) -> None:
     assert all(v is None for v in out["detection_delay_s"].values())
 
 
+@pytest.mark.slow
 def test_sim_calibrates_itself_and_says_so() -> None:
     proc = fdi("sim", str(PAPER), "--seed", "7")
     assert "calibrating on 5 fault-free runs" in proc.stderr
@@ -53,6 +54,7 @@ def test_sim_calibrates_itself_and_says_so() -> None:
     assert "fault on" in proc.stdout and "events:" in proc.stdout
 
 
+@pytest.mark.slow
 def test_calibrate_then_plot(tmp_path: Path) -> None:
     th = tmp_path / "th.json"
     fdi("calibrate", str(PAPER), "-o", str(th), "--runs", "2")
@@ -66,9 +68,12 @@ def test_calibrate_then_plot(tmp_path: Path) -> None:
 
 def test_errors_name_the_problem(tmp_path: Path) -> None:
     proc = fdi("sim", str(PAPER), "--fault-on", "s7", check=False)
-    assert proc.returncode == 2 and "unknown robot 's7'" in proc.stderr
+    # The model names the key; the command line puts the flag that set it in front.
+    assert proc.returncode == 2 and "fdi: error: --fault-on: faults.robot: unknown robot 's7'" in proc.stderr
     bad = tmp_path / "bad.toml"
-    bad.write_text(PAPER.read_text().replace("measurement = 0.02", "measurement = -1"))
+    text = PAPER.read_text()
+    assert "measurement = 0.02" in text  # an invalid file cannot be made through the loader: edit the text
+    bad.write_text(text.replace("measurement = 0.02", "measurement = -1"))
     proc = fdi("sim", str(bad), check=False)
     assert proc.returncode == 2 and "noise.measurement: expected a number >= 0, got -1" in proc.stderr
     proc = fdi("sim", str(PAPER), "--thresholds", str(tmp_path / "missing.json"), check=False)
@@ -82,9 +87,7 @@ def test_help_teaches() -> None:
 
 
 def test_lockstep_refuses_process_faults(tmp_path: Path) -> None:
-    crash = tmp_path / "crash.toml"
-    head = PAPER.read_text().split("[[faults]]")[0]
-    crash.write_text(head + '[[faults]]\nrobot = "m"\nkind = "crash"\nstart = 15.0\n')
+    crash = scenario_file(tmp_path / "crash.toml", faults=[{"robot": "m", "kind": "crash", "start": 15.0}])
     proc = fdi("up", str(crash), "--clock", "lockstep", "--runs-dir", str(tmp_path / "runs"), check=False)
     assert proc.returncode == 2 and "crash on m needs the realtime clock" in proc.stderr
     assert not (tmp_path / "runs").exists()

@@ -20,7 +20,7 @@ from fdi.diagnoser.channels import CALIBRATED
 from fdi.diagnoser.thresholds import Band, Thresholds
 from fdi.protocol.messages import Event, Step
 
-from .conftest import PAPER, ROOT
+from .helpers import ROOT, scenario_file
 
 IDS = ("m", "s1", "s2")
 
@@ -107,11 +107,7 @@ def under_a_terminal(argv: list[str], timeout: float = 120.0) -> tuple[int, str]
 
 
 def short_paper(tmp_path: Path) -> Path:
-    path = tmp_path / "short.toml"
-    path.write_text(
-        PAPER.read_text().replace("duration = 30.0", "duration = 8.0").replace("start = 15.0", "start = 6.0")
-    )
-    return path
+    return scenario_file(tmp_path / "short.toml", {"faults[0].start": 6.0}, duration=8.0)
 
 
 @pytest.mark.multiprocess

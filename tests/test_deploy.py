@@ -7,7 +7,6 @@ liveliness), and checks afterwards that every process it started is gone.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -15,7 +14,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,150 +22,26 @@ import pytest
 
 from fdi.agents.sim import simulate
 from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
-from fdi.diagnoser import thresholds as th
 from fdi.recorder.reader import read_recording
 from fdi.recorder.scanner import has_footer
 
-from .conftest import PAPER, ROOT
-from .test_paper import _run as sim_summary
+from .helpers import (
+    PAPER,
+    ROOT,
+    SPEED,
+    assert_all_gone,
+    assert_realtime_equals_the_simulator,
+    fdi,
+    fleet_session,
+    kill_as_it_runs,
+    offline,
+    run_dirs,
+    scenario_file,
+    supervisor_stopped_after,
+    up_json,
+)
 
 pytestmark = pytest.mark.multiprocess
-
-SPEED = "3"
-
-
-def fdi(*args: str, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.run(
-        [sys.executable, "-m", "fdi.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        start_new_session=True,
-    )
-    if check:
-        assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
-    return proc
-
-
-def fleet_session(state: dict[str, Any]) -> Any:
-    """A Zenoh session on a run's router; as deploy, with its credentials, when the run is secure (the default)."""
-    from fdi.protocol.security import DEPLOY_USER, load_credentials
-    from fdi.protocol.transport import client_config, open_session
-
-    if state.get("secure"):
-        password = load_credentials(Path(state["run_dir"]) / "secrets")[DEPLOY_USER]
-        return open_session(client_config(state["router"], DEPLOY_USER, password))
-    return open_session(client_config(state["router"]))
-
-
-@contextlib.contextmanager
-def supervisor_stopped_after(sup: int) -> Iterator[None]:
-    """Whatever happens inside, the supervisor ``sup`` is gone afterwards (SIGINT, then a bounded wait)."""
-    try:
-        yield
-    finally:
-        if pid_alive(sup):
-            os.kill(sup, signal.SIGINT)
-            wait_pid_exit(sup, 60)
-
-
-def kill_as_it_runs(run_dir: Path, robot: str, kills: list[tuple[float, str]]) -> None:
-    """SIGKILL each ``(t, service)`` of ``kills`` in turn once ``robot``'s progress has reached scenario time ``t``.
-
-    The pid is read from ``state.json`` at each kill, so a service restarted meanwhile is killed as it is now.
-    """
-    import zenoh
-
-    from fdi.protocol import keys
-    from fdi.protocol.codec import decode
-    from fdi.protocol.messages import Progress
-
-    state_file = run_dir / "state.json"
-    state = json.loads(state_file.read_text())
-    reached = {t: threading.Event() for t, _ in kills}
-
-    def on_progress(sample: zenoh.Sample) -> None:
-        msg = decode(sample.payload.to_bytes()).msg
-        if isinstance(msg, Progress) and msg.service == robot:
-            for t, event in reached.items():
-                if msg.t >= t:
-                    event.set()
-
-    with fleet_session(state) as session:
-        sub = session.declare_subscriber(keys.progress(state["fleet"]), on_progress)
-        try:
-            for t, name in kills:
-                assert reached[t].wait(60), f"{robot} never reached t = {t} s"
-                services = json.loads(state_file.read_text())["services"]
-                os.killpg(next(int(x["pid"]) for x in services if x["name"] == name), signal.SIGKILL)
-        finally:
-            sub.undeclare()
-
-
-def run_dirs(runs: Path) -> list[Path]:
-    return sorted(p for p in runs.iterdir() if p.is_dir() and not p.is_symlink())
-
-
-def assert_all_gone(run_dir: Path) -> None:
-    state = json.loads((run_dir / "state.json").read_text())
-    assert state["status"] in ("stopped", "failed")
-    pids = [s["pid"] for s in state["services"] if s["pid"]]
-    assert pids, "no service was started"
-    for pid in pids:
-        assert not pid_alive(pid), f"process {pid} is still running"
-        assert not group_alive(pid), f"process group {pid} still has members"
-    assert not pid_alive(state["supervisor_pid"]) or state["supervisor_pid"] == os.getpid()
-
-
-def up_json(runs: Path, thresholds: Path, *extra: str, scenario: Path = PAPER) -> tuple[dict[str, Any], Path]:
-    """`fdi up --json` at SPEED into an empty runs folder; checks everything it started is gone."""
-    proc = fdi(
-        "up",
-        str(scenario),
-        "--json",
-        "--speed",
-        SPEED,
-        "--runs-dir",
-        str(runs),
-        "--thresholds",
-        str(thresholds),
-        "--no-plots",
-        *extra,
-    )
-    (run_dir,) = run_dirs(runs)
-    assert_all_gone(run_dir)
-    return json.loads(proc.stdout), run_dir
-
-
-def offline(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in e.items() if k != "wall"} for e in events]  # wall clock: distributed only
-
-
-def assert_realtime_equals_the_simulator(out: dict[str, Any], run_dir: Path, thresholds: Path) -> bool:
-    """What the timing model guarantees: until a robot holds a stale input, realtime is the simulator.
-
-    Every robot computes step k from its neighbours' messages of step k - 1 (it waits for them
-    while they are talking), so its residuals are bitwise those of ``fdi sim`` with the same seed;
-    a robot that had to hold an older message says so (``stale``) in every residual it sent.
-    Returns whether no robot ever did (then the whole diagnosis is the simulator's).
-    """
-    rec = read_recording(run_dir / "recording.mcap")
-    sim = simulate(rec.scenario)
-    stale = [m.k for rt in rec.trace.robots.values() for m in rt.residual if m.stale > 0]
-    upto = min(stale, default=rec.scenario.steps)
-    for robot in rec.scenario.ids:
-        a, b = rec.trace.robots[robot], sim.robots[robot]
-        np.testing.assert_array_equal(a.x()[:upto], b.x()[:upto])
-        np.testing.assert_array_equal(a.ref()[:upto], b.ref()[:upto])
-        assert out["timing"][robot]["ticks"] == rec.scenario.steps
-        assert out["timing"][robot]["stale_ticks"] == sum(m.stale > 0 for m in a.residual)
-    if stale:
-        return False
-    expected = sim_summary((rec.scenario, th.load(thresholds), rec.scenario.seed))
-    assert offline(out["events"]) == expected["events"]
-    assert offline(out["alarms"]) == expected["alarms"]
-    return True
 
 
 @pytest.mark.parametrize("faulty", ["m", "s1", "s2"])
@@ -234,25 +108,15 @@ def test_recording_is_read_by_diagnose_and_plot(tmp_path: Path, paper_thresholds
     assert fixed.complete and 0 < fixed.total < read_recording(rec_path).total
 
 
-IMPAIRED = """
-[[links]]
-from = "m"
-to = "s1"
-delay = 0.03
-jitter = 0.02
-loss = 0.2
-
-[[links]]
-from = "s2"
-to = "diagnoser"
-loss = 0.1
-"""
+IMPAIRED = [
+    {"from": "m", "to": "s1", "delay": 0.03, "jitter": 0.02, "loss": 0.2},
+    {"from": "s2", "to": "diagnoser", "loss": 0.1},
+]
 
 
 def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds_file: Path) -> None:
     # Impaired links too: delay, jitter and loss are drawn identically in both.
-    scenario = tmp_path / "impaired.toml"
-    scenario.write_text(PAPER.read_text() + IMPAIRED)
+    scenario = scenario_file(tmp_path / "impaired.toml", links=IMPAIRED)
     out, run_dir = up_json(
         tmp_path / "runs", paper_thresholds_file, "--clock", "lockstep", "--seed", "3", scenario=scenario
     )
@@ -276,9 +140,7 @@ def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds
 
 
 def test_link_delay_delays_the_downstream_alarm(tmp_path: Path) -> None:
-    base = PAPER.read_text()
-    delayed = tmp_path / "delayed.toml"
-    delayed.write_text(base + '\n[[links]]\nfrom = "m"\nto = "s1"\ndelay = 0.1\n')
+    delayed = scenario_file(tmp_path / "delayed.toml", links=[{"from": "m", "to": "s1", "delay": 0.1}])
     runs = tmp_path / "runs"
     outs = {}
     for name, scenario in (("base", PAPER), ("delayed", delayed)):
@@ -381,8 +243,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     from fdi.protocol.transport import client_config, open_session
 
     runs = tmp_path / "runs"
-    restartable = tmp_path / "restart.toml"
-    restartable.write_text(PAPER.read_text() + '\n[deploy]\nrestart = "on-failure"\nmax_restarts = 2\n')
+    restartable = scenario_file(tmp_path / "restart.toml", {"deploy.restart": "on-failure", "deploy.max_restarts": 2})
     out = fdi(
         "up",
         "-d",
@@ -488,10 +349,7 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
 
 
 def test_a_crashed_robot_is_declared_silent_and_isolated(tmp_path: Path, paper_thresholds_file: Path) -> None:
-    crash = tmp_path / "crash.toml"
-    crash.write_text(
-        PAPER.read_text().split("[[faults]]")[0] + '[[faults]]\nrobot = "s1"\nkind = "crash"\nstart = 15.0\n'
-    )
+    crash = scenario_file(tmp_path / "crash.toml", faults=[{"robot": "s1", "kind": "crash", "start": 15.0}])
     out, _ = up_json(tmp_path / "runs", paper_thresholds_file, scenario=crash)
     events = [(e["kind"], e.get("robot")) for e in out["events"]]
     # In the defined order: s2's inputs go stale (late), s1 is silent, then lost and blamed.
@@ -515,8 +373,7 @@ def test_a_robot_stopped_for_a_second_is_late_and_not_blamed(tmp_path: Path, pap
     from fdi.protocol.codec import decode
     from fdi.protocol.messages import Progress
 
-    short = tmp_path / "short.toml"
-    short.write_text(PAPER.read_text().split("[[faults]]")[0].replace("duration = 30.0", "duration = 16.0"))
+    short = scenario_file(tmp_path / "short.toml", faults=[], duration=16.0)
     runs = tmp_path / "runs"
     argv = ["up", str(short), "--json", "--speed", "1", "--runs-dir", str(runs)]
     proc = subprocess.Popen(
@@ -829,9 +686,8 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     from fdi.protocol.codec import decode
     from fdi.recorder.reader import iter_messages
 
-    text = PAPER.read_text().replace("duration = 30.0", "duration = 24.0").replace("start = 15.0", "start = 5.5")
-    scenario = tmp_path / "restarts.toml"
-    scenario.write_text(text + '\n[deploy]\nrestart = "on-failure"\nmax_restarts = 1\n')
+    changes = {"duration": 24.0, "faults[0].start": 5.5, "deploy.restart": "on-failure", "deploy.max_restarts": 1}
+    scenario = scenario_file(tmp_path / "restarts.toml", changes)
     runs = tmp_path / "runs"
     fdi("up", "-d", str(scenario), "--speed", "2", "--runs-dir", str(runs), "--no-plots", timeout=120)
     run_dir = (runs / "latest").resolve()

@@ -20,6 +20,8 @@ from fdi.base.scenario import Fault, Scenario
 from fdi.diagnoser.pipeline import diagnose
 from fdi.diagnoser.thresholds import Thresholds
 
+pytestmark = pytest.mark.slow  # each case is a full simulated run of the paper scenario
+
 SEEDS = (1, 2, 3)
 
 

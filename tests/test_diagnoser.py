@@ -9,8 +9,7 @@ from dataclasses import replace
 
 import pytest
 
-from fdi.base.scenario import DiagnoserSettings
-from fdi.diagnoser.channels import CALIBRATED, CHANNELS, window_sums
+from fdi.diagnoser.channels import CALIBRATED, window_sums
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.signatures import SignatureTable
@@ -18,34 +17,7 @@ from fdi.diagnoser.thresholds import Band, Thresholds, load
 from fdi.errors import ThresholdsError
 from fdi.protocol.messages import Residual
 
-IDS = ("m", "s1", "s2")
-CHAIN = ((0, 0, 0), (1, 0, 0), (0, 1, 0))
-TE = 0.01
-
-
-def unit_thresholds(ids: tuple[str, ...] = IDS) -> Thresholds:
-    bands = {r: {c: Band(0.0, 1.0 if c != "nis" else 2.0) for c in CHANNELS} for r in ids}
-    return Thresholds("synthetic", ids, bands, warmup=0.0, runs=1)
-
-
-def res(robot: str, k: int, ref: float = 0.0, nis: float = 1.0, measured: bool = True, innov: float = 0.0) -> Residual:
-    nan = math.nan
-    return Residual(
-        robot,
-        k,
-        k * TE,
-        (ref, 0.0, 0.0, 0.0),
-        (innov, 0.0) if measured else (nan, nan),
-        nis if measured else nan,
-        measured,
-        (0.0, 0.0, 0.0, 0.0),
-    )
-
-
-def settings(**kw: object) -> DiagnoserSettings:
-    """Short windows; the ``cusum`` detector and the ``table`` rule unless ``kw`` picks others."""
-    base = DiagnoserSettings(warmup=0.0, decision_window=0.5, clear_after=0.2, detector="cusum", decision="table")
-    return replace(base, **kw)  # type: ignore[arg-type]
+from .helpers import CHAIN, IDS, fleet_stream, res, settings, unit_thresholds
 
 
 def isum_thresholds(window: int, ids: tuple[str, ...] = IDS) -> Thresholds:
@@ -221,18 +193,6 @@ def diagnose(msgs: list[Residual], **kw: object) -> Diagnoser:
     return d
 
 
-def fleet_stream(n: int, faulty: dict[str, tuple[int, float, float]]) -> list[Residual]:
-    """Residuals of the chain; ``faulty[robot] = (from_step, ref value, nis value)``."""
-    out = []
-    for k in range(n):
-        for r in IDS:
-            start, ref, nis = faulty.get(r, (n + 1, 0.0, 1.0))
-            out.append(
-                res(r, k, ref if k >= start else 0.0, nis if k >= start else 1.0, innov=nis if k >= start else 0)
-            )
-    return out
-
-
 def test_master_fault_pattern_is_isolated() -> None:
     stream = fleet_stream(200, {"m": (50, 5.0, 50.0), "s1": (60, 5.0, 1.0), "s2": (70, 5.0, 1.0)})
     d = diagnose(stream)
@@ -375,7 +335,7 @@ def test_diagnoser_feed_applies_loss_deterministically() -> None:
     from fdi.diagnoser.pipeline import diagnoser_feed
     from fdi.protocol.links import LinkSpec
 
-    from .conftest import PAPER
+    from .helpers import PAPER
 
     s = load(PAPER).with_link(LinkSpec("s1", "diagnoser", loss=0.25))
     msgs = [res(r, k) for k in range(2000) for r in IDS]

@@ -14,19 +14,15 @@ from typing import Any
 import pytest
 
 from fdi.base.loader import load
-from fdi.errors import ScenarioError
+from fdi.errors import DeployError, ScenarioError, UserError
 from fdi.experiments.sweep import ROW_FIELDS, SweepSpec, run_sweep
 
-from .conftest import PAPER, ROOT
+from .helpers import PAPER, ROOT, scenario_file
 
 
 def short_paper(tmp_path: Path) -> Path:
     """The paper scenario in 16 s, its fault on m at t = 9 s."""
-    path = tmp_path / "short.toml"
-    path.write_text(
-        PAPER.read_text().replace("duration = 30.0", "duration = 16.0").replace("start = 15.0", "start = 9.0")
-    )
-    return path
+    return scenario_file(tmp_path / "short.toml", {"faults[0].start": 9.0}, duration=16.0)
 
 
 def median_delay(rows: list[dict[str, Any]], delay: float, robot: str) -> float:
@@ -35,6 +31,7 @@ def median_delay(rows: list[dict[str, Any]], delay: float, robot: str) -> float:
     return statistics.median(vals)
 
 
+@pytest.mark.slow
 def test_sim_sweep_detection_delay_grows_with_the_link_delay(tmp_path: Path) -> None:
     scenario = short_paper(tmp_path)
     out = tmp_path / "sweep"
@@ -60,6 +57,7 @@ def test_sim_sweep_detection_delay_grows_with_the_link_delay(tmp_path: Path) -> 
     assert (out / "sweep.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_resumes_without_redoing_finished_points(tmp_path: Path) -> None:
     path = short_paper(tmp_path)
     base = load(path)
@@ -70,7 +68,7 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_points(tmp_path: 
 
     first = run_sweep(spec((0.0,)), base)
     assert len(first) == 6
-    with pytest.raises(ScenarioError, match=r"holds a sweep already \(2 points\); --resume"):
+    with pytest.raises(UserError, match=r"holds a sweep already \(2 points\); resume \(--resume\) goes on"):
         run_sweep(spec((0.0, 100.0)), base)
     ran: list[tuple[float, int]] = []
     rows = run_sweep(
@@ -103,10 +101,7 @@ def test_deploy_sweep_measures_the_delay_on_real_processes(tmp_path: Path) -> No
 # --------------------------------------------------------------------------- the Monte-Carlo batch
 
 
-def scenario_text(coupling: str = "sensed") -> str:
-    return PAPER.read_text().replace('coupling = "sensed"', f'coupling = "{coupling}"')
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize("coupling", ["sensed", "communicated", "actuator faults"])
 def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coupling: str) -> None:
     from dataclasses import replace
@@ -117,8 +112,7 @@ def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coup
     from fdi.base.scenario import Fault
     from fdi.experiments.mc import Batch
 
-    path = tmp_path / "paper.toml"
-    path.write_text(scenario_text("sensed" if coupling == "actuator faults" else coupling))
+    path = scenario_file(tmp_path / "paper.toml", coupling="sensed" if coupling == "actuator faults" else coupling)
     scenario = load(path)
     if coupling == "actuator faults":  # a loss on s1's acceleration, a bias on s2's turn rate that ends
         faults = (Fault("s1", "actuator_loss", "a", 0.8, 10.0), Fault("s2", "actuator_bias", "omega", 0.3, 12.0, 20.0))
@@ -147,30 +141,39 @@ def test_batch_calibration_gives_the_scalar_bands(paper: Any, paper_thresholds: 
             assert abs(other.mean - band.mean) <= 1e-9 * band.std and abs(other.std / band.std - 1) < 1e-9
 
 
-@pytest.mark.parametrize("detector", ["isum", "cusum", "persistence", "paper"])
-def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: Any, detector: str) -> None:
+@pytest.mark.slow
+def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: Any) -> None:
+    """Every detector, on the same runs: the batch's alarms, false alarms and isolations are the scalar diagnoser's.
+
+    The runs are simulated once (a run's trajectory does not depend on its detector) and
+    judged by each detector; the batch judges its own runs with every detector at once.
+    """
+    from dataclasses import replace
+
     from fdi.agents.sim import simulate
     from fdi.diagnoser.pipeline import diagnose
-    from fdi.experiments.mc import run_batch
+    from fdi.experiments.mc import run_variants
 
+    detectors = ("isum", "cusum", "persistence", "paper")
     thresholds = paper_thresholds
-    for scenario in (paper.with_detector(detector), paper.with_detector(detector).with_faults_on("s1")):
-        result = run_batch(scenario, thresholds, 4, first_seed=500, chunk=3)  # two chunks
-        alarms = isolated = false = 0
-        for seed in range(500, 504):
-            run = scenario.with_seed(seed)
-            _, summary = diagnose(run, simulate(run).residuals_in_order(), thresholds)
-            alarms += len(summary["alarms"])
-            false += len(summary["false_alarms"])
-            isolated += summary["isolated"] == [scenario.faults[0].robot]
-        assert result.alarm_onsets == alarms > 0
-        assert result.false_alarms == false
-        if detector in ("cusum", "isum"):
-            # The batch's verdict is the first episode's; the scalar summary lists every episode's. They agree
-            # where no false alarm opens an episode of its own (the noisier rules do, many times a run).
-            assert result.isolated == isolated
+    for scenario in (paper, paper.with_faults_on("s1")):
+        variants = [replace(scenario.diagnoser, detector=d) for d in detectors]
+        results = run_variants(scenario, thresholds, 4, variants, first_seed=500, chunk=3)  # two chunks
+        residuals = [simulate(scenario.with_seed(seed)).residuals_in_order() for seed in range(500, 504)]
+        for detector, result in zip(detectors, results, strict=True):
+            judged = scenario.with_detector(detector)
+            summaries = [diagnose(judged.with_seed(500 + i), r, thresholds)[1] for i, r in enumerate(residuals)]
+            alarms = sum(len(s["alarms"]) for s in summaries)
+            assert result.alarm_onsets == alarms > 0, detector
+            assert result.false_alarms == sum(len(s["false_alarms"]) for s in summaries), detector
+            if detector in ("cusum", "isum"):
+                # The batch's verdict is the first episode's; the scalar summary lists every episode's. They agree
+                # where no false alarm opens an episode of its own (the noisier rules do, many times a run).
+                isolated = sum(s["isolated"] == [scenario.faults[0].robot] for s in summaries)
+                assert result.isolated == isolated, detector
 
 
+@pytest.mark.slow
 def test_fdi_mc_reports_false_alarms_per_robot_hour() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "24", "--json"],
@@ -187,25 +190,21 @@ def test_fdi_mc_reports_false_alarms_per_robot_hour() -> None:
 def test_what_the_batch_does_not_model_is_refused_by_name(tmp_path: Path) -> None:
     from fdi.experiments.mc import check_supported
 
-    path = tmp_path / "delayed.toml"
-    path.write_text(PAPER.read_text() + '\n[[links]]\nfrom = "m"\nto = "s1"\ndelay = 0.1\n')
+    paper = load(PAPER)
     with pytest.raises(ScenarioError, match=r"link impairments \(\[\[links\]\]\) are not batched"):
-        check_supported(load(path))
-    path.write_text(PAPER.read_text().replace('kind = "offset"', 'kind = "drift"'))
+        check_supported(paper.replace(links=[{"from": "m", "to": "s1", "delay": 0.1}]))
     with pytest.raises(ScenarioError, match=r"fault drift on m\.x is not batched"):
-        check_supported(load(path))
+        check_supported(paper.replace({"faults[0].kind": "drift"}))
 
 
+@pytest.mark.slow
 def test_compare_ranks_the_detectors_on_the_same_runs(tmp_path: Path) -> None:
+    from fdi.base.scenario import DETECTORS
     from fdi.diagnoser.calibration import calibration_seeds
-    from fdi.experiments.detectors import DETECTORS, OFFSETS, ROC, compare
+    from fdi.experiments.detectors import OFFSETS, ROC, compare
     from fdi.experiments.mc import calibrate_batch
 
-    path = tmp_path / "short.toml"
-    path.write_text(
-        PAPER.read_text().replace("duration = 30.0", "duration = 9.0").replace("start = 15.0", "start = 6.0")
-    )
-    scenario = load(path)
+    scenario = load(PAPER).replace({"faults[0].start": 6.0}, duration=9.0)
     c = compare(scenario, calibrate_batch(scenario, calibration_seeds(scenario)), clean_runs=24, faulty_runs=12)
     d = c["detectors"]
     assert list(d) == list(DETECTORS)
@@ -225,11 +224,11 @@ def test_compare_ranks_the_detectors_on_the_same_runs(tmp_path: Path) -> None:
     assert all(a["detected_in_time"] >= b["detected_in_time"] for a, b in itertools.pairwise(h))
 
 
+@pytest.mark.slow
 def test_the_campaign_confusion_of_the_paper_offsets_is_diagonal(tmp_path: Path) -> None:
     from fdi.experiments.campaign import CampaignSpec, run_campaign
 
-    base = tmp_path / "paper20.toml"
-    base.write_text(PAPER.read_text().replace("duration = 30.0", "duration = 20.0"))
+    base = load(PAPER).replace(duration=20.0)
     spec = CampaignSpec(base, topologies=("chain",), couplings=("sensed", "communicated"),
                         kinds=("offset", "crash"), seeds=(1,))  # fmt: skip
     sensed, communicated = run_campaign(spec)["cases"]
@@ -248,11 +247,11 @@ def test_the_campaign_confusion_of_the_paper_offsets_is_diagonal(tmp_path: Path)
     assert communicated["confusion"]["m"]["m"] == 2 and communicated["confusion"]["m"]["ambiguous"] == 0
 
 
+@pytest.mark.slow
 def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path) -> None:
     from fdi.experiments.report import ReportSpec, write_report
 
-    base = tmp_path / "paper20.toml"
-    base.write_text(PAPER.read_text().replace("duration = 30.0", "duration = 20.0"))
+    base = scenario_file(tmp_path / "paper20.toml", duration=20.0)
     index = write_report(ReportSpec(base, tmp_path / "report", size="tiny"))
     text = index.read_text()
     for heading in ("## Link delay on m->s1 (sim backend)", "## False alarms of the default detector",
@@ -270,12 +269,13 @@ def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path
     assert s1[100.0] > s1[0.0]
 
 
+@pytest.mark.slow
+@pytest.mark.multiprocess
 def test_the_delay_margin_matches_the_theory_of_a_late_message(tmp_path: Path) -> None:
-    from fdi.experiments.margin import depths, measure_margin
+    from fdi.experiments.margin import MarginSpec, depths, measure_margin
 
-    base = tmp_path / "paper12.toml"
-    base.write_text(PAPER.read_text().replace("duration = 30.0", "duration = 12.0"))
-    m = measure_margin(base, ("chain",), (0.0, 200.0, 400.0), criterion=0.5, deploy_at=(200.0,), speed=2.0)
+    base = load(PAPER).replace(duration=12.0)
+    m = measure_margin(base, MarginSpec(("chain",), (0.0, 200.0, 400.0), criterion=0.5, deploy_at=(200.0,), speed=2.0))
     chain = m["fleets"]["chain"]
     assert chain["depth"] == {"m": 0, "r1": 1, "r2": 2}
     by = {row["delay_ms"]: row for row in chain["rows"]}
@@ -292,3 +292,49 @@ def test_the_delay_margin_matches_the_theory_of_a_late_message(tmp_path: Path) -
     assert 150 < chain["margin_ms_simulated"] < 400
     assert abs(chain["margin_ms_simulated"] - chain["margin_ms_predicted_exact"]) < 40
     assert depths(load(PAPER)) == {"m": 0, "s1": 1, "s2": 2}
+
+
+def test_the_specs_refuse_what_cannot_run_naming_the_parameter(tmp_path: Path) -> None:
+    from fdi.experiments.campaign import CampaignSpec
+    from fdi.experiments.margin import MarginSpec
+
+    paper = load(PAPER)
+
+    def sweep(**kw: Any) -> SweepSpec:
+        return SweepSpec.of(paper, tmp_path, **kw)
+
+    assert (
+        sweep().edges == (("m", "s1"),)
+        and sweep().seeds == (1, 2, 3)
+        and sweep(all_edges=True).edges[1] == ("s1", "s2")
+    )
+    for kw, message in (
+        ({"seeds": 0}, r"^seeds: expected a count >= 1, got 0$"),
+        ({"delays": "0,-5"}, r"^delays: expected milliseconds >= 0"),
+        ({"delays": "0,fast"}, r"^delays: expected milliseconds separated by commas"),
+        ({"edge": "s2->m"}, r"^edge: 's2->m' is not an edge of the graph \(edges: m->s1, s1->s2\)$"),
+        ({"loss": 1.5}, r"^loss: expected a probability 0-1, got 1.5$"),
+        ({"jitter_ms": -1.0}, r"^jitter: expected ms >= 0"),
+        ({"backend": "cloud"}, r"^backend: expected one of deploy, sim, got 'cloud'$"),
+        ({"speed": 0.0}, r"^speed: expected a number > 0, got 0$"),
+    ):
+        with pytest.raises(UserError, match=message):
+            sweep(**kw)
+    with pytest.raises(UserError, match=r"^topologies: 'ring' is not one of chain, star \(graphs without cycles\)$"):
+        MarginSpec(topologies=("ring",))
+    with pytest.raises(UserError, match=r"^deploy_at: every delay must also be one of the delays$"):
+        MarginSpec(delays_ms=(0.0, 100.0), deploy_at=(200.0,))
+    with pytest.raises(UserError, match=r"^kinds: 'melt' is not one of offset, drift"):
+        CampaignSpec(paper, kinds=("melt",))
+    with pytest.raises(UserError, match=r"^couplings: expected at least one"):
+        CampaignSpec(paper, couplings=())
+
+
+def test_a_child_deployment_that_fails_is_an_error_with_its_cause(tmp_path: Path) -> None:
+    from fdi.deploy.child import up_child
+
+    missing = tmp_path / "gone.toml"
+    with pytest.raises(
+        DeployError, match=r"^fdi up \(delay 0 ms\) exited with code 2 and no summary: .*gone\.toml: cannot read"
+    ):
+        up_child(missing, ["--runs-dir", str(tmp_path / "runs")], 60, "delay 0 ms")

@@ -65,4 +65,4 @@ def test_cli_writes_a_scenario_that_loads(tmp_path: Path) -> None:
     assert len(loads(out.read_text()).ids) == 12
     bad = subprocess.run([*fdi, "generate", "star", "5", "--from", str(tmp_path / "nope.toml")],
                          capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert bad.returncode == 2 and "nope.toml: cannot read the base scenario" in bad.stderr
+    assert bad.returncode == 2 and "nope.toml: cannot read scenario file" in bad.stderr

@@ -34,8 +34,7 @@ from fdi.protocol.messages import Event, Residual, State, Step, Steps, Truth
 from fdi.protocol.receive import receive
 from fdi.recorder.reader import iter_messages, read_recording
 
-from .conftest import PAPER, ROOT
-from .test_deploy import assert_all_gone, run_dirs
+from .helpers import PAPER, ROOT, assert_all_gone, run_dirs, scenario_file
 
 #: What the client offers; foxglove-sdk 0.30 answers only the first (the app offers both).
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
@@ -181,11 +180,7 @@ def watch(port: int, done: threading.Event, seen: Seen, deadline: float) -> None
 
 def short_scenario(folder: Path) -> Path:
     """The paper's fleet for 10 s, its fault at 6 s (after the 5 s warm-up)."""
-    text = PAPER.read_text().replace("duration = 30.0", "duration = 10.0").replace("start = 15.0", "start = 6.0")
-    assert "duration = 10.0" in text and "start = 6.0" in text
-    path = folder / "short.toml"
-    path.write_text(text)
-    return path
+    return scenario_file(folder / "short.toml", {"faults[0].start": 6.0}, duration=10.0)
 
 
 @dataclass
@@ -413,10 +408,9 @@ def test_the_inbox_drops_the_oldest_and_never_blocks() -> None:
 
 
 def test_the_viewer_may_subscribe_and_declare_its_token_only() -> None:
-    from fdi.deploy.supervisor import _with_viewer
-    from fdi.protocol.security import access_control
+    from fdi.protocol.security import access_control, with_viewer
 
-    acl = _with_viewer(access_control("f", ROBOTS), "f", "foxglove")
+    acl = with_viewer(access_control("f", ROBOTS), "f", "foxglove")
     mine = [p for p in acl["policies"] if "foxglove" in p["subjects"]]
     rules = {r["id"]: r for r in acl["rules"]}
     granted = {

@@ -9,21 +9,17 @@ Layers, bottom to top (a module may import its own layer and those below):
     4  fdi.diagnoser                   detection, isolation, calibration, the diagnoser process
     5  fdi.recorder                    MCAP recordings
     6  fdi.deploy, fdi.foxglove_bridge fdi up and its tools; recordings and live runs for Foxglove
-    7  fdi.experiments                 sweeps over many runs (they run fdi up as child processes)
-    8  fdi.cli, fdi.plots, fdi         the command line and its figures
+    7  fdi.experiments, fdi.bench      sweeps over many runs, benchmarks (they run fdi up as child processes)
+    8  fdi.cli, fdi.api, fdi.results,  the command line, the Python API and its results, the figures
+       fdi.plots, fdi
 """
 
 from __future__ import annotations
 
 import ast
-import subprocess
-import sys
-import zipfile
 from pathlib import Path
 
-import pytest
-
-from .conftest import ROOT
+from .helpers import ROOT
 
 LAYERS = (
     ("fdi.errors",),
@@ -33,10 +29,12 @@ LAYERS = (
     ("fdi.diagnoser",),
     ("fdi.recorder",),
     ("fdi.deploy", "fdi.foxglove_bridge"),
-    ("fdi.experiments",),
-    ("fdi.cli", "fdi.plots", "fdi"),
+    ("fdi.experiments", "fdi.bench"),
+    ("fdi.cli", "fdi.api", "fdi.results", "fdi.plots", "fdi"),
 )
-PACKAGES = ("agents", "base", "deploy", "diagnoser", "experiments", "foxglove_bridge", "protocol", "recorder")
+PACKAGES = (
+    "agents", "base", "bench", "deploy", "diagnoser", "experiments", "foxglove_bridge", "protocol", "recorder",
+)  # fmt: skip
 
 
 def layer_of(module: str) -> int:
@@ -54,6 +52,8 @@ def modules() -> dict[str, Path]:
     out = {"fdi": ROOT / "fdi" / "__init__.py"}
     for path in (ROOT / "fdi").glob("*.py"):
         out[f"fdi.{path.stem}"] = path
+    for path in (ROOT / "fdi" / "cli").glob("*.py"):
+        out[f"fdi.cli.{path.stem}".removesuffix(".__init__")] = path
     for pkg in PACKAGES:
         for path in (ROOT / pkg).rglob("*.py"):
             rel = path.relative_to(ROOT).with_suffix("")
@@ -104,19 +104,28 @@ def test_fdi_links_each_package_in_the_repository() -> None:
         assert link.is_symlink() and link.resolve() == (ROOT / pkg).resolve(), f"fdi/{pkg} must link to ../{pkg}"
 
 
-@pytest.mark.slow
-def test_the_wheel_installs_one_top_level_package(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(tmp_path), str(ROOT)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    (wheel,) = tmp_path.glob("fdi_fleet-*.whl")
-    names = zipfile.ZipFile(wheel).namelist()
-    top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
-    assert top == {"fdi"}, sorted(top)
-    # The linked packages are real files in the wheel, with the same content as in the repository.
-    assert "fdi/agents/robot.py" in names and "fdi/protocol/codec.py" in names
-    assert zipfile.ZipFile(wheel).read("fdi/agents/robot.py") == (ROOT / "agents" / "robot.py").read_bytes()
+def test_the_architecture_page_draws_the_same_layers() -> None:
+    import re
+
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    block = text.split("## Layers", 1)[1].split("```")[1]
+    named: dict[str, int] = {}
+    layer = None
+    for line in block.splitlines():
+        if m := re.match(r"\s*(\d)\s{2,}", line):
+            layer = int(m.group(1))
+        if layer is None:
+            continue
+        left = line[:35]  # the first column names the folders and modules of the layer
+        for token in re.findall(r"([a-z_]+/(?:[a-z_]+/)?(?:[a-z_]+\.py)?)", left):
+            name = "fdi." + token.removeprefix("fdi/").removesuffix("/").removesuffix(".py").replace("/", ".")
+            named[name.removesuffix(".")] = layer
+    assert {"fdi.cli", "fdi.api", "fdi.deploy", "fdi.protocol", "fdi.bench", "fdi.errors"} <= set(named), named
+    for name, layer in named.items():
+        assert layer_of(name) == layer, (
+            f"docs/architecture.md puts {name} in layer {layer}, the test in {layer_of(name)}"
+        )
+    for names in LAYERS:
+        for name in names:
+            if name != "fdi":
+                assert name in named, f"{name} is missing from docs/architecture.md's layers"

@@ -60,7 +60,7 @@ def test_a_resumed_robot_goes_on_from_its_published_step_not_from_its_start() ->
     from fdi.agents.robot import RobotCore
     from fdi.base.loader import load
 
-    from .conftest import PAPER
+    from .helpers import PAPER
 
     params = robot_params(load(PAPER))[0]  # the master: no inputs needed
     original = RobotCore(params, seed=1)

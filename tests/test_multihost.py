@@ -41,9 +41,7 @@ from fdi.cli import main
 from fdi.deploy.plan import UpOptions, started_here
 from fdi.errors import UserError
 
-from .conftest import PAPER, ROOT
-from .test_deploy import assert_all_gone, assert_realtime_equals_the_simulator, offline, run_dirs
-from .test_paper import _run as sim_summary
+from .helpers import PAPER, ROOT, assert_all_gone, assert_realtime_equals_the_simulator, offline, run_dirs, sim_summary
 
 FDI = [sys.executable, "-m", "fdi.cli"]
 ZENOH_CLI = Path(sys.executable).parent / "zenoh"  # zenoh-cli's command (the test extras install it)

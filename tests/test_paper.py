@@ -13,11 +13,11 @@ from typing import Any
 
 import pytest
 
-from fdi.agents.sim import simulate
 from fdi.base.scenario import Scenario
-from fdi.diagnoser.pipeline import diagnose
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
+
+from .helpers import sim_summary
 
 pytestmark = pytest.mark.slow
 
@@ -25,15 +25,9 @@ SEEDS = (1, 2, 3, 4, 5)
 CLEAN_SEEDS = tuple(range(101, 111))
 
 
-def _run(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
-    scenario, thresholds, seed = args
-    scenario = scenario.with_seed(seed)
-    return diagnose(scenario, simulate(scenario).residuals_in_order(), thresholds)[1]
-
-
 def run_many(jobs: list[tuple[Scenario, Thresholds, int]]) -> list[dict[str, Any]]:
     with ProcessPoolExecutor(max_workers=2, mp_context=get_context("fork")) as pool:
-        return list(pool.map(_run, jobs))
+        return list(pool.map(sim_summary, jobs))
 
 
 @pytest.mark.parametrize("faulty", ["m", "s1", "s2"])
@@ -87,7 +81,7 @@ def process_fault(paper: Scenario, robot: str, kind: str, end: float | None = No
 def test_a_silent_robot_is_isolated(
     paper: Scenario, paper_thresholds: Thresholds, robot: str, kind: str, end: float | None
 ) -> None:
-    out = _run((process_fault(paper, robot, kind, end), paper_thresholds, 1))
+    out = sim_summary((process_fault(paper, robot, kind, end), paper_thresholds, 1))
     events = out["events"]
     decided = [(e["kind"], e.get("robot")) for e in events if e["kind"] in ("detected", "isolated", "ambiguous")]
     assert decided[:2] == [("detected", robot), ("isolated", robot)]

@@ -1,4 +1,4 @@
-"""Every shell command of the README works as written: run here at a small size, or named with the test that runs it.
+"""Every shell command of the README and of ``docs/`` works as written: run here at a small size, or named.
 
 A *command* is a line of a ``sh`` block, or an inline code span that starts with
 ``make``, ``time``, ``CI=``, ``pytest``, ``.venv/bin/`` or ``fdi <subcommand>`` with a
@@ -8,7 +8,8 @@ smaller sizes), covered by a named test of this suite (it runs the same command,
 a size or with probes this file cannot), a Makefile target (checked to exist and to
 run what the README says), or a benchmark script (its ``--help`` must work: its
 numbers take minutes and are reproduced by hand). A README command that is none of
-these fails the test, so a new command cannot go in untried.
+these fails the test, so a new command cannot go in untried. ``docs/results.md`` is left
+out: ``fdi report`` writes it, and the report's test checks the commands it names.
 """
 
 from __future__ import annotations
@@ -24,9 +25,11 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import PAPER, ROOT
+from .helpers import ROOT, scenario_file
 
 README = ROOT / "README.md"
+#: The pages whose commands are checked: the README, then every page of docs/ but the generated one.
+PAGES = (README, *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "results.md"))
 BIN = Path(sys.executable).parent
 
 MULTIHOST = "tests/test_multihost.py::"
@@ -36,20 +39,19 @@ ZENOH_CLI = MULTIHOST + "test_two_fdi_ups_on_loopback_over_tls_seen_by_zenoh_cli
 #: Commands another test runs, with that test (file::function), and why not here.
 COVERED = {
     "make test": "the CI itself (.ci/run runs it on a fresh clone)",
-    "CI=true make test": "the CI itself (.ci/run)",
-    "pytest tests/test_deploy.py -k delay -s": "tests/test_deploy.py::test_link_delay_delays_the_downstream_alarm",
+    "make results": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
+    "fdi report --page docs/results.md -o docs/results":
+        "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
     "fdi up scenarios/paper.toml --foxglove 8765": "tests/test_foxglove.py (a free port instead of 8765)",
     "fdi sweep scenarios/paper.toml --delays 0,50,100,200 --seeds 3":
         "tests/test_experiments.py::test_deploy_sweep_measures_the_delay_on_real_processes",
     "fdi margin --deploy-at 200,600":
         "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
-    "fdi report --quick": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
     "fdi campaign": "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
+    "fdi campaign --quick": "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
     "fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
     "fdi margin": "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
-    ".venv/bin/fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
-    "fdi bench --quick": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
     # Fleets across machines: the namespace test, two hosts, a clock shifted on one of them, zenoh-cli watching.
     ".venv/bin/pytest tests/test_multihost.py -k namespaces": SPLIT,
     ".venv/bin/fdi up scenarios/paper.toml --fleet paper-1 --only m,diagnoser,recorder --listen tcp/0.0.0.0:7447"
@@ -69,7 +71,11 @@ COVERED = {
     " -k 'fdi/skew/diagnosis' --line '{key} {value}'": ZENOH_CLI,
 }  # fmt: skip
 #: Makefile targets the README names, and the recipe line each must contain.
-MAKE = {"make run": "fdi up scenarios/paper.toml", "make bench": "benchmarks/", "make soak": "pytest -q -ra -m soak"}
+MAKE = {
+    "make run": "fdi up scenarios/paper.toml",
+    "make soak": "pytest -q -ra -m soak",
+    "make test-fast": "pytest -q -ra -m 'not multiprocess and not slow and not soak'",
+}
 #: Smaller sizes: (pattern, replacement) applied to a command before it runs.
 SHRINK = (
     (r"--runs \d+", "--runs 12"),
@@ -77,6 +83,7 @@ SHRINK = (
     (r"--seeds \d+", "--seeds 1"),
     (r"--delays [\d,]+", "--delays 0,100"),
     (r"--repeat \d+", "--repeat 1"),
+    (r"^(fdi compare \S+) --quick", r"\1"),  # the small --runs below, not --quick's 200
 )
 #: Options added where a command relies on a long default: subcommand -> (option, value) pairs.
 SMALL_DEFAULTS = {
@@ -85,12 +92,16 @@ SMALL_DEFAULTS = {
     "up": (("--speed", "4"), ("--no-plots", None)),
 }
 #: Subcommands that take no positional argument: their spans with options are commands too.
-NO_POSITIONAL = ("bench", "campaign", "margin", "report", "ps", "down", "logs")
+NO_POSITIONAL = ("bench", "campaign", "margin", "report", "ps", "down", "logs", "scenarios")
 
 
 def readme_commands() -> list[str]:
-    """Every command of the README, in order, each once."""
-    text = README.read_text()
+    """Every command of the README and of docs/, in order, each once."""
+    return list(dict.fromkeys(c for page in PAGES for c in page_commands(page.read_text())))
+
+
+def page_commands(text: str) -> list[str]:
+    """The commands of one page, in order."""
     found: list[str] = []
     for lang, body in re.findall(r"```(\w*)\n(.*?)```", text, re.S):
         if lang == "sh":
@@ -120,7 +131,7 @@ def kind(command: str) -> str:
         return "covered"
     if command in MAKE:
         return "make"
-    if re.match(r"(\.venv/bin/)?python benchmarks/", plain):
+    if re.match(r"(\.venv/bin/)?python (benchmarks/|-m fdi\.bench\.)", plain):
         return "benchmark"
     if re.match(r"(\.venv/bin/)?fdi ", plain):
         return "run"
@@ -145,12 +156,13 @@ def test_every_readme_command_is_classified() -> None:
         assert body and recipe in body.group(1), f"Makefile target {target!r} does not run {recipe!r}"
 
 
-def test_the_benchmarks_the_readme_names_exist_and_explain_themselves() -> None:
-    scripts = sorted({re.search(r"benchmarks/\S+\.py", c).group(0) for c in readme_commands()  # type: ignore[union-attr]
-                      if kind(c) == "benchmark"})  # fmt: skip
-    assert scripts
+def test_the_benchmarks_the_docs_name_exist_and_explain_themselves() -> None:
+    scripts = sorted({re.search(r"(benchmarks/\S+\.py|-m fdi\.bench\.\w+)", c).group(0)  # type: ignore[union-attr]
+                      for c in readme_commands() if kind(c) == "benchmark"})  # fmt: skip
+    assert "benchmarks/innovation_sums.py" in scripts and "-m fdi.bench.skeleton" in scripts
     for script in scripts:
-        proc = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        argv = [sys.executable, *script.split(), "--help"]
+        proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert proc.returncode == 0 and "usage" in proc.stdout, (script, proc.stderr[-1000:])
 
 
@@ -160,8 +172,7 @@ def sandbox(tmp_path: Path) -> Path:
     (box / "scenarios").mkdir(parents=True)
     for path in (ROOT / "scenarios").glob("*.toml"):
         shutil.copy(path, box / "scenarios" / path.name)
-    short = PAPER.read_text().replace("duration = 30.0", "duration = 9.0").replace("start = 15.0", "start = 6.0")
-    (box / "scenarios" / "paper.toml").write_text(short)
+    scenario_file(box / "scenarios" / "paper.toml", {"faults[0].start": 6.0}, duration=9.0)
     return box
 
 

@@ -14,45 +14,18 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from fdi.base.scenario import Fault
 from fdi.errors import RecordingError
 from fdi.protocol import keys
 from fdi.protocol.codec import encode
-from fdi.protocol.messages import Command, Event, Progress, Residual, State, Step, Steps, Summary, Truth
+from fdi.protocol.messages import Command, Event, Progress, Summary
 from fdi.recorder.reader import RecordedMessage, iter_messages, read_recording
 from fdi.recorder.recover import recover
 from fdi.recorder.scanner import has_footer
-from fdi.recorder.writer import RecordingWriter, write_run_header
+from fdi.recorder.writer import RecordingWriter
 
-ROOT = Path(__file__).resolve().parent.parent
-PAPER = ROOT / "scenarios" / "paper.toml"
-FLEET = "f1"
-ROBOTS = ("m", "s1", "s2")
-FAULTS = [Fault("m", "offset", "x", 0.5, 15.0), Fault("s1", "drift", "y", 0.1, 5.0, 8.0)]
-T0 = 1_700_000_000_000_000_000  # ns
+from .helpers import FAULTS, FLEET, ROBOTS, ROOT, T0, open_recording, robot_batches
+
 STEPS = 400  # per robot, in batches of 10
-
-
-def _step(r: str, k: int) -> Step:
-    t = k * 0.01
-    x = (t, math.sin(t), 0.1 * k, 0.5)
-    innov = (math.nan, math.nan) if k % 7 == 0 else (0.01, -0.02)
-    res = Residual(r, k, t, (0.0, 0.0, 0.0, 0.0), innov, 0.5, k % 7 != 0, (0.0, 0.0, 0.0, 0.0))
-    return Step.of(Truth(r, k, t, x, (0.0, 0.1)), State(r, k, t, x, (0.0, 0.1)), res)
-
-
-def _robot_messages(k: int, n: int = 1) -> list[tuple[str, bytes]]:
-    """The batch each robot publishes after steps ``k`` to ``k + n - 1``."""
-    return [
-        (keys.steps(FLEET, r), encode(Steps(r, tuple(_step(r, j) for j in range(k, k + n))), k, k * 0.01))
-        for r in ROBOTS
-    ]
-
-
-def _open(path: Path, **kw: int | None) -> RecordingWriter:
-    w = RecordingWriter(path, **kw)  # type: ignore[arg-type]
-    write_run_header(w, FLEET, PAPER.read_text(), 3, [f.as_dict() for f in FAULTS])
-    return w
 
 
 def _count_with_make_reader(path: Path) -> int:
@@ -74,9 +47,9 @@ def closed(tmp_path: Path) -> tuple[Path, list[RecordedMessage]]:
         w.write(item.key, item.payload, item.log_time, item.publish_time, item.sequence)
         written.append(item)
 
-    with _open(path) as w:
+    with open_recording(path) as w:
         for k in range(0, STEPS, 10):
-            for key, payload in _robot_messages(k, 10):
+            for key, payload in robot_batches(k, 10):
                 put(key, payload, len(written))
             put(keys.progress(FLEET), encode(Progress("diagnoser", k * 0.01, k, k // 10), k, 0.0), len(written))
         put(keys.command(FLEET, "m"), encode(Command("m", "inject", FAULTS[0].as_dict()), 0, 0.0), len(written))
@@ -134,8 +107,8 @@ def test_writer_counters_and_sequence_wrap(tmp_path: Path) -> None:
 
 def test_writer_finishes_the_file_when_the_block_raises(tmp_path: Path) -> None:
     path = tmp_path / "e.mcap"
-    with pytest.raises(RuntimeError, match="boom"), _open(path) as w:
-        for key, payload in _robot_messages(0):
+    with pytest.raises(RuntimeError, match="boom"), open_recording(path) as w:
+        for key, payload in robot_batches(0):
             w.write(key, payload, T0, T0, 0)
         raise RuntimeError("boom")
     assert has_footer(path)
@@ -166,7 +139,7 @@ def test_cut_files_are_read_and_recovered(closed: tuple[Path, list[RecordedMessa
     _, written = closed
     # Rewrite the same messages in small chunks so the cuts fall between many chunks.
     small = tmp_path / "small.mcap"
-    with _open(small, chunk_size=2048) as w:
+    with open_recording(small, chunk_size=2048) as w:
         for item in written:
             w.write(item.key, item.payload, item.log_time, item.publish_time, item.sequence)
     data = small.read_bytes()
@@ -199,15 +172,15 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, sys.argv[3])
-from tests.test_recording import T0, _open, _robot_messages
+from tests.helpers import T0, open_recording, robot_batches
 
-w = _open(Path(sys.argv[1]))
+w = open_recording(Path(sys.argv[1]))
 k = 0
 extra = int(sys.argv[2])
 while w.chunks < 3 or extra > 0:
     if w.chunks >= 3:
         extra -= 1
-    for key, payload in _robot_messages(k):
+    for key, payload in robot_batches(k):
         w.write(key, payload, T0 + k * 10_000_000, T0 + k * 10_000_000 - 1000, k)
     k += 1
 print(w.messages, w.durable_messages, w.chunks, flush=True)

@@ -10,7 +10,7 @@ import pytest
 from fdi.base.loader import load, loads
 from fdi.errors import ScenarioError
 
-from .conftest import PAPER, ROOT
+from .helpers import PAPER, ROOT
 
 BASE = """
 name = "t"
@@ -121,7 +121,7 @@ def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
 
 
 def test_fault_on_unknown_robot_is_rejected() -> None:
-    with pytest.raises(ScenarioError, match=r"--fault-on: unknown robot 'zz'; the fleet is m, s1, s2"):
+    with pytest.raises(ScenarioError, match=r"^faults.robot: unknown robot 'zz'; the fleet is m, s1, s2$"):
         load(PAPER).with_faults_on("zz")
 
 
@@ -130,3 +130,97 @@ def test_variants() -> None:
     assert s.without_faults().faults == ()
     assert [f.robot for f in s.with_faults_on("s2").faults] == ["s2"]
     assert s.with_seed(9).seed == 9
+
+
+def test_every_shipped_scenario_round_trips_through_its_toml() -> None:
+    from fdi.base.loader import shipped
+
+    names = shipped()
+    assert {"paper", "star", "delayed", "actuator", "communicated"} <= set(names)
+    for name, path in names.items():
+        s = load(name)
+        assert s == load(path) and loads(s.to_toml()) == s, name
+        assert s.description, f"{name} has no description (fdi scenarios lists it)"
+
+
+def test_replace_sets_keys_by_name_and_checks_the_result() -> None:
+    paper = load("paper")
+    short = paper.replace({"faults[0].start": 6.0, "diagnoser.detector": "cusum"}, duration=9.0)
+    assert (short.duration, short.faults[0].start, short.diagnoser.detector) == (9.0, 6.0, "cusum")
+    assert paper.duration == 30.0  # frozen: the original is untouched
+    assert paper.with_seed(4).replace(duration=9.0).seed == 4  # changes made before are kept
+    assert paper.replace(links=[{"from": "m", "to": "s1", "delay": 0.1}]).link("m", "s1").delay == 0.1  # type: ignore[union-attr]
+    with pytest.raises(ScenarioError, match=r"diagnoser\.detectr: unknown key \(known keys here: .*detector"):
+        paper.replace({"diagnoser.detectr": "cusum"})
+    with pytest.raises(ScenarioError, match=r"^faults\[1\]\.start: the scenario has 1 faults"):
+        paper.replace({"faults[1].start": 6.0})
+    with pytest.raises(ScenarioError, match=r"noise\.measurement: expected a number >= 0, got -1"):
+        paper.replace({"noise.measurement": -1})
+    with pytest.raises(ScenarioError, match=r"^faults\.\[0\]: not a scenario key"):
+        paper.replace({"faults.[0]": 1})
+
+
+def test_a_name_that_is_neither_a_file_nor_shipped_lists_the_shipped_ones(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match=r"^papr: no such scenario file, and no shipped scenario .*paper"):
+        load("papr")
+    # A file of that name, where the command runs, wins over the shipped scenario.
+    import os
+
+    (tmp_path / "paper").write_text('name = "mine"\n[[robots]]\nid = "a"\n')
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert load("paper").name == "mine"
+    finally:
+        os.chdir(cwd)
+
+
+def _documented_defaults() -> dict[str, dict[str, str]]:
+    """``docs/scenario.md``'s tables with a default column: section (``""`` at the top) -> key -> default cell."""
+    import re
+
+    out: dict[str, dict[str, str]] = {}
+    section, column = "", None
+    for line in (ROOT / "docs" / "scenario.md").read_text().splitlines():
+        if m := re.match(r"## `\[+(\w+)\]+`", line):
+            section = m.group(1)
+        if not line.startswith("|"):
+            column = None
+            continue
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells[0] == "key":  # a table's header says which column holds the default
+            column = cells.index("default") if "default" in cells else None
+        elif column is not None and cells[0].startswith("`"):
+            names = [n.strip(" `") for n in cells[0].split(",")]
+            values = [v.strip() for v in cells[column].split(",")] if len(names) > 1 else [cells[column]]
+            for name, value in zip(names, values, strict=False):
+                out.setdefault(section, {})[name] = value
+    return out
+
+
+def test_the_documented_defaults_are_the_dataclasses_own() -> None:
+    import ast
+    from dataclasses import fields
+
+    from fdi.base.path import Sinusoid
+    from fdi.base.scenario import DeploySettings, DiagnoserSettings, Gains, Noise, RobotSpec, Scenario
+
+    models = {
+        "": Scenario("", (), ()), "path": Sinusoid(), "noise": Noise(), "controller": Gains(),
+        "robots": RobotSpec(""), "diagnoser": DiagnoserSettings(), "deploy": DeploySettings(),
+    }  # fmt: skip
+    documented = _documented_defaults()
+    checked = 0
+    for section, model in models.items():
+        docs = documented[section]
+        for name, cell in docs.items():
+            if not cell.startswith(("`", "[")) and not cell[:1].isdigit():
+                continue  # "file stem", "required", "from the preset": not a literal
+            value = ast.literal_eval(cell.strip("`").replace("inf", "1e999"))
+            actual = getattr(model, name)
+            assert (list(actual) if isinstance(actual, tuple) else actual) == value, f"{section}.{name}: docs {cell}"
+            checked += 1
+        if section in ("diagnoser", "deploy", "noise", "controller", "path"):  # every field is documented
+            missing = {f.name for f in fields(model)} - set(docs)
+            assert not missing, f"[{section}] keys not in docs/scenario.md: {sorted(missing)}"
+    assert checked > 40

@@ -18,8 +18,8 @@ from fdi.diagnoser.thresholds import Staleness, Thresholds, staleness
 from fdi.protocol.links import LinkSpec
 from fdi.protocol.messages import EVENT_KINDS, Event, Truth
 
-from .test_diagnoser import CHAIN, IDS, fleet_stream, unit_thresholds
-from .test_diagnoser import settings as diag_settings
+from .helpers import CHAIN, IDS, fleet_stream, unit_thresholds
+from .helpers import settings as diag_settings
 
 TE = 0.01
 

@@ -7,7 +7,7 @@ that receives the batches (as the diagnoser does). Nobody computes anything, so
 each process's CPU is what its ticks and messages cost here: the baseline of
 ``fdi bench``'s per-robot CPU.
 
-    .venv/bin/python benchmarks/skeleton.py --robots 10 --seconds 10
+    .venv/bin/python -m fdi.bench.skeleton --robots 10 --seconds 10
 """
 
 from __future__ import annotations
@@ -97,7 +97,8 @@ def run(robots: int, seconds: float) -> dict[str, float]:
         members = []
         for role in roles:
             p = subprocess.Popen(
-                [sys.executable, __file__, "--role", role, "--endpoint", ep, "--t0", str(t0), "--ticks", str(ticks)],
+                [sys.executable, "-m", "fdi.bench.skeleton", "--role", role, "--endpoint", ep,
+                 "--t0", str(t0), "--ticks", str(ticks)],
                 stdout=subprocess.PIPE, text=True, start_new_session=True,
             )  # fmt: skip
             started.append(p)

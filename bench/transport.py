@@ -6,7 +6,7 @@ p50/p99 one-way latency of both topologies and their ratio. This is the baseline
 for the per-edge latencies ``fdi up`` reports (which add Python work and a busy
 2-core machine running six processes).
 
-    .venv/bin/python benchmarks/transport_latency.py [--messages 1000]
+    .venv/bin/python -m fdi.bench.transport [--messages 1000]
 """
 
 from __future__ import annotations
@@ -105,7 +105,17 @@ def measure(topology: str, n: int, raw_bytes: int = 0) -> dict[str, float]:
                 if "router ready" in line:
                     break
         mode = "client" if topology == "router" else "peer"
-        me = [sys.executable, __file__, "--endpoint", ep, "--mode", mode, "--raw-bytes", str(raw_bytes)]
+        me = [
+            sys.executable,
+            "-m",
+            "fdi.bench.transport",
+            "--endpoint",
+            ep,
+            "--mode",
+            mode,
+            "--raw-bytes",
+            str(raw_bytes),
+        ]
         pub = subprocess.Popen(
             [*me, "--role", "pub", "--messages", str(n)],
             stdin=subprocess.PIPE,

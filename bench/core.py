@@ -1,0 +1,213 @@
+"""``fdi bench``'s figures measured in one process: a core step, the simulator, the diagnoser and the recorder."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+import time
+import timeit
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdi.bench.common import PY, figure, paper
+
+__all__ = ["bench_diagnoser_recorder", "bench_sim", "bench_step"]
+
+
+# --------------------------------------------------------------------------- step_us
+
+BARE_EKF = r"""
+import sys, timeit, numpy as np
+from filterpy.kalman import ExtendedKalmanFilter  # the stock import: scipy's inv in update
+from fdi.agents import model
+ekf = ExtendedKalmanFilter(dim_x=4, dim_z=2)
+ekf.x = np.array([[0.0], [0.0], [0.0], [0.5]]); ekf.P = np.eye(4) * 0.1
+ekf.Q = np.eye(4) * 1e-4; ekf.R = np.eye(2) * 1e-3
+u = np.array([0.1, 0.0]); te = 0.01
+def step():
+    ekf.F = model.jacobian_f(ekf.x[:, 0], te)
+    ekf.x = model.f(0.0, ekf.x[:, 0], u, te).reshape(4, 1)
+    ekf.predict()
+    ekf.update(ekf.x[:2, 0] + 0.001, model.jacobian_h, lambda x: model.h(x))
+n = int(sys.argv[1])
+print(min(timeit.repeat(step, number=n, repeat=5)) / n * 1e6)
+"""
+
+
+def bench_step(quick: bool) -> dict[str, Any]:
+    from fdi.agents.params import robot_params
+    from fdi.agents.robot import RobotCore
+    from fdi.base.loader import load
+
+    n = 1000 if quick else 3000
+    sc = load("paper")
+    params = robot_params(sc)
+    cores = {p.id: RobotCore(p, 1) for p in params}
+    k = [0]
+
+    # The master and its first follower, the follower fed the master's output, as in a run.
+    def step() -> None:
+        kk = k[0] % sc.steps
+        out = cores["m"].step(kk, {})
+        if out is not None:
+            cores["s1"].step(kk, {"m": out.truth if params[1].coupling == "sensed" else out.state})
+        k[0] += 1
+
+    core_us = min(timeit.repeat(step, number=n, repeat=5)) / n / 2 * 1e6
+    bare = subprocess.run([PY, "-c", BARE_EKF, str(n)], capture_output=True, text=True, check=True)
+    bare_us = float(bare.stdout.strip())
+    return {
+        "step_us": figure(
+            core_us,
+            bare_us,
+            "us",
+            "fdi bench --only step_us",
+            "stock filterpy ExtendedKalmanFilter predict + update on the same model",
+            note="the core step is the EKF plus the controller, consensus and both residual families",
+        )
+    }
+
+
+# --------------------------------------------------------------------------- sim
+
+
+def bench_sim(quick: bool) -> dict[str, Any]:
+    from fdi.agents.params import robot_params
+    from fdi.agents.robot import RobotCore
+    from fdi.agents.sim import simulate
+    from fdi.base.loader import load
+
+    sc = load("paper")
+    if quick:
+        sc = replace(sc, duration=10.0)
+    t0 = time.perf_counter()
+    trace = simulate(sc)
+    sim_s = time.perf_counter() - t0
+    steps = sum(len(r.residual) for r in trace.robots.values())
+    # Baseline: the same cores stepped alone, each fed its neighbours' previous outputs, no inboxes or trace.
+    params = robot_params(sc)
+    cores = {p.id: RobotCore(p, sc.seed) for p in params}
+    last: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    for kk in range(sc.steps):
+        now: dict[str, Any] = {}
+        for p in params:
+            nb = {n: last[n] for n in sc.in_neighbours(p.id) if n in last}
+            out = cores[p.id].step(kk, {n: (o.truth if p.coupling == "sensed" else o.state) for n, o in nb.items()})
+            if out is not None:
+                now[p.id] = out
+        last = now
+    bare_s = time.perf_counter() - t0
+    n = sc.steps * len(params)
+    return {
+        "sim_robot_steps_per_s": figure(
+            steps / sim_s,
+            n / bare_s,
+            "robot steps/s",
+            "fdi bench --only sim_robot_steps_per_s",
+            "the same robot cores stepped in a bare loop (no inboxes, no trace)",
+        )
+    }
+
+
+# --------------------------------------------------------------------------- diagnoser and recorder
+
+
+def _batches(n_robots: int, duration: float) -> tuple[Any, list[bytes], Any]:
+    """A fault-free star of ``n_robots`` simulated and calibrated, its steps encoded in batches of 10."""
+    from fdi.agents.sim import simulate
+    from fdi.base.fleets import fleet_toml
+    from fdi.base.loader import load, loads
+    from fdi.diagnoser.calibration import calibrate_scenario
+    from fdi.protocol.codec import encode
+    from fdi.protocol.messages import Step, Steps
+
+    base = load("paper").replace(duration=duration).without_faults()
+    sc = loads(fleet_toml(base.as_dict(), "star", n_robots))
+    th = calibrate_scenario(sc, runs=3, fork=True)
+    trace = simulate(sc)
+    payloads = []
+    for r, rt in trace.robots.items():
+        steps = [Step.of(t, s, e) for t, s, e in zip(rt.truth, rt.state, rt.residual, strict=True)]
+        for i in range(0, len(steps), 10):
+            payloads.append(encode(Steps(r, tuple(steps[i : i + 10])), i, 0.0))
+    # Interleave the robots the way they arrive: batch i of every robot, then batch i + 1.
+    per = len(payloads) // n_robots
+    payloads = [payloads[r * per + i] for i in range(per) for r in range(n_robots)]
+    return sc, payloads, th
+
+
+def bench_diagnoser_recorder(quick: bool) -> dict[str, Any]:
+    import msgpack
+
+    from fdi.diagnoser.decision import Diagnoser
+    from fdi.diagnoser.signatures import SignatureTable
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Steps
+    from fdi.recorder.reader import read_recording
+    from fdi.recorder.writer import RecordingWriter
+
+    sc, payloads, th = _batches(10, 10.0 if quick else 20.0)
+    batches = [decode(p).msg for p in payloads]
+    n_res = sum(len(b.steps) for b in batches if isinstance(b, Steps))
+    table = SignatureTable.from_adjacency(sc.ids, sc.adjacency)
+
+    def diagnose_all() -> None:
+        d = Diagnoser(table, th, sc.diagnoser)
+        for p in payloads:
+            batch = decode(p).msg
+            assert isinstance(batch, Steps)
+            for step in batch.steps:
+                d.push(step.residual())
+        d.finish()
+
+    t = min(timeit.repeat(diagnose_all, number=1, repeat=3))
+    t_raw = min(timeit.repeat(lambda: [msgpack.unpackb(p) for p in payloads], number=1, repeat=3))
+    out = {
+        "diagnoser_msgs_per_s": figure(
+            n_res / t,
+            n_res / t_raw,
+            "residuals/s",
+            "fdi bench --only diagnoser_msgs_per_s",
+            "msgpack.unpackb of the same batches, nothing checked or judged",
+            fleet_of_50_needs=5000,
+            batches=len(payloads),
+            note="in process: decode, check and judge; the process adds ~35 us of zenoh receive per batch",
+        )
+    }
+    keys_of = [f"fdi/bench/{b.robot}/steps" for b in batches if isinstance(b, Steps)]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        t0 = time.perf_counter()
+        with RecordingWriter(path) as w:
+            from fdi.recorder.writer import write_run_header
+
+            write_run_header(w, "bench", paper().read_text(), 1, [])
+            for i, (key, p) in enumerate(zip(keys_of, payloads, strict=True)):
+                w.write(key, p, i * 1000, i * 1000, i)
+        t_rec = time.perf_counter() - t0
+        back = read_recording(path).total
+        raw = Path(tmp) / "raw.bin"
+        t0 = time.perf_counter()
+        with open(raw, "wb") as f:
+            for p in payloads:
+                f.write(p)
+            f.flush()
+            os.fsync(f.fileno())
+        t_raw = time.perf_counter() - t0
+    out["recorder_msgs_per_s"] = figure(
+        len(payloads) / t_rec,
+        len(payloads) / t_raw,
+        "messages/s",
+        "fdi bench --only recorder_msgs_per_s",
+        "a bare file write (and fsync) of the same payloads",
+        read_back=back,
+        written=len(payloads),
+        lost=len(payloads) - back,
+        payload_bytes=int(np.mean([len(p) for p in payloads])),
+    )
+    return out

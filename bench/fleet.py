@@ -1,0 +1,281 @@
+"""``fdi bench``'s figures measured on real deployments: robot -> diagnoser latency, the largest clean fleets."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdi.bench import skeleton
+from fdi.bench.common import PY, TICK, figure, paper, say
+
+__all__ = ["bare_loops", "bench_latency", "bench_scale", "up_once"]
+
+
+# --------------------------------------------------------------------------- latency
+
+
+def _raw_latency(n: int, size: int) -> dict[str, float]:
+    out = subprocess.run(
+        [
+            PY,
+            "-m",
+            "fdi.bench.transport",
+            "--messages",
+            str(n),
+            "--raw-bytes",
+            str(size),
+            "--topology",
+            "router",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    result: dict[str, float] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
+
+
+def up_once(
+    scenario: Path, thresholds: Path, runs: Path, sample_s: float | None, extra: tuple[str, ...] = ()
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """One ``fdi up --no-faults`` run; the summary and, if asked, CPU and RSS per service sampled mid-run."""
+    cmd = [
+        PY,
+        "-m",
+        "fdi.cli",
+        "up",
+        str(scenario),
+        "--no-faults",
+        "--thresholds",
+        str(thresholds),
+        "--runs-dir",
+        str(runs),
+        "--no-plots",
+        "--json",
+        *extra,
+    ]
+    samples: dict[str, Any] = {}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    sampler = None
+    if sample_s:
+        sampler = threading.Thread(target=_sample, args=(runs, sample_s, samples, proc), daemon=True)
+        sampler.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, 15)
+        proc.communicate(timeout=30)
+        raise
+    if sampler is not None:
+        sampler.join(timeout=30)
+    if proc.returncode != 0:
+        raise RuntimeError(f"fdi up {scenario.name} exited {proc.returncode}: {stderr[-2000:]}")
+    return json.loads(stdout), samples
+
+
+def _sample(runs: Path, seconds: float, out: dict[str, Any], proc: subprocess.Popen[str]) -> None:
+    tck, page = os.sysconf("SC_CLK_TCK"), os.sysconf("SC_PAGE_SIZE")
+    state: dict[str, Any] = {}
+    while state.get("status") != "running":
+        if proc.poll() is not None:
+            return
+        with contextlib.suppress(OSError, ValueError):  # not written yet, or half written
+            state = json.loads((runs / "latest" / "state.json").read_text())
+        time.sleep(0.1)
+    pids = {s["name"]: s["pid"] for s in state["services"]}
+
+    def stat() -> dict[str, tuple[float, int]]:
+        got = {}
+        for name, pid in pids.items():
+            try:
+                f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            got[name] = ((int(f[11]) + int(f[12])) / tck, int(f[21]) * page)
+        return got
+
+    time.sleep(2.0)  # past the start
+    a, t0 = stat(), time.time()
+    time.sleep(seconds)
+    b, t1 = stat(), time.time()
+    for name in b:
+        if name in a:
+            out[name] = {
+                "cpu_pct": round(100 * (b[name][0] - a[name][0]) / (t1 - t0), 2),
+                "rss_mb": round(b[name][1] / 2**20, 1),
+            }
+
+
+BARE_LOOP = r"""
+import sys, time
+t0, n = float(sys.argv[1]), int(sys.argv[2]); late = 0
+while time.time() < t0 - 0.05: time.sleep(0.01)
+for k in range(n):
+    target = t0 + k * 0.01
+    d = target - time.time()
+    if d > 0: time.sleep(d)
+    if time.time() - target > 0.01: late += 1
+print(late)
+"""
+
+
+def bare_loops(n: int, ticks: int) -> float:
+    """Late ticks (%) of ``n`` bare Python processes sleeping to common 10 ms deadlines."""
+    t0 = time.time() + 1.0 + 0.02 * n
+    procs = [
+        subprocess.Popen([PY, "-c", BARE_LOOP, str(t0), str(ticks)], stdout=subprocess.PIPE, text=True)
+        for _ in range(n)
+    ]
+    late = [int(p.communicate(timeout=ticks * TICK + 120)[0]) for p in procs]
+    return 100.0 * sum(late) / (n * ticks)
+
+
+def _fleet(topology: str, n: int, duration: float, tmp: Path) -> tuple[Path, Path]:
+    from fdi.base.fleets import fleet_toml
+    from fdi.base.loader import load, loads
+    from fdi.diagnoser.calibration import calibrate_scenario
+
+    base = load("paper").replace(duration=duration).as_dict()
+    text = fleet_toml(base, topology, n)
+    scenario = tmp / f"{topology}{n}.toml"
+    scenario.write_text(text)
+    thresholds = tmp / f"{topology}{n}.thresholds.json"
+    calibrate_scenario(loads(text, source=str(scenario)), fork=True).save(thresholds)
+    return scenario, thresholds
+
+
+def _judge(out: dict[str, Any]) -> dict[str, Any]:
+    late = [v["late_ticks"] / max(1, v["ticks"]) for v in out["timing"].values()]
+    lost = sum(int(v.get("lost", 0)) for v in out["latency_ms"].values())
+    sent = sum(int(v) for v in out.get("diagnoser_received", {}).values())
+    return {
+        "events": len(out["events"]),
+        "event_kinds": sorted({e["kind"] for e in out["events"]}),
+        "lost": lost,
+        "late_ticks_pct": round(100 * float(np.mean(late)), 3),
+        "residuals_judged": sent,
+        "ok": not out["events"] and lost == 0,
+    }
+
+
+def bench_scale(quick: bool) -> dict[str, Any]:
+    duration = 8.0 if quick else 30.0
+    sizes = {
+        "star": (10, 20, 30) if quick else (10, 20, 30, 40, 50, 60, 80, 100),
+        "chain": (10, 20) if quick else (10, 20, 30, 40, 50),
+    }
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        for topology, ns in sizes.items():
+            best, rows, best_row = 0, {}, None
+            for n in ns:
+                say(f"{topology} of {n}: calibrating, then {duration:g} s in real time")
+                scenario, thresholds = _fleet(topology, n, duration, tmp)
+                summary, procs = up_once(scenario, thresholds, tmp / f"runs-{topology}{n}", min(10.0, duration - 3))
+                row = _judge(summary)
+                robots = [v for k, v in procs.items() if k not in ("router", "recorder", "diagnoser")]
+                row["robot_cpu_pct"] = round(float(np.mean([r["cpu_pct"] for r in robots])), 2) if robots else None
+                row["robot_rss_mb"] = round(float(np.mean([r["rss_mb"] for r in robots])), 1) if robots else None
+                row["services"] = {k: v for k, v in procs.items() if k in ("router", "recorder", "diagnoser")}
+                row["total_cpu_pct"] = round(sum(v["cpu_pct"] for v in procs.values()), 1)
+                if topology == "star":
+                    row["bare_loops_late_ticks_pct"] = round(bare_loops(n, int(duration / TICK)), 3)
+                if topology == "star" and n == ns[0]:
+                    say(f"skeleton star of {n}: the same processes and messages, no robot inside")
+                    skel = skeleton.run(n, duration)
+                    out["robot_cpu_pct"] = figure(
+                        row["robot_cpu_pct"],
+                        skel["robot_cpu_pct"],
+                        "% of a core",
+                        "fdi bench --only scale_star",
+                        f"a zenoh client ticking at 100 Hz with a robot's messages and nothing else ({n}-robot star)",
+                        skeleton=skel,
+                    )
+                    out["robot_rss_mb"] = figure(
+                        row["robot_rss_mb"],
+                        skel["robot_rss_mb"],
+                        "MB",
+                        "fdi bench --only scale_star",
+                        "the same bare zenoh client (numpy not imported)",
+                    )
+                rows[n] = row
+                say(f"{topology} of {n}: {'ok' if row['ok'] else 'FAILED'} {row}")
+                if not row["ok"]:
+                    break
+                best, best_row = n, row
+            out[f"scale_{topology}"] = figure(
+                best,
+                50,
+                "robots",
+                f"fdi bench --only scale_{topology}",
+                "the 50 robots asked for (issue 8)",
+                runs=rows,
+                duration_s=duration,
+            )
+            if topology == "star":
+                row = best_row or rows[ns[0]]
+                out["late_ticks_pct_star"] = figure(
+                    row["late_ticks_pct"],
+                    max(row.get("bare_loops_late_ticks_pct", 0.0), 1e-9),
+                    "%",
+                    "fdi bench --only scale_star",
+                    f"{best or ns[0]} bare Python loops sleeping to the same 10 ms deadlines, this run",
+                )
+    return out
+
+
+def bench_latency(quick: bool) -> dict[str, Any]:
+    from fdi.base.loader import load
+    from fdi.diagnoser.calibration import calibrate_scenario
+
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        th = tmp / "paper.thresholds.json"
+        calibrate_scenario(load("paper"), fork=True).save(th)
+        say("paper scenario in real time, for robot -> diagnoser latency")
+        summary, _ = up_once(paper(), th, tmp / "runs", None)
+    lat = {k: v for k, v in summary["latency_ms"].items() if k.endswith("->diagnoser")}
+    p50 = float(np.median([v["p50"] for v in lat.values()]))
+    p99 = float(max(v["p99"] for v in lat.values()))
+    size = _batch_size(load("paper"))
+    say(f"raw zenoh pair through a router, {size}-byte payloads")
+    raw = _raw_latency(1000 if quick else 3000, size)
+    return {
+        "latency_p50_ms": figure(
+            p50,
+            raw["p50"],
+            "ms",
+            "fdi bench --only latency",
+            "raw zenoh-python pub/sub through a router, same payload size",
+            edges=lat,
+            payload_bytes=size,
+        ),
+        "latency_p99_ms": figure(
+            p99,
+            raw["p99"],
+            "ms",
+            "fdi bench --only latency",
+            "raw zenoh-python pub/sub through a router, same payload size",
+        ),
+    }
+
+
+def _batch_size(sc: Any) -> int:
+    from fdi.protocol.codec import encode
+    from fdi.protocol.messages import Step, Steps
+
+    x = (0.1, 0.2, 0.3, 0.4)
+    s = Step("m", 1, 0.01, x, (0.0, 0.1), x, (0.0, 0.1), x, (0.01, 0.02), 1.5, True, x, 1, 0, 1.0, 0.5)
+    return len(encode(Steps("m", (s,) * sc.deploy.batch), 1, 0.0))

@@ -1,0 +1,48 @@
+"""What a service's exit means for the run: the one place that reads an exit code (as ros2 launch's OnProcessExit).
+
+Pure: :func:`on_exit` takes the service's kind, its exit code and its restart policy
+and says what happens next; ``fdi.deploy.services`` acts on it.
+
+=====================  ==========================================================
+outcome                when
+=====================  ==========================================================
+``finished``           a robot exited 0: it ran to the end of the scenario
+``crashed``            a robot exited with :data:`~fdi.errors.EXIT_CRASHED`: its
+                       scenario ``crash`` fault fired (never restarted)
+``restart``            any other exit, under ``restart = "on-failure"``, while the
+                       service has restarts left
+``robot_lost``         a robot died for good: the diagnoser declares it silent,
+                       then lost; deploy reports for it and the run goes on
+``viewer_lost``        the Foxglove bridge died: the run goes on without a viewer
+``recorder_lost``      the recorder died: the run goes on, unrecorded from then
+``fatal``              the router or the diagnoser died: the run cannot go on
+=====================  ==========================================================
+"""
+
+from __future__ import annotations
+
+from typing import Final, Literal
+
+from fdi.errors import EXIT_CRASHED
+
+__all__ = ["OUTCOMES", "Outcome", "on_exit"]
+
+Outcome = Literal["finished", "crashed", "restart", "robot_lost", "viewer_lost", "recorder_lost", "fatal"]
+OUTCOMES: Final = ("finished", "crashed", "restart", "robot_lost", "viewer_lost", "recorder_lost", "fatal")
+
+
+def on_exit(kind: str, code: int, restart: str, restarts: int, max_restarts: int) -> Outcome:
+    """What the exit of a service of ``kind`` with ``code`` means, after ``restarts`` of its ``max_restarts``."""
+    if kind == "robot" and code == 0:
+        return "finished"
+    if kind == "robot" and code == EXIT_CRASHED:
+        return "crashed"
+    if restart == "on-failure" and restarts < max_restarts:
+        return "restart"
+    if kind == "robot":
+        return "robot_lost"
+    if kind == "foxglove":
+        return "viewer_lost"
+    if kind == "recorder":
+        return "recorder_lost"
+    return "fatal"

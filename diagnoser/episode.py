@@ -1,0 +1,144 @@
+"""A fault episode: from the alarm that opens it (``detected``) to ``cleared``, with its pattern and verdict.
+
+:class:`Episode` holds what the decision rules of ``fdi.diagnoser.decision`` read
+and write: which robots' reference and innovation channels fired, which bits are
+unknown (masked by a timing condition), the ``local`` rule's isolations and the
+``isum`` steps they latch, and the verdict. Its methods return the events they
+decide; the :class:`~fdi.diagnoser.decision.Diagnoser` stamps and emits them.
+Pure: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from fdi.diagnoser.channels import ISUM, family
+from fdi.diagnoser.detectors import ChannelState
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.protocol.messages import Event
+
+__all__ = ["Episode"]
+
+
+@dataclass(slots=True)
+class Episode:
+    """One episode of a fleet's diagnosis (``reference``/``innovation``: a fired bit per robot, fleet order)."""
+
+    start: float
+    reference: list[int]
+    innovation: list[int]
+    unknown: set[int] = field(default_factory=set)
+    decided: bool = False
+    quiet_since: float | None = None
+    verdict: tuple[str | None, tuple[str, ...]] = (None, ())
+    #: ``local``: robots isolated by their own innovation alarms, in order.
+    isolated: list[str] = field(default_factory=list)
+    #: ``local``: per isolated robot, the ``isum`` channels holding a step (channel -> side; 0 either).
+    latched: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: ``local``: when each robot was isolated (its steps latch for ``decision_window`` s after).
+    isolated_at: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def opened(cls, t: float, robots: int, unknown: set[int] | None = None) -> Episode:
+        """A new episode at ``t`` over a fleet of ``robots``, with ``unknown`` reference bits."""
+        return cls(t, [0] * robots, [0] * robots, set(unknown or ()))
+
+    def mark(self, table: SignatureTable, robot: str, channel: str) -> None:
+        """Put an alarm of ``robot`` on ``channel`` into the pattern."""
+        i = table.robots.index(robot)
+        if channel == "silence":
+            # A lost robot explains everything downstream of it: its whole (sensor) signature.
+            for m in table.reach(robot):
+                self.reference[table.robots.index(m)] = 1
+            self.innovation[i] = 1
+        elif family(channel) == "reference":
+            self.reference[i] = 1
+        else:
+            self.innovation[i] = 1
+
+    def isolate(self, robot: str, channel: str, t: float) -> Event | None:
+        """``local``: the robot's own alarm (innovation, or lost) isolates it, once per episode."""
+        if robot in self.isolated:
+            return None
+        self.isolated.append(robot)
+        self.isolated_at[robot] = t
+        return Event("isolated", t, robot=robot, channel=channel, candidates=(robot,))
+
+    def remember_isolation(self, robot: str, channel: str, t: float) -> None:
+        """A local isolation an earlier diagnoser published (a restart): its step latched, released by either side."""
+        self.isolated.append(robot)
+        self.isolated_at[robot] = t
+        if channel in ISUM:
+            self.latched.setdefault(robot, {})[channel] = 0
+
+    def latch(self, robot: str, st: ChannelState, t: float, onset: bool, window: float) -> None:
+        """Hold an isolated robot's ``isum`` step until the bias is seen to end.
+
+        The step latches the side it first crossed on within ``window`` s
+        (``decision_window``) of the robot's isolation. A bias step's own response has a
+        reverse lobe (the filter first takes part of the jump for velocity, then
+        overshoots back), so only a later *new* alarm on the other side of the same
+        channel releases it: the transient of the bias ending. A bias that ends within
+        ``window`` s of its isolation therefore stays latched.
+        """
+        if robot not in self.isolated:
+            return
+        held = self.latched.setdefault(robot, {})
+        side = held.get(st.channel)
+        latching = t <= self.isolated_at.get(robot, -math.inf) + window
+        if side is None:
+            if latching:
+                held[st.channel] = st.direction
+        elif onset and not latching and side in (0, -st.direction):
+            del held[st.channel]
+
+    def decide_table(self, table: SignatureTable, t: float) -> Event:
+        """``table``: the whole pattern matched against the signature table, unknown bits as such."""
+        self.decided = True
+        ref, innov = tuple(self.reference), tuple(self.innovation)
+        m = table.match(ref, innov, frozenset(self.unknown))
+        self.verdict = (m.isolated, m.candidates)
+        if m.isolated is not None:
+            return Event("isolated", t, robot=m.isolated, candidates=m.candidates, signature=ref + innov)
+        return Event("ambiguous", t, candidates=m.candidates, signature=ref + innov)
+
+    def decide_reference(self, table: SignatureTable, t: float, waited_enough: bool, force: bool) -> Event | None:
+        """``local``: decide the reference bits no isolated robot explains, or wait for a robot upstream.
+
+        ``waited_enough``: ``decision_window_max`` has passed since the episode opened.
+        ``force``: the run is over, decide now (a pattern still waiting is ``ambiguous``).
+        Returns the verdict's event, or None (nothing to decide, or still waiting).
+        """
+        robots = table.robots
+        fired = [r for i, r in enumerate(robots) if self.reference[i] or self.innovation[i]]
+        cover = table.cover((r for i, r in enumerate(robots) if self.reference[i]), self.isolated, fired)
+        if not cover.unexplained:
+            self.decided = True
+            return None
+        waiting = cover.upstream_silent and not waited_enough
+        if waiting and not force:
+            return None
+        self.decided = True
+        signature = tuple(self.reference) + tuple(self.innovation)
+        if cover.source is not None and not waiting:  # (a run that ends while it waits leaves it ambiguous)
+            self.verdict = (cover.source, (cover.source,))
+            return Event("isolated", t, robot=cover.source, candidates=(cover.source,), signature=signature)
+        candidates = cover.covering
+        if not candidates:  # no single robot explains it: the most upstream robots that fired, together
+            candidates = tuple(r for r in robots if r in cover.unexplained and not any(
+                r in table.reach(o) for o in cover.unexplained if o != r))  # fmt: skip
+        self.verdict = (None, candidates)
+        return Event("ambiguous", t, candidates=candidates, signature=signature)
+
+    def holds_a_step(self) -> bool:
+        """Whether an isolated robot still holds a latched ``isum`` step (the fault is not seen to end)."""
+        return any(self.latched.values())
+
+    def cleared(self, t: float, local: bool) -> Event:
+        """The episode's end: ``cleared``, naming whom it blamed."""
+        robot, candidates = self.verdict
+        if local:
+            blamed = tuple(dict.fromkeys((*self.isolated, *([robot] if robot else []), *candidates)))
+            robot, candidates = (blamed[0] if len(blamed) == 1 else None), blamed
+        return Event("cleared", t, robot=robot, candidates=candidates)

@@ -1,0 +1,259 @@
+"""The Python API: load, simulate, diagnose, calibrate, and run the experiments; the CLI calls the same functions.
+
+Every function takes a :class:`~fdi.base.scenario.Scenario` (``load`` reads a file
+or a shipped scenario's name) and returns a frozen value of ``fdi.results`` whose
+``to_dict()`` is the JSON its command prints. Errors are :class:`~fdi.errors.FdiError`
+subclasses whose messages name the parameter or key at fault.
+
+Examples
+--------
+>>> import fdi
+>>> run = fdi.simulate(fdi.load("paper"), seed=1)
+>>> fdi.diagnose(run).isolated
+['m']
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.recorder.reader import Recording
+from fdi.results import Diagnosis, Result, Run
+
+__all__ = [
+    "calibrate",
+    "campaign",
+    "compare",
+    "diagnose",
+    "generate",
+    "load",
+    "margin",
+    "mc",
+    "read_recording",
+    "recorded_run",
+    "report",
+    "scenarios",
+    "simulate",
+    "sweep",
+    "thresholds_for",
+]
+
+#: ``on_progress(done, total, what)``: how far a long experiment is.
+Progress = Callable[[int, int, str], None]
+
+
+def scenarios() -> dict[str, str]:
+    """The scenarios that ship with fdi: name -> what it is for (each name is a valid :func:`load` argument)."""
+    from fdi.base.loader import load as load_file
+    from fdi.base.loader import shipped
+
+    return {name: load_file(path).description for name, path in shipped().items()}
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    """A scenario from a file, or a shipped one by name (``"paper"``); checked, every error naming its key.
+
+    Change keys with :meth:`Scenario.replace`: ``load("paper").replace({"faults[0].robot": "s1"})``.
+    """
+    from fdi.base.loader import load as load_file
+
+    return load_file(name_or_path)
+
+
+def generate(topology: str, robots: int, base: str | Path = "paper", name: str | None = None) -> tuple[str, Scenario]:
+    """A fleet of ``robots`` on a ``chain``, ``star``, ``tree`` or ``ring``, with the settings of ``base``.
+
+    Returns the scenario file's text and the scenario it loads to.
+    """
+    from fdi.base.fleets import fleet_toml
+    from fdi.base.loader import loads
+    from fdi.errors import ScenarioError
+
+    try:
+        text = fleet_toml(load(base).as_dict(), topology, robots, name)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from e
+    return text, loads(text, source=f"<{topology} {robots}>")
+
+
+def calibrate(scenario: Scenario, runs: int | None = None) -> Thresholds:
+    """Each residual's band from fault-free runs of ``scenario`` (``[diagnoser] calibration_runs`` by default)."""
+    from fdi.diagnoser.calibration import calibrate_scenario
+
+    return calibrate_scenario(scenario, runs=runs)
+
+
+def thresholds_for(scenario: Scenario, thresholds: Thresholds | str | Path | None) -> Thresholds:
+    """``thresholds`` as given (a file is read and checked against the fleet), or calibrated now."""
+    from fdi.diagnoser.thresholds import load as load_thresholds
+
+    if isinstance(thresholds, Thresholds):
+        return thresholds
+    if thresholds is not None:
+        return load_thresholds(thresholds, scenario.ids)
+    return calibrate(scenario)
+
+
+def simulate(scenario: Scenario, seed: int | None = None, thresholds: Thresholds | str | Path | None = None) -> Run:
+    """One run of ``scenario`` in this process (every robot's core in lockstep), with the bands to judge it by.
+
+    Without ``thresholds`` they are calibrated first, in the same pass where it pays.
+    """
+    from fdi.agents.sim import simulate as run_sim
+    from fdi.diagnoser.calibration import calibrate_and_simulate
+
+    sc = scenario if seed is None else scenario.with_seed(seed)
+    started = time.perf_counter()
+    if thresholds is None:
+        th, trace = calibrate_and_simulate(sc)
+        assert trace is not None
+    else:
+        th, trace = thresholds_for(sc, thresholds), run_sim(sc)
+    return Run(sc, th, trace, sc.faults, time.perf_counter() - started)
+
+
+def read_recording(path: str | Path) -> Recording:
+    """A recording of ``fdi up`` read back: its scenario, seed, faults, trace, events and summary."""
+    from fdi.recorder.reader import read_recording as read
+
+    return read(path)
+
+
+def recorded_run(recording: Recording, thresholds: Thresholds | str | Path | None = None) -> Run:
+    """The run a recording holds, judged against ``thresholds`` (default: calibrated on its scenario)."""
+    return Run(recording.scenario, thresholds_for(recording.scenario, thresholds), recording.trace, recording.faults)
+
+
+def diagnose(
+    run: Run | Recording,
+    thresholds: Thresholds | str | Path | None = None,
+    detector: str | None = None,
+    decision: str | None = None,
+) -> Diagnosis:
+    """Diagnose a run (or a recording) against its ground truth, as the diagnoser process does.
+
+    ``thresholds`` defaults to the run's own (a recording's are calibrated now);
+    ``detector`` and ``decision`` override the scenario's ``[diagnoser]`` settings.
+    """
+    from fdi.diagnoser.pipeline import diagnose as diagnose_stream
+
+    if isinstance(run, Recording):
+        run = recorded_run(run, thresholds)
+    scenario = run.scenario if detector is None else run.scenario.with_detector(detector)
+    scenario = scenario if decision is None else scenario.with_decision(decision)
+    th = run.thresholds if thresholds is None else thresholds_for(scenario, thresholds)
+    _, summary = diagnose_stream(scenario, run.trace.residuals_in_order(), th, run.faults)
+    return Diagnosis(summary)
+
+
+# --------------------------------------------------------------------------- experiments
+
+
+def mc(
+    scenario: Scenario,
+    runs: int = 400,
+    first_seed: int = 10_000,
+    thresholds: Thresholds | str | Path | None = None,
+    on_progress: Progress | None = None,
+) -> Result:
+    """``runs`` runs at once (numpy over the runs), judged by the scenario's detector: false alarms, isolation.
+
+    Thresholds default to a calibration on batch runs (the scalar calibration's seeds).
+    """
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.mc import calibrate_batch, check_supported, mc_summary, run_batch
+
+    check_supported(scenario)
+    if thresholds is None:
+        th = calibrate_batch(scenario, calibration_seeds(scenario))
+    else:
+        th = thresholds_for(scenario, thresholds)
+
+    def chunk(done: int, total: int) -> None:
+        if on_progress is not None:
+            on_progress(done, total, f"{done} of {total} runs simulated and judged")
+
+    result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk)
+    return Result("mc", mc_summary(scenario, result, first_seed))
+
+
+def compare(
+    scenario: Scenario,
+    runs: int = 1200,
+    faulty_runs: int = 200,
+    out: Path | None = None,
+    on_progress: Progress | None = None,
+) -> Result:
+    """The four detectors on the same batch runs: false alarms, delay, ROC, smallest offset found (``fdi compare``)."""
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.detectors import compare as run_compare
+    from fdi.experiments.detectors import plot_comparison
+    from fdi.experiments.mc import calibrate_batch, check_supported
+
+    check_supported(scenario)
+    th = calibrate_batch(scenario, calibration_seeds(scenario))
+    data = run_compare(scenario, th, runs, faulty_runs, on_step=on_progress)
+    files = (plot_comparison(data, out),) if out is not None else ()
+    return Result("compare", data, files)
+
+
+def sweep(
+    scenario: Scenario,
+    out: Path,
+    delays: str = "0,50,100,200",
+    seeds: int = 3,
+    edge: str | None = None,
+    all_edges: bool = False,
+    resume: bool = False,
+    on_point: Callable[[dict[str, Any], int, int], None] | None = None,
+    **options: Any,
+) -> Result:
+    """Link delay against detection, isolation, false alarms and tracking, one row per (delay, seed, robot).
+
+    ``options`` are :class:`~fdi.experiments.sweep.SweepSpec`'s: ``jitter_ms``, ``loss``,
+    ``backend`` (``deploy``: real deployments, or ``sim``), ``speed``, ``workers``.
+    """
+    from fdi.experiments.sweep import SweepSpec, plot_sweep, run_sweep
+
+    spec = SweepSpec.of(scenario, out, delays, seeds, edge, all_edges, **options)
+    rows = run_sweep(spec, scenario, resume=resume, on_point=on_point)
+    figure = plot_sweep(rows, scenario.ids, out)
+    return Result("sweep", {"rows": rows}, (out / "rows.csv", out / "rows.json", figure))
+
+
+def campaign(base: Scenario, out: Path | None = None, on_progress: Progress | None = None, **options: Any) -> Result:
+    """Every fault kind on every robot of several fleets and couplings: signature tables, confusion matrices.
+
+    ``options`` are :class:`~fdi.experiments.campaign.CampaignSpec`'s: ``topologies``,
+    ``couplings``, ``kinds``, ``seeds``, ``workers``.
+    """
+    from fdi.experiments.campaign import CampaignSpec, run_campaign, save
+
+    data = run_campaign(CampaignSpec(base, **options), on_case=on_progress)
+    return Result("campaign", data, (save(data, out),) if out is not None else ())
+
+
+def margin(base: Scenario, on_point: Callable[[str, float], None] | None = None, **options: Any) -> Result:
+    """Consensus under delay: each follower's tracking error, simulated, predicted and deployed; the margin.
+
+    ``options`` are :class:`~fdi.experiments.margin.MarginSpec`'s: ``topologies``,
+    ``delays_ms``, ``criterion``, ``deploy_at``, ``speed``.
+    """
+    from fdi.experiments.margin import MarginSpec, measure_margin
+
+    return Result("margin", measure_margin(base, MarginSpec(**options), on_point))
+
+
+def report(
+    scenario: str | Path = "paper", out: Path = Path("report"), size: str = "thorough", page: Path | None = None,
+    say: Callable[[str], None] = lambda s: None,
+) -> Path:  # fmt: skip
+    """The standard experiments written up as markdown (``OUT/index.md``, or ``page``); the page's path."""
+    from fdi.experiments.report import ReportSpec, write_report
+
+    return write_report(ReportSpec(scenario, out, size, page), say)

@@ -1,0 +1,53 @@
+"""``fdi compare``: the detectors judged on the same Monte-Carlo runs."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "compare the detectors on the same Monte-Carlo runs: false alarms, delay, ROC, smallest offset"
+DESCRIPTION = (
+    "With the Monte-Carlo batch (fdi mc), judge the same runs with the paper's per-sample rule, persistence, CUSUM "
+    "and the default isum (CUSUM plus window sums of the innovations), under the scenario's decision rule: false "
+    "alarms per robot-hour (fault-free runs), detection delay, misses and isolation (the scenario's sensor offset), "
+    "detection probability within 1 s against the offset's size (0.02-0.5 m) and the smallest offset detected in "
+    "95 % of runs, and ROC curves traced by each detector's threshold. Writes OUT/compare.json and OUT/compare.png."
+)
+EPILOG = "example: fdi compare paper --quick   (about a minute)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from fdi.cli.options import SCENARIO_HELP, add_detector
+
+    p.add_argument("scenario", help=SCENARIO_HELP + ", with a sensor offset fault")
+    p.add_argument("--runs", type=int, default=1200, help="fault-free runs (default 1200: 25 robot-hours)")
+    p.add_argument("--faulty-runs", type=int, default=200, help="runs per faulty case (default 200)")
+    p.add_argument("--quick", action="store_true", help="200 fault-free and 50 faulty runs per case")
+    p.add_argument("--fault-on", metavar="ROBOT", help="move the scenario's fault to ROBOT")
+    add_detector(p, detector=False)
+    p.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/compare-<scenario>")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+
+
+def main(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from fdi.api import compare
+    from fdi.cli.options import out, scenario_of
+    from fdi.experiments.detectors import format_comparison
+    from fdi.experiments.progress import Progress
+
+    scenario = scenario_of(args)
+    clean, faulty = (200, 50) if args.quick else (args.runs, args.faulty_runs)
+    folder = Path(args.output) if args.output else Path(args.runs_dir) / f"compare-{scenario.name}"
+    folder.mkdir(parents=True, exist_ok=True)
+    with Progress(2 + 7, "batches") as bar:
+        result = compare(scenario, clean, faulty, folder, bar)
+    (folder / "compare.json").write_text(json.dumps(result.to_dict(), indent=1) + "\n")
+    if args.json:
+        out(json.dumps(result.to_dict()))
+    else:
+        out(format_comparison(result.to_dict()))
+        out(f"results: {folder / 'compare.json'}; figure: {result.files[0]}")
+    return 0

@@ -1,0 +1,45 @@
+"""``fdi mc``: many runs at once, vectorised over runs; false alarms per robot-hour, isolation."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "Monte-Carlo: many runs at once, vectorised over runs; false alarms per robot-hour, isolation"
+DESCRIPTION = (
+    "Simulate RUNS runs of the scenario at once (numpy over the runs; each run follows the scalar simulator with "
+    "its seed), judge them with the default detector, and report false alarms per robot-hour, isolation and "
+    "detection delays, and the speed against the scalar simulator measured in the same run. Thresholds: "
+    "calibrated on batch runs (the scalar calibration's seeds) unless given."
+)
+EPILOG = "example: fdi mc paper --no-faults --runs 1200   (25 robot-hours)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from fdi.cli.options import add_detector, add_scenario
+
+    add_scenario(p, seed=False)
+    p.add_argument("--runs", type=int, default=400, help="runs to simulate (default 400)")
+    add_detector(p)
+    p.add_argument("--first-seed", type=int, default=10_000, help="seed of the first run (default 10000)")
+    p.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate on batch runs)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+
+
+def main(args: argparse.Namespace) -> int:
+    import json
+    import sys
+
+    from fdi.api import mc
+    from fdi.cli.options import out, scenario_of
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.mc import format_mc
+    from fdi.experiments.progress import Progress
+
+    scenario = scenario_of(args)
+    if not args.thresholds:
+        seeds = calibration_seeds(scenario)
+        sys.stderr.write(f"fdi mc: calibrating on {len(seeds)} fault-free batch runs (seeds {seeds[0]}-{seeds[-1]})\n")
+    with Progress(max(args.runs, 1), "runs") as bar:
+        result = mc(scenario, args.runs, args.first_seed, args.thresholds, bar)
+    out(json.dumps(result.to_dict()) if args.json else format_mc(result.to_dict()))
+    return 0

@@ -1,0 +1,146 @@
+"""What several commands share: the scenario argument and its overrides, the clock, the service options.
+
+The scenario argument is a file or a shipped scenario's name (``fdi scenarios``).
+:func:`scenario_of` builds the scenario a command's arguments ask for; an error
+from an override is prefixed with the flag that set it (``--fault-on: ...``), since
+the model's messages speak of scenario keys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from fdi.base.scenario import CLOCKS, DECISIONS, DETECTORS
+from fdi.errors import FdiError
+
+if TYPE_CHECKING:
+    from fdi.base.scenario import Scenario
+    from fdi.diagnoser.thresholds import Thresholds
+    from fdi.protocol.messages import Clock
+
+__all__ = [
+    "add_clock",
+    "add_detector",
+    "add_faults",
+    "add_scenario",
+    "add_service",
+    "flag",
+    "out",
+    "scenario_of",
+    "thresholds_of",
+]
+
+log = logging.getLogger("fdi")
+
+SCENARIO_HELP = "a scenario file, or the name of a shipped one (`fdi scenarios` lists them)"
+
+
+def out(text: str = "") -> None:
+    """Print a result on stdout (progress and logs go to stderr)."""
+    sys.stdout.write(text + "\n")
+
+
+@contextlib.contextmanager
+def flag(name: str | None) -> Iterator[None]:
+    """Errors raised inside name the flag that set the value: ``--fault-on: faults.robot: ...``."""
+    try:
+        yield
+    except FdiError as e:
+        if name is None:
+            raise
+        raise e.prefixed(name) from None
+
+
+def add_scenario(p: argparse.ArgumentParser, seed: bool = True, faults: bool = True) -> None:
+    """The scenario argument, ``--seed`` and the fault overrides."""
+    p.add_argument("scenario", help=SCENARIO_HELP)
+    if seed:
+        p.add_argument("--seed", type=int, help="override the scenario's seed")
+    if faults:
+        add_faults(p)
+
+
+def add_faults(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--fault-on", metavar="ROBOT", help="move the scenario's faults to ROBOT")
+    g.add_argument("--no-faults", action="store_true", help="remove every fault")
+
+
+def add_detector(p: argparse.ArgumentParser, detector: bool = True) -> None:
+    if detector:
+        p.add_argument("--detector", choices=DETECTORS, help="override [diagnoser] detector")
+    p.add_argument("--decision", choices=DECISIONS, help="override [diagnoser] decision (local or table)")
+
+
+def add_clock(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=CLOCKS, help="override [deploy] clock")
+    p.add_argument("--speed", type=float, help="realtime speed factor (override [deploy] speed)")
+
+
+def add_service(p: argparse.ArgumentParser) -> None:
+    """A service ``fdi up`` starts: its scenario (with the run's overrides), router and fleet."""
+    add_scenario(p)
+    p.add_argument("--router", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--fleet", required=True, help="fleet name of the key expressions")
+
+
+def scenario_of(args: argparse.Namespace) -> Scenario:
+    """The scenario the arguments ask for: the file or shipped name, with ``--seed``, faults, detector, decision."""
+    from fdi.base.loader import load
+
+    s = load(args.scenario)
+    if getattr(args, "seed", None) is not None:
+        s = s.with_seed(args.seed)
+    if getattr(args, "no_faults", False):
+        s = s.without_faults()
+    elif getattr(args, "fault_on", None):
+        with flag("--fault-on"):
+            s = s.with_faults_on(args.fault_on)
+    if getattr(args, "detector", None):
+        with flag("--detector"):
+            s = s.with_detector(args.detector)
+    if getattr(args, "decision", None):
+        with flag("--decision"):
+            s = s.with_decision(args.decision)
+    return s
+
+
+def pace_of(args: argparse.Namespace, scenario: Scenario) -> tuple[Clock, float]:
+    """``--clock`` and ``--speed`` (or ``[deploy]``'s), checked for the scenario."""
+    with flag("--clock/--speed" if args.clock or args.speed is not None else None):
+        return scenario.pace(args.clock, args.speed)
+
+
+def thresholds_of(scenario: Scenario, path: str | None) -> Thresholds:
+    """``--thresholds FILE``, or thresholds calibrated now (and said so: `fdi calibrate` saves them)."""
+    from fdi.diagnoser import thresholds as th
+    from fdi.diagnoser.calibration import calibrate_scenario
+
+    if path:
+        return th.load(path, scenario.ids)
+    announce_calibration(scenario)
+    return calibrate_scenario(scenario)
+
+
+def announce_calibration(scenario: Scenario) -> None:
+    from fdi.diagnoser.calibration import calibration_seeds
+
+    seeds = calibration_seeds(scenario)
+    log.warning(
+        "no --thresholds given: calibrating on %d fault-free runs of %s (seeds %d-%d); "
+        "`fdi calibrate` saves them for reuse",
+        len(seeds),
+        scenario.name,
+        seeds[0],
+        seeds[-1],
+    )
+
+
+def optional_path(text: str | None) -> Path | None:
+    return Path(text) if text else None
