@@ -34,14 +34,7 @@ def up_detached(scenario: Scenario, options: UpOptions) -> tuple[Path, int]:
         If the supervisor exits, fails or is not running within :data:`START_TIMEOUT`.
     """
     run_dir = options.run_dir or new_run_dir(options.runs_dir, scenario.name)
-    argv = [sys.executable, "-m", "fdi.cli", "up", *options.scenario_args()]
-    argv += ["--clock", options.clock, "--speed", f"{options.speed:g}"]
-    argv += ["--run-dir", str(run_dir), "--runs-dir", str(options.runs_dir)]
-    if options.thresholds:
-        argv += ["--thresholds", str(options.thresholds)]
-    if not options.plots:
-        argv += ["--no-plots"]
-    argv += ["--secure" if options.secure else "--no-secure", *options.background_args()]
+    argv = [sys.executable, "-m", "fdi.cli", *options.background_args(run_dir)]
     child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
     log = run_dir / "logs" / "deploy.log"
     deadline = time.monotonic() + START_TIMEOUT

@@ -84,9 +84,17 @@ class UpOptions:
             args += ["--fault-on", self.fault_on]
         return args
 
-    def background_args(self) -> list[str]:
-        """What a background supervisor (``fdi up -d``) is also told: the Foxglove bridge and Zenoh's config."""
-        args = ["--foxglove", str(self.foxglove)] if self.foxglove is not None else []
+    def background_args(self, run_dir: Path) -> list[str]:
+        """The ``fdi up`` arguments a background supervisor (``fdi up -d``) runs these options with, in ``run_dir``."""
+        args = ["up", *self.scenario_args(), "--clock", self.clock, "--speed", f"{self.speed:g}"]
+        args += ["--run-dir", str(run_dir), "--runs-dir", str(self.runs_dir)]
+        if self.thresholds is not None:
+            args += ["--thresholds", str(self.thresholds)]
+        if not self.plots:
+            args.append("--no-plots")
+        args.append("--secure" if self.secure else "--no-secure")
+        if self.foxglove is not None:
+            args += ["--foxglove", str(self.foxglove)]
         if self.zenoh_config is not None:
             args += ["--zenoh-config", str(self.zenoh_config.resolve())]
         return args

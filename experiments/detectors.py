@@ -62,8 +62,14 @@ def compare(
     clean_runs: int = 1200,
     faulty_runs: int = 200,
     on_step: Any = None,
+    offsets: tuple[float, ...] = OFFSETS,
 ) -> dict[str, Any]:
-    """Run the comparison; return ``{"detectors": {name: {...}}, "roc": {...}, "offsets": [...], ...}``."""
+    """Run the comparison; return ``{"detectors": {name: {...}}, "roc": {...}, "offsets": [...], ...}``.
+
+    ``offsets`` are the sizes of the detection-probability curve; the ROC curves are
+    traced at :data:`ROC_OFFSET`, which is always among them.
+    """
+    offsets = tuple(sorted({*offsets, ROC_OFFSET}))
     if clean_runs < 1 or faulty_runs < 1:
         raise UserError(f"runs, faulty_runs: expected counts >= 1, got {clean_runs} and {faulty_runs}")
     if not scenario.faults:
@@ -73,7 +79,7 @@ def compare(
         raise ScenarioError(f"fdi compare: the scenario's fault must be a sensor offset, not {fault.kind}")
     variants = _variants(scenario.diagnoser)
     settings = [v[2] for v in variants]
-    steps = 2 + len(OFFSETS)
+    steps = 2 + len(offsets)
     done = 0
 
     def step(what: str) -> None:
@@ -88,7 +94,7 @@ def compare(
     faulty = run_variants(scenario, thresholds, faulty_runs, settings, first_seed=30_000, scalar=scalar)
     step(f"{faulty_runs} runs with {fault.kind} {fault.magnitude:g} on {fault.robot}.{fault.target}")
     by_offset: dict[float, list[BatchResult]] = {}
-    for offset in OFFSETS:
+    for offset in offsets:
         sized = replace(scenario, faults=(Fault(fault.robot, "offset", fault.target, offset, fault.start),))
         by_offset[offset] = run_variants(sized, thresholds, faulty_runs, settings, first_seed=40_000, scalar=scalar)
         step(f"offset {offset:g} m: {faulty_runs} runs")
@@ -99,7 +105,7 @@ def compare(
         "faulty_runs": faulty_runs,
         "robot_hours": round(clean[0].robot_hours, 3),
         "in_time_s": IN_TIME_S,
-        "offsets": list(OFFSETS),
+        "offsets": list(offsets),
         "detectors": {},
         "roc": {},
     }
@@ -111,8 +117,8 @@ def compare(
                 {"value": roc_value, "false_alarms_per_robot_hour": round(fa, 4), "detected_in_time": p_roc}
             )
             continue
-        curve = [_in_time(by_offset[o][i], fault.robot) for o in OFFSETS]
-        mdo = next((o for o, p in zip(OFFSETS, curve, strict=True) if p >= 0.95), None)
+        curve = [_in_time(by_offset[o][i], fault.robot) for o in offsets]
+        mdo = next((o for o, p in zip(offsets, curve, strict=True) if p >= 0.95), None)
         d = faulty[i].as_dict()
         out["detectors"][det] = {
             "false_alarms": clean[i].false_alarms,

@@ -65,6 +65,17 @@ class ReportSpec:
         return {"thorough": 1200, "quick": 200, "tiny": 16}[self.size]
 
     @property
+    def compare_offsets(self) -> tuple[float, ...]:
+        """The offsets (m) of the comparison's detection curve: two at the tests' size."""
+        from fdi.experiments.detectors import OFFSETS
+
+        return (0.1, 0.5) if self.size == "tiny" else OFFSETS
+
+    @property
+    def mc_faulty_runs(self) -> int:
+        return {"thorough": 300, "quick": 100, "tiny": 8}[self.size]
+
+    @property
     def compare_runs(self) -> tuple[int, int]:
         return {"thorough": (1200, 200), "quick": (200, 50), "tiny": (16, 8)}[self.size]
 
@@ -178,7 +189,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
     scalar = scalar_speed(scenario)
     clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs, scalar=scalar).as_dict()
-    faulty_runs = max(100, spec.mc_runs // 4)
+    faulty_runs = spec.mc_faulty_runs
     faulty = run_batch(scenario, thresholds, faulty_runs, scalar=scalar).as_dict() if scenario.faults else None
     (out / "mc.json").write_text(json.dumps({"fault_free": clean, "faulty": faulty}, indent=1) + "\n")
     mc_rows = [
@@ -219,7 +230,9 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     # 3. Detector comparison
     say("3/5 detector comparison")
     c_runs, f_runs = spec.compare_runs
-    comparison = compare(scenario, thresholds, c_runs, f_runs) if scenario.faults else None
+    comparison = (
+        compare(scenario, thresholds, c_runs, f_runs, offsets=spec.compare_offsets) if scenario.faults else None
+    )
     if comparison is not None:
         plot_comparison(comparison, out)
         fault_robot = comparison["fault"]["robot"]

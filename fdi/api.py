@@ -48,7 +48,13 @@ Progress = Callable[[int, int, str], None]
 
 
 def scenarios() -> dict[str, str]:
-    """The scenarios that ship with fdi: name -> what it is for (each name is a valid :func:`load` argument)."""
+    """The scenarios that ship with fdi.
+
+    Returns
+    -------
+    dict
+        Name -> one line on what it is for; each name is a valid :func:`load` argument.
+    """
     from fdi.base.loader import load as load_file
     from fdi.base.loader import shipped
 
@@ -56,9 +62,27 @@ def scenarios() -> dict[str, str]:
 
 
 def load(name_or_path: str | Path) -> Scenario:
-    """A scenario from a file, or a shipped one by name (``"paper"``); checked, every error naming its key.
+    """Read and check a scenario.
 
-    Change keys with :meth:`Scenario.replace`: ``load("paper").replace({"faults[0].robot": "s1"})``.
+    Parameters
+    ----------
+    name_or_path : a scenario file, or the name of a shipped one (:func:`scenarios`); a
+        file of that name in the current folder wins.
+
+    Returns
+    -------
+    Scenario
+        Frozen; change keys with :meth:`~fdi.base.scenario.Scenario.replace`.
+
+    Raises
+    ------
+    ScenarioError
+        The file cannot be read, or a key or value is wrong: the message names the file and key.
+
+    Examples
+    --------
+    >>> fdi.load("paper").replace({"faults[0].robot": "s1"}).faults[0].robot
+    's1'
     """
     from fdi.base.loader import load as load_file
 
@@ -66,9 +90,19 @@ def load(name_or_path: str | Path) -> Scenario:
 
 
 def generate(topology: str, robots: int, base: str | Path = "paper", name: str | None = None) -> tuple[str, Scenario]:
-    """A fleet of ``robots`` on a ``chain``, ``star``, ``tree`` or ``ring``, with the settings of ``base``.
+    """A generated fleet with the settings of ``base`` (as ``fdi generate``).
 
-    Returns the scenario file's text and the scenario it loads to.
+    Parameters
+    ----------
+    topology : ``chain``, ``star``, ``tree`` or ``ring``.
+    robots : how many, the leader ``m`` included (the others are ``r1`` ... ``r<N-1>``).
+    base : the scenario (file or shipped name) whose noise, tuning, faults and settings it takes.
+    name : the new scenario's name (default ``<topology><robots>``).
+
+    Returns
+    -------
+    (str, Scenario)
+        The scenario file's text, and the scenario it loads to.
     """
     from fdi.base.fleets import fleet_toml
     from fdi.base.loader import loads
@@ -82,7 +116,18 @@ def generate(topology: str, robots: int, base: str | Path = "paper", name: str |
 
 
 def calibrate(scenario: Scenario, runs: int | None = None) -> Thresholds:
-    """Each residual's band from fault-free runs of ``scenario`` (``[diagnoser] calibration_runs`` by default)."""
+    """Each residual channel's band from fault-free runs of ``scenario``.
+
+    Parameters
+    ----------
+    scenario : the scenario; its faults are left out, its links kept (they change the nominal residuals).
+    runs : how many fault-free runs (default ``[diagnoser] calibration_runs``, seeds ``calibration_seed + i``).
+
+    Returns
+    -------
+    Thresholds
+        Mean and standard deviation per robot and channel; ``.save(path)`` writes ``fdi calibrate``'s file.
+    """
     from fdi.diagnoser.calibration import calibrate_scenario
 
     return calibrate_scenario(scenario, runs=runs)
@@ -100,9 +145,24 @@ def thresholds_for(scenario: Scenario, thresholds: Thresholds | str | Path | Non
 
 
 def simulate(scenario: Scenario, seed: int | None = None, thresholds: Thresholds | str | Path | None = None) -> Run:
-    """One run of ``scenario`` in this process (every robot's core in lockstep), with the bands to judge it by.
+    """Simulate one run of ``scenario`` in this process (every robot's core in lockstep, as ``fdi sim``).
 
-    Without ``thresholds`` they are calibrated first, in the same pass where it pays.
+    Parameters
+    ----------
+    scenario : what to run.
+    seed : override the scenario's seed.
+    thresholds : the bands to judge the run by: loaded, a file, or None to calibrate first.
+
+    Returns
+    -------
+    Run
+        The trace with numpy arrays per robot (:meth:`Run.robot`), the thresholds and the faults.
+
+    Examples
+    --------
+    >>> run = fdi.simulate(fdi.load("paper"), seed=1)
+    >>> run.robot("s1").reference.shape
+    (3000, 4)
     """
     from fdi.agents.sim import simulate as run_sim
     from fdi.diagnoser.calibration import calibrate_and_simulate
@@ -118,7 +178,18 @@ def simulate(scenario: Scenario, seed: int | None = None, thresholds: Thresholds
 
 
 def read_recording(path: str | Path) -> Recording:
-    """A recording of ``fdi up`` read back: its scenario, seed, faults, trace, events and summary."""
+    """Read a recording of ``fdi up`` back.
+
+    Returns
+    -------
+    Recording
+        Its scenario, seed, faults (run-time ones too), trace, events and summary.
+
+    Raises
+    ------
+    RecordingError
+        Not an MCAP file, or no run header in it.
+    """
     from fdi.recorder.reader import read_recording as read
 
     return read(path)
@@ -137,8 +208,16 @@ def diagnose(
 ) -> Diagnosis:
     """Diagnose a run (or a recording) against its ground truth, as the diagnoser process does.
 
-    ``thresholds`` defaults to the run's own (a recording's are calibrated now);
-    ``detector`` and ``decision`` override the scenario's ``[diagnoser]`` settings.
+    Parameters
+    ----------
+    run : a :class:`Run` (from :func:`simulate`) or a :class:`Recording` (from :func:`read_recording`).
+    thresholds : default the run's own; a recording's are calibrated on its scenario.
+    detector, decision : override the scenario's ``[diagnoser]`` settings (``fdi diagnose --detector``).
+
+    Returns
+    -------
+    Diagnosis
+        ``.isolated``, ``.events``, ``.detection_delay_s``, ``.false_alarms``; ``.to_dict()`` is ``fdi sim --json``.
     """
     from fdi.diagnoser.pipeline import diagnose as diagnose_stream
 
@@ -161,9 +240,19 @@ def mc(
     thresholds: Thresholds | str | Path | None = None,
     on_progress: Progress | None = None,
 ) -> Result:
-    """``runs`` runs at once (numpy over the runs), judged by the scenario's detector: false alarms, isolation.
+    """Many runs at once (numpy over the runs), judged by the scenario's detector (``fdi mc``).
 
-    Thresholds default to a calibration on batch runs (the scalar calibration's seeds).
+    Parameters
+    ----------
+    scenario : what the batch models: sensor offsets and actuator faults, no link impairments.
+    runs : how many; their seeds are ``first_seed``, ``first_seed + 1``, ...
+    thresholds : default a calibration on batch runs (the scalar calibration's seeds).
+    on_progress : ``(done, total, what)`` after each chunk of runs.
+
+    Returns
+    -------
+    Result
+        ``fdi mc --json``'s object: false alarms per robot-hour, isolation, detection delays, speed.
     """
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.mc import calibrate_batch, check_supported, mc_summary, run_batch

@@ -23,7 +23,7 @@ from fdi.diagnoser.thresholds import Thresholds
 if TYPE_CHECKING:
     from fdi.results import RobotRun
 
-__all__ = ["draw_residual", "plot_all", "plot_run"]
+__all__ = ["check_channel", "draw_residual", "plot_all", "plot_run"]
 
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink")
 
@@ -169,18 +169,23 @@ _CHANNELS = {
 }
 
 
+def check_channel(channel: str) -> None:
+    """Raise :class:`ValueError`, naming the channels, unless ``channel`` is one :func:`draw_residual` draws."""
+    if channel not in _CHANNELS:
+        raise ValueError(f"channel: expected one of {', '.join(_CHANNELS)}, got {channel!r}")
+
+
 def draw_residual(
     ax: Axes, run: RobotRun, channel: str, band: tuple[float, float] | None, faults: tuple[Fault, ...] = ()
 ) -> Axes:
     """One robot's residual ``channel`` against time on ``ax``, its band shaded, the faults' onsets dashed."""
-    if channel not in _CHANNELS:
-        raise ValueError(f"channel: expected one of {', '.join(_CHANNELS)}, got {channel!r}")
+    check_channel(channel)
     family, column, label = _CHANNELS[channel]
     values = getattr(run, family)[:, column]
     (line,) = ax.plot(run.t, values, lw=0.8, label=run.robot)
     if band is not None:
         ax.axhspan(band[0], band[1], color=line.get_color(), alpha=0.12, zorder=0)
-    _mark_faults(ax, faults, run.robot)
+    _mark_faults(ax, tuple(f for f in faults if len(run.t) and f.start <= run.t[-1]), run.robot)
     ax.set(xlabel="t (s)", ylabel=label)
     ax.legend(fontsize=8)
     return ax

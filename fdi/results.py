@@ -89,8 +89,9 @@ class Run:
 
         ``channel`` is ``ref_x``, ``ref_y``, ``ref_theta``, ``ref_v``, ``innov_x`` or ``innov_y``.
         """
-        from fdi.plots import draw_residual
+        from fdi.plots import check_channel, draw_residual
 
+        check_channel(channel)
         for r in (robot,) if robot is not None else self.robots:
             draw_residual(ax, self.robot(r), channel, self.band(r, channel), self.faults)
         return ax

@@ -17,6 +17,18 @@ from fdi.diagnoser.thresholds import Thresholds
 from .helpers import PAPER
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """With ``-n 2 --dist loadgroup`` (``make test``) the fleets run one at a time, on one worker.
+
+    Every multiprocess test joins one xdist group, so no two deployments ever share the
+    machine's two cores; the in-process tests run beside them on the other worker (one
+    busy core is what the realtime runs are measured to tolerate, docs/timing.md).
+    """
+    for item in items:
+        if item.get_closest_marker("multiprocess") is not None:
+            item.add_marker(pytest.mark.xdist_group("fleets"))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def no_process_left_behind(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """After the whole suite, every service of every deployment a test ran is gone."""

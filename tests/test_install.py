@@ -80,6 +80,10 @@ def test_the_wheel_runs_the_paper_and_a_generated_fleet_from_an_empty_folder(ins
     where = subprocess.run([str(installed / "python"), "-c", "import fdi; print(fdi.__file__)"], cwd=tmp_path,
                            capture_output=True, text=True, check=True).stdout  # fmt: skip
     assert str(installed.parent) in where and str(ROOT) not in where  # the wheel's fdi, not the checkout's
+    api = "import fdi; r = fdi.simulate(fdi.load('paper'), seed=1); print(fdi.diagnose(r).isolated)"
+    printed = subprocess.run([str(installed / "python"), "-c", api], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=120, check=True).stdout  # fmt: skip
+    assert printed.strip() == "['m']"
     listed = _fdi(installed, tmp_path, "scenarios").stdout
     assert "paper" in listed and "star" in listed and "3 robots" in listed
     sim = _fdi(installed, tmp_path, "sim", "paper").stdout
@@ -89,7 +93,12 @@ def test_the_wheel_runs_the_paper_and_a_generated_fleet_from_an_empty_folder(ins
     summary = json.loads(out)
     assert summary["complete"] and summary["isolated"] == ["m"] and len(summary["robots"]) == 5
     assert Path(tmp_path, summary["run_dir"]).resolve().is_relative_to(tmp_path.resolve())  # under the folder
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs", "s5.toml"]
+    # An experiment and the benchmark run installed too, and write where they are asked to.
+    mc = json.loads(_fdi(installed, tmp_path, "mc", "paper", "--runs", "8", "--json").stdout)
+    assert mc["runs"] == 8 and mc["scenario"] == "paper"
+    _fdi(installed, tmp_path, "bench", "--quick", "--only", "step_us", "-o", "bench.json")
+    assert json.loads((tmp_path / "bench.json").read_text())["step_us"]["baseline"] > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bench.json", "runs", "s5.toml"]
 
 
 USER_SCRIPT = '''

@@ -461,8 +461,11 @@ def test_the_paper_fleet_split_over_three_network_namespaces(
 
 def test_a_background_supervisor_is_passed_the_zenoh_config_and_the_bridge(tmp_path: Path) -> None:
     config = tmp_path / "z.json5"
-    args = UpOptions(PAPER, foxglove=8765, zenoh_config=config).background_args()
-    assert args == ["--foxglove", "8765", "--zenoh-config", str(config.resolve())]
-    assert UpOptions(PAPER).background_args() == []
-    relative = UpOptions(PAPER, zenoh_config=Path("z.json5")).background_args()
-    assert relative == ["--zenoh-config", str(Path.cwd() / "z.json5")]  # the child may start elsewhere
+    run_dir = tmp_path / "run"
+    args = UpOptions(PAPER, foxglove=8765, zenoh_config=config).background_args(run_dir)
+    assert args[-4:] == ["--foxglove", "8765", "--zenoh-config", str(config.resolve())]
+    plain = UpOptions(PAPER, plots=False, secure=False, speed=2.0).background_args(run_dir)
+    assert plain == ["up", str(PAPER.resolve()), "--clock", "realtime", "--speed", "2", "--run-dir", str(run_dir),
+                     "--runs-dir", "runs", "--no-plots", "--no-secure"]  # fmt: skip
+    relative = UpOptions(PAPER, zenoh_config=Path("z.json5")).background_args(run_dir)
+    assert relative[-2:] == ["--zenoh-config", str(Path.cwd() / "z.json5")]  # the child may start elsewhere

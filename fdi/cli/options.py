@@ -90,11 +90,12 @@ def add_service(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fleet", required=True, help="fleet name of the key expressions")
 
 
-def scenario_of(args: argparse.Namespace) -> Scenario:
-    """The scenario the arguments ask for: the file or shipped name, with ``--seed``, faults, detector, decision."""
+def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario:
+    """The scenario the arguments ask for: the file or shipped name (``source``, else the ``scenario`` argument),
+    with ``--seed``, faults, detector and decision."""
     from fdi.base.loader import load
 
-    s = load(args.scenario)
+    s = load(source or args.scenario)
     if getattr(args, "seed", None) is not None:
         s = s.with_seed(args.seed)
     if getattr(args, "no_faults", False):

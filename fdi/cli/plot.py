@@ -31,8 +31,7 @@ def main(args: argparse.Namespace) -> int:
             announce_calibration(rec.scenario)
         run = recorded_run(rec, args.thresholds)
     else:
-        args.scenario = args.source
-        scenario = scenario_of(args)
+        scenario = scenario_of(args, args.source)
         if not args.thresholds:
             announce_calibration(scenario)
         run = simulate(scenario, thresholds=args.thresholds)
