@@ -32,6 +32,14 @@ own future.
 ``lockstep``
     step ``k`` runs once every in-neighbour's message of step ``k - 1`` has
     arrived; impairments are applied in whole steps exactly as in ``fdi sim``.
+
+**Batches, and when they go early.** Quiet steps travel to the diagnoser and the
+recorder in batches of ``[deploy] batch``. A step whose measurement is far off
+its prediction (:func:`~fdi.protocol.messages.urgent_step`) goes at once, with the batch so far,
+and so do the steps a :class:`~fdi.protocol.messages.Flush` asks for: the
+diagnoser, which judges every robot's step ``k`` together, asks the whole fleet
+for its steps up to ``k`` as soon as one robot's step ``k`` is urgent. An isolation
+then leaves the diagnoser milliseconds after its step, not a batch later.
 """
 
 from __future__ import annotations
@@ -58,7 +66,7 @@ from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, decode, encode
 from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
-from fdi.protocol.messages import Command, Pose, Progress, Report, Start, Step, Steps, robot_report
+from fdi.protocol.messages import Command, Flush, Pose, Progress, Report, Start, Step, Steps, robot_report, urgent_step
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
 from fdi.protocol.transport import client_config, open_session
@@ -147,6 +155,10 @@ class Agent:
         self.residuals = 0
         self._batch: list[Step] = []
         self._batch_size = scenario.deploy.batch
+        #: Guards ``_batch``, ``_flush_upto`` and the counts a flush changes (the main thread and a Flush's).
+        self._batch_lock = threading.Lock()
+        #: The newest step a :class:`Flush` asked for; steps up to it go at once.
+        self._flush_upto = -1
         self.ticks = TickStats(scenario.te / speed)
         self.edges: dict[str, _Edge] = {}
         self._sensed = params.coupling == "sensed"
@@ -165,6 +177,7 @@ class Agent:
             self._subs.append(session.declare_subscriber(keys.pose(fleet, nb), self._on_neighbour))
         self._subs.append(session.declare_subscriber(keys.command(fleet, robot), self._on_command))
         self._subs.append(session.declare_subscriber(keys.start(fleet), self._on_start))
+        self._subs.append(session.declare_subscriber(keys.flush(fleet), self._on_flush))
         # Declared last: once deploy sees this token, every subscription above exists.
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, robot))
 
@@ -207,6 +220,16 @@ class Agent:
         if msg.action == "stop":
             self.stop.set()
 
+    def _on_flush(self, sample: zenoh.Sample) -> None:
+        """The diagnoser wants every robot's steps up to ``k`` now: send what this robot has of them."""
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds)
+        if env is None or not isinstance(msg := env.msg, Flush):
+            return
+        with self._batch_lock:
+            self._flush_upto = max(self._flush_upto, msg.k)
+            if self._batch:  # a step still to come goes as soon as it is computed (_publish)
+                self._send_batch()
+
     def _on_start(self, sample: zenoh.Sample) -> None:
         env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds)
         if env is None or not isinstance(msg := env.msg, Start) or self.started.is_set():
@@ -240,14 +263,20 @@ class Agent:
         if self._pose_pub is not None:
             self._pose_pub.put(encode(step.pose(), step.k, time.time()))
             self.sent["pose"] += 1
-        self._batch.append(step)
-        if len(self._batch) >= self._batch_size:
-            self._flush()
+        urgent = urgent_step(step)
+        with self._batch_lock:
+            self._batch.append(step)
+            if len(self._batch) >= self._batch_size or urgent or step.k <= self._flush_upto:
+                self._send_batch()
 
     def _flush(self) -> None:
         """Send the steps not sent yet as one batch."""
-        if not self._batch:
-            return
+        with self._batch_lock:
+            if self._batch:
+                self._send_batch()
+
+    def _send_batch(self) -> None:
+        """The steps not sent yet, as one batch (``_batch_lock`` held)."""
         batch = Steps(self.robot, tuple(self._batch))
         self._steps_pub.put(encode(batch, batch.steps[0].k, time.time()))
         self.sent["steps"] += 1

@@ -12,6 +12,9 @@ object: {name: {"figure", "baseline", "ratio", "unit", "command", "baseline_is",
 - latency_p50_ms, latency_p99_ms: robot -> diagnoser through the project (a paper
   run) against a raw zenoh-python publisher/subscriber pair through a router, same
   payload size;
+- isolation_latency_p50_ms, isolation_latency_p99_ms: from a faulty step's due time to
+  its ``isolated`` event leaving the diagnoser (the paper's chain, its robots faulty in
+  turn), against the transport's own robot -> diagnoser latency in the same runs;
 - scale_star, scale_chain: the largest star / chain that runs in real time at
   100 Hz with no event, no lost message and a diagnoser that kept up, found by
   stepping N; baseline: the 50 robots asked for. ``detail`` holds CPU and RSS per
@@ -38,7 +41,7 @@ from typing import Any
 
 from fdi.bench.common import say
 from fdi.bench.core import bench_diagnoser_recorder, bench_sim, bench_step
-from fdi.bench.fleet import bench_latency, bench_scale
+from fdi.bench.fleet import bench_isolation, bench_latency, bench_scale
 from fdi.errors import UserError
 
 __all__ = ["BENCHES", "RESULTS", "measure", "run", "table"]
@@ -52,6 +55,7 @@ BENCHES = {
     "diagnoser_msgs_per_s": bench_diagnoser_recorder,
     "recorder_msgs_per_s": bench_diagnoser_recorder,
     "latency": bench_latency,
+    "isolation_latency": bench_isolation,
     "scale_star": bench_scale,
     "scale_chain": bench_scale,
 }

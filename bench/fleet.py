@@ -17,7 +17,7 @@ import numpy as np
 from fdi.bench import skeleton
 from fdi.bench.common import PY, TICK, figure, paper, say
 
-__all__ = ["bare_loops", "bench_latency", "bench_scale", "up_once"]
+__all__ = ["bare_loops", "bench_isolation", "bench_latency", "bench_scale", "isolation_latencies_ms", "up_once"]
 
 
 # --------------------------------------------------------------------------- latency
@@ -47,16 +47,21 @@ def _raw_latency(n: int, size: int) -> dict[str, float]:
 
 
 def up_once(
-    scenario: Path, thresholds: Path, runs: Path, sample_s: float | None, extra: tuple[str, ...] = ()
+    scenario: Path,
+    thresholds: Path,
+    runs: Path,
+    sample_s: float | None,
+    extra: tuple[str, ...] = (),
+    faults: bool = False,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """One ``fdi up --no-faults`` run; the summary and, if asked, CPU and RSS per service sampled mid-run."""
+    """One ``fdi up`` run (``--no-faults`` unless ``faults``); the summary and, if asked, CPU and RSS per service."""
     cmd = [
         PY,
         "-m",
         "fdi.cli",
         "up",
         str(scenario),
-        "--no-faults",
+        *([] if faults else ["--no-faults"]),
         "--thresholds",
         str(thresholds),
         "--runs-dir",
@@ -268,6 +273,53 @@ def bench_latency(quick: bool) -> dict[str, Any]:
             "ms",
             "fdi bench --only latency",
             "raw zenoh-python pub/sub through a router, same payload size",
+        ),
+    }
+
+
+def isolation_latencies_ms(summary: dict[str, Any]) -> list[float]:
+    """Per ``isolated`` event of a run: ms from its step's due time (``t0 + t / speed``) to leaving the diagnoser."""
+    t0, speed = float(summary["t0"]), float(summary["speed"])
+    return [1e3 * (e["wall"] - (t0 + e["t"] / speed)) for e in summary["events"] if e["kind"] == "isolated"]
+
+
+def bench_isolation(quick: bool) -> dict[str, Any]:
+    """The time from a faulty step's due time to its ``isolated`` event on the bus, against the transport's latency.
+
+    The paper's chain, one robot per process, at speed 1, its robots given a 0.5 m x
+    offset one after the other (each isolated at its own step, by its innovation).
+    """
+    from fdi.base.loader import load
+    from fdi.diagnoser.calibration import calibrate_scenario
+
+    runs = 2 if quick else 6
+    faults = [{"robot": r, "kind": "offset", "target": "x", "magnitude": 0.5, "start": t}
+              for r, t in (("m", 6.0), ("s1", 8.0), ("s2", 10.0))]  # fmt: skip
+    chain = load("paper").replace(duration=12.0, faults=faults)
+    samples: list[float] = []
+    transport: list[float] = []
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        scenario = tmp / "isolation.toml"
+        scenario.write_text(chain.to_toml())
+        thresholds = tmp / "isolation.thresholds.json"
+        calibrate_scenario(chain, fork=True).save(thresholds)
+        for i in range(runs):
+            say(f"the paper's chain, its 3 robots faulty in turn, run {i + 1} of {runs}: isolation latency")
+            summary, _ = up_once(scenario, thresholds, tmp / f"runs-{i}", None, faults=True)
+            samples += isolation_latencies_ms(summary)
+            edges = [v for k, v in summary["latency_ms"].items() if k.endswith("->diagnoser") and v.get("n")]
+            transport += [float(v["transport_p50_ms"]) for v in edges]
+    p50, p99 = float(np.percentile(samples, 50)), float(np.percentile(samples, 99))
+    base_p50 = float(np.median(transport))
+    command = "fdi bench --only isolation_latency"
+    baseline_is = "the transport's robot -> diagnoser p50 latency, the same runs"
+    return {
+        "isolation_latency_p50_ms": figure(
+            p50, base_p50, "ms", command, baseline_is, samples=len(samples), runs=runs, target_ms=20.0
+        ),
+        "isolation_latency_p99_ms": figure(
+            p99, base_p50, "ms", command, baseline_is, max_ms=max(samples), target_ms=50.0
         ),
     }
 

@@ -55,17 +55,24 @@ def _died(services: Services) -> list[str]:
 
 
 def final_summary(
-    run_dir: Path, summary: dict[str, Any], services: Services, recorder: dict[str, Any], deploy_rejects: dict[str, int]
+    run_dir: Path,
+    summary: dict[str, Any],
+    services: Services,
+    recorder: dict[str, Any],
+    deploy_rejects: dict[str, int],
+    t0: float,
 ) -> dict[str, Any]:
     """The diagnoser's ``summary`` with what only deploy knows; written to ``summary.json`` and returned.
 
-    Adds ``run_dir``, ``services`` (pid, exit code and restarts of each), ``recorded``
+    Adds ``run_dir``, ``t0`` (the wall clock of step 0: step ``k`` was due at
+    ``t0 + k te / speed``), ``services`` (pid, exit code and restarts of each), ``recorded``
     (the recorder's count per key), ``rejected_by`` (the recorder's and deploy's
     refusals beside the diagnoser's and the robots'), ``gaps``, and ``complete: false``
     with the reason for every service that died.
     """
     out = dict(summary)
     out["run_dir"] = str(run_dir)
+    out["t0"] = t0
     out["services"] = {
         r.service.name: {"pid": r.child.pid if r.child else None, "exit_code": r.exit_code, "restarts": r.restarts}
         for r in services

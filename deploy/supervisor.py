@@ -344,7 +344,7 @@ class Deployment:
             if t0 and self.failure is not None:
                 fallback_summary(self.run_dir, self.scenario, self.failure, self.services, events, alarms)
             return None
-        return final_summary(self.run_dir, summary, self.services, recorder, bus.rejects.counts())
+        return final_summary(self.run_dir, summary, self.services, recorder, bus.rejects.counts(), t0)
 
     def shutdown(self) -> None:
         """Stop every service in order (``fdi.deploy.services``), once; ``state.json`` says how it ended."""

@@ -215,6 +215,10 @@ class Diagnoser:
         self._drain(self._watermark(), new)
         return new
 
+    def judged(self) -> int:
+        """The step of the newest residual judged (-1 before the first): every robot's earlier steps are judged."""
+        return self._cursor[0]
+
     def fleet_time(self) -> float:
         """The simulation time of the newest residual from any robot."""
         return self._fleet_t

@@ -13,6 +13,13 @@ speed`` of simulation time) *continuously for* :data:`SILENCE_GRACE` seconds.
 When this process itself was descheduled, the backlog of every robot arrives
 within milliseconds, in any interleaving; the grace keeps such a burst from
 reading as a silent robot.
+
+**Decisions within milliseconds.** Residuals are judged in step order, so a step is
+judged once every robot's step has come, and quiet steps come in batches. When a
+robot sends a step early because it is urgent (``fdi.protocol.messages.urgent_step``),
+the diagnoser asks every robot for its steps up to that one (``Flush``), and its
+loop wakes on each batch until it has judged them: the verdict leaves a few
+milliseconds after the step, not a batch (``[deploy] batch`` steps) later.
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import DIAGNOSER, LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
-from fdi.protocol.messages import Event, Report, Residual, Start, Steps, Summary
+from fdi.protocol.messages import Event, Flush, Report, Residual, Start, Steps, Summary, urgent_step
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats
 from fdi.protocol.transport import client_config, open_session
@@ -97,6 +104,13 @@ class DiagnoserShell:
             keys.diagnosis(fleet), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self._seq = 0
+        #: The newest urgent step a robot sent, the newest step a Flush asked for, and the step of the newest
+        #: residual judged (guarded by ``cond``): until a step after the urgent one is judged, every batch
+        #: wakes the loop.
+        self._urgent = -1
+        self._flushed = -1
+        self._judged = -1
+        self._flush_pub = session.declare_publisher(keys.flush(fleet), congestion_control=zenoh.CongestionControl.DROP)
         self._subs = [
             session.declare_subscriber(keys.steps_all(fleet), self._on_steps),
             session.declare_subscriber(keys.report_all(fleet), self._on_report),
@@ -126,6 +140,7 @@ class DiagnoserShell:
                 self.rejects.reject(key, ProtocolError(f"steps from {first} again (newest {newest})"))
                 return
             link = self.links[r]
+            urgent = max((s.k for s in batch.steps if urgent_step(s)), default=-1)
             for step in batch.steps:
                 msg = step.residual()
                 self.received[r] += 1
@@ -141,7 +156,16 @@ class DiagnoserShell:
                 self._last_release[r] = release
                 heapq.heappush(self._pending, (release, self._order, msg))
                 self._order += 1
-            # No wake-up per message: the main loop drains in batches (BATCH_S).
+            # No wake-up per message: the main loop drains in batches (BATCH_S), but while an urgent step
+            # waits to be judged, every batch that may complete it wakes the loop.
+            self._urgent = max(self._urgent, urgent)
+            ask = urgent > self._flushed
+            if ask:
+                self._flushed = urgent
+            if self._urgent >= self._judged:  # until a later step is judged, so all of the urgent one is
+                self.cond.notify_all()
+        if ask:  # every robot: send your steps up to this one now (best effort: a batch comes anyway)
+            self._flush_pub.put(encode(Flush(urgent), urgent, time.time()))
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         """The fleet's step 0 on the wall clock (the first plausible one), to refuse steps from the future."""
@@ -224,6 +248,9 @@ class DiagnoserShell:
                     self.cond.wait(min(max(wait, 0.0), BATCH_S))
             for msg in ready:
                 self._publish(self.core.push(msg))
+            if ready:
+                with self.cond:
+                    self._judged = self.core.judged()
             self._check_silence()
             if time.monotonic() > deadline:
                 missing = [r for r in self.scenario.ids if r not in self.reports]

@@ -30,6 +30,7 @@ from fdi.protocol.messages import (
     Command,
     CommandAction,
     Event,
+    Flush,
     Message,
     Pose,
     Progress,
@@ -218,16 +219,17 @@ def _make_steps(robot: str, rows: tuple[tuple[object, ...], ...]) -> Steps:
 
 @dataclass(frozen=True, slots=True)
 class _Spec:
-    """How one message type travels: its class and its body fields in order."""
+    """How one message type travels: its class, how a decoded body makes one, and its body fields in order."""
 
     name: str
+    cls: type
     make: Callable[..., Message]
     fields: tuple[tuple[str, _Check], ...]
     names: frozenset[str]
 
 
-def _spec(name: str, make: Callable[..., Message], *fields: tuple[str, _Check]) -> _Spec:
-    return _Spec(name, make, fields, frozenset(f for f, _ in fields))
+def _spec(name: str, cls: type, *fields: tuple[str, _Check], make: Callable[..., Message] | None = None) -> _Spec:
+    return _Spec(name, cls, make or cls, fields, frozenset(f for f, _ in fields))
 
 
 _VEC2, _VEC4 = _vec(2), _vec(4)
@@ -246,7 +248,7 @@ _SPECS: Final[dict[str, _Spec]] = {
             ("x_hat", _VEC4),
             ("u", _VEC2),
         ),
-        _spec("steps", _make_steps, ("robot", _str), ("steps", _step_rows)),
+        _spec("steps", Steps, ("robot", _str), ("steps", _step_rows), make=_make_steps),
         _spec(
             "event",
             Event,
@@ -269,22 +271,15 @@ _SPECS: Final[dict[str, _Spec]] = {
         _spec("progress", Progress, ("service", _str), ("t", _float), ("k", _int), ("alarms", _int), ("late", _int)),
         _spec("start", Start, ("t0", _float), ("clock", _choice(get_args(Clock)))),
         _spec("report", Report, ("service", _str), ("data", _json_dict)),
+        _spec("flush", Flush, ("k", _int)),
     )
 }
 
 #: The message type names on the wire.
 TYPES: Final = tuple(_SPECS)
 
-_TYPE_OF: Final[dict[type, str]] = {
-    Pose: "pose",
-    Steps: "steps",
-    Event: "event",
-    Command: "command",
-    Summary: "summary",
-    Progress: "progress",
-    Start: "start",
-    Report: "report",
-}
+#: Each message class's type name (the one table, ``_SPECS``, read the other way).
+_TYPE_OF: Final[dict[type, str]] = {s.cls: s.name for s in _SPECS.values()}
 
 _TOP_KEYS: Final = frozenset({"v", "type", "seq", "ts", "body"})
 

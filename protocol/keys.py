@@ -9,6 +9,7 @@ Every key lives under ``fdi/<fleet>/``::
     fdi/<fleet>/summary             the diagnoser's final summary
     fdi/<fleet>/progress            heartbeats of the services
     fdi/<fleet>/start               the deployment's start signal
+    fdi/<fleet>/flush               the diagnoser's request: send your steps up to k now
     fdi/<fleet>/report/<service>    a service's report (counts, latencies)
     fdi/<fleet>/alive/<service>     liveliness tokens
     fdi/<fleet>/history/<name>      the recorder's queryable: a robot's last steps, or the diagnosis
@@ -37,6 +38,7 @@ __all__ = [
     "check_robot_name",
     "command",
     "diagnosis",
+    "flush",
     "history",
     "history_all",
     "liveliness",
@@ -56,7 +58,7 @@ PREFIX: Final = "fdi"
 #: Topics published by a robot under ``fdi/<fleet>/<robot>/``.
 ROBOT_TOPICS: Final = ("pose", "steps")
 #: Topics of the whole fleet under ``fdi/<fleet>/``.
-FLEET_TOPICS: Final = ("diagnosis", "summary", "progress", "start")
+FLEET_TOPICS: Final = ("diagnosis", "summary", "progress", "start", "flush")
 #: Every topic :func:`parse` can return.
 TOPICS: Final = (*ROBOT_TOPICS, *FLEET_TOPICS, "cmd", "alive", "report", "history")
 #: ``history/<name>`` for the diagnosis events (any other name is a robot).
@@ -141,6 +143,11 @@ def liveliness(fleet: str, service: str) -> str:
 def start(fleet: str) -> str:
     """``fdi/<fleet>/start``: the deployment's start signal."""
     return f"{PREFIX}/{_fleet(fleet)}/start"
+
+
+def flush(fleet: str) -> str:
+    """``fdi/<fleet>/flush``: the diagnoser asks every robot for its steps up to a step, now."""
+    return f"{PREFIX}/{_fleet(fleet)}/flush"
 
 
 def report(fleet: str, service: str) -> str:

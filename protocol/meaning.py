@@ -17,7 +17,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from fdi.protocol.messages import ROBOT_REPORT_FIELDS, Event, Message, Pose, Report, Start, Step, Steps, Summary
+from fdi.protocol.messages import ROBOT_REPORT_FIELDS, Event, Flush, Message, Pose, Report, Start, Step, Steps, Summary
 
 __all__ = ["AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "problem", "stale_send"]
 
@@ -179,4 +179,6 @@ def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...]
         return _summary(msg, robots)
     if isinstance(msg, Event):
         return _event(msg, robots)
+    if isinstance(msg, Flush) and not 0 <= msg.k < bounds.steps:
+        return f"a flush of step {msg.k}, outside the run (0 .. {bounds.steps - 1})"
     return None

@@ -13,6 +13,7 @@ of CPU whatever its size, so a 50-robot fleet could not afford three per step).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Final, Literal, get_args
@@ -276,5 +277,26 @@ def robot_report(
     return Report(name, data | extra)
 
 
+#: A step whose NIS is beyond this is urgent (chi-square with 2 degrees of freedom, exceeded by chance
+#: once in 1,000 steps: a fault-free robot sends an early batch every 10 s or so).
+NIS_URGENT: Final = -2.0 * math.log(1e-3)
+
+
+def urgent_step(step: Step) -> bool:
+    """Whether a step must reach the diagnoser at once: its measurement is far off its prediction."""
+    return step.measured and step.nis > NIS_URGENT
+
+
+@dataclass(frozen=True, slots=True)
+class Flush:
+    """The diagnoser's request to every robot: send your steps up to step ``k`` now, not with the next batch.
+
+    A robot's residual has left its band at step ``k``; the diagnoser judges in step
+    order, so it needs every robot's step ``k`` to decide at once (``fdi.agents.process``).
+    """
+
+    k: int
+
+
 #: What travels on the wire (Truth, State and Residual travel inside a Pose or the Steps of a batch).
-Message = Pose | Steps | Event | Command | Summary | Progress | Start | Report
+Message = Pose | Steps | Event | Command | Summary | Progress | Start | Report | Flush

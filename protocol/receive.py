@@ -14,7 +14,7 @@ from fdi.errors import ProtocolError
 from fdi.protocol.codec import Envelope, RejectCounter, decode
 from fdi.protocol.keys import KeyInfo, parse
 from fdi.protocol.meaning import RunBounds, problem, stale_send
-from fdi.protocol.messages import Command, Event, Message, Pose, Progress, Report, Start, Steps, Summary
+from fdi.protocol.messages import Command, Event, Flush, Message, Pose, Progress, Report, Start, Steps, Summary
 
 __all__ = ["TOPIC_TYPES", "check", "receive"]
 
@@ -28,6 +28,7 @@ TOPIC_TYPES: Final[dict[str, type]] = {
     "progress": Progress,
     "start": Start,
     "report": Report,
+    "flush": Flush,
 }
 
 

@@ -8,7 +8,7 @@ then allows:
 - everybody (authenticated) to subscribe to the fleet's keys and receive what
   they subscribed to, and to declare its own liveliness token;
 - a robot to publish its pose, its steps, its report and progress;
-- the diagnoser to publish the diagnosis, the summary, its report and progress;
+- the diagnoser to publish the diagnosis, the summary, flush requests, its report and progress;
 - the recorder to publish its report, and to answer ``history/*`` (what a
   restarted robot or diagnoser asks for);
 - a robot to ask ``history/<itself>``, the diagnoser ``history/diagnosis``;
@@ -101,6 +101,7 @@ def access_control(fleet: str, robots: tuple[str, ...]) -> dict[str, Any]:
     own: dict[str, list[str]] = {
         "diagnoser": [
             keys.diagnosis(fleet),
+            keys.flush(fleet),
             keys.summary(fleet),
             keys.progress(fleet),
             keys.report(fleet, "diagnoser"),

@@ -22,6 +22,7 @@ from fdi.protocol.messages import (
     CommandAction,
     Event,
     EventKind,
+    Flush,
     Message,
     Pose,
     Progress,
@@ -88,6 +89,7 @@ messages: st.SearchStrategy[Message] = st.one_of(
     st.builds(Command, names, st.sampled_from(get_args(CommandAction)), json_dicts),
     st.builds(Summary, names, json_dicts),
     st.builds(Progress, names, floats, ints, ints, ints),
+    st.builds(Flush, ints),
 )
 
 STEP = Step(
@@ -118,6 +120,7 @@ EXAMPLES: list[Message] = [
     Progress("diagnoser", 12.5, 1250, 2),
     Start(1712.25, "lockstep"),
     Report("m", {"sent": {"pose": 3000, "steps": 300}, "edges": {}, "crashed": False}),
+    Flush(1500),
 ]
 
 
@@ -155,7 +158,9 @@ def test_examples_round_trip_with_tuples_and_nan(msg: Message) -> None:
 
 
 def test_every_type_has_an_example() -> None:
-    assert sorted(TYPES) == sorted({"pose", "steps", "event", "command", "summary", "progress", "start", "report"})
+    assert sorted(TYPES) == sorted(
+        {"pose", "steps", "event", "command", "summary", "progress", "start", "report", "flush"}
+    )
     assert len({type(m) for m in EXAMPLES}) == len(TYPES)
 
 

@@ -22,7 +22,9 @@ import pytest
 
 from fdi.agents.sim import simulate
 from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
-from fdi.recorder.reader import read_recording
+from fdi.protocol.codec import decode
+from fdi.protocol.messages import Steps
+from fdi.recorder.reader import iter_messages, read_recording
 from fdi.recorder.scanner import has_footer
 
 from .helpers import (
@@ -70,15 +72,23 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
     # Measured per-edge latency is reported for every link that carries messages.
     assert {"m->s1", "s1->s2", "m->diagnoser", "s1->diagnoser", "s2->diagnoser"} <= set(out["latency_ms"])
     assert out["latency_ms"]["m->s1"]["n"] > 2900
-    # A pose every step from the robots that have followers, a batch of 10 steps for the diagnoser.
-    assert out["messages"] == {"m": {"pose": 3000, "steps": 300}, "s1": {"pose": 3000, "steps": 300},
-                               "s2": {"pose": 0, "steps": 300}}  # fmt: skip
+    # A pose every step from the robots that have followers; the steps in batches of 10 for the diagnoser, but
+    # the faulty robot sends its urgent steps at once, and every robot its steps up to them (the diagnoser's
+    # Flush): the verdict does not wait for a batch.
+    assert {r: sent["pose"] for r, sent in out["messages"].items()} == {"m": 3000, "s1": 3000, "s2": 0}
+    assert all(300 <= sent["steps"] <= 340 for sent in out["messages"].values()), out["messages"]
     # The recording holds every batch the robots sent, so every step (the poses repeat them).
     rec = read_recording(run_dir / "recording.mcap")
     assert rec.complete
     for robot, sent in out["messages"].items():
         assert rec.messages[f"fdi/{rec.fleet}/{robot}/steps"] == sent["steps"]
         assert f"fdi/{rec.fleet}/{robot}/pose" not in rec.messages
+    ends: dict[str, set[int]] = {r: set() for r in ("m", "s1", "s2")}
+    for m in iter_messages(run_dir / "recording.mcap"):
+        if m.key.endswith("/steps") and isinstance(batch := decode(m.payload).msg, Steps):
+            ends[batch.robot].add(batch.steps[-1].k)
+    due = round(iso["t"] / rec.scenario.te)
+    assert all(due in ends[r] for r in ends), f"no batch ends at the isolated step {due}"
     assert rec.trace.counts() == {r: {"truth": 3000, "state": 3000, "residual": 3000} for r in ("m", "s1", "s2")}
     assert rec.faults == tuple(f for f in rec.scenario.faults)
     assert [f.robot for f in rec.faults] == [faulty]
@@ -669,7 +679,7 @@ def test_secure_mode_lets_each_process_publish_only_its_own_keys(tmp_path: Path,
     summary = json.loads((run_dir / "summary.json").read_text())
     assert "forged" not in summary and summary["complete"]
     assert summary["isolated"] == ["m"] and summary["false_alarms"] == []
-    assert summary["messages"]["s2"]["steps"] == 300  # not stopped by the forged command
+    assert summary["diagnoser_received"]["s2"] == 3000  # every step of s2: not stopped by the forged command
     assert any(f["robot"] == "s1" and f["kind"] == "offset" for f in summary["faults"])  # fdi inject got through
     # The forgeries never reached anyone: nothing had to be refused by meaning.
     assert summary["rejected_by"] == {key: {} for key in ["diagnoser", "m", "s1", "s2", "recorder", "deploy"]}
