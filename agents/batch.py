@@ -28,7 +28,18 @@ from fdi.agents.robot import NOISE_BLOCK, robot_seed
 from fdi.base.scenario import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault, Scenario
 from fdi.errors import ScenarioError
 
-__all__ = ["BATCHED_FAULTS", "Array", "Batch", "check_supported", "supported"]
+__all__ = [
+    "BATCHED_FAULTS",
+    "Array",
+    "Batch",
+    "check_supported",
+    "control",
+    "ekf_correct",
+    "ekf_predict",
+    "plant",
+    "supported",
+    "wrap",
+]
 
 Array = np.ndarray
 
@@ -129,42 +140,16 @@ class Batch:
                 z[:, SENSOR_TARGETS[f.target]] += f.magnitude
         # EKF: predict with the last command (not at the very first step), then the position update.
         if k > 0:
-            th, v = r.xh[:, 2], r.xh[:, 3]
-            s, c = np.sin(th), np.cos(th)
-            # F P F^T + Q with F = I + E, E nonzero only at (0, 2), (0, 3), (1, 2), (1, 3): rows, then columns.
-            e02, e03, e12, e13 = -te * v * s, te * c, te * v * c, te * s
-            P = r.P.copy()
-            P[:, 0, :] += e02[:, None] * P[:, 2, :] + e03[:, None] * P[:, 3, :]
-            P[:, 1, :] += e12[:, None] * P[:, 2, :] + e13[:, None] * P[:, 3, :]
-            P[:, :, 0] += e02[:, None] * P[:, :, 2] + e03[:, None] * P[:, :, 3]
-            P[:, :, 1] += e12[:, None] * P[:, :, 2] + e13[:, None] * P[:, :, 3]
-            P += self._Q[r.p.index]
-            r.xh = _f(r.xh, r.u, te)
-            r.P = P
-        P = r.P
-        R = p.tuning.r
-        S00, S01, S10, S11 = P[:, 0, 0] + R, P[:, 0, 1], P[:, 1, 0], P[:, 1, 1] + R
-        det = S00 * S11 - S01 * S10
-        SI = np.empty((self.n, 2, 2))
-        SI[:, 0, 0], SI[:, 0, 1], SI[:, 1, 0], SI[:, 1, 1] = S11 / det, -S01 / det, -S10 / det, S00 / det
-        K = P[:, :, 0, None] * SI[:, None, 0, :] + P[:, :, 1, None] * SI[:, None, 1, :]  # P C^T S^-1, (N, 4, 2)
-        y = z - r.xh[:, :2]
-        r.xh = r.xh + K[:, :, 0] * y[:, 0, None] + K[:, :, 1] * y[:, 1, None]
-        # Joseph form with C = [I 0]: A = I - K C, A P = P - K P[:2], (A P) A^T = A P - (A P)[:, :2] K^T, + K R K^T.
-        AP = P - (K[:, :, 0, None] * P[:, None, 0, :] + K[:, :, 1, None] * P[:, None, 1, :])
-        APA = AP - (AP[:, :, 0, None] * K[:, None, :, 0] + AP[:, :, 1, None] * K[:, None, :, 1])
-        r.P = APA + R * (K[:, :, 0, None] * K[:, None, :, 0] + K[:, :, 1, None] * K[:, None, :, 1])
-        nis = y[:, 0] * (SI[:, 0, 0] * y[:, 0] + SI[:, 0, 1] * y[:, 1]) + y[:, 1] * (
-            SI[:, 1, 0] * y[:, 0] + SI[:, 1, 1] * y[:, 1]
-        )
+            r.xh, r.P = ekf_predict(r.xh, r.P, r.u, te, self._Q[r.p.index])
+        r.xh, r.P, y, nis = ekf_correct(r.xh, r.P, z, p.tuning.r)
         ref_p, ref_v, ref_a = self._reference(r, t, previous)
-        u = _control(r.xh, ref_p, ref_v, ref_a, p.gains.kp, p.gains.kd, p.gains.v_min)
+        u = control(r.xh, ref_p, ref_v, ref_a, p.gains.kp, p.gains.kd, p.gains.v_min)
         nominal = np.array(p.path.nominal_state(t, np.array(p.offset, dtype=float)))
         ref = r.xh - nominal
-        ref[:, 2] = _wrap(ref[:, 2])
+        ref[:, 2] = wrap(ref[:, 2])
         applied = _actuate(u, t, p.faults)
         r.out = (r.x, applied, r.xh, u)
-        r.x = _f(r.x, applied, te) + p.process_std * noise[:, 2:]
+        r.x = plant(r.x, applied, te) + p.process_std * noise[:, 2:]
         r.u = u
         return ref, y, nis
 
@@ -207,18 +192,62 @@ def _actuate(u: Array, t: float, faults: tuple[Fault, ...]) -> Array:
     return out
 
 
-def _f(x: Array, u: Array, te: float) -> Array:
+def ekf_predict(xh: Array, P: Array, u: Array, te: float, Q: Array) -> tuple[Array, Array]:
+    """The EKF's prediction of every row: the estimate through the unicycle, ``F P F^T + Q`` (``fdi.agents.ekf``)."""
+    th, v = xh[:, 2], xh[:, 3]
+    s, c = np.sin(th), np.cos(th)
+    # F P F^T + Q with F = I + E, E nonzero only at (0, 2), (0, 3), (1, 2), (1, 3): rows, then columns.
+    e02, e03, e12, e13 = -te * v * s, te * c, te * v * c, te * s
+    P = P.copy()
+    P[:, 0, :] += e02[:, None] * P[:, 2, :] + e03[:, None] * P[:, 3, :]
+    P[:, 1, :] += e12[:, None] * P[:, 2, :] + e13[:, None] * P[:, 3, :]
+    P[:, :, 0] += e02[:, None] * P[:, :, 2] + e03[:, None] * P[:, :, 3]
+    P[:, :, 1] += e12[:, None] * P[:, :, 2] + e13[:, None] * P[:, :, 3]
+    P += Q
+    return plant(xh, u, te), P
+
+
+def ekf_correct(xh: Array, P: Array, z: Array, R: float) -> tuple[Array, Array, Array, Array]:
+    """The EKF's correction of every row with its position ``z`` (``R I2`` noise); ``(xh, P, innovation, NIS)``.
+
+    Notes
+    -----
+    The 2 x 2 innovation covariance inverted in closed form, and the covariance in
+    Joseph form, as ``fdi.agents.ekf`` does for one robot.
+    """
+    n = len(xh)
+    S00, S01, S10, S11 = P[:, 0, 0] + R, P[:, 0, 1], P[:, 1, 0], P[:, 1, 1] + R
+    det = S00 * S11 - S01 * S10
+    SI = np.empty((n, 2, 2))
+    SI[:, 0, 0], SI[:, 0, 1], SI[:, 1, 0], SI[:, 1, 1] = S11 / det, -S01 / det, -S10 / det, S00 / det
+    K = P[:, :, 0, None] * SI[:, None, 0, :] + P[:, :, 1, None] * SI[:, None, 1, :]  # P C^T S^-1, (N, 4, 2)
+    y = z - xh[:, :2]
+    xh = xh + K[:, :, 0] * y[:, 0, None] + K[:, :, 1] * y[:, 1, None]
+    # Joseph form with C = [I 0]: A = I - K C, A P = P - K P[:2], (A P) A^T = A P - (A P)[:, :2] K^T, + K R K^T.
+    AP = P - (K[:, :, 0, None] * P[:, None, 0, :] + K[:, :, 1, None] * P[:, None, 1, :])
+    APA = AP - (AP[:, :, 0, None] * K[:, None, :, 0] + AP[:, :, 1, None] * K[:, None, :, 1])
+    P = APA + R * (K[:, :, 0, None] * K[:, None, :, 0] + K[:, :, 1, None] * K[:, None, :, 1])
+    nis = y[:, 0] * (SI[:, 0, 0] * y[:, 0] + SI[:, 0, 1] * y[:, 1]) + y[:, 1] * (
+        SI[:, 1, 0] * y[:, 0] + SI[:, 1, 1] * y[:, 1]
+    )
+    return xh, P, y, nis
+
+
+def plant(x: Array, u: Array, te: float) -> Array:
+    """One Euler step of every row's unicycle (``fdi.agents.model.f``)."""
     th, v = x[:, 2], x[:, 3]
     return np.stack([x[:, 0] + te * v * np.cos(th), x[:, 1] + te * v * np.sin(th), th + te * u[:, 0], v + te * u[:, 1]],
                     axis=1)  # fmt: skip
 
 
-def _wrap(a: Array) -> Array:
+def wrap(a: Array) -> Array:
+    """Every angle wrapped to ``(-pi, pi]``."""
     w = np.remainder(a + math.pi, 2.0 * math.pi) - math.pi
     return np.where(w == -math.pi, math.pi, w)
 
 
-def _control(xh: Array, p: Array, pdot: Array, pddot: Array, kp: float, kd: float, v_min: float) -> Array:
+def control(xh: Array, p: Array, pdot: Array, pddot: Array, kp: float, kd: float, v_min: float) -> Array:
+    """Every row's feedback-linearising input ``[omega, a]`` towards its reference (``fdi.agents.controller``)."""
     th, v = xh[:, 2], xh[:, 3]
     c, s = np.cos(th), np.sin(th)
     ax = pddot[:, 0] + kd * (pdot[:, 0] - v * c) + kp * (p[:, 0] - xh[:, 0])

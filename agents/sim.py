@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from fdi.agents.hostcore import EdgeInputs, HostCore
 from fdi.agents.inbox import Inbox, step_timing
 from fdi.agents.params import robot_params
 from fdi.agents.robot import RobotCore, StepOutput
@@ -38,24 +39,39 @@ def simulate(
     seed: int | None = None,
     on_step: Callable[[int, dict[str, StepOutput]], None] | None = None,
     links: LinkFactory = scenario_link,
+    robots_per_host: int | None = None,
 ) -> Trace:
     """Run the scenario to its end and return every message the robots produced.
 
     ``links`` replaces the scenario's link model, e.g. to replay the staleness a
-    realtime run measured (``benchmarks/input_age.py``).
+    realtime run measured (``benchmarks/input_age.py``). With ``robots_per_host``
+    the robots are stepped as robot hosts step them (``fdi.agents.hostcore``, that
+    many per host) instead of one scalar core each: the same run, to rounding.
     """
     seed = scenario.seed if seed is None else seed
-    cores = {p.id: RobotCore(p, seed) for p in robot_params(scenario)}
+    params = robot_params(scenario)
+    cores = {p.id: RobotCore(p, seed) for p in params}
+    per = robots_per_host or 0
+    hosts = [HostCore(params[i : i + per], seed) for i in range(0, len(params), per)] if per else []
     inboxes = {rid: inboxes_for(scenario, rid, seed, links) for rid in cores}
     trace = Trace.empty(cores)
     te = scenario.te
     for k in range(scenario.steps):
         outputs: dict[str, StepOutput] = {}
-        for rid, core in cores.items():
-            held = [h for box in inboxes[rid].values() if (h := box.at(k)) is not None]
-            out = core.step(k, {h.msg.robot: h.msg for h in held}, step_timing(k, held, te))
-            if out is not None:
-                outputs[rid] = out
+        if hosts:
+            for host in hosts:
+                holds = [inboxes[host.ids[e.dst]][e.src].at(k) for e in host.edges]
+                step = host.step(k, EdgeInputs.of([h.msg if h is not None else None for h in holds]))
+                for i, rid in enumerate(host.ids):
+                    if step.stepped[i]:
+                        mine = [h for e, h in zip(host.edges, holds, strict=True) if e.dst == i and h is not None]
+                        outputs[rid] = step.output(i, rid, step_timing(k, mine, te))
+        else:
+            for rid, core in cores.items():
+                held = [h for box in inboxes[rid].values() if (h := box.at(k)) is not None]
+                out = core.step(k, {h.msg.robot: h.msg for h in held}, step_timing(k, held, te))
+                if out is not None:
+                    outputs[rid] = out
         for out in outputs.values():
             trace.add(out.truth)
             trace.add(out.state)

@@ -371,6 +371,8 @@ def _diagnoser(dt: Table) -> DiagnoserSettings:
         late_window=dt.number("late_window", d.late_window, strict=True),
         late_settle=dt.number("late_settle", d.late_settle),
         late_settle_max=dt.number("late_settle_max", d.late_settle_max, strict=True),
+        overload_share=dt.number("overload_share", d.overload_share, strict=True, maximum=1.0),
+        overload_min=dt.integer("overload_min", d.overload_min, minimum=1),
     )
     if out.lost_after < out.silence:
         raise dt.fail("lost_after", f"a time no shorter than silence ({out.silence:g} s)", out.lost_after)

@@ -210,6 +210,10 @@ class DiagnoserSettings:
         must keep its reference residuals under ``cusum_nu`` sigma before they are
         judged again (the condition then ends with ``resumed``).
     late_settle_max : they are judged again at the latest this long after it ended.
+    overload_share, overload_min : the fleet is ``overload``-ed (it no longer keeps real
+        time) while at least this share of its robots, and at least ``overload_min``, are
+        ``late`` or ``silent`` at once: every reference residual is then masked, and a
+        silent robot is not declared ``lost`` (a starved process is not a crashed one).
     """
 
     detector: str = "isum"
@@ -238,6 +242,8 @@ class DiagnoserSettings:
     late_window: float = 1.0
     late_settle: float = 0.5
     late_settle_max: float = 10.0
+    overload_share: float = 0.25
+    overload_min: int = 3
 
 
 @dataclass(frozen=True, slots=True)

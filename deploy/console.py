@@ -109,6 +109,10 @@ class Console:
         elif self.tty and self.progress_on:
             self.stream.write("\n")
 
+    def note(self, text: str) -> None:
+        """``fdi up: note: ...``, one line: something the user should know and can act on, not an error."""
+        self.stream.write(f"{self._erase()}fdi up: note: {text}\n")
+
     def error(self, text: str) -> None:
         """``fdi up: error: ...``, one line (what the tests and users read)."""
         self.stream.write(f"{self._erase()}fdi up: error: {text}\n")

@@ -172,6 +172,14 @@ class Deployment:
             log.warning("interrupted: shutting down")
             return EXIT_INTERRUPTED
         self.console.finished()
+        with bus.cond:
+            overloads = [e for e in bus.events if e.kind == "overload"]
+        if overloads:
+            self.console.note(
+                f"the fleet did not keep real time on this machine (overload at t = {overloads[0].t:.2f} s: its "
+                "reference residuals were not judged meanwhile); give it more cores, fewer robots per core "
+                "(--robots-per-process), or run it slower (--speed)"
+            )
         self._await_recording(timeout=10.0)
         self.parts.let_others_leave()
         s = self.services

@@ -69,6 +69,14 @@ when the evidence returns.
 ``lost``
     a robot still silent ``lost_after`` s after its last residual is a fault of
     that robot: it fires its whole signature and goes to the decision.
+``overload``
+    the fleet no longer keeps real time: at least ``overload_share`` of its robots
+    (and ``overload_min``) are ``late`` or ``silent`` at once. Every robot's reference
+    residuals are masked until the fleet has settled again (``resumed``, channel
+    ``overload``), and a robot that falls silent meanwhile is not declared ``lost``
+    (a starved process is not a crashed one; one still silent when the overload
+    ends is). The innovations stay judged, as under ``late``: an overloaded fleet
+    blames no robot, and a sensor fault in it is still found.
 
 Silence and loss are pauses of a process, which happen on the wall clock: a
 realtime run at ``speed`` x passes ``timing_scale = speed`` and both spans are
@@ -116,6 +124,10 @@ class _Stream:
     recent_stale: deque[tuple[float, int]] = field(default_factory=deque)
     stale_sum: int = 0
     quiet_since: float | None = None  # reference residuals under cusum_nu since this time
+
+
+#: The key of the fleet's overload among the timing conditions (no robot is called so).
+OVERLOAD = ""
 
 
 @dataclass(slots=True)
@@ -172,7 +184,11 @@ class Diagnoser:
         self._detectors = {r: RobotDetector(r, thresholds, settings) for r in self.robots}
         self._streams = {r: _Stream() for r in self.robots}
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
+        #: Open timing conditions by their source robot (``OVERLOAD``: the whole fleet's).
         self._late: dict[str, _Late] = {}
+        #: Robots whose ``lost`` came during an overload: declared when it ends, if still silent.
+        self._deferred_lost: set[str] = set()
+        self._overload_n = max(settings.overload_min, math.ceil(settings.overload_share * len(self.robots)))
         self._heap: list[tuple[int, int, int, Residual]] = []  # (k, fleet index, arrival order, msg)
         self._fleet_t = 0.0
         self._timers: list[_Timer] = []
@@ -319,11 +335,15 @@ class Diagnoser:
             current = s.silent and timer.epoch == s.epoch
             if timer.kind == "silent" and current:
                 self._emit(new, Event("silent", timer.t, robot=timer.robot))
+                self._check_overload(timer.t, new)
+            elif timer.kind == "lost" and current and OVERLOAD in self._late:
+                self._deferred_lost.add(timer.robot)  # starved by the overload, maybe: not a fault yet
             elif timer.kind == "lost" and current:
                 self._emit(new, Event("lost", timer.t, robot=timer.robot))
                 self._fire(new, timer.robot, "silence", timer.t)
             elif timer.kind == "resumed":
                 self._emit(new, Event("resumed", timer.t, robot=timer.robot, channel="silence"))
+                self._check_overload(timer.t, new)
 
     # ---------------------------------------------------------------- evaluation
 
@@ -382,15 +402,37 @@ class Diagnoser:
         late = self._late.get(msg.robot)
         if reason is not None:
             if late is None:
-                self._late[msg.robot] = _Late(msg.robot, self._reach[msg.robot])
-                self._emit(new, Event("late", msg.t, robot=msg.robot, channel=reason))
-                ep = self._episode
-                if ep is not None and not ep.decided:
-                    ep.unknown |= {self._index[m] for m in self._reach[msg.robot]}  # reference bits
+                event = Event("late", msg.t, robot=msg.robot, channel=reason)
+                self._open_late(msg.robot, self._reach[msg.robot], event, new)
+                self._check_overload(msg.t, new)
             else:
                 late.ended = None
         elif late is not None and late.ended is None:
             late.ended = msg.t
+            self._check_overload(msg.t, new)
+
+    def _open_late(self, source: str, masked: frozenset[str], event: Event, new: list[Event]) -> None:
+        """A timing condition begins at ``source``: ``masked``'s reference residuals are not judged meanwhile."""
+        self._late[source] = _Late(source, masked)
+        self._emit(new, event)
+        ep = self._episode
+        if ep is not None and not ep.decided:
+            ep.unknown |= {self._index[m] for m in masked}  # reference bits
+
+    def _check_overload(self, t: float, new: list[Event]) -> None:
+        """Declare the fleet's overload, or mark its end, from how many robots are late or silent now."""
+        troubled = [
+            r for r in self.robots if (r in self._late and self._late[r].ended is None) or self._streams[r].silent
+        ]
+        fleet = self._late.get(OVERLOAD)
+        if len(troubled) >= self._overload_n:
+            if fleet is None:
+                event = Event("overload", t, candidates=tuple(troubled), channel="timing")
+                self._open_late(OVERLOAD, frozenset(self.robots), event, new)
+            else:
+                fleet.ended = None
+        elif fleet is not None and fleet.ended is None:
+            fleet.ended = t
 
     def _masked(self, robot: str) -> bool:
         return any(robot in late.masked for late in self._late.values())
@@ -407,7 +449,14 @@ class Diagnoser:
                 continue
             if t - ended >= self.settings.late_settle_max or all(self._settled(m, t, ended) for m in late.masked):
                 del self._late[source]
-                self._emit(new, Event("resumed", t, robot=source, channel="late"))
+                if source == OVERLOAD:
+                    self._emit(new, Event("resumed", t, channel="overload"))
+                    for r in sorted(self._deferred_lost, key=self._index.__getitem__):
+                        if self._streams[r].silent:  # silent still, now that the fleet keeps time: lost
+                            self._schedule(t, "lost", r)
+                    self._deferred_lost.clear()
+                else:
+                    self._emit(new, Event("resumed", t, robot=source, channel="late"))
                 for m in late.masked:
                     if not self._masked(m):
                         self._detectors[m].reset_reference()

@@ -101,6 +101,7 @@ _LEVELS: Final[dict[str, LogLevel]] = {
     "alarm": LogLevel.Warning,
     "silent": LogLevel.Warning,
     "late": LogLevel.Warning,
+    "overload": LogLevel.Warning,
 }
 
 

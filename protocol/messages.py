@@ -185,7 +185,9 @@ class Steps:
 
 #: Diagnosis event kinds, in the order that breaks ties at equal simulation time: the timing
 #: conditions, then alarms, then verdicts (``fdi.diagnoser.decision`` says what each means).
-EventKind = Literal["silent", "late", "lost", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared"]
+EventKind = Literal[
+    "silent", "late", "lost", "overload", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared"
+]
 EVENT_KINDS: Final = get_args(EventKind)
 CommandAction = Literal["inject", "clear", "stop"]
 

@@ -18,7 +18,7 @@ from fdi.diagnoser.thresholds import Staleness, Thresholds, staleness
 from fdi.protocol.links import LinkSpec
 from fdi.protocol.messages import EVENT_KINDS, Event, Truth
 
-from .helpers import CHAIN, IDS, fleet_stream, unit_thresholds
+from .helpers import CHAIN, IDS, fleet_stream, res, unit_thresholds
 from .helpers import settings as diag_settings
 
 TE = 0.01
@@ -276,3 +276,50 @@ def test_silence_timers_of_an_earlier_silence_never_fire_later() -> None:
     lost = [e for e in d.events if e.kind == "lost"]
     # The first silence (from step 100, back at 170) would have been lost at 1.99 s: it never is.
     assert [(e.robot, round(e.t, 2)) for e in lost] == [("s1", 3.99)]
+
+
+def test_an_overloaded_fleet_is_declared_blames_nobody_and_still_finds_a_sensor_fault() -> None:
+    ids = ("m", *(f"r{i}" for i in range(1, 10)))
+    star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
+    settings = diag_settings(detector="paper", decision="local", late_settle=0.2, silence=0.3, lost_after=1.0)
+    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
+    stream = []
+    for k in range(600):
+        for r in ids:
+            if r == "r5" and 150 <= k < 250:
+                continue  # starved: nothing from it for a second (silent, and lost were it not overloaded)
+            behind = r in ("r1", "r2", "r3", "r4") and 100 <= k < 300  # 4 of 10 robots start their steps 1.5 s late
+            m = res(r, k, ref=6.0 if behind else 0.0, nis=60.0 if r == "r6" and k >= 200 else 1.0,
+                    innov=60.0 if r == "r6" and k >= 200 else 0.0)  # fmt: skip
+            stream.append(replace(m, lag_ms=1500.0) if behind else m)
+    for m in stream:
+        d.push(m)
+    d.finish()
+    events = [(e.kind, e.robot, e.channel) for e in d.ordered_events() if e.kind != "alarm"]
+    overloads = [e for e in d.events if e.kind == "overload"]
+    assert len(overloads) == 1 and overloads[0].t == pytest.approx(1.0)
+    assert set(overloads[0].candidates) <= {"r1", "r2", "r3", "r4"} and len(overloads[0].candidates) == 3
+    assert ("resumed", None, "overload") in events
+    assert not [e for e in events if e[0] == "lost"]  # r5 was starved, not crashed: it spoke again
+    assert [e for e in events if e[0] == "isolated"] == [("isolated", "r6", "innov_x")]  # the real fault, found
+    assert {a.channel for a in d.alarm_onsets} <= {"innov_x", "nis"}  # no reference alarm while overloaded
+
+
+def test_a_robot_still_silent_when_the_overload_ends_is_lost() -> None:
+    ids = ("m", *(f"r{i}" for i in range(1, 10)))
+    star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
+    settings = diag_settings(detector="paper", decision="local", late_settle=0.2, silence=0.3, lost_after=1.0)
+    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
+    for k in range(600):
+        for r in ids:
+            if r == "r5" and k >= 150:
+                continue  # crashed for good during the overload
+            behind = r in ("r1", "r2", "r3") and 100 <= k < 300
+            m = res(r, k, ref=6.0 if behind else 0.0)
+            d.push(replace(m, lag_ms=1500.0) if behind else m)
+    d.finish()
+    kinds = [(e.kind, e.robot) for e in d.ordered_events() if e.kind != "alarm"]
+    lost = next(e for e in d.events if e.kind == "lost")
+    resumed = next(e for e in d.events if e.kind == "resumed" and e.channel == "overload")
+    assert lost.robot == "r5" and lost.t == pytest.approx(resumed.t)  # declared as the fleet keeps time again
+    assert ("isolated", "r5") in kinds

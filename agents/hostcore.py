@@ -1,0 +1,290 @@
+"""Many robots of one run stepped together: :class:`~fdi.agents.robot.RobotCore` written over arrays of robots.
+
+A robot host (``fdi.agents.host``) holds K robots of a fleet in one process; this is
+their maths. Every robot keeps what its own core would have: its generator
+(``default_rng([seed, index])``, drawn ``NOISE_BLOCK`` steps at a time), its filter,
+its faults (injected at run time too) and its residuals, so a robot stepped here
+follows its scalar core's trajectory to rounding (``tests/test_hosts.py`` checks 1e-9).
+The arithmetic is ``fdi.agents.batch``'s, over robots instead of runs: sensor,
+EKF (predict, closed-form 2 x 2 update in Joseph form), reference (the path, or the
+consensus of the in-neighbours' messages the shell hands over), controller,
+residuals, plant.
+
+What only some robots do runs for those robots alone, in the scalar core's order:
+sensor faults (a noise burst draws from the robot's generator, a stuck sensor
+remembers its value, a dropout skips the correction), actuator faults, relative
+sensing noise (drawn per in-neighbour), and crash and hang (a silenced robot does
+not step, draws nothing, and publishes nothing).
+
+Inputs come per *edge*: every in-edge ``j -> i`` of the host's robots, in robot
+order then in-neighbour order (:attr:`HostCore.edges`), holds the neighbour's state
+and input as the follower uses them (its truth and applied input under sensed
+coupling, its estimate and command under communicated), or nothing yet
+(:class:`EdgeInputs`; :meth:`EdgeInputs.of` builds them from the messages an inbox holds).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from fdi.agents.batch import Array, control, ekf_correct, ekf_predict, plant, wrap
+from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
+from fdi.agents.params import RobotParams
+from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
+from fdi.agents.timing import StepTiming
+from fdi.base.scenario import Fault
+from fdi.protocol.messages import Residual, State, Truth
+
+__all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]
+
+
+@dataclass(frozen=True, slots=True)
+class Edge:
+    """An in-edge ``src -> dst`` of a host's robot: ``dst`` is the robot's place in the host."""
+
+    src: str
+    dst: int
+    src_offset: tuple[float, float]
+
+
+@dataclass(slots=True)
+class EdgeInputs:
+    """What every in-edge of the host's robots holds at one step: ``x`` (E, 4), ``u`` (E, 2), ``have`` (E,)."""
+
+    x: Array
+    u: Array
+    have: Array
+
+    @classmethod
+    def empty(cls, edges: int) -> EdgeInputs:
+        return cls(np.zeros((edges, 4)), np.zeros((edges, 2)), np.zeros(edges, dtype=bool))
+
+    @classmethod
+    def of(cls, msgs: Sequence[NeighbourMsg | None]) -> EdgeInputs:
+        """From the message each edge's inbox holds (None: nothing yet)."""
+        out = cls.empty(len(msgs))
+        for e, m in enumerate(msgs):
+            if m is not None:
+                out.set(e, m)
+        return out
+
+    def set(self, e: int, m: NeighbourMsg) -> None:
+        """Edge ``e`` holds ``m`` (a Truth: sensed coupling; a State: communicated)."""
+        self.x[e] = m.x if isinstance(m, Truth) else m.x_hat
+        self.u[e] = m.u
+        self.have[e] = True
+
+
+@dataclass(frozen=True, slots=True)
+class HostStep:
+    """What the host's robots computed at step ``k``, one row per robot (host order).
+
+    ``stepped[i]`` is False for a robot a crash or hang silenced: its rows are not
+    meaningful and nothing of it is published.
+    """
+
+    k: int
+    t: float
+    stepped: Array  # (K,) bool
+    x: Array  # (K, 4) the true state the step started from
+    u_applied: Array  # (K, 2) the input the plant received
+    x_hat: Array  # (K, 4) the estimate after the correction
+    u: Array  # (K, 2) the commanded input
+    ref: Array  # (K, 4) the reference residual
+    innov: Array  # (K, 2) the innovation (NaN without a measurement)
+    nis: Array  # (K,)
+    measured: Array  # (K,) bool
+    truth_err: Array  # (K, 4) estimate minus truth (evaluation only)
+
+    def output(self, i: int, robot: str, timing: StepTiming) -> StepOutput:
+        """Robot ``i``'s step as its scalar core returns it (the messages of one robot)."""
+        t, k = self.t, self.k
+        ua, u = self.u_applied[i], self.u[i]
+        truth = Truth(robot, k, t, _vec4(self.x[i]), (float(ua[0]), float(ua[1])))
+        state = State(robot, k, t, _vec4(self.x_hat[i]), (float(u[0]), float(u[1])))
+        residual = Residual(
+            robot, k, t, _vec4(self.ref[i]), (float(self.innov[i, 0]), float(self.innov[i, 1])), float(self.nis[i]),
+            bool(self.measured[i]), _vec4(self.truth_err[i]), timing.age, timing.stale, timing.age_ms, timing.lag_ms,
+        )  # fmt: skip
+        return StepOutput(truth, state, residual)
+
+
+def _vec4(a: Array) -> tuple[float, float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]), float(a[3]))
+
+
+class HostCore:
+    """The deterministic state machine of a host's robots.
+
+    Parameters
+    ----------
+    params : the host's robots (each its :class:`RobotParams`), in fleet order.
+    seed : the scenario's seed; robot ``p.index`` draws from ``default_rng([seed, index])``.
+    """
+
+    def __init__(self, params: Sequence[RobotParams], seed: int) -> None:
+        if not params:
+            raise ValueError("a host needs at least one robot")
+        self.params = list(params)
+        self.ids = tuple(p.id for p in params)
+        n = len(params)
+        first = params[0]
+        for p in params:  # one scenario: every robot shares the tuning, gains, path and noise
+            if (p.te, p.tuning, p.gains, p.path, p.coupling) != (first.te, first.tuning, first.gains, first.path,
+                                                                  first.coupling):  # fmt: skip
+                raise ValueError(f"{p.id}: a host's robots come from one scenario (its tuning, gains and path)")
+        self._p = first
+        self._gens = [np.random.default_rng(robot_seed(seed, p.index)) for p in params]
+        self._block = np.empty((n, NOISE_BLOCK, 6))
+        self._used = np.full(n, NOISE_BLOCK)  # every robot draws its first block at its first step
+        self._x = np.array([p.x0 for p in params], dtype=float)
+        self._xh = self._x.copy()
+        self._P = np.tile(np.eye(4) * first.tuning.p0, (n, 1, 1))
+        self._Q = np.eye(4) * first.tuning.q
+        self._u_prev = np.zeros((n, 2))
+        self._started = np.zeros(n, dtype=bool)  # a filter's first step only corrects
+        self._offset = np.array([p.offset for p in params], dtype=float)
+        self._memory = [SensorFaultState(stuck={}) for _ in params]
+        self.edges = tuple(
+            Edge(nb, i, (float(off[0]), float(off[1])))
+            for i, p in enumerate(params)
+            for nb, off in zip(p.neighbours, p.neighbour_offsets, strict=True)
+        )
+        self._edge_dst = np.array([e.dst for e in self.edges], dtype=int)
+        self._edge_off = np.array([e.src_offset for e in self.edges], dtype=float).reshape(-1, 2)
+        self._leaders = np.array([not p.neighbours for p in params])
+        self._faulty = [i for i, p in enumerate(params) if p.faults]  # robots with faults, in host order
+        self._relative = [
+            i for i, p in enumerate(params) if p.neighbours and p.relative_std > 0.0 and p.coupling == "sensed"
+        ]
+
+    # ------------------------------------------------------------------ faults
+
+    @property
+    def faults(self) -> list[tuple[Fault, ...]]:
+        return [p.faults for p in self.params]
+
+    def inject(self, i: int, fault: Fault) -> None:
+        """Add a fault to robot ``i`` at run time."""
+        self.params[i] = replace(self.params[i], faults=(*self.params[i].faults, fault))
+        self._faulty = sorted({*self._faulty, i})
+
+    def clear_faults(self, i: int) -> None:
+        """Remove every fault of robot ``i`` from now on."""
+        self.params[i] = replace(self.params[i], faults=())
+        self._faulty = [j for j in self._faulty if j != i]
+
+    def is_silenced(self, i: int, k: int) -> bool:
+        p = self.params[i]
+        return silenced(k * p.te, p.faults)
+
+    # ------------------------------------------------------------------ the step
+
+    def step(self, k: int, inputs: EdgeInputs) -> HostStep:
+        """Step every robot not silenced at ``k``, with what each in-edge holds (:attr:`edges` order)."""
+        p0 = self._p
+        te = p0.te
+        t = k * te
+        n = len(self.params)
+        stepped = np.ones(n, dtype=bool)
+        for i in self._faulty:
+            stepped[i] = not silenced(t, self.params[i].faults)
+        rows = np.flatnonzero(stepped)
+        noise = self._noise(rows)
+        x_true = self._x.copy()
+        z = x_true[:, :2] + p0.measurement_std * noise[:, :2]
+        measured = stepped.copy()
+        for i in self._faulty:
+            if stepped[i]:
+                faulty = apply_sensor_faults(z[i], t, self.params[i].faults, self._memory[i], self._gens[i])
+                if faulty is None:
+                    measured[i] = False
+                else:
+                    z[i] = faulty
+        # The filter: predict (but at a robot's first step), then correct where there is a measurement.
+        xh, P = self._xh.copy(), self._P.copy()
+        predict = rows[self._started[rows]]
+        if len(predict):
+            xh[predict], P[predict] = ekf_predict(xh[predict], P[predict], self._u_prev[predict], te, self._Q)
+        self._started[rows] = True
+        innov = np.full((n, 2), math.nan)
+        nis = np.full(n, math.nan)
+        correct = np.flatnonzero(measured)
+        if len(correct):
+            xh[correct], P[correct], innov[correct], nis[correct] = ekf_correct(
+                xh[correct], P[correct], z[correct], p0.tuning.r
+            )
+        ref_p, ref_v, ref_a = self._reference(t, xh, inputs, stepped)
+        g = p0.gains
+        u = control(xh, ref_p, ref_v, ref_a, g.kp, g.kd, g.v_min)
+        applied = u.copy()
+        for i in self._faulty:
+            if stepped[i]:
+                applied[i] = apply_actuator_faults(u[i], t, self.params[i].faults)
+        nominal = np.array(p0.path.nominal_state(t, np.zeros(2)))
+        nominal_all = np.tile(nominal, (n, 1))
+        nominal_all[:, :2] += self._offset
+        ref = xh - nominal_all
+        ref[:, 2] = wrap(ref[:, 2])
+        err = xh - x_true
+        err[:, 2] = wrap(err[:, 2])
+        out = HostStep(k, t, stepped, x_true, applied, xh, u, ref, innov, nis, measured, err)
+        # What moves: only the robots that stepped.
+        moved = plant(x_true, applied, te) + p0.process_std * noise[:, 2:]
+        self._x[rows] = moved[rows]
+        self._xh[rows], self._P[rows], self._u_prev[rows] = xh[rows], P[rows], u[rows]
+        return out
+
+    def _noise(self, rows: Array) -> Array:
+        """Six N(0, 1) draws per stepping robot from its own generator (its core's blocks); zeros elsewhere."""
+        out = np.zeros((len(self.params), 6))
+        for i in rows[self._used[rows] >= NOISE_BLOCK]:
+            self._block[i] = self._gens[i].standard_normal((NOISE_BLOCK, 6))
+            self._used[i] = 0
+        out[rows] = self._block[rows, self._used[rows]]
+        self._used[rows] += 1
+        return out
+
+    def _reference(self, t: float, xh: Array, inputs: EdgeInputs, stepped: Array) -> tuple[Array, Array, Array]:
+        """Each robot's reference: the path for a leader, else its in-neighbours' consensus (``fdi.agents.consensus``).
+
+        Relative sensing noise is drawn for the robots that step (a silenced robot draws nothing).
+        """
+        n = len(self.params)
+        p, pdot, pddot = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2))
+        count = np.zeros(n)
+        if self.edges:
+            idx = np.flatnonzero(inputs.have)
+            if len(idx):
+                x, u = inputs.x[idx], inputs.u[idx]
+                dst = self._edge_dst[idx]
+                for i in (i for i in self._relative if stepped[i]):  # per in-neighbour, in the core's order
+                    for j in np.flatnonzero(dst == i):
+                        x[j, :2] += self._gens[i].normal(0.0, self.params[i].relative_std, 2)
+                th, v, omega, a = x[:, 2], x[:, 3], u[:, 0], u[:, 1]
+                c, s = np.cos(th), np.sin(th)
+                np.add.at(p, dst, x[:, :2] - self._edge_off[idx] + self._offset[dst])
+                np.add.at(pdot, dst, np.stack([v * c, v * s], axis=1))
+                np.add.at(pddot, dst, np.stack([a * c - v * omega * s, a * s + v * omega * c], axis=1))
+                np.add.at(count, dst, 1.0)
+        heard = count > 0
+        p[heard] /= count[heard, None]
+        pdot[heard] /= count[heard, None]
+        pddot[heard] /= count[heard, None]
+        # A follower that has heard nobody yet (step 0) holds its course, without correction.
+        alone = ~heard & ~self._leaders
+        if alone.any():
+            th, v = xh[alone, 2], xh[alone, 3]
+            p[alone] = xh[alone, :2]
+            pdot[alone] = v[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
+            pddot[alone] = 0.0
+        if self._leaders.any():
+            ref = self._p.path.at(t)
+            p[self._leaders] = ref.p + self._offset[self._leaders]
+            pdot[self._leaders] = ref.pdot
+            pddot[self._leaders] = ref.pddot
+        return p, pdot, pddot
