@@ -178,6 +178,23 @@ class HostCore:
         self.params[i] = replace(self.params[i], faults=())
         self._faulty = [j for j in self._faulty if j != i]
 
+    def resume(self, i: int, truth: Truth, state: State, k: int) -> None:
+        """Robot ``i`` goes on at step ``k`` from a step it published before its host restarted.
+
+        As :meth:`fdi.agents.robot.RobotCore.resume`: the body and the estimate coast
+        from ``truth.k`` with the inputs they last had (no process noise), the filter
+        restarts from that estimate with its initial covariance.
+        """
+        p = self.params[i]
+        x, x_hat = np.array(truth.x, dtype=float), np.array(state.x_hat, dtype=float)
+        u_applied, u = np.array(truth.u, dtype=float), np.array(state.u, dtype=float)
+        for _ in range(truth.k, k):
+            x = plant(x[None], u_applied[None], p.te)[0]
+            x_hat = plant(x_hat[None], u[None], p.te)[0]
+        self._x[i], self._xh[i], self._u_prev[i] = x, x_hat, u
+        self._P[i] = np.eye(4) * p.tuning.p0
+        self._started[i] = False
+
     def is_silenced(self, i: int, k: int) -> bool:
         p = self.params[i]
         return silenced(k * p.te, p.faults)

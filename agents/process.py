@@ -59,7 +59,7 @@ from fdi.agents.params import robot_params
 from fdi.agents.robot import RobotCore, StepOutput
 from fdi.agents.timing import StepTiming
 from fdi.base.loader import parse_fault
-from fdi.base.scenario import Scenario
+from fdi.base.scenario import Fault, Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
 from fdi.protocol import history, keys
@@ -113,12 +113,60 @@ def input_wait(now: float, began: float, last_arrival: float) -> tuple[float | N
     return None, began
 
 
+def commanded_fault(cmd: Command, robot: str, k: int, scenario: Scenario) -> Fault | None:
+    """The fault an ``inject`` command asks ``robot`` for at step ``k`` (from now unless it says); None if invalid.
+
+    An invalid one is logged and dropped: a command is input like any other.
+    """
+    fault = dict(cmd.fault)
+    fault.setdefault("robot", robot)
+    fault.setdefault("start", k * scenario.te)
+    try:
+        f = parse_fault(fault, scenario.ids, source=f"command to {robot}")
+    except ScenarioError as e:
+        log.error("rejected fault command: %s", e)
+        return None
+    log.info("injecting %s at t = %.2f s", f, k * scenario.te)
+    return f
+
+
+def recorded_so_far(
+    session: zenoh.Session, fleet: str, robot: str, scenario: Scenario, rejects: RejectCounter
+) -> tuple[Step | None, int, int]:
+    """What the recorder holds of ``robot`` (a restart): its newest recorded step, and its batches and steps counted.
+
+    The answers are checked like any message (on the keys they first travelled on);
+    the counts are the earlier process's, so a run's totals add up across restarts.
+    """
+    bounds = RunBounds(scenario.te, scenario.steps)  # recorded earlier: no freshness
+    last: Step | None = None
+    batches = steps = 0
+    for payload in history.ask(session, fleet, robot):
+        try:
+            msg = decode(payload).msg
+        except ProtocolError as e:
+            rejects.reject(keys.history(fleet, robot), e)
+            continue
+        if isinstance(msg, Steps):
+            env = receive(keys.steps(fleet, robot), payload, rejects, bounds)
+            if env is not None and isinstance(env.msg, Steps):
+                last = env.msg.steps[-1]
+        elif isinstance(msg, Report):
+            env = receive(keys.report(fleet, "recorder"), payload, rejects)
+            counted = env.msg.data if env is not None and isinstance(env.msg, Report) else {}
+            n_batches, n_steps = counted.get("steps"), counted.get("residuals")
+            if counted.get("robot") == robot and _count(n_batches) and _count(n_steps):
+                assert isinstance(n_batches, int) and isinstance(n_steps, int)
+                batches, steps = n_batches, n_steps
+    return last, batches, steps
+
+
 def _count(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 @dataclass(slots=True)
-class _Edge:
+class InEdge:
     """One in-edge: the inbox and what was measured on it."""
 
     inbox: Inbox
@@ -160,7 +208,7 @@ class Agent:
         #: The newest step a :class:`Flush` asked for; steps up to it go at once.
         self._flush_upto = -1
         self.ticks = TickStats(scenario.te / speed)
-        self.edges: dict[str, _Edge] = {}
+        self.edges: dict[str, InEdge] = {}
         self._sensed = params.coupling == "sensed"
         cong = zenoh.CongestionControl.BLOCK
         # Poses only from a robot that has followers: nobody else would read them.
@@ -173,7 +221,7 @@ class Agent:
         self._subs = []
         for nb in params.neighbours:
             link = scenario.link(nb, robot)
-            self.edges[nb] = _Edge(Inbox(LinkModel(link, scenario.seed, nb, robot), scenario.te))
+            self.edges[nb] = InEdge(Inbox(LinkModel(link, scenario.seed, nb, robot), scenario.te))
             self._subs.append(session.declare_subscriber(keys.pose(fleet, nb), self._on_neighbour))
         self._subs.append(session.declare_subscriber(keys.command(fleet, robot), self._on_command))
         self._subs.append(session.declare_subscriber(keys.start(fleet), self._on_start))
@@ -242,15 +290,9 @@ class Agent:
     def _apply_commands(self, k: int, commands: list[Command]) -> None:
         for cmd in commands:
             if cmd.action == "inject":
-                fault = dict(cmd.fault)
-                fault.setdefault("robot", self.robot)
-                fault.setdefault("start", k * self.scenario.te)
-                try:
-                    f = parse_fault(fault, self.scenario.ids, source=f"command to {self.robot}")
-                except ScenarioError as e:
-                    log.error("rejected fault command: %s", e)
+                f = commanded_fault(cmd, self.robot, k, self.scenario)
+                if f is None:
                     continue
-                log.info("injecting %s at t = %.2f s", f, k * self.scenario.te)
                 self.core.inject(f)
                 # Tell the diagnoser: a fault injected at run time is ground truth too.
                 self._report_pub.put(encode(Report(self.robot, {"injected": f.as_dict()}), k, time.time()))
@@ -394,34 +436,12 @@ class Agent:
         return EXIT_CRASHED if crashed else EXIT_OK
 
     def _last_published(self) -> Step | None:
-        """Ask the recorder for this robot's newest recorded step, and take over its counts.
-
-        The answers are checked like any message (on the keys they first travelled
-        on); what was recorded of the earlier process is added to this one's counts,
-        so a run's totals add up across restarts.
-        """
-        bounds = RunBounds(self.scenario.te, self.scenario.steps)  # recorded earlier: no freshness
-        last: Step | None = None
-        for payload in history.ask(self.session, self.fleet, self.robot):
-            try:
-                msg = decode(payload).msg
-            except ProtocolError as e:
-                self.rejects.reject(keys.history(self.fleet, self.robot), e)
-                continue
-            if isinstance(msg, Steps):
-                env = receive(keys.steps(self.fleet, self.robot), payload, self.rejects, bounds)
-                if env is not None and isinstance(env.msg, Steps):
-                    last = env.msg.steps[-1]
-            elif isinstance(msg, Report):
-                env = receive(keys.report(self.fleet, "recorder"), payload, self.rejects)
-                counted = env.msg.data if env is not None and isinstance(env.msg, Report) else {}
-                steps, residuals = counted.get("steps"), counted.get("residuals")
-                if counted.get("robot") == self.robot and _count(steps) and _count(residuals):
-                    assert isinstance(steps, int) and isinstance(residuals, int)
-                    self.sent["steps"] += steps
-                    self.residuals += residuals
-                    if self._pose_pub is not None:  # one pose per step, as the batches hold
-                        self.sent["pose"] += residuals
+        """Ask the recorder for this robot's newest recorded step, and take over its counts (``recorded_so_far``)."""
+        last, steps, residuals = recorded_so_far(self.session, self.fleet, self.robot, self.scenario, self.rejects)
+        self.sent["steps"] += steps
+        self.residuals += residuals
+        if self._pose_pub is not None:  # one pose per step, as the batches hold
+            self.sent["pose"] += residuals
         return last
 
     def _report(self, crashed: bool) -> None:

@@ -399,6 +399,7 @@ def _deploy(dt: Table) -> DeploySettings:
         max_restarts=dt.integer("max_restarts", d.max_restarts),
         ready_timeout=dt.number("ready_timeout", d.ready_timeout, strict=True),
         batch=dt.integer("batch", d.batch, minimum=1),
+        robots_per_process=dt.integer("robots_per_process", d.robots_per_process, minimum=1),
     )
     dt.finish()
     return out

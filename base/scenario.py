@@ -252,6 +252,8 @@ class DeploySettings:
 
     ``batch`` is the number of steps a robot sends the diagnoser and the recorder
     in one message (they see a step at most ``batch`` steps later).
+    ``robots_per_process`` puts up to that many robots in one OS process, a robot
+    host (``fdi.agents.host``); 1 is one process per robot.
     """
 
     clock: Clock = "realtime"
@@ -260,6 +262,7 @@ class DeploySettings:
     max_restarts: int = 3
     ready_timeout: float = 30.0
     batch: int = 10
+    robots_per_process: int = 1
 
 
 # --------------------------------------------------------------------------- the scenario

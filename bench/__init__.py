@@ -17,10 +17,17 @@ object: {name: {"figure", "baseline", "ratio", "unit", "command", "baseline_is",
   turn), against the transport's own robot -> diagnoser latency in the same runs;
 - scale_star, scale_chain: the largest star / chain that runs in real time at
   100 Hz with no event, no lost message and a diagnoser that kept up, found by
-  stepping N; baseline: the 50 robots asked for. ``detail`` holds CPU and RSS per
-  process and the late ticks at each N;
+  stepping N, one process per robot; baseline: the bare zenoh clients at 100 Hz
+  the machine's cores would hold (from the skeleton's measured CPU). ``detail``
+  holds CPU and RSS per process, the late ticks at each N, and the target;
+- scale_star_hosts, scale_chain_hosts: the same with robot hosts of 250 robots,
+  against the largest clean fleet at one process per robot of this run;
+- robot_cpu_pct_hosts: CPU per robot in a host (the hosts' CPU over the robots, at
+  the largest star tried), against a robot's CPU at one process per robot;
+- start_s: how long the largest star in hosts took to be ready, against the smallest;
 - late_ticks_pct_star: late ticks of that largest star against N bare Python
-  loops sleeping to the same 10 ms deadlines, at the same time of the run;
+  loops sleeping to the same 10 ms deadlines, at the same time of the run (its
+  target, 0.1 %, is in ``detail``: targets are never baselines);
 - diagnoser_msgs_per_s: residuals per second the diagnoser (decode + core) takes,
   against msgpack's bare unpacking of the same batches;
 - recorder_msgs_per_s: batches per second the MCAP writer writes (all read back),
@@ -36,12 +43,13 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from fdi.bench.common import say
 from fdi.bench.core import bench_diagnoser_recorder, bench_sim, bench_step
-from fdi.bench.fleet import bench_isolation, bench_latency, bench_scale
+from fdi.bench.fleet import bench_isolation, bench_latency, bench_scale, bench_scale_hosts
 from fdi.errors import UserError
 
 __all__ = ["BENCHES", "RESULTS", "measure", "run", "table"]
@@ -49,7 +57,7 @@ __all__ = ["BENCHES", "RESULTS", "measure", "run", "table"]
 #: Where the results go unless ``-o`` says otherwise: the current folder.
 RESULTS = Path("bench-results.json")
 
-BENCHES = {
+BENCHES: dict[str, Callable[[bool], dict[str, Any]]] = {
     "step_us": bench_step,
     "sim_robot_steps_per_s": bench_sim,
     "diagnoser_msgs_per_s": bench_diagnoser_recorder,
@@ -58,6 +66,10 @@ BENCHES = {
     "isolation_latency": bench_isolation,
     "scale_star": bench_scale,
     "scale_chain": bench_scale,
+    "scale_star_hosts": bench_scale_hosts,
+    "scale_chain_hosts": bench_scale_hosts,
+    "robot_cpu_pct_hosts": bench_scale_hosts,
+    "start_s": bench_scale_hosts,
 }
 
 

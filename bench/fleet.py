@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
+import math
 import os
+import shutil
 import subprocess
 import tempfile
 import threading
@@ -17,7 +20,15 @@ import numpy as np
 from fdi.bench import skeleton
 from fdi.bench.common import PY, TICK, figure, paper, say
 
-__all__ = ["bare_loops", "bench_isolation", "bench_latency", "bench_scale", "isolation_latencies_ms", "up_once"]
+__all__ = [
+    "bare_loops",
+    "bench_isolation",
+    "bench_latency",
+    "bench_scale",
+    "bench_scale_hosts",
+    "isolation_latencies_ms",
+    "up_once",
+]
 
 
 # --------------------------------------------------------------------------- latency
@@ -174,7 +185,9 @@ def _judge(out: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+@functools.cache
 def bench_scale(quick: bool) -> dict[str, Any]:
+    """The largest clean star and chain at one process per robot (measured once per ``fdi bench``)."""
     duration = 8.0 if quick else 30.0
     sizes = {
         "star": (10, 20, 30) if quick else (10, 20, 30, 40, 50, 60, 80, 100),
@@ -220,14 +233,17 @@ def bench_scale(quick: bool) -> dict[str, Any]:
                 if not row["ok"]:
                     break
                 best, best_row = n, row
+            floor = out["robot_cpu_pct"]["baseline"]
             out[f"scale_{topology}"] = figure(
                 best,
-                50,
+                math.floor(100 * (os.cpu_count() or 1) / floor),
                 "robots",
                 f"fdi bench --only scale_{topology}",
-                "the 50 robots asked for (issue 8)",
+                f"bare zenoh clients at 100 Hz the machine's {os.cpu_count()} cores would hold, from the skeleton's "
+                f"measured {floor:g} % each",
                 runs=rows,
                 duration_s=duration,
+                target_robots=50,
             )
             if topology == "star":
                 row = best_row or rows[ns[0]]
@@ -237,7 +253,95 @@ def bench_scale(quick: bool) -> dict[str, Any]:
                     "%",
                     "fdi bench --only scale_star",
                     f"{best or ns[0]} bare Python loops sleeping to the same 10 ms deadlines, this run",
+                    target_pct=0.1,
                 )
+    return out
+
+
+#: Robots per host in ``bench_scale_hosts``.
+PER_HOST = 250
+
+
+def bench_scale_hosts(quick: bool) -> dict[str, Any]:
+    """The largest clean star and chain with robot hosts, the marginal CPU of a robot in a host, and start-up.
+
+    Baselines, measured in the same ``fdi bench``: the largest clean fleets and a
+    robot's CPU at one process per robot (:func:`bench_scale`), and the start-up of
+    the smallest fleet with hosts.
+    """
+    flat = bench_scale(quick)
+    duration = 8.0 if quick else 30.0
+    per = 100 if quick else PER_HOST
+    sizes = {
+        "star": (100, 200) if quick else (100, 250, 500, 750, 1000),
+        "chain": (100, 200) if quick else (100, 250, 500, 750, 1000),
+    }
+    out: dict[str, Any] = {}
+    ready: dict[int, float] = {}
+    cpu_per_robot: dict[str, dict[int, float]] = {}
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        for topology, ns in sizes.items():
+            best, rows = 0, {}
+            cpu_per_robot[topology] = {}
+            for n in ns:
+                say(f"{topology} of {n} in hosts of {per}: calibrating, then {duration:g} s in real time")
+                scenario, thresholds = _fleet(topology, n, duration, tmp)
+                extra = ("--robots-per-process", str(per))
+                runs = tmp / f"runs-{topology}{n}"
+                summary, procs = up_once(scenario, thresholds, runs, min(10.0, duration - 3), extra)
+                row = _judge(summary)
+                hosts = [v for k, v in procs.items() if k.startswith("host")]
+                row["hosts"] = len(hosts)
+                row["host_cpu_pct"] = round(sum(h["cpu_pct"] for h in hosts), 1)
+                row["cpu_pct_per_robot"] = round(row["host_cpu_pct"] / n, 4)
+                row["rss_mb_per_robot"] = round(sum(h["rss_mb"] for h in hosts) / n, 2)
+                row["services"] = {k: v for k, v in procs.items() if not k.startswith("host")}
+                row["total_cpu_pct"] = round(sum(v["cpu_pct"] for v in procs.values()), 1)
+                row["ready_s"] = summary.get("ready_s")
+                if topology == "star" and summary.get("ready_s") is not None:
+                    ready[n] = float(summary["ready_s"])
+                cpu_per_robot[topology][n] = row["cpu_pct_per_robot"]
+                rows[n] = row
+                say(f"{topology} of {n} in hosts: {'ok' if row['ok'] else 'FAILED'} {row}")
+                shutil.rmtree(runs, ignore_errors=True)  # a 1,000-robot recording is large
+                if not row["ok"]:
+                    break
+                best = n
+            k1 = flat[f"scale_{topology}"]
+            out[f"scale_{topology}_hosts"] = figure(
+                best,
+                k1["figure"],
+                "robots",
+                f"fdi bench --only scale_{topology}_hosts",
+                f"the largest clean {topology} at one process per robot, this run",
+                runs=rows,
+                duration_s=duration,
+                robots_per_process=per,
+                target_robots=500,
+            )
+    star = cpu_per_robot["star"]
+    largest, smallest = max(star), min(star)
+    out["robot_cpu_pct_hosts"] = figure(
+        star[largest],
+        flat["robot_cpu_pct"]["figure"],
+        "% of a core",
+        "fdi bench --only robot_cpu_pct_hosts",
+        "a robot's CPU at one process per robot, this run",
+        per_robot_by_size=star,
+        target_pct=0.2,
+    )
+    if ready:
+        out["start_s"] = figure(
+            ready[max(ready)],
+            ready[min(ready)],
+            "s",
+            "fdi bench --only start_s",
+            f"the start-up of the {min(ready)}-robot star in hosts, this run",
+            robots=max(ready),
+            target_s=20.0,
+        )
+    del largest, smallest
     return out
 
 

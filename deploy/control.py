@@ -50,14 +50,20 @@ def ps(run_dir: Path) -> str:
             status = "running"
         else:
             status = f"exited ({s['exit_code']})" if s["exit_code"] is not None else "exited"
-        lines.append(f"{s['name']:<12}{s['kind']:<11}{pid or '-':>8}  {status:<14}{s['restarts']:>8}  {s['log']}")
+        robots = s.get("robots") or []
+        runs = f"  robots {robots[0]}..{robots[-1]} ({len(robots)})" if robots else ""
+        lines.append(f"{s['name']:<12}{s['kind']:<11}{pid or '-':>8}  {status:<14}{s['restarts']:>8}  {s['log']}{runs}")
     return "\n".join(lines)
 
 
 def _log_names(run_dir: Path, service: str | None) -> list[str]:
     """The services whose logs ``fdi logs [SERVICE]`` shows: ``service``, or deploy and every service."""
-    names = [s["name"] for s in read_state(run_dir)["services"]]
+    services = read_state(run_dir)["services"]
+    names = [s["name"] for s in services]
     extra = ["deploy"] if (run_dir / "logs" / "deploy.log").exists() else []
+    host = next((s["name"] for s in services if service in s.get("robots", ())), None)
+    if host is not None:  # a robot of a host logs in its host's log
+        return [host]
     if service is not None and service not in names + extra:
         raise ControlError(f"unknown service {service!r}; this run has {', '.join(names + extra)}")
     return [service] if service else extra + names

@@ -6,13 +6,14 @@ and says what happens next; ``fdi.deploy.services`` acts on it.
 =====================  ==========================================================
 outcome                when
 =====================  ==========================================================
-``finished``           a robot exited 0: it ran to the end of the scenario
+``finished``           a robot (or a robot host) exited 0: it ran to the end of the scenario
 ``crashed``            a robot exited with :data:`~fdi.errors.EXIT_CRASHED`: its
                        scenario ``crash`` fault fired (never restarted)
 ``restart``            any other exit, under ``restart = "on-failure"``, while the
                        service has restarts left
-``robot_lost``         a robot died for good: the diagnoser declares it silent,
-                       then lost; deploy reports for it and the run goes on
+``robot_lost``         a robot died for good (or a host, with all its robots):
+                       the diagnoser declares each silent, then lost; deploy
+                       reports for them and the run goes on
 ``viewer_lost``        the Foxglove bridge died: the run goes on without a viewer
 ``recorder_lost``      the recorder died: the run goes on, unrecorded from then
 ``fatal``              the router or the diagnoser died: the run cannot go on
@@ -33,13 +34,14 @@ OUTCOMES: Final = ("finished", "crashed", "restart", "robot_lost", "viewer_lost"
 
 def on_exit(kind: str, code: int, restart: str, restarts: int, max_restarts: int) -> Outcome:
     """What the exit of a service of ``kind`` with ``code`` means, after ``restarts`` of its ``max_restarts``."""
-    if kind == "robot" and code == 0:
+    robots = kind in ("robot", "host")
+    if robots and code == 0:
         return "finished"
     if kind == "robot" and code == EXIT_CRASHED:
         return "crashed"
     if restart == "on-failure" and restarts < max_restarts:
         return "restart"
-    if kind == "robot":
+    if robots:
         return "robot_lost"
     if kind == "foxglove":
         return "viewer_lost"

@@ -61,11 +61,13 @@ def final_summary(
     recorder: dict[str, Any],
     deploy_rejects: dict[str, int],
     t0: float,
+    ready_s: float | None = None,
 ) -> dict[str, Any]:
     """The diagnoser's ``summary`` with what only deploy knows; written to ``summary.json`` and returned.
 
     Adds ``run_dir``, ``t0`` (the wall clock of step 0: step ``k`` was due at
-    ``t0 + k te / speed``), ``services`` (pid, exit code and restarts of each), ``recorded``
+    ``t0 + k te / speed``), ``ready_s`` (from the first service's start until every
+    service here was ready), ``services`` (pid, exit code and restarts of each), ``recorded``
     (the recorder's count per key), ``rejected_by`` (the recorder's and deploy's
     refusals beside the diagnoser's and the robots'), ``gaps``, and ``complete: false``
     with the reason for every service that died.
@@ -73,6 +75,7 @@ def final_summary(
     out = dict(summary)
     out["run_dir"] = str(run_dir)
     out["t0"] = t0
+    out["ready_s"] = None if ready_s is None else round(ready_s, 3)
     out["services"] = {
         r.service.name: {"pid": r.child.pid if r.child else None, "exit_code": r.exit_code, "restarts": r.restarts}
         for r in services

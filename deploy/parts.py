@@ -41,7 +41,7 @@ GONE_S: Final = 10.0
 #: Seconds the part that runs the router waits, at the end, for the other parts to stop their services.
 LEAVE_S: Final = 15.0
 #: The kinds of service a fleet cannot start without (not a router: a zenohd has no token; nor a viewer).
-_NEEDED: Final = ("recorder", "diagnoser", "robot")
+_NEEDED: Final = ("recorder", "diagnoser", "robot", "host")
 
 
 class Parts:

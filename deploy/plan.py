@@ -22,19 +22,24 @@ from fdi.errors import UserError
 from fdi.protocol.messages import Clock
 
 __all__ = [
+    "HOST_PREFIX",
     "KINDS",
     "SERVICES",
     "Service",
     "UpOptions",
     "check_options",
     "fleet_name",
+    "hosts",
     "plan",
+    "robots_per_process",
     "service_names",
     "started_here",
 ]
 
-#: Service kinds, in start order (the router first, the robots last).
-KINDS = ("router", "recorder", "diagnoser", "foxglove", "robot")
+#: Service kinds, in start order (the router first, the robots or their hosts last).
+KINDS = ("router", "recorder", "diagnoser", "foxglove", "robot", "host")
+#: What a robot host is called: ``host0``, ``host1``, ... in the order of the robots it runs.
+HOST_PREFIX = "host"
 #: The services of a fleet besides its robots, as ``--only`` and ``--except`` name them.
 SERVICES = ("router", "recorder", "diagnoser", "foxglove")
 
@@ -72,6 +77,8 @@ class UpOptions:
     zenoh_config: Path | None = None
     #: ``--secrets``: a secure fleet's users and passwords, one folder shared by its parts (None: the run's own).
     secrets: Path | None = None
+    #: ``--robots-per-process``: robots per OS process (None: the scenario's ``[deploy] robots_per_process``).
+    robots_per_process: int | None = None
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""
@@ -97,6 +104,8 @@ class UpOptions:
             args += ["--foxglove", str(self.foxglove)]
         if self.zenoh_config is not None:
             args += ["--zenoh-config", str(self.zenoh_config.resolve())]
+        if self.robots_per_process is not None:
+            args += ["--robots-per-process", str(self.robots_per_process)]
         return args
 
 
@@ -109,6 +118,32 @@ class Service:
     argv: list[str]
     restart: str = "no"
     max_restarts: int = 0
+    #: The robots a host runs (kind ``host``); a robot's own service runs itself.
+    robots: tuple[str, ...] = ()
+
+
+def robots_per_process(scenario: Scenario, options: UpOptions) -> int:
+    """How many robots share one process: ``--robots-per-process``, else the scenario's."""
+    return options.robots_per_process or scenario.deploy.robots_per_process
+
+
+def hosts(scenario: Scenario, k: int) -> list[tuple[str, tuple[str, ...]]]:
+    """The robot hosts of a fleet at ``k`` robots per process: ``(name, robots)``, robots in scenario order.
+
+    None at ``k = 1`` (one process per robot). A fleet of ``n`` robots gets
+    ``ceil(n / k)`` hosts of nearly equal size, so no host runs a remainder alone.
+    """
+    ids = scenario.ids
+    if k <= 1:
+        return []
+    count = -(-len(ids) // k)
+    size, extra = divmod(len(ids), count)
+    out, at = [], 0
+    for j in range(count):
+        n = size + (1 if j < extra else 0)
+        out.append((f"{HOST_PREFIX}{j}", ids[at : at + n]))
+        at += n
+    return out
 
 
 def service_names(scenario: Scenario) -> tuple[str, ...]:
@@ -141,6 +176,7 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
         An unknown name (listing the valid ones), nothing to start, or a combination
         that cannot work, with the option to fix.
     """
+    grouped = _hosts_of(scenario, options)
     names = service_names(scenario)
     only = None if options.only is None else _named("--only", options.only, names)
     left_out = _named("--except", options.except_, names)
@@ -175,7 +211,26 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
             "secure mode: the parts of a split fleet (or a fleet on a router it joins) must share one "
             "--secrets DIR (the first fdi up makes it; copy it to the other hosts), or all run with --no-secure"
         )
+    if grouped:  # every robot (a split fleet of hosts is refused): the hosts run them
+        here = (here - set(scenario.ids)) | {name for name, _ in grouped}
     return frozenset(here)
+
+
+def _hosts_of(scenario: Scenario, options: UpOptions) -> list[tuple[str, tuple[str, ...]]]:
+    """The fleet's robot hosts as ``options`` ask (:func:`hosts`); refuses what cannot run with them."""
+    if options.robots_per_process is not None and options.robots_per_process < 1:
+        raise UserError(f"--robots-per-process: expected a whole number >= 1, got {options.robots_per_process}")
+    k = robots_per_process(scenario, options)
+    if k > 1:
+        if options.only is not None or options.except_:
+            raise UserError(
+                f"{'--only' if options.only is not None else '--except'}: not with robot hosts yet "
+                f"(robots_per_process = {k}); split a fleet of one process per robot"
+            )
+        taken = [name for name, _ in hosts(scenario, k) if name in scenario.ids]
+        if taken:
+            raise UserError(f"--robots-per-process: robot {taken[0]!r} has a host's name; rename the robot")
+    return hosts(scenario, k)
 
 
 def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) -> None:
@@ -230,7 +285,10 @@ def secrets_dir(run_dir: Path) -> Path:
 def plan(
     scenario: Scenario, options: UpOptions, endpoint: str, fleet: str, run_dir: Path, thresholds: Path
 ) -> list[Service]:
-    """Every service of the fleet, in start order: router, recorder, diagnoser, Foxglove bridge, then one per robot.
+    """Every service of the fleet, in start order: router, recorder, diagnoser, Foxglove bridge, then the robots.
+
+    The robots run one per process, or ``robots_per_process`` to a host (``fdi host``,
+    :func:`hosts`).
 
     ``endpoint`` is where the services reach the router (:func:`started_here` says
     which of them this ``fdi up`` starts).
@@ -296,7 +354,11 @@ def plan(
                 max_restarts=most,
             )
         )
-    for rid in scenario.ids:
+    grouped = hosts(scenario, robots_per_process(scenario, options))
+    for name, robots in grouped:
+        argv = _fdi("host", *args, *common, *clock, "--name", name, "--robots", ",".join(robots))
+        out.append(Service(name, "host", argv, restart=restart, max_restarts=most, robots=robots))
+    for rid in scenario.ids if not grouped else ():
         out.append(
             Service(
                 rid,

@@ -82,11 +82,11 @@ class Services:
         self.by_name = {s.name: Running(s) for s in planned}
         #: Restarts mid-run, in order.
         self.gaps: list[Gap] = []
-        #: Robots that died for good mid-run: (name, exit code).
+        #: Robots that died for good mid-run, alone or with their host: (robot, exit code).
         self.dead: list[tuple[str, int]] = []
         #: Services other than robots that stopped for good while the run went on: (name, exit code, t).
         self.lost: list[tuple[str, int, float]] = []
-        #: Restarted robots that are to be sent, once ready, the faults injected into them at run time.
+        #: Restarted robots (alone or in a host) that are to be sent, once ready, the faults injected at run time.
         self.reinject: set[str] = set()
 
     def __iter__(self) -> Iterator[Running]:
@@ -122,8 +122,8 @@ class Services:
                 raise DeployError(self.failed(name, f"exited with code {code} {when}"))
 
     def robots_finished(self) -> bool:
-        """Whether every robot started here has run to its end (exit 0)."""
-        robots = [self.by_name[n].child for n in self.names("robot")]
+        """Whether every robot (or robot host) started here has run to its end (exit 0)."""
+        robots = [self.by_name[n].child for n in self.names("robot", "host")]
         return bool(robots) and all(c is not None and c.poll() == 0 for c in robots)
 
     def watch(self, t: float, t0: float) -> list[str]:
@@ -150,8 +150,8 @@ class Services:
                 run.history.append(code)
                 log.warning("%s exited with code %d: restart %d/%d", name, code, run.restarts, svc.max_restarts)
                 self.gaps.append(Gap(name, code, t))
-                if svc.kind == "robot":
-                    self.reinject.add(name)
+                if svc.kind in ("robot", "host"):
+                    self.reinject.update(svc.robots or (name,))
                 self.start(name, [] if svc.kind == "router" else ["--t0", repr(t0)])
                 restarted.append(name)
                 continue
@@ -163,7 +163,7 @@ class Services:
                 # and its followers hold its last pose. Deploy reports for it (it cannot), so the run can end.
                 log.error("%s (pid %d) exited with code %d; the run goes on without it (see %s)",
                           name, child.pid, code, where)  # fmt: skip
-                self.dead.append((name, code))
+                self.dead += [(robot, code) for robot in svc.robots or (name,)]
             elif outcome == "viewer_lost":
                 log.error("%s (pid %d) exited with code %d; the run goes on (see %s)", name, child.pid, code, where)
             elif outcome == "recorder_lost":
@@ -183,12 +183,12 @@ class Services:
                 log.warning("%s is back: gap t = %.2f-%.2f s", gap.service, gap.start, gap.end)
 
     def stop(self) -> None:
-        """Stop everything: robots, diagnoser and viewer, then the recorder (its file finished), then the router."""
+        """Stop everything: robots and hosts, diagnoser, viewer; then the recorder (its file finished), the router."""
 
         def of(*kinds: str) -> list[Child]:
             return [c for n in self.names(*kinds) if (c := self.by_name[n].child) is not None]
 
-        processes.stop_all(of("robot", "diagnoser", "foxglove"))
+        processes.stop_all(of("robot", "host", "diagnoser", "foxglove"))
         processes.stop_all(of("recorder"), timeouts=(15.0, 5.0, 2.0))
         processes.stop_all(of("router"))
         for run in self.by_name.values():
@@ -213,6 +213,7 @@ class Services:
                     "running": bool(child and child.alive()),
                     "exit_code": child.poll() if child else None,
                     "restarts": run.restarts,
+                    **({"robots": list(run.service.robots)} if run.service.robots else {}),
                     "log": f"logs/{name}.log",
                     "command": shlex.join(run.service.argv),
                 }

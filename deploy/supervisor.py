@@ -2,7 +2,7 @@
 
 Order of start: the router (a zenoh-python session in router mode), the recorder
 and the diagnoser (and the Foxglove bridge with ``--foxglove``), then one process
-per robot (``fdi.deploy.plan``), each kind once the one before is ready. Readiness
+per robot, or per robot host (``fdi.deploy.plan``), each kind once the one before is ready. Readiness
 is each process's Zenoh liveliness token (declared after its subscriptions). Then
 one ``start`` message with a common wall-clock origin, the run until the diagnoser's
 summary, and a shutdown in reverse order (SIGINT, SIGTERM, SIGKILL), the recorder
@@ -41,7 +41,7 @@ from fdi.deploy.bus import BusView
 from fdi.deploy.console import Console
 from fdi.deploy.outcome import fallback_summary, final_summary, save_state
 from fdi.deploy.parts import Parts
-from fdi.deploy.plan import UpOptions, fleet_name, plan, secrets_dir, started_here
+from fdi.deploy.plan import Service, UpOptions, fleet_name, plan, secrets_dir, started_here
 from fdi.deploy.publish import report_for_dead, send_fault, send_start
 from fdi.deploy.services import Services
 from fdi.deploy.state import new_run_dir
@@ -95,6 +95,9 @@ class Deployment:
         self.failure: str | None = None
         self._reported_dead: set[str] = set()
         self._shut = False
+        #: When the first service started, and how long until every one here was ready (s).
+        self._started_at = 0.0
+        self.ready_s: float | None = None
 
     # ------------------------------------------------------------------ the run
 
@@ -110,13 +113,14 @@ class Deployment:
         self.services = Services([s for s in fleet if s.name in self.here], self.run_dir, self._env, self.write_state)
         self.parts = Parts(self.here, fleet, self.bus, self.interrupted)
         if o.secure:
-            self.credentials = self._credentials([s.name for s in fleet])
+            self.credentials = self._credentials(fleet)
             log.info("secure mode: %d Zenoh users, in %s", len(self.credentials), secrets_dir(self.run_dir).resolve())
         log.info("run %s: router %s, fleet %s", self.run_dir, self.endpoint, self.fleet)
         if len(self.services.by_name) < len(fleet):
             log.info("this fdi up starts %s of the fleet", ", ".join(self.services.names()))
         timeout = self.scenario.deploy.ready_timeout
         try:
+            self._started_at = time.monotonic()
             if "router" in self.here:
                 self.services.start("router")
             self._wait_port(timeout)
@@ -205,12 +209,13 @@ class Deployment:
             self._wait_ready(["router"], timeout)
         else:
             self.parts.refuse_taken(session, self.endpoint)
-        for group in (services.names("recorder", "diagnoser", "foxglove"), services.names("robot")):
+        for group in (services.names("recorder", "diagnoser", "foxglove"), services.names("robot", "host")):
             for name in group:
                 services.start(name)
             self._wait_ready(group, timeout)
+        self.ready_s = time.monotonic() - self._started_at
         pids = ", ".join(f"{c.name} {c.pid}" for c in services.children())
-        log.info("all %d processes ready (%s)", len(services.by_name), pids)
+        log.info("all %d processes ready in %.1f s (%s)", len(services.by_name), self.ready_s, pids)
         self.parts.wait_others(lambda: services.check_running(services.names(), "before the start"), self.endpoint)
         if self.parts.starts:
             t0 = time.time() + 0.2
@@ -322,12 +327,14 @@ class Deployment:
             hint = " (secure mode: are its --secrets the router's?)" if me and "router" not in self.here else ""
             raise DeployError(f"cannot join the router at {self.endpoint}: {error_text(e)}{hint}") from None
 
-    def _credentials(self, names: list[str]) -> dict[str, str]:
+    def _credentials(self, fleet: list[Service]) -> dict[str, str]:
         """Secure mode: every service's password and deploy's (``--secrets`` shares them between parts)."""
         shared = self.options.secrets.resolve() if self.options.secrets is not None else None
+        names = [s.name for s in fleet]
+        hosts = {s.name: s.robots for s in fleet if s.kind == "host"}
         try:
             return fleet_credentials(secrets_dir(self.run_dir), names, self.fleet, self.scenario.ids, shared,
-                                     router="router" in self.here)  # fmt: skip
+                                     router="router" in self.here, hosts=hosts)  # fmt: skip
         except UserError as e:
             raise e.prefixed("--secrets") from None
 
@@ -352,7 +359,7 @@ class Deployment:
             if t0 and self.failure is not None:
                 fallback_summary(self.run_dir, self.scenario, self.failure, self.services, events, alarms)
             return None
-        return final_summary(self.run_dir, summary, self.services, recorder, bus.rejects.counts(), t0)
+        return final_summary(self.run_dir, summary, self.services, recorder, bus.rejects.counts(), t0, self.ready_s)
 
     def shutdown(self) -> None:
         """Stop every service in order (``fdi.deploy.services``), once; ``state.json`` says how it ended."""

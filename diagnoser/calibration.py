@@ -16,14 +16,18 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from multiprocessing.context import BaseContext
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from fdi.agents.batch import Array, Batch, check_supported, supported
+from fdi.agents.hostcore import EdgeInputs, HostCore
+from fdi.agents.params import robot_params
 from fdi.agents.sim import simulate
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
@@ -108,30 +112,35 @@ def calibrate_and_simulate(
     return calibrate(results, scenario.ids, d.warmup, scenario.name, seeds, d.isum_window), trace
 
 
-def calibrate_batch(scenario: Scenario, seeds: tuple[int, ...]) -> Thresholds:
+def calibrate_batch(
+    scenario: Scenario, seeds: tuple[int, ...], over: Literal["runs", "robots"] | None = None
+) -> Thresholds:
     """Thresholds from fault-free batch runs: ``calibrate``'s mean and std of every channel, in one pass.
 
     The same seeds give the same bands as :func:`fdi.diagnoser.calibration.calibrate_scenario`
     to rounding (the batch follows the scalar runs; the moments are accumulated
-    about the first sample, so no precision is lost to large means).
+    about the first sample, so no precision is lost to large means). A fleet of more
+    robots than twice its runs is stepped over its robots (one :class:`~fdi.agents.hostcore.HostCore`
+    per run), a small one over its runs (:class:`~fdi.agents.batch.Batch`): a 500-robot
+    fleet calibrates in seconds, not minutes. ``over`` picks one (the tests compare them).
     """
     clean = scenario.without_faults()
     check_supported(clean)
     ids = clean.ids
     window = clean.diagnoser.isum_window
-    batch = Batch(clean, list(seeds))
+    if (over or ("robots" if len(ids) > 2 * len(seeds) else "runs")) == "robots":  # measured: even at 10
+        groups = [_hosted_samples(clean, seed) for seed in seeds]
+    else:
+        groups = [_batched_samples(clean, seeds)]
     plain, summed = _Moments(), _Moments()
-    sums = WindowSums((len(seeds), len(ids), len(ISUM)), window)
-    for k in range(clean.steps):
-        out = batch.step()
-        if k * clean.te < clean.diagnoser.warmup:
-            continue
-        # (N, R, 7): ref_x, ref_y, ref_theta, ref_v, innov_x, innov_y, nis
-        v = np.stack([np.concatenate([out[r][0], out[r][1], out[r][2][:, None]], axis=1) for r in ids], axis=1)
-        plain.add(v)
-        total = sums.push(v[:, :, 4:6])
-        if sums.full:
-            summed.add(total)
+    for samples in groups:
+        sums: WindowSums | None = None
+        for v in samples:  # (N, R, 7) per step after the warm-up
+            plain.add(v)
+            sums = sums or WindowSums((v.shape[0], len(ids), len(ISUM)), window)
+            total = sums.push(v[:, :, 4:6])
+            if sums.full:
+                summed.add(total)
     if plain.count < 2 or summed.count < 2:
         raise ScenarioError("fdi mc: too few fault-free samples after the warm-up to calibrate on")
     columns = (*CHANNELS, *ISUM)
@@ -144,6 +153,35 @@ def calibrate_batch(scenario: Scenario, seeds: tuple[int, ...]) -> Thresholds:
     # Links are unimpaired in a batch: no robot ever holds a stale input.
     return Thresholds(clean.name, ids, bands, clean.diagnoser.warmup, len(seeds), tuple(seeds),
                       {r: Staleness() for r in ids}, window)  # fmt: skip
+
+
+def _batched_samples(clean: Scenario, seeds: tuple[int, ...]) -> Iterator[Array]:
+    """Every step after the warm-up of the runs ``seeds``, stepped together over runs: (runs, robots, 7)."""
+    batch = Batch(clean, list(seeds))
+    for k in range(clean.steps):
+        out = batch.step()
+        if k * clean.te >= clean.diagnoser.warmup:
+            # ref_x, ref_y, ref_theta, ref_v, innov_x, innov_y, nis
+            yield np.stack([np.concatenate([out[r][0], out[r][1], out[r][2][:, None]], axis=1) for r in clean.ids],
+                           axis=1)  # fmt: skip
+
+
+def _hosted_samples(clean: Scenario, seed: int) -> Iterator[Array]:
+    """Every step after the warm-up of the run ``seed``, its robots stepped together (one host): (1, robots, 7).
+
+    Unimpaired links: each follower uses its in-neighbours' step ``k - 1``, as the simulator.
+    """
+    host = HostCore(robot_params(clean), seed)
+    index = {r: i for i, r in enumerate(host.ids)}
+    src = np.array([index[e.src] for e in host.edges], dtype=int)
+    sensed = clean.coupling == "sensed"
+    inputs = EdgeInputs.empty(len(src))
+    for k in range(clean.steps):
+        step = host.step(k, inputs)
+        x, u = (step.x, step.u_applied) if sensed else (step.x_hat, step.u)
+        inputs = EdgeInputs(x[src], u[src], np.ones(len(src), dtype=bool))
+        if k * clean.te >= clean.diagnoser.warmup:
+            yield np.concatenate([step.ref, step.innov, step.nis[:, None]], axis=1)[None]
 
 
 class _Moments:

@@ -139,6 +139,43 @@ class _Late:
     ended: float | None = None
 
 
+class _Watermark:
+    """The oldest newest step among the robots still talking, kept up to date as they move: O(log n) a message.
+
+    ``_count`` holds how many talking robots have each newest step; ``_ks`` those
+    steps as a heap, with steps no robot holds any more left in it until they surface.
+    """
+
+    def __init__(self, robots: int) -> None:
+        self._count: dict[int, int] = {-1: robots} if robots else {}
+        self._t: dict[int, float] = {-1: -math.inf}
+        self._ks = [-1]
+
+    def add(self, k: int, t: float) -> None:
+        if k not in self._count:
+            heapq.heappush(self._ks, k)
+            self._count[k] = 0
+            self._t[k] = t
+        self._count[k] += 1
+
+    def drop(self, k: int) -> None:
+        left = self._count[k] - 1
+        if left:
+            self._count[k] = left
+        else:
+            del self._count[k], self._t[k]
+
+    def move(self, old: int, new: int, t: float) -> None:
+        self.drop(old)
+        self.add(new, t)
+
+    def value(self) -> tuple[int, float] | None:
+        """The oldest newest step and its time; None when no robot is talking."""
+        while self._ks and self._ks[0] not in self._count:
+            heapq.heappop(self._ks)
+        return (self._ks[0], self._t[self._ks[0]]) if self._ks else None
+
+
 @dataclass(order=True, slots=True)
 class _Timer:
     """A timing event due at simulation time ``t``, acted on when the evaluation reaches it."""
@@ -190,6 +227,7 @@ class Diagnoser:
         self._deferred_lost: set[str] = set()
         self._overload_n = max(settings.overload_min, math.ceil(settings.overload_share * len(self.robots)))
         self._heap: list[tuple[int, int, int, Residual]] = []  # (k, fleet index, arrival order, msg)
+        self._watermark_of = _Watermark(len(self.robots))
         self._fleet_t = 0.0
         self._timers: list[_Timer] = []
         self._timer_seq = 0
@@ -219,10 +257,13 @@ class Diagnoser:
         self._order += 1
         heapq.heappush(self._heap, (msg.k, self._index[msg.robot], self._order, msg))
         if msg.k > stream.newest_k:
+            if not stream.silent:
+                self._watermark_of.move(stream.newest_k, msg.k, msg.t)
             stream.newest_k, stream.newest_t = msg.k, msg.t
             self._fleet_t = max(self._fleet_t, msg.t)
         if stream.silent:
             stream.silent = False
+            self._watermark_of.add(stream.newest_k, stream.newest_t)
             self._schedule(msg.t, "resumed", msg.robot)
         new: list[Event] = []
         if self._own_silence:
@@ -246,8 +287,9 @@ class Diagnoser:
         that one's messages (and says so, as staleness, once it stops waiting).
         """
         limit = self._silence_s
-        if now < self.settings.warmup + limit:
-            return []
+        oldest = self._watermark_of.value()
+        if now < self.settings.warmup + limit or oldest is None or now - oldest[1] <= limit:
+            return []  # no robot still talking is behind (the oldest of them is not)
         behind = {r for r, s in self._streams.items() if s.silent or now - s.newest_t > limit}
         return [
             r
@@ -305,8 +347,8 @@ class Diagnoser:
     # ---------------------------------------------------------------- order
 
     def _watermark(self) -> int:
-        talking = [s.newest_k for s in self._streams.values() if not s.silent]
-        return min(talking) if talking else -1
+        oldest = self._watermark_of.value()
+        return oldest[0] if oldest is not None else -1
 
     def _schedule(self, t: float, kind: str, robot: str) -> None:
         self._timer_seq += 1
@@ -315,6 +357,7 @@ class Diagnoser:
     def _silence(self, robot: str) -> None:
         s = self._streams[robot]
         s.silent = True
+        self._watermark_of.drop(s.newest_k)
         s.epoch += 1
         self._schedule(s.newest_t + self._silence_s, "silent", robot)
         self._schedule(s.newest_t + self._lost_s, "lost", robot)

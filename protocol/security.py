@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -79,10 +80,20 @@ def _rule(rid: str, messages: list[str], flows: list[str], key_exprs: list[str])
     return {"id": rid, "messages": messages, "flows": flows, "permission": "allow", "key_exprs": key_exprs}
 
 
-def access_control(fleet: str, robots: tuple[str, ...]) -> dict[str, Any]:
-    """The router's ``access_control`` section for a fleet of ``robots``."""
+def access_control(
+    fleet: str, robots: tuple[str, ...], hosts: Mapping[str, tuple[str, ...]] | None = None
+) -> dict[str, Any]:
+    """The router's ``access_control`` section for a fleet of ``robots``.
+
+    With ``hosts`` (a robot host's name and the robots it runs), the robots of a
+    host are not users: the host is, and it may publish its robots' keys and
+    declare their liveliness tokens, and nobody else's.
+    """
     f = f"{keys.PREFIX}/{fleet}"
-    everyone = ["router", "recorder", "diagnoser", DEPLOY_USER, *robots]
+    hosts = dict(hosts or {})
+    hosted = {r for rs in hosts.values() for r in rs}
+    alone = tuple(r for r in robots if r not in hosted)
+    everyone = ["router", "recorder", "diagnoser", DEPLOY_USER, *alone, *hosts]
     rules = [
         # Subscribing and receiving is open to every authenticated process of the fleet.
         _rule("read", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], ["ingress"],
@@ -109,13 +120,17 @@ def access_control(fleet: str, robots: tuple[str, ...]) -> dict[str, Any]:
         "recorder": [keys.report(fleet, "recorder"), keys.progress(fleet)],
         "router": [],
     }
-    for r in robots:
-        own[r] = [keys.pose(fleet, r), keys.steps(fleet, r), keys.report(fleet, r), keys.progress(fleet)]
+    runs = {r: (r,) for r in alone} | hosts  # each robot's user, or its host's: the robots it publishes for
+    for user, rs in runs.items():
+        own[user] = [e for r in rs for e in (keys.pose(fleet, r), keys.steps(fleet, r), keys.report(fleet, r))]
+        own[user].append(keys.progress(fleet))
     # The history a restarted service asks the recorder for (its queryable answers everyone's).
-    asks = {"diagnoser": [keys.history(fleet, keys.HISTORY_DIAGNOSIS)]} | {r: [keys.history(fleet, r)] for r in robots}
+    asks = {"diagnoser": [keys.history(fleet, keys.HISTORY_DIAGNOSIS)]}
+    asks |= {user: [keys.history(fleet, r) for r in rs] for user, rs in runs.items()}
     rules.append(_rule("recorder-history", ["declare_queryable", "reply"], ["ingress"], [keys.history_all(fleet)]))
     for name, exprs in own.items():
-        rules.append(_rule(f"{name}-alive", ["liveliness_token"], ["ingress"], [keys.liveliness(fleet, name)]))
+        tokens = [keys.liveliness(fleet, r) for r in hosts.get(name, ())] + [keys.liveliness(fleet, name)]
+        rules.append(_rule(f"{name}-alive", ["liveliness_token"], ["ingress"], tokens))
         names = [f"{name}-alive"]
         if exprs:
             rules.append(_rule(f"{name}-put", ["put"], ["ingress"], exprs))
@@ -146,7 +161,13 @@ def with_viewer(acl: dict[str, Any], fleet: str, name: str) -> dict[str, Any]:
 
 
 def fleet_credentials(
-    folder: Path, services: list[str], fleet: str, robots: tuple[str, ...], shared: Path | None, router: bool
+    folder: Path,
+    services: list[str],
+    fleet: str,
+    robots: tuple[str, ...],
+    shared: Path | None,
+    router: bool,
+    hosts: Mapping[str, tuple[str, ...]] | None = None,
 ) -> Credentials:
     """The password of every service of a fleet and deploy's, and (where the router runs) its access control.
 
@@ -170,7 +191,7 @@ def fleet_credentials(
         creds = _shared_credentials(shared, names) if exists else make_credentials(names, shared)
         folder.symlink_to(shared, target_is_directory=True)
     if router:
-        acl = access_control(fleet, robots)
+        acl = access_control(fleet, robots, hosts)
         for viewer in (n for n in names if n in VIEWERS):
             acl = with_viewer(acl, fleet, viewer)
         (folder / "acl.json").write_text(json.dumps(acl, indent=2))

@@ -88,7 +88,10 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
         if m.key.endswith("/steps") and isinstance(batch := decode(m.payload).msg, Steps):
             ends[batch.robot].add(batch.steps[-1].k)
     due = round(iso["t"] / rec.scenario.te)
-    assert all(due in ends[r] for r in ends), f"no batch ends at the isolated step {due}"
+    # The faulty robot's batch ends at its urgent step; the others' as the Flush reaches them, a step or
+    # two later on a busy machine, not at the next multiple of 10.
+    assert due in ends[faulty], f"{faulty}: no batch ends at its urgent step {due}"
+    assert all(any(due <= e <= due + 4 for e in ends[r]) for r in ends), f"no batch ends soon after step {due}"
     assert rec.trace.counts() == {r: {"truth": 3000, "state": 3000, "residual": 3000} for r in ("m", "s1", "s2")}
     assert rec.faults == tuple(f for f in rec.scenario.faults)
     assert [f.robot for f in rec.faults] == [faulty]

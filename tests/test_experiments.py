@@ -134,11 +134,14 @@ def test_batch_calibration_gives_the_scalar_bands(paper: Any, paper_thresholds: 
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.mc import calibrate_batch
 
-    batch_thresholds = calibrate_batch(paper, calibration_seeds(paper))
-    for r in paper.ids:
-        for c, band in paper_thresholds.bands[r].items():
-            other = batch_thresholds.band(r, c)
-            assert abs(other.mean - band.mean) <= 1e-9 * band.std and abs(other.std / band.std - 1) < 1e-9
+    seeds = calibration_seeds(paper)
+    # Over runs (the paper's 3 robots), and over robots (as a big fleet is stepped): the scalar bands both times.
+    for over in ("runs", "robots"):
+        batch_thresholds = calibrate_batch(paper, seeds, over)  # type: ignore[arg-type]
+        for r in paper.ids:
+            for c, band in paper_thresholds.bands[r].items():
+                other = batch_thresholds.band(r, c)
+                assert abs(other.mean - band.mean) <= 1e-9 * band.std and abs(other.std / band.std - 1) < 1e-9, over
 
 
 @pytest.mark.slow

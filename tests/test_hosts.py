@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -81,3 +82,62 @@ def test_a_fault_injected_at_run_time_acts_on_its_robot_only() -> None:
     assert host.step(56, inputs).stepped.all() and step.k == 49
     with pytest.raises(ValueError, match="at least one robot"):
         HostCore([], 1)
+
+
+def test_a_fleet_is_shared_among_hosts_of_nearly_equal_size() -> None:
+    from fdi.deploy.plan import UpOptions, hosts, plan, started_here
+
+    star = (
+        load("paper")
+        .without_faults()
+        .replace({"robots": [{"id": f"r{i}"} for i in range(10)], "graph.adjacency": [[0] * 10] * 10})
+    )
+    assert hosts(star, 1) == []
+    assert [len(rs) for _, rs in hosts(star, 4)] == [4, 3, 3]
+    assert [name for name, _ in hosts(star, 4)] == ["host0", "host1", "host2"]
+    assert [r for _, rs in hosts(star, 4) for r in rs] == list(star.ids)
+    assert hosts(star, 10) == [("host0", star.ids)]
+    options = UpOptions(Path("star.toml"), robots_per_process=4, secure=False)
+    assert started_here(star, options) == {"router", "recorder", "diagnoser", "host0", "host1", "host2"}
+    services = plan(star, options, "tcp/127.0.0.1:7447", "f", Path("run"), Path("th.json"))
+    hosted = [s for s in services if s.kind == "host"]
+    assert [s.robots for s in hosted] == [rs for _, rs in hosts(star, 4)]
+    assert hosted[1].argv[-4:] == ["--name", "host1", "--robots", "r4,r5,r6"]
+    assert not any(s.kind == "robot" for s in services)
+    by_scenario = plan(star.replace({"deploy.robots_per_process": 5}), UpOptions(Path("s.toml")), "tcp/h:1", "f",
+                       Path("run"), Path("th.json"))  # fmt: skip
+    assert [s.name for s in by_scenario if s.kind == "host"] == ["host0", "host1"]
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"only": ("m",), "fleet": "f"}, "--only: not with robot hosts yet"),
+        ({"except_": ("s1",), "fleet": "f"}, "--except: not with robot hosts yet"),
+        ({"robots_per_process": 0}, "--robots-per-process: expected a whole number >= 1, got 0"),
+    ],
+)
+def test_what_cannot_run_with_hosts_is_refused_by_name(options: dict[str, Any], message: str) -> None:
+    from fdi.deploy.plan import UpOptions, check_options
+    from fdi.errors import UserError
+
+    with pytest.raises(UserError, match=message):
+        check_options(load("paper"), UpOptions(Path("p.toml"), secure=False, **({"robots_per_process": 2} | options)))
+
+
+def test_a_robot_named_like_a_host_is_refused() -> None:
+    from fdi.deploy.plan import UpOptions, check_options
+    from fdi.errors import UserError
+
+    odd = load("paper").replace({"robots[2].id": "host1"})
+    with pytest.raises(UserError, match="robot 'host1' has a host's name"):
+        check_options(odd, UpOptions(Path("p.toml"), robots_per_process=2))
+    check_options(odd, UpOptions(Path("p.toml")))  # one process per robot: no host, no clash
+
+
+def test_a_host_exits_as_its_robots_would() -> None:
+    from fdi.deploy.exits import on_exit
+
+    assert on_exit("host", 0, "no", 0, 0) == "finished"
+    assert on_exit("host", 1, "no", 0, 0) == "robot_lost"
+    assert on_exit("host", 1, "on-failure", 0, 3) == "restart"

@@ -28,7 +28,7 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 COMMANDS = (
     "scenarios", "sim", "calibrate", "generate", "plot", "up", "ps", "logs", "inject", "down",
     "diagnose", "export", "recover", "sweep", "mc", "compare", "campaign", "margin", "report", "bench",
-    "agent", "diagnoser", "recorder", "foxglove", "router",
+    "agent", "host", "diagnoser", "recorder", "foxglove", "router",
 )  # fmt: skip
 
 EPILOG = """\

@@ -81,6 +81,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="secure mode of a split fleet: the users and passwords, one folder for every fdi up of the fleet "
         "(the first makes it; copy it to the other hosts)",
     )
+    p.add_argument(
+        "--robots-per-process",
+        type=int,
+        metavar="K",
+        help="run up to K robots in one process, a robot host (default: [deploy] robots_per_process, 1); each "
+        "robot keeps its keys, faults and events. For fleets of hundreds (docs/scale.md)",
+    )
     p.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     p.add_argument("--run-dir", help=argparse.SUPPRESS)
 
@@ -122,6 +129,7 @@ def main(args: argparse.Namespace) -> int:
         listen=args.listen,
         zenoh_config=optional_path(args.zenoh_config),
         secrets=optional_path(args.secrets),
+        robots_per_process=args.robots_per_process,
     )
     check_options(scenario, options, detach=args.detach)
     if args.detach:

@@ -1,0 +1,459 @@
+"""A robot host: several robots of a fleet in one process, behind one Zenoh session (``fdi host``).
+
+One process per robot costs a process's floor for each robot: a Zenoh client waking
+at 100 Hz, and a step that runs cold after every sleep. A host steps its K robots
+together (``fdi.agents.hostcore``, over arrays) and shares one session, so a robot
+costs what its maths and its messages cost. Each robot keeps its identity: its own
+liveliness token and key expressions (pose, steps, report, progress, commands), its
+faults (``fdi inject ROBOT`` reaches it), its timing figures and its own ``late``,
+``silent`` and ``lost``.
+
+The timing model is the robot process's (``fdi.agents.process``, whose notes say
+why): at step ``k`` a robot uses each in-neighbour's newest message of step
+``<= k - 1`` that its link lets through; a realtime step waits for an in-neighbour
+outside the host while it is still talking; a lockstep step waits for every such
+neighbour's step ``k - 1``. A link between two robots of the host goes through the
+same link model (delay, jitter and loss, drawn per link), so the physics of a
+scenario does not depend on how many robots share a process; without impairment,
+the follower reads its leader's step ``k - 1`` straight from the host's arrays.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from fdi.agents.hostcore import EdgeInputs, HostCore, HostStep
+from fdi.agents.inbox import Inbox
+from fdi.agents.params import robot_params
+from fdi.agents.process import (
+    LOCKSTEP_TIMEOUT_S,
+    InEdge,
+    commanded_fault,
+    input_wait,
+    recorded_so_far,
+)
+from fdi.agents.timing import StepTiming
+from fdi.base.scenario import Scenario
+from fdi.base.service import install_stop_handlers
+from fdi.errors import EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
+from fdi.protocol import keys
+from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.links import LinkModel
+from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
+from fdi.protocol.messages import Command, Flush, Pose, Progress, Report, Start, Step, Steps, robot_report, urgent_step
+from fdi.protocol.receive import receive
+from fdi.protocol.stats import TickStats
+from fdi.protocol.transport import client_config, open_session
+
+__all__ = ["Host", "main"]
+
+log = logging.getLogger("fdi.host")
+
+
+@dataclass(slots=True)
+class _Robot:
+    """One robot of the host: what it sent, its batch, its timing, whether it crashed."""
+
+    id: str
+    ticks: TickStats
+    sent: dict[str, int] = field(default_factory=lambda: {"pose": 0, "steps": 0})
+    residuals: int = 0
+    batch: list[Step] = field(default_factory=list)
+    crashed: bool = False
+    reported: bool = False
+
+
+class Host:
+    """The shell around one :class:`~fdi.agents.hostcore.HostCore`: subscriptions, clock, publications."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        name: str,
+        robots: tuple[str, ...],
+        session: zenoh.Session,
+        fleet: str,
+        clock: str,
+        speed: float,
+    ) -> None:
+        unknown = [r for r in robots if r not in scenario.ids]
+        if unknown or not robots:
+            raise ScenarioError(f"unknown robots {unknown or '(none)'}; the fleet is {', '.join(scenario.ids)}")
+        self.scenario, self.name, self.fleet, self.clock, self.speed = scenario, name, fleet, clock, speed
+        self.session = session
+        params = [p for p in robot_params(scenario) if p.id in robots]
+        self.core = HostCore(params, scenario.seed)
+        self.ids = self.core.ids
+        self.index = {r: i for i, r in enumerate(self.ids)}
+        self.robots = [_Robot(r, TickStats(scenario.te / speed)) for r in self.ids]
+        self.rejects = RejectCounter(logger=log)
+        self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)
+        self.cond = threading.Condition()
+        self.stop = threading.Event()
+        self.started = threading.Event()
+        self.t0 = 0.0
+        self.commands: deque[Command] = deque()
+        self._batch_size = scenario.deploy.batch
+        #: Guards the robots' batches, their counts and ``_flush_upto`` (the main thread and a Flush's).
+        self._batch_lock = threading.Lock()
+        self._flush_upto = -1
+        self._sensed = params[0].coupling == "sensed"
+        # Each in-edge of the host's robots: read from the host's own arrays (a link inside the host without
+        # impairment), or through an inbox (a link with impairment, or from a robot outside the host).
+        self.inboxes: dict[int, InEdge] = {}
+        self._direct: list[int] = []
+        self._from_outside: dict[str, list[int]] = {}
+        for e, edge in enumerate(self.core.edges):
+            dst = self.ids[edge.dst]
+            link = scenario.link(edge.src, dst)
+            if edge.src in self.index and link is None:
+                self._direct.append(e)
+                continue
+            self.inboxes[e] = InEdge(Inbox(LinkModel(link, scenario.seed, edge.src, dst), scenario.te))
+            if edge.src not in self.index:
+                self._from_outside.setdefault(edge.src, []).append(e)
+        #: Per robot of the host, the impaired in-host edges its messages go into (as through a link).
+        self._to_inboxes: dict[int, list[int]] = {}
+        for e in self.inboxes:
+            if (src := self.core.edges[e].src) in self.index:
+                self._to_inboxes.setdefault(self.index[src], []).append(e)
+        self._direct_dst = np.array([self.core.edges[e].dst for e in self._direct], dtype=int)
+        self._direct_src = np.array([self.index[self.core.edges[e].src] for e in self._direct], dtype=int)
+        self._direct_idx = np.array(self._direct, dtype=int)
+        # What each robot last published for its followers (sample and hold): step, state, input, wall time.
+        n = len(self.ids)
+        self._held_k = np.full(n, -1)
+        self._held_x, self._held_u, self._held_wall = np.zeros((n, 4)), np.zeros((n, 2)), np.zeros(n)
+        followed_outside = {nb for r in scenario.ids if r not in self.index for nb in scenario.in_neighbours(r)}
+        self._publishes_pose = [r in followed_outside for r in self.ids]
+        cong = zenoh.CongestionControl.BLOCK
+        self._pose_pubs = {
+            i: session.declare_publisher(keys.pose(fleet, r), congestion_control=cong)
+            for i, r in enumerate(self.ids)
+            if self._publishes_pose[i]
+        }
+        self._steps_pubs = [session.declare_publisher(keys.steps(fleet, r), congestion_control=cong) for r in self.ids]
+        self._progress_pub = session.declare_publisher(keys.progress(fleet))
+        self._subs = [
+            session.declare_subscriber(keys.pose(fleet, src), self._on_neighbour) for src in self._from_outside
+        ]
+        self._subs += [
+            session.declare_subscriber(f"{keys.PREFIX}/{fleet}/cmd/*", self._on_command),
+            session.declare_subscriber(keys.start(fleet), self._on_start),
+            session.declare_subscriber(keys.flush(fleet), self._on_flush),
+        ]
+        # Each robot's token (the diagnoser's and the viewers' view of who is there), then the host's own,
+        # last: once deploy sees it, every subscription above exists.
+        self._tokens = [session.liveliness().declare_token(keys.liveliness(fleet, r)) for r in self.ids]
+        self._tokens.append(session.liveliness().declare_token(keys.liveliness(fleet, name)))
+
+    @property
+    def outside(self) -> list[str]:
+        """The robots outside the host that its robots follow."""
+        return list(self._from_outside)
+
+    # ------------------------------------------------------------ callbacks (Zenoh threads)
+
+    def _on_neighbour(self, sample: zenoh.Sample) -> None:
+        arrived = time.time()
+        key = str(sample.key_expr)
+        env = receive(key, sample.payload.to_bytes(), self.rejects, self.bounds)
+        if env is None or not isinstance(pose := env.msg, Pose):
+            return
+        if self.clock == "realtime" and self.started.is_set():
+            why = ahead_of_clock(pose.k, arrived, self.t0, self.speed, self.scenario.te)
+            if why is not None:
+                self.rejects.reject(key, ProtocolError(why))
+                return
+        msg = pose.truth() if self._sensed else pose.state()
+        with self.cond:
+            for e in self._from_outside.get(msg.robot, ()):
+                edge = self.inboxes[e]
+                if msg.k <= edge.inbox.newest_k:  # one link is in order: this one was replayed or forged
+                    self.rejects.reject(key, ProtocolError(f"step {msg.k} again (newest {edge.inbox.newest_k})"))
+                    return
+                edge.received += 1
+                edge.last_arrival = arrived
+                edge.quiet = False
+                extra = edge.inbox.offer(msg, env.send_time)
+                if extra is not None:
+                    edge.latency.add(arrived - env.send_time, extra)
+            self.cond.notify_all()
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects)
+        if env is None or not isinstance(msg := env.msg, Command) or msg.robot not in self.index:
+            return  # a command to a robot of another host
+        with self.cond:
+            self.commands.append(msg)
+            self.cond.notify_all()
+
+    def _on_start(self, sample: zenoh.Sample) -> None:
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds)
+        if env is None or not isinstance(msg := env.msg, Start) or self.started.is_set():
+            return
+        self.t0 = msg.t0
+        self.started.set()
+
+    def _on_flush(self, sample: zenoh.Sample) -> None:
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds)
+        if env is None or not isinstance(msg := env.msg, Flush):
+            return
+        with self._batch_lock:
+            self._flush_upto = max(self._flush_upto, msg.k)
+            for i, robot in enumerate(self.robots):
+                if robot.batch:
+                    self._send_batch(i)
+
+    # ------------------------------------------------------------ main thread
+
+    def _apply_commands(self, k: int) -> None:
+        with self.cond:
+            commands = list(self.commands)
+            self.commands.clear()
+        for cmd in commands:
+            i = self.index[cmd.robot]
+            if cmd.action == "inject":
+                f = commanded_fault(cmd, cmd.robot, k, self.scenario)
+                if f is not None:
+                    self.core.inject(i, f)
+                    report = Report(cmd.robot, {"injected": f.as_dict()})
+                    self.session.put(keys.report(self.fleet, cmd.robot), encode(report, k, time.time()))
+            elif cmd.action == "clear":
+                log.info("%s: clearing faults at t = %.2f s", cmd.robot, k * self.scenario.te)
+                self.core.clear_faults(i)
+            # "stop" ends a robot process; a host serves several robots and ends with the run
+
+    def _inputs(self, k: int) -> tuple[EdgeInputs, list[StepTiming]] | None:
+        """What every in-edge holds at step ``k``, and each robot's timing from it; None if the run must stop."""
+        with self.cond:
+            if self.clock == "lockstep":
+                self._await_lockstep(k)
+            else:
+                self._await_talking(k)
+            if self.stop.is_set():
+                return None
+            inputs = EdgeInputs.empty(len(self.core.edges))
+            te = self.scenario.te
+            n = len(self.ids)
+            age = np.zeros(n, dtype=int)
+            stale = np.zeros(n, dtype=int)
+            sent = np.full(n, math.inf)
+            if len(self._direct):
+                src = self._direct_src
+                have = self._held_k[src] >= 0
+                inputs.x[self._direct_idx] = self._held_x[src]
+                inputs.u[self._direct_idx] = self._held_u[src]
+                inputs.have[self._direct_idx] = have
+                dst = self._direct_dst[have]
+                np.maximum.at(age, dst, k - self._held_k[src][have])
+                np.maximum.at(stale, dst, k - self._held_k[src][have] - 1)
+                np.minimum.at(sent, dst, self._held_wall[src][have])
+            for e, edge in self.inboxes.items():
+                held = edge.inbox.at(k)
+                if held is None:
+                    continue
+                inputs.set(e, held.msg)
+                i = self.core.edges[e].dst
+                age[i] = max(age[i], k - held.msg.k)
+                stale[i] = max(stale[i], k - held.usable)
+                sent[i] = min(sent[i], held.sent)
+        timing = []
+        now = time.time()
+        for i in range(n):
+            age_ms = age[i] * te * 1e3
+            if self.clock == "realtime":
+                age_ms = (now - sent[i]) * 1e3 if math.isfinite(sent[i]) and sent[i] > 0 else 0.0
+            timing.append(StepTiming(int(age[i]), int(stale[i]), float(age_ms), 0.0))
+        return inputs, timing
+
+    def _await_lockstep(self, k: int) -> None:
+        """Lockstep: wait for every outside in-neighbour's step ``k - 1`` (lock held)."""
+        deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
+        outside = [self.inboxes[e] for es in self._from_outside.values() for e in es]
+        while not self.stop.is_set() and not all(e.inbox.newest_k >= k - 1 for e in outside):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                late = sorted(
+                    {s for s, es in self._from_outside.items() for e in es if self.inboxes[e].inbox.newest_k < k - 1}
+                )
+                raise TimeoutError(f"lockstep step {k}: nothing from {', '.join(late)} for {LOCKSTEP_TIMEOUT_S:g} s")
+            self.cond.wait(min(left, 0.5))
+
+    def _await_talking(self, k: int) -> None:
+        """Realtime: wait for each outside in-neighbour's step ``k - 1`` while it is still talking (lock held)."""
+        began = time.time()
+        for es in self._from_outside.values():
+            e = self.inboxes[es[0]]  # one neighbour's messages reach all its edges at once
+            while e.inbox.newest_k < k - 1 and not e.quiet and not self.stop.is_set():
+                left, began = input_wait(time.time(), began, e.last_arrival)
+                if left is None:
+                    for other in es:
+                        self.inboxes[other].quiet = True
+                    break
+                self.cond.wait(left)
+
+    def _wait_tick(self, k: int) -> float | None:
+        """Sleep until step ``k`` is due (realtime); how late it starts (s), None on stop."""
+        target = self.t0 + k * self.scenario.te / self.speed
+        delay = target - time.time()
+        if delay > 0.0 and self.stop.wait(delay):
+            return None
+        return max(0.0, time.time() - target)
+
+    def _publish(self, step: HostStep, timing: list[StepTiming], lag: float) -> None:
+        now = time.time()
+        fresh = np.flatnonzero(step.stepped)
+        for i in fresh.tolist():
+            robot = self.robots[i]
+            t = timing[i]
+            robot.ticks.add(lag, t.stale)
+            out = step.output(i, robot.id, StepTiming(t.age, t.stale, t.age_ms, lag * 1e3))
+            s = Step.of(out.truth, out.state, out.residual)
+            if (pub := self._pose_pubs.get(i)) is not None:
+                pub.put(encode(s.pose(), s.k, now))
+                robot.sent["pose"] += 1
+            for e in self._to_inboxes.get(i, ()):  # an impaired link inside the host: no transport, only the link
+                edge = self.inboxes[e]
+                edge.received += 1
+                extra = edge.inbox.offer(out.truth if self._sensed else out.state, now)
+                if extra is not None:
+                    edge.latency.add(0.0, extra)
+            with self._batch_lock:
+                robot.batch.append(s)
+                if len(robot.batch) >= self._batch_size or urgent_step(s) or s.k <= self._flush_upto:
+                    self._send_batch(i)
+        self._held_k[fresh] = step.k
+        self._held_x[fresh] = step.x[fresh] if self._sensed else step.x_hat[fresh]
+        self._held_u[fresh] = step.u_applied[fresh] if self._sensed else step.u[fresh]
+        self._held_wall[fresh] = now
+
+    def _send_batch(self, i: int) -> None:
+        """The steps of robot ``i`` not sent yet, as one batch (``_batch_lock`` held)."""
+        robot = self.robots[i]
+        batch = Steps(robot.id, tuple(robot.batch))
+        self._steps_pubs[i].put(encode(batch, batch.steps[0].k, time.time()))
+        robot.sent["steps"] += 1
+        robot.residuals += len(batch.steps)
+        robot.batch.clear()
+
+    def run(self, t0: float | None = None) -> int:
+        """Wait for the start, step every robot to the end, report; the exit code."""
+        te = self.scenario.te
+        k0 = 0
+        if t0 is not None:
+            self.t0 = t0
+            k0 = max(0, math.ceil((time.time() - t0) * self.speed / te))
+            for i, robot in enumerate(self.robots):
+                last, batches, steps = recorded_so_far(self.session, self.fleet, robot.id, self.scenario, self.rejects)
+                robot.sent["steps"] += batches
+                robot.residuals += steps
+                if self._publishes_pose[i]:
+                    robot.sent["pose"] += steps
+                if last is not None:
+                    self.core.resume(i, last.truth(), last.state(), k0)
+            log.warning("%s: restarted at step %d (t = %.2f s)", self.name, k0, k0 * te)
+        else:
+            while not self.started.wait(0.2):
+                if self.stop.is_set():
+                    return EXIT_OK
+        log.info("%s: start, %d robots (clock %s, speed %g)", self.name, len(self.ids), self.clock, self.speed)
+        every = max(1, round(0.5 / te))
+        for k in range(k0, self.scenario.steps):
+            if self.stop.is_set():
+                break
+            lag = 0.0
+            if self.clock == "realtime":
+                waited = self._wait_tick(k)
+                if waited is None:
+                    break
+                lag = waited
+            self._apply_commands(k)
+            got = self._inputs(k)
+            if got is None:
+                break
+            step = self.core.step(k, got[0])
+            self._publish(step, got[1], lag)
+            self._report_crashes(k)
+            if k % every == 0:
+                for robot in self.robots:
+                    if not robot.crashed:
+                        progress = Progress(robot.id, k * te, k, 0, robot.ticks.late)
+                        self._progress_pub.put(encode(progress, k, time.time()))
+        for i in range(len(self.robots)):
+            self._report(i)
+        # Stay connected (and silent) until deploy says stop, so nothing in flight is cut off.
+        self.stop.wait(60.0)
+        return EXIT_OK
+
+    def _report_crashes(self, k: int) -> None:
+        """A robot whose crash fault fired reports at once (as its own process would, dying): nothing more comes."""
+        t = k * self.scenario.te
+        for i, robot in enumerate(self.robots):
+            if not robot.crashed and any(f.kind == "crash" and f.start <= t for f in self.core.params[i].faults):
+                robot.crashed = True
+                log.warning("%s: simulated crash at t = %.2f s", robot.id, t)
+                self._report(i)
+
+    def _report(self, i: int) -> None:
+        """Robot ``i``'s end-of-run report, once; the host's rejections go in its first robot's only."""
+        robot = self.robots[i]
+        if robot.reported:
+            return
+        robot.reported = True
+        with self._batch_lock:
+            if robot.batch:
+                self._send_batch(i)
+        with self.cond:
+            edges = {
+                f"{self.core.edges[e].src}->{robot.id}": edge.latency.summary()
+                | {"received": edge.received, "lost": edge.inbox.lost}
+                for e, edge in self.inboxes.items()
+                if self.ids[self.core.edges[e].dst] == robot.id
+            }
+        rejected = self.rejects.counts() if i == 0 else {}
+        report = robot_report(
+            robot.id, sent=robot.sent, residuals=robot.residuals, edges=edges, timing=robot.ticks.summary(),
+            rejected=rejected, crashed=robot.crashed, robot=robot.id, clock=self.clock, host=self.name,
+        )  # fmt: skip
+        self.session.put(keys.report(self.fleet, robot.id), encode(report, 0, time.time()))
+
+    def close(self) -> None:
+        for token in self._tokens:
+            token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def main(
+    scenario: Scenario,
+    name: str,
+    robots: tuple[str, ...],
+    endpoint: str,
+    fleet: str,
+    clock: str,
+    speed: float,
+    t0: float | None = None,
+) -> int:
+    """Entry point of ``fdi host``."""
+    with open_session(client_config(endpoint)) as session:
+        host = Host(scenario, name, robots, session, fleet, clock, speed)
+        install_stop_handlers(host.stop)
+        log.info("%s ready (pid %d): %d robots, in-neighbours outside it %s",
+                 name, os.getpid(), len(robots), sorted(host.outside) or "none")  # fmt: skip
+        try:
+            return host.run(t0)
+        except TimeoutError as e:
+            log.error("%s", e)
+            return EXIT_STUCK
+        finally:
+            host.close()

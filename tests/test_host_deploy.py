@@ -1,0 +1,139 @@
+"""Multiprocess tests of robot hosts: ``fdi up --robots-per-process K`` runs K robots to a process.
+
+Each robot keeps its identity on the bus; the physics and the diagnosis do not depend
+on K: lockstep at K > 1 is the simulator, and a fault on a robot of a host is
+isolated at that robot.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fdi.agents.sim import simulate
+from fdi.recorder.reader import read_recording
+
+from .helpers import assert_all_gone, fdi, offline, run_dirs, scenario_file
+
+pytestmark = pytest.mark.multiprocess
+
+#: A link inside a host (m and r1 share host0) and one between hosts (r2 in host0, r3 in host1), both impaired.
+IMPAIRED = [
+    {"from": "m", "to": "r1", "delay": 0.03, "jitter": 0.02, "loss": 0.2},
+    {"from": "r2", "to": "r3", "delay": 0.02, "loss": 0.1},
+]
+
+
+@pytest.fixture(scope="module")
+def chain6(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A 6-robot chain with impaired links and the paper's fault on m, and its thresholds."""
+    folder = tmp_path_factory.mktemp("chain6")
+    generated = folder / "generated.toml"
+    fdi("generate", "chain", "6", "-o", str(generated))
+    scenario = scenario_file(folder / "chain6.toml", base=generated, links=IMPAIRED)
+    thresholds = folder / "thresholds.json"
+    fdi("calibrate", str(scenario), "-o", str(thresholds))
+    return scenario, thresholds
+
+
+def _up(runs: Path, scenario: Path, thresholds: Path, *extra: str) -> tuple[dict[str, object], Path]:
+    proc = fdi("up", str(scenario), "--json", "--no-plots", "--runs-dir", str(runs), "--thresholds",
+               str(thresholds), *extra, timeout=300)  # fmt: skip
+    (run_dir,) = run_dirs(runs)
+    assert_all_gone(run_dir)
+    return json.loads(proc.stdout), run_dir
+
+
+def test_lockstep_hosts_give_the_simulator(tmp_path: Path, chain6: tuple[Path, Path]) -> None:
+    """Two hosts of three: a direct link, an impaired link inside a host, an impaired link between hosts."""
+    scenario, thresholds = chain6
+    out, run_dir = _up(tmp_path / "runs", scenario, thresholds, "--clock", "lockstep", "--robots-per-process", "3")
+    state = json.loads((run_dir / "state.json").read_text())
+    hosts = {s["name"]: s["robots"] for s in state["services"] if s["kind"] == "host"}
+    assert hosts == {"host0": ["m", "r1", "r2"], "host1": ["r3", "r4", "r5"]}
+    assert not any(s["kind"] == "robot" for s in state["services"])
+    rec = read_recording(run_dir / "recording.mcap")
+    sim = simulate(rec.scenario)
+    for robot in rec.scenario.ids:
+        a, b = rec.trace.robots[robot], sim.robots[robot]
+        assert len(a.residual) == len(b.residual) == 3000, robot
+        for get in ("x", "x_hat", "ref", "innov"):
+            np.testing.assert_allclose(getattr(a, get)(), getattr(b, get)(), rtol=0, atol=1e-9, err_msg=robot)
+    sim_out = json.loads(fdi("sim", str(scenario), "--json", "--thresholds", str(thresholds)).stdout)
+    assert offline(out["events"]) == sim_out["events"]  # type: ignore[arg-type]
+    assert offline(out["alarms"]) == sim_out["alarms"]  # type: ignore[arg-type]
+    assert out["isolated"] == ["m"]
+    timing = out["timing"]
+    assert isinstance(timing, dict) and sorted(timing) == sorted(rec.scenario.ids)
+    latency = out["latency_ms"]
+    assert isinstance(latency, dict) and latency["r2->r3"]["lost"] > 0  # between hosts: over Zenoh
+    assert "m->r1" in latency and latency["m->r1"]["lost"] > 0  # inside host0: through the same link model
+
+
+def test_a_fault_on_a_robot_of_a_host_is_isolated_at_that_robot(tmp_path: Path, chain6: tuple[Path, Path]) -> None:
+    """Realtime, secure: the fault moved to r4 (host1's second robot) is isolated at r4, and only there."""
+    scenario, thresholds = chain6
+    out, _ = _up(tmp_path / "runs", scenario, thresholds, "--fault-on", "r4", "--robots-per-process", "3",
+                 "--speed", "2")  # fmt: skip
+    assert out["isolated"] == ["r4"] and out["false_alarms"] == []
+    assert out["complete"] is True
+    received = out["diagnoser_received"]
+    assert isinstance(received, dict) and all(received[r] == 3000 for r in ("m", "r1", "r2", "r3", "r4", "r5"))
+
+
+def test_a_host_may_publish_its_own_robots_keys_only(tmp_path: Path) -> None:
+    """The router's access control in secure mode: host0 runs m and r1; r2 is host1's."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    import zenoh
+
+    from fdi.protocol import keys
+    from fdi.protocol.security import fleet_credentials
+    from fdi.protocol.transport import client_config, free_endpoint, open_session
+
+    fleet, hosts = "f", {"host0": ("m", "r1"), "host1": ("r2",)}
+    names = ["router", "recorder", "diagnoser", *hosts]
+    creds = fleet_credentials(tmp_path, names, fleet, ("m", "r1", "r2"), None, router=True, hosts=hosts)
+    endpoint = free_endpoint()
+    router = subprocess.Popen([sys.executable, "-m", "fdi.cli", "router", "--listen", endpoint, "--fleet", fleet,
+                               "--secure", str(tmp_path)], stderr=subprocess.PIPE, text=True,
+                              start_new_session=True)  # fmt: skip
+    try:
+        assert router.stderr is not None
+        for line in router.stderr:  # readiness: the router's own line
+            if "router ready" in line:
+                break
+        got: list[str] = []
+        arrived = threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            got.append(str(sample.key_expr))
+            arrived.set()
+
+        with open_session(client_config(endpoint, "diagnoser", creds["diagnoser"])) as reader:
+            sub = reader.declare_subscriber(f"{keys.PREFIX}/{fleet}/**", on_sample)
+            with open_session(client_config(endpoint, "host0", creds["host0"])) as host0:
+                # Readiness: its own key, until the reader hears it (the subscription has reached the router).
+                deadline = time.monotonic() + 10
+                while not got and time.monotonic() < deadline:
+                    host0.put(keys.steps(fleet, "m"), b"probe")
+                    arrived.wait(0.1)
+                host0.put(keys.steps(fleet, "r2"), b"x")  # host1's robot: dropped by the router
+                host0.put(keys.pose(fleet, "r2"), b"x")
+                host0.put(keys.pose(fleet, "r1"), b"x")  # its own: the last, and in order after the others
+                while keys.pose(fleet, "r1") not in got and time.monotonic() < deadline:
+                    arrived.clear()
+                    arrived.wait(0.1)
+            sub.undeclare()
+        assert got and set(got) == {keys.steps(fleet, "m"), keys.pose(fleet, "r1")}
+    finally:
+        os.killpg(router.pid, signal.SIGTERM)
+        router.wait(10)
