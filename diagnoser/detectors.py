@@ -95,6 +95,8 @@ class RobotDetector:
         self._sum_alarm = dict.fromkeys(summed, False)
         self._settled = False
         self._quiet = 0
+        #: The step of the previous sample judged: a gap (steps lost, or refused) restarts the window sums.
+        self._last_k: int | None = None
 
     def reset_reference(self) -> None:
         """Forget what the reference channels accumulated (after a stretch they were not judged)."""
@@ -118,6 +120,9 @@ class RobotDetector:
         s = self.settings
         out: list[ChannelState] = []
         refs = REFERENCE if reference else ()
+        if self._last_k is not None and msg.k != self._last_k + 1:
+            self._restart_sums()
+        self._last_k = msg.k
         if self.kind in ("cusum", "isum"):
             if self.kind == "isum" and not self._settled and refs:
                 # The reference CUSUMs start once the robot has settled from its start: every channel under
@@ -156,6 +161,17 @@ class RobotDetector:
             out.append(ChannelState(c, self._run[c] >= need, abs(v - self.bands[c].mean) / self.bands[c].std))
         out.append(self._dropout(msg))
         return out
+
+    def _restart_sums(self) -> None:
+        """Start every window sum afresh: its band is that of consecutive samples.
+
+        The innovations are anti-correlated, so a sum over samples with gaps between
+        them (a batch lost on the way, or refused) varies several times more than the
+        calibrated sum of consecutive ones: judged against that band, it would alarm
+        on a fault-free robot. The one-sided statistics keep what they hold.
+        """
+        for c in self._sums:
+            self._sums[c] = WindowSum(self.settings.isum_window)
 
     def _sum_test(self, channel: str, innovation: float) -> ChannelState:
         """The two one-sided CUSUMs on one innovation component's window sum."""

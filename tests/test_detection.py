@@ -110,3 +110,19 @@ def test_two_sensor_faults_half_a_second_apart_are_both_isolated(paper: Scenario
     for seed, out in zip(SEEDS, run_seeds(scenario, paper_thresholds), strict=True):
         assert [r for k, r in kinds(out) if k == "isolated"] == ["m", "s2"], f"seed {seed}: {out['events']}"
         assert out["false_alarms"] == [], f"seed {seed}"
+
+
+@pytest.mark.parametrize(
+    "kept", [lambda k: (k // 10) % 2 == 0, lambda k: (k // 10) % 3 != 1], ids=["half", "a third lost"]
+)
+def test_batches_lost_on_the_way_raise_no_alarm(paper: Scenario, paper_thresholds: Thresholds, kept: Any) -> None:
+    """A fault-free run whose diagnoser misses batches of 10 steps (lost on a link, or refused as too old).
+
+    The innovations are anti-correlated: summed across the gaps they vary several
+    times more than the calibrated sum of consecutive samples, and every robot used
+    to be isolated. The window sums start afresh after a gap.
+    """
+    clean = paper.without_faults()
+    residuals = [r for r in simulate(clean).residuals_in_order() if kept(r.k)]
+    summary = diagnose(clean, residuals, paper_thresholds)[1]
+    assert summary["alarms"] == [] and summary["events"] == []

@@ -55,6 +55,9 @@ def test_lockstep_hosts_give_the_simulator(tmp_path: Path, chain6: tuple[Path, P
     hosts = {s["name"]: s["robots"] for s in state["services"] if s["kind"] == "host"}
     assert hosts == {"host0": ["m", "r1", "r2"], "host1": ["r3", "r4", "r5"]}
     assert not any(s["kind"] == "robot" for s in state["services"])
+    ps = fdi("ps", str(run_dir)).stdout
+    assert "robots m..r2 (3)" in ps and "robots r3..r5 (3)" in ps
+    assert "host1 ready" in fdi("logs", "r4", "--run", str(run_dir)).stdout  # a robot of a host: its host's log
     rec = read_recording(run_dir / "recording.mcap")
     sim = simulate(rec.scenario)
     for robot in rec.scenario.ids:
@@ -137,3 +140,26 @@ def test_a_host_may_publish_its_own_robots_keys_only(tmp_path: Path) -> None:
     finally:
         os.killpg(router.pid, signal.SIGTERM)
         router.wait(10)
+
+
+def test_a_fleet_too_big_for_the_machine_is_overloaded_and_blames_nobody(tmp_path: Path) -> None:
+    """A fault-free 200-robot star in hosts of 100 saturates two cores (docs/scale.md): `overload`, no verdict.
+
+    Its diagnoser falls seconds behind, refuses batches that arrive too old, and holds
+    robots silent: none of it may be blamed on a robot.
+    """
+    generated = tmp_path / "star200.toml"
+    fdi("generate", "star", "200", "-o", str(generated))
+    scenario = scenario_file(tmp_path / "short.toml", base=generated, duration=12.0)
+    proc = fdi("up", str(scenario), "--json", "--no-plots", "--no-faults", "--robots-per-process", "100",
+               "--runs-dir", str(tmp_path / "runs"), check=False, timeout=400)  # fmt: skip
+    (run_dir,) = run_dirs(tmp_path / "runs")
+    assert_all_gone(run_dir)
+    out = json.loads(proc.stdout)
+    kinds = {e["kind"] for e in out["events"]}
+    assert "overload" in kinds, sorted(kinds)
+    assert not kinds & {"detected", "isolated", "ambiguous", "lost"}, [
+        e for e in out["events"] if e["kind"] in ("detected", "isolated", "lost")
+    ][:5]
+    assert out["isolated"] == [] and out["false_alarms"] == []
+    assert "fdi up: note: the fleet did not keep real time" in proc.stderr

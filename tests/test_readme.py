@@ -50,6 +50,9 @@ COVERED = {
     "fdi campaign": "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
     "fdi campaign --quick": "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
     "fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
+    "fdi generate star 100 -o s100.toml": "tests/test_host_deploy.py (a generated 6-chain in hosts of 3)",
+    "fdi up s100.toml --robots-per-process 100 --no-faults":
+        "tests/test_host_deploy.py::test_lockstep_hosts_give_the_simulator (a 6-chain in hosts of 3)",
     "fdi margin": "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
     # Fleets across machines: the namespace test, two hosts, a clock shifted on one of them, zenoh-cli watching.
@@ -91,6 +94,9 @@ SMALL_DEFAULTS = {
     "sweep": (("--delays", "0,100"), ("--seeds", "1")),
     "up": (("--speed", "4"), ("--no-plots", None)),
 }
+#: ``fdi bench`` figures that take many minutes of real fleets: a command that asks only for them is a
+#: benchmark (checked to name real figures; its numbers are reproduced by hand).
+LONG_BENCHES = ("scale_star", "scale_chain", "scale_star_hosts", "scale_chain_hosts", "robot_cpu_pct_hosts", "start_s")
 #: Subcommands that take no positional argument: their spans with options are commands too.
 NO_POSITIONAL = ("bench", "campaign", "margin", "report", "ps", "down", "logs", "scenarios")
 
@@ -133,6 +139,10 @@ def kind(command: str) -> str:
         return "make"
     if re.match(r"(\.venv/bin/)?python (benchmarks/|-m fdi\.bench\.)", plain):
         return "benchmark"
+    if (only := re.match(r"(\.venv/bin/)?fdi bench .*--only (\S+)", plain)) and set(only.group(2).split(",")) <= set(
+        LONG_BENCHES
+    ):
+        return "benchmark"
     if re.match(r"(\.venv/bin/)?fdi ", plain):
         return "run"
     return "unknown"
@@ -157,8 +167,14 @@ def test_every_readme_command_is_classified() -> None:
 
 
 def test_the_benchmarks_the_docs_name_exist_and_explain_themselves() -> None:
+    from fdi.bench import BENCHES
+
+    benches = [c for c in readme_commands() if kind(c) == "benchmark"]
+    for command in (c for c in benches if " bench " in f" {c} "):
+        only = re.search(r"--only (\S+)", command).group(1)  # type: ignore[union-attr]
+        assert set(only.split(",")) <= set(BENCHES), command
     scripts = sorted({re.search(r"(benchmarks/\S+\.py|-m fdi\.bench\.\w+)", c).group(0)  # type: ignore[union-attr]
-                      for c in readme_commands() if kind(c) == "benchmark"})  # fmt: skip
+                      for c in benches if " bench " not in f" {c} "})  # fmt: skip
     assert "benchmarks/innovation_sums.py" in scripts and "-m fdi.bench.skeleton" in scripts
     for script in scripts:
         argv = [sys.executable, *script.split(), "--help"]
