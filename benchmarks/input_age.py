@@ -11,7 +11,7 @@ older one and counts it stale, exactly as a realtime robot does:
   at once (what its followers see when its process is stopped, then resumed).
 
 For each it prints the largest CUSUM statistic of the reference residuals (an alarm
-at 40), the largest |z|, and whether the diagnoser declares a robot ``late``: a
+at ``cusum_h``, 80 by default), the largest |z|, and whether the diagnoser declares a robot ``late``: a
 staleness that moves the residuals should be late (not judged), one that does not
 should pass unremarked. With ``--predictor`` it repeats every case with a prototype
 networked-control predictor that extrapolates each stale neighbour from its own
