@@ -25,6 +25,11 @@ Per robot:
     step, against the calibrated band (``sigma``): red beyond it.
 ``alarms``
     alarm onsets of the robot so far, and the channel of the newest.
+
+A fleet of more than :data:`ROWS_SHOWN` robots gets a summary line instead (how many
+are in each state, late ticks and alarms in all) and rows only for the robots that
+need a look: a timing condition, alarms, a residual beyond its band, a restart or an
+exit, or a tick rate well below the fleet's, the worst first.
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ __all__ = ["Dashboard", "RobotRow", "describe"]
 
 #: Diagnosis events kept on screen.
 EVENTS_SHOWN = 8
+#: Robot rows drawn at most: a bigger fleet gets a summary line and its robots that need a look.
+ROWS_SHOWN = 20
 
 
 @dataclass(slots=True)
@@ -101,7 +108,9 @@ class Dashboard:
         self.sigma = sigma
         self.rows = {r: RobotRow() for r in robots}
         self.events: deque[Event] = deque(maxlen=EVENTS_SHOWN)
-        self.t = 0.0
+        self._t = 0.0
+        #: Whether a heartbeat came since ``t`` was last worked out (once a drawing, not once a heartbeat).
+        self._t_stale = False
         self.console = console or Console(stderr=True)
         self._live = Live(self, console=self.console, refresh_per_second=refresh, transient=False)
 
@@ -130,7 +139,7 @@ class Dashboard:
         row.beats.append((time.monotonic() if wall is None else wall, k))
         row.late_ticks = late
         row.t = t
-        self.t = min(r.t for r in self.rows.values() if r.beats)  # the fleet is as far as its slowest robot
+        self._t_stale = True
 
     def step(self, step: Step) -> None:
         """The newest step of a robot: its input age and residuals."""
@@ -163,6 +172,18 @@ class Dashboard:
         """The run's summary has come: the scenario has run to its end."""
         self.t = self.duration
 
+    @property
+    def t(self) -> float:
+        """How far the fleet is: as far as its slowest robot that has sent a heartbeat."""
+        if self._t_stale:
+            self._t_stale = False
+            self._t = min((r.t for r in self.rows.values() if r.beats), default=self._t)
+        return self._t
+
+    @t.setter
+    def t(self, value: float) -> None:
+        self._t, self._t_stale = value, False
+
     def _largest_z(self, robot: str, vals: dict[str, float], channels: tuple[str, ...]) -> float | None:
         assert self.thresholds is not None
         zs = []
@@ -185,13 +206,17 @@ class Dashboard:
         return self.render()
 
     def render(self) -> Group:
-        """The whole view: the robots' table, the newest events and the progress bar."""
+        """The whole view: the robots' table (or a summary and the robots that need a look), events, progress."""
         table = Table(title="fleet", expand=False, header_style="bold")
         for name, justify in (("robot", "left"), ("state", "left"), ("tick rate", "right"), ("late ticks", "right"),
                               ("input age", "right"), (f"reference (/{self.sigma:g}σ)", "right"),
                               (f"innovation (/{self.sigma:g}σ)", "right"), ("alarms", "right")):  # fmt: skip
             table.add_column(name, justify=justify)  # type: ignore[arg-type]
-        for robot, row in self.rows.items():
+        shown = list(self.rows.items())
+        summary: Text | None = None
+        if len(shown) > ROWS_SHOWN:
+            summary, shown = self._summary()
+        for robot, row in shown:
             rate = row.rate()
             table.add_row(
                 robot,
@@ -205,7 +230,7 @@ class Dashboard:
             )
         events = Text()
         for e in self.events:
-            who = e.robot or "{" + ", ".join(e.candidates) + "}"
+            who = e.robot or "{" + ", ".join(e.candidates[:8]) + (", ..." if len(e.candidates) > 8 else "") + "}"
             style = {"isolated": "bold red", "ambiguous": "yellow", "cleared": "green"}.get(e.kind, "")
             events.append(f"t = {e.t:7.3f} s  {e.kind:<9} {who}" + (f"  {e.channel}" if e.channel else "") + "\n",
                           style=style)  # fmt: skip
@@ -215,7 +240,36 @@ class Dashboard:
         status = Text(f" t = {self.t:6.2f} / {self.duration:g} s")
         grid = Table.grid()
         grid.add_row(bar, status)
-        return Group(table, Text("diagnosis", style="bold"), events, grid)
+        parts = [summary, table] if summary is not None else [table]
+        return Group(*parts, Text("diagnosis", style="bold"), events, grid)
+
+    def _summary(self) -> tuple[Text, list[tuple[str, RobotRow]]]:
+        """A big fleet: one line of counts, and at most :data:`ROWS_SHOWN` robots that need a look, worst first."""
+        rows = self.rows
+        rates = sorted(r for row in rows.values() if (r := row.rate()) is not None)
+        slow = 0.8 * rates[len(rates) // 2] if rates else 0.0  # well below the fleet's median tick rate
+
+        def trouble(row: RobotRow) -> int:
+            rate = row.rate()
+            beyond = any(z is not None and z > self.sigma for z in (row.ref_z, row.innov_z))
+            return (4 * (row.condition is not None) + 3 * (row.state in ("exited", "restarted")) + 2 * (row.alarms > 0)
+                    + beyond + (rate is not None and rate < slow))  # fmt: skip
+
+        scores = [(trouble(row), i, robot) for i, (robot, row) in enumerate(rows.items())]
+        needy = [(robot, rows[robot]) for score, _, robot in sorted(scores, key=lambda x: (-x[0], x[1])) if score]
+        states: dict[str, int] = {}
+        for row in rows.values():
+            state = row.condition or row.state
+            states[state] = states.get(state, 0) + 1
+        counts = ", ".join(f"{n} {state}" for state, n in sorted(states.items()))
+        late = sum(row.late_ticks for row in rows.values())
+        alarms = sum(row.alarms for row in rows.values())
+        line = f"{len(rows)} robots: {counts}; late ticks {late}; alarms {alarms}"
+        if rates:
+            line += f"; tick rate {rates[0]:.0f}-{rates[-1]:.0f} Hz"
+        more = len(needy) - ROWS_SHOWN
+        line += f"; {len(needy)} need a look" + (f" ({more} not shown)" if more > 0 else "") if needy else "; all well"
+        return Text(line, style="bold"), needy[:ROWS_SHOWN]
 
     @staticmethod
     def _state(row: RobotRow) -> Text:

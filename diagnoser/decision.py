@@ -83,48 +83,24 @@ realtime run at ``speed`` x passes ``timing_scale = speed`` and both spans are
 then ``speed`` times longer in simulation time (the same wall-clock seconds at
 every speed). Offline the scale is 1.
 
-**Order of events.** :func:`event_order` sorts by simulation time, then by kind
-in :data:`EVENT_KINDS` order, then by fleet order. ``silent`` and ``lost`` take
-the time derived from the robot's last residual (``t + silence``,
-``t + lost_after``), not the moment they were noticed, so the order is defined.
+**Order of events**: ``fdi.diagnoser.order``.
 """
 
 from __future__ import annotations
 
 import heapq
 import math
-from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser.channels import family
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.episode import Episode
+from fdi.diagnoser.order import Stream, Timer, Watermark, event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.protocol.messages import EVENT_KINDS, Event, Residual
-
-
-def event_order(events: Iterable[Event], robots: tuple[str, ...]) -> list[Event]:
-    """Events sorted by simulation time, then kind (:data:`EVENT_KINDS`), then fleet order."""
-    rank = {k: i for i, k in enumerate(EVENT_KINDS)}
-    index = {r: i for i, r in enumerate(robots)}
-    return sorted(events, key=lambda e: (e.t, rank.get(e.kind, len(rank)), index.get(e.robot or "", -1)))
-
-
-@dataclass(slots=True)
-class _Stream:
-    newest_k: int = -1
-    newest_t: float = 0.0
-    silent: bool = False
-    epoch: int = 0  # counts silences, so a timer of an earlier one never acts on a later one
-    dropped: int = 0
-    first_t: float | None = None
-    recent_stale: deque[tuple[float, int]] = field(default_factory=deque)
-    stale_sum: int = 0
-    quiet_since: float | None = None  # reference residuals under cusum_nu since this time
-
+from fdi.protocol.messages import Event, Residual
 
 #: The key of the fleet's overload among the timing conditions (no robot is called so).
 OVERLOAD = ""
@@ -137,54 +113,6 @@ class _Late:
     source: str
     masked: frozenset[str]
     ended: float | None = None
-
-
-class _Watermark:
-    """The oldest newest step among the robots still talking, kept up to date as they move: O(log n) a message.
-
-    ``_count`` holds how many talking robots have each newest step; ``_ks`` those
-    steps as a heap, with steps no robot holds any more left in it until they surface.
-    """
-
-    def __init__(self, robots: int) -> None:
-        self._count: dict[int, int] = {-1: robots} if robots else {}
-        self._t: dict[int, float] = {-1: -math.inf}
-        self._ks = [-1]
-
-    def add(self, k: int, t: float) -> None:
-        if k not in self._count:
-            heapq.heappush(self._ks, k)
-            self._count[k] = 0
-            self._t[k] = t
-        self._count[k] += 1
-
-    def drop(self, k: int) -> None:
-        left = self._count[k] - 1
-        if left:
-            self._count[k] = left
-        else:
-            del self._count[k], self._t[k]
-
-    def move(self, old: int, new: int, t: float) -> None:
-        self.drop(old)
-        self.add(new, t)
-
-    def value(self) -> tuple[int, float] | None:
-        """The oldest newest step and its time; None when no robot is talking."""
-        while self._ks and self._ks[0] not in self._count:
-            heapq.heappop(self._ks)
-        return (self._ks[0], self._t[self._ks[0]]) if self._ks else None
-
-
-@dataclass(order=True, slots=True)
-class _Timer:
-    """A timing event due at simulation time ``t``, acted on when the evaluation reaches it."""
-
-    t: float
-    seq: int
-    kind: str = field(compare=False)
-    robot: str = field(compare=False)
-    epoch: int = field(compare=False)
 
 
 class Diagnoser:
@@ -219,7 +147,7 @@ class Diagnoser:
         self._index = {r: i for i, r in enumerate(self.robots)}
         self._reach = {r: table.reach(r) for r in self.robots}
         self._detectors = {r: RobotDetector(r, thresholds, settings) for r in self.robots}
-        self._streams = {r: _Stream() for r in self.robots}
+        self._streams = {r: Stream() for r in self.robots}
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
         #: Open timing conditions by their source robot (``OVERLOAD``: the whole fleet's).
         self._late: dict[str, _Late] = {}
@@ -227,9 +155,9 @@ class Diagnoser:
         self._deferred_lost: set[str] = set()
         self._overload_n = max(settings.overload_min, math.ceil(settings.overload_share * len(self.robots)))
         self._heap: list[tuple[int, int, int, Residual]] = []  # (k, fleet index, arrival order, msg)
-        self._watermark_of = _Watermark(len(self.robots))
+        self._watermark_of = Watermark(len(self.robots))
         self._fleet_t = 0.0
-        self._timers: list[_Timer] = []
+        self._timers: list[Timer] = []
         self._timer_seq = 0
         self._order = 0
         self._cursor: tuple[int, int] = (-1, -1)
@@ -352,7 +280,7 @@ class Diagnoser:
 
     def _schedule(self, t: float, kind: str, robot: str) -> None:
         self._timer_seq += 1
-        heapq.heappush(self._timers, _Timer(t, self._timer_seq, kind, robot, self._streams[robot].epoch))
+        heapq.heappush(self._timers, Timer(t, self._timer_seq, kind, robot, self._streams[robot].epoch))
 
     def _silence(self, robot: str) -> None:
         s = self._streams[robot]
@@ -566,17 +494,3 @@ class Diagnoser:
     def dropped(self) -> dict[str, int]:
         """Per robot, residuals that arrived after the evaluation had moved past them."""
         return {r: s.dropped for r, s in self._streams.items()}
-
-
-def diagnose_stream(
-    residuals: list[Residual] | tuple[Residual, ...],
-    table: SignatureTable,
-    thresholds: Thresholds,
-    settings: DiagnoserSettings,
-) -> Diagnoser:
-    """Run a diagnoser over a finished stream of residuals (simulator or recording)."""
-    d = Diagnoser(table, thresholds, settings)
-    for msg in residuals:
-        d.push(msg)
-    d.finish()
-    return d

@@ -11,7 +11,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from fdi.base.scenario import Fault, Scenario
-from fdi.diagnoser.decision import Diagnoser, diagnose_stream
+from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
@@ -54,6 +54,9 @@ def diagnose(
         The diagnoser after the run, and the summary (``fdi sim --json``'s schema).
     """
     table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
-    d = diagnose_stream(diagnoser_feed(scenario, residuals), table, thresholds, scenario.diagnoser)
+    d = Diagnoser(table, thresholds, scenario.diagnoser)
+    for msg in diagnoser_feed(scenario, residuals):
+        d.push(msg)
+    d.finish()
     truth = scenario.faults if faults is None else faults
     return d, summarize(table, truth, d.events, d.alarm_onsets) | run_fields(scenario)

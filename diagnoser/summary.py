@@ -14,7 +14,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from fdi.base.scenario import Fault, Scenario
-from fdi.diagnoser.decision import event_order
+from fdi.diagnoser.order import event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.protocol.messages import Event
 

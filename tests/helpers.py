@@ -242,6 +242,18 @@ FAULTS = [Fault("m", "offset", "x", 0.5, 15.0), Fault("s1", "drift", "y", 0.1, 5
 T0 = 1_700_000_000_000_000_000  # ns
 
 
+def crashed_s1(n: int = 300, stop: int = 100) -> list[Residual]:
+    """s1 stops talking at step ``stop``; s2 holds its last message (staler every step) and drifts off."""
+    out = []
+    for m in fleet_stream(n, {}):
+        if m.robot == "s1" and m.k >= stop:
+            continue
+        if m.robot == "s2" and m.k >= stop:
+            m = replace(m, stale=m.k - stop + 1, ref=(5.0, 0, 0, 0) if m.k >= stop + 30 else m.ref)
+        out.append(m)
+    return out
+
+
 def recorded_step(r: str, k: int) -> Step:
     """A plausible step of robot ``r`` (every 7th without a measurement), as a recording holds it."""
     t = k * 0.01

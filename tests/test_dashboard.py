@@ -68,6 +68,26 @@ def test_the_dashboard_draws_each_robot_its_events_and_the_progress() -> None:
     assert "t =  30.00 / 30 s" in drawn(d)
 
 
+def test_a_fleet_of_a_thousand_gets_a_summary_and_the_robots_that_need_a_look() -> None:
+    ids = tuple(f"r{i}" for i in range(1000))
+    bands = Thresholds("t", ids, {r: {c: Band(0.0, 0.1) for c in CALIBRATED} for r in ids}, 5.0, 1)
+    d = Dashboard(ids, 30.0, bands, 3.0)
+    for r in ids:
+        d.alive(r, True)
+        for wall, k in ((0.0, 0), (1.0, 100 if r != "r600" else 40)):  # r600 ticks at 40 Hz, the fleet at 100
+            d.progress(r, k * 0.01, k, late=0, wall=wall)
+    d.event(Event("late", 12.0, robot="r300", channel="lag"))
+    d.event(Event("alarm", 15.0, robot="r42", channel="isum_x"))
+    d.step(step("r7", ref_x=0.5, innov_x=0.0))  # 5 sigma on the reference
+    text = drawn(d)
+    rows = [line.split("│")[1].strip() for line in text.splitlines() if line.startswith("│")]
+    assert rows == ["r300", "r42", "r7", "r600"]  # the worst first: a condition, alarms, a band, a slow tick
+    assert "1000 robots: 999 alive, 1 late; late ticks 0; alarms 1; tick rate 40-100 Hz; 4 need a look" in text
+    assert "t =   0.40 / 30 s" in text  # as far as the slowest robot
+    quiet = Dashboard(ids, 30.0, bands, 3.0)
+    assert "1000 robots: 1000 starting; late ticks 0; alarms 0; all well" in drawn(quiet)
+
+
 def test_the_dashboard_keeps_only_the_newest_events() -> None:
     d = Dashboard(IDS, 30.0, None, 3.0)
     for i in range(50):

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from fdi.agents.sim import simulate
+from fdi.bench.fleet import isolation_latencies_ms
 from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
 from fdi.protocol.codec import decode
 from fdi.protocol.messages import Steps
@@ -64,6 +65,9 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
     iso = next(e for e in out["events"] if e["kind"] == "isolated")
     # Fault at 15 s: the local rule isolates at the faulty robot's own innovation alarm, at once.
     assert iso["robot"] == faulty and 15.0 <= iso["t"] <= 15.5
+    # ... and the verdict leaves the diagnoser milliseconds after its step was due (fdi bench measures it).
+    latencies = isolation_latencies_ms(out)
+    assert latencies and 0.0 < latencies[0] < 1000.0, latencies
     # Six separate OS processes, each ended cleanly.
     services = out["services"]
     assert set(services) == {"router", "recorder", "diagnoser", "m", "s1", "s2"}

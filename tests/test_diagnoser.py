@@ -17,7 +17,7 @@ from fdi.diagnoser.thresholds import Band, Thresholds, load
 from fdi.errors import ThresholdsError
 from fdi.protocol.messages import Residual
 
-from .helpers import CHAIN, IDS, fleet_stream, res, settings, unit_thresholds
+from .helpers import CHAIN, IDS, crashed_s1, fleet_stream, res, settings, unit_thresholds
 
 
 def isum_thresholds(window: int, ids: tuple[str, ...] = IDS) -> Thresholds:
@@ -237,18 +237,6 @@ def test_cleared_after_quiet_period() -> None:
             )
     events = [e.kind for e in diagnose(stream).events if e.kind != "alarm"]
     assert events == ["detected", "isolated", "cleared"]
-
-
-def crashed_s1(n: int = 300, stop: int = 100) -> list[Residual]:
-    """s1 stops talking at step ``stop``; s2 holds its last message (staler every step) and drifts off."""
-    out = []
-    for m in fleet_stream(n, {}):
-        if m.robot == "s1" and m.k >= stop:
-            continue
-        if m.robot == "s2" and m.k >= stop:
-            m = replace(m, stale=m.k - stop + 1, ref=(5.0, 0, 0, 0) if m.k >= stop + 30 else m.ref)
-        out.append(m)
-    return out
 
 
 def test_a_lost_robot_is_isolated_and_its_stale_follower_is_not_blamed() -> None:

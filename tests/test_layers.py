@@ -129,3 +129,24 @@ def test_the_architecture_page_draws_the_same_layers() -> None:
         for name in names:
             if name != "fdi":
                 assert name in named, f"{name} is missing from docs/architecture.md's layers"
+
+
+#: The most lines a module of the package may have: one that grows past it is doing two jobs.
+MAX_LINES = 500
+
+
+def test_no_module_is_longer_than_a_reader_can_hold() -> None:
+    long = {name: n for name, path in modules().items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
+    assert not long, f"split these by job (at most {MAX_LINES} lines): {long}"
+
+
+def test_no_test_module_imports_another() -> None:
+    """Shared test code lives in tests/helpers.py and tests/conftest.py; a test module is nobody's library."""
+    tests = {p.stem for p in (ROOT / "tests").glob("test_*.py")}
+    for path in (ROOT / "tests").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                name = (node.module or "").removeprefix("tests.")
+                assert name not in tests, f"{path.name} imports {node.module}"
+            elif isinstance(node, ast.Import):
+                assert not any(a.name.removeprefix("tests.") in tests for a in node.names), path.name

@@ -12,13 +12,14 @@ from fdi.agents.inbox import Inbox, step_timing
 from fdi.agents.process import FREEZE, INPUT_WAIT, input_wait
 from fdi.agents.sim import simulate
 from fdi.base.scenario import Scenario
-from fdi.diagnoser.decision import Diagnoser, event_order
+from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.order import event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Staleness, Thresholds, staleness
 from fdi.protocol.links import LinkSpec
 from fdi.protocol.messages import EVENT_KINDS, Event, Truth
 
-from .helpers import CHAIN, IDS, fleet_stream, res, unit_thresholds
+from .helpers import CHAIN, IDS, crashed_s1, fleet_stream, res, unit_thresholds
 from .helpers import settings as diag_settings
 
 TE = 0.01
@@ -251,7 +252,6 @@ def test_a_follower_waiting_for_a_silent_robot_is_not_silent() -> None:
 
 
 def test_silence_is_a_wall_clock_span_at_any_speed() -> None:
-    from .test_diagnoser import crashed_s1
 
     # At speed 3, 0.2 s of silence on the wall clock is 0.6 s of simulation time.
     d = Diagnoser(
