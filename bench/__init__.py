@@ -30,6 +30,9 @@ object: {name: {"figure", "baseline", "ratio", "unit", "command", "baseline_is",
   target, 0.1 %, is in ``detail``: targets are never baselines);
 - diagnoser_msgs_per_s: residuals per second the diagnoser (decode + core) takes,
   against msgpack's bare unpacking of the same batches;
+- diagnoser_judge_per_s: residuals per second the diagnoser's core judges of a
+  100-robot star (a quiet fleet step at once over arrays, ``fdi.diagnoser.fleet``),
+  against its scalar path on the same residuals (the verdicts must be the same);
 - recorder_msgs_per_s: batches per second the MCAP writer writes (all read back),
   against a bare file write of the same bytes;
 - sim_robot_steps_per_s: the in-process simulator against the robot cores alone.
@@ -48,7 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.bench.common import say
-from fdi.bench.core import bench_diagnoser_recorder, bench_sim, bench_step
+from fdi.bench.core import bench_diagnoser_recorder, bench_fleet_judge, bench_sim, bench_step
 from fdi.bench.fleet import bench_isolation, bench_latency, bench_scale, bench_scale_hosts
 from fdi.errors import UserError
 
@@ -61,6 +64,7 @@ BENCHES: dict[str, Callable[[bool], dict[str, Any]]] = {
     "step_us": bench_step,
     "sim_robot_steps_per_s": bench_sim,
     "diagnoser_msgs_per_s": bench_diagnoser_recorder,
+    "diagnoser_judge_per_s": bench_fleet_judge,
     "recorder_msgs_per_s": bench_diagnoser_recorder,
     "latency": bench_latency,
     "isolation_latency": bench_isolation,

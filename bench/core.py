@@ -8,6 +8,7 @@ import tempfile
 import time
 import timeit
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from fdi.bench.common import PY, figure, paper
 
-__all__ = ["bench_diagnoser_recorder", "bench_sim", "bench_step"]
+__all__ = ["bench_diagnoser_recorder", "bench_fleet_judge", "bench_sim", "bench_step"]
 
 
 # --------------------------------------------------------------------------- step_us
@@ -211,3 +212,43 @@ def bench_diagnoser_recorder(quick: bool) -> dict[str, Any]:
         payload_bytes=int(np.mean([len(p) for p in payloads])),
     )
     return out
+
+
+def bench_fleet_judge(quick: bool) -> dict[str, Any]:
+    """Residuals/s a live diagnoser judges of a 100-robot star, the fleet path against the scalar one."""
+    from fdi.diagnoser.decision import Diagnoser
+    from fdi.diagnoser.signatures import SignatureTable
+    from fdi.protocol.codec import decode
+    from fdi.protocol.messages import Steps
+
+    robots = 100
+    sc, payloads, th = _batches(robots, 10.0 if quick else 20.0)
+    table = SignatureTable.from_adjacency(sc.ids, sc.adjacency)
+    # What the diagnoser process hands its core: every batch decoded, as they arrive (robot after robot).
+    arrived = [[s.residual() for s in b.steps] for p in payloads if isinstance(b := decode(p).msg, Steps)]
+    n_res = sum(map(len, arrived))
+
+    def judge(vectorised: bool) -> Diagnoser:
+        d = Diagnoser(table, th, sc.diagnoser, own_silence=False, vectorised=vectorised)
+        for batch in arrived:
+            d.push_many(batch)
+        d.finish()
+        return d
+
+    times = {v: min(timeit.repeat(partial(judge, v), number=1, repeat=3)) for v in (True, False)}
+    fleet, scalar = judge(True), judge(False)
+    return {
+        "diagnoser_judge_per_s": figure(
+            n_res / times[True],
+            n_res / times[False],
+            "residuals/s",
+            "fdi bench --only diagnoser_judge_per_s",
+            "the scalar path (one residual at a time) on the same residuals, same verdicts",
+            robots=robots,
+            fleet_steps=fleet.fleet_steps,
+            steps=sc.steps,
+            same_events=fleet.events == scalar.events,
+            target=200_000,
+            note="judging only (decoded residuals, as the process hands them over); decoding is diagnoser_msgs_per_s",
+        )
+    }

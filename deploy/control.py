@@ -95,6 +95,7 @@ def follow(run_dir: Path, service: str | None, tail: int | None = 10, poll_s: fl
     first = True
     while True:
         ended = read_state(run_dir).get("status") in ("stopped", "failed")
+        out: list[str] = []  # a pass's lines, yielded after it: the tail is of what was there when it began
         for n in names:
             path = run_dir / "logs" / f"{n}.log"
             if not path.exists() or path.stat().st_size <= offsets[n]:
@@ -106,7 +107,8 @@ def follow(run_dir: Path, service: str | None, tail: int | None = 10, poll_s: fl
             *lines, partial[n] = (partial[n] + chunk.decode(errors="replace")).split("\n")
             if first and tail is not None:
                 lines = lines[-tail:] if tail > 0 else []
-            yield from (line if service else f"{n:<10}| {line}" for line in lines)
+            out.extend(line if service else f"{n:<10}| {line}" for line in lines)
+        yield from out
         first = False
         if ended:
             for n, rest in partial.items():

@@ -45,38 +45,9 @@ while its robot is commanded to accelerate or turn, on alternating sides: one
 whose evidence pauses for ``clear_after`` s can be cleared, and is detected again
 when the evidence returns.
 
-**Timing conditions** are never blamed as sensor or actuator faults:
-
-``late``
-    a sample whose step started more than ``late_lag`` s after its tick, or whose
-    inputs were staler than calibration saw by more than ``late_stale`` steps (or
-    by ``late_stale_mean`` on average over ``late_window`` s). Stale inputs move a
-    robot's real body, and everything downstream follows it, so the *reference*
-    residuals of the robot and of every robot reachable from it are not judged
-    until the condition has ended and they have settled (under ``cusum_nu`` sigma
-    for ``late_settle`` s, or at the latest ``late_settle_max`` s after); their
-    reference statistics then start afresh, and a ``resumed`` event ends the
-    condition. The innovations stay judged: they compare a robot's own
-    measurement with its own prediction from its own commanded input, which its
-    filter knows, so stale neighbour data cannot move them, and a sensor fault
-    during a timing condition is still found. In the decision the masked
-    reference bits are unknown.
-``silent``
-    a robot whose residuals lag the fleet's by ``silence`` s leaves the watermark
-    (the others are judged without waiting for it). Its samples that come after
-    the evaluation has passed them are dropped (counted per robot); it rejoins,
-    with ``resumed``, as soon as one of its samples is ahead of the evaluation.
-``lost``
-    a robot still silent ``lost_after`` s after its last residual is a fault of
-    that robot: it fires its whole signature and goes to the decision.
-``overload``
-    the fleet no longer keeps real time: at least ``overload_share`` of its robots
-    (and ``overload_min``) are ``late`` or ``silent`` at once. Every robot's reference
-    residuals are masked until the fleet has settled again (``resumed``, channel
-    ``overload``), and a robot that falls silent meanwhile is not declared ``lost``
-    (a starved process is not a crashed one; one still silent when the overload
-    ends is). The innovations stay judged, as under ``late``: an overloaded fleet
-    blames no robot, and a sensor fault in it is still found.
+**Timing conditions** (``late``, ``silent``, ``lost``, ``overload``) are never
+blamed as sensor or actuator faults: ``fdi.diagnoser.conditions`` says what each is
+and what it masks.
 
 Silence and loss are pauses of a process, which happen on the wall clock: a
 realtime run at ``speed`` x passes ``timing_scale = speed`` and both spans are
@@ -91,28 +62,21 @@ from __future__ import annotations
 import heapq
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser.channels import family
+from fdi.diagnoser.conditions import OVERLOAD, TimingConditions
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.episode import Episode
+from fdi.diagnoser.fleet import FleetJudge
 from fdi.diagnoser.order import Stream, Timer, Watermark, event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Event, Residual
 
-#: The key of the fleet's overload among the timing conditions (no robot is called so).
-OVERLOAD = ""
-
-
-@dataclass(slots=True)
-class _Late:
-    """A timing condition at ``source`` and the robots it keeps from being judged."""
-
-    source: str
-    masked: frozenset[str]
-    ended: float | None = None
+#: The smallest fleet the fleet path judges by default: below it, array operations cost more than they save.
+FLEET_PATH_MIN = 16
 
 
 class Diagnoser:
@@ -129,6 +93,10 @@ class Diagnoser:
         :meth:`declare_silent` itself once a robot has lagged long enough on the wall clock.
     timing_scale : simulation seconds per wall-clock second of the run (the
         realtime speed; 1 offline): ``silence`` and ``lost_after`` are scaled by it.
+    vectorised : judge a quiet step of the whole fleet at once over arrays
+        (``fdi.diagnoser.fleet``; the ``cusum`` and ``isum`` detectors), with the
+        same verdicts. False: one residual at a time, always; None (default): for
+        fleets of ``FLEET_PATH_MIN`` robots and more.
     """
 
     def __init__(
@@ -139,6 +107,7 @@ class Diagnoser:
         clock: Callable[[], float] | None = None,
         own_silence: bool = True,
         timing_scale: float = 1.0,
+        vectorised: bool | None = None,
     ) -> None:
         self.table = table
         self.settings = settings
@@ -149,12 +118,17 @@ class Diagnoser:
         self._detectors = {r: RobotDetector(r, thresholds, settings) for r in self.robots}
         self._streams = {r: Stream() for r in self.robots}
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
-        #: Open timing conditions by their source robot (``OVERLOAD``: the whole fleet's).
-        self._late: dict[str, _Late] = {}
-        #: Robots whose ``lost`` came during an overload: declared when it ends, if still silent.
-        self._deferred_lost: set[str] = set()
-        self._overload_n = max(settings.overload_min, math.ceil(settings.overload_share * len(self.robots)))
-        self._heap: list[tuple[int, int, int, Residual]] = []  # (k, fleet index, arrival order, msg)
+        self._conditions = TimingConditions(self.robots, thresholds, settings)
+        #: The residuals waiting to be judged, per step (fleet index, arrival order, msg), and their steps as a heap.
+        self._buckets: dict[int, list[tuple[int, int, Residual]]] = {}
+        self._steps: list[int] = []
+        if vectorised is None:
+            vectorised = len(self.robots) >= FLEET_PATH_MIN
+        fleet_path = vectorised and settings.detector in ("cusum", "isum")
+        detectors, streams = [self._detectors[r] for r in self.robots], [self._streams[r] for r in self.robots]
+        self._fleet = FleetJudge(self.robots, thresholds, settings, detectors, streams) if fleet_path else None
+        #: Residuals judged one at a time (the fleet path's steps: :attr:`fleet_steps`).
+        self.scalar_residuals = 0
         self._watermark_of = Watermark(len(self.robots))
         self._fleet_t = 0.0
         self._timers: list[Timer] = []
@@ -175,30 +149,62 @@ class Diagnoser:
 
     def push(self, msg: Residual) -> list[Event]:
         """Accept one residual message; return the events it made due."""
-        stream = self._streams.get(msg.robot)
-        if stream is None:
-            return []
-        self.received += 1
-        if (msg.k, self._index[msg.robot]) <= self._cursor:
-            stream.dropped += 1  # the evaluation has moved past it (a silent robot catching up)
-            return []
-        self._order += 1
-        heapq.heappush(self._heap, (msg.k, self._index[msg.robot], self._order, msg))
-        if msg.k > stream.newest_k:
-            if not stream.silent:
-                self._watermark_of.move(stream.newest_k, msg.k, msg.t)
-            stream.newest_k, stream.newest_t = msg.k, msg.t
-            self._fleet_t = max(self._fleet_t, msg.t)
-        if stream.silent:
-            stream.silent = False
-            self._watermark_of.add(stream.newest_k, stream.newest_t)
-            self._schedule(msg.t, "resumed", msg.robot)
+        moved: dict[str, int] = {}
+        self._accept(msg, moved)
+        return self._after(moved)
+
+    def push_many(self, msgs: Iterable[Residual]) -> list[Event]:
+        """Accept residual messages (in arrival order); return the events they made due.
+
+        The same events as pushing them one at a time. A live shell (``own_silence``
+        False) declares silence itself, so nothing here depends on when a message
+        came in a batch: the watermark moves, and the evaluation runs, once.
+        """
+        if self._own_silence:  # silence follows the fleet's clock message by message
+            return [e for msg in msgs for e in self.push(msg)]
+        moved: dict[str, int] = {}
+        for msg in msgs:
+            self._accept(msg, moved)
+        return self._after(moved)
+
+    def _after(self, moved: dict[str, int]) -> list[Event]:
+        """Move the watermark for the robots that moved, declare silence, judge what is due."""
+        for r, old in moved.items():
+            stream = self._streams[r]
+            self._watermark_of.move(old, stream.newest_k, stream.newest_t)
         new: list[Event] = []
         if self._own_silence:
             for r in self.lagging(self.fleet_time()):
                 self._silence(r)
         self._drain(self._watermark(), new)
         return new
+
+    def _accept(self, msg: Residual, moved: dict[str, int]) -> None:
+        stream = self._streams.get(msg.robot)
+        if stream is None:
+            return
+        self.received += 1
+        index = self._index[msg.robot]
+        if (msg.k, index) <= self._cursor:
+            stream.dropped += 1  # the evaluation has moved past it (a silent robot catching up)
+            return
+        self._order += 1
+        bucket = self._buckets.get(msg.k)
+        if bucket is None:
+            bucket = self._buckets[msg.k] = []
+            heapq.heappush(self._steps, msg.k)
+        bucket.append((index, self._order, msg))
+        if msg.k > stream.newest_k:
+            if not stream.silent and msg.robot not in moved:
+                moved[msg.robot] = stream.newest_k
+            stream.newest_k, stream.newest_t = msg.k, msg.t
+            if msg.t > self._fleet_t:
+                self._fleet_t = msg.t
+        if stream.silent:
+            stream.silent = False
+            self._watermark_of.add(stream.newest_k, stream.newest_t)
+            moved[msg.robot] = stream.newest_k
+            self._schedule(msg.t, "resumed", msg.robot)
 
     def judged(self) -> int:
         """The step of the newest residual judged (-1 before the first): every robot's earlier steps are judged."""
@@ -237,31 +243,13 @@ class Diagnoser:
         """Take over the events an earlier diagnoser of this run published (a restart).
 
         They count in the summary as this diagnoser's own, and the episode they leave
-        open goes on: a decided one keeps its verdict until it is cleared (so a fault
-        still on is not detected and isolated a second time), an undecided one is
-        decided when its window closes, with the alarms it had. The detectors'
-        statistics are not restored: they start afresh.
+        open goes on (:meth:`Episode.replayed`). The detectors' statistics are not
+        restored: they start afresh.
         """
-        ep: Episode | None = None
-        for e in events:
-            if e.robot is not None and e.robot not in self._index:
-                continue
-            self.events.append(e)
-            if e.kind == "alarm":
-                self.alarm_onsets.append(e)
-                if ep is not None and not ep.decided and e.robot is not None and e.channel is not None:
-                    ep.mark(self.table, e.robot, e.channel)
-            elif e.kind == "detected":  # it names the alarm that opened it (published just before it)
-                ep = Episode.opened(e.t, len(self.robots))
-                if e.robot is not None and e.channel is not None:
-                    ep.mark(self.table, e.robot, e.channel)
-            elif e.kind == "isolated" and ep is not None and e.channel is not None and e.robot is not None:
-                ep.remember_isolation(e.robot, e.channel, e.t)  # a local isolation (it names its alarm)
-            elif e.kind in ("isolated", "ambiguous") and ep is not None:
-                ep.decided, ep.verdict = True, (e.robot, e.candidates)
-            elif e.kind == "cleared":
-                ep = None
-        self._episode = ep
+        mine = [e for e in events if e.robot is None or e.robot in self._index]
+        self.events.extend(mine)
+        self.alarm_onsets.extend(e for e in mine if e.kind == "alarm")
+        self._episode = Episode.replayed(mine, self.table)
 
     def finish(self) -> list[Event]:
         """Evaluate everything still buffered and close an open decision."""
@@ -291,13 +279,41 @@ class Diagnoser:
         self._schedule(s.newest_t + self._lost_s, "lost", robot)
 
     def _drain(self, upto: int, new: list[Event]) -> None:
-        heap = self._heap
-        while heap and heap[0][0] <= upto:
-            k, index, _, msg = heapq.heappop(heap)
-            self._run_timers(msg.t, new)
-            self._cursor = (k, index)
-            self._last_t = msg.t
-            self._evaluate(msg, new)
+        steps, n = self._steps, len(self.robots)
+        while steps and steps[0] <= upto:
+            k = heapq.heappop(steps)
+            bucket = self._buckets.pop(k)
+            bucket.sort()  # fleet order, then arrival order
+            fleet = self._fleet if len(bucket) == n else None
+            quiet = fleet is not None and k >= fleet.resume_at and self._quiet_step(bucket)
+            if quiet and fleet is not None and fleet.judge(k, [m for _, _, m in bucket]):
+                self._cursor, self._last_t = (k, n - 1), bucket[0][2].t
+                continue
+            for index, _, msg in bucket:
+                self._judge_one(k, index, msg, new)
+
+    def _judge_one(self, k: int, index: int, msg: Residual, new: list[Event]) -> None:
+        self._run_timers(msg.t, new)
+        self._cursor = (k, index)
+        self._last_t = msg.t
+        self._evaluate(msg, new)
+
+    def _quiet_step(self, entries: list[tuple[int, int, Residual]]) -> bool:
+        """Whether a step of every robot can only be quiet so far: the fleet path may judge it."""
+        t = entries[0][2].t
+        return (
+            self._episode is None
+            and not self._conditions
+            and not (self._timers and self._timers[0].t <= t)
+            and all(e[0] == i and e[2].t == t for i, e in enumerate(entries))
+            and not any(s.silent for s in self._streams.values())
+            and not any(self._alarming.values())
+        )
+
+    @property
+    def fleet_steps(self) -> int:
+        """Steps of the whole fleet judged at once (``fdi.diagnoser.fleet``)."""
+        return self._fleet.steps if self._fleet is not None else 0
 
     def _run_timers(self, upto: float, new: list[Event]) -> None:
         while self._timers and self._timers[0].t <= upto:
@@ -307,8 +323,8 @@ class Diagnoser:
             if timer.kind == "silent" and current:
                 self._emit(new, Event("silent", timer.t, robot=timer.robot))
                 self._check_overload(timer.t, new)
-            elif timer.kind == "lost" and current and OVERLOAD in self._late:
-                self._deferred_lost.add(timer.robot)  # starved by the overload, maybe: not a fault yet
+            elif timer.kind == "lost" and current and OVERLOAD in self._conditions.late:
+                self._conditions.deferred_lost.add(timer.robot)  # starved by the overload, maybe: not a fault yet
             elif timer.kind == "lost" and current:
                 self._emit(new, Event("lost", timer.t, robot=timer.robot))
                 self._fire(new, timer.robot, "silence", timer.t)
@@ -319,7 +335,10 @@ class Diagnoser:
     # ---------------------------------------------------------------- evaluation
 
     def _evaluate(self, msg: Residual, new: list[Event]) -> None:
-        mean_stale = self._stale_mean(msg)
+        if self._fleet is not None:
+            self._fleet.release()
+        self.scalar_residuals += 1
+        mean_stale = self._streams[msg.robot].stale_mean(msg.t, msg.stale, self.settings.late_window)
         if msg.t < self.settings.warmup:
             return
         r = msg.robot
@@ -331,7 +350,7 @@ class Diagnoser:
                 stream.quiet_since = msg.t
         else:
             stream.quiet_since = None
-        judge_reference = not self._masked(r)
+        judge_reference = not self._conditions.masked(r)
         alarming = self._alarming[r]
         if not judge_reference:
             alarming.difference_update([c for c in alarming if family(c) == "reference"])
@@ -348,29 +367,11 @@ class Diagnoser:
         self._release_settled(msg.t, new)
         self._tick(msg.t, new)
 
-    def _stale_mean(self, msg: Residual) -> float:
-        """Mean staleness of the robot's last ``late_window`` seconds (0 until it has a full window)."""
-        window = self.settings.late_window
-        stream = self._streams[msg.robot]
-        if stream.first_t is None:
-            stream.first_t = msg.t
-        recent = stream.recent_stale
-        recent.append((msg.t, msg.stale))
-        stream.stale_sum += msg.stale
-        while recent[0][0] <= msg.t - window:
-            stream.stale_sum -= recent.popleft()[1]
-        return stream.stale_sum / len(recent) if msg.t - stream.first_t >= window else 0.0
-
     def _track_lateness(self, msg: Residual, mean_stale: float, new: list[Event]) -> None:
         """Open, extend or end the timing condition of ``msg``'s robot from its own sample."""
-        s = self.settings
-        calibrated = self.thresholds.stale(msg.robot)
-        reason = None
-        if msg.lag_ms > s.late_lag * 1e3:
-            reason = "lag"
-        elif msg.stale > calibrated.max + s.late_stale or mean_stale > calibrated.mean_max + s.late_stale_mean:
-            reason = "stale"
-        late = self._late.get(msg.robot)
+        conditions = self._conditions
+        reason = conditions.reason(msg, mean_stale)
+        late = conditions.late.get(msg.robot)
         if reason is not None:
             if late is None:
                 event = Event("late", msg.t, robot=msg.robot, channel=reason)
@@ -384,7 +385,7 @@ class Diagnoser:
 
     def _open_late(self, source: str, masked: frozenset[str], event: Event, new: list[Event]) -> None:
         """A timing condition begins at ``source``: ``masked``'s reference residuals are not judged meanwhile."""
-        self._late[source] = _Late(source, masked)
+        self._conditions.open(source, masked)
         self._emit(new, event)
         ep = self._episode
         if ep is not None and not ep.decided:
@@ -392,45 +393,28 @@ class Diagnoser:
 
     def _check_overload(self, t: float, new: list[Event]) -> None:
         """Declare the fleet's overload, or mark its end, from how many robots are late or silent now."""
-        troubled = [
-            r for r in self.robots if (r in self._late and self._late[r].ended is None) or self._streams[r].silent
-        ]
-        fleet = self._late.get(OVERLOAD)
-        if len(troubled) >= self._overload_n:
-            if fleet is None:
-                event = Event("overload", t, candidates=tuple(troubled), channel="timing")
-                self._open_late(OVERLOAD, frozenset(self.robots), event, new)
-            else:
-                fleet.ended = None
-        elif fleet is not None and fleet.ended is None:
-            fleet.ended = t
-
-    def _masked(self, robot: str) -> bool:
-        return any(robot in late.masked for late in self._late.values())
-
-    def _settled(self, robot: str, t: float, ended: float) -> bool:
-        """Whether ``robot``'s reference residuals have stayed quiet for ``late_settle`` s since ``ended``."""
-        since = self._streams[robot].quiet_since
-        return since is not None and t - max(since, ended) >= self.settings.late_settle
+        troubled = self._conditions.check_overload(t, lambda r: self._streams[r].silent)
+        if troubled is not None:
+            event = Event("overload", t, candidates=tuple(troubled), channel="timing")
+            self._open_late(OVERLOAD, frozenset(self.robots), event, new)
 
     def _release_settled(self, t: float, new: list[Event]) -> None:
-        for source, late in list(self._late.items()):
-            ended = late.ended
-            if ended is None:
-                continue
-            if t - ended >= self.settings.late_settle_max or all(self._settled(m, t, ended) for m in late.masked):
-                del self._late[source]
-                if source == OVERLOAD:
-                    self._emit(new, Event("resumed", t, channel="overload"))
-                    for r in sorted(self._deferred_lost, key=self._index.__getitem__):
-                        if self._streams[r].silent:  # silent still, now that the fleet keeps time: lost
-                            self._schedule(t, "lost", r)
-                    self._deferred_lost.clear()
-                else:
-                    self._emit(new, Event("resumed", t, robot=source, channel="late"))
-                for m in late.masked:
-                    if not self._masked(m):
-                        self._detectors[m].reset_reference()
+        def settled(robot: str, ended: float) -> bool:  # quiet for late_settle s since the condition ended
+            since = self._streams[robot].quiet_since
+            return since is not None and t - max(since, ended) >= self.settings.late_settle
+
+        for late in self._conditions.release(t, settled):
+            if late.source == OVERLOAD:
+                self._emit(new, Event("resumed", t, channel="overload"))
+                for r in sorted(self._conditions.deferred_lost, key=self._index.__getitem__):
+                    if self._streams[r].silent:  # silent still, now that the fleet keeps time: lost
+                        self._schedule(t, "lost", r)
+                self._conditions.deferred_lost.clear()
+            else:
+                self._emit(new, Event("resumed", t, robot=late.source, channel="late"))
+            for m in late.masked:
+                if not self._conditions.masked(m):
+                    self._detectors[m].reset_reference()
 
     def _fire(self, new: list[Event], robot: str, channel: str, t: float) -> None:
         onset = Event("alarm", t, robot=robot, channel=channel)
@@ -438,7 +422,7 @@ class Diagnoser:
         self._emit(new, onset)
         ep = self._episode
         if ep is None:
-            masked = {self._index[m] for late in self._late.values() for m in late.masked}
+            masked = {self._index[m] for m in self._conditions.masked_robots()}
             ep = self._episode = Episode.opened(t, len(self.robots), masked)
             self._emit(new, Event("detected", t, robot=robot, channel=channel))
         if not ep.decided or self.settings.decision == "local":
@@ -458,7 +442,7 @@ class Diagnoser:
             quiet = (
                 not any(self._alarming.values())
                 and not any(s.silent for s in self._streams.values())
-                and not self._late
+                and not self._conditions
                 and not ep.holds_a_step()
             )
             if not quiet:

@@ -11,6 +11,7 @@ Pure: no clock, no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from fdi.diagnoser.channels import ISUM, family
@@ -43,6 +44,31 @@ class Episode:
     def opened(cls, t: float, robots: int, unknown: set[int] | None = None) -> Episode:
         """A new episode at ``t`` over a fleet of ``robots``, with ``unknown`` reference bits."""
         return cls(t, [0] * robots, [0] * robots, set(unknown or ()))
+
+    @classmethod
+    def replayed(cls, events: Iterable[Event], table: SignatureTable) -> Episode | None:
+        """The episode ``events`` (an earlier diagnoser's, in order) leave open, if any.
+
+        A decided one keeps its verdict until it is cleared (so a fault still on is
+        not detected and isolated a second time), an undecided one is decided when
+        its window closes, with the alarms it had.
+        """
+        ep: Episode | None = None
+        for e in events:
+            if e.kind == "alarm":
+                if ep is not None and not ep.decided and e.robot is not None and e.channel is not None:
+                    ep.mark(table, e.robot, e.channel)
+            elif e.kind == "detected":  # it names the alarm that opened it (published just before it)
+                ep = cls.opened(e.t, len(table.robots))
+                if e.robot is not None and e.channel is not None:
+                    ep.mark(table, e.robot, e.channel)
+            elif e.kind == "isolated" and ep is not None and e.channel is not None and e.robot is not None:
+                ep.remember_isolation(e.robot, e.channel, e.t)  # a local isolation (it names its alarm)
+            elif e.kind in ("isolated", "ambiguous") and ep is not None:
+                ep.decided, ep.verdict = True, (e.robot, e.candidates)
+            elif e.kind == "cleared":
+                ep = None
+        return ep
 
     def mark(self, table: SignatureTable, robot: str, channel: str) -> None:
         """Put an alarm of ``robot`` on ``channel`` into the pattern."""

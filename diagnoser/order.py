@@ -45,6 +45,17 @@ class Stream:
     stale_sum: int = 0
     quiet_since: float | None = None  # reference residuals under cusum_nu since this time
 
+    def stale_mean(self, t: float, stale: int, window: float) -> float:
+        """Take the staleness of the sample at ``t``; the mean of the last ``window`` s (0 until a full window)."""
+        if self.first_t is None:
+            self.first_t = t
+        recent = self.recent_stale
+        recent.append((t, stale))
+        self.stale_sum += stale
+        while recent[0][0] <= t - window:
+            self.stale_sum -= recent.popleft()[1]
+        return self.stale_sum / len(recent) if t - self.first_t >= window else 0.0
+
 
 class Watermark:
     """The oldest newest step among the robots still talking, kept up to date as they move: O(log n) a message.

@@ -246,9 +246,8 @@ class DiagnoserShell:
                         break
                     wait = self._pending[0][0] - now if self._pending else BATCH_S
                     self.cond.wait(min(max(wait, 0.0), BATCH_S))
-            for msg in ready:
-                self._publish(self.core.push(msg))
             if ready:
+                self._publish(self.core.push_many(ready))
                 with self.cond:
                     self._judged = self.core.judged()
             self._check_silence()
@@ -264,6 +263,9 @@ class DiagnoserShell:
             )
             log.error("%s", self.incomplete)
         self._publish(self.core.finish())
+        core = self.core
+        log.info("judged %d residuals: %d steps of the whole fleet at once, %d residuals one at a time",
+                 core.received, core.fleet_steps, core.scalar_residuals)  # fmt: skip
         return self.summary()
 
     def _check_silence(self) -> None:

@@ -8,12 +8,14 @@ isolated at that robot.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fdi.agents.sim import simulate
+from fdi.base.loader import load
 from fdi.recorder.reader import read_recording
 
 from .helpers import assert_all_gone, fdi, offline, run_dirs, scenario_file
@@ -163,3 +165,25 @@ def test_a_fleet_too_big_for_the_machine_is_overloaded_and_blames_nobody(tmp_pat
     ][:5]
     assert out["isolated"] == [] and out["false_alarms"] == []
     assert "fdi up: note: the fleet did not keep real time" in proc.stderr
+
+
+def test_a_fleet_of_twenty_in_hosts_is_judged_a_step_at_a_time_as_the_simulator(tmp_path: Path) -> None:
+    """Lockstep, two hosts of ten, the paper's fault moved to r7: the live diagnoser judges quiet steps of the
+    whole fleet over arrays (``fdi.diagnoser.fleet``) and reaches ``fdi sim``'s events, alarm for alarm."""
+    generated = tmp_path / "star20.toml"
+    fdi("generate", "star", "20", "-o", str(generated))
+    scenario = scenario_file(tmp_path / "star20-short.toml", base=generated, duration=20.0)
+    thresholds = tmp_path / "thresholds.json"
+    fdi("calibrate", str(scenario), "-o", str(thresholds))
+    out, run_dir = _up(tmp_path / "runs", scenario, thresholds, "--clock", "lockstep", "--robots-per-process", "10",
+                       "--fault-on", "r7")  # fmt: skip
+    assert out["isolated"] == ["r7"]
+    moved = tmp_path / "star20-r7.toml"
+    moved.write_text(load(scenario).with_faults_on("r7").to_toml())
+    sim_out = json.loads(fdi("sim", str(moved), "--json", "--thresholds", str(thresholds)).stdout)
+    assert offline(out["events"]) == sim_out["events"]  # type: ignore[arg-type]
+    assert offline(out["alarms"]) == sim_out["alarms"]  # type: ignore[arg-type]
+    log = (run_dir / "logs" / "diagnoser.log").read_text()
+    judged = re.search(r"judged (\d+) residuals: (\d+) steps of the whole fleet at once", log)
+    assert judged is not None, log[-2000:]
+    assert int(judged[1]) == 20 * 2000 and int(judged[2]) > 500

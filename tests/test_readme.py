@@ -97,8 +97,8 @@ SMALL_DEFAULTS = {
 #: ``fdi bench`` figures that take many minutes of real fleets: a command that asks only for them is a
 #: benchmark (checked to name real figures; its numbers are reproduced by hand).
 LONG_BENCHES = (
-    "isolation_latency", "scale_star", "scale_chain", "scale_star_hosts", "scale_chain_hosts", "robot_cpu_pct_hosts",
-    "start_s",
+    "diagnoser_judge_per_s", "isolation_latency", "scale_star", "scale_chain", "scale_star_hosts",
+    "scale_chain_hosts", "robot_cpu_pct_hosts", "start_s",
 )  # fmt: skip
 #: Subcommands that take no positional argument: their spans with options are commands too.
 NO_POSITIONAL = ("bench", "campaign", "margin", "report", "ps", "down", "logs", "scenarios")

@@ -1,0 +1,120 @@
+"""The timing conditions of a fleet's diagnosis: what is open, what it masks, when it ends.
+
+**Timing conditions** are never blamed as sensor or actuator faults:
+
+``late``
+    a sample whose step started more than ``late_lag`` s after its tick, or whose
+    inputs were staler than calibration saw by more than ``late_stale`` steps (or
+    by ``late_stale_mean`` on average over ``late_window`` s). Stale inputs move a
+    robot's real body, and everything downstream follows it, so the *reference*
+    residuals of the robot and of every robot reachable from it are not judged
+    until the condition has ended and they have settled (under ``cusum_nu`` sigma
+    for ``late_settle`` s, or at the latest ``late_settle_max`` s after); their
+    reference statistics then start afresh, and a ``resumed`` event ends the
+    condition. The innovations stay judged: they compare a robot's own
+    measurement with its own prediction from its own commanded input, which its
+    filter knows, so stale neighbour data cannot move them, and a sensor fault
+    during a timing condition is still found. In the decision the masked
+    reference bits are unknown.
+``silent``
+    a robot whose residuals lag the fleet's by ``silence`` s leaves the watermark
+    (the others are judged without waiting for it). Its samples that come after
+    the evaluation has passed them are dropped (counted per robot); it rejoins,
+    with ``resumed``, as soon as one of its samples is ahead of the evaluation.
+``lost``
+    a robot still silent ``lost_after`` s after its last residual is a fault of
+    that robot: it fires its whole signature and goes to the decision.
+``overload``
+    the fleet no longer keeps real time: at least ``overload_share`` of its robots
+    (and ``overload_min``) are ``late`` or ``silent`` at once. Every robot's reference
+    residuals are masked until the fleet has settled again (``resumed``, channel
+    ``overload``), and a robot that falls silent meanwhile is not declared ``lost``
+    (a starved process is not a crashed one; one still silent when the overload
+    ends is). The innovations stay judged, as under ``late``: an overloaded fleet
+    blames no robot, and a sensor fault in it is still found.
+
+:class:`TimingConditions` holds the open conditions and decides when they begin and
+end; the :class:`~fdi.diagnoser.decision.Diagnoser` emits their events and does what
+they entail (masking, declaring the deferred ``lost``, restarting statistics).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+from fdi.base.scenario import DiagnoserSettings
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Residual
+
+__all__ = ["OVERLOAD", "Late", "TimingConditions"]
+
+#: The key of the fleet's overload among the timing conditions (no robot is called so).
+OVERLOAD = ""
+
+
+@dataclass(slots=True)
+class Late:
+    """A timing condition at ``source`` and the robots it keeps from being judged."""
+
+    source: str
+    masked: frozenset[str]
+    ended: float | None = None
+
+
+class TimingConditions:
+    """The open timing conditions of a fleet, by their source robot (``OVERLOAD``: the whole fleet's)."""
+
+    def __init__(self, robots: tuple[str, ...], thresholds: Thresholds, settings: DiagnoserSettings) -> None:
+        self.robots, self.thresholds, self.settings = robots, thresholds, settings
+        self.late: dict[str, Late] = {}
+        #: Robots whose ``lost`` came during an overload: declared when it ends, if still silent.
+        self.deferred_lost: set[str] = set()
+        self._overload_n = max(settings.overload_min, math.ceil(settings.overload_share * len(robots)))
+
+    def __bool__(self) -> bool:
+        """Whether any condition is open, or a loss waits for an overload's end."""
+        return bool(self.late or self.deferred_lost)
+
+    def reason(self, msg: Residual, mean_stale: float) -> str | None:
+        """Why ``msg``'s robot is late at its sample (``lag`` or ``stale``), or None."""
+        s = self.settings
+        calibrated = self.thresholds.stale(msg.robot)
+        if msg.lag_ms > s.late_lag * 1e3:
+            return "lag"
+        if msg.stale > calibrated.max + s.late_stale or mean_stale > calibrated.mean_max + s.late_stale_mean:
+            return "stale"
+        return None
+
+    def open(self, source: str, masked: frozenset[str]) -> None:
+        self.late[source] = Late(source, masked)
+
+    def masked(self, robot: str) -> bool:
+        """Whether ``robot``'s reference residuals are masked by an open condition."""
+        return any(robot in late.masked for late in self.late.values())
+
+    def masked_robots(self) -> set[str]:
+        return {m for late in self.late.values() for m in late.masked}
+
+    def check_overload(self, t: float, silent: Callable[[str], bool]) -> list[str] | None:
+        """Extend or end the fleet's overload from how many robots are late or silent; the robots if it begins now."""
+        troubled = [r for r in self.robots if (r in self.late and self.late[r].ended is None) or silent(r)]
+        fleet = self.late.get(OVERLOAD)
+        if len(troubled) >= self._overload_n:
+            if fleet is None:
+                return troubled
+            fleet.ended = None
+        elif fleet is not None and fleet.ended is None:
+            fleet.ended = t
+        return None
+
+    def release(self, t: float, settled: Callable[[str, float], bool]) -> Iterator[Late]:
+        """Close and yield every ended condition whose masked robots have ``settled`` (or ran out of time) by ``t``."""
+        for source, late in list(self.late.items()):
+            ended = late.ended
+            if ended is None:
+                continue
+            if t - ended >= self.settings.late_settle_max or all(settled(m, ended) for m in late.masked):
+                del self.late[source]
+                yield late

@@ -1,0 +1,332 @@
+"""The diagnoser's judgement of one whole fleet step at once, over arrays: the fast path of a quiet fleet.
+
+A fleet of hundreds sends a residual per robot per step, and judging them one by
+one costs the diagnoser about 50 us each in Python. Most steps of most runs are
+quiet: no alarm is on, no timing condition is open, no episode is going on, and
+the step judges every robot. :class:`FleetJudge` holds, for such stretches, the
+state of every robot's :class:`~fdi.diagnoser.detectors.RobotDetector` (the
+``cusum`` and ``isum`` detectors) and of its stream's staleness window in arrays,
+and judges a whole step with array operations that repeat the scalar ones
+operation for operation, so the floats are the same.
+
+A step is only *committed* if it is quiet: every reference residual finite, no
+robot late, and no channel in alarm afterwards. Otherwise :meth:`FleetJudge.step`
+leaves its state as it was and returns False: the state goes back to the scalar
+detectors (:meth:`FleetJudge.release`), and the diagnoser judges that step one
+residual at a time, with everything that can happen then (alarms, episodes,
+timing conditions, latches). It takes the state back once the fleet has been quiet
+again for ``SCALAR_HOLD`` steps. The verdicts are the scalar path's,
+run for run (``tests/test_fleet_judge.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fdi.base.scenario import DiagnoserSettings
+from fdi.diagnoser import chi2
+from fdi.diagnoser.channels import ISUM, REFERENCE, WindowSum
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Residual
+
+if TYPE_CHECKING:
+    from fdi.diagnoser.detectors import RobotDetector
+    from fdi.diagnoser.order import Stream
+
+__all__ = ["Columns", "FleetJudge"]
+
+Array = NDArray[np.float64]
+#: Steps judged one by one after a step that was not quiet, before the fleet path takes over again.
+SCALAR_HOLD = 100
+
+
+@dataclass(frozen=True, slots=True)
+class Columns:
+    """One fleet step's residuals as arrays, row ``i`` robot ``i``."""
+
+    ref: Array  # (R, 4)
+    innov: Array  # (R, 2)
+    nis: Array
+    measured: NDArray[np.bool_]
+    stale: NDArray[np.int64]
+    lag_ms: Array
+
+    @classmethod
+    def of(cls, msgs: list[Residual]) -> Columns:
+        """The messages (in fleet order) as columns."""
+        a = np.array([(*m.ref, *m.innov, m.nis, m.measured, m.stale, m.lag_ms) for m in msgs], dtype=float)
+        return cls(a[:, 0:4], a[:, 4:6], a[:, 6], a[:, 7] != 0.0, a[:, 8].astype(np.int64), a[:, 9])
+
+
+class FleetJudge:
+    """Every robot's detector and staleness window in arrays (row ``i``: robot ``i`` of the fleet)."""
+
+    def __init__(
+        self,
+        robots: tuple[str, ...],
+        thresholds: Thresholds,
+        settings: DiagnoserSettings,
+        detectors: list[RobotDetector],
+        streams: list[Stream],
+    ) -> None:
+        s = self.settings = settings
+        self._detectors, self._streams = detectors, streams
+        #: Whether the arrays hold the state (the scalar detectors' and streams' is then old).
+        self.holds = False
+        #: The first step the fleet path judges again after one that was not quiet.
+        self.resume_at = -1
+        #: Steps judged here.
+        self.steps = 0
+        self.isum = settings.detector == "isum"
+        n = len(robots)
+        self._rows = np.arange(n)
+        band = thresholds.band
+        self.mean = np.array([[band(r, c).mean for c in REFERENCE] for r in robots]).reshape(n, len(REFERENCE))
+        self.std = np.array([[band(r, c).std for c in REFERENCE] for r in robots]).reshape(n, len(REFERENCE))
+        summed = ISUM if self.isum else ()
+        self.sum_mean = np.array([[band(r, c).mean for c in summed] for r in robots]).reshape(n, len(summed))
+        self.sum_std = np.array([[band(r, c).std for c in summed] for r in robots]).reshape(n, len(summed))
+        self.stale_max = np.array([thresholds.stale(r).max + s.late_stale for r in robots], dtype=float)
+        self.stale_mean_max = np.array([thresholds.stale(r).mean_max + s.late_stale_mean for r in robots])
+        self.nis_limit = chi2.quantile(1.0 - s.nis_alpha, 2 * s.nis_window)
+        # The detectors' state (RobotDetector's fields, one row per robot).
+        self.g = np.zeros((n, len(REFERENCE)))
+        self.settled = np.zeros(n, dtype=bool)
+        self.quiet = np.zeros(n, dtype=np.int64)
+        self.last_k = np.full(n, -1, dtype=np.int64)  # -1: no sample judged yet
+        self.missing = np.zeros(n, dtype=np.int64)
+        self.nis = np.zeros((n, s.nis_window))
+        self.nis_count = np.zeros(n, dtype=np.int64)  # values ever appended (the ring's write position)
+        self.nis_len = np.zeros(n, dtype=np.int64)
+        self._nis_cols = np.arange(s.nis_window)
+        w = s.isum_window
+        self.sums = np.zeros((n, w, len(summed)))
+        self.sum_count = np.zeros(n, dtype=np.int64)
+        self.sum_total = np.zeros((n, len(summed)))
+        self.up = np.zeros((n, len(summed)))
+        self.down = np.zeros((n, len(summed)))
+        # The streams' staleness windows (Stream's fields): (t, stale) pairs of the last late_window seconds.
+        self.first_t = np.full(n, math.nan)
+        self.quiet_since = np.full(n, math.nan)
+        self.win_t = np.zeros((n, 1))
+        self.win_stale = np.zeros((n, 1), dtype=np.int64)
+        self.win_head = np.zeros(n, dtype=np.int64)  # the oldest sample's slot
+        self.win_len = np.zeros(n, dtype=np.int64)
+        self.stale_sum = np.zeros(n, dtype=np.int64)
+
+    def judge(self, k: int, msgs: list[Residual]) -> bool:
+        """Judge step ``k`` of every robot (``msgs`` in fleet order, one time) if it is quiet; whether it was.
+
+        A step that is not quiet hands the state back to the scalar path, which then
+        judges ``SCALAR_HOLD`` steps before the arrays take it again.
+        """
+        if not self.holds:
+            self._load()
+        if self.step(k, msgs[0].t, Columns.of(msgs)):
+            self.holds = True
+            self.steps += 1
+            return True
+        self.release()
+        self.resume_at = k + SCALAR_HOLD
+        return False
+
+    def release(self) -> None:
+        """Hand the state back to the scalar detectors and streams, if the arrays hold it."""
+        if self.holds:
+            self._store()
+            self.holds = False
+
+    # ---------------------------------------------------------------- the same state, scalar
+
+    def _load(self) -> None:
+        """Take over the scalar detectors' and streams' state."""
+        detectors, streams = self._detectors, self._streams
+        cap = max((len(s.recent_stale) for s in streams), default=0) + 2  # grown by step() as needed
+        self.win_t, self.win_stale = np.zeros((len(streams), cap)), np.zeros((len(streams), cap), dtype=np.int64)
+        for i, (d, st) in enumerate(zip(detectors, streams, strict=True)):
+            self.g[i] = [d._cusum[c] for c in REFERENCE]
+            self.settled[i], self.quiet[i] = d._settled, d._quiet
+            self.last_k[i] = -1 if d._last_k is None else d._last_k
+            self.missing[i] = d._missing
+            values = list(d._nis)
+            self.nis_count[i] = self.nis_len[i] = len(values)
+            self.nis[i, : len(values)] = values
+            if self.isum:
+                sums = [d._sums[c] for c in ISUM]
+                held = [list(acc._values) for acc in sums]
+                self.sum_count[i] = len(held[0])
+                for c, (acc, vals) in enumerate(zip(sums, held, strict=True)):
+                    self.sums[i, : len(vals), c] = vals
+                    self.sum_total[i, c] = acc.total
+                    self.up[i, c], self.down[i, c] = d._sides[ISUM[c]]
+            self.first_t[i] = math.nan if st.first_t is None else st.first_t
+            self.quiet_since[i] = math.nan if st.quiet_since is None else st.quiet_since
+            recent = list(st.recent_stale)
+            self.win_head[i], self.win_len[i] = 0, len(recent)
+            self.win_t[i, : len(recent)] = [t for t, _ in recent]
+            self.win_stale[i, : len(recent)] = [v for _, v in recent]
+            self.stale_sum[i] = st.stale_sum
+
+    def _store(self) -> None:
+        """Write the state into the scalar detectors and streams (every alarm is off: a committed step's)."""
+        detectors, streams = self._detectors, self._streams
+        w, nw = self.settings.isum_window, self.settings.nis_window
+        cap = self.win_t.shape[1]
+        for i, (d, st) in enumerate(zip(detectors, streams, strict=True)):
+            for c, name in enumerate(REFERENCE):
+                d._cusum[name] = float(self.g[i, c])
+                d._cusum_alarm[name] = False
+            d._settled, d._quiet = bool(self.settled[i]), int(self.quiet[i])
+            d._last_k = None if self.last_k[i] < 0 else int(self.last_k[i])
+            d._missing = int(self.missing[i])
+            n, count = int(self.nis_len[i]), int(self.nis_count[i])
+            d._nis.clear()
+            d._nis.extend(float(self.nis[i, (count - n + j) % nw]) for j in range(n))
+            if self.isum:
+                count = int(self.sum_count[i])
+                held = min(count, w)
+                for c, name in enumerate(ISUM):
+                    acc = WindowSum(w)
+                    acc._values.extend(float(self.sums[i, (count - held + j) % w, c]) for j in range(held))
+                    acc.total = float(self.sum_total[i, c])
+                    d._sums[name] = acc
+                    d._sides[name] = (float(self.up[i, c]), float(self.down[i, c]))
+                    d._sum_alarm[name] = False
+            st.first_t = None if math.isnan(self.first_t[i]) else float(self.first_t[i])
+            st.quiet_since = None if math.isnan(self.quiet_since[i]) else float(self.quiet_since[i])
+            head, n = int(self.win_head[i]), int(self.win_len[i])
+            slots = [(head + j) % cap for j in range(n)]
+            st.recent_stale = deque((float(self.win_t[i, j]), int(self.win_stale[i, j])) for j in slots)
+            st.stale_sum = int(self.stale_sum[i])
+
+    # ---------------------------------------------------------------- one step of every robot
+
+    def step(self, k: int, t: float, cols: Columns) -> bool:
+        """Judge every robot's residual of step ``k`` (time ``t``); commit and return True if the step is quiet.
+
+        Quiet: every reference residual finite, no robot late, no channel in alarm.
+        Otherwise nothing changes and the step is the scalar path's to judge.
+        """
+        s = self.settings
+        rows = self._rows
+        stale = cols.stale
+        # Diagnoser._stale_mean: the window of the last late_window seconds, every step (the warm-up too).
+        if np.any(self.win_len >= self.win_t.shape[1]):
+            self._grow_windows()
+        cap = self.win_t.shape[1]
+        head, length = self.win_head, self.win_len + 1
+        slot = (head + self.win_len) % cap
+        undo = [_Undo(self.win_t, (rows, slot)), _Undo(self.win_stale, (rows, slot))]
+        self.win_t[rows, slot], self.win_stale[rows, slot] = t, stale
+        stale_sum = self.stale_sum + stale
+        first_t = np.where(np.isnan(self.first_t), t, self.first_t)
+        while True:
+            old = (self.win_t[rows, head] <= t - s.late_window) & (length > 0)
+            if not old.any():
+                break
+            stale_sum = stale_sum - np.where(old, self.win_stale[rows, head], 0)
+            head = np.where(old, (head + 1) % cap, head)
+            length = length - old
+        mean_stale = np.where(t - first_t >= s.late_window, stale_sum / length, 0.0)
+        committed: dict[str, NDArray[np.generic]] = {
+            "win_head": head, "win_len": length, "stale_sum": stale_sum, "first_t": first_t,
+        }  # fmt: skip
+        if t < s.warmup:
+            self._commit(committed)
+            return True
+        # Diagnoser._track_lateness: a late robot opens a timing condition, for the scalar path.
+        late = (cols.lag_ms > s.late_lag * 1e3) | (stale > self.stale_max) | (mean_stale > self.stale_mean_max)
+        z = np.abs(cols.ref - self.mean) / self.std
+        if late.any() or not np.isfinite(z).all():
+            return _undone(undo)
+        zmax = z.max(axis=1)
+        calm = zmax < s.cusum_nu
+        quiet_since = np.where(calm, np.where(np.isnan(self.quiet_since), t, self.quiet_since), math.nan)
+        # RobotDetector.update, the cusum and isum detectors.
+        settled, quiet = self.settled, self.quiet
+        if self.isum:
+            quiet = np.where(settled, quiet, np.where(calm, quiet + 1, 0))
+            settled = settled | (quiet >= s.isum_window)
+        g = np.maximum(0.0, np.minimum(self.g + z - s.cusum_nu, 2.0 * s.cusum_h))
+        if self.isum:
+            g = np.where(settled[:, None], g, self.g)
+        alarm = bool((g >= s.cusum_h).any())
+        # _nis_test: the dropout count, then the NIS summed over the window, oldest first (as sum() does).
+        measured = cols.measured
+        missing = np.where(measured, 0, self.missing + 1)
+        alarm |= bool((missing >= s.dropout).any())
+        take = measured & np.isfinite(cols.nis)
+        nw = s.nis_window
+        where = (rows[take], self.nis_count[take] % nw)
+        undo.append(_Undo(self.nis, where))
+        self.nis[where] = cols.nis[take]
+        nis_count = self.nis_count + take
+        nis_len = np.minimum(self.nis_len + take, nw)
+        order = (nis_count - nis_len)[:, None] + self._nis_cols
+        held = np.where(self._nis_cols < nis_len[:, None], self.nis[rows[:, None], order % nw], 0.0)
+        total = np.cumsum(held, axis=1)[:, -1]
+        alarm |= bool(((nis_len == nw) & (total > self.nis_limit)).any())
+        committed |= {
+            "quiet_since": quiet_since, "g": g, "settled": settled, "quiet": quiet, "missing": missing,
+            "nis_count": nis_count, "nis_len": nis_len, "last_k": np.full_like(self.last_k, k),
+        }  # fmt: skip
+        if self.isum:
+            # _sum_test: each innovation component's window sum (restarted after a gap), then its two CUSUMs.
+            w = s.isum_window
+            gap = (self.last_k >= 0) & (self.last_k != k - 1)
+            count = np.where(gap, 0, self.sum_count)
+            sum_total = np.where(gap[:, None], 0.0, self.sum_total)
+            v = np.where(np.isfinite(cols.innov), cols.innov, 0.0)
+            slot = count % w
+            sum_total = sum_total + v
+            sum_total = np.where((count >= w)[:, None], sum_total - self.sums[rows, slot], sum_total)
+            undo.append(_Undo(self.sums, (rows, slot)))
+            self.sums[rows, slot] = v
+            count = count + 1
+            full = (count >= w)[:, None]
+            zs = (sum_total - self.sum_mean) / self.sum_std
+            up = np.maximum(0.0, np.minimum(self.up + zs - s.isum_nu, 2.0 * s.isum_h))
+            down = np.maximum(0.0, np.minimum(self.down - zs - s.isum_nu, 2.0 * s.isum_h))
+            up, down = np.where(full, up, self.up), np.where(full, down, self.down)
+            alarm |= bool((full & ((up >= s.isum_h) | (down >= s.isum_h))).any())
+            committed |= {"sum_count": count, "sum_total": sum_total, "up": up, "down": down}
+        if alarm:
+            return _undone(undo)
+        self._commit(committed)
+        return True
+
+    def _grow_windows(self) -> None:
+        """Twice the staleness windows' room, oldest sample first (until their length settles)."""
+        cap = self.win_t.shape[1]
+        order = (self.win_head[:, None] + np.arange(cap)) % cap
+        rows = self._rows[:, None]
+        self.win_t = np.concatenate([self.win_t[rows, order], np.zeros_like(self.win_t)], axis=1)
+        self.win_stale = np.concatenate([self.win_stale[rows, order], np.zeros_like(self.win_stale)], axis=1)
+        self.win_head = np.zeros_like(self.win_head)
+
+    def _commit(self, values: dict[str, NDArray[np.generic]]) -> None:
+        for name, value in values.items():
+            setattr(self, name, value)
+
+
+class _Undo:
+    """The values at ``where`` in ``array`` before a step wrote there, to put back if it is not committed."""
+
+    def __init__(self, array: NDArray[np.generic], where: tuple[NDArray[np.intp], ...]) -> None:
+        self.array, self.where, self.values = array, where, array[where].copy()
+
+    def restore(self) -> None:
+        self.array[self.where] = self.values
+
+
+def _undone(undo: list[_Undo]) -> bool:
+    """Put back what a step wrote (latest first); False, the step's verdict."""
+    for u in reversed(undo):
+        u.restore()
+    return False

@@ -1,0 +1,142 @@
+"""The fleet path (a quiet step of every robot judged over arrays) gives the scalar path's verdicts, run for run."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from functools import cache
+
+import pytest
+
+from fdi.agents.sim import simulate
+from fdi.base.fleets import fleet_toml
+from fdi.base.loader import loads
+from fdi.base.scenario import Fault, Scenario
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.pipeline import diagnoser_feed
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Residual
+from tests.helpers import PAPER
+
+N = 12  # followers of a star: enough robots to spread faults, few enough to calibrate in seconds
+
+
+@cache
+def star() -> tuple[Scenario, Thresholds]:
+    sc = replace(loads(fleet_toml(_paper_dict(), "star", N)), duration=20.0, faults=())
+    return sc, calibrate_scenario(sc, runs=2, fork=False)
+
+
+def _paper_dict() -> dict[str, object]:
+    import tomllib
+
+    return tomllib.loads(PAPER.read_text())
+
+
+def _perturbed(residuals: list[Residual]) -> list[Residual]:
+    """What a real fleet adds: a late robot, a dropout long enough to alarm, a non-finite residual, a gap."""
+    out = []
+    for m in residuals:
+        if m.robot == "r7" and 800 <= m.k < 830:
+            m = replace(m, stale=25)  # late: a timing condition opens and ends
+        if m.robot == "r3" and 1100 <= m.k < 1115:
+            m = replace(m, measured=False, innov=(math.nan, math.nan), nis=math.nan)  # a dropout alarm
+        if m.robot == "r5" and m.k == 1300:
+            m = replace(m, ref=(math.nan, 0.0, 0.0, 0.0))  # no evidence either way
+        if m.robot == "r9" and 1500 <= m.k < 1520:
+            continue  # lost on the way: a gap restarts its window sums
+        out.append(m)
+    return out
+
+
+def _feed(run: Scenario) -> list[Residual]:
+    """The run's residuals as the diagnoser receives them (the robots stepped as one host: fast)."""
+    return diagnoser_feed(run, simulate(run, robots_per_host=len(run.ids)).residuals_in_order())
+
+
+def _judge(sc: Scenario, th: Thresholds, feed: list[Residual], vectorised: bool, chunk: int = 1) -> Diagnoser:
+    d = Diagnoser(SignatureTable.from_adjacency(sc.ids, sc.adjacency), th, sc.diagnoser, vectorised=vectorised)
+    for i in range(0, len(feed), chunk):
+        d.push_many(feed[i : i + chunk])
+    d.finish()
+    return d
+
+
+def _assert_same(a: Diagnoser, b: Diagnoser) -> None:
+    assert a.events == b.events
+    assert a.alarm_onsets == b.alarm_onsets
+    assert a.dropped() == b.dropped()
+    assert a.judged() == b.judged()
+
+
+FAULTS = [
+    (),
+    (Fault("r4", "offset", "x", 0.1, 12.0),),
+    (Fault("m", "offset", "y", 0.5, 10.0),),
+    (Fault("r2", "actuator_bias", "a", 0.5, 9.0), Fault("r11", "drift", "x", 0.05, 11.0)),
+]
+
+
+SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    "faults",
+    [FAULTS[0], *(pytest.param(f, marks=SLOW) for f in FAULTS[1:])],
+    ids=["fault-free", "offset-r4", "offset-m", "two-faults"],
+)
+def test_the_fleet_path_gives_the_scalar_verdicts_run_for_run(faults: tuple[Fault, ...]) -> None:
+    sc, th = star()
+    run = replace(sc.with_seed(len(faults) + 1), faults=faults)
+    feed = _perturbed(_feed(run))
+    scalar = _judge(run, th, feed, vectorised=False)
+    fleet = _judge(run, th, feed, vectorised=True)
+    _assert_same(scalar, fleet)
+    assert scalar.fleet_steps == 0
+    # Many steps are quiet, and the ones that are not went the scalar way (both paths were taken).
+    assert fleet.fleet_steps > 0.25 * run.steps
+    assert fleet.scalar_residuals > 0
+    if faults:
+        assert {e.robot for e in fleet.events if e.kind == "isolated"} >= {f.robot for f in faults[:1]}
+
+
+@SLOW
+def test_batches_of_messages_give_the_events_of_one_at_a_time() -> None:
+    """A live diagnoser (which declares silence itself) takes what arrived at once: the verdicts do not move."""
+    sc, th = star()
+    run = replace(sc.with_seed(3), faults=(Fault("r6", "offset", "x", 0.2, 8.0),))
+    feed = _perturbed(_feed(run))
+    # Robot-major batches of 10 steps, as robots send them, interleaved as they arrive.
+    by_robot = {r: [m for m in feed if m.robot == r] for r in run.ids}
+    arrival = [m for i in range(0, run.steps, 10) for r in run.ids for m in by_robot[r] if i <= m.k < i + 10]
+
+    def live(chunk: int, vectorised: bool) -> Diagnoser:
+        table = SignatureTable.from_adjacency(run.ids, run.adjacency)
+        d = Diagnoser(table, th, run.diagnoser, own_silence=False, vectorised=vectorised)
+        for i in range(0, len(arrival), chunk):
+            d.push_many(arrival[i : i + chunk])
+        d.finish()
+        return d
+
+    one = live(1, vectorised=False)
+    assert any(e.kind == "isolated" and e.robot == "r6" for e in one.events)
+    for chunk, vectorised in ((10, False), (10, True), (130, True), (1000, True)):
+        _assert_same(one, live(chunk, vectorised))
+
+
+@SLOW
+def test_a_small_fleet_is_judged_one_residual_at_a_time_unless_asked() -> None:
+    """Below FLEET_PATH_MIN robots array operations cost more than they save: the default path is the scalar one."""
+    sc = loads(PAPER.read_text())
+    th = calibrate_scenario(sc, runs=2, fork=False)
+    feed = diagnoser_feed(sc, simulate(sc).residuals_in_order())
+    table = SignatureTable.from_adjacency(sc.ids, sc.adjacency)
+    default = Diagnoser(table, th, sc.diagnoser)
+    default.push_many(feed)
+    assert default.fleet_steps == 0
+    forced = _judge(sc, th, feed, vectorised=True)
+    default.finish()
+    _assert_same(default, forced)
+    assert forced.fleet_steps > 0
