@@ -56,7 +56,10 @@ def scenario_file(path: Path, changes: Mapping[str, Any] | None = None, base: st
 # --------------------------------------------------------------------------- running fdi and deployments
 
 
-def fdi(*args: str, timeout: float = 240, check: bool = True) -> subprocess.CompletedProcess[str]:
+def fdi(
+    *args: str, timeout: float = 240, check: bool = True, cpus: set[int] | None = None
+) -> subprocess.CompletedProcess[str]:
+    """Run ``fdi ARGS`` in its own session (on ``cpus`` only, if given: it and every process it starts)."""
     proc = subprocess.run(
         [sys.executable, "-m", "fdi.cli", *args],
         cwd=ROOT,
@@ -64,6 +67,7 @@ def fdi(*args: str, timeout: float = 240, check: bool = True) -> subprocess.Comp
         text=True,
         timeout=timeout,
         start_new_session=True,
+        preexec_fn=None if cpus is None else lambda: os.sched_setaffinity(0, cpus),
     )
     if check:
         assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
