@@ -24,7 +24,9 @@ object: {name: {"figure", "baseline", "ratio", "unit", "command", "baseline_is",
   against the largest clean fleet at one process per robot of this run;
 - robot_cpu_pct_hosts: CPU per robot in a host (the hosts' CPU over the robots, at
   the largest star tried), against a robot's CPU at one process per robot;
-- start_s: how long the largest star in hosts took to be ready, against the smallest;
+- start_s: how long a 1,000-robot star in hosts of 250 takes to be ready (started with
+  ``fdi up -d``, stopped once ready; each process's CPU seconds by then in ``detail``),
+  against the start-up of the smallest star in hosts of the scale runs;
 - late_ticks_pct_star: late ticks of that largest star against N bare Python
   loops sleeping to the same 10 ms deadlines, at the same time of the run (its
   target, 0.1 %, is in ``detail``: targets are never baselines);

@@ -332,17 +332,59 @@ def bench_scale_hosts(quick: bool) -> dict[str, Any]:
         target_pct=0.2,
     )
     if ready:
+        with tempfile.TemporaryDirectory() as tmpdir:
+            started = start_once(START_ROBOTS, PER_HOST, Path(tmpdir))
         out["start_s"] = figure(
-            ready[max(ready)],
+            started["ready_s"],
             ready[min(ready)],
             "s",
             "fdi bench --only start_s",
             f"the start-up of the {min(ready)}-robot star in hosts, this run",
-            robots=max(ready),
+            robots=START_ROBOTS,
+            robots_per_process=PER_HOST,
+            cpu_s_at_ready=started["cpu_s"],
             target_s=20.0,
         )
     del largest, smallest
     return out
+
+
+#: The fleet whose start-up ``start_s`` measures.
+START_ROBOTS = 1000
+
+
+def start_once(n: int, per: int, tmp: Path) -> dict[str, Any]:
+    """How long an ``n``-robot star in hosts of ``per`` takes to be ready, and each process's CPU seconds by then.
+
+    The fleet is started in the background (``fdi up -d``) and stopped once ready:
+    what is measured is start-up and discovery (each robot's publishers, subscriptions
+    and liveliness token, declared through the router), not the run.
+    """
+    say(f"star of {n} in hosts of {per}: calibrating, then started and stopped once ready")
+    scenario, thresholds = _fleet("star", n, 20.0, tmp)
+    runs = tmp / "runs"
+    cmd = [PY, "-m", "fdi.cli", "up", str(scenario), "-d", "--no-faults", "--no-plots", "--thresholds",
+           str(thresholds), "--runs-dir", str(runs), "--robots-per-process", str(per)]  # fmt: skip
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+    run_dir = (runs / "latest").resolve()
+    log = run_dir / "logs" / "deploy.log"
+    deadline = time.monotonic() + 180
+    line = ""
+    while time.monotonic() < deadline and "processes ready in" not in line:
+        time.sleep(0.2)
+        line = next((x for x in log.read_text().splitlines() if "processes ready in" in x), "") if log.exists() else ""
+    cpu: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for service in json.loads((run_dir / "state.json").read_text())["services"]:
+        with contextlib.suppress(OSError, KeyError, TypeError):
+            fields = Path(f"/proc/{service['pid']}/stat").read_text().rsplit(")", 1)[1].split()
+            cpu[service["name"]] = round((int(fields[11]) + int(fields[12])) / tick, 2)
+    subprocess.run([PY, "-m", "fdi.cli", "down", str(run_dir)], capture_output=True, timeout=120)
+    if not line:
+        raise RuntimeError(f"a {n}-robot star was not ready within 180 s (see {log})")
+    ready_s = float(line.split("processes ready in")[1].split()[0])
+    say(f"star of {n} in hosts of {per}: ready in {ready_s:g} s; CPU seconds by then {cpu}")
+    return {"ready_s": ready_s, "cpu_s": cpu}
 
 
 def bench_latency(quick: bool) -> dict[str, Any]:
