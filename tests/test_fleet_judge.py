@@ -36,9 +36,12 @@ def _paper_dict() -> dict[str, object]:
 
 
 def _perturbed(residuals: list[Residual]) -> list[Residual]:
-    """What a real fleet adds: a late robot, a dropout long enough to alarm, a non-finite residual, a gap."""
+    """What a real fleet adds: a late robot, a dropout long enough to alarm, a non-finite residual, a gap,
+    a robot silent for a second (it resumes), and one that stops (silent, then lost)."""
     out = []
     for m in residuals:
+        if (m.robot == "r10" and 1600 <= m.k < 1700) or (m.robot == "r11" and m.k >= 1750):
+            continue
         if m.robot == "r7" and 800 <= m.k < 830:
             m = replace(m, stale=25)  # late: a timing condition opens and ends
         if m.robot == "r3" and 1100 <= m.k < 1115:
@@ -98,6 +101,8 @@ def test_the_fleet_path_gives_the_scalar_verdicts_run_for_run(faults: tuple[Faul
     # Many steps are quiet, and the ones that are not went the scalar way (both paths were taken).
     assert fleet.fleet_steps > 0.25 * run.steps
     assert fleet.scalar_residuals > 0
+    kinds = {(e.kind, e.robot) for e in fleet.events}
+    assert {("silent", "r10"), ("resumed", "r10"), ("lost", "r11")} <= kinds
     if faults:
         assert {e.robot for e in fleet.events if e.kind == "isolated"} >= {f.robot for f in faults[:1]}
 
