@@ -313,19 +313,19 @@ class Host:
     def _publish(self, step: HostStep, timing: list[StepTiming], lag: float) -> None:
         now = time.time()
         fresh = np.flatnonzero(step.stepped)
+        rows = step.rows()
         for i in fresh.tolist():
             robot = self.robots[i]
             t = timing[i]
             robot.ticks.add(lag, t.stale)
-            out = step.output(i, robot.id, StepTiming(t.age, t.stale, t.age_ms, lag * 1e3))
-            s = Step.of(out.truth, out.state, out.residual)
+            s = rows.step(i, robot.id, StepTiming(t.age, t.stale, t.age_ms, lag * 1e3))
             if (pub := self._pose_pubs.get(i)) is not None:
                 pub.put(encode(s.pose(), s.k, now))
                 robot.sent["pose"] += 1
             for e in self._to_inboxes.get(i, ()):  # an impaired link inside the host: no transport, only the link
                 edge = self.inboxes[e]
                 edge.received += 1
-                extra = edge.inbox.offer(out.truth if self._sensed else out.state, now)
+                extra = edge.inbox.offer(s.truth() if self._sensed else s.state(), now)
                 if extra is not None:
                     edge.latency.add(0.0, extra)
             with self._batch_lock:

@@ -37,7 +37,7 @@ from fdi.agents.params import RobotParams
 from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
 from fdi.agents.timing import StepTiming
 from fdi.base.scenario import Fault
-from fdi.protocol.messages import Residual, State, Truth
+from fdi.protocol.messages import Residual, State, Step, Truth
 
 __all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]
 
@@ -111,6 +111,37 @@ class HostStep:
             bool(self.measured[i]), _vec4(self.truth_err[i]), timing.age, timing.stale, timing.age_ms, timing.lag_ms,
         )  # fmt: skip
         return StepOutput(truth, state, residual)
+
+    def rows(self) -> HostRows:
+        """The step's arrays as Python lists, converted once for all robots (to build their :class:`Step`)."""
+        return HostRows(self.k, self.t, *(a.tolist() for a in (
+            self.x, self.u_applied, self.x_hat, self.u, self.ref, self.innov, self.nis, self.measured, self.truth_err,
+        )))  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class HostRows:
+    """:class:`HostStep` as lists: :meth:`step` is :meth:`HostStep.output` as one :class:`Step`, at a fraction
+    of the cost (one ``tolist`` per array, not a ``float`` per element)."""
+
+    k: int
+    t: float
+    x: list[list[float]]
+    u_applied: list[list[float]]
+    x_hat: list[list[float]]
+    u: list[list[float]]
+    ref: list[list[float]]
+    innov: list[list[float]]
+    nis: list[float]
+    measured: list[bool]
+    truth_err: list[list[float]]
+
+    def step(self, i: int, robot: str, timing: StepTiming) -> Step:
+        return Step(
+            robot, self.k, self.t, tuple(self.x[i]), tuple(self.u_applied[i]), tuple(self.x_hat[i]),  # type: ignore[arg-type]
+            tuple(self.u[i]), tuple(self.ref[i]), tuple(self.innov[i]), self.nis[i], self.measured[i],  # type: ignore[arg-type]
+            tuple(self.truth_err[i]), timing.age, timing.stale, timing.age_ms, timing.lag_ms,  # type: ignore[arg-type]
+        )  # fmt: skip
 
 
 def _vec4(a: Array) -> tuple[float, float, float, float]:

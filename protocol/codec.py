@@ -18,7 +18,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Final, get_args
+from typing import Any, Final, get_args
 
 import msgpack
 
@@ -187,6 +187,30 @@ def _row_checks() -> tuple[_Check, ...]:
 _ROW_CHECKS: Final = _row_checks()
 
 
+#: The lengths of a step row's vectors (x, u_applied, x_hat, u, ref, innov, truth_err), and its exact types.
+_ROW_VECTORS: Final = (4, 2, 4, 2, 4, 2, 4)
+_INT, _FLOAT, _ARRAYS = {int}, {float}, {tuple, list}
+
+
+def _exact_row(row: tuple[Any, ...] | list[Any]) -> tuple[object, ...] | None:
+    """A row whose values all have their exact wire types, checked at once (4-5 times cheaper than
+    :data:`_ROW_CHECKS` one by one: 39 against 177 us a batch of 10); None sends it through those checks."""
+    if len(row) != len(STEP_ROW):
+        return None
+    k, t, x, ua, xh, u, ref, innov, nis, measured, terr, age, stale, age_ms, lag_ms = row
+    vectors = (x, ua, xh, u, ref, innov, terr)
+    if (
+        set(map(type, (k, age, stale))) != _INT
+        or type(measured) is not bool
+        or not set(map(type, vectors)) <= _ARRAYS
+        or tuple(map(len, vectors)) != _ROW_VECTORS
+        or set(map(type, (t, nis, age_ms, lag_ms, *x, *ua, *xh, *u, *ref, *innov, *terr))) != _FLOAT
+    ):
+        return None
+    return (k, t, tuple(x), tuple(ua), tuple(xh), tuple(u), tuple(ref), tuple(innov), nis, measured,
+            tuple(terr), age, stale, age_ms, lag_ms)  # fmt: skip
+
+
 def _step_rows(v: object) -> tuple[tuple[object, ...], ...]:
     """Steps (to encode) or rows (decoded) -> checked rows, one tuple of :data:`STEP_ROW` values each."""
     if not isinstance(v, list | tuple):
@@ -194,7 +218,11 @@ def _step_rows(v: object) -> tuple[tuple[object, ...], ...]:
     rows = []
     for i, row in enumerate(v):
         if isinstance(row, Step):
-            row = tuple(getattr(row, name) for name in STEP_ROW)
+            row = (row.k, row.t, row.x, row.u_applied, row.x_hat, row.u, row.ref, row.innov, row.nis,
+                   row.measured, row.truth_err, row.age, row.stale, row.age_ms, row.lag_ms)  # fmt: skip
+        if type(row) in (tuple, list) and (exact := _exact_row(row)) is not None:
+            rows.append(exact)
+            continue
         if not isinstance(row, list | tuple) or len(row) != len(STEP_ROW):
             raise _Mismatch(f"step rows of {len(STEP_ROW)} values ({', '.join(STEP_ROW)}); row {i} is {_shown(row)}")
         try:

@@ -200,6 +200,21 @@ def test_step_rows_are_checked_one_by_one() -> None:
             decode(_raw("steps", {"robot": "m", "steps": rows}))
 
 
+def test_a_step_batch_of_exact_types_and_one_that_needs_converting_encode_alike() -> None:
+    """Rows of exact wire types take the one-check path; numpy floats, ints for floats and lists for vectors
+    take the field-by-field one, which converts them: the same payload either way; a bool is no int."""
+    import numpy as np
+
+    exact = Step("m", 3, 0.03, (1.0, 2.0, 3.0, 4.0), (0.1, 0.2), (1.0, 2.0, 3.0, 4.0), (0.1, 0.2),
+                 (0.0, 0.0, 0.0, 0.0), (math.nan, 0.5), 1.5, True, (0.0, 0.0, 0.0, 0.0), 1, 0, 10.0, 0.0)  # fmt: skip
+    converted = replace(exact, t=np.float64(0.03), x=[1, 2.0, 3.0, np.float64(4.0)], lag_ms=0)  # type: ignore[arg-type]
+    assert encode(Steps("m", (exact, exact)), 1, 2.0) == encode(Steps("m", (exact, converted)), 1, 2.0)
+    back = decode(encode(Steps("m", (converted,)), 1, 2.0)).msg
+    assert isinstance(back, Steps) and type(back.steps[0].x) is tuple and back.steps[0].x == exact.x
+    with pytest.raises(ProtocolError, match=re.escape("row 0, 'k': an int")):
+        encode(Steps("m", (replace(exact, k=True),)), 1, 2.0)
+
+
 def test_encode_normalises_float_subclasses() -> None:
     class F(float):
         pass

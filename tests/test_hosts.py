@@ -67,6 +67,28 @@ def test_a_host_diagnoses_as_the_scalar_cores(paper: Scenario, paper_thresholds:
         assert hosted["events"] == scalar["events"] and hosted["alarms"] == scalar["alarms"]
 
 
+def test_a_hosts_rows_build_the_steps_its_outputs_do() -> None:
+    """``HostStep.rows().step`` (what a host publishes) equals ``Step.of`` of ``HostStep.output``, field for field,
+    types included: through a dropout (NaN innovations, no measurement) and a crash."""
+    from fdi.agents.timing import StepTiming
+    from fdi.protocol.messages import Step
+
+    scenario = load("paper").replace(EVERY_FAULT)
+    host = HostCore(robot_params(scenario), scenario.seed)
+    inputs = EdgeInputs.empty(len(host.edges))
+    timing = StepTiming(1, 0, 10.0, 0.5)
+    for k in range(0, scenario.steps, 7):
+        step = host.step(k, inputs)
+        rows = step.rows()
+        for i, robot in enumerate(host.ids):
+            out = step.output(i, robot, timing)
+            built, reference = rows.step(i, robot, timing), Step.of(out.truth, out.state, out.residual)
+            assert repr(built) == repr(reference), (k, robot)  # repr: NaN equals NaN, and float is not np.float64
+            assert [type(getattr(built, f)) for f in Step.__slots__] == [
+                type(getattr(reference, f)) for f in Step.__slots__
+            ]
+
+
 def test_a_fault_injected_at_run_time_acts_on_its_robot_only() -> None:
     from fdi.base.scenario import Fault
 
