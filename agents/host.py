@@ -177,16 +177,9 @@ class Host:
         msg = pose.truth() if self._sensed else pose.state()
         with self.cond:
             for e in self._from_outside.get(msg.robot, ()):
-                edge = self.inboxes[e]
-                if msg.k <= edge.inbox.newest_k:  # one link is in order: this one was replayed or forged
-                    self.rejects.reject(key, ProtocolError(f"step {msg.k} again (newest {edge.inbox.newest_k})"))
+                if (why := self.inboxes[e].arrive(msg, arrived, env.send_time)) is not None:
+                    self.rejects.reject(key, ProtocolError(why))
                     return
-                edge.received += 1
-                edge.last_arrival = arrived
-                edge.quiet = False
-                extra = edge.inbox.offer(msg, env.send_time)
-                if extra is not None:
-                    edge.latency.add(arrived - env.send_time, extra)
             self.cond.notify_all()
 
     def _on_command(self, sample: zenoh.Sample) -> None:

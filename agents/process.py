@@ -56,7 +56,7 @@ import zenoh
 
 from fdi.agents.inbox import Held, Inbox, step_timing
 from fdi.agents.params import robot_params
-from fdi.agents.robot import RobotCore, StepOutput
+from fdi.agents.robot import NeighbourMsg, RobotCore, StepOutput
 from fdi.agents.timing import StepTiming
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Fault, Scenario
@@ -175,6 +175,18 @@ class InEdge:
     last_arrival: float = 0.0
     quiet: bool = False  # a step gave up waiting for it; no more waits until it speaks again
 
+    def arrive(self, msg: NeighbourMsg, arrived: float, send_time: float) -> str | None:
+        """Take a neighbour's message that came at ``arrived`` (lock held); why it is refused, or None."""
+        if msg.k <= self.inbox.newest_k:  # one link is in order: this one was replayed or forged
+            return f"step {msg.k} again (newest {self.inbox.newest_k})"
+        self.received += 1
+        self.last_arrival = arrived
+        self.quiet = False
+        extra = self.inbox.offer(msg, send_time)
+        if extra is not None:
+            self.latency.add(arrived - send_time, extra)
+        return None
+
 
 class Agent:
     """The shell around one robot core: subscriptions, clock, publications."""
@@ -247,15 +259,9 @@ class Agent:
         msg = pose.truth() if self._sensed else pose.state()
         edge = self.edges[msg.robot]
         with self.cond:
-            if msg.k <= edge.inbox.newest_k:  # one link is in order: this one was replayed or forged
-                self.rejects.reject(key, ProtocolError(f"step {msg.k} again (newest {edge.inbox.newest_k})"))
+            if (why := edge.arrive(msg, arrived, env.send_time)) is not None:
+                self.rejects.reject(key, ProtocolError(why))
                 return
-            edge.received += 1
-            edge.last_arrival = arrived
-            edge.quiet = False
-            extra = edge.inbox.offer(msg, env.send_time)
-            if extra is not None:
-                edge.latency.add(arrived - env.send_time, extra)
             self.cond.notify_all()
 
     def _on_command(self, sample: zenoh.Sample) -> None:
