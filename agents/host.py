@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from fdi.agents.hostcore import EdgeInputs, HostCore, HostStep
+from fdi.agents.hostcore import EdgeInputs, HostCore, HostStep, HostTiming
 from fdi.agents.inbox import Inbox
 from fdi.agents.params import robot_params
 from fdi.agents.process import (
@@ -39,9 +39,8 @@ from fdi.agents.process import (
     InEdge,
     commanded_fault,
     input_wait,
-    recorded_so_far,
 )
-from fdi.agents.timing import StepTiming
+from fdi.agents.resume import recorded_so_far
 from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
@@ -49,7 +48,18 @@ from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
-from fdi.protocol.messages import Command, Flush, Pose, Progress, Report, Start, Step, Steps, robot_report, urgent_step
+from fdi.protocol.messages import (
+    HOST_AT,
+    NIS_URGENT,
+    Command,
+    Flush,
+    HostSteps,
+    Pose,
+    Progress,
+    Report,
+    Start,
+    robot_report,
+)
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import TickStats
 from fdi.protocol.transport import client_config, open_session
@@ -67,7 +77,6 @@ class _Robot:
     ticks: TickStats
     sent: dict[str, int] = field(default_factory=lambda: {"pose": 0, "steps": 0})
     residuals: int = 0
-    batch: list[Step] = field(default_factory=list)
     crashed: bool = False
     reported: bool = False
 
@@ -141,7 +150,11 @@ class Host:
             for i, r in enumerate(self.ids)
             if self._publishes_pose[i]
         }
-        self._steps_pubs = [session.declare_publisher(keys.steps(fleet, r), congestion_control=cong) for r in self.ids]
+        #: The robots whose step is needed as a Step: those that publish a pose, or feed an impaired link inside.
+        self._needs_step = {i for i in range(n) if self._publishes_pose[i] or i in self._to_inboxes}
+        #: The host's batch: each step's columns (:meth:`HostStep.columns`), sent as one HostSteps.
+        self._batch: list[tuple[np.ndarray, np.ndarray]] = []
+        self._steps_pub = session.declare_publisher(keys.steps(fleet, name), congestion_control=cong)
         self._progress_pub = session.declare_publisher(keys.progress(fleet))
         self._subs = [
             session.declare_subscriber(keys.pose(fleet, src), self._on_neighbour) for src in self._from_outside
@@ -203,9 +216,7 @@ class Host:
             return
         with self._batch_lock:
             self._flush_upto = max(self._flush_upto, msg.k)
-            for i, robot in enumerate(self.robots):
-                if robot.batch:
-                    self._send_batch(i)
+            self._send_batch()
 
     # ------------------------------------------------------------ main thread
 
@@ -226,7 +237,7 @@ class Host:
                 self.core.clear_faults(i)
             # "stop" ends a robot process; a host serves several robots and ends with the run
 
-    def _inputs(self, k: int) -> tuple[EdgeInputs, list[StepTiming]] | None:
+    def _inputs(self, k: int) -> tuple[EdgeInputs, HostTiming] | None:
         """What every in-edge holds at step ``k``, and each robot's timing from it; None if the run must stop."""
         with self.cond:
             if self.clock == "lockstep":
@@ -260,14 +271,12 @@ class Host:
                 age[i] = max(age[i], k - held.msg.k)
                 stale[i] = max(stale[i], k - held.usable)
                 sent[i] = min(sent[i], held.sent)
-        timing = []
-        now = time.time()
-        for i in range(n):
-            age_ms = age[i] * te * 1e3
-            if self.clock == "realtime":
-                age_ms = (now - sent[i]) * 1e3 if math.isfinite(sent[i]) and sent[i] > 0 else 0.0
-            timing.append(StepTiming(int(age[i]), int(stale[i]), float(age_ms), 0.0))
-        return inputs, timing
+        if self.clock == "realtime":
+            heard = np.isfinite(sent) & (sent > 0)
+            age_ms = np.where(heard, (time.time() - np.where(heard, sent, 0.0)) * 1e3, 0.0)
+        else:
+            age_ms = age * te * 1e3
+        return inputs, HostTiming(age, stale, age_ms)
 
     def _await_lockstep(self, k: int) -> None:
         """Lockstep: wait for every outside in-neighbour's step ``k - 1`` (lock held)."""
@@ -303,15 +312,18 @@ class Host:
             return None
         return max(0.0, time.time() - target)
 
-    def _publish(self, step: HostStep, timing: list[StepTiming], lag: float) -> None:
+    def _publish(self, step: HostStep, timing: HostTiming, lag: float) -> None:
         now = time.time()
         fresh = np.flatnonzero(step.stepped)
-        rows = step.rows()
+        needs_step = self._needs_step
+        rows = step.rows() if needs_step else None
+        stale = timing.stale.tolist()
         for i in fresh.tolist():
             robot = self.robots[i]
-            t = timing[i]
-            robot.ticks.add(lag, t.stale)
-            s = rows.step(i, robot.id, StepTiming(t.age, t.stale, t.age_ms, lag * 1e3))
+            robot.ticks.add(lag, stale[i])
+            if rows is None or i not in needs_step:
+                continue
+            s = rows.step(i, robot.id, timing.of(i, lag * 1e3))
             if (pub := self._pose_pubs.get(i)) is not None:
                 pub.put(encode(s.pose(), s.k, now))
                 robot.sent["pose"] += 1
@@ -321,23 +333,31 @@ class Host:
                 extra = edge.inbox.offer(s.truth() if self._sensed else s.state(), now)
                 if extra is not None:
                     edge.latency.add(0.0, extra)
-            with self._batch_lock:
-                robot.batch.append(s)
-                if len(robot.batch) >= self._batch_size or urgent_step(s) or s.k <= self._flush_upto:
-                    self._send_batch(i)
+        ints, floats = step.columns(fresh, timing, lag * 1e3)
+        urgent = bool(((ints[:, 4] == 1) & (floats[:, HOST_AT["nis"]] > NIS_URGENT)).any())
+        with self._batch_lock:
+            self._batch.append((ints, floats))
+            if len(self._batch) >= self._batch_size or urgent or step.k <= self._flush_upto:
+                self._send_batch()
         self._held_k[fresh] = step.k
         self._held_x[fresh] = step.x[fresh] if self._sensed else step.x_hat[fresh]
         self._held_u[fresh] = step.u_applied[fresh] if self._sensed else step.u[fresh]
         self._held_wall[fresh] = now
 
-    def _send_batch(self, i: int) -> None:
-        """The steps of robot ``i`` not sent yet, as one batch (``_batch_lock`` held)."""
-        robot = self.robots[i]
-        batch = Steps(robot.id, tuple(robot.batch))
-        self._steps_pubs[i].put(encode(batch, batch.steps[0].k, time.time()))
-        robot.sent["steps"] += 1
-        robot.residuals += len(batch.steps)
-        robot.batch.clear()
+    def _send_batch(self) -> None:
+        """Every robot's steps not sent yet, as one batch of the host (``_batch_lock`` held)."""
+        if not self._batch:
+            return
+        ints = np.concatenate([i for i, _ in self._batch])
+        floats = np.concatenate([f for _, f in self._batch])
+        batch = HostSteps(self.name, self.ids, ints, floats)
+        self._steps_pub.put(encode(batch, int(ints[0, 1]), time.time()))
+        counts = np.bincount(ints[:, 0], minlength=len(self.ids))
+        for i in np.flatnonzero(counts).tolist():
+            robot = self.robots[i]
+            robot.sent["steps"] += 1
+            robot.residuals += int(counts[i])
+        self._batch.clear()
 
     def run(self, t0: float | None = None) -> int:
         """Wait for the start, step every robot to the end, report; the exit code."""
@@ -404,8 +424,7 @@ class Host:
             return
         robot.reported = True
         with self._batch_lock:
-            if robot.batch:
-                self._send_batch(i)
+            self._send_batch()
         with self.cond:
             edges = {
                 f"{self.core.edges[e].src}->{robot.id}": edge.latency.summary()

@@ -80,6 +80,18 @@ class EdgeInputs:
 
 
 @dataclass(frozen=True, slots=True)
+class HostTiming:
+    """Each robot's timing of one host step (host order): :class:`StepTiming` over arrays, but the lag (the host's)."""
+
+    age: Array  # (K,) int
+    stale: Array  # (K,) int
+    age_ms: Array  # (K,) float
+
+    def of(self, i: int, lag_ms: float) -> StepTiming:
+        return StepTiming(int(self.age[i]), int(self.stale[i]), float(self.age_ms[i]), lag_ms)
+
+
+@dataclass(frozen=True, slots=True)
 class HostStep:
     """What the host's robots computed at step ``k``, one row per robot (host order).
 
@@ -111,6 +123,17 @@ class HostStep:
             bool(self.measured[i]), _vec4(self.truth_err[i]), timing.age, timing.stale, timing.age_ms, timing.lag_ms,
         )  # fmt: skip
         return StepOutput(truth, state, residual)
+
+    def columns(self, rows: Array, timing: HostTiming, lag_ms: float) -> tuple[Array, Array]:
+        """The ``rows`` robots' step as a host batch's columns (:class:`~fdi.protocol.messages.HostSteps`):
+        ints ``(robot, k, age, stale, measured)`` and the floats of :data:`~fdi.protocol.messages.HOST_FLOATS`."""
+        n = len(rows)
+        ints = np.column_stack((rows, np.full(n, self.k), timing.age[rows], timing.stale[rows], self.measured[rows]))
+        floats = np.column_stack((
+            np.full(n, self.t), self.x[rows], self.u_applied[rows], self.x_hat[rows], self.u[rows], self.ref[rows],
+            self.innov[rows], self.nis[rows], self.truth_err[rows], timing.age_ms[rows], np.full(n, lag_ms),
+        ))  # fmt: skip
+        return ints.astype(np.int64), floats
 
     def rows(self) -> HostRows:
         """The step's arrays as Python lists, converted once for all robots (to build their :class:`Step`)."""

@@ -56,17 +56,29 @@ import zenoh
 
 from fdi.agents.inbox import Held, Inbox, step_timing
 from fdi.agents.params import robot_params
+from fdi.agents.resume import recorded_so_far
 from fdi.agents.robot import NeighbourMsg, RobotCore, StepOutput
 from fdi.agents.timing import StepTiming
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Fault, Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
-from fdi.protocol import history, keys
-from fdi.protocol.codec import RejectCounter, decode, encode
+from fdi.protocol import keys
+from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
-from fdi.protocol.messages import Command, Flush, Pose, Progress, Report, Start, Step, Steps, robot_report, urgent_step
+from fdi.protocol.messages import (
+    Command,
+    Flush,
+    Pose,
+    Progress,
+    Report,
+    Start,
+    Step,
+    Steps,
+    robot_report,
+    urgent_step,
+)
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
 from fdi.protocol.transport import client_config, open_session
@@ -128,41 +140,6 @@ def commanded_fault(cmd: Command, robot: str, k: int, scenario: Scenario) -> Fau
         return None
     log.info("injecting %s at t = %.2f s", f, k * scenario.te)
     return f
-
-
-def recorded_so_far(
-    session: zenoh.Session, fleet: str, robot: str, scenario: Scenario, rejects: RejectCounter
-) -> tuple[Step | None, int, int]:
-    """What the recorder holds of ``robot`` (a restart): its newest recorded step, and its batches and steps counted.
-
-    The answers are checked like any message (on the keys they first travelled on);
-    the counts are the earlier process's, so a run's totals add up across restarts.
-    """
-    bounds = RunBounds(scenario.te, scenario.steps)  # recorded earlier: no freshness
-    last: Step | None = None
-    batches = steps = 0
-    for payload in history.ask(session, fleet, robot):
-        try:
-            msg = decode(payload).msg
-        except ProtocolError as e:
-            rejects.reject(keys.history(fleet, robot), e)
-            continue
-        if isinstance(msg, Steps):
-            env = receive(keys.steps(fleet, robot), payload, rejects, bounds)
-            if env is not None and isinstance(env.msg, Steps):
-                last = env.msg.steps[-1]
-        elif isinstance(msg, Report):
-            env = receive(keys.report(fleet, "recorder"), payload, rejects)
-            counted = env.msg.data if env is not None and isinstance(env.msg, Report) else {}
-            n_batches, n_steps = counted.get("steps"), counted.get("residuals")
-            if counted.get("robot") == robot and _count(n_batches) and _count(n_steps):
-                assert isinstance(n_batches, int) and isinstance(n_steps, int)
-                batches, steps = n_batches, n_steps
-    return last, batches, steps
-
-
-def _count(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 @dataclass(slots=True)

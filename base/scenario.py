@@ -267,6 +267,9 @@ class DeploySettings:
 
 # --------------------------------------------------------------------------- the scenario
 
+#: What a robot host is called: ``host0``, ``host1``, ... in the order of the robots it runs.
+HOST_PREFIX = "host"
+
 
 @dataclass(frozen=True, slots=True)
 class Scenario:
@@ -295,6 +298,26 @@ class Scenario:
     @property
     def ids(self) -> tuple[str, ...]:
         return tuple(r.id for r in self.robots)
+
+    def hosts(self, k: int | None = None) -> dict[str, tuple[str, ...]]:
+        """The robot hosts at ``k`` robots per process (``[deploy] robots_per_process`` by default): each
+        host's name and its robots, in scenario order; none at ``k = 1`` (one process per robot).
+
+        A fleet of ``n`` robots gets ``ceil(n / k)`` hosts of nearly equal size
+        (``host0``, ``host1``, ...), so no host runs a remainder alone.
+        """
+        k = self.deploy.robots_per_process if k is None else k
+        ids = self.ids
+        if k <= 1:
+            return {}
+        count = -(-len(ids) // k)
+        size, extra = divmod(len(ids), count)
+        out, at = {}, 0
+        for j in range(count):
+            n = size + (1 if j < extra else 0)
+            out[f"{HOST_PREFIX}{j}"] = ids[at : at + n]
+            at += n
+        return out
 
     @property
     def steps(self) -> int:

@@ -51,7 +51,7 @@ from fdi.foxglove_bridge.channels import (
 )
 from fdi.foxglove_bridge.export import export, find_thresholds
 from fdi.protocol.codec import RejectCounter
-from fdi.protocol.messages import Event, Message, Steps, Vec4
+from fdi.protocol.messages import Event, HostSteps, Message, Steps, Vec4, batches
 from fdi.protocol.receive import receive
 from fdi.recorder.reader import iter_messages, read_recording
 
@@ -110,24 +110,9 @@ class HandWriter:
         self.counts[topic] = n + 1
 
     def log(self, key: str, msg: Message, log_time: int) -> None:
-        if isinstance(msg, Steps):
-            if not msg.steps:
-                return
-            r = msg.robot
-            for step in msg.steps:
-                self._put(f"/{r}/residual", residual_schema, residual_json(step), log_time)
-            last = msg.steps[-1]
-            for suffix, child, x in (("", r, last.x), ("_estimate", r + ESTIMATE_SUFFIX, last.x_hat)):
-                pos, rot = _pose(x)
-                tf = {"timestamp": _stamp(log_time), "parent_frame_id": WORLD, "child_frame_id": child,
-                      "translation": pos, "rotation": rot}  # fmt: skip
-                self._put(f"/{r}/tf{suffix}", lambda: SCHEMAS["foxglove.FrameTransform"], tf, log_time)
-                pose = {"timestamp": _stamp(log_time), "frame_id": WORLD, "pose": {"position": pos, "orientation": rot}}
-                self._put(f"/{r}/pose{suffix}", lambda: SCHEMAS["foxglove.PoseInFrame"], pose, log_time)
-            if self.bands is not None and r in self.bands:
-                band_set = self.bands[r]
-                band = bands_json(band_set, last, self.sigma)
-                self._put(f"/{r}/bands", lambda: bands_schema(band_set), band, log_time)
+        if isinstance(msg, Steps | HostSteps):
+            for batch in batches(msg):
+                self._log_steps(batch, log_time)
         elif isinstance(msg, Event):
             self._put("/diagnosis", lambda: schema_of(Event), event_json(msg), log_time)
             line = {"timestamp": _stamp(log_time), "level": _LEVEL.get(msg.kind, 2), "message": event_text(msg),
@@ -135,6 +120,25 @@ class HandWriter:
             self._put("/diagnosis/log", lambda: SCHEMAS["foxglove.Log"], line, log_time)
         else:
             self._put(topic_of(key), lambda: schema_of(type(msg)), message_json(msg), log_time)
+
+    def _log_steps(self, msg: Steps, log_time: int) -> None:
+        if not msg.steps:
+            return
+        r = msg.robot
+        for step in msg.steps:
+            self._put(f"/{r}/residual", residual_schema, residual_json(step), log_time)
+        last = msg.steps[-1]
+        for suffix, child, x in (("", r, last.x), ("_estimate", r + ESTIMATE_SUFFIX, last.x_hat)):
+            pos, rot = _pose(x)
+            tf = {"timestamp": _stamp(log_time), "parent_frame_id": WORLD, "child_frame_id": child,
+                  "translation": pos, "rotation": rot}  # fmt: skip
+            self._put(f"/{r}/tf{suffix}", lambda: SCHEMAS["foxglove.FrameTransform"], tf, log_time)
+            pose = {"timestamp": _stamp(log_time), "frame_id": WORLD, "pose": {"position": pos, "orientation": rot}}
+            self._put(f"/{r}/pose{suffix}", lambda: SCHEMAS["foxglove.PoseInFrame"], pose, log_time)
+        if self.bands is not None and r in self.bands:
+            band_set = self.bands[r]
+            band = bands_json(band_set, last, self.sigma)
+            self._put(f"/{r}/bands", lambda: bands_schema(band_set), band, log_time)
 
 
 def by_hand(src: Path, out: Path) -> dict[str, int]:

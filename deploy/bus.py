@@ -25,7 +25,7 @@ from fdi.base.scenario import Scenario
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter
 from fdi.protocol.meaning import FRESH_S, RunBounds
-from fdi.protocol.messages import Event, Progress, Report, Start, Step, Steps, Summary
+from fdi.protocol.messages import Event, HostSteps, Progress, Report, Start, Step, Steps, Summary, batches
 from fdi.protocol.receive import receive
 
 __all__ = ["BusView", "Listener"]
@@ -178,6 +178,7 @@ class BusView:
                     self.events.append(msg)
                 if listener is not None:
                     listener.event(msg)
-            elif isinstance(msg, Steps) and listener is not None and msg.steps:
-                listener.step(msg.steps[-1])
+            elif isinstance(msg, Steps | HostSteps) and listener is not None:
+                for batch in batches(msg):
+                    listener.step(batch.steps[-1])
             self.cond.notify_all()

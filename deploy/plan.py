@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from fdi.base.scenario import Scenario
+from fdi.base.scenario import HOST_PREFIX, Scenario
 from fdi.errors import UserError
 from fdi.protocol.messages import Clock
 
@@ -38,8 +38,6 @@ __all__ = [
 
 #: Service kinds, in start order (the router first, the robots or their hosts last).
 KINDS = ("router", "recorder", "diagnoser", "foxglove", "robot", "host")
-#: What a robot host is called: ``host0``, ``host1``, ... in the order of the robots it runs.
-HOST_PREFIX = "host"
 #: The services of a fleet besides its robots, as ``--only`` and ``--except`` name them.
 SERVICES = ("router", "recorder", "diagnoser", "foxglove")
 
@@ -128,22 +126,8 @@ def robots_per_process(scenario: Scenario, options: UpOptions) -> int:
 
 
 def hosts(scenario: Scenario, k: int) -> list[tuple[str, tuple[str, ...]]]:
-    """The robot hosts of a fleet at ``k`` robots per process: ``(name, robots)``, robots in scenario order.
-
-    None at ``k = 1`` (one process per robot). A fleet of ``n`` robots gets
-    ``ceil(n / k)`` hosts of nearly equal size, so no host runs a remainder alone.
-    """
-    ids = scenario.ids
-    if k <= 1:
-        return []
-    count = -(-len(ids) // k)
-    size, extra = divmod(len(ids), count)
-    out, at = [], 0
-    for j in range(count):
-        n = size + (1 if j < extra else 0)
-        out.append((f"{HOST_PREFIX}{j}", ids[at : at + n]))
-        at += n
-    return out
+    """The robot hosts of a fleet at ``k`` robots per process: ``(name, robots)`` (:meth:`Scenario.hosts`)."""
+    return list(scenario.hosts(k).items())
 
 
 def service_names(scenario: Scenario) -> tuple[str, ...]:
@@ -301,6 +285,8 @@ def plan(
     out-neighbours, and a lockstep diagnoser could not take up where it was.
     """
     common = ["--router", endpoint, "--fleet", fleet]
+    if (k := robots_per_process(scenario, options)) > 1:  # the services check a host's batch against its robots
+        common += ["--robots-per-process", str(k)]
     clock = ["--clock", options.clock, "--speed", f"{options.speed:g}"]
     restart = scenario.deploy.restart if options.clock == "realtime" else "no"
     args = options.scenario_args()
@@ -354,7 +340,7 @@ def plan(
                 max_restarts=most,
             )
         )
-    grouped = hosts(scenario, robots_per_process(scenario, options))
+    grouped = hosts(scenario, k)
     for name, robots in grouped:
         argv = _fdi("host", *args, *common, *clock, "--name", name, "--robots", ",".join(robots))
         out.append(Service(name, "host", argv, restart=restart, max_restarts=most, robots=robots))

@@ -300,8 +300,8 @@ class Deployment:
 
         def recorded() -> tuple[int, int]:
             sent = sum(int(c.get("steps", 0)) for c in (bus.summary or {}).get("messages", {}).values())
-            counts = bus.recorder_report.get("counts", {})
-            return sum(int(n) for k, n in counts.items() if k.rsplit("/", 1)[-1] == "steps"), sent
+            batches = bus.recorder_report.get("batches", {})  # per robot: its own batches or its host's
+            return sum(int(n) for n in batches.values()), sent
 
         if not bus.wait_until(lambda: recorded()[0] >= recorded()[1], timeout):
             with bus.cond:

@@ -47,8 +47,19 @@ from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import DIAGNOSER, LinkModel
-from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
-from fdi.protocol.messages import Event, Flush, Report, Residual, Start, Steps, Summary, urgent_step
+from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock, foreign_robots
+from fdi.protocol.messages import (
+    Event,
+    Flush,
+    HostSteps,
+    Report,
+    Residual,
+    Start,
+    Steps,
+    Summary,
+    batches,
+    urgent_step,
+)
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats
 from fdi.protocol.transport import client_config, open_session
@@ -92,6 +103,8 @@ class DiagnoserShell:
         self._pending: list[tuple[float, int, Residual]] = []  # (release wall time, order, msg)
         self._order = 0
         self.links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
+        #: The run's robot hosts and their robots: a host's batch may carry its own robots only.
+        self.hosts = scenario.hosts()
         self.latency = {r: LatencyStats() for r in scenario.ids}
         self._last_release = dict.fromkeys(scenario.ids, 0.0)
         self.received = dict.fromkeys(scenario.ids, 0)
@@ -122,40 +135,19 @@ class DiagnoserShell:
         arrived = time.time()
         key = str(sample.key_expr)
         env = receive(key, sample.payload.to_bytes(), self.rejects, self.bounds)
-        if env is None or not isinstance(batch := env.msg, Steps):
+        if env is None:
             return
-        if batch.robot not in self.links:  # the subscription is */steps: anyone may publish there
-            self.rejects.reject(key, ProtocolError(f"steps of {batch.robot!r}, not a robot of this fleet"))
-            return
-        r = batch.robot
-        why = None
-        if self.clock == "realtime" and self.t0 is not None:
-            why = ahead_of_clock(batch.steps[-1].k, arrived, self.t0, self.speed, self.scenario.te)
-        if why is not None:
+        if isinstance(env.msg, HostSteps) and (why := foreign_robots(env.msg, self.hosts)) is not None:
             self.rejects.reject(key, ProtocolError(why))
             return
-        with self.cond:
-            first, newest = batch.steps[0].k, self.last_k[r]
-            if first <= newest:  # one robot's batches come in order: replayed or forged
-                self.rejects.reject(key, ProtocolError(f"steps from {first} again (newest {newest})"))
+        incoming = batches(env.msg)
+        if self.clock == "realtime" and self.t0 is not None:
+            newest = max(b.steps[-1].k for b in incoming)
+            if (why := ahead_of_clock(newest, arrived, self.t0, self.speed, self.scenario.te)) is not None:
+                self.rejects.reject(key, ProtocolError(why))
                 return
-            link = self.links[r]
-            urgent = max((s.k for s in batch.steps if urgent_step(s)), default=-1)
-            for step in batch.steps:
-                msg = step.residual()
-                self.received[r] += 1
-                self.last_k[r] = max(self.last_k[r], msg.k)
-                extra = link.extra_delay(msg.t)
-                if extra is None:
-                    self.lost[r] += 1
-                    continue
-                self.latency[r].add(arrived - env.send_time, extra)
-                release = arrived + (extra / self.speed if self.clock == "realtime" else 0.0)
-                # One link is FIFO (as TCP is): jitter delays a message, never reorders one robot's stream.
-                release = max(release, self._last_release[r])
-                self._last_release[r] = release
-                heapq.heappush(self._pending, (release, self._order, msg))
-                self._order += 1
+        with self.cond:
+            urgent = max((self._take(key, b, arrived, env.send_time) for b in incoming), default=-1)
             # No wake-up per message: the main loop drains in batches (BATCH_S), but while an urgent step
             # waits to be judged, every batch that may complete it wakes the loop.
             self._urgent = max(self._urgent, urgent)
@@ -166,6 +158,35 @@ class DiagnoserShell:
                 self.cond.notify_all()
         if ask:  # every robot: send your steps up to this one now (best effort: a batch comes anyway)
             self._flush_pub.put(encode(Flush(urgent), urgent, time.time()))
+
+    def _take(self, key: str, batch: Steps, arrived: float, send_time: float) -> int:
+        """Queue one robot's batch for judging (``cond`` held); its newest urgent step, or -1 (refused too)."""
+        r = batch.robot
+        if r not in self.links:  # the subscription is */steps: anyone may publish there
+            self.rejects.reject(key, ProtocolError(f"steps of {r!r}, not a robot of this fleet"))
+            return -1
+        first, newest = batch.steps[0].k, self.last_k[r]
+        if first <= newest:  # one robot's batches come in order: replayed or forged
+            self.rejects.reject(key, ProtocolError(f"steps of {r!r} from {first} again (newest {newest})"))
+            return -1
+        link = self.links[r]
+        urgent = max((s.k for s in batch.steps if urgent_step(s)), default=-1)
+        for step in batch.steps:
+            msg = step.residual()
+            self.received[r] += 1
+            self.last_k[r] = max(self.last_k[r], msg.k)
+            extra = link.extra_delay(msg.t)
+            if extra is None:
+                self.lost[r] += 1
+                continue
+            self.latency[r].add(arrived - send_time, extra)
+            release = arrived + (extra / self.speed if self.clock == "realtime" else 0.0)
+            # One link is FIFO (as TCP is): jitter delays a message, never reorders one robot's stream.
+            release = max(release, self._last_release[r])
+            self._last_release[r] = release
+            heapq.heappush(self._pending, (release, self._order, msg))
+            self._order += 1
+        return urgent
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         """The fleet's step 0 on the wall clock (the first plausible one), to refuse steps from the future."""

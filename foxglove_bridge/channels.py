@@ -41,7 +41,7 @@ from foxglove.channels import FrameTransformChannel, LogChannel, PoseInFrameChan
 from foxglove.messages import FrameTransform, Log, LogLevel, Pose, PoseInFrame, Quaternion, Timestamp, Vector3
 
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.protocol.messages import Event, Message, Step, Steps, Vec4
+from fdi.protocol.messages import Event, HostSteps, Message, Step, Steps, Vec4, batches
 
 __all__ = [
     "ESTIMATE_SUFFIX",
@@ -344,8 +344,9 @@ class FleetChannels:
 
     def log(self, key: str, msg: Message, log_time_ns: int) -> None:
         """Log one fleet message that came on ``key`` at ``log_time_ns`` on its channels."""
-        if isinstance(msg, Steps):
-            self.log_steps(msg, log_time_ns)
+        if isinstance(msg, Steps | HostSteps):
+            for batch in batches(msg):
+                self.log_steps(batch, log_time_ns)
         elif isinstance(msg, Event):
             self.log_event(msg, log_time_ns)
         else:

@@ -7,9 +7,11 @@ A payload is one msgpack map::
 ``type`` is one of :data:`TYPES`, ``seq`` the sender's message counter (>= 0),
 ``ts`` the sender's clock (s, finite) when it sent the message and ``body`` the fields of the
 message dataclass by name, vectors as arrays. A batch of :class:`Steps` carries its
-steps as rows (arrays of :data:`STEP_ROW` values, in that order), without field
-names: a tenth of the bytes. :func:`decode` accepts nothing else: any other
-version, type, field set, field type or row shape raises :class:`ProtocolError`.
+steps as rows (arrays of :data:`~fdi.protocol.fields.STEP_ROW` values, in that order),
+without field names: a tenth of the bytes; a host's batch (:class:`HostSteps`) carries
+its columns as little-endian int64 and float64 bytes. :func:`decode` accepts nothing
+else: any other version, type, field set, field type or row shape raises
+:class:`ProtocolError` (how each field is checked: :mod:`fdi.protocol.fields`).
 """
 
 from __future__ import annotations
@@ -18,11 +20,30 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Final, get_args
+from typing import Final, get_args
 
 import msgpack
+import numpy as np
 
-from fdi.errors import ProtocolError, shown
+from fdi.errors import ProtocolError
+from fdi.protocol.fields import (
+    Check,
+    Mismatch,
+    as_float,
+    as_int,
+    as_opt_str,
+    as_str,
+    choice,
+    float_columns,
+    int_columns,
+    json_dict,
+    make_host_steps,
+    make_steps,
+    seq_of,
+    shown_value,
+    step_rows,
+    vec,
+)
 from fdi.protocol.messages import (
     EVENT_KINDS,
     SCHEMA_VERSION,
@@ -31,6 +52,7 @@ from fdi.protocol.messages import (
     CommandAction,
     Event,
     Flush,
+    HostSteps,
     Message,
     Pose,
     Progress,
@@ -54,197 +76,6 @@ class Envelope:
     msg: Message
 
 
-# --------------------------------------------------------------------------- field checks
-
-
-class _Mismatch(Exception):
-    """A value does not have the expected type; ``expected`` says what was wanted."""
-
-    def __init__(self, expected: str) -> None:
-        super().__init__(expected)
-        self.expected = expected
-
-
-_Check = Callable[[object], object]
-
-
-def _float(v: object) -> float:
-    if type(v) is float:
-        return v
-    if isinstance(v, float):
-        return float(v)
-    if isinstance(v, int) and not isinstance(v, bool):
-        return float(v)
-    raise _Mismatch("a float")
-
-
-def _int(v: object) -> int:
-    if isinstance(v, int) and not isinstance(v, bool):
-        return int(v)
-    raise _Mismatch("an int")
-
-
-def _bool(v: object) -> bool:
-    if isinstance(v, bool):
-        return v
-    raise _Mismatch("a bool")
-
-
-def _str(v: object) -> str:
-    if isinstance(v, str):
-        return v
-    raise _Mismatch("a string")
-
-
-def _opt_str(v: object) -> str | None:
-    if v is None or isinstance(v, str):
-        return v
-    raise _Mismatch("a string or nil")
-
-
-def _vec(n: int) -> _Check:
-    expected = f"an array of {n} floats"
-
-    def check(v: object) -> tuple[float, ...]:
-        if not isinstance(v, list | tuple) or len(v) != n:
-            raise _Mismatch(expected)
-        if all(type(e) is float for e in v):
-            return tuple(v)
-        try:
-            return tuple(_float(e) for e in v)
-        except _Mismatch:
-            raise _Mismatch(expected) from None
-
-    return check
-
-
-def _seq_of(item: Callable[[object], object], expected: str) -> _Check:
-    def check(v: object) -> tuple[object, ...]:
-        if not isinstance(v, list | tuple):
-            raise _Mismatch(expected)
-        try:
-            return tuple(item(e) for e in v)
-        except _Mismatch:
-            raise _Mismatch(expected) from None
-
-    return check
-
-
-def _choice(options: tuple[str, ...]) -> _Check:
-    expected = "one of " + ", ".join(repr(o) for o in options)
-
-    def check(v: object) -> str:
-        if isinstance(v, str) and v in options:
-            return v
-        raise _Mismatch(expected)
-
-    return check
-
-
-def _json_value(v: object, where: str) -> None:
-    if v is None or isinstance(v, bool | int | str):
-        return
-    if isinstance(v, float):
-        return
-    if isinstance(v, list | tuple):
-        for i, e in enumerate(v):
-            _json_value(e, f"{where}[{i}]")
-        return
-    if isinstance(v, dict):
-        for k, e in v.items():
-            if not isinstance(k, str):
-                raise _Mismatch(f"a map with string keys at {where}, got key {_shown(k)}")
-            _json_value(e, f"{where}.{k}")
-        return
-    raise _Mismatch(f"JSON-like data (nil, bool, int, float, string, array, map) at {where}, got {_shown(v)}")
-
-
-def _json_dict(v: object) -> dict[str, object]:
-    if not isinstance(v, dict):
-        raise _Mismatch("a map")
-    _json_value(v, "")
-    return v
-
-
-def _shown(v: object) -> str:
-    return shown(v, 60, kind=True)
-
-
-#: The fields of a :class:`Step` in a row of a :class:`Steps` batch (the robot is the batch's).
-STEP_ROW: Final = (
-    "k", "t", "x", "u_applied", "x_hat", "u", "ref", "innov", "nis", "measured", "truth_err",
-    "age", "stale", "age_ms", "lag_ms",
-)  # fmt: skip
-
-
-def _row_checks() -> tuple[_Check, ...]:
-    v2, v4 = _vec(2), _vec(4)
-    kinds = {"k": _int, "age": _int, "stale": _int, "measured": _bool, "u_applied": v2, "u": v2, "innov": v2}
-    kinds |= {"x": v4, "x_hat": v4, "ref": v4, "truth_err": v4}
-    return tuple(kinds.get(name, _float) for name in STEP_ROW)
-
-
-_ROW_CHECKS: Final = _row_checks()
-
-
-#: The lengths of a step row's vectors (x, u_applied, x_hat, u, ref, innov, truth_err), and its exact types.
-_ROW_VECTORS: Final = (4, 2, 4, 2, 4, 2, 4)
-_INT, _FLOAT, _ARRAYS = {int}, {float}, {tuple, list}
-
-
-def _exact_row(row: tuple[Any, ...] | list[Any]) -> tuple[object, ...] | None:
-    """A row whose values all have their exact wire types, checked at once (4-5 times cheaper than
-    :data:`_ROW_CHECKS` one by one: 39 against 177 us a batch of 10); None sends it through those checks."""
-    if len(row) != len(STEP_ROW):
-        return None
-    k, t, x, ua, xh, u, ref, innov, nis, measured, terr, age, stale, age_ms, lag_ms = row
-    vectors = (x, ua, xh, u, ref, innov, terr)
-    if (
-        set(map(type, (k, age, stale))) != _INT
-        or type(measured) is not bool
-        or not set(map(type, vectors)) <= _ARRAYS
-        or tuple(map(len, vectors)) != _ROW_VECTORS
-        or set(map(type, (t, nis, age_ms, lag_ms, *x, *ua, *xh, *u, *ref, *innov, *terr))) != _FLOAT
-    ):
-        return None
-    return (k, t, tuple(x), tuple(ua), tuple(xh), tuple(u), tuple(ref), tuple(innov), nis, measured,
-            tuple(terr), age, stale, age_ms, lag_ms)  # fmt: skip
-
-
-def _step_rows(v: object) -> tuple[tuple[object, ...], ...]:
-    """Steps (to encode) or rows (decoded) -> checked rows, one tuple of :data:`STEP_ROW` values each."""
-    if not isinstance(v, list | tuple):
-        raise _Mismatch("an array of step rows")
-    rows = []
-    for i, row in enumerate(v):
-        if isinstance(row, Step):
-            row = (row.k, row.t, row.x, row.u_applied, row.x_hat, row.u, row.ref, row.innov, row.nis,
-                   row.measured, row.truth_err, row.age, row.stale, row.age_ms, row.lag_ms)  # fmt: skip
-        if type(row) in (tuple, list) and (exact := _exact_row(row)) is not None:
-            rows.append(exact)
-            continue
-        if not isinstance(row, list | tuple) or len(row) != len(STEP_ROW):
-            raise _Mismatch(f"step rows of {len(STEP_ROW)} values ({', '.join(STEP_ROW)}); row {i} is {_shown(row)}")
-        try:
-            rows.append(tuple(check(e) for check, e in zip(_ROW_CHECKS, row, strict=True)))
-        except _Mismatch as e:
-            name = next(n for n, c, e2 in zip(STEP_ROW, _ROW_CHECKS, row, strict=True) if not _passes(c, e2))
-            raise _Mismatch(f"step rows; row {i}, {name!r}: {e.expected}") from None
-    return tuple(rows)
-
-
-def _passes(check: _Check, value: object) -> bool:
-    try:
-        check(value)
-    except _Mismatch:
-        return False
-    return True
-
-
-def _make_steps(robot: str, rows: tuple[tuple[object, ...], ...]) -> Steps:
-    return Steps(robot, tuple(Step(robot, *row) for row in rows))  # type: ignore[arg-type]
-
-
 @dataclass(frozen=True, slots=True)
 class _Spec:
     """How one message type travels: its class, how a decoded body makes one, and its body fields in order."""
@@ -252,15 +83,15 @@ class _Spec:
     name: str
     cls: type
     make: Callable[..., Message]
-    fields: tuple[tuple[str, _Check], ...]
+    fields: tuple[tuple[str, Check], ...]
     names: frozenset[str]
 
 
-def _spec(name: str, cls: type, *fields: tuple[str, _Check], make: Callable[..., Message] | None = None) -> _Spec:
+def _spec(name: str, cls: type, *fields: tuple[str, Check], make: Callable[..., Message] | None = None) -> _Spec:
     return _Spec(name, cls, make or cls, fields, frozenset(f for f, _ in fields))
 
 
-_VEC2, _VEC4 = _vec(2), _vec(4)
+_VEC2, _VEC4 = vec(2), vec(4)
 
 _SPECS: Final[dict[str, _Spec]] = {
     s.name: s
@@ -268,38 +99,55 @@ _SPECS: Final[dict[str, _Spec]] = {
         _spec(
             "pose",
             Pose,
-            ("robot", _str),
-            ("k", _int),
-            ("t", _float),
+            ("robot", as_str),
+            ("k", as_int),
+            ("t", as_float),
             ("x", _VEC4),
             ("u_applied", _VEC2),
             ("x_hat", _VEC4),
             ("u", _VEC2),
         ),
-        _spec("steps", Steps, ("robot", _str), ("steps", _step_rows), make=_make_steps),
+        _spec("steps", Steps, ("robot", as_str), ("steps", step_rows), make=make_steps),
+        _spec(
+            "host_steps",
+            HostSteps,
+            ("host", as_str),
+            ("robots", seq_of(as_str, "an array of strings")),
+            ("ints", int_columns),
+            ("floats", float_columns),
+            make=make_host_steps,
+        ),
         _spec(
             "event",
             Event,
-            ("kind", _choice(EVENT_KINDS)),
-            ("t", _float),
-            ("robot", _opt_str),
-            ("candidates", _seq_of(_str, "an array of strings")),
-            ("signature", _seq_of(_int, "an array of ints")),
-            ("channel", _opt_str),
-            ("wall", _float),
+            ("kind", choice(EVENT_KINDS)),
+            ("t", as_float),
+            ("robot", as_opt_str),
+            ("candidates", seq_of(as_str, "an array of strings")),
+            ("signature", seq_of(as_int, "an array of ints")),
+            ("channel", as_opt_str),
+            ("wall", as_float),
         ),
         _spec(
             "command",
             Command,
-            ("robot", _str),
-            ("action", _choice(get_args(CommandAction))),
-            ("fault", _json_dict),
+            ("robot", as_str),
+            ("action", choice(get_args(CommandAction))),
+            ("fault", json_dict),
         ),
-        _spec("summary", Summary, ("fleet", _str), ("data", _json_dict)),
-        _spec("progress", Progress, ("service", _str), ("t", _float), ("k", _int), ("alarms", _int), ("late", _int)),
-        _spec("start", Start, ("t0", _float), ("clock", _choice(get_args(Clock)))),
-        _spec("report", Report, ("service", _str), ("data", _json_dict)),
-        _spec("flush", Flush, ("k", _int)),
+        _spec("summary", Summary, ("fleet", as_str), ("data", json_dict)),
+        _spec(
+            "progress",
+            Progress,
+            ("service", as_str),
+            ("t", as_float),
+            ("k", as_int),
+            ("alarms", as_int),
+            ("late", as_int),
+        ),
+        _spec("start", Start, ("t0", as_float), ("clock", choice(get_args(Clock)))),
+        _spec("report", Report, ("service", as_str), ("data", json_dict)),
+        _spec("flush", Flush, ("k", as_int)),
     )
 }
 
@@ -328,26 +176,26 @@ def _check_body(spec: _Spec, body: dict[object, object], verb: str) -> list[obje
         v = body[name]
         try:
             values.append(check(v))
-        except _Mismatch as e:
+        except Mismatch as e:
             raise ProtocolError(
-                f"cannot {verb} {spec.name} message: field {name!r}: expected {e.expected}, got {_shown(v)}"
+                f"cannot {verb} {spec.name} message: field {name!r}: expected {e.expected}, got {shown_value(v)}"
             ) from None
     return values
 
 
 def _check_seq(seq: object, verb: str) -> int:
     if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        raise ProtocolError(f"cannot {verb} message: seq: expected an int >= 0, got {_shown(seq)}")
+        raise ProtocolError(f"cannot {verb} message: seq: expected an int >= 0, got {shown_value(seq)}")
     return int(seq)
 
 
 def _check_ts(ts: object, verb: str) -> float:
     try:
-        out = _float(ts)
-    except _Mismatch:
+        out = as_float(ts)
+    except Mismatch:
         out = math.nan
     if not math.isfinite(out):
-        raise ProtocolError(f"cannot {verb} message: ts: expected a finite float, got {_shown(ts)}")
+        raise ProtocolError(f"cannot {verb} message: ts: expected a finite float, got {shown_value(ts)}")
     return out
 
 
@@ -418,7 +266,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Envelope:
     except Exception as e:  # msgpack documents that unpackb may raise anything on bad input
         raise ProtocolError(f"cannot decode payload ({len(payload)} bytes): not valid msgpack: {e}") from e
     if not isinstance(obj, dict):
-        raise ProtocolError(f"cannot decode payload: expected a msgpack map, got {_shown(obj)}")
+        raise ProtocolError(f"cannot decode payload: expected a msgpack map, got {shown_value(obj)}")
     version = obj.get("v")
     if not isinstance(version, int) or isinstance(version, bool) or version != SCHEMA_VERSION:
         raise ProtocolError(f"cannot decode payload: schema version {version!r} is not {SCHEMA_VERSION}")
@@ -436,7 +284,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Envelope:
     ts = _check_ts(obj["ts"], "decode")
     body = obj["body"]
     if not isinstance(body, dict):
-        raise ProtocolError(f"cannot decode {spec.name} message: body: expected a map, got {_shown(body)}")
+        raise ProtocolError(f"cannot decode {spec.name} message: body: expected a map, got {shown_value(body)}")
     return Envelope(SCHEMA_VERSION, seq, ts, spec.make(*_check_body(spec, body, "decode")))
 
 
@@ -455,6 +303,8 @@ def _same(a: object, b: object) -> bool:
         return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
+        return a.shape == b.shape and bool(np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
     if isinstance(a, Step) and isinstance(b, Step):
         return all(_same(getattr(a, f), getattr(b, f)) for f in Step.__slots__)
     return type(a) is type(b) and a == b

@@ -14,12 +14,31 @@ into a counted rejection.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
-from fdi.protocol.messages import ROBOT_REPORT_FIELDS, Event, Flush, Message, Pose, Report, Start, Step, Steps, Summary
+import numpy as np
+from numpy.typing import NDArray
 
-__all__ = ["AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "problem", "stale_send"]
+from fdi.protocol.messages import (
+    HOST_AT,
+    ROBOT_REPORT_FIELDS,
+    Event,
+    Flush,
+    HostSteps,
+    Message,
+    Pose,
+    Report,
+    Start,
+    Step,
+    Steps,
+    Summary,
+)
+
+__all__ = [
+    "AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "foreign_robots", "problem",
+    "stale_send",
+]  # fmt: skip
 
 #: How far from the receiver's clock a start time may be (s): a deployment starts within seconds.
 START_WINDOW_S = 60.0
@@ -86,6 +105,57 @@ def _steps(batch: Steps, b: RunBounds) -> str | None:
             return f"a batch from step {k0} whose step {i} is {s.k}, not {k0 + i} (steps must be consecutive)"
         if (why := _step(s, b)) is not None:
             return why
+    return None
+
+
+#: A host batch's float columns that must be finite in every row: the states, inputs, reference residuals
+#: and truth errors (the innovation and the NIS only where measured).
+_ALWAYS_FINITE = np.r_[1 : HOST_AT["innov"], HOST_AT["truth_err"] : HOST_AT["truth_err"] + 4]
+
+
+def _host_steps(h: HostSteps, b: RunBounds) -> str | None:
+    """:func:`_steps` for each robot of a host's batch, over its columns at once; the first bad row's robot named."""
+    ints, f = h.ints, h.floats
+    r, k = ints[:, 0], ints[:, 1]
+    kt = k * b.te
+    t = f[:, HOST_AT["t"]]
+    innov = f[:, HOST_AT["innov"] : HOST_AT["innov"] + 2]
+    nis = f[:, HOST_AT["nis"]]
+    timing = f[:, HOST_AT["age_ms"] : HOST_AT["lag_ms"] + 1]
+    measured = ints[:, 4] == 1
+    checks: tuple[tuple[NDArray[np.bool_] | np.bool_, Callable[[int], str]], ...] = (
+        ((k < 0) | (k >= b.steps), lambda i: f"step {k[i]} outside the run's 0..{b.steps - 1}"),
+        (~(np.abs(t - kt) <= 1e-6 * np.maximum(1.0, np.abs(kt))),
+         lambda i: f"step {k[i]} at t = {float(t[i])!r}, not k * te = {float(kt[i]):g}"),
+        (~np.isfinite(f[:, _ALWAYS_FINITE]).all(axis=1),
+         lambda i: f"step {k[i]}: a state, input or reference residual that is not finite"),
+        (measured & ~(np.isfinite(innov).all(axis=1) & (nis >= 0.0)),
+         lambda i: f"step {k[i]}: measured, but the innovation or NIS is not a finite (non-negative) number"),
+        ((ints[:, 2] < 0) | (ints[:, 3] < 0) | ~(timing >= 0.0).all(axis=1) | ~np.isfinite(timing).all(axis=1),
+         lambda i: f"step {k[i]}: negative or non-finite timing"),
+    )  # fmt: skip
+    for bad, why in checks:
+        if bad.any():
+            i = int(np.argmax(bad))
+            return f"{h.robots[r[i]]}: {why(i)}"
+    order = np.lexsort((k, r))
+    same = r[order][1:] == r[order][:-1]
+    gaps = same & (np.diff(k[order]) != 1)
+    if gaps.any():
+        i = int(order[1:][np.argmax(gaps)])
+        return f"{h.robots[r[i]]}: steps of one robot must be consecutive, and step {k[i]} is not"
+    return None
+
+
+def foreign_robots(batch: HostSteps, hosts: Mapping[str, tuple[str, ...]]) -> str | None:
+    """Why a host's batch carries robots that are not the host's in this run (``hosts``: the run's plan), or None.
+
+    The key says which host sent it (the router lets only that host publish there, in
+    secure mode); the plan says which robots that host runs.
+    """
+    theirs = set(hosts.get(batch.host, ()))
+    if others := [r for r in batch.robots if r not in theirs]:
+        return f"a batch of {batch.host!r} with {others[0]!r}, not a robot of that host"
     return None
 
 
@@ -171,6 +241,8 @@ def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...]
         return _pose(msg, bounds)
     if isinstance(msg, Steps):
         return _steps(msg, bounds)
+    if isinstance(msg, HostSteps):
+        return _host_steps(msg, bounds)
     if isinstance(msg, Start):
         return _start(msg, now)
     if isinstance(msg, Report):

@@ -13,10 +13,14 @@ of CPU whatever its size, so a 50-robot fleet could not afford three per step).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Final, Literal, get_args
+
+import numpy as np
+from numpy.typing import NDArray
 
 SCHEMA_VERSION = 3
 
@@ -183,6 +187,73 @@ class Steps:
     steps: tuple[Step, ...]
 
 
+#: The int columns of a :class:`HostSteps` row: the robot (its index in ``robots``), the step, its timing,
+#: and whether it was measured (0 or 1).
+HOST_INTS: Final = ("robot", "k", "age", "stale", "measured")
+#: The float columns of a :class:`HostSteps` row, each vector flattened in place, and their widths (26 in all).
+HOST_FLOATS: Final = ("t", "x", "u_applied", "x_hat", "u", "ref", "innov", "nis", "truth_err", "age_ms", "lag_ms")
+HOST_WIDTHS: Final = (1, 4, 2, 4, 2, 4, 2, 1, 4, 1, 1)
+#: Where each float column starts in a row.
+HOST_AT: Final = {name: sum(HOST_WIDTHS[:i]) for i, name in enumerate(HOST_FLOATS)}
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class HostSteps:
+    """A robot host's batch: the steps of all its robots since its last batch, as columns.
+
+    One message per host and batch instead of one :class:`Steps` per robot, so the
+    cost of a message (a publication, a router hop, a decode, a check) is paid once for
+    K robots. Each row is one robot's step: ``ints[i]`` holds :data:`HOST_INTS`
+    (int64), ``floats[i]`` :data:`HOST_FLOATS` (float64, vectors flattened). A robot's
+    rows are consecutive steps; :meth:`split` gives the same steps as one
+    :class:`Steps` per robot, which is what every reader that wants steps takes.
+    """
+
+    host: str
+    robots: tuple[str, ...]
+    ints: NDArray[np.int64]  # (M, 5)
+    floats: NDArray[np.float64]  # (M, 26)
+
+    def __post_init__(self) -> None:
+        m = len(self.ints)
+        if self.ints.shape != (m, len(HOST_INTS)) or self.floats.shape != (m, sum(HOST_WIDTHS)):
+            shapes = f"{self.ints.shape} and {self.floats.shape}"
+            wanted = f"({m}, {len(HOST_INTS)}) and ({m}, {sum(HOST_WIDTHS)})"
+            raise ValueError(f"host batch of {self.host!r}: columns of shapes {shapes}, expected {wanted}")
+
+    def split(self) -> tuple[Steps, ...]:
+        """The same steps as one :class:`Steps` per robot: robots in ``robots`` order, steps in order of ``k``."""
+        order = np.lexsort((self.ints[:, 1], self.ints[:, 0]))
+        ints, f = self.ints[order], self.floats[order]
+        at = HOST_AT
+        vectors = [
+            list(map(tuple, f[:, at[name] : at[name] + width].tolist()))
+            for name, width in zip(HOST_FLOATS, HOST_WIDTHS, strict=True)
+            if width > 1
+        ]  # x, u_applied, x_hat, u, ref, innov, truth_err
+        names = [self.robots[i] for i in ints[:, 0].tolist()]
+        k, age, stale = (ints[:, j].tolist() for j in (1, 2, 3))
+        t, nis, age_ms, lag_ms = (f[:, at[name]].tolist() for name in ("t", "nis", "age_ms", "lag_ms"))
+        steps = list(map(Step, names, k, t, *vectors[:6], nis, (ints[:, 4] == 1).tolist(), vectors[6], age, stale,
+                         age_ms, lag_ms))  # fmt: skip
+        cuts = [0, *(np.flatnonzero(np.diff(ints[:, 0])) + 1).tolist(), len(steps)]
+        return tuple(Steps(names[a], tuple(steps[a:b])) for a, b in itertools.pairwise(cuts))
+
+    def urgent_k(self) -> int:
+        """The newest step of the batch that must reach the diagnoser at once (:func:`urgent_step`), or -1."""
+        urgent = (self.ints[:, 4] == 1) & (self.floats[:, HOST_AT["nis"]] > NIS_URGENT)
+        return int(self.ints[urgent, 1].max()) if urgent.any() else -1
+
+
+def batches(msg: object) -> tuple[Steps, ...]:
+    """The robots' batches a message carries: a :class:`Steps` itself, a :class:`HostSteps` split, else none."""
+    if isinstance(msg, Steps):
+        return (msg,)
+    if isinstance(msg, HostSteps):
+        return msg.split()
+    return ()
+
+
 #: Diagnosis event kinds, in the order that breaks ties at equal simulation time: the timing
 #: conditions, then alarms, then verdicts (``fdi.diagnoser.decision`` says what each means).
 EventKind = Literal[
@@ -300,5 +371,6 @@ class Flush:
     k: int
 
 
-#: What travels on the wire (Truth, State and Residual travel inside a Pose or the Steps of a batch).
-Message = Pose | Steps | Event | Command | Summary | Progress | Start | Report | Flush
+#: What travels on the wire (Truth, State and Residual travel inside a Pose or the Steps of a batch; a host's
+#: batch, HostSteps, carries its robots' steps as columns).
+Message = Pose | Steps | HostSteps | Event | Command | Summary | Progress | Start | Report | Flush

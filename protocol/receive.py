@@ -14,21 +14,34 @@ from fdi.errors import ProtocolError
 from fdi.protocol.codec import Envelope, RejectCounter, decode
 from fdi.protocol.keys import KeyInfo, parse
 from fdi.protocol.meaning import RunBounds, problem, stale_send
-from fdi.protocol.messages import Command, Event, Flush, Message, Pose, Progress, Report, Start, Steps, Summary
+from fdi.protocol.messages import (
+    Command,
+    Event,
+    Flush,
+    HostSteps,
+    Message,
+    Pose,
+    Progress,
+    Report,
+    Start,
+    Steps,
+    Summary,
+)
 
 __all__ = ["TOPIC_TYPES", "check", "receive"]
 
-#: The message type each topic carries (``alive`` carries none: it is a liveliness token).
-TOPIC_TYPES: Final[dict[str, type]] = {
-    "pose": Pose,
-    "steps": Steps,
-    "diagnosis": Event,
-    "cmd": Command,
-    "summary": Summary,
-    "progress": Progress,
-    "start": Start,
-    "report": Report,
-    "flush": Flush,
+#: The message types each topic carries (``alive`` carries none: it is a liveliness token). A host's
+#: batch travels on the host's own ``steps`` key (``fdi/<fleet>/<host>/steps``).
+TOPIC_TYPES: Final[dict[str, tuple[type, ...]]] = {
+    "pose": (Pose,),
+    "steps": (Steps, HostSteps),
+    "diagnosis": (Event,),
+    "cmd": (Command,),
+    "summary": (Summary,),
+    "progress": (Progress,),
+    "start": (Start,),
+    "report": (Report,),
+    "flush": (Flush,),
 }
 
 
@@ -41,10 +54,14 @@ def check(key: str, msg: Message) -> KeyInfo:
         If the key is invalid or carries another kind of message or robot.
     """
     info = parse(key)
-    expected = TOPIC_TYPES.get(info.topic)
-    if expected is None or not isinstance(msg, expected):
-        wanted = expected.__name__ if expected is not None else "no message"
+    expected = TOPIC_TYPES.get(info.topic, ())
+    if not isinstance(msg, expected):
+        wanted = " or ".join(t.__name__ for t in expected) or "no message"
         raise ProtocolError(f"key {key!r} carries {wanted}, got {type(msg).__name__}")
+    if isinstance(msg, HostSteps):
+        if msg.host != info.robot:
+            raise ProtocolError(f"key {key!r} is {info.robot!r}'s, got a batch of host {msg.host!r}")
+        return info
     robot = getattr(msg, "robot", None) if info.robot is not None else None
     if robot is not None and robot != info.robot:
         raise ProtocolError(f"key {key!r} is robot {info.robot!r}'s, got a message of robot {robot!r}")

@@ -123,6 +123,8 @@ def access_control(
     runs = {r: (r,) for r in alone} | hosts  # each robot's user, or its host's: the robots it publishes for
     for user, rs in runs.items():
         own[user] = [e for r in rs for e in (keys.pose(fleet, r), keys.steps(fleet, r), keys.report(fleet, r))]
+        if user in hosts:  # a host's batch of all its robots' steps
+            own[user].append(keys.steps(fleet, user))
         own[user].append(keys.progress(fleet))
     # The history a restarted service asks the recorder for (its queryable answers everyone's).
     asks = {"diagnoser": [keys.history(fleet, keys.HISTORY_DIAGNOSIS)]}

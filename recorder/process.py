@@ -25,13 +25,14 @@ import time
 from collections import deque
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from fdi.base.scenario import Fault
 from fdi.base.service import install_stop_handlers
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
-from fdi.protocol.messages import Report, Steps
+from fdi.protocol.messages import HostSteps, Report, Steps
 from fdi.protocol.receive import receive
 from fdi.protocol.transport import client_config, open_session
 from fdi.recorder.reader import iter_messages
@@ -61,6 +62,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._last_steps: dict[str, tuple[int, bytes]] = {}  # robot -> (first step, payload) of its newest batch
         self._residuals: dict[str, int] = {}
+        self._batches: dict[str, int] = {}  # robot -> batches that carried its steps (its own or its host's)
         self._events: list[bytes] = []
         self._diagnosis_key = keys.diagnosis(fleet)
         self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys.recorded(fleet)]
@@ -90,11 +92,12 @@ class Recorder:
     def _remember(self, key: str, payload: bytes, msg: object) -> None:
         """Keep what a restarted robot or diagnoser will ask for."""
         with self._lock:
-            if isinstance(msg, Steps):
-                first = msg.steps[0].k
-                if first > self._last_steps.get(msg.robot, (-1, b""))[0]:
-                    self._last_steps[msg.robot] = (first, payload)
-                self._residuals[msg.robot] = self._residuals.get(msg.robot, 0) + len(msg.steps)
+            if isinstance(msg, Steps | HostSteps):
+                for robot, first, n in _batch_counts(msg):
+                    if first > self._last_steps.get(robot, (-1, b""))[0]:
+                        self._last_steps[robot] = (first, payload)
+                    self._residuals[robot] = self._residuals.get(robot, 0) + n
+                    self._batches[robot] = self._batches.get(robot, 0) + 1
             elif key == self._diagnosis_key and len(self._events) < MAX_EVENTS:
                 self._events.append(payload)
 
@@ -121,7 +124,7 @@ class Recorder:
             if name == keys.HISTORY_DIAGNOSIS:
                 replies = list(self._events)
             elif name in self._last_steps:
-                counted = {"robot": name, "steps": self.counts.get(keys.steps(self.fleet, name), 0),
+                counted = {"robot": name, "steps": self._batches.get(name, 0),
                            "residuals": self._residuals.get(name, 0)}  # fmt: skip
                 replies = [self._last_steps[name][1], encode(Report("recorder", counted), 0, time.time())]
             else:
@@ -130,8 +133,11 @@ class Recorder:
             query.reply(key, payload)
 
     def _report(self) -> None:
+        with self._lock:
+            batches = dict(self._batches)
         data: dict[str, object] = {
             "counts": dict(self.counts),
+            "batches": batches,
             "messages": self.writer.messages,
             "rejected": self.rejects.counts(),
         }
@@ -152,6 +158,17 @@ class Recorder:
     def close(self) -> None:
         self._token.undeclare()
         self._queryable.undeclare()
+
+
+def _batch_counts(msg: Steps | HostSteps) -> list[tuple[str, int, int]]:
+    """Each robot a batch carries steps of: ``(robot, first step, steps)``, without building the steps."""
+    if isinstance(msg, Steps):
+        return [(msg.robot, msg.steps[0].k, len(msg.steps))]
+    index, k = msg.ints[:, 0], msg.ints[:, 1]
+    counts = np.bincount(index, minlength=len(msg.robots))
+    first = np.full(len(msg.robots), np.iinfo(np.int64).max)
+    np.minimum.at(first, index, k)
+    return [(msg.robots[i], int(first[i]), int(counts[i])) for i in np.flatnonzero(counts).tolist()]
 
 
 def main(

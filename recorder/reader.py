@@ -24,7 +24,7 @@ from fdi.base.scenario import Fault, Scenario
 from fdi.base.trace import Trace
 from fdi.errors import RecordingError, ScenarioError
 from fdi.protocol.codec import RejectCounter
-from fdi.protocol.messages import Event, Report, Steps, Summary
+from fdi.protocol.messages import Event, HostSteps, Report, Steps, Summary, batches
 from fdi.protocol.receive import receive
 from fdi.recorder.format import RUN_METADATA, SCENARIO_ATTACHMENT
 from fdi.recorder.scanner import DAMAGE, ScanStats, has_footer, scan
@@ -261,11 +261,12 @@ def read_recording(path: str | Path) -> Recording:
             if env is None:
                 continue
             msg = env.msg
-            if isinstance(msg, Steps):
-                for step in msg.steps:
-                    rec.trace.add(step.truth())
-                    rec.trace.add(step.state())
-                    rec.trace.add(step.residual())
+            if isinstance(msg, Steps | HostSteps):
+                for batch in batches(msg):
+                    for step in batch.steps:
+                        rec.trace.add(step.truth())
+                        rec.trace.add(step.state())
+                        rec.trace.add(step.residual())
             elif isinstance(msg, Event):
                 rec.events.append(msg)
             elif isinstance(msg, Summary):

@@ -10,6 +10,7 @@ from dataclasses import replace
 from typing import Any, get_args
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -23,6 +24,7 @@ from fdi.protocol.messages import (
     Event,
     EventKind,
     Flush,
+    HostSteps,
     Message,
     Pose,
     Progress,
@@ -121,6 +123,12 @@ EXAMPLES: list[Message] = [
     Start(1712.25, "lockstep"),
     Report("m", {"sent": {"pose": 3000, "steps": 300}, "edges": {}, "crashed": False}),
     Flush(1500),
+    HostSteps(
+        "host0",
+        ("s2", "s3"),
+        np.array([[0, 5, 3, 2, 0], [1, 5, 0, 0, 1], [0, 6, 3, 2, 1]], dtype=np.int64),
+        np.arange(78, dtype=float).reshape(3, 26),
+    ),
 ]
 
 
@@ -159,7 +167,7 @@ def test_examples_round_trip_with_tuples_and_nan(msg: Message) -> None:
 
 def test_every_type_has_an_example() -> None:
     assert sorted(TYPES) == sorted(
-        {"pose", "steps", "event", "command", "summary", "progress", "start", "report", "flush"}
+        {"pose", "steps", "host_steps", "event", "command", "summary", "progress", "start", "report", "flush"}
     )
     assert len({type(m) for m in EXAMPLES}) == len(TYPES)
 

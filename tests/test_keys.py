@@ -116,7 +116,7 @@ def test_check_matches_messages_to_their_keys() -> None:
     assert check(keys.progress("f1"), Progress("diagnoser", 1.0, 100, 0)).topic == "progress"
     with pytest.raises(ProtocolError, match=r"carries Pose, got Event"):
         check(keys.pose("f1", "m"), Event("alarm", 1.0, "m"))
-    with pytest.raises(ProtocolError, match=r"carries Steps, got Pose"):
+    with pytest.raises(ProtocolError, match=r"carries Steps or HostSteps, got Pose"):
         check(keys.steps("f1", "m"), pose)
     with pytest.raises(ProtocolError, match=r"robot 'm''s, got a message of robot 's1'"):
         check(keys.pose("f1", "m"), step("s1").pose())

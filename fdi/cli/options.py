@@ -88,6 +88,7 @@ def add_service(p: argparse.ArgumentParser) -> None:
     add_scenario(p)
     p.add_argument("--router", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     p.add_argument("--fleet", required=True, help="fleet name of the key expressions")
+    p.add_argument("--robots-per-process", type=int, metavar="K", help="the run's robot hosts (override [deploy])")
 
 
 def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario:
@@ -103,6 +104,9 @@ def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario
     elif getattr(args, "fault_on", None):
         with flag("--fault-on"):
             s = s.with_faults_on(args.fault_on)
+    if getattr(args, "robots_per_process", None):  # fdi up, and each service it starts: the run's hosts
+        with flag("--robots-per-process"):
+            s = s.replace({"deploy.robots_per_process": args.robots_per_process})
     if getattr(args, "detector", None):
         with flag("--detector"):
             s = s.with_detector(args.detector)
