@@ -61,7 +61,7 @@ from fdi.protocol.messages import (
     robot_report,
 )
 from fdi.protocol.receive import receive
-from fdi.protocol.stats import TickStats
+from fdi.protocol.stats import FleetTicks
 from fdi.protocol.transport import client_config, open_session
 
 __all__ = ["Host", "main"]
@@ -74,7 +74,6 @@ class _Robot:
     """One robot of the host: what it sent, its batch, its timing, whether it crashed."""
 
     id: str
-    ticks: TickStats
     sent: dict[str, int] = field(default_factory=lambda: {"pose": 0, "steps": 0})
     residuals: int = 0
     crashed: bool = False
@@ -103,7 +102,9 @@ class Host:
         self.core = HostCore(params, scenario.seed)
         self.ids = self.core.ids
         self.index = {r: i for i, r in enumerate(self.ids)}
-        self.robots = [_Robot(r, TickStats(scenario.te / speed)) for r in self.ids]
+        self.robots = [_Robot(r) for r in self.ids]
+        #: Every robot's ticks: they start together, at the host's lag.
+        self.ticks = FleetTicks(scenario.te / speed, len(self.ids))
         self.rejects = RejectCounter(logger=log)
         self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)
         self.cond = threading.Condition()
@@ -317,12 +318,11 @@ class Host:
         fresh = np.flatnonzero(step.stepped)
         needs_step = self._needs_step
         rows = step.rows() if needs_step else None
-        stale = timing.stale.tolist()
+        self.ticks.add(fresh, lag, timing.stale)
         for i in fresh.tolist():
-            robot = self.robots[i]
-            robot.ticks.add(lag, stale[i])
             if rows is None or i not in needs_step:
                 continue
+            robot = self.robots[i]
             s = rows.step(i, robot.id, timing.of(i, lag * 1e3))
             if (pub := self._pose_pubs.get(i)) is not None:
                 pub.put(encode(s.pose(), s.k, now))
@@ -398,9 +398,9 @@ class Host:
             self._publish(step, got[1], lag)
             self._report_crashes(k)
             if k % every == 0:
-                for robot in self.robots:
+                for i, robot in enumerate(self.robots):
                     if not robot.crashed:
-                        progress = Progress(robot.id, k * te, k, 0, robot.ticks.late)
+                        progress = Progress(robot.id, k * te, k, 0, int(self.ticks.late[i]))
                         self._progress_pub.put(encode(progress, k, time.time()))
         for i in range(len(self.robots)):
             self._report(i)
@@ -434,7 +434,7 @@ class Host:
             }
         rejected = self.rejects.counts() if i == 0 else {}
         report = robot_report(
-            robot.id, sent=robot.sent, residuals=robot.residuals, edges=edges, timing=robot.ticks.summary(),
+            robot.id, sent=robot.sent, residuals=robot.residuals, edges=edges, timing=self.ticks.of(i).summary(),
             rejected=rejected, crashed=robot.crashed, robot=robot.id, clock=self.clock, host=self.name,
         )  # fmt: skip
         self.session.put(keys.report(self.fleet, robot.id), encode(report, 0, time.time()))

@@ -38,7 +38,7 @@ import zenoh
 
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Fault, Scenario
-from fdi.base.service import install_stop_handlers
+from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
@@ -57,7 +57,6 @@ from fdi.protocol.messages import (
     Start,
     Steps,
     Summary,
-    batches,
     urgent_step,
 )
 from fdi.protocol.receive import receive
@@ -100,7 +99,8 @@ class DiagnoserShell:
         self.t0: float | None = None  # the Start's, once it came
         self.cond = threading.Condition()
         self.stop = threading.Event()
-        self._pending: list[tuple[float, int, Residual]] = []  # (release wall time, order, msg)
+        #: (release wall time, order, residuals): a robot's residuals that are released together, in step order.
+        self._pending: list[tuple[float, int, list[Residual]]] = []
         self._order = 0
         self.links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
         #: The run's robot hosts and their robots: a host's batch may carry its own robots only.
@@ -140,14 +140,21 @@ class DiagnoserShell:
         if isinstance(env.msg, HostSteps) and (why := foreign_robots(env.msg, self.hosts)) is not None:
             self.rejects.reject(key, ProtocolError(why))
             return
-        incoming = batches(env.msg)
-        if self.clock == "realtime" and self.t0 is not None:
-            newest = max(b.steps[-1].k for b in incoming)
-            if (why := ahead_of_clock(newest, arrived, self.t0, self.speed, self.scenario.te)) is not None:
-                self.rejects.reject(key, ProtocolError(why))
-                return
+        msg = env.msg
+        if isinstance(msg, HostSteps):
+            incoming, urgent, newest = msg.residuals(), msg.urgent_k(), int(msg.ints[:, 1].max())
+        else:
+            assert isinstance(msg, Steps)
+            incoming = [(msg.robot, [s.residual() for s in msg.steps])]
+            urgent = max((s.k for s in msg.steps if urgent_step(s)), default=-1)
+            newest = msg.steps[-1].k
+        t0 = self.t0 if self.clock == "realtime" else None
+        if t0 is not None and (why := ahead_of_clock(newest, arrived, t0, self.speed, self.scenario.te)) is not None:
+            self.rejects.reject(key, ProtocolError(why))
+            return
         with self.cond:
-            urgent = max((self._take(key, b, arrived, env.send_time) for b in incoming), default=-1)
+            if not any([self._take(key, robot, residuals, arrived, env.send_time) for robot, residuals in incoming]):
+                urgent = -1  # all of it refused: nothing to flush for
             # No wake-up per message: the main loop drains in batches (BATCH_S), but while an urgent step
             # waits to be judged, every batch that may complete it wakes the loop.
             self._urgent = max(self._urgent, urgent)
@@ -159,20 +166,25 @@ class DiagnoserShell:
         if ask:  # every robot: send your steps up to this one now (best effort: a batch comes anyway)
             self._flush_pub.put(encode(Flush(urgent), urgent, time.time()))
 
-    def _take(self, key: str, batch: Steps, arrived: float, send_time: float) -> int:
-        """Queue one robot's batch for judging (``cond`` held); its newest urgent step, or -1 (refused too)."""
-        r = batch.robot
+    def _take(self, key: str, r: str, residuals: list[Residual], arrived: float, send_time: float) -> bool:
+        """Queue one robot's residuals of a batch for judging (``cond`` held); False if refused."""
         if r not in self.links:  # the subscription is */steps: anyone may publish there
             self.rejects.reject(key, ProtocolError(f"steps of {r!r}, not a robot of this fleet"))
-            return -1
-        first, newest = batch.steps[0].k, self.last_k[r]
+            return False
+        first, newest = residuals[0].k, self.last_k[r]
         if first <= newest:  # one robot's batches come in order: replayed or forged
             self.rejects.reject(key, ProtocolError(f"steps of {r!r} from {first} again (newest {newest})"))
-            return -1
+            return False
         link = self.links[r]
-        urgent = max((s.k for s in batch.steps if urgent_step(s)), default=-1)
-        for step in batch.steps:
-            msg = step.residual()
+        if link.spec is None:  # never impaired: the batch arrives (and is released) as one
+            self.received[r] += len(residuals)
+            self.last_k[r] = max(self.last_k[r], residuals[-1].k)
+            self.latency[r].add(arrived - send_time, 0.0, len(residuals))
+            self._last_release[r] = release = max(arrived, self._last_release[r])
+            heapq.heappush(self._pending, (release, self._order, residuals))
+            self._order += 1
+            return True
+        for msg in residuals:
             self.received[r] += 1
             self.last_k[r] = max(self.last_k[r], msg.k)
             extra = link.extra_delay(msg.t)
@@ -184,9 +196,9 @@ class DiagnoserShell:
             # One link is FIFO (as TCP is): jitter delays a message, never reorders one robot's stream.
             release = max(release, self._last_release[r])
             self._last_release[r] = release
-            heapq.heappush(self._pending, (release, self._order, msg))
+            heapq.heappush(self._pending, (release, self._order, [msg]))
             self._order += 1
-        return urgent
+        return True
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         """The fleet's step 0 on the wall clock (the first plausible one), to refuse steps from the future."""
@@ -261,7 +273,7 @@ class DiagnoserShell:
                 now = time.time()
                 ready = []
                 while self._pending and self._pending[0][0] <= now:
-                    ready.append(heapq.heappop(self._pending)[2])
+                    ready.extend(heapq.heappop(self._pending)[2])
                 if not ready:
                     if self._finished():
                         break
@@ -360,6 +372,7 @@ def main(
     with open_session(client_config(endpoint)) as session:
         shell = DiagnoserShell(scenario, thresholds, session, fleet, clock, speed)
         install_stop_handlers(shell.stop)
+        settle_memory()  # measured: 31.4 -> 27.6 % of a core on a 100-robot star (docs/scale.md)
         if t0 is not None:
             n = shell.resume(t0)
             log.warning("diagnoser restarted: %d events of the run so far taken over from the recorder", n)

@@ -87,11 +87,22 @@ def run_fields(scenario: Scenario) -> dict[str, Any]:
     }
 
 
+#: Up to this many robots, the printed summary has a line (or a column) per robot; beyond, it summarises
+#: them and names the robots that stand out (``summary.json`` keeps every figure).
+ROWS_SHOWN = 20
+
+
 def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
-    """The human-readable run summary (what ``fdi sim`` and ``fdi up`` print)."""
+    """The human-readable run summary (what ``fdi sim`` and ``fdi up`` print).
+
+    A fleet of more than :data:`ROWS_SHOWN` robots gets one line for the signature
+    table, the edges and the robots' timing each, with the worst ones named.
+    """
     ids = summary["robots"]
+    big = len(ids) > ROWS_SHOWN
+    names = ", ".join(ids) if not big else f"{', '.join(ids[:3])}, ..., {ids[-1]}"
     lines = [
-        f"scenario {summary.get('scenario', scenario.name)}: {len(ids)} robots ({', '.join(ids)}), "
+        f"scenario {summary.get('scenario', scenario.name)}: {len(ids)} robots ({names}), "
         f"{scenario.duration:g} s at {1 / scenario.te:g} Hz, seed {summary.get('seed', scenario.seed)}, "
         f"coupling {scenario.coupling}, detector {summary.get('detector', scenario.diagnoser.detector)}",
     ]
@@ -104,46 +115,54 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
             lines.append(f"injected: {what} {span}")
     else:
         lines.append("injected: no faults")
-    lines.append("signature table (reference residuals a fault fires):")
-    width = max(len(r) for r in ids) + 2
-    lines.append("  " + "fault on".ljust(10) + "".join(r.rjust(width) for r in ids))
-    for r, row in summary["signature_table"].items():
-        lines.append("  " + r.ljust(10) + "".join(str(v).rjust(width) for v in row))
-    if not summary["events"]:
+    table = summary["signature_table"]
+    if big:
+        fired = [sum(1 for v in row if v) for row in table.values()]
+        lines.append(f"signature table: {len(table)} faults x {len(ids)} reference residuals (in summary.json); "
+                     f"a fault fires {min(fired)} to {max(fired)} of them")  # fmt: skip
+    else:
+        lines.append("signature table (reference residuals a fault fires):")
+        width = max(len(r) for r in ids) + 2
+        lines.append("  " + "fault on".ljust(10) + "".join(r.rjust(width) for r in ids))
+        for r, row in table.items():
+            lines.append("  " + r.ljust(10) + "".join(str(v).rjust(width) for v in row))
+    events = summary["events"]
+    timing_kinds = ("late", "silent", "resumed", "lost", "overload")
+    hidden = [e for e in events if e["kind"] in timing_kinds][ROWS_SHOWN:] if big else []
+    if not events:
         lines.append("events: none")
     else:
         lines.append("events:")
-        for e in summary["events"]:
+        hidden_ids = {id(e) for e in hidden}
+        for e in (e for e in events if id(e) not in hidden_ids):
             who = e.get("robot") or ("{" + ", ".join(e.get("candidates", [])) + "}" if e.get("candidates") else "")
             extra = f"  channel {e['channel']}" if "channel" in e else ""
-            if "signature" in e:
+            if "signature" in e and not big:
                 n = len(ids)
                 sig = e["signature"]
                 extra += f"  reference {sig[:n]} innovation {sig[n:]}"
             lines.append(f"  t = {e['t']:7.3f} s  {e['kind']:<9} {who}{extra}")
-    delays = ", ".join(f"{r} {d:.2f} s" if d is not None else f"{r} -" for r, d in summary["detection_delay_s"].items())
-    lines.append(f"detection delay: {delays}")
+        if hidden:
+            kinds = ", ".join(sorted({e["kind"] for e in hidden}))
+            lines.append(f"  ... and {len(hidden)} more timing events ({kinds}) in summary.json")
+    delays = summary["detection_delay_s"]
+    shown = {r: d for r, d in delays.items() if d is not None} if big else delays
+    text = ", ".join(f"{r} {d:.2f} s" if d is not None else f"{r} -" for r, d in shown.items())
+    if big:
+        text = (text + "; " if text else "") + f"the other {len(delays) - len(shown)}: -"
+    lines.append(f"detection delay: {text}")
     lines.append(f"false alarms: {len(summary['false_alarms'])}")
     truth = sorted({f["robot"] for f in summary["faults"]})
     lines.append(
         f"result: isolated {', '.join(summary['isolated']) or 'nothing'}"
         + (f" (injected on {', '.join(truth)})" if truth else "")
     )
-    for edge, st in summary.get("latency_ms", {}).items():
-        if not st.get("n"):
-            lines.append(f"edge latency {edge}: no messages arrived")
-            continue
-        lines.append(
-            f"edge latency {edge}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms "
-            f"(transport p50 {st['transport_p50_ms']:.2f} ms + emulated {st['emulated_mean_ms']:.1f} ms), n {st['n']}"
-        )
-    for robot, t in summary.get("timing", {}).items():
-        if not t.get("ticks"):
-            continue
-        lines.append(
-            f"timing {robot}: {t['ticks']} ticks, {t['late_ticks']} late, lag p50 {t['lag_ms_p50']:.1f} ms "
-            f"p99 {t['lag_ms_p99']:.1f} ms max {t['lag_ms_max']:.0f} ms, {t['stale_ticks']} with stale inputs"
-        )
+    latency, timing = summary.get("latency_ms", {}), summary.get("timing", {})
+    lines += _edges_in_short(latency) if big else [_edge_line(e, st) for e, st in latency.items()]
+    if big:
+        lines += _timing_in_short(timing)
+    else:
+        lines += [_timing_line(r, t) for r, t in timing.items() if t.get("ticks")]
     for gap in summary.get("gaps", []):
         end = f"{gap['to']:g} s" if gap.get("to") is not None else "the end"
         lines.append(
@@ -155,3 +174,54 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
     if "plots" in summary:
         lines.append("plots: " + ", ".join(summary["plots"]))
     return "\n".join(lines)
+
+
+def _edge_line(edge: str, st: dict[str, Any]) -> str:
+    if not st.get("n"):
+        return f"edge latency {edge}: no messages arrived"
+    return (
+        f"edge latency {edge}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms "
+        f"(transport p50 {st['transport_p50_ms']:.2f} ms + emulated {st['emulated_mean_ms']:.1f} ms), n {st['n']}"
+    )
+
+
+def _edges_in_short(latency: dict[str, dict[str, Any]]) -> list[str]:
+    """Every edge's latency in one line, the worst p99 named; the edges that carried nothing listed."""
+    carried = {e: st for e, st in latency.items() if st.get("n")}
+    lines = []
+    if carried:
+        p50s = sorted(st["p50"] for st in carried.values())
+        worst = max(carried, key=lambda e: carried[e]["p99"])
+        lines.append(
+            f"edge latency, {len(carried)} edges: p50 {p50s[0]:.2f} to {p50s[-1]:.2f} ms (median "
+            f"{p50s[len(p50s) // 2]:.2f}), worst p99 {carried[worst]['p99']:.2f} ms ({worst}), "
+            f"n {sum(st['n'] for st in carried.values())}"
+        )
+    if empty := [e for e in latency if e not in carried]:
+        more = f" and {len(empty) - ROWS_SHOWN} more" if len(empty) > ROWS_SHOWN else ""
+        lines.append(f"edge latency: no messages arrived on {', '.join(empty[:ROWS_SHOWN])}{more}")
+    return lines
+
+
+def _timing_line(robot: str, t: dict[str, Any]) -> str:
+    return (
+        f"timing {robot}: {t['ticks']} ticks, {t['late_ticks']} late, lag p50 {t['lag_ms_p50']:.1f} ms "
+        f"p99 {t['lag_ms_p99']:.1f} ms max {t['lag_ms_max']:.0f} ms, {t['stale_ticks']} with stale inputs"
+    )
+
+
+def _timing_in_short(timing: dict[str, dict[str, Any]]) -> list[str]:
+    """The robots' timing in one line, then a line for each of the (at most five) robots with the most late ticks."""
+    ticked = {r: t for r, t in timing.items() if t.get("ticks")}
+    if not ticked:
+        return []
+    late = sum(t["late_ticks"] for t in ticked.values())
+    ticks = sum(t["ticks"] for t in ticked.values())
+    worst = max(ticked, key=lambda r: ticked[r]["lag_ms_p99"])
+    stale = sum(1 for t in ticked.values() if t["stale_ticks"])
+    lines = [
+        f"timing, {len(ticked)} robots: {ticks} ticks, {late} late ({100 * late / ticks:.1f} %), worst lag p99 "
+        f"{ticked[worst]['lag_ms_p99']:.1f} ms ({worst}), {stale} robots with stale inputs"
+    ]
+    latest = sorted((r for r in ticked if ticked[r]["late_ticks"]), key=lambda r: -ticked[r]["late_ticks"])
+    return lines + [_timing_line(r, ticked[r]) for r in latest[:5]]

@@ -13,11 +13,12 @@ of CPU whatever its size, so a 50-robot fleet could not afford three per step).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Final, Literal, get_args
+from typing import Any, Final, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -221,23 +222,39 @@ class HostSteps:
             wanted = f"({m}, {len(HOST_INTS)}) and ({m}, {sum(HOST_WIDTHS)})"
             raise ValueError(f"host batch of {self.host!r}: columns of shapes {shapes}, expected {wanted}")
 
+    def _sorted(self) -> tuple[NDArray[np.int64], NDArray[np.float64], list[str], list[tuple[int, int]]]:
+        """The rows in robot order, then step order; each row's robot; each robot's ``(first, end)`` rows."""
+        order = np.lexsort((self.ints[:, 1], self.ints[:, 0]))
+        ints, floats = self.ints[order], self.floats[order]
+        names = [self.robots[i] for i in ints[:, 0].tolist()]
+        cuts = [0, *(np.flatnonzero(np.diff(ints[:, 0])) + 1).tolist(), len(ints)]
+        return ints, floats, names, list(itertools.pairwise(cuts))
+
+    def _column(self, f: NDArray[np.float64], name: str) -> list[Any]:
+        at, width = HOST_AT[name], HOST_WIDTHS[HOST_FLOATS.index(name)]
+        return f[:, at].tolist() if width == 1 else list(map(tuple, f[:, at : at + width].tolist()))
+
     def split(self) -> tuple[Steps, ...]:
         """The same steps as one :class:`Steps` per robot: robots in ``robots`` order, steps in order of ``k``."""
-        order = np.lexsort((self.ints[:, 1], self.ints[:, 0]))
-        ints, f = self.ints[order], self.floats[order]
-        at = HOST_AT
-        vectors = [
-            list(map(tuple, f[:, at[name] : at[name] + width].tolist()))
-            for name, width in zip(HOST_FLOATS, HOST_WIDTHS, strict=True)
-            if width > 1
-        ]  # x, u_applied, x_hat, u, ref, innov, truth_err
-        names = [self.robots[i] for i in ints[:, 0].tolist()]
+        ints, f, names, spans = self._sorted()
+        col = functools.partial(self._column, f)
         k, age, stale = (ints[:, j].tolist() for j in (1, 2, 3))
-        t, nis, age_ms, lag_ms = (f[:, at[name]].tolist() for name in ("t", "nis", "age_ms", "lag_ms"))
-        steps = list(map(Step, names, k, t, *vectors[:6], nis, (ints[:, 4] == 1).tolist(), vectors[6], age, stale,
-                         age_ms, lag_ms))  # fmt: skip
-        cuts = [0, *(np.flatnonzero(np.diff(ints[:, 0])) + 1).tolist(), len(steps)]
-        return tuple(Steps(names[a], tuple(steps[a:b])) for a, b in itertools.pairwise(cuts))
+        measured = (ints[:, 4] == 1).tolist()
+        steps = list(map(Step, names, k, col("t"), col("x"), col("u_applied"), col("x_hat"), col("u"), col("ref"),
+                         col("innov"), col("nis"), measured, col("truth_err"), age, stale, col("age_ms"),
+                         col("lag_ms")))  # fmt: skip
+        return tuple(Steps(names[a], tuple(steps[a:b])) for a, b in spans)
+
+    def residuals(self) -> list[tuple[str, list[Residual]]]:
+        """Each robot's residuals in step order, as :meth:`split`'s ``Step.residual()`` gives them (the
+        diagnoser's intake), without building the steps."""
+        ints, f, names, spans = self._sorted()
+        col = functools.partial(self._column, f)
+        k, age, stale = (ints[:, j].tolist() for j in (1, 2, 3))
+        measured = (ints[:, 4] == 1).tolist()
+        out = list(map(Residual, names, k, col("t"), col("ref"), col("innov"), col("nis"), measured,
+                       col("truth_err"), age, stale, col("age_ms"), col("lag_ms")))  # fmt: skip
+        return [(names[a], out[a:b]) for a, b in spans]
 
     def urgent_k(self) -> int:
         """The newest step of the batch that must reach the diagnoser at once (:func:`urgent_step`), or -1."""

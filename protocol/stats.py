@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["LatencyStats", "LogHistogram", "TickStats"]
+__all__ = ["FleetTicks", "LatencyStats", "LogHistogram", "TickStats"]
 
 
 class LogHistogram:
@@ -42,10 +42,11 @@ class LogHistogram:
         b = int((math.log10(value) - self._log_lo) * self.BINS_PER_DECADE) + 1
         return min(b, self.n_bins - 1)
 
-    def add(self, value: float) -> None:
-        self.counts[self._bin(value)] += 1
-        self.n += 1
-        self.total += value
+    def add(self, value: float, count: int = 1) -> None:
+        """``count`` values equal to ``value``."""
+        self.counts[self._bin(value)] += count
+        self.n += count
+        self.total += value * count
         self.max = max(self.max, value)
         self.min = min(self.min, value)
 
@@ -71,10 +72,11 @@ class LatencyStats:
     total: LogHistogram = field(default_factory=LogHistogram)
     emulated_sum: float = 0.0
 
-    def add(self, transport: float, emulated: float) -> None:
-        self.transport.add(transport)
-        self.total.add(transport + emulated)
-        self.emulated_sum += emulated
+    def add(self, transport: float, emulated: float, count: int = 1) -> None:
+        """``count`` messages with these latencies (the steps of one batch arrive together)."""
+        self.transport.add(transport, count)
+        self.total.add(transport + emulated, count)
+        self.emulated_sum += emulated * count
 
     def summary(self) -> dict[str, float | int]:
         """Percentiles in milliseconds; ``p50``/``p99`` are of transport + emulated per message."""
@@ -132,3 +134,45 @@ class TickStats:
             "stale_ticks": self.stale_ticks,
             "stale_max": self.stale_max,
         }
+
+
+class FleetTicks:
+    """:class:`TickStats` of ``n`` robots that tick together (a robot host), added over arrays.
+
+    A host's robots start each step at the same lag; the robots that stepped are
+    counted at once, each in its own row, so :meth:`of` is what robot ``i``'s own
+    :class:`TickStats` would hold (``tests/test_stats.py``).
+    """
+
+    def __init__(self, period: float, n: int) -> None:
+        self.period = period
+        self._shape = LogHistogram()
+        self.counts = np.zeros((n, self._shape.n_bins), dtype=np.int64)
+        self.n = np.zeros(n, dtype=np.int64)
+        self.total = np.zeros(n)
+        self.max = np.full(n, -math.inf)
+        self.min = np.full(n, math.inf)
+        self.late = np.zeros(n, dtype=np.int64)
+        self.stale_ticks = np.zeros(n, dtype=np.int64)
+        self.stale_max = np.zeros(n, dtype=np.int64)
+
+    def add(self, rows: np.ndarray, lag: float, stale: np.ndarray) -> None:
+        """One tick of the robots ``rows``, which started ``lag`` s late, their inputs ``stale[rows]`` steps old."""
+        self.counts[rows, self._shape._bin(lag)] += 1
+        self.n[rows] += 1
+        self.total[rows] += lag
+        self.max[rows] = np.maximum(self.max[rows], lag)
+        self.min[rows] = np.minimum(self.min[rows], lag)
+        if lag > self.period:
+            self.late[rows] += 1
+        s = stale[rows]
+        self.stale_ticks[rows] += s > 0
+        self.stale_max[rows] = np.maximum(self.stale_max[rows], s)
+
+    def of(self, i: int) -> TickStats:
+        """Robot ``i``'s ticks, as its own :class:`TickStats`."""
+        lags = LogHistogram()
+        lags.counts = self.counts[i].copy()
+        lags.n, lags.total = int(self.n[i]), float(self.total[i])
+        lags.max, lags.min = float(self.max[i]), float(self.min[i])
+        return TickStats(self.period, lags, int(self.late[i]), int(self.stale_ticks[i]), int(self.stale_max[i]))

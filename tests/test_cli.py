@@ -167,3 +167,44 @@ def test_logs_follow_prints_what_is_written_until_the_run_stops(tmp_path: Path) 
     assert got == ["m         | old 2", "s1        | new line", "s1        | half a line"]
     with pytest.raises(Exception, match="unknown service 'x'"):
         list(follow(run, "x"))
+
+
+def test_the_summary_of_a_big_fleet_fits_a_screen_and_names_what_stands_out() -> None:
+    """Beyond 20 robots: one line for the signature table, the edges and the timing, the worst named, every verdict."""
+    from fdi.base.loader import load
+    from fdi.diagnoser.summary import ROWS_SHOWN, format_summary
+
+    s = load(PAPER)
+    ids = ["m", *(f"r{i}" for i in range(1, 100))]
+    timing = {r: {"ticks": 2000, "late_ticks": 0, "lag_ms_p50": 0.2, "lag_ms_p99": 3.0, "lag_ms_max": 9.0,
+                  "stale_ticks": 0} for r in ids}  # fmt: skip
+    timing["r42"] |= {"late_ticks": 17, "lag_ms_p99": 40.0}
+    latency = {f"m->{r}": {"n": 2000, "p50": 1.0, "p99": 4.0, "transport_p50_ms": 1.0, "emulated_mean_ms": 0.0}
+               for r in ids[1:]}  # fmt: skip
+    latency["m->r7"] |= {"p99": 55.0}
+    latency["m->r9"] = {"n": 0}
+    late = [{"kind": "late", "t": 1.0 + i, "robot": f"r{i}"} for i in range(1, 31)]
+    summary = {
+        "robots": ids,
+        "faults": [{"robot": "r7", "kind": "offset", "target": "x", "magnitude": 0.5, "start": 15.0}],
+        "signature_table": {r: [1 if r in ("m", c) else 0 for c in ids] for r in ids},
+        "events": [*late, {"kind": "isolated", "t": 15.3, "robot": "r7", "signature": [0] * 200}],
+        "detection_delay_s": {r: (0.31 if r == "r7" else None) for r in ids},
+        "false_alarms": [],
+        "isolated": ["r7"],
+        "latency_ms": latency,
+        "timing": timing,
+    }
+    text = format_summary(summary, s)
+    lines = text.splitlines()
+    assert len(lines) < 3 * ROWS_SHOWN + 10, text
+    assert "signature table: 100 faults x 100 reference residuals (in summary.json); a fault fires 1 to 100" in text
+    assert "isolated  r7" in text and "result: isolated r7 (injected on r7)" in text
+    assert "... and 10 more timing events (late) in summary.json" in text
+    assert "detection delay: r7 0.31 s; the other 99: -" in text
+    assert "edge latency, 98 edges:" in text and "worst p99 55.00 ms (m->r7)" in text
+    assert "edge latency: no messages arrived on m->r9" in text
+    assert "timing, 100 robots: 200000 ticks, 17 late (0.0 %), worst lag p99 40.0 ms (r42)" in text
+    assert "timing r42: 2000 ticks, 17 late" in text and "timing r41" not in text
+    small = format_summary(summary | {"robots": ids[:3]}, s)
+    assert "fault on" in small  # up to 20 robots: the table itself

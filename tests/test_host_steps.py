@@ -61,7 +61,8 @@ def test_a_host_batch_round_trips_bit_for_bit(robots: int, steps: int, values: l
 
 def test_a_host_batch_splits_into_the_steps_the_robots_would_have_sent() -> None:
     """What a host publishes (``HostStep.columns``), split, is each robot's ``Step`` field for field and type for
-    type, as ``HostStep.rows().step`` builds it: through faults (NaN innovations, a crash) and any robot order."""
+    type, as ``HostStep.rows().step`` builds it, and its residuals the steps' residuals: through faults (NaN
+    innovations, a hang, a crash) and any order of rows."""
     faults = [
         {"robot": "s2", "kind": "dropout", "start": 3.0, "end": 6.5},
         {"robot": "m", "kind": "hang", "start": 8.6, "end": 9.0},
@@ -83,10 +84,15 @@ def test_a_host_batch_splits_into_the_steps_the_robots_would_have_sent() -> None
                 expected[core.ids[i]].append(built.step(i, core.ids[i], timing.of(i, 0.25)))
         ints = np.concatenate([c[0] for c in columns])
         floats = np.concatenate([c[1] for c in columns])
-        split = decode(encode(HostSteps("host0", core.ids, ints, floats), 0, 0.0)).msg.split()  # type: ignore[union-attr]
+        got = decode(encode(HostSteps("host0", core.ids, ints, floats), 0, 0.0)).msg
+        assert isinstance(got, HostSteps)
+        split = got.split()
         assert [b.robot for b in split] == [r for r in core.ids if expected[r]]
         for b in split:
             assert repr(b.steps) == repr(tuple(expected[b.robot])), (k0, b.robot)  # repr: NaN equals NaN, float types
+        # The diagnoser's intake: the same residuals, without the steps.
+        residuals = [(r, [s.residual() for s in expected[r]]) for r in core.ids if expected[r]]
+        assert repr(got.residuals()) == repr(residuals)
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fdi.protocol.stats import LatencyStats, LogHistogram, TickStats
+from fdi.protocol.stats import FleetTicks, LatencyStats, LogHistogram, TickStats
 
 
 @settings(max_examples=60, deadline=None)
@@ -64,3 +64,29 @@ def test_tick_stats_count_late_and_stale_ticks() -> None:
     assert out["ticks"] == 4 and out["late_ticks"] == 2
     assert out["stale_ticks"] == 2 and out["stale_max"] == 3
     assert out["lag_ms_max"] == 500.0
+
+
+def test_values_added_at_once_count_as_added_one_by_one() -> None:
+    """A batch's steps arrive together: ``add(v, n)`` is ``n`` times ``add(v)``, percentiles and sums included."""
+    at_once, one_by_one = LatencyStats(), LatencyStats()
+    for transport, emulated, n in ((0.002, 0.0, 10), (0.0005, 0.01, 3), (0.04, 0.0, 1)):
+        at_once.add(transport, emulated, n)
+        for _ in range(n):
+            one_by_one.add(transport, emulated)
+    assert at_once.summary() == one_by_one.summary()
+    assert at_once.summary()["n"] == 14
+
+
+@given(st.lists(st.tuples(st.floats(0.0, 0.05), st.lists(st.integers(0, 3), min_size=5, max_size=5)), max_size=40))
+@settings(max_examples=40, deadline=None, derandomize=True)
+def test_a_hosts_ticks_are_each_robots_own(ticks: list[tuple[float, list[int]]]) -> None:
+    """Robots that tick together, some of them at a time (a crashed one stops): each as its own TickStats."""
+    fleet = FleetTicks(0.01, 5)
+    own = [TickStats(0.01) for _ in range(5)]
+    for j, (lag, stale) in enumerate(ticks):
+        rows = np.array([i for i in range(5) if (i + j) % 4], dtype=int)  # a different subset each tick
+        fleet.add(rows, lag, np.array(stale))
+        for i in rows.tolist():
+            own[i].add(lag, stale[i])
+    for i in range(5):
+        assert fleet.of(i).summary() == own[i].summary(), i
