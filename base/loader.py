@@ -267,6 +267,10 @@ def _robots(top: Table) -> tuple[RobotSpec, ...]:
 
 
 def _adjacency(gt: Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+    if gt.has("edges"):
+        if gt.has("adjacency"):
+            raise gt.fail("edges", "either adjacency or edges, not both", gt.raw("edges"))
+        return _edges(gt, ids)
     if not gt.has("adjacency"):
         # Default: a chain, robot i receives from robot i - 1.
         return tuple(tuple(1 if j == i - 1 else 0 for j in range(n)) for i in range(n))
@@ -283,6 +287,28 @@ def _adjacency(gt: Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...]
             raise gt.fail(f"adjacency[{i}][{i}]", "0 (a robot is not its own neighbour)", row[i])
         rows.append(tuple(int(e) for e in row))
     return tuple(rows)
+
+
+def _edges(gt: Table, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+    """``edges = [[src, dst], ...]``: ``dst`` receives from ``src`` (a big fleet's graph, without its N x N zeros)."""
+    index = {r: i for i, r in enumerate(ids)}
+    rows = [[0] * len(ids) for _ in ids]
+    edges = gt.raw("edges")
+    if not isinstance(edges, list):
+        raise gt.fail("edges", "an array of [source, destination] robot ids", edges)
+    for e, edge in enumerate(edges):
+        if not (isinstance(edge, list) and len(edge) == 2 and all(isinstance(r, str) for r in edge)):
+            raise gt.fail(f"edges[{e}]", "a [source, destination] pair of robot ids", edge)
+        src, dst = edge
+        for r in edge:
+            if r not in index:
+                raise gt.fail(f"edges[{e}]", f"robots of the fleet ({', '.join(ids)}); {r!r} is not one", edge)
+        if src == dst:
+            raise gt.fail(f"edges[{e}]", "two different robots (a robot is not its own neighbour)", edge)
+        if rows[index[dst]][index[src]]:
+            raise gt.fail(f"edges[{e}]", "an edge not listed before", edge)
+        rows[index[dst]][index[src]] = 1
+    return tuple(tuple(row) for row in rows)
 
 
 #: A fault with every default.

@@ -267,6 +267,9 @@ class DeploySettings:
 
 # --------------------------------------------------------------------------- the scenario
 
+#: Up to this many robots a scenario file's graph is its adjacency matrix; beyond, the list of its edges.
+DENSE_GRAPH_UP_TO = 20
+
 #: What a robot host is called: ``host0``, ``host1``, ... in the order of the robots it runs.
 HOST_PREFIX = "host"
 
@@ -402,12 +405,20 @@ class Scenario:
             doc["description"] = self.description
         doc |= {"seed": self.seed, "duration": self.duration, "te": self.te, "coupling": self.coupling}
         doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning),
-                "controller": asdict(self.gains), "graph": {"adjacency": [list(row) for row in self.adjacency]},
+                "controller": asdict(self.gains), "graph": self.graph_dict(),
                 "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy)}  # fmt: skip
         doc["robots"] = [{"id": r.id, "initial": list(r.initial), "offset": list(r.offset)} for r in self.robots]
         doc["faults"] = [f.as_dict() for f in self.faults]
         doc["links"] = [_link_dict(spec) for spec in self.links]
         return doc
+
+    def graph_dict(self) -> dict[str, Any]:
+        """The ``[graph]`` table: the adjacency matrix up to :data:`DENSE_GRAPH_UP_TO` robots, else the edges
+        (``[source, destination]``, destination in fleet order), which a big fleet's file holds in N lines, not N^2."""
+        if len(self.robots) <= DENSE_GRAPH_UP_TO:
+            return {"adjacency": [list(row) for row in self.adjacency]}
+        ids = self.ids
+        return {"edges": [[ids[j], dst] for i, dst in enumerate(ids) for j, a in enumerate(self.adjacency[i]) if a]}
 
     def to_toml(self) -> str:
         """The scenario as the text of a scenario file (every key explicit)."""
@@ -438,6 +449,12 @@ class Scenario:
         if decision not in DECISIONS:
             raise ScenarioError(f"diagnoser.decision: expected one of {', '.join(DECISIONS)}, got {decision!r}")
         return replace(self, diagnoser=replace(self.diagnoser, decision=decision))
+
+    def with_robots_per_process(self, k: int) -> Scenario:
+        """The scenario with ``k`` robots to an OS process (``[deploy] robots_per_process``, a whole number >= 1)."""
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ScenarioError(f"deploy.robots_per_process: expected a whole number >= 1, got {k!r}")
+        return replace(self, deploy=replace(self.deploy, robots_per_process=k))
 
     def with_link(self, spec: LinkSpec) -> Scenario:
         """The scenario with ``spec`` replacing any impairment on the same link."""

@@ -95,6 +95,8 @@ def up_once(
         raise
     if sampler is not None:
         sampler.join(timeout=30)
+    if proc.returncode == 1 and stdout.lstrip().startswith("{"):  # it ran, but not to the end: not clean
+        return json.loads(stdout), samples
     if proc.returncode != 0:
         raise RuntimeError(f"fdi up {scenario.name} exited {proc.returncode}: {stderr[-2000:]}")
     return json.loads(stdout), samples
@@ -181,7 +183,8 @@ def _judge(out: dict[str, Any]) -> dict[str, Any]:
         "lost": lost,
         "late_ticks_pct": round(100 * float(np.mean(late)), 3),
         "residuals_judged": sent,
-        "ok": not out["events"] and lost == 0,
+        "complete": out.get("complete", True),
+        "ok": not out["events"] and lost == 0 and out.get("complete", True),
     }
 
 
@@ -273,8 +276,8 @@ def bench_scale_hosts(quick: bool) -> dict[str, Any]:
     duration = 8.0 if quick else 30.0
     per = 100 if quick else PER_HOST
     sizes = {
-        "star": (100, 200) if quick else (100, 250, 500, 750, 1000),
-        "chain": (100, 200) if quick else (100, 250, 500, 750, 1000),
+        "star": (100, 200, 300) if quick else (100, 250, 500, 750, 1000),
+        "chain": (100, 200, 300) if quick else (100, 250, 500, 750, 1000),
     }
     out: dict[str, Any] = {}
     ready: dict[int, float] = {}

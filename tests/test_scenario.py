@@ -63,6 +63,12 @@ def test_default_graph_is_a_chain() -> None:
         ("[graph]\nadjacency = [[0,0,0],[1,0,0]]\n", r"graph\.adjacency: expected a 2x2 matrix"),
         ("[graph]\nadjacency = [[0,2],[1,0]]\n", r"graph\.adjacency\[0\]\[1\]: expected 0 or 1, got 2"),
         ("[graph]\nadjacency = [[1,0],[1,0]]\n", r"graph\.adjacency\[0\]\[0\]: expected 0 \(a robot is not its own"),
+        ("[graph]\nedges = [['m', 's1']]\nadjacency = [[0,0],[1,0]]\n", r"graph\.edges: expected either adjacency or edges"),
+        ("[graph]\nedges = [['m', 's9']]\n", r"graph\.edges\[0\]: expected robots of the fleet \(m, s1\); 's9' is not one"),
+        ("[graph]\nedges = [['m', 'm']]\n", r"graph\.edges\[0\]: expected two different robots"),
+        ("[graph]\nedges = [['m', 's1'], ['m', 's1']]\n", r"graph\.edges\[1\]: expected an edge not listed before"),
+        ("[graph]\nedges = [['m']]\n", r"graph\.edges\[0\]: expected a \[source, destination\] pair"),
+        ("[graph]\nedges = 'm->s1'\n", r"graph\.edges: expected an array of \[source, destination\]"),
         (
             "[[faults]]\nrobot = 's9'\nkind = 'offset'\nmagnitude = 1\n",
             r"faults\[0\]\.robot: expected one of 'm', 's1', got 's9'",
@@ -224,3 +230,22 @@ def test_the_documented_defaults_are_the_dataclasses_own() -> None:
             missing = {f.name for f in fields(model)} - set(docs)
             assert not missing, f"[{section}] keys not in docs/scenario.md: {sorted(missing)}"
     assert checked > 40
+
+
+def test_a_big_fleets_graph_is_written_and_read_as_its_edges() -> None:
+    """Beyond 20 robots a scenario file lists the graph's edges (N lines, not an N x N matrix): the same scenario."""
+    import tomllib
+
+    from fdi.base.fleets import fleet_toml
+    from fdi.base.loader import from_dict
+
+    base = tomllib.loads((ROOT / "scenarios" / "paper.toml").read_text())
+    for topology in ("star", "chain", "tree", "ring"):
+        small, big = loads(fleet_toml(base, topology, 20)), loads(fleet_toml(base, topology, 30))
+        assert "adjacency" in small.as_dict()["graph"] and "edges" in big.as_dict()["graph"]
+        assert from_dict(big.as_dict()) == big and loads(big.to_toml()) == big
+        dense = big.as_dict() | {"graph": {"adjacency": [list(row) for row in big.adjacency]}}
+        assert from_dict(dense) == big, topology  # the matrix and the edges: one graph
+    star = loads(fleet_toml(base, "star", 30))
+    assert star.in_neighbours("r29") == ("m",) and star.in_neighbours("m") == ()
+    assert loads(BASE + "[graph]\nedges = [['s1', 'm']]\n").adjacency == ((0, 1), (0, 0))

@@ -106,7 +106,7 @@ def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario
             s = s.with_faults_on(args.fault_on)
     if getattr(args, "robots_per_process", None):  # fdi up, and each service it starts: the run's hosts
         with flag("--robots-per-process"):
-            s = s.replace({"deploy.robots_per_process": args.robots_per_process})
+            s = s.with_robots_per_process(args.robots_per_process)
     if getattr(args, "detector", None):
         with flag("--detector"):
             s = s.with_detector(args.detector)
