@@ -63,8 +63,14 @@ def test_default_graph_is_a_chain() -> None:
         ("[graph]\nadjacency = [[0,0,0],[1,0,0]]\n", r"graph\.adjacency: expected a 2x2 matrix"),
         ("[graph]\nadjacency = [[0,2],[1,0]]\n", r"graph\.adjacency\[0\]\[1\]: expected 0 or 1, got 2"),
         ("[graph]\nadjacency = [[1,0],[1,0]]\n", r"graph\.adjacency\[0\]\[0\]: expected 0 \(a robot is not its own"),
-        ("[graph]\nedges = [['m', 's1']]\nadjacency = [[0,0],[1,0]]\n", r"graph\.edges: expected either adjacency or edges"),
-        ("[graph]\nedges = [['m', 's9']]\n", r"graph\.edges\[0\]: expected robots of the fleet \(m, s1\); 's9' is not one"),
+        (
+            "[graph]\nedges = [['m', 's1']]\nadjacency = [[0,0],[1,0]]\n",
+            r"graph\.edges: expected either adjacency or edges",
+        ),
+        (
+            "[graph]\nedges = [['m', 's9']]\n",
+            r"graph\.edges\[0\]: expected robots of the fleet \(m, s1\); 's9' is not one",
+        ),
         ("[graph]\nedges = [['m', 'm']]\n", r"graph\.edges\[0\]: expected two different robots"),
         ("[graph]\nedges = [['m', 's1'], ['m', 's1']]\n", r"graph\.edges\[1\]: expected an edge not listed before"),
         ("[graph]\nedges = [['m']]\n", r"graph\.edges\[0\]: expected a \[source, destination\] pair"),
