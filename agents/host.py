@@ -116,6 +116,8 @@ class Host:
         #: Guards the robots' batches, their counts and ``_flush_upto`` (the main thread and a Flush's).
         self._batch_lock = threading.Lock()
         self._flush_upto = -1
+        #: Whether the run's last step was stepped (each robot's report says so).
+        self._ended = False
         self._sensed = params[0].coupling == "sensed"
         # Each in-edge of the host's robots: read from the host's own arrays (a link inside the host without
         # impairment), or through an inbox (a link with impairment, or from a robot outside the host).
@@ -402,6 +404,8 @@ class Host:
                     if not robot.crashed:
                         progress = Progress(robot.id, k * te, k, 0, int(self.ticks.late[i]))
                         self._progress_pub.put(encode(progress, k, time.time()))
+        else:
+            self._ended = True  # ran to the last step (stopped, or its inputs gone, it did not)
         for i in range(len(self.robots)):
             self._report(i)
         # Stay connected (and silent) until deploy says stop, so nothing in flight is cut off.
@@ -435,7 +439,8 @@ class Host:
         rejected = self.rejects.counts() if i == 0 else {}
         report = robot_report(
             robot.id, sent=robot.sent, residuals=robot.residuals, edges=edges, timing=self.ticks.of(i).summary(),
-            rejected=rejected, crashed=robot.crashed, robot=robot.id, clock=self.clock, host=self.name,
+            rejected=rejected, crashed=robot.crashed, ended=self._ended, robot=robot.id, clock=self.clock,
+            host=self.name,
         )  # fmt: skip
         self.session.put(keys.report(self.fleet, robot.id), encode(report, 0, time.time()))
 

@@ -383,7 +383,7 @@ class Agent:
                     return 0
         log.info("%s: start (clock %s, speed %g)", self.robot, self.clock, self.speed)
         every = max(1, round(0.5 / te))
-        crashed = False
+        crashed = ended = False
         for k in range(k0, self.scenario.steps):
             if self.stop.is_set():
                 break
@@ -413,7 +413,9 @@ class Agent:
                 self._publish(out)
             if k % every == 0:
                 progress.put(encode(Progress(self.robot, k * te, k, 0, self.ticks.late), k, time.time()))
-        self._report(crashed)
+        else:
+            ended = True  # ran to the last step (stopped, or its inputs gone, it did not)
+        self._report(crashed, ended)
         # Stay connected (and silent) until deploy says stop, so nothing in flight is cut off.
         self.stop.wait(60.0)
         return EXIT_CRASHED if crashed else EXIT_OK
@@ -427,7 +429,7 @@ class Agent:
             self.sent["pose"] += residuals
         return last
 
-    def _report(self, crashed: bool) -> None:
+    def _report(self, crashed: bool, ended: bool) -> None:
         self._flush()
         with self.cond:
             edges = {
@@ -443,6 +445,7 @@ class Agent:
             timing=timing,
             rejected=self.rejects.counts(),
             crashed=crashed,
+            ended=ended,
             robot=self.robot,
             clock=self.clock,
         )

@@ -289,6 +289,13 @@ class DiagnoserShell:
                 self.incomplete = f"timed out after {timeout:.0f} s; no final report from {', '.join(missing) or '-'}"
                 log.error("%s", self.incomplete)
                 break
+        short = [r for r, rep in self.reports.items() if rep.get("ended") is False and not rep.get("crashed")]
+        if self.incomplete is None and short:
+            self.incomplete = (
+                f"{', '.join(short[:5])}{' and others' if len(short) > 5 else ''} stopped before the end of the run "
+                "(interrupted, or its supervisor is gone)"
+            )
+            log.error("%s", self.incomplete)
         if self.stop.is_set() and self.incomplete is None and not self._finished():
             self.incomplete = (
                 f"stopped at t = {self.core.fleet_time():.2f} s of {self.scenario.duration:g} s, before every robot "

@@ -24,7 +24,7 @@ from fdi.agents.sim import simulate
 from fdi.bench.fleet import isolation_latencies_ms
 from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
 from fdi.protocol.codec import decode
-from fdi.protocol.messages import Steps
+from fdi.protocol.messages import NIS_URGENT, Steps
 from fdi.recorder.reader import iter_messages, read_recording
 from fdi.recorder.scanner import has_footer
 
@@ -80,10 +80,16 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
     # the faulty robot sends its urgent steps at once, and every robot its steps up to them (the diagnoser's
     # Flush): the verdict does not wait for a batch.
     assert {r: sent["pose"] for r, sent in out["messages"].items()} == {"m": 3000, "s1": 3000, "s2": 0}
-    assert all(300 <= sent["steps"] <= 340 for sent in out["messages"].values()), out["messages"]
     # The recording holds every batch the robots sent, so every step (the poses repeat them).
     rec = read_recording(run_dir / "recording.mcap")
     assert rec.complete
+    # Each urgent step (NIS beyond NIS_URGENT) brings one Flush, and a Flush at most two early batches from a
+    # robot (what it has up to the step, then the step itself if it had not run it yet).
+    urgent = {m.k for r in rec.trace.robots.values() for m in r.residual if m.measured and m.nis > NIS_URGENT}
+    assert all(300 <= sent["steps"] <= 300 + 2 * len(urgent) for sent in out["messages"].values()), (
+        out["messages"],
+        len(urgent),
+    )
     for robot, sent in out["messages"].items():
         assert rec.messages[f"fdi/{rec.fleet}/{robot}/steps"] == sent["steps"]
         assert f"fdi/{rec.fleet}/{robot}/pose" not in rec.messages
@@ -728,7 +734,11 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     # s1 resumed from its last published step, and its counts go on from what was recorded of it.
     assert "resuming from its step" in (run_dir / "logs" / "s1.log").read_text()
     steps = round(24.0 / 0.01)
-    assert summary["messages"]["s1"]["pose"] > 0.8 * steps, summary["messages"]
+    # Not counted: what s1 could not send while it was down, and what the recorder (whose counts s1 takes
+    # over) did not record while it was down.
+    gaps = [g for g in summary["gaps"] if g["service"] in ("s1", "recorder")]
+    missed = sum(round((g["to"] - g["from"]) / 0.01) for g in gaps)
+    assert steps - missed - 0.05 * steps <= summary["messages"]["s1"]["pose"] < steps, (summary["messages"], gaps)
     # One recording with the killed recorder's messages in it, from step 0 to the end.
     first_k = [
         decode(m.payload).msg.steps[0].k for m in iter_messages(run_dir / "recording.mcap") if m.key.endswith("m/steps")

@@ -192,3 +192,28 @@ def test_every_reader_takes_a_host_batch_as_its_robots_batches() -> None:
     assert _with(batch, floats=f).urgent_k() == -1
     f[4, HOST_AT["nis"]] = 50.0  # s1's step 11: far off its prediction
     assert _with(batch, floats=f).urgent_k() == 11
+
+
+def test_a_restarted_robot_of_a_host_resumes_from_its_hosts_recorded_batch(monkeypatch: pytest.MonkeyPatch) -> None:
+    """What the recorder answers a restarted host for each robot: the host's newest batch (its robot's last step
+    taken) and the counts; a batch of another host that claims the robot is refused, as is a forged count."""
+    from fdi.agents import resume
+    from fdi.protocol.messages import Report
+
+    scenario = load("paper").with_robots_per_process(2)  # host0: m, s1; host1: s2
+    assert scenario.hosts() == {"host0": ("m", "s1"), "host1": ("s2",)}
+    own = _batch(3, ("m", "s1"), k0=40)
+    counted = Report("recorder", {"robot": "s1", "steps": 5, "residuals": 43})
+    answers = {"s1": [encode(own, 0, 1.0), encode(counted, 0, 1.0)]}
+    monkeypatch.setattr(resume.history, "ask", lambda session, fleet, name: answers[name])
+    rejects = RejectCounter()
+    last, batches_sent, steps = resume.recorded_so_far(None, "f", "s1", scenario, rejects)  # type: ignore[arg-type]
+    assert last is not None and (last.robot, last.k) == ("s1", 42) and (batches_sent, steps) == (5, 43)
+    assert rejects.total == 0
+    forged = HostSteps(
+        "host1", ("s1",), own.ints[own.ints[:, 0] == 1] * [0, 1, 1, 1, 1], own.floats[own.ints[:, 0] == 1]
+    )
+    answers["s1"] = [encode(forged, 0, 1.0), encode(Report("recorder", {"robot": "s1", "steps": -1}), 0, 1.0)]
+    last, batches_sent, steps = resume.recorded_so_far(None, "f", "s1", scenario, rejects)  # type: ignore[arg-type]
+    assert last is None and (batches_sent, steps) == (0, 0)
+    assert rejects.counts() == {keys.history("f", "s1"): 1}  # the foreign batch; the bad count is ignored
