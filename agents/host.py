@@ -49,8 +49,6 @@ from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
 from fdi.protocol.messages import (
-    HOST_AT,
-    NIS_URGENT,
     Command,
     Flush,
     HostSteps,
@@ -59,6 +57,7 @@ from fdi.protocol.messages import (
     Report,
     Start,
     robot_report,
+    urgent_rows,
 )
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import FleetTicks
@@ -336,7 +335,7 @@ class Host:
                 if extra is not None:
                     edge.latency.add(0.0, extra)
         ints, floats = step.columns(fresh, timing, lag * 1e3)
-        urgent = bool(((ints[:, 4] == 1) & (floats[:, HOST_AT["nis"]] > NIS_URGENT)).any())
+        urgent = bool(urgent_rows(ints, floats).any())
         with self._batch_lock:
             self._batch.append((ints, floats))
             if len(self._batch) >= self._batch_size or urgent or step.k <= self._flush_upto:

@@ -13,7 +13,6 @@ of CPU whatever its size, so a 50-robot fleet could not afford three per step).
 
 from __future__ import annotations
 
-import functools
 import itertools
 import math
 from collections.abc import Mapping
@@ -230,36 +229,40 @@ class HostSteps:
         cuts = [0, *(np.flatnonzero(np.diff(ints[:, 0])) + 1).tolist(), len(ints)]
         return ints, floats, names, list(itertools.pairwise(cuts))
 
-    def _column(self, f: NDArray[np.float64], name: str) -> list[Any]:
-        at, width = HOST_AT[name], HOST_WIDTHS[HOST_FLOATS.index(name)]
-        return f[:, at].tolist() if width == 1 else list(map(tuple, f[:, at : at + width].tolist()))
+    def _values(self) -> tuple[list[str], list[tuple[int, int]], dict[str, list[Any]]]:
+        """The rows sorted (:meth:`_sorted`) as Python values: each row's robot, each robot's rows, and every
+        field of a step but the robot as a list over the rows (vectors as tuples)."""
+        ints, f, names, spans = self._sorted()
+        fields: dict[str, list[Any]] = {name: ints[:, j].tolist() for j, name in ((1, "k"), (2, "age"), (3, "stale"))}
+        fields["measured"] = (ints[:, 4] == 1).tolist()
+        for name, width in zip(HOST_FLOATS, HOST_WIDTHS, strict=True):
+            at = HOST_AT[name]
+            fields[name] = f[:, at].tolist() if width == 1 else list(map(tuple, f[:, at : at + width].tolist()))
+        return names, spans, fields
 
     def split(self) -> tuple[Steps, ...]:
         """The same steps as one :class:`Steps` per robot: robots in ``robots`` order, steps in order of ``k``."""
-        ints, f, names, spans = self._sorted()
-        col = functools.partial(self._column, f)
-        k, age, stale = (ints[:, j].tolist() for j in (1, 2, 3))
-        measured = (ints[:, 4] == 1).tolist()
-        steps = list(map(Step, names, k, col("t"), col("x"), col("u_applied"), col("x_hat"), col("u"), col("ref"),
-                         col("innov"), col("nis"), measured, col("truth_err"), age, stale, col("age_ms"),
-                         col("lag_ms")))  # fmt: skip
+        names, spans, v = self._values()
+        steps = list(map(Step, names, *(v[name] for name in Step.__slots__[1:])))
         return tuple(Steps(names[a], tuple(steps[a:b])) for a, b in spans)
 
     def residuals(self) -> list[tuple[str, list[Residual]]]:
         """Each robot's residuals in step order, as :meth:`split`'s ``Step.residual()`` gives them (the
         diagnoser's intake), without building the steps."""
-        ints, f, names, spans = self._sorted()
-        col = functools.partial(self._column, f)
-        k, age, stale = (ints[:, j].tolist() for j in (1, 2, 3))
-        measured = (ints[:, 4] == 1).tolist()
-        out = list(map(Residual, names, k, col("t"), col("ref"), col("innov"), col("nis"), measured,
-                       col("truth_err"), age, stale, col("age_ms"), col("lag_ms")))  # fmt: skip
+        names, spans, v = self._values()
+        out = list(map(Residual, names, *(v[name] for name in Residual.__slots__[1:])))
         return [(names[a], out[a:b]) for a, b in spans]
 
     def urgent_k(self) -> int:
         """The newest step of the batch that must reach the diagnoser at once (:func:`urgent_step`), or -1."""
-        urgent = (self.ints[:, 4] == 1) & (self.floats[:, HOST_AT["nis"]] > NIS_URGENT)
+        urgent = urgent_rows(self.ints, self.floats)
         return int(self.ints[urgent, 1].max()) if urgent.any() else -1
+
+
+def urgent_rows(ints: NDArray[np.int64], floats: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Which rows of a host batch's columns are urgent steps (:func:`urgent_step`, over the rows at once)."""
+    urgent: NDArray[np.bool_] = (ints[:, 4] == 1) & (floats[:, HOST_AT["nis"]] > NIS_URGENT)
+    return urgent
 
 
 def batches(msg: object) -> tuple[Steps, ...]:
