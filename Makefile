@@ -1,5 +1,6 @@
 # Two entry points: `make run` (the paper scenario, distributed, with diagnosis and plots)
-# and `make test` (linters, type checks, the whole test suite). Both create .venv first.
+# and `make test` (linters, type checks, the whole test suite). Both create .venv first, with the
+# ros2 extra (rclpy, rosbags: docs/ros2.md) so its tests run too.
 # `make test-fast` is the minute-long loop (unit and in-process tests); `make results`
 # regenerates docs/results.md from `fdi report` (about half an hour).
 VENV    ?= .venv
@@ -12,7 +13,7 @@ STAMP    = $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[test,ros2]'
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -82,6 +82,7 @@ from fdi.protocol.messages import (
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
 from fdi.protocol.transport import client_config, open_session
+from fdi.ros2.plant import ros2_plant
 
 log = logging.getLogger("fdi.agent")
 
@@ -180,7 +181,8 @@ class Agent:
         self.speed = speed
         self.session = session
         params = next(p for p in robot_params(scenario) if p.id == robot)
-        self.core = RobotCore(params, scenario.seed)
+        self.plant = ros2_plant(scenario, robot, clock, speed)
+        self.core = RobotCore(params, scenario.seed, self.plant)
         self.rejects = RejectCounter(logger=log)
         self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)  # what a neighbour's message can be
         self.cond = threading.Condition()
@@ -266,6 +268,8 @@ class Agent:
         if env is None or not isinstance(msg := env.msg, Start) or self.started.is_set():
             return
         self.t0 = msg.t0
+        if self.plant is not None:
+            self.plant.start(msg.t0)
         self.started.set()
 
     # ------------------------------------------------------------ main thread
@@ -369,6 +373,8 @@ class Agent:
         k0 = 0
         if t0 is not None:
             self.t0 = t0
+            if self.plant is not None:
+                self.plant.start(t0)
             last = self._last_published()
             k0 = max(0, math.ceil((time.time() - t0) * self.speed / te))
             if last is not None:
@@ -448,6 +454,7 @@ class Agent:
             ended=ended,
             robot=self.robot,
             clock=self.clock,
+            **({"plant": dict(self.plant.counts)} if self.plant is not None else {}),
         )
         self._report_pub.put(encode(report, 0, time.time()))
         log.info("%s: done, sent %s, timing %s", self.robot, self.sent, timing)
@@ -456,6 +463,8 @@ class Agent:
         self._token.undeclare()
         for sub in self._subs:
             sub.undeclare()
+        if self.plant is not None:
+            self.plant.close()
 
 
 def main(

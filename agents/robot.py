@@ -4,12 +4,18 @@
 reference simulator (``fdi.agents.sim``) and the Zenoh agent process (``fdi.agents.process``)
 both feed it neighbour messages and carry away what it returns, so the two cannot
 drift apart. It holds no clock and does no I/O: time is the step index ``k``.
+
+Its body is simulated here (plant and sensor noise from the robot's own generator),
+unless it is given an :class:`ExternalPlant`: a robot fdi does not simulate (a ROS 2
+robot, ``fdi.ros2.plant``), which hands over its newest measurement each step and
+takes the command. The estimate, the control and the residuals are the same.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 
@@ -25,7 +31,7 @@ from fdi.base.path import Array, Reference
 from fdi.base.scenario import Fault
 from fdi.protocol.messages import Residual, State, Truth
 
-__all__ = ["NOISE_BLOCK", "NeighbourMsg", "RobotCore", "StepOutput"]
+__all__ = ["NOISE_BLOCK", "ExternalPlant", "NeighbourMsg", "RobotCore", "StepOutput"]
 
 #: Steps of sensor and plant noise drawn at once from a robot's generator.
 NOISE_BLOCK = 1000
@@ -43,6 +49,19 @@ class StepOutput:
 NeighbourMsg = Truth | State
 
 
+class ExternalPlant(Protocol):
+    """A body the robot measures and commands but does not simulate."""
+
+    def measure(self, t: float) -> Array | None:
+        """The position measurement ``[x, y]`` for the step at simulation time ``t``; None if none came for it."""
+
+    def truth(self) -> Array | None:
+        """The body's true state ``[x, y, theta, v]`` where it is known (a simulator's ground truth), else None."""
+
+    def command(self, x_hat: Array, u: Array, te: float) -> None:
+        """Drive the body with ``u = [omega, a]`` over the next ``te`` seconds, from the estimate ``x_hat``."""
+
+
 def robot_seed(seed: int, index: int) -> list[int]:
     """Seed material of robot ``index``'s generator, identical in every shell."""
     return [seed, index]
@@ -55,10 +74,13 @@ class RobotCore:
     ----------
     params : the robot's fixed description.
     seed : scenario seed; the robot draws from ``default_rng([seed, index])``.
+    plant : a body it does not simulate; None: its plant and sensor are simulated here.
     """
 
-    def __init__(self, params: RobotParams, seed: int) -> None:
+    def __init__(self, params: RobotParams, seed: int, plant: ExternalPlant | None = None) -> None:
         self.params = params
+        self._plant = plant
+        self._noise: Array = np.zeros(6)
         self._rng = np.random.default_rng(robot_seed(seed, params.index))
         self._x = np.array(params.x0, dtype=float)
         self._u_prev = np.zeros(2)
@@ -120,12 +142,13 @@ class RobotCore:
         t = k * p.te
         if silenced(t, p.faults):
             return None
-        rng = self._rng
-        x_true = self._x
-        noise = self._standard_normals()
-        z = model.h(x_true) + p.measurement_std * noise[:2]
-        z_faulty = apply_sensor_faults(z, t, p.faults, self._sensor_memory, rng) if p.faults else z
+        x_true, z = self._sense(t)
+        z_faulty = (
+            apply_sensor_faults(z, t, p.faults, self._sensor_memory, self._rng) if p.faults and z is not None else z
+        )
         est = self._ekf.step(z_faulty, self._u_prev)
+        if x_true is None:  # a body nobody simulates and that tells no truth: its truth is its estimate
+            x_true = est.x_post
         ref = self._reference(t, est.x_post, inputs)
         u = control(est.x_post, ref, p.gains)
         u_applied = apply_actuator_faults(u, t, p.faults) if p.faults else u
@@ -134,9 +157,24 @@ class RobotCore:
             state=State(p.id, k, t, vec4(est.x_post), (float(u[0]), float(u[1]))),
             residual=residual(p.id, k, t, est, p.path.nominal_state(t, self._offset), x_true, timing),
         )
-        self._x = model.f(t, x_true, u_applied, p.te) + p.process_std * noise[2:]
+        self._act(t, u_applied, est.x_post)
         self._u_prev = u
         return out
+
+    def _sense(self, t: float) -> tuple[Array | None, Array | None]:
+        """The body's true state (None: unknown) and its position measurement (None: none this step)."""
+        if self._plant is not None:
+            return self._plant.truth(), self._plant.measure(t)
+        self._noise = self._standard_normals()
+        return self._x, model.h(self._x) + self.params.measurement_std * self._noise[:2]
+
+    def _act(self, t: float, u_applied: Array, x_hat: Array) -> None:
+        """Apply the input: command the external body, or move the simulated one a step (with its disturbance)."""
+        p = self.params
+        if self._plant is not None:
+            self._plant.command(x_hat, u_applied, p.te)
+            return
+        self._x = model.f(t, self._x, u_applied, p.te) + p.process_std * self._noise[2:]
 
     def _standard_normals(self) -> Array:
         """Six N(0, 1) draws for one step (2 sensor, 4 plant), drawn in blocks for speed."""

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from fdi.base.path import Sinusoid
+from fdi.base.plants import PLANTS, RosTopics, check_hosted
 from fdi.base.scenario import (
     ACTUATOR_KINDS,
     ACTUATOR_TARGETS,
@@ -167,6 +168,10 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     diagnoser = _diagnoser(top.table("diagnoser"))
     deploy = _deploy(top.table("deploy"))
     top.finish()
+    try:
+        check_hosted(tuple(r.id for r in robots if r.plant == "ros2"), deploy.robots_per_process)
+    except ScenarioError as e:
+        raise ScenarioError(f"{source}: {e}") from None
     return Scenario(
         name=name,
         robots=robots,
@@ -261,9 +266,33 @@ def _robots(top: Table) -> tuple[RobotSpec, ...]:
             raise rt.fail("id", "an id not used by another robot", rid)
         initial = rt.vector("initial", 4, _ROBOT.initial)
         offset = rt.vector("offset", 2, _ROBOT.offset)
+        plant = rt.string("plant", _ROBOT.plant, choices=PLANTS)
+        ros2 = _ros2_topics(rt, rid) if plant == "ros2" else None
         rt.finish()
-        out.append(RobotSpec(rid, (initial[0], initial[1], initial[2], initial[3]), (offset[0], offset[1])))
+        pose = (initial[0], initial[1], initial[2], initial[3])
+        out.append(RobotSpec(rid, pose, (offset[0], offset[1]), plant, ros2))
     return tuple(out)
+
+
+#: A ROS 2 topic name: absolute, of letters, digits, '_' and '/' (no '//', no trailing '/').
+_ROS_TOPIC = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
+
+
+def _ros2_topics(rt: Table, robot: str) -> RosTopics:
+    """A ROS 2 robot's ``ros2 = {measurement, cmd_vel, truth}`` (each optional: :meth:`RosTopics.default`)."""
+    default = RosTopics.default(robot)
+    tt = rt.table("ros2")
+    names = {}
+    for name, fallback in (("measurement", default.measurement), ("cmd_vel", default.cmd_vel), ("truth", "")):
+        if not tt.has(name) and not fallback:
+            tt.raw(name)
+            continue
+        value = tt.string(name, fallback)
+        if not _ROS_TOPIC.fullmatch(value):
+            raise tt.fail(name, "an absolute ROS 2 topic name such as '/s1/cmd_vel'", value)
+        names[name] = value
+    tt.finish()
+    return RosTopics(names["measurement"], names["cmd_vel"], names.get("truth", ""))
 
 
 def _adjacency(gt: Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Final, cast, get_args
 
 from fdi.base.path import Sinusoid
+from fdi.base.plants import RosTopics, check_hosted
 from fdi.errors import ScenarioError
 from fdi.protocol.links import LinkSpec
 from fdi.protocol.messages import Clock, Vec2, Vec4
@@ -134,11 +135,18 @@ PAPER_TUNING: Final = EkfTuning(q=1.0, r=1.0, p0=0.1)
 
 @dataclass(frozen=True, slots=True)
 class RobotSpec:
-    """A robot of the fleet: id, initial state ``[x, y, theta, v]`` and formation offset."""
+    """A robot of the fleet: id, initial state ``[x, y, theta, v]``, formation offset, and where its body is.
+
+    ``plant`` is ``sim`` (its process simulates it) or ``ros2`` (a robot on ROS 2, on the
+    topics ``ros2``). Only a robot's process heeds it: the in-process simulator, and the
+    calibration of thresholds, simulate every robot from the model.
+    """
 
     id: str
     initial: Vec4 = (0.0, 0.0, 0.0, 0.5)
     offset: Vec2 = (0.0, 0.0)
+    plant: str = "sim"
+    ros2: RosTopics | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -407,7 +415,7 @@ class Scenario:
         doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning),
                 "controller": asdict(self.gains), "graph": self.graph_dict(),
                 "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy)}  # fmt: skip
-        doc["robots"] = [{"id": r.id, "initial": list(r.initial), "offset": list(r.offset)} for r in self.robots]
+        doc["robots"] = [_robot_dict(r) for r in self.robots]
         doc["faults"] = [f.as_dict() for f in self.faults]
         doc["links"] = [_link_dict(spec) for spec in self.links]
         return doc
@@ -450,16 +458,29 @@ class Scenario:
             raise ScenarioError(f"diagnoser.decision: expected one of {', '.join(DECISIONS)}, got {decision!r}")
         return replace(self, diagnoser=replace(self.diagnoser, decision=decision))
 
+    def ros2_robots(self) -> tuple[str, ...]:
+        """The robots on ROS 2 (``plant = "ros2"``), which fdi drives but does not simulate."""
+        return tuple(r.id for r in self.robots if r.plant == "ros2")
+
     def with_robots_per_process(self, k: int) -> Scenario:
         """The scenario with ``k`` robots to an OS process (``[deploy] robots_per_process``, a whole number >= 1)."""
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ScenarioError(f"deploy.robots_per_process: expected a whole number >= 1, got {k!r}")
+        check_hosted(self.ros2_robots(), k)
         return replace(self, deploy=replace(self.deploy, robots_per_process=k))
 
     def with_link(self, spec: LinkSpec) -> Scenario:
         """The scenario with ``spec`` replacing any impairment on the same link."""
         others = tuple(s for s in self.links if (s.src, s.dst) != (spec.src, spec.dst))
         return replace(self, links=(*others, spec))
+
+
+def _robot_dict(r: RobotSpec) -> dict[str, object]:
+    """A robot as the keys of its ``[[robots]]`` table."""
+    out: dict[str, object] = {"id": r.id, "initial": list(r.initial), "offset": list(r.offset)}
+    if r.ros2 is not None:
+        out |= {"plant": r.plant, "ros2": asdict(r.ros2)}
+    return out
 
 
 def _link_dict(spec: LinkSpec) -> dict[str, object]:

@@ -2,8 +2,9 @@
 
 A document is a mapping of scalars (bool, int, float, string), lists of them (or of
 lists: an adjacency matrix, one row per line), tables of those, and arrays of
-tables (``[[robots]]``). Floats keep their ``repr`` (so a written scenario loads back
-to the same numbers), and infinite ones are written as TOML's ``inf``.
+tables (``[[robots]]``); a table inside one of those is written inline. Floats keep
+their ``repr`` (so a written scenario loads back to the same numbers), and infinite
+ones are written as TOML's ``inf``.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ def value(v: Any) -> str:
         if v and all(isinstance(e, list | tuple) for e in v):  # a matrix: one row per line
             return "[\n" + "".join(f"  {value(row)},\n" for row in v) + "]"
         return "[" + ", ".join(value(e) for e in v) + "]"
+    if isinstance(v, Mapping):  # a table inside a table (a robot's ros2 topics): inline
+        return "{ " + ", ".join(f"{k} = {value(e)}" for k, e in v.items()) + " }"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 

@@ -41,7 +41,6 @@ from fdi.foxglove_bridge.channels import (
     bands_of,
     bands_schema,
     event_json,
-    event_text,
     json_bytes,
     message_json,
     residual_json,
@@ -115,7 +114,7 @@ class HandWriter:
                 self._log_steps(batch, log_time)
         elif isinstance(msg, Event):
             self._put("/diagnosis", lambda: schema_of(Event), event_json(msg), log_time)
-            line = {"timestamp": _stamp(log_time), "level": _LEVEL.get(msg.kind, 2), "message": event_text(msg),
+            line = {"timestamp": _stamp(log_time), "level": _LEVEL.get(msg.kind, 2), "message": msg.text(),
                     "name": "diagnoser", "file": "", "line": 0}  # fmt: skip
             self._put("/diagnosis/log", lambda: SCHEMAS["foxglove.Log"], line, log_time)
         else:

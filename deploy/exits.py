@@ -14,7 +14,7 @@ outcome                when
 ``robot_lost``         a robot died for good (or a host, with all its robots):
                        the diagnoser declares each silent, then lost; deploy
                        reports for them and the run goes on
-``viewer_lost``        the Foxglove bridge died: the run goes on without a viewer
+``viewer_lost``        a viewer (the Foxglove or the ROS 2 bridge) died: the run goes on without it
 ``recorder_lost``      the recorder died: the run goes on, unrecorded from then
 ``fatal``              the router or the diagnoser died: the run cannot go on
 =====================  ==========================================================
@@ -43,7 +43,7 @@ def on_exit(kind: str, code: int, restart: str, restarts: int, max_restarts: int
         return "restart"
     if robots:
         return "robot_lost"
-    if kind == "foxglove":
+    if kind in ("foxglove", "ros2"):
         return "viewer_lost"
     if kind == "recorder":
         return "recorder_lost"

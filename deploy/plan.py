@@ -20,6 +20,7 @@ from pathlib import Path
 from fdi.base.scenario import HOST_PREFIX, Scenario
 from fdi.errors import UserError
 from fdi.protocol.messages import Clock
+from fdi.protocol.security import VIEWERS
 
 __all__ = [
     "HOST_PREFIX",
@@ -37,9 +38,9 @@ __all__ = [
 ]
 
 #: Service kinds, in start order (the router first, the robots or their hosts last).
-KINDS = ("router", "recorder", "diagnoser", "foxglove", "robot", "host")
+KINDS = ("router", "recorder", "diagnoser", "foxglove", "ros2", "robot", "host")
 #: The services of a fleet besides its robots, as ``--only`` and ``--except`` name them.
-SERVICES = ("router", "recorder", "diagnoser", "foxglove")
+SERVICES = ("router", "recorder", "diagnoser", *VIEWERS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,6 +61,8 @@ class UpOptions:
     secure: bool = True
     #: The Foxglove bridge's WebSocket port (on 127.0.0.1); None: no bridge.
     foxglove: int | None = None
+    #: ``--ros2``: the ROS 2 bridge (``fdi ros2``).
+    ros2: bool = False
     #: Plain progress lines even on a terminal (no live dashboard).
     plain: bool = False
     #: The services ``--only`` names (None: every one) and those ``--except`` leaves out.
@@ -100,6 +103,8 @@ class UpOptions:
         args.append("--secure" if self.secure else "--no-secure")
         if self.foxglove is not None:
             args += ["--foxglove", str(self.foxglove)]
+        if self.ros2:
+            args.append("--ros2")
         if self.zenoh_config is not None:
             args += ["--zenoh-config", str(self.zenoh_config.resolve())]
         if self.robots_per_process is not None:
@@ -169,6 +174,10 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
         if only is not None and "foxglove" in only:
             raise UserError("--only foxglove: the Foxglove bridge runs only with --foxglove PORT")
         here.discard("foxglove")
+    if not options.ros2:
+        if only is not None and "ros2" in only:
+            raise UserError("--only ros2: the ROS 2 bridge runs only with --ros2")
+        here.discard("ros2")
     if options.connect is not None:
         if only is not None and "router" in only:
             raise UserError("--only router: with --connect this fdi up joins that router and starts none")
@@ -181,7 +190,7 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
         here.add("router")
     if not here:
         raise UserError("--only/--except: nothing left to start")
-    split = bool(set(names) - {"router", "foxglove"} - here)
+    split = bool(set(names) - {"router", *VIEWERS} - here)
     if options.fleet is not None and not _FLEET_NAME.fullmatch(options.fleet):
         raise UserError(f"--fleet: expected letters, digits, '-' and '_', got {options.fleet!r}")
     if split and options.fleet is None:
@@ -247,6 +256,15 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) 
         )
     if options.foxglove is not None and not 0 < options.foxglove < 65536:
         raise UserError(f"--foxglove: expected a TCP port 1-65535, got {options.foxglove}")
+    if options.ros2 or scenario.ros2_robots():
+        from fdi.ros2.extra import require
+
+        require("--ros2" if options.ros2 else f'robot {scenario.ros2_robots()[0]} (plant = "ros2")')
+    if scenario.ros2_robots() and (options.clock != "realtime" or options.speed != 1.0):
+        raise UserError(
+            f"--clock {options.clock} --speed {options.speed:g}: robot {scenario.ros2_robots()[0]} is a ROS 2 robot "
+            '(plant = "ros2"), which runs on the wall clock at speed 1 (--clock realtime --speed 1)'
+        )
     if options.thresholds is not None:
         load_thresholds(options.thresholds, robots=scenario.ids)  # a bad file is named here, not in a log
 
@@ -269,7 +287,7 @@ def secrets_dir(run_dir: Path) -> Path:
 def plan(
     scenario: Scenario, options: UpOptions, endpoint: str, fleet: str, run_dir: Path, thresholds: Path
 ) -> list[Service]:
-    """Every service of the fleet, in start order: router, recorder, diagnoser, Foxglove bridge, then the robots.
+    """Every service of the fleet, in start order: router, recorder, diagnoser, the viewers, then the robots.
 
     The robots run one per process, or ``robots_per_process`` to a host (``fdi host``,
     :func:`hosts`).
@@ -278,7 +296,8 @@ def plan(
     which of them this ``fdi up`` starts).
 
     The Foxglove bridge (``fdi foxglove``) is there only with ``options.foxglove``,
-    with the diagnoser's thresholds for its bands.
+    with the diagnoser's thresholds for its bands; the ROS 2 bridge (``fdi ros2``) only with
+    ``options.ros2``.
 
     The scenario's restart policy (``[deploy] restart``) applies to every service
     under the realtime clock only: a lockstep robot that rejoined would stall its
@@ -336,6 +355,16 @@ def plan(
                 "foxglove",
                 "foxglove",
                 _fdi("foxglove", *args, *common, "--port", str(options.foxglove), "--thresholds", str(thresholds)),
+                restart=restart,
+                max_restarts=most,
+            )
+        )
+    if options.ros2:
+        out.append(
+            Service(
+                "ros2",
+                "ros2",
+                _fdi("ros2", *args, *common, "--thresholds", str(thresholds)),
                 restart=restart,
                 max_restarts=most,
             )

@@ -188,7 +188,7 @@ class Services:
         def of(*kinds: str) -> list[Child]:
             return [c for n in self.names(*kinds) if (c := self.by_name[n].child) is not None]
 
-        processes.stop_all(of("robot", "host", "diagnoser", "foxglove"))
+        processes.stop_all(of("robot", "host", "diagnoser", "foxglove", "ros2"))
         processes.stop_all(of("recorder"), timeouts=(15.0, 5.0, 2.0))
         processes.stop_all(of("router"))
         for run in self.by_name.values():

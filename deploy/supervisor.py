@@ -152,7 +152,7 @@ class Deployment:
         if self.options.thresholds is not None:
             return self.options.thresholds
         path = self.run_dir / "thresholds.json"
-        if self.here & {"diagnoser", "foxglove"}:  # else nothing started here reads thresholds: none made
+        if self.here & {"diagnoser", "foxglove", "ros2"}:  # else nothing started here reads thresholds: none made
             log.info("calibrating thresholds on fault-free runs (once, before any process starts)")
             # No Zenoh session is open yet, so forked workers are safe here.
             calibrate_scenario(self.scenario, fork=True).save(path)
@@ -209,7 +209,7 @@ class Deployment:
             self._wait_ready(["router"], timeout)
         else:
             self.parts.refuse_taken(session, self.endpoint)
-        for group in (services.names("recorder", "diagnoser", "foxglove"), services.names("robot", "host")):
+        for group in (services.names("recorder", "diagnoser", "foxglove", "ros2"), services.names("robot", "host")):
             for name in group:
                 services.start(name)
             self._wait_ready(group, timeout)

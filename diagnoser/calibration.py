@@ -207,12 +207,14 @@ class _Moments:
 
     def mean(self) -> Array:
         assert self.shift is not None and self.total is not None
-        return self.shift + self.total / self.count
+        mean: Array = self.shift + self.total / self.count
+        return mean
 
     def std(self) -> Array:
         assert self.total is not None and self.squares is not None
         mean_d = self.total / self.count
-        return np.sqrt(np.maximum(self.squares / self.count - mean_d**2, 0.0))
+        std: Array = np.sqrt(np.maximum(self.squares / self.count - mean_d**2, 0.0))
+        return std
 
 
 def format_calibration(th: Thresholds, path: str | Path) -> str:

@@ -167,7 +167,7 @@ class _Detector:
             beyond = np.abs(v - self.mean) > s.sigma * self.std
             self.runs = np.where(beyond, self.runs + 1, 0)
             now = self.runs >= self.need
-        onsets = now & ~self.alarm
+        onsets: Array = now & ~self.alarm
         self.alarm = now
         return onsets
 

@@ -118,7 +118,8 @@ class Diagnosis:
     @property
     def events(self) -> list[dict[str, Any]]:
         """The diagnosis events (``kind``, ``t``, ``robot`` or ``candidates``, ...), in the diagnoser's order."""
-        return copy.deepcopy(self.summary["events"])
+        events: list[dict[str, Any]] = copy.deepcopy(self.summary["events"])
+        return events
 
     @property
     def detection_delay_s(self) -> dict[str, float | None]:
@@ -128,7 +129,8 @@ class Diagnosis:
     @property
     def false_alarms(self) -> list[dict[str, Any]]:
         """The alarms no injected fault explains."""
-        return copy.deepcopy(self.summary["false_alarms"])
+        alarms: list[dict[str, Any]] = copy.deepcopy(self.summary["false_alarms"])
+        return alarms
 
     def to_dict(self) -> dict[str, Any]:
         return copy.deepcopy(self.summary)

@@ -53,7 +53,6 @@ __all__ = [
     "bands_of",
     "bands_schema",
     "event_json",
-    "event_text",
     "frame_transform",
     "json_bytes",
     "message_json",
@@ -205,17 +204,6 @@ def event_json(e: Event) -> dict[str, Any]:
         "channel": e.channel,
         "wall": e.wall,
     }
-
-
-def event_text(e: Event) -> str:
-    """One line for the Log panel, as ``fdi up`` prints an event."""
-    who = e.robot or "{" + ", ".join(e.candidates) + "}"
-    text = f"t = {e.t:.3f} s {e.kind} {who}"
-    if e.channel:
-        text += f" channel {e.channel}"
-    if e.signature:
-        text += f" signature {list(e.signature)}"
-    return text
 
 
 def message_json(msg: Message) -> dict[str, Any]:
@@ -379,7 +367,7 @@ class FleetChannels:
         line = Log(
             timestamp=timestamp(log_time_ns),
             level=_LEVELS.get(e.kind, LogLevel.Info),
-            message=event_text(e),
+            message=e.text(),
             name="diagnoser",
         )
         self.diagnosis_log.log(line, log_time=log_time_ns)

@@ -295,6 +295,16 @@ class Event:
     channel: str | None = None
     wall: float = 0.0
 
+    def text(self) -> str:
+        """One line on the event, as ``fdi up`` prints it (the viewers' log lines too)."""
+        who = self.robot or "{" + ", ".join(self.candidates) + "}"
+        line = f"t = {self.t:.3f} s {self.kind} {who}"
+        if self.channel:
+            line += f" channel {self.channel}"
+        if self.signature:
+            line += f" signature {list(self.signature)}"
+        return line
+
 
 @dataclass(frozen=True, slots=True)
 class Command:

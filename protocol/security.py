@@ -50,7 +50,7 @@ __all__ = [
 DEPLOY_USER = "deploy"
 
 #: The services that may only read the fleet's keys.
-VIEWERS = ("foxglove",)
+VIEWERS = ("foxglove", "ros2")
 
 Credentials = dict[str, str]  # user -> password
 

@@ -5,10 +5,12 @@ Layers, bottom to top (a module may import its own layer and those below):
     0  fdi.errors                      the exception vocabulary
     1  fdi.protocol                    keys, messages, codec, links, transport
     2  fdi.base                        scenario model and loader, service shell, trace
-    3  fdi.agents                      the robot core, the simulator, the robot process
+    3  fdi.agents, fdi.ros2's extra,   the robot core, the simulator, the robot process (and the ROS 2 body
+       conventions, node, plant        it may drive)
     4  fdi.diagnoser                   detection, isolation, calibration, the diagnoser process
     5  fdi.recorder                    MCAP recordings
-    6  fdi.deploy, fdi.foxglove_bridge fdi up and its tools; recordings and live runs for Foxglove
+    6  fdi.deploy, fdi.foxglove_bridge fdi up and its tools; recordings and live runs for Foxglove and ROS 2
+       fdi.ros2
     7  fdi.experiments, fdi.bench      sweeps over many runs, benchmarks (they run fdi up as child processes)
     8  fdi.cli, fdi.api, fdi.results,  the command line, the Python API and its results, the figures
        fdi.plots, fdi
@@ -25,15 +27,15 @@ LAYERS = (
     ("fdi.errors",),
     ("fdi.protocol",),
     ("fdi.base",),
-    ("fdi.agents",),
+    ("fdi.agents", "fdi.ros2.extra", "fdi.ros2.conventions", "fdi.ros2.node", "fdi.ros2.plant"),
     ("fdi.diagnoser",),
     ("fdi.recorder",),
-    ("fdi.deploy", "fdi.foxglove_bridge"),
+    ("fdi.deploy", "fdi.foxglove_bridge", "fdi.ros2"),
     ("fdi.experiments", "fdi.bench"),
     ("fdi.cli", "fdi.api", "fdi.results", "fdi.plots", "fdi"),
 )
 PACKAGES = (
-    "agents", "base", "bench", "deploy", "diagnoser", "experiments", "foxglove_bridge", "protocol", "recorder",
+    "agents", "base", "bench", "deploy", "diagnoser", "experiments", "foxglove_bridge", "protocol", "recorder", "ros2",
 )  # fmt: skip
 
 
@@ -117,7 +119,7 @@ def test_the_architecture_page_draws_the_same_layers() -> None:
         if layer is None:
             continue
         left = line[:35]  # the first column names the folders and modules of the layer
-        for token in re.findall(r"([a-z_]+/(?:[a-z_]+/)?(?:[a-z_]+\.py)?)", left):
+        for token in re.findall(r"([a-z_][a-z0-9_]*/(?:[a-z0-9_]+/)?(?:[a-z0-9_]+\.py)?)", left):
             name = "fdi." + token.removeprefix("fdi/").removesuffix("/").removesuffix(".py").replace("/", ".")
             named[name.removesuffix(".")] = layer
     assert {"fdi.cli", "fdi.api", "fdi.deploy", "fdi.protocol", "fdi.bench", "fdi.errors"} <= set(named), named

@@ -62,7 +62,7 @@ def up_error(capsys: pytest.CaptureFixture[str], *args: str) -> str:
     ("args", "says"),
     [
         (["--only", "m,s9"], "--only: unknown service 's9'; the services are router, recorder, diagnoser, foxglove, "
-                             "m, s1, s2"),
+                             "ros2, m, s1, s2"),
         (["--except", "diagnoserr"], "--except: unknown service 'diagnoserr'"),
         (["--only", "m", "--no-secure"], "needs --fleet NAME, the same on each of them"),
         (["--only", "m", "--fleet", "a/b", "--no-secure"], "--fleet: expected letters, digits"),

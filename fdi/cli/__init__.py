@@ -28,7 +28,7 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 COMMANDS = (
     "scenarios", "sim", "calibrate", "generate", "plot", "up", "ps", "logs", "inject", "down",
     "diagnose", "export", "recover", "sweep", "mc", "compare", "campaign", "margin", "report", "bench",
-    "agent", "host", "diagnoser", "recorder", "foxglove", "router",
+    "agent", "host", "diagnoser", "recorder", "foxglove", "ros2", "router",
 )  # fmt: skip
 
 EPILOG = """\
@@ -41,6 +41,7 @@ examples:
   fdi generate star 50 -o star50.toml          # a 50-robot star from the paper's settings
   fdi plot paper -o plots/                     # the paper's figures as PNGs
   fdi up paper                                 # distributed: router, 3 robot processes, diagnoser, recorder
+  fdi up paper --ros2                          # also on ROS 2: /diagnostics, poses (docs/ros2.md)
   fdi up paper --clock lockstep                # deterministic, equal to `fdi sim`
   fdi up -d paper --no-faults                  # in the background; then:
   fdi ps; fdi inject s1 --kind offset --magnitude 0.5; fdi logs diagnoser; fdi down

@@ -43,12 +43,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also serve the fleet live to the Foxglove app on ws://127.0.0.1:PORT (default port 8765): "
         "poses, residuals, bands, diagnosis (docs/foxglove.md)",
     )
+    p.add_argument(
+        "--ros2",
+        action="store_true",
+        help="also publish the fleet on ROS 2: /diagnostics (one status per robot), /fdi/events and each robot's "
+        "/<r>/pose and /<r>/estimate (needs the ros2 extra; docs/ros2.md)",
+    )
     part = p.add_mutually_exclusive_group()
     part.add_argument(
         "--only",
         metavar="SERVICES",
-        help="start only these (comma-separated: router, recorder, diagnoser, foxglove, robot ids); the rest of the "
-        "fleet is started by other fdi up's joined to the same router and --fleet (docs/multihost.md)",
+        help="start only these (comma-separated: router, recorder, diagnoser, foxglove, ros2, robot ids); the rest "
+        "of the fleet is started by other fdi up's joined to the same router and --fleet (docs/multihost.md)",
     )
     part.add_argument("--except", dest="except_", metavar="SERVICES", help="start all but these (as --only)")
     p.add_argument(
@@ -121,6 +127,7 @@ def main(args: argparse.Namespace) -> int:
         plots=args.plots,
         secure=args.secure,
         foxglove=args.foxglove,
+        ros2=args.ros2,
         plain=args.plain,
         only=_services(args.only),
         except_=_services(args.except_) or (),
