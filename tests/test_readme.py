@@ -14,6 +14,7 @@ out: ``fdi report`` writes it, and the report's test checks the commands it name
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import shlex
@@ -72,6 +73,20 @@ COVERED = {
     " -k 'fdi/skew/alive/*'": ZENOH_CLI,
     ".venv/bin/zenoh --mode client --connect tcp/127.0.0.1:7447 --cfg scouting/multicast/enabled:false subscribe"
     " -k 'fdi/skew/diagnosis' --line '{key} {value}'": ZENOH_CLI,
+    # ROS 2 (docs/ros2.md): the tests use ROS 2's own code where the page uses the ros2 command line,
+    # which the package index does not have.
+    "pip install 'fdi-fleet[ros2]'": "the Makefile's install (.[test,ros2]), which every test runs in",
+    "export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST": "tests/test_ros2.py::ros_env (every ROS 2 process of the tests)",
+    "ros2 topic echo /diagnostics":
+        "tests/test_ros2.py::test_a_ros2_node_hears_the_isolation_on_diagnostics_within_a_second_and_every_pose"
+        " (a plain rclpy subscriber)",
+    "ros2 bag info paper_bag/":
+        "tests/test_ros2.py::test_fdi_export_rosbag2_of_a_live_run_has_every_topic_at_its_times (read by rosbags)",
+    "python examples/ros2_unicycle.py --robot s1 --initial -0.3 0 0 0.5 --fault-at 15 --offset 0.5 &":
+        "tests/test_ros2.py::test_a_ros2_robot_in_the_fleet_is_isolated_for_its_own_sensor_fault (fault at 6 s of 10)",
+    "fdi up scenarios/paper_ros2.toml":
+        "tests/test_ros2.py::test_a_ros2_robot_in_the_fleet_is_isolated_for_its_own_sensor_fault (at speed 1)",
+    "kill %1": "tests/test_ros2.py::robot_run (the robot's process group is ended)",
 }  # fmt: skip
 #: Makefile targets the README names, and the recipe line each must contain.
 MAKE = {
@@ -211,6 +226,8 @@ def runnable(command: str) -> list[str]:
 def test_the_readme_commands_run_as_written(tmp_path: Path) -> None:
     box = sandbox(tmp_path)
     env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ['PATH']}", PYTHONPATH=str(ROOT))
+    env |= {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "100"}  # test_ros2.py: 10-99
+    has_ros2 = importlib.util.find_spec("rclpy") is not None and importlib.util.find_spec("rosbags") is not None
     ran: list[str] = []
     done: set[tuple[str, ...]] = set()
     try:
@@ -218,6 +235,9 @@ def test_the_readme_commands_run_as_written(tmp_path: Path) -> None:
             if kind(command) != "run":
                 continue
             argv = runnable(command)
+            if not has_ros2 and ({"--ros2", "--rosbag2"} & set(argv)):
+                print(f"skipped: {command} (the ros2 extra is not installed)")
+                continue
             if tuple(argv) in done:  # the same command once shrunk (`--runs 400` and `--runs 1200`): run once
                 ran.append(command)
                 continue

@@ -13,9 +13,9 @@ localhost only (``ROS_DOMAIN_ID``, ``ROS_AUTOMATIC_DISCOVERY_RANGE``).
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import json
 import os
-import random
 import re
 import signal
 import subprocess
@@ -66,9 +66,15 @@ UNICYCLE = ROOT / "examples" / "ros2_unicycle.py"
 PAPER_ROS2 = ROOT / "scenarios" / "paper_ros2.toml"
 
 
+#: The ROS 2 domains a test process hands out, one per call: a range per xdist worker (test_readme.py uses 100).
+_DOMAINS = itertools.count()
+
+
 def ros_env() -> dict[str, str]:
     """The environment of a test's ROS 2 processes: a domain of its own, discovery on localhost only."""
-    return os.environ | {"ROS_DOMAIN_ID": str(random.randint(1, 101)), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+    domain = 10 + 30 * (worker % 3) + next(_DOMAINS) % 30
+    return os.environ | {"ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
 
 
 # --------------------------------------------------------------------------- health and conversions (pure)
