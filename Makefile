@@ -1,6 +1,6 @@
 # Two entry points: `make run` (the paper scenario, distributed, with diagnosis and plots)
 # and `make test` (linters, type checks, the whole test suite). Both create .venv first, with the
-# ros2 extra (rclpy, rosbags: docs/ros2.md) so its tests run too.
+# extras (ros2: rclpy, rosbags, docs/ros2.md; cluster: dask.distributed, docs/cluster.md) so their tests run too.
 # `make test-fast` is the minute-long loop (unit and in-process tests); `make results`
 # regenerates docs/results.md from `fdi report` (about half an hour).
 VENV    ?= .venv
@@ -13,7 +13,7 @@ STAMP    = $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test,ros2]'
+	$(BIN)/pip install --quiet -e '.[test,ros2,cluster]'
 	touch $(STAMP)
 
 run: $(STAMP)

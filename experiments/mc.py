@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,16 +44,23 @@ from fdi.diagnoser.summary import AFTERMATH_S
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
 
+if TYPE_CHECKING:
+    from fdi.experiments.cluster import Cluster
+
 __all__ = [
     "Batch",
     "BatchResult",
     "calibrate_batch",
     "check_supported",
+    "chunk_of",
     "format_mc",
     "mc_summary",
+    "merge",
     "run_batch",
+    "run_shard",
     "run_variants",
     "scalar_speed",
+    "shards",
 ]
 
 
@@ -207,9 +214,21 @@ def run_batch(
     chunk: int | None = None,
     on_chunk: Any = None,
     scalar: float | None = None,
+    cluster: Cluster | None = None,
 ) -> BatchResult:
     """Simulate and judge ``runs`` runs (seeds ``first_seed`` ...) with the scenario's detector."""
-    return run_variants(scenario, thresholds, runs, [scenario.diagnoser], first_seed, chunk, on_chunk, scalar)[0]
+    variants = [scenario.diagnoser]
+    return run_variants(scenario, thresholds, runs, variants, first_seed, chunk, on_chunk, scalar, cluster)[0]
+
+
+def chunk_of(scenario: Scenario) -> int:
+    """Runs simulated at once: about 2,400 robot-runs in memory (800 runs of 3 robots: 115 MB of noise blocks)."""
+    return max(16, 2400 // len(scenario.ids))
+
+
+def shards(runs: int, first_seed: int, size: int) -> list[tuple[int, ...]]:
+    """The seeds of ``runs`` runs from ``first_seed``, ``size`` at a time: the unit of work, here or on a cluster."""
+    return [tuple(range(first_seed + i, first_seed + min(runs, i + size))) for i in range(0, runs, size)]
 
 
 def run_variants(
@@ -221,21 +240,75 @@ def run_variants(
     chunk: int | None = None,
     on_chunk: Any = None,
     scalar: float | None = None,
+    cluster: Cluster | None = None,
 ) -> list[BatchResult]:
     """Simulate ``runs`` runs once and judge them with every detector setting of ``variants``.
 
     ``scalar`` is the scalar simulator's robot-steps per second to compare with;
     measured here (one scalar run) when not given.
 
-    Every variant sees the same residual streams. Runs go ``chunk`` at a time: the
-    default keeps about 2,400 robot-runs in memory at once (800 runs of 3 robots:
-    their noise blocks take 115 MB); measured on the paper scenario, 800 runs at a
-    time step 1.5 times faster than 200.
+    Every variant sees the same residual streams. Runs go ``chunk`` at a time
+    (:func:`chunk_of`; measured on the paper scenario, 800 runs at a time step 1.5
+    times faster than 200), each chunk a shard (:func:`run_shard`): here one after the
+    other, or on ``cluster`` side by side (smaller, so that every worker has some:
+    :meth:`Cluster.shard_size`). A run's numbers do not depend on the runs beside it
+    (``tests/test_cluster.py`` checks it to the bit), and the shards' results are
+    merged in seed order, so the figures are the same to the bit either way.
     """
     check_supported(scenario)
     if runs < 1:
         raise UserError(f"runs: expected a count >= 1, got {runs}")
-    chunk = chunk or max(16, 2400 // len(scenario.ids))
+    scalar = scalar_speed(scenario) if scalar is None else scalar
+    size = chunk or chunk_of(scenario)
+    if cluster is not None and chunk is None:
+        size = cluster.shard_size(runs, size)
+    work = shards(runs, first_seed, size)
+    t0 = time.perf_counter()
+    if cluster is None:
+        parts = []
+        for seeds in work:
+            parts.append(run_shard(scenario, thresholds, variants, seeds))
+            if on_chunk is not None:
+                on_chunk(sum(len(s) for s in work[: len(parts)]), runs)
+    else:
+        finished = [0]
+
+        def done(_: int, part: list[BatchResult]) -> None:
+            finished[0] += part[0].runs
+            if on_chunk is not None:
+                on_chunk(finished[0], runs)
+
+        parts = cluster.map(run_shard, work, (scenario, thresholds, variants), on_done=done, name="mc")
+    results = [merge([part[v] for part in parts]) for v in range(len(variants))]
+    wall = time.perf_counter() - t0
+    for result in results:
+        result.wall_s = wall
+        result.scalar_robot_steps_per_s = scalar
+    return results
+
+
+def merge(parts: list[BatchResult]) -> BatchResult:
+    """The shards' results of one detector setting as one, in the order given (seed order)."""
+    first = parts[0]
+    delays: dict[str, list[float]] = {r: [] for r in first.detection_delays}
+    for part in parts:
+        for r, found in part.detection_delays.items():
+            delays[r] += found
+    return BatchResult(
+        sum(p.runs for p in parts), first.robots, first.duration_s, first.warmup_s,
+        sum(p.false_alarms for p in parts), sum(p.isolated for p in parts), first.with_faults, delays,
+        sum(p.alarm_onsets for p in parts), 0.0, 0.0, first.reached, first.steps_per_run,
+    )  # fmt: skip
+
+
+def run_shard(
+    scenario: Scenario, thresholds: Thresholds, variants: list[DiagnoserSettings], seeds: tuple[int, ...]
+) -> list[BatchResult]:
+    """The runs of ``seeds``, simulated at once and judged with each setting of ``variants``: one result each.
+
+    A pure function of its arguments (every run draws from its own seed), so it may
+    run in any process: a cluster's worker runs the same shard to the same bits.
+    """
     table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
     ids = scenario.ids
     reach = [[bool(table.reference[j][i]) for i in range(len(ids))] for j in range(len(ids))]
@@ -243,42 +316,31 @@ def run_variants(
     warmup = scenario.diagnoser.warmup
     index = {r: j for j, r in enumerate(ids)}
     reached = tuple(r for j, r in enumerate(ids) if any(reach[index[f.robot]][j] for f in faults))
-    scalar = scalar_speed(scenario) if scalar is None else scalar
+    n = len(seeds)
     results = [
-        BatchResult(runs, len(ids), scenario.duration, warmup, 0, 0, bool(faults), {r: [] for r in ids}, 0, 0.0,
-                    scalar, reached, scenario.steps)
+        BatchResult(n, len(ids), scenario.duration, warmup, 0, 0, bool(faults), {r: [] for r in ids}, 0, 0.0,
+                    0.0, reached, scenario.steps)
         for _ in variants
     ]  # fmt: skip
-    t0 = time.perf_counter()
-    done = 0
-    while done < runs:
-        seeds = list(range(first_seed + done, first_seed + min(runs, done + chunk)))
-        n = len(seeds)
-        batch = Batch(scenario, seeds)
-        dets = [_Detector(scenario, settings, thresholds, n) for settings in variants]
-        events: list[list[list[tuple[float, int, int]]]] = [[[] for _ in range(n)] for _ in variants]
-        for k in range(scenario.steps):
-            out = batch.step()
-            t = k * scenario.te
-            if t < warmup:
-                continue
-            ref = np.stack([out[r][0] for r in ids], axis=1)
-            innov = np.stack([out[r][1] for r in ids], axis=1)
-            nis = np.stack([out[r][2] for r in ids], axis=1)
-            for det, found in zip(dets, events, strict=True):
-                onsets = det.update(ref, innov, nis)
-                if onsets.any():
-                    for run, robot, channel in zip(*np.nonzero(onsets), strict=True):
-                        found[run].append((t, int(robot), det.family(int(channel))))
-        for result, found, settings in zip(results, events, variants, strict=True):
-            for run_events in found:
-                _judge(result, run_events, faults, ids, reach, table, settings)
-        done += n
-        if on_chunk is not None:
-            on_chunk(done, runs)
-    wall = time.perf_counter() - t0
-    for result in results:
-        result.wall_s = wall
+    batch = Batch(scenario, list(seeds))
+    dets = [_Detector(scenario, settings, thresholds, n) for settings in variants]
+    events: list[list[list[tuple[float, int, int]]]] = [[[] for _ in range(n)] for _ in variants]
+    for k in range(scenario.steps):
+        out = batch.step()
+        t = k * scenario.te
+        if t < warmup:
+            continue
+        ref = np.stack([out[r][0] for r in ids], axis=1)
+        innov = np.stack([out[r][1] for r in ids], axis=1)
+        nis = np.stack([out[r][2] for r in ids], axis=1)
+        for det, found in zip(dets, events, strict=True):
+            onsets = det.update(ref, innov, nis)
+            if onsets.any():
+                for run, robot, channel in zip(*np.nonzero(onsets), strict=True):
+                    found[run].append((t, int(robot), det.family(int(channel))))
+    for result, found, settings in zip(results, events, variants, strict=True):
+        for run_events in found:
+            _judge(result, run_events, faults, ids, reach, table, settings)
     return results
 
 

@@ -22,6 +22,7 @@ from typing import Any
 
 from fdi.base.scenario import Scenario
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.experiments.cluster import ClusterSpec
 from fdi.recorder.reader import Recording
 from fdi.results import Diagnosis, Result, Run
 
@@ -239,6 +240,7 @@ def mc(
     first_seed: int = 10_000,
     thresholds: Thresholds | str | Path | None = None,
     on_progress: Progress | None = None,
+    cluster: ClusterSpec | None = None,
 ) -> Result:
     """Many runs at once (numpy over the runs), judged by the scenario's detector (``fdi mc``).
 
@@ -248,6 +250,7 @@ def mc(
     runs : how many; their seeds are ``first_seed``, ``first_seed + 1``, ...
     thresholds : default a calibration on batch runs (the scalar calibration's seeds).
     on_progress : ``(done, total, what)`` after each chunk of runs.
+    cluster : run the chunks on dask (``fdi.experiments.cluster``); the same figures, to the bit.
 
     Returns
     -------
@@ -267,7 +270,13 @@ def mc(
         if on_progress is not None:
             on_progress(done, total, f"{done} of {total} runs simulated and judged")
 
-    result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk)
+    if cluster is None:
+        result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk)
+    else:
+        from fdi.experiments.cluster import Cluster
+
+        with Cluster(cluster) as c:
+            result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk, cluster=c)
     return Result("mc", mc_summary(scenario, result, first_seed))
 
 

@@ -37,6 +37,7 @@ MULTIHOST = "tests/test_multihost.py::"
 SPLIT = MULTIHOST + "test_the_paper_fleet_split_over_three_network_namespaces"
 CLOCK = MULTIHOST + "test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so"
 ZENOH_CLI = MULTIHOST + "test_two_fdi_ups_on_loopback_over_tls_seen_by_zenoh_cli"
+CLUSTER = "tests/test_cluster.py::test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed"
 #: Commands another test runs, with that test (file::function), and why not here.
 COVERED = {
     "make test": "the CI itself (.ci/run runs it on a fresh clone)",
@@ -87,6 +88,11 @@ COVERED = {
     "fdi up scenarios/paper_ros2.toml":
         "tests/test_ros2.py::test_a_ros2_robot_in_the_fleet_is_isolated_for_its_own_sensor_fault (at speed 1)",
     "kill %1": "tests/test_ros2.py::robot_run (the robot's process group is ended)",
+    # dask (docs/cluster.md): the two machines are played on loopback by the test.
+    "pip install 'fdi-fleet[cluster]'": "the Makefile's install (.[test,ros2,cluster]), which every test runs in",
+    "dask scheduler --host 10.0.0.1 --port 8786": CLUSTER,
+    "dask worker tcp://10.0.0.1:8786 --nthreads 1 --nworkers 2": CLUSTER,
+    "fdi mc scenarios/paper.toml --no-faults --runs 48000 --scheduler tcp://10.0.0.1:8786": CLUSTER,
 }  # fmt: skip
 #: Makefile targets the README names, and the recipe line each must contain.
 MAKE = {

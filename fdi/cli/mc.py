@@ -11,11 +11,13 @@ DESCRIPTION = (
     "detection delays, and the speed against the scalar simulator measured in the same run. Thresholds: "
     "calibrated on batch runs (the scalar calibration's seeds) unless given."
 )
-EPILOG = "example: fdi mc paper --no-faults --runs 1200   (25 robot-hours)"
+EPILOG = """examples:
+  fdi mc paper --no-faults --runs 1200              # 25 robot-hours
+  fdi mc paper --no-faults --runs 4800 --workers 2  # 100 robot-hours on 2 local dask workers, same numbers"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from fdi.cli.options import add_detector, add_scenario
+    from fdi.cli.options import add_cluster, add_detector, add_scenario
 
     add_scenario(p, seed=False)
     p.add_argument("--runs", type=int, default=400, help="runs to simulate (default 400)")
@@ -23,6 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--first-seed", type=int, default=10_000, help="seed of the first run (default 10000)")
     p.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate on batch runs)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    add_cluster(p)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -30,7 +33,7 @@ def main(args: argparse.Namespace) -> int:
     import sys
 
     from fdi.api import mc
-    from fdi.cli.options import out, scenario_of
+    from fdi.cli.options import cluster_of, out, scenario_of
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.mc import format_mc
     from fdi.experiments.progress import Progress
@@ -40,6 +43,6 @@ def main(args: argparse.Namespace) -> int:
         seeds = calibration_seeds(scenario)
         sys.stderr.write(f"fdi mc: calibrating on {len(seeds)} fault-free batch runs (seeds {seeds[0]}-{seeds[-1]})\n")
     with Progress(max(args.runs, 1), "runs") as bar:
-        result = mc(scenario, args.runs, args.first_seed, args.thresholds, bar)
+        result = mc(scenario, args.runs, args.first_seed, args.thresholds, bar, cluster=cluster_of(args))
     out(json.dumps(result.to_dict()) if args.json else format_mc(result.to_dict()))
     return 0

@@ -22,14 +22,17 @@ from fdi.errors import FdiError
 if TYPE_CHECKING:
     from fdi.base.scenario import Scenario
     from fdi.diagnoser.thresholds import Thresholds
+    from fdi.experiments.cluster import ClusterSpec
     from fdi.protocol.messages import Clock
 
 __all__ = [
     "add_clock",
+    "add_cluster",
     "add_detector",
     "add_faults",
     "add_scenario",
     "add_service",
+    "cluster_of",
     "flag",
     "out",
     "scenario_of",
@@ -76,6 +79,29 @@ def add_detector(p: argparse.ArgumentParser, detector: bool = True) -> None:
     if detector:
         p.add_argument("--detector", choices=DETECTORS, help="override [diagnoser] detector")
     p.add_argument("--decision", choices=DECISIONS, help="override [diagnoser] decision (local or table)")
+
+
+def add_cluster(p: argparse.ArgumentParser) -> None:
+    """``--workers N`` or ``--scheduler ADDRESS``: an experiment's shards on dask (docs/cluster.md)."""
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="run the shards on a local dask cluster of N worker processes (same numbers, to the bit)",
+    )
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run the shards on an existing dask cluster, e.g. tcp://HOST:8786 (dask scheduler, "
+                       "dask worker)")  # fmt: skip
+
+
+def cluster_of(args: argparse.Namespace) -> ClusterSpec | None:
+    """The cluster ``--workers`` or ``--scheduler`` ask for; None: in this process."""
+    from fdi.experiments.cluster import ClusterSpec
+
+    if args.workers is None and args.scheduler is None:
+        return None
+    return ClusterSpec(args.workers, args.scheduler)
 
 
 def add_clock(p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,193 @@
+"""Experiments on dask.distributed: the same numbers, to the bit, at any number of workers, a worker killed or not.
+
+The clusters are real: a local one (``--workers 2``), and one started with dask's own
+``dask scheduler`` and ``dask worker`` commands on loopback ports. Without the cluster
+extra those tests skip, saying so; the refusals and the shard arithmetic run everywhere.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fdi.errors import UserError
+from fdi.experiments.cluster import Cluster, ClusterSpec
+from fdi.experiments.mc import merge, run_batch, run_shard, shards
+
+from .helpers import PAPER, ROOT
+
+HAS_DASK = importlib.util.find_spec("distributed") is not None
+needs_dask = pytest.mark.skipif(
+    not HAS_DASK, reason="dask.distributed is not installed: pip install 'fdi-fleet[cluster]'"
+)
+BIN = Path(sys.executable).parent
+#: ``fdi mc --json`` keys that are timings of this run, not its figures.
+TIMINGS = ("wall_s", "robot_steps_per_s", "scalar_robot_steps_per_s", "speedup")
+
+
+def figures(out: str) -> dict[str, Any]:
+    result: dict[str, Any] = json.loads(out)
+    return {k: v for k, v in result.items() if k not in TIMINGS}
+
+
+def mc(*args: str, watch: Any = None) -> dict[str, Any]:
+    """``fdi mc paper --no-faults --runs 400 --json ARGS``'s figures (``watch(line)`` sees its stderr lines)."""
+    argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "400", "--json", *args]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    err: list[str] = []
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            err.append(line)
+            if watch is not None:
+                watch(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert proc.stdout is not None
+        out = proc.stdout.read()
+        proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    reader.join(10)
+    assert proc.returncode == 0, "".join(err)[-3000:]
+    return figures(out)
+
+
+# --------------------------------------------------------------------------- shards (no dask)
+
+
+def test_shards_cut_the_seeds_in_order_and_merged_give_the_whole(paper_thresholds: Any) -> None:
+    from fdi.base.loader import load
+
+    assert shards(10, 100, 4) == [(100, 101, 102, 103), (104, 105, 106, 107), (108, 109)]
+    scenario = load(PAPER).replace({"faults[0].start": 6.0}, duration=8.0)
+    whole = run_batch(scenario, paper_thresholds, 24, first_seed=500, chunk=24, scalar=1.0)
+    parts = [run_shard(scenario, paper_thresholds, [scenario.diagnoser], seeds)[0] for seeds in shards(24, 500, 8)]
+    merged = merge(parts)
+    for name in ("runs", "false_alarms", "isolated", "alarm_onsets", "detection_delays"):
+        assert getattr(merged, name) == getattr(whole, name), name  # 8 at a time or 24: the same runs, same bits
+    assert merged.detection_delays["m"] and merged.isolated > 0  # the paper's fault: something to compare
+
+
+def test_a_cluster_spec_is_one_or_the_other_and_says_what_is_wrong() -> None:
+    with pytest.raises(UserError, match="one or the other"):
+        ClusterSpec(workers=2, scheduler="tcp://h:8786")
+    with pytest.raises(UserError, match="--workers: expected a whole number >= 1, got 0"):
+        ClusterSpec(workers=0)
+    with pytest.raises(UserError, match="--scheduler: expected an address such as tcp://HOST:8786"):
+        ClusterSpec(scheduler="h:8786")
+
+
+def test_without_the_extra_the_flags_say_what_to_install_and_nothing_else_imports_dask(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(UserError, match=r"--workers needs dask.distributed.*pip install 'fdi-fleet\[cluster\]'"):
+        Cluster(ClusterSpec(workers=2))
+    code = (
+        "import sys; from fdi.cli import main; "
+        f"assert main(['mc', {str(PAPER)!r}, '--runs', '16', '--no-faults']) == 0; "
+        "assert 'distributed' not in sys.modules and 'dask' not in sys.modules"
+    )
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+# --------------------------------------------------------------------------- real clusters
+
+
+@pytest.fixture(scope="module")
+def in_process() -> dict[str, Any]:
+    return mc()
+
+
+@pytest.mark.multiprocess
+@needs_dask
+def test_mc_on_two_local_workers_prints_the_same_json(in_process: dict[str, Any]) -> None:
+    lines: list[str] = []
+    assert mc("--workers", "2", watch=lines.append) == in_process
+    said = "".join(lines)
+    assert "2 local workers: 2 workers, dashboard http://127.0.0.1:" in said and "runs simulated and judged" in said
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture()
+def dask_cluster() -> Iterator[tuple[str, list[subprocess.Popen[bytes]]]]:
+    """A scheduler and two workers, started with dask's own commands on loopback; ended with their groups."""
+    if not HAS_DASK:
+        pytest.skip("dask.distributed is not installed: pip install 'fdi-fleet[cluster]'")
+    from distributed import Client
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                 "--dashboard-address", "127.0.0.1:0"]  # fmt: skip
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
+    procs = [subprocess.Popen(scheduler, **quiet)]  # type: ignore[call-overload]
+    try:
+        for _ in range(2):
+            worker = [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard"]
+            procs.append(subprocess.Popen(worker, **quiet))  # type: ignore[call-overload]
+        with Client(address, timeout="60s") as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address, procs
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def worker_pids(address: str) -> list[int]:
+    from distributed import Client
+
+    with Client(address, timeout="20s") as client:
+        return sorted(int(pid) for pid in client.run(os.getpid).values())  # each worker process's own
+
+
+@pytest.mark.multiprocess
+def test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed(
+    in_process: dict[str, Any], dask_cluster: tuple[str, list[subprocess.Popen[bytes]]]
+) -> None:
+    address, _ = dask_cluster
+    assert mc("--scheduler", address) == in_process
+    victim = worker_pids(address)[0]
+    killed = threading.Event()
+
+    def kill_on_first_shard(line: str) -> None:
+        if "runs simulated and judged" in line and not killed.is_set():
+            os.kill(victim, signal.SIGKILL)  # a worker process, by its pid, while shards are still to come
+            killed.set()
+
+    started = time.monotonic()
+    assert mc("--scheduler", address, watch=kill_on_first_shard) == in_process
+    assert killed.is_set(), "the run ended before a worker could be killed"
+    assert time.monotonic() - started < 240
