@@ -22,7 +22,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fdi.base.fleets import fleet_toml
 from fdi.base.loader import loads
@@ -31,6 +31,9 @@ from fdi.diagnoser.channels import family
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
+
+if TYPE_CHECKING:
+    from fdi.experiments.cluster import Cluster
 
 __all__ = ["FAULTS", "FLEETS", "CampaignSpec", "format_campaign", "run_campaign", "topology_scenario"]
 
@@ -109,8 +112,17 @@ def _run(args: tuple[Scenario, Thresholds, str, str, int]) -> dict[str, Any]:
             "diagnosis": diagnosis, "false_alarms": len(summary["false_alarms"])}  # fmt: skip
 
 
-def run_campaign(spec: CampaignSpec, on_case: Any = None) -> dict[str, Any]:
-    """Every topology and coupling: calibrate, run every (robot, kind, seed), tabulate."""
+def _run_on(clean: Scenario, thresholds: Thresholds, job: tuple[str, str, int]) -> dict[str, Any]:
+    """:func:`_run` as a cluster's shard: the scenario and thresholds sent once, the (robot, kind, seed) each."""
+    return _run((clean, thresholds, *job))
+
+
+def run_campaign(spec: CampaignSpec, on_case: Any = None, cluster: Cluster | None = None) -> dict[str, Any]:
+    """Every topology and coupling: calibrate, run every (robot, kind, seed), tabulate.
+
+    The runs go to ``spec.workers`` forked processes, or to ``cluster``; they come back
+    in job order either way, so the tables are the same.
+    """
     from fdi.diagnoser.calibration import calibrate_scenario
 
     cases = [(t, c) for t in spec.topologies for c in spec.couplings]
@@ -119,9 +131,12 @@ def run_campaign(spec: CampaignSpec, on_case: Any = None) -> dict[str, Any]:
     for i, (topology, coupling) in enumerate(cases):
         clean = topology_scenario(spec.base, topology, coupling)
         thresholds = calibrate_scenario(clean, fork=True)
-        jobs = [(clean, thresholds, r, k, s) for r in clean.ids for k in spec.kinds for s in spec.seeds]
-        with ProcessPoolExecutor(max_workers=spec.workers, mp_context=get_context("fork")) as pool:
-            runs = list(pool.map(_run, jobs))
+        jobs = [(r, k, s) for r in clean.ids for k in spec.kinds for s in spec.seeds]
+        if cluster is not None:
+            runs = cluster.map(_run_on, jobs, (clean, thresholds), name=f"campaign-{topology}-{coupling}")
+        else:
+            with ProcessPoolExecutor(max_workers=spec.workers, mp_context=get_context("fork")) as pool:
+                runs = list(pool.map(_run, [(clean, thresholds, *job) for job in jobs]))
         out["cases"].append(_tabulate(clean, topology, coupling, spec.kinds, runs))
         if on_case is not None:
             on_case(i + 1, len(cases), f"{topology} {coupling}: {len(runs)} runs")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
@@ -121,8 +122,9 @@ class Cluster:
         from distributed import as_completed
 
         shared = self.client.scatter(list(common), broadcast=True) if common else []
+        call = uuid.uuid4().hex[:12]  # each call's keys its own: a key reused would take an old call's result
         futures = [
-            self.client.submit(fn, *shared, shard, key=f"{name}-{i}-{id(shards)}", pure=False)
+            self.client.submit(fn, *shared, shard, key=f"{name}-{call}-{i}", pure=False)
             for i, shard in enumerate(shards)
         ]
         index = {f.key: i for i, f in enumerate(futures)}

@@ -16,12 +16,15 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fdi.base.scenario import DETECTORS, DiagnoserSettings, Fault, Scenario
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError, UserError
-from fdi.experiments.mc import BatchResult, run_variants, scalar_speed
+from fdi.experiments.mc import BatchResult, run_batches, scalar_speed
+
+if TYPE_CHECKING:
+    from fdi.experiments.cluster import Cluster
 
 __all__ = ["OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
 
@@ -63,11 +66,13 @@ def compare(
     faulty_runs: int = 200,
     on_step: Any = None,
     offsets: tuple[float, ...] = OFFSETS,
+    cluster: Cluster | None = None,
 ) -> dict[str, Any]:
     """Run the comparison; return ``{"detectors": {name: {...}}, "roc": {...}, "offsets": [...], ...}``.
 
     ``offsets`` are the sizes of the detection-probability curve; the ROC curves are
-    traced at :data:`ROC_OFFSET`, which is always among them.
+    traced at :data:`ROC_OFFSET`, which is always among them. With ``cluster``, each
+    batch's shards run on it (the same figures, to the bit).
     """
     offsets = tuple(sorted({*offsets, ROC_OFFSET}))
     if clean_runs < 1 or faulty_runs < 1:
@@ -89,15 +94,14 @@ def compare(
             on_step(done, steps, what)
 
     scalar = scalar_speed(scenario)  # once: every batch below is compared with the same scalar run
-    clean = run_variants(scenario.without_faults(), thresholds, clean_runs, settings, first_seed=20_000, scalar=scalar)
-    step(f"{clean_runs} fault-free runs")
-    faulty = run_variants(scenario, thresholds, faulty_runs, settings, first_seed=30_000, scalar=scalar)
-    step(f"{faulty_runs} runs with {fault.kind} {fault.magnitude:g} on {fault.robot}.{fault.target}")
-    by_offset: dict[float, list[BatchResult]] = {}
-    for offset in offsets:
-        sized = replace(scenario, faults=(Fault(fault.robot, "offset", fault.target, offset, fault.start),))
-        by_offset[offset] = run_variants(sized, thresholds, faulty_runs, settings, first_seed=40_000, scalar=scalar)
-        step(f"offset {offset:g} m: {faulty_runs} runs")
+    sized = [replace(scenario, faults=(Fault(fault.robot, "offset", fault.target, o, fault.start),)) for o in offsets]
+    batches = [(scenario.without_faults(), clean_runs, 20_000), (scenario, faulty_runs, 30_000)]
+    batches += [(s, faulty_runs, 40_000) for s in sized]
+    said = [f"{clean_runs} fault-free runs", f"{faulty_runs} runs with {fault.kind} {fault.magnitude:g} on "
+            f"{fault.robot}.{fault.target}", *(f"offset {o:g} m: {faulty_runs} runs" for o in offsets)]  # fmt: skip
+    results = run_batches(batches, thresholds, settings, scalar, cluster, on_batch=lambda i: step(said[i]))
+    clean, faulty = results[0], results[1]
+    by_offset: dict[float, list[BatchResult]] = dict(zip(offsets, results[2:], strict=True))
     out: dict[str, Any] = {
         "scenario": scenario.name,
         "fault": fault.as_dict(),

@@ -34,15 +34,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fdi.agents.batch import Array, Batch, check_supported
+from fdi.agents.batch import Batch, check_supported
 from fdi.base.scenario import DiagnoserSettings, Scenario
-from fdi.diagnoser import chi2
 from fdi.diagnoser.calibration import calibrate_batch
-from fdi.diagnoser.channels import INNOVATION, ISUM, NIS, REFERENCE, WindowSums
 from fdi.diagnoser.signatures import SignatureTable
-from fdi.diagnoser.summary import AFTERMATH_S
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
+from fdi.experiments.judge import BatchDetector, judge
 
 if TYPE_CHECKING:
     from fdi.experiments.cluster import Cluster
@@ -57,6 +55,7 @@ __all__ = [
     "mc_summary",
     "merge",
     "run_batch",
+    "run_batches",
     "run_shard",
     "run_variants",
     "scalar_speed",
@@ -107,94 +106,6 @@ class BatchResult:
             "scalar_robot_steps_per_s": round(self.scalar_robot_steps_per_s),
             "speedup": round(speed / self.scalar_robot_steps_per_s, 1) if self.scalar_robot_steps_per_s else None,
         }
-
-
-class _Detector:
-    """The scenario's detector for every robot over the batch, fed step by step (``fdi.diagnoser.detectors``).
-
-    ``cusum``: the CUSUM of each reference channel and the windowed chi-square of the
-    NIS (channels ``ref_x, ref_y, ref_theta, ref_v, nis``). ``isum``: those, and the two
-    one-sided CUSUMs on each innovation component's window sum (``isum_x, isum_y``),
-    with :class:`~fdi.diagnoser.channels.WindowSums` doing the scalar's sums
-    operation for operation. ``paper`` and
-    ``persistence``: the band rule on the reference and innovation channels
-    (``ref_*, innov_x, innov_y``), in alarm after 1 or ``persistence`` samples beyond it.
-    Every measurement is present in the batch, so the dropout channel never fires.
-    """
-
-    def __init__(self, scenario: Scenario, settings: DiagnoserSettings, thresholds: Thresholds, n: int) -> None:
-        s = settings
-        self.settings = s
-        self.kind = s.detector
-        ids = scenario.ids
-        cusum = self.kind in ("cusum", "isum")
-        summed = ISUM if self.kind == "isum" else ()
-        self.channels = (*REFERENCE, NIS, *summed) if cusum else (*REFERENCE, *INNOVATION)
-        judged = REFERENCE if cusum else (*REFERENCE, *INNOVATION)
-        self.mean = np.array([[thresholds.band(r, c).mean for c in judged] for r in ids])  # (R, C)
-        self.std = np.array([[thresholds.band(r, c).std for c in judged] for r in ids])
-        self.g = np.zeros((n, len(ids), len(judged)))
-        self.runs = np.zeros((n, len(ids), len(judged)), dtype=np.int64)
-        self.alarm = np.zeros((n, len(ids), len(self.channels)), dtype=bool)
-        self.window = np.zeros((n, len(ids), s.nis_window))
-        self.filled = 0
-        self.limit = chi2.quantile(1.0 - s.nis_alpha, 2 * s.nis_window)
-        self.need = 1 if self.kind == "paper" else s.persistence
-        if summed:
-            thresholds.check_isum(s.isum_window)
-        self.sum_mean = np.array([[thresholds.band(r, c).mean for c in summed] for r in ids])  # (R, 2)
-        self.sum_std = np.array([[thresholds.band(r, c).std for c in summed] for r in ids])
-        self.sums = WindowSums((n, len(ids), len(summed)), s.isum_window)
-        self.settled = np.zeros((n, len(ids)), dtype=bool)
-        self.quiet = np.zeros((n, len(ids)), dtype=np.int64)
-        self.up = np.zeros((n, len(ids), len(summed)))
-        self.down = np.zeros((n, len(ids), len(summed)))
-
-    def update(self, ref: Array, innov: Array, nis: Array) -> Array:
-        """``ref`` (N, R, 4), ``innov`` (N, R, 2), ``nis`` (N, R); return this step's alarm onsets (N, R, C)."""
-        s = self.settings
-        if self.kind in ("cusum", "isum"):
-            z = np.abs(ref - self.mean) / self.std
-            g = np.clip(self.g + z - s.cusum_nu, 0.0, 2.0 * s.cusum_h)
-            if self.kind == "isum":  # the reference CUSUMs start once the robot has settled (scalar: _settled)
-                self.quiet = np.where(z.max(axis=2) < s.cusum_nu, self.quiet + 1, 0)
-                self.settled |= self.quiet >= s.isum_window
-                g = np.where(self.settled[:, :, None], g, 0.0)
-            self.g = g
-            ref_alarm = (g >= s.cusum_h) | (self.alarm[:, :, :4] & (g > 0.0))
-            self.window[:, :, self.filled % s.nis_window] = nis
-            self.filled += 1
-            nis_alarm = (self.window.sum(axis=2) > self.limit) & (self.filled >= s.nis_window)
-            parts = [ref_alarm, nis_alarm[:, :, None]]
-            if self.kind == "isum":
-                parts.append(self._sum_alarms(innov))
-            now = np.concatenate(parts, axis=2)
-        else:
-            v = np.concatenate([ref, innov], axis=2)
-            beyond = np.abs(v - self.mean) > s.sigma * self.std
-            self.runs = np.where(beyond, self.runs + 1, 0)
-            now = self.runs >= self.need
-        onsets: Array = now & ~self.alarm
-        self.alarm = now
-        return onsets
-
-    def _sum_alarms(self, innov: Array) -> Array:
-        """``fdi.diagnoser.detectors.RobotDetector._sum_test`` over the batch: (N, R, 2) alarms."""
-        s = self.settings
-        total = self.sums.push(innov)
-        if not self.sums.full:
-            return np.zeros(total.shape, dtype=bool)
-        z = (total - self.sum_mean) / self.sum_std
-        self.up = np.maximum(0.0, np.minimum(self.up + z - s.isum_nu, 2.0 * s.isum_h))
-        self.down = np.maximum(0.0, np.minimum(self.down - z - s.isum_nu, 2.0 * s.isum_h))
-        crossed = (self.up >= s.isum_h) | (self.down >= s.isum_h)
-        held = self.alarm[:, :, len(REFERENCE) + 1 :] & ((self.up > 0.0) | (self.down > 0.0))
-        alarm: Array = crossed | held
-        return alarm
-
-    def family(self, channel: int) -> int:
-        """0 for a reference channel of :attr:`channels`, 1 for an innovation (or NIS) one."""
-        return 0 if channel < len(REFERENCE) else 1
 
 
 def scalar_speed(scenario: Scenario) -> float:
@@ -287,6 +198,65 @@ def run_variants(
     return results
 
 
+#: One batch of :func:`run_batches`: its scenario, how many runs, the first seed.
+BatchOf = tuple[Scenario, int, int]
+
+
+def run_batches(
+    batches: list[BatchOf],
+    thresholds: Thresholds,
+    variants: list[DiagnoserSettings],
+    scalar: float,
+    cluster: Cluster | None = None,
+    on_batch: Any = None,
+) -> list[list[BatchResult]]:
+    """Several batches judged with the same ``variants``: :func:`run_variants` of each, in order.
+
+    On ``cluster`` every shard of every batch is submitted at once, so the workers
+    are kept busy across batches; ``on_batch(i)`` says when batch ``i`` is complete.
+    """
+    if cluster is None:
+        out = []
+        for i, (scenario, runs, first) in enumerate(batches):
+            out.append(run_variants(scenario, thresholds, runs, variants, first_seed=first, scalar=scalar))
+            if on_batch is not None:
+                on_batch(i)
+        return out
+    for scenario, runs, _ in batches:
+        check_supported(scenario)
+        if runs < 1:
+            raise UserError(f"runs: expected a count >= 1, got {runs}")
+    work = [(b, (scenario, seeds)) for b, (scenario, runs, first) in enumerate(batches)
+            for seeds in shards(runs, first, cluster.shard_size(runs, chunk_of(scenario)))]  # fmt: skip
+    left = [sum(1 for b, _ in work if b == i) for i in range(len(batches))]
+
+    def done(j: int, _: list[BatchResult]) -> None:
+        b = work[j][0]
+        left[b] -= 1
+        if left[b] == 0 and on_batch is not None:
+            on_batch(b)
+
+    t0 = time.perf_counter()
+    parts = cluster.map(_shard_of, [item for _, item in work], (thresholds, variants), on_done=done, name="batch")
+    wall = time.perf_counter() - t0
+    out = []
+    for i in range(len(batches)):
+        mine = [p for (b, _), p in zip(work, parts, strict=True) if b == i]
+        results = [merge([part[v] for part in mine]) for v in range(len(variants))]
+        for result in results:
+            result.wall_s, result.scalar_robot_steps_per_s = wall, scalar
+        out.append(results)
+    return out
+
+
+def _shard_of(
+    thresholds: Thresholds, variants: list[DiagnoserSettings], item: tuple[Scenario, tuple[int, ...]]
+) -> list[BatchResult]:
+    """:func:`run_shard` of a shard that carries its own scenario (one batch among several)."""
+    scenario, seeds = item
+    return run_shard(scenario, thresholds, variants, seeds)
+
+
 def merge(parts: list[BatchResult]) -> BatchResult:
     """The shards' results of one detector setting as one, in the order given (seed order)."""
     first = parts[0]
@@ -323,7 +293,7 @@ def run_shard(
         for _ in variants
     ]  # fmt: skip
     batch = Batch(scenario, list(seeds))
-    dets = [_Detector(scenario, settings, thresholds, n) for settings in variants]
+    dets = [BatchDetector(scenario, settings, thresholds, n) for settings in variants]
     events: list[list[list[tuple[float, int, int]]]] = [[[] for _ in range(n)] for _ in variants]
     for k in range(scenario.steps):
         out = batch.step()
@@ -340,96 +310,8 @@ def run_shard(
                     found[run].append((t, int(robot), det.family(int(channel))))
     for result, found, settings in zip(results, events, variants, strict=True):
         for run_events in found:
-            _judge(result, run_events, faults, ids, reach, table, settings)
+            judge(result, run_events, faults, ids, reach, table, settings)
     return results
-
-
-def _judge(
-    result: BatchResult,
-    events: list[tuple[float, int, int]],  # (t, robot, family: 0 reference, 1 innovation)
-    faults: tuple[Any, ...],
-    ids: tuple[str, ...],
-    reach: list[list[bool]],
-    table: SignatureTable,
-    settings: DiagnoserSettings,
-) -> None:
-    """One run's alarm onsets: false alarms, detection delays, and the first episode's verdict."""
-    result.alarm_onsets += len(events)
-    index = {r: j for j, r in enumerate(ids)}
-
-    def explained(t: float, robot: int) -> bool:
-        return any(
-            reach[index[f.robot]][robot] and f.start <= t <= (f.end + AFTERMATH_S if math.isfinite(f.end) else math.inf)
-            for f in faults
-        )
-
-    result.false_alarms += sum(1 for t, robot, _ in events if not explained(t, robot))
-    for j, r in enumerate(ids):
-        starts = [f.start for f in faults if reach[index[f.robot]][j]]
-        if starts:
-            hits = [t for t, robot, _ in events if robot == j and t >= min(starts)]
-            if hits:
-                result.detection_delays[r].append(round(min(hits) - min(starts), 6))
-    if not faults or not events:
-        return
-    if settings.decision == "local":
-        verdict = _local_verdict(events, ids, table, settings)
-    else:
-        verdict = _table_verdict(events, ids, table, settings.decision_window)
-    if verdict and verdict == {f.robot for f in faults}:
-        result.isolated += 1
-
-
-def _table_verdict(
-    events: list[tuple[float, int, int]], ids: tuple[str, ...], table: SignatureTable, window: float
-) -> set[str]:
-    """``decision = "table"``: the exact match of the first ``window`` seconds' pattern."""
-    first = events[0][0]
-    ref_bits, innov_bits = [0] * len(ids), [0] * len(ids)
-    for t, robot, channel in events:
-        if t > first + window:
-            break
-        if channel == 0:  # the reference family
-            ref_bits[robot] = 1
-        else:
-            innov_bits[robot] = 1
-    verdict = table.match(tuple(ref_bits), tuple(innov_bits), frozenset()).isolated
-    return {verdict} if verdict is not None else set()
-
-
-def _local_verdict(
-    events: list[tuple[float, int, int]], ids: tuple[str, ...], table: SignatureTable, settings: DiagnoserSettings
-) -> set[str]:
-    """``decision = "local"`` (``fdi.diagnoser.decision``) on the first episode, taken as its first
-    ``decision_window_max`` seconds: every robot with an innovation alarm, and the robot that
-    explains the reference alarms none of them explains (:meth:`SignatureTable.cover`, as the
-    diagnoser decides it)."""
-    first = events[0][0]
-    end = first + settings.decision_window_max
-    in_episode = [e for e in events if e[0] <= end]
-    local = {ids[robot] for _, robot, family in in_episode if family == 1}
-
-    def decide(upto: float, force: bool) -> set[str] | None:
-        seen = [e for e in in_episode if e[0] <= upto]
-        isolated = [ids[robot] for _, robot, family in seen if family == 1]
-        reference = [ids[robot] for _, robot, family in seen if family == 0]
-        cover = table.cover(reference, isolated, (ids[robot] for _, robot, _ in seen))
-        if not cover.unexplained:
-            return set()
-        if not force and cover.upstream_silent:
-            return None  # waiting for an upstream robot
-        return {cover.source} if cover.source is not None else set()
-
-    checks = sorted({first + settings.decision_window, *(t for t, _, _ in in_episode
-                     if first + settings.decision_window < t < end)})  # fmt: skip
-    decided: set[str] | None = None
-    for t in checks:
-        decided = decide(t, force=False)
-        if decided is not None:
-            break
-    if decided is None:
-        decided = decide(end, force=True) or set()
-    return local | decided
 
 
 def mc_summary(scenario: Scenario, result: BatchResult, first_seed: int) -> dict[str, Any]:

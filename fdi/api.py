@@ -15,14 +15,15 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 from fdi.base.scenario import Scenario
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.experiments.cluster import ClusterSpec
+from fdi.experiments.cluster import Cluster, ClusterSpec
 from fdi.recorder.reader import Recording
 from fdi.results import Diagnosis, Result, Run
 
@@ -234,6 +235,18 @@ def diagnose(
 # --------------------------------------------------------------------------- experiments
 
 
+@contextlib.contextmanager
+def _cluster(spec: ClusterSpec | None) -> Iterator[Cluster | None]:
+    """The dask cluster ``spec`` asks for, for the length of an experiment; None: in this process."""
+    if spec is None:
+        yield None
+        return
+    from fdi.experiments.cluster import Cluster
+
+    with Cluster(spec) as cluster:
+        yield cluster
+
+
 def mc(
     scenario: Scenario,
     runs: int = 400,
@@ -270,13 +283,8 @@ def mc(
         if on_progress is not None:
             on_progress(done, total, f"{done} of {total} runs simulated and judged")
 
-    if cluster is None:
-        result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk)
-    else:
-        from fdi.experiments.cluster import Cluster
-
-        with Cluster(cluster) as c:
-            result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk, cluster=c)
+    with _cluster(cluster) as c:
+        result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk, cluster=c)
     return Result("mc", mc_summary(scenario, result, first_seed))
 
 
@@ -286,8 +294,12 @@ def compare(
     faulty_runs: int = 200,
     out: Path | None = None,
     on_progress: Progress | None = None,
+    cluster: ClusterSpec | None = None,
 ) -> Result:
-    """The four detectors on the same batch runs: false alarms, delay, ROC, smallest offset found (``fdi compare``)."""
+    """The four detectors on the same batch runs: false alarms, delay, ROC, smallest offset found (``fdi compare``).
+
+    ``cluster``: the batches' shards on dask (``fdi.experiments.cluster``), the same figures to the bit.
+    """
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.detectors import compare as run_compare
     from fdi.experiments.detectors import plot_comparison
@@ -295,7 +307,8 @@ def compare(
 
     check_supported(scenario)
     th = calibrate_batch(scenario, calibration_seeds(scenario))
-    data = run_compare(scenario, th, runs, faulty_runs, on_step=on_progress)
+    with _cluster(cluster) as c:
+        data = run_compare(scenario, th, runs, faulty_runs, on_step=on_progress, cluster=c)
     files = (plot_comparison(data, out),) if out is not None else ()
     return Result("compare", data, files)
 
@@ -324,15 +337,23 @@ def sweep(
     return Result("sweep", {"rows": rows}, (out / "rows.csv", out / "rows.json", figure))
 
 
-def campaign(base: Scenario, out: Path | None = None, on_progress: Progress | None = None, **options: Any) -> Result:
+def campaign(
+    base: Scenario,
+    out: Path | None = None,
+    on_progress: Progress | None = None,
+    cluster: ClusterSpec | None = None,
+    **options: Any,
+) -> Result:
     """Every fault kind on every robot of several fleets and couplings: signature tables, confusion matrices.
 
     ``options`` are :class:`~fdi.experiments.campaign.CampaignSpec`'s: ``topologies``,
-    ``couplings``, ``kinds``, ``seeds``, ``workers``.
+    ``couplings``, ``kinds``, ``seeds``, ``workers`` (local processes; ``cluster``: on dask instead).
     """
     from fdi.experiments.campaign import CampaignSpec, run_campaign, save
 
-    data = run_campaign(CampaignSpec(base, **options), on_case=on_progress)
+    spec = CampaignSpec(base, **options)
+    with _cluster(cluster) as c:
+        data = run_campaign(spec, on_case=on_progress, cluster=c)
     return Result("campaign", data, (save(data, out),) if out is not None else ())
 
 

@@ -178,7 +178,6 @@ def test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed(
     in_process: dict[str, Any], dask_cluster: tuple[str, list[subprocess.Popen[bytes]]]
 ) -> None:
     address, _ = dask_cluster
-    assert mc("--scheduler", address) == in_process
     victim = worker_pids(address)[0]
     killed = threading.Event()
 
@@ -191,3 +190,27 @@ def test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed(
     assert mc("--scheduler", address, watch=kill_on_first_shard) == in_process
     assert killed.is_set(), "the run ended before a worker could be killed"
     assert time.monotonic() - started < 240
+
+
+def json_of(*args: str) -> dict[str, Any]:
+    done = subprocess.run([sys.executable, "-m", "fdi.cli", *args, "--json"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, start_new_session=True)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    result: dict[str, Any] = json.loads(done.stdout)
+    return result
+
+
+@pytest.mark.multiprocess
+@needs_dask
+def test_compare_and_campaign_on_two_local_workers_give_the_same_tables(tmp_path: Path) -> None:
+    from fdi import api
+    from fdi.base.loader import load
+
+    short = load(PAPER).replace({"faults[0].start": 6.0}, duration=10.0)  # compare's 9 batches, each a third as long
+    here = api.compare(short, 50, 10).to_dict()
+    assert here["detectors"]["isum"]["false_alarms"] == 0 and here["roc"]
+    assert api.compare(short, 50, 10, cluster=ClusterSpec(workers=2)).to_dict() == here
+    campaign = ["campaign", "--topologies", "chain", "--kinds", "offset", "--seeds", "1", "-o"]
+    tables = json_of(*campaign, str(tmp_path / "k1"))
+    assert [c["coupling"] for c in tables["cases"]] == ["sensed", "communicated"]
+    assert json_of(*campaign, str(tmp_path / "k2"), "--workers", "2") == tables

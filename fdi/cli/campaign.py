@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/campaign")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    from fdi.cli.options import add_cluster
+
+    add_cluster(p)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -31,7 +34,7 @@ def main(args: argparse.Namespace) -> int:
     from typing import Any
 
     from fdi.api import campaign, load
-    from fdi.cli.options import out
+    from fdi.cli.options import cluster_of, out
     from fdi.experiments.campaign import format_campaign
     from fdi.experiments.progress import Progress
 
@@ -42,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
         options["kinds"] = tuple(args.kinds.split(","))
     folder = Path(args.output) if args.output else Path(args.runs_dir) / "campaign"
     with Progress(1, "cases") as bar:
-        result = campaign(load(args.base), folder, bar, **options)
+        result = campaign(load(args.base), folder, bar, cluster=cluster_of(args), **options)
     if args.json:
         out(json.dumps(result.to_dict()))
     else:

@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/compare-<scenario>")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    from fdi.cli.options import add_cluster
+
+    add_cluster(p)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -34,7 +37,7 @@ def main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from fdi.api import compare
-    from fdi.cli.options import out, scenario_of
+    from fdi.cli.options import cluster_of, out, scenario_of
     from fdi.experiments.detectors import format_comparison
     from fdi.experiments.progress import Progress
 
@@ -43,7 +46,7 @@ def main(args: argparse.Namespace) -> int:
     folder = Path(args.output) if args.output else Path(args.runs_dir) / f"compare-{scenario.name}"
     folder.mkdir(parents=True, exist_ok=True)
     with Progress(2 + 7, "batches") as bar:
-        result = compare(scenario, clean, faulty, folder, bar)
+        result = compare(scenario, clean, faulty, folder, bar, cluster=cluster_of(args))
     (folder / "compare.json").write_text(json.dumps(result.to_dict(), indent=1) + "\n")
     if args.json:
         out(json.dumps(result.to_dict()))
