@@ -29,7 +29,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -39,7 +39,13 @@ from fdi.base.trace import Trace
 from fdi.errors import UserError
 from fdi.protocol.links import LinkSpec
 
-__all__ = ["ROW_FIELDS", "SweepSpec", "median_of", "parse_delays", "parse_edge", "run_sweep", "tracking_rmse"]
+if TYPE_CHECKING:
+    from fdi.diagnoser.thresholds import Thresholds
+    from fdi.experiments.cluster import Cluster
+
+__all__ = [
+    "ROW_FIELDS", "SweepSpec", "check_cluster", "median_of", "parse_delays", "parse_edge", "run_sweep", "tracking_rmse",
+]  # fmt: skip
 
 log = logging.getLogger("fdi.sweep")
 
@@ -202,19 +208,24 @@ def rows_of(
 
 
 def _sim_point(args: tuple[Scenario, Path, float, int, str, tuple[tuple[str, str], ...]]) -> dict[str, Any]:
-    from fdi.agents.sim import simulate
-    from fdi.diagnoser.pipeline import diagnose
     from fdi.diagnoser.thresholds import load
 
-    scenario, thresholds, delay_ms, seed, backend, edges = args
+    scenario, thresholds, delay_ms, seed, _, edges = args
+    return _sim_point_on(scenario, load(thresholds, robots=scenario.ids), delay_ms, edges, seed)
+
+
+def _sim_point_on(
+    scenario: Scenario, thresholds: Thresholds, delay_ms: float, edges: tuple[tuple[str, str], ...], seed: int
+) -> dict[str, Any]:
+    """:func:`_sim_point` as a cluster's shard: the thresholds themselves travel, not their file's path."""
+    from fdi.agents.sim import simulate
+    from fdi.diagnoser.pipeline import diagnose
+
     sc = scenario.with_seed(seed)
     trace = simulate(sc)
-    _, summary = diagnose(sc, trace.residuals_in_order(), load(thresholds, robots=sc.ids))
-    return {
-        "delay_ms": delay_ms,
-        "seed": seed,
-        "rows": rows_of(sc, delay_ms, seed, summary, tracking_rmse(sc, trace), backend, edges),
-    }
+    _, summary = diagnose(sc, trace.residuals_in_order(), thresholds)
+    rows = rows_of(sc, delay_ms, seed, summary, tracking_rmse(sc, trace), "sim", edges)
+    return {"delay_ms": delay_ms, "seed": seed, "rows": rows}
 
 
 def _deploy_point(spec: SweepSpec, scenario: Scenario, delay_ms: float, seed: int, thresholds: Path) -> dict[str, Any]:
@@ -263,16 +274,29 @@ def thresholds_for(scenario: Scenario, delay_ms: float, out: Path) -> Path:
     return path
 
 
+def check_cluster(spec: SweepSpec) -> None:
+    """Refuse a cluster for what cannot run on one yet: the deploy backend's real deployments."""
+    if spec.backend != "sim":
+        raise UserError(
+            "--workers/--scheduler: only the sim backend runs on a cluster yet (--backend sim); "
+            "a deployment runs on this machine"
+        )
+
+
 def run_sweep(
     spec: SweepSpec,
     base: Scenario,
     resume: bool = False,
     on_point: Callable[[dict[str, Any], int, int], None] | None = None,
+    cluster: Cluster | None = None,
 ) -> list[dict[str, Any]]:
     """Run every (delay, seed) point not finished yet; return every row, in (delay, seed, robot) order.
 
-    ``on_point(point, done, total)`` is called after each point (progress).
+    ``on_point(point, done, total)`` is called after each point (progress). With
+    ``cluster`` (the sim backend), each delay's points run on it, side by side.
     """
+    if cluster is not None:
+        check_cluster(spec)
     spec.out.mkdir(parents=True, exist_ok=True)
     points_file = spec.out / "points.jsonl"
     done = _finished(points_file)
@@ -287,7 +311,7 @@ def run_sweep(
     if count:
         log.info("resuming: %d of %d points are done already", count, total)
     with points_file.open("a") as sink:
-        for point in _run_points(spec, base, todo):
+        for point in _run_points(spec, base, todo, cluster):
             sink.write(json.dumps(point) + "\n")
             sink.flush()
             done[(point["delay_ms"], point["seed"])] = point
@@ -299,7 +323,9 @@ def run_sweep(
     return rows
 
 
-def _run_points(spec: SweepSpec, base: Scenario, todo: list[tuple[float, int]]) -> Iterator[dict[str, Any]]:
+def _run_points(
+    spec: SweepSpec, base: Scenario, todo: list[tuple[float, int]], cluster: Cluster | None
+) -> Iterator[dict[str, Any]]:
     by_delay: dict[float, list[int]] = {}
     for d, s in todo:
         by_delay.setdefault(d, []).append(s)
@@ -309,6 +335,12 @@ def _run_points(spec: SweepSpec, base: Scenario, todo: list[tuple[float, int]]) 
         if spec.backend == "deploy":
             for s in seeds:
                 yield _deploy_point(spec, scenario, d, s, thresholds)
+            continue
+        if cluster is not None:
+            from fdi.diagnoser.thresholds import load
+
+            common = (scenario, load(thresholds, robots=scenario.ids), d, spec.edges)
+            yield from cluster.map(_sim_point_on, seeds, common, name=f"sweep-{d:g}ms")
             continue
         jobs = [(scenario, thresholds, d, s, "sim", spec.edges) for s in seeds]
         if spec.workers <= 1 or len(jobs) == 1:

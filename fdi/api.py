@@ -322,17 +322,22 @@ def sweep(
     all_edges: bool = False,
     resume: bool = False,
     on_point: Callable[[dict[str, Any], int, int], None] | None = None,
+    cluster: ClusterSpec | None = None,
     **options: Any,
 ) -> Result:
     """Link delay against detection, isolation, false alarms and tracking, one row per (delay, seed, robot).
 
     ``options`` are :class:`~fdi.experiments.sweep.SweepSpec`'s: ``jitter_ms``, ``loss``,
-    ``backend`` (``deploy``: real deployments, or ``sim``), ``speed``, ``workers``.
+    ``backend`` (``deploy``: real deployments, or ``sim``), ``speed``, ``workers`` (local
+    processes of the sim backend; ``cluster``: its points on dask instead).
     """
-    from fdi.experiments.sweep import SweepSpec, plot_sweep, run_sweep
+    from fdi.experiments.sweep import SweepSpec, check_cluster, plot_sweep, run_sweep
 
     spec = SweepSpec.of(scenario, out, delays, seeds, edge, all_edges, **options)
-    rows = run_sweep(spec, scenario, resume=resume, on_point=on_point)
+    if cluster is not None:
+        check_cluster(spec)  # before a cluster starts
+    with _cluster(cluster) as c:
+        rows = run_sweep(spec, scenario, resume=resume, on_point=on_point, cluster=c)
     figure = plot_sweep(rows, scenario.ids, out)
     return Result("sweep", {"rows": rows}, (out / "rows.csv", out / "rows.json", figure))
 

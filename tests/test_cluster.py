@@ -214,3 +214,19 @@ def test_compare_and_campaign_on_two_local_workers_give_the_same_tables(tmp_path
     tables = json_of(*campaign, str(tmp_path / "k1"))
     assert [c["coupling"] for c in tables["cases"]] == ["sensed", "communicated"]
     assert json_of(*campaign, str(tmp_path / "k2"), "--workers", "2") == tables
+
+
+@pytest.mark.multiprocess
+@needs_dask
+def test_a_sim_sweep_on_two_local_workers_gives_the_same_rows_and_a_deploy_one_is_refused(tmp_path: Path) -> None:
+    from .helpers import scenario_file
+
+    short = scenario_file(tmp_path / "short.toml", {"faults[0].start": 6.0}, duration=10.0)
+    sweep = ["sweep", str(short), "--backend", "sim", "--delays", "0,100", "--seeds", "2", "-o"]
+    here = json_of(*sweep, str(tmp_path / "s1"))
+    assert len(here["rows"]) == 2 * 2 * 3  # (delay, seed, robot)
+    assert json_of(*sweep, str(tmp_path / "s2"), "--workers", "2") == here
+    done = subprocess.run([sys.executable, "-m", "fdi.cli", "sweep", str(short), "--delays", "0", "--seeds", "1",
+                           "--workers", "2", "-o", str(tmp_path / "s3")], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.returncode == 2 and "only the sim backend runs on a cluster yet" in done.stderr

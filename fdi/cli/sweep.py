@@ -32,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--resume", action="store_true", help="go on with the finished points in the output folder")
     p.add_argument("--json", action="store_true", help='print {"rows": [...]}, one row per (delay, seed, robot)')
+    from fdi.cli.options import add_cluster
+
+    add_cluster(p)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -41,7 +44,7 @@ def main(args: argparse.Namespace) -> int:
     from typing import Any
 
     from fdi.api import load, sweep
-    from fdi.cli.options import out
+    from fdi.cli.options import cluster_of, out
     from fdi.experiments.progress import Progress
     from fdi.experiments.sweep import SweepSpec, table
 
@@ -59,7 +62,7 @@ def main(args: argparse.Namespace) -> int:
             bar.advance(done, f"delay {point['delay_ms']:g} ms, seed {point['seed']}: isolated {verdict}")
 
         result = sweep(base, folder, args.delays, args.seeds, args.edge, args.all_edges, args.resume, on_point,
-                       **options)  # fmt: skip
+                       cluster=cluster_of(args), **options)  # fmt: skip
     if args.json:
         out(json.dumps(result.to_dict()))
     else:
