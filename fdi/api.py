@@ -279,9 +279,12 @@ def mc(
     else:
         th = thresholds_for(scenario, thresholds)
 
+    hours_per_run = len(scenario.ids) * (scenario.duration - scenario.diagnoser.warmup) / 3600.0
+
     def chunk(done: int, total: int) -> None:
         if on_progress is not None:
-            on_progress(done, total, f"{done} of {total} runs simulated and judged")
+            on_progress(done, total, f"{done} of {total} runs simulated and judged ({done * hours_per_run:.1f} "
+                        "robot-hours)")  # fmt: skip
 
     with _cluster(cluster) as c:
         result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk, cluster=c)

@@ -125,7 +125,8 @@ def test_mc_on_two_local_workers_prints_the_same_json(in_process: dict[str, Any]
     lines: list[str] = []
     assert mc("--workers", "2", watch=lines.append) == in_process
     said = "".join(lines)
-    assert "2 local workers: 2 workers, dashboard http://127.0.0.1:" in said and "runs simulated and judged" in said
+    assert "2 local workers: 2 workers, dashboard http://127.0.0.1:" in said
+    assert "400 of 400 runs simulated and judged (8.3 robot-hours)" in said  # 400 runs x 3 robots x 25 s
 
 
 def free_port() -> int:
