@@ -166,36 +166,30 @@ def run_variants(
     (``tests/test_cluster.py`` checks it to the bit), and the shards' results are
     merged in seed order, so the figures are the same to the bit either way.
     """
-    check_supported(scenario)
-    if runs < 1:
-        raise UserError(f"runs: expected a count >= 1, got {runs}")
+    _check_batch(scenario, runs)
     scalar = scalar_speed(scenario) if scalar is None else scalar
-    size = chunk or chunk_of(scenario)
-    if cluster is not None and chunk is None:
-        size = cluster.shard_size(runs, size)
-    work = shards(runs, first_seed, size)
+    if cluster is not None:
+        batch = (scenario, runs, first_seed)
+        return run_batches([batch], thresholds, variants, scalar, cluster, on_runs=on_chunk, chunk=chunk)[0]
+    work = shards(runs, first_seed, chunk or chunk_of(scenario))
     t0 = time.perf_counter()
-    if cluster is None:
-        parts = []
-        for seeds in work:
-            parts.append(run_shard(scenario, thresholds, variants, seeds))
-            if on_chunk is not None:
-                on_chunk(sum(len(s) for s in work[: len(parts)]), runs)
-    else:
-        finished = [0]
-
-        def done(_: int, part: list[BatchResult]) -> None:
-            finished[0] += part[0].runs
-            if on_chunk is not None:
-                on_chunk(finished[0], runs)
-
-        parts = cluster.map(run_shard, work, (scenario, thresholds, variants), on_done=done, name="mc")
+    parts = []
+    for seeds in work:
+        parts.append(run_shard(scenario, thresholds, variants, seeds))
+        if on_chunk is not None:
+            on_chunk(sum(len(s) for s in work[: len(parts)]), runs)
     results = [merge([part[v] for part in parts]) for v in range(len(variants))]
     wall = time.perf_counter() - t0
     for result in results:
         result.wall_s = wall
         result.scalar_robot_steps_per_s = scalar
     return results
+
+
+def _check_batch(scenario: Scenario, runs: int) -> None:
+    check_supported(scenario)
+    if runs < 1:
+        raise UserError(f"runs: expected a count >= 1, got {runs}")
 
 
 #: One batch of :func:`run_batches`: its scenario, how many runs, the first seed.
@@ -209,11 +203,15 @@ def run_batches(
     scalar: float,
     cluster: Cluster | None = None,
     on_batch: Any = None,
+    on_runs: Any = None,
+    chunk: int | None = None,
 ) -> list[list[BatchResult]]:
     """Several batches judged with the same ``variants``: :func:`run_variants` of each, in order.
 
     On ``cluster`` every shard of every batch is submitted at once, so the workers
-    are kept busy across batches; ``on_batch(i)`` says when batch ``i`` is complete.
+    are kept busy across batches (shards of ``chunk`` runs, else
+    :meth:`Cluster.shard_size`); ``on_batch(i)`` says when batch ``i`` is complete,
+    ``on_runs(done, total)`` how many runs of them all are.
     """
     if cluster is None:
         out = []
@@ -223,18 +221,21 @@ def run_batches(
                 on_batch(i)
         return out
     for scenario, runs, _ in batches:
-        check_supported(scenario)
-        if runs < 1:
-            raise UserError(f"runs: expected a count >= 1, got {runs}")
+        _check_batch(scenario, runs)
     work = [(b, (scenario, seeds)) for b, (scenario, runs, first) in enumerate(batches)
-            for seeds in shards(runs, first, cluster.shard_size(runs, chunk_of(scenario)))]  # fmt: skip
+            for seeds in shards(runs, first, chunk or cluster.shard_size(runs, chunk_of(scenario)))]  # fmt: skip
     left = [sum(1 for b, _ in work if b == i) for i in range(len(batches))]
+    total = sum(runs for _, runs, _ in batches)
+    finished = [0]
 
-    def done(j: int, _: list[BatchResult]) -> None:
+    def done(j: int, part: list[BatchResult]) -> None:
         b = work[j][0]
         left[b] -= 1
+        finished[0] += part[0].runs
         if left[b] == 0 and on_batch is not None:
             on_batch(b)
+        if on_runs is not None:
+            on_runs(finished[0], total)
 
     t0 = time.perf_counter()
     parts = cluster.map(_shard_of, [item for _, item in work], (thresholds, variants), on_done=done, name="batch")

@@ -26,13 +26,16 @@ import foxglove
 
 from fdi.diagnoser.thresholds import load as load_thresholds
 from fdi.errors import RecordingError
-from fdi.foxglove_bridge.channels import FleetChannels, bands_of
+from fdi.foxglove_bridge.channels import Band, FleetChannels, bands_of
 from fdi.protocol.codec import RejectCounter
 from fdi.protocol.receive import receive
 from fdi.recorder.format import RUN_METADATA
-from fdi.recorder.reader import iter_messages, read_recording
+from fdi.recorder.reader import Recording, iter_messages, read_recording
 
-__all__ = ["EXPORT_METADATA", "THRESHOLDS_BESIDE", "ExportResult", "default_output", "export", "find_thresholds"]
+__all__ = [
+    "EXPORT_METADATA", "THRESHOLDS_BESIDE", "ExportResult", "default_output", "export", "find_thresholds",
+    "recording_bands",
+]  # fmt: skip
 
 #: The metadata record of an export holding the run header.
 EXPORT_METADATA = RUN_METADATA + ".run"
@@ -81,6 +84,17 @@ def find_thresholds(recording: Path) -> Path | None:
     return beside if beside.is_file() else None
 
 
+def recording_bands(
+    rec: Recording, recording: Path, thresholds: str | Path | None
+) -> tuple[Path | None, dict[str, dict[str, Band]] | None]:
+    """The thresholds file an export of ``recording`` takes its bands from (``thresholds``, else the one beside
+    it), and the bands (:func:`~fdi.foxglove_bridge.channels.bands_of`); ``(None, None)`` without either."""
+    path = Path(thresholds) if thresholds is not None else find_thresholds(recording)
+    if path is None:
+        return None, None
+    return path, bands_of(load_thresholds(path, rec.scenario.ids), rec.scenario.diagnoser.sigma)
+
+
 def export(recording: str | Path, output: str | Path, thresholds: str | Path | None = None) -> ExportResult:
     """Write the Foxglove channels of ``recording`` to ``output`` (overwritten).
 
@@ -107,9 +121,8 @@ def export(recording: str | Path, output: str | Path, thresholds: str | Path | N
         raise RecordingError(f"{dst}: the export would overwrite the recording it reads; choose another -o")
     started = time.perf_counter()
     rec = read_recording(src)
-    th_path = Path(thresholds) if thresholds is not None else find_thresholds(src)
+    th_path, bands = recording_bands(rec, src, thresholds)
     sigma = rec.scenario.diagnoser.sigma
-    bands = bands_of(load_thresholds(th_path, rec.scenario.ids), sigma) if th_path is not None else None
     result = ExportResult(dst, thresholds=th_path)
     rejects = RejectCounter()
     dst.parent.mkdir(parents=True, exist_ok=True)

@@ -10,8 +10,9 @@ It must never slow the fleet down (the robots publish with congestion control
 ``BLOCK``, so a subscriber that stops reading could hold them back):
 
 - it only subscribes; it publishes nothing on Zenoh but its liveliness token;
-- a Zenoh callback only appends to a bounded :class:`Inbox` (the oldest is dropped
-  when it is full, and counted), and one thread converts, every ``BATCH_S``;
+- a Zenoh callback only appends to a bounded inbox (the oldest is dropped when it is
+  full, and counted), and one thread converts, every ``BATCH_S``
+  (:class:`~fdi.protocol.tap.FleetTap`, which the ROS 2 bridge shares);
 - with no viewer subscribed, nothing is converted at all (counted as ``unwatched``);
 - a viewer that reads too slowly loses the oldest messages in the server's own
   per-client backlog (``message_backlog_size``), never blocking the bridge;
@@ -25,9 +26,6 @@ from __future__ import annotations
 
 import logging
 import os
-import threading
-import time
-from collections import deque
 from collections.abc import Mapping
 from typing import Final
 
@@ -38,12 +36,10 @@ from foxglove.websocket import WebSocketServer
 from fdi.base.service import install_stop_handlers
 from fdi.errors import UserError
 from fdi.foxglove_bridge.channels import Band, FleetChannels
-from fdi.protocol import keys
-from fdi.protocol.codec import RejectCounter
-from fdi.protocol.receive import receive
+from fdi.protocol.tap import FleetTap
 from fdi.protocol.transport import client_config, open_session
 
-__all__ = ["BATCH_S", "DEFAULT_HOST", "DEFAULT_PORT", "MAX_QUEUE", "NICE", "SERVICE", "Inbox", "LiveBridge", "main"]
+__all__ = ["BATCH_S", "DEFAULT_HOST", "DEFAULT_PORT", "NICE", "SERVICE", "LiveBridge", "main"]
 
 log = logging.getLogger("fdi.foxglove")
 
@@ -55,79 +51,36 @@ DEFAULT_HOST: Final = "127.0.0.1"
 DEFAULT_PORT: Final = 8765
 #: Seconds between two conversions: no thread is woken per message.
 BATCH_S: Final = 0.05
-#: Payloads waiting at most (a 3-robot fleet sends about 40 a second); older ones are dropped.
-MAX_QUEUE: Final = 10_000
 #: Messages a slow viewer may have waiting in the server before it loses the oldest.
 BACKLOG: Final = 4096
 #: How much lower the bridge's CPU priority is than the fleet's.
 NICE: Final = 10
 
 
-class Inbox:
-    """A bounded queue a Zenoh callback can always put into: when full, the oldest item is dropped.
-
-    ``put`` never blocks and never takes a lock (a ``deque`` with ``maxlen``); ``dropped``
-    counts what was pushed out (without a lock either: a statistic). ``take`` empties it for
-    the one consuming thread.
-    """
-
-    def __init__(self, maxlen: int = MAX_QUEUE) -> None:
-        self._items: deque[tuple[str, bytes, int]] = deque(maxlen=maxlen)
-        self.dropped = 0
-
-    def put(self, key: str, payload: bytes, recv_ns: int) -> None:
-        if len(self._items) == self._items.maxlen:
-            self.dropped += 1
-        self._items.append((key, payload, recv_ns))
-
-    def take(self) -> list[tuple[str, bytes, int]]:
-        """Everything waiting, oldest first."""
-        out = []
-        while self._items:
-            out.append(self._items.popleft())
-        return out
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-
 class LiveBridge:
-    """Subscriptions on the fleet; one thread logs what arrives on the Foxglove channels."""
+    """The fleet's tap; one thread logs what arrives on the Foxglove channels."""
 
     def __init__(self, session: zenoh.Session, fleet: str, channels: FleetChannels) -> None:
         self.fleet = fleet
         self.channels = channels
-        self.inbox = Inbox()
-        self.stop = threading.Event()
-        self.rejects = RejectCounter(logger=log)
         self.unwatched = 0
-        self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys.recorded(fleet)]
-        self._token = session.liveliness().declare_token(keys.liveliness(fleet, SERVICE))
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self.inbox.put(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        self.tap = FleetTap(session, fleet, SERVICE, log)
 
     def drain(self) -> int:
         """Log everything waiting (or drop it if no viewer watches); return how many were taken."""
-        items = self.inbox.take()
+        items = self.tap.inbox.take()
         if items and not self.channels.watched():
             self.unwatched += len(items)
             return len(items)
-        for key, payload, recv_ns in items:
-            env = receive(key, payload, self.rejects)
-            if env is not None:
-                self.channels.log(key, env.msg, recv_ns)
+        for key, msg, recv_ns in self.tap.messages(items):
+            self.channels.log(key, msg, recv_ns)
         return len(items)
 
     def run(self) -> None:
-        while not self.stop.wait(BATCH_S):
-            self.drain()
-        for sub in self._subs:
-            sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stubs leave it untyped
-        self.drain()
+        self.tap.run(self.drain, BATCH_S)
 
     def close(self) -> None:
-        self._token.undeclare()  # type: ignore[no-untyped-call]
+        self.tap.close()
 
 
 def _start_server(host: str, port: int, fleet: str, context: foxglove.Context) -> WebSocketServer:
@@ -156,7 +109,7 @@ def main(
         channels = FleetChannels(context, robots, bands, sigma)
         with open_session(client_config(endpoint)) as session:
             bridge = LiveBridge(session, fleet, channels)
-            install_stop_handlers(bridge.stop)
+            install_stop_handlers(bridge.tap.stop)
             log.info("foxglove bridge ready: ws://%s:%d (fleet %s)", host, server.port, fleet)
             try:
                 bridge.run()
@@ -167,7 +120,7 @@ def main(
         log.info(
             "foxglove bridge: %d messages logged on %d channels, %d received while no viewer watched, "
             "%d dropped (queue full), %d rejected",
-            logged, len(channels.counts), bridge.unwatched, bridge.inbox.dropped, bridge.rejects.total,
+            logged, len(channels.counts), bridge.unwatched, bridge.tap.inbox.dropped, bridge.tap.rejects.total,
         )  # fmt: skip
     finally:
         server.stop()

@@ -10,14 +10,14 @@ Like the Foxglove bridge it is read-only and never slows the fleet down: it
 publishes nothing on Zenoh but its liveliness token (``alive/ros2``; its own ACL
 user in secure mode), a Zenoh callback only appends to a bounded inbox (the oldest
 is dropped when full, and counted), one thread converts and publishes every
-:data:`BATCH_S`, and it runs at a lower CPU priority than the fleet.
+:data:`BATCH_S` (the same :class:`~fdi.protocol.tap.FleetTap`), and it runs at a
+lower CPU priority than the fleet.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import threading
 import time
 from collections.abc import Mapping
 from typing import Final
@@ -26,10 +26,7 @@ import zenoh
 
 from fdi.base.service import install_stop_handlers
 from fdi.foxglove_bridge.channels import Band
-from fdi.foxglove_bridge.live import Inbox
-from fdi.protocol import keys
-from fdi.protocol.codec import RejectCounter
-from fdi.protocol.receive import receive
+from fdi.protocol.tap import FleetTap
 from fdi.protocol.transport import client_config, open_session
 from fdi.ros2.node import RosNode
 from fdi.ros2.topics import FleetTopics, Out
@@ -58,14 +55,10 @@ class RosBridge:
     def __init__(self, session: zenoh.Session, fleet: str, topics: FleetTopics, node: RosNode) -> None:
         self.topics = topics
         self.node = node
-        self.inbox = Inbox()
-        self.stop = threading.Event()
-        self.rejects = RejectCounter(logger=log)
         # Every topic from the start (a ROS 2 tool sees them before the run, and discovery has time to match).
         self._publishers = {topic: node.publisher(topic, msgtype) for topic, msgtype in topics.advertised()}
         self.discovery_s = self._await_discovery()
-        self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys.recorded(fleet)]
-        self._token = session.liveliness().declare_token(keys.liveliness(fleet, SERVICE))
+        self.tap = FleetTap(session, fleet, SERVICE, log)
 
     def _await_discovery(self) -> float:
         """Give ROS 2 discovery up to :data:`DISCOVERY_S` to match the subscribers already running; seconds taken.
@@ -81,9 +74,6 @@ class RosBridge:
             time.sleep(0.02)
         return time.monotonic() - started
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self.inbox.put(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-
     def _send(self, out: Out) -> None:
         topic, msgtype, fields = out
         pub = self._publishers.get(topic)
@@ -93,29 +83,23 @@ class RosBridge:
 
     def drain(self) -> int:
         """Publish everything waiting, and ``/diagnostics`` if it is due; return how many payloads were taken."""
-        items = self.inbox.take()
-        for key, payload, recv_ns in items:
-            env = receive(key, payload, self.rejects)
-            if env is not None:
-                for out in self.topics.convert(env.msg, recv_ns):
-                    self._send(out)
+        items = self.tap.inbox.take()
+        for _, msg, recv_ns in self.tap.messages(items):
+            for out in self.topics.convert(msg, recv_ns):
+                self._send(out)
         now = time.time_ns()
         if self.topics.due(now):
             self._send(self.topics.diagnostics(now))
         return len(items)
 
     def run(self) -> None:
-        while not self.stop.wait(BATCH_S):
-            self.drain()
-        for sub in self._subs:
-            sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stubs leave it untyped
-        self.drain()
+        self.tap.run(self.drain, BATCH_S)
 
     def sent(self) -> dict[str, int]:
         return {topic: pub.sent for topic, pub in self._publishers.items()}
 
     def close(self) -> None:
-        self._token.undeclare()  # type: ignore[no-untyped-call]
+        self.tap.close()
 
 
 def main(
@@ -128,7 +112,7 @@ def main(
         topics = FleetTopics(robots, bands, round(1e9 / DIAGNOSTICS_HZ))
         with open_session(client_config(endpoint)) as session:
             bridge = RosBridge(session, fleet, topics, node)
-            install_stop_handlers(bridge.stop)
+            install_stop_handlers(bridge.tap.stop)
             domain = os.environ.get("ROS_DOMAIN_ID", "0")
             log.info("ros2 bridge ready: node %s, domain %s, discovery %.2f s (fleet %s)",
                      NODE, domain, bridge.discovery_s, fleet)  # fmt: skip
@@ -139,7 +123,7 @@ def main(
         sent = bridge.sent()
         log.info(
             "ros2 bridge: %d messages published on %d topics, %d dropped (queue full), %d rejected",
-            sum(sent.values()), len(sent), bridge.inbox.dropped, bridge.rejects.total,
+            sum(sent.values()), len(sent), bridge.tap.inbox.dropped, bridge.tap.rejects.total,
         )  # fmt: skip
     finally:
         node.close()

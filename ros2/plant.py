@@ -78,7 +78,8 @@ class RosPlant:
         self.robot = robot
         self.topics = topics
         self._lock = threading.Lock()
-        self._first = threading.Event()
+        self._first = threading.Event()  # a measurement came
+        self._first_truth = threading.Event()
         #: Recent measurements, oldest first: (stamp on the wall clock, [x, y]).
         self._recent: deque[tuple[float, Array]] = deque(maxlen=RECENT)
         self._taken = -math.inf  # the stamp of the last measurement a step took
@@ -96,22 +97,13 @@ class RosPlant:
                     f'robot {robot} (plant = "ros2"): no measurement on {topics.measurement} in {wait:g} s; '
                     "start the robot's node first, in the same ROS_DOMAIN_ID (docs/ros2.md)"
                 )
-            if topics.truth and not self._wait_truth(wait):
+            if topics.truth and not self._first_truth.wait(wait):
                 raise UserError(f"robot {robot}: nothing on its truth topic {topics.truth} in {wait:g} s")
         except BaseException:
             self.node.close()
             raise
         log.info("%s: ROS 2 robot on %s (measurements), %s (commands)%s", robot, topics.measurement,
                  topics.cmd_vel, f", {topics.truth} (truth)" if topics.truth else "")  # fmt: skip
-
-    def _wait_truth(self, wait: float) -> bool:
-        deadline = time.monotonic() + wait
-        while time.monotonic() < deadline:
-            with self._lock:
-                if self._truth is not None:
-                    return True
-            time.sleep(0.01)
-        return False
 
     # ------------------------------------------------------------ ROS callbacks (the node's thread)
 
@@ -137,6 +129,7 @@ class RosPlant:
         with self._lock:
             self._truth = x
             self.counts["truths"] += 1
+        self._first_truth.set()
 
     # ------------------------------------------------------------ ExternalPlant (the robot's main thread)
 

@@ -23,10 +23,8 @@ from typing import Any
 import numpy as np
 
 import fdi.ros2.conventions as ros
-from fdi.diagnoser.thresholds import load as load_thresholds
 from fdi.errors import RecordingError
-from fdi.foxglove_bridge.channels import bands_of
-from fdi.foxglove_bridge.export import find_thresholds
+from fdi.foxglove_bridge.export import recording_bands
 from fdi.protocol.codec import RejectCounter
 from fdi.protocol.receive import receive
 from fdi.recorder.reader import iter_messages, read_recording
@@ -126,9 +124,7 @@ def export_rosbag2(
         shutil.rmtree(dst)
     started = time.perf_counter()
     rec = read_recording(src)
-    th_path = Path(thresholds) if thresholds is not None else find_thresholds(src)
-    sigma = rec.scenario.diagnoser.sigma
-    bands = bands_of(load_thresholds(th_path, rec.scenario.ids), sigma) if th_path is not None else None
+    th_path, bands = recording_bands(rec, src, thresholds)
     result = RosbagResult(dst, thresholds=th_path)
     rejects = RejectCounter()
     store = get_typestore(Stores.ROS2_JAZZY)

@@ -27,11 +27,11 @@ import pytest
 from mcap.reader import make_reader
 
 from fdi.foxglove_bridge.channels import json_bytes, residual_json, schema_of
-from fdi.foxglove_bridge.live import Inbox
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter
 from fdi.protocol.messages import Event, Residual, State, Step, Steps, Truth
 from fdi.protocol.receive import receive
+from fdi.protocol.tap import Inbox
 from fdi.recorder.reader import iter_messages, read_recording
 
 from .helpers import PAPER, ROOT, assert_all_gone, run_dirs, scenario_file
