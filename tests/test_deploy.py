@@ -731,9 +731,9 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     # s1 resumed from its last published step, and its counts go on from what was recorded of it.
     assert "resuming from its step" in (run_dir / "logs" / "s1.log").read_text()
     steps = round(24.0 / 0.01)
-    # Not counted: what s1 could not send while it was down, and what the recorder (whose counts s1 takes
-    # over) did not record while it was down.
-    gaps = [g for g in summary["gaps"] if g["service"] in ("s1", "recorder")]
+    # Not counted: what s1 could not send while it was down, what the recorder (whose counts s1 takes
+    # over) did not record while it was down, and what no one could route while the router was down.
+    gaps = [g for g in summary["gaps"] if g["service"] in ("s1", "recorder", "router")]
     missed = sum(round((g["to"] - g["from"]) / 0.01) for g in gaps)
     assert steps - missed - 0.05 * steps <= summary["messages"]["s1"]["pose"] < steps, (summary["messages"], gaps)
     # One recording with the killed recorder's messages in it, from step 0 to the end.

@@ -146,19 +146,21 @@ def test_a_host_may_publish_its_own_robots_keys_only(tmp_path: Path) -> None:
 
 
 def test_a_fleet_too_big_for_the_machine_is_overloaded_and_blames_nobody(tmp_path: Path) -> None:
-    """A fault-free 300-robot star in hosts of 150, on one core, needs about two (docs/scale.md): `overload`.
+    """A fault-free 300-robot star in hosts of 150, on one core, at four times real time: `overload`.
 
-    Its diagnoser falls seconds behind, refuses batches that arrive too old, and holds
-    robots silent: none of it may be blamed on a robot. The fleet runs on one core so
-    that the suite's other worker keeps the other one: an overload on every core would
-    make the real-time tests running beside it late.
+    At speed 1 it needs about two of this machine's cores (docs/scale.md); CI's faster cores
+    kept up with it on one, so the test asks for four times the work per second, an overload
+    on any core up to about eight times this machine's. Its diagnoser falls seconds behind,
+    refuses batches that arrive too old, and holds robots silent: none of it may be blamed on
+    a robot. The fleet runs on one core so that the suite's other worker keeps the other one:
+    an overload on every core would make the real-time tests running beside it late.
     """
     generated = tmp_path / "star300.toml"
     fdi("generate", "star", "300", "-o", str(generated))
     scenario = scenario_file(tmp_path / "short.toml", base=generated, duration=12.0)
     one_core = {max(os.sched_getaffinity(0))}
     proc = fdi("up", str(scenario), "--json", "--no-plots", "--no-faults", "--robots-per-process", "150",
-               "--runs-dir", str(tmp_path / "runs"), check=False, timeout=400, cpus=one_core)  # fmt: skip
+               "--speed", "4", "--runs-dir", str(tmp_path / "runs"), check=False, timeout=400, cpus=one_core)  # fmt: skip
     (run_dir,) = run_dirs(tmp_path / "runs")
     assert_all_gone(run_dir)
     out = json.loads(proc.stdout)
