@@ -34,7 +34,8 @@ from fdi.base.fleets import fleet_toml
 from fdi.base.loader import loads
 from fdi.base.scenario import Scenario
 from fdi.errors import UserError
-from fdi.experiments.sweep import graph_edges, tracking_rmse
+from fdi.experiments.sweep import graph_edges
+from fdi.experiments.sweep_points import tracking_rmse
 from fdi.protocol.links import LinkSpec
 
 __all__ = [

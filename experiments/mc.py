@@ -155,6 +155,8 @@ def run_variants(
 ) -> list[BatchResult]:
     """Simulate ``runs`` runs once and judge them with every detector setting of ``variants``.
 
+    ``on_chunk(runs_done, runs, shards_done, shards)`` after each shard (progress).
+
     ``scalar`` is the scalar simulator's robot-steps per second to compare with;
     measured here (one scalar run) when not given.
 
@@ -177,7 +179,7 @@ def run_variants(
     for seeds in work:
         parts.append(run_shard(scenario, thresholds, variants, seeds))
         if on_chunk is not None:
-            on_chunk(sum(len(s) for s in work[: len(parts)]), runs)
+            on_chunk(sum(len(s) for s in work[: len(parts)]), runs, len(parts), len(work))
     results = [merge([part[v] for part in parts]) for v in range(len(variants))]
     wall = time.perf_counter() - t0
     for result in results:
@@ -211,7 +213,7 @@ def run_batches(
     On ``cluster`` every shard of every batch is submitted at once, so the workers
     are kept busy across batches (shards of ``chunk`` runs, else
     :meth:`Cluster.shard_size`); ``on_batch(i)`` says when batch ``i`` is complete,
-    ``on_runs(done, total)`` how many runs of them all are.
+    ``on_runs(done, total, shards_done, shards)`` how many runs and shards of them all are.
     """
     if cluster is None:
         out = []
@@ -226,16 +228,17 @@ def run_batches(
             for seeds in shards(runs, first, chunk or cluster.shard_size(runs, chunk_of(scenario)))]  # fmt: skip
     left = [sum(1 for b, _ in work if b == i) for i in range(len(batches))]
     total = sum(runs for _, runs, _ in batches)
-    finished = [0]
+    finished = [0, 0]  # runs, shards
 
     def done(j: int, part: list[BatchResult]) -> None:
         b = work[j][0]
         left[b] -= 1
         finished[0] += part[0].runs
+        finished[1] += 1
         if left[b] == 0 and on_batch is not None:
             on_batch(b)
         if on_runs is not None:
-            on_runs(finished[0], total)
+            on_runs(finished[0], total, finished[1], len(work))
 
     t0 = time.perf_counter()
     parts = cluster.map(_shard_of, [item for _, item in work], (thresholds, variants), on_done=done, name="batch")

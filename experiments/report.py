@@ -5,7 +5,9 @@ The set: a delay sweep on m->s1 (real deployments by default, the simulator with
 (``fdi mc``), the detector comparison (``fdi compare``), the fault-injection
 campaign (``fdi campaign``) and the delay margin of consensus (``fdi margin``).
 Each section gives the command that reproduces it, its table and its figure; the
-raw results sit beside ``index.md``.
+raw results sit beside ``index.md``. On a dask cluster (``--workers``, ``--scheduler``)
+the sweep, the Monte-Carlo batches, the comparison and the campaign run their shards
+there, to the same figures; the margin runs here.
 """
 
 from __future__ import annotations
@@ -18,10 +20,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fdi.base.loader import load
 from fdi.errors import UserError
+
+if TYPE_CHECKING:
+    from fdi.experiments.cluster import Cluster
 
 __all__ = ["ReportSpec", "write_report"]
 
@@ -99,8 +104,8 @@ def _fmt(v: float | None, spec: str = ".2f", unit: str = "") -> str:
     return "-" if v is None else f"{v:{spec}}{unit}"
 
 
-def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) -> Path:
-    """Run the standard set; return the path of the page written."""
+def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, cluster: Cluster | None = None) -> Path:
+    """Run the standard set (its shards on ``cluster``, if given); return the path of the page written."""
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.campaign import CampaignSpec, run_campaign
     from fdi.experiments.campaign import save as save_campaign
@@ -124,7 +129,8 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
         "",
         f"{spec.size.capitalize()} run of the standard experiments on `{name}` "
         f"({len(scenario.ids)} robots, {scenario.duration:g} s at {1 / scenario.te:g} Hz), "
-        f"{time.strftime('%Y-%m-%d %H:%M')}, Python {platform.python_version()} on {platform.machine()}. "
+        f"{time.strftime('%Y-%m-%d %H:%M')}, Python {platform.python_version()} on {platform.machine()}"
+        f"{'' if cluster is None else ', shards on ' + cluster.spec.where}. "
         f"Reproduce all of it with `fdi report{' --quick' if spec.quick else ''} {name}`.",
     ]
 
@@ -142,7 +148,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
         sweep_dir,
         backend=spec.sweep_backend,
     )
-    rows = run_sweep(sw, scenario)
+    rows = run_sweep(sw, scenario, cluster=cluster)
     plot_sweep(rows, scenario.ids, sweep_dir)
     table_rows = []
     for d in sw.delays_ms:
@@ -188,9 +194,11 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     say("2/5 Monte-Carlo false alarms")
     thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
     scalar = scalar_speed(scenario)
-    clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs, scalar=scalar).as_dict()
+    clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs, scalar=scalar, cluster=cluster).as_dict()
     faulty_runs = spec.mc_faulty_runs
-    faulty = run_batch(scenario, thresholds, faulty_runs, scalar=scalar).as_dict() if scenario.faults else None
+    faulty = None
+    if scenario.faults:
+        faulty = run_batch(scenario, thresholds, faulty_runs, scalar=scalar, cluster=cluster).as_dict()
     (out / "mc.json").write_text(json.dumps({"fault_free": clean, "faulty": faulty}, indent=1) + "\n")
     mc_rows = [
         [
@@ -231,7 +239,9 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     say("3/5 detector comparison")
     c_runs, f_runs = spec.compare_runs
     comparison = (
-        compare(scenario, thresholds, c_runs, f_runs, offsets=spec.compare_offsets) if scenario.faults else None
+        compare(scenario, thresholds, c_runs, f_runs, offsets=spec.compare_offsets, cluster=cluster)
+        if scenario.faults
+        else None
     )
     if comparison is not None:
         plot_comparison(comparison, out)
@@ -315,7 +325,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None) 
     say("5/5 fault-injection campaign")
     topologies, kinds, camp_seeds = spec.campaign
     camp = CampaignSpec(scenario, topologies=topologies, seeds=camp_seeds)
-    campaign = run_campaign(camp if kinds is None else replace(camp, kinds=kinds))
+    campaign = run_campaign(camp if kinds is None else replace(camp, kinds=kinds), cluster=cluster)
     save_campaign(campaign, out)
     camp_rows = []
     for case in campaign["cases"]:

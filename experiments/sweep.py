@@ -15,6 +15,12 @@ row per robot. Two backends run a point:
 Points are appended to ``OUT/points.jsonl`` as they finish, so an interrupted
 sweep goes on with ``--resume``; the tables (``rows.csv``, ``rows.json``) and the
 figure (``sweep.png``) are written from every finished point at the end.
+
+On a dask cluster (``--workers``, ``--scheduler``) every point is a shard. A
+deployment's shard asks for the worker resource that one worker per machine holds
+(``fdi.experiments.cluster.DEPLOY_RESOURCE``), so two deployments never share a
+machine's cores; its run folder is kept on the machine that ran it, under the same
+output path, and each of its rows names that ``host``.
 """
 
 from __future__ import annotations
@@ -33,28 +39,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fdi.agents.params import robot_params
 from fdi.base.scenario import Scenario
-from fdi.base.trace import Trace
 from fdi.errors import UserError
+from fdi.experiments.sweep_points import ROW_FIELDS, deploy_point, deploy_shard, sim_point, sim_shard
 from fdi.protocol.links import LinkSpec
 
 if TYPE_CHECKING:
-    from fdi.diagnoser.thresholds import Thresholds
     from fdi.experiments.cluster import Cluster
 
-__all__ = [
-    "ROW_FIELDS", "SweepSpec", "check_cluster", "median_of", "parse_delays", "parse_edge", "run_sweep", "tracking_rmse",
-]  # fmt: skip
+__all__ = ["SweepSpec", "median_of", "parse_delays", "parse_edge", "plot_sweep", "run_sweep", "table"]
 
 log = logging.getLogger("fdi.sweep")
 
 BACKENDS = ("deploy", "sim")
-#: The fields of a row, one per (delay, seed, robot), in the CSV's column order.
-ROW_FIELDS = (
-    "delay_ms", "seed", "robot", "detection_delay_s", "isolated", "correct", "false_alarms",
-    "measured_latency_ms", "tracking_rmse_m", "backend",
-)  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,106 +144,6 @@ def swept(base: Scenario, spec: SweepSpec, delay_ms: float) -> Scenario:
     return out
 
 
-def tracking_rmse(scenario: Scenario, trace: Trace) -> dict[str, float | None]:
-    """Per robot: RMS distance (m) of its body from its place on the path, after the warm-up."""
-    out: dict[str, float | None] = {}
-    warmup = scenario.diagnoser.warmup
-    for p in robot_params(scenario):
-        rt = trace.robots.get(p.id)
-        if rt is None or not rt.truth:
-            out[p.id] = None
-            continue
-        t, x = rt.t(), rt.x()
-        keep = t >= warmup
-        if not keep.any():
-            out[p.id] = None
-            continue
-        offset = np.array(p.offset, dtype=float)
-        nominal = np.array([p.path.nominal_state(float(ti), offset)[:2] for ti in t[keep]])
-        out[p.id] = round(float(np.sqrt(np.mean(np.sum((x[keep, :2] - nominal) ** 2, axis=1)))), 6)
-    return out
-
-
-def rows_of(
-    scenario: Scenario,
-    delay_ms: float,
-    seed: int,
-    summary: dict[str, Any],
-    tracking: dict[str, float | None],
-    backend: str,
-    swept_edges: Iterable[tuple[str, str]],
-) -> list[dict[str, Any]]:
-    """One row per robot of one finished point."""
-    truth = sorted({f["robot"] for f in summary.get("faults", [])})
-    isolated = list(summary.get("isolated", []))
-    edges = list(swept_edges)
-    rows = []
-    for r in scenario.ids:
-        latency = None
-        stats = [summary.get("latency_ms", {}).get(f"{src}->{dst}", {}) for src, dst in edges if dst == r]
-        p50s = [st["p50"] for st in stats if st.get("n")]
-        if p50s:
-            latency = round(max(p50s), 4)
-        rows.append(
-            {
-                "delay_ms": delay_ms,
-                "seed": seed,
-                "robot": r,
-                "detection_delay_s": summary.get("detection_delay_s", {}).get(r),
-                "isolated": isolated,
-                "correct": isolated == truth,
-                "false_alarms": sum(1 for a in summary.get("false_alarms", []) if a.get("robot") == r),
-                "measured_latency_ms": latency,
-                "tracking_rmse_m": tracking.get(r),
-                "backend": backend,
-            }
-        )
-    return rows
-
-
-# --------------------------------------------------------------------------- backends
-
-
-def _sim_point(args: tuple[Scenario, Path, float, int, str, tuple[tuple[str, str], ...]]) -> dict[str, Any]:
-    from fdi.diagnoser.thresholds import load
-
-    scenario, thresholds, delay_ms, seed, _, edges = args
-    return _sim_point_on(scenario, load(thresholds, robots=scenario.ids), delay_ms, edges, seed)
-
-
-def _sim_point_on(
-    scenario: Scenario, thresholds: Thresholds, delay_ms: float, edges: tuple[tuple[str, str], ...], seed: int
-) -> dict[str, Any]:
-    """:func:`_sim_point` as a cluster's shard: the thresholds themselves travel, not their file's path."""
-    from fdi.agents.sim import simulate
-    from fdi.diagnoser.pipeline import diagnose
-
-    sc = scenario.with_seed(seed)
-    trace = simulate(sc)
-    _, summary = diagnose(sc, trace.residuals_in_order(), thresholds)
-    rows = rows_of(sc, delay_ms, seed, summary, tracking_rmse(sc, trace), "sim", edges)
-    return {"delay_ms": delay_ms, "seed": seed, "rows": rows}
-
-
-def _deploy_point(spec: SweepSpec, scenario: Scenario, delay_ms: float, seed: int, thresholds: Path) -> dict[str, Any]:
-    from fdi.deploy.child import up_child
-    from fdi.recorder.reader import read_recording
-
-    points = spec.out / "scenarios"
-    points.mkdir(parents=True, exist_ok=True)
-    toml = points / f"delay-{delay_ms:g}ms.toml"
-    toml.write_text(scenario.to_toml())
-    args = ["--seed", str(seed), "--thresholds", str(thresholds), "--no-plots", "--speed", f"{spec.speed:g}",
-            "--runs-dir", str(spec.out / "runs")]  # fmt: skip
-    limit = scenario.duration / spec.speed + 180
-    summary = up_child(toml, args, limit, f"delay {delay_ms:g} ms, seed {seed}")
-    sc = scenario.with_seed(seed)
-    tracking = tracking_rmse(sc, read_recording(Path(summary["run_dir"]) / "recording.mcap").trace)
-    rows = rows_of(sc, delay_ms, seed, summary, tracking, "deploy", spec.edges)
-    return {"delay_ms": delay_ms, "seed": seed, "rows": rows, "run_dir": summary["run_dir"],
-            "complete": summary.get("complete")}  # fmt: skip
-
-
 # --------------------------------------------------------------------------- the sweep
 
 
@@ -274,15 +171,6 @@ def thresholds_for(scenario: Scenario, delay_ms: float, out: Path) -> Path:
     return path
 
 
-def check_cluster(spec: SweepSpec) -> None:
-    """Refuse a cluster for what cannot run on one yet: the deploy backend's real deployments."""
-    if spec.backend != "sim":
-        raise UserError(
-            "--workers/--scheduler: only the sim backend runs on a cluster yet (--backend sim); "
-            "a deployment runs on this machine"
-        )
-
-
 def run_sweep(
     spec: SweepSpec,
     base: Scenario,
@@ -293,10 +181,9 @@ def run_sweep(
     """Run every (delay, seed) point not finished yet; return every row, in (delay, seed, robot) order.
 
     ``on_point(point, done, total)`` is called after each point (progress). With
-    ``cluster`` (the sim backend), each delay's points run on it, side by side.
+    ``cluster``, every point is a shard: the sim backend's side by side, the deploy
+    backend's one machine at a time each.
     """
-    if cluster is not None:
-        check_cluster(spec)
     spec.out.mkdir(parents=True, exist_ok=True)
     points_file = spec.out / "points.jsonl"
     done = _finished(points_file)
@@ -311,21 +198,27 @@ def run_sweep(
     if count:
         log.info("resuming: %d of %d points are done already", count, total)
     with points_file.open("a") as sink:
-        for point in _run_points(spec, base, todo, cluster):
+
+        def finished(point: dict[str, Any]) -> None:
+            nonlocal count
             sink.write(json.dumps(point) + "\n")
             sink.flush()
             done[(point["delay_ms"], point["seed"])] = point
             count += 1
             if on_point is not None:
                 on_point(point, count, total)
+
+        if cluster is not None:
+            _run_on_cluster(spec, base, todo, cluster, finished)
+        else:
+            for point in _run_points(spec, base, todo):
+                finished(point)
     rows = [row for d in spec.delays_ms for s in spec.seeds if (d, s) in done for row in done[(d, s)]["rows"]]
     write_tables(rows, spec.out)
     return rows
 
 
-def _run_points(
-    spec: SweepSpec, base: Scenario, todo: list[tuple[float, int]], cluster: Cluster | None
-) -> Iterator[dict[str, Any]]:
+def _run_points(spec: SweepSpec, base: Scenario, todo: list[tuple[float, int]]) -> Iterator[dict[str, Any]]:
     by_delay: dict[float, list[int]] = {}
     for d, s in todo:
         by_delay.setdefault(d, []).append(s)
@@ -334,20 +227,42 @@ def _run_points(
         thresholds = thresholds_for(scenario, d, spec.out)
         if spec.backend == "deploy":
             for s in seeds:
-                yield _deploy_point(spec, scenario, d, s, thresholds)
-            continue
-        if cluster is not None:
-            from fdi.diagnoser.thresholds import load
-
-            common = (scenario, load(thresholds, robots=scenario.ids), d, spec.edges)
-            yield from cluster.map(_sim_point_on, seeds, common, name=f"sweep-{d:g}ms")
+                yield deploy_point(scenario, d, s, thresholds, spec.edges, spec.speed, spec.out)
             continue
         jobs = [(scenario, thresholds, d, s, "sim", spec.edges) for s in seeds]
         if spec.workers <= 1 or len(jobs) == 1:
-            yield from map(_sim_point, jobs)
+            yield from map(sim_point, jobs)
             continue
         with ProcessPoolExecutor(max_workers=spec.workers, mp_context=get_context("fork")) as pool:
-            yield from pool.map(_sim_point, jobs)
+            yield from pool.map(sim_point, jobs)
+
+
+def _run_on_cluster(
+    spec: SweepSpec,
+    base: Scenario,
+    todo: list[tuple[float, int]],
+    cluster: Cluster,
+    finished: Callable[[dict[str, Any]], None],
+) -> None:
+    """Every point of ``todo`` a shard, all submitted at once; ``finished(point)`` as each comes back."""
+    from fdi.diagnoser.thresholds import load
+    from fdi.experiments.cluster import DEPLOY_RESOURCE
+
+    if not todo:
+        return
+    delays = sorted({d for d, _ in todo}, key=spec.delays_ms.index)
+    scenarios = {d: swept(base, spec, d) for d in delays}
+    thresholds = {d: load(thresholds_for(scenarios[d], d, spec.out), robots=base.ids) for d in delays}
+    if spec.backend == "deploy":
+        machines = cluster.one_deployment_per_host()
+        log.info("%d points, one deployment at a time on each of %d machines", len(todo), machines)
+        items: list[Any] = [(scenarios[d], thresholds[d], d, s, spec.edges, spec.speed, str(spec.out.resolve()))
+                            for d, s in todo]  # fmt: skip
+        cluster.map(deploy_shard, items, on_done=lambda _, point: finished(point), name="sweep-deploy",
+                    resources={DEPLOY_RESOURCE: 1})  # fmt: skip
+        return
+    items = [(scenarios[d], thresholds[d], d, s, spec.edges) for d, s in todo]
+    cluster.map(sim_shard, items, on_done=lambda _, point: finished(point), name="sweep-sim")
 
 
 # --------------------------------------------------------------------------- tables and figure

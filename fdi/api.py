@@ -236,15 +236,29 @@ def diagnose(
 
 
 @contextlib.contextmanager
-def _cluster(spec: ClusterSpec | None) -> Iterator[Cluster | None]:
-    """The dask cluster ``spec`` asks for, for the length of an experiment; None: in this process."""
+def _cluster(spec: ClusterSpec | None, shards: Path | None = None) -> Iterator[Cluster | None]:
+    """The dask cluster ``spec`` asks for, for the length of an experiment; None: in this process.
+
+    Its finished shards are kept in ``shards`` until the experiment ends well, and
+    read back from there when ``spec.resume``.
+    """
     if spec is None:
         yield None
         return
-    from fdi.experiments.cluster import Cluster
+    from fdi.errors import UserError
+    from fdi.experiments.cluster import Cluster, ShardStore
 
-    with Cluster(spec) as cluster:
+    if spec.resume and shards is None:
+        raise UserError("--resume: this experiment keeps no shards to resume from")
+    store = ShardStore(shards, spec.resume) if shards is not None else None
+    if store is not None and spec.resume and not store.folder.is_dir():
+        import sys
+
+        sys.stderr.write(f"fdi: --resume: no finished shards in {store.folder}: every shard runs\n")
+    with Cluster(spec, store) as cluster:
         yield cluster
+    if store is not None:
+        store.clear()
 
 
 def mc(
@@ -254,6 +268,7 @@ def mc(
     thresholds: Thresholds | str | Path | None = None,
     on_progress: Progress | None = None,
     cluster: ClusterSpec | None = None,
+    shards: Path | None = None,
 ) -> Result:
     """Many runs at once (numpy over the runs), judged by the scenario's detector (``fdi mc``).
 
@@ -264,6 +279,7 @@ def mc(
     thresholds : default a calibration on batch runs (the scalar calibration's seeds).
     on_progress : ``(done, total, what)`` after each chunk of runs.
     cluster : run the chunks on dask (``fdi.experiments.cluster``); the same figures, to the bit.
+    shards : where a cluster run keeps its finished shards (``cluster.resume`` goes on from them).
 
     Returns
     -------
@@ -281,12 +297,12 @@ def mc(
 
     hours_per_run = len(scenario.ids) * (scenario.duration - scenario.diagnoser.warmup) / 3600.0
 
-    def chunk(done: int, total: int) -> None:
+    def chunk(done: int, total: int, shards_done: int, shards: int) -> None:
         if on_progress is not None:
-            on_progress(done, total, f"{done} of {total} runs simulated and judged ({done * hours_per_run:.1f} "
-                        "robot-hours)")  # fmt: skip
+            on_progress(done, total, f"shard {shards_done} of {shards}: {done} of {total} runs simulated and judged "
+                        f"({done * hours_per_run:.1f} robot-hours)")  # fmt: skip
 
-    with _cluster(cluster) as c:
+    with _cluster(cluster, shards) as c:
         result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk, cluster=c)
     return Result("mc", mc_summary(scenario, result, first_seed))
 
@@ -301,7 +317,8 @@ def compare(
 ) -> Result:
     """The four detectors on the same batch runs: false alarms, delay, ROC, smallest offset found (``fdi compare``).
 
-    ``cluster``: the batches' shards on dask (``fdi.experiments.cluster``), the same figures to the bit.
+    ``cluster``: the batches' shards on dask (``fdi.experiments.cluster``), the same figures to the bit,
+    kept in ``out/shards`` until done (``cluster.resume`` goes on from them).
     """
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.detectors import compare as run_compare
@@ -310,7 +327,7 @@ def compare(
 
     check_supported(scenario)
     th = calibrate_batch(scenario, calibration_seeds(scenario))
-    with _cluster(cluster) as c:
+    with _cluster(cluster, out / "shards" if out is not None else None) as c:
         data = run_compare(scenario, th, runs, faulty_runs, on_step=on_progress, cluster=c)
     files = (plot_comparison(data, out),) if out is not None else ()
     return Result("compare", data, files)
@@ -334,12 +351,10 @@ def sweep(
     ``backend`` (``deploy``: real deployments, or ``sim``), ``speed``, ``workers`` (local
     processes of the sim backend; ``cluster``: its points on dask instead).
     """
-    from fdi.experiments.sweep import SweepSpec, check_cluster, plot_sweep, run_sweep
+    from fdi.experiments.sweep import SweepSpec, plot_sweep, run_sweep
 
     spec = SweepSpec.of(scenario, out, delays, seeds, edge, all_edges, **options)
-    if cluster is not None:
-        check_cluster(spec)  # before a cluster starts
-    with _cluster(cluster) as c:
+    with _cluster(cluster) as c:  # its points.jsonl is what --resume goes on from
         rows = run_sweep(spec, scenario, resume=resume, on_point=on_point, cluster=c)
     figure = plot_sweep(rows, scenario.ids, out)
     return Result("sweep", {"rows": rows}, (out / "rows.csv", out / "rows.json", figure))
@@ -355,12 +370,13 @@ def campaign(
     """Every fault kind on every robot of several fleets and couplings: signature tables, confusion matrices.
 
     ``options`` are :class:`~fdi.experiments.campaign.CampaignSpec`'s: ``topologies``,
-    ``couplings``, ``kinds``, ``seeds``, ``workers`` (local processes; ``cluster``: on dask instead).
+    ``couplings``, ``kinds``, ``seeds``, ``workers`` (local processes; ``cluster``: on dask instead, its
+    finished runs kept in ``out/shards`` until done, for ``cluster.resume``).
     """
     from fdi.experiments.campaign import CampaignSpec, run_campaign, save
 
     spec = CampaignSpec(base, **options)
-    with _cluster(cluster) as c:
+    with _cluster(cluster, out / "shards" if out is not None else None) as c:
         data = run_campaign(spec, on_case=on_progress, cluster=c)
     return Result("campaign", data, (save(data, out),) if out is not None else ())
 
@@ -378,9 +394,14 @@ def margin(base: Scenario, on_point: Callable[[str, float], None] | None = None,
 
 def report(
     scenario: str | Path = "paper", out: Path = Path("report"), size: str = "thorough", page: Path | None = None,
-    say: Callable[[str], None] = lambda s: None,
+    say: Callable[[str], None] = lambda s: None, cluster: ClusterSpec | None = None,
 ) -> Path:  # fmt: skip
-    """The standard experiments written up as markdown (``OUT/index.md``, or ``page``); the page's path."""
+    """The standard experiments written up as markdown (``OUT/index.md``, or ``page``); the page's path.
+
+    ``cluster``: the experiments' shards on dask, the same figures (the margin runs here).
+    """
     from fdi.experiments.report import ReportSpec, write_report
 
-    return write_report(ReportSpec(scenario, out, size, page), say)
+    spec = ReportSpec(scenario, out, size, page)  # checked before a cluster starts
+    with _cluster(cluster) as c:
+        return write_report(spec, say, c)

@@ -96,6 +96,29 @@ def test_a_cluster_spec_is_one_or_the_other_and_says_what_is_wrong() -> None:
         ClusterSpec(scheduler="h:8786")
 
 
+def test_a_shard_store_gives_back_only_what_the_same_inputs_computed_and_only_when_resuming(tmp_path: Path) -> None:
+    from fdi.experiments.cluster import ShardStore
+
+    fresh = ShardStore(tmp_path / "shards")
+    (key,) = fresh.keys(run_shard, ("scenario", 1.0), [(1, 2)])
+    fresh.put(key, {"runs": 2})
+    assert fresh.get(key) == (False, None)  # a fresh run computes everything again
+    resumed = ShardStore(tmp_path / "shards", resume=True)
+    assert resumed.get(key) == (True, {"runs": 2})
+    assert resumed.keys(run_shard, ("scenario", 1.0), [(1, 2)]) == [key]
+    others = [resumed.keys(run_shard, ("scenario", 2.0), [(1, 2)]),
+              resumed.keys(run_shard, ("scenario", 1.0), [(1, 3)]),
+              resumed.keys(merge, ("scenario", 1.0), [(1, 2)])]  # fmt: skip
+    assert all(other != [key] for other in others)  # another threshold, other seeds, another function
+    (tmp_path / "shards" / f"{key}.pkl").write_bytes(b"cut")  # cut short (written whole by put: never so)
+    assert resumed.get(key) == (False, None)
+    resumed.clear()
+    assert not (tmp_path / "shards").exists()
+    done = subprocess.run([sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--runs", "16", "--resume"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 2 and "--resume: goes on from a cluster run's shards; add --workers N" in done.stderr
+
+
 def test_without_the_extra_the_flags_say_what_to_install_and_nothing_else_imports_dask(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -127,6 +150,38 @@ def test_mc_on_two_local_workers_prints_the_same_json(in_process: dict[str, Any]
     said = "".join(lines)
     assert "2 local workers: 2 workers, dashboard http://127.0.0.1:" in said
     assert "400 of 400 runs simulated and judged (8.3 robot-hours)" in said  # 400 runs x 3 robots x 25 s
+
+
+@pytest.mark.multiprocess
+@needs_dask
+def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(
+    in_process: dict[str, Any], tmp_path: Path
+) -> None:
+    """Ctrl-C after the first of four shards; ``--resume`` runs the others only, and prints the same JSON."""
+    folder = tmp_path / "mc"
+    argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "400", "--json",
+            "--workers", "2", "-o", str(folder)]  # fmt: skip
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if "shard 1 of 4" in line:
+                os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C does, to the command and its local cluster
+                break
+        proc.stderr.read()
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130
+    kept = len(list((folder / "shards").glob("*.pkl")))
+    assert 1 <= kept < 4, kept
+    lines: list[str] = []
+    assert mc("--workers", "2", "-o", str(folder), "--resume", watch=lines.append) == in_process
+    assert f"resuming batch: {kept} of 4 shards finished before ({folder / 'shards'})" in "".join(lines)
+    assert not (folder / "shards").exists()  # the result printed, its shards are forgotten
 
 
 def free_port() -> int:
@@ -191,6 +246,18 @@ def test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed(
     assert mc("--scheduler", address, watch=kill_on_first_shard) == in_process
     assert killed.is_set(), "the run ended before a worker could be killed"
     assert time.monotonic() - started < 240
+    # A real deployment needs a worker that holds the deploy resource, and one such per machine.
+    from fdi.experiments.cluster import _hold_deploy_resource
+
+    with Cluster(ClusterSpec(scheduler=address)) as cluster:
+        cluster.client.wait_for_workers(2, timeout=60)  # the killed one's nanny started it again
+        with pytest.raises(UserError, match="no worker may run a deployment: start one worker per machine"):
+            cluster.one_deployment_per_host()
+        cluster.client.run(_hold_deploy_resource)  # both workers of this one machine
+        with pytest.raises(
+            UserError, match=r"2 workers on 127\.0\.0\.1 hold fdi-deploy: their deployments would share"
+        ):
+            cluster.one_deployment_per_host()
 
 
 def json_of(*args: str) -> dict[str, Any]:
@@ -219,7 +286,7 @@ def test_compare_and_campaign_on_two_local_workers_give_the_same_tables(tmp_path
 
 @pytest.mark.multiprocess
 @needs_dask
-def test_a_sim_sweep_on_two_local_workers_gives_the_same_rows_and_a_deploy_one_is_refused(tmp_path: Path) -> None:
+def test_a_sim_sweep_on_two_local_workers_gives_the_same_rows(tmp_path: Path) -> None:
     from .helpers import scenario_file
 
     short = scenario_file(tmp_path / "short.toml", {"faults[0].start": 6.0}, duration=10.0)
@@ -227,7 +294,63 @@ def test_a_sim_sweep_on_two_local_workers_gives_the_same_rows_and_a_deploy_one_i
     here = json_of(*sweep, str(tmp_path / "s1"))
     assert len(here["rows"]) == 2 * 2 * 3  # (delay, seed, robot)
     assert json_of(*sweep, str(tmp_path / "s2"), "--workers", "2") == here
-    done = subprocess.run([sys.executable, "-m", "fdi.cli", "sweep", str(short), "--delays", "0", "--seeds", "1",
-                           "--workers", "2", "-o", str(tmp_path / "s3")], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)  # fmt: skip
-    assert done.returncode == 2 and "only the sim backend runs on a cluster yet" in done.stderr
+
+
+#: A deploy sweep's row fields that are timings of its run (and where it ran), not its verdicts.
+DEPLOY_TIMINGS = ("detection_delay_s", "measured_latency_ms", "tracking_rmse_m", "host")
+
+
+@pytest.mark.multiprocess
+@needs_dask
+def test_a_deploy_sweep_on_two_local_workers_gives_the_same_rows_one_deployment_at_a_time(tmp_path: Path) -> None:
+    """Two workers on one machine: the deploy resource on one of them, so the two deployments do not overlap."""
+    from .helpers import scenario_file
+
+    short = scenario_file(tmp_path / "short.toml", {"faults[0].start": 6.0}, duration=10.0)
+    sweep = ["sweep", str(short), "--delays", "0,100", "--seeds", "1", "--speed", "2", "-o"]
+    here = json_of(*sweep, str(tmp_path / "here"))["rows"]
+    there = json_of(*sweep, str(tmp_path / "there"), "--workers", "2")["rows"]
+    assert len(there) == 2 * 3 and [r["robot"] for r in there] == [r["robot"] for r in here]
+    assert [{k: v for k, v in r.items() if k not in DEPLOY_TIMINGS} for r in there] == [
+        {k: v for k, v in r.items() if k not in DEPLOY_TIMINGS} for r in here
+    ]
+    assert all(r["isolated"] == ["m"] and r["host"] == socket.gethostname() for r in here + there)
+    assert all(r["measured_latency_ms"] is not None for r in there if r["robot"] == "s1")  # from the worker's run
+    starts = sorted(json.loads(f.read_text())["t0"] for f in (tmp_path / "there" / "runs").glob("*-*/summary.json"))
+    assert len(starts) == 2 and starts[1] - starts[0] >= 10.0 / 2, starts  # the second began after the first's end
+
+
+@pytest.mark.slow
+@pytest.mark.multiprocess
+@needs_dask
+def test_a_report_on_two_local_workers_writes_the_figures_of_the_runs_here(tmp_path: Path) -> None:
+    """The report's sweep, batches and campaign on the cluster: its raw results equal each experiment run here."""
+    from dataclasses import replace
+
+    from fdi import api
+    from fdi.base.loader import load
+    from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.campaign import CampaignSpec, run_campaign
+    from fdi.experiments.mc import calibrate_batch, run_batch
+    from fdi.experiments.report import ReportSpec
+
+    from .helpers import scenario_file
+
+    base = scenario_file(tmp_path / "paper14.toml", duration=14.0)
+    index = api.report(base, tmp_path / "report", "tiny", cluster=ClusterSpec(workers=2))
+    assert "shards on 2 local workers" in index.read_text()
+    spec, scenario = ReportSpec(base, tmp_path / "report", "tiny"), load(base)
+    thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
+    mc_json = json.loads((index.parent / "mc.json").read_text())
+    for name, sc, runs in (
+        ("fault_free", scenario.without_faults(), spec.mc_runs),
+        ("faulty", scenario, spec.mc_faulty_runs),
+    ):
+        here = run_batch(sc, thresholds, runs, scalar=1.0).as_dict()
+        assert {k: v for k, v in mc_json[name].items() if k not in TIMINGS} == {
+            k: v for k, v in here.items() if k not in TIMINGS
+        }, name
+    topologies, kinds, seeds = spec.campaign
+    assert kinds is not None
+    camp = run_campaign(replace(CampaignSpec(scenario, topologies=topologies, seeds=seeds), kinds=kinds))
+    assert json.loads((index.parent / "campaign.json").read_text()) == json.loads(json.dumps(camp))

@@ -15,7 +15,8 @@ import pytest
 
 from fdi.base.loader import load
 from fdi.errors import DeployError, ScenarioError, UserError
-from fdi.experiments.sweep import ROW_FIELDS, SweepSpec, run_sweep
+from fdi.experiments.sweep import SweepSpec, run_sweep
+from fdi.experiments.sweep_points import ROW_FIELDS
 
 from .helpers import PAPER, ROOT, scenario_file
 

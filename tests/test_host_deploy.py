@@ -160,7 +160,8 @@ def test_a_fleet_too_big_for_the_machine_is_overloaded_and_blames_nobody(tmp_pat
     scenario = scenario_file(tmp_path / "short.toml", base=generated, duration=12.0)
     one_core = {max(os.sched_getaffinity(0))}
     proc = fdi("up", str(scenario), "--json", "--no-plots", "--no-faults", "--robots-per-process", "150",
-               "--speed", "4", "--runs-dir", str(tmp_path / "runs"), check=False, timeout=400, cpus=one_core)  # fmt: skip
+               "--speed", "4", "--runs-dir", str(tmp_path / "runs"), check=False, timeout=400,
+               cpus=one_core)  # fmt: skip
     (run_dir,) = run_dirs(tmp_path / "runs")
     assert_all_gone(run_dir)
     out = json.loads(proc.stdout)

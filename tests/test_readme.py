@@ -93,6 +93,10 @@ COVERED = {
     "dask scheduler --host 10.0.0.1 --port 8786": CLUSTER,
     "dask worker tcp://10.0.0.1:8786 --nthreads 1 --nworkers 2": CLUSTER,
     "fdi mc scenarios/paper.toml --no-faults --runs 48000 --scheduler tcp://10.0.0.1:8786": CLUSTER,
+    "dask worker tcp://10.0.0.1:8786 --nthreads 1 --nworkers 1 --resources fdi-deploy=1": CLUSTER
+    + " (the deploy resource: a refusal without it, one per machine)",
+    "fdi sweep scenarios/paper.toml --delays 0,50,100,200 --seeds 4 --scheduler tcp://10.0.0.1:8786":
+        "tests/test_cluster.py::test_a_deploy_sweep_on_two_local_workers_gives_the_same_rows_one_deployment_at_a_time",
 }  # fmt: skip
 #: Makefile targets the README names, and the recipe line each must contain.
 MAKE = {

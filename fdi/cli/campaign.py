@@ -23,9 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/campaign")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
-    from fdi.cli.options import add_cluster
+    from fdi.cli.options import add_cluster, add_resume
 
     add_cluster(p)
+    add_resume(p, "OUT/shards")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -45,7 +46,7 @@ def main(args: argparse.Namespace) -> int:
         options["kinds"] = tuple(args.kinds.split(","))
     folder = Path(args.output) if args.output else Path(args.runs_dir) / "campaign"
     with Progress(1, "cases") as bar:
-        result = campaign(load(args.base), folder, bar, cluster=cluster_of(args), **options)
+        result = campaign(load(args.base), folder, bar, cluster=cluster_of(args, args.resume), **options)
     if args.json:
         out(json.dumps(result.to_dict()))
     else:

@@ -27,9 +27,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/compare-<scenario>")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
-    from fdi.cli.options import add_cluster
+    from fdi.cli.options import add_cluster, add_resume
 
     add_cluster(p)
+    add_resume(p, "OUT/shards")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -46,7 +47,7 @@ def main(args: argparse.Namespace) -> int:
     folder = Path(args.output) if args.output else Path(args.runs_dir) / f"compare-{scenario.name}"
     folder.mkdir(parents=True, exist_ok=True)
     with Progress(2 + 7, "batches") as bar:
-        result = compare(scenario, clean, faulty, folder, bar, cluster=cluster_of(args))
+        result = compare(scenario, clean, faulty, folder, bar, cluster=cluster_of(args, args.resume))
     (folder / "compare.json").write_text(json.dumps(result.to_dict(), indent=1) + "\n")
     if args.json:
         out(json.dumps(result.to_dict()))

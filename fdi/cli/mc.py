@@ -13,11 +13,12 @@ DESCRIPTION = (
 )
 EPILOG = """examples:
   fdi mc paper --no-faults --runs 1200              # 25 robot-hours
-  fdi mc paper --no-faults --runs 4800 --workers 2  # 100 robot-hours on 2 local dask workers, same numbers"""
+  fdi mc paper --no-faults --runs 4800 --workers 2  # 100 robot-hours on 2 local dask workers, same numbers
+  fdi mc paper --no-faults --runs 4800 --workers 2 --resume   # after an interrupt: the shards left only"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from fdi.cli.options import add_cluster, add_detector, add_scenario
+    from fdi.cli.options import add_cluster, add_detector, add_resume, add_scenario
 
     add_scenario(p, seed=False)
     p.add_argument("--runs", type=int, default=400, help="runs to simulate (default 400)")
@@ -26,11 +27,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate on batch runs)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     add_cluster(p)
+    add_resume(p, "OUT/shards")
+    p.add_argument("-o", "--output", metavar="OUT",
+                   help="where a cluster run keeps its finished shards (default: RUNS_DIR/mc-<scenario>)")  # fmt: skip
+    p.add_argument("--runs-dir", default="runs")
 
 
 def main(args: argparse.Namespace) -> int:
     import json
     import sys
+    from pathlib import Path
 
     from fdi.api import mc
     from fdi.cli.options import cluster_of, out, scenario_of
@@ -39,10 +45,13 @@ def main(args: argparse.Namespace) -> int:
     from fdi.experiments.progress import Progress
 
     scenario = scenario_of(args)
+    cluster = cluster_of(args, args.resume)
+    folder = Path(args.output) if args.output else Path(args.runs_dir) / f"mc-{scenario.name}"
     if not args.thresholds:
         seeds = calibration_seeds(scenario)
         sys.stderr.write(f"fdi mc: calibrating on {len(seeds)} fault-free batch runs (seeds {seeds[0]}-{seeds[-1]})\n")
     with Progress(max(args.runs, 1), "runs") as bar:
-        result = mc(scenario, args.runs, args.first_seed, args.thresholds, bar, cluster=cluster_of(args))
+        result = mc(scenario, args.runs, args.first_seed, args.thresholds, bar, cluster=cluster,
+                    shards=folder / "shards")  # fmt: skip
     out(json.dumps(result.to_dict()) if args.json else format_mc(result.to_dict()))
     return 0

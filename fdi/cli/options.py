@@ -30,6 +30,7 @@ __all__ = [
     "add_cluster",
     "add_detector",
     "add_faults",
+    "add_resume",
     "add_scenario",
     "add_service",
     "cluster_of",
@@ -95,13 +96,26 @@ def add_cluster(p: argparse.ArgumentParser) -> None:
                        "dask worker)")  # fmt: skip
 
 
-def cluster_of(args: argparse.Namespace) -> ClusterSpec | None:
-    """The cluster ``--workers`` or ``--scheduler`` ask for; None: in this process."""
+def cluster_of(args: argparse.Namespace, resume: bool = False) -> ClusterSpec | None:
+    """The cluster ``--workers`` or ``--scheduler`` ask for; None: in this process.
+
+    ``resume`` (``--resume`` of an experiment that keeps its shards) needs one of them.
+    """
+    from fdi.errors import UserError
     from fdi.experiments.cluster import ClusterSpec
 
     if args.workers is None and args.scheduler is None:
+        if resume:
+            raise UserError("--resume: goes on from a cluster run's shards; add --workers N or --scheduler ADDRESS")
         return None
-    return ClusterSpec(args.workers, args.scheduler)
+    return ClusterSpec(args.workers, args.scheduler, resume)
+
+
+def add_resume(p: argparse.ArgumentParser, where: str) -> None:
+    """``--resume``: a cluster run goes on from the shards an interrupted one finished (kept in ``where``)."""
+    p.add_argument("--resume", action="store_true",
+                   help=f"on a cluster, go on from the shards an interrupted run finished (kept in {where} until "
+                   "the run ends)")  # fmt: skip
 
 
 def add_clock(p: argparse.ArgumentParser) -> None:

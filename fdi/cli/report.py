@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="smaller sizes and the simulator for the sweep")
     p.add_argument("-o", "--output", default="report", metavar="DIR", help="figures and raw results (default: report)")
     p.add_argument("--page", metavar="FILE", help="write the page here (default: OUT/index.md)")
+    from fdi.cli.options import add_cluster
+
+    add_cluster(p)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -30,12 +33,13 @@ def main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from fdi.api import report
-    from fdi.cli.options import out
+    from fdi.cli.options import cluster_of, out
 
     def say(what: str) -> None:
         sys.stderr.write(f"fdi report: {what}\n")
 
     page = Path(args.page) if args.page else None
-    index = report(args.scenario, Path(args.output), "quick" if args.quick else "thorough", page, say)
+    size = "quick" if args.quick else "thorough"
+    index = report(args.scenario, Path(args.output), size, page, say, cluster=cluster_of(args))
     out(f"wrote {index}")
     return 0
