@@ -83,7 +83,9 @@ class ClusterSpec:
 
     @property
     def where(self) -> str:
-        return f"{self.workers} local workers" if self.workers is not None else f"the cluster at {self.scheduler}"
+        if self.workers is None:
+            return f"the cluster at {self.scheduler}"
+        return f"{self.workers} local worker{'s' if self.workers != 1 else ''}"
 
 
 class ShardStore:

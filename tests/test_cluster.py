@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -157,16 +158,22 @@ def test_mc_on_two_local_workers_prints_the_same_json(in_process: dict[str, Any]
 def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(
     in_process: dict[str, Any], tmp_path: Path
 ) -> None:
-    """Ctrl-C after the first of four shards; ``--resume`` runs the others only, and prints the same JSON."""
+    """Ctrl-C after the first shard; ``--resume`` runs the others only, and prints the same JSON.
+
+    One worker (two shards of 200 runs), so that the real-time tests that the suite runs
+    beside this one keep a core.
+    """
     folder = tmp_path / "mc"
     argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "400", "--json",
-            "--workers", "2", "-o", str(folder)]  # fmt: skip
+            "--workers", "1", "-o", str(folder)]  # fmt: skip
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # fmt: skip
     try:
         assert proc.stderr is not None
+        total = 0
         for line in proc.stderr:
-            if "shard 1 of 4" in line:
+            if found := re.search(r"shard 1 of (\d+):", line):
+                total = int(found[1])
                 os.killpg(proc.pid, signal.SIGINT)  # as Ctrl-C does, to the command and its local cluster
                 break
         proc.stderr.read()
@@ -177,10 +184,10 @@ def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(
             proc.wait()
     assert proc.returncode == 130
     kept = len(list((folder / "shards").glob("*.pkl")))
-    assert 1 <= kept < 4, kept
+    assert 1 <= kept < total, (kept, total)
     lines: list[str] = []
-    assert mc("--workers", "2", "-o", str(folder), "--resume", watch=lines.append) == in_process
-    assert f"resuming batch: {kept} of 4 shards finished before ({folder / 'shards'})" in "".join(lines)
+    assert mc("--workers", "1", "-o", str(folder), "--resume", watch=lines.append) == in_process
+    assert f"resuming batch: {kept} of {total} shards finished before ({folder / 'shards'})" in "".join(lines)
     assert not (folder / "shards").exists()  # the result printed, its shards are forgotten
 
 
@@ -323,8 +330,12 @@ def test_a_deploy_sweep_on_two_local_workers_gives_the_same_rows_one_deployment_
 @pytest.mark.slow
 @pytest.mark.multiprocess
 @needs_dask
-def test_a_report_on_two_local_workers_writes_the_figures_of_the_runs_here(tmp_path: Path) -> None:
-    """The report's sweep, batches and campaign on the cluster: its raw results equal each experiment run here."""
+def test_a_report_on_a_local_cluster_writes_the_figures_of_the_runs_here(tmp_path: Path) -> None:
+    """The report's sweep, batches and campaign on the cluster: its raw results equal each experiment run here.
+
+    One worker (the figures do not depend on how many: the tests above), so that the
+    real-time tests that the suite runs beside this one keep a core.
+    """
     from dataclasses import replace
 
     from fdi import api
@@ -337,8 +348,8 @@ def test_a_report_on_two_local_workers_writes_the_figures_of_the_runs_here(tmp_p
     from .helpers import scenario_file
 
     base = scenario_file(tmp_path / "paper14.toml", duration=14.0)
-    index = api.report(base, tmp_path / "report", "tiny", cluster=ClusterSpec(workers=2))
-    assert "shards on 2 local workers" in index.read_text()
+    index = api.report(base, tmp_path / "report", "tiny", cluster=ClusterSpec(workers=1))
+    assert "shards on 1 local worker." in index.read_text()
     spec, scenario = ReportSpec(base, tmp_path / "report", "tiny"), load(base)
     thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
     mc_json = json.loads((index.parent / "mc.json").read_text())

@@ -157,7 +157,7 @@ def test_a_fleet_too_big_for_the_machine_is_overloaded_and_blames_nobody(tmp_pat
     """
     generated = tmp_path / "star300.toml"
     fdi("generate", "star", "300", "-o", str(generated))
-    scenario = scenario_file(tmp_path / "short.toml", base=generated, duration=12.0)
+    scenario = scenario_file(tmp_path / "short.toml", base=generated, duration=8.0)
     one_core = {max(os.sched_getaffinity(0))}
     proc = fdi("up", str(scenario), "--json", "--no-plots", "--no-faults", "--robots-per-process", "150",
                "--speed", "4", "--runs-dir", str(tmp_path / "runs"), check=False, timeout=400,
