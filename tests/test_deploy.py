@@ -8,6 +8,7 @@ liveliness), and checks afterwards that every process it started is gone.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -95,10 +96,15 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
         if m.key.endswith("/steps") and isinstance(batch := decode(m.payload).msg, Steps):
             ends[batch.robot].add(batch.steps[-1].k)
     due = round(iso["t"] / rec.scenario.te)
-    # The faulty robot's batch ends at its urgent step; the others' as the Flush reaches them, a step or
-    # two later on a busy machine, not at the next multiple of 10.
+    # The faulty robot's batch ends at its urgent step; the others' as the Flush reaches them: within a few
+    # steps of the diagnoser's verdict (the Flush leaves before it, as the urgent step arrives), not at the
+    # next multiple of 10. On a quiet machine the verdict leaves within a step; a busy one delays both.
     assert due in ends[faulty], f"{faulty}: no batch ends at its urgent step {due}"
-    assert all(any(due <= e <= due + 4 for e in ends[r]) for r in ends), f"no batch ends soon after step {due}"
+    flushed = due + math.ceil(latencies[0] / (1e3 * rec.scenario.te))
+    late = {
+        r: sorted(e for e in ends[r] if e >= due)[:3] for r in ends if not any(due <= e <= flushed + 4 for e in ends[r])
+    }
+    assert not late, f"no batch ends soon after step {due} (verdict out at step {flushed}): {late}"
     assert rec.trace.counts() == {r: {"truth": 3000, "state": 3000, "residual": 3000} for r in ("m", "s1", "s2")}
     assert rec.faults == tuple(f for f in rec.scenario.faults)
     assert [f.robot for f in rec.faults] == [faulty]
