@@ -256,15 +256,15 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) 
         )
     if options.foxglove is not None and not 0 < options.foxglove < 65536:
         raise UserError(f"--foxglove: expected a TCP port 1-65535, got {options.foxglove}")
-    if options.ros2 or scenario.ros2_robots():
-        from fdi.ros2.extra import require
-
-        require("--ros2" if options.ros2 else f'robot {scenario.ros2_robots()[0]} (plant = "ros2")')
-    if scenario.ros2_robots() and (options.clock != "realtime" or options.speed != 1.0):
+    if scenario.ros2_robots() and (options.clock != "realtime" or options.speed != 1.0):  # installed or not
         raise UserError(
             f"--clock {options.clock} --speed {options.speed:g}: robot {scenario.ros2_robots()[0]} is a ROS 2 robot "
             '(plant = "ros2"), which runs on the wall clock at speed 1 (--clock realtime --speed 1)'
         )
+    if options.ros2 or scenario.ros2_robots():
+        from fdi.ros2.extra import require
+
+        require("--ros2" if options.ros2 else f'robot {scenario.ros2_robots()[0]} (plant = "ros2")')
     if options.thresholds is not None:
         load_thresholds(options.thresholds, robots=scenario.ids)  # a bad file is named here, not in a log
 
