@@ -238,6 +238,7 @@ def test_the_readme_commands_run_as_written(tmp_path: Path) -> None:
     env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ['PATH']}", PYTHONPATH=str(ROOT))
     env |= {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "100"}  # test_ros2.py: 10-99
     has_ros2 = importlib.util.find_spec("rclpy") is not None and importlib.util.find_spec("rosbags") is not None
+    has_dask = importlib.util.find_spec("distributed") is not None
     ran: list[str] = []
     done: set[tuple[str, ...]] = set()
     try:
@@ -247,6 +248,9 @@ def test_the_readme_commands_run_as_written(tmp_path: Path) -> None:
             argv = runnable(command)
             if not has_ros2 and ({"--ros2", "--rosbag2"} & set(argv)):
                 print(f"skipped: {command} (the ros2 extra is not installed)")
+                continue
+            if not has_dask and ({"--workers", "--scheduler"} & set(argv)):
+                print(f"skipped: {command} (the cluster extra is not installed)")
                 continue
             if tuple(argv) in done:  # the same command once shrunk (`--runs 400` and `--runs 1200`): run once
                 ran.append(command)
