@@ -94,8 +94,12 @@ class Thresholds:
             "isum_window": self.isum_window,
         }
 
+    def to_text(self) -> str:
+        """The thresholds file's text (what :meth:`save` writes)."""
+        return json.dumps(self.to_json(), indent=2) + "\n"
+
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        Path(path).write_text(self.to_text())
 
 
 def channel_samples(

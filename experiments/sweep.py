@@ -229,7 +229,7 @@ def _run_points(spec: SweepSpec, base: Scenario, todo: list[tuple[float, int]]) 
             for s in seeds:
                 yield deploy_point(scenario, d, s, thresholds, spec.edges, spec.speed, spec.out)
             continue
-        jobs = [(scenario, thresholds, d, s, "sim", spec.edges) for s in seeds]
+        jobs = [(scenario, thresholds, d, s, spec.edges) for s in seeds]
         if spec.workers <= 1 or len(jobs) == 1:
             yield from map(sim_point, jobs)
             continue

@@ -97,10 +97,11 @@ def rows_of(
 # --------------------------------------------------------------------------- backends
 
 
-def sim_point(args: tuple[Scenario, Path, float, int, str, tuple[tuple[str, str], ...]]) -> dict[str, Any]:
+def sim_point(args: tuple[Scenario, Path, float, int, tuple[tuple[str, str], ...]]) -> dict[str, Any]:
+    """One point in the simulator, its thresholds read from their file (a forked process's job)."""
     from fdi.diagnoser.thresholds import load
 
-    scenario, thresholds, delay_ms, seed, _, edges = args
+    scenario, thresholds, delay_ms, seed, edges = args
     return sim_point_on(scenario, load(thresholds, robots=scenario.ids), delay_ms, edges, seed)
 
 
@@ -160,10 +161,7 @@ def deploy_shard(item: DeployShard) -> dict[str, Any]:
     folder = Path(out) / "thresholds"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"delay-{delay_ms:g}ms.json"
-    if not path.exists():
-        part = path.with_suffix(f".part-{os.getpid()}")
-        thresholds.save(part)
-        os.replace(part, path)
+    _write_once(path, thresholds.to_text())
     return deploy_point(scenario, delay_ms, seed, path, edges, speed, Path(out))
 
 
