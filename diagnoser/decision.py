@@ -69,11 +69,12 @@ from fdi.diagnoser.channels import family
 from fdi.diagnoser.conditions import OVERLOAD, TimingConditions
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.episode import Episode
-from fdi.diagnoser.fleet import FleetJudge
+from fdi.diagnoser.fleet import FleetJudge, ResidualRows
 from fdi.diagnoser.order import Stream, Timer, Watermark, event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.protocol.messages import Event, Residual
+from fdi.diagnoser.waiting import Waiting, WaitingSteps
+from fdi.protocol.messages import Event, HostSteps, Residual
 
 #: The smallest fleet the fleet path judges by default: below it, array operations cost more than they save.
 FLEET_PATH_MIN = 16
@@ -119,9 +120,7 @@ class Diagnoser:
         self._streams = {r: Stream() for r in self.robots}
         self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
         self._conditions = TimingConditions(self.robots, thresholds, settings)
-        #: The residuals waiting to be judged, per step (fleet index, arrival order, msg), and their steps as a heap.
-        self._buckets: dict[int, list[tuple[int, int, Residual]]] = {}
-        self._steps: list[int] = []
+        self._waiting = WaitingSteps()
         if vectorised is None:
             vectorised = len(self.robots) >= FLEET_PATH_MIN
         fleet_path = vectorised and settings.detector in ("cusum", "isum")
@@ -133,7 +132,6 @@ class Diagnoser:
         self._fleet_t = 0.0
         self._timers: list[Timer] = []
         self._timer_seq = 0
-        self._order = 0
         self._cursor: tuple[int, int] = (-1, -1)
         self._last_t = -math.inf
         self._clock = clock
@@ -153,19 +151,28 @@ class Diagnoser:
         self._accept(msg, moved)
         return self._after(moved)
 
-    def push_many(self, msgs: Iterable[Residual]) -> list[Event]:
-        """Accept residual messages (in arrival order); return the events they made due.
+    def push_many(self, msgs: Iterable[Residual | ResidualRows]) -> list[Event]:
+        """Accept residuals and host rows (:meth:`rows_of`) in arrival order; return the events they made due.
 
-        The same events as pushing them one at a time. A live shell (``own_silence``
-        False) declares silence itself, so nothing here depends on when a message
-        came in a batch: the watermark moves, and the evaluation runs, once.
+        The same events as pushing them one at a time (a host's rows as
+        :meth:`HostSteps.residuals` gives them). A live shell (``own_silence`` False)
+        declares silence itself, so nothing here depends on when a message came in a
+        batch: the watermark moves, and the evaluation runs, once.
         """
         if self._own_silence:  # silence follows the fleet's clock message by message
-            return [e for msg in msgs for e in self.push(msg)]
+            singles = (m for msg in msgs for m in (msg.residuals() if isinstance(msg, ResidualRows) else (msg,)))
+            return [e for msg in singles for e in self.push(msg)]
         moved: dict[str, int] = {}
         for msg in msgs:
-            self._accept(msg, moved)
+            if isinstance(msg, ResidualRows):
+                self._accept_rows(msg, moved)
+            else:
+                self._accept(msg, moved)
         return self._after(moved)
+
+    def rows_of(self, batch: HostSteps) -> ResidualRows | None:
+        """A host's batch as rows for :meth:`push_many`; None if it carries a robot outside the fleet."""
+        return self._waiting.rows_of(batch, self._index)
 
     def _after(self, moved: dict[str, int]) -> list[Event]:
         """Move the watermark for the robots that moved, declare silence, judge what is due."""
@@ -188,23 +195,35 @@ class Diagnoser:
         if (msg.k, index) <= self._cursor:
             stream.dropped += 1  # the evaluation has moved past it (a silent robot catching up)
             return
-        self._order += 1
-        bucket = self._buckets.get(msg.k)
-        if bucket is None:
-            bucket = self._buckets[msg.k] = []
-            heapq.heappush(self._steps, msg.k)
-        bucket.append((index, self._order, msg))
-        if msg.k > stream.newest_k:
-            if not stream.silent and msg.robot not in moved:
-                moved[msg.robot] = stream.newest_k
-            stream.newest_k, stream.newest_t = msg.k, msg.t
-            if msg.t > self._fleet_t:
-                self._fleet_t = msg.t
+        self._waiting.add(index, msg)
+        self._heard(msg.robot, stream, msg.k, msg.t, moved)
+
+    def _accept_rows(self, part: ResidualRows, moved: dict[str, int]) -> None:
+        """A host's rows: what :meth:`_accept` does for each of them as a residual, over the rows."""
+        self.received += len(part)
+        part, behind = part.after(self._cursor)
+        for i in behind:  # the evaluation has moved past them (a silent robot catching up)
+            self._streams[self.robots[i]].dropped += 1
+        if len(part):
+            self._waiting.add_rows(part)
+            for i, heard in part.ends():  # each robot's first and newest row, as its residuals one by one would
+                robot = self.robots[i]
+                for k, t in heard:
+                    self._heard(robot, self._streams[robot], k, t, moved)
+
+    def _heard(self, robot: str, stream: Stream, k: int, t: float, moved: dict[str, int]) -> None:
+        """A residual of step ``k`` (time ``t``) of ``robot`` is in: its stream's newest step, and silence ends."""
+        if k > stream.newest_k:
+            if not stream.silent and robot not in moved:
+                moved[robot] = stream.newest_k
+            stream.newest_k, stream.newest_t = k, t
+            if t > self._fleet_t:
+                self._fleet_t = t
         if stream.silent:
             stream.silent = False
             self._watermark_of.add(stream.newest_k, stream.newest_t)
-            moved[msg.robot] = stream.newest_k
-            self._schedule(msg.t, "resumed", msg.robot)
+            moved[robot] = stream.newest_k
+            self._schedule(t, "resumed", robot)
 
     def judged(self) -> int:
         """The step of the newest residual judged (-1 before the first): every robot's earlier steps are judged."""
@@ -279,18 +298,20 @@ class Diagnoser:
         self._schedule(s.newest_t + self._lost_s, "lost", robot)
 
     def _drain(self, upto: int, new: list[Event]) -> None:
-        steps, n = self._steps, len(self.robots)
-        while steps and steps[0] <= upto:
-            k = heapq.heappop(steps)
-            bucket = self._buckets.pop(k)
-            bucket.sort()  # fleet order, then arrival order
-            fleet = self._fleet if len(bucket) == n else None
-            quiet = fleet is not None and k >= fleet.resume_at and self._quiet_step(bucket)
-            if quiet and fleet is not None and fleet.judge(k, [m for _, _, m in bucket]):
-                self._cursor, self._last_t = (k, n - 1), bucket[0][2].t
-                continue
-            for index, _, msg in bucket:
-                self._judge_one(k, index, msg, new)
+        for k, waiting in self._waiting.pop(upto):
+            if not self._judge_fleet(k, waiting):
+                for index, _, msg in waiting.singles(self._index):
+                    self._judge_one(k, index, msg, new)
+
+    def _judge_fleet(self, k: int, waiting: Waiting) -> bool:
+        """Judge a step of the whole fleet at once, if it is quiet; whether it was."""
+        fleet, n = self._fleet, len(self.robots)
+        if fleet is None or k < fleet.resume_at or (cols := waiting.columns(n, self._index)) is None:
+            return False
+        if not (self._calm(cols.t) and fleet.judge(k, cols)):
+            return False
+        self._cursor, self._last_t = (k, n - 1), cols.t
+        return True
 
     def _judge_one(self, k: int, index: int, msg: Residual, new: list[Event]) -> None:
         self._run_timers(msg.t, new)
@@ -298,14 +319,13 @@ class Diagnoser:
         self._last_t = msg.t
         self._evaluate(msg, new)
 
-    def _quiet_step(self, entries: list[tuple[int, int, Residual]]) -> bool:
-        """Whether a step of every robot can only be quiet so far: the fleet path may judge it."""
-        t = entries[0][2].t
+    def _calm(self, t: float) -> bool:
+        """Whether nothing but the residuals of a full step at ``t`` can make it eventful: the fleet path may
+        judge it."""
         return (
             self._episode is None
             and not self._conditions
             and not (self._timers and self._timers[0].t <= t)
-            and all(e[0] == i and e[2].t == t for i, e in enumerate(entries))
             and not any(s.silent for s in self._streams.values())
             and not any(self._alarming.values())
         )

@@ -33,23 +33,76 @@ from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser import chi2
 from fdi.diagnoser.channels import ISUM, REFERENCE, WindowSum
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.protocol.messages import Residual
+from fdi.protocol.messages import HOST_AT, HostSteps, Residual
 
 if TYPE_CHECKING:
     from fdi.diagnoser.detectors import RobotDetector
     from fdi.diagnoser.order import Stream
 
-__all__ = ["Columns", "FleetJudge"]
+__all__ = ["Columns", "FleetJudge", "ResidualRows"]
 
 Array = NDArray[np.float64]
 #: Steps judged one by one after a step that was not quiet, before the fleet path takes over again.
 SCALAR_HOLD = 100
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class ResidualRows:
+    """Some rows of a robot host's batch, as the diagnoser queues them: its residuals without a
+    :class:`Residual` each.
+
+    ``index[j]`` is the fleet index of row ``rows[j]`` of ``batch``. A quiet fleet step is
+    judged straight from such rows (:meth:`Columns.of_rows`); anything else takes them as
+    residuals (:meth:`residuals`), the same values :meth:`HostSteps.residuals` gives.
+    """
+
+    batch: HostSteps
+    rows: NDArray[np.intp]
+    index: NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @property
+    def k(self) -> NDArray[np.int64]:
+        """Each row's step."""
+        k: NDArray[np.int64] = self.batch.ints[self.rows, 1]
+        return k
+
+    def after(self, cursor: tuple[int, int]) -> tuple[ResidualRows, list[int]]:
+        """The rows after ``cursor`` (step, fleet index) in evaluation order, and the fleet index of each other."""
+        k, index = self.k, self.index
+        behind = (k < cursor[0]) | ((k == cursor[0]) & (index <= cursor[1]))
+        if not behind.any():
+            return self, []
+        return ResidualRows(self.batch, self.rows[~behind], index[~behind]), index[behind].tolist()
+
+    def ends(self) -> list[tuple[int, list[tuple[int, float]]]]:
+        """Per robot (fleet order): its fleet index and the (step, time) of its first and, if another, last row."""
+        k, index = self.k, self.index
+        t = self.batch.floats[self.rows, _T]
+        by_robot = np.lexsort((k, index))
+        ri = index[by_robot]
+        starts = np.flatnonzero(np.r_[True, ri[1:] != ri[:-1]])
+        ends = np.r_[starts[1:], len(ri)] - 1
+        out = []
+        for i, a, b in zip(ri[starts].tolist(), by_robot[starts].tolist(), by_robot[ends].tolist(), strict=True):
+            rows = (a, b) if a != b else (a,)
+            out.append((i, [(int(k[j]), float(t[j])) for j in rows]))
+        return out
+
+    def residuals(self) -> list[Residual]:
+        """The rows as residuals, robot by robot in step order (as :meth:`HostSteps.residuals`)."""
+        b = self.batch
+        part = HostSteps(b.host, b.robots, b.ints[self.rows], b.floats[self.rows])
+        return [m for _, msgs in part.residuals() for m in msgs]
+
+
 @dataclass(frozen=True, slots=True)
 class Columns:
-    """One fleet step's residuals as arrays, row ``i`` robot ``i``."""
+    """One fleet step's residuals as arrays, row ``i`` robot ``i``, and the step's time."""
 
+    t: float
     ref: Array  # (R, 4)
     innov: Array  # (R, 2)
     nis: Array
@@ -59,9 +112,34 @@ class Columns:
 
     @classmethod
     def of(cls, msgs: list[Residual]) -> Columns:
-        """The messages (in fleet order) as columns."""
+        """The messages (in fleet order, one time) as columns."""
         a = np.array([(*m.ref, *m.innov, m.nis, m.measured, m.stale, m.lag_ms) for m in msgs], dtype=float)
-        return cls(a[:, 0:4], a[:, 4:6], a[:, 6], a[:, 7] != 0.0, a[:, 8].astype(np.int64), a[:, 9])
+        return cls(msgs[0].t, a[:, 0:4], a[:, 4:6], a[:, 6], a[:, 7] != 0.0, a[:, 8].astype(np.int64), a[:, 9])
+
+    @classmethod
+    def of_rows(cls, parts: list[ResidualRows], robots: int) -> Columns | None:
+        """Host rows of one step as columns in fleet order; None unless they hold every robot once, at one time."""
+        index = parts[0].index if len(parts) == 1 else np.concatenate([p.index for p in parts])
+        if len(index) != robots:
+            return None
+        order = np.argsort(index)
+        if index[order[0]] != 0 or index[order[-1]] != robots - 1 or np.any(np.diff(index[order]) != 1):
+            return None
+        if len(parts) == 1:
+            ints, f = parts[0].batch.ints[parts[0].rows[order]], parts[0].batch.floats[parts[0].rows[order]]
+        else:
+            ints = np.concatenate([p.batch.ints[p.rows] for p in parts])[order]
+            f = np.concatenate([p.batch.floats[p.rows] for p in parts])[order]
+        t = f[:, _T]
+        if np.any(t != t[0]):
+            return None
+        return cls(
+            float(t[0]), f[:, _REF : _REF + 4], f[:, _INNOV : _INNOV + 2], f[:, _NIS], ints[:, 4] == 1,
+            ints[:, 3], f[:, _LAG],
+        )  # fmt: skip
+
+
+_T, _REF, _INNOV, _NIS, _LAG = (HOST_AT[name] for name in ("t", "ref", "innov", "nis", "lag_ms"))
 
 
 class FleetJudge:
@@ -120,15 +198,15 @@ class FleetJudge:
         self.win_len = np.zeros(n, dtype=np.int64)
         self.stale_sum = np.zeros(n, dtype=np.int64)
 
-    def judge(self, k: int, msgs: list[Residual]) -> bool:
-        """Judge step ``k`` of every robot (``msgs`` in fleet order, one time) if it is quiet; whether it was.
+    def judge(self, k: int, cols: Columns) -> bool:
+        """Judge step ``k`` of every robot (``cols``, in fleet order) if it is quiet; whether it was.
 
         A step that is not quiet hands the state back to the scalar path, which then
         judges ``SCALAR_HOLD`` steps before the arrays take it again.
         """
         if not self.holds:
             self._load()
-        if self.step(k, msgs[0].t, Columns.of(msgs)):
+        if self.step(k, cols.t, cols):
             self.holds = True
             self.steps += 1
             return True

@@ -34,12 +34,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Fault, Scenario
 from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.fleet import ResidualRows
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
@@ -100,7 +102,7 @@ class DiagnoserShell:
         self.cond = threading.Condition()
         self.stop = threading.Event()
         #: (release wall time, order, residuals): a robot's residuals that are released together, in step order.
-        self._pending: list[tuple[float, int, list[Residual]]] = []
+        self._pending: list[tuple[float, int, list[Residual | ResidualRows]]] = []
         self._order = 0
         self.links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
         #: The run's robot hosts and their robots: a host's batch may carry its own robots only.
@@ -142,10 +144,9 @@ class DiagnoserShell:
             return
         msg = env.msg
         if isinstance(msg, HostSteps):
-            incoming, urgent, newest = msg.residuals(), msg.urgent_k(), int(msg.ints[:, 1].max())
+            urgent, newest = msg.urgent_k(), int(msg.ints[:, 1].max())
         else:
             assert isinstance(msg, Steps)
-            incoming = [(msg.robot, [s.residual() for s in msg.steps])]
             urgent = max((s.k for s in msg.steps if urgent_step(s)), default=-1)
             newest = msg.steps[-1].k
         t0 = self.t0 if self.clock == "realtime" else None
@@ -153,8 +154,15 @@ class DiagnoserShell:
             self.rejects.reject(key, ProtocolError(why))
             return
         with self.cond:
-            if not any([self._take(key, robot, residuals, arrived, env.send_time) for robot, residuals in incoming]):
-                urgent = -1  # all of it refused: nothing to flush for
+            if isinstance(msg, HostSteps) and self._take_rows(msg, arrived, env.send_time):
+                pass  # the whole batch queued as rows: judged from its columns while the fleet is quiet
+            else:
+                if isinstance(msg, HostSteps):
+                    incoming = msg.residuals()
+                else:
+                    incoming = [(msg.robot, [s.residual() for s in msg.steps])]
+                if not any([self._take(key, robot, res, arrived, env.send_time) for robot, res in incoming]):
+                    urgent = -1  # all of it refused: nothing to flush for
             # No wake-up per message: the main loop drains in batches (BATCH_S), but while an urgent step
             # waits to be judged, every batch that may complete it wakes the loop.
             self._urgent = max(self._urgent, urgent)
@@ -165,6 +173,39 @@ class DiagnoserShell:
                 self.cond.notify_all()
         if ask:  # every robot: send your steps up to this one now (best effort: a batch comes anyway)
             self._flush_pub.put(encode(Flush(urgent), urgent, time.time()))
+
+    def _take_rows(self, batch: HostSteps, arrived: float, send_time: float) -> bool:
+        """Queue a host's whole batch as rows (``cond`` held), if every robot of it is new and never impaired.
+
+        What :meth:`_take` does for each robot's residuals on an unimpaired link, over the
+        batch's columns; False (nothing done) if a robot's link is impaired or a robot's
+        steps are not new: :meth:`_take` then takes it robot by robot, refusing what it must.
+        """
+        rows = self.core.rows_of(batch)
+        if rows is None:
+            return False
+        loc, k = batch.ints[:, 0], batch.ints[:, 1]
+        counts = np.bincount(loc, minlength=len(batch.robots))
+        first = np.full(len(batch.robots), np.iinfo(np.int64).max)
+        np.minimum.at(first, loc, k)
+        last = np.full(len(batch.robots), -1)
+        np.maximum.at(last, loc, k)
+        present = np.flatnonzero(counts).tolist()
+        names = [batch.robots[i] for i in present]
+        fresh = zip(present, names, strict=True)
+        if any(self.links[r].spec is not None or int(first[i]) <= self.last_k[r] for i, r in fresh):
+            return False
+        release = arrived
+        for i, r in zip(present, names, strict=True):
+            count = int(counts[i])
+            self.received[r] += count
+            self.last_k[r] = int(last[i])
+            self.latency[r].add(arrived - send_time, 0.0, count)
+            release = max(release, self._last_release[r])
+        for r in names:
+            self._last_release[r] = release
+        self._queue(release, [rows])
+        return True
 
     def _take(self, key: str, r: str, residuals: list[Residual], arrived: float, send_time: float) -> bool:
         """Queue one robot's residuals of a batch for judging (``cond`` held); False if refused."""
@@ -181,8 +222,7 @@ class DiagnoserShell:
             self.last_k[r] = max(self.last_k[r], residuals[-1].k)
             self.latency[r].add(arrived - send_time, 0.0, len(residuals))
             self._last_release[r] = release = max(arrived, self._last_release[r])
-            heapq.heappush(self._pending, (release, self._order, residuals))
-            self._order += 1
+            self._queue(release, [*residuals])
             return True
         for msg in residuals:
             self.received[r] += 1
@@ -196,9 +236,13 @@ class DiagnoserShell:
             # One link is FIFO (as TCP is): jitter delays a message, never reorders one robot's stream.
             release = max(release, self._last_release[r])
             self._last_release[r] = release
-            heapq.heappush(self._pending, (release, self._order, [msg]))
-            self._order += 1
+            self._queue(release, [msg])
         return True
+
+    def _queue(self, release: float, msgs: list[Residual | ResidualRows]) -> None:
+        """Hold ``msgs`` until the wall clock reaches ``release`` (``cond`` held)."""
+        heapq.heappush(self._pending, (release, self._order, msgs))
+        self._order += 1
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         """The fleet's step 0 on the wall clock (the first plausible one), to refuse steps from the future."""

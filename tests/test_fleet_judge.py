@@ -6,6 +6,7 @@ import math
 from dataclasses import replace
 from functools import cache
 
+import numpy as np
 import pytest
 
 from fdi.agents.sim import simulate
@@ -17,7 +18,7 @@ from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.pipeline import diagnoser_feed
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
-from fdi.protocol.messages import Residual
+from fdi.protocol.messages import HostSteps, Residual
 from tests.helpers import PAPER
 
 N = 12  # followers of a star: enough robots to spread faults, few enough to calibrate in seconds
@@ -145,3 +146,63 @@ def test_a_small_fleet_is_judged_one_residual_at_a_time_unless_asked() -> None:
     default.finish()
     _assert_same(default, forced)
     assert forced.fleet_steps > 0
+
+
+def _host_batches(run: Scenario, feed: list[Residual], hosts: list[tuple[str, ...]]) -> list[HostSteps]:
+    """The residuals as robot hosts send them: per host and 10 steps, one batch of rows, step by step."""
+    out = []
+    for i in range(0, run.steps, 10):
+        for robots in hosts:
+            local = {r: j for j, r in enumerate(robots)}
+            rows = sorted((m.k, local[m.robot], m) for m in feed if m.robot in local and i <= m.k < i + 10)
+            if rows:
+                out.append(_host_steps(robots, [m for _, _, m in rows]))
+    return out
+
+
+def _host_steps(robots: tuple[str, ...], msgs: list[Residual]) -> HostSteps:
+    local = {r: j for j, r in enumerate(robots)}
+    ints = np.array([(local[m.robot], m.k, m.age, m.stale, int(m.measured)) for m in msgs], dtype=np.int64)
+    zeros = (0.0,) * 12  # x, u_applied, x_hat, u: not the diagnoser's
+    floats = np.array([(m.t, *zeros, *m.ref, *m.innov, m.nis, *m.truth_err, m.age_ms, m.lag_ms) for m in msgs])
+    return HostSteps("host", robots, ints, floats)
+
+
+def test_a_hosts_rows_give_the_events_of_its_residuals() -> None:
+    """A host's batch judged from its columns (quiet steps) or as residuals (the rest): the same verdicts as the
+    residuals it carries pushed one by one, with a robot whose batch comes after it was declared silent."""
+    sc, th = star()
+    run = replace(sc.with_seed(3), faults=(Fault("r6", "offset", "x", 0.2, 8.0),))
+    feed = _perturbed(_feed(run))
+    hosts = [tuple(run.ids[:7]), tuple(run.ids[7:])]
+    held = [m for m in feed if m.robot == "r8" and 900 <= m.k < 910]  # r8's batch, delayed past its steps' turn
+    schedule: list[HostSteps | str] = list(_host_batches(run, [m for m in feed if m not in held], hosts))
+    at = next(i for i, b in enumerate(schedule) if isinstance(b, HostSteps) and b.ints[0, 1] >= 1000)
+    schedule[at:at] = ["silence r8", _host_steps(hosts[1], held)]
+    residuals = {id(b): [m for _, ms in b.residuals() for m in ms] for b in schedule if isinstance(b, HostSteps)}
+
+    def live(rows: bool, vectorised: bool) -> Diagnoser:
+        table = SignatureTable.from_adjacency(run.ids, run.adjacency)
+        d = Diagnoser(table, th, run.diagnoser, own_silence=False, vectorised=vectorised)
+        for b in schedule:
+            if isinstance(b, str):
+                d.declare_silent("r8")
+            elif rows:
+                part = d.rows_of(b)
+                assert part is not None
+                d.push_many([part])
+            else:
+                d.push_many(residuals[id(b)])
+        d.finish()
+        return d
+
+    one = live(rows=False, vectorised=False)
+    assert any(e.kind == "isolated" and e.robot == "r6" for e in one.events)
+    assert ("resumed", "r8") in {(e.kind, e.robot) for e in one.events}  # its next batch, after the declaration
+    assert one.dropped()["r8"] == 10  # behind the evaluation when they came
+    for vectorised in (False, True):
+        _assert_same(one, got := live(rows=True, vectorised=vectorised))
+    assert got.fleet_steps > 0.25 * run.steps
+    # A batch naming a robot outside the fleet is not taken as rows.
+    stranger = _host_steps(("r1", "x9"), [replace(feed[0], robot="x9")])
+    assert got.rows_of(stranger) is None
