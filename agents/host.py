@@ -119,19 +119,39 @@ class Host:
         self._ended = False
         self._sensed = params[0].coupling == "sensed"
         # Each in-edge of the host's robots: read from the host's own arrays (a link inside the host without
-        # impairment), or through an inbox (a link with impairment, or from a robot outside the host).
+        # impairment), or through an inbox (a link with impairment, or from a robot outside the host). The
+        # unimpaired links from one robot outside carry the same messages: one inbox serves them all.
         self.inboxes: dict[int, InEdge] = {}
         self._direct: list[int] = []
         self._from_outside: dict[str, list[int]] = {}
+        shared: dict[str, InEdge] = {}
         for e, edge in enumerate(self.core.edges):
             dst = self.ids[edge.dst]
             link = scenario.link(edge.src, dst)
             if edge.src in self.index and link is None:
                 self._direct.append(e)
                 continue
-            self.inboxes[e] = InEdge(Inbox(LinkModel(link, scenario.seed, edge.src, dst), scenario.te))
+            if edge.src not in self.index and link is None and edge.src in shared:
+                self.inboxes[e] = shared[edge.src]
+            else:
+                self.inboxes[e] = InEdge(Inbox(LinkModel(link, scenario.seed, edge.src, dst), scenario.te))
+                if edge.src not in self.index and link is None:
+                    shared[edge.src] = self.inboxes[e]
             if edge.src not in self.index:
                 self._from_outside.setdefault(edge.src, []).append(e)
+        #: Each inbox once, with the edges it serves and their robots (host order).
+        served: dict[int, tuple[InEdge, list[int]]] = {}
+        for e, in_edge in self.inboxes.items():
+            served.setdefault(id(in_edge), (in_edge, []))[1].append(e)
+        self._in_groups = [
+            (in_edge, np.array(es, dtype=int), np.array([self.core.edges[e].dst for e in es], dtype=int))
+            for in_edge, es in served.values()
+        ]
+        #: Per robot outside, its inboxes here (each once).
+        self._outside_in = {
+            src: list({id(self.inboxes[e]): self.inboxes[e] for e in es}.values())
+            for src, es in self._from_outside.items()
+        }
         #: Per robot of the host, the impaired in-host edges its messages go into (as through a link).
         self._to_inboxes: dict[int, list[int]] = {}
         for e in self.inboxes:
@@ -191,8 +211,8 @@ class Host:
                 return
         msg = pose.truth() if self._sensed else pose.state()
         with self.cond:
-            for e in self._from_outside.get(msg.robot, ()):
-                if (why := self.inboxes[e].arrive(msg, arrived, env.send_time)) is not None:
+            for in_edge in self._outside_in.get(msg.robot, ()):
+                if (why := in_edge.arrive(msg, arrived, env.send_time)) is not None:
                     self.rejects.reject(key, ProtocolError(why))
                     return
             self.cond.notify_all()
@@ -264,15 +284,14 @@ class Host:
                 np.maximum.at(age, dst, k - self._held_k[src][have])
                 np.maximum.at(stale, dst, k - self._held_k[src][have] - 1)
                 np.minimum.at(sent, dst, self._held_wall[src][have])
-            for e, edge in self.inboxes.items():
-                held = edge.inbox.at(k)
+            for in_edge, es, dsts in self._in_groups:
+                held = in_edge.inbox.at(k)
                 if held is None:
                     continue
-                inputs.set(e, held.msg)
-                i = self.core.edges[e].dst
-                age[i] = max(age[i], k - held.msg.k)
-                stale[i] = max(stale[i], k - held.usable)
-                sent[i] = min(sent[i], held.sent)
+                inputs.set(es, held.msg)  # an edge goes to a robot once: no two of ``dsts`` alike
+                age[dsts] = np.maximum(age[dsts], k - held.msg.k)
+                stale[dsts] = np.maximum(stale[dsts], k - held.usable)
+                sent[dsts] = np.minimum(sent[dsts], held.sent)
         if self.clock == "realtime":
             heard = np.isfinite(sent) & (sent > 0)
             age_ms = np.where(heard, (time.time() - np.where(heard, sent, 0.0)) * 1e3, 0.0)
@@ -283,7 +302,7 @@ class Host:
     def _await_lockstep(self, k: int) -> None:
         """Lockstep: wait for every outside in-neighbour's step ``k - 1`` (lock held)."""
         deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
-        outside = [self.inboxes[e] for es in self._from_outside.values() for e in es]
+        outside = [in_edge for edges in self._outside_in.values() for in_edge in edges]
         while not self.stop.is_set() and not all(e.inbox.newest_k >= k - 1 for e in outside):
             left = deadline - time.monotonic()
             if left <= 0:

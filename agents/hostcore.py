@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import NDArray
 
 from fdi.agents.batch import Array, control, ekf_correct, ekf_predict, plant, wrap
 from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
@@ -72,8 +73,8 @@ class EdgeInputs:
                 out.set(e, m)
         return out
 
-    def set(self, e: int, m: NeighbourMsg) -> None:
-        """Edge ``e`` holds ``m`` (a Truth: sensed coupling; a State: communicated)."""
+    def set(self, e: int | NDArray[np.intp], m: NeighbourMsg) -> None:
+        """Edge ``e`` (or each of edges ``e``) holds ``m`` (a Truth: sensed coupling; a State: communicated)."""
         self.x[e] = m.x if isinstance(m, Truth) else m.x_hat
         self.u[e] = m.u
         self.have[e] = True
