@@ -253,7 +253,7 @@ class Host:
                 if f is not None:
                     self.core.inject(i, f)
                     report = Report(cmd.robot, {"injected": f.as_dict()})
-                    self.session.put(keys.report(self.fleet, cmd.robot), encode(report, k, time.time()))
+                    self._put_report(cmd.robot, encode(report, k, time.time()))
             elif cmd.action == "clear":
                 log.info("%s: clearing faults at t = %.2f s", cmd.robot, k * self.scenario.te)
                 self.core.clear_faults(i)
@@ -460,7 +460,11 @@ class Host:
             rejected=rejected, crashed=robot.crashed, ended=self._ended, robot=robot.id, clock=self.clock,
             host=self.name,
         )  # fmt: skip
-        self.session.put(keys.report(self.fleet, robot.id), encode(report, 0, time.time()))
+        self._put_report(robot.id, encode(report, 0, time.time()))
+
+    def _put_report(self, robot: str, payload: bytes) -> None:
+        """A robot's report, never dropped on a busy link (what a robot's own report publisher does)."""
+        self.session.put(keys.report(self.fleet, robot), payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def close(self) -> None:
         for token in self._tokens:

@@ -31,10 +31,11 @@ def report_for_dead(session: zenoh.Session, fleet: str, robot: str, t: float, co
     and ``crashed``, so the diagnoser can end the run.
     """
     truth = Report(robot, {"injected": Fault(robot, "crash", start=t).as_dict()})
-    session.put(keys.report(fleet, robot), encode(truth, 0, time.time()))
+    block = zenoh.CongestionControl.BLOCK  # never dropped on a busy link: the run's end waits for them
+    session.put(keys.report(fleet, robot), encode(truth, 0, time.time()), congestion_control=block)
     final = robot_report(robot, sent={}, residuals=0, edges={}, timing={}, rejected={}, crashed=True,
                          killed=code, by="deploy")  # fmt: skip
-    session.put(keys.report(fleet, robot), encode(final, 0, time.time()))
+    session.put(keys.report(fleet, robot), encode(final, 0, time.time()), congestion_control=block)
 
 
 def send_fault(session: zenoh.Session, fleet: str, robot: str, fault: dict[str, object]) -> None:

@@ -97,3 +97,33 @@ def window_sums(values: Iterable[float], window: int) -> list[float]:
 def family(channel: str) -> str:
     """``reference`` or ``innovation``."""
     return "reference" if channel in REFERENCE else "innovation"
+
+
+class Alarming:
+    """The channels in alarm on each robot, and which robots have any: asked once per residual, so O(1)."""
+
+    def __init__(self, robots: Iterable[str]) -> None:
+        self._of: dict[str, set[str]] = {r: set() for r in robots}
+        self._robots: set[str] = set()
+
+    def __bool__(self) -> bool:
+        """Whether any channel of any robot is in alarm."""
+        return bool(self._robots)
+
+    def has(self, robot: str, channel: str) -> bool:
+        return channel in self._of[robot]
+
+    def add(self, robot: str, channel: str) -> None:
+        self._of[robot].add(channel)
+        self._robots.add(robot)
+
+    def discard(self, robot: str, channel: str) -> None:
+        on = self._of[robot]
+        on.discard(channel)
+        if not on:
+            self._robots.discard(robot)
+
+    def end_family(self, robot: str, name: str) -> None:
+        """No channel of family ``name`` of ``robot`` is in alarm any more (it is not judged meanwhile)."""
+        for c in [c for c in self._of[robot] if family(c) == name]:
+            self.discard(robot, c)

@@ -65,7 +65,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import replace
 
 from fdi.base.scenario import DiagnoserSettings
-from fdi.diagnoser.channels import family
+from fdi.diagnoser.channels import Alarming, family
 from fdi.diagnoser.conditions import OVERLOAD, TimingConditions
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.episode import Episode
@@ -118,7 +118,8 @@ class Diagnoser:
         self._reach = {r: table.reach(r) for r in self.robots}
         self._detectors = {r: RobotDetector(r, thresholds, settings) for r in self.robots}
         self._streams = {r: Stream() for r in self.robots}
-        self._alarming: dict[str, set[str]] = {r: set() for r in self.robots}
+        self._alarming = Alarming(self.robots)
+        self._silent: set[str] = set()
         self._conditions = TimingConditions(self.robots, thresholds, settings)
         self._waiting = WaitingSteps()
         if vectorised is None:
@@ -221,6 +222,7 @@ class Diagnoser:
                 self._fleet_t = t
         if stream.silent:
             stream.silent = False
+            self._silent.discard(robot)
             self._watermark_of.add(stream.newest_k, stream.newest_t)
             moved[robot] = stream.newest_k
             self._schedule(t, "resumed", robot)
@@ -292,6 +294,7 @@ class Diagnoser:
     def _silence(self, robot: str) -> None:
         s = self._streams[robot]
         s.silent = True
+        self._silent.add(robot)
         self._watermark_of.drop(s.newest_k)
         s.epoch += 1
         self._schedule(s.newest_t + self._silence_s, "silent", robot)
@@ -326,8 +329,8 @@ class Diagnoser:
             self._episode is None
             and not self._conditions
             and not (self._timers and self._timers[0].t <= t)
-            and not any(s.silent for s in self._streams.values())
-            and not any(self._alarming.values())
+            and not self._silent
+            and not self._alarming
         )
 
     @property
@@ -371,16 +374,16 @@ class Diagnoser:
         else:
             stream.quiet_since = None
         judge_reference = not self._conditions.masked(r)
-        alarming = self._alarming[r]
+        alarming = self._alarming
         if not judge_reference:
-            alarming.difference_update([c for c in alarming if family(c) == "reference"])
+            alarming.end_family(r, "reference")
         for st in detector.update(msg, reference=judge_reference):
-            onset = st.alarm and st.channel not in alarming
+            onset = st.alarm and not alarming.has(r, st.channel)
             if onset:
-                alarming.add(st.channel)
+                alarming.add(r, st.channel)
                 self._fire(new, r, st.channel, msg.t)
             elif not st.alarm:
-                alarming.discard(st.channel)
+                alarming.discard(r, st.channel)
             ep = self._episode
             if st.direction and ep is not None and self.settings.decision == "local":
                 ep.latch(r, st, msg.t, onset, self.settings.decision_window)
@@ -459,12 +462,7 @@ class Diagnoser:
         if not ep.decided and t >= ep.start + self.settings.decision_window:
             self._decide(ep, t, new)
         if ep.decided:
-            quiet = (
-                not any(self._alarming.values())
-                and not any(s.silent for s in self._streams.values())
-                and not self._conditions
-                and not ep.holds_a_step()
-            )
+            quiet = not self._alarming and not self._silent and not self._conditions and not ep.holds_a_step()
             if not quiet:
                 ep.quiet_since = None
             elif ep.quiet_since is None:
