@@ -110,6 +110,11 @@ class Alarming:
         """Whether any channel of any robot is in alarm."""
         return bool(self._robots)
 
+    @property
+    def robots(self) -> set[str]:
+        """The robots with a channel in alarm (do not change it)."""
+        return self._robots
+
     def has(self, robot: str, channel: str) -> bool:
         return channel in self._of[robot]
 

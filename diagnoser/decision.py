@@ -64,6 +64,8 @@ import math
 from collections.abc import Callable, Iterable
 from dataclasses import replace
 
+import numpy as np
+
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser.channels import Alarming, family
 from fdi.diagnoser.conditions import OVERLOAD, TimingConditions
@@ -124,9 +126,9 @@ class Diagnoser:
         self._waiting = WaitingSteps()
         if vectorised is None:
             vectorised = len(self.robots) >= FLEET_PATH_MIN
-        fleet_path = vectorised and settings.detector in ("cusum", "isum")
         detectors, streams = [self._detectors[r] for r in self.robots], [self._streams[r] for r in self.robots]
-        self._fleet = FleetJudge(self.robots, thresholds, settings, detectors, streams) if fleet_path else None
+        fleet_path = vectorised and settings.detector in ("cusum", "isum")
+        self.fleet = FleetJudge(self.robots, thresholds, settings, detectors, streams) if fleet_path else None
         #: Residuals judged one at a time (the fleet path's steps: :attr:`fleet_steps`).
         self.scalar_residuals = 0
         self._watermark_of = Watermark(len(self.robots))
@@ -188,8 +190,7 @@ class Diagnoser:
         return new
 
     def _accept(self, msg: Residual, moved: dict[str, int]) -> None:
-        stream = self._streams.get(msg.robot)
-        if stream is None:
+        if (stream := self._streams.get(msg.robot)) is None:
             return
         self.received += 1
         index = self._index[msg.robot]
@@ -197,7 +198,7 @@ class Diagnoser:
             stream.dropped += 1  # the evaluation has moved past it (a silent robot catching up)
             return
         self._waiting.add(index, msg)
-        self._heard(msg.robot, stream, msg.k, msg.t, moved)
+        self._heard(msg.robot, msg.k, msg.t, moved)
 
     def _accept_rows(self, part: ResidualRows, moved: dict[str, int]) -> None:
         """A host's rows: what :meth:`_accept` does for each of them as a residual, over the rows."""
@@ -208,12 +209,12 @@ class Diagnoser:
         if len(part):
             self._waiting.add_rows(part)
             for i, heard in part.ends():  # each robot's first and newest row, as its residuals one by one would
-                robot = self.robots[i]
                 for k, t in heard:
-                    self._heard(robot, self._streams[robot], k, t, moved)
+                    self._heard(self.robots[i], k, t, moved)
 
-    def _heard(self, robot: str, stream: Stream, k: int, t: float, moved: dict[str, int]) -> None:
+    def _heard(self, robot: str, k: int, t: float, moved: dict[str, int]) -> None:
         """A residual of step ``k`` (time ``t``) of ``robot`` is in: its stream's newest step, and silence ends."""
+        stream = self._streams[robot]
         if k > stream.newest_k:
             if not stream.silent and robot not in moved:
                 moved[robot] = stream.newest_k
@@ -302,18 +303,32 @@ class Diagnoser:
 
     def _drain(self, upto: int, new: list[Event]) -> None:
         for k, waiting in self._waiting.pop(upto):
-            if not self._judge_fleet(k, waiting):
+            if not self._judge_fleet(k, waiting, new):
+                if self.fleet is not None:
+                    self.fleet.release()
                 for index, _, msg in waiting.singles(self._index):
                     self._judge_one(k, index, msg, new)
 
-    def _judge_fleet(self, k: int, waiting: Waiting) -> bool:
-        """Judge a step of the whole fleet at once, if it is quiet; whether it was."""
-        fleet, n = self._fleet, len(self.robots)
+    def _judge_fleet(self, k: int, waiting: Waiting, new: list[Event]) -> bool:
+        """Judge a step over arrays if it is quiet; whether it was. Beside an episode the robots in alarm are judged
+        one by one: the others' quiet step changes nothing it reads, and its clock ticks at robot 0's place."""
+        fleet, n = self.fleet, len(self.robots)
         if fleet is None or k < fleet.resume_at or (cols := waiting.columns(n, self._index)) is None:
             return False
-        if not (self._calm(cols.t) and fleet.judge(k, cols)):
+        t = cols.t
+        if self._conditions or (self._timers and self._timers[0].t <= t) or self._silent:
             return False
-        self._cursor, self._last_t = (k, n - 1), cols.t
+        alarming = sorted(self._index[r] for r in self._alarming.robots)
+        scalar = None if self._episode is None and not alarming else np.isin(np.arange(n), alarming)
+        if not fleet.judge(k, cols, scalar):
+            return False
+        if scalar is not None:
+            if not scalar[0]:
+                self._release_settled(t, new)
+                self._tick(t, new)
+            for index, _, msg in waiting.singles(self._index, only=alarming):
+                self._judge_one(k, index, msg, new)
+        self._cursor, self._last_t = (k, n - 1), t
         return True
 
     def _judge_one(self, k: int, index: int, msg: Residual, new: list[Event]) -> None:
@@ -322,21 +337,10 @@ class Diagnoser:
         self._last_t = msg.t
         self._evaluate(msg, new)
 
-    def _calm(self, t: float) -> bool:
-        """Whether nothing but the residuals of a full step at ``t`` can make it eventful: the fleet path may
-        judge it."""
-        return (
-            self._episode is None
-            and not self._conditions
-            and not (self._timers and self._timers[0].t <= t)
-            and not self._silent
-            and not self._alarming
-        )
-
     @property
     def fleet_steps(self) -> int:
         """Steps of the whole fleet judged at once (``fdi.diagnoser.fleet``)."""
-        return self._fleet.steps if self._fleet is not None else 0
+        return self.fleet.steps if self.fleet is not None else 0
 
     def _run_timers(self, upto: float, new: list[Event]) -> None:
         while self._timers and self._timers[0].t <= upto:
@@ -358,8 +362,6 @@ class Diagnoser:
     # ---------------------------------------------------------------- evaluation
 
     def _evaluate(self, msg: Residual, new: list[Event]) -> None:
-        if self._fleet is not None:
-            self._fleet.release()
         self.scalar_residuals += 1
         mean_stale = self._streams[msg.robot].stale_mean(msg.t, msg.stale, self.settings.late_window)
         if msg.t < self.settings.warmup:

@@ -155,12 +155,15 @@ class FleetJudge:
     ) -> None:
         s = self.settings = settings
         self._detectors, self._streams = detectors, streams
-        #: Whether the arrays hold the state (the scalar detectors' and streams' is then old).
+        #: Whether the arrays hold the state of some robots (``owned``; the scalar detectors' and streams' of
+        #: those is then old).
         self.holds = False
+        self.owned = np.zeros(len(robots), dtype=bool)
         #: The first step the fleet path judges again after one that was not quiet.
         self.resume_at = -1
-        #: Steps judged here.
+        #: Steps judged here, and of those the steps some robots of which went the scalar way (beside an episode).
         self.steps = 0
+        self.partial_steps = 0
         self.isum = settings.detector == "isum"
         n = len(robots)
         self._rows = np.arange(n)
@@ -198,36 +201,62 @@ class FleetJudge:
         self.win_len = np.zeros(n, dtype=np.int64)
         self.stale_sum = np.zeros(n, dtype=np.int64)
 
-    def judge(self, k: int, cols: Columns) -> bool:
+    def judge(self, k: int, cols: Columns, scalar: NDArray[np.bool_] | None = None) -> bool:
         """Judge step ``k`` of every robot (``cols``, in fleet order) if it is quiet; whether it was.
 
-        A step that is not quiet hands the state back to the scalar path, which then
-        judges ``SCALAR_HOLD`` steps before the arrays take it again.
+        ``scalar``: the robots the scalar path judges at this step (those in alarm beside an
+        episode); their rows are left alone, and the step is quiet if the others' is. A step
+        that is not quiet hands the state back to the scalar path, which then judges
+        ``SCALAR_HOLD`` steps before the arrays take it again.
         """
-        if not self.holds:
-            self._load()
-        if self.step(k, cols.t, cols):
-            self.holds = True
+        mine = self._own(scalar)
+        if self.step(k, cols.t, cols, None if scalar is None else mine):
             self.steps += 1
+            self.partial_steps += scalar is not None
             return True
         self.release()
         self.resume_at = k + SCALAR_HOLD
         return False
 
+    def _own(self, scalar: NDArray[np.bool_] | None) -> NDArray[np.bool_]:
+        """Hold the state of every robot not in ``scalar``, and of none in it; the robots held."""
+        mine = np.ones(len(self.owned), dtype=bool) if scalar is None else ~scalar
+        if not self.holds:
+            self._load(np.flatnonzero(mine), fresh=True)
+        else:
+            self._store(np.flatnonzero(self.owned & ~mine))
+            self._load(np.flatnonzero(mine & ~self.owned), fresh=False)
+        self.owned, self.holds = mine, True
+        return mine
+
     def release(self) -> None:
         """Hand the state back to the scalar detectors and streams, if the arrays hold it."""
         if self.holds:
-            self._store()
+            self._store(np.flatnonzero(self.owned))
+            self.owned = np.zeros_like(self.owned)
             self.holds = False
+
+    def release_robot(self, i: int) -> None:
+        """Hand robot ``i``'s state back to its scalar detector and stream, if the arrays hold it."""
+        if self.holds and self.owned[i]:
+            self._store(np.array([i]))
+            self.owned[i] = False
+            self.holds = bool(self.owned.any())
 
     # ---------------------------------------------------------------- the same state, scalar
 
-    def _load(self) -> None:
-        """Take over the scalar detectors' and streams' state."""
+    def _load(self, rows: NDArray[np.intp], fresh: bool) -> None:
+        """Take over these robots' state from their scalar detectors and streams (``fresh``: nobody else's held)."""
         detectors, streams = self._detectors, self._streams
-        cap = max((len(s.recent_stale) for s in streams), default=0) + 2  # grown by step() as needed
-        self.win_t, self.win_stale = np.zeros((len(streams), cap)), np.zeros((len(streams), cap), dtype=np.int64)
-        for i, (d, st) in enumerate(zip(detectors, streams, strict=True)):
+        longest = max((len(streams[i].recent_stale) for i in rows.tolist()), default=0)
+        if fresh:
+            cap = longest + 2  # grown by step() as needed
+            self.win_t, self.win_stale = np.zeros((len(streams), cap)), np.zeros((len(streams), cap), dtype=np.int64)
+            self.win_head, self.win_len = np.zeros_like(self.win_head), np.zeros_like(self.win_len)
+        while self.win_t.shape[1] < longest + 2:
+            self._grow_windows()
+        for i in rows.tolist():
+            d, st = detectors[i], streams[i]
             self.g[i] = [d._cusum[c] for c in REFERENCE]
             self.settled[i], self.quiet[i] = d._settled, d._quiet
             self.last_k[i] = -1 if d._last_k is None else d._last_k
@@ -251,12 +280,14 @@ class FleetJudge:
             self.win_stale[i, : len(recent)] = [v for _, v in recent]
             self.stale_sum[i] = st.stale_sum
 
-    def _store(self) -> None:
-        """Write the state into the scalar detectors and streams (every alarm is off: a committed step's)."""
+    def _store(self, rows: NDArray[np.intp]) -> None:
+        """Write these robots' state into their scalar detectors and streams (every alarm is off: a committed
+        step's)."""
         detectors, streams = self._detectors, self._streams
         w, nw = self.settings.isum_window, self.settings.nis_window
         cap = self.win_t.shape[1]
-        for i, (d, st) in enumerate(zip(detectors, streams, strict=True)):
+        for i in rows.tolist():
+            d, st = detectors[i], streams[i]
             for c, name in enumerate(REFERENCE):
                 d._cusum[name] = float(self.g[i, c])
                 d._cusum_alarm[name] = False
@@ -285,43 +316,45 @@ class FleetJudge:
 
     # ---------------------------------------------------------------- one step of every robot
 
-    def step(self, k: int, t: float, cols: Columns) -> bool:
+    def step(self, k: int, t: float, cols: Columns, mine: NDArray[np.bool_] | None = None) -> bool:
         """Judge every robot's residual of step ``k`` (time ``t``); commit and return True if the step is quiet.
 
         Quiet: every reference residual finite, no robot late, no channel in alarm.
-        Otherwise nothing changes and the step is the scalar path's to judge.
+        Otherwise nothing changes and the step is the scalar path's to judge. ``mine``:
+        judge only these robots (the others' rows are neither read for quiet nor written).
         """
         s = self.settings
-        rows = self._rows
+        rows = self._rows if mine is None else self._rows[mine]
+        every = np.ones(len(self._rows), dtype=bool) if mine is None else mine
         stale = cols.stale
         # Diagnoser._stale_mean: the window of the last late_window seconds, every step (the warm-up too).
-        if np.any(self.win_len >= self.win_t.shape[1]):
+        if np.any(self.win_len[rows] >= self.win_t.shape[1]):
             self._grow_windows()
         cap = self.win_t.shape[1]
-        head, length = self.win_head, self.win_len + 1
+        head, length = self.win_head, np.where(every, self.win_len + 1, self.win_len)
         slot = (head + self.win_len) % cap
-        undo = [_Undo(self.win_t, (rows, slot)), _Undo(self.win_stale, (rows, slot))]
-        self.win_t[rows, slot], self.win_stale[rows, slot] = t, stale
-        stale_sum = self.stale_sum + stale
-        first_t = np.where(np.isnan(self.first_t), t, self.first_t)
+        undo = [_Undo(self.win_t, (rows, slot[rows])), _Undo(self.win_stale, (rows, slot[rows]))]
+        self.win_t[rows, slot[rows]], self.win_stale[rows, slot[rows]] = t, stale[rows]
+        stale_sum = np.where(every, self.stale_sum + stale, self.stale_sum)
+        first_t = np.where(np.isnan(self.first_t) & every, t, self.first_t)
         while True:
-            old = (self.win_t[rows, head] <= t - s.late_window) & (length > 0)
+            old = (self.win_t[self._rows, head] <= t - s.late_window) & (length > 0) & every
             if not old.any():
                 break
-            stale_sum = stale_sum - np.where(old, self.win_stale[rows, head], 0)
+            stale_sum = stale_sum - np.where(old, self.win_stale[self._rows, head], 0)
             head = np.where(old, (head + 1) % cap, head)
             length = length - old
-        mean_stale = np.where(t - first_t >= s.late_window, stale_sum / length, 0.0)
+        mean_stale = np.where(t - first_t >= s.late_window, stale_sum / np.maximum(length, 1), 0.0)
         committed: dict[str, NDArray[np.generic]] = {
             "win_head": head, "win_len": length, "stale_sum": stale_sum, "first_t": first_t,
         }  # fmt: skip
         if t < s.warmup:
-            self._commit(committed)
+            self._commit(committed, mine)
             return True
         # Diagnoser._track_lateness: a late robot opens a timing condition, for the scalar path.
         late = (cols.lag_ms > s.late_lag * 1e3) | (stale > self.stale_max) | (mean_stale > self.stale_mean_max)
         z = np.abs(cols.ref - self.mean) / self.std
-        if late.any() or not np.isfinite(z).all():
+        if (late & every).any() or not np.isfinite(z[rows]).all():
             return _undone(undo)
         zmax = z.max(axis=1)
         calm = zmax < s.cusum_nu
@@ -334,22 +367,22 @@ class FleetJudge:
         g = np.maximum(0.0, np.minimum(self.g + z - s.cusum_nu, 2.0 * s.cusum_h))
         if self.isum:
             g = np.where(settled[:, None], g, self.g)
-        alarm = bool((g >= s.cusum_h).any())
+        alarm = bool((g[rows] >= s.cusum_h).any())
         # _nis_test: the dropout count, then the NIS summed over the window, oldest first (as sum() does).
         measured = cols.measured
         missing = np.where(measured, 0, self.missing + 1)
-        alarm |= bool((missing >= s.dropout).any())
-        take = measured & np.isfinite(cols.nis)
+        alarm |= bool((missing[rows] >= s.dropout).any())
+        take = measured & np.isfinite(cols.nis) & every
         nw = s.nis_window
-        where = (rows[take], self.nis_count[take] % nw)
+        where = (self._rows[take], self.nis_count[take] % nw)
         undo.append(_Undo(self.nis, where))
         self.nis[where] = cols.nis[take]
         nis_count = self.nis_count + take
         nis_len = np.minimum(self.nis_len + take, nw)
         order = (nis_count - nis_len)[:, None] + self._nis_cols
-        held = np.where(self._nis_cols < nis_len[:, None], self.nis[rows[:, None], order % nw], 0.0)
+        held = np.where(self._nis_cols < nis_len[:, None], self.nis[self._rows[:, None], order % nw], 0.0)
         total = np.cumsum(held, axis=1)[:, -1]
-        alarm |= bool(((nis_len == nw) & (total > self.nis_limit)).any())
+        alarm |= bool(((nis_len == nw) & (total > self.nis_limit) & every).any())
         committed |= {
             "quiet_since": quiet_since, "g": g, "settled": settled, "quiet": quiet, "missing": missing,
             "nis_count": nis_count, "nis_len": nis_len, "last_k": np.full_like(self.last_k, k),
@@ -363,20 +396,20 @@ class FleetJudge:
             v = np.where(np.isfinite(cols.innov), cols.innov, 0.0)
             slot = count % w
             sum_total = sum_total + v
-            sum_total = np.where((count >= w)[:, None], sum_total - self.sums[rows, slot], sum_total)
-            undo.append(_Undo(self.sums, (rows, slot)))
-            self.sums[rows, slot] = v
+            sum_total = np.where((count >= w)[:, None], sum_total - self.sums[self._rows, slot], sum_total)
+            undo.append(_Undo(self.sums, (rows, slot[rows])))
+            self.sums[rows, slot[rows]] = v[rows]
             count = count + 1
             full = (count >= w)[:, None]
             zs = (sum_total - self.sum_mean) / self.sum_std
             up = np.maximum(0.0, np.minimum(self.up + zs - s.isum_nu, 2.0 * s.isum_h))
             down = np.maximum(0.0, np.minimum(self.down - zs - s.isum_nu, 2.0 * s.isum_h))
             up, down = np.where(full, up, self.up), np.where(full, down, self.down)
-            alarm |= bool((full & ((up >= s.isum_h) | (down >= s.isum_h))).any())
+            alarm |= bool((full & ((up >= s.isum_h) | (down >= s.isum_h)))[rows].any())
             committed |= {"sum_count": count, "sum_total": sum_total, "up": up, "down": down}
         if alarm:
             return _undone(undo)
-        self._commit(committed)
+        self._commit(committed, mine)
         return True
 
     def _grow_windows(self) -> None:
@@ -388,8 +421,11 @@ class FleetJudge:
         self.win_stale = np.concatenate([self.win_stale[rows, order], np.zeros_like(self.win_stale)], axis=1)
         self.win_head = np.zeros_like(self.win_head)
 
-    def _commit(self, values: dict[str, NDArray[np.generic]]) -> None:
+    def _commit(self, values: dict[str, NDArray[np.generic]], mine: NDArray[np.bool_] | None) -> None:
+        """The step's new state, for every robot or only those of ``mine`` (the others' stays)."""
         for name, value in values.items():
+            if mine is not None:
+                value = np.where(mine.reshape(-1, *([1] * (value.ndim - 1))), value, getattr(self, name))
             setattr(self, name, value)
 
 

@@ -348,8 +348,10 @@ class DiagnoserShell:
             log.error("%s", self.incomplete)
         self._publish(self.core.finish())
         core = self.core
-        log.info("judged %d residuals: %d steps of the whole fleet at once, %d residuals one at a time",
-                 core.received, core.fleet_steps, core.scalar_residuals)  # fmt: skip
+        partial = core.fleet.partial_steps if core.fleet is not None else 0
+        log.info("judged %d residuals: %d steps of the whole fleet over arrays (%d of them beside an episode), "
+                 "%d residuals one at a time",
+                 core.received, core.fleet_steps, partial, core.scalar_residuals)  # fmt: skip
         return self.summary()
 
     def _check_silence(self) -> None:

@@ -35,13 +35,19 @@ class Waiting:
     #: Whether every entry is a host's rows (then :meth:`columns` needs no message at all).
     rows_only: bool = True
 
-    def singles(self, index_of: Mapping[str, int]) -> list[tuple[int, int, Residual]]:
-        """The residuals one by one as (fleet index, arrival order, residual): fleet order, then arrival order."""
+    def singles(self, index_of: Mapping[str, int], only: list[int] | None = None) -> list[tuple[int, int, Residual]]:
+        """The residuals one by one as (fleet index, arrival order, residual): fleet order, then arrival order
+        (``only``: of these robots)."""
         out: list[tuple[int, int, Residual]] = []
         for index, order, msg in self.entries:
             if isinstance(msg, ResidualRows):
+                if only is not None:
+                    pick = np.isin(msg.index, only)
+                    if not pick.any():
+                        continue
+                    msg = ResidualRows(msg.batch, msg.rows[pick], msg.index[pick])
                 out.extend((index_of[m.robot], order, m) for m in msg.residuals())
-            else:
+            elif only is None or index in only:
                 out.append((index, order, msg))
         out.sort(key=lambda e: (e[0], e[1]))
         return out

@@ -111,9 +111,11 @@ def test_isum_crosses_on_the_side_of_the_step_and_holds_until_both_sides_drain()
         RobotDetector("m", isum_thresholds(8), s)
 
 
-def local_diagnose(msgs: list[Residual], adjacency: tuple[tuple[int, ...], ...] = CHAIN, **kw: object) -> Diagnoser:
+def local_diagnose(
+    msgs: list[Residual], adjacency: tuple[tuple[int, ...], ...] = CHAIN, vectorised: bool | None = None, **kw: object
+) -> Diagnoser:
     s = settings(detector="isum", decision="local", isum_window=4, isum_nu=3.0, isum_h=10.0, **kw)
-    d = Diagnoser(SignatureTable.from_adjacency(IDS, adjacency), isum_thresholds(4), s)
+    d = Diagnoser(SignatureTable.from_adjacency(IDS, adjacency), isum_thresholds(4), s, vectorised=vectorised)
     for m in msgs:
         d.push(m)
     d.finish()
@@ -183,6 +185,10 @@ def test_local_a_step_that_persists_is_never_cleared_and_one_that_ends_is() -> N
     assert [k for k, _ in verdicts(local_diagnose(ended))] == ["detected", "isolated", "cleared"]
     cleared = next(e for e in local_diagnose(ended).events if e.kind == "cleared")
     assert cleared.robot == "s2" and cleared.t > 3.2
+    # The fleet path, beside the episode (the others over arrays, s2 one by one), clears it at the same step.
+    fleet = local_diagnose(ended, vectorised=True)
+    assert fleet.events == local_diagnose(ended).events
+    assert fleet.fleet is not None and fleet.fleet.partial_steps > 0
 
 
 def diagnose(msgs: list[Residual], **kw: object) -> Diagnoser:

@@ -106,6 +106,8 @@ def test_the_fleet_path_gives_the_scalar_verdicts_run_for_run(faults: tuple[Faul
     assert {("silent", "r10"), ("resumed", "r10"), ("lost", "r11")} <= kinds
     if faults:
         assert {e.robot for e in fleet.events if e.kind == "isolated"} >= {f.robot for f in faults[:1]}
+        # Beside the episode, the robots not in alarm were judged over arrays.
+        assert fleet.fleet is not None and fleet.fleet.partial_steps > 0
 
 
 @SLOW

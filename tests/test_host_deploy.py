@@ -191,6 +191,6 @@ def test_a_fleet_of_twenty_in_hosts_is_judged_a_step_at_a_time_as_the_simulator(
     assert offline(out["events"]) == sim_out["events"]  # type: ignore[arg-type]
     assert offline(out["alarms"]) == sim_out["alarms"]  # type: ignore[arg-type]
     log = (run_dir / "logs" / "diagnoser.log").read_text()
-    judged = re.search(r"judged (\d+) residuals: (\d+) steps of the whole fleet at once", log)
+    judged = re.search(r"judged (\d+) residuals: (\d+) steps of the whole fleet over arrays", log)
     assert judged is not None, log[-2000:]
     assert int(judged[1]) == 20 * 2000 and int(judged[2]) > 500
