@@ -55,6 +55,9 @@ COVERED = {
     "fdi generate star 100 -o s100.toml": "tests/test_host_deploy.py (a generated 6-chain in hosts of 3)",
     "fdi up s100.toml --robots-per-process 100 --no-faults":
         "tests/test_host_deploy.py::test_lockstep_hosts_give_the_simulator (a 6-chain in hosts of 3)",
+    "fdi generate star 500 -o s.toml": "tests/test_host_deploy.py (a generated 6-chain in hosts of 3)",
+    "fdi up s.toml --robots-per-process 250 --no-faults":
+        "tests/test_host_deploy.py::test_lockstep_hosts_give_the_simulator (docs/scale.md measures the 500-star)",
     "fdi margin": "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
     # Fleets across machines: the namespace test, two hosts, a clock shifted on one of them, zenoh-cli watching.
