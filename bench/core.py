@@ -215,7 +215,8 @@ def bench_diagnoser_recorder(quick: bool) -> dict[str, Any]:
 
 
 def bench_fleet_judge(quick: bool) -> dict[str, Any]:
-    """Residuals/s a live diagnoser judges of a 100-robot star, the fleet path against the scalar one."""
+    """Residuals/s a live diagnoser judges of a 100-robot star: from two hosts' batches (the fleet path on their
+    columns), from each robot's residuals (the fleet path on messages), against the scalar path."""
     from fdi.diagnoser.decision import Diagnoser
     from fdi.diagnoser.signatures import SignatureTable
     from fdi.protocol.codec import decode
@@ -225,30 +226,58 @@ def bench_fleet_judge(quick: bool) -> dict[str, Any]:
     sc, payloads, th = _batches(robots, 10.0 if quick else 20.0)
     table = SignatureTable.from_adjacency(sc.ids, sc.adjacency)
     # What the diagnoser process hands its core: every batch decoded, as they arrive (robot after robot).
-    arrived = [[s.residual() for s in b.steps] for p in payloads if isinstance(b := decode(p).msg, Steps)]
+    batches = [b for p in payloads if isinstance(b := decode(p).msg, Steps)]
+    arrived = [[s.residual() for s in b.steps] for b in batches]
     n_res = sum(map(len, arrived))
+    hosts = _as_hosts(batches, (sc.ids[: robots // 2], sc.ids[robots // 2 :]))
 
-    def judge(vectorised: bool) -> Diagnoser:
-        d = Diagnoser(table, th, sc.diagnoser, own_silence=False, vectorised=vectorised)
-        for batch in arrived:
-            d.push_many(batch)
+    def judge(how: str) -> Diagnoser:
+        d = Diagnoser(table, th, sc.diagnoser, own_silence=False, vectorised=how != "scalar")
+        if how == "rows":
+            for host_batch in hosts:
+                d.push_many([d.rows_of(host_batch)])  # type: ignore[list-item]
+        else:
+            for batch in arrived:
+                d.push_many(batch)
         d.finish()
         return d
 
-    times = {v: min(timeit.repeat(partial(judge, v), number=1, repeat=3)) for v in (True, False)}
-    fleet, scalar = judge(True), judge(False)
+    ways = ("rows", "fleet", "scalar")
+    times = {how: min(timeit.repeat(partial(judge, how), number=1, repeat=3)) for how in ways}
+    got = {how: judge(how) for how in ways}
     return {
         "diagnoser_judge_per_s": figure(
-            n_res / times[True],
-            n_res / times[False],
+            n_res / times["rows"],
+            n_res / times["scalar"],
             "residuals/s",
             "fdi bench --only diagnoser_judge_per_s",
             "the scalar path (one residual at a time) on the same residuals, same verdicts",
             robots=robots,
-            fleet_steps=fleet.fleet_steps,
+            hosts=2,
+            fleet_steps=got["rows"].fleet_steps,
             steps=sc.steps,
-            same_events=fleet.events == scalar.events,
+            from_residuals_per_s=round(n_res / times["fleet"]),
+            same_events=got["rows"].events == got["fleet"].events == got["scalar"].events,
             target=200_000,
-            note="judging only (decoded residuals, as the process hands them over); decoding is diagnoser_msgs_per_s",
+            note="judging only, from two hosts' batches decoded (the fleet path on their columns); "
+            "from_residuals_per_s: the same from a Residual per robot and step; decoding is diagnoser_msgs_per_s",
         )
     }
+
+
+def _as_hosts(batches: list[Any], hosts: tuple[tuple[str, ...], ...]) -> list[Any]:
+    """Robots' batches of 10 steps as their hosts would send them: per 10 steps and host, one HostSteps."""
+    from fdi.protocol.messages import HOST_FLOATS, HostSteps
+
+    steps: dict[str, list[Any]] = {b.robot: [] for b in batches}
+    for b in batches:
+        steps[b.robot].extend(b.steps)
+    out = []
+    for first in range(0, len(next(iter(steps.values()))), 10):
+        for h, robots in enumerate(hosts):
+            rows = [(j, s) for k in range(first, first + 10) for j, r in enumerate(robots) if k < len(steps[r])
+                    for s in (steps[r][k],)]  # fmt: skip
+            ints = np.array([(j, s.k, s.age, s.stale, int(s.measured)) for j, s in rows], dtype=np.int64)
+            floats = np.array([[v for name in HOST_FLOATS for v in np.atleast_1d(getattr(s, name))] for _, s in rows])
+            out.append(HostSteps(f"host{h}", tuple(robots), ints, floats))
+    return out
