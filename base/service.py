@@ -83,4 +83,4 @@ def watch_parent(stop: threading.Event, parent: int) -> threading.Thread:
     return thread
 
 
-__all__ = ["ORPHAN_EXIT_S", "PARENT_ENV", "install_stop_handlers", "watch_parent"]
+__all__ = ["ORPHAN_EXIT_S", "PARENT_ENV", "PARENT_POLL_S", "install_stop_handlers", "watch_parent"]

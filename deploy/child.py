@@ -10,12 +10,14 @@ service that failed.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
+from fdi.base.service import PARENT_ENV
 from fdi.deploy.processes import cause_in
 from fdi.errors import DeployError
 
@@ -32,9 +34,10 @@ def up_child(scenario: Path, args: list[str], timeout: float, what: str) -> dict
         ran past ``timeout`` seconds.
     """
     argv = [sys.executable, "-m", "fdi.cli", "up", str(scenario), "--json", *args]
+    env = os.environ | {PARENT_ENV: str(os.getpid())}  # it shuts down if this process dies (a killed dask worker)
     with tempfile.TemporaryFile("w+") as err:
         try:
-            proc = subprocess.run(argv, stdout=subprocess.PIPE, stderr=err, text=True, timeout=timeout)
+            proc = subprocess.run(argv, stdout=subprocess.PIPE, stderr=err, text=True, timeout=timeout, env=env)
         except subprocess.TimeoutExpired:
             raise DeployError(f"fdi up ({what}) ran past {timeout:.0f} s") from None
         err.seek(0)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.base.scenario import Scenario
+from fdi.base.service import PARENT_ENV
 from fdi.deploy import processes
 from fdi.deploy.plan import UpOptions
 from fdi.deploy.state import STATE_FILE, new_run_dir
@@ -35,7 +36,8 @@ def up_detached(scenario: Scenario, options: UpOptions) -> tuple[Path, int]:
     """
     run_dir = options.run_dir or new_run_dir(options.runs_dir, scenario.name)
     argv = [sys.executable, "-m", "fdi.cli", *options.background_args(run_dir)]
-    child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log")
+    # Detached, it outlives this launcher: it does not watch its parent (as a deployment an experiment runs does).
+    child = processes.start("deploy", argv, run_dir / "logs" / "deploy.log", env={PARENT_ENV: ""})
     log = run_dir / "logs" / "deploy.log"
     deadline = time.monotonic() + START_TIMEOUT
     state: dict[str, Any] = {}

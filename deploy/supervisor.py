@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import signal
 import socket
 import sys
@@ -37,6 +38,7 @@ from typing import Any
 import zenoh
 
 from fdi.base.scenario import Scenario
+from fdi.base.service import PARENT_ENV, PARENT_POLL_S
 from fdi.deploy.bus import BusView
 from fdi.deploy.console import Console
 from fdi.deploy.outcome import fallback_summary, final_summary, save_state
@@ -384,9 +386,30 @@ def up(scenario: Scenario, options: UpOptions) -> tuple[int, Deployment]:
         dep.bus.wake()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    parent = os.environ.get(PARENT_ENV, "")
+    if parent.isdigit() and int(parent) > 1:
+        _stop_when_orphaned(dep, int(parent))
     try:
         code = dep.run()
     finally:
         for s, h in old.items():
             signal.signal(s, h)
     return code, dep
+
+
+def _stop_when_orphaned(dep: Deployment, parent: int) -> None:
+    """A deployment an experiment started (``fdi.deploy.child``) shuts down, as on Ctrl-C, once ``parent`` is gone.
+
+    A sweep's shard runs ``fdi up`` on a dask worker: a worker killed mid-deployment
+    must not leave it running beside the deployment dask starts again elsewhere.
+    """
+
+    def watch() -> None:
+        while not dep.interrupted.wait(PARENT_POLL_S):
+            if os.getppid() != parent:
+                log.warning("parent pid %d is gone: stopping the deployment", parent)
+                dep.interrupted.set()
+                dep.bus.wake()
+                return
+
+    threading.Thread(target=watch, name="fdi-parent-watch", daemon=True).start()

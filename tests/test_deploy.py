@@ -489,6 +489,48 @@ def test_a_killed_supervisor_leaves_no_orphans(tmp_path: Path, paper_thresholds_
                 os.killpg(pid, signal.SIGKILL)
 
 
+PARENT_OF_UP = """
+import os, subprocess, sys
+env = dict(os.environ, FDI_PARENT_PID=str(os.getpid()))  # what fdi.deploy.child gives a sweep's deployment
+with open(sys.argv[4], "w") as err:
+    up = subprocess.Popen([sys.executable, "-m", "fdi.cli", "up", sys.argv[1], "--no-faults", "--no-plots", "--json",
+                           "--runs-dir", sys.argv[2], "--thresholds", sys.argv[3]], env=env, stdout=subprocess.DEVNULL,
+                          stderr=err)
+print(up.pid, flush=True)
+up.wait()
+"""
+
+
+def test_a_deployment_whose_parent_dies_shuts_down_cleanly(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    """A deployment an experiment started (a sweep's shard on a dask worker) stops, as on Ctrl-C, once its parent
+    is killed: nothing keeps running beside the deployment dask starts again elsewhere."""
+    runs, err = tmp_path / "runs", tmp_path / "up.err"
+    argv = [sys.executable, "-c", PARENT_OF_UP, str(PAPER), str(runs), str(paper_thresholds_file), str(err)]
+    parent = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert parent.stdout is not None
+        up_pid = int(parent.stdout.readline())
+        state: dict[str, Any] = {}
+        deadline = time.monotonic() + 60.0
+        while state.get("status") != "running" and time.monotonic() < deadline:
+            time.sleep(0.1)  # the run folder's state file is the readiness signal of a process not ours
+            try:
+                state = json.loads((runs / "latest" / "state.json").read_text())
+            except (OSError, ValueError):
+                state = {}
+        assert state.get("status") == "running", err.read_text()[-2000:]
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=10)
+        assert wait_pid_exit(up_pid, 15.0), "fdi up outlived the process that started it"  # the run is 30 s
+        assert "parent pid" in err.read_text() and "is gone" in err.read_text()
+        (run_dir,) = run_dirs(runs)
+        assert_all_gone(run_dir)
+        assert json.loads((run_dir / "state.json").read_text())["status"] == "stopped"
+    finally:
+        if group_alive(parent.pid):
+            os.killpg(parent.pid, signal.SIGKILL)
+
+
 def test_down_stops_the_listed_services_when_the_supervisor_is_gone(tmp_path: Path) -> None:
     from fdi.deploy.control import down
     from fdi.deploy.state import write_state
