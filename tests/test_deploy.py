@@ -92,19 +92,28 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
         assert rec.messages[f"fdi/{rec.fleet}/{robot}/steps"] == sent["steps"]
         assert f"fdi/{rec.fleet}/{robot}/pose" not in rec.messages
     ends: dict[str, set[int]] = {r: set() for r in ("m", "s1", "s2")}
+    lag_ms: dict[str, dict[int, float]] = {r: {} for r in ends}
     for m in iter_messages(run_dir / "recording.mcap"):
         if m.key.endswith("/steps") and isinstance(batch := decode(m.payload).msg, Steps):
             ends[batch.robot].add(batch.steps[-1].k)
+            lag_ms[batch.robot].update((s.k, s.lag_ms) for s in batch.steps)
     due = round(iso["t"] / rec.scenario.te)
     # The faulty robot's batch ends at its urgent step; the others' as the Flush reaches them: within a few
     # steps of the diagnoser's verdict (the Flush leaves before it, as the urgent step arrives), not at the
     # next multiple of 10. On a quiet machine the verdict leaves within a step; a busy one delays both.
     assert due in ends[faulty], f"{faulty}: no batch ends at its urgent step {due}"
     flushed = due + math.ceil(latencies[0] / (1e3 * rec.scenario.te))
+
+    def behind(r: str) -> int:  # steps the robot itself ran late then: a Flush waits for its next step
+        worst = max((lag_ms[r].get(k, 0.0) for k in range(due, flushed + 10)), default=0.0)
+        return math.ceil(worst / (1e3 * rec.scenario.te))
+
     late = {
-        r: sorted(e for e in ends[r] if e >= due)[:3] for r in ends if not any(due <= e <= flushed + 4 for e in ends[r])
+        r: (sorted(e for e in ends[r] if e >= due)[:3], behind(r))
+        for r in ends
+        if not any(due <= e <= flushed + 4 + behind(r) for e in ends[r])
     }
-    assert not late, f"no batch ends soon after step {due} (verdict out at step {flushed}): {late}"
+    assert not late, f"no batch ends soon after step {due} (verdict out at step {flushed}; ends, steps behind): {late}"
     assert rec.trace.counts() == {r: {"truth": 3000, "state": 3000, "residual": 3000} for r in ("m", "s1", "s2")}
     assert rec.faults == tuple(f for f in rec.scenario.faults)
     assert [f.robot for f in rec.faults] == [faulty]
