@@ -15,7 +15,9 @@ leaves its state as it was and returns False: the state goes back to the scalar
 detectors (:meth:`FleetJudge.release`), and the diagnoser judges that step one
 residual at a time, with everything that can happen then (alarms, episodes,
 timing conditions, latches). It takes the state back once the fleet has been quiet
-again for ``SCALAR_HOLD`` steps. The verdicts are the scalar path's,
+again for ``SCALAR_HOLD`` steps. Beside an episode it holds a subset: the robots in
+alarm go the scalar way, one residual at a time, and the others' step is judged here
+(``scalar`` of :meth:`FleetJudge.judge`). The verdicts are the scalar path's,
 run for run (``tests/test_fleet_judge.py``).
 """
 
@@ -235,13 +237,6 @@ class FleetJudge:
             self._store(np.flatnonzero(self.owned))
             self.owned = np.zeros_like(self.owned)
             self.holds = False
-
-    def release_robot(self, i: int) -> None:
-        """Hand robot ``i``'s state back to its scalar detector and stream, if the arrays hold it."""
-        if self.holds and self.owned[i]:
-            self._store(np.array([i]))
-            self.owned[i] = False
-            self.holds = bool(self.owned.any())
 
     # ---------------------------------------------------------------- the same state, scalar
 

@@ -48,6 +48,8 @@ log = logging.getLogger("fdi.cluster")
 
 #: The fewest runs worth a shard of their own (``Cluster.shard_size``).
 MIN_SHARD = 100
+#: How many times shards whose inputs died with a worker are sent again (with a new copy of the inputs).
+LOST_RETRIES = 3
 #: What to install for ``--workers`` and ``--scheduler``.
 INSTALL = "pip install 'fdi-fleet[cluster]' (dask.distributed)"
 #: The worker resource a real deployment's shard asks for; one worker per machine holds one.
@@ -251,22 +253,32 @@ class Cluster:
             if len(todo) < len(shards):
                 sys.stderr.write(f"fdi: resuming {name}: {len(shards) - len(todo)} of {len(shards)} shards "
                                  f"finished before ({self.store.folder})\n")  # fmt: skip
-        if not todo:
-            return results
-        shared = self.client.scatter(list(common), broadcast=True) if common else []
-        call = uuid.uuid4().hex[:12]  # each call's keys its own: a key reused would take an old call's result
-        futures = [
-            self.client.submit(fn, *shared, shards[i], key=f"{name}-{call}-{i}", pure=False, resources=resources)
-            for i in todo
-        ]
-        index = {f.key: i for f, i in zip(futures, todo, strict=True)}
-        for future in as_completed(futures):
-            i = index[future.key]
-            results[i] = future.result()
-            if self.store is not None:
-                self.store.put(keys[i], results[i])
-            if on_done is not None:
-                on_done(i, results[i])
+        for attempt in range(1 + LOST_RETRIES):
+            if not todo:
+                break
+            # Every worker gets the common inputs; a worker that dies takes its copy with it, and the shards that
+            # needed only that copy are cancelled ("lost dependencies"): they are sent again with a new copy.
+            shared = self.client.scatter(list(common), broadcast=True) if common else []
+            call = uuid.uuid4().hex[:12]  # each call's keys its own: a key reused would take an old call's result
+            futures = [
+                self.client.submit(fn, *shared, shards[i], key=f"{name}-{call}-{i}", pure=False, resources=resources)
+                for i in todo
+            ]
+            index = {f.key: i for f, i in zip(futures, todo, strict=True)}
+            lost = []
+            for future in as_completed(futures):
+                i = index[future.key]
+                if future.cancelled() and attempt < LOST_RETRIES:
+                    lost.append(i)
+                    continue
+                results[i] = future.result()
+                if self.store is not None:
+                    self.store.put(keys[i], results[i])
+                if on_done is not None:
+                    on_done(i, results[i])
+            if lost:
+                sys.stderr.write(f"fdi: {len(lost)} {name} shards lost their inputs with a worker: sent again\n")
+            todo = sorted(lost)
         return results
 
     def __exit__(self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None) -> None:

@@ -365,3 +365,28 @@ def test_a_report_on_a_local_cluster_writes_the_figures_of_the_runs_here(tmp_pat
     assert kinds is not None
     camp = run_campaign(replace(CampaignSpec(scenario, topologies=topologies, seeds=seeds), kinds=kinds))
     assert json.loads((index.parent / "campaign.json").read_text()) == json.loads(json.dumps(camp))
+
+
+def _slow_square(common: int, x: int) -> int:
+    time.sleep(0.5)
+    return common + x * x
+
+
+@pytest.mark.multiprocess
+@needs_dask
+def test_shards_whose_inputs_died_with_the_only_worker_are_sent_again(capfd: pytest.CaptureFixture[str]) -> None:
+    """The one local worker killed mid-map takes the scattered inputs with it; its nanny starts it again, and the
+    shards that were waiting are sent again with a new copy: every result comes back."""
+    with Cluster(ClusterSpec(workers=1)) as cluster:
+        (victim,) = cluster.client.run(os.getpid).values()
+        killed = threading.Event()
+
+        def kill_after_the_first(i: int, result: int) -> None:
+            if not killed.is_set():
+                os.kill(victim, signal.SIGKILL)  # the worker process, by its pid, while shards are still to come
+                killed.set()
+
+        got = cluster.map(_slow_square, list(range(6)), (100,), on_done=kill_after_the_first, name="square")
+    assert killed.is_set()
+    assert got == [100 + x * x for x in range(6)]
+    assert "square shards lost their inputs with a worker: sent again" in capfd.readouterr().err
