@@ -25,7 +25,8 @@ import numpy as np
 
 from fdi.agents.params import RobotParams, robot_params
 from fdi.agents.robot import NOISE_BLOCK, robot_seed
-from fdi.base.scenario import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault, Scenario
+from fdi.base.fault import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault
+from fdi.base.scenario import Scenario
 from fdi.errors import ScenarioError
 
 __all__ = [

@@ -1,20 +1,24 @@
 """Fault models: what a faulty sensor, actuator or process does to one robot.
 
-A :class:`~fdi.base.scenario.Fault` is the frozen description (kind, target, size,
+A :class:`~fdi.base.fault.Fault` is the frozen description (kind, target, size,
 active interval) a scenario or a run-time command gives. Here sensor faults act on
 the measurement ``z``, actuator faults on the input ``u`` before it reaches the
-plant, process faults silence the robot. Network faults (delay, jitter, loss) are
-not here: they belong to the links (``fdi.protocol.links``).
+plant, process faults silence the robot. A link fault (an edge down, or delayed
+beyond what its link allows) acts on what the edge's receiver takes in
+(:class:`LinkFaults`, held by its :class:`~fdi.agents.inbox.Inbox`). The link
+impairments a scenario runs under (delay, jitter, loss) are not faults: they belong
+to the links (``fdi.protocol.links``), and calibration sees them.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fdi.base.scenario import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault
+from fdi.base.fault import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault
 
 
 @dataclass(slots=True)
@@ -89,3 +93,29 @@ def silenced(t: float, faults: tuple[Fault, ...]) -> bool:
         if fault.kind == "hang" and fault.active(t):
             return True
     return False
+
+
+@dataclass(slots=True)
+class LinkFaults:
+    """The link faults of one edge, as its receiver applies them (a run-time injection adds one)."""
+
+    faults: list[Fault] = field(default_factory=list)
+
+    @classmethod
+    def of(cls, faults: Iterable[Fault], src: str, dst: str) -> LinkFaults:
+        """The faults of ``src -> dst`` among ``faults``."""
+        return cls([f for f in faults if f.is_link and f.source == src and f.robot == dst])
+
+    def __bool__(self) -> bool:
+        return bool(self.faults)
+
+    def add(self, fault: Fault) -> None:
+        self.faults.append(fault)
+
+    def down(self, t: float) -> bool:
+        """Whether a message sent at simulation time ``t`` is lost to a ``link_down``."""
+        return any(f.kind == "link_down" and f.active(t) for f in self.faults)
+
+    def delay(self, t: float) -> float:
+        """Extra seconds a message sent at ``t`` is held back by ``link_delay`` faults."""
+        return sum(f.magnitude for f in self.faults if f.kind == "link_delay" and f.active(t))

@@ -31,12 +31,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from fdi.agents.host_edges import HostEdges, Published
 from fdi.agents.hostcore import EdgeInputs, HostCore, HostStep, HostTiming
-from fdi.agents.inbox import Inbox
 from fdi.agents.params import robot_params
 from fdi.agents.process import (
     LOCKSTEP_TIMEOUT_S,
-    InEdge,
     commanded_fault,
     input_wait,
 )
@@ -46,7 +45,6 @@ from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
-from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
 from fdi.protocol.messages import (
     Command,
@@ -118,52 +116,11 @@ class Host:
         #: Whether the run's last step was stepped (each robot's report says so).
         self._ended = False
         self._sensed = params[0].coupling == "sensed"
-        # Each in-edge of the host's robots: read from the host's own arrays (a link inside the host without
-        # impairment), or through an inbox (a link with impairment, or from a robot outside the host). The
-        # unimpaired links from one robot outside carry the same messages: one inbox serves them all.
-        self.inboxes: dict[int, InEdge] = {}
-        self._direct: list[int] = []
-        self._from_outside: dict[str, list[int]] = {}
-        shared: dict[str, InEdge] = {}
-        for e, edge in enumerate(self.core.edges):
-            dst = self.ids[edge.dst]
-            link = scenario.link(edge.src, dst)
-            if edge.src in self.index and link is None:
-                self._direct.append(e)
-                continue
-            if edge.src not in self.index and link is None and edge.src in shared:
-                self.inboxes[e] = shared[edge.src]
-            else:
-                self.inboxes[e] = InEdge(Inbox(LinkModel(link, scenario.seed, edge.src, dst), scenario.te))
-                if edge.src not in self.index and link is None:
-                    shared[edge.src] = self.inboxes[e]
-            if edge.src not in self.index:
-                self._from_outside.setdefault(edge.src, []).append(e)
-        #: Each inbox once, with the edges it serves and their robots (host order).
-        served: dict[int, tuple[InEdge, list[int]]] = {}
-        for e, in_edge in self.inboxes.items():
-            served.setdefault(id(in_edge), (in_edge, []))[1].append(e)
-        self._in_groups = [
-            (in_edge, np.array(es, dtype=int), np.array([self.core.edges[e].dst for e in es], dtype=int))
-            for in_edge, es in served.values()
-        ]
-        #: Per robot outside, its inboxes here (each once).
-        self._outside_in = {
-            src: list({id(self.inboxes[e]): self.inboxes[e] for e in es}.values())
-            for src, es in self._from_outside.items()
-        }
-        #: Per robot of the host, the impaired in-host edges its messages go into (as through a link).
-        self._to_inboxes: dict[int, list[int]] = {}
-        for e in self.inboxes:
-            if (src := self.core.edges[e].src) in self.index:
-                self._to_inboxes.setdefault(self.index[src], []).append(e)
-        self._direct_dst = np.array([self.core.edges[e].dst for e in self._direct], dtype=int)
-        self._direct_src = np.array([self.index[self.core.edges[e].src] for e in self._direct], dtype=int)
-        self._direct_idx = np.array(self._direct, dtype=int)
-        # What each robot last published for its followers (sample and hold): step, state, input, wall time.
+        # How each in-edge reaches its follower (``fdi.agents.host_edges``), and what each robot last
+        # published for the followers that read it from the host's arrays.
+        self.edges = HostEdges(scenario, self.core)
         n = len(self.ids)
-        self._held_k = np.full(n, -1)
-        self._held_x, self._held_u, self._held_wall = np.zeros((n, 4)), np.zeros((n, 2)), np.zeros(n)
+        self._held = Published.none(n)
         followed_outside = {nb for r in scenario.ids if r not in self.index for nb in scenario.in_neighbours(r)}
         self._publishes_pose = [r in followed_outside for r in self.ids]
         cong = zenoh.CongestionControl.BLOCK
@@ -173,13 +130,13 @@ class Host:
             if self._publishes_pose[i]
         }
         #: The robots whose step is needed as a Step: those that publish a pose, or feed an impaired link inside.
-        self._needs_step = {i for i in range(n) if self._publishes_pose[i] or i in self._to_inboxes}
+        self._needs_step = {i for i in range(n) if self._publishes_pose[i] or i in self.edges.to_inboxes}
         #: The host's batch: each step's columns (:meth:`HostStep.columns`), sent as one HostSteps.
         self._batch: list[tuple[np.ndarray, np.ndarray]] = []
         self._steps_pub = session.declare_publisher(keys.steps(fleet, name), congestion_control=cong)
         self._progress_pub = session.declare_publisher(keys.progress(fleet))
         self._subs = [
-            session.declare_subscriber(keys.pose(fleet, src), self._on_neighbour) for src in self._from_outside
+            session.declare_subscriber(keys.pose(fleet, src), self._on_neighbour) for src in self.edges.from_outside
         ]
         self._subs += [
             session.declare_subscriber(f"{keys.PREFIX}/{fleet}/cmd/*", self._on_command),
@@ -194,7 +151,7 @@ class Host:
     @property
     def outside(self) -> list[str]:
         """The robots outside the host that its robots follow."""
-        return list(self._from_outside)
+        return list(self.edges.from_outside)
 
     # ------------------------------------------------------------ callbacks (Zenoh threads)
 
@@ -211,7 +168,7 @@ class Host:
                 return
         msg = pose.truth() if self._sensed else pose.state()
         with self.cond:
-            for in_edge in self._outside_in.get(msg.robot, ()):
+            for in_edge in self.edges.outside_in.get(msg.robot, ()):
                 if (why := in_edge.arrive(msg, arrived, env.send_time)) is not None:
                     self.rejects.reject(key, ProtocolError(why))
                     return
@@ -250,13 +207,20 @@ class Host:
             i = self.index[cmd.robot]
             if cmd.action == "inject":
                 f = commanded_fault(cmd, cmd.robot, k, self.scenario)
-                if f is not None:
+                if f is None:
+                    continue
+                if not f.is_link:
                     self.core.inject(i, f)
-                    report = Report(cmd.robot, {"injected": f.as_dict()})
-                    self._put_report(cmd.robot, encode(report, k, time.time()))
+                elif not self.edges.inject(i, f):
+                    log.error("rejected fault command: %s has no inbox of its own in this host (put the fault "
+                              "in the scenario's [[faults]] to give it one)", f.edge)  # fmt: skip
+                    continue
+                report = Report(cmd.robot, {"injected": f.as_dict()})
+                self._put_report(cmd.robot, encode(report, k, time.time()))
             elif cmd.action == "clear":
                 log.info("%s: clearing faults at t = %.2f s", cmd.robot, k * self.scenario.te)
                 self.core.clear_faults(i)
+                self.edges.clear(i)
             # "stop" ends a robot process; a host serves several robots and ends with the run
 
     def _inputs(self, k: int) -> tuple[EdgeInputs, HostTiming] | None:
@@ -268,46 +232,23 @@ class Host:
                 self._await_talking(k)
             if self.stop.is_set():
                 return None
-            inputs = EdgeInputs.empty(len(self.core.edges))
-            te = self.scenario.te
-            n = len(self.ids)
-            age = np.zeros(n, dtype=int)
-            stale = np.zeros(n, dtype=int)
-            sent = np.full(n, math.inf)
-            if len(self._direct):
-                src = self._direct_src
-                have = self._held_k[src] >= 0
-                inputs.x[self._direct_idx] = self._held_x[src]
-                inputs.u[self._direct_idx] = self._held_u[src]
-                inputs.have[self._direct_idx] = have
-                dst = self._direct_dst[have]
-                np.maximum.at(age, dst, k - self._held_k[src][have])
-                np.maximum.at(stale, dst, k - self._held_k[src][have] - 1)
-                np.minimum.at(sent, dst, self._held_wall[src][have])
-            for in_edge, es, dsts in self._in_groups:
-                held = in_edge.inbox.at(k)
-                if held is None:
-                    continue
-                inputs.set(es, held.msg)  # an edge goes to a robot once: no two of ``dsts`` alike
-                age[dsts] = np.maximum(age[dsts], k - held.msg.k)
-                stale[dsts] = np.maximum(stale[dsts], k - held.usable)
-                sent[dsts] = np.minimum(sent[dsts], held.sent)
+            inputs, age, stale, sent = self.edges.gather(k, self._held)
         if self.clock == "realtime":
             heard = np.isfinite(sent) & (sent > 0)
             age_ms = np.where(heard, (time.time() - np.where(heard, sent, 0.0)) * 1e3, 0.0)
         else:
-            age_ms = age * te * 1e3
+            age_ms = age * self.scenario.te * 1e3
         return inputs, HostTiming(age, stale, age_ms)
 
     def _await_lockstep(self, k: int) -> None:
         """Lockstep: wait for every outside in-neighbour's step ``k - 1`` (lock held)."""
         deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
-        outside = [in_edge for edges in self._outside_in.values() for in_edge in edges]
+        outside = [in_edge for edges in self.edges.outside_in.values() for in_edge in edges]
         while not self.stop.is_set() and not all(e.inbox.newest_k >= k - 1 for e in outside):
             left = deadline - time.monotonic()
             if left <= 0:
                 late = sorted(
-                    {s for s, es in self._from_outside.items() for e in es if self.inboxes[e].inbox.newest_k < k - 1}
+                    {s for s, edges in self.edges.outside_in.items() if any(e.inbox.newest_k < k - 1 for e in edges)}
                 )
                 raise TimeoutError(f"lockstep step {k}: nothing from {', '.join(late)} for {LOCKSTEP_TIMEOUT_S:g} s")
             self.cond.wait(min(left, 0.5))
@@ -315,13 +256,13 @@ class Host:
     def _await_talking(self, k: int) -> None:
         """Realtime: wait for each outside in-neighbour's step ``k - 1`` while it is still talking (lock held)."""
         began = time.time()
-        for es in self._from_outside.values():
-            e = self.inboxes[es[0]]  # one neighbour's messages reach all its edges at once
+        for edges in self.edges.outside_in.values():
+            e = edges[0]  # one neighbour's messages reach all its inboxes at once
             while e.inbox.newest_k < k - 1 and not e.quiet and not self.stop.is_set():
                 left, began = input_wait(time.time(), began, e.last_arrival)
                 if left is None:
-                    for other in es:
-                        self.inboxes[other].quiet = True
+                    for other in edges:
+                        other.quiet = True
                     break
                 self.cond.wait(left)
 
@@ -347,8 +288,8 @@ class Host:
             if (pub := self._pose_pubs.get(i)) is not None:
                 pub.put(encode(s.pose(), s.k, now))
                 robot.sent["pose"] += 1
-            for e in self._to_inboxes.get(i, ()):  # an impaired link inside the host: no transport, only the link
-                edge = self.inboxes[e]
+            for e in self.edges.to_inboxes.get(i, ()):  # an inbox inside the host: no transport, only the link
+                edge = self.edges.inboxes[e]
                 edge.received += 1
                 extra = edge.inbox.offer(s.truth() if self._sensed else s.state(), now)
                 if extra is not None:
@@ -359,10 +300,11 @@ class Host:
             self._batch.append((ints, floats))
             if len(self._batch) >= self._batch_size or urgent or step.k <= self._flush_upto:
                 self._send_batch()
-        self._held_k[fresh] = step.k
-        self._held_x[fresh] = step.x[fresh] if self._sensed else step.x_hat[fresh]
-        self._held_u[fresh] = step.u_applied[fresh] if self._sensed else step.u[fresh]
-        self._held_wall[fresh] = now
+        held = self._held
+        held.k[fresh] = step.k
+        held.x[fresh] = step.x[fresh] if self._sensed else step.x_hat[fresh]
+        held.u[fresh] = step.u_applied[fresh] if self._sensed else step.u[fresh]
+        held.wall[fresh] = now
 
     def _send_batch(self) -> None:
         """Every robot's steps not sent yet, as one batch of the host (``_batch_lock`` held)."""
@@ -448,12 +390,7 @@ class Host:
         with self._batch_lock:
             self._send_batch()
         with self.cond:
-            edges = {
-                f"{self.core.edges[e].src}->{robot.id}": edge.latency.summary()
-                | {"received": edge.received, "lost": edge.inbox.lost}
-                for e, edge in self.inboxes.items()
-                if self.ids[self.core.edges[e].dst] == robot.id
-            }
+            edges = self.edges.report(i)
         rejected = self.rejects.counts() if i == 0 else {}
         report = robot_report(
             robot.id, sent=robot.sent, residuals=robot.residuals, edges=edges, timing=self.ticks.of(i).summary(),

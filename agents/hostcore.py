@@ -37,7 +37,7 @@ from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sen
 from fdi.agents.params import RobotParams
 from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
 from fdi.agents.timing import StepTiming
-from fdi.base.scenario import Fault
+from fdi.base.fault import Fault
 from fdi.protocol.messages import Residual, State, Step, Truth
 
 __all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]

@@ -8,6 +8,10 @@ uses the newest message usable at ``k``. That is causal by construction: at step
 and whatever has already arrived. In realtime a message must also have *arrived*
 (been offered) by the time the robot computes step ``k``; if it has not, the
 robot holds an older one and the staleness is measured (:class:`~fdi.agents.robot.StepTiming`).
+
+A link fault of the edge (:class:`~fdi.agents.faults.LinkFaults`) acts here too: a
+message sent while the edge is down is lost, and a ``link_delay`` holds it back
+beyond the step its link allows, which the staleness counts.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from fdi.agents.faults import LinkFaults
 from fdi.agents.robot import NeighbourMsg
 from fdi.agents.timing import StepTiming
 from fdi.protocol.links import Link, delay_steps
@@ -25,12 +30,19 @@ class Held:
     """A neighbour message as the inbox holds it.
 
     ``usable`` is the first step it may be used at (``k + 1 + delay steps``),
-    ``sent`` the sender's wall clock when it was published (0 in the simulator).
+    ``sent`` the sender's wall clock when it was published (0 in the simulator),
+    ``due`` the step its link allowed (``usable`` but for a link fault's delay;
+    ``-1``: ``usable``). Staleness is counted from ``due``.
     """
 
     msg: NeighbourMsg
     usable: int
     sent: float = 0.0
+    due: int = -1
+
+    @property
+    def allowed(self) -> int:
+        return self.usable if self.due < 0 else self.due
 
 
 class Inbox:
@@ -40,11 +52,13 @@ class Inbox:
     ----------
     link : the impairment draws of this link (receiver side, drawn in offer order).
     te : step length, to turn delays into whole steps.
+    faults : the edge's link faults (none by default; an injection adds to them).
     """
 
-    def __init__(self, link: Link, te: float) -> None:
+    def __init__(self, link: Link, te: float, faults: LinkFaults | None = None) -> None:
         self.link = link
         self.te = te
+        self.faults = LinkFaults() if faults is None else faults
         self._pending: list[Held] = []
         self.latest: Held | None = None
         self.lost = 0
@@ -53,11 +67,17 @@ class Inbox:
     def offer(self, msg: NeighbourMsg, sent: float = 0.0) -> float | None:
         """A message of the neighbour arrived; return its emulated extra delay (s), None if lost."""
         self.newest_k = max(self.newest_k, msg.k)
-        extra = self.link.extra_delay(msg.t)
-        if extra is None:
+        extra = self.link.extra_delay(msg.t)  # drawn first: a link fault leaves the link's draws as they were
+        faults = self.faults
+        if extra is None or (faults and faults.down(msg.t)):
             self.lost += 1
             return None
-        self._pending.append(Held(msg, msg.k + 1 + delay_steps(extra, self.te), sent))
+        due = msg.k + 1 + delay_steps(extra, self.te)
+        if faults and (added := faults.delay(msg.t)) > 0.0:
+            extra += added
+            self._pending.append(Held(msg, msg.k + 1 + delay_steps(extra, self.te), sent, due))
+        else:
+            self._pending.append(Held(msg, due, sent))
         return extra
 
     def at(self, k: int) -> Held | None:
@@ -86,5 +106,5 @@ def step_timing(k: int, held: Iterable[Held], te: float) -> StepTiming:
     age = stale = 0
     for h in held:
         age = max(age, k - h.msg.k)
-        stale = max(stale, k - h.usable)
+        stale = max(stale, k - h.allowed)
     return StepTiming(age, stale, age * te * 1e3, 0.0)

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fdi.base.fault import Fault
 from fdi.base.path import Sinusoid
-from fdi.base.scenario import EkfTuning, Fault, Gains, Scenario
+from fdi.base.scenario import EkfTuning, Gains, Scenario
 from fdi.protocol.messages import Vec2, Vec4
 
 

@@ -54,13 +54,15 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from fdi.agents.faults import LinkFaults
 from fdi.agents.inbox import Held, Inbox, step_timing
 from fdi.agents.params import robot_params
 from fdi.agents.resume import recorded_so_far
 from fdi.agents.robot import NeighbourMsg, RobotCore, StepOutput
 from fdi.agents.timing import StepTiming
-from fdi.base.loader import parse_fault
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.fault import LINK_KINDS, Fault
+from fdi.base.loader import graph_edges, parse_fault
+from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
 from fdi.protocol import keys
@@ -132,12 +134,15 @@ def commanded_fault(cmd: Command, robot: str, k: int, scenario: Scenario) -> Fau
     An invalid one is logged and dropped: a command is input like any other.
     """
     fault = dict(cmd.fault)
-    fault.setdefault("robot", robot)
+    fault.setdefault("to" if fault.get("kind") in LINK_KINDS else "robot", robot)
     fault.setdefault("start", k * scenario.te)
     try:
-        f = parse_fault(fault, scenario.ids, source=f"command to {robot}")
+        f = parse_fault(fault, scenario.ids, f"command to {robot}", graph_edges(scenario.ids, scenario.adjacency))
     except ScenarioError as e:
         log.error("rejected fault command: %s", e)
+        return None
+    if f.robot != robot:  # a link fault acts at its receiver: the command goes to ``to``
+        log.error("rejected fault command: a fault on %s sent to %s", f.edge, robot)
         return None
     log.info("injecting %s at t = %.2f s", f, k * scenario.te)
     return f
@@ -212,7 +217,8 @@ class Agent:
         self._subs = []
         for nb in params.neighbours:
             link = scenario.link(nb, robot)
-            self.edges[nb] = InEdge(Inbox(LinkModel(link, scenario.seed, nb, robot), scenario.te))
+            model = LinkModel(link, scenario.seed, nb, robot)
+            self.edges[nb] = InEdge(Inbox(model, scenario.te, LinkFaults.of(scenario.faults, nb, robot)))
             self._subs.append(session.declare_subscriber(keys.pose(fleet, nb), self._on_neighbour))
         self._subs.append(session.declare_subscriber(keys.command(fleet, robot), self._on_command))
         self._subs.append(session.declare_subscriber(keys.start(fleet), self._on_start))
@@ -280,12 +286,17 @@ class Agent:
                 f = commanded_fault(cmd, self.robot, k, self.scenario)
                 if f is None:
                     continue
-                self.core.inject(f)
+                if f.is_link:
+                    self.edges[f.source].inbox.faults.add(f)
+                else:
+                    self.core.inject(f)
                 # Tell the diagnoser: a fault injected at run time is ground truth too.
                 self._report_pub.put(encode(Report(self.robot, {"injected": f.as_dict()}), k, time.time()))
             elif cmd.action == "clear":
                 log.info("clearing faults at t = %.2f s", k * self.scenario.te)
                 self.core.clear_faults()
+                for edge in self.edges.values():
+                    edge.inbox.faults.faults.clear()
 
     def _publish(self, out: StepOutput) -> None:
         step = Step.of(out.truth, out.state, out.residual)

@@ -27,8 +27,8 @@ from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sen
 from fdi.agents.params import RobotParams
 from fdi.agents.residuals import residual, vec4
 from fdi.agents.timing import NO_TIMING, StepTiming
+from fdi.base.fault import Fault
 from fdi.base.path import Array, Reference
-from fdi.base.scenario import Fault
 from fdi.protocol.messages import Residual, State, Truth
 
 __all__ = ["NOISE_BLOCK", "ExternalPlant", "NeighbourMsg", "RobotCore", "StepOutput"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from fdi.agents.faults import LinkFaults
 from fdi.agents.hostcore import EdgeInputs, HostCore
 from fdi.agents.inbox import Inbox, step_timing
 from fdi.agents.params import robot_params
@@ -30,8 +31,11 @@ def scenario_link(scenario: Scenario, src: str, dst: str, seed: int) -> Link:
 
 
 def inboxes_for(scenario: Scenario, robot: str, seed: int, links: LinkFactory = scenario_link) -> dict[str, Inbox]:
-    """One inbox per in-neighbour of ``robot``, with that link's impairment."""
-    return {nb: Inbox(links(scenario, nb, robot, seed), scenario.te) for nb in scenario.in_neighbours(robot)}
+    """One inbox per in-neighbour of ``robot``, with that link's impairment and faults."""
+    return {
+        nb: Inbox(links(scenario, nb, robot, seed), scenario.te, LinkFaults.of(scenario.faults, nb, robot))
+        for nb in scenario.in_neighbours(robot)
+    }
 
 
 def simulate(

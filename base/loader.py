@@ -9,31 +9,34 @@ from __future__ import annotations
 
 import re
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any, cast
 
+from fdi.base.fault import (
+    ACTUATOR_KINDS,
+    ACTUATOR_TARGETS,
+    DEFAULT_TARGETS,
+    KINDS,
+    LINK_KINDS,
+    NO_MAGNITUDE,
+    SENSOR_KINDS,
+    SENSOR_TARGETS,
+    Fault,
+)
 from fdi.base.path import Sinusoid
 from fdi.base.plants import PLANTS, RosTopics, check_hosted
 from fdi.base.scenario import (
-    ACTUATOR_KINDS,
-    ACTUATOR_TARGETS,
     CLOCKS,
     COUPLINGS,
     DECISIONS,
-    DEFAULT_TARGETS,
     DETECTORS,
-    KINDS,
-    NO_MAGNITUDE,
     PAPER_TUNING,
     RESTART_POLICIES,
-    SENSOR_KINDS,
-    SENSOR_TARGETS,
     DeploySettings,
     DiagnoserSettings,
     EkfTuning,
-    Fault,
     Gains,
     Noise,
     RobotSpec,
@@ -45,7 +48,17 @@ from fdi.protocol.keys import check_robot_name
 from fdi.protocol.links import DIAGNOSER, LinkSpec
 from fdi.protocol.messages import Clock
 
-__all__ = ["edited", "from_dict", "load", "loads", "parse_fault", "scenario_path", "shipped", "shipped_table"]
+__all__ = [
+    "edited",
+    "from_dict",
+    "graph_edges",
+    "load",
+    "loads",
+    "parse_fault",
+    "scenario_path",
+    "shipped",
+    "shipped_table",
+]
 
 
 def shipped() -> dict[str, Path]:
@@ -162,7 +175,8 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     adjacency = _adjacency(gt, len(ids), ids)
     gt.finish()
 
-    faults = tuple(parse_fault(ft, ids) for ft in top.tables("faults"))
+    edges = graph_edges(ids, adjacency)
+    faults = tuple(parse_fault(ft, ids, edges=edges) for ft in top.tables("faults"))
     links = tuple(_link(lt, ids) for lt in top.tables("links"))
 
     diagnoser = _diagnoser(top.table("diagnoser"))
@@ -344,12 +358,30 @@ def _edges(gt: Table, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
 _FAULT = Fault("", "")
 
 
-def parse_fault(ft: Table | Mapping[str, Any], ids: tuple[str, ...], source: str = "<command>") -> Fault:
-    """Validate one fault table (a scenario's ``[[faults]]`` entry or a run-time command)."""
+def parse_fault(
+    ft: Table | Mapping[str, Any],
+    ids: tuple[str, ...],
+    source: str = "<command>",
+    edges: Collection[tuple[str, str]] | None = None,
+) -> Fault:
+    """Validate one fault table (a scenario's ``[[faults]]`` entry or a run-time command).
+
+    A link fault (``link_down``, ``link_delay``) names ``from`` and ``to`` instead of
+    ``robot``; with ``edges`` (``(from, to)`` pairs of the graph) it must be one of them.
+    Any fault may give ``duration`` instead of ``end``.
+    """
     if not isinstance(ft, Table):
         ft = Table(dict(ft), "fault", source)
-    robot = ft.string("robot", choices=ids)
     kind = ft.string("kind", choices=KINDS)
+    src = ""
+    if kind in LINK_KINDS:
+        src = ft.string("from", choices=ids)
+        robot = ft.string("to", choices=ids)
+        if edges is not None and (src, robot) not in edges:
+            known = ", ".join(f"{a}->{b}" for a, b in sorted(edges)) or "none"
+            raise ft.fail("to", f"an edge of the graph from {src!r} (edges: {known})", robot)
+    else:
+        robot = ft.string("robot", choices=ids)
     if kind in SENSOR_KINDS:
         target = ft.string("target", DEFAULT_TARGETS["sensor"], choices=tuple(SENSOR_TARGETS))
     elif kind in ACTUATOR_KINDS:
@@ -359,7 +391,7 @@ def parse_fault(ft: Table | Mapping[str, Any], ids: tuple[str, ...], source: str
     needs_magnitude = kind not in NO_MAGNITUDE
     if kind == "actuator_loss":
         magnitude = ft.number("magnitude", None, maximum=1.0)
-    elif kind == "noise":
+    elif kind in ("noise", "link_delay"):
         magnitude = ft.number("magnitude", None, strict=True)
     elif needs_magnitude:
         magnitude = ft.number("magnitude", None, minimum=None)
@@ -367,7 +399,9 @@ def parse_fault(ft: Table | Mapping[str, Any], ids: tuple[str, ...], source: str
         magnitude = 0.0
     d = _FAULT
     start = ft.number("start", d.start)
-    end = ft.number("end", d.end)
+    if ft.has("duration") and ft.has("end"):
+        raise ft.fail("duration", "either duration or end, not both", ft.raw("duration"))
+    end = start + ft.number("duration", strict=True) if ft.has("duration") else ft.number("end", d.end)
     if end <= start:
         raise ft.fail("end", f"a time after start ({start:g} s)", end)
     period, duty = d.period, d.duty
@@ -375,7 +409,12 @@ def parse_fault(ft: Table | Mapping[str, Any], ids: tuple[str, ...], source: str
         period = ft.number("period", d.period, strict=True)
         duty = ft.number("duty", d.duty, strict=True, maximum=1.0)
     ft.finish()
-    return Fault(robot, kind, target, magnitude, start, end, period, duty)
+    return Fault(robot, kind, target, magnitude, start, end, period, duty, src)
+
+
+def graph_edges(ids: tuple[str, ...], adjacency: tuple[tuple[int, ...], ...]) -> frozenset[tuple[str, str]]:
+    """The graph's directed edges as ``(from, to)`` pairs (``a_ij = 1``: ``j -> i``)."""
+    return frozenset((ids[j], ids[i]) for i, row in enumerate(adjacency) for j, a in enumerate(row) if a)
 
 
 def _link(lt: Table, ids: tuple[str, ...]) -> LinkSpec:

@@ -15,6 +15,9 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Final, cast, get_args
 
+from fdi.base.fault import (
+    Fault,
+)
 from fdi.base.path import Sinusoid
 from fdi.base.plants import RosTopics, check_hosted
 from fdi.errors import ScenarioError
@@ -27,85 +30,6 @@ CLOCKS: Final = get_args(Clock)
 RESTART_POLICIES: Final = ("no", "on-failure")
 #: How a follower sees its neighbour: its sensed true pose, or its published estimate.
 COUPLINGS: Final = ("sensed", "communicated")
-
-
-# --------------------------------------------------------------------------- faults
-
-
-SENSOR_KINDS: Final = ("offset", "drift", "stuck", "noise", "dropout", "intermittent")
-ACTUATOR_KINDS: Final = ("actuator_loss", "actuator_bias")
-PROCESS_KINDS: Final = ("crash", "hang")
-KINDS: Final = SENSOR_KINDS + ACTUATOR_KINDS + PROCESS_KINDS
-
-SENSOR_TARGETS: Final = {"x": 0, "y": 1}
-ACTUATOR_TARGETS: Final = {"omega": 0, "a": 1}
-#: The target of a sensor or actuator fault that names none.
-DEFAULT_TARGETS: Final = {"sensor": "x", "actuator": "a"}
-#: Fault kinds that take no ``magnitude``.
-NO_MAGNITUDE: Final = ("dropout", "stuck", "crash", "hang")
-
-
-@dataclass(frozen=True, slots=True)
-class Fault:
-    """One injected fault.
-
-    Parameters
-    ----------
-    robot : id of the faulty robot.
-    kind : one of :data:`KINDS`.
-    target : ``x``/``y`` for sensor faults, ``omega``/``a`` for actuator faults,
-        empty for process faults.
-    magnitude : offset (m), drift rate (m/s), noise std (m), loss fraction (0-1)
-        or actuator bias (rad/s or m/s^2), depending on ``kind``.
-    start, end : active interval in simulation seconds (``end`` may be ``inf``).
-    period, duty : on/off switching of an ``intermittent`` offset: on during the
-        first ``duty`` fraction of every ``period`` seconds after ``start``.
-    """
-
-    robot: str
-    kind: str
-    target: str = ""
-    magnitude: float = 0.0
-    start: float = 0.0
-    end: float = math.inf
-    period: float = 1.0
-    duty: float = 0.5
-
-    def active(self, t: float) -> bool:
-        """Whether the fault acts at simulation time ``t``."""
-        if not self.start <= t < self.end:
-            return False
-        if self.kind == "intermittent":
-            phase = ((t - self.start) % self.period) / self.period
-            return phase < self.duty
-        return True
-
-    @property
-    def is_sensor(self) -> bool:
-        return self.kind in SENSOR_KINDS
-
-    @property
-    def is_actuator(self) -> bool:
-        return self.kind in ACTUATOR_KINDS
-
-    @property
-    def is_process(self) -> bool:
-        return self.kind in PROCESS_KINDS
-
-    def as_dict(self) -> dict[str, object]:
-        """The fault as the keys of a scenario ``[[faults]]`` table."""
-        out: dict[str, object] = {"robot": self.robot, "kind": self.kind}
-        if self.target:
-            out["target"] = self.target
-        if self.kind not in NO_MAGNITUDE:
-            out["magnitude"] = self.magnitude
-        out["start"] = self.start
-        if math.isfinite(self.end):
-            out["end"] = self.end
-        if self.kind == "intermittent":
-            out["period"] = self.period
-            out["duty"] = self.duty
-        return out
 
 
 # --------------------------------------------------------------------------- robots
@@ -441,10 +365,10 @@ class Scenario:
         return replace(self, faults=())
 
     def with_faults_on(self, robot: str) -> Scenario:
-        """The same faults, moved to ``robot``."""
+        """The same faults, moved to ``robot`` (a link fault stays on its edge)."""
         if robot not in self.ids:
             raise ScenarioError(f"faults.robot: unknown robot {robot!r}; the fleet is {', '.join(self.ids)}")
-        return replace(self, faults=tuple(replace(f, robot=robot) for f in self.faults))
+        return replace(self, faults=tuple(f if f.is_link else replace(f, robot=robot) for f in self.faults))
 
     def with_detector(self, detector: str) -> Scenario:
         """The scenario diagnosed with another detector (one of :data:`DETECTORS`)."""

@@ -21,9 +21,10 @@ import tomllib
 from dataclasses import replace
 from pathlib import Path
 
+from fdi.base.fault import Fault
 from fdi.base.fleets import fleet_toml
 from fdi.base.loader import load, loads
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.scenario import Scenario
 from fdi.diagnoser.calibration import calibrate_batch, calibration_seeds
 from fdi.experiments.mc import run_batch
 

@@ -20,8 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from fdi.agents.sim import simulate
+from fdi.base.fault import Fault
 from fdi.base.loader import load
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.scenario import Scenario
 from fdi.bench.fleet import _fleet
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.signatures import SignatureTable

@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from fdi.agents.batch import Batch
+from fdi.base.fault import Fault
 from fdi.base.loader import load
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.scenario import Scenario
 from fdi.diagnoser.calibration import calibrate_batch, calibration_seeds
 from fdi.diagnoser.channels import ISUM, WindowSums
 

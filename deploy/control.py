@@ -12,6 +12,7 @@ import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from fdi.deploy.processes import pid_alive, wait_pid_exit
 from fdi.deploy.state import STATE_FILE, read_state, write_state
@@ -186,6 +187,7 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
     """Send a fault command to one robot of a running deployment over its command key."""
     import zenoh
 
+    from fdi.base.fault import LINK_KINDS
     from fdi.base.loader import parse_fault
     from fdi.errors import ScenarioError
     from fdi.protocol import keys
@@ -200,9 +202,11 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
     if robot not in robots:
         raise ControlError(f"unknown robot {robot!r}; the fleet is {', '.join(robots)}")
     if action == "inject":
-        # Validate here, so a bad fault is an error for the user, not a line in the robot's log.
+        # Validate here, so a bad fault is an error for the user, not a line in the robot's log. A link
+        # fault goes to the edge's receiving end, ROBOT, and must be an edge of the run's graph.
+        named = {"to" if fault.get("kind") in LINK_KINDS else "robot": robot}
         try:
-            parse_fault({"robot": robot, "start": 0.0, **fault}, tuple(robots), source="fdi inject")
+            parse_fault(named | {"start": 0.0, **fault}, tuple(robots), "fdi inject", _edges(st))
         except ScenarioError as e:
             raise ControlError(str(e).replace("fault.", "--", 1)) from None
     user = password = None
@@ -221,3 +225,15 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
     except zenoh.ZError as e:
         raise ControlError(f"cannot reach the deployment's router {st['router']}: {e}") from e
     return f"sent {action} {fault} to {robot} on {keys.command(st['fleet'], robot)}"
+
+
+def _edges(st: dict[str, Any]) -> frozenset[tuple[str, str]] | None:
+    """The edges of a running deployment's graph, from its scenario file (None if it cannot be read)."""
+    from fdi.base.loader import graph_edges, load
+    from fdi.errors import ScenarioError
+
+    try:
+        scenario = load(st["scenario"])
+    except (KeyError, OSError, ScenarioError):
+        return None
+    return graph_edges(scenario.ids, scenario.adjacency)

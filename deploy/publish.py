@@ -10,7 +10,7 @@ import time
 
 import zenoh
 
-from fdi.base.scenario import Fault
+from fdi.base.fault import Fault
 from fdi.protocol import keys
 from fdi.protocol.codec import encode
 from fdi.protocol.messages import Clock, Command, Report, Start, robot_report

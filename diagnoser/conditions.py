@@ -24,6 +24,14 @@
 ``lost``
     a robot still silent ``lost_after`` s after its last residual is a fault of
     that robot: it fires its whole signature and goes to the decision.
+``link``
+    not a condition of its own, but what a ``late`` by ``stale`` inputs is blamed on
+    when the robot's in-neighbours are talking and on time: the edges from them
+    (:func:`link_sources`). The ``late`` masks as above; the ``link`` event names
+    the edge, ``robot`` its receiving end and ``candidates`` its source (several
+    when the receiver has several in-edges, whose ages it does not report apart).
+    A source that is silent or late itself explains the staleness instead, and
+    is what the diagnosis says.
 ``overload``
     the fleet no longer keeps real time: at least ``overload_share`` of its robots
     (and ``overload_min``) are ``late`` or ``silent`` at once. Every robot's reference
@@ -36,19 +44,25 @@
 :class:`TimingConditions` holds the open conditions and decides when they begin and
 end; the :class:`~fdi.diagnoser.decision.Diagnoser` emits their events and does what
 they entail (masking, declaring the deferred ``lost``, restarting statistics).
+
+Silence and loss are pauses of a process, which happen on the wall clock: a
+realtime run at ``speed`` x passes ``timing_scale = speed`` to the diagnoser and
+both spans are then ``speed`` times longer in simulation time (the same
+wall-clock seconds at every speed). Offline the scale is 1.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 
 from fdi.base.scenario import DiagnoserSettings
+from fdi.diagnoser.order import Stream
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Residual
 
-__all__ = ["OVERLOAD", "Late", "TimingConditions"]
+__all__ = ["OVERLOAD", "Late", "TimingConditions", "link_sources"]
 
 #: The key of the fleet's overload among the timing conditions (no robot is called so).
 OVERLOAD = ""
@@ -118,3 +132,24 @@ class TimingConditions:
             if t - ended >= self.settings.late_settle_max or all(settled(m, ended) for m in late.masked):
                 del self.late[source]
                 yield late
+
+
+def link_sources(
+    k: int, inputs: tuple[str, ...], streams: Mapping[str, Stream], conditions: TimingConditions
+) -> tuple[str, ...]:
+    """The sources of the in-edges a robot's stale inputs at step ``k`` are blamed on (none: not a link).
+
+    ``inputs`` are the robot's in-neighbours. One of them explains the staleness
+    itself if it is silent, has not been heard at step ``k - 1``, or is late; and
+    a fleet in overload is stale everywhere. Otherwise every in-neighbour's edge
+    is a candidate: the receiver reports its stalest input's age, not which one.
+    """
+    if OVERLOAD in conditions.late:
+        return ()
+    late = conditions.late
+
+    def on_time(j: str) -> bool:
+        stream = streams[j]
+        return not stream.silent and stream.newest_k >= k - 1 and (j not in late or late[j].ended is not None)
+
+    return tuple(inputs) if inputs and all(on_time(j) for j in inputs) else ()

@@ -46,13 +46,8 @@ whose evidence pauses for ``clear_after`` s can be cleared, and is detected agai
 when the evidence returns.
 
 **Timing conditions** (``late``, ``silent``, ``lost``, ``overload``) are never
-blamed as sensor or actuator faults: ``fdi.diagnoser.conditions`` says what each is
-and what it masks.
-
-Silence and loss are pauses of a process, which happen on the wall clock: a
-realtime run at ``speed`` x passes ``timing_scale = speed`` and both spans are
-then ``speed`` times longer in simulation time (the same wall-clock seconds at
-every speed). Offline the scale is 1.
+blamed as sensor or actuator faults, nor is a ``link``: ``fdi.diagnoser.conditions``
+says what each is, what it masks, and how time scales them.
 
 **Order of events**: ``fdi.diagnoser.order``.
 """
@@ -68,7 +63,7 @@ import numpy as np
 
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser.channels import Alarming, family
-from fdi.diagnoser.conditions import OVERLOAD, TimingConditions
+from fdi.diagnoser.conditions import OVERLOAD, TimingConditions, link_sources
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.episode import Episode
 from fdi.diagnoser.fleet import FleetJudge, ResidualRows
@@ -401,6 +396,9 @@ class Diagnoser:
             if late is None:
                 event = Event("late", msg.t, robot=msg.robot, channel=reason)
                 self._open_late(msg.robot, self._reach[msg.robot], event, new)
+                inputs = self.table.in_neighbours(msg.robot)
+                if reason == "stale" and (sources := link_sources(msg.k, inputs, self._streams, conditions)):
+                    self._emit(new, Event("link", msg.t, robot=msg.robot, candidates=sources, channel="stale"))
                 self._check_overload(msg.t, new)
             else:
                 late.ended = None

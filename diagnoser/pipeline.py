@@ -10,7 +10,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.fault import Fault
+from fdi.base.scenario import Scenario
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize

@@ -37,8 +37,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from fdi.base.fault import Fault
 from fdi.base.loader import parse_fault
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.fleet import ResidualRows

@@ -82,12 +82,19 @@ class SignatureTable:
 
     robots: tuple[str, ...]
     reference: tuple[Signature, ...]  # row j: reference residuals fired by a fault at robot j
+    #: Row i: the robots robot i receives from (its in-edges' sources), in fleet order.
+    inputs: tuple[tuple[str, ...], ...] = ()
 
     @classmethod
     def from_adjacency(cls, robots: Sequence[str], adjacency: Sequence[Sequence[int]]) -> SignatureTable:
         if len(adjacency) != len(robots):
             raise ValueError(f"adjacency has {len(adjacency)} rows for {len(robots)} robots")
-        return cls(tuple(robots), reachability(adjacency))
+        inputs = tuple(tuple(r for r, a in zip(robots, row, strict=True) if a) for row in adjacency)
+        return cls(tuple(robots), reachability(adjacency), inputs)
+
+    def in_neighbours(self, robot: str) -> tuple[str, ...]:
+        """The robots ``robot`` receives from (none if the table was built without the graph)."""
+        return self.inputs[self.robots.index(robot)] if self.inputs else ()
 
     def innovation(self, j: int) -> Signature:
         return tuple(1 if i == j else 0 for i in range(len(self.robots)))

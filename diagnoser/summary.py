@@ -13,7 +13,8 @@ import math
 from collections.abc import Iterable
 from typing import Any
 
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.fault import Fault
+from fdi.base.scenario import Scenario
 from fdi.diagnoser.order import event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.protocol.messages import Event
@@ -28,7 +29,7 @@ def event_dict(e: Event) -> dict[str, Any]:
     out: dict[str, Any] = {"kind": e.kind, "t": round(e.t, 6)}
     if e.robot is not None:
         out["robot"] = e.robot
-    if e.candidates and e.robot is None:
+    if e.candidates and (e.robot is None or e.kind == "link"):
         out["candidates"] = list(e.candidates)
     if e.signature:
         out["signature"] = list(e.signature)
@@ -51,12 +52,13 @@ def summarize(
 ) -> dict[str, Any]:
     """Summary of a diagnosed run against its ground truth."""
     faults = tuple(faults)
+    robot_faults = [f for f in faults if not f.is_link]  # a link fault explains no alarm: it should fire none
     events = event_order((e for e in events if e.kind != "alarm"), table.robots)
     alarms = event_order(alarms, table.robots)
-    false_alarms = [a for a in alarms if not any(_explains(f, a.robot or "", a.t, table) for f in faults)]
+    false_alarms = [a for a in alarms if not any(_explains(f, a.robot or "", a.t, table) for f in robot_faults)]
     delays: dict[str, float | None] = {}
     for r in table.robots:
-        starts = [f.start for f in faults if _explains(f, r, f.start, table)]
+        starts = [f.start for f in robot_faults if _explains(f, r, f.start, table)]
         if not starts:
             delays[r] = None
             continue
@@ -72,6 +74,7 @@ def summarize(
         "events": [event_dict(e) for e in events],
         "alarms": [event_dict(a) for a in alarms],
         "isolated": list(dict.fromkeys(e.robot for e in events if e.kind == "isolated" and e.robot)),
+        "links": list(dict.fromkeys(f"{'|'.join(e.candidates)}->{e.robot}" for e in events if e.kind == "link")),
         "false_alarms": [event_dict(a) for a in false_alarms],
         "detection_delay_s": delays,
     }
@@ -108,9 +111,8 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
     ]
     if summary["faults"]:
         for f in summary["faults"]:
-            what = f"{f['kind']} {f.get('magnitude', '')} on {f['robot']}" + (
-                f".{f['target']}" if "target" in f else ""
-            )
+            where = f"{f['from']}->{f['to']}" if "from" in f else f["robot"]
+            what = f"{f['kind']} {f.get('magnitude', '')} on {where}" + (f".{f['target']}" if "target" in f else "")
             span = f"from t = {f['start']:g} s" + (f" to {f['end']:g} s" if "end" in f else "")
             lines.append(f"injected: {what} {span}")
     else:
@@ -136,6 +138,8 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
         hidden_ids = {id(e) for e in hidden}
         for e in (e for e in events if id(e) not in hidden_ids):
             who = e.get("robot") or ("{" + ", ".join(e.get("candidates", [])) + "}" if e.get("candidates") else "")
+            if e["kind"] == "link":
+                who = "|".join(e.get("candidates", [])) + f"->{e.get('robot')}"
             extra = f"  channel {e['channel']}" if "channel" in e else ""
             if "signature" in e and not big:
                 n = len(ids)
@@ -152,11 +156,17 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
         text = (text + "; " if text else "") + f"the other {len(delays) - len(shown)}: -"
     lines.append(f"detection delay: {text}")
     lines.append(f"false alarms: {len(summary['false_alarms'])}")
-    truth = sorted({f["robot"] for f in summary["faults"]})
+    truth = sorted({f["robot"] for f in summary["faults"] if "from" not in f})
     lines.append(
         f"result: isolated {', '.join(summary['isolated']) or 'nothing'}"
         + (f" (injected on {', '.join(truth)})" if truth else "")
     )
+    cut = sorted({f"{f['from']}->{f['to']}" for f in summary["faults"] if "from" in f})
+    if summary.get("links") or cut:
+        lines.append(
+            f"links: {', '.join(summary.get('links', [])) or 'none'} at fault"
+            + (f" (injected on {', '.join(cut)})" if cut else "")
+        )
     latency, timing = summary.get("latency_ms", {}), summary.get("timing", {})
     lines += _edges_in_short(latency) if big else [_edge_line(e, st) for e, st in latency.items()]
     if big:
@@ -178,7 +188,7 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
 
 def _edge_line(edge: str, st: dict[str, Any]) -> str:
     if not st.get("n"):
-        return f"edge latency {edge}: no messages arrived"
+        return f"WARNING: edge {edge} received nothing (its follower ran on what it held, or on nothing)"
     return (
         f"edge latency {edge}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms "
         f"(transport p50 {st['transport_p50_ms']:.2f} ms + emulated {st['emulated_mean_ms']:.1f} ms), n {st['n']}"
@@ -199,7 +209,9 @@ def _edges_in_short(latency: dict[str, dict[str, Any]]) -> list[str]:
         )
     if empty := [e for e in latency if e not in carried]:
         more = f" and {len(empty) - ROWS_SHOWN} more" if len(empty) > ROWS_SHOWN else ""
-        lines.append(f"edge latency: no messages arrived on {', '.join(empty[:ROWS_SHOWN])}{more}")
+        lines.append(
+            f"WARNING: {len(empty)} of {len(latency)} edges received nothing: {', '.join(empty[:ROWS_SHOWN])}{more}"
+        )
     return lines
 
 

@@ -24,9 +24,10 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from fdi.base.fault import Fault
 from fdi.base.fleets import fleet_toml
 from fdi.base.loader import loads
-from fdi.base.scenario import COUPLINGS, Fault, Scenario
+from fdi.base.scenario import COUPLINGS, Scenario
 from fdi.diagnoser.channels import family
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds

@@ -18,7 +18,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fdi.base.scenario import DETECTORS, DiagnoserSettings, Fault, Scenario
+from fdi.base.fault import Fault
+from fdi.base.scenario import DETECTORS, DiagnoserSettings, Scenario
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError, UserError
 from fdi.experiments.mc import BatchResult, run_batches, scalar_speed

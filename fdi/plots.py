@@ -15,8 +15,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from fdi.base.fault import Fault
 from fdi.base.path import Sinusoid
-from fdi.base.scenario import Fault
 from fdi.base.trace import Trace
 from fdi.diagnoser.thresholds import Thresholds
 

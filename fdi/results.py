@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.fault import Fault
+from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.thresholds import Thresholds
 

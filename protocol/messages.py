@@ -277,7 +277,7 @@ def batches(msg: object) -> tuple[Steps, ...]:
 #: Diagnosis event kinds, in the order that breaks ties at equal simulation time: the timing
 #: conditions, then alarms, then verdicts (``fdi.diagnoser.decision`` says what each means).
 EventKind = Literal[
-    "silent", "late", "lost", "overload", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared"
+    "silent", "late", "link", "lost", "overload", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared"
 ]
 EVENT_KINDS: Final = get_args(EventKind)
 CommandAction = Literal["inject", "clear", "stop"]
@@ -298,6 +298,8 @@ class Event:
     def text(self) -> str:
         """One line on the event, as ``fdi up`` prints it (the viewers' log lines too)."""
         who = self.robot or "{" + ", ".join(self.candidates) + "}"
+        if self.kind == "link":  # an edge: its source(s), then its receiving end
+            who = "|".join(self.candidates) + f"->{self.robot}"
         line = f"t = {self.t:.3f} s {self.kind} {who}"
         if self.channel:
             line += f" channel {self.channel}"

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from fdi.base.scenario import Fault
+from fdi.base.fault import Fault
 from fdi.base.service import install_stop_handlers
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode

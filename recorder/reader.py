@@ -19,8 +19,9 @@ from typing import BinaryIO, NamedTuple
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata
 
+from fdi.base.fault import Fault
 from fdi.base.loader import loads, parse_fault
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.errors import RecordingError, ScenarioError
 from fdi.protocol.codec import RejectCounter

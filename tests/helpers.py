@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from fdi.agents.sim import simulate
+from fdi.base.fault import Fault
 from fdi.base.loader import load
-from fdi.base.scenario import DiagnoserSettings, Fault, Scenario
+from fdi.base.scenario import DiagnoserSettings, Scenario
 from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
 from fdi.diagnoser import thresholds as th
 from fdi.diagnoser.channels import CHANNELS

@@ -112,7 +112,7 @@ def test_summary_with_an_edge_that_carried_nothing() -> None:
             }
         )
     )
-    assert "edge latency m->s1: no messages arrived" in format_summary(summary, s)
+    assert "WARNING: edge m->s1 received nothing" in format_summary(summary, s)
 
 
 def test_recording_errors_are_messages_not_tracebacks(tmp_path: Path) -> None:
@@ -203,7 +203,7 @@ def test_the_summary_of_a_big_fleet_fits_a_screen_and_names_what_stands_out() ->
     assert "... and 10 more timing events (late) in summary.json" in text
     assert "detection delay: r7 0.31 s; the other 99: -" in text
     assert "edge latency, 98 edges:" in text and "worst p99 55.00 ms (m->r7)" in text
-    assert "edge latency: no messages arrived on m->r9" in text
+    assert "WARNING: 1 of 99 edges received nothing: m->r9" in text
     assert "timing, 100 robots: 200000 ticks, 17 late (0.0 %), worst lag p99 40.0 ms (r42)" in text
     assert "timing r42: 2000 ticks, 17 late" in text and "timing r41" not in text
     small = format_summary(summary | {"robots": ids[:3]}, s)

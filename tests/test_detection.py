@@ -16,7 +16,8 @@ from typing import Any
 import pytest
 
 from fdi.agents.sim import simulate
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.fault import Fault
+from fdi.base.scenario import Scenario
 from fdi.diagnoser.pipeline import diagnose
 from fdi.diagnoser.thresholds import Thresholds
 

@@ -110,7 +110,7 @@ def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coup
     import numpy as np
 
     from fdi.agents.sim import simulate
-    from fdi.base.scenario import Fault
+    from fdi.base.fault import Fault
     from fdi.experiments.mc import Batch
 
     path = scenario_file(tmp_path / "paper.toml", coupling="sensed" if coupling == "actuator faults" else coupling)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
-from fdi.base.scenario import Fault
+from fdi.base.fault import Fault
 
 
 def sensed(fault: Fault, t: float, z=(1.0, 2.0), memory: SensorFaultState | None = None):

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from fdi.agents.sim import simulate
+from fdi.base.fault import Fault
 from fdi.base.fleets import fleet_toml
 from fdi.base.loader import loads
-from fdi.base.scenario import Fault, Scenario
+from fdi.base.scenario import Scenario
 from fdi.diagnoser.calibration import calibrate_scenario
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.pipeline import diagnoser_feed

@@ -90,7 +90,7 @@ def test_a_hosts_rows_build_the_steps_its_outputs_do() -> None:
 
 
 def test_a_fault_injected_at_run_time_acts_on_its_robot_only() -> None:
-    from fdi.base.scenario import Fault
+    from fdi.base.fault import Fault
 
     scenario = load("paper").without_faults()
     host = HostCore(robot_params(scenario), scenario.seed)

@@ -72,7 +72,7 @@ def test_paper_rule_false_alarm_rate_is_measured(
 
 
 def process_fault(paper: Scenario, robot: str, kind: str, end: float | None = None) -> Scenario:
-    from fdi.base.scenario import Fault
+    from fdi.base.fault import Fault
 
     return replace(paper, faults=(Fault(robot, kind, start=15.0, end=end if end is not None else float("inf")),))
 

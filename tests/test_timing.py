@@ -157,8 +157,9 @@ def run(d: Diagnoser, msgs: list) -> Diagnoser:  # type: ignore[type-arg]
 
 
 def test_a_sensor_fault_during_stale_inputs_is_still_isolated() -> None:
-    # s1's inputs go stale at step 40 (its leader stalls) and its reference drifts off; at step 60 its
-    # own x sensor fails: the innovation still judges it, the reference bits of s1 and s2 are unknown.
+    # s1's inputs go stale at step 40 and its reference drifts off; at step 60 its own x sensor fails: the
+    # innovation still judges it, the reference bits of s1 and s2 are unknown. Its leader m talks on time
+    # meanwhile, so the staleness is blamed on the edge m->s1 (a ``link`` event), not on a robot.
     stream = []
     for m in fleet_stream(300, {"s1": (60, 0.0, 60.0)}):
         if m.robot == "s1" and m.k >= 40:
@@ -168,7 +169,8 @@ def test_a_sensor_fault_during_stale_inputs_is_still_isolated() -> None:
         stream.append(m)
     d = run(diagnoser(detector="cusum", cusum_nu=4.0, cusum_h=10.0, nis_window=3, nis_alpha=1e-3), stream)
     kinds = [(e.kind, e.robot) for e in d.ordered_events() if e.kind != "alarm"]
-    assert kinds[:3] == [("late", "s1"), ("detected", "s1"), ("isolated", "s1")]
+    assert kinds[:4] == [("late", "s1"), ("link", "s1"), ("detected", "s1"), ("isolated", "s1")]
+    assert [e.candidates for e in d.ordered_events() if e.kind == "link"] == [("m",)]
     assert {a.channel for a in d.alarm_onsets} == {"nis"}  # no reference alarm while masked
 
 
@@ -182,7 +184,8 @@ def test_stale_inputs_alone_are_never_blamed() -> None:
         stream.append(m)
     d = run(diagnoser(detector="paper", late_settle=0.2), stream)
     kinds = [(e.kind, e.robot, e.channel) for e in d.ordered_events()]
-    assert kinds == [("late", "s1", "stale"), ("resumed", "s1", "late")]
+    # m talks on time throughout: the staleness is its edge's to s1 (no robot is blamed for a link).
+    assert kinds == [("late", "s1", "stale"), ("link", "s1", "stale"), ("resumed", "s1", "late")]
     resumed = d.ordered_events()[-1]
     assert resumed.t == pytest.approx(2.50 + 0.2)  # quiet from step 250 on, settled 0.2 s later
     assert d.alarm_onsets == []
@@ -193,7 +196,7 @@ def test_a_sustained_small_staleness_is_late_and_isolated_spikes_are_not() -> No
     assert run(diagnoser(detector="paper"), spikes).events == []
     sustained = [replace(m, stale=2) if m.robot == "s2" and m.k >= 100 else m for m in fleet_stream(300, {})]
     d = run(diagnoser(detector="paper"), sustained)
-    assert [(e.kind, e.robot, e.channel) for e in d.events] == [("late", "s2", "stale")]
+    assert [(e.kind, e.robot, e.channel) for e in d.events] == [("late", "s2", "stale"), ("link", "s2", "stale")]
 
 
 def test_staleness_within_calibration_is_not_late() -> None:
@@ -201,7 +204,7 @@ def test_staleness_within_calibration_is_not_late() -> None:
     calibrated = replace(base, staleness={"s1": Staleness(max=5, mean_max=0.8)})
     stream = [replace(m, stale=5 if m.k % 3 == 0 else 0) if m.robot == "s1" else m for m in fleet_stream(300, {})]
     assert run(diagnoser(calibrated, detector="paper"), stream).events == []
-    assert [e.kind for e in run(diagnoser(base, detector="paper"), stream).events] == ["late"]
+    assert [e.kind for e in run(diagnoser(base, detector="paper"), stream).events] == ["late", "link"]
 
 
 def test_a_step_that_starts_too_late_is_late_by_lag() -> None:
