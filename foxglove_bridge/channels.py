@@ -100,6 +100,7 @@ _LEVELS: Final[dict[str, LogLevel]] = {
     "alarm": LogLevel.Warning,
     "silent": LogLevel.Warning,
     "late": LogLevel.Warning,
+    "link": LogLevel.Warning,
     "overload": LogLevel.Warning,
 }
 

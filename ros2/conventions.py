@@ -88,6 +88,7 @@ _EVENT_LEVELS: Final = {
     "alarm": WARN,
     "silent": STALE,
     "late": STALE,
+    "link": STALE,
     "lost": STALE,
     "overload": STALE,
 }

@@ -108,6 +108,8 @@ class FleetHealth:
         if e.kind in _TIMING or e.kind == "overload":
             reason = f" ({e.channel})" if e.channel and e.kind == "late" else ""
             h.timing, h.timing_why = e.kind, f"{e.kind}{reason} {at}: its residuals are not current"
+        elif e.kind == "link":  # the late it comes with made it STALE; this says why
+            h.timing, h.timing_why = "link", f"its input from {', '.join(e.candidates)} is stale {at}: a link fault"
         elif e.kind == "resumed":
             h.timing, h.timing_why = None, ""
 

@@ -111,6 +111,14 @@ def test_a_robot_goes_warn_on_an_alarm_error_once_isolated_and_stale_while_silen
     assert status["level"] == ros.STALE and status["name"] == "fdi: s1"
     assert status["message"].startswith("late (lag) at t = 20.00 s")
     assert {"key": "last event", "value": "t = 20.000 s late s1 channel lag"} in status["values"]
+    # A link: its receiving end is STALE and says which input, its source stays as it was.
+    h.on_event(Event("resumed", 20.5, robot="s1", channel="late"))
+    h.on_event(Event("late", 21.0, robot="s2", channel="stale"))
+    h.on_event(Event("link", 21.0, robot="s2", candidates=("s1",), channel="stale"))
+    status = {s["hardware_id"]: s for s in h.statuses()}["s2"]
+    assert status["level"] == ros.STALE and "input from s1 is stale at t = 21.00 s: a link fault" in status["message"]
+    assert {"key": "last event", "value": "t = 21.000 s link s1->s2 channel stale"} in status["values"]
+    assert h.levels()["s1"] == ros.WARN  # the ambiguous verdict above, untouched by the link
 
 
 def test_the_key_values_hold_the_residuals_against_their_bands() -> None:
