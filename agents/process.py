@@ -61,7 +61,7 @@ from fdi.agents.resume import recorded_so_far
 from fdi.agents.robot import NeighbourMsg, RobotCore, StepOutput
 from fdi.agents.timing import StepTiming
 from fdi.base.fault import LINK_KINDS, Fault
-from fdi.base.loader import graph_edges, parse_fault
+from fdi.base.loader import parse_fault
 from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
@@ -137,7 +137,7 @@ def commanded_fault(cmd: Command, robot: str, k: int, scenario: Scenario) -> Fau
     fault.setdefault("to" if fault.get("kind") in LINK_KINDS else "robot", robot)
     fault.setdefault("start", k * scenario.te)
     try:
-        f = parse_fault(fault, scenario.ids, f"command to {robot}", graph_edges(scenario.ids, scenario.adjacency))
+        f = parse_fault(fault, scenario.ids, f"command to {robot}", scenario.edges)
     except ScenarioError as e:
         log.error("rejected fault command: %s", e)
         return None

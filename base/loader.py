@@ -41,6 +41,7 @@ from fdi.base.scenario import (
     Noise,
     RobotSpec,
     Scenario,
+    graph_edges,
 )
 from fdi.base.tables import Table
 from fdi.errors import ProtocolError, ScenarioError
@@ -51,7 +52,6 @@ from fdi.protocol.messages import Clock
 __all__ = [
     "edited",
     "from_dict",
-    "graph_edges",
     "load",
     "loads",
     "parse_fault",
@@ -412,11 +412,6 @@ def parse_fault(
     return Fault(robot, kind, target, magnitude, start, end, period, duty, src)
 
 
-def graph_edges(ids: tuple[str, ...], adjacency: tuple[tuple[int, ...], ...]) -> frozenset[tuple[str, str]]:
-    """The graph's directed edges as ``(from, to)`` pairs (``a_ij = 1``: ``j -> i``)."""
-    return frozenset((ids[j], ids[i]) for i, row in enumerate(adjacency) for j, a in enumerate(row) if a)
-
-
 def _link(lt: Table, ids: tuple[str, ...]) -> LinkSpec:
     src = lt.string("from", choices=ids)
     dst = lt.string("to", choices=(*ids, DIAGNOSER))
@@ -494,6 +489,8 @@ def _deploy(dt: Table) -> DeploySettings:
         ready_timeout=dt.number("ready_timeout", d.ready_timeout, strict=True),
         batch=dt.integer("batch", d.batch, minimum=1),
         robots_per_process=dt.integer("robots_per_process", d.robots_per_process, minimum=1),
+        diagnosers=dt.integer("diagnosers", d.diagnosers, minimum=1),
+        routers=dt.integer("routers", d.routers, minimum=1, maximum=2),
     )
     dt.finish()
     return out

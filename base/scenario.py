@@ -185,7 +185,9 @@ class DeploySettings:
     ``batch`` is the number of steps a robot sends the diagnoser and the recorder
     in one message (they see a step at most ``batch`` steps later).
     ``robots_per_process`` puts up to that many robots in one OS process, a robot
-    host (``fdi.agents.host``); 1 is one process per robot.
+    host (``fdi.agents.host``); 1 is one process per robot. ``diagnosers`` runs that
+    many diagnosers, all judging everything, one publishing (``fdi.diagnoser.standby``);
+    ``routers = 2`` two meshed routers, every client listing both (``fdi.deploy.router``).
     """
 
     clock: Clock = "realtime"
@@ -195,6 +197,8 @@ class DeploySettings:
     ready_timeout: float = 30.0
     batch: int = 10
     robots_per_process: int = 1
+    diagnosers: int = 1
+    routers: int = 1
 
 
 # --------------------------------------------------------------------------- the scenario
@@ -204,6 +208,27 @@ DENSE_GRAPH_UP_TO = 20
 
 #: What a robot host is called: ``host0``, ``host1``, ... in the order of the robots it runs.
 HOST_PREFIX = "host"
+
+#: The first diagnoser's name; the others of ``[deploy] diagnosers`` are ``diagnoser-2``, ``diagnoser-3``, ...
+DIAGNOSER = "diagnoser"
+
+
+def graph_edges(ids: tuple[str, ...], adjacency: tuple[tuple[int, ...], ...]) -> tuple[tuple[str, str], ...]:
+    """The graph's directed edges as ``(from, to)`` pairs (``a_ij = 1``: ``j -> i``), by receiver in fleet order."""
+    return tuple((ids[j], ids[i]) for i, row in enumerate(adjacency) for j, a in enumerate(row) if a)
+
+
+def diagnoser_names(n: int) -> tuple[str, ...]:
+    """The names of ``n`` diagnosers, in rank order (the lowest rank alive publishes)."""
+    return (DIAGNOSER, *(f"{DIAGNOSER}-{i}" for i in range(2, n + 1)))
+
+
+def diagnoser_rank(name: str) -> int | None:
+    """The rank of a diagnoser's name (``diagnoser`` is 1, ``diagnoser-2`` 2, ...); None for any other name."""
+    if name == DIAGNOSER:
+        return 1
+    head, _, tail = name.partition("-")
+    return int(tail) if head == DIAGNOSER and tail.isdigit() and int(tail) >= 2 else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,6 +294,11 @@ class Scenario:
         """Ids the robot receives from (row ``i`` of the adjacency matrix)."""
         i = self.ids.index(robot)
         return tuple(self.ids[j] for j, a in enumerate(self.adjacency[i]) if a)
+
+    @property
+    def edges(self) -> tuple[tuple[str, str], ...]:
+        """Every communication edge ``(src, dst)`` (``a_ij = 1``: ``i`` receives from ``j``), in fleet order."""
+        return graph_edges(self.ids, self.adjacency)
 
     def link(self, src: str, dst: str) -> LinkSpec | None:
         """The impairment of ``src -> dst`` if the scenario sets one."""

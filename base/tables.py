@@ -68,11 +68,11 @@ class Table:
             raise self.fail(name, f"a number{bound}", v)
         return float(v)
 
-    def integer(self, name: str, default: int, *, minimum: int = 0) -> int:
+    def integer(self, name: str, default: int, *, minimum: int = 0, maximum: int | None = None) -> int:
         self.seen.add(name)
         v = self.data.get(name, default)
-        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-            raise self.fail(name, f"an integer >= {minimum}", v)
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum or (maximum is not None and v > maximum):
+            raise self.fail(name, f"an integer >= {minimum}" + (f" and <= {maximum}" if maximum is not None else ""), v)
         return v
 
     def string(self, name: str, default: str | None = None, *, choices: Iterable[str] | None = None) -> str:

@@ -2,11 +2,17 @@
 
     python benchmarks/restarts.py                 # recorder, diagnoser, s1, router, 3 s apart
     python benchmarks/restarts.py --kill 5:s2 --kill 9:router --speed 2
+    python benchmarks/restarts.py --diagnosers 2 --kill 8:diagnoser   # a standby takes over
+    python benchmarks/restarts.py --routers 2 --kill 8:router         # the clients move to router-2
 
 Runs scenarios/paper.toml shortened to ``--duration`` s, its fault moved to
 ``--fault-at``, under ``restart = "on-failure"``; SIGKILLs each ``T:SERVICE`` once the
 run's wall clock (from its start) passes T / speed, then prints the summary's gaps,
 what the recording lost per robot (the holes in its batches' steps), and the diagnosis.
+With ``--diagnosers 2`` a standby runs beside the diagnoser, and with ``--routers 2`` a second
+router meshed with the first (neither kind is then restarted): it prints the failovers, who
+published when, and whether the events on the bus are, each once, what one diagnoser gives
+the recorded residuals.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from fdi.protocol.codec import decode
 from fdi.recorder.reader import iter_messages
@@ -34,14 +41,19 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--fault-at", type=float, default=17.0)
     p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--diagnosers", type=int, default=1, help="[deploy] diagnosers (2: a standby)")
+    p.add_argument("--routers", type=int, default=1, help="[deploy] routers (2: two meshed routers)")
     args = p.parse_args()
     kills = sorted((float(t), name) for t, name in (k.split(":") for k in args.kill or
                    ["3:recorder", "6:diagnoser", "9:s1", "12:router"]))  # fmt: skip
     work = Path(tempfile.mkdtemp(prefix="fdi-restarts-"))
     scenario = work / "restarts.toml"
     text = PAPER.read_text().replace("duration = 30.0", f"duration = {args.duration:g}")
-    scenario.write_text(text.replace("start = 15.0", f"start = {args.fault_at:g}") +
-                        '\n[deploy]\nrestart = "on-failure"\nmax_restarts = 3\n')  # fmt: skip
+    deploy = (
+        f'\n[deploy]\nrestart = "on-failure"\nmax_restarts = 3\ndiagnosers = {args.diagnosers}\n'
+        f"routers = {args.routers}\n"
+    )
+    scenario.write_text(text.replace("start = 15.0", f"start = {args.fault_at:g}") + deploy)
     run_dir = work / "run"
     up = subprocess.Popen([sys.executable, "-m", "fdi.cli", "up", str(scenario), "--run-dir", str(run_dir),
                            "--no-plots", "--speed", f"{args.speed:g}"], cwd=ROOT, start_new_session=True,
@@ -89,7 +101,29 @@ def main() -> int:
     events = ", ".join(f"{e['kind']} {e.get('robot', '')} at {e['t']:g}" for e in summary["events"])
     print(f"events: {events}")
     print(f"isolated {summary['isolated']}, false alarms {len(summary['false_alarms'])}")
+    for f in summary.get("failovers", []):
+        print(f"failover: {f['service']} exited with code {f['exit_code']} at t = {f['t']:.2f} s")
+    if args.diagnosers > 1:
+        _standby(summary, run_dir)
     return 0
+
+
+def _standby(summary: dict[str, Any], run_dir: Path) -> None:
+    """Who published when, and the events on the bus against one uninterrupted diagnosis of the recording."""
+    from fdi.diagnoser.pipeline import diagnose
+    from fdi.diagnoser.summary import event_dict
+    from fdi.diagnoser.thresholds import load
+    from fdi.recorder.reader import read_recording
+
+    for d in summary.get("diagnosers", []):
+        print(f"published by {d['name']} from t = {d['from']:.2f} s to {d['to']:.2f} s")
+    rec = read_recording(run_dir / "recording.mcap")
+    _, one = diagnose(rec.scenario, rec.trace.residuals_in_order(), load(run_dir / "thresholds.json"))
+    bus = [{k: v for k, v in event_dict(e).items() if k != "wall"} for e in rec.events]
+    verdicts = [e for e in bus if e["kind"] != "alarm"]
+    alarms = [e for e in bus if e["kind"] == "alarm"]
+    same = verdicts == one["events"] and alarms == one["alarms"]
+    print(f"events on the bus: {len(verdicts)} and {len(alarms)} alarms; each once and as one diagnoser's: {same}")
 
 
 if __name__ == "__main__":

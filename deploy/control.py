@@ -229,11 +229,11 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
 
 def _edges(st: dict[str, Any]) -> frozenset[tuple[str, str]] | None:
     """The edges of a running deployment's graph, from its scenario file (None if it cannot be read)."""
-    from fdi.base.loader import graph_edges, load
+    from fdi.base.loader import load
     from fdi.errors import ScenarioError
 
     try:
         scenario = load(st["scenario"])
     except (KeyError, OSError, ScenarioError):
         return None
-    return graph_edges(scenario.ids, scenario.adjacency)
+    return frozenset(scenario.edges)

@@ -16,24 +16,29 @@ outcome                when
                        reports for them and the run goes on
 ``viewer_lost``        a viewer (the Foxglove or the ROS 2 bridge) died: the run goes on without it
 ``recorder_lost``      the recorder died: the run goes on, unrecorded from then
-``fatal``              the router or the diagnoser died: the run cannot go on
+``failed_over``        a diagnoser or a router died while another of its kind runs:
+                       the run goes on, on the other (``fdi.diagnoser.standby``, ``fdi.deploy.router``)
+``fatal``              the (last) router or diagnoser died: the run cannot go on
 =====================  ==========================================================
 """
 
 from __future__ import annotations
 
-from typing import Final, Literal
+from typing import Final, Literal, get_args
 
 from fdi.errors import EXIT_CRASHED
 
 __all__ = ["OUTCOMES", "Outcome", "on_exit"]
 
-Outcome = Literal["finished", "crashed", "restart", "robot_lost", "viewer_lost", "recorder_lost", "fatal"]
-OUTCOMES: Final = ("finished", "crashed", "restart", "robot_lost", "viewer_lost", "recorder_lost", "fatal")
+Outcome = Literal[
+    "finished", "crashed", "restart", "robot_lost", "viewer_lost", "recorder_lost", "failed_over", "fatal"
+]
+OUTCOMES: Final = get_args(Outcome)
 
 
-def on_exit(kind: str, code: int, restart: str, restarts: int, max_restarts: int) -> Outcome:
-    """What the exit of a service of ``kind`` with ``code`` means, after ``restarts`` of its ``max_restarts``."""
+def on_exit(kind: str, code: int, restart: str, restarts: int, max_restarts: int, standby: bool = False) -> Outcome:
+    """What the exit of a service of ``kind`` with ``code`` means, after ``restarts`` of its ``max_restarts``;
+    ``standby``: another service of its kind (a diagnoser, a router) still runs."""
     robots = kind in ("robot", "host")
     if robots and code == 0:
         return "finished"
@@ -47,4 +52,6 @@ def on_exit(kind: str, code: int, restart: str, restarts: int, max_restarts: int
         return "viewer_lost"
     if kind == "recorder":
         return "recorder_lost"
+    if kind in ("diagnoser", "router") and standby:
+        return "failed_over"
     return "fatal"

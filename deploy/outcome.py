@@ -69,8 +69,9 @@ def final_summary(
     ``t0 + k te / speed``), ``ready_s`` (from the first service's start until every
     service here was ready), ``services`` (pid, exit code and restarts of each), ``recorded``
     (the recorder's count per key), ``rejected_by`` (the recorder's and deploy's
-    refusals beside the diagnoser's and the robots'), ``gaps``, and ``complete: false``
-    with the reason for every service that died.
+    refusals beside the diagnoser's and the robots'), ``gaps``, ``failovers`` (a diagnoser
+    or a router that died while another of its kind ran on), and ``complete: false``
+    with the reason for every other service that died.
     """
     out = dict(summary)
     out["run_dir"] = str(run_dir)
@@ -86,6 +87,8 @@ def final_summary(
     by["deploy"] = deploy_rejects
     out["rejected_by"] = by
     out["gaps"] = [g.as_dict() for g in services.gaps]
+    if services.failovers:  # a diagnoser or router died and the other ran on (the run is whole)
+        out["failovers"] = [{"service": n, "exit_code": c, "t": t} for n, c, t in services.failovers]
     if died := _died(services):
         out["complete"] = False
         out["incomplete_reason"] = "; ".join(filter(None, [out.get("incomplete_reason"), *died]))

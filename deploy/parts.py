@@ -25,6 +25,7 @@ from typing import Final
 
 import zenoh
 
+from fdi.base.scenario import diagnoser_rank
 from fdi.deploy.bus import BusView
 from fdi.deploy.plan import Service
 from fdi.errors import DeployError, Interrupted
@@ -124,7 +125,7 @@ class Parts:
         with bus.cond:
             if self.starts or bus.summary is not None:
                 return
-            gone = "diagnoser" not in bus.alive
+            gone = not any(diagnoser_rank(name) is not None for name in bus.alive)  # a standby counts
         now = time.monotonic()
         self._gone_since = (self._gone_since or now) if gone else None
         if self._gone_since is not None and now - self._gone_since > GONE_S:

@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from fdi.base.scenario import HOST_PREFIX, Scenario
+from fdi.base.scenario import HOST_PREFIX, Scenario, diagnoser_names
 from fdi.errors import UserError
 from fdi.protocol.messages import Clock
 from fdi.protocol.security import VIEWERS
@@ -33,6 +33,7 @@ __all__ = [
     "hosts",
     "plan",
     "robots_per_process",
+    "router_names",
     "service_names",
     "started_here",
 ]
@@ -135,9 +136,15 @@ def hosts(scenario: Scenario, k: int) -> list[tuple[str, tuple[str, ...]]]:
     return list(scenario.hosts(k).items())
 
 
+def router_names(n: int) -> tuple[str, ...]:
+    """The routers of a deployment that runs ``n`` (1 or 2): ``router``, then ``router-2``."""
+    return ("router", *(f"router-{i}" for i in range(2, n + 1)))
+
+
 def service_names(scenario: Scenario) -> tuple[str, ...]:
-    """Every name ``--only`` and ``--except`` take: the services, then the robots."""
-    return (*SERVICES, *scenario.ids)
+    """Every name ``--only`` and ``--except`` take: the services (each diagnoser and router), then the robots."""
+    extra = (*router_names(scenario.deploy.routers)[1:], *diagnoser_names(scenario.deploy.diagnosers)[1:])
+    return (*SERVICES, *extra, *scenario.ids)
 
 
 #: What a ``--fleet`` name may hold: it is one level of every key expression.
@@ -178,19 +185,22 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
         if only is not None and "ros2" in only:
             raise UserError("--only ros2: the ROS 2 bridge runs only with --ros2")
         here.discard("ros2")
+    routers = set(router_names(scenario.deploy.routers))
     if options.connect is not None:
-        if only is not None and "router" in only:
+        if only is not None and routers & only:
             raise UserError("--only router: with --connect this fdi up joins that router and starts none")
         if options.listen is not None:
             raise UserError("--listen: the router listens only where one is started, not with --connect")
-        here.discard("router")
-    elif "router" in left_out:
+        here -= routers
+    elif routers & left_out:
         raise UserError("--except router: a fleet part without a router of its own needs --connect tcp/HOST:PORT")
+    elif len(routers) > 1 and options.listen is not None:
+        raise UserError("--listen: not with [deploy] routers = 2 yet (both routers listen on this host's loopback)")
     else:
-        here.add("router")
+        here |= routers
     if not here:
         raise UserError("--only/--except: nothing left to start")
-    split = bool(set(names) - {"router", *VIEWERS} - here)
+    split = bool(set(names) - {*routers, *VIEWERS} - here)
     if options.fleet is not None and not _FLEET_NAME.fullmatch(options.fleet):
         raise UserError(f"--fleet: expected letters, digits, '-' and '_', got {options.fleet!r}")
     if split and options.fleet is None:
@@ -236,8 +246,8 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) 
     from fdi.diagnoser.thresholds import load as load_thresholds
     from fdi.protocol.transport import client_config, endpoint_address, router_config
 
-    for flag, endpoint in (("--connect", options.connect), ("--listen", options.listen)):
-        if endpoint is not None:
+    for flag, endpoints in (("--connect", options.connect), ("--listen", options.listen)):
+        for endpoint in endpoints.split(",") if endpoints is not None else ():  # --connect may list two routers
             try:
                 endpoint_address(endpoint)
             except ValueError as e:
@@ -245,7 +255,7 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) 
     started_here(scenario, options)
     if options.zenoh_config is not None:  # Zenoh's own check of the file, then of fdi's settings over it
         endpoint = options.connect or options.listen or "tcp/127.0.0.1:7447"
-        router_config(endpoint, base=options.zenoh_config)
+        router_config(endpoint.split(",")[0], base=options.zenoh_config)
         client_config(endpoint, "user", "password", base=options.zenoh_config)
     split = {"--only": options.only, "--except": options.except_ or None, "--fleet": options.fleet,
              "--connect": options.connect, "--listen": options.listen, "--secrets": options.secrets}  # fmt: skip
@@ -310,21 +320,30 @@ def plan(
     restart = scenario.deploy.restart if options.clock == "realtime" else "no"
     args = options.scenario_args()
     most = scenario.deploy.max_restarts
+    # Two routers (``[deploy] routers = 2``, ``endpoint`` lists both): the second meshes with the first, and
+    # neither is restarted (the other is the recovery).
+    routers = endpoint.split(",")
+    secure = ["--secure", str(secrets_dir(run_dir))] if options.secure else []
     out = [
         Service(
-            "router",
+            name,
             "router",
             _fdi(
                 "router",
                 "--listen",
-                options.listen or endpoint,  # everywhere (0.0.0.0) with --listen; the others reach it on endpoint
+                (options.listen or at) if i == 0 else at,  # everywhere (0.0.0.0) with --listen
                 "--fleet",
                 fleet,
-                *(["--secure", str(secrets_dir(run_dir))] if options.secure else []),
+                *secure,
+                *(["--fixed-id"] if i == 0 and len(routers) > 1 else []),
+                *(["--name", name, "--mesh", routers[0]] if i > 0 else []),
             ),
-            restart=restart,
+            restart=restart if len(routers) == 1 else "no",
             max_restarts=most,
-        ),
+        )
+        for i, (name, at) in enumerate(zip(router_names(len(routers)), routers, strict=True))
+    ]
+    out += [
         Service(
             "recorder",
             "recorder",
@@ -332,23 +351,14 @@ def plan(
             restart=restart,
             max_restarts=most,
         ),
-        Service(
-            "diagnoser",
-            "diagnoser",
-            _fdi(
-                "diagnoser",
-                *args,
-                *common,
-                *clock,
-                "--thresholds",
-                str(thresholds),
-                "-o",
-                str(run_dir / "summary.json"),
-            ),
-            restart=restart,
-            max_restarts=most,
-        ),
     ]
+    # Several diagnosers (``[deploy] diagnosers``): a standby is the first's recovery, so none is restarted (a
+    # restarted first would take the role back with its statistics started afresh).
+    names = diagnoser_names(scenario.deploy.diagnosers)
+    for name in names:
+        argv = _fdi("diagnoser", *args, *common, *clock, "--thresholds", str(thresholds),
+                    "-o", str(run_dir / "summary.json"), *(["--name", name] if len(names) > 1 else []))  # fmt: skip
+        out.append(Service(name, "diagnoser", argv, restart=restart if len(names) == 1 else "no", max_restarts=most))
     if options.foxglove is not None:
         out.append(
             Service(

@@ -86,6 +86,8 @@ class Services:
         self.dead: list[tuple[str, int]] = []
         #: Services other than robots that stopped for good while the run went on: (name, exit code, t).
         self.lost: list[tuple[str, int, float]] = []
+        #: Diagnosers and routers that died while another of their kind ran on: (name, exit code, t).
+        self.failovers: list[tuple[str, int, float]] = []
         #: Restarted robots (alone or in a host) that are to be sent, once ready, the faults injected at run time.
         self.reinject: set[str] = set()
 
@@ -141,7 +143,11 @@ class Services:
             child, svc = run.child, run.service
             if child is None or (code := child.poll()) is None or run.exit_code is not None:
                 continue
-            outcome = on_exit(svc.kind, code, svc.restart, run.restarts, svc.max_restarts)
+            standby = svc.kind in ("diagnoser", "router") and any(
+                o is not run and o.service.kind == svc.kind and o.child is not None and o.child.poll() is None
+                for o in self.by_name.values()
+            )
+            outcome = on_exit(svc.kind, code, svc.restart, run.restarts, svc.max_restarts, standby)
             where = self.log_path(name)
             if outcome == "finished":
                 continue
@@ -166,6 +172,10 @@ class Services:
                 self.dead += [(robot, code) for robot in svc.robots or (name,)]
             elif outcome == "viewer_lost":
                 log.error("%s (pid %d) exited with code %d; the run goes on (see %s)", name, child.pid, code, where)
+            elif outcome == "failed_over":
+                log.error("%s (pid %d) exited with code %d; the run goes on, on the other %s (see %s)",
+                          name, child.pid, code, svc.kind, where)  # fmt: skip
+                self.failovers.append((name, code, t))
             elif outcome == "recorder_lost":
                 log.error("%s (pid %d) exited with code %d; the run goes on unrecorded (see %s)",
                           name, child.pid, code, where)  # fmt: skip

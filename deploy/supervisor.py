@@ -83,6 +83,8 @@ class Deployment:
         self.fleet = options.fleet or fleet_name(scenario, self.run_dir)
         #: Where this host's sessions reach the router: the one started here, or the one ``--connect`` joins.
         self.endpoint = options.connect or (local_endpoint(options.listen) if options.listen else free_endpoint())
+        if scenario.deploy.routers > 1 and options.connect is None:  # two routers: every client lists both
+            self.endpoint += "," + free_endpoint()
         #: Set by Ctrl-C or SIGTERM: every wait ends, and the run shuts down.
         self.interrupted = threading.Event()
         self.console = Console(scenario, options.progress, options.plain)
@@ -123,8 +125,8 @@ class Deployment:
         timeout = self.scenario.deploy.ready_timeout
         try:
             self._started_at = time.monotonic()
-            if "router" in self.here:
-                self.services.start("router")
+            for name in self.services.names("router"):
+                self.services.start(name)
             self._wait_port(timeout)
             with self._open_session() as session:
                 dashboard = self.console.open_dashboard(thresholds) if self.console.wants_dashboard else None
@@ -208,7 +210,7 @@ class Deployment:
         """
         services = self.services
         if "router" in self.here:
-            self._wait_ready(["router"], timeout)
+            self._wait_ready(services.names("router"), timeout)
         else:
             self.parts.refuse_taken(session, self.endpoint)
         for group in (services.names("recorder", "diagnoser", "foxglove", "ros2"), services.names("robot", "host")):
@@ -255,7 +257,7 @@ class Deployment:
 
     def _wait_port(self, timeout: float) -> None:
         """Until the router's TCP port answers: the one started here, or the one ``--connect`` joins."""
-        host, port = endpoint_address(self.endpoint)
+        host, port = endpoint_address(self.endpoint.split(",")[0])  # the first router: the others mesh with it
         deadline = time.monotonic() + timeout
         started = "router" in self.here
         while True:
@@ -334,9 +336,12 @@ class Deployment:
         shared = self.options.secrets.resolve() if self.options.secrets is not None else None
         names = [s.name for s in fleet]
         hosts = {s.name: s.robots for s in fleet if s.kind == "host"}
+        diagnosers = tuple(s.name for s in fleet if s.kind == "diagnoser")
+        routers = tuple(s.name for s in fleet if s.kind == "router")
         try:
             return fleet_credentials(secrets_dir(self.run_dir), names, self.fleet, self.scenario.ids, shared,
-                                     router="router" in self.here, hosts=hosts)  # fmt: skip
+                                     router="router" in self.here, hosts=hosts, diagnosers=diagnosers,
+                                     routers=routers)  # fmt: skip
         except UserError as e:
             raise e.prefixed("--secrets") from None
 

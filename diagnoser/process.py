@@ -44,6 +44,7 @@ from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.fleet import ResidualRows
 from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.standby import Roles
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ProtocolError, ScenarioError
@@ -80,9 +81,19 @@ class DiagnoserShell:
     """Subscriptions, link emulation and publication around the diagnoser core."""
 
     def __init__(
-        self, scenario: Scenario, thresholds: Thresholds, session: zenoh.Session, fleet: str, clock: str, speed: float
+        self,
+        scenario: Scenario,
+        thresholds: Thresholds,
+        session: zenoh.Session,
+        fleet: str,
+        clock: str,
+        speed: float,
+        name: str = "diagnoser",
     ) -> None:
         self.scenario = scenario
+        self.name = name
+        #: Who publishes, when ``[deploy] diagnosers`` runs more than one (``fdi.diagnoser.standby``).
+        self.roles = Roles(name, connected=lambda: bool(session.info.routers_zid()))
         self.fleet = fleet
         self.clock = clock
         self.speed = speed
@@ -132,7 +143,27 @@ class DiagnoserShell:
             session.declare_subscriber(keys.report_all(fleet), self._on_report),
             session.declare_subscriber(keys.start(fleet), self._on_start),
         ]
-        self._token = session.liveliness().declare_token(keys.liveliness(fleet, "diagnoser"))
+        self.standby = scenario.deploy.diagnosers > 1
+        #: The summary another diagnoser published (a standby's end waits for it).
+        self.summary_heard = threading.Event()
+        if self.standby:  # hot: everything declared before the token that says it is there
+            self._subs += [
+                session.declare_subscriber(keys.diagnosis(fleet), self._on_peer),
+                session.declare_subscriber(keys.summary(fleet), self._on_peer),
+                session.liveliness().declare_subscriber(keys.alive_all(fleet), self._on_alive, history=True),
+            ]
+        self._token = session.liveliness().declare_token(keys.liveliness(fleet, name))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self.roles.token(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_peer(self, sample: zenoh.Sample) -> None:
+        """An event or the summary another diagnoser published (this one's own come back too: harmless)."""
+        env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self.bounds, self.scenario.ids)
+        if env is not None and isinstance(env.msg, Event):
+            self.roles.heard(env.msg)
+        elif env is not None and isinstance(env.msg, Summary):
+            self.summary_heard.set()
 
     def _on_steps(self, sample: zenoh.Sample) -> None:
         arrived = time.time()
@@ -290,14 +321,22 @@ class DiagnoserShell:
         return len(events)
 
     def _publish(self, events: list[Event]) -> None:
+        """Log every event judged; publish those this diagnoser is to (all of them, but for a standby)."""
         for e in events:
-            self._events_pub.put(encode(e, self._seq, time.time()))
-            self._seq += 1
             if e.kind == "alarm":
                 log.info("t = %7.3f s  alarm     %s %s", e.t, e.robot, e.channel)
             else:
-                who = e.robot or "{" + ", ".join(e.candidates) + "}"
-                log.warning("t = %7.3f s  %-9s %s %s", e.t, e.kind, who, list(e.signature) if e.signature else "")
+                log.warning("%s", e.text())
+        if self.standby:
+            was = self.roles.publishing
+            events = self.roles.to_publish(events, self.core.fleet_time())
+            if not was and self.roles.publishing and len(self.roles.served) > 1:  # it stood by before
+                log.warning("%s takes over: %d events judged here and not heard published come first",
+                            self.name, len(events))  # fmt: skip
+                self._seq = max(self._seq, self.roles.heard_count())
+        for e in events:
+            self._events_pub.put(encode(e, self._seq, time.time()))
+            self._seq += 1
 
     def _finished(self) -> bool:
         last = self.scenario.steps - 1
@@ -401,6 +440,8 @@ class DiagnoserShell:
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
             complete=self.incomplete is None,
         )
+        if self.standby:
+            s["diagnosers"] = self.roles.timeline(self.core.fleet_time())
         if self.incomplete:
             s["incomplete_reason"] = self.incomplete
         return s
@@ -420,11 +461,13 @@ def main(
     speed: float,
     output: Path | None,
     t0: float | None = None,
+    name: str = "diagnoser",
 ) -> int:
-    """Entry point of ``fdi diagnoser``; ``t0``: a restart into the run that started then."""
+    """Entry point of ``fdi diagnoser``; ``t0``: a restart into the run that started then; ``name``: which of
+    ``[deploy] diagnosers`` this one is."""
 
     with open_session(client_config(endpoint)) as session:
-        shell = DiagnoserShell(scenario, thresholds, session, fleet, clock, speed)
+        shell = DiagnoserShell(scenario, thresholds, session, fleet, clock, speed, name)
         install_stop_handlers(shell.stop)
         settle_memory()  # measured: 31.4 -> 27.6 % of a core on a 100-robot star (docs/scale.md)
         if t0 is not None:
@@ -433,6 +476,11 @@ def main(
         log.info("diagnoser ready: %d robots, detector %s", len(scenario.ids), scenario.diagnoser.detector)
         try:
             summary = shell.run(scenario.wall_limit(clock, speed))
+            if shell.standby and not shell.roles.last_word(shell.summary_heard):
+                log.info("summary: published by the active diagnoser, %s", shell.roles.active_name())
+                shell.stop.wait(60.0)
+                return 0
+            shell._publish([])  # a standby that took over at the end: what it held and nobody published
             if output is not None:
                 output.write_text(json.dumps(summary, indent=2) + "\n")
             pub = session.declare_publisher(keys.summary(fleet), congestion_control=zenoh.CongestionControl.BLOCK)

@@ -34,7 +34,6 @@ from fdi.base.fleets import fleet_toml
 from fdi.base.loader import loads
 from fdi.base.scenario import Scenario
 from fdi.errors import UserError
-from fdi.experiments.sweep import graph_edges
 from fdi.experiments.sweep_points import tracking_rmse
 from fdi.protocol.links import LinkSpec
 
@@ -99,7 +98,7 @@ def fleet(base: Scenario, topology: str) -> Scenario:
 
 def _delayed(scenario: Scenario, delay_ms: float) -> Scenario:
     out = scenario
-    for src, dst in graph_edges(scenario):
+    for src, dst in scenario.edges:
         out = out.with_link(LinkSpec(src, dst, delay=delay_ms / 1e3))
     return out
 

@@ -111,7 +111,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
     from fdi.experiments.campaign import save as save_campaign
     from fdi.experiments.detectors import compare, plot_comparison
     from fdi.experiments.mc import calibrate_batch, run_batch, scalar_speed
-    from fdi.experiments.sweep import SweepSpec, graph_edges, median_of, plot_sweep, run_sweep
+    from fdi.experiments.sweep import SweepSpec, median_of, plot_sweep, run_sweep
 
     out = spec.out
     out.mkdir(parents=True, exist_ok=True)
@@ -136,7 +136,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
 
     # 1. Delay sweep
     say("1/5 delay sweep")
-    edge = graph_edges(scenario)[:1]
+    edge = list(scenario.edges[:1])
     sweep_dir = out / "sweep"
     if sweep_dir.exists():
         shutil.rmtree(sweep_dir)

@@ -105,7 +105,7 @@ class SweepSpec:
         """
         if seeds < 1:
             raise UserError(f"seeds: expected a count >= 1, got {seeds}")
-        edges = graph_edges(base) if all_edges else [parse_edge(edge, base)] if edge else graph_edges(base)[:1]
+        edges = list(base.edges) if all_edges else [parse_edge(edge, base)] if edge else list(base.edges[:1])
         path = Path(base.source).resolve()
         return cls(path, parse_delays(delays), tuple(base.seed + i for i in range(seeds)), tuple(edges), out, **rest)
 
@@ -124,16 +124,11 @@ def parse_delays(text: str) -> tuple[float, ...]:
 def parse_edge(text: str, scenario: Scenario) -> tuple[str, str]:
     """``"m->s1"`` -> ``("m", "s1")``, an edge of the scenario's graph."""
     src, sep, dst = text.partition("->")
-    edges = graph_edges(scenario)
+    edges = list(scenario.edges)
     if not sep or (src.strip(), dst.strip()) not in edges:
         shown = ", ".join(f"{a}->{b}" for a, b in edges)
         raise UserError(f"edge: {text!r} is not an edge of the graph (edges: {shown})")
     return src.strip(), dst.strip()
-
-
-def graph_edges(scenario: Scenario) -> list[tuple[str, str]]:
-    """Every communication edge ``src -> dst`` (a_ij = 1: i receives from j), in fleet order."""
-    return [(src, dst) for dst in scenario.ids for src in scenario.in_neighbours(dst)]
 
 
 def swept(base: Scenario, spec: SweepSpec, delay_ms: float) -> Scenario:

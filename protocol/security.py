@@ -17,6 +17,12 @@ then allows:
 
 A viewer (the Foxglove bridge) may only read: :func:`with_viewer` adds it.
 
+Two meshed routers (``[deploy] routers = 2``) forward everything to each other. The
+second connects to the first as its own user; the first cannot be named by a user
+on the second (the connecting side of a Zenoh link learns no username), so it is
+named by its Zenoh id, which deploy fixes (:func:`router_zid`). Both read the same
+access control, with the link's rule, ``mesh``, for both.
+
 A process without credentials cannot connect, and a robot cannot publish
 another robot's pose, a command, a start or a summary (the router drops it).
 A fleet split over several ``fdi up``s shares one folder of passwords
@@ -25,6 +31,7 @@ A fleet split over several ``fdi up``s shares one folder of passwords
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -43,6 +50,7 @@ __all__ = [
     "fleet_credentials",
     "load_credentials",
     "make_credentials",
+    "router_zid",
     "with_viewer",
 ]
 
@@ -53,6 +61,15 @@ DEPLOY_USER = "deploy"
 VIEWERS = ("foxglove", "ros2")
 
 Credentials = dict[str, str]  # user -> password
+
+#: Everything a router forwards to the router meshed with it, both ways.
+MESH_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                 "liveliness_query", "declare_liveliness_subscriber"]  # fmt: skip
+
+
+def router_zid(fleet: str, name: str) -> str:
+    """The fixed Zenoh id (32 hex digits) of a fleet's router ``name``."""
+    return "f" + hashlib.sha256(f"{fleet}/{name}".encode()).hexdigest()[:31]
 
 
 def make_credentials(services: list[str], folder: Path) -> Credentials:
@@ -81,19 +98,24 @@ def _rule(rid: str, messages: list[str], flows: list[str], key_exprs: list[str])
 
 
 def access_control(
-    fleet: str, robots: tuple[str, ...], hosts: Mapping[str, tuple[str, ...]] | None = None
+    fleet: str,
+    robots: tuple[str, ...],
+    hosts: Mapping[str, tuple[str, ...]] | None = None,
+    diagnosers: tuple[str, ...] = ("diagnoser",),
+    routers: tuple[str, ...] = ("router",),
 ) -> dict[str, Any]:
     """The router's ``access_control`` section for a fleet of ``robots``.
 
     With ``hosts`` (a robot host's name and the robots it runs), the robots of a
     host are not users: the host is, and it may publish its robots' keys and
-    declare their liveliness tokens, and nobody else's.
+    declare their liveliness tokens, and nobody else's. Every one of ``diagnosers``
+    (a standby beside the first) may publish what a diagnoser publishes.
     """
     f = f"{keys.PREFIX}/{fleet}"
     hosts = dict(hosts or {})
     hosted = {r for rs in hosts.values() for r in rs}
     alone = tuple(r for r in robots if r not in hosted)
-    everyone = ["router", "recorder", "diagnoser", DEPLOY_USER, *alone, *hosts]
+    everyone = ["router", "recorder", *diagnosers, DEPLOY_USER, *alone, *hosts]
     rules = [
         # Subscribing and receiving is open to every authenticated process of the fleet.
         _rule("read", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], ["ingress"],
@@ -110,16 +132,10 @@ def access_control(
         {"rules": ["deploy-put", "deploy-alive"], "subjects": [DEPLOY_USER]},
     ]
     own: dict[str, list[str]] = {
-        "diagnoser": [
-            keys.diagnosis(fleet),
-            keys.flush(fleet),
-            keys.summary(fleet),
-            keys.progress(fleet),
-            keys.report(fleet, "diagnoser"),
-        ],
-        "recorder": [keys.report(fleet, "recorder"), keys.progress(fleet)],
-        "router": [],
+        d: [keys.diagnosis(fleet), keys.flush(fleet), keys.summary(fleet), keys.progress(fleet), keys.report(fleet, d)]
+        for d in diagnosers
     }
+    own |= {"recorder": [keys.report(fleet, "recorder"), keys.progress(fleet)], "router": []}
     runs = {r: (r,) for r in alone} | hosts  # each robot's user, or its host's: the robots it publishes for
     for user, rs in runs.items():
         own[user] = [e for r in rs for e in (keys.pose(fleet, r), keys.steps(fleet, r), keys.report(fleet, r))]
@@ -127,7 +143,7 @@ def access_control(
             own[user].append(keys.steps(fleet, user))
         own[user].append(keys.progress(fleet))
     # The history a restarted service asks the recorder for (its queryable answers everyone's).
-    asks = {"diagnoser": [keys.history(fleet, keys.HISTORY_DIAGNOSIS)]}
+    asks = {d: [keys.history(fleet, keys.HISTORY_DIAGNOSIS)] for d in diagnosers}
     asks |= {user: [keys.history(fleet, r) for r in rs] for user, rs in runs.items()}
     rules.append(_rule("recorder-history", ["declare_queryable", "reply"], ["ingress"], [keys.history_all(fleet)]))
     for name, exprs in own.items():
@@ -144,6 +160,11 @@ def access_control(
             names.append("recorder-history")
         policies.append({"rules": names, "subjects": [name]})
     subjects = [{"id": name, "usernames": [name]} for name in everyone]
+    if len(routers) > 1:  # the link between meshed routers: the later ones by user, the first by its id
+        rules.append(_rule("mesh", MESH_MESSAGES, ["ingress", "egress"], [f"{f}/**"]))
+        subjects += [{"id": name, "usernames": [name]} for name in routers[1:]]
+        subjects.append({"id": "first-router", "zids": [router_zid(fleet, routers[0])]})
+        policies.append({"rules": ["mesh"], "subjects": [*routers[1:], "first-router"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -170,6 +191,8 @@ def fleet_credentials(
     shared: Path | None,
     router: bool,
     hosts: Mapping[str, tuple[str, ...]] | None = None,
+    diagnosers: tuple[str, ...] = ("diagnoser",),
+    routers: tuple[str, ...] = ("router",),
 ) -> Credentials:
     """The password of every service of a fleet and deploy's, and (where the router runs) its access control.
 
@@ -193,7 +216,7 @@ def fleet_credentials(
         creds = _shared_credentials(shared, names) if exists else make_credentials(names, shared)
         folder.symlink_to(shared, target_is_directory=True)
     if router:
-        acl = access_control(fleet, robots, hosts)
+        acl = access_control(fleet, robots, hosts, diagnosers, routers)
         for viewer in (n for n in names if n in VIEWERS):
             acl = with_viewer(acl, fleet, viewer)
         (folder / "acl.json").write_text(json.dumps(acl, indent=2))

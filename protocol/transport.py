@@ -129,17 +129,31 @@ def router_config(
     users_file: str | None = None,
     access_control: dict[str, Any] | None = None,
     base: str | Path | None = None,
+    mesh: str | None = None,
+    zid: str | None = None,
 ) -> zenoh.Config:
     """A router listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``).
 
     With ``users_file`` (``user:password`` lines) only those users may connect, and
     ``access_control`` (see :mod:`fdi.protocol.security`) says what each may publish.
     ``base``: a Zenoh configuration file to start from (default ``$FDI_ZENOH_CONFIG``).
+    ``mesh``: the endpoint of another router to connect to (the two are then one bus;
+    Zenoh retries it until it answers), as ``$FDI_ZENOH_USER`` in secure mode. ``zid``:
+    the router's Zenoh id (hex), fixed so that the router meshed to it can name it in
+    its access control (a router that connects learns no username of the one it reaches).
     """
     conf = _base("router")
     conf["listen"] = {"endpoints": [endpoint]}
+    if zid is not None:
+        conf["id"] = zid
+    if mesh is not None:
+        conf["connect"] = {"endpoints": [mesh]}
     if users_file is not None:
-        conf["transport"]["auth"] = {"usrpwd": {"dictionary_file": users_file}}
+        usrpwd: dict[str, str] = {"dictionary_file": users_file}
+        user, password = os.environ.get(USER_ENV), os.environ.get(PASSWORD_ENV)
+        if mesh is not None and user and password:
+            usrpwd |= {"user": user, "password": password}
+        conf["transport"]["auth"] = {"usrpwd": usrpwd}
     if access_control is not None:
         conf["access_control"] = access_control
     return _config(conf, base)
@@ -150,12 +164,15 @@ def client_config(
 ) -> zenoh.Config:
     """A client that connects only to the router at ``endpoint``.
 
+    ``endpoint`` may list several routers of one bus, comma-separated (``[deploy]
+    routers = 2``): a Zenoh client is connected to one of them, the first that answers,
+    and when it loses that one it tries them all again at once.
     Its credentials are ``user``/``password`` if given, else ``$FDI_ZENOH_USER`` and
     ``$FDI_ZENOH_PASSWORD`` if set (secure mode: deploy sets them per service).
     ``base``: a Zenoh configuration file to start from (default ``$FDI_ZENOH_CONFIG``).
     """
     conf = _base("client")
-    conf["connect"] = {"endpoints": [endpoint]}
+    conf["connect"] = {"endpoints": endpoint.split(",")}
     user = user if user is not None else os.environ.get(USER_ENV)
     password = password if password is not None else os.environ.get(PASSWORD_ENV)
     if user and password:

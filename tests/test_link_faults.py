@@ -3,6 +3,7 @@ diagnosed as a ``link`` event naming the edge, with no robot blamed."""
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from concurrent.futures import ProcessPoolExecutor
@@ -167,3 +168,29 @@ def test_up_with_a_down_edge_reports_a_link_and_isolates_no_robot(
     assert out["links"] == [f"{src}->{dst}"]
     edge = out["latency_ms"][f"{src}->{dst}"]
     assert edge["n"] >= 1400 and edge["lost"] >= 1400, edge  # 15 s of its 30 arrived, the rest was lost there
+
+
+@pytest.mark.multiprocess
+def test_a_link_fault_injected_at_run_time_is_a_link(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    from fdi.deploy.processes import wait_pid_exit
+    from tests.helpers import SPEED, assert_all_gone, fdi, supervisor_stopped_after
+
+    runs = tmp_path / "runs"
+    fdi("up", "-d", str(PAPER), "--no-faults", "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
+        str(paper_thresholds_file), "--no-plots", timeout=120)  # fmt: skip
+    run_dir = (runs / "latest").resolve()
+    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    with supervisor_stopped_after(sup):
+        bad = fdi("inject", "s2", "--kind", "link_down", "--from", "m", "--runs-dir", str(runs), check=False)
+        assert bad.returncode == 2 and "expected an edge of the graph from 'm'" in bad.stderr
+        sent = fdi("inject", "s1", "--kind", "link_down", "--from", "m", "--start", "15", "--duration", "5",
+                   "--runs-dir", str(runs)).stdout  # fmt: skip
+        assert "sent inject" in sent
+        assert wait_pid_exit(sup, 120), "the run did not end"
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    links = [(e["t"], e["candidates"], e["robot"]) for e in summary["events"] if e["kind"] == "link"]
+    assert [(c, r) for _, c, r in links] == [(["m"], "s1")] and 15.0 <= links[0][0] <= 17.0, summary["events"]
+    assert ("resumed", "s1") in [(e["kind"], e.get("robot")) for e in summary["events"]]  # the edge came back
+    assert summary["isolated"] == [] and summary["false_alarms"] == [] and summary["complete"]
+    assert {"kind": "link_down", "from": "m", "to": "s1", "start": 15.0, "end": 20.0} in summary["faults"]

@@ -59,6 +59,8 @@ COVERED = {
     "fdi up s.toml --robots-per-process 250 --no-faults":
         "tests/test_host_deploy.py::test_lockstep_hosts_give_the_simulator (docs/scale.md measures the 500-star)",
     "fdi margin": "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
+    "fdi inject s1 --kind link_down --from m --duration 5":
+        "tests/test_link_faults.py::test_a_link_fault_injected_at_run_time_is_a_link (with --start 15)",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
     # Fleets across machines: the namespace test, two hosts, a clock shifted on one of them, zenoh-cli watching.
     ".venv/bin/pytest tests/test_multihost.py -k namespaces": SPLIT,

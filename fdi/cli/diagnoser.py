@@ -15,9 +15,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--thresholds", metavar="FILE")
     p.add_argument("-o", "--output", help="write the summary JSON here")
     p.add_argument("--t0", type=float, help="wall-clock start of a running run: a restart, which asks the recorder")
+    p.add_argument("--name", default="diagnoser",
+                   help="diagnoser, or diagnoser-N beside it: a standby ([deploy] diagnosers)")  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
+    from fdi.base.scenario import diagnoser_rank
     from fdi.cli.options import optional_path, pace_of, scenario_of, thresholds_of
     from fdi.diagnoser.process import main as diagnoser_main
     from fdi.errors import UserError
@@ -27,5 +30,8 @@ def main(args: argparse.Namespace) -> int:
     thresholds = thresholds_of(scenario, args.thresholds)
     if args.t0 is not None and clock != "realtime":
         raise UserError("--t0: the diagnoser can join a running clock only with --clock realtime")
+    if diagnoser_rank(args.name) is None:
+        raise UserError(f"--name: expected diagnoser or diagnoser-N (N >= 2), got {args.name!r}")
     output = optional_path(args.output)
-    return diagnoser_main(scenario, thresholds, args.router, args.fleet, clock, speed, output, t0=args.t0)
+    return diagnoser_main(scenario, thresholds, args.router, args.fleet, clock, speed, output, t0=args.t0,
+                          name=args.name)  # fmt: skip

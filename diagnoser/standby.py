@@ -1,0 +1,141 @@
+"""Several diagnosers, one voice: who publishes, decided over Zenoh liveliness, and a hand-over that loses nothing.
+
+``[deploy] diagnosers = 2`` runs ``diagnoser`` and ``diagnoser-2`` (``fdi.base.scenario.diagnoser_names``).
+Both subscribe to everything and judge everything: a standby is *hot*, so the
+hand-over changes nothing on the network. Only the **active** one publishes its
+events, the summary and its file. The roles follow the diagnosers' liveliness
+tokens (``fdi/<fleet>/alive/<name>``, one key each, as tokens on one key merge)
+and no timer of our own: the active one is the lowest-ranked diagnoser whose token
+is alive. A SIGKILL takes the token away within milliseconds (the router sees the
+socket close), so the next one publishes from then on.
+
+**No event missing, none twice.** Every diagnoser hears the events on the diagnosis
+key. A standby holds the events it judged itself; when it becomes active it
+publishes those of them it did not hear from its predecessor (one killed with
+events still unsent leaves them to it), then every new one, and never one it
+heard. Events are compared by what they say, not by their wall clock.
+
+**A lost router is not a lost diagnoser.** When its own router link goes, a client
+hears every other token go at once. A standby with no router does not take over: it
+waits for the tokens to come back with the link.
+
+:class:`Roles` is this logic without Zenoh: the shell (``fdi.diagnoser.process``)
+feeds it the tokens and events it hears and asks it what to publish.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from fdi.base.scenario import diagnoser_rank
+from fdi.protocol.messages import Event
+
+__all__ = ["Roles", "event_identity"]
+
+
+def event_identity(e: Event) -> tuple[object, ...]:
+    """What an event says, without when it was published (``wall``)."""
+    return (e.kind, round(e.t, 6), e.robot, e.candidates, e.signature, e.channel)
+
+
+class Roles:
+    """Which diagnoser publishes, and what this one has to publish now.
+
+    Parameters
+    ----------
+    name : this diagnoser's name (``diagnoser``, ``diagnoser-2``, ...).
+    connected : whether this process is connected to a router now (a standby
+        cut off from it does not take over).
+    """
+
+    def __init__(self, name: str, connected: Callable[[], bool] = lambda: True) -> None:
+        if diagnoser_rank(name) is None:
+            raise ValueError(f"a diagnoser's name is diagnoser or diagnoser-N (N >= 2), got {name!r}")
+        self.name = name
+        self._connected = connected
+        self._lock = threading.Lock()
+        self._alive: set[str] = {name}
+        self._heard: set[tuple[object, ...]] = set()
+        self._heard_count = 0
+        self._held: list[Event] = []
+        self._was_active: bool | None = None
+        #: Who published from when: ``(diagnoser, fleet time)``, in order.
+        self.served: list[tuple[str, float]] = []
+
+    # ---------------------------------------------------------------- fed by Zenoh's threads
+
+    def token(self, name: str, alive: bool) -> None:
+        """A diagnoser's liveliness token appeared (``alive``) or went."""
+        if diagnoser_rank(name) is None or name == self.name:
+            return
+        with self._lock:
+            (self._alive.add if alive else self._alive.discard)(name)
+
+    def heard(self, event: Event) -> None:
+        """An event another diagnoser published."""
+        with self._lock:
+            self._heard.add(event_identity(event))
+            self._heard_count += 1
+
+    # ---------------------------------------------------------------- the shell's loop
+
+    def active_name(self) -> str:
+        with self._lock:
+            return min(self._alive, key=lambda n: diagnoser_rank(n) or 0)
+
+    @property
+    def publishing(self) -> bool:
+        """Whether this diagnoser published at its last :meth:`to_publish`."""
+        return self._was_active is True
+
+    def active(self) -> bool:
+        """Whether this diagnoser publishes now (a standby without a router never takes over)."""
+        if self.active_name() != self.name:
+            return False
+        return self._was_active is True or self.name == "diagnoser" or self._connected()
+
+    def to_publish(self, events: Iterable[Event], t: float) -> list[Event]:
+        """This diagnoser judged ``events`` (fleet time ``t``): those it is to publish now, in order.
+
+        While standing by they are held; on taking over, the held ones nobody
+        published come first. An event heard from another diagnoser is never published.
+        """
+        now_active = self.active()
+        with self._lock:
+            self._held.extend(events)
+            if self._was_active != now_active or not self.served:
+                self._note(now_active, t)
+            self._was_active = now_active
+            if not now_active:
+                return []
+            out = [e for e in self._held if event_identity(e) not in self._heard]
+            self._held.clear()
+            return out
+
+    def _note(self, active: bool, t: float) -> None:
+        who = self.name if active else min(self._alive, key=lambda n: diagnoser_rank(n) or 0)
+        if not self.served or self.served[-1][0] != who:
+            self.served.append((who, t))
+
+    def last_word(self, summary_heard: threading.Event, timeout: float = 30.0) -> bool:
+        """At the end: whether this diagnoser publishes the summary (it is active, or became so because its
+        active one went before it had published one); a standby waits up to ``timeout`` s for either."""
+        deadline = time.monotonic() + timeout
+        while not self.active() and not summary_heard.is_set() and time.monotonic() < deadline:
+            summary_heard.wait(0.05)
+        return self.active()
+
+    def heard_count(self) -> int:
+        with self._lock:
+            return self._heard_count
+
+    def timeline(self, end: float) -> list[dict[str, Any]]:
+        """``served`` as the summary's ``diagnosers``: each one with the fleet times it published from and to."""
+        out = []
+        for i, (name, start) in enumerate(self.served):
+            to = self.served[i + 1][1] if i + 1 < len(self.served) else end
+            out.append({"name": name, "from": round(start, 3), "to": round(to, 3)})
+        return out

@@ -1,0 +1,98 @@
+"""A standby diagnoser (``[deploy] diagnosers = 2``): who publishes, and a hand-over that loses nothing."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fdi.diagnoser import thresholds as th
+from fdi.diagnoser.pipeline import diagnose
+from fdi.diagnoser.standby import Roles
+from fdi.diagnoser.summary import event_dict
+from fdi.protocol.messages import Event
+from fdi.recorder.reader import read_recording
+from tests.helpers import (
+    SPEED,
+    assert_all_gone,
+    fdi,
+    kill_as_it_runs,
+    offline,
+    scenario_file,
+    supervisor_stopped_after,
+)
+
+ALARM = Event("alarm", 15.0, robot="m", channel="innov_x")
+DETECTED = Event("detected", 15.0, robot="m", channel="innov_x")
+ISOLATED = Event("isolated", 15.0, robot="m", candidates=("m",), channel="innov_x")
+
+
+def test_the_lowest_ranked_diagnoser_alive_publishes_and_a_standby_takes_over_what_was_not_heard() -> None:
+    first, second = Roles("diagnoser"), Roles("diagnoser-2")
+    for roles in (first, second):
+        roles.token("diagnoser", True)
+        roles.token("diagnoser-2", True)
+        roles.token("s1", True)  # a robot's token: not a diagnoser
+    assert first.active() and not second.active()
+    assert first.to_publish([ALARM, DETECTED], 15.0) == [ALARM, DETECTED]
+    assert second.to_publish([ALARM, DETECTED], 15.0) == []  # held
+    second.heard(ALARM)  # the first's ALARM arrived; its DETECTED was lost with it
+    second.token("diagnoser", False)  # SIGKILL: its token goes
+    assert second.active()
+    assert second.to_publish([ISOLATED], 15.1) == [DETECTED, ISOLATED]  # nothing missing, nothing twice
+    assert second.to_publish([], 15.2) == []
+    second.heard(Event("cleared", 20.0, robot="m", wall=123.0))
+    assert second.to_publish([Event("cleared", 20.0, robot="m", wall=456.0)], 20.0) == []  # heard: same event
+    assert second.timeline(30.0) == [{"name": "diagnoser", "from": 15.0, "to": 15.1},
+                                     {"name": "diagnoser-2", "from": 15.1, "to": 30.0}]  # fmt: skip
+
+
+def test_a_standby_cut_off_from_its_router_does_not_take_over() -> None:
+    linked = [True]
+    second = Roles("diagnoser-2", connected=lambda: linked[0])
+    second.token("diagnoser", True)
+    linked[0] = False
+    second.token("diagnoser", False)  # every other token goes when the own router link does
+    assert not second.active() and second.to_publish([ALARM], 15.0) == []
+    second.token("diagnoser", True)  # back with the link
+    linked[0] = True
+    assert not second.active()
+    with pytest.raises(ValueError, match="diagnoser or diagnoser-N"):
+        Roles("diagnoser-1")
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("killed", ["diagnoser", "diagnoser-2"])
+def test_killing_either_diagnoser_leaves_the_diagnosis_whole(
+    killed: str, tmp_path: Path, paper_thresholds_file: Path
+) -> None:
+    runs = tmp_path / "runs"
+    scenario = scenario_file(tmp_path / "two.toml", {"deploy.diagnosers": 2})
+    fdi("up", "-d", str(scenario), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
+        str(paper_thresholds_file), "--no-plots", timeout=120)  # fmt: skip
+    run_dir = (runs / "latest").resolve()
+    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    with supervisor_stopped_after(sup):
+        kill_as_it_runs(run_dir, "m", [(8.0, killed)])  # restart = "no"
+        from fdi.deploy.processes import wait_pid_exit
+
+        assert wait_pid_exit(sup, 120), "the run did not end"
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["complete"], summary.get("incomplete_reason")
+    assert [f["service"] for f in summary["failovers"]] == [killed]
+    # The diagnosis is what one diagnoser gives the recorded residuals, uninterrupted: each event once.
+    rec = read_recording(run_dir / "recording.mcap")
+    _, expected = diagnose(rec.scenario, rec.trace.residuals_in_order(), th.load(paper_thresholds_file))
+    assert offline(summary["events"]) == expected["events"]
+    # What went out on the bus, as the recorder heard it: every event (alarms too) once, in order.
+    published = offline([event_dict(e) for e in rec.events])
+    assert [e for e in published if e["kind"] != "alarm"] == expected["events"]
+    assert [e for e in published if e["kind"] == "alarm"] == expected["alarms"]
+    assert summary["isolated"] == ["m"] and summary["false_alarms"] == []
+    served = [d["name"] for d in summary["diagnosers"]]
+    assert served == (["diagnoser", "diagnoser-2"] if killed == "diagnoser" else ["diagnoser"]), summary["diagnosers"]
+    if killed == "diagnoser":
+        assert 7.5 <= summary["diagnosers"][1]["from"] <= 10.0  # the fleet time it had judged up to
+        assert "diagnoser-2 takes over" in (run_dir / "logs" / "diagnoser-2.log").read_text()
