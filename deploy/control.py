@@ -193,7 +193,6 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
     from fdi.protocol import keys
     from fdi.protocol.codec import encode
     from fdi.protocol.messages import Command
-    from fdi.protocol.transport import client_config, open_session
 
     st = read_state(run_dir)
     if st["status"] != "running" or not _supervisor_alive(int(st["supervisor_pid"])):
@@ -209,14 +208,8 @@ def inject(run_dir: Path, robot: str, fault: dict[str, object], action: str = "i
             parse_fault(named | {"start": 0.0, **fault}, tuple(robots), "fdi inject", _edges(st))
         except ScenarioError as e:
             raise ControlError(str(e).replace("fault.", "--", 1)) from None
-    user = password = None
-    if st.get("secure"):  # deploy's own credentials, readable only by the user who started the run
-        from fdi.deploy.plan import secrets_dir
-        from fdi.protocol.security import DEPLOY_USER, load_credentials
-
-        user, password = DEPLOY_USER, load_credentials(secrets_dir(run_dir))[DEPLOY_USER]
     try:
-        with open_session(client_config(st["router"], user, password)) as session:
+        with run_session(st) as session:
             pub = session.declare_publisher(
                 keys.command(st["fleet"], robot), congestion_control=zenoh.CongestionControl.BLOCK
             )
@@ -237,3 +230,16 @@ def _edges(st: dict[str, Any]) -> frozenset[tuple[str, str]] | None:
     except (KeyError, OSError, ScenarioError):
         return None
     return frozenset(scenario.edges)
+
+
+def run_session(st: dict[str, Any]) -> Any:
+    """A Zenoh session on a running deployment's router (``st``: its ``state.json``), as deploy in secure mode."""
+    from fdi.protocol.transport import client_config, open_session
+
+    user = password = None
+    if st.get("secure"):  # deploy's own credentials, readable only by the user who started the run
+        from fdi.deploy.plan import secrets_dir
+        from fdi.protocol.security import DEPLOY_USER, load_credentials
+
+        user, password = DEPLOY_USER, load_credentials(secrets_dir(Path(st["run_dir"])))[DEPLOY_USER]
+    return open_session(client_config(st["router"], user, password))

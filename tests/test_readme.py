@@ -59,6 +59,9 @@ COVERED = {
     "fdi up s.toml --robots-per-process 250 --no-faults":
         "tests/test_host_deploy.py::test_lockstep_hosts_give_the_simulator (docs/scale.md measures the 500-star)",
     "fdi margin": "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
+    "fdi chaos scenarios/paper.toml --plan examples/chaos.toml --speed 2":
+        "tests/test_chaos.py::test_a_sixty_second_plan_of_a_router_a_diagnoser_a_link_and_a_sensor_matches_row_for_row"
+        " (at speed 3)",
     "fdi inject s1 --kind link_down --from m --duration 5":
         "tests/test_link_faults.py::test_a_link_fault_injected_at_run_time_is_a_link (with --start 15)",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",

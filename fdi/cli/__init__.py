@@ -26,7 +26,7 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 
 #: The commands, in ``fdi --help`` order: user commands, then the services ``fdi up`` starts.
 COMMANDS = (
-    "scenarios", "sim", "calibrate", "generate", "plot", "up", "ps", "logs", "inject", "down",
+    "scenarios", "sim", "calibrate", "generate", "plot", "up", "ps", "logs", "inject", "down", "chaos",
     "diagnose", "export", "recover", "sweep", "mc", "compare", "campaign", "margin", "report", "bench",
     "agent", "host", "diagnoser", "recorder", "foxglove", "ros2", "router",
 )  # fmt: skip
@@ -45,6 +45,7 @@ examples:
   fdi up paper --clock lockstep                # deterministic, equal to `fdi sim`
   fdi up -d paper --no-faults                  # in the background; then:
   fdi ps; fdi inject s1 --kind offset --magnitude 0.5; fdi logs diagnoser; fdi down
+  fdi chaos paper --plan examples/chaos.toml   # kill a router, a diagnoser, cut a link, on a timed plan
   fdi diagnose runs/latest/recording.mcap --detector paper
   fdi sweep paper --delays 0,50,100,200 --seeds 3   # real deployments per delay
   fdi mc paper --no-faults --runs 1200         # false alarms over 25 robot-hours, in seconds
