@@ -8,6 +8,8 @@
   run is the simulator's, event for event.
 - The same split on loopback with the second part's wall clock 20 ms ahead (the README's
   shift of ``time.time``): its follower waits for each input and says so in its timing.
+- A split on two routers (``[deploy] routers = 2``; the second part connects to the list):
+  the first router is killed mid-run, and the run completes with the same diagnosis.
 - The paper fleet over three Linux network namespaces joined by two veth pairs: the
   router alone in one, ``m``, the diagnoser and the recorder in the second, ``s1`` and
   ``s2`` in the third, in secure mode with one shared ``--secrets`` folder. It needs
@@ -41,7 +43,17 @@ from fdi.cli import main
 from fdi.deploy.plan import UpOptions, started_here
 from fdi.errors import UserError
 
-from .helpers import PAPER, ROOT, assert_all_gone, assert_realtime_equals_the_simulator, offline, run_dirs, sim_summary
+from .helpers import (
+    PAPER,
+    ROOT,
+    assert_all_gone,
+    assert_realtime_equals_the_simulator,
+    kill_as_it_runs,
+    offline,
+    run_dirs,
+    scenario_file,
+    sim_summary,
+)
 
 FDI = [sys.executable, "-m", "fdi.cli"]
 ZENOH_CLI = Path(sys.executable).parent / "zenoh"  # zenoh-cli's command (the test extras install it)
@@ -353,6 +365,30 @@ def test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so(tmp_path: Path
     latency = out["latency_ms"]
     assert 20 < latency["m->s1"]["transport_p50_ms"] < 30 and latency["s1->diagnoser"]["transport_p50_ms"] < -15
     print(f"\nclock 20 ms ahead: s1 {s1['late_ticks']} late ticks of {s1['ticks']}, lag p50 {s1['lag_ms_p50']} ms")
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(180)
+def test_a_split_fleet_on_two_routers_outlives_the_first(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    # The part with the routers starts both; the other joins with --connect listing both, and its robots are
+    # clients of the first until it is killed mid-run.
+    scenario = scenario_file(tmp_path / "two.toml", {"deploy.routers": 2})
+    common = [*FDI, "up", str(scenario), "--speed", "3", "--no-secure", "--json", "--no-plots", "--fleet",
+              f"two-{os.getpid()}"]  # fmt: skip
+    with processes() as started:
+        a = start(started, "a", [*common, "--except", "s1,s2", "--thresholds", str(paper_thresholds_file),
+                                 "--runs-dir", str(tmp_path / "a")])  # fmt: skip
+        a.wait_line("waiting up to", 60)
+        (run_a,) = run_dirs(tmp_path / "a")
+        routers = json.loads((run_a / "state.json").read_text())["router"]
+        assert len(routers.split(",")) == 2, routers
+        b = start(started, "b", [*common, "--only", "s1,s2", "--connect", routers, "--runs-dir", str(tmp_path / "b")])
+        kill_as_it_runs(run_a, "m", [(8.0, "router")])
+        out_b, out = summary_of(b, 120), summary_of(a, 60)
+    assert out["complete"], out.get("incomplete_reason")
+    assert out["isolated"] == ["m"] == out_b["isolated"] and out["false_alarms"] == []
+    assert [f["service"] for f in out["failovers"]] == ["router"]
+    assert all(out["diagnoser_received"][r] > 2900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
 
 
 # ---------------------------------------------------------------------------- network namespaces
