@@ -152,6 +152,7 @@ class DiagnoserShell:
                 session.declare_subscriber(keys.summary(fleet), self._on_peer),
                 session.liveliness().declare_subscriber(keys.alive_all(fleet), self._on_alive, history=True),
             ]
+            self._transports = session.info.declare_transport_events_listener(lambda _: self.roles.transport())
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, name))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:

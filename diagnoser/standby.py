@@ -16,8 +16,13 @@ events still unsent leaves them to it), then every new one, and never one it
 heard. Events are compared by what they say, not by their wall clock.
 
 **A lost router is not a lost diagnoser.** When its own router link goes, a client
-hears every other token go at once. A standby with no router does not take over: it
-waits for the tokens to come back with the link.
+hears every other token go at once, and when it is back on a router (the other of
+two), a token comes back only once its owner is back too. So a token counts as gone
+only if it went while this diagnoser's own link stayed as it was: the shell reports
+every transport that opens or closes (:meth:`Roles.transport`), and a token lost
+across such a change still counts as there. A standby with no router at all never
+takes over. The price: a predecessor that dies *while* the standby's own link is down
+is not seen to go.
 
 :class:`Roles` is this logic without Zenoh: the shell (``fdi.diagnoser.process``)
 feeds it the tokens and events it hears and asks it what to publish.
@@ -58,6 +63,9 @@ class Roles:
         self._connected = connected
         self._lock = threading.Lock()
         self._alive: set[str] = {name}
+        #: Transports of this process opened or closed so far; a token's loss is dated by it.
+        self._epoch = 0
+        self._gone_at: dict[str, int] = {}
         self._heard: set[tuple[object, ...]] = set()
         self._heard_count = 0
         self._held: list[Event] = []
@@ -72,7 +80,17 @@ class Roles:
         if diagnoser_rank(name) is None or name == self.name:
             return
         with self._lock:
-            (self._alive.add if alive else self._alive.discard)(name)
+            if alive:
+                self._alive.add(name)
+                self._gone_at.pop(name, None)
+            else:
+                self._alive.discard(name)
+                self._gone_at[name] = self._epoch
+
+    def transport(self) -> None:
+        """A transport of this process (its link to a router) opened or closed."""
+        with self._lock:
+            self._epoch += 1
 
     def heard(self, event: Event) -> None:
         """An event another diagnoser published."""
@@ -84,7 +102,12 @@ class Roles:
 
     def active_name(self) -> str:
         with self._lock:
-            return min(self._alive, key=lambda n: diagnoser_rank(n) or 0)
+            return self._lowest()
+
+    def _lowest(self) -> str:
+        """The lowest-ranked diagnoser there (lock held): alive, or lost across a change of this one's own link."""
+        there = self._alive | {n for n, epoch in self._gone_at.items() if epoch != self._epoch}
+        return min(there, key=lambda n: diagnoser_rank(n) or 0)
 
     @property
     def publishing(self) -> bool:
@@ -116,7 +139,7 @@ class Roles:
             return out
 
     def _note(self, active: bool, t: float) -> None:
-        who = self.name if active else min(self._alive, key=lambda n: diagnoser_rank(n) or 0)
+        who = self.name if active else self._lowest()
         if not self.served or self.served[-1][0] != who:
             self.served.append((who, t))
 

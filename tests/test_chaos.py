@@ -75,3 +75,8 @@ def test_a_sixty_second_plan_of_a_router_a_diagnoser_a_link_and_a_sensor_matches
         (r["detect_s"], r["isolate_s"]) for r in rows
     ]
     assert all(r["lost"]["recorded_s"] <= 1.0 for r in rows), rows
+    # The router's death moved both diagnosers' links at once: the standby did not take over then, only at 20 s.
+    (run,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir() and not p.is_symlink()]
+    summary = json.loads((run / "summary.json").read_text())
+    assert [d["name"] for d in summary["diagnosers"]] == ["diagnoser", "diagnoser-2"], summary["diagnosers"]
+    assert summary["complete"] and summary["isolated"] == ["s2"] and summary["links"] == ["m->s1"]

@@ -58,6 +58,16 @@ def test_a_standby_cut_off_from_its_router_does_not_take_over() -> None:
     second.token("diagnoser", True)  # back with the link
     linked[0] = True
     assert not second.active()
+    # Its own router goes: the tokens go with it, dated by the link's change, and stay "there" once it is back.
+    third = Roles("diagnoser-2")
+    third.token("diagnoser", True)
+    third.token("diagnoser", False)  # heard before the transport's own close...
+    third.transport()
+    third.transport()  # ... and then the link is back (on the other router)
+    assert not third.active() and third.active_name() == "diagnoser"
+    third.token("diagnoser", True)  # it is back too
+    third.token("diagnoser", False)  # and now it dies, on a steady link: gone
+    assert third.active()
     with pytest.raises(ValueError, match="diagnoser or diagnoser-N"):
         Roles("diagnoser-1")
 
