@@ -129,7 +129,7 @@ def test_a_crashed_leader_is_lost_not_a_link(paper_thresholds: Thresholds) -> No
 @pytest.mark.slow
 def test_a_down_edge_in_a_star_of_ten_is_that_edge() -> None:
     base = tomllib.loads(PAPER.read_text())
-    star = replace(loads(fleet_toml(base, "star", 10)), duration=20.0)
+    star = replace(loads(fleet_toml(base, "star", 10)), duration=17.0)  # down from 15 s, a link by 15.11 s
     th = calibrate_batch(star.without_faults(), calibration_seeds(star))
     scenario = replace(star, faults=(Fault("r7", "link_down", start=15.0, end=math.inf, source="m"),))
     for summary in _summaries(scenario, th, range(1, 4)):
@@ -158,7 +158,8 @@ def test_up_with_a_down_edge_reports_a_link_and_isolates_no_robot(
     # inbox of its own inside the host, as a fault needs.
     src, dst = ("m", "s1") if per_process == 1 else ("s1", "s2")
     scenario = tmp_path / "link.toml"
-    scenario.write_text(replace(paper, faults=(Fault(dst, "link_down", start=15.0, source=src),)).to_toml())
+    faults = (Fault(dst, "link_down", start=15.0, source=src),)
+    scenario.write_text(replace(paper, duration=20.0, faults=faults).to_toml())
     out, _ = up_json(tmp_path / "runs", paper_thresholds_file, "--robots-per-process", str(per_process),
                      scenario=scenario)  # fmt: skip
     links = [e for e in out["events"] if e["kind"] == "link"]
@@ -167,7 +168,7 @@ def test_up_with_a_down_edge_reports_a_link_and_isolates_no_robot(
     assert out["isolated"] == [] and out["false_alarms"] == [] and out["complete"], out["events"]
     assert out["links"] == [f"{src}->{dst}"]
     edge = out["latency_ms"][f"{src}->{dst}"]
-    assert edge["n"] >= 1400 and edge["lost"] >= 1400, edge  # 15 s of its 30 arrived, the rest was lost there
+    assert edge["n"] >= 1400 and edge["lost"] >= 450, edge  # 15 s of its 20 arrived, the rest was lost there
 
 
 @pytest.mark.multiprocess

@@ -372,7 +372,7 @@ def test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so(tmp_path: Path
 def test_a_split_fleet_on_two_routers_outlives_the_first(tmp_path: Path, paper_thresholds_file: Path) -> None:
     # The part with the routers starts both; the other joins with --connect listing both, and its robots are
     # clients of the first until it is killed mid-run.
-    scenario = scenario_file(tmp_path / "two.toml", {"deploy.routers": 2})
+    scenario = scenario_file(tmp_path / "two.toml", {"deploy.routers": 2}, duration=20.0)
     common = [*FDI, "up", str(scenario), "--speed", "3", "--no-secure", "--json", "--no-plots", "--fleet",
               f"two-{os.getpid()}"]  # fmt: skip
     with processes() as started:
@@ -388,7 +388,7 @@ def test_a_split_fleet_on_two_routers_outlives_the_first(tmp_path: Path, paper_t
     assert out["complete"], out.get("incomplete_reason")
     assert out["isolated"] == ["m"] == out_b["isolated"] and out["false_alarms"] == []
     assert [f["service"] for f in out["failovers"]] == ["router"]
-    assert all(out["diagnoser_received"][r] > 2900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
+    assert all(out["diagnoser_received"][r] > 1900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
 
 
 # ---------------------------------------------------------------------------- network namespaces

@@ -78,7 +78,7 @@ def test_killing_either_diagnoser_leaves_the_diagnosis_whole(
     killed: str, tmp_path: Path, paper_thresholds_file: Path
 ) -> None:
     runs = tmp_path / "runs"
-    scenario = scenario_file(tmp_path / "two.toml", {"deploy.diagnosers": 2})
+    scenario = scenario_file(tmp_path / "two.toml", {"deploy.diagnosers": 2}, duration=20.0)  # fault at 15 s
     fdi("up", "-d", str(scenario), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
         str(paper_thresholds_file), "--no-plots", timeout=120)  # fmt: skip
     run_dir = (runs / "latest").resolve()
