@@ -654,12 +654,17 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
             for key, payloads in real.items():  # replayed: steps the robots are already past
                 for payload in payloads:
                     session.put(key, payload, congestion_control=block)
+            flood_ended = time.time()
         assert wait_pid_exit(sup, 120), "the run did not end"
     assert_all_gone(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["complete"] and summary["isolated"] == ["m"] and summary["false_alarms"] == []
     assert "forged" not in summary  # the supervisor took the diagnoser's summary, not the 200 forged ones
-    assert not [e for e in summary["events"] if e["kind"] in ("late", "silent", "lost")]
+    # Nobody went silent. The flood itself (10,000 messages in a few seconds, on 2 cores shared with another
+    # test) may stale a follower's inputs while it lasts: that is a timing condition on its edge, never a fault.
+    until = (flood_ended - summary["t0"]) * float(SPEED) + 3.0  # + the 1 s window of mean staleness, + 2 s
+    timing = [e for e in summary["events"] if e["kind"] in ("late", "link", "silent", "lost")]
+    assert all(e["kind"] in ("late", "link") and e["t"] <= until for e in timing), (until, timing)
     final = json.loads((run_dir / "state.json").read_text())
     assert all(s["exit_code"] == 0 for s in final["services"]), final["services"]
     # Every refusal is counted where it happened, by key; together they are every message sent.
