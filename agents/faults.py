@@ -112,6 +112,9 @@ class LinkFaults:
     def add(self, fault: Fault) -> None:
         self.faults.append(fault)
 
+    def clear(self) -> None:
+        self.faults.clear()
+
     def down(self, t: float) -> bool:
         """Whether a message sent at simulation time ``t`` is lost to a ``link_down``."""
         return any(f.kind == "link_down" and f.active(t) for f in self.faults)

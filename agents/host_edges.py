@@ -139,7 +139,7 @@ class HostEdges:
         """Remove the link faults of robot ``i``'s in-edges."""
         for e, in_edge in self.inboxes.items():
             if self.core.edges[e].dst == i:
-                in_edge.inbox.faults.faults.clear()
+                in_edge.inbox.faults.clear()
 
     def report(self, i: int) -> dict[str, object]:
         """Robot ``i``'s in-edges with an inbox, by ``src->dst``: latency, received and lost (lock held)."""

@@ -296,7 +296,7 @@ class Agent:
                 log.info("clearing faults at t = %.2f s", k * self.scenario.te)
                 self.core.clear_faults()
                 for edge in self.edges.values():
-                    edge.inbox.faults.faults.clear()
+                    edge.inbox.faults.clear()
 
     def _publish(self, out: StepOutput) -> None:
         step = Step.of(out.truth, out.state, out.residual)

@@ -45,9 +45,12 @@ from typing import Any
 
 from fdi.base.fault import Fault
 from fdi.base.loader import edited, parse_fault
-from fdi.base.scenario import Scenario, diagnoser_rank
+from fdi.base.scenario import Scenario, diagnoser_names, diagnoser_rank
 from fdi.base.tables import Table
+from fdi.deploy.plan import router_names, service_names
 from fdi.errors import ProtocolError, ScenarioError
+from fdi.protocol.messages import edge_name
+from fdi.protocol.security import VIEWERS
 
 __all__ = ["Row", "expected", "format_report", "load_plan", "report", "run_plan", "timeline"]
 
@@ -102,8 +105,7 @@ def load_plan(path: Path, scenario: Scenario) -> Plan:
         sc = edited(scenario, changes).without_faults()
     except ScenarioError as e:
         raise ScenarioError(f"{path}: [scenario]: {e}") from None
-    services = {"router", "recorder", *sc.ids} | {f"router-{i}" for i in range(2, sc.deploy.routers + 1)}
-    services |= {n for n in (f"diagnoser-{i}" for i in range(2, sc.deploy.diagnosers + 1))} | {"diagnoser"}
+    services = set(service_names(sc)) - set(VIEWERS)  # a chaos run starts no viewer
     rows = []
     for t in top.tables("chaos"):
         at = t.number("at", strict=True, maximum=sc.duration)
@@ -134,7 +136,8 @@ def expected(row: Row, scenario: Scenario) -> str:
         return f"link {row.fault.edge}" if row.fault.is_link else f"isolated {row.fault.robot}"
     if row.target in scenario.ids:
         return f"lost {row.target}" if row.action == "kill" else f"silent {row.target}"
-    if row.action == "kill" and (row.target.startswith("router") or diagnoser_rank(row.target) is not None):
+    doubled = (*router_names(scenario.deploy.routers), *diagnoser_names(scenario.deploy.diagnosers))
+    if row.action == "kill" and row.target in doubled:
         return f"failover from {row.target}"
     return "nothing"  # the recorder: a hole in the recording, no diagnosis
 
@@ -286,7 +289,7 @@ def _diagnosed(
         late = [e for e in after if e["kind"] == "late" and e.get("robot") == dst]
         isolated = [e for e in after if e["kind"] == "isolated"]
         if links:
-            verdict = f"link {'|'.join(links[0].get('candidates', []))}->{dst}"
+            verdict = f"link {edge_name(links[0].get('candidates', []), dst)}"
             if isolated:
                 verdict += " and isolated " + ", ".join(e["robot"] for e in isolated)
             return verdict, (late or links)[0]["t"], links[0]["t"]

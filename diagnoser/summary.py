@@ -17,7 +17,7 @@ from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
 from fdi.diagnoser.order import event_order
 from fdi.diagnoser.signatures import SignatureTable
-from fdi.protocol.messages import Event
+from fdi.protocol.messages import Event, edge_name
 
 __all__ = ["AFTERMATH_S", "event_dict", "format_summary", "run_fields", "summarize"]
 
@@ -74,7 +74,7 @@ def summarize(
         "events": [event_dict(e) for e in events],
         "alarms": [event_dict(a) for a in alarms],
         "isolated": list(dict.fromkeys(e.robot for e in events if e.kind == "isolated" and e.robot)),
-        "links": list(dict.fromkeys(f"{'|'.join(e.candidates)}->{e.robot}" for e in events if e.kind == "link")),
+        "links": list(dict.fromkeys(edge_name(e.candidates, e.robot) for e in events if e.kind == "link")),
         "false_alarms": [event_dict(a) for a in false_alarms],
         "detection_delay_s": delays,
     }
@@ -139,7 +139,7 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
         for e in (e for e in events if id(e) not in hidden_ids):
             who = e.get("robot") or ("{" + ", ".join(e.get("candidates", [])) + "}" if e.get("candidates") else "")
             if e["kind"] == "link":
-                who = "|".join(e.get("candidates", [])) + f"->{e.get('robot')}"
+                who = edge_name(e.get("candidates", []), e.get("robot"))
             extra = f"  channel {e['channel']}" if "channel" in e else ""
             if "signature" in e and not big:
                 n = len(ids)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal, get_args
 
@@ -283,6 +283,11 @@ EVENT_KINDS: Final = get_args(EventKind)
 CommandAction = Literal["inject", "clear", "stop"]
 
 
+def edge_name(sources: Iterable[str], receiver: str | None) -> str:
+    """``m->s1``: a ``link`` event's edge (``a|b->s1`` for a receiver with several candidate in-edges)."""
+    return "|".join(sources) + f"->{receiver}"
+
+
 @dataclass(frozen=True, slots=True)
 class Event:
     """A diagnosis event; ``t`` is simulation time, ``wall`` the wall clock (0 offline)."""
@@ -299,7 +304,7 @@ class Event:
         """One line on the event, as ``fdi up`` prints it (the viewers' log lines too)."""
         who = self.robot or "{" + ", ".join(self.candidates) + "}"
         if self.kind == "link":  # an edge: its source(s), then its receiving end
-            who = "|".join(self.candidates) + f"->{self.robot}"
+            who = edge_name(self.candidates, self.robot)
         line = f"t = {self.t:.3f} s {self.kind} {who}"
         if self.channel:
             line += f" channel {self.channel}"
