@@ -165,6 +165,14 @@ def up_json(runs: Path, thresholds: Path, *extra: str, scenario: Path = PAPER) -
     return json.loads(proc.stdout), run_dir
 
 
+def up_background(runs: Path, scenario: Path, *args: str) -> tuple[Path, dict[str, Any]]:
+    """``fdi up -d SCENARIO ARGS --runs-dir RUNS --no-plots``: its run folder and ``state.json`` once it runs."""
+    out = fdi("up", "-d", str(scenario), *args, "--runs-dir", str(runs), "--no-plots", timeout=120).stdout
+    assert f"started {load(scenario).name} in the background" in out, out
+    run_dir = (runs / "latest").resolve()
+    return run_dir, json.loads((run_dir / "state.json").read_text())
+
+
 def offline(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: v for k, v in e.items() if k != "wall"} for e in events]  # wall clock: distributed only
 

@@ -42,6 +42,7 @@ from .helpers import (
     run_dirs,
     scenario_file,
     supervisor_stopped_after,
+    up_background,
     up_json,
 )
 
@@ -687,11 +688,9 @@ def test_impossible_messages_on_every_key_change_nothing(tmp_path: Path, paper_t
 
 def test_a_robot_killed_mid_run_is_diagnosed_and_the_run_goes_on(tmp_path: Path, paper_thresholds_file: Path) -> None:
     runs = tmp_path / "runs"
-    out = fdi("up", "-d", str(PAPER), "--no-faults", "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
-              str(paper_thresholds_file), "--no-plots", timeout=120).stdout  # fmt: skip
-    assert "started paper in the background" in out
-    run_dir = (runs / "latest").resolve()
-    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    run_dir, state = up_background(runs, PAPER, "--no-faults", "--speed", SPEED, "--thresholds",
+                                   str(paper_thresholds_file))  # fmt: skip
+    sup = state["supervisor_pid"]
     with supervisor_stopped_after(sup):
         kill_as_it_runs(run_dir, "s1", [(6.0, "s1")])  # restart = "no": nobody brings it back
         assert wait_pid_exit(sup, 120), "the run did not end"
@@ -771,9 +770,8 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
     changes = {"duration": 24.0, "faults[0].start": 5.5, "deploy.restart": "on-failure", "deploy.max_restarts": 1}
     scenario = scenario_file(tmp_path / "restarts.toml", changes)
     runs = tmp_path / "runs"
-    fdi("up", "-d", str(scenario), "--speed", "2", "--runs-dir", str(runs), "--no-plots", timeout=120)
-    run_dir = (runs / "latest").resolve()
-    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    run_dir, state = up_background(runs, scenario, "--speed", "2")
+    sup = state["supervisor_pid"]
     kills = [(9.0, "recorder"), (11.0, "diagnoser"), (14.0, "s1"), (17.0, "router")]
     with supervisor_stopped_after(sup):
         kill_as_it_runs(run_dir, "m", kills)
@@ -809,9 +807,8 @@ def test_every_service_restarts_into_the_run_and_the_summary_reports_each_gap(tm
 def test_without_restarts_a_killed_recorder_or_diagnoser_ends_in_an_honest_summary(tmp_path: Path) -> None:
     """`restart = "no"`: the run goes on unrecorded after the recorder dies; the diagnoser's death ends it."""
     runs = tmp_path / "runs"
-    fdi("up", "-d", str(PAPER), "--speed", SPEED, "--runs-dir", str(runs), "--no-plots", timeout=120)
-    run_dir = (runs / "latest").resolve()
-    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    run_dir, state = up_background(runs, PAPER, "--speed", SPEED)
+    sup = state["supervisor_pid"]
     with supervisor_stopped_after(sup):
         # m reaching t = 8 s after the recorder's death at 4 s: the run went on without its recorder.
         kill_as_it_runs(run_dir, "m", [(4.0, "recorder"), (8.0, "diagnoser")])

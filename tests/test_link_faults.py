@@ -174,13 +174,12 @@ def test_up_with_a_down_edge_reports_a_link_and_isolates_no_robot(
 @pytest.mark.multiprocess
 def test_a_link_fault_injected_at_run_time_is_a_link(tmp_path: Path, paper_thresholds_file: Path) -> None:
     from fdi.deploy.processes import wait_pid_exit
-    from tests.helpers import SPEED, assert_all_gone, fdi, supervisor_stopped_after
+    from tests.helpers import SPEED, assert_all_gone, fdi, supervisor_stopped_after, up_background
 
     runs = tmp_path / "runs"
-    fdi("up", "-d", str(PAPER), "--no-faults", "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
-        str(paper_thresholds_file), "--no-plots", timeout=120)  # fmt: skip
-    run_dir = (runs / "latest").resolve()
-    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    run_dir, state = up_background(runs, PAPER, "--no-faults", "--speed", SPEED, "--thresholds",
+                                   str(paper_thresholds_file))  # fmt: skip
+    sup = state["supervisor_pid"]
     with supervisor_stopped_after(sup):
         bad = fdi("inject", "s2", "--kind", "link_down", "--from", "m", "--runs-dir", str(runs), check=False)
         assert bad.returncode == 2 and "expected an edge of the graph from 'm'" in bad.stderr

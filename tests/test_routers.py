@@ -15,12 +15,12 @@ from fdi.recorder.reader import read_recording
 from tests.helpers import (
     SPEED,
     assert_all_gone,
-    fdi,
     kill_as_it_runs,
     offline,
     scenario_file,
     sim_summary,
     supervisor_stopped_after,
+    up_background,
 )
 
 #: Events about timing: a router's death may cost a robot's inputs a few steps, which is not a fault.
@@ -44,10 +44,7 @@ def test_killing_either_router_loses_under_a_second_and_changes_no_diagnosis(
 ) -> None:
     runs = tmp_path / "runs"
     scenario = scenario_file(tmp_path / "two.toml", {"deploy.routers": 2}, duration=20.0)  # fault at 15 s
-    fdi("up", "-d", str(scenario), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
-        str(paper_thresholds_file), "--no-plots", timeout=120)  # fmt: skip
-    run_dir = (runs / "latest").resolve()
-    state = json.loads((run_dir / "state.json").read_text())
+    run_dir, state = up_background(runs, scenario, "--speed", SPEED, "--thresholds", str(paper_thresholds_file))
     assert len(state["router"].split(",")) == 2  # every client lists both
     with supervisor_stopped_after(state["supervisor_pid"]):
         kill_as_it_runs(run_dir, "m", [(8.0, killed)])  # secure mode, restart = "no"

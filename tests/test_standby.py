@@ -16,11 +16,11 @@ from fdi.recorder.reader import read_recording
 from tests.helpers import (
     SPEED,
     assert_all_gone,
-    fdi,
     kill_as_it_runs,
     offline,
     scenario_file,
     supervisor_stopped_after,
+    up_background,
 )
 
 ALARM = Event("alarm", 15.0, robot="m", channel="innov_x")
@@ -79,10 +79,8 @@ def test_killing_either_diagnoser_leaves_the_diagnosis_whole(
 ) -> None:
     runs = tmp_path / "runs"
     scenario = scenario_file(tmp_path / "two.toml", {"deploy.diagnosers": 2}, duration=20.0)  # fault at 15 s
-    fdi("up", "-d", str(scenario), "--speed", SPEED, "--runs-dir", str(runs), "--thresholds",
-        str(paper_thresholds_file), "--no-plots", timeout=120)  # fmt: skip
-    run_dir = (runs / "latest").resolve()
-    sup = json.loads((run_dir / "state.json").read_text())["supervisor_pid"]
+    run_dir, state = up_background(runs, scenario, "--speed", SPEED, "--thresholds", str(paper_thresholds_file))
+    sup = state["supervisor_pid"]
     with supervisor_stopped_after(sup):
         kill_as_it_runs(run_dir, "m", [(8.0, killed)])  # restart = "no"
         from fdi.deploy.processes import wait_pid_exit
