@@ -118,7 +118,7 @@ class HostEdges:
                 continue
             inputs.set(es, h.msg)  # an edge goes to a robot once: no two of ``dsts`` alike
             age[dsts] = np.maximum(age[dsts], k - h.msg.k)
-            stale[dsts] = np.maximum(stale[dsts], k - h.allowed)
+            stale[dsts] = np.maximum(stale[dsts], k - h.due)
             sent[dsts] = np.minimum(sent[dsts], h.sent)
         return inputs, age, stale, sent
 

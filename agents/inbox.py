@@ -30,19 +30,15 @@ class Held:
     """A neighbour message as the inbox holds it.
 
     ``usable`` is the first step it may be used at (``k + 1 + delay steps``),
-    ``sent`` the sender's wall clock when it was published (0 in the simulator),
     ``due`` the step its link allowed (``usable`` but for a link fault's delay;
-    ``-1``: ``usable``). Staleness is counted from ``due``.
+    staleness is counted from it), ``sent`` the sender's wall clock when it was
+    published (0 in the simulator).
     """
 
     msg: NeighbourMsg
     usable: int
+    due: int
     sent: float = 0.0
-    due: int = -1
-
-    @property
-    def allowed(self) -> int:
-        return self.usable if self.due < 0 else self.due
 
 
 class Inbox:
@@ -72,12 +68,11 @@ class Inbox:
         if extra is None or (faults and faults.down(msg.t)):
             self.lost += 1
             return None
-        due = msg.k + 1 + delay_steps(extra, self.te)
+        due = usable = msg.k + 1 + delay_steps(extra, self.te)
         if faults and (added := faults.delay(msg.t)) > 0.0:
             extra += added
-            self._pending.append(Held(msg, msg.k + 1 + delay_steps(extra, self.te), sent, due))
-        else:
-            self._pending.append(Held(msg, due, sent))
+            usable = msg.k + 1 + delay_steps(extra, self.te)
+        self._pending.append(Held(msg, usable, due, sent))
         return extra
 
     def at(self, k: int) -> Held | None:
@@ -106,5 +101,5 @@ def step_timing(k: int, held: Iterable[Held], te: float) -> StepTiming:
     age = stale = 0
     for h in held:
         age = max(age, k - h.msg.k)
-        stale = max(stale, k - h.allowed)
+        stale = max(stale, k - h.due)
     return StepTiming(age, stale, age * te * 1e3, 0.0)
