@@ -48,7 +48,7 @@ from fdi.base.loader import edited, parse_fault
 from fdi.base.scenario import Scenario, diagnoser_names, diagnoser_rank
 from fdi.base.tables import Table
 from fdi.deploy.plan import router_names, service_names
-from fdi.errors import ProtocolError, ScenarioError
+from fdi.errors import ScenarioError
 from fdi.protocol.messages import edge_name
 from fdi.protocol.security import VIEWERS
 
@@ -161,7 +161,7 @@ def run_plan(plan: Plan, plan_path: Path, runs_dir: Path, speed: float, threshol
     run_dir, sup = up_detached(plan.scenario, options)
     log.info("chaos: %d rows against %s", len(plan.rows), run_dir)
     st = read_state(run_dir)
-    clock = _FleetClock()
+    clock = _FleetClock(plan.scenario)
     try:
         with run_session(st) as session:
             sub = clock.follow(session, st["fleet"])
@@ -183,22 +183,25 @@ def run_plan(plan: Plan, plan_path: Path, runs_dir: Path, speed: float, threshol
 
 
 class _FleetClock:
-    """The newest scenario time any robot's progress said."""
+    """The newest scenario time any robot's progress said (checked by form and meaning: a robot's step of this run)."""
 
-    def __init__(self) -> None:
+    def __init__(self, scenario: Scenario) -> None:
+        from fdi.protocol.codec import RejectCounter
+        from fdi.protocol.meaning import RunBounds
+
         self.t = 0.0
         self._cond = threading.Condition()
+        self.rejects = RejectCounter(logger=log)
+        self._bounds = RunBounds(scenario.te, scenario.steps)
 
     def follow(self, session: Any, fleet: str) -> Any:
         from fdi.protocol import keys
-        from fdi.protocol.codec import decode
         from fdi.protocol.messages import Progress
+        from fdi.protocol.receive import receive
 
         def on_progress(sample: Any) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes()).msg
-            except ProtocolError:  # anything on the bus may be garbage: it is not our clock
-                return
+            env = receive(str(sample.key_expr), sample.payload.to_bytes(), self.rejects, self._bounds)
+            msg = env.msg if env is not None else None
             if isinstance(msg, Progress) and msg.t > self.t:
                 with self._cond:
                     self.t = msg.t

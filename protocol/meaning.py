@@ -28,6 +28,7 @@ from fdi.protocol.messages import (
     HostSteps,
     Message,
     Pose,
+    Progress,
     Report,
     Start,
     Step,
@@ -251,6 +252,10 @@ def problem(msg: Message, bounds: RunBounds, now: float, robots: tuple[str, ...]
         return _summary(msg, robots)
     if isinstance(msg, Event):
         return _event(msg, robots)
+    if isinstance(msg, Progress):
+        return _step_place(msg.k, msg.t, bounds) or (
+            f"progress with {msg.alarms} alarms and {msg.late} late ticks" if msg.alarms < 0 or msg.late < 0 else None
+        )
     if isinstance(msg, Flush) and not 0 <= msg.k < bounds.steps:
         return f"a flush of step {msg.k}, outside the run (0 .. {bounds.steps - 1})"
     return None

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.meaning import RunBounds, problem
-from fdi.protocol.messages import Pose, Report, Start, Step, Steps, Summary
+from fdi.protocol.messages import Pose, Progress, Report, Start, Step, Steps, Summary
 from fdi.protocol.receive import receive
 
 B = RunBounds(te=0.01, steps=3000)
@@ -44,6 +44,7 @@ def test_plausible_messages_pass() -> None:
     assert problem(Start(now + 2.0, "realtime"), B, now) is None
     assert problem(report(), B, now, ("m", "s1")) is None
     assert problem(Report("recorder", {"anything": 1}), B, now, ("m", "s1")) is None
+    assert problem(Progress("s1", 0.12, 12, 0, 3), B, now) is None
 
 
 @pytest.mark.parametrize(
@@ -66,6 +67,8 @@ def test_plausible_messages_pass() -> None:
         (Steps("m", (step(5, lag_ms=math.inf),)), "negative or non-finite timing"),
         (Start(time.time() + 3600, "realtime"), "not within 60 s of now"),
         (Start(math.nan, "realtime"), "start time nan"),
+        (Progress("s1", 1e9, 12, 0, 0), "step 12 at t = 1000000000.0, not k \\* te"),  # would fire a chaos plan early
+        (Progress("s1", 0.12, 12, 0, -1), "-1 late ticks"),
     ],
 )
 def test_impossible_messages_are_named(msg: object, reason: str) -> None:
