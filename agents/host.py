@@ -34,12 +34,9 @@ import zenoh
 from fdi.agents.host_edges import HostEdges, Published
 from fdi.agents.hostcore import EdgeInputs, HostCore, HostStep, HostTiming
 from fdi.agents.params import robot_params
-from fdi.agents.process import (
-    LOCKSTEP_TIMEOUT_S,
-    commanded_fault,
-    input_wait,
-)
+from fdi.agents.process import LOCKSTEP_TIMEOUT_S, commanded_fault
 from fdi.agents.resume import recorded_so_far
+from fdi.agents.timing import input_wait
 from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
@@ -209,6 +206,10 @@ class Host:
                 f = commanded_fault(cmd, cmd.robot, k, self.scenario)
                 if f is None:
                     continue
+                if f.is_clock:
+                    log.error("rejected fault command: clock_skew on %s, whose host's robots share one clock "
+                              "(give it a process of its own: deploy.robots_per_process = 1)", cmd.robot)  # fmt: skip
+                    continue
                 if not f.is_link:
                     self.core.inject(i, f)
                 elif not self.edges.inject(i, f):
@@ -235,7 +236,7 @@ class Host:
             inputs, age, stale, sent = self.edges.gather(k, self._held)
         if self.clock == "realtime":
             heard = np.isfinite(sent) & (sent > 0)
-            age_ms = np.where(heard, (time.time() - np.where(heard, sent, 0.0)) * 1e3, 0.0)
+            age_ms = np.where(heard, np.maximum(time.time() - np.where(heard, sent, 0.0), 0.0) * 1e3, 0.0)
         else:
             age_ms = age * self.scenario.te * 1e3
         return inputs, HostTiming(age, stale, age_ms)

@@ -20,7 +20,7 @@ own future.
     more than one period late counts as a late tick (:class:`~fdi.protocol.stats.TickStats`).
 
     A step waits for an in-neighbour's message of step ``k - 1`` while that
-    neighbour is still talking: up to :data:`INPUT_WAIT` after the step began or
+    neighbour is still talking: up to :data:`~fdi.agents.timing.INPUT_WAIT` after the step began or
     after the neighbour's last message, whichever is later. A pause of a process
     shorter than that is treated as an artifact of the host, not as a network
     event: this machine's hypervisor stops the processes for 0.1-0.4 s every few
@@ -54,12 +54,13 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from fdi.agents.clock import WallClock
 from fdi.agents.faults import LinkFaults
 from fdi.agents.inbox import Held, Inbox, step_timing
 from fdi.agents.params import robot_params
 from fdi.agents.resume import recorded_so_far
 from fdi.agents.robot import NeighbourMsg, RobotCore, StepOutput
-from fdi.agents.timing import StepTiming
+from fdi.agents.timing import StepTiming, input_wait
 from fdi.base.fault import LINK_KINDS, Fault
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Scenario
@@ -90,42 +91,6 @@ log = logging.getLogger("fdi.agent")
 
 #: How long a lockstep step waits for a neighbour before the run is declared stuck.
 LOCKSTEP_TIMEOUT_S = 20.0
-
-#: Wall-clock seconds a realtime step waits for a neighbour that is still talking (see the module notes).
-INPUT_WAIT = 0.5
-#: A wait that wakes this much past its deadline was frozen; the neighbour gets as long again to speak.
-FREEZE = 0.1
-
-
-def input_wait(now: float, began: float, last_arrival: float) -> tuple[float | None, float]:
-    """How much longer a realtime step may wait for a neighbour's step ``k - 1``.
-
-    Parameters
-    ----------
-    now : the wall clock.
-    began : when the step began waiting.
-    last_arrival : when the neighbour's last message arrived.
-
-    Returns
-    -------
-    (seconds, began)
-        Seconds still to wait, or None to give up (the neighbour has stopped
-        talking), and the begin time to use from now on.
-
-    Notes
-    -----
-    The deadline is :data:`INPUT_WAIT` after ``began`` or ``last_arrival``,
-    whichever is later. A wait that wakes more than :data:`FREEZE` past its
-    deadline was a freeze of this process or of the machine, not a silence of the
-    neighbour, whose backlog may still be on its way: it gets :data:`FREEZE`
-    more to arrive (not a whole new wait, so freezes never add up to a stall).
-    """
-    deadline = max(began, last_arrival) + INPUT_WAIT
-    if now < deadline:
-        return deadline - now, began
-    if now - deadline > FREEZE:
-        return FREEZE, now + FREEZE - INPUT_WAIT
-    return None, began
 
 
 def commanded_fault(cmd: Command, robot: str, k: int, scenario: Scenario) -> Fault | None:
@@ -185,6 +150,8 @@ class Agent:
         self.clock = clock
         self.speed = speed
         self.session = session
+        #: This process's wall clock: the fleet's, unless a ``clock_skew`` puts it off (``fdi.agents.clock``).
+        self.wall = WallClock(f for f in scenario.faults if f.robot == robot)
         params = next(p for p in robot_params(scenario) if p.id == robot)
         self.plant = ros2_plant(scenario, robot, clock, speed)
         self.core = RobotCore(params, scenario.seed, self.plant)
@@ -229,7 +196,7 @@ class Agent:
     # ------------------------------------------------------------ callbacks (Zenoh threads)
 
     def _on_neighbour(self, sample: zenoh.Sample) -> None:
-        arrived = time.time()
+        arrived = self.wall()
         # Subscribed to in-neighbours' keys only, and receive() checks the robot matches its key.
         key = str(sample.key_expr)
         env = receive(key, sample.payload.to_bytes(), self.rejects, self.bounds)
@@ -288,20 +255,23 @@ class Agent:
                     continue
                 if f.is_link:
                     self.edges[f.source].inbox.faults.add(f)
+                elif f.is_clock:
+                    self.wall.add(f)
                 else:
                     self.core.inject(f)
                 # Tell the diagnoser: a fault injected at run time is ground truth too.
-                self._report_pub.put(encode(Report(self.robot, {"injected": f.as_dict()}), k, time.time()))
+                self._report_pub.put(encode(Report(self.robot, {"injected": f.as_dict()}), k, self.wall()))
             elif cmd.action == "clear":
                 log.info("clearing faults at t = %.2f s", k * self.scenario.te)
                 self.core.clear_faults()
                 for edge in self.edges.values():
                     edge.inbox.faults.clear()
+                self.wall.clear()
 
     def _publish(self, out: StepOutput) -> None:
         step = Step.of(out.truth, out.state, out.residual)
         if self._pose_pub is not None:
-            self._pose_pub.put(encode(step.pose(), step.k, time.time()))
+            self._pose_pub.put(encode(step.pose(), step.k, self.wall()))
             self.sent["pose"] += 1
         urgent = urgent_step(step)
         with self._batch_lock:
@@ -318,7 +288,7 @@ class Agent:
     def _send_batch(self) -> None:
         """The steps not sent yet, as one batch (``_batch_lock`` held)."""
         batch = Steps(self.robot, tuple(self._batch))
-        self._steps_pub.put(encode(batch, batch.steps[0].k, time.time()))
+        self._steps_pub.put(encode(batch, batch.steps[0].k, self.wall()))
         self.sent["steps"] += 1
         self.residuals += len(batch.steps)
         self._batch.clear()
@@ -346,10 +316,10 @@ class Agent:
 
     def _await_talking(self, k: int) -> None:
         """Realtime: wait for each in-neighbour's step ``k - 1`` while it is still talking (lock held)."""
-        began = time.time()
+        began = self.wall()
         for e in self.edges.values():
             while e.inbox.newest_k < k - 1 and not e.quiet and not self.stop.is_set():
-                left, began = input_wait(time.time(), began, e.last_arrival)
+                left, began = input_wait(self.wall(), began, e.last_arrival)
                 if left is None:
                     e.quiet = True
                     break
@@ -358,18 +328,19 @@ class Agent:
     def _wait_tick(self, k: int) -> float | None:
         """Sleep until step ``k`` is due (realtime); return how late it starts (s), None on stop."""
         target = self.t0 + k * self.scenario.te / self.speed
-        delay = target - time.time()
+        delay = target - self.wall()
         if delay > 0.0 and self.stop.wait(delay):
             return None
-        return max(0.0, time.time() - target)
+        return max(0.0, self.wall() - target)
 
     def _timing(self, k: int, held: list[Held], lag: float) -> StepTiming:
         """The step's timing: on the step clock in lockstep, on the wall clock in realtime."""
         on_steps = step_timing(k, held, self.scenario.te)
         if self.clock == "lockstep":
             return on_steps
-        now = time.time()
-        age_ms = max(((now - h.sent) * 1e3 for h in held), default=0.0)
+        now = self.wall()
+        # A message stamped after it arrived was stamped by a clock ahead of this one (fdi.agents.clock): age 0.
+        age_ms = max((max(0.0, now - h.sent) * 1e3 for h in held), default=0.0)
         return StepTiming(on_steps.age, on_steps.stale, age_ms, lag * 1e3)
 
     def run(self, t0: float | None = None) -> int:
@@ -387,7 +358,7 @@ class Agent:
             if self.plant is not None:
                 self.plant.start(t0)
             last = self._last_published()
-            k0 = max(0, math.ceil((time.time() - t0) * self.speed / te))
+            k0 = max(0, math.ceil((self.wall() - t0) * self.speed / te))
             if last is not None:
                 self.core.resume(last.truth(), last.state(), k0)
                 log.warning("%s: restarted, resuming from its step %d at step %d (t = %.2f s)",
@@ -406,6 +377,7 @@ class Agent:
                 break
             lag = 0.0
             if self.clock == "realtime":
+                self.wall.at(k * te)
                 waited = self._wait_tick(k)
                 if waited is None:
                     break
@@ -429,7 +401,7 @@ class Agent:
             if out is not None:
                 self._publish(out)
             if k % every == 0:
-                progress.put(encode(Progress(self.robot, k * te, k, 0, self.ticks.late), k, time.time()))
+                progress.put(encode(Progress(self.robot, k * te, k, 0, self.ticks.late), k, self.wall()))
         else:
             ended = True  # ran to the last step (stopped, or its inputs gone, it did not)
         self._report(crashed, ended)
@@ -467,7 +439,7 @@ class Agent:
             clock=self.clock,
             **({"plant": dict(self.plant.counts)} if self.plant is not None else {}),
         )
-        self._report_pub.put(encode(report, 0, time.time()))
+        self._report_pub.put(encode(report, 0, self.wall()))
         log.info("%s: done, sent %s, timing %s", self.robot, self.sent, timing)
 
     def close(self) -> None:

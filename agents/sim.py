@@ -19,6 +19,7 @@ from fdi.agents.params import robot_params
 from fdi.agents.robot import RobotCore, StepOutput
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
+from fdi.errors import ScenarioError
 from fdi.protocol.links import Link, LinkModel
 
 #: Builds the link ``src -> dst`` of a run with the given seed.
@@ -52,6 +53,11 @@ def simulate(
     the robots are stepped as robot hosts step them (``fdi.agents.hostcore``, that
     many per host) instead of one scalar core each: the same run, to rounding.
     """
+    if skewed := [f.robot for f in scenario.faults if f.is_clock]:
+        raise ScenarioError(
+            f"faults: clock_skew on {skewed[0]} offsets a robot process's wall clock, and the simulator steps on "
+            "none: run it with fdi up (the realtime clock)"
+        )
     seed = scenario.seed if seed is None else seed
     params = robot_params(scenario)
     cores = {p.id: RobotCore(p, seed) for p in params}

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Final
 
 __all__ = [
-    "ACTUATOR_KINDS", "ACTUATOR_TARGETS", "DEFAULT_TARGETS", "KINDS", "LINK_KINDS", "NO_MAGNITUDE",
+    "ACTUATOR_KINDS", "ACTUATOR_TARGETS", "CLOCK_KINDS", "DEFAULT_TARGETS", "KINDS", "LINK_KINDS", "NO_MAGNITUDE",
     "PROCESS_KINDS", "SENSOR_KINDS", "SENSOR_TARGETS", "Fault",
 ]  # fmt: skip
 
@@ -21,7 +21,9 @@ ACTUATOR_KINDS: Final = ("actuator_loss", "actuator_bias")
 PROCESS_KINDS: Final = ("crash", "hang")
 #: Network faults: on one directed edge of the graph (``from`` -> ``to``), applied by its receiver.
 LINK_KINDS: Final = ("link_down", "link_delay")
-KINDS: Final = SENSOR_KINDS + ACTUATOR_KINDS + PROCESS_KINDS + LINK_KINDS
+#: A fault of a robot process's wall clock (``fdi.agents.clock``): it exists only where processes run on one.
+CLOCK_KINDS: Final = ("clock_skew",)
+KINDS: Final = SENSOR_KINDS + ACTUATOR_KINDS + PROCESS_KINDS + LINK_KINDS + CLOCK_KINDS
 
 SENSOR_TARGETS: Final = {"x": 0, "y": 1}
 ACTUATOR_TARGETS: Final = {"omega": 0, "a": 1}
@@ -42,7 +44,8 @@ class Fault:
     target : ``x``/``y`` for sensor faults, ``omega``/``a`` for actuator faults,
         empty for process faults.
     magnitude : offset (m), drift rate (m/s), noise std (m), loss fraction (0-1)
-        or actuator bias (rad/s or m/s^2), or a link's extra delay (s), depending on ``kind``.
+        or actuator bias (rad/s or m/s^2), a link's extra delay (s), or a clock's offset
+        (s, > 0 ahead), depending on ``kind``.
     start, end : active interval in simulation seconds (``end`` may be ``inf``).
     period, duty : on/off switching of an ``intermittent`` offset: on during the
         first ``duty`` fraction of every ``period`` seconds after ``start``.
@@ -50,7 +53,9 @@ class Fault:
 
     A link fault (:data:`LINK_KINDS`) is not a fault of either robot: ``link_down``
     delivers nothing its source sends from ``start`` to ``end``, ``link_delay`` holds
-    every message back ``magnitude`` s longer than the link allows.
+    every message back ``magnitude`` s longer than the link allows. Nor is a
+    ``clock_skew``: the robot's process reads a wall clock ``magnitude`` s off the
+    fleet's, so it ticks, stamps and judges its neighbours' messages that much off.
     """
 
     robot: str
@@ -87,6 +92,15 @@ class Fault:
     @property
     def is_link(self) -> bool:
         return self.kind in LINK_KINDS
+
+    @property
+    def is_clock(self) -> bool:
+        return self.kind in CLOCK_KINDS
+
+    @property
+    def explains_alarms(self) -> bool:
+        """Whether a residual of the robot (or downstream) may fire because of it: not for a link or a clock."""
+        return not (self.is_link or self.is_clock)
 
     @property
     def edge(self) -> str:

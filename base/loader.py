@@ -17,6 +17,7 @@ from typing import Any, cast
 from fdi.base.fault import (
     ACTUATOR_KINDS,
     ACTUATOR_TARGETS,
+    CLOCK_KINDS,
     DEFAULT_TARGETS,
     KINDS,
     LINK_KINDS,
@@ -47,6 +48,7 @@ from fdi.base.tables import Table
 from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol.keys import check_robot_name
 from fdi.protocol.links import DIAGNOSER, LinkSpec
+from fdi.protocol.meaning import FRESH_S
 from fdi.protocol.messages import Clock
 
 __all__ = [
@@ -397,6 +399,8 @@ def parse_fault(
         magnitude = ft.number("magnitude", None, minimum=None)
     else:
         magnitude = 0.0
+    if kind in CLOCK_KINDS and not 0 < abs(magnitude) < FRESH_S:  # beyond it, every message is refused as a replay
+        raise ft.fail("magnitude", f"seconds of offset, not 0, within +-{FRESH_S:g} s", magnitude)
     d = _FAULT
     start = ft.number("start", d.start)
     if ft.has("duration") and ft.has("end"):

@@ -315,7 +315,8 @@ class Scenario:
         ScenarioError
             A speed that is not > 0, or a clock the scenario cannot run on: lockstep
             refuses crash and hang faults (a silent robot would stall its
-            out-neighbours, which wait for its every step).
+            out-neighbours, which wait for its every step) and clock faults, and
+            a robot host's robots share one clock.
         """
         pace_clock = cast(Clock, clock or self.deploy.clock)
         pace_speed = self.deploy.speed if speed is None else speed
@@ -330,6 +331,15 @@ class Scenario:
                     f"deploy.clock = lockstep: {', '.join(silent)} needs the realtime clock "
                     "(a silent robot would stall its out-neighbours, which wait for its every step)"
                 )
+        skewed = [f.robot for f in self.faults if f.is_clock]
+        if skewed and pace_clock == "lockstep":
+            raise ScenarioError(f"deploy.clock = lockstep: clock_skew on {skewed[0]} needs the realtime clock")
+        hosted = [r for robots in self.hosts().values() for r in robots if r in skewed]
+        if hosted:
+            raise ScenarioError(
+                f"faults: clock_skew on {hosted[0]}, a robot of a host, whose robots share one process and its clock "
+                "(deploy.robots_per_process = 1 gives each robot a clock of its own)"
+            )
         return pace_clock, pace_speed
 
     def replace(self, changes: Mapping[str, Any] | None = None, /, **keys: Any) -> Scenario:

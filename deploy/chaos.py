@@ -133,6 +133,8 @@ def load_plan(path: Path, scenario: Scenario) -> Plan:
 def expected(row: Row, scenario: Scenario) -> str:
     """What the diagnosis should say of ``row``."""
     if row.fault is not None:
+        if row.fault.is_clock:
+            return f"clock {row.fault.robot}"
         return f"link {row.fault.edge}" if row.fault.is_link else f"isolated {row.fault.robot}"
     if row.target in scenario.ids:
         return f"lost {row.target}" if row.action == "kill" else f"silent {row.target}"
@@ -298,6 +300,12 @@ def _diagnosed(
             return verdict, (late or links)[0]["t"], links[0]["t"]
         return _verdict(after), late[0]["t"] if late else None, None
     robot = who
+    if kind == "clock":
+        named = [e for e in after if e["kind"] == "clock" and e.get("robot") == robot]
+        if named:
+            blamed = "".join(f" and isolated {e['robot']}" for e in after if e["kind"] == "isolated")
+            return f"clock {robot}{blamed}", named[0]["t"], named[0]["t"]
+        return _verdict(after), None, None
     first = [e for e in after if e.get("robot") == robot and e["kind"] in ("silent", "late", "detected")]
     first += [a for a in alarms if a.get("robot") == robot and row.at <= a["t"] <= row.at + WINDOW_S]
     detect = min((e["t"] for e in first), default=None)
@@ -310,7 +318,7 @@ def _diagnosed(
 
 def _verdict(events: list[dict[str, Any]]) -> str:
     """The verdicts among ``events`` in words (what was said instead of what was expected)."""
-    said = [e for e in events if e["kind"] in ("isolated", "ambiguous", "link", "lost", "silent")]
+    said = [e for e in events if e["kind"] in ("isolated", "ambiguous", "link", "clock", "lost", "silent")]
     if not said:
         return "nothing"
     return ", ".join(f"{e['kind']} {e.get('robot') or '{' + ', '.join(e.get('candidates', [])) + '}'}" for e in said)

@@ -91,11 +91,12 @@ class TimingConditions:
         """Whether any condition is open, or a loss waits for an overload's end."""
         return bool(self.late or self.deferred_lost)
 
-    def reason(self, msg: Residual, mean_stale: float) -> str | None:
-        """Why ``msg``'s robot is late at its sample (``lag`` or ``stale``), or None."""
+    def reason(self, msg: Residual, mean_stale: float, ahead: float = 0.0) -> str | None:
+        """Why ``msg``'s robot is late at its sample (``lag`` or ``stale``), or None; ``ahead``: wall-clock s its
+        clock is named ahead of the fleet's (``fdi.diagnoser.clocks``), which its own lag counts in too."""
         s = self.settings
         calibrated = self.thresholds.stale(msg.robot)
-        if msg.lag_ms > s.late_lag * 1e3:
+        if msg.lag_ms - max(0.0, ahead) * 1e3 > s.late_lag * 1e3:
             return "lag"
         if msg.stale > calibrated.max + s.late_stale or mean_stale > calibrated.mean_max + s.late_stale_mean:
             return "stale"
@@ -135,16 +136,19 @@ class TimingConditions:
 
 
 def link_sources(
-    k: int, inputs: tuple[str, ...], streams: Mapping[str, Stream], conditions: TimingConditions
+    robot: str, k: int, inputs: tuple[str, ...], streams: Mapping[str, Stream], conditions: TimingConditions
 ) -> tuple[str, ...]:
-    """The sources of the in-edges a robot's stale inputs at step ``k`` are blamed on (none: not a link).
+    """The sources of the in-edges ``robot``'s stale inputs at step ``k`` are blamed on (none: not a link).
 
     ``inputs`` are the robot's in-neighbours. One of them explains the staleness
     itself if it is silent, has not been heard at step ``k - 1``, or is late; and
-    a fleet in overload is stale everywhere. Otherwise every in-neighbour's edge
-    is a candidate: the receiver reports its stalest input's age, not which one.
+    a fleet in overload is stale everywhere. So does a clock named off the
+    fleet's, the robot's or an in-neighbour's (``fdi.diagnoser.clocks``): one
+    side refuses the other's messages as from the future, or takes them late.
+    Otherwise every in-neighbour's edge is a candidate: the receiver reports its
+    stalest input's age, not which one.
     """
-    if OVERLOAD in conditions.late:
+    if OVERLOAD in conditions.late or any(streams[r].offset for r in (robot, *inputs)):
         return ()
     late = conditions.late
 

@@ -12,42 +12,17 @@ Notes
 every channel that alarms in it is marked in its pattern (reference fired per
 robot, innovation fired per robot). Two decision rules (``[diagnoser] decision``):
 
-``table``
-    The pattern of the first ``decision_window`` seconds is matched against the
-    signature table, robots whose residuals were not judged during the window
-    counting as unknown bits: an exact match is ``isolated``, anything else
-    ``ambiguous`` with the nearest signatures' robots as candidates.
-``local`` (default)
-    The innovation family is local (a robot's own measurement against its own
-    prediction from its own command): an innovation alarm of robot ``j`` isolates
-    ``j`` at once, in any episode and for every robot it happens to (two faults at
-    once are two isolations). Reference alarms propagate, so they are only
-    decided if no isolated robot explains them: ``decision_window`` s after the
-    first alarm, the reference bits outside the reach of every isolated robot are
-    explained by the robots whose reach covers them. While one of those has not
-    itself fired, the pattern waits for it, up to ``decision_window_max`` s (a
-    fault that shows downstream first). Then the one covering robot that fired is
-    ``isolated``; otherwise the verdict is ``ambiguous``, its candidates the
-    covering robots, or, when no single robot covers the bits, the most upstream
-    fired robots (a multiple-fault hypothesis). A run that ends while a pattern
-    waits leaves it ``ambiguous``, its candidates the covering robots.
+``table`` (the pattern of the first ``decision_window`` s against the signature
+table) and ``local`` (default: a robot's own innovation alarm isolates it at once,
+reference alarms only what no isolated robot explains), told in ``fdi.diagnoser.episode``.
 
-**Cleared.** An episode is ``cleared`` once every channel has been quiet, and no
-timing condition active, for ``clear_after`` seconds, and, with ``local``, no
-isolated robot still holds a *latched* step. A sensor bias that stays on is
-absorbed by the filter within a second: the innovations go quiet while the fault
-is still there. So an ``isum`` alarm latches the side it crossed on; only a
-later, new alarm on the other side of the same channel (the reverse transient of
-the bias ending) releases it (``fdi.diagnoser.episode.Episode.latch``).
-``cleared`` therefore means: every fault of the episode has been seen to end, and
-nothing has alarmed for ``clear_after`` s since. An actuator fault shows only
-while its robot is commanded to accelerate or turn, on alternating sides: one
-whose evidence pauses for ``clear_after`` s can be cleared, and is detected again
-when the evidence returns.
+**Cleared.** An episode is ``cleared`` once every fault of it has been seen to end
+and nothing has alarmed for ``clear_after`` s since: ``fdi.diagnoser.episode``.
 
 **Timing conditions** (``late``, ``silent``, ``lost``, ``overload``) are never
 blamed as sensor or actuator faults, nor is a ``link``: ``fdi.diagnoser.conditions``
-says what each is, what it masks, and how time scales them.
+says what each is, what it masks, and how time scales them. Nor is a ``clock``
+(:meth:`Diagnoser.clock`, ``fdi.diagnoser.clocks``).
 
 **Order of events**: ``fdi.diagnoser.order``.
 """
@@ -128,12 +103,14 @@ class Diagnoser:
         self.scalar_residuals = 0
         self._watermark_of = Watermark(len(self.robots))
         self._fleet_t = 0.0
+        self._ahead = 0.0  # the most a robot's clock is named ahead (s, >= 0)
         self._timers: list[Timer] = []
         self._timer_seq = 0
         self._cursor: tuple[int, int] = (-1, -1)
         self._last_t = -math.inf
         self._clock = clock
         self._own_silence = own_silence
+        self._scale = timing_scale
         self._silence_s = settings.silence * timing_scale
         self._lost_s = settings.lost_after * timing_scale
         self._episode: Episode | None = None
@@ -214,8 +191,8 @@ class Diagnoser:
             if not stream.silent and robot not in moved:
                 moved[robot] = stream.newest_k
             stream.newest_k, stream.newest_t = k, t
-            if t > self._fleet_t:
-                self._fleet_t = t
+            if t - stream.offset > self._fleet_t:  # on the fleet's clock
+                self._fleet_t = t - stream.offset
         if stream.silent:
             stream.silent = False
             self._silent.discard(robot)
@@ -235,17 +212,24 @@ class Diagnoser:
         """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``.
 
         A robot downstream of one that is silent or lagging is not: it is waiting for
-        that one's messages (and says so, as staleness, once it stops waiting).
+        that one's messages (and says so, as staleness, once it stops waiting). A robot
+        whose clock is named off lags by its clock (:meth:`clock`): that is no silence,
+        but its followers wait for it all the same.
         """
         limit = self._silence_s
         oldest = self._watermark_of.value()
-        if now < self.settings.warmup + limit or oldest is None or now - oldest[1] <= limit:
-            return []  # no robot still talking is behind (the oldest of them is not)
-        behind = {r for r, s in self._streams.items() if s.silent or now - s.newest_t > limit}
+        if now < self.settings.warmup + limit or oldest is None or now - oldest[1] + self._ahead <= limit:
+            return []  # no robot still talking is behind (the oldest of them is not, on the fleet's clock)
+        waited = {r for r, s in self._streams.items() if s.silent or now - s.newest_t > limit}
+        behind = {
+            r
+            for r in waited
+            if self._streams[r].silent or now - self._streams[r].newest_t + self._streams[r].offset > limit
+        }
         return [
             r
             for r in self.robots
-            if r in behind and not self._streams[r].silent and not any(r in self._reach[j] for j in behind if j != r)
+            if r in behind and not self._streams[r].silent and not any(r in self._reach[j] for j in waited if j != r)
         ]
 
     def declare_silent(self, robot: str) -> list[Event]:
@@ -254,6 +238,24 @@ class Diagnoser:
         if not self._streams[robot].silent:
             self._silence(robot)
             self._drain(self._watermark(), new)
+        return new
+
+    def clock(self, robot: str, offset: float) -> list[Event]:
+        """``robot``'s clock is named ``offset`` s of simulation time ahead of the fleet's (< 0 behind, 0: on it).
+
+        Its residuals' times are then read shifted where the wall clock matters (the
+        fleet's time, and who lags it: it is not silent for its clock), and staleness
+        at it or at its followers is no link's. Returns the ``clock`` event, or the
+        ``resumed`` (channel ``clock``) of a clock back on the fleet's.
+        """
+        stream = self._streams[robot]
+        was, stream.offset = stream.offset, offset
+        self._ahead = max(0.0, *(s.offset for s in self._streams.values()))
+        if bool(was) == bool(offset):
+            return []  # still named: a new estimate
+        new: list[Event] = []
+        named = Event("clock", self._fleet_t, robot=robot, channel="ahead" if offset > 0 else "behind")
+        self._emit(new, named if offset else Event("resumed", self._fleet_t, robot=robot, channel="clock"))
         return new
 
     def remember(self, events: Iterable[Event]) -> None:
@@ -390,14 +392,14 @@ class Diagnoser:
     def _track_lateness(self, msg: Residual, mean_stale: float, new: list[Event]) -> None:
         """Open, extend or end the timing condition of ``msg``'s robot from its own sample."""
         conditions = self._conditions
-        reason = conditions.reason(msg, mean_stale)
+        reason = conditions.reason(msg, mean_stale, self._streams[msg.robot].offset / self._scale)
         late = conditions.late.get(msg.robot)
         if reason is not None:
             if late is None:
                 event = Event("late", msg.t, robot=msg.robot, channel=reason)
                 self._open_late(msg.robot, self._reach[msg.robot], event, new)
                 inputs = self.table.in_neighbours(msg.robot)
-                if reason == "stale" and (sources := link_sources(msg.k, inputs, self._streams, conditions)):
+                if reason == "stale" and (sources := link_sources(msg.robot, msg.k, inputs, self._streams, conditions)):
                     self._emit(new, Event("link", msg.t, robot=msg.robot, candidates=sources, channel="stale"))
                 self._check_overload(msg.t, new)
             else:

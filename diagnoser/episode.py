@@ -6,6 +6,41 @@ unknown (masked by a timing condition), the ``local`` rule's isolations and the
 ``isum`` steps they latch, and the verdict. Its methods return the events they
 decide; the :class:`~fdi.diagnoser.decision.Diagnoser` stamps and emits them.
 Pure: no clock, no I/O.
+
+**The decision rules** (``[diagnoser] decision``), over the pattern of the episode:
+
+``table``
+    The pattern of the first ``decision_window`` seconds is matched against the
+    signature table, robots whose residuals were not judged during the window
+    counting as unknown bits: an exact match is ``isolated``, anything else
+    ``ambiguous`` with the nearest signatures' robots as candidates.
+``local`` (default)
+    The innovation family is local (a robot's own measurement against its own
+    prediction from its own command): an innovation alarm of robot ``j`` isolates
+    ``j`` at once, in any episode and for every robot it happens to (two faults at
+    once are two isolations). Reference alarms propagate, so they are only
+    decided if no isolated robot explains them: ``decision_window`` s after the
+    first alarm, the reference bits outside the reach of every isolated robot are
+    explained by the robots whose reach covers them. While one of those has not
+    itself fired, the pattern waits for it, up to ``decision_window_max`` s (a
+    fault that shows downstream first). Then the one covering robot that fired is
+    ``isolated``; otherwise the verdict is ``ambiguous``, its candidates the
+    covering robots, or, when no single robot covers the bits, the most upstream
+    fired robots (a multiple-fault hypothesis). A run that ends while a pattern
+    waits leaves it ``ambiguous``, its candidates the covering robots.
+
+**Cleared.** An episode is ``cleared`` once every channel has been quiet, and no
+timing condition active, for ``clear_after`` seconds, and, with ``local``, no
+isolated robot still holds a *latched* step. A sensor bias that stays on is
+absorbed by the filter within a second: the innovations go quiet while the fault
+is still there. So an ``isum`` alarm latches the side it crossed on; only a
+later, new alarm on the other side of the same channel (the reverse transient of
+the bias ending) releases it (``fdi.diagnoser.episode.Episode.latch``).
+``cleared`` therefore means: every fault of the episode has been seen to end, and
+nothing has alarmed for ``clear_after`` s since. An actuator fault shows only
+while its robot is commanded to accelerate or turn, on alternating sides: one
+whose evidence pauses for ``clear_after`` s can be cleared, and is detected again
+when the evidence returns.
 """
 
 from __future__ import annotations

@@ -44,6 +44,7 @@ class Stream:
     recent_stale: deque[tuple[float, int]] = field(default_factory=deque)
     stale_sum: int = 0
     quiet_since: float | None = None  # reference residuals under cusum_nu since this time
+    offset: float = 0.0  # how far its clock is named ahead of the fleet's (s of simulation time; < 0 behind)
 
     def stale_mean(self, t: float, stale: int, window: float) -> float:
         """Take the staleness of the sample at ``t``; the mean of the last ``window`` s (0 until a full window)."""

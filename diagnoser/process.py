@@ -9,10 +9,8 @@ When every robot has finished it publishes the run summary (the ``fdi sim
 
 Silence is decided here, on the wall clock: a robot is declared silent once its
 residuals have lagged the fleet's by ``silence`` wall-clock seconds (``silence x
-speed`` of simulation time) *continuously for* :data:`SILENCE_GRACE` seconds.
-When this process itself was descheduled, the backlog of every robot arrives
-within milliseconds, in any interleaving; the grace keeps such a burst from
-reading as a silent robot.
+speed`` of simulation time) *continuously for* a grace
+(``fdi.diagnoser.silence``).
 
 **Decisions within milliseconds.** Residuals are judged in step order, so a step is
 judged once every robot's step has come, and quiet steps come in batches. When a
@@ -41,9 +39,11 @@ from fdi.base.fault import Fault
 from fdi.base.loader import parse_fault
 from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers, settle_memory
+from fdi.diagnoser.clocks import ClockChange, ClockWatch
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.fleet import ResidualRows
 from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.silence import SilenceGrace
 from fdi.diagnoser.standby import Roles
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
@@ -51,7 +51,7 @@ from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.links import DIAGNOSER, LinkModel
-from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock, foreign_robots
+from fdi.protocol.meaning import AHEAD_STEPS, FRESH_S, RunBounds, ahead_of_clock, foreign_robots
 from fdi.protocol.messages import (
     Event,
     Flush,
@@ -69,8 +69,6 @@ from fdi.protocol.transport import client_config, open_session
 
 log = logging.getLogger("fdi.diagnoser")
 
-#: Wall-clock seconds a robot must keep lagging by ``silence`` before it is declared silent.
-SILENCE_GRACE = 0.25
 #: Seconds between two batches of the main loop: residuals are judged this much after they arrive,
 #: at most, and no thread is woken per message (1,000 wake-ups a second at 10 robots, measured 157 us
 #: of CPU per residual with them).
@@ -105,8 +103,11 @@ class DiagnoserShell:
         self.table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
         scale = speed if clock == "realtime" else 1.0
         self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale)
-        self._lagging_since: dict[str, float] = {}
-        self._last_check = time.monotonic()
+        self.silence = SilenceGrace()
+        #: The robots' clocks, from their stamps; the changes of their naming the main loop has yet to judge.
+        self.clocks = ClockWatch(scenario.ids, AHEAD_STEPS * scenario.te / speed)
+        self._clock_changes: list[ClockChange] = []
+        self.clock_offsets: dict[str, float] = {}
         self.session = session
         self.rejects = RejectCounter(logger=log)
         self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)  # what a robot's batch can be
@@ -183,9 +184,15 @@ class DiagnoserShell:
             urgent = max((s.k for s in msg.steps if urgent_step(s)), default=-1)
             newest = msg.steps[-1].k
         t0 = self.t0 if self.clock == "realtime" else None
-        if t0 is not None and (why := ahead_of_clock(newest, arrived, t0, self.speed, self.scenario.te)) is not None:
-            self.rejects.reject(key, ProtocolError(why))
-            return
+        if t0 is not None:  # its stamp tells its clock (fdi.diagnoser.clocks); a clock named off shifts the check
+            sender = msg.host if isinstance(msg, HostSteps) else msg.robot
+            with self.cond:
+                if (change := self.clocks.observe(sender, env.send_time, arrived)) is not None:
+                    self._clock_changes.append(change)
+            shifted = arrived + max(0.0, self.clocks.offset(sender))  # a clock behind sends nothing early
+            if (why := ahead_of_clock(newest, shifted, t0, self.speed, self.scenario.te)) is not None:
+                self.rejects.reject(key, ProtocolError(why))
+                return
         with self.cond:
             if isinstance(msg, HostSteps) and self._take_rows(msg, arrived, env.send_time):
                 pass  # the whole batch queued as rows: judged from its columns while the fleet is quiet
@@ -356,7 +363,7 @@ class DiagnoserShell:
         while not self.stop.is_set():
             with self.cond:
                 now = time.time()
-                ready = []
+                ready, changes, self._clock_changes = [], self._clock_changes, []
                 while self._pending and self._pending[0][0] <= now:
                     ready.extend(heapq.heappop(self._pending)[2])
                 if not ready:
@@ -364,6 +371,8 @@ class DiagnoserShell:
                         break
                     wait = self._pending[0][0] - now if self._pending else BATCH_S
                     self.cond.wait(min(max(wait, 0.0), BATCH_S))
+            for c in changes:  # before the residuals that came after it
+                self._judge_clock(c)
             if ready:
                 self._publish(self.core.push_many(ready))
                 with self.cond:
@@ -395,26 +404,18 @@ class DiagnoserShell:
                  core.received, core.fleet_steps, partial, core.scalar_residuals)  # fmt: skip
         return self.summary()
 
-    def _check_silence(self) -> None:
-        """Declare silent the robots that have lagged the fleet for longer than the grace.
+    def _judge_clock(self, change: ClockChange) -> None:
+        """A robot's clock named off the fleet's, or back on it: the core reads its times so (sim seconds)."""
+        if change.offset:
+            log.warning("%s: its clock is %+.3f s off the fleet's", change.robot, change.offset)
+            self.clock_offsets[change.robot] = round(change.offset, 4)
+        scale = self.speed if self.clock == "realtime" else 1.0
+        self._publish(self.core.clock(change.robot, change.offset * scale))
 
-        After a gap of more than :data:`SILENCE_GRACE` between two checks this
-        process was frozen: every robot's backlog is still on its way, so the
-        lagging robots start their grace afresh.
-        """
-        now = time.monotonic()
-        if now - self._last_check > SILENCE_GRACE:
-            self._lagging_since.clear()
-        self._last_check = now
-        lagging = set(self.core.lagging(self.core.fleet_time()))
-        for r in list(self._lagging_since):
-            if r not in lagging:
-                del self._lagging_since[r]
-        for r in sorted(lagging):
-            since = self._lagging_since.setdefault(r, now)
-            if now - since >= SILENCE_GRACE:
-                del self._lagging_since[r]
-                self._publish(self.core.declare_silent(r))
+    def _check_silence(self) -> None:
+        """Declare silent the robots that have lagged the fleet for longer than a grace (``fdi.diagnoser.silence``)."""
+        for r in self.silence.due(self.core.lagging(self.core.fleet_time())):
+            self._publish(self.core.declare_silent(r))
 
     def summary(self) -> dict[str, Any]:
         faults = self.scenario.faults + tuple(self.injected)
@@ -438,6 +439,7 @@ class DiagnoserShell:
             | {r: dict(rep.get("rejected", {})) for r, rep in self.reports.items() if r in self.scenario.ids},
             timing={r: self.reports[r].get("timing", {}) for r in self.scenario.ids if r in self.reports},
             dropped=self.core.dropped(),
+            clock_offsets_s=dict(self.clock_offsets),
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
             complete=self.incomplete is None,
         )

@@ -52,7 +52,7 @@ def summarize(
 ) -> dict[str, Any]:
     """Summary of a diagnosed run against its ground truth."""
     faults = tuple(faults)
-    robot_faults = [f for f in faults if not f.is_link]  # a link fault explains no alarm: it should fire none
+    robot_faults = [f for f in faults if f.explains_alarms]  # a link or clock fault should fire no alarm
     events = event_order((e for e in events if e.kind != "alarm"), table.robots)
     alarms = event_order(alarms, table.robots)
     false_alarms = [a for a in alarms if not any(_explains(f, a.robot or "", a.t, table) for f in robot_faults)]
@@ -75,6 +75,7 @@ def summarize(
         "alarms": [event_dict(a) for a in alarms],
         "isolated": list(dict.fromkeys(e.robot for e in events if e.kind == "isolated" and e.robot)),
         "links": list(dict.fromkeys(edge_name(e.candidates, e.robot) for e in events if e.kind == "link")),
+        "clocks": list(dict.fromkeys(e.robot for e in events if e.kind == "clock" and e.robot)),
         "false_alarms": [event_dict(a) for a in false_alarms],
         "detection_delay_s": delays,
     }
@@ -156,7 +157,7 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
         text = (text + "; " if text else "") + f"the other {len(delays) - len(shown)}: -"
     lines.append(f"detection delay: {text}")
     lines.append(f"false alarms: {len(summary['false_alarms'])}")
-    truth = sorted({f["robot"] for f in summary["faults"] if "from" not in f})
+    truth = sorted({f["robot"] for f in summary["faults"] if "from" not in f and f["kind"] != "clock_skew"})
     lines.append(
         f"result: isolated {', '.join(summary['isolated']) or 'nothing'}"
         + (f" (injected on {', '.join(truth)})" if truth else "")
@@ -166,6 +167,14 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
         lines.append(
             f"links: {', '.join(summary.get('links', [])) or 'none'} at fault"
             + (f" (injected on {', '.join(cut)})" if cut else "")
+        )
+    skewed = sorted({f["robot"] for f in summary["faults"] if f["kind"] == "clock_skew"})
+    if summary.get("clocks") or skewed:
+        offsets = summary.get("clock_offsets_s", {})
+        named = [f"{r} ({offsets[r]:+.3f} s)" if r in offsets else r for r in summary.get("clocks", [])]
+        lines.append(
+            f"clocks: {', '.join(named) or 'none'} off the fleet's"
+            + (f" (injected on {', '.join(skewed)})" if skewed else "")
         )
     latency, timing = summary.get("latency_ms", {}), summary.get("timing", {})
     lines += _edges_in_short(latency) if big else [_edge_line(e, st) for e, st in latency.items()]

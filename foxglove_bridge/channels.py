@@ -101,6 +101,7 @@ _LEVELS: Final[dict[str, LogLevel]] = {
     "silent": LogLevel.Warning,
     "late": LogLevel.Warning,
     "link": LogLevel.Warning,
+    "clock": LogLevel.Warning,
     "overload": LogLevel.Warning,
 }
 

@@ -277,7 +277,18 @@ def batches(msg: object) -> tuple[Steps, ...]:
 #: Diagnosis event kinds, in the order that breaks ties at equal simulation time: the timing
 #: conditions, then alarms, then verdicts (``fdi.diagnoser.decision`` says what each means).
 EventKind = Literal[
-    "silent", "late", "link", "lost", "overload", "resumed", "alarm", "detected", "isolated", "ambiguous", "cleared"
+    "silent",
+    "late",
+    "link",
+    "clock",
+    "lost",
+    "overload",
+    "resumed",
+    "alarm",
+    "detected",
+    "isolated",
+    "ambiguous",
+    "cleared",
 ]
 EVENT_KINDS: Final = get_args(EventKind)
 CommandAction = Literal["inject", "clear", "stop"]

@@ -89,6 +89,7 @@ _EVENT_LEVELS: Final = {
     "silent": STALE,
     "late": STALE,
     "link": STALE,
+    "clock": STALE,
     "lost": STALE,
     "overload": STALE,
 }

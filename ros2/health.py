@@ -39,7 +39,8 @@ class RobotHealth:
 
     level: int = OK
     why: str = "no fault detected"
-    #: The timing trouble the diagnoser holds it in (``late``, ``silent``, ``lost``, ``overload``), and why.
+    #: The timing trouble the diagnoser holds it in (``late``, ``silent``, ``lost``, ``overload``, ``link``,
+    #: ``clock``), and why.
     timing: str | None = None
     timing_why: str = ""
     last_event: str = ""
@@ -110,6 +111,8 @@ class FleetHealth:
             h.timing, h.timing_why = e.kind, f"{e.kind}{reason} {at}: its residuals are not current"
         elif e.kind == "link":  # the late it comes with made it STALE; this says why
             h.timing, h.timing_why = "link", f"its input from {', '.join(e.candidates)} is stale {at}: a link fault"
+        elif e.kind == "clock":  # not a fault of the robot: its clock, which its neighbours or it go by
+            h.timing, h.timing_why = "clock", f"its clock is {e.channel} of the fleet's {at}: no robot fault"
         elif e.kind == "resumed":
             h.timing, h.timing_why = None, ""
 

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fdi.agents.inbox import Inbox, step_timing
-from fdi.agents.process import FREEZE, INPUT_WAIT, input_wait
 from fdi.agents.sim import simulate
+from fdi.agents.timing import FREEZE, INPUT_WAIT, input_wait
 from fdi.base.scenario import Scenario
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.order import event_order

@@ -1,0 +1,129 @@
+"""The robots' clocks as the diagnoser reads them from their stamps: named when off the fleet's.
+
+Every robot stamps its batches with its own wall clock (``send_time``), so at the
+diagnoser a batch's *sample* ``send_time - arrived`` is that clock's offset from
+the diagnoser's minus the batch's latency. A robot is named by a ``clock`` event
+(channel ``ahead`` or ``behind``) when its clock is off by more than the fleet's
+tolerance: :data:`~fdi.protocol.meaning.AHEAD_STEPS` steps of wall time, the
+margin by which every receiver refuses a step from its future
+(:func:`~fdi.protocol.meaning.ahead_of_clock`). Beyond it, its neighbours refuse
+its poses, or it refuses theirs.
+
+``ahead``
+    on one batch whose sample is above the tolerance, and above the fleet's
+    (the median of every sender's newest sample and the diagnoser's own 0) by
+    as much. No delay makes a stamp later than its arrival: only a clock does.
+``behind``
+    when the samples stay below minus the tolerance, and the fleet's by as much,
+    for :data:`CONFIRM` batches over at least :data:`CONFIRM_S` seconds. A delay
+    makes a stamp early too, but a frozen diagnoser or router delays every robot's
+    batches alike and then delivers them in a burst of milliseconds: that never
+    spans :data:`CONFIRM_S`.
+
+A named clock is ``resumed`` (channel ``clock``) once :data:`CONFIRM` batches in
+a row are within half the tolerance. Meanwhile its offset (the largest sample of
+the last :data:`CONFIRM`, so the fastest latency among them) shifts the clock its
+batches are checked against, and the core reads its residuals' times shifted
+(``Diagnoser.clock``): it is neither refused as from the future nor declared
+silent, and the staleness its clock causes downstream or at itself is no link's.
+
+A robot whose clock jumps back mid-run really stops sending for as long: that
+reads as silence (``silent``, ``lost`` past ``lost_after``) until it speaks again.
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections import deque
+from dataclasses import dataclass, field
+
+__all__ = ["CONFIRM", "CONFIRM_S", "ClockChange", "ClockWatch"]
+
+#: Batches in a row that name a clock behind, or end a clock's naming.
+CONFIRM = 3
+#: Wall-clock seconds that the batches naming a clock behind must span at the least.
+CONFIRM_S = 0.5
+#: How recent a sender's newest sample must be (s) to count in the fleet's reference.
+RECENT_S = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class ClockChange:
+    """A robot's clock named off the fleet's by ``offset`` wall-clock seconds (> 0 ahead), or back on it (0)."""
+
+    robot: str
+    offset: float
+
+
+@dataclass(slots=True)
+class _Sender:
+    newest: float = 0.0  # its newest sample
+    heard: float = -1e300  # when it arrived (the diagnoser's clock)
+    recent: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=CONFIRM))  # (arrived, sample)
+    streak_since: float | None = None  # the first arrival of the samples in a row that point behind
+    streak: int = 0
+    named: float = 0.0  # the offset it is named with (0: on the fleet's clock)
+    back: int = 0  # samples in a row within half the tolerance while named
+
+
+class ClockWatch:
+    """Each sender's clock offset from its stamps, and which robots' clocks are off the fleet's.
+
+    Parameters
+    ----------
+    robots : the robots that can be named (a robot host's batches count in the
+        fleet's reference only: its robots share its one clock).
+    tolerance : wall-clock seconds a clock may be off before it is named.
+    """
+
+    def __init__(self, robots: tuple[str, ...], tolerance: float) -> None:
+        self.robots = frozenset(robots)
+        self.tolerance = tolerance
+        self._senders: dict[str, _Sender] = {}
+
+    def offset(self, robot: str) -> float:
+        """The offset ``robot``'s clock is named with (s, > 0 ahead); 0 while it is on the fleet's."""
+        s = self._senders.get(robot)
+        return s.named if s is not None else 0.0
+
+    def named(self) -> dict[str, float]:
+        """Every robot whose clock is named off the fleet's now, and its offset (s)."""
+        return {r: round(s.named, 4) for r, s in self._senders.items() if s.named}
+
+    def _reference(self, sender: str, arrived: float) -> float:
+        """The fleet's sample: the median of the other senders' recent newest and the diagnoser's own 0."""
+        others = [s.newest for name, s in self._senders.items() if name != sender and arrived - s.heard <= RECENT_S]
+        return statistics.median([0.0, *others])
+
+    def observe(self, sender: str, send_time: float, arrived: float) -> ClockChange | None:
+        """Take one batch's stamp; the change of ``sender``'s naming it makes, if any."""
+        s = self._senders.setdefault(sender, _Sender())
+        sample = send_time - arrived
+        fleet = self._reference(sender, arrived)
+        s.newest, s.heard = sample, arrived
+        s.recent.append((arrived, sample))
+        if sender not in self.robots:
+            return None
+        offset = max(v for _, v in s.recent)
+        tol = self.tolerance
+        if s.named:
+            s.back = s.back + 1 if abs(sample - fleet) <= tol / 2 else 0
+            if s.back >= CONFIRM:
+                s.named, s.back, s.streak, s.streak_since = 0.0, 0, 0, None
+                return ClockChange(sender, 0.0)
+            if s.named > 0 and sample > tol:
+                s.named = max(sample, offset)  # ahead: the newest sample is the tightest
+            return None
+        if sample > tol and sample - fleet > tol:
+            s.named = sample
+            return ClockChange(sender, sample)
+        if sample < -tol and sample - fleet < -tol:
+            if s.streak_since is None:
+                s.streak_since = arrived
+            s.streak += 1
+            if s.streak >= CONFIRM and arrived - s.streak_since >= CONFIRM_S:
+                s.named = offset  # the largest of the last samples: the least delayed of them
+                return ClockChange(sender, offset)
+        else:
+            s.streak, s.streak_since = 0, None
+        return None
