@@ -8,7 +8,8 @@ HELP = "inject a fault into a running deployment"
 DESCRIPTION = (
     "Send a fault to ROBOT over its command key, e.g. `fdi inject s1 --kind offset --target x --magnitude 0.5`. "
     "A link fault goes to the edge's receiving end: `fdi inject s1 --kind link_down --from m --duration 5` "
-    "cuts m->s1 for 5 s. Without --start the fault starts at the robot's current time."
+    "cuts m->s1 for 5 s; `fdi inject s1 --kind clock_skew --magnitude 0.5` puts s1's wall clock 0.5 s ahead. "
+    "Without --start the fault starts at the robot's current time."
 )
 #: The fault's keys, as the command takes them (docs/scenario.md, [[faults]]).
 FAULT_KEYS = ("target", "magnitude", "start", "end", "duration", "period", "duty")
@@ -18,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("robot")
     p.add_argument("--kind", default="offset", help="fault kind (docs/scenario.md), default offset")
     p.add_argument("--target", help="x/y (sensor) or omega/a (actuator)")
-    p.add_argument("--magnitude", type=float, help="size: m, m/s, rad/s or m/s^2; seconds for link_delay")
+    p.add_argument("--magnitude", type=float, help="m, m/s, rad/s or m/s^2; s for link_delay, clock_skew")
     p.add_argument("--start", type=float, help="simulation time (s); default: now")
     p.add_argument("--end", type=float)
     p.add_argument("--duration", type=float, help="seconds from --start (instead of --end)")
