@@ -10,7 +10,9 @@ the bus (``fdi.deploy.bus``): the other parts' liveliness tokens and the start.
 - The part that runs the diagnoser sends the start once every other part's services
   have joined; the others wait for that start.
 - A part without the diagnoser stops waiting for the summary once it cannot come.
-- The part that runs the router stops it last, once the other parts' services have left.
+- The part that runs the router stops it last, once the other parts' services have left
+  (with two routers on two parts, each stops its own when it is done: the other's
+  clients move to the other router).
 
 A whole fleet on one ``fdi up`` is the case with no other parts: every wait returns at once.
 """
@@ -79,7 +81,7 @@ class Parts:
         """A part joining a router: none of its services may run in the fleet already."""
         replies = session.liveliness().get(keys.alive_all(self.bus.fleet), timeout=2.0)
         alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
-        taken = sorted(alive & (self.here - {"router"}))
+        taken = sorted(alive & {s.name for s in self.fleet if s.name in self.here and s.kind != "router"})
         if taken:
             raise DeployError(
                 f"{', '.join(taken)} already running in fleet {self.bus.fleet} at {endpoint} (another fdi up "
@@ -134,8 +136,10 @@ class Parts:
             raise DeployError("every robot of this part has finished, and no summary came from the diagnoser")
 
     def let_others_leave(self) -> None:
-        """The part that runs the router stops it last: once the other parts' services have gone (at most LEAVE_S)."""
-        if "router" not in self.here:
+        """A part that runs the only router stops it last: once the other parts' services have gone (at most
+        LEAVE_S). With a router in another part too, theirs moves to that one."""
+        routers = {s.name for s in self.fleet if s.kind == "router"}
+        if not routers & self.here or routers - self.here:
             return
         others = {s.name for s in self.fleet if s.name not in self.here and s.kind != "router"}
         bus = self.bus

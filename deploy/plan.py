@@ -162,7 +162,9 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
     """The services this ``fdi up`` starts: the whole fleet, or the part ``--only`` or ``--except`` say.
 
     The router is started here exactly when ``--connect`` is not given (naming it must
-    agree); the Foxglove bridge only with ``--foxglove``. A part that leaves out any
+    agree); with ``[deploy] routers = 2`` and ``--listen A,B`` (one endpoint per router,
+    each on the host that runs it) a part starts the routers its ``--only`` names, or
+    both. The Foxglove bridge runs only with ``--foxglove``. A part that leaves out any
     other service is a split fleet: every part needs the same ``--fleet`` and, in
     secure mode, the same ``--secrets`` folder (the passwords the router knows).
 
@@ -194,10 +196,8 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
         here -= routers
     elif routers & left_out:
         raise UserError("--except router: a fleet part without a router of its own needs --connect tcp/HOST:PORT")
-    elif len(routers) > 1 and options.listen is not None:
-        raise UserError("--listen: not with [deploy] routers = 2 yet (both routers listen on this host's loopback)")
     else:
-        here |= routers
+        here |= _routers_here(router_names(scenario.deploy.routers), only, listen_endpoints(options))
     if not here:
         raise UserError("--only/--except: nothing left to start")
     split = bool(set(names) - {*routers, *VIEWERS} - here)
@@ -217,6 +217,28 @@ def started_here(scenario: Scenario, options: UpOptions) -> frozenset[str]:
     if grouped:  # every robot (a split fleet of hosts is refused): the hosts run them
         here = (here - set(scenario.ids)) | {name for name, _ in grouped}
     return frozenset(here)
+
+
+def listen_endpoints(options: UpOptions) -> list[str]:
+    """``--listen``'s endpoints, one per router (none without it)."""
+    return options.listen.split(",") if options.listen is not None else []
+
+
+def _routers_here(routers: tuple[str, ...], only: set[str] | None, listen: list[str]) -> set[str]:
+    """The routers a part that joins none starts: those ``--only`` names, if it names any, else every one."""
+    named = set(routers) & only if only is not None else set()
+    if len(routers) > 1 and len(listen) != len(routers) and (listen or named):
+        raise UserError(
+            "--listen: [deploy] routers = 2 listen on two endpoints, each on the host that runs it: "
+            f"--listen tcp/A:P,tcp/B:Q (router, then router-2), the same on every part; got {len(listen)}"
+        )
+    if len(listen) > len(routers):
+        raise UserError(f"--listen: {len(listen)} endpoints for {len(routers)} router; give one")
+    started = named or set(routers)
+    for name, at in zip(routers, listen, strict=False):
+        if name not in started and at.split("/", 1)[-1].startswith(("0.0.0.0", "[::]")):
+            raise UserError(f"--listen: {at} is {name}'s, which another host runs: give its address there")
+    return started
 
 
 def _hosts_of(scenario: Scenario, options: UpOptions) -> list[tuple[str, tuple[str, ...]]]:
@@ -323,6 +345,7 @@ def plan(
     # Two routers (``[deploy] routers = 2``, ``endpoint`` lists both): the second meshes with the first, and
     # neither is restarted (the other is the recovery).
     routers = endpoint.split(",")
+    listen = listen_endpoints(options) or routers  # where each listens (0.0.0.0: everywhere), clients reach them
     secure = ["--secure", str(secrets_dir(run_dir))] if options.secure else []
     out = [
         Service(
@@ -331,7 +354,7 @@ def plan(
             _fdi(
                 "router",
                 "--listen",
-                (options.listen or at) if i == 0 else at,  # everywhere (0.0.0.0) with --listen
+                at,
                 "--fleet",
                 fleet,
                 *secure,
@@ -341,7 +364,7 @@ def plan(
             restart=restart if len(routers) == 1 else "no",
             max_restarts=most,
         )
-        for i, (name, at) in enumerate(zip(router_names(len(routers)), routers, strict=True))
+        for i, (name, at) in enumerate(zip(router_names(len(routers)), listen, strict=True))
     ]
     out += [
         Service(

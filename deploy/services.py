@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import shlex
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -128,10 +128,12 @@ class Services:
         robots = [self.by_name[n].child for n in self.names("robot", "host")]
         return bool(robots) and all(c is not None and c.poll() == 0 for c in robots)
 
-    def watch(self, t: float, t0: float) -> list[str]:
+    def watch(self, t: float, t0: float, elsewhere: Collection[str] = ()) -> list[str]:
         """Act on every exit not handled yet, at scenario time ``t``; return the services restarted.
 
         A restarted service joins the running clock (``--t0``; the router has no clock).
+        ``elsewhere``: the kinds of the services other parts of the fleet run, seen on the
+        bus (a router of two, say, on another host): one of them stands by too.
 
         Raises
         ------
@@ -143,9 +145,12 @@ class Services:
             child, svc = run.child, run.service
             if child is None or (code := child.poll()) is None or run.exit_code is not None:
                 continue
-            standby = svc.kind in ("diagnoser", "router") and any(
-                o is not run and o.service.kind == svc.kind and o.child is not None and o.child.poll() is None
-                for o in self.by_name.values()
+            standby = svc.kind in ("diagnoser", "router") and (
+                any(
+                    o is not run and o.service.kind == svc.kind and o.child is not None and o.child.poll() is None
+                    for o in self.by_name.values()
+                )
+                or svc.kind in elsewhere
             )
             outcome = on_exit(svc.kind, code, svc.restart, run.restarts, svc.max_restarts, standby)
             where = self.log_path(name)

@@ -43,7 +43,16 @@ from fdi.deploy.bus import BusView
 from fdi.deploy.console import Console
 from fdi.deploy.outcome import fallback_summary, final_summary, save_state
 from fdi.deploy.parts import Parts
-from fdi.deploy.plan import Service, UpOptions, fleet_name, plan, secrets_dir, started_here
+from fdi.deploy.plan import (
+    Service,
+    UpOptions,
+    fleet_name,
+    listen_endpoints,
+    plan,
+    router_names,
+    secrets_dir,
+    started_here,
+)
 from fdi.deploy.publish import report_for_dead, send_fault, send_start
 from fdi.deploy.services import Services
 from fdi.deploy.state import new_run_dir
@@ -82,9 +91,7 @@ class Deployment:
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         self.fleet = options.fleet or fleet_name(scenario, self.run_dir)
         #: Where this host's sessions reach the router: the one started here, or the one ``--connect`` joins.
-        self.endpoint = options.connect or (local_endpoint(options.listen) if options.listen else free_endpoint())
-        if scenario.deploy.routers > 1 and options.connect is None:  # two routers: every client lists both
-            self.endpoint += "," + free_endpoint()
+        self.endpoint = options.connect or self._router_endpoints(options)
         #: Set by Ctrl-C or SIGTERM: every wait ends, and the run shuts down.
         self.interrupted = threading.Event()
         self.console = Console(scenario, options.progress, options.plain)
@@ -98,10 +105,21 @@ class Deployment:
         #: Why the run stopped early (a DeployError), for the summary deploy writes when none came.
         self.failure: str | None = None
         self._reported_dead: set[str] = set()
+        #: Services of the other parts of the fleet seen on the bus (one of two routers may run there).
+        self._seen: set[str] = set()
         self._shut = False
         #: When the first service started, and how long until every one here was ready (s).
         self._started_at = 0.0
         self.ready_s: float | None = None
+
+    def _router_endpoints(self, options: UpOptions) -> str:
+        """Where the clients reach the routers: each ``--listen`` endpoint (on loopback if it is this host's and
+        everywhere), or free ports on loopback; ``router`` first."""
+        listen = listen_endpoints(options)
+        if not listen:
+            return ",".join(free_endpoint() for _ in range(self.scenario.deploy.routers))
+        names = router_names(self.scenario.deploy.routers)
+        return ",".join(local_endpoint(at) if name in self.here else at for name, at in zip(names, listen, strict=True))
 
     # ------------------------------------------------------------------ the run
 
@@ -209,9 +227,9 @@ class Deployment:
         diagnoser, once the whole fleet is there; the other parts wait for it.
         """
         services = self.services
-        if "router" in self.here:
+        if services.names("router"):
             self._wait_ready(services.names("router"), timeout)
-        else:
+        if "router" not in self.here:  # it joins the first router: another fdi up's
             self.parts.refuse_taken(session, self.endpoint)
         for group in (services.names("recorder", "diagnoser", "foxglove", "ros2"), services.names("robot", "host")):
             for name in group:
@@ -233,7 +251,9 @@ class Deployment:
         t = bus.scenario_time(self.options.speed)
         with bus.cond:
             t0 = bus.t0
-        for name in services.watch(t, t0):
+            self._seen |= bus.alive - self.here  # other parts' services that joined
+        elsewhere = {s.kind for s in self.parts.fleet if s.name in self._seen}
+        for name in services.watch(t, t0, elsewhere):
             self.console.restarted(name)
             with bus.cond:
                 bus.alive.discard(name)
@@ -340,7 +360,7 @@ class Deployment:
         routers = tuple(s.name for s in fleet if s.kind == "router")
         try:
             return fleet_credentials(secrets_dir(self.run_dir), names, self.fleet, self.scenario.ids, shared,
-                                     router="router" in self.here, hosts=hosts, diagnosers=diagnosers,
+                                     router=bool(self.here & set(routers)), hosts=hosts, diagnosers=diagnosers,
                                      routers=routers)  # fmt: skip
         except UserError as e:
             raise e.prefixed("--secrets") from None

@@ -33,7 +33,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,7 @@ import pytest
 from fdi.cli import main
 from fdi.deploy.plan import UpOptions, started_here
 from fdi.errors import UserError
+from fdi.protocol.transport import free_endpoint
 
 from .helpers import (
     PAPER,
@@ -149,6 +150,28 @@ def test_which_services_a_part_starts(paper: Any) -> None:
         started_here(paper, UpOptions(PAPER, connect="tcp/h:1"))
     with pytest.raises(UserError, match="nothing left to start"):
         here(only=(), connect="tcp/h:1")
+
+
+def test_which_routers_a_part_starts_where(paper: Any) -> None:
+    two = replace(paper, deploy=replace(paper.deploy, routers=2))
+
+    def here(**kw: Any) -> set[str]:
+        return set(started_here(two, UpOptions(PAPER, secure=False, fleet="f", **kw)))
+
+    both = "tcp/10.0.0.1:7447,tcp/10.0.0.2:7448"
+    assert {"router", "router-2"} <= here()  # on loopback, both here
+    assert {"router", "router-2"} <= here(only=("m", "diagnoser", "recorder"), listen="tcp/0.0.0.0:1,tcp/0.0.0.0:2")
+    # One router per host: each part starts the one it names, and every part lists both, in order.
+    assert here(only=("router", "m", "diagnoser", "recorder"), listen=both) == {"router", "m", "diagnoser", "recorder"}
+    assert here(only=("router-2", "s1", "s2"), listen=both) == {"router-2", "s1", "s2"}
+    with pytest.raises(UserError, match=r"--listen: \[deploy\] routers = 2 listen on two endpoints.*got 1"):
+        here(only=("router-2", "s1", "s2"), listen="tcp/10.0.0.2:7448")
+    with pytest.raises(UserError, match="got 0"):
+        here(only=("router-2", "s1", "s2"))
+    with pytest.raises(UserError, match=r"tcp/0\.0\.0\.0:7447 is router.s, which another host runs: give its address"):
+        here(only=("router-2", "s1", "s2"), listen="tcp/0.0.0.0:7447,tcp/0.0.0.0:7448")
+    with pytest.raises(UserError, match="--listen: 2 endpoints for 1 router"):
+        started_here(paper, UpOptions(PAPER, secure=False, listen=both))
 
 
 # ---------------------------------------------------------------------------- processes
@@ -389,6 +412,33 @@ def test_a_split_fleet_on_two_routers_outlives_the_first(tmp_path: Path, paper_t
     assert out["isolated"] == ["m"] == out_b["isolated"] and out["false_alarms"] == []
     assert [f["service"] for f in out["failovers"]] == ["router"]
     assert all(out["diagnoser_received"][r] > 1900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
+
+
+@pytest.mark.multiprocess
+def test_two_parts_with_a_router_each_outlive_either_host_s_router(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    # Part a runs router, m, the diagnoser and the recorder; part b runs router-2, s1 and s2, as two hosts
+    # would (on two loopback ports here). a's router is killed mid-run: a's clients move to b's router-2.
+    scenario = scenario_file(tmp_path / "two.toml", {"deploy.routers": 2}, duration=20.0)
+    listen = f"{free_endpoint()},{free_endpoint()}"
+    common = [*FDI, "up", str(scenario), "--speed", "3", "--json", "--no-plots", "--fleet", f"hosts-{os.getpid()}",
+              "--listen", listen, "--secrets", str(tmp_path / "secrets")]  # fmt: skip
+    with processes() as started:
+        a = start(started, "a", [*common, "--only", "router,m,diagnoser,recorder", "--thresholds",
+                                 str(paper_thresholds_file), "--runs-dir", str(tmp_path / "a")])  # fmt: skip
+        a.wait_line("waiting up to", 60)
+        b = start(started, "b", [*common, "--only", "router-2,s1,s2", "--runs-dir", str(tmp_path / "b")])
+        (run_a,) = run_dirs(tmp_path / "a")
+        kill_as_it_runs(run_a, "m", [(8.0, "router")])
+        out, out_b = summary_of(a, 120), summary_of(b, 60)
+    assert out["complete"], out.get("incomplete_reason")
+    assert out["isolated"] == ["m"] == out_b["isolated"] and out["false_alarms"] == []
+    assert [f["service"] for f in out["failovers"]] == ["router"]
+    assert all(out["diagnoser_received"][r] > 1900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
+    for part, names in (("a", {"router", "m", "diagnoser", "recorder"}), ("b", {"router-2", "s1", "s2"})):
+        (run_dir,) = run_dirs(tmp_path / part)
+        assert_all_gone(run_dir)
+        state = json.loads((run_dir / "state.json").read_text())
+        assert state["router"] == listen and {s["name"] for s in state["services"]} == names
 
 
 # ---------------------------------------------------------------------------- network namespaces

@@ -73,7 +73,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--listen",
         metavar="ENDPOINT",
         help="the router started here listens on tcp/HOST:PORT (default: a free port on 127.0.0.1; "
-        "tcp/0.0.0.0:PORT for every interface)",
+        "tcp/0.0.0.0:PORT for every interface); with [deploy] routers = 2, one endpoint per router, "
+        "tcp/A:P,tcp/B:Q, the same on every part: each part starts the router its --only names",
     )
     p.add_argument(
         "--zenoh-config",
