@@ -138,13 +138,13 @@ def test_a_named_clock_is_no_silence_and_no_link_and_sets_not_the_fleets_time() 
 
 
 @pytest.mark.multiprocess
-@pytest.mark.parametrize("channel", ["ahead", "behind", "within"])
+@pytest.mark.parametrize("channel", ["behind", "within"])
 def test_up_names_a_skewed_clock_as_its_robots_and_nothing_else(
     channel: str, tmp_path: Path, paper: Scenario, paper_thresholds_file: Path
 ) -> None:
     speed = float(SPEED)
     tolerance = 10 * paper.te / speed  # AHEAD_STEPS steps of wall time
-    magnitude = {"ahead": 0.5, "behind": -0.5, "within": tolerance / 3}[channel]
+    magnitude = {"behind": -0.5, "within": tolerance / 3}[channel]
     scenario = tmp_path / "skew.toml"
     scenario.write_text(
         replace(paper, duration=20.0, faults=(Fault("s1", "clock_skew", magnitude=magnitude),)).to_toml()
@@ -159,3 +159,33 @@ def test_up_names_a_skewed_clock_as_its_robots_and_nothing_else(
     assert abs(out["clock_offsets_s"]["s1"] - magnitude) < 0.05
     assert not [k for k in kinds if k[0] in ("link", "silent", "lost", "isolated", "ambiguous", "detected")], kinds
     assert sum(out["diagnoser_received"].values()) == 3 * 2000  # every batch taken, none refused as from the future
+
+
+@pytest.mark.multiprocess
+def test_a_clock_skew_injected_at_run_time_is_named_ahead_and_resumes(
+    tmp_path: Path, paper_thresholds_file: Path
+) -> None:
+    import json
+
+    from fdi.deploy.processes import wait_pid_exit
+    from tests.helpers import assert_all_gone, fdi, supervisor_stopped_after, up_background
+
+    runs = tmp_path / "runs"
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(replace(loads(PAPER.read_text()), duration=20.0).without_faults().to_toml())
+    run_dir, state = up_background(runs, scenario, "--speed", SPEED, "--thresholds", str(paper_thresholds_file))
+    with supervisor_stopped_after(state["supervisor_pid"]):
+        bad = fdi("inject", "s1", "--kind", "clock_skew", "--magnitude", "9", "--runs-dir", str(runs), check=False)
+        assert bad.returncode == 2 and "magnitude: expected seconds of offset, not 0, within +-5 s" in bad.stderr
+        sent = fdi("inject", "s1", "--kind", "clock_skew", "--magnitude", "0.5", "--start", "12", "--duration", "3",
+                   "--runs-dir", str(runs)).stdout  # fmt: skip
+        assert "sent inject" in sent
+        assert wait_pid_exit(state["supervisor_pid"], 120), "the run did not end"
+    assert_all_gone(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    kinds = [(e["kind"], e.get("robot"), e.get("channel")) for e in summary["events"]]
+    assert kinds == [("clock", "s1", "ahead"), ("resumed", "s1", "clock")], kinds
+    named = next(e["t"] for e in summary["events"] if e["kind"] == "clock")
+    assert 11.9 <= named <= 13.0 and summary["clocks"] == ["s1"], summary["events"]
+    assert summary["isolated"] == [] and summary["false_alarms"] == [] and summary["complete"]
+    assert {"robot": "s1", "kind": "clock_skew", "magnitude": 0.5, "start": 12.0, "end": 15.0} in summary["faults"]
