@@ -9,6 +9,10 @@ offset detected at the faulty robot in 95 % of runs within 1 s), and an ROC curv
 (false alarms per robot-hour against that detection probability at 0.1 m) traced by
 each detector's own threshold parameter. Every detector judges the same batch
 runs (:func:`fdi.experiments.mc.run_variants`): the comparison is paired.
+
+Beside each detector's measured delays (median and worst, per offset) stands the
+bound no detector can beat at its measured false-alarm rate: Lorden's, from the
+residuals' own statistics (:mod:`fdi.experiments.bound`).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from fdi.base.fault import Fault
 from fdi.base.scenario import DETECTORS, DiagnoserSettings, Scenario
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError, UserError
+from fdi.experiments.bound import arl_samples, bounds
 from fdi.experiments.mc import BatchResult, run_batches, scalar_speed
 
 if TYPE_CHECKING:
@@ -60,6 +65,13 @@ def _in_time(result: BatchResult, robot: str) -> float:
     return sum(1 for d in result.detection_delays[robot] if d <= IN_TIME_S) / result.runs
 
 
+def _delays(result: BatchResult, robot: str) -> dict[str, float | int | None]:
+    """The median and worst delay of the runs that found the fault at ``robot``, and how many did not."""
+    found = sorted(result.detection_delays[robot])
+    median = round(found[len(found) // 2], 4) if found else None
+    return {"median": median, "worst": round(found[-1], 4) if found else None, "missed": result.runs - len(found)}
+
+
 def compare(
     scenario: Scenario,
     thresholds: Thresholds,
@@ -68,12 +80,14 @@ def compare(
     on_step: Any = None,
     offsets: tuple[float, ...] = OFFSETS,
     cluster: Cluster | None = None,
+    bound_runs: int = 16,
 ) -> dict[str, Any]:
-    """Run the comparison; return ``{"detectors": {name: {...}}, "roc": {...}, "offsets": [...], ...}``.
+    """Run the comparison; return ``{"detectors": {name: {...}}, "roc": {...}, "offsets": [...], "bound": ...}``.
 
     ``offsets`` are the sizes of the detection-probability curve; the ROC curves are
     traced at :data:`ROC_OFFSET`, which is always among them. With ``cluster``, each
-    batch's shards run on it (the same figures, to the bit).
+    batch's shards run on it (the same figures, to the bit). ``bound_runs``: the
+    fault-free batch runs the bound's noise statistics are measured on.
     """
     offsets = tuple(sorted({*offsets, ROC_OFFSET}))
     if clean_runs < 1 or faulty_runs < 1:
@@ -85,7 +99,7 @@ def compare(
         raise ScenarioError(f"fdi compare: the scenario's fault must be a sensor offset, not {fault.kind}")
     variants = _variants(scenario.diagnoser)
     settings = [v[2] for v in variants]
-    steps = 2 + len(offsets)
+    steps = 3 + len(offsets)
     done = 0
 
     def step(what: str) -> None:
@@ -109,6 +123,9 @@ def compare(
         "clean_runs": clean_runs,
         "faulty_runs": faulty_runs,
         "robot_hours": round(clean[0].robot_hours, 3),
+        "detector": scenario.diagnoser.detector,
+        "te": scenario.te,
+        "robots": len(scenario.ids),
         "in_time_s": IN_TIME_S,
         "offsets": list(offsets),
         "detectors": {},
@@ -132,8 +149,14 @@ def compare(
             "missed": d["missed"],
             "isolated_fraction": d["isolated_fraction"],
             "detected_in_time_by_offset": curve,
+            "delay_s_by_offset": [_delays(by_offset[o][i], fault.robot) for o in offsets],
             "minimum_detectable_offset_m": mdo,
         }
+    n = len(scenario.ids)
+    gammas = {d: arl_samples(out["detectors"][d]["false_alarms"], clean[0].robot_hours, n, scenario.te)
+              for d in out["detectors"]}  # fmt: skip
+    out["bound"] = bounds(scenario, fault, offsets, gammas, (IN_TIME_S, 3.0, 10.0), bound_runs)
+    step(f"the bound, on {bound_runs} fault-free runs' residual statistics")
     return out
 
 
@@ -161,7 +184,38 @@ def format_comparison(c: dict[str, Any]) -> str:
                  + "  ".join(f"{o:g}" for o in c["offsets"]))  # fmt: skip
     for det, d in c["detectors"].items():
         lines.append(f"  {det:<12}" + "  ".join(f"{p:.0%}" for p in d["detected_in_time_by_offset"]))
+    if "bound" in c:
+        lines += _bound_lines(c)
     return "\n".join(lines)
+
+
+def _bound_lines(c: dict[str, Any]) -> list[str]:
+    """The measured delays beside Lorden's bound, one row per offset."""
+    b, robot = c["bound"], c["fault"]["robot"]
+    dets = list(c["detectors"])
+    rate = c.get("detector") if c.get("detector") in dets else dets[-1]
+
+    def cell(x: float | None) -> str:
+        return f"{x:.2f}" if x is not None else "-"
+
+    horizons = "/".join(f"{h:g}" for h in b["horizons_s"])
+    lines = [
+        f"delay at {robot} (s): median/worst of the runs that found it; bound: Lorden's at {rate}'s false-alarm "
+        f"rate (log ARL {b['log_arl'][rate]:g} nats), on {robot}'s innovation / with its followers' reference",
+        f"  {'offset':<8}" + "".join(f"{d:>14}" for d in dets) + f"{'bound':>13}   best found within {horizons} s",
+    ]
+    for j, o in enumerate(c["offsets"]):
+        row = f"  {o:<6g} m"
+        for d in dets:
+            m = c["detectors"][d]["delay_s_by_offset"][j]
+            row += f"{cell(m['median']) + '/' + cell(m['worst']):>14}"
+        bound = f"{cell(b['robot']['delay_s'][rate][j])} / {cell(b['fleet']['delay_s'][rate][j])}"
+        best = " / ".join(
+            " ".join(f"{b[f]['detected_within'][f'{h:g}'][rate][j]:.0%}" for h in b["horizons_s"])
+            for f in ("robot", "fleet")
+        )
+        lines.append(f"{row}{bound:>13}   {best}")
+    return lines
 
 
 def plot_comparison(c: dict[str, Any], out: Path) -> Path:
@@ -171,7 +225,7 @@ def plot_comparison(c: dict[str, Any], out: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (roc, size) = plt.subplots(1, 2, figsize=(12, 4.8))
+    fig, (roc, size, delay) = plt.subplots(1, 3, figsize=(17, 4.8))
     for det, curve in c["roc"].items():
         pts = sorted(curve["points"], key=lambda p: p["false_alarms_per_robot_hour"])
         xs = [max(p["false_alarms_per_robot_hour"], 1e-3) for p in pts]
@@ -179,6 +233,16 @@ def plot_comparison(c: dict[str, Any], out: Path) -> Path:
         roc.plot(xs, ys, marker="o", label=f"{det} ({curve['parameter']})")
         for p, x, y in zip(pts, xs, ys, strict=True):
             roc.annotate(f"{p['value']:g}", (x, y), textcoords="offset points", xytext=(3, 3), fontsize=7)
+    if "bound" in c:  # the best any detector finds within in_time at each rate: Lorden's, on the robot's innovation
+        import numpy as np
+
+        from fdi.experiments.bound import best_probability, window_alpha
+
+        k = c["bound"]["robot"]["kl_per_m2"][f"{c['in_time_s']:g}"] * ROC_OFFSET**2
+        rates = np.logspace(-3, 2, 60)
+        gamma = 3600.0 / (c["te"] * rates * c["robots"])
+        best = [best_probability(k, window_alpha(c["in_time_s"], g, c["te"])) for g in gamma]
+        roc.plot(rates, best, "k--", lw=1, label="bound (its innovation)")
     roc.set_xscale("log")
     roc.set(title=f"ROC at a {ROC_OFFSET:g} m offset (0 false alarms drawn at 1e-3)",
             xlabel="false alarms per robot-hour", ylabel=f"detected within {c['in_time_s']:g} s")  # fmt: skip
@@ -192,6 +256,24 @@ def plot_comparison(c: dict[str, Any], out: Path) -> Path:
     size.set(title="detection probability against offset (defaults)", xlabel="offset (m)",
              ylabel=f"detected at the faulty robot within {c['in_time_s']:g} s")  # fmt: skip
     size.legend()
+    robot = c["fault"]["robot"]
+    for det, d in c["detectors"].items():
+        pts = [(o, m["median"]) for o, m in zip(c["offsets"], d["delay_s_by_offset"], strict=True) if m["median"]]
+        if pts:
+            delay.plot(*zip(*pts, strict=True), marker="o", label=f"{det} (median)")
+    if "bound" in c:
+        rate = c["detector"] if c["detector"] in c["detectors"] else next(iter(c["detectors"]))
+        for family, style in (("robot", "k--"), ("fleet", "k:")):
+            pts = [(o, max(s, c["te"])) for o, s in zip(c["offsets"], c["bound"][family]["delay_s"][rate],
+                                                        strict=True) if s is not None]  # fmt: skip
+            if pts:
+                delay.plot(*zip(*pts, strict=True), style, label=f"bound, {family} ({rate}'s rate)")
+    delay.set_xscale("log")
+    delay.set_yscale("log")
+    delay.set_xticks(c["offsets"], [f"{o:g}" for o in c["offsets"]])
+    delay.minorticks_off()
+    delay.set(title=f"delay at {robot} against the bound", xlabel="offset (m)", ylabel="seconds after the onset")
+    delay.legend(fontsize=7)
     fig.tight_layout()
     path = out / "compare.png"
     fig.savefig(path, dpi=110)

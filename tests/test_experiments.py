@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -205,7 +206,7 @@ def test_what_the_batch_does_not_model_is_refused_by_name(tmp_path: Path) -> Non
 def test_compare_ranks_the_detectors_on_the_same_runs(tmp_path: Path) -> None:
     from fdi.base.scenario import DETECTORS
     from fdi.diagnoser.calibration import calibration_seeds
-    from fdi.experiments.detectors import OFFSETS, ROC, compare
+    from fdi.experiments.detectors import OFFSETS, ROC, compare, format_comparison
     from fdi.experiments.mc import calibrate_batch
 
     scenario = load(PAPER).replace({"faults[0].start": 6.0}, duration=9.0)
@@ -226,6 +227,20 @@ def test_compare_ranks_the_detectors_on_the_same_runs(tmp_path: Path) -> None:
     h = sorted(c["roc"]["cusum"]["points"], key=lambda p: p["value"])
     assert all(a["false_alarms_per_robot_hour"] >= b["false_alarms_per_robot_hour"] for a, b in itertools.pairwise(h))
     assert all(a["detected_in_time"] >= b["detected_in_time"] for a, b in itertools.pairwise(h))
+    # Beside each detector's delays, the bound at its own false-alarm rate: no quiet detector finds an offset
+    # within 1 s more often than the best the residuals allow (beyond the sampling of 12 runs; a noisy one
+    # "finds" it by chance), and the bound's delay shrinks as the offset grows.
+    b = c["bound"]
+    for det, dd in d.items():
+        best = b["fleet"]["detected_within"]["1"][det]
+        found = dd["detected_in_time_by_offset"]
+        quiet = dd["false_alarms_per_robot_hour"] < 1.0
+        assert not quiet or all(p <= q + 0.25 for p, q in zip(found, best, strict=True)), (det, found, best)
+        delays = [x if x is not None else math.inf for x in b["robot"]["delay_s"][det]]
+        assert delays == sorted(delays, reverse=True), delays
+        assert len(dd["delay_s_by_offset"]) == len(OFFSETS)
+    assert b["robot"]["delay_s"]["cusum"][0] is None  # 0.02 m: beyond every detector at 0 false alarms
+    assert "bound: Lorden's at isum's false-alarm rate" in format_comparison(c)
 
 
 @pytest.mark.slow
@@ -264,6 +279,7 @@ def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path
         assert heading in text
     for command in ("`fdi sweep ", "`fdi mc ", "`fdi compare ", "`fdi campaign", "`fdi margin"):
         assert command in text
+    assert "beside the bound at isum's false-alarm rate" in text and "| Lorden's delay |" in text
     for figure in ("sweep/sweep.png", "compare.png"):
         assert f"]({figure})" in text and (index.parent / figure).stat().st_size > 10_000
     assert json.loads((index.parent / "campaign.json").read_text())["cases"][0]["topology"] == "chain"

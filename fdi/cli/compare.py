@@ -46,7 +46,7 @@ def main(args: argparse.Namespace) -> int:
     clean, faulty = (200, 50) if args.quick else (args.runs, args.faulty_runs)
     folder = Path(args.output) if args.output else Path(args.runs_dir) / f"compare-{scenario.name}"
     folder.mkdir(parents=True, exist_ok=True)
-    with Progress(2 + 7, "batches") as bar:
+    with Progress(3 + 7, "batches") as bar:
         result = compare(scenario, clean, faulty, folder, bar, cluster=cluster_of(args, args.resume))
     (folder / "compare.json").write_text(json.dumps(result.to_dict(), indent=1) + "\n")
     if args.json:
