@@ -5,7 +5,8 @@ Every process of a realtime fleet steps on the wall clock from one start time
 a neighbour's step that its clock says cannot have been sent yet
 (``fdi.protocol.meaning.ahead_of_clock``). A robot whose clock is ``magnitude`` s
 off therefore ticks that much early (ahead, > 0) or late (behind, < 0), stamps
-its messages so, and judges its neighbours' messages by its wrong clock: that is
+its messages so, and refuses its neighbours' steps as from its future, or measures
+their age, by its wrong clock (their freshness, within seconds, by the machine's): that is
 :class:`WallClock`, ``time.time()`` plus the offset of the ``clock_skew`` faults
 active at the robot's step. A clock that jumps ahead makes its robot run the
 steps it now owes back to back; one that jumps back makes it wait. The

@@ -255,6 +255,9 @@ class Agent:
                     continue
                 if f.is_link:
                     self.edges[f.source].inbox.faults.add(f)
+                elif f.is_clock and self.clock != "realtime":
+                    log.error("rejected fault command: clock_skew needs the realtime clock")
+                    continue
                 elif f.is_clock:
                     self.wall.add(f)
                 else:

@@ -275,6 +275,9 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) 
             except ValueError as e:
                 raise UserError(f"{flag}: {e}") from None
     started_here(scenario, options)
+    skewed = [f.robot for f in scenario.faults if f.is_clock]
+    if skewed and robots_per_process(scenario, options) > 1:
+        raise UserError(f"--robots-per-process: clock_skew on {skewed[0]}, whose host's robots would share one clock")
     if options.zenoh_config is not None:  # Zenoh's own check of the file, then of fdi's settings over it
         endpoint = options.connect or options.listen or "tcp/127.0.0.1:7447"
         router_config(endpoint.split(",")[0], base=options.zenoh_config)

@@ -21,11 +21,16 @@ its poses, or it refuses theirs.
     spans :data:`CONFIRM_S`.
 
 A named clock is ``resumed`` (channel ``clock``) once :data:`CONFIRM` batches in
-a row are within half the tolerance. Meanwhile its offset (the largest sample of
-the last :data:`CONFIRM`, so the fastest latency among them) shifts the clock its
-batches are checked against, and the core reads its residuals' times shifted
-(``Diagnoser.clock``): it is neither refused as from the future nor declared
-silent, and the staleness its clock causes downstream or at itself is no link's.
+a row are within half the tolerance, and named again with a new offset once
+:data:`CONFIRM` in a row are off the old one by as much (a second skew, or one the
+other way). Meanwhile its offset (the largest sample of the last :data:`CONFIRM`,
+so the fastest latency among them) shifts the clock its next batches are checked
+against, and the core reads its residuals' times shifted (``Diagnoser.clock``): it
+is neither refused as from the future nor declared silent, and the staleness its
+clock causes downstream or at itself is no link's. A robot whose batches point to a
+clock behind, not named yet, is not declared silent meanwhile (:meth:`ClockWatch.suspect`).
+A batch whose step is ahead of its own stamp is refused before it is taken in here:
+no clock makes that.
 
 A robot whose clock jumps back mid-run really stops sending for as long: that
 reads as silence (``silent``, ``lost`` past ``lost_after``) until it speaks again.
@@ -64,6 +69,7 @@ class _Sender:
     streak: int = 0
     named: float = 0.0  # the offset it is named with (0: on the fleet's clock)
     back: int = 0  # samples in a row within half the tolerance while named
+    moved: int = 0  # samples in a row off the named offset by more than half the tolerance
 
 
 class ClockWatch:
@@ -71,15 +77,18 @@ class ClockWatch:
 
     Parameters
     ----------
-    robots : the robots that can be named (a robot host's batches count in the
-        fleet's reference only: its robots share its one clock).
+    robots : the robots that can be named.
     tolerance : wall-clock seconds a clock may be off before it is named.
+    hosts : the fleet's robot hosts, whose batches count in the fleet's reference only
+        (their robots share one clock). Any other sender is no one's: ignored.
     """
 
-    def __init__(self, robots: tuple[str, ...], tolerance: float) -> None:
+    def __init__(self, robots: tuple[str, ...], tolerance: float, hosts: tuple[str, ...] = ()) -> None:
         self.robots = frozenset(robots)
         self.tolerance = tolerance
+        self._known = self.robots | set(hosts)
         self._senders: dict[str, _Sender] = {}
+        self._ever: dict[str, float] = {}
 
     def offset(self, robot: str) -> float:
         """The offset ``robot``'s clock is named with (s, > 0 ahead); 0 while it is on the fleet's."""
@@ -90,6 +99,21 @@ class ClockWatch:
         """Every robot whose clock is named off the fleet's now, and its offset (s)."""
         return {r: round(s.named, 4) for r, s in self._senders.items() if s.named}
 
+    def offsets_named(self) -> dict[str, float]:
+        """Every robot whose clock was named off the fleet's in the run, and the offset it was last named with."""
+        return {r: round(v, 4) for r, v in self._ever.items()}
+
+    def suspect(self, robot: str) -> bool:
+        """Whether ``robot``'s batches now point to a clock behind, not named yet: its lag may be its clock's."""
+        s = self._senders.get(robot)
+        return s is not None and not s.named and s.streak > 0
+
+    def _name(self, sender: str, s: _Sender, offset: float) -> ClockChange:
+        s.named, s.back, s.moved, s.streak, s.streak_since = offset, 0, 0, 0, None
+        if offset:
+            self._ever[sender] = offset
+        return ClockChange(sender, offset)
+
     def _reference(self, sender: str, arrived: float) -> float:
         """The fleet's sample: the median of the other senders' recent newest and the diagnoser's own 0."""
         others = [s.newest for name, s in self._senders.items() if name != sender and arrived - s.heard <= RECENT_S]
@@ -97,6 +121,8 @@ class ClockWatch:
 
     def observe(self, sender: str, send_time: float, arrived: float) -> ClockChange | None:
         """Take one batch's stamp; the change of ``sender``'s naming it makes, if any."""
+        if sender not in self._known:
+            return None
         s = self._senders.setdefault(sender, _Sender())
         sample = send_time - arrived
         fleet = self._reference(sender, arrived)
@@ -108,22 +134,20 @@ class ClockWatch:
         tol = self.tolerance
         if s.named:
             s.back = s.back + 1 if abs(sample - fleet) <= tol / 2 else 0
+            s.moved = s.moved + 1 if abs(sample - s.named) > tol / 2 else 0
             if s.back >= CONFIRM:
-                s.named, s.back, s.streak, s.streak_since = 0.0, 0, 0, None
-                return ClockChange(sender, 0.0)
-            if s.named > 0 and sample > tol:
-                s.named = max(sample, offset)  # ahead: the newest sample is the tightest
+                return self._name(sender, s, 0.0)
+            if s.moved >= CONFIRM:  # off by another offset now: a second skew, or the other way
+                return self._name(sender, s, offset)
             return None
         if sample > tol and sample - fleet > tol:
-            s.named = sample
-            return ClockChange(sender, sample)
+            return self._name(sender, s, sample)
         if sample < -tol and sample - fleet < -tol:
             if s.streak_since is None:
                 s.streak_since = arrived
             s.streak += 1
             if s.streak >= CONFIRM and arrived - s.streak_since >= CONFIRM_S:
-                s.named = offset  # the largest of the last samples: the least delayed of them
-                return ClockChange(sender, offset)
+                return self._name(sender, s, offset)  # the largest of the last samples: the least delayed
         else:
             s.streak, s.streak_since = 0, None
         return None

@@ -251,8 +251,8 @@ class Diagnoser:
         stream = self._streams[robot]
         was, stream.offset = stream.offset, offset
         self._ahead = max(0.0, *(s.offset for s in self._streams.values()))
-        if bool(was) == bool(offset):
-            return []  # still named: a new estimate
+        if (was > 0) - (was < 0) == (offset > 0) - (offset < 0):
+            return []  # the same side (or still on the fleet's clock): a new estimate
         new: list[Event] = []
         named = Event("clock", self._fleet_t, robot=robot, channel="ahead" if offset > 0 else "behind")
         self._emit(new, named if offset else Event("resumed", self._fleet_t, robot=robot, channel="clock"))

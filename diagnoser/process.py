@@ -105,9 +105,8 @@ class DiagnoserShell:
         self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale)
         self.silence = SilenceGrace()
         #: The robots' clocks, from their stamps; the changes of their naming the main loop has yet to judge.
-        self.clocks = ClockWatch(scenario.ids, AHEAD_STEPS * scenario.te / speed)
+        self.clocks = ClockWatch(scenario.ids, AHEAD_STEPS * scenario.te / speed, tuple(scenario.hosts()))
         self._clock_changes: list[ClockChange] = []
-        self.clock_offsets: dict[str, float] = {}
         self.session = session
         self.rejects = RejectCounter(logger=log)
         self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)  # what a robot's batch can be
@@ -184,13 +183,16 @@ class DiagnoserShell:
             urgent = max((s.k for s in msg.steps if urgent_step(s)), default=-1)
             newest = msg.steps[-1].k
         t0 = self.t0 if self.clock == "realtime" else None
-        if t0 is not None:  # its stamp tells its clock (fdi.diagnoser.clocks); a clock named off shifts the check
+        if t0 is not None:  # its stamp tells its clock (fdi.diagnoser.clocks); a clock named ahead shifts the check
             sender = msg.host if isinstance(msg, HostSteps) else msg.robot
-            with self.cond:
-                if (change := self.clocks.observe(sender, env.send_time, arrived)) is not None:
-                    self._clock_changes.append(change)
-            shifted = arrived + max(0.0, self.clocks.offset(sender))  # a clock behind sends nothing early
-            if (why := ahead_of_clock(newest, shifted, t0, self.speed, self.scenario.te)) is not None:
+            shifted = arrived + max(0.0, self.clocks.offset(sender))  # as named before this batch (behind: none)
+            why = ahead_of_clock(newest, env.send_time, t0, self.speed, self.scenario.te)  # ahead of its own stamp
+            if why is None:
+                with self.cond:
+                    if (change := self.clocks.observe(sender, env.send_time, arrived)) is not None:
+                        self._clock_changes.append(change)
+                why = ahead_of_clock(newest, shifted, t0, self.speed, self.scenario.te)
+            if why is not None:
                 self.rejects.reject(key, ProtocolError(why))
                 return
         with self.cond:
@@ -367,7 +369,7 @@ class DiagnoserShell:
                 while self._pending and self._pending[0][0] <= now:
                     ready.extend(heapq.heappop(self._pending)[2])
                 if not ready:
-                    if self._finished():
+                    if self._finished() and not changes:
                         break
                     wait = self._pending[0][0] - now if self._pending else BATCH_S
                     self.cond.wait(min(max(wait, 0.0), BATCH_S))
@@ -408,13 +410,13 @@ class DiagnoserShell:
         """A robot's clock named off the fleet's, or back on it: the core reads its times so (sim seconds)."""
         if change.offset:
             log.warning("%s: its clock is %+.3f s off the fleet's", change.robot, change.offset)
-            self.clock_offsets[change.robot] = round(change.offset, 4)
         scale = self.speed if self.clock == "realtime" else 1.0
         self._publish(self.core.clock(change.robot, change.offset * scale))
 
     def _check_silence(self) -> None:
         """Declare silent the robots that have lagged the fleet for longer than a grace (``fdi.diagnoser.silence``)."""
-        for r in self.silence.due(self.core.lagging(self.core.fleet_time())):
+        lagging = [r for r in self.core.lagging(self.core.fleet_time()) if not self.clocks.suspect(r)]
+        for r in self.silence.due(lagging):
             self._publish(self.core.declare_silent(r))
 
     def summary(self) -> dict[str, Any]:
@@ -439,7 +441,7 @@ class DiagnoserShell:
             | {r: dict(rep.get("rejected", {})) for r, rep in self.reports.items() if r in self.scenario.ids},
             timing={r: self.reports[r].get("timing", {}) for r in self.scenario.ids if r in self.reports},
             dropped=self.core.dropped(),
-            clock_offsets_s=dict(self.clock_offsets),
+            clock_offsets_s=self.clocks.offsets_named(),
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
             complete=self.incomplete is None,
         )

@@ -8,12 +8,14 @@ is not a change of a steady rate: the filter absorbs it at the robot within a se
 while a follower, which tracks the robot's body, keeps its reference residual shifted
 for as long as the fault lasts. So the bound here is the time at which the *cumulative*
 divergence ``K(t)`` of what the fault does reaches ``log(gamma)`` (for a steady rate,
-``log(gamma) / I`` again). And since a detector whose false alarms come once every
+``log(gamma) / I`` again; for a change that fades, an extension by analogy, not a
+theorem). And since a detector whose false alarms come once every
 ``gamma`` samples raises one within ``T`` s with probability ``alpha <= T / (te
 gamma)`` at most, no detector finds the change within ``T`` s more often than
 Neyman and Pearson's most powerful test of that size on the same data
-(:func:`best_probability`): a fault whose ``K(T)`` is small is beyond every
-detector at that false-alarm rate, whatever its windows.
+(:func:`best_probability`): that is the rigorous statement, and a fault whose
+``K(T)`` is small is beyond every detector at that false-alarm rate, whatever its
+windows (within the model: Gaussian residuals, as measured).
 
 Everything is measured on the scenario's own batch runs (``fdi.agents.batch``):
 
@@ -49,8 +51,20 @@ from fdi.base.scenario import Scenario
 from fdi.diagnoser.signatures import SignatureTable
 
 __all__ = [
-    "ORDER", "SIGNAL_SIZE", "NoiseModel", "arl_samples", "best_probability", "bound_delay", "bounds", "columns",
-    "divergence", "fit_noise", "residuals", "unit_signal", "window_alpha",
+    "ORDER",
+    "SIGNAL_SIZE",
+    "NoiseModel",
+    "arl_samples",
+    "best_probability",
+    "bound_delay",
+    "bounds",
+    "columns",
+    "divergence",
+    "fit_noise",
+    "poisson_upper",
+    "residuals",
+    "unit_signal",
+    "window_alpha",
 ]  # fmt: skip
 
 Array = np.ndarray
@@ -109,7 +123,7 @@ def fit_noise(e: Array, start: int, order: int = ORDER) -> NoiseModel:
     now = e[:, order:].reshape(-1, d)
     coef, *_ = np.linalg.lstsq(past, now, rcond=None)  # (order * d, d)
     errors = now - past @ coef
-    w = np.cov(errors, rowvar=False) + 1e-12 * np.eye(d)
+    w = np.cov(errors, rowvar=False) * runs / (runs - 1) + 1e-12 * np.eye(d)  # the mean taken off cost one run
     a = coef.T.reshape(d, order, d).transpose(1, 0, 2)  # a[i] = A_{i+1}
     return NoiseModel(a, np.linalg.inv(w))
 
@@ -121,11 +135,25 @@ def divergence(model: NoiseModel, signal: Array) -> Array:
     return k
 
 
+def poisson_upper(count: int, confidence: float = 0.95) -> float:
+    """The upper ``confidence`` limit of a Poisson mean of which ``count`` were seen (3.0 for none)."""
+
+    def below(mean: float) -> float:  # P(N <= count)
+        return sum(math.exp(-mean + i * math.log(mean) - math.lgamma(i + 1)) for i in range(count + 1))
+
+    lo, hi = 0.0, count + 10.0 + 10.0 * math.sqrt(count + 1)
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if below(mid) > 1.0 - confidence else (lo, mid)
+    return hi
+
+
 def arl_samples(false_alarms: int, robot_hours: float, robots: int, te: float) -> float:
-    """The mean samples between false alarms of a fleet's detector, as measured: ``robot_hours`` of runs
-    with ``false_alarms`` (none: at least the whole time, which is what a target of none asks)."""
+    """The mean samples between false alarms of a fleet's detector, at the least that ``false_alarms`` in
+    ``robot_hours`` of runs allow (95 %): the fleet's samples over :func:`poisson_upper` of the count, so
+    none in 100 robot-hours is an ARL of a third of them."""
     fleet_samples = robot_hours / robots * 3600.0 / te
-    return fleet_samples / max(false_alarms, 1)
+    return fleet_samples / poisson_upper(false_alarms)
 
 
 def bound_delay(k: Array, gamma: float, te: float) -> float | None:
@@ -210,6 +238,8 @@ def bounds(
     start = max(round(scenario.diagnoser.warmup / scenario.te), 1)
     pairs = seeds[: max(2, runs // 4)]  # the response is nearly the same in every run: a few pairs suffice
     unit = unit_signal(scenario, replace(fault, magnitude=SIGNAL_SIZE), pairs, clean)
+    if not len(unit):  # the fault starts at or after the run's end: nothing to find
+        unit = np.zeros((1, clean.shape[2]))
     at = {f"{h:g}": min(round(h / scenario.te), len(unit)) - 1 for h in horizons}
     out: dict[str, Any] = {"runs": runs, "order": ORDER, "sizes": list(sizes), "horizons_s": list(horizons)}
     out["log_arl"] = {d: round(math.log(g), 3) for d, g in gammas.items()}

@@ -189,33 +189,37 @@ def format_comparison(c: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _bound_lines(c: dict[str, Any]) -> list[str]:
-    """The measured delays beside Lorden's bound, one row per offset."""
-    b, robot = c["bound"], c["fault"]["robot"]
-    dets = list(c["detectors"])
-    rate = c.get("detector") if c.get("detector") in dets else dets[-1]
+def bound_rows(c: dict[str, Any]) -> tuple[str, list[str], list[list[str]]]:
+    """The measured delays beside the bound, per offset: a caption, the header and the rows (text and report)."""
+    b, robot, rate = c["bound"], c["fault"]["robot"], c["detector"]
 
     def cell(x: float | None) -> str:
         return f"{x:.2f}" if x is not None else "-"
 
-    horizons = "/".join(f"{h:g}" for h in b["horizons_s"])
-    lines = [
-        f"delay at {robot} (s): median/worst of the runs that found it; bound: Lorden's at {rate}'s false-alarm "
-        f"rate (log ARL {b['log_arl'][rate]:g} nats), on {robot}'s innovation / with its followers' reference",
-        f"  {'offset':<8}" + "".join(f"{d:>14}" for d in dets) + f"{'bound':>13}   best found within {horizons} s",
-    ]
+    horizons = " / ".join(f"{h:g}" for h in b["horizons_s"])
+    caption = (
+        f"delay at {robot} (s) after the onset: median / worst of the runs that found it there (missed); "
+        f"Lorden's delay at {rate}'s false-alarm rate (log ARL {b['log_arl'][rate]:g} nats) on {robot}'s "
+        f"innovation / with its followers' reference residuals; and the most often any detector can find the "
+        f"offset within {horizons} s on all of them (Neyman-Pearson; fdi.experiments.bound)"
+    )
+    header = ["offset", *c["detectors"], "Lorden's delay", f"best within {horizons} s"]
+    rows = []
     for j, o in enumerate(c["offsets"]):
-        row = f"  {o:<6g} m"
-        for d in dets:
-            m = c["detectors"][d]["delay_s_by_offset"][j]
-            row += f"{cell(m['median']) + '/' + cell(m['worst']):>14}"
-        bound = f"{cell(b['robot']['delay_s'][rate][j])} / {cell(b['fleet']['delay_s'][rate][j])}"
-        best = " / ".join(
-            " ".join(f"{b[f]['detected_within'][f'{h:g}'][rate][j]:.0%}" for h in b["horizons_s"])
-            for f in ("robot", "fleet")
-        )
-        lines.append(f"{row}{bound:>13}   {best}")
-    return lines
+        measured = [d["delay_s_by_offset"][j] for d in c["detectors"].values()]
+        delays = [f"{cell(m['median'])} / {cell(m['worst'])} ({m['missed']})" for m in measured]
+        lorden = f"{cell(b['robot']['delay_s'][rate][j])} / {cell(b['fleet']['delay_s'][rate][j])}"
+        best = " / ".join(f"{b['fleet']['detected_within'][f'{h:g}'][rate][j]:.0%}" for h in b["horizons_s"])
+        rows.append([f"{o:g} m", *delays, lorden, best])
+    return caption, header, rows
+
+
+def _bound_lines(c: dict[str, Any]) -> list[str]:
+    """:func:`bound_rows` as fixed-width text."""
+    caption, header, rows = bound_rows(c)
+    widths = [max(len(r[i]) for r in [header, *rows]) + 2 for i in range(len(header))]
+    return [caption] + ["  " + "".join(x.ljust(w) for x, w in zip(r, widths, strict=True)).rstrip()
+                        for r in [header, *rows]]  # fmt: skip
 
 
 def plot_comparison(c: dict[str, Any], out: Path) -> Path:
@@ -262,7 +266,7 @@ def plot_comparison(c: dict[str, Any], out: Path) -> Path:
         if pts:
             delay.plot(*zip(*pts, strict=True), marker="o", label=f"{det} (median)")
     if "bound" in c:
-        rate = c["detector"] if c["detector"] in c["detectors"] else next(iter(c["detectors"]))
+        rate = c["detector"]
         for family, style in (("robot", "k--"), ("fleet", "k:")):
             pts = [(o, max(s, c["te"])) for o, s in zip(c["offsets"], c["bound"][family]["delay_s"][rate],
                                                         strict=True) if s is not None]  # fmt: skip
@@ -273,7 +277,8 @@ def plot_comparison(c: dict[str, Any], out: Path) -> Path:
     delay.set_xticks(c["offsets"], [f"{o:g}" for o in c["offsets"]])
     delay.minorticks_off()
     delay.set(title=f"delay at {robot} against the bound", xlabel="offset (m)", ylabel="seconds after the onset")
-    delay.legend(fontsize=7)
+    if delay.get_legend_handles_labels()[0]:  # nothing found, nor any bound, in a run too short for its fault
+        delay.legend(fontsize=7)
     fig.tight_layout()
     path = out / "compare.png"
     fig.savefig(path, dpi=110)

@@ -96,28 +96,10 @@ class ReportSpec:
 
 def _bound_section(c: dict[str, Any]) -> list[str]:
     """Each fault size: every detector's delay beside Lorden's bound and the best any detector finds in time."""
-    b, robot, rate = c["bound"], c["fault"]["robot"], c["detector"]
-    dets = list(c["detectors"])
+    from fdi.experiments.detectors import bound_rows
 
-    def cell(x: float | None) -> str:
-        return f"{x:.2f}" if x is not None else "-"
-
-    rows = []
-    for j, o in enumerate(c["offsets"]):
-        measured = [c["detectors"][d]["delay_s_by_offset"][j] for d in dets]
-        best = " / ".join(f"{b['fleet']['detected_within'][f'{h:g}'][rate][j]:.0%}" for h in b["horizons_s"])
-        lorden = f"{cell(b['robot']['delay_s'][rate][j])} / {cell(b['fleet']['delay_s'][rate][j])}"
-        delays = [f"{cell(m['median'])} / {cell(m['worst'])} ({m['missed']})" for m in measured]
-        rows.append([f"{o:g} m", *delays, lorden, best])
-    horizons = " / ".join(f"{h:g}" for h in b["horizons_s"])
-    return [
-        f"Delay at {robot} (s) after the onset, median / worst of the runs that found it there (missed), beside "
-        f"the bound at {rate}'s false-alarm rate (log ARL {b['log_arl'][rate]:g} nats; `fdi.experiments.bound`): "
-        f"Lorden's delay on {robot}'s innovation / with its followers' reference residuals, and the most often "
-        f"any detector can find the offset within {horizons} s on all of them.",
-        "",
-        _md_table(["offset", *(f"{d} delay" for d in dets), "Lorden's delay", f"best within {horizons} s"], rows),
-    ]
+    caption, header, rows = bound_rows(c)
+    return [caption[0].upper() + caption[1:] + ".", "", _md_table(header, rows)]
 
 
 def _md_table(header: list[str], rows: list[list[Any]]) -> str:

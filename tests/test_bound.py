@@ -17,6 +17,7 @@ from fdi.experiments.bound import (
     columns,
     divergence,
     fit_noise,
+    poisson_upper,
     residuals,
     unit_signal,
     window_alpha,
@@ -47,8 +48,10 @@ def test_the_divergence_of_a_step_in_correlated_noise_is_the_closed_form() -> No
 
 
 def test_the_threshold_of_an_arl_and_the_best_detection_fraction() -> None:
-    assert arl_samples(0, 30.0, 3, 0.01) == pytest.approx(3_600_000.0)  # none in 10 fleet-hours: at least that
-    assert arl_samples(4, 30.0, 3, 0.01) == pytest.approx(900_000.0)
+    # None in 10 fleet-hours: at least a third of them (95 %); 4 of them: at least a ninth.
+    assert poisson_upper(0) == pytest.approx(2.996, abs=1e-3) and poisson_upper(4) == pytest.approx(9.154, abs=1e-3)
+    assert arl_samples(0, 30.0, 3, 0.01) == pytest.approx(3_600_000.0 / 2.996, rel=1e-3)
+    assert arl_samples(4, 30.0, 3, 0.01) == pytest.approx(3_600_000.0 / 9.154, rel=1e-3)
     # Means 3 sigma apart (K = 4.5 nats), a test of size 0.1 % finds the change half the time less 0.1 sigma.
     assert best_probability(4.5, 0.00135) == pytest.approx(0.5, abs=0.01)
     assert best_probability(0.0, 0.01) == pytest.approx(0.01)  # no divergence: no better than chance
@@ -81,3 +84,12 @@ def test_on_the_paper_the_model_is_the_noise_and_the_response_is_linear() -> Non
              for r in test]  # fmt: skip
     assert abs(np.mean(stats)) < 0.5 * math.sqrt(2 * k)
     assert np.std(stats) == pytest.approx(math.sqrt(2 * k), rel=0.3)
+
+
+def test_a_fault_after_the_end_of_the_run_is_beyond_every_detector() -> None:
+    from fdi.experiments.bound import bounds
+
+    scenario = replace(load(PAPER), duration=8.0)  # its offset starts at t = 15 s
+    b = bounds(scenario, scenario.faults[0], (0.1,), {"any": 1e6}, runs=4)
+    assert b["robot"]["delay_s"]["any"] == [None] and b["fleet"]["kl_nats"]["1"] == [0.0]
+    assert b["robot"]["detected_within"]["1"]["any"] == [pytest.approx(1e-4, abs=1e-5)]  # chance: the size of the test

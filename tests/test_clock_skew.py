@@ -50,6 +50,11 @@ def test_a_clock_skew_is_a_fault_of_one_robot_process_and_needs_one() -> None:
     with pytest.raises(ScenarioError, match="clock_skew on s1, a robot of a host"):
         hosted.pace()
     assert s.pace() == ("realtime", s.deploy.speed)
+    from fdi.deploy.plan import UpOptions, check_options
+    from fdi.errors import UserError
+
+    with pytest.raises(UserError, match="--robots-per-process: clock_skew on s1, whose host's robots would share"):
+        check_options(s, UpOptions(PAPER, robots_per_process=3))
     assert expected(Row(10.0, "fault", "s1", fault=f), s) == "clock s1"
 
 
@@ -93,8 +98,28 @@ def test_a_clock_behind_is_named_over_batches_that_span_the_confirmation() -> No
 
 
 def test_below_the_tolerance_or_a_host_nothing_is_named() -> None:
-    watch = ClockWatch(IDS, TOL)
+    watch = ClockWatch(IDS, TOL, hosts=("host0",))
     assert batches(watch, {"m": 0.0, "s1": 0.09, "s2": -0.09, "host0": 0.5}, 100.0, 20) == []
+    # A sender of no one's is ignored: it neither counts in the fleet's reference nor costs a slot.
+    for i in range(50):
+        assert watch.observe(f"forged{i}", 200.0 + 9.0, 200.0) is None
+    assert watch.named() == {} and watch.offsets_named() == {}
+
+
+def test_a_named_clock_is_named_again_when_its_offset_moves_and_suspected_before_it_is_named() -> None:
+    watch = ClockWatch(IDS, TOL)
+    first = [c for _, c in batches(watch, {"m": 0.0, "s1": 0.3, "s2": 0.0}, 100.0, 3)]
+    assert first == [ClockChange("s1", pytest.approx(0.299))]
+    # A second skew, then one the other way: named again after CONFIRM batches each, never resumed between.
+    again = [c for _, c in batches(watch, {"m": 0.0, "s1": 1.3, "s2": 0.0}, 101.0, 5)]
+    assert again == [ClockChange("s1", pytest.approx(1.299))]
+    assert [c for _, c in batches(watch, {"m": 0.0, "s1": -0.5, "s2": 0.0}, 102.0, 5)] == [
+        ClockChange("s1", pytest.approx(-0.501))
+    ]
+    assert watch.offsets_named() == {"s1": -0.501}
+    # Pointing behind, not named yet: a suspect, whose lag is not silence yet.
+    assert batches(watch, {"m": 0.0, "s1": -0.5, "s2": -0.5}, 103.0, 2) == []
+    assert watch.suspect("s2") and not watch.suspect("s1") and not watch.suspect("m")
 
 
 def test_a_frozen_diagnoser_delays_every_batch_alike_and_names_no_clock() -> None:
@@ -120,6 +145,9 @@ def test_a_named_clock_is_no_silence_and_no_link_and_sets_not_the_fleets_time() 
     assert (named.kind, named.robot, named.channel) == ("clock", "s1", "behind")
     assert core.lagging(core.fleet_time()) == []  # nor s2: it waits for s1
     assert core.clock("s1", -0.98) == []  # a new estimate of the same
+    (other_way,) = core.clock("s1", 0.5)
+    assert (other_way.kind, other_way.channel) == ("clock", "ahead")
+    assert core.clock("s1", -1.0)[0].channel == "behind"
     (back,) = core.clock("s1", 0.0)
     assert (back.kind, back.robot, back.channel) == ("resumed", "s1", "clock")
     assert core.lagging(core.fleet_time()) == ["s1"]

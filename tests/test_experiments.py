@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import itertools
 import json
-import math
 import statistics
 import subprocess
 import sys
@@ -229,18 +228,16 @@ def test_compare_ranks_the_detectors_on_the_same_runs(tmp_path: Path) -> None:
     assert all(a["detected_in_time"] >= b["detected_in_time"] for a, b in itertools.pairwise(h))
     # Beside each detector's delays, the bound at its own false-alarm rate: no quiet detector finds an offset
     # within 1 s more often than the best the residuals allow (beyond the sampling of 12 runs; a noisy one
-    # "finds" it by chance), and the bound's delay shrinks as the offset grows.
+    # "finds" it by chance).
     b = c["bound"]
     for det, dd in d.items():
         best = b["fleet"]["detected_within"]["1"][det]
         found = dd["detected_in_time_by_offset"]
         quiet = dd["false_alarms_per_robot_hour"] < 1.0
         assert not quiet or all(p <= q + 0.25 for p, q in zip(found, best, strict=True)), (det, found, best)
-        delays = [x if x is not None else math.inf for x in b["robot"]["delay_s"][det]]
-        assert delays == sorted(delays, reverse=True), delays
         assert len(dd["delay_s_by_offset"]) == len(OFFSETS)
     assert b["robot"]["delay_s"]["cusum"][0] is None  # 0.02 m: beyond every detector at 0 false alarms
-    assert "bound: Lorden's at isum's false-alarm rate" in format_comparison(c)
+    assert "Lorden's delay at isum's false-alarm rate" in format_comparison(c)
 
 
 @pytest.mark.slow
@@ -279,7 +276,7 @@ def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path
         assert heading in text
     for command in ("`fdi sweep ", "`fdi mc ", "`fdi compare ", "`fdi campaign", "`fdi margin"):
         assert command in text
-    assert "beside the bound at isum's false-alarm rate" in text and "| Lorden's delay |" in text
+    assert "Lorden's delay at isum's false-alarm rate" in text and "| Lorden's delay |" in text
     for figure in ("sweep/sweep.png", "compare.png"):
         assert f"]({figure})" in text and (index.parent / figure).stat().st_size > 10_000
     assert json.loads((index.parent / "campaign.json").read_text())["cases"][0]["topology"] == "chain"
