@@ -131,7 +131,7 @@ def calibrate_batch(
     if (over or ("robots" if len(ids) > 2 * len(seeds) else "runs")) == "robots":  # measured: even at 10
         groups = [_hosted_samples(clean, seed) for seed in seeds]
     else:
-        groups = [_batched_samples(clean, seeds)]
+        groups = [batched_samples(clean, seeds)]
     plain, summed = _Moments(), _Moments()
     for samples in groups:
         sums: WindowSums | None = None
@@ -155,12 +155,13 @@ def calibrate_batch(
                       {r: Staleness() for r in ids}, window)  # fmt: skip
 
 
-def _batched_samples(clean: Scenario, seeds: tuple[int, ...]) -> Iterator[Array]:
-    """Every step after the warm-up of the runs ``seeds``, stepped together over runs: (runs, robots, 7)."""
+def batched_samples(clean: Scenario, seeds: tuple[int, ...], warmup: bool = False) -> Iterator[Array]:
+    """Every step after the warm-up (``warmup``: from step 0) of the runs ``seeds``, stepped together over runs:
+    (runs, robots, 7) each, the robots in fleet order."""
     batch = Batch(clean, list(seeds))
     for k in range(clean.steps):
         out = batch.step()
-        if k * clean.te >= clean.diagnoser.warmup:
+        if warmup or k * clean.te >= clean.diagnoser.warmup:
             # ref_x, ref_y, ref_theta, ref_v, innov_x, innov_y, nis
             yield np.stack([np.concatenate([out[r][0], out[r][1], out[r][2][:, None]], axis=1) for r in clean.ids],
                            axis=1)  # fmt: skip

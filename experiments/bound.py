@@ -45,9 +45,9 @@ from typing import Any
 
 import numpy as np
 
-from fdi.agents.batch import Batch
 from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
+from fdi.diagnoser.calibration import batched_samples
 from fdi.diagnoser.signatures import SignatureTable
 
 __all__ = [
@@ -81,12 +81,9 @@ def residuals(scenario: Scenario, seeds: list[int]) -> Array:
 
     An innovation not measured (NaN) counts as 0, which is what it says of the change.
     """
-    batch = Batch(scenario, seeds)
-    out = np.empty((len(seeds), scenario.steps, PER_ROBOT * len(batch.robots)))
-    for k in range(scenario.steps):
-        step = batch.step()
-        out[:, k] = np.concatenate([np.concatenate([ref, innov], axis=1) for ref, innov, _ in step.values()], axis=1)
-    return np.nan_to_num(out, nan=0.0)
+    steps = np.stack(list(batched_samples(scenario, tuple(seeds), warmup=True)), axis=1)  # (runs, steps, robots, 7)
+    out: Array = np.nan_to_num(steps[..., :PER_ROBOT].reshape(len(seeds), scenario.steps, -1), nan=0.0)
+    return out
 
 
 @dataclass(frozen=True)
