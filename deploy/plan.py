@@ -234,9 +234,11 @@ def _routers_here(routers: tuple[str, ...], only: set[str] | None, listen: list[
         )
     if len(listen) > len(routers):
         raise UserError(f"--listen: {len(listen)} endpoints for {len(routers)} router; give one")
+    from fdi.protocol.transport import local_endpoint
+
     started = named or set(routers)
     for name, at in zip(routers, listen, strict=False):
-        if name not in started and at.split("/", 1)[-1].startswith(("0.0.0.0", "[::]")):
+        if name not in started and local_endpoint(at) != at:  # every interface: reached on this host only
             raise UserError(f"--listen: {at} is {name}'s, which another host runs: give its address there")
     return started
 

@@ -390,6 +390,14 @@ def test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so(tmp_path: Path
     print(f"\nclock 20 ms ahead: s1 {s1['late_ticks']} late ticks of {s1['ticks']}, lag p50 {s1['lag_ms_p50']} ms")
 
 
+def assert_outlived_the_first_router(out: dict[str, Any], out_b: dict[str, Any]) -> None:
+    """Part a's summary (``out``) and part b's of a paper run whose first router was killed mid-run."""
+    assert out["complete"], out.get("incomplete_reason")
+    assert out["isolated"] == ["m"] == out_b["isolated"] and out["false_alarms"] == []
+    assert [f["service"] for f in out["failovers"]] == ["router"]
+    assert all(out["diagnoser_received"][r] > 1900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
+
+
 @pytest.mark.multiprocess
 @pytest.mark.timeout(180)
 def test_a_split_fleet_on_two_routers_outlives_the_first(tmp_path: Path, paper_thresholds_file: Path) -> None:
@@ -408,10 +416,7 @@ def test_a_split_fleet_on_two_routers_outlives_the_first(tmp_path: Path, paper_t
         b = start(started, "b", [*common, "--only", "s1,s2", "--connect", routers, "--runs-dir", str(tmp_path / "b")])
         kill_as_it_runs(run_a, "m", [(8.0, "router")])
         out_b, out = summary_of(b, 120), summary_of(a, 60)
-    assert out["complete"], out.get("incomplete_reason")
-    assert out["isolated"] == ["m"] == out_b["isolated"] and out["false_alarms"] == []
-    assert [f["service"] for f in out["failovers"]] == ["router"]
-    assert all(out["diagnoser_received"][r] > 1900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
+    assert_outlived_the_first_router(out, out_b)
 
 
 @pytest.mark.multiprocess
@@ -430,10 +435,7 @@ def test_two_parts_with_a_router_each_outlive_either_host_s_router(tmp_path: Pat
         (run_a,) = run_dirs(tmp_path / "a")
         kill_as_it_runs(run_a, "m", [(8.0, "router")])
         out, out_b = summary_of(a, 120), summary_of(b, 60)
-    assert out["complete"], out.get("incomplete_reason")
-    assert out["isolated"] == ["m"] == out_b["isolated"] and out["false_alarms"] == []
-    assert [f["service"] for f in out["failovers"]] == ["router"]
-    assert all(out["diagnoser_received"][r] > 1900 for r in ("m", "s1", "s2")), out["diagnoser_received"]
+    assert_outlived_the_first_router(out, out_b)
     for part, names in (("a", {"router", "m", "diagnoser", "recorder"}), ("b", {"router-2", "s1", "s2"})):
         (run_dir,) = run_dirs(tmp_path / part)
         assert_all_gone(run_dir)
