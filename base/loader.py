@@ -12,7 +12,7 @@ import tomllib
 from collections.abc import Collection, Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 from fdi.base.fault import (
     ACTUATOR_KINDS,
@@ -29,14 +29,8 @@ from fdi.base.fault import (
 from fdi.base.path import Sinusoid
 from fdi.base.plants import PLANTS, RosTopics, check_hosted
 from fdi.base.scenario import (
-    CLOCKS,
     COUPLINGS,
-    DECISIONS,
-    DETECTORS,
     PAPER_TUNING,
-    RESTART_POLICIES,
-    DeploySettings,
-    DiagnoserSettings,
     EkfTuning,
     Gains,
     Noise,
@@ -44,12 +38,12 @@ from fdi.base.scenario import (
     Scenario,
     graph_edges,
 )
+from fdi.base.settings import deploy_settings, diagnoser_settings
 from fdi.base.tables import Table
 from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol.keys import check_robot_name
 from fdi.protocol.links import DIAGNOSER, LinkSpec
 from fdi.protocol.meaning import FRESH_S
-from fdi.protocol.messages import Clock
 
 __all__ = [
     "edited",
@@ -181,8 +175,8 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     faults = tuple(parse_fault(ft, ids, edges=edges) for ft in top.tables("faults"))
     links = tuple(_link(lt, ids) for lt in top.tables("links"))
 
-    diagnoser = _diagnoser(top.table("diagnoser"))
-    deploy = _deploy(top.table("deploy"))
+    diagnoser = diagnoser_settings(top.table("diagnoser"))
+    deploy = deploy_settings(top.table("deploy"))
     top.finish()
     try:
         check_hosted(tuple(r.id for r in robots if r.plant == "ros2"), deploy.robots_per_process)
@@ -433,68 +427,3 @@ def _link(lt: Table, ids: tuple[str, ...]) -> LinkSpec:
     )
     lt.finish()
     return spec
-
-
-def _diagnoser(dt: Table) -> DiagnoserSettings:
-    d = DiagnoserSettings()
-    out = DiagnoserSettings(
-        detector=dt.string("detector", d.detector, choices=DETECTORS),
-        decision=dt.string("decision", d.decision, choices=DECISIONS),
-        warmup=dt.number("warmup", d.warmup),
-        decision_window=dt.number("decision_window", d.decision_window, strict=True),
-        decision_window_max=dt.number("decision_window_max", d.decision_window_max, strict=True),
-        clear_after=dt.number("clear_after", d.clear_after, strict=True),
-        persistence=dt.integer("persistence", d.persistence, minimum=1),
-        cusum_nu=dt.number("cusum_nu", d.cusum_nu, strict=True),
-        cusum_h=dt.number("cusum_h", d.cusum_h, strict=True),
-        isum_window=dt.integer("isum_window", d.isum_window, minimum=2),
-        isum_nu=dt.number("isum_nu", d.isum_nu, strict=True),
-        isum_h=dt.number("isum_h", d.isum_h, strict=True),
-        dropout=dt.integer("dropout", d.dropout, minimum=1),
-        nis_window=dt.integer("nis_window", d.nis_window, minimum=1),
-        nis_alpha=dt.number("nis_alpha", d.nis_alpha, strict=True, maximum=0.5),
-        calibration_runs=dt.integer("calibration_runs", d.calibration_runs, minimum=1),
-        calibration_seed=dt.integer("calibration_seed", d.calibration_seed),
-        sigma=dt.number("sigma", d.sigma, strict=True),
-        silence=dt.number("silence", d.silence, strict=True),
-        lost_after=dt.number("lost_after", d.lost_after, strict=True),
-        late_lag=dt.number("late_lag", d.late_lag, strict=True),
-        late_stale=dt.integer("late_stale", d.late_stale),
-        late_stale_mean=dt.number("late_stale_mean", d.late_stale_mean),
-        late_window=dt.number("late_window", d.late_window, strict=True),
-        late_settle=dt.number("late_settle", d.late_settle),
-        late_settle_max=dt.number("late_settle_max", d.late_settle_max, strict=True),
-        overload_share=dt.number("overload_share", d.overload_share, strict=True, maximum=1.0),
-        overload_min=dt.integer("overload_min", d.overload_min, minimum=1),
-    )
-    if out.lost_after < out.silence:
-        raise dt.fail("lost_after", f"a time no shorter than silence ({out.silence:g} s)", out.lost_after)
-    if out.decision_window_max < out.decision_window:
-        raise dt.fail(
-            "decision_window_max",
-            f"a time no shorter than decision_window ({out.decision_window:g} s)",
-            out.decision_window_max,
-        )
-    if out.late_settle_max < out.late_settle:
-        raise dt.fail(
-            "late_settle_max", f"a time no shorter than late_settle ({out.late_settle:g} s)", out.late_settle_max
-        )
-    dt.finish()
-    return out
-
-
-def _deploy(dt: Table) -> DeploySettings:
-    d = DeploySettings()
-    out = DeploySettings(
-        clock=cast(Clock, dt.string("clock", d.clock, choices=CLOCKS)),
-        speed=dt.number("speed", d.speed, strict=True),
-        restart=dt.string("restart", d.restart, choices=RESTART_POLICIES),
-        max_restarts=dt.integer("max_restarts", d.max_restarts),
-        ready_timeout=dt.number("ready_timeout", d.ready_timeout, strict=True),
-        batch=dt.integer("batch", d.batch, minimum=1),
-        robots_per_process=dt.integer("robots_per_process", d.robots_per_process, minimum=1),
-        diagnosers=dt.integer("diagnosers", d.diagnosers, minimum=1),
-        routers=dt.integer("routers", d.routers, minimum=1, maximum=2),
-    )
-    dt.finish()
-    return out
