@@ -2,7 +2,8 @@
 
 Every fault kind (:data:`FAULTS`) is injected into every robot of every topology
 (the paper's chain of 3, a star of 4, a ring of 5, a binary tree of 4, generated
-from the paper scenario by ``fdi generate``), under both couplings, for a few
+from the paper scenario by ``fdi generate``; or ``own``, the base scenario's own
+fleet), under both couplings, for a few
 seeds. Each run is the scalar simulator and the default diagnoser, with
 thresholds calibrated once per topology and coupling. What is reported:
 
@@ -26,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from fdi.base.fault import Fault
 from fdi.base.fleets import fleet_toml
-from fdi.base.loader import loads
+from fdi.base.loader import from_dict, loads
 from fdi.base.scenario import COUPLINGS, Scenario
 from fdi.diagnoser.channels import family
 from fdi.diagnoser.signatures import SignatureTable
@@ -36,7 +37,7 @@ from fdi.errors import UserError
 if TYPE_CHECKING:
     from fdi.experiments.cluster import Cluster
 
-__all__ = ["FAULTS", "FLEETS", "CampaignSpec", "format_campaign", "run_campaign", "topology_scenario"]
+__all__ = ["FAULTS", "FLEETS", "OWN", "CampaignSpec", "format_campaign", "run_campaign", "topology_scenario"]
 
 #: The injected faults: kind -> (target, magnitude, end); onset at ``ONSET_S``.
 FAULTS: dict[str, tuple[str, float, float | None]] = {
@@ -51,6 +52,8 @@ FAULTS: dict[str, tuple[str, float, float | None]] = {
 #: The fleets (topology -> robots); the chain of 3 is the paper scenario itself.
 FLEETS: dict[str, int] = {"chain": 3, "star": 4, "ring": 5, "tree": 4}
 ONSET_S = 15.0
+#: The topology that is the base scenario's own fleet and graph (``fdi campaign --base FILE --topologies own``).
+OWN = "own"
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,8 +68,9 @@ class CampaignSpec:
     workers: int = 2
 
     def __post_init__(self) -> None:
-        for name, given, known in (("topologies", self.topologies, FLEETS), ("couplings", self.couplings, COUPLINGS),
-                                   ("kinds", self.kinds, FAULTS)):  # fmt: skip
+        checks = (("topologies", self.topologies, (*FLEETS, OWN)), ("couplings", self.couplings, COUPLINGS),
+                  ("kinds", self.kinds, FAULTS))  # fmt: skip
+        for name, given, known in checks:
             for value in given:
                 if value not in known:
                     raise UserError(f"{name}: {value!r} is not one of {', '.join(known)}")
@@ -79,8 +83,11 @@ class CampaignSpec:
 
 
 def topology_scenario(base: Scenario, topology: str, coupling: str) -> Scenario:
-    """The base scenario on ``topology`` (its robots from :data:`FLEETS`) under ``coupling``, without faults."""
+    """The base scenario on ``topology`` (its robots from :data:`FLEETS`; :data:`OWN`: its own) under ``coupling``,
+    without faults."""
     doc = base.without_faults().as_dict() | {"coupling": coupling}
+    if topology == OWN:
+        return from_dict(doc, source=f"<{base.name} {coupling}>")
     text = fleet_toml(doc, topology, FLEETS[topology], f"{topology}{FLEETS[topology]}-{coupling}")
     return loads(text, source=f"<{topology} {coupling}>")
 

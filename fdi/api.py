@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.base.scenario import Scenario
+from fdi.diagnoser.isolability import Analysis
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.experiments.cluster import Cluster, ClusterSpec
 from fdi.recorder.reader import Recording
@@ -33,6 +34,7 @@ __all__ = [
     "compare",
     "diagnose",
     "generate",
+    "isolability",
     "load",
     "margin",
     "mc",
@@ -379,6 +381,21 @@ def campaign(
     with _cluster(cluster, out / "shards" if out is not None else None) as c:
         data = run_campaign(spec, on_case=on_progress, cluster=c)
     return Result("campaign", data, (save(data, out),) if out is not None else ())
+
+
+def isolability(scenario: Scenario) -> tuple[Analysis, Scenario]:
+    """Which single faults of the fleet cannot be told apart (``fdi isolability``), and the scenario that fixes it.
+
+    Returns
+    -------
+    (Analysis, Scenario)
+        The analysis (:mod:`fdi.diagnoser.isolability`), and ``scenario`` without the
+        edges it says to remove (``scenario`` itself when nothing needs to go).
+    """
+    from fdi.diagnoser.isolability import analyse, isolable_scenario
+
+    analysis = analyse(scenario.ids, scenario.adjacency, scenario.coupling)
+    return analysis, isolable_scenario(scenario, analysis)
 
 
 def margin(base: Scenario, on_point: Callable[[str, float], None] | None = None, **options: Any) -> Result:

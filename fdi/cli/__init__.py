@@ -27,7 +27,7 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 #: The commands, in ``fdi --help`` order: user commands, then the services ``fdi up`` starts.
 COMMANDS = (
     "scenarios", "sim", "calibrate", "generate", "plot", "up", "ps", "logs", "inject", "down", "chaos",
-    "diagnose", "export", "recover", "sweep", "mc", "compare", "campaign", "margin", "report", "bench",
+    "diagnose", "export", "recover", "sweep", "mc", "compare", "campaign", "isolability", "margin", "report", "bench",
     "agent", "host", "diagnoser", "recorder", "foxglove", "ros2", "router",
 )  # fmt: skip
 
@@ -51,6 +51,7 @@ examples:
   fdi mc paper --no-faults --runs 1200         # false alarms over 25 robot-hours, in seconds
   fdi compare paper --quick                    # the four detectors on the same runs
   fdi campaign --quick                         # fault kinds x robots x topologies: confusion matrices
+  fdi isolability ring5.toml -o fixed.toml     # faults a graph cannot tell apart, and the fewest edges to drop
   fdi margin --deploy-at 200                   # tracking error against delay, with the theory
   fdi report --quick                           # all of the above, written to report/index.md
   fdi bench --quick                            # speed, cost and scale against same-run baselines

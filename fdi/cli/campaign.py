@@ -11,12 +11,20 @@ DESCRIPTION = (
     "and communicated coupling; simulate and diagnose each. Prints the confusion matrix of each topology and "
     "coupling and where the measured signature table differs from the structural one; writes OUT/campaign.json."
 )
-EPILOG = "example: fdi campaign --quick   (chain and star, one seed: a few minutes)"
+EPILOG = (
+    "example: fdi campaign --quick   (chain and star, one seed: a few minutes)\n"
+    "         fdi campaign --base ring5-isolable.toml --topologies own   (a scenario's own fleet)"
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--base", default="paper", help="the scenario the fleets are generated from (default: paper)")
-    p.add_argument("--topologies", metavar="T,T", help="a subset of chain,star,ring,tree")
+    p.add_argument(
+        "--topologies",
+        metavar="T,T",
+        help="a subset of chain,star,ring,tree; own: the base scenario's own fleet and graph",
+    )
+    p.add_argument("--couplings", metavar="C,C", help="a subset of sensed,communicated (default both)")
     p.add_argument("--kinds", metavar="K,K", help="a subset of the fault kinds")
     p.add_argument("--seeds", type=int, default=2, help="seeds per fault (default 2)")
     p.add_argument("--quick", action="store_true", help="chain and star only, one seed")
@@ -42,6 +50,8 @@ def main(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {"seeds": tuple(range(1, (1 if args.quick else args.seeds) + 1))}
     if args.topologies or args.quick:
         options["topologies"] = tuple(args.topologies.split(",")) if args.topologies else ("chain", "star")
+    if args.couplings:
+        options["couplings"] = tuple(args.couplings.split(","))
     if args.kinds:
         options["kinds"] = tuple(args.kinds.split(","))
     folder = Path(args.output) if args.output else Path(args.runs_dir) / "campaign"
