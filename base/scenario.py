@@ -86,7 +86,7 @@ class Noise:
 
 
 #: Selectable detectors; ``fdi.diagnoser.detectors`` says what each one does.
-DETECTORS: Final = ("paper", "persistence", "cusum", "isum")
+DETECTORS: Final = ("paper", "persistence", "cusum", "isum", "glr")
 #: Selectable decision rules; ``fdi.diagnoser.decision`` says what each one does.
 DECISIONS: Final = ("local", "table")
 
@@ -101,7 +101,9 @@ class DiagnoserSettings:
         (k consecutive samples beyond 3 sigma), ``cusum`` (CUSUM of the excess beyond
         ``cusum_nu`` sigma on reference residuals, chi-square test of the windowed NIS
         on innovations) or ``isum`` (the default: ``cusum`` plus a CUSUM on each
-        innovation component summed over ``isum_window`` samples).
+        innovation component summed over ``isum_window`` samples) or ``glr`` (``isum``
+        plus a likelihood-ratio test over the onset on the whitened innovations,
+        matched to a sensor offset's response: ``fdi.diagnoser.glr``).
     decision : ``local`` (the default: an innovation alarm isolates its own robot at
         once; reference alarms no local alarm explains go to the table) or ``table``
         (the whole pattern of the window matched against the signature table).
@@ -118,6 +120,9 @@ class DiagnoserSettings:
     isum_window, isum_nu, isum_h : samples each innovation component is summed over,
         and the reference value and alarm level (in sigmas of the calibrated sum) of
         the two one-sided CUSUMs on that sum (``isum`` detector).
+    glr_window, glr_h : onsets (samples back) the ``glr`` test considers, and its
+        alarm level (nats of log-likelihood ratio); the thresholds file holds each
+        robot's whitening filter and response over that many samples.
     dropout : consecutive steps without a measurement that fire the innovation.
     nis_window, nis_alpha : window length (samples) and false-alarm probability
         of the chi-square test on the summed NIS.
@@ -160,6 +165,8 @@ class DiagnoserSettings:
     isum_window: int = 100
     isum_nu: float = 3.0
     isum_h: float = 20.0
+    glr_window: int = 100
+    glr_h: float = 20.0
     dropout: int = 10
     nis_window: int = 10
     nis_alpha: float = 1e-6

@@ -30,6 +30,8 @@ def diagnoser_settings(dt: Table) -> DiagnoserSettings:
         isum_window=dt.integer("isum_window", d.isum_window, minimum=2),
         isum_nu=dt.number("isum_nu", d.isum_nu, strict=True),
         isum_h=dt.number("isum_h", d.isum_h, strict=True),
+        glr_window=dt.integer("glr_window", d.glr_window, minimum=2),
+        glr_h=dt.number("glr_h", d.glr_h, strict=True),
         dropout=dt.integer("dropout", d.dropout, minimum=1),
         nis_window=dt.integer("nis_window", d.nis_window, minimum=1),
         nis_alpha=dt.number("nis_alpha", d.nis_alpha, strict=True, maximum=0.5),

@@ -18,6 +18,7 @@ import os
 import sys
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from multiprocessing import get_context
 from multiprocessing.context import BaseContext
 from pathlib import Path
@@ -29,9 +30,11 @@ from fdi.agents.batch import Array, Batch, check_supported, supported
 from fdi.agents.hostcore import EdgeInputs, HostCore
 from fdi.agents.params import robot_params
 from fdi.agents.sim import simulate
+from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.channels import CHANNELS, ISUM, WindowSums
+from fdi.diagnoser.glr import PROBE, GlrModel, fit, response
 from fdi.diagnoser.thresholds import Band, RunSamples, Staleness, Thresholds, calibrate, channel_samples, staleness
 from fdi.errors import ScenarioError
 
@@ -81,18 +84,20 @@ def calibrate_and_simulate(
     workers: int | None = None,
     simulate_too: bool = True,
     fork: bool | None = None,
+    glr: bool | None = None,
 ) -> tuple[Thresholds, Trace | None]:
     """Calibrate and, in the same process pool, simulate the scenario itself.
 
     The fault-free runs and the scenario's own run are independent, so on a
-    two-core machine they share the cores instead of queueing.
+    two-core machine they share the cores instead of queueing. ``glr``: also the
+    ``glr`` test's models (:func:`glr_models`; default: if the scenario's detector is ``glr``).
     """
     clean = scenario.without_faults()
     seeds = calibration_seeds(scenario, runs)
     if supported(clean):
         # The batch gives the scalar runs' bands (to 2e-14) in a fifth of the time, in this process.
         log.info("calibrating %s on %d fault-free batch runs (seeds %s)", scenario.name, len(seeds), list(seeds))
-        return calibrate_batch(scenario, seeds), (simulate(scenario) if simulate_too else None)
+        return calibrate_batch(scenario, seeds, glr=glr), (simulate(scenario) if simulate_too else None)
     workers = workers if workers is not None else min(len(seeds), os.cpu_count() or 1, 4)
     log.info("calibrating %s on %d fault-free runs (seeds %s)", scenario.name, len(seeds), list(seeds))
     jobs = [(clean, s) for s in seeds]
@@ -109,11 +114,82 @@ def calibrate_and_simulate(
             trace = simulate(scenario) if simulate_too else None
             results = list(pending)
     d = scenario.diagnoser
-    return calibrate(results, scenario.ids, d.warmup, scenario.name, seeds, d.isum_window), trace
+    th = calibrate(results, scenario.ids, d.warmup, scenario.name, seeds, d.isum_window)
+    return (with_glr(th, scenario, seeds) if _wants_glr(scenario, glr) else th), trace
+
+
+def _wants_glr(scenario: Scenario, glr: bool | None) -> bool:
+    return scenario.diagnoser.detector == "glr" if glr is None else glr
+
+
+def with_glr(thresholds: Thresholds, scenario: Scenario, seeds: tuple[int, ...]) -> Thresholds:
+    """``thresholds`` with the ``glr`` test's models of every robot (:func:`glr_models`)."""
+    return replace(thresholds, glr=glr_models(scenario, seeds))
+
+
+def with_glr_if_needed(thresholds: Thresholds, scenario: Scenario) -> Thresholds:
+    """``thresholds``, with the ``glr`` models made now if ``scenario``'s detector needs them and they lack them
+    (a run calibrated for another detector, diagnosed again with ``glr``)."""
+    if scenario.diagnoser.detector != "glr" or thresholds.glr:
+        return thresholds
+    log.info("calibrating the glr models of %s on %d fault-free runs", scenario.name, thresholds.runs)
+    return with_glr(thresholds, scenario, thresholds.seeds or calibration_seeds(scenario))
+
+
+#: Fault-free runs the ``glr`` models are fitted on, at least (the seeds after the calibration's, if it has fewer).
+GLR_RUNS = 16
+
+
+def glr_models(scenario: Scenario, seeds: tuple[int, ...]) -> dict[str, GlrModel]:
+    """Each robot's whitening filter, from its fault-free innovations after the warm-up (of at least
+    :data:`GLR_RUNS` runs), and its response to a
+    :data:`~fdi.diagnoser.glr.PROBE` offset in x and in y from the middle of the run on.
+
+    The offsets are on every robot at once, in paired runs (the same seeds): a robot's
+    innovation reads its own sensor against a prediction from its own commands, so
+    the others' offsets do not reach it.
+    """
+    clean = scenario.without_faults()
+    d, te, ids = clean.diagnoser, clean.te, clean.ids
+    start = round(d.warmup / te)
+    onset = (start + clean.steps) // 2
+    if onset + d.glr_window > clean.steps:
+        raise ScenarioError(
+            f"diagnoser.glr_window: {d.glr_window} samples do not fit in the second half of the run after its "
+            f"warm-up ({clean.steps - onset} samples), where calibration measures the response: a shorter window"
+        )
+    if len(seeds) < GLR_RUNS:  # the whitening filter has 80 coefficients a robot: more runs than the bands need
+        seeds = (*seeds, *range(max(seeds) + 1, max(seeds) + 1 + GLR_RUNS - len(seeds)))
+    base = _innovations(clean, seeds)
+    probes = [replace(clean, faults=tuple(Fault(r, "offset", target, PROBE, onset * te) for r in ids))
+              for target in ("x", "y")]  # fmt: skip
+    faulty = [_innovations(p, seeds)[:, onset : onset + d.glr_window] for p in probes]
+    models = {}
+    for i, r in enumerate(ids):
+        mean, coef, w_inv = fit(base[:, start:, i])
+        change = response(base[:, onset : onset + d.glr_window, i], [f[:, :, i] for f in faulty])
+        models[r] = GlrModel(mean, coef, w_inv, change)
+    return models
+
+
+def _innovations(scenario: Scenario, seeds: tuple[int, ...]) -> Array:
+    """Every robot's innovation, every step, of the runs ``seeds``: ``(runs, steps, robots, 2)``."""
+    if supported(scenario):
+        return np.stack(list(batched_samples(scenario, seeds, warmup=True)), axis=1)[..., 4:6]
+    index = {r: i for i, r in enumerate(scenario.ids)}
+    out = np.full((len(seeds), scenario.steps, len(index), 2), np.nan)
+    for run, seed in enumerate(seeds):
+        for msg in simulate(scenario, seed=seed).residuals_in_order():
+            if msg.robot in index and 0 <= msg.k < scenario.steps:
+                out[run, msg.k, index[msg.robot]] = msg.innov
+    return out
 
 
 def calibrate_batch(
-    scenario: Scenario, seeds: tuple[int, ...], over: Literal["runs", "robots"] | None = None
+    scenario: Scenario,
+    seeds: tuple[int, ...],
+    over: Literal["runs", "robots"] | None = None,
+    glr: bool | None = None,
 ) -> Thresholds:
     """Thresholds from fault-free batch runs: ``calibrate``'s mean and std of every channel, in one pass.
 
@@ -122,7 +198,8 @@ def calibrate_batch(
     about the first sample, so no precision is lost to large means). A fleet of more
     robots than twice its runs is stepped over its robots (one :class:`~fdi.agents.hostcore.HostCore`
     per run), a small one over its runs (:class:`~fdi.agents.batch.Batch`): a 500-robot
-    fleet calibrates in seconds, not minutes. ``over`` picks one (the tests compare them).
+    fleet calibrates in seconds, not minutes. ``over`` picks one (the tests compare them). ``glr``: as
+    :func:`calibrate_and_simulate`'s.
     """
     clean = scenario.without_faults()
     check_supported(clean)
@@ -151,8 +228,9 @@ def calibrate_batch(
         for i, r in enumerate(ids)
     }
     # Links are unimpaired in a batch: no robot ever holds a stale input.
-    return Thresholds(clean.name, ids, bands, clean.diagnoser.warmup, len(seeds), tuple(seeds),
-                      {r: Staleness() for r in ids}, window)  # fmt: skip
+    th = Thresholds(clean.name, ids, bands, clean.diagnoser.warmup, len(seeds), tuple(seeds),
+                    {r: Staleness() for r in ids}, window)  # fmt: skip
+    return with_glr(th, scenario, seeds) if _wants_glr(scenario, glr) else th
 
 
 def batched_samples(clean: Scenario, seeds: tuple[int, ...], warmup: bool = False) -> Iterator[Array]:
@@ -224,4 +302,7 @@ def format_calibration(th: Thresholds, path: str | Path) -> str:
     for r in th.robots:
         bands = ", ".join(f"{c} {3 * b.std:.4f}" for c, b in th.bands[r].items() if c != "nis")
         lines.append(f"  {r}: 3 sigma = {bands}")
+    if th.glr:
+        m = next(iter(th.glr.values()))
+        lines.append(f"  glr: each robot's whitening filter ({m.order} lags) and offset response ({m.window} samples)")
     return "\n".join(lines)

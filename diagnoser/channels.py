@@ -18,6 +18,8 @@ NIS: Final = "nis"
 CHANNELS: Final = (*REFERENCE, *INNOVATION, NIS)
 #: Each innovation component summed over the last ``isum_window`` samples (the ``isum`` detector).
 ISUM: Final = ("isum_x", "isum_y")
+#: The ``glr`` detector's test on the whitened innovations (``fdi.diagnoser.glr``): one channel per robot.
+GLR: Final = "glr"
 #: Every channel calibration gives a band to.
 CALIBRATED: Final = (*CHANNELS, *ISUM)
 

@@ -1,6 +1,6 @@
 """Residual evaluation: per robot, turn each residual sample into channel alarms.
 
-Three detectors, selected by ``[diagnoser] detector``:
+Five detectors, selected by ``[diagnoser] detector``:
 
 ``paper``
     The paper's literal rule: a channel is in alarm on every sample where
@@ -26,6 +26,13 @@ Three detectors, selected by ``[diagnoser] detector``:
     and ``g- = max(0, g- - z - nu)``, alarm at ``isum_h`` (defaults 100 samples,
     nu = 3, h = 20). The channel reports which side crossed (``direction``): a
     sensor bias that starts gives one side, the same bias ending gives the other.
+``glr``
+    ``isum``'s channels, plus ``glr``: the likelihood ratio of a sensor offset's
+    response on the whitened innovations, maximised over its onset in the last
+    ``glr_window`` samples, its size and its axis (``fdi.diagnoser.glr``). Raised at
+    ``glr_h`` nats (default 20), held while above half of that; ``direction`` is the
+    offset's sign. The thresholds file must hold each robot's model (calibration
+    makes them when the scenario's detector is ``glr``).
 
 Notes
 -----
@@ -55,11 +62,17 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser import chi2
-from fdi.diagnoser.channels import INNOVATION, ISUM, NIS, REFERENCE, WindowSum, values
+from fdi.diagnoser.channels import GLR, INNOVATION, ISUM, NIS, REFERENCE, WindowSum, values
+from fdi.diagnoser.glr import GlrState
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Residual
+
+#: The detectors with the innovation sums (``glr`` is ``isum`` and its own test).
+SUMMED = ("isum", "glr")
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,9 +93,12 @@ class RobotDetector:
         self.robot = robot
         self.settings = settings
         self.kind = settings.detector
-        summed = ISUM if self.kind == "isum" else ()
+        summed = ISUM if self.kind in SUMMED else ()
         if summed:
             thresholds.check_isum(settings.isum_window)
+        #: The ``glr`` test of this robot (``fdi.diagnoser.glr``), and whether its alarm is on.
+        self._glr = GlrState([thresholds.glr_model(robot, settings.glr_window)], 1) if self.kind == "glr" else None
+        self._glr_alarm = (False, 0)
         self.bands = {c: thresholds.band(robot, c) for c in (*REFERENCE, *INNOVATION, NIS, *summed)}
         self._run: dict[str, int] = dict.fromkeys(REFERENCE + INNOVATION, 0)
         self._cusum: dict[str, float] = dict.fromkeys(REFERENCE, 0.0)
@@ -123,14 +139,16 @@ class RobotDetector:
         if self._last_k is not None and msg.k != self._last_k + 1:
             self._restart_sums()
         self._last_k = msg.k
-        if self.kind in ("cusum", "isum"):
-            if self.kind == "isum" and not self._settled and refs:
+        if self.kind in ("cusum", *SUMMED):
+            if self.kind in SUMMED and not self._settled and refs:
                 # The reference CUSUMs start once the robot has settled from its start: every channel under
                 # nu for isum_window samples in a row.
                 self._quiet = self._quiet + 1 if self.reference_z(msg) < s.cusum_nu else 0
                 self._settled = self._quiet >= s.isum_window
+                if self._settled and self._glr is not None:
+                    self._glr.restart()  # what came before, the start's transient, is no onset
             for c in refs:
-                if self.kind == "isum" and not self._settled:
+                if self.kind in SUMMED and not self._settled:
                     out.append(ChannelState(c, False, 0.0))
                     continue
                 z = abs(vals[c] - self.bands[c].mean) / self.bands[c].std
@@ -146,8 +164,10 @@ class RobotDetector:
                 self._cusum_alarm[c] = alarm
                 out.append(ChannelState(c, alarm, g))
             out.append(self._nis_test(msg))
-            for c, component in zip(ISUM, INNOVATION, strict=True) if self.kind == "isum" else ():
+            for c, component in zip(ISUM, INNOVATION, strict=True) if self.kind in SUMMED else ():
                 out.append(self._sum_test(c, vals[component]))
+            if self._glr is not None:
+                out.append(self._glr_test(msg, judged=self._settled))
             return out
         for c in (*refs, *INNOVATION):
             v = vals[c]
@@ -172,6 +192,26 @@ class RobotDetector:
         """
         for c in self._sums:
             self._sums[c] = WindowSum(self.settings.isum_window)
+        if self._glr is not None:
+            self._glr.restart()
+
+    def _glr_test(self, msg: Residual, judged: bool) -> ChannelState:
+        """The ``glr`` statistic of this sample: raised at ``glr_h``, held while it stays above half of that.
+
+        Not ``judged`` (the robot has not settled from its start): 0, as the reference CUSUMs.
+        """
+        assert self._glr is not None
+        stat, sign = self._glr.push(np.asarray(msg.innov, dtype=float).reshape(1, 1, 2), signed=True)
+        assert sign is not None
+        g, direction = (float(stat[0, 0]), int(sign[0, 0])) if judged else (0.0, 0)
+        h = self.settings.glr_h
+        on, side = self._glr_alarm
+        if g >= h and not on:
+            on, side = True, direction
+        elif on and g < h / 2:
+            on, side = False, 0
+        self._glr_alarm = (on, side)
+        return ChannelState(GLR, on, g, side if g >= h else 0)
 
     def _sum_test(self, channel: str, innovation: float) -> ChannelState:
         """The two one-sided CUSUMs on one innovation component's window sum."""

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fdi.diagnoser.channels import CHANNELS, INNOVATION, ISUM, values, window_sums
+from fdi.diagnoser.glr import GlrModel
 from fdi.errors import ThresholdsError
 from fdi.protocol.messages import Residual
 
@@ -62,6 +63,8 @@ class Thresholds:
     staleness: Mapping[str, Staleness] = field(default_factory=dict)
     #: Samples the ``isum_*`` bands were summed over (0: the file has none).
     isum_window: int = 0
+    #: Per robot, the ``glr`` test's whitening filter and response (``fdi.diagnoser.glr``); empty: none calibrated.
+    glr: Mapping[str, GlrModel] = field(default_factory=dict)
 
     def band(self, robot: str, channel: str) -> Band:
         return self.bands[robot][channel]
@@ -74,6 +77,17 @@ class Thresholds:
                 f"thresholds of {self.scenario!r} were calibrated {got}, the scenario's [diagnoser] "
                 f"isum_window is {window}: calibrate again (fdi calibrate) or set isum_window = {self.isum_window}"
             )
+
+    def glr_model(self, robot: str, window: int) -> GlrModel:
+        """``robot``'s ``glr`` model; ThresholdsError unless it was calibrated over ``window`` samples."""
+        model = self.glr.get(robot)
+        if model is None or model.window != window:
+            got = f"over {model.window} samples" if model is not None else "without glr models"
+            raise ThresholdsError(
+                f"thresholds of {self.scenario!r} were calibrated {got}, the scenario's [diagnoser] glr_window is "
+                f'{window}: calibrate again with detector = "glr" (fdi calibrate SCENARIO --detector glr)'
+            )
+        return model
 
     def stale(self, robot: str) -> Staleness:
         """The calibrated staleness of ``robot`` (none if the file did not record it)."""
@@ -92,7 +106,7 @@ class Thresholds:
             },
             "staleness": {r: {"max": self.stale(r).max, "mean_max": self.stale(r).mean_max} for r in self.robots},
             "isum_window": self.isum_window,
-        }
+        } | ({"glr": {r: m.as_dict() for r, m in self.glr.items()}} if self.glr else {})
 
     def to_text(self) -> str:
         """The thresholds file's text (what :meth:`save` writes)."""
@@ -237,6 +251,10 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
             stale[r] = Staleness(int(entry["max"]), float(entry["mean_max"]))
         except (KeyError, TypeError, ValueError) as e:
             raise ThresholdsError(f"{p}: staleness.{r}: expected {{max, mean_max}} numbers ({e!r})") from e
+    glr_data = data.get("glr", {})
+    if not isinstance(glr_data, dict) or not set(glr_data) <= set(fleet):
+        raise ThresholdsError(f"{p}: glr: expected a model per robot of {list(fleet)}")
+    glr = {r: GlrModel.from_dict(entry, f"{p}: glr.{r}") for r, entry in glr_data.items()}
     try:
         th = Thresholds(
             scenario=str(data["scenario"]),
@@ -247,6 +265,7 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
             seeds=tuple(int(s) for s in data.get("seeds", [])),
             staleness=stale,
             isum_window=isum_window,
+            glr=glr,
         )
     except (KeyError, TypeError, ValueError) as e:
         raise ThresholdsError(f"{p}: missing or malformed entry {e}") from e

@@ -35,16 +35,19 @@ if TYPE_CHECKING:
 __all__ = ["OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
 
 #: Offsets (m) of the detection-probability curve.
-OFFSETS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5)
+OFFSETS = (0.02, 0.05, 0.07, 0.1, 0.15, 0.2, 0.3, 0.5)
 #: Each detector's threshold parameter and the values its ROC curve goes through.
 ROC: dict[str, tuple[str, tuple[float, ...]]] = {
     "paper": ("sigma", (3.0, 3.5, 4.0, 4.5, 5.0, 6.0)),
     "persistence": ("persistence", (1, 2, 3, 5, 8, 13, 21)),
     "cusum": ("cusum_h", (5.0, 10.0, 20.0, 40.0, 80.0, 160.0)),
     "isum": ("isum_h", (5.0, 10.0, 15.0, 20.0, 30.0, 40.0)),
+    "glr": ("glr_h", (12.0, 14.0, 16.0, 17.0, 18.0, 19.0, 24.0)),
 }
 #: Detected "in time": at the faulty robot within this many seconds of the onset.
 IN_TIME_S = 1.0
+#: Horizons (s) of the detection fractions per offset (``detected_within_s``), and of the bound's.
+HORIZONS_S = (IN_TIME_S, 3.0, 10.0)
 #: The offset (m) the ROC curves are traced at.
 ROC_OFFSET = 0.1
 
@@ -61,8 +64,13 @@ def _variants(base: DiagnoserSettings) -> list[tuple[str, float | None, Diagnose
     return out
 
 
-def _in_time(result: BatchResult, robot: str) -> float:
-    return sum(1 for d in result.detection_delays[robot] if d <= IN_TIME_S) / result.runs
+def _in_time(result: BatchResult, robot: str, horizon: float = IN_TIME_S) -> float:
+    return sum(1 for d in result.detection_delays[robot] if d <= horizon) / result.runs
+
+
+def _within(results: list[BatchResult], robot: str) -> dict[str, list[float]]:
+    """Per horizon of :data:`HORIZONS_S`, the fraction of runs found at ``robot`` within it, per offset."""
+    return {f"{h:g}": [_in_time(r, robot, h) for r in results] for h in HORIZONS_S}
 
 
 def _delays(result: BatchResult, robot: str) -> dict[str, float | int | None]:
@@ -134,10 +142,12 @@ def compare(
     for i, (det, roc_value, _) in enumerate(variants):
         fa = clean[i].false_alarms / clean[i].robot_hours
         p_roc = _in_time(by_offset[ROC_OFFSET][i], fault.robot)
+        sized_i = [by_offset[o][i] for o in offsets]
         if roc_value is not None:
-            out["roc"].setdefault(det, {"parameter": ROC[det][0], "points": []})["points"].append(
-                {"value": roc_value, "false_alarms_per_robot_hour": round(fa, 4), "detected_in_time": p_roc}
-            )
+            point = {"value": roc_value, "false_alarms": clean[i].false_alarms,
+                     "false_alarms_per_robot_hour": round(fa, 4), "detected_in_time": p_roc,
+                     "detected_within_s": _within(sized_i, fault.robot)}  # fmt: skip
+            out["roc"].setdefault(det, {"parameter": ROC[det][0], "points": []})["points"].append(point)
             continue
         curve = [_in_time(by_offset[o][i], fault.robot) for o in offsets]
         mdo = next((o for o, p in zip(offsets, curve, strict=True) if p >= 0.95), None)
@@ -149,13 +159,14 @@ def compare(
             "missed": d["missed"],
             "isolated_fraction": d["isolated_fraction"],
             "detected_in_time_by_offset": curve,
+            "detected_within_s": _within(sized_i, fault.robot),
             "delay_s_by_offset": [_delays(by_offset[o][i], fault.robot) for o in offsets],
             "minimum_detectable_offset_m": mdo,
         }
     n = len(scenario.ids)
     gammas = {d: arl_samples(out["detectors"][d]["false_alarms"], clean[0].robot_hours, n, scenario.te)
               for d in out["detectors"]}  # fmt: skip
-    out["bound"] = bounds(scenario, fault, offsets, gammas, (IN_TIME_S, 3.0, 10.0), bound_runs)
+    out["bound"] = bounds(scenario, fault, offsets, gammas, HORIZONS_S, bound_runs)
     step(f"the bound, on {bound_runs} fault-free runs' residual statistics")
     return out
 
@@ -180,10 +191,11 @@ def format_comparison(c: dict[str, Any]) -> str:
             + (f"{iso:>10.1%}" if iso is not None else f"{'-':>10}")
             + (f"{mdo:>15g} m" if mdo is not None else f"{'> ' + str(max(c['offsets'])) + ' m':>17}")
         )
-    lines.append("detected at " + f["robot"] + f" within {c['in_time_s']:g} s, by offset (m): "
-                 + "  ".join(f"{o:g}" for o in c["offsets"]))  # fmt: skip
-    for det, d in c["detectors"].items():
-        lines.append(f"  {det:<12}" + "  ".join(f"{p:.0%}" for p in d["detected_in_time_by_offset"]))
+    for horizon in next(iter(c["detectors"].values()))["detected_within_s"]:
+        lines.append("detected at " + f["robot"] + f" within {horizon} s, by offset (m): "
+                     + "  ".join(f"{o:g}" for o in c["offsets"]))  # fmt: skip
+        for det, d in c["detectors"].items():
+            lines.append(f"  {det:<12}" + "  ".join(f"{p:.0%}" for p in d["detected_within_s"][horizon]))
     if "bound" in c:
         lines += _bound_lines(c)
     return "\n".join(lines)
@@ -198,12 +210,14 @@ def bound_rows(c: dict[str, Any]) -> tuple[str, list[str], list[list[str]]]:
 
     horizons = " / ".join(f"{h:g}" for h in b["horizons_s"])
     caption = (
-        f"delay at {robot} (s) after the onset: median / worst of the runs that found it there (missed); "
+        f"delay at {robot} (s) after the onset: median / worst of the runs that found it there (missed), each "
+        f"detector with its false alarms in {c['robot_hours']:g} fault-free robot-hours; "
         f"Lorden's delay at {rate}'s false-alarm rate (log ARL {b['log_arl'][rate]:g} nats) on {robot}'s "
         f"innovation / with its followers' reference residuals; and the most often any detector can find the "
         f"offset within {horizons} s on all of them (Neyman-Pearson; fdi.experiments.bound)"
     )
-    header = ["offset", *c["detectors"], "Lorden's delay", f"best within {horizons} s"]
+    named = [f"{det} ({d['false_alarms']} false alarms)" for det, d in c["detectors"].items()]
+    header = ["offset", *named, "Lorden's delay", f"best within {horizons} s"]
     rows = []
     for j, o in enumerate(c["offsets"]):
         measured = [d["delay_s_by_offset"][j] for d in c["detectors"].values()]

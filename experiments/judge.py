@@ -16,7 +16,9 @@ import numpy as np
 from fdi.agents.batch import Array
 from fdi.base.scenario import DiagnoserSettings, Scenario
 from fdi.diagnoser import chi2
-from fdi.diagnoser.channels import INNOVATION, ISUM, NIS, REFERENCE, WindowSums
+from fdi.diagnoser.channels import GLR, INNOVATION, ISUM, NIS, REFERENCE, WindowSums
+from fdi.diagnoser.detectors import SUMMED
+from fdi.diagnoser.glr import GlrState
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import AFTERMATH_S
 from fdi.diagnoser.thresholds import Thresholds
@@ -24,7 +26,7 @@ from fdi.diagnoser.thresholds import Thresholds
 if TYPE_CHECKING:
     from fdi.experiments.mc import BatchResult
 
-__all__ = ["BatchDetector", "judge"]
+__all__ = ["BatchDetector", "GlrOnce", "judge"]
 
 
 class BatchDetector:
@@ -34,20 +36,29 @@ class BatchDetector:
     NIS (channels ``ref_x, ref_y, ref_theta, ref_v, nis``). ``isum``: those, and the two
     one-sided CUSUMs on each innovation component's window sum (``isum_x, isum_y``),
     with :class:`~fdi.diagnoser.channels.WindowSums` doing the scalar's sums
-    operation for operation. ``paper`` and
+    operation for operation. ``glr``: ``isum``'s, and the ``glr`` test (``fdi.diagnoser.glr``)
+    over every run and robot at once. ``paper`` and
     ``persistence``: the band rule on the reference and innovation channels
     (``ref_*, innov_x, innov_y``), in alarm after 1 or ``persistence`` samples beyond it.
     Every measurement is present in the batch, so the dropout channel never fires.
     """
 
-    def __init__(self, scenario: Scenario, settings: DiagnoserSettings, thresholds: Thresholds, n: int) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        settings: DiagnoserSettings,
+        thresholds: Thresholds,
+        n: int,
+        shared: dict[tuple[int, float, int], GlrOnce] | None = None,
+    ) -> None:
         s = settings
         self.settings = s
         self.kind = s.detector
         ids = scenario.ids
-        cusum = self.kind in ("cusum", "isum")
-        summed = ISUM if self.kind == "isum" else ()
-        self.channels = (*REFERENCE, NIS, *summed) if cusum else (*REFERENCE, *INNOVATION)
+        cusum = self.kind in ("cusum", *SUMMED)
+        summed = ISUM if self.kind in SUMMED else ()
+        tested = (GLR,) if self.kind == "glr" else ()
+        self.channels = (*REFERENCE, NIS, *summed, *tested) if cusum else (*REFERENCE, *INNOVATION)
         judged = REFERENCE if cusum else (*REFERENCE, *INNOVATION)
         self.mean = np.array([[thresholds.band(r, c).mean for c in judged] for r in ids])  # (R, C)
         self.std = np.array([[thresholds.band(r, c).std for c in judged] for r in ids])
@@ -67,16 +78,26 @@ class BatchDetector:
         self.quiet = np.zeros((n, len(ids)), dtype=np.int64)
         self.up = np.zeros((n, len(ids), len(summed)))
         self.down = np.zeros((n, len(ids), len(summed)))
+        self.glr: GlrOnce | None = None
+        if tested:  # the variants of a shard that differ in glr_h only share the statistic
+            shared = {} if shared is None else shared
+            key = (s.glr_window, s.cusum_nu, s.isum_window)  # the window, and when a robot has settled
+            if key not in shared:
+                shared[key] = GlrOnce(GlrState([thresholds.glr_model(r, s.glr_window) for r in ids], n))
+            self.glr = shared[key]
+        self.steps = 0
 
     def update(self, ref: Array, innov: Array, nis: Array) -> Array:
         """``ref`` (N, R, 4), ``innov`` (N, R, 2), ``nis`` (N, R); return this step's alarm onsets (N, R, C)."""
         s = self.settings
-        if self.kind in ("cusum", "isum"):
+        self.steps += 1
+        if self.kind in ("cusum", *SUMMED):
             z = np.abs(ref - self.mean) / self.std
             g = np.clip(self.g + z - s.cusum_nu, 0.0, 2.0 * s.cusum_h)
-            if self.kind == "isum":  # the reference CUSUMs start once the robot has settled (scalar: _settled)
+            if self.kind in SUMMED:  # the reference CUSUMs start once the robot has settled (scalar: _settled)
                 self.quiet = np.where(z.max(axis=2) < s.cusum_nu, self.quiet + 1, 0)
-                self.settled |= self.quiet >= s.isum_window
+                settling = ~self.settled & (self.quiet >= s.isum_window)
+                self.settled |= settling
                 g = np.where(self.settled[:, :, None], g, 0.0)
             self.g = g
             ref_alarm = (g >= s.cusum_h) | (self.alarm[:, :, :4] & (g > 0.0))
@@ -84,8 +105,12 @@ class BatchDetector:
             self.filled += 1
             nis_alarm = (self.window.sum(axis=2) > self.limit) & (self.filled >= s.nis_window)
             parts = [ref_alarm, nis_alarm[:, :, None]]
-            if self.kind == "isum":
+            if self.kind in SUMMED:
                 parts.append(self._sum_alarms(innov))
+            if self.glr is not None:  # raised at glr_h, held while above half of it (scalar: _glr_test)
+                stat = np.where(self.settled, self.glr.stat(self.steps, innov, settling), 0.0)
+                held = self.alarm[:, :, -1] & (stat >= s.glr_h / 2)
+                parts.append(((stat >= s.glr_h) | held)[:, :, None])
             now = np.concatenate(parts, axis=2)
         else:
             v = np.concatenate([ref, innov], axis=2)
@@ -106,13 +131,35 @@ class BatchDetector:
         self.up = np.maximum(0.0, np.minimum(self.up + z - s.isum_nu, 2.0 * s.isum_h))
         self.down = np.maximum(0.0, np.minimum(self.down - z - s.isum_nu, 2.0 * s.isum_h))
         crossed = (self.up >= s.isum_h) | (self.down >= s.isum_h)
-        held = self.alarm[:, :, len(REFERENCE) + 1 :] & ((self.up > 0.0) | (self.down > 0.0))
+        held = self.alarm[:, :, len(REFERENCE) + 1 : len(REFERENCE) + 1 + len(ISUM)] & (
+            (self.up > 0.0) | (self.down > 0.0)
+        )
         alarm: Array = crossed | held
         return alarm
 
     def family(self, channel: int) -> int:
         """0 for a reference channel of :attr:`channels`, 1 for an innovation (or NIS) one."""
         return 0 if channel < len(REFERENCE) else 1
+
+
+class GlrOnce:
+    """One :class:`~fdi.diagnoser.glr.GlrState` for the detectors of a shard that test with the same window:
+    each step's statistic is computed once, by the first to ask for it."""
+
+    def __init__(self, state: GlrState) -> None:
+        self.state = state
+        self._step = -1
+        self._stat: Array = np.zeros(0)
+
+    def stat(self, step: int, innov: Array, settling: Array) -> Array:
+        """The statistic of step ``step`` (counted from 1), whose innovations are ``innov`` (N, R, 2); the
+        (run, robot) pairs ``settling`` at this step start afresh before it (scalar: the restart on settling)."""
+        if step != self._step:
+            if settling.any():
+                self.state.restart(settling)
+            self._stat, _ = self.state.push(innov)
+            self._step = step
+        return self._stat
 
 
 def judge(

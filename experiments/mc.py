@@ -40,7 +40,7 @@ from fdi.diagnoser.calibration import calibrate_batch
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
-from fdi.experiments.judge import BatchDetector, judge
+from fdi.experiments.judge import BatchDetector, GlrOnce, judge
 
 if TYPE_CHECKING:
     from fdi.experiments.cluster import Cluster
@@ -297,7 +297,8 @@ def run_shard(
         for _ in variants
     ]  # fmt: skip
     batch = Batch(scenario, list(seeds))
-    dets = [BatchDetector(scenario, settings, thresholds, n) for settings in variants]
+    shared: dict[tuple[int, float, int], GlrOnce] = {}
+    dets = [BatchDetector(scenario, settings, thresholds, n, shared) for settings in variants]
     events: list[list[list[tuple[float, int, int]]]] = [[[] for _ in range(n)] for _ in variants]
     for k in range(scenario.steps):
         out = batch.step()

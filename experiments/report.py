@@ -200,7 +200,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
 
     # 2. False alarms over many robot-hours
     say("2/5 Monte-Carlo false alarms")
-    thresholds = calibrate_batch(scenario, calibration_seeds(scenario))
+    thresholds = calibrate_batch(scenario, calibration_seeds(scenario), glr=True)  # the comparison has glr
     scalar = scalar_speed(scenario)
     clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs, scalar=scalar, cluster=cluster).as_dict()
     faulty_runs = spec.mc_faulty_runs
@@ -262,7 +262,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
                 d["missed"].get(fault_robot, 0),
                 _fmt(d["isolated_fraction"], ".1%"),
                 _fmt(d["minimum_detectable_offset_m"], "g", " m"),
-                " ".join(f"{p:.0%}" for p in d["detected_in_time_by_offset"]),
+                *(" ".join(f"{p:.0%}" for p in found) for found in d["detected_within_s"].values()),
             ]
             for det, d in comparison["detectors"].items()
         ]
@@ -272,7 +272,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
             "",
             f"`fdi compare {name}{' --quick' if spec.quick else ''}`: {c_runs} fault-free runs "
             f"({comparison['robot_hours']:.1f} robot-hours), {f_runs} runs per faulty case. Detection: an alarm at "
-            f"{fault_robot} within 1 s of the onset (for a noisy rule this includes chance alarms).",
+            f"{fault_robot} within 1, 3 or 10 s of the onset (for a noisy rule this includes chance alarms).",
             "",
             _md_table(
                 [
@@ -282,7 +282,10 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
                     "missed",
                     "isolated",
                     "smallest offset found in 95 %",
-                    "found within 1 s at " + ", ".join(f"{o:g}" for o in comparison["offsets"]) + " m",
+                    *(
+                        f"found within {h} s at " + ", ".join(f"{o:g}" for o in comparison["offsets"]) + " m"
+                        for h in next(iter(comparison["detectors"].values()))["detected_within_s"]
+                    ),
                 ],
                 det_rows,
             ),

@@ -223,6 +223,7 @@ def diagnose(
     Diagnosis
         ``.isolated``, ``.events``, ``.detection_delay_s``, ``.false_alarms``; ``.to_dict()`` is ``fdi sim --json``.
     """
+    from fdi.diagnoser.calibration import with_glr_if_needed
     from fdi.diagnoser.pipeline import diagnose as diagnose_stream
 
     if isinstance(run, Recording):
@@ -230,6 +231,7 @@ def diagnose(
     scenario = run.scenario if detector is None else run.scenario.with_detector(detector)
     scenario = scenario if decision is None else scenario.with_decision(decision)
     th = run.thresholds if thresholds is None else thresholds_for(scenario, thresholds)
+    th = with_glr_if_needed(th, scenario)
     _, summary = diagnose_stream(scenario, run.trace.residuals_in_order(), th, run.faults)
     return Diagnosis(summary)
 
@@ -317,7 +319,7 @@ def compare(
     on_progress: Progress | None = None,
     cluster: ClusterSpec | None = None,
 ) -> Result:
-    """The four detectors on the same batch runs: false alarms, delay, ROC, smallest offset found (``fdi compare``).
+    """The detectors on the same batch runs: false alarms, delay, ROC, smallest offset found (``fdi compare``).
 
     ``cluster``: the batches' shards on dask (``fdi.experiments.cluster``), the same figures to the bit,
     kept in ``out/shards`` until done (``cluster.resume`` goes on from them).
@@ -328,7 +330,7 @@ def compare(
     from fdi.experiments.mc import calibrate_batch, check_supported
 
     check_supported(scenario)
-    th = calibrate_batch(scenario, calibration_seeds(scenario))
+    th = calibrate_batch(scenario, calibration_seeds(scenario), glr=True)  # every detector is compared, glr too
     with _cluster(cluster, out / "shards" if out is not None else None) as c:
         data = run_compare(scenario, th, runs, faulty_runs, on_step=on_progress, cluster=c)
     files = (plot_comparison(data, out),) if out is not None else ()

@@ -155,11 +155,12 @@ def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: 
     from dataclasses import replace
 
     from fdi.agents.sim import simulate
+    from fdi.diagnoser.calibration import calibration_seeds, with_glr
     from fdi.diagnoser.pipeline import diagnose
     from fdi.experiments.mc import run_variants
 
-    detectors = ("isum", "cusum", "persistence", "paper")
-    thresholds = paper_thresholds
+    detectors = ("isum", "cusum", "persistence", "paper", "glr")
+    thresholds = with_glr(paper_thresholds, paper, calibration_seeds(paper))
     for scenario in (paper, paper.with_faults_on("s1")):
         variants = [replace(scenario.diagnoser, detector=d) for d in detectors]
         results = run_variants(scenario, thresholds, 4, variants, first_seed=500, chunk=3)  # two chunks
@@ -170,7 +171,7 @@ def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: 
             alarms = sum(len(s["alarms"]) for s in summaries)
             assert result.alarm_onsets == alarms > 0, detector
             assert result.false_alarms == sum(len(s["false_alarms"]) for s in summaries), detector
-            if detector in ("cusum", "isum"):
+            if detector in ("cusum", "isum", "glr"):
                 # The batch's verdict is the first episode's; the scalar summary lists every episode's. They agree
                 # where no false alarm opens an episode of its own (the noisier rules do, many times a run).
                 isolated = sum(s["isolated"] == [scenario.faults[0].robot] for s in summaries)
@@ -209,7 +210,8 @@ def test_compare_ranks_the_detectors_on_the_same_runs(tmp_path: Path) -> None:
     from fdi.experiments.mc import calibrate_batch
 
     scenario = load(PAPER).replace({"faults[0].start": 6.0}, duration=9.0)
-    c = compare(scenario, calibrate_batch(scenario, calibration_seeds(scenario)), clean_runs=24, faulty_runs=12)
+    thresholds = calibrate_batch(scenario, calibration_seeds(scenario), glr=True)
+    c = compare(scenario, thresholds, clean_runs=24, faulty_runs=12)
     d = c["detectors"]
     assert list(d) == list(DETECTORS)
     # The per-sample rule is the noisiest, the CUSUM the quietest (measured on the same fault-free runs).

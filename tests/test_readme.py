@@ -54,6 +54,8 @@ COVERED = {
     "fdi campaign --base ring5-isolable.toml --topologies own":
         "tests/test_isolability.py::test_the_campaign_of_the_advised_scenario_is_diagonal_where_the_ring_s_was_not"
         " (one coupling, one kind, one seed)",
+    "fdi compare scenarios/paper.toml --fault-on s1 --runs 4800":
+        "tests/test_experiments.py::test_compare_ranks_the_detectors_on_the_same_runs (24 runs, 9 s long)",
     "fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
     "fdi generate star 100 -o s100.toml": "tests/test_host_deploy.py (a generated 6-chain in hosts of 3)",
     "fdi up s100.toml --robots-per-process 100 --no-faults":

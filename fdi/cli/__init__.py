@@ -49,7 +49,7 @@ examples:
   fdi diagnose runs/latest/recording.mcap --detector paper
   fdi sweep paper --delays 0,50,100,200 --seeds 3   # real deployments per delay
   fdi mc paper --no-faults --runs 1200         # false alarms over 25 robot-hours, in seconds
-  fdi compare paper --quick                    # the four detectors on the same runs
+  fdi compare paper --quick                    # the five detectors on the same runs
   fdi campaign --quick                         # fault kinds x robots x topologies: confusion matrices
   fdi isolability ring5.toml -o fixed.toml     # faults a graph cannot tell apart, and the fewest edges to drop
   fdi margin --deploy-at 200                   # tracking error against delay, with the theory

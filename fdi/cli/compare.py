@@ -6,11 +6,13 @@ import argparse
 
 HELP = "compare the detectors on the same Monte-Carlo runs: false alarms, delay, ROC, smallest offset"
 DESCRIPTION = (
-    "With the Monte-Carlo batch (fdi mc), judge the same runs with the paper's per-sample rule, persistence, CUSUM "
-    "and the default isum (CUSUM plus window sums of the innovations), under the scenario's decision rule: false "
-    "alarms per robot-hour (fault-free runs), detection delay, misses and isolation (the scenario's sensor offset), "
-    "detection probability within 1 s against the offset's size (0.02-0.5 m) and the smallest offset detected in "
-    "95 % of runs, and ROC curves traced by each detector's threshold. Writes OUT/compare.json and OUT/compare.png."
+    "With the Monte-Carlo batch (fdi mc), judge the same runs with the paper's per-sample rule, persistence, CUSUM, "
+    "the default isum (CUSUM plus window sums of the innovations) and glr (isum plus a likelihood-ratio test "
+    "matched to an offset), under the scenario's decision rule: false alarms per robot-hour (fault-free runs), "
+    "detection delay, misses and isolation (the scenario's sensor offset), detection probability within 1, 3 and "
+    "10 s against the offset's size (0.02-0.5 m), the smallest offset detected in 95 % of runs within 1 s, ROC "
+    "curves traced by each detector's threshold, and beside every delay the bound no detector can beat at its "
+    "false-alarm rate. Writes OUT/compare.json and OUT/compare.png."
 )
 EPILOG = "example: fdi compare paper --quick   (about a minute)"
 
