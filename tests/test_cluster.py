@@ -155,16 +155,18 @@ def test_mc_on_two_local_workers_prints_the_same_json(in_process: dict[str, Any]
 
 @pytest.mark.multiprocess
 @needs_dask
-def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(
-    in_process: dict[str, Any], tmp_path: Path
-) -> None:
+def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(tmp_path: Path) -> None:
     """Ctrl-C after the first shard; ``--resume`` runs the others only, and prints the same JSON.
 
-    One worker (two shards of 200 runs), so that the real-time tests that the suite runs
-    beside this one keep a core.
+    One worker, so that the real-time tests that the suite runs beside this one keep a
+    core; it makes two shards. Of 400 runs each: the second is still running when the
+    Ctrl-C lands, even if this test, on a loaded machine, reads the first one's line late
+    (with shards of 200 it once read it after the second had finished, and the command
+    had completed).
     """
+    in_process = mc("--runs", "800")
     folder = tmp_path / "mc"
-    argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "400", "--json",
+    argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "800", "--json",
             "--workers", "1", "-o", str(folder)]  # fmt: skip
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # fmt: skip
@@ -186,7 +188,7 @@ def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(
     kept = len(list((folder / "shards").glob("*.pkl")))
     assert 1 <= kept < total, (kept, total)
     lines: list[str] = []
-    assert mc("--workers", "1", "-o", str(folder), "--resume", watch=lines.append) == in_process
+    assert mc("--runs", "800", "--workers", "1", "-o", str(folder), "--resume", watch=lines.append) == in_process
     assert f"resuming batch: {kept} of {total} shards finished before ({folder / 'shards'})" in "".join(lines)
     assert not (folder / "shards").exists()  # the result printed, its shards are forgotten
 
