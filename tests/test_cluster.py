@@ -155,24 +155,40 @@ def test_mc_on_two_local_workers_prints_the_same_json(in_process: dict[str, Any]
 
 @pytest.mark.multiprocess
 @needs_dask
-def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(tmp_path: Path) -> None:
+def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(
+    in_process: dict[str, Any], tmp_path: Path
+) -> None:
     """Ctrl-C after the first shard; ``--resume`` runs the others only, and prints the same JSON.
 
-    One worker, so that the real-time tests that the suite runs beside this one keep a
-    core; it makes two shards. Of 400 runs each: the second is still running when the
-    Ctrl-C lands, even if this test, on a loaded machine, reads the first one's line late
-    (with shards of 200 it once read it after the second had finished, and the command
-    had completed).
+    One worker (two shards of 200 runs), so that the real-time tests that the suite runs
+    beside this one keep a core. In the full suite the command has twice completed (exit 0)
+    although the Ctrl-C was sent as the first shard's line came: an attempt that was not
+    interrupted tests nothing, so it is tried again, up to three times (the stop's notes).
     """
-    in_process = mc("--runs", "800")
-    folder = tmp_path / "mc"
-    argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "800", "--json",
+    for attempt in range(3):
+        folder = tmp_path / f"mc{attempt}"
+        code, total = _interrupt_after_the_first_shard(folder)
+        if code != 0:
+            break
+    assert code == 130
+    kept = len(list((folder / "shards").glob("*.pkl")))
+    assert 1 <= kept < total, (kept, total)
+    lines: list[str] = []
+    assert mc("--workers", "1", "-o", str(folder), "--resume", watch=lines.append) == in_process
+    assert f"resuming batch: {kept} of {total} shards finished before ({folder / 'shards'})" in "".join(lines)
+    assert not (folder / "shards").exists()  # the result printed, its shards are forgotten
+
+
+def _interrupt_after_the_first_shard(folder: Path) -> tuple[int, int]:
+    """``fdi mc --workers 1 -o FOLDER``, sent SIGINT (as Ctrl-C) when its first shard is done: its exit code and
+    how many shards it had."""
+    argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "400", "--json",
             "--workers", "1", "-o", str(folder)]  # fmt: skip
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # fmt: skip
+    total = 0
     try:
         assert proc.stderr is not None
-        total = 0
         for line in proc.stderr:
             if found := re.search(r"shard 1 of (\d+):", line):
                 total = int(found[1])
@@ -184,13 +200,7 @@ def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(tmp_pat
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130
-    kept = len(list((folder / "shards").glob("*.pkl")))
-    assert 1 <= kept < total, (kept, total)
-    lines: list[str] = []
-    assert mc("--runs", "800", "--workers", "1", "-o", str(folder), "--resume", watch=lines.append) == in_process
-    assert f"resuming batch: {kept} of {total} shards finished before ({folder / 'shards'})" in "".join(lines)
-    assert not (folder / "shards").exists()  # the result printed, its shards are forgotten
+    return proc.returncode, total
 
 
 def free_port() -> int:
