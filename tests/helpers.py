@@ -57,6 +57,16 @@ def scenario_file(path: Path, changes: Mapping[str, Any] | None = None, base: st
 # --------------------------------------------------------------------------- running fdi and deployments
 
 
+def ctrl_c_as_on_a_terminal() -> None:
+    """``preexec_fn`` for a child that a test sends SIGINT to, as a Ctrl-C: SIGINT back to its default.
+
+    A shell without job control (a CI script's ``make test &``) starts its background
+    commands with SIGINT ignored, and every process they start inherits it; Python then
+    installs no KeyboardInterrupt handler, and a command that relies on it never sees the Ctrl-C.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def fdi(
     *args: str, timeout: float = 240, check: bool = True, cpus: set[int] | None = None
 ) -> subprocess.CompletedProcess[str]:

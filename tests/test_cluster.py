@@ -27,7 +27,7 @@ from fdi.errors import UserError
 from fdi.experiments.cluster import Cluster, ClusterSpec
 from fdi.experiments.mc import merge, run_batch, run_shard, shards
 
-from .helpers import PAPER, ROOT
+from .helpers import PAPER, ROOT, ctrl_c_as_on_a_terminal
 
 HAS_DASK = importlib.util.find_spec("distributed") is not None
 needs_dask = pytest.mark.skipif(
@@ -160,16 +160,11 @@ def test_an_interrupted_mc_on_a_cluster_resumes_from_its_finished_shards(
 ) -> None:
     """Ctrl-C after the first shard; ``--resume`` runs the others only, and prints the same JSON.
 
-    One worker (two shards of 200 runs), so that the real-time tests that the suite runs
-    beside this one keep a core. In the full suite the command has twice completed (exit 0)
-    although the Ctrl-C was sent as the first shard's line came: an attempt that was not
-    interrupted tests nothing, so it is tried again, up to three times (the stop's notes).
+    One worker (two shards of 200 runs, one after the other), so that the real-time tests
+    that the suite runs beside this one keep a core.
     """
-    for attempt in range(3):
-        folder = tmp_path / f"mc{attempt}"
-        code, total = _interrupt_after_the_first_shard(folder)
-        if code != 0:
-            break
+    folder = tmp_path / "mc"
+    code, total = _interrupt_after_the_first_shard(folder)
     assert code == 130
     kept = len(list((folder / "shards").glob("*.pkl")))
     assert 1 <= kept < total, (kept, total)
@@ -185,7 +180,7 @@ def _interrupt_after_the_first_shard(folder: Path) -> tuple[int, int]:
     argv = [sys.executable, "-m", "fdi.cli", "mc", str(PAPER), "--no-faults", "--runs", "400", "--json",
             "--workers", "1", "-o", str(folder)]  # fmt: skip
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # fmt: skip
+                            start_new_session=True, preexec_fn=ctrl_c_as_on_a_terminal)  # fmt: skip
     total = 0
     try:
         assert proc.stderr is not None
