@@ -39,7 +39,10 @@
     ``overload``), and a robot that falls silent meanwhile is not declared ``lost``
     (a starved process is not a crashed one; one still silent when the overload
     ends is). The innovations stay judged, as under ``late``: an overloaded fleet
-    blames no robot, and a sensor fault in it is still found.
+    blames no robot, and a sensor fault in it is still found. A robot ``late`` by
+    stale inputs that an in-neighbour explains (silent, unheard or late itself) is
+    not counted: its own samples keep time, and a crashed hub whose followers all
+    wait for it is one fault, not an overload.
 
 :class:`TimingConditions` holds the open conditions and decides when they begin and
 end; the :class:`~fdi.diagnoser.decision.Diagnoser` emits their events and does what
@@ -75,6 +78,9 @@ class Late:
     source: str
     masked: frozenset[str]
     ended: float | None = None
+    #: Late by stale inputs that an in-neighbour explains (:func:`link_sources` found no edge to blame):
+    #: not counted toward the overload.
+    upstream: bool = False
 
 
 class TimingConditions:
@@ -113,8 +119,16 @@ class TimingConditions:
         return {m for late in self.late.values() for m in late.masked}
 
     def check_overload(self, t: float, silent: Callable[[str], bool]) -> list[str] | None:
-        """Extend or end the fleet's overload from how many robots are late or silent; the robots if it begins now."""
-        troubled = [r for r in self.robots if (r in self.late and self.late[r].ended is None) or silent(r)]
+        """Extend or end the fleet's overload from how many robots are late or silent; the robots if it begins now.
+
+        A robot late only because an in-neighbour is (``Late.upstream``) is not counted.
+        """
+        late = self.late
+
+        def troubled_now(r: str) -> bool:
+            return (r in late and late[r].ended is None and not late[r].upstream) or silent(r)
+
+        troubled = [r for r in self.robots if troubled_now(r)]
         fleet = self.late.get(OVERLOAD)
         if len(troubled) >= self._overload_n:
             if fleet is None:

@@ -10,11 +10,11 @@ Notes
 -----
 **Faults.** The first alarm (after ``warmup``) opens an episode (``detected``);
 every channel that alarms in it is marked in its pattern (reference fired per
-robot, innovation fired per robot). Two decision rules (``[diagnoser] decision``):
-
-``table`` (the pattern of the first ``decision_window`` s against the signature
-table) and ``local`` (default: a robot's own innovation alarm isolates it at once,
-reference alarms only what no isolated robot explains), told in ``fdi.diagnoser.episode``.
+robot, innovation fired per robot). Two decision rules (``[diagnoser] decision``),
+told in ``fdi.diagnoser.episode``: ``table`` (the pattern of the first
+``decision_window`` s against the signature table) and ``local`` (default: a robot's
+own innovation alarm isolates it at once, reference alarms only what no isolated
+robot explains).
 
 **Cleared.** An episode is ``cleared`` once every fault of it has been seen to end
 and nothing has alarmed for ``clear_after`` s since: ``fdi.diagnoser.episode``.
@@ -22,9 +22,7 @@ and nothing has alarmed for ``clear_after`` s since: ``fdi.diagnoser.episode``.
 **Timing conditions** (``late``, ``silent``, ``lost``, ``overload``) are never
 blamed as sensor or actuator faults, nor is a ``link``: ``fdi.diagnoser.conditions``
 says what each is, what it masks, and how time scales them. Nor is a ``clock``
-(:meth:`Diagnoser.clock`, ``fdi.diagnoser.clocks``).
-
-**Order of events**: ``fdi.diagnoser.order``.
+(:meth:`Diagnoser.clock`, ``fdi.diagnoser.clocks``). **Order of events**: ``fdi.diagnoser.order``.
 """
 
 from __future__ import annotations
@@ -398,9 +396,11 @@ class Diagnoser:
             if late is None:
                 event = Event("late", msg.t, robot=msg.robot, channel=reason)
                 self._open_late(msg.robot, self._reach[msg.robot], event, new)
-                inputs = self.table.in_neighbours(msg.robot)
-                if reason == "stale" and (sources := link_sources(msg.robot, msg.k, inputs, self._streams, conditions)):
+                ins = self.table.in_neighbours(msg.robot)
+                sources = link_sources(msg.robot, msg.k, ins, self._streams, conditions) if reason == "stale" else None
+                if sources:
                     self._emit(new, Event("link", msg.t, robot=msg.robot, candidates=sources, channel="stale"))
+                conditions.late[msg.robot].upstream = sources == () and OVERLOAD not in conditions.late  # Late.upstream
                 self._check_overload(msg.t, new)
             else:
                 late.ended = None

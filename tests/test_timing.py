@@ -308,6 +308,28 @@ def test_an_overloaded_fleet_is_declared_blames_nobody_and_still_finds_a_sensor_
     assert {a.channel for a in d.alarm_onsets} <= {"innov_x", "nis"}  # no reference alarm while overloaded
 
 
+def test_a_crashed_hub_whose_followers_all_go_stale_is_lost_not_an_overload() -> None:
+    # The star's hub m stops at step 150; its 9 followers keep their own time, their inputs staler each step.
+    # Every one of them is late (stale), which is past overload_min: still one fault, m's, isolated as lost.
+    ids = ("m", *(f"r{i}" for i in range(1, 10)))
+    star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
+    settings = diag_settings(detector="paper", decision="local", silence=0.3, lost_after=1.0)
+    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
+    for k in range(400):
+        for r in ids:
+            if r == "m" and k >= 150:
+                continue
+            m = res(r, k)
+            d.push(replace(m, stale=k - 149) if r != "m" and k >= 150 else m)
+    d.finish()
+    kinds = [(e.kind, e.robot) for e in d.ordered_events() if e.kind != "alarm"]
+    assert ("late", "r1") in kinds and ("late", "r9") in kinds  # the followers' stale inputs are seen
+    assert "overload" not in {kind for kind, _ in kinds}
+    lost = next(e for e in d.events if e.kind == "lost")
+    assert lost.robot == "m" and lost.t == pytest.approx(1.49 + 1.0, abs=0.05)
+    assert [e for e in kinds if e[0] == "isolated"] == [("isolated", "m")]
+
+
 def test_a_robot_still_silent_when_the_overload_ends_is_lost() -> None:
     ids = ("m", *(f"r{i}" for i in range(1, 10)))
     star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
