@@ -14,15 +14,12 @@ robot, innovation fired per robot). Two decision rules (``[diagnoser] decision``
 told in ``fdi.diagnoser.episode``: ``table`` (the pattern of the first
 ``decision_window`` s against the signature table) and ``local`` (default: a robot's
 own innovation alarm isolates it at once, reference alarms only what no isolated
-robot explains).
+robot explains). It is ``cleared`` once its faults have ended and ``clear_after`` s were quiet.
 
-**Cleared.** An episode is ``cleared`` once every fault of it has been seen to end
-and nothing has alarmed for ``clear_after`` s since: ``fdi.diagnoser.episode``.
-
-**Timing conditions** (``late``, ``silent``, ``lost``, ``overload``) are never
-blamed as sensor or actuator faults, nor is a ``link``: ``fdi.diagnoser.conditions``
-says what each is, what it masks, and how time scales them. Nor is a ``clock``
-(:meth:`Diagnoser.clock`, ``fdi.diagnoser.clocks``). **Order of events**: ``fdi.diagnoser.order``.
+**Timing conditions** (``late``, ``silent``, ``lost``, ``overload``), a ``link`` and a
+``clock`` (:meth:`Diagnoser.clock`) are never blamed as sensor or actuator faults:
+``fdi.diagnoser.conditions`` and ``fdi.diagnoser.clocks`` say what each is, what it
+masks, and how time scales them. **Order of events**: ``fdi.diagnoser.order``.
 """
 
 from __future__ import annotations
@@ -404,6 +401,9 @@ class Diagnoser:
                 self._check_overload(msg.t, new)
             else:
                 late.ended = None
+                if late.upstream and reason != "stale":  # its own samples late now: counted toward an overload
+                    late.upstream = False
+                    self._check_overload(msg.t, new)
         elif late is not None and late.ended is None:
             late.ended = msg.t
             self._check_overload(msg.t, new)

@@ -330,6 +330,25 @@ def test_a_crashed_hub_whose_followers_all_go_stale_is_lost_not_an_overload() ->
     assert [e for e in kinds if e[0] == "isolated"] == [("isolated", "m")]
 
 
+def test_followers_late_by_a_crashed_hub_count_toward_an_overload_once_their_own_steps_lag() -> None:
+    # As above, and from step 200 four followers also start their own steps 1.5 s late: the fleet is overloaded.
+    ids = ("m", *(f"r{i}" for i in range(1, 10)))
+    star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
+    settings = diag_settings(detector="paper", decision="local", silence=0.3, lost_after=1.0)
+    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
+    for k in range(400):
+        for r in ids:
+            if r == "m" and k >= 150:
+                continue
+            m = res(r, k)
+            if r != "m" and k >= 150:
+                m = replace(m, stale=k - 149, lag_ms=1500.0 if r in ("r1", "r2", "r3", "r4") and k >= 200 else 0.0)
+            d.push(m)
+    d.finish()
+    overloads = [e for e in d.events if e.kind == "overload"]
+    assert len(overloads) == 1 and overloads[0].t == pytest.approx(2.0, abs=0.05)
+
+
 def test_a_robot_still_silent_when_the_overload_ends_is_lost() -> None:
     ids = ("m", *(f"r{i}" for i in range(1, 10)))
     star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
