@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fdi.diagnoser.autoregression import fit_var
 from fdi.errors import ThresholdsError
 
 __all__ = ["GlrModel", "GlrState", "fit", "response"]
@@ -102,24 +103,15 @@ class GlrModel:
 
 
 def fit(clean: Array, order: int = ORDER) -> tuple[Array, Array, Array]:
-    """The mean, autoregression ``A_1 .. A_order`` and ``W^-1`` of fault-free innovations ``(runs, steps, 2)``.
-
-    Least squares over every run's steps (a run's first ``order`` steps only as the
-    past of later ones). Non-finite innovations (no measurement) count as the mean.
-    """
+    """The mean, autoregression ``A_1 .. A_order`` and ``W^-1`` of fault-free innovations ``(runs, steps, 2)``
+    (:func:`~fdi.diagnoser.autoregression.fit_var`). Non-finite innovations (no measurement) count as the mean."""
     _, steps, d = clean.shape
     if steps <= 2 * order:
         raise ThresholdsError(f"glr: too few fault-free steps after the warm-up to fit {order} lags: {steps}")
     finite = np.isfinite(clean)
     mean = np.array([clean[..., c][finite[..., c]].mean() for c in range(d)])
-    e = np.where(finite, clean - mean, 0.0)
-    past = np.concatenate([e[:, order - i : steps - i] for i in range(1, order + 1)], axis=2).reshape(-1, order * d)
-    now = e[:, order:].reshape(-1, d)
-    coef, *_ = np.linalg.lstsq(past, now, rcond=None)
-    errors = now - past @ coef
-    w = np.cov(errors, rowvar=False) + 1e-12 * np.eye(d)
-    a: Array = coef.T.reshape(d, order, d).transpose(1, 0, 2)
-    w_inv: Array = np.asarray(np.linalg.inv(w), dtype=float)
+    a, cov = fit_var(np.where(finite, clean - mean, 0.0), order)
+    w_inv: Array = np.asarray(np.linalg.inv(cov + 1e-12 * np.eye(d)), dtype=float)
     return mean.astype(float), a, w_inv
 
 

@@ -47,6 +47,7 @@ import numpy as np
 
 from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
+from fdi.diagnoser.autoregression import fit_var
 from fdi.diagnoser.calibration import batched_samples
 from fdi.diagnoser.signatures import SignatureTable
 
@@ -115,13 +116,8 @@ def fit_noise(e: Array, start: int, order: int = ORDER) -> NoiseModel:
     runs, steps, d = e.shape
     if steps <= 2 * order or runs < 2:
         raise ValueError(f"too few fault-free samples to fit {order} lags: {runs} runs of {steps} steps")
-    rows = [np.concatenate([e[:, order - i : steps - i] for i in range(1, order + 1)], axis=2)]
-    past = rows[0].reshape(-1, order * d)
-    now = e[:, order:].reshape(-1, d)
-    coef, *_ = np.linalg.lstsq(past, now, rcond=None)  # (order * d, d)
-    errors = now - past @ coef
-    w = np.cov(errors, rowvar=False) * runs / (runs - 1) + 1e-12 * np.eye(d)  # the mean taken off cost one run
-    a = coef.T.reshape(d, order, d).transpose(1, 0, 2)  # a[i] = A_{i+1}
+    a, cov = fit_var(e, order)
+    w = cov * runs / (runs - 1) + 1e-12 * np.eye(d)  # the mean taken off cost one run
     return NoiseModel(a, np.linalg.inv(w))
 
 
