@@ -281,14 +281,38 @@ def test_silence_timers_of_an_earlier_silence_never_fire_later() -> None:
     assert [(e.robot, round(e.t, 2)) for e in lost] == [("s1", 3.99)]
 
 
-def test_an_overloaded_fleet_is_declared_blames_nobody_and_still_finds_a_sensor_fault() -> None:
-    ids = ("m", *(f"r{i}" for i in range(1, 10)))
+#: A star of 10: the hub m, and its followers r1 .. r9.
+STAR10 = ("m", *(f"r{i}" for i in range(1, 10)))
+
+
+def star10(**kw: object) -> Diagnoser:
+    """A diagnoser of :data:`STAR10` on unit thresholds: the paper's rule, the local decision, silent after 0.3 s
+    and lost 1 s later (``kw``: more settings)."""
     star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
-    settings = diag_settings(detector="paper", decision="local", late_settle=0.2, silence=0.3, lost_after=1.0)
-    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
+    settings = diag_settings(detector="paper", decision="local", silence=0.3, lost_after=1.0, **kw)
+    return Diagnoser(SignatureTable.from_adjacency(STAR10, star), unit_thresholds(STAR10), settings)
+
+
+def crashed_hub(d: Diagnoser, lagging: tuple[str, ...] = ()) -> Diagnoser:
+    """400 steps of :data:`STAR10` into ``d``: m stops at step 150, its followers' inputs staler each step from
+    then on, and ``lagging`` start their own steps 1.5 s late from step 200."""
+    for k in range(400):
+        for r in STAR10:
+            if r == "m" and k >= 150:
+                continue
+            m = res(r, k)
+            if r != "m" and k >= 150:
+                m = replace(m, stale=k - 149, lag_ms=1500.0 if r in lagging and k >= 200 else 0.0)
+            d.push(m)
+    d.finish()
+    return d
+
+
+def test_an_overloaded_fleet_is_declared_blames_nobody_and_still_finds_a_sensor_fault() -> None:
+    d = star10(late_settle=0.2)
     stream = []
     for k in range(600):
-        for r in ids:
+        for r in STAR10:
             if r == "r5" and 150 <= k < 250:
                 continue  # starved: nothing from it for a second (silent, and lost were it not overloaded)
             behind = r in ("r1", "r2", "r3", "r4") and 100 <= k < 300  # 4 of 10 robots start their steps 1.5 s late
@@ -311,17 +335,7 @@ def test_an_overloaded_fleet_is_declared_blames_nobody_and_still_finds_a_sensor_
 def test_a_crashed_hub_whose_followers_all_go_stale_is_lost_not_an_overload() -> None:
     # The star's hub m stops at step 150; its 9 followers keep their own time, their inputs staler each step.
     # Every one of them is late (stale), which is past overload_min: still one fault, m's, isolated as lost.
-    ids = ("m", *(f"r{i}" for i in range(1, 10)))
-    star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
-    settings = diag_settings(detector="paper", decision="local", silence=0.3, lost_after=1.0)
-    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
-    for k in range(400):
-        for r in ids:
-            if r == "m" and k >= 150:
-                continue
-            m = res(r, k)
-            d.push(replace(m, stale=k - 149) if r != "m" and k >= 150 else m)
-    d.finish()
+    d = crashed_hub(star10())
     kinds = [(e.kind, e.robot) for e in d.ordered_events() if e.kind != "alarm"]
     assert ("late", "r1") in kinds and ("late", "r9") in kinds  # the followers' stale inputs are seen
     assert "overload" not in {kind for kind, _ in kinds}
@@ -332,30 +346,15 @@ def test_a_crashed_hub_whose_followers_all_go_stale_is_lost_not_an_overload() ->
 
 def test_followers_late_by_a_crashed_hub_count_toward_an_overload_once_their_own_steps_lag() -> None:
     # As above, and from step 200 four followers also start their own steps 1.5 s late: the fleet is overloaded.
-    ids = ("m", *(f"r{i}" for i in range(1, 10)))
-    star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
-    settings = diag_settings(detector="paper", decision="local", silence=0.3, lost_after=1.0)
-    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
-    for k in range(400):
-        for r in ids:
-            if r == "m" and k >= 150:
-                continue
-            m = res(r, k)
-            if r != "m" and k >= 150:
-                m = replace(m, stale=k - 149, lag_ms=1500.0 if r in ("r1", "r2", "r3", "r4") and k >= 200 else 0.0)
-            d.push(m)
-    d.finish()
+    d = crashed_hub(star10(), lagging=("r1", "r2", "r3", "r4"))
     overloads = [e for e in d.events if e.kind == "overload"]
     assert len(overloads) == 1 and overloads[0].t == pytest.approx(2.0, abs=0.05)
 
 
 def test_a_robot_still_silent_when_the_overload_ends_is_lost() -> None:
-    ids = ("m", *(f"r{i}" for i in range(1, 10)))
-    star = tuple(tuple(1 if (j == 0 and i > 0) else 0 for j in range(10)) for i in range(10))
-    settings = diag_settings(detector="paper", decision="local", late_settle=0.2, silence=0.3, lost_after=1.0)
-    d = Diagnoser(SignatureTable.from_adjacency(ids, star), unit_thresholds(ids), settings)
+    d = star10(late_settle=0.2)
     for k in range(600):
-        for r in ids:
+        for r in STAR10:
             if r == "r5" and k >= 150:
                 continue  # crashed for good during the overload
             behind = r in ("r1", "r2", "r3") and 100 <= k < 300
