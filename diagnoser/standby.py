@@ -20,9 +20,12 @@ hears every other token go at once, and when it is back on a router (the other o
 two), a token comes back only once its owner is back too. So a token counts as gone
 only if it went while this diagnoser's own link stayed as it was: the shell reports
 every transport that opens or closes (:meth:`Roles.transport`), and a token lost
-across such a change still counts as there. A standby with no router at all never
-takes over. The price: a predecessor that dies *while* the standby's own link is down
-is not seen to go.
+across such a change, or within ``settle`` s after one, still counts as there. The
+window is there because Zenoh hears the tokens go and the link change on threads of
+its own: the link closed and reopened on the other router within 2 ms, and a busy
+machine can deliver the tokens' loss after both. A token lost across a change that
+is not back ``rejoin`` s after this diagnoser's last one counts as gone: its owner
+died while the link changed. A standby with no router at all never takes over.
 
 :class:`Roles` is this logic without Zenoh: the shell (``fdi.diagnoser.process``)
 feeds it the tokens and events it hears and asks it what to publish.
@@ -54,18 +57,33 @@ class Roles:
     name : this diagnoser's name (``diagnoser``, ``diagnoser-2``, ...).
     connected : whether this process is connected to a router now (a standby
         cut off from it does not take over).
+    settle : a token lost within this many seconds after a change of this process's
+        own link is lost with the link, not by its owner.
+    rejoin : a token lost with the link counts as gone once this many seconds have
+        passed since the link's last change without it coming back.
+    clock : monotonic seconds (a test's own).
     """
 
-    def __init__(self, name: str, connected: Callable[[], bool] = lambda: True) -> None:
+    def __init__(
+        self,
+        name: str,
+        connected: Callable[[], bool] = lambda: True,
+        settle: float = 1.0,
+        rejoin: float = 3.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         if diagnoser_rank(name) is None:
             raise ValueError(f"a diagnoser's name is diagnoser or diagnoser-N (N >= 2), got {name!r}")
         self.name = name
         self._connected = connected
+        self._settle, self._rejoin, self._clock = settle, rejoin, clock
         self._lock = threading.Lock()
         self._alive: set[str] = {name}
-        #: Transports of this process opened or closed so far; a token's loss is dated by it.
+        #: Transports of this process opened or closed so far, and when the last one did.
         self._epoch = 0
-        self._gone_at: dict[str, int] = {}
+        self._changed = -float("inf")
+        #: A token's loss: whether it went with this process's link (else: its owner went).
+        self._gone: dict[str, tuple[int, bool]] = {}
         self._heard: set[tuple[object, ...]] = set()
         self._heard_count = 0
         self._held: list[Event] = []
@@ -82,15 +100,16 @@ class Roles:
         with self._lock:
             if alive:
                 self._alive.add(name)
-                self._gone_at.pop(name, None)
+                self._gone.pop(name, None)
             else:
                 self._alive.discard(name)
-                self._gone_at[name] = self._epoch
+                self._gone[name] = (self._epoch, self._clock() - self._changed < self._settle)
 
     def transport(self) -> None:
         """A transport of this process (its link to a router) opened or closed."""
         with self._lock:
             self._epoch += 1
+            self._changed = self._clock()
 
     def heard(self, event: Event) -> None:
         """An event another diagnoser published."""
@@ -105,9 +124,10 @@ class Roles:
             return self._lowest()
 
     def _lowest(self) -> str:
-        """The lowest-ranked diagnoser there (lock held): alive, or lost across a change of this one's own link."""
-        there = self._alive | {n for n, epoch in self._gone_at.items() if epoch != self._epoch}
-        return min(there, key=lambda n: diagnoser_rank(n) or 0)
+        """The lowest-ranked diagnoser there (lock held): alive, or lost with this one's own link, lately."""
+        waiting = self._clock() - self._changed < self._rejoin
+        with_link = {n for n, (epoch, settling) in self._gone.items() if epoch != self._epoch or settling}
+        return min(self._alive | (with_link if waiting else set()), key=lambda n: diagnoser_rank(n) or 0)
 
     @property
     def publishing(self) -> bool:

@@ -59,15 +59,56 @@ def test_a_standby_cut_off_from_its_router_does_not_take_over() -> None:
     linked[0] = True
     assert not second.active()
     # Its own router goes: the tokens go with it, dated by the link's change, and stay "there" once it is back.
-    third = Roles("diagnoser-2")
+    now = [100.0]
+    third = Roles("diagnoser-2", settle=1.0, rejoin=3.0, clock=lambda: now[0])
     third.token("diagnoser", True)
     third.token("diagnoser", False)  # heard before the transport's own close...
     third.transport()
     third.transport()  # ... and then the link is back (on the other router)
     assert not third.active() and third.active_name() == "diagnoser"
     third.token("diagnoser", True)  # it is back too
+    now[0] += 2.0
     third.token("diagnoser", False)  # and now it dies, on a steady link: gone
     assert third.active()
+
+
+def test_tokens_heard_going_just_after_the_own_link_changed_went_with_it() -> None:
+    """Zenoh tells the link's change and the tokens' loss on threads of its own: either may come first."""
+    now = [100.0]
+    second = Roles("diagnoser-2", settle=1.0, rejoin=3.0, clock=lambda: now[0])
+    second.token("diagnoser", True)
+    second.transport()  # closed ...
+    second.transport()  # ... and open on the other router, 2 ms later
+    now[0] += 0.05
+    second.token("diagnoser", False)  # the old router's loss, told after both
+    assert not second.active() and second.to_publish([ALARM], 10.0) == []
+    now[0] += 0.01
+    second.token("diagnoser", True)  # the first diagnoser is on the other router too
+    assert not second.active() and second.to_publish([], 10.1) == []
+    assert second.timeline(20.0) == [{"name": "diagnoser", "from": 10.0, "to": 20.0}]
+    # A predecessor that died as the link changed: not back within rejoin s of the change, so gone.
+    second.transport()
+    second.transport()
+    now[0] += 0.2
+    second.token("diagnoser", False)
+    now[0] += 2.0
+    assert not second.active()
+    now[0] += 1.0
+    assert second.active() and second.to_publish([], 30.0) == [ALARM]
+    # Cut off for longer than rejoin: back on a router, the first diagnoser has rejoin s to show its token again.
+    third = Roles("diagnoser-2", settle=1.0, rejoin=3.0, clock=lambda: now[0])
+    third.token("diagnoser", True)
+    third.token("diagnoser", False)
+    third.transport()
+    now[0] += 10.0
+    third.transport()
+    assert not third.active()
+    third.token("diagnoser", True)
+    now[0] += 10.0
+    assert not third.active()
+
+
+def test_a_bad_diagnoser_name_is_refused() -> None:
     with pytest.raises(ValueError, match="diagnoser or diagnoser-N"):
         Roles("diagnoser-1")
 
