@@ -3,8 +3,10 @@
 Payloads are stored exactly as they travelled (msgpack), one channel per key
 expression, with ``log_time`` = receive time, ``publish_time`` = the sender's
 send time and ``sequence`` = the sender's counter, both read from the envelope.
-SIGINT and SIGTERM finish the file (footer, summary, index); after SIGKILL
-``fdi recover`` rebuilds a valid file from the finished chunks.
+SIGINT and SIGTERM finish the file (footer, summary, index) before the
+subscriptions and the session are torn down, so a Zenoh teardown that hangs (the
+deploy tool then kills the recorder) loses nothing; after SIGKILL ``fdi recover``
+rebuilds a valid file from the finished chunks.
 
 A recorder restarted mid-run (``--resume``) first copies what its killed
 predecessor's file holds into the new one, so a run keeps one recording whose
@@ -56,6 +58,8 @@ class Recorder:
         self.writer = writer
         self.queue: deque[tuple[str, bytes, int]] = deque()
         self.stop = threading.Event()
+        #: Cleared at the stop: what arrives after it is not recorded (the file is being finished).
+        self._taking = True
         self.rejects = RejectCounter(logger=log)
         self.counts: dict[str, int] = {}
         # What a restarted service asks for (guarded by _lock: queries come on Zenoh's threads).
@@ -73,7 +77,7 @@ class Recorder:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        if key == self._report_key:
+        if key == self._report_key or not self._taking:
             return
         self.queue.append((key, sample.payload.to_bytes(), time.time_ns()))
 
@@ -150,12 +154,14 @@ class Recorder:
             if time.monotonic() - last_report >= 0.5:
                 self._report()
                 last_report = time.monotonic()
-        for sub in self._subs:
-            sub.undeclare()
+        self._taking = False
         self._drain()
         self._report()
 
     def close(self) -> None:
+        """Undeclare everything (after the file is finished: Zenoh's teardown can hang)."""
+        for sub in self._subs:
+            sub.undeclare()
         self._token.undeclare()
         self._queryable.undeclare()
 
@@ -201,6 +207,8 @@ def main(
             try:
                 rec.run()
             finally:
+                writer.close()
+                log.info("recorder: %d messages on %d keys, file finished", writer.messages, len(rec.counts))
                 rec.close()
-        log.info("recorder: %d messages on %d keys, file finished", writer.messages, len(rec.counts))
+        log.info("recorder stopped")
     return 0

@@ -8,7 +8,9 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from mcap.exceptions import McapError
@@ -240,3 +242,76 @@ def test_recording_survives_sigkill(tmp_path: Path) -> None:
     assert report.truncated_bytes == 0
     assert _count_with_make_reader(fixed) == rec.total
     assert read_recording(fixed).trace.counts() == rec.trace.counts()
+
+
+# --------------------------------------------------------------------------- the recorder process
+
+
+class _Wedged:
+    """A Zenoh session whose teardown hangs (zenoh issues #434, dora-rs #2776): every undeclare blocks
+    until ``release`` is set. The test feeds samples through the subscription callbacks it keeps."""
+
+    def __init__(self) -> None:
+        self.callbacks: list[object] = []
+        self.hung, self.release = threading.Event(), threading.Event()
+
+    def _entity(self) -> SimpleNamespace:
+        def undeclare() -> None:
+            self.hung.set()
+            self.release.wait(30)
+
+        return SimpleNamespace(undeclare=undeclare, put=lambda payload: None)
+
+    def declare_subscriber(self, key: str, callback: object) -> SimpleNamespace:
+        self.callbacks.append(callback)
+        return self._entity()
+
+    def declare_publisher(self, key: str) -> SimpleNamespace:
+        return self._entity()
+
+    def declare_queryable(self, key: str, callback: object) -> SimpleNamespace:
+        return self._entity()
+
+    def liveliness(self) -> SimpleNamespace:
+        return SimpleNamespace(declare_token=lambda key: self._entity())
+
+    def __enter__(self) -> _Wedged:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.hung.set()
+        self.release.wait(30)
+
+
+def test_the_recorder_finishes_its_file_before_a_zenoh_teardown_that_hangs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from fdi.recorder import process
+
+    session, stops, ready = _Wedged(), [], threading.Event()
+
+    def install_stop_handlers(stop: threading.Event) -> None:  # the recorder's stop: what its SIGINT would set
+        stops.append(stop)
+        ready.set()
+
+    monkeypatch.setattr(process, "open_session", lambda conf: session)
+    monkeypatch.setattr(process, "install_stop_handlers", install_stop_handlers)
+    path = tmp_path / "recording.mcap"
+    text = (ROOT / "scenarios" / "paper.toml").read_text()
+    recorder = threading.Thread(target=process.main, args=("tcp/127.0.0.1:1", FLEET, path, text, 3, tuple(FAULTS)))
+    recorder.start()
+    try:
+        assert ready.wait(10), "the recorder did not start"
+        for key, payload in robot_batches(0, 5):
+            session.callbacks[0](SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda p=payload: p)))
+        stops[0].set()  # SIGINT
+        assert session.hung.wait(10), "the recorder never tore Zenoh down"
+        # Zenoh hangs now, and deploy would SIGKILL the recorder: the file is whole already.
+        assert has_footer(path)
+        rec = read_recording(path)
+        assert rec.complete and rec.total == len(ROBOTS)
+        assert [t.k for t in rec.trace.robots["m"].truth] == list(range(5))
+    finally:
+        session.release.set()
+        recorder.join(30)
+    assert not recorder.is_alive()
