@@ -18,6 +18,7 @@ residuals' own statistics (:mod:`fdi.experiments.bound`).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,7 +33,7 @@ from fdi.experiments.mc import BatchResult, run_batches, scalar_speed
 if TYPE_CHECKING:
     from fdi.experiments.cluster import Cluster
 
-__all__ = ["OFFSETS", "ROC", "compare", "format_comparison", "plot_comparison"]
+__all__ = ["OFFSETS", "ROC", "compare", "format_comparison", "parse_offsets", "plot_comparison"]
 
 #: Offsets (m) of the detection-probability curve.
 OFFSETS = (0.02, 0.05, 0.07, 0.1, 0.15, 0.2, 0.3, 0.5)
@@ -50,6 +51,17 @@ IN_TIME_S = 1.0
 HORIZONS_S = (IN_TIME_S, 3.0, 10.0)
 #: The offset (m) the ROC curves are traced at.
 ROC_OFFSET = 0.1
+
+
+def parse_offsets(text: str) -> tuple[float, ...]:
+    """``"0.05,0.1"`` -> ``(0.05, 0.1)``: the detection curve's offsets in metres, each finite and > 0."""
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise UserError(f"offsets: expected metres separated by commas, got {text!r}") from None
+    if not values or any(not math.isfinite(v) or v <= 0 for v in values):
+        raise UserError(f"offsets: expected metres > 0 separated by commas, got {text!r}")
+    return values
 
 
 def _variants(base: DiagnoserSettings) -> list[tuple[str, float | None, DiagnoserSettings]]:

@@ -318,21 +318,24 @@ def compare(
     out: Path | None = None,
     on_progress: Progress | None = None,
     cluster: ClusterSpec | None = None,
+    offsets: tuple[float, ...] | None = None,
 ) -> Result:
     """The detectors on the same batch runs: false alarms, delay, ROC, smallest offset found (``fdi compare``).
 
     ``cluster``: the batches' shards on dask (``fdi.experiments.cluster``), the same figures to the bit,
-    kept in ``out/shards`` until done (``cluster.resume`` goes on from them).
+    kept in ``out/shards`` until done (``cluster.resume`` goes on from them). ``offsets``: the sizes (m)
+    of the detection curve (default ``fdi.experiments.detectors.OFFSETS``; the ROC's 0.1 m is always
+    one), each a batch of ``faulty_runs``.
     """
     from fdi.diagnoser.calibration import calibration_seeds
+    from fdi.experiments.detectors import OFFSETS, plot_comparison
     from fdi.experiments.detectors import compare as run_compare
-    from fdi.experiments.detectors import plot_comparison
     from fdi.experiments.mc import calibrate_batch, check_supported
 
     check_supported(scenario)
     th = calibrate_batch(scenario, calibration_seeds(scenario), glr=True)  # every detector is compared, glr too
     with _cluster(cluster, out / "shards" if out is not None else None) as c:
-        data = run_compare(scenario, th, runs, faulty_runs, on_step=on_progress, cluster=c)
+        data = run_compare(scenario, th, runs, faulty_runs, on_progress, offsets or OFFSETS, cluster=c)
     files = (plot_comparison(data, out),) if out is not None else ()
     return Result("compare", data, files)
 

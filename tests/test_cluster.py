@@ -289,9 +289,9 @@ def test_compare_and_campaign_on_two_local_workers_give_the_same_tables(tmp_path
     from fdi.base.loader import load
 
     short = load(PAPER).replace({"faults[0].start": 6.0}, duration=10.0)  # compare's 9 batches, each a third as long
-    here = api.compare(short, 50, 10).to_dict()
-    assert here["detectors"]["isum"]["false_alarms"] == 0 and here["roc"]
-    assert api.compare(short, 50, 10, cluster=ClusterSpec(workers=2)).to_dict() == here
+    here = api.compare(short, 50, 10, offsets=(0.05, 0.1)).to_dict()
+    assert here["detectors"]["isum"]["false_alarms"] == 0 and here["roc"] and here["offsets"] == [0.05, 0.1]
+    assert api.compare(short, 50, 10, cluster=ClusterSpec(workers=2), offsets=(0.05, 0.1)).to_dict() == here
     campaign = ["campaign", "--topologies", "chain", "--kinds", "offset", "--seeds", "1", "-o"]
     tables = json_of(*campaign, str(tmp_path / "k1"))
     assert [c["coupling"] for c in tables["cases"]] == ["sensed", "communicated"]

@@ -343,6 +343,14 @@ def test_the_specs_refuse_what_cannot_run_naming_the_parameter(tmp_path: Path) -
         MarginSpec(topologies=("ring",))
     with pytest.raises(UserError, match=r"^deploy_at: every delay must also be one of the delays$"):
         MarginSpec(delays_ms=(0.0, 100.0), deploy_at=(200.0,))
+    from fdi.experiments.detectors import parse_offsets
+
+    assert parse_offsets("0.05, 0.1,") == (0.05, 0.1)
+    for text, message in (("0.1,x", r"^offsets: expected metres separated by commas, got '0.1,x'$"),
+                          ("0.1,0", r"^offsets: expected metres > 0"), ("nan", r"^offsets: expected metres > 0"),
+                          ("", r"^offsets: expected metres > 0")):  # fmt: skip
+        with pytest.raises(UserError, match=message):
+            parse_offsets(text)
     with pytest.raises(UserError, match=r"^kinds: 'melt' is not one of offset, drift"):
         CampaignSpec(paper, kinds=("melt",))
     with pytest.raises(UserError, match=r"^couplings: expected at least one"):

@@ -128,7 +128,7 @@ SHRINK = (
 )
 #: Options added where a command relies on a long default: subcommand -> (option, value) pairs.
 SMALL_DEFAULTS = {
-    "compare": (("--runs", "12"), ("--faulty-runs", "6")),
+    "compare": (("--runs", "12"), ("--faulty-runs", "6"), ("--offsets", "0.1,0.5")),  # a batch per offset
     "sweep": (("--delays", "0,100"), ("--seeds", "1")),
     "up": (("--speed", "4"), ("--no-plots", None)),
 }
@@ -238,6 +238,8 @@ def runnable(command: str) -> list[str]:
     for pattern, small in SHRINK:
         command = re.sub(pattern, small, command)
     words = shlex.split(command.removeprefix("time ").removeprefix(".venv/bin/"))
+    if words[2:3] == ["paper"]:  # the shipped scenario by name (`fdi compare paper`): the sandbox's short paper
+        words[2] = "scenarios/paper.toml"
     sub = words[1]
     for option, value in SMALL_DEFAULTS.get(sub, ()):
         if option not in words:

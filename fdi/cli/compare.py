@@ -24,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=int, default=1200, help="fault-free runs (default 1200: 25 robot-hours)")
     p.add_argument("--faulty-runs", type=int, default=200, help="runs per faulty case (default 200)")
     p.add_argument("--quick", action="store_true", help="200 fault-free and 50 faulty runs per case")
+    p.add_argument("--offsets", metavar="M,M,...", help="the detection curve's offsets in m (default "
+                   "0.02,0.05,0.07,0.1,0.15,0.2,0.3,0.5; 0.1, the ROC's, is always one): a batch each")  # fmt: skip
     p.add_argument("--fault-on", metavar="ROBOT", help="move the scenario's fault to ROBOT")
     add_detector(p, detector=False)
     p.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/compare-<scenario>")
@@ -41,15 +43,16 @@ def main(args: argparse.Namespace) -> int:
 
     from fdi.api import compare
     from fdi.cli.options import cluster_of, out, scenario_of
-    from fdi.experiments.detectors import format_comparison
+    from fdi.experiments.detectors import OFFSETS, ROC_OFFSET, format_comparison, parse_offsets
     from fdi.experiments.progress import Progress
 
     scenario = scenario_of(args)
     clean, faulty = (200, 50) if args.quick else (args.runs, args.faulty_runs)
+    offsets = parse_offsets(args.offsets) if args.offsets is not None else OFFSETS
     folder = Path(args.output) if args.output else Path(args.runs_dir) / f"compare-{scenario.name}"
     folder.mkdir(parents=True, exist_ok=True)
-    with Progress(3 + 7, "batches") as bar:
-        result = compare(scenario, clean, faulty, folder, bar, cluster=cluster_of(args, args.resume))
+    with Progress(3 + len({*offsets, ROC_OFFSET}), "batches") as bar:
+        result = compare(scenario, clean, faulty, folder, bar, cluster_of(args, args.resume), offsets)
     (folder / "compare.json").write_text(json.dumps(result.to_dict(), indent=1) + "\n")
     if args.json:
         out(json.dumps(result.to_dict()))
