@@ -354,7 +354,7 @@ def test_a_report_on_a_local_cluster_writes_the_figures_of_the_runs_here(tmp_pat
 
     from .helpers import scenario_file
 
-    base = scenario_file(tmp_path / "paper14.toml", duration=14.0)
+    base = scenario_file(tmp_path / "paper10.toml", {"faults[0].start": 6.0}, duration=10.0)
     index = api.report(base, tmp_path / "report", "tiny", cluster=ClusterSpec(workers=1))
     assert "shards on 1 local worker." in index.read_text()
     spec, scenario = ReportSpec(base, tmp_path / "report", "tiny"), load(base)

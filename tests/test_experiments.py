@@ -160,8 +160,9 @@ def test_the_batch_judges_as_the_scalar_diagnoser(paper: Any, paper_thresholds: 
     from fdi.experiments.mc import run_variants
 
     detectors = ("isum", "cusum", "persistence", "paper", "glr")
-    thresholds = with_glr(paper_thresholds, paper, calibration_seeds(paper))
-    for scenario in (paper, paper.with_faults_on("s1")):
+    short = paper.replace({"faults[0].start": 6.0}, duration=10.0)  # the paper's bands, its runs cut short
+    thresholds = with_glr(paper_thresholds, short, calibration_seeds(short))
+    for scenario in (short, short.with_faults_on("s1")):
         variants = [replace(scenario.diagnoser, detector=d) for d in detectors]
         results = run_variants(scenario, thresholds, 4, variants, first_seed=500, chunk=3)  # two chunks
         residuals = [simulate(scenario.with_seed(seed)).residuals_in_order() for seed in range(500, 504)]
@@ -269,7 +270,7 @@ def test_the_campaign_confusion_of_the_paper_offsets_is_diagonal(tmp_path: Path)
 def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path) -> None:
     from fdi.experiments.report import ReportSpec, write_report
 
-    base = scenario_file(tmp_path / "paper20.toml", duration=20.0)
+    base = scenario_file(tmp_path / "paper10.toml", {"faults[0].start": 6.0}, duration=10.0)
     index = write_report(ReportSpec(base, tmp_path / "report", size="tiny"))
     text = index.read_text()
     for heading in ("## Link delay on m->s1 (sim backend)", "## False alarms of the default detector",
