@@ -335,6 +335,7 @@ def test_a_deploy_sweep_on_two_local_workers_gives_the_same_rows_one_deployment_
 
 
 @pytest.mark.slow
+@pytest.mark.one_core
 @pytest.mark.multiprocess
 @needs_dask
 def test_a_report_on_a_local_cluster_writes_the_figures_of_the_runs_here(tmp_path: Path) -> None:
@@ -379,6 +380,7 @@ def _slow_square(common: int, x: int) -> int:
     return common + x * x
 
 
+@pytest.mark.one_core
 @pytest.mark.multiprocess
 @needs_dask
 def test_shards_whose_inputs_died_with_the_only_worker_are_sent_again(capfd: pytest.CaptureFixture[str]) -> None:
