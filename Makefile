@@ -1,7 +1,7 @@
 # Two entry points: `make run` (the paper scenario, distributed, with diagnosis and plots)
 # and `make test` (linters, type checks, the whole test suite). Both create .venv first, with the
 # extras (ros2: rclpy, rosbags, docs/ros2.md; cluster: dask.distributed, docs/cluster.md) so their tests run too.
-# `make test-fast` is the minute-long loop (unit and in-process tests); `make results`
+# `make test-fast` is the minute-long loop (unit and in-process tests, on two workers); `make results`
 # regenerates docs/results.md from `fdi report` (about half an hour).
 VENV    ?= .venv
 PYTHON  ?= python3
@@ -31,7 +31,7 @@ test: lint
 	$(BIN)/pytest -q -ra --durations=15 -n 2 --dist loadgroup
 
 test-fast: $(STAMP)
-	$(BIN)/pytest -q -ra -m 'not multiprocess and not slow and not soak'
+	$(BIN)/pytest -q -ra -n 2 -m 'not multiprocess and not slow and not soak'
 
 soak: $(STAMP)
 	$(BIN)/pytest -q -ra -m soak

@@ -115,7 +115,7 @@ COVERED = {
 MAKE = {
     "make run": "fdi up scenarios/paper.toml",
     "make soak": "pytest -q -ra -m soak",
-    "make test-fast": "pytest -q -ra -m 'not multiprocess and not slow and not soak'",
+    "make test-fast": "pytest -q -ra -n 2 -m 'not multiprocess and not slow and not soak'",
 }
 #: Smaller sizes: (pattern, replacement) applied to a command before it runs.
 SHRINK = (
