@@ -18,7 +18,6 @@ residuals' own statistics (:mod:`fdi.experiments.bound`).
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,13 +54,9 @@ ROC_OFFSET = 0.1
 
 def parse_offsets(text: str) -> tuple[float, ...]:
     """``"0.05,0.1"`` -> ``(0.05, 0.1)``: the detection curve's offsets in metres, each finite and > 0."""
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise UserError(f"offsets: expected metres separated by commas, got {text!r}") from None
-    if not values or any(not math.isfinite(v) or v <= 0 for v in values):
-        raise UserError(f"offsets: expected metres > 0 separated by commas, got {text!r}")
-    return values
+    from fdi.experiments.sweep import parse_numbers  # here: the sweep module imports the deployments
+
+    return parse_numbers(text, "offsets", "metres", positive=True)
 
 
 def _variants(base: DiagnoserSettings) -> list[tuple[str, float | None, DiagnoserSettings]]:

@@ -47,7 +47,7 @@ from fdi.protocol.links import LinkSpec
 if TYPE_CHECKING:
     from fdi.experiments.cluster import Cluster
 
-__all__ = ["SweepSpec", "median_of", "parse_delays", "parse_edge", "plot_sweep", "run_sweep", "table"]
+__all__ = ["SweepSpec", "median_of", "parse_delays", "parse_edge", "parse_numbers", "plot_sweep", "run_sweep", "table"]
 
 log = logging.getLogger("fdi.sweep")
 
@@ -112,12 +112,18 @@ class SweepSpec:
 
 def parse_delays(text: str) -> tuple[float, ...]:
     """``"0,50,100"`` -> ``(0.0, 50.0, 100.0)`` milliseconds; each finite and >= 0."""
+    return parse_numbers(text, "delays", "milliseconds")
+
+
+def parse_numbers(text: str, what: str, unit: str, positive: bool = False) -> tuple[float, ...]:
+    """Numbers separated by commas, each finite and >= 0 (> 0 if ``positive``); a :class:`UserError` naming
+    ``what`` and ``unit`` otherwise."""
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise UserError(f"delays: expected milliseconds separated by commas, got {text!r}") from None
-    if not values or any(not math.isfinite(v) or v < 0 for v in values):
-        raise UserError(f"delays: expected milliseconds >= 0 separated by commas, got {text!r}")
+        raise UserError(f"{what}: expected {unit} separated by commas, got {text!r}") from None
+    if not values or any(not math.isfinite(v) or v < 0 or (positive and v == 0) for v in values):
+        raise UserError(f"{what}: expected {unit} {'>' if positive else '>='} 0 separated by commas, got {text!r}")
     return values
 
 
