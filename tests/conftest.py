@@ -24,7 +24,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     machine's two cores; the in-process tests run beside them on the other worker (one
     busy core is what the realtime runs are measured to tolerate, docs/timing.md). So do
     the multiprocess tests marked ``one_core``: they start no fleet and keep to one core.
-    The group is the suite's critical path: it ran 1074 s of a 1074 s suite.
+    The group is the suite's critical path: its tests took 1131 s of a 1147 s run (--durations, 2026-12-22).
     """
     for item in items:
         if item.get_closest_marker("multiprocess") is not None and item.get_closest_marker("one_core") is None:
