@@ -40,7 +40,7 @@ from fdi.base.scenario import (
 )
 from fdi.base.settings import deploy_settings, diagnoser_settings
 from fdi.base.tables import Table
-from fdi.errors import ProtocolError, ScenarioError
+from fdi.errors import ProtocolError, ScenarioError, listed
 from fdi.protocol.keys import check_robot_name
 from fdi.protocol.links import DIAGNOSER, LinkSpec
 from fdi.protocol.meaning import FRESH_S
@@ -168,10 +168,10 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     robots = _robots(top)
     ids = tuple(r.id for r in robots)
     gt = top.table("graph")
-    adjacency = _adjacency(gt, len(ids), ids)
+    inputs = _graph(gt, ids)
     gt.finish()
 
-    edges = graph_edges(ids, adjacency)
+    edges = frozenset(graph_edges(ids, inputs))
     faults = tuple(parse_fault(ft, ids, edges=edges) for ft in top.tables("faults"))
     links = tuple(_link(lt, ids) for lt in top.tables("links"))
 
@@ -185,7 +185,7 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     return Scenario(
         name=name,
         robots=robots,
-        adjacency=adjacency,
+        inputs=inputs,
         description=description,
         seed=seed,
         duration=duration,
@@ -252,7 +252,7 @@ def _plain(value: Any) -> Any:
 
 
 #: A scenario with every default (its robots and graph are the loader's to fill).
-_DEFAULT = Scenario(name="", robots=(), adjacency=())
+_DEFAULT = Scenario(name="", robots=(), inputs=())
 
 
 #: A robot with every default.
@@ -264,6 +264,7 @@ def _robots(top: Table) -> tuple[RobotSpec, ...]:
     if not tables:
         raise ScenarioError(f"{top.source}: robots: expected at least one [[robots]] table, got none")
     out: list[RobotSpec] = []
+    seen: set[str] = set()
     for rt in tables:
         rid = rt.string("id")
         try:
@@ -272,8 +273,9 @@ def _robots(top: Table) -> tuple[RobotSpec, ...]:
             raise rt.fail("id", f"a name usable in key expressions ({e})", rid) from None
         if rid == DIAGNOSER:
             raise rt.fail("id", "a name other than 'diagnoser' (the diagnoser end of links)", rid)
-        if any(r.id == rid for r in out):
+        if rid in seen:
             raise rt.fail("id", "an id not used by another robot", rid)
+        seen.add(rid)
         initial = rt.vector("initial", 4, _ROBOT.initial)
         offset = rt.vector("offset", 2, _ROBOT.offset)
         plant = rt.string("plant", _ROBOT.plant, choices=PLANTS)
@@ -305,16 +307,18 @@ def _ros2_topics(rt: Table, robot: str) -> RosTopics:
     return RosTopics(names["measurement"], names["cmd_vel"], names.get("truth", ""))
 
 
-def _adjacency(gt: Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+def _graph(gt: Table, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+    """The ``[graph]`` table as in-neighbour lists (:attr:`Scenario.inputs`): its ``adjacency`` matrix, its
+    ``edges``, or by default a chain (robot ``i`` receives from robot ``i - 1``)."""
     if gt.has("edges"):
         if gt.has("adjacency"):
             raise gt.fail("edges", "either adjacency or edges, not both", gt.raw("edges"))
         return _edges(gt, ids)
+    n = len(ids)
     if not gt.has("adjacency"):
-        # Default: a chain, robot i receives from robot i - 1.
-        return tuple(tuple(1 if j == i - 1 else 0 for j in range(n)) for i in range(n))
+        return tuple((i - 1,) if i else () for i in range(n))
     a = gt.raw("adjacency")
-    expected = f"a {n}x{n} matrix of 0/1 (one row per robot: {', '.join(ids)})"
+    expected = f"a {n}x{n} matrix of 0/1 (one row per robot: {listed(ids)})"
     if not isinstance(a, list) or len(a) != n or not all(isinstance(row, list) and len(row) == n for row in a):
         raise gt.fail("adjacency", expected, a)
     rows: list[tuple[int, ...]] = []
@@ -324,14 +328,14 @@ def _adjacency(gt: Table, n: int, ids: tuple[str, ...]) -> tuple[tuple[int, ...]
                 raise gt.fail(f"adjacency[{i}][{j}]", "0 or 1", e)
         if row[i]:
             raise gt.fail(f"adjacency[{i}][{i}]", "0 (a robot is not its own neighbour)", row[i])
-        rows.append(tuple(int(e) for e in row))
+        rows.append(tuple(j for j, e in enumerate(row) if e))
     return tuple(rows)
 
 
 def _edges(gt: Table, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
-    """``edges = [[src, dst], ...]``: ``dst`` receives from ``src`` (a big fleet's graph, without its N x N zeros)."""
+    """``edges = [[src, dst], ...]``: ``dst`` receives from ``src`` (a big fleet's graph, in N + E, not N x N)."""
     index = {r: i for i, r in enumerate(ids)}
-    rows = [[0] * len(ids) for _ in ids]
+    rows: list[set[int]] = [set() for _ in ids]
     edges = gt.raw("edges")
     if not isinstance(edges, list):
         raise gt.fail("edges", "an array of [source, destination] robot ids", edges)
@@ -341,13 +345,13 @@ def _edges(gt: Table, ids: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
         src, dst = edge
         for r in edge:
             if r not in index:
-                raise gt.fail(f"edges[{e}]", f"robots of the fleet ({', '.join(ids)}); {r!r} is not one", edge)
+                raise gt.fail(f"edges[{e}]", f"robots of the fleet ({listed(ids)}); {r!r} is not one", edge)
         if src == dst:
             raise gt.fail(f"edges[{e}]", "two different robots (a robot is not its own neighbour)", edge)
-        if rows[index[dst]][index[src]]:
+        if index[src] in rows[index[dst]]:
             raise gt.fail(f"edges[{e}]", "an edge not listed before", edge)
-        rows[index[dst]][index[src]] = 1
-    return tuple(tuple(row) for row in rows)
+        rows[index[dst]].add(index[src])
+    return tuple(tuple(sorted(row)) for row in rows)
 
 
 #: A fault with every default.
@@ -374,7 +378,7 @@ def parse_fault(
         src = ft.string("from", choices=ids)
         robot = ft.string("to", choices=ids)
         if edges is not None and (src, robot) not in edges:
-            known = ", ".join(f"{a}->{b}" for a, b in sorted(edges)) or "none"
+            known = listed([f"{a}->{b}" for a, b in sorted(edges)]) or "none"
             raise ft.fail("to", f"an edge of the graph from {src!r} (edges: {known})", robot)
     else:
         robot = ft.string("robot", choices=ids)

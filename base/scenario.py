@@ -20,7 +20,7 @@ from fdi.base.fault import (
 )
 from fdi.base.path import Sinusoid
 from fdi.base.plants import RosTopics, check_hosted
-from fdi.errors import ScenarioError
+from fdi.errors import ScenarioError, listed
 from fdi.protocol.links import LinkSpec
 from fdi.protocol.messages import Clock, Vec2, Vec4
 
@@ -220,9 +220,24 @@ HOST_PREFIX = "host"
 DIAGNOSER = "diagnoser"
 
 
-def graph_edges(ids: tuple[str, ...], adjacency: tuple[tuple[int, ...], ...]) -> tuple[tuple[str, str], ...]:
-    """The graph's directed edges as ``(from, to)`` pairs (``a_ij = 1``: ``j -> i``), by receiver in fleet order."""
-    return tuple((ids[j], ids[i]) for i, row in enumerate(adjacency) for j, a in enumerate(row) if a)
+def graph_edges(ids: tuple[str, ...], inputs: tuple[tuple[int, ...], ...]) -> tuple[tuple[str, str], ...]:
+    """The graph's directed edges as ``(from, to)`` pairs (``a_ij = 1``: ``j -> i``), by receiver in fleet order.
+
+    ``inputs[i]`` holds the indices ``j`` of robot ``i``'s in-neighbours (:attr:`Scenario.inputs`).
+    """
+    return tuple((ids[j], ids[i]) for i, row in enumerate(inputs) for j in row)
+
+
+def dense(inputs: tuple[tuple[int, ...], ...]) -> tuple[tuple[int, ...], ...]:
+    """The adjacency matrix of in-neighbour lists (``a_ij = 1`` when ``j`` is in ``inputs[i]``): N x N values."""
+    n = len(inputs)
+    rows = []
+    for row in inputs:
+        r = [0] * n
+        for j in row:
+            r[j] = 1
+        rows.append(tuple(r))
+    return tuple(rows)
 
 
 def diagnoser_names(n: int) -> tuple[str, ...]:
@@ -244,7 +259,9 @@ class Scenario:
 
     name: str
     robots: tuple[RobotSpec, ...]
-    adjacency: tuple[tuple[int, ...], ...]
+    #: The graph, sparse: row ``i`` holds the indices of the robots robot ``i`` receives from, ascending
+    #: (``a_ij = 1``). A fleet of N robots and E edges costs N + E here, never N^2 (:attr:`adjacency`).
+    inputs: tuple[tuple[int, ...], ...]
     #: One line on what the scenario is for (``fdi scenarios`` lists it).
     description: str = ""
     seed: int = 1
@@ -261,10 +278,27 @@ class Scenario:
     deploy: DeploySettings = DeploySettings()
     #: Where it was read from (messages name it; two scenarios that differ only there are equal).
     source: str = field(default="<memory>", compare=False)
+    #: The robots' ids and each one's index, derived once (a lookup by id is O(1) at any fleet size).
+    _ids: tuple[str, ...] = field(init=False, repr=False, compare=False)
+    _index: dict[str, int] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        ids = tuple(r.id for r in self.robots)
+        object.__setattr__(self, "_ids", ids)
+        object.__setattr__(self, "_index", {r: i for i, r in enumerate(ids)})
 
     @property
     def ids(self) -> tuple[str, ...]:
-        return tuple(r.id for r in self.robots)
+        return self._ids
+
+    def index(self, robot: str) -> int:
+        """The robot's position in the fleet (a ``KeyError`` for an id that is not one)."""
+        return self._index[robot]
+
+    @property
+    def adjacency(self) -> tuple[tuple[int, ...], ...]:
+        """The graph as its N x N adjacency matrix, built on each call: for small fleets and their tables only."""
+        return dense(self.inputs)
 
     def hosts(self, k: int | None = None) -> dict[str, tuple[str, ...]]:
         """The robot hosts at ``k`` robots per process (``[deploy] robots_per_process`` by default): each
@@ -299,13 +333,13 @@ class Scenario:
 
     def in_neighbours(self, robot: str) -> tuple[str, ...]:
         """Ids the robot receives from (row ``i`` of the adjacency matrix)."""
-        i = self.ids.index(robot)
-        return tuple(self.ids[j] for j, a in enumerate(self.adjacency[i]) if a)
+        ids = self._ids
+        return tuple(ids[j] for j in self.inputs[self._index[robot]])
 
     @property
     def edges(self) -> tuple[tuple[str, str], ...]:
         """Every communication edge ``(src, dst)`` (``a_ij = 1``: ``i`` receives from ``j``), in fleet order."""
-        return graph_edges(self.ids, self.adjacency)
+        return graph_edges(self._ids, self.inputs)
 
     def link(self, src: str, dst: str) -> LinkSpec | None:
         """The impairment of ``src -> dst`` if the scenario sets one."""
@@ -396,14 +430,17 @@ class Scenario:
         (``[source, destination]``, destination in fleet order), which a big fleet's file holds in N lines, not N^2."""
         if len(self.robots) <= DENSE_GRAPH_UP_TO:
             return {"adjacency": [list(row) for row in self.adjacency]}
-        ids = self.ids
-        return {"edges": [[ids[j], dst] for i, dst in enumerate(ids) for j, a in enumerate(self.adjacency[i]) if a]}
+        return {"edges": [list(edge) for edge in self.edges]}
 
     def to_toml(self) -> str:
         """The scenario as the text of a scenario file (every key explicit)."""
         from fdi.base.tomlout import dumps
 
         return dumps(self.as_dict())
+
+    def faults_after_end(self) -> tuple[Fault, ...]:
+        """The faults that start at or after the run's end: they never act (``fdi`` warns of them)."""
+        return tuple(f for f in self.faults if f.start >= self.duration)
 
     def with_seed(self, seed: int) -> Scenario:
         return replace(self, seed=seed)
@@ -413,8 +450,8 @@ class Scenario:
 
     def with_faults_on(self, robot: str) -> Scenario:
         """The same faults, moved to ``robot`` (a link fault stays on its edge)."""
-        if robot not in self.ids:
-            raise ScenarioError(f"faults.robot: unknown robot {robot!r}; the fleet is {', '.join(self.ids)}")
+        if robot not in self._index:
+            raise ScenarioError(f"faults.robot: unknown robot {robot!r}; the fleet is {listed(self.ids)}")
         return replace(self, faults=tuple(f if f.is_link else replace(f, robot=robot) for f in self.faults))
 
     def with_detector(self, detector: str) -> Scenario:

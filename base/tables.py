@@ -7,13 +7,18 @@ that was not read, by name, listing the keys that are known there.
 
 from __future__ import annotations
 
+import json
 import math
+import re
 from collections.abc import Iterable
 from typing import Any
 
-from fdi.errors import ScenarioError, shown
+from fdi.errors import ScenarioError, listed, shown
 
 __all__ = ["Table"]
+
+#: A TOML bare key, maybe indexed (``edges[0]``); any other is shown quoted (``controller."": unknown key``).
+_BARE = re.compile(r"[A-Za-z0-9_-]+(\[\d+\])*")
 
 
 class Table:
@@ -28,7 +33,9 @@ class Table:
         self.seen: set[str] = set()
 
     def key(self, name: str) -> str:
-        return f"{self.where}.{name}" if self.where else name
+        """The dotted key of ``name`` in this table, quoted as TOML quotes it when it is not a bare key."""
+        bare = name if _BARE.fullmatch(name) else json.dumps(name)
+        return f"{self.where}.{bare}" if self.where else bare
 
     def fail(self, name: str, expected: str, value: Any) -> ScenarioError:
         return ScenarioError(f"{self.source}: {self.key(name)}: expected {expected}, got {shown(value)}")
@@ -84,7 +91,7 @@ class Table:
         v = self.data[name]
         options = tuple(choices) if choices is not None else None
         if not isinstance(v, str) or not v or (options is not None and v not in options):
-            expected = f"one of {', '.join(repr(c) for c in options)}" if options else "a non-empty string"
+            expected = f"one of {listed([repr(c) for c in options])}" if options else "a non-empty string"
             raise self.fail(name, expected, v)
         return v
 

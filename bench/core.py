@@ -155,7 +155,7 @@ def bench_diagnoser_recorder(quick: bool) -> dict[str, Any]:
     sc, payloads, th = _batches(10, 10.0 if quick else 20.0)
     batches = [decode(p).msg for p in payloads]
     n_res = sum(len(b.steps) for b in batches if isinstance(b, Steps))
-    table = SignatureTable.from_adjacency(sc.ids, sc.adjacency)
+    table = SignatureTable.from_inputs(sc.ids, sc.inputs)
 
     def diagnose_all() -> None:
         d = Diagnoser(table, th, sc.diagnoser)
@@ -224,7 +224,7 @@ def bench_fleet_judge(quick: bool) -> dict[str, Any]:
 
     robots = 100
     sc, payloads, th = _batches(robots, 10.0 if quick else 20.0)
-    table = SignatureTable.from_adjacency(sc.ids, sc.adjacency)
+    table = SignatureTable.from_inputs(sc.ids, sc.inputs)
     # What the diagnoser process hands its core: every batch decoded, as they arrive (robot after robot).
     batches = [b for p in payloads if isinstance(b := decode(p).msg, Steps)]
     arrived = [[s.residual() for s in b.steps] for b in batches]

@@ -63,7 +63,7 @@ def main() -> None:
         sc, thresholds = load(str(path)), load_thresholds(thresholds_path)
     sc = replace(sc, faults=(Fault(args.fault, "offset", "x", 0.5, 6.0),) if args.fault else ())
     batches = host_batches(sc, args.per)
-    table = SignatureTable.from_adjacency(sc.ids, sc.adjacency)
+    table = SignatureTable.from_inputs(sc.ids, sc.inputs)
 
     def judge(rows: bool) -> tuple[float, Diagnoser]:
         d = Diagnoser(table, thresholds, sc.diagnoser, own_silence=False)

@@ -94,7 +94,7 @@ def measure(scenario: Scenario, th: Thresholds, seed: int) -> tuple[float, float
                 continue
             z_max = max(z_max, det.reference_z(m))
             g_max = max(g_max, max(s.statistic for s in det.update(m) if s.channel in REFERENCE))
-    d = Diagnoser(SignatureTable.from_adjacency(scenario.ids, scenario.adjacency), th, scenario.diagnoser)
+    d = Diagnoser(SignatureTable.from_inputs(scenario.ids, scenario.inputs), th, scenario.diagnoser)
     for m in trace.residuals_in_order():
         d.push(m)
     d.finish()

@@ -219,7 +219,12 @@ def calibrate_batch(
             if sums.full:
                 summed.add(total)
     if plain.count < 2 or summed.count < 2:
-        raise ScenarioError("fdi mc: too few fault-free samples after the warm-up to calibrate on")
+        after = clean.steps - round(clean.diagnoser.warmup / clean.te)
+        raise ScenarioError(
+            f"{clean.source}: duration: {clean.duration:g} s leaves {max(after, 0)} steps after the "
+            f"{clean.diagnoser.warmup:g} s warm-up, too few to calibrate on (diagnoser.isum_window = {window} "
+            f"needs at least {window + 1}): a longer duration or a shorter diagnoser.warmup"
+        )
     columns = (*CHANNELS, *ISUM)
     mean = np.concatenate([plain.mean(), summed.mean()], axis=1)
     std = np.concatenate([plain.std(), summed.std()], axis=1)

@@ -82,7 +82,6 @@ class Diagnoser:
         self.thresholds = thresholds
         self.robots = table.robots
         self._index = {r: i for i, r in enumerate(self.robots)}
-        self._reach = {r: table.reach(r) for r in self.robots}
         self._detectors = {r: RobotDetector(r, thresholds, settings) for r in self.robots}
         self._streams = {r: Stream() for r in self.robots}
         self._alarming = Alarming(self.robots)
@@ -221,11 +220,8 @@ class Diagnoser:
             for r in waited
             if self._streams[r].silent or now - self._streams[r].newest_t + self._streams[r].offset > limit
         }
-        return [
-            r
-            for r in self.robots
-            if r in behind and not self._streams[r].silent and not any(r in self._reach[j] for j in waited if j != r)
-        ]
+        explained = self.table.downstream_of(waited)
+        return [r for r in self.robots if r in behind and not self._streams[r].silent and r not in explained]
 
     def declare_silent(self, robot: str) -> list[Event]:
         """Take ``robot`` out of the evaluation order (a live shell decides when); return the events due."""
@@ -392,7 +388,7 @@ class Diagnoser:
         if reason is not None:
             if late is None:
                 event = Event("late", msg.t, robot=msg.robot, channel=reason)
-                self._open_late(msg.robot, self._reach[msg.robot], event, new)
+                self._open_late(msg.robot, self.table.reach(msg.robot), event, new)
                 ins = self.table.in_neighbours(msg.robot)
                 sources = link_sources(msg.robot, msg.k, ins, self._streams, conditions) if reason == "stale" else None
                 if sources:

@@ -107,11 +107,11 @@ class Episode:
 
     def mark(self, table: SignatureTable, robot: str, channel: str) -> None:
         """Put an alarm of ``robot`` on ``channel`` into the pattern."""
-        i = table.robots.index(robot)
+        i = table.index(robot)
         if channel == "silence":
             # A lost robot explains everything downstream of it: its whole (sensor) signature.
             for m in table.reach(robot):
-                self.reference[table.robots.index(m)] = 1
+                self.reference[table.index(m)] = 1
             self.innovation[i] = 1
         elif family(channel) == "reference":
             self.reference[i] = 1

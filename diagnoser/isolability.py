@@ -34,7 +34,7 @@ from fdi.base.loader import from_dict
 from fdi.base.scenario import DENSE_GRAPH_UP_TO, Scenario
 from fdi.diagnoser.signatures import reachability
 
-__all__ = ["Analysis", "Edge", "analyse", "fewest_removals", "format_analysis", "isolable_scenario"]
+__all__ = ["ANALYSED_UP_TO", "Analysis", "Edge", "analyse", "fewest_removals", "format_analysis", "isolable_scenario"]
 
 #: ``(source, destination)`` robot indices of a directed edge: the destination receives from the source.
 Edge = tuple[int, int]
@@ -76,6 +76,11 @@ class Analysis:
             "remove_edges": [self.edge_name(e) for e in self.remove],
             "fewest": self.fewest,
         }
+
+
+#: The largest fleet :func:`analyse` takes (``fdi isolability`` refuses a bigger one, naming this size):
+#: its patterns hold a reference bit per robot a fault reaches, up to N^2 for a ring.
+ANALYSED_UP_TO = 1000
 
 
 def edges_of(adjacency: Sequence[Sequence[int]]) -> list[Edge]:
@@ -215,7 +220,7 @@ def isolable_scenario(scenario: Scenario, analysis: Analysis) -> Scenario:
 def format_analysis(scenario: Scenario, analysis: Analysis) -> str:
     """What ``fdi isolability`` prints: the faults that cannot be told apart, and the change that fixes them."""
     ids = scenario.ids
-    n_edges = sum(map(sum, scenario.adjacency))
+    n_edges = len(scenario.edges)
     bad = sum(len(g) for g in analysis.indistinct)
     lines = [f"{scenario.name}: {len(ids)} robots, {n_edges} edges, {analysis.coupling} coupling; "
              f"{len(analysis.faults)} single faults, {bad} cannot be told apart"]  # fmt: skip

@@ -54,7 +54,7 @@ def diagnose(
     (Diagnoser, dict)
         The diagnoser after the run, and the summary (``fdi sim --json``'s schema).
     """
-    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+    table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
     d = Diagnoser(table, thresholds, scenario.diagnoser)
     for msg in diagnoser_feed(scenario, residuals):
         d.push(msg)

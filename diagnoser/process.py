@@ -100,7 +100,7 @@ class DiagnoserShell:
             # Robots run as fast as their inputs allow, so simulation times drift apart:
             # lag says nothing about silence there.
             settings = replace(settings, silence=math.inf)
-        self.table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+        self.table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
         scale = speed if clock == "realtime" else 1.0
         self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale)
         self.silence = SilenceGrace()

@@ -1,7 +1,9 @@
 """The run summary: one JSON-able dict, the same for ``fdi sim``, ``fdi up`` and ``fdi diagnose``, and its text.
 
 Keys: ``robots``, ``signature_table`` (``{fault_robot: [0|1 per robot]}``, reference
-family, structural), ``innovation_signature_table``, ``isolability``, ``faults``
+family, structural), ``innovation_signature_table``, ``isolability`` (these three up to
+``DENSE_TABLE_UP_TO`` robots; a bigger fleet's ``signature_table`` is empty, and
+``signature_sizes`` counts what each fault fires where that is cheap), ``faults``
 (injected ground truth), ``events`` and ``alarms`` (in the diagnoser's defined
 order: simulation time, kind, fleet order), ``isolated``, ``false_alarms``,
 ``detection_delay_s``, plus whatever the caller adds (latency, timing, counts).
@@ -41,10 +43,8 @@ def event_dict(e: Event) -> dict[str, Any]:
 
 
 def _explains(fault: Fault, robot: str, t: float, table: SignatureTable) -> bool:
-    j = table.robots.index(fault.robot)
-    i = table.robots.index(robot)
     end = fault.end + AFTERMATH_S if math.isfinite(fault.end) else math.inf
-    return bool(table.reference[j][i]) and fault.start <= t <= end
+    return fault.start <= t <= end and table.reaches(fault.robot, robot)
 
 
 def summarize(
@@ -67,9 +67,7 @@ def summarize(
         delays[r] = round(min(hits) - onset, 6) if hits else None
     return {
         "robots": list(table.robots),
-        "signature_table": table.as_dict(),
-        "innovation_signature_table": {r: list(table.innovation(j)) for j, r in enumerate(table.robots)},
-        "isolability": table.isolability(),
+        **table.summary_tables(),
         "faults": [f.as_dict() for f in faults],
         "events": [event_dict(e) for e in events],
         "alarms": [event_dict(a) for a in alarms],
@@ -120,9 +118,10 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
         lines.append("injected: no faults")
     table = summary["signature_table"]
     if big:
-        fired = [sum(1 for v in row if v) for row in table.values()]
-        lines.append(f"signature table: {len(table)} faults x {len(ids)} reference residuals (in summary.json); "
-                     f"a fault fires {min(fired)} to {max(fired)} of them")  # fmt: skip
+        sizes = summary.get("signature_sizes") or {r: sum(1 for v in row if v) for r, row in table.items()}
+        where = "in summary.json" if table else "too big for summary.json; fdi isolability derives it"
+        fired = f"; a fault fires {min(sizes.values())} to {max(sizes.values())} of them" if sizes else ""
+        lines.append(f"signature table: {len(ids)} faults x {len(ids)} reference residuals ({where}){fired}")
     else:
         lines.append("signature table (reference residuals a fault fires):")
         width = max(len(r) for r in ids) + 2

@@ -197,7 +197,7 @@ def columns(scenario: Scenario, robot: str, fleet: bool) -> list[int]:
     i = scenario.ids.index(robot)
     cols = [PER_ROBOT * i + 4, PER_ROBOT * i + 5]
     if fleet:
-        table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+        table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
         for j, other in enumerate(scenario.ids):
             if other != robot and other in table.reach(robot):
                 cols += [PER_ROBOT * j, PER_ROBOT * j + 1]

@@ -155,8 +155,9 @@ def _tabulate(
     clean: Scenario, topology: str, coupling: str, kinds: tuple[str, ...], runs: list[dict[str, Any]]
 ) -> dict[str, Any]:
     ids = clean.ids
-    table = SignatureTable.from_adjacency(ids, clean.adjacency)
-    structural = {r: list(table.reference[j]) for j, r in enumerate(ids)}
+    table = SignatureTable.from_inputs(ids, clean.inputs)
+    reference = table.reference
+    structural = {r: list(reference[j]) for j, r in enumerate(ids)}
     measured: dict[str, dict[str, list[float]]] = {}
     differences = []
     for kind in kinds:
@@ -166,9 +167,9 @@ def _tabulate(
             row = [round(sum(run["reference"][i] for run in mine) / len(mine), 3) for i in ids]
             measured[kind][r] = row
             for i, frac in enumerate(row):
-                if (frac >= 0.5) != bool(table.reference[j][i]):
+                if (frac >= 0.5) != bool(reference[j][i]):
                     differences.append({"kind": kind, "fault_on": r, "robot": ids[i], "fired": frac,
-                                        "structural": table.reference[j][i]})  # fmt: skip
+                                        "structural": reference[j][i]})  # fmt: skip
     columns = [*ids, "ambiguous", "none"]
     confusion = {r: dict.fromkeys(columns, 0) for r in ids}
     by_kind: dict[str, dict[str, int]] = {k: {"correct": 0, "runs": 0} for k in kinds}

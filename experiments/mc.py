@@ -283,9 +283,9 @@ def run_shard(
     A pure function of its arguments (every run draws from its own seed), so it may
     run in any process: a cluster's worker runs the same shard to the same bits.
     """
-    table = SignatureTable.from_adjacency(scenario.ids, scenario.adjacency)
+    table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
     ids = scenario.ids
-    reach = [[bool(table.reference[j][i]) for i in range(len(ids))] for j in range(len(ids))]
+    reach = [[bool(bit) for bit in row] for row in table.reference]
     faults = scenario.faults
     warmup = scenario.diagnoser.warmup
     index = {r: j for j, r in enumerate(ids)}

@@ -396,9 +396,21 @@ def isolability(scenario: Scenario) -> tuple[Analysis, Scenario]:
     (Analysis, Scenario)
         The analysis (:mod:`fdi.diagnoser.isolability`), and ``scenario`` without the
         edges it says to remove (``scenario`` itself when nothing needs to go).
-    """
-    from fdi.diagnoser.isolability import analyse, isolable_scenario
 
+    Raises
+    ------
+    ScenarioError
+        A fleet of more than :data:`~fdi.diagnoser.isolability.ANALYSED_UP_TO` robots: the patterns of
+        every fault are quadratic in the fleet (a ring's every robot reaches all the others).
+    """
+    from fdi.diagnoser.isolability import ANALYSED_UP_TO, analyse, isolable_scenario
+    from fdi.errors import ScenarioError
+
+    if len(scenario.ids) > ANALYSED_UP_TO:
+        raise ScenarioError(
+            f"{scenario.source}: robots: the isolability analysis compares every fault's pattern, N^2 residuals "
+            f"for N robots; it takes fleets of up to {ANALYSED_UP_TO} robots, this one has {len(scenario.ids)}"
+        )
     analysis = analyse(scenario.ids, scenario.adjacency, scenario.coupling)
     return analysis, isolable_scenario(scenario, analysis)
 

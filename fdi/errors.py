@@ -14,6 +14,7 @@ puts the flag in front.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import ClassVar, Final
 
 #: Exit codes of ``fdi`` commands and of the services ``fdi up`` starts.
@@ -38,6 +39,15 @@ def shown(value: object, width: int = 80, kind: bool = False) -> str:
     if len(text) > width:
         text = text[: width - 3] + "..."
     return f"{type(value).__name__} {text}" if kind else text
+
+
+def listed(names: Sequence[str], most: int = 12) -> str:
+    """``names`` joined with commas, or for a long list its first and last few and their count
+    (an error about a fleet of 100,000 robots names a few of them, not all)."""
+    if len(names) <= most:
+        return ", ".join(names)
+    head = ", ".join(names[: most - 2])
+    return f"{head}, ..., {', '.join(names[-2:])} ({len(names)} in all)"
 
 
 class FdiError(Exception):
@@ -103,5 +113,6 @@ __all__ = [
     "ScenarioError",
     "ThresholdsError",
     "UserError",
+    "listed",
     "shown",
 ]

@@ -9,13 +9,19 @@ from pathlib import Path
 
 import pytest
 
-from fdi.base.fleets import _ring, fleet_toml
+from fdi.base.fleets import fleet_toml
 from fdi.base.loader import load, loads
+from fdi.base.scenario import dense
 from fdi.diagnoser.isolability import _acyclic, analyse, edges_of, fewest_removals, patterns, without_edges
 
 from .helpers import PAPER, fdi
 
 RING = ("m", "r1", "r2", "r3", "r4")
+
+
+def _ring(n: int) -> tuple[tuple[int, ...], ...]:
+    """The adjacency matrix of ``fdi generate ring n``."""
+    return dense(loads(fleet_toml(load("paper").as_dict(), "ring", n)).inputs)
 
 
 def test_a_ring_s_actuator_faults_share_one_pattern_and_dropping_the_edge_into_the_leader_fixes_it() -> None:

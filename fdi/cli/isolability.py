@@ -42,5 +42,5 @@ def main(args: argparse.Namespace) -> int:
         Path(args.output).write_text(fixed.to_toml())
         if not args.json:
             out(f"wrote {args.output}: {fixed.name}, {len(fixed.ids)} robots, "
-                f"{sum(map(sum, fixed.adjacency))} edges")  # fmt: skip
+                f"{len(fixed.edges)} edges")  # fmt: skip
     return 0

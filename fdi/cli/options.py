@@ -153,6 +153,10 @@ def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario
     if getattr(args, "decision", None):
         with flag("--decision"):
             s = s.with_decision(args.decision)
+    if not hasattr(args, "router"):  # a command a user ran, not a service fdi up started (it said so already)
+        for f in s.faults_after_end():
+            log.warning("%s: the %s fault on %s starts at t = %g s, at or after the run's end (duration = %g s): "
+                        "it never acts", s.source, f.kind, f.edge, f.start, s.duration)  # fmt: skip
     return s
 
 
