@@ -179,7 +179,8 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     deploy = deploy_settings(top.table("deploy"))
     top.finish()
     try:
-        check_hosted(tuple(r.id for r in robots if r.plant == "ros2"), deploy.robots_per_process)
+        k = deploy.robots_per_process
+        check_hosted(tuple(r.id for r in robots if r.plant == "ros2"), k if isinstance(k, int) else 1)
     except ScenarioError as e:
         raise ScenarioError(f"{source}: {e}") from None
     return Scenario(

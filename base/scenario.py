@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Final, cast, get_args
+from typing import Any, Final, Literal, cast, get_args
 
 from fdi.base.fault import (
     Fault,
@@ -192,7 +192,8 @@ class DeploySettings:
     ``batch`` is the number of steps a robot sends the diagnoser and the recorder
     in one message (they see a step at most ``batch`` steps later).
     ``robots_per_process`` puts up to that many robots in one OS process, a robot
-    host (``fdi.agents.host``); 1 is one process per robot. ``diagnosers`` runs that
+    host (``fdi.agents.host``); 1 is one process per robot, ``"auto"`` lets ``fdi up``
+    pick for the machine it runs on (``fdi.deploy.sizing``; anywhere else it is 1). ``diagnosers`` runs that
     many diagnosers, all judging everything, one publishing (``fdi.diagnoser.standby``);
     ``routers = 2`` two meshed routers, every client listing both (``fdi.deploy.router``).
     """
@@ -203,7 +204,7 @@ class DeploySettings:
     max_restarts: int = 3
     ready_timeout: float = 30.0
     batch: int = 10
-    robots_per_process: int = 1
+    robots_per_process: int | Literal["auto"] = 1
     diagnosers: int = 1
     routers: int = 1
 
@@ -291,10 +292,6 @@ class Scenario:
     def ids(self) -> tuple[str, ...]:
         return self._ids
 
-    def index(self, robot: str) -> int:
-        """The robot's position in the fleet (a ``KeyError`` for an id that is not one)."""
-        return self._index[robot]
-
     @property
     def adjacency(self) -> tuple[tuple[int, ...], ...]:
         """The graph as its N x N adjacency matrix, built on each call: for small fleets and their tables only."""
@@ -307,10 +304,11 @@ class Scenario:
         A fleet of ``n`` robots gets ``ceil(n / k)`` hosts of nearly equal size
         (``host0``, ``host1``, ...), so no host runs a remainder alone.
         """
-        k = self.deploy.robots_per_process if k is None else k
+        per = self.deploy.robots_per_process if k is None else k
         ids = self.ids
-        if k <= 1:
+        if not isinstance(per, int) or per <= 1:  # "auto" is fdi up's to resolve (it passes K on): none here
             return {}
+        k = per
         count = -(-len(ids) // k)
         size, extra = divmod(len(ids), count)
         out, at = {}, 0

@@ -6,7 +6,7 @@ default is documented in ``docs/scenario.md``.
 
 from __future__ import annotations
 
-from typing import cast
+from typing import Literal, cast
 
 from fdi.base.scenario import CLOCKS, DECISIONS, DETECTORS, RESTART_POLICIES, DeploySettings, DiagnoserSettings
 from fdi.base.tables import Table
@@ -65,6 +65,16 @@ def diagnoser_settings(dt: Table) -> DiagnoserSettings:
     return out
 
 
+def _robots_per_process(dt: Table, default: int | str) -> int | Literal["auto"]:
+    """``robots_per_process``: a whole number >= 1, or ``"auto"`` (fdi up picks K for the machine it runs on)."""
+    if dt.data.get("robots_per_process") == "auto":
+        dt.raw("robots_per_process")
+        return "auto"
+    if isinstance(dt.data.get("robots_per_process"), str):
+        raise dt.fail("robots_per_process", 'a whole number >= 1, or "auto"', dt.raw("robots_per_process"))
+    return dt.integer("robots_per_process", default if isinstance(default, int) else 1, minimum=1)
+
+
 def deploy_settings(dt: Table) -> DeploySettings:
     d = DeploySettings()
     out = DeploySettings(
@@ -74,7 +84,7 @@ def deploy_settings(dt: Table) -> DeploySettings:
         max_restarts=dt.integer("max_restarts", d.max_restarts),
         ready_timeout=dt.number("ready_timeout", d.ready_timeout, strict=True),
         batch=dt.integer("batch", d.batch, minimum=1),
-        robots_per_process=dt.integer("robots_per_process", d.robots_per_process, minimum=1),
+        robots_per_process=_robots_per_process(dt, d.robots_per_process),
         diagnosers=dt.integer("diagnosers", d.diagnosers, minimum=1),
         routers=dt.integer("routers", d.routers, minimum=1, maximum=2),
     )

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fdi.base.scenario import HOST_PREFIX, Scenario, diagnoser_names
+from fdi.deploy.sizing import Estimate, Machine, estimate, refuse_if_too_big, warnings
 from fdi.errors import UserError
 from fdi.protocol.messages import Clock
 from fdi.protocol.security import VIEWERS
@@ -32,6 +33,8 @@ __all__ = [
     "fleet_name",
     "hosts",
     "plan",
+    "plan_estimate",
+    "plan_warnings",
     "robots_per_process",
     "router_names",
     "service_names",
@@ -127,8 +130,10 @@ class Service:
 
 
 def robots_per_process(scenario: Scenario, options: UpOptions) -> int:
-    """How many robots share one process: ``--robots-per-process``, else the scenario's."""
-    return options.robots_per_process or scenario.deploy.robots_per_process
+    """How many robots share one process: ``--robots-per-process``, else the scenario's (``"auto"`` unresolved:
+    1; ``fdi up`` resolves it into ``options`` first, ``fdi.deploy.sizing``)."""
+    k = options.robots_per_process or scenario.deploy.robots_per_process
+    return k if isinstance(k, int) else 1
 
 
 def hosts(scenario: Scenario, k: int) -> list[tuple[str, tuple[str, ...]]]:
@@ -260,12 +265,14 @@ def _hosts_of(scenario: Scenario, options: UpOptions) -> list[tuple[str, tuple[s
     return hosts(scenario, k)
 
 
-def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) -> None:
+def check_options(scenario: Scenario, options: UpOptions, detach: bool = False, machine: Machine | None = None) -> None:
     """Every refusal ``fdi up`` makes before it starts anything; each error names its option.
 
     The router and fleet options (:func:`started_here`), the endpoints, Zenoh's own
     check of ``--zenoh-config`` and fdi's settings over it, the Foxglove port, the
-    thresholds file, and the options a background run (``-d``) cannot take.
+    thresholds file, the options a background run (``-d``) cannot take, and, given the
+    ``machine``, a plan whose memory cannot fit there (``fdi.deploy.sizing``; its CPU is
+    warned of, with the plan's other warnings, by :func:`plan_warnings`).
     """
     from fdi.diagnoser.thresholds import load as load_thresholds
     from fdi.protocol.transport import client_config, endpoint_address, router_config
@@ -304,6 +311,25 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False) 
         require("--ros2" if options.ros2 else f'robot {scenario.ros2_robots()[0]} (plant = "ros2")')
     if options.thresholds is not None:
         load_thresholds(options.thresholds, robots=scenario.ids)  # a bad file is named here, not in a log
+    if machine is not None:
+        refuse_if_too_big(plan_estimate(scenario, options), machine, options.speed)
+
+
+def plan_estimate(scenario: Scenario, options: UpOptions) -> Estimate:
+    """What the services this ``fdi up`` starts cost (``fdi.deploy.sizing``), at the run's speed."""
+    here = started_here(scenario, options)
+    k = robots_per_process(scenario, options)
+    robots = len(scenario.ids) if k > 1 else sum(1 for r in scenario.ids if r in here)
+    speed = options.speed if options.clock == "realtime" else 1.0
+    diagnosers = sum(1 for d in diagnoser_names(scenario.deploy.diagnosers) if d in here)
+    return estimate(max(robots, 1), k, speed, diagnosers, scenario.deploy.routers)
+
+
+def plan_warnings(scenario: Scenario, options: UpOptions, machine: Machine) -> list[str]:
+    """What ``fdi up`` tells before it starts a plan that will not keep real time on ``machine``."""
+    if options.clock != "realtime":
+        return []
+    return warnings(plan_estimate(scenario, options), machine, options.speed)
 
 
 def fleet_name(scenario: Scenario, run_dir: Path, pid: int | None = None) -> str:

@@ -32,17 +32,29 @@ clock behind, not named yet, is not declared silent meanwhile (:meth:`ClockWatch
 A batch whose step is ahead of its own stamp is refused before it is taken in here:
 no clock makes that.
 
+**Starved is not skewed.** A batch that waited (in a starved sender's Zenoh threads, in the
+router, or in this diagnoser's own queue) points behind exactly as a clock behind does. What
+tells them apart is the sender's own time: a skewed clock keeps its steps on schedule by that
+clock, so the lag it reports for its newest step is small, and it is one robot's. A batch that
+points behind is put down to starvation, and counts toward no naming (:attr:`ClockWatch.starved`),
+when the sender's own lag exceeds the tolerance (its process is starved), when the fleet is in
+``overload``, or when :attr:`ClockWatch.crowd` robots (a quarter of the fleet, at least 3) point
+behind within :data:`RECENT_S` of each other (the machine, the router or the diagnoser is starved).
+
 A robot whose clock jumps back mid-run really stops sending for as long: that
 reads as silence (``silent``, ``lost`` past ``lost_after``) until it speaks again.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
-__all__ = ["CONFIRM", "CONFIRM_S", "ClockChange", "ClockWatch"]
+from fdi.protocol.messages import Event
+
+__all__ = ["CONFIRM", "CONFIRM_S", "ClockChange", "ClockWatch", "clock_event"]
 
 #: Batches in a row that name a clock behind, or end a clock's naming.
 CONFIRM = 3
@@ -83,12 +95,18 @@ class ClockWatch:
         (their robots share one clock). Any other sender is no one's: ignored.
     """
 
-    def __init__(self, robots: tuple[str, ...], tolerance: float, hosts: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, robots: tuple[str, ...], tolerance: float, hosts: tuple[str, ...] = (), crowd: int | None = None
+    ) -> None:
         self.robots = frozenset(robots)
         self.tolerance = tolerance
+        #: Robots whose batches point behind at once that make it the fleet's starvation, not their clocks.
+        self.crowd = crowd if crowd is not None else max(3, math.ceil(0.25 * len(robots)))
         self._known = self.robots | set(hosts)
         self._senders: dict[str, _Sender] = {}
         self._ever: dict[str, float] = {}
+        #: Batches whose stamps pointed behind and that were put down to starvation, per robot.
+        self.starved: dict[str, int] = {}
 
     def offset(self, robot: str) -> float:
         """The offset ``robot``'s clock is named with (s, > 0 ahead); 0 while it is on the fleet's."""
@@ -119,8 +137,25 @@ class ClockWatch:
         others = [s.newest for name, s in self._senders.items() if name != sender and arrived - s.heard <= RECENT_S]
         return statistics.median([0.0, *others])
 
-    def observe(self, sender: str, send_time: float, arrived: float) -> ClockChange | None:
-        """Take one batch's stamp; the change of ``sender``'s naming it makes, if any."""
+    def _crowded(self, arrived: float) -> bool:
+        """Whether :attr:`crowd` robots or more, heard within :data:`RECENT_S`, have batches that point behind."""
+        tol, behind = self.tolerance, 0
+        for name, s in self._senders.items():
+            if name in self.robots and arrived - s.heard <= RECENT_S and s.newest < -tol and not s.named:
+                behind += 1
+                if behind >= self.crowd:
+                    return True
+        return False
+
+    def observe(
+        self, sender: str, send_time: float, arrived: float, lag: float = 0.0, overloaded: bool = False
+    ) -> ClockChange | None:
+        """Take one batch's stamp; the change of ``sender``'s naming it makes, if any.
+
+        ``lag``: how late (wall-clock s) the sender's newest step started on its own clock, which it
+        reports; ``overloaded``: the diagnoser has declared the fleet's overload. Either, or a crowd of
+        robots behind at once, puts a batch that points behind down to starvation, not to a clock.
+        """
         if sender not in self._known:
             return None
         s = self._senders.setdefault(sender, _Sender())
@@ -129,6 +164,13 @@ class ClockWatch:
         s.newest, s.heard = sample, arrived
         s.recent.append((arrived, sample))
         if sender not in self.robots:
+            return None
+        if not s.named and sample < -self.tolerance and (lag > self.tolerance or overloaded or self._crowded(arrived)):
+            # Its own steps are late on its own clock (the process is starved), the fleet is overloaded, or
+            # many robots point behind together (the machine, the router or this diagnoser is starved): the
+            # stamps are right, the batches waited. A skewed clock keeps its own time and is one robot's.
+            s.streak, s.streak_since = 0, None
+            self.starved[sender] = self.starved.get(sender, 0) + 1
             return None
         offset = max(v for _, v in s.recent)
         tol = self.tolerance
@@ -151,3 +193,14 @@ class ClockWatch:
         else:
             s.streak, s.streak_since = 0, None
         return None
+
+
+def clock_event(robot: str, was: float, offset: float, t: float) -> Event | None:
+    """The event of ``robot``'s clock named ``offset`` off the fleet's where it was ``was`` (s, > 0 ahead, 0 on it):
+    ``clock`` (channel ``ahead`` or ``behind``) on a change of side, ``resumed`` (channel ``clock``) back on it,
+    None for a new estimate on the same side."""
+    if (was > 0) - (was < 0) == (offset > 0) - (offset < 0):
+        return None
+    if not offset:
+        return Event("resumed", t, robot=robot, channel="clock")
+    return Event("clock", t, robot=robot, channel="ahead" if offset > 0 else "behind")

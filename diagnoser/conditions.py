@@ -91,7 +91,12 @@ class TimingConditions:
         self.late: dict[str, Late] = {}
         #: Robots whose ``lost`` came during an overload: declared when it ends, if still silent.
         self.deferred_lost: set[str] = set()
+        #: Robots that fell silent during an overload: out of the evaluation order, but named ``silent`` for
+        #: nothing (their ``resumed`` is not told either); one still silent when it ends is lost then.
+        self.starved: set[str] = set()
         self._overload_n = max(settings.overload_min, math.ceil(settings.overload_share * len(robots)))
+        #: Per robot, how many open conditions mask it.
+        self._masking: dict[str, int] = {}
 
     def __bool__(self) -> bool:
         """Whether any condition is open, or a loss waits for an overload's end."""
@@ -108,20 +113,63 @@ class TimingConditions:
             return "stale"
         return None
 
+    def track(self, robot: str, reason: str | None, t: float) -> str | None:
+        """What ``robot``'s sample at ``t``, late for ``reason`` (``lag``, ``stale``) or on time (None), does to its
+        condition: ``"open"`` (none is open: the caller opens one), ``"changed"`` (it ended, or its own samples
+        are late now where only its inputs were: the overload is to be checked again), or None."""
+        late = self.late.get(robot)
+        if reason is not None:
+            if late is None:
+                return "open"
+            late.ended = None
+            if late.upstream and reason != "stale":  # its own samples late now: counted toward an overload
+                late.upstream = False
+                return "changed"
+        elif late is not None and late.ended is None:
+            late.ended = t
+            return "changed"
+        return None
+
+    def keeps(self, kind: str, robot: str) -> bool:
+        """Whether the overload keeps a timer of ``robot`` (``silent``, ``lost``, ``resumed``) from acting now: a
+        silence in it is no robot's yet (:attr:`starved`), a loss in it is deferred (:attr:`deferred_lost`), and
+        the return from a silence that was never told is not told either."""
+        if kind == "resumed":
+            kept = robot in self.starved
+            self.starved.discard(robot)
+            return kept
+        if OVERLOAD not in self.late:
+            return False
+        (self.starved if kind == "silent" else self.deferred_lost).add(robot)
+        return True
+
+    def after_overload(self, silent: Callable[[str], bool], index: Mapping[str, int]) -> tuple[list[str], list[str]]:
+        """The overload is over: the robots silent still that fell silent in it, to name ``silent`` now, and those
+        whose ``lost`` came in it, to declare lost now (each in fleet order)."""
+        order = index.__getitem__
+        named = sorted((r for r in self.starved if silent(r)), key=order)
+        lost = sorted((r for r in self.deferred_lost if silent(r)), key=order)
+        self.starved.clear()
+        self.deferred_lost.clear()
+        return named, lost
+
     def open(self, source: str, masked: frozenset[str]) -> None:
         self.late[source] = Late(source, masked)
+        for m in masked:
+            self._masking[m] = self._masking.get(m, 0) + 1
 
     def masked(self, robot: str) -> bool:
-        """Whether ``robot``'s reference residuals are masked by an open condition."""
-        return any(robot in late.masked for late in self.late.values())
+        """Whether ``robot``'s reference residuals are masked by an open condition (O(1): counted as they open)."""
+        return self._masking.get(robot, 0) > 0
 
     def masked_robots(self) -> set[str]:
         return {m for late in self.late.values() for m in late.masked}
 
-    def check_overload(self, t: float, silent: Callable[[str], bool]) -> list[str] | None:
+    def check_overload(self, t: float, silent: Callable[[str], bool], shedding: bool = False) -> list[str] | None:
         """Extend or end the fleet's overload from how many robots are late or silent; the robots if it begins now.
 
-        A robot late only because an in-neighbour is (``Late.upstream``) is not counted.
+        A robot late only because an in-neighbour is (``Late.upstream``) is not counted. While the
+        diagnoser skips steps to keep up (``shedding``) an open overload goes on.
         """
         late = self.late
 
@@ -130,9 +178,9 @@ class TimingConditions:
 
         troubled = [r for r in self.robots if troubled_now(r)]
         fleet = self.late.get(OVERLOAD)
-        if len(troubled) >= self._overload_n:
+        if len(troubled) >= self._overload_n or shedding:
             if fleet is None:
-                return troubled
+                return troubled or list(self.robots)
             fleet.ended = None
         elif fleet is not None and fleet.ended is None:
             fleet.ended = t
@@ -146,6 +194,8 @@ class TimingConditions:
                 continue
             if t - ended >= self.settings.late_settle_max or all(settled(m, ended) for m in late.masked):
                 del self.late[source]
+                for m in late.masked:
+                    self._masking[m] -= 1
                 yield late
 
 

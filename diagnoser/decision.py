@@ -33,18 +33,22 @@ import numpy as np
 
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser.channels import Alarming, family
+from fdi.diagnoser.clocks import clock_event
 from fdi.diagnoser.conditions import OVERLOAD, TimingConditions, link_sources
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.episode import Episode
-from fdi.diagnoser.fleet import FleetJudge, ResidualRows
+from fdi.diagnoser.fleet import FleetJudge, ResidualRows, steps_heard
 from fdi.diagnoser.order import Stream, Timer, Watermark, event_order
 from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.silence import behind_the_fleet
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.diagnoser.waiting import Waiting, WaitingSteps
 from fdi.protocol.messages import Event, HostSteps, Residual
 
 #: The smallest fleet the fleet path judges by default: below it, array operations cost more than they save.
 FLEET_PATH_MIN = 16
+#: An overload that steps were skipped in goes on until this long (s) after the newest step skipped.
+SHED_HOLD_S = 1.0
 
 
 class Diagnoser:
@@ -98,6 +102,7 @@ class Diagnoser:
         self._watermark_of = Watermark(len(self.robots))
         self._fleet_t = 0.0
         self._ahead = 0.0  # the most a robot's clock is named ahead (s, >= 0)
+        self._shed_t = -math.inf  # the newest time of a step skipped (:meth:`skip`)
         self._timers: list[Timer] = []
         self._timer_seq = 0
         self._cursor: tuple[int, int] = (-1, -1)
@@ -133,11 +138,21 @@ class Diagnoser:
             return [e for msg in singles for e in self.push(msg)]
         moved: dict[str, int] = {}
         for msg in msgs:
-            if isinstance(msg, ResidualRows):
-                self._accept_rows(msg, moved)
-            else:
-                self._accept(msg, moved)
+            self._accept(msg, moved)
         return self._after(moved)
+
+    def skip(self, msgs: Iterable[Residual | ResidualRows]) -> list[Event]:
+        """Take residuals and host rows unjudged (this diagnoser is too far behind): the streams move on (nobody is
+        silent for them), :meth:`shed` counts them, and the fleet is in ``overload`` until :data:`SHED_HOLD_S` after."""
+        moved: dict[str, int] = {}
+        for i, count, heard in steps_heard(msgs, self._index):
+            self._streams[self.robots[i]].shed += count
+            for k, t in heard:
+                self._heard(self.robots[i], k, t, moved)
+                self._shed_t = max(self._shed_t, t)
+        new: list[Event] = []
+        self._check_overload(self._shed_t, new)
+        return new + self._after(moved)
 
     def rows_of(self, batch: HostSteps) -> ResidualRows | None:
         """A host's batch as rows for :meth:`push_many`; None if it carries a robot outside the fleet."""
@@ -153,30 +168,31 @@ class Diagnoser:
             for r in self.lagging(self.fleet_time()):
                 self._silence(r)
         self._drain(self._watermark(), new)
+        if self.overloaded and self._fleet_t - self._shed_t > SHED_HOLD_S:
+            self._check_overload(self._fleet_t, new)  # ends, once nothing is skipped and few robots are late
         return new
 
-    def _accept(self, msg: Residual, moved: dict[str, int]) -> None:
-        if (stream := self._streams.get(msg.robot)) is None:
+    def _accept(self, msg: Residual | ResidualRows, moved: dict[str, int]) -> None:
+        """A residual, or a host's rows, into the waiting steps; what the evaluation has passed is ``dropped``."""
+        if isinstance(msg, ResidualRows):
+            self.received += len(msg)
+            msg, behind = msg.after(self._cursor)
+            for i in behind:  # the evaluation has moved past them (a silent robot catching up)
+                self._streams[self.robots[i]].dropped += 1
+            if not len(msg):
+                return
+            self._waiting.add_rows(msg)
+        elif (stream := self._streams.get(msg.robot)) is None:
             return
-        self.received += 1
-        index = self._index[msg.robot]
-        if (msg.k, index) <= self._cursor:
-            stream.dropped += 1  # the evaluation has moved past it (a silent robot catching up)
-            return
-        self._waiting.add(index, msg)
-        self._heard(msg.robot, msg.k, msg.t, moved)
-
-    def _accept_rows(self, part: ResidualRows, moved: dict[str, int]) -> None:
-        """A host's rows: what :meth:`_accept` does for each of them as a residual, over the rows."""
-        self.received += len(part)
-        part, behind = part.after(self._cursor)
-        for i in behind:  # the evaluation has moved past them (a silent robot catching up)
-            self._streams[self.robots[i]].dropped += 1
-        if len(part):
-            self._waiting.add_rows(part)
-            for i, heard in part.ends():  # each robot's first and newest row, as its residuals one by one would
-                for k, t in heard:
-                    self._heard(self.robots[i], k, t, moved)
+        else:
+            self.received += 1
+            if (msg.k, self._index[msg.robot]) <= self._cursor:
+                stream.dropped += 1
+                return
+            self._waiting.add(self._index[msg.robot], msg)
+        for i, _, heard in steps_heard((msg,), self._index):  # a robot's first and newest row, as one by one
+            for k, t in heard:
+                self._heard(self.robots[i], k, t, moved)
 
     def _heard(self, robot: str, k: int, t: float, moved: dict[str, int]) -> None:
         """A residual of step ``k`` (time ``t``) of ``robot`` is in: its stream's newest step, and silence ends."""
@@ -194,6 +210,11 @@ class Diagnoser:
             moved[robot] = stream.newest_k
             self._schedule(t, "resumed", robot)
 
+    @property
+    def overloaded(self) -> bool:
+        """Whether the fleet is in ``overload`` now (it no longer keeps real time)."""
+        return OVERLOAD in self._conditions.late
+
     def judged(self) -> int:
         """The step of the newest residual judged (-1 before the first): every robot's earlier steps are judged."""
         return self._cursor[0]
@@ -203,25 +224,13 @@ class Diagnoser:
         return self._fleet_t
 
     def lagging(self, now: float) -> list[str]:
-        """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``.
-
-        A robot downstream of one that is silent or lagging is not: it is waiting for
-        that one's messages (and says so, as staleness, once it stops waiting). A robot
-        whose clock is named off lags by its clock (:meth:`clock`): that is no silence,
-        but its followers wait for it all the same.
-        """
+        """Robots not yet silent whose newest residual is more than ``silence`` s before ``now``, and that nobody
+        they wait for explains (:func:`~fdi.diagnoser.silence.behind_the_fleet`)."""
         limit = self._silence_s
         oldest = self._watermark_of.value()
         if now < self.settings.warmup + limit or oldest is None or now - oldest[1] + self._ahead <= limit:
             return []  # no robot still talking is behind (the oldest of them is not, on the fleet's clock)
-        waited = {r for r, s in self._streams.items() if s.silent or now - s.newest_t > limit}
-        behind = {
-            r
-            for r in waited
-            if self._streams[r].silent or now - self._streams[r].newest_t + self._streams[r].offset > limit
-        }
-        explained = self.table.downstream_of(waited)
-        return [r for r in self.robots if r in behind and not self._streams[r].silent and r not in explained]
+        return behind_the_fleet(self._streams, self.table, now, limit)
 
     def declare_silent(self, robot: str) -> list[Event]:
         """Take ``robot`` out of the evaluation order (a live shell decides when); return the events due."""
@@ -232,21 +241,15 @@ class Diagnoser:
         return new
 
     def clock(self, robot: str, offset: float) -> list[Event]:
-        """``robot``'s clock is named ``offset`` s of simulation time ahead of the fleet's (< 0 behind, 0: on it).
-
-        Its residuals' times are then read shifted where the wall clock matters (the
-        fleet's time, and who lags it: it is not silent for its clock), and staleness
-        at it or at its followers is no link's. Returns the ``clock`` event, or the
-        ``resumed`` (channel ``clock``) of a clock back on the fleet's.
-        """
+        """``robot``'s clock is named ``offset`` s of simulation time ahead of the fleet's (< 0 behind, 0: on it);
+        its times are then read shifted where the wall clock matters (it lags by its clock: no silence), and
+        staleness at it or its followers is no link's. Returns :func:`~fdi.diagnoser.clocks.clock_event`'s event."""
         stream = self._streams[robot]
         was, stream.offset = stream.offset, offset
         self._ahead = max(0.0, *(s.offset for s in self._streams.values()))
-        if (was > 0) - (was < 0) == (offset > 0) - (offset < 0):
-            return []  # the same side (or still on the fleet's clock): a new estimate
         new: list[Event] = []
-        named = Event("clock", self._fleet_t, robot=robot, channel="ahead" if offset > 0 else "behind")
-        self._emit(new, named if offset else Event("resumed", self._fleet_t, robot=robot, channel="clock"))
+        if (event := clock_event(robot, was, offset, self._fleet_t)) is not None:
+            self._emit(new, event)
         return new
 
     def remember(self, events: Iterable[Event]) -> None:
@@ -261,10 +264,13 @@ class Diagnoser:
         self.alarm_onsets.extend(e for e in mine if e.kind == "alarm")
         self._episode = Episode.replayed(mine, self.table)
 
-    def finish(self) -> list[Event]:
-        """Evaluate everything still buffered and close an open decision."""
+    def finish(self, judge: bool = True) -> list[Event]:
+        """Evaluate everything still buffered (``judge`` False: count it in :meth:`shed`) and close an open decision."""
         new: list[Event] = []
-        self._drain(max((s.newest_k for s in self._streams.values()), default=-1), new)
+        upto = max((s.newest_k for s in self._streams.values()), default=-1)
+        for i, count in self._waiting.drop(upto, self._index) if not judge else ():  # a stop: counted, not judged
+            self._streams[self.robots[i]].shed += count
+        self._drain(upto, new)
         ep = self._episode
         if ep is not None and not ep.decided:
             self._decide(ep, max(self._last_t, ep.start), new, force=True)
@@ -321,8 +327,7 @@ class Diagnoser:
 
     def _judge_one(self, k: int, index: int, msg: Residual, new: list[Event]) -> None:
         self._run_timers(msg.t, new)
-        self._cursor = (k, index)
-        self._last_t = msg.t
+        self._cursor, self._last_t = (k, index), msg.t
         self._evaluate(msg, new)
 
     @property
@@ -335,11 +340,11 @@ class Diagnoser:
             timer = heapq.heappop(self._timers)
             s = self._streams[timer.robot]
             current = s.silent and timer.epoch == s.epoch
+            if (current or timer.kind == "resumed") and self._conditions.keeps(timer.kind, timer.robot):
+                continue  # a silence in an overload, the fleet's starvation: told when it ends, if it lasts
             if timer.kind == "silent" and current:
                 self._emit(new, Event("silent", timer.t, robot=timer.robot))
                 self._check_overload(timer.t, new)
-            elif timer.kind == "lost" and current and OVERLOAD in self._conditions.late:
-                self._conditions.deferred_lost.add(timer.robot)  # starved by the overload, maybe: not a fault yet
             elif timer.kind == "lost" and current:
                 self._emit(new, Event("lost", timer.t, robot=timer.robot))
                 self._fire(new, timer.robot, "silence", timer.t)
@@ -352,17 +357,15 @@ class Diagnoser:
     def _evaluate(self, msg: Residual, new: list[Event]) -> None:
         self.scalar_residuals += 1
         mean_stale = self._streams[msg.robot].stale_mean(msg.t, msg.stale, self.settings.late_window)
-        if msg.t < self.settings.warmup:
+        warm = msg.t >= self.settings.warmup  # judged after it; but a late step is a timing condition from step 0
+        self._track_lateness(msg, mean_stale, new, stale=warm)
+        if not warm:
             return
         r = msg.robot
-        self._track_lateness(msg, mean_stale, new)
         detector = self._detectors[r]
         stream = self._streams[r]
-        if detector.reference_z(msg) < self.settings.cusum_nu:
-            if stream.quiet_since is None:
-                stream.quiet_since = msg.t
-        else:
-            stream.quiet_since = None
+        calm = detector.reference_z(msg) < self.settings.cusum_nu  # quiet since when, for a condition's end
+        stream.quiet_since = (msg.t if stream.quiet_since is None else stream.quiet_since) if calm else None
         judge_reference = not self._conditions.masked(r)
         alarming = self._alarming
         if not judge_reference:
@@ -380,28 +383,23 @@ class Diagnoser:
         self._release_settled(msg.t, new)
         self._tick(msg.t, new)
 
-    def _track_lateness(self, msg: Residual, mean_stale: float, new: list[Event]) -> None:
-        """Open, extend or end the timing condition of ``msg``'s robot from its own sample."""
+    def _track_lateness(self, msg: Residual, mean_stale: float, new: list[Event], stale: bool = True) -> None:
+        """Open, extend or end the timing condition of ``msg``'s robot from its own sample (``stale``: its
+        inputs' staleness too, which calibration measured after the warm-up; its lag counts from step 0)."""
         conditions = self._conditions
         reason = conditions.reason(msg, mean_stale, self._streams[msg.robot].offset / self._scale)
-        late = conditions.late.get(msg.robot)
-        if reason is not None:
-            if late is None:
-                event = Event("late", msg.t, robot=msg.robot, channel=reason)
-                self._open_late(msg.robot, self.table.reach(msg.robot), event, new)
-                ins = self.table.in_neighbours(msg.robot)
-                sources = link_sources(msg.robot, msg.k, ins, self._streams, conditions) if reason == "stale" else None
-                if sources:
-                    self._emit(new, Event("link", msg.t, robot=msg.robot, candidates=sources, channel="stale"))
-                conditions.late[msg.robot].upstream = sources == () and OVERLOAD not in conditions.late  # Late.upstream
-                self._check_overload(msg.t, new)
-            else:
-                late.ended = None
-                if late.upstream and reason != "stale":  # its own samples late now: counted toward an overload
-                    late.upstream = False
-                    self._check_overload(msg.t, new)
-        elif late is not None and late.ended is None:
-            late.ended = msg.t
+        if reason == "stale" and not stale:
+            reason = None
+        change = conditions.track(msg.robot, reason, msg.t)
+        if change == "open":
+            event = Event("late", msg.t, robot=msg.robot, channel=reason)
+            self._open_late(msg.robot, self.table.reach(msg.robot), event, new)
+            ins = self.table.in_neighbours(msg.robot)
+            sources = link_sources(msg.robot, msg.k, ins, self._streams, conditions) if reason == "stale" else None
+            if sources:
+                self._emit(new, Event("link", msg.t, robot=msg.robot, candidates=sources, channel="stale"))
+            conditions.late[msg.robot].upstream = sources == () and OVERLOAD not in conditions.late  # Late.upstream
+        if change is not None:
             self._check_overload(msg.t, new)
 
     def _open_late(self, source: str, masked: frozenset[str], event: Event, new: list[Event]) -> None:
@@ -414,7 +412,8 @@ class Diagnoser:
 
     def _check_overload(self, t: float, new: list[Event]) -> None:
         """Declare the fleet's overload, or mark its end, from how many robots are late or silent now."""
-        troubled = self._conditions.check_overload(t, lambda r: self._streams[r].silent)
+        shedding = self._fleet_t - self._shed_t <= SHED_HOLD_S
+        troubled = self._conditions.check_overload(t, lambda r: self._streams[r].silent, shedding)
         if troubled is not None:
             event = Event("overload", t, candidates=tuple(troubled), channel="timing")
             self._open_late(OVERLOAD, frozenset(self.robots), event, new)
@@ -425,12 +424,13 @@ class Diagnoser:
             return since is not None and t - max(since, ended) >= self.settings.late_settle
 
         for late in self._conditions.release(t, settled):
-            if late.source == OVERLOAD:
+            if late.source == OVERLOAD:  # silent still, now that the fleet keeps time: silent, or lost
                 self._emit(new, Event("resumed", t, channel="overload"))
-                for r in sorted(self._conditions.deferred_lost, key=self._index.__getitem__):
-                    if self._streams[r].silent:  # silent still, now that the fleet keeps time: lost
-                        self._schedule(t, "lost", r)
-                self._conditions.deferred_lost.clear()
+                silent, lost = self._conditions.after_overload(lambda r: self._streams[r].silent, self._index)
+                for r in silent:
+                    self._emit(new, Event("silent", t, robot=r))
+                for r in lost:
+                    self._schedule(t, "lost", r)
             else:
                 self._emit(new, Event("resumed", t, robot=late.source, channel="late"))
             for m in late.masked:
@@ -494,3 +494,7 @@ class Diagnoser:
     def dropped(self) -> dict[str, int]:
         """Per robot, residuals that arrived after the evaluation had moved past them."""
         return {r: s.dropped for r, s in self._streams.items()}
+
+    def shed(self) -> dict[str, int]:
+        """Per robot, the steps this diagnoser skipped to keep up (:meth:`skip`)."""
+        return {r: s.shed for r, s in self._streams.items()}

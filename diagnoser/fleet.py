@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -41,7 +42,7 @@ if TYPE_CHECKING:
     from fdi.diagnoser.detectors import RobotDetector
     from fdi.diagnoser.order import Stream
 
-__all__ = ["Columns", "FleetJudge", "ResidualRows"]
+__all__ = ["Columns", "FleetJudge", "ResidualRows", "steps_heard"]
 
 Array = NDArray[np.float64]
 #: Steps judged one by one after a step that was not quiet, before the fleet path takes over again.
@@ -98,6 +99,20 @@ class ResidualRows:
         b = self.batch
         part = HostSteps(b.host, b.robots, b.ints[self.rows], b.floats[self.rows])
         return [m for _, msgs in part.residuals() for m in msgs]
+
+
+def steps_heard(
+    msgs: Iterable[Residual | ResidualRows], index: Mapping[str, int]
+) -> Iterator[tuple[int, int, list[tuple[int, float]]]]:
+    """Per message and robot: its fleet index, how many of its steps came, and the (step, time) of its first and
+    last (a robot outside ``index`` left out)."""
+    for msg in msgs:
+        if isinstance(msg, ResidualRows):
+            counts = np.bincount(msg.index)
+            for i, heard in msg.ends():
+                yield i, int(counts[i]), heard
+        elif msg.robot in index:
+            yield index[msg.robot], 1, [(msg.k, msg.t)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -343,11 +358,14 @@ class FleetJudge:
         committed: dict[str, NDArray[np.generic]] = {
             "win_head": head, "win_len": length, "stale_sum": stale_sum, "first_t": first_t,
         }  # fmt: skip
-        if t < s.warmup:
+        lagging = cols.lag_ms > s.late_lag * 1e3
+        if t < s.warmup:  # nothing is judged yet, but a step that started late is a timing condition already
+            if (lagging & every).any():
+                return _undone(undo)
             self._commit(committed, mine)
             return True
         # Diagnoser._track_lateness: a late robot opens a timing condition, for the scalar path.
-        late = (cols.lag_ms > s.late_lag * 1e3) | (stale > self.stale_max) | (mean_stale > self.stale_mean_max)
+        late = lagging | (stale > self.stale_max) | (mean_stale > self.stale_mean_max)
         z = np.abs(cols.ref - self.mean) / self.std
         if (late & every).any() or not np.isfinite(z[rows]).all():
             return _undone(undo)

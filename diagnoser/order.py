@@ -40,6 +40,7 @@ class Stream:
     silent: bool = False
     epoch: int = 0  # counts silences, so a timer of an earlier one never acts on a later one
     dropped: int = 0
+    shed: int = 0  # steps skipped unjudged, the diagnoser too far behind (Diagnoser.skip)
     first_t: float | None = None
     recent_stale: deque[tuple[float, int]] = field(default_factory=deque)
     stale_sum: int = 0

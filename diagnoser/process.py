@@ -22,7 +22,6 @@ milliseconds after the step, not a batch (``[deploy] batch`` steps) later.
 
 from __future__ import annotations
 
-import heapq
 import json
 import logging
 import math
@@ -32,7 +31,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from fdi.base.fault import Fault
@@ -41,7 +39,7 @@ from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.clocks import ClockChange, ClockWatch
 from fdi.diagnoser.decision import Diagnoser
-from fdi.diagnoser.fleet import ResidualRows
+from fdi.diagnoser.intake import Intake
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.silence import SilenceGrace
 from fdi.diagnoser.standby import Roles
@@ -50,25 +48,25 @@ from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, encode
-from fdi.protocol.links import DIAGNOSER, LinkModel
 from fdi.protocol.meaning import AHEAD_STEPS, FRESH_S, RunBounds, ahead_of_clock, foreign_robots
 from fdi.protocol.messages import (
     Event,
     Flush,
     HostSteps,
     Report,
-    Residual,
     Start,
     Steps,
     Summary,
     urgent_step,
 )
 from fdi.protocol.receive import receive
-from fdi.protocol.stats import LatencyStats
 from fdi.protocol.transport import client_config, open_session
 
 log = logging.getLogger("fdi.diagnoser")
 
+#: Wall-clock seconds past the run's end that a realtime diagnoser waits for the fleet's last residuals and
+#: reports, then summarises what it has (``complete: false``): a summary comes at any size.
+END_GRACE_S = 20.0
 #: Seconds between two batches of the main loop: residuals are judged this much after they arrive,
 #: at most, and no thread is woken per message (1,000 wake-ups a second at 10 robots, measured 157 us
 #: of CPU per residual with them).
@@ -105,7 +103,10 @@ class DiagnoserShell:
         self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale)
         self.silence = SilenceGrace()
         #: The robots' clocks, from their stamps; the changes of their naming the main loop has yet to judge.
-        self.clocks = ClockWatch(scenario.ids, AHEAD_STEPS * scenario.te / speed, tuple(scenario.hosts()))
+        crowd = max(settings.overload_min, math.ceil(settings.overload_share * len(scenario.ids)))
+        self.clocks = ClockWatch(scenario.ids, AHEAD_STEPS * scenario.te / speed, tuple(scenario.hosts()), crowd)
+        #: Whether the core has the fleet in overload (set by the main loop, read by the callbacks; ``cond``).
+        self._overloaded = False
         self._clock_changes: list[ClockChange] = []
         self.session = session
         self.rejects = RejectCounter(logger=log)
@@ -113,17 +114,12 @@ class DiagnoserShell:
         self.t0: float | None = None  # the Start's, once it came
         self.cond = threading.Condition()
         self.stop = threading.Event()
-        #: (release wall time, order, residuals): a robot's residuals that are released together, in step order.
-        self._pending: list[tuple[float, int, list[Residual | ResidualRows]]] = []
-        self._order = 0
-        self.links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
+        #: Each robot's batches: checked for order, counted, held for release (``fdi.diagnoser.intake``; ``cond``).
+        self.intake = Intake(scenario, clock, speed)
+        self._pending = self.intake.held
         #: The run's robot hosts and their robots: a host's batch may carry its own robots only.
         self.hosts = scenario.hosts()
-        self.latency = {r: LatencyStats() for r in scenario.ids}
-        self._last_release = dict.fromkeys(scenario.ids, 0.0)
-        self.received = dict.fromkeys(scenario.ids, 0)
-        self.lost = dict.fromkeys(scenario.ids, 0)
-        self.last_k = dict.fromkeys(scenario.ids, -1)
+        self.received, self.last_k = self.intake.received, self.intake.last_k
         self.reports: dict[str, dict[str, Any]] = {}
         self.incomplete: str | None = None
         self.injected: list[Fault] = []
@@ -177,11 +173,11 @@ class DiagnoserShell:
             return
         msg = env.msg
         if isinstance(msg, HostSteps):
-            urgent, newest = msg.urgent_k(), int(msg.ints[:, 1].max())
+            urgent, newest, lag = msg.urgent_k(), int(msg.ints[:, 1].max()), 0.0
         else:
             assert isinstance(msg, Steps)
             urgent = max((s.k for s in msg.steps if urgent_step(s)), default=-1)
-            newest = msg.steps[-1].k
+            newest, lag = msg.steps[-1].k, msg.steps[-1].lag_ms / 1e3  # its own lag, on its own clock
         t0 = self.t0 if self.clock == "realtime" else None
         if t0 is not None:  # its stamp tells its clock (fdi.diagnoser.clocks); a clock named ahead shifts the check
             sender = msg.host if isinstance(msg, HostSteps) else msg.robot
@@ -189,21 +185,28 @@ class DiagnoserShell:
             why = ahead_of_clock(newest, env.send_time, t0, self.speed, self.scenario.te)  # ahead of its own stamp
             if why is None:
                 with self.cond:
-                    if (change := self.clocks.observe(sender, env.send_time, arrived)) is not None:
+                    change = self.clocks.observe(sender, env.send_time, arrived, lag, self._overloaded)
+                    if change is not None:
                         self._clock_changes.append(change)
                 why = ahead_of_clock(newest, shifted, t0, self.speed, self.scenario.te)
             if why is not None:
                 self.rejects.reject(key, ProtocolError(why))
                 return
         with self.cond:
-            if isinstance(msg, HostSteps) and self._take_rows(msg, arrived, env.send_time):
+            rows = self.core.rows_of(msg) if isinstance(msg, HostSteps) else None
+            if rows is not None and self.intake.take_rows(rows, arrived, env.send_time):
                 pass  # the whole batch queued as rows: judged from its columns while the fleet is quiet
             else:
                 if isinstance(msg, HostSteps):
                     incoming = msg.residuals()
                 else:
                     incoming = [(msg.robot, [s.residual() for s in msg.steps])]
-                if not any([self._take(key, robot, res, arrived, env.send_time) for robot, res in incoming]):
+
+                def refuse(why: str) -> None:
+                    self.rejects.reject(key, ProtocolError(why))
+
+                taken = [self.intake.take(robot, res, arrived, env.send_time, refuse) for robot, res in incoming]
+                if not any(taken):
                     urgent = -1  # all of it refused: nothing to flush for
             # No wake-up per message: the main loop drains in batches (BATCH_S), but while an urgent step
             # waits to be judged, every batch that may complete it wakes the loop.
@@ -213,78 +216,11 @@ class DiagnoserShell:
                 self._flushed = urgent
             if self._urgent >= self._judged:  # until a later step is judged, so all of the urgent one is
                 self.cond.notify_all()
-        if ask:  # every robot: send your steps up to this one now (best effort: a batch comes anyway)
-            self._flush_pub.put(encode(Flush(urgent), urgent, time.time()))
-
-    def _take_rows(self, batch: HostSteps, arrived: float, send_time: float) -> bool:
-        """Queue a host's whole batch as rows (``cond`` held), if every robot of it is new and never impaired.
-
-        What :meth:`_take` does for each robot's residuals on an unimpaired link, over the
-        batch's columns; False (nothing done) if a robot's link is impaired or a robot's
-        steps are not new: :meth:`_take` then takes it robot by robot, refusing what it must.
-        """
-        rows = self.core.rows_of(batch)
-        if rows is None:
-            return False
-        loc, k = batch.ints[:, 0], batch.ints[:, 1]
-        counts = np.bincount(loc, minlength=len(batch.robots))
-        first = np.full(len(batch.robots), np.iinfo(np.int64).max)
-        np.minimum.at(first, loc, k)
-        last = np.full(len(batch.robots), -1)
-        np.maximum.at(last, loc, k)
-        present = np.flatnonzero(counts).tolist()
-        names = [batch.robots[i] for i in present]
-        fresh = zip(present, names, strict=True)
-        if any(self.links[r].spec is not None or int(first[i]) <= self.last_k[r] for i, r in fresh):
-            return False
-        release = arrived
-        for i, r in zip(present, names, strict=True):
-            count = int(counts[i])
-            self.received[r] += count
-            self.last_k[r] = int(last[i])
-            self.latency[r].add(arrived - send_time, 0.0, count)
-            release = max(release, self._last_release[r])
-        for r in names:
-            self._last_release[r] = release
-        self._queue(release, [rows])
-        return True
-
-    def _take(self, key: str, r: str, residuals: list[Residual], arrived: float, send_time: float) -> bool:
-        """Queue one robot's residuals of a batch for judging (``cond`` held); False if refused."""
-        if r not in self.links:  # the subscription is */steps: anyone may publish there
-            self.rejects.reject(key, ProtocolError(f"steps of {r!r}, not a robot of this fleet"))
-            return False
-        first, newest = residuals[0].k, self.last_k[r]
-        if first <= newest:  # one robot's batches come in order: replayed or forged
-            self.rejects.reject(key, ProtocolError(f"steps of {r!r} from {first} again (newest {newest})"))
-            return False
-        link = self.links[r]
-        if link.spec is None:  # never impaired: the batch arrives (and is released) as one
-            self.received[r] += len(residuals)
-            self.last_k[r] = max(self.last_k[r], residuals[-1].k)
-            self.latency[r].add(arrived - send_time, 0.0, len(residuals))
-            self._last_release[r] = release = max(arrived, self._last_release[r])
-            self._queue(release, [*residuals])
-            return True
-        for msg in residuals:
-            self.received[r] += 1
-            self.last_k[r] = max(self.last_k[r], msg.k)
-            extra = link.extra_delay(msg.t)
-            if extra is None:
-                self.lost[r] += 1
-                continue
-            self.latency[r].add(arrived - send_time, extra)
-            release = arrived + (extra / self.speed if self.clock == "realtime" else 0.0)
-            # One link is FIFO (as TCP is): jitter delays a message, never reorders one robot's stream.
-            release = max(release, self._last_release[r])
-            self._last_release[r] = release
-            self._queue(release, [msg])
-        return True
-
-    def _queue(self, release: float, msgs: list[Residual | ResidualRows]) -> None:
-        """Hold ``msgs`` until the wall clock reaches ``release`` (``cond`` held)."""
-        heapq.heappush(self._pending, (release, self._order, msgs))
-        self._order += 1
+        if ask and not self.stop.is_set():  # every robot: send your steps up to this one now (best effort)
+            try:
+                self._flush_pub.put(encode(Flush(urgent), urgent, time.time()))
+            except zenoh.ZError:  # the session is closing: a batch comes anyway, or the run is over
+                log.debug("flush for step %d not sent: the session is closing", urgent)
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         """The fleet's step 0 on the wall clock (the first plausible one), to refuse steps from the future."""
@@ -359,32 +295,37 @@ class DiagnoserShell:
         return not self._pending
 
     def run(self, timeout: float) -> dict[str, Any]:
-        """Diagnose until every robot has reported; return the summary."""
+        """Diagnose until every robot has reported, the run is :data:`END_GRACE_S` past its end, or a stop; return
+        the summary. What waited too long here is shed (``fdi.diagnoser.release``), and a stop sheds the rest."""
         self.incomplete = None
         deadline = time.monotonic() + timeout
         while not self.stop.is_set():
             with self.cond:
                 now = time.time()
-                ready, changes, self._clock_changes = [], self._clock_changes, []
-                while self._pending and self._pending[0][0] <= now:
-                    ready.extend(heapq.heappop(self._pending)[2])
-                if not ready:
+                ready, old = self._pending.take(now)
+                changes, self._clock_changes = self._clock_changes, []
+                if not ready and not old:
                     if self._finished() and not changes:
                         break
-                    wait = self._pending[0][0] - now if self._pending else BATCH_S
-                    self.cond.wait(min(max(wait, 0.0), BATCH_S))
+                    due = self._pending.next_at()
+                    self.cond.wait(min(max(due - now, 0.0), BATCH_S) if due is not None else BATCH_S)
             for c in changes:  # before the residuals that came after it
                 self._judge_clock(c)
+            if old:
+                self._publish(self.core.skip(old))
             if ready:
                 self._publish(self.core.push_many(ready))
-                with self.cond:
-                    self._judged = self.core.judged()
+            with self.cond:
+                self._judged, self._overloaded = self.core.judged(), self.core.overloaded
             self._check_silence()
-            if time.monotonic() > deadline:
-                missing = [r for r in self.scenario.ids if r not in self.reports]
-                self.incomplete = f"timed out after {timeout:.0f} s; no final report from {', '.join(missing) or '-'}"
-                log.error("%s", self.incomplete)
+            if (why := self._past_the_end(deadline, timeout)) is not None:
+                self.incomplete = why
+                log.error("%s", why)
                 break
+        with self.cond:
+            left = self._pending.drain()
+        if left:  # stopped, or past the end: what is still held is not judged now (it would take as long again)
+            self._publish(self.core.skip(left))
         short = [r for r, rep in self.reports.items() if rep.get("ended") is False and not rep.get("crashed")]
         if self.incomplete is None and short:
             self.incomplete = (
@@ -398,13 +339,29 @@ class DiagnoserShell:
                 "had finished (interrupted, or its supervisor is gone)"
             )
             log.error("%s", self.incomplete)
-        self._publish(self.core.finish())
+        self._publish(self.core.finish(judge=not (self.stop.is_set() or self.incomplete)))
         core = self.core
         partial = core.fleet.partial_steps if core.fleet is not None else 0
         log.info("judged %d residuals: %d steps of the whole fleet over arrays (%d of them beside an episode), "
-                 "%d residuals one at a time",
-                 core.received, core.fleet_steps, partial, core.scalar_residuals)  # fmt: skip
+                 "%d residuals one at a time, %d steps shed",
+                 core.received, core.fleet_steps, partial, core.scalar_residuals,
+                 sum(core.shed().values()))  # fmt: skip
         return self.summary()
+
+    def _past_the_end(self, deadline: float, timeout: float) -> str | None:
+        """Why the loop stops waiting for the fleet now (its time is up), or None."""
+        missing = [r for r in self.scenario.ids if r not in self.reports]
+        if time.monotonic() > deadline:
+            return f"timed out after {timeout:.0f} s; no final report from {', '.join(missing[:5]) or '-'}"
+        end = self.t0 + self.scenario.duration / self.speed if self.t0 is not None else None
+        if self.clock == "realtime" and end is not None and time.time() > end + END_GRACE_S:
+            behind = f"{len(missing)} robots' reports ({', '.join(missing[:5])})" if missing else "residuals"
+            return (
+                f"the fleet ran more than {END_GRACE_S:g} s past the run's end on the wall clock; judged to "
+                f"t = {self.core.fleet_time():.2f} s of {self.scenario.duration:g} s, {behind} still on the way "
+                "(the machine is overloaded: fewer robots, --robots-per-process, or --speed)"
+            )
+        return None
 
     def _judge_clock(self, change: ClockChange) -> None:
         """A robot's clock named off the fleet's, or back on it: the core reads its times so (sim seconds)."""
@@ -426,8 +383,8 @@ class DiagnoserShell:
         for rep in self.reports.values():
             for edge, st in rep.get("edges", {}).items():
                 latency[edge] = st
-        for r, st in self.latency.items():
-            latency[f"{r}->diagnoser"] = st.summary() | {"received": self.received[r], "lost": self.lost[r]}
+        for r, st in self.intake.latency.items():
+            latency[f"{r}->diagnoser"] = st.summary() | {"received": self.received[r], "lost": self.intake.lost[r]}
         s.update(run_fields(self.scenario))
         s.update(
             clock=self.clock,
@@ -441,6 +398,7 @@ class DiagnoserShell:
             | {r: dict(rep.get("rejected", {})) for r, rep in self.reports.items() if r in self.scenario.ids},
             timing={r: self.reports[r].get("timing", {}) for r in self.scenario.ids if r in self.reports},
             dropped=self.core.dropped(),
+            shed=self.core.shed(),
             clock_offsets_s=self.clocks.offsets_named(),
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
             complete=self.incomplete is None,

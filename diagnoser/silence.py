@@ -11,9 +11,12 @@ as a silent robot.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 
-__all__ = ["SILENCE_GRACE", "SilenceGrace"]
+from fdi.diagnoser.order import Stream
+from fdi.diagnoser.signatures import SignatureTable
+
+__all__ = ["SILENCE_GRACE", "SilenceGrace", "behind_the_fleet"]
 
 #: Wall-clock seconds a robot must keep lagging by ``silence`` before it is declared silent.
 SILENCE_GRACE = 0.25
@@ -49,3 +52,15 @@ class SilenceGrace:
                 del self._since[r]
                 due.append(r)
         return due
+
+
+def behind_the_fleet(streams: Mapping[str, Stream], table: SignatureTable, now: float, limit: float) -> list[str]:
+    """The robots, not yet silent, whose newest residual is more than ``limit`` s before ``now`` (fleet order).
+
+    A robot downstream of one that is silent or lagging is not: it waits for that one's messages.
+    A robot whose clock is named off (``Stream.offset``) lags by its clock, which is no silence.
+    """
+    waited = {r for r, s in streams.items() if s.silent or now - s.newest_t > limit}
+    behind = {r for r in waited if streams[r].silent or now - streams[r].newest_t + streams[r].offset > limit}
+    explained = table.downstream_of(waited)
+    return [r for r in table.robots if r in behind and not streams[r].silent and r not in explained]

@@ -6,7 +6,8 @@ family, structural), ``innovation_signature_table``, ``isolability`` (these thre
 ``signature_sizes`` counts what each fault fires where that is cheap), ``faults``
 (injected ground truth), ``events`` and ``alarms`` (in the diagnoser's defined
 order: simulation time, kind, fleet order), ``isolated``, ``false_alarms``,
-``detection_delay_s``, plus whatever the caller adds (latency, timing, counts).
+``detection_delay_s``, ``overloads`` (``[from, to]`` of each), plus whatever the caller adds (latency, timing,
+counts, ``shed``: the steps a live diagnoser skipped per robot to keep up).
 """
 
 from __future__ import annotations
@@ -74,9 +75,21 @@ def summarize(
         "isolated": list(dict.fromkeys(e.robot for e in events if e.kind == "isolated" and e.robot)),
         "links": list(dict.fromkeys(edge_name(e.candidates, e.robot) for e in events if e.kind == "link")),
         "clocks": list(dict.fromkeys(e.robot for e in events if e.kind == "clock" and e.robot)),
+        "overloads": overload_spans(events),
         "false_alarms": [event_dict(a) for a in false_alarms],
         "detection_delay_s": delays,
     }
+
+
+def overload_spans(events: Iterable[Event]) -> list[list[float | None]]:
+    """``[from, to]`` of each overload (simulation s; ``to`` None: it lasted to the end), from its events."""
+    spans: list[list[float | None]] = []
+    for e in events:
+        if e.kind == "overload":
+            spans.append([round(e.t, 6), None])
+        elif e.kind == "resumed" and e.channel == "overload" and spans and spans[-1][1] is None:
+            spans[-1][1] = round(e.t, 6)
+    return spans
 
 
 def run_fields(scenario: Scenario) -> dict[str, Any]:
@@ -187,6 +200,11 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
             f"gap: {gap['service']} exited with code {gap['exit_code']} at t = {gap['from']:g} s, "
             f"restarted, back at {end}: what it would have sent or received meanwhile is missing"
         )
+    for start, end in summary.get("overloads", []):
+        shed = {r: n for r, n in summary.get("shed", {}).items() if n}
+        skipped = f"; the diagnoser skipped {sum(shed.values())} steps of {len(shed)} robots to keep up" if shed else ""
+        lines.append(f"overload: t = {start:g} s to {f'{end:g} s' if end is not None else 'the end'}, the fleet not "
+                     f"keeping real time: reference residuals not judged, nobody blamed for it{skipped}")  # fmt: skip
     if summary.get("complete") is False:
         lines.append("WARNING: the run did not complete: " + str(summary.get("incomplete_reason", "")))
     if "plots" in summary:

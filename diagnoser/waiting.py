@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from fdi.diagnoser.fleet import Columns, ResidualRows
+from fdi.diagnoser.fleet import Columns, ResidualRows, steps_heard
 from fdi.protocol.messages import HostSteps, Residual
 
 __all__ = ["Waiting", "WaitingSteps"]
@@ -112,6 +112,12 @@ class WaitingSteps:
         while self._steps and self._steps[0] <= upto:
             k = heapq.heappop(self._steps)
             yield k, self._by_step.pop(k)
+
+    def drop(self, upto: int, index_of: Mapping[str, int]) -> Iterator[tuple[int, int]]:
+        """Take the steps up to ``upto`` unjudged: per entry, a robot's fleet index and how many of its steps."""
+        for _, waiting in self.pop(upto):
+            for i, count, _ in steps_heard((m for _, _, m in waiting.entries), index_of):
+                yield i, count
 
     def _step(self, k: int) -> Waiting:
         waiting = self._by_step.get(k)

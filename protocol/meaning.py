@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,7 +37,7 @@ from fdi.protocol.messages import (
 )
 
 __all__ = [
-    "AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "ahead_of_clock", "foreign_robots", "problem",
+    "AHEAD_STEPS", "FRESH_S", "START_WINDOW_S", "RunBounds", "RunStart", "ahead_of_clock", "foreign_robots", "problem",
     "stale_send",
 ]  # fmt: skip
 
@@ -49,20 +49,40 @@ START_WINDOW_S = 60.0
 AHEAD_STEPS = 10
 
 
-#: How old a message may be when it arrives (s of wall time since its sender stamped it). Every
-#: process of a fleet shares one machine's clock; more is a replay (or a receiver frozen that long,
-#: which the diagnoser has declared lost by then).
+#: How far before the run's start, or after its arrival, a message's stamp may be (s of wall time): every
+#: process of a fleet shares one machine's clock, so more is another run's message, or a forged one
+#: (``stale_send``; a receiver's own backlog is neither).
 FRESH_S = 5.0
+
+
+class RunStart:
+    """When the receiver's run started (``t0`` of the first ``Start`` it accepted; None before).
+
+    Freshness is judged against it, not against the receiver's wall clock: a receiver far
+    behind (starved, a backlog in its own queue) still takes what it was sent during the run.
+    """
+
+    __slots__ = ("t0",)
+
+    def __init__(self) -> None:
+        self.t0: float | None = None
+
+    def saw(self, t0: float) -> None:
+        """An accepted ``Start`` of ``t0``: the first one is the run's."""
+        if self.t0 is None:
+            self.t0 = t0
 
 
 @dataclass(frozen=True, slots=True)
 class RunBounds:
     """What a receiver knows of its run: the tick ``te`` (s), the number of steps and, if it
-    refuses old messages, how old one may be on arrival (``fresh_s``)."""
+    refuses old messages, how far outside the run a stamp may be (``fresh_s``; :func:`stale_send`)."""
 
     te: float
     steps: int
     fresh_s: float | None = None
+    #: The receiver's own: when its run started, once it has heard (``stale_send``).
+    start: RunStart = field(default_factory=RunStart, compare=False, repr=False)
 
 
 def _finite(values: Iterable[float]) -> bool:
@@ -182,11 +202,26 @@ def _report(r: Report, robots: tuple[str, ...]) -> str | None:
 
 
 def stale_send(send_time: float, now: float, bounds: RunBounds) -> str | None:
-    """Why a message stamped ``send_time`` is too old (or from the future) at ``now``, or None."""
+    """Why a message stamped ``send_time`` and arriving at ``now`` was not sent during this run, or None.
+
+    A stamp ``fresh_s`` after ``now`` is from the future; one ``fresh_s`` before the run's start
+    (:class:`RunStart`; before the start is known, before ``now``) is from another run, or kept
+    and sent again. Age on arrival is no test: a receiver that is seconds behind takes its own
+    backlog. A message sent again during the run is refused by the order of its sender's steps.
+    """
     if bounds.fresh_s is None:
         return None
-    if not abs(now - send_time) <= bounds.fresh_s:
-        return f"sent {now - send_time:.3f} s before it arrived (more than {bounds.fresh_s:g} s: a replay?)"
+    if not math.isfinite(send_time):
+        return f"stamped {send_time!r}, not a time"
+    if send_time > now + bounds.fresh_s:
+        return f"stamped {send_time - now:.3f} s after it arrived (more than {bounds.fresh_s:g} s: from the future?)"
+    t0 = bounds.start.t0
+    if t0 is None and send_time < now - bounds.fresh_s:
+        return (
+            f"sent {now - send_time:.3f} s before it arrived, before the run started (more than {bounds.fresh_s:g} s)"
+        )
+    if t0 is not None and send_time < t0 - bounds.fresh_s:
+        return f"stamped {t0 - send_time:.3f} s before the run started (more than {bounds.fresh_s:g} s: another run's?)"
     return None
 
 

@@ -80,7 +80,8 @@ def receive(
     With ``bounds`` (the receiver's run) it is also checked by meaning
     (:func:`fdi.protocol.meaning.problem`: finite values, a step inside the run,
     a plausible start time, a robot's report with its counts) and, if the bounds
-    say so, refused when older than ``bounds.fresh_s`` on arrival (a replay). What fails is
+    say so, refused when stamped outside the run (:func:`~fdi.protocol.meaning.stale_send`; the
+    first ``Start`` it accepts tells when the run began, and its own backlog is not refused). What fails is
     counted and logged with its key by ``rejects`` and None is returned: a
     malformed or impossible message never reaches, nor crashes, its receiver.
     """
@@ -92,6 +93,8 @@ def receive(
             why = stale_send(env.send_time, now, bounds) or problem(env.msg, bounds, now, robots)
             if why is not None:
                 raise ProtocolError(why)
+            if bounds.fresh_s is not None and isinstance(env.msg, Start):
+                bounds.start.saw(env.msg.t0)
     except ProtocolError as e:
         rejects.reject(key, e)
         return None

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
-from fdi.protocol.meaning import RunBounds, problem
+from fdi.protocol.meaning import RunBounds, problem, stale_send
 from fdi.protocol.messages import Pose, Progress, Report, Start, Step, Steps, Summary
 from fdi.protocol.receive import receive
 
@@ -122,6 +122,28 @@ def test_old_messages_are_refused_as_replays() -> None:
     assert receive(key, encode(pose(), 1, now + 60.0), rejects, fresh) is None  # stamped in the future
     assert receive(key, encode(pose(), 1, now - 60.0), rejects, B) is not None  # no freshness asked for
     assert rejects.counts() == {key: 2}
+
+
+def test_a_receiver_s_own_backlog_is_not_refused_as_replays() -> None:
+    """A receiver 8 s behind takes what was sent during its run (stamped 8 s ago); a message stamped before
+    the run's start is another run's."""
+    fresh = RunBounds(0.01, 3000, fresh_s=5.0)
+    rejects = RejectCounter()
+    key = keys.pose("f", "m")
+    t0 = time.time() - 30.0
+    assert (
+        receive(keys.start("f"), encode(Start(t0, "realtime"), 0, t0 - 1.0), rejects, fresh) is None
+    )  # the start, 31 s late
+    late = RunBounds(0.01, 3000, fresh_s=5.0)
+    assert (
+        receive(keys.start("f"), encode(Start(t0 + 25.0, "realtime"), 0, time.time() - 4.0), rejects, late) is not None
+    )
+    fresh.start.saw(t0)  # as a receiver that heard its start in time
+    for i in range(20):  # the backlog: each arrives 8 s after it was sent
+        assert receive(key, encode(pose(), 1, time.time() - 8.0 + 0.1 * i), rejects, fresh) is not None
+    assert "before the run started" in (stale_send(t0 - 6.0, time.time(), fresh) or "")
+    assert receive(key, encode(pose(), 1, t0 - 6.0), rejects, fresh) is None  # another run's
+    assert rejects.counts() == {keys.start("f"): 1, key: 1}
 
 
 def test_receive_counts_what_it_refuses_by_meaning() -> None:

@@ -144,7 +144,7 @@ def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario
     elif getattr(args, "fault_on", None):
         with flag("--fault-on"):
             s = s.with_faults_on(args.fault_on)
-    if getattr(args, "robots_per_process", None):  # fdi up, and each service it starts: the run's hosts
+    if isinstance(k := getattr(args, "robots_per_process", None), int) and k:  # fdi up and its services: the hosts
         with flag("--robots-per-process"):
             s = s.with_robots_per_process(args.robots_per_process)
     if getattr(args, "detector", None):

@@ -90,13 +90,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--robots-per-process",
-        type=int,
+        type=_robots_per_process,
         metavar="K",
         help="run up to K robots in one process, a robot host (default: [deploy] robots_per_process, 1); each "
-        "robot keeps its keys, faults and events. For fleets of hundreds (docs/scale.md)",
+        "robot keeps its keys, faults and events. For fleets of hundreds (docs/scale.md). 'auto': the K this "
+        "machine runs best, from measured costs (printed). A plan whose memory cannot fit is refused before it "
+        "starts, one that will not keep real time is warned of",
     )
     p.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     p.add_argument("--run-dir", help=argparse.SUPPRESS)
+
+
+def _robots_per_process(text: str) -> int | str:
+    """``--robots-per-process``: a whole number, or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1 or 'auto', got {text!r}") from None
 
 
 def _services(text: str | None) -> tuple[str, ...] | None:
@@ -106,14 +118,30 @@ def _services(text: str | None) -> tuple[str, ...] | None:
 
 def main(args: argparse.Namespace) -> int:
     import json
+    import logging
     from pathlib import Path
 
     from fdi.base.loader import scenario_path
     from fdi.cli.options import optional_path, out, pace_of, scenario_of
-    from fdi.deploy.plan import UpOptions, check_options
+    from fdi.deploy.plan import UpOptions, check_options, plan_warnings
+    from fdi.deploy.sizing import AUTO, Machine, auto_k, estimate
+
+    sizing_log = logging.getLogger("fdi.up")
 
     scenario = scenario_of(args)
     clock, speed = pace_of(args, scenario)
+    machine = Machine.here()
+    k = args.robots_per_process
+    if k == AUTO or (k is None and scenario.deploy.robots_per_process == AUTO):
+        k = 1 if scenario.ros2_robots() else auto_k(len(scenario.ids), machine, speed if clock == "realtime" else 1)
+        sizing_log.warning(
+            "--robots-per-process auto: %d for %d robots on this machine (%s): %s",
+            k,
+            len(scenario.ids),
+            machine.describe(),
+            estimate(len(scenario.ids), k, speed).describe(),
+        )
+        scenario = scenario.with_robots_per_process(k)
     options = UpOptions(
         scenario_path=scenario_path(args.scenario),
         seed=args.seed,
@@ -139,7 +167,9 @@ def main(args: argparse.Namespace) -> int:
         secrets=optional_path(args.secrets),
         robots_per_process=args.robots_per_process,
     )
-    check_options(scenario, options, detach=args.detach)
+    check_options(scenario, options, detach=args.detach, machine=machine)
+    for warning in plan_warnings(scenario, options, machine):
+        sizing_log.warning("%s", warning)
     if args.detach:
         from fdi.deploy.detach import up_detached
 
