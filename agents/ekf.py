@@ -61,8 +61,9 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
         """Propagate the estimate through the nonlinear model ``f``."""
         self.x = model.f(0.0, self.x[:, 0], np.asarray(u, dtype=float), self.te).reshape(4, 1)
 
-    def step(self, z: Array | None, u_prev: Array) -> EkfStep:
-        """Predict with the previous input, then correct with ``z`` (if any).
+    def step(self, z: Array | None, u_prev: Array, age: float = 0.0) -> EkfStep:
+        """Predict with the previous input, then correct with ``z`` (if any), taken ``age`` s before the step's time
+        (a robot fdi does not simulate: :meth:`update_past`).
 
         The very first call only corrects: the filter starts at the initial state.
         """
@@ -74,7 +75,10 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
         P_prior = self.P.copy()
         if z is None:
             return EkfStep(x_prior, P_prior, x_prior, P_prior, None, None, float("nan"))
-        self.update_position(z)
+        if age > 0.0:
+            self.update_past(z, np.asarray(u_prev, dtype=float), age)
+        else:
+            self.update_position(z)
         nu = self.y[:, 0].copy()
         nis = float(nu @ self.SI @ nu)
         return EkfStep(x_prior, P_prior, self.x[:, 0].copy(), self.P.copy(), nu, self.S.copy(), nis)
@@ -96,6 +100,32 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
         self.x = self.x + K @ y
         I_KH = self._I.copy()
         I_KH[:, :2] -= K
+        self.P = I_KH @ P @ I_KH.T + K @ self.R @ K.T
+        self.S, self.SI, self.K, self.y = S, SI, K, y
+        self.z = z.reshape(2, 1).copy()
+        self.x_post = self.x.copy()
+        self.P_post = self.P.copy()
+
+    def update_past(self, z: Array, u: Array, age: float) -> None:
+        """The update for a position taken ``age`` s before the step's time, the state moving with ``u``: the
+        filter compares it with where its estimate was then (:func:`~fdi.agents.model.h_past`).
+
+        Notes
+        -----
+        ``H`` is :func:`~fdi.agents.model.jacobian_h_past` at the prior; ``S = H P H^T + R``,
+        ``K = P H^T S^-1``, ``y = z - h_past(x)``, Joseph form as :meth:`update_position`.
+        The innovation is then the sensor's error at its own time, not the distance the
+        robot moved since: a late measurement is no evidence of a fault.
+        """
+        P, x = self.P, self.x[:, 0]
+        H = model.jacobian_h_past(x, u, age)
+        S = H @ P @ H.T + self.R
+        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+        SI = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
+        K = P @ H.T @ SI
+        y = z.reshape(2, 1) - model.h_past(x, u, age).reshape(2, 1)
+        self.x = self.x + K @ y
+        I_KH = self._I - K @ H
         self.P = I_KH @ P @ I_KH.T + K @ self.R @ K.T
         self.S, self.SI, self.K, self.y = S, SI, K, y
         self.z = z.reshape(2, 1).copy()

@@ -70,6 +70,43 @@ def jacobian_h(x: Array) -> Array:
     return C
 
 
+def h_past(x: Array, u: Array, age: float) -> Array:
+    """The position the state ``x`` (moving with input ``u``) was at ``age`` seconds earlier: a measurement's model
+    when it was taken before its step's time.
+
+    Notes
+    -----
+    The position's Taylor expansion back in time, ``p(t - a) = p - a pdot + a^2 / 2 pddot`` with
+    ``pdot = v e(theta)`` and ``pddot = acc e(theta) + v omega e_perp(theta)``,
+    ``e = (cos, sin)``, ``e_perp = (-sin, cos)``: exact to ``O(a^3)`` (under 1 mm for
+    ``a`` of 0.2 s at 0.5 m/s and 1 rad/s). ``age = 0`` is :func:`h`.
+    """
+    _, _, theta, v = x
+    omega, acc = u
+    s, c = math.sin(theta), math.cos(theta)
+    half = 0.5 * age * age
+    return np.array(
+        [
+            x[0] - age * v * c + half * (acc * c - v * omega * s),
+            x[1] - age * v * s + half * (acc * s + v * omega * c),
+        ]
+    )
+
+
+def jacobian_h_past(x: Array, u: Array, age: float) -> Array:
+    """Jacobian of :func:`h_past` with respect to the state (``C`` at ``age = 0``)."""
+    _, _, theta, v = x
+    omega, acc = u
+    s, c = math.sin(theta), math.cos(theta)
+    half = 0.5 * age * age
+    return np.array(
+        [
+            [1.0, 0.0, age * v * s + half * (-acc * s - v * omega * c), -age * c - half * omega * s],
+            [0.0, 1.0, -age * v * c + half * (acc * c - v * omega * s), -age * s + half * omega * c],
+        ]
+    )
+
+
 def wrap_angle(a: float) -> float:
     """Wrap an angle to ``(-pi, pi]``."""
     w = math.remainder(a, 2.0 * math.pi)

@@ -13,6 +13,7 @@ takes the command. The estimate, the control and the residuals are the same.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Protocol
@@ -31,10 +32,13 @@ from fdi.base.fault import Fault
 from fdi.base.path import Array, Reference
 from fdi.protocol.messages import Residual, State, Truth
 
-__all__ = ["NOISE_BLOCK", "ExternalPlant", "NeighbourMsg", "RobotCore", "StepOutput"]
+__all__ = ["MEASUREMENT_MAX_AGE", "NOISE_BLOCK", "ExternalPlant", "NeighbourMsg", "RobotCore", "StepOutput"]
 
 #: Steps of sensor and plant noise drawn at once from a robot's generator.
 NOISE_BLOCK = 1000
+#: The oldest measurement (s before its step's time) a robot's filter takes, brought to its own time
+#: (``UnicycleEkf.update_past``); an older one is a stale measurement, counted in the step's ``stale``.
+MEASUREMENT_MAX_AGE = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,8 +56,9 @@ NeighbourMsg = Truth | State
 class ExternalPlant(Protocol):
     """A body the robot measures and commands but does not simulate."""
 
-    def measure(self, t: float) -> Array | None:
-        """The position measurement ``[x, y]`` for the step at simulation time ``t``; None if none came for it."""
+    def measure(self, t: float) -> tuple[Array, float] | None:
+        """The position measurement ``[x, y]`` for the step at simulation time ``t``, and how long before that time
+        it was taken (s, >= 0, from its stamp); None if none came for it."""
 
     def truth(self) -> Array | None:
         """The body's true state ``[x, y, theta, v]`` where it is known (a simulator's ground truth), else None."""
@@ -142,11 +147,13 @@ class RobotCore:
         t = k * p.te
         if silenced(t, p.faults):
             return None
-        x_true, z = self._sense(t)
+        x_true, z, age = self._sense(t)
+        if age > MEASUREMENT_MAX_AGE:  # too old to tell anything of now: a timing condition, never NIS evidence
+            z, timing = None, replace(timing, stale=max(timing.stale, math.ceil(age / p.te)))
         z_faulty = (
             apply_sensor_faults(z, t, p.faults, self._sensor_memory, self._rng) if p.faults and z is not None else z
         )
-        est = self._ekf.step(z_faulty, self._u_prev)
+        est = self._ekf.step(z_faulty, self._u_prev, age)
         if x_true is None:  # a body nobody simulates and that tells no truth: its truth is its estimate
             x_true = est.x_post
         ref = self._reference(t, est.x_post, inputs)
@@ -161,12 +168,16 @@ class RobotCore:
         self._u_prev = u
         return out
 
-    def _sense(self, t: float) -> tuple[Array | None, Array | None]:
-        """The body's true state (None: unknown) and its position measurement (None: none this step)."""
+    def _sense(self, t: float) -> tuple[Array | None, Array | None, float]:
+        """The body's true state (None: unknown), its position measurement (None: none this step) and how long before
+        ``t`` that was taken (0 for a simulated body)."""
         if self._plant is not None:
-            return self._plant.truth(), self._plant.measure(t)
+            measured = self._plant.measure(t)
+            if measured is None:
+                return self._plant.truth(), None, 0.0
+            return self._plant.truth(), measured[0], measured[1]
         self._noise = self._standard_normals()
-        return self._x, model.h(self._x) + self.params.measurement_std * self._noise[:2]
+        return self._x, model.h(self._x) + self.params.measurement_std * self._noise[:2], 0.0
 
     def _act(self, t: float, u_applied: Array, x_hat: Array) -> None:
         """Apply the input: command the external body, or move the simulated one a step (with its disturbance)."""

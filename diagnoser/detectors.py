@@ -233,7 +233,10 @@ class RobotDetector:
         return ChannelState(channel, alarm, max(up, down), direction)
 
     def _dropout(self, msg: Residual) -> ChannelState:
-        self._missing = 0 if msg.measured else self._missing + 1
+        if msg.measured:
+            self._missing = 0
+        elif not msg.stale:  # a step held on stale data (a measurement too old to use) is timing, not a dropout
+            self._missing += 1
         return ChannelState("dropout", self._missing >= self.settings.dropout, float(self._missing))
 
     def _nis_test(self, msg: Residual) -> ChannelState:

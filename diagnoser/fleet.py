@@ -383,7 +383,7 @@ class FleetJudge:
         alarm = bool((g[rows] >= s.cusum_h).any())
         # _nis_test: the dropout count, then the NIS summed over the window, oldest first (as sum() does).
         measured = cols.measured
-        missing = np.where(measured, 0, self.missing + 1)
+        missing = np.where(measured, 0, np.where(stale > 0, self.missing, self.missing + 1))  # stale: held
         alarm |= bool((missing[rows] >= s.dropout).any())
         take = measured & np.isfinite(cols.nis) & every
         nw = s.nis_window

@@ -16,8 +16,9 @@ Examples
 from __future__ import annotations
 
 import contextlib
+import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,8 @@ from fdi.diagnoser.thresholds import Thresholds
 from fdi.experiments.cluster import Cluster, ClusterSpec
 from fdi.recorder.reader import Recording
 from fdi.results import Diagnosis, Result, Run
+
+log = logging.getLogger("fdi")
 
 __all__ = [
     "calibrate",
@@ -119,22 +122,59 @@ def generate(topology: str, robots: int, base: str | Path = "paper", name: str |
     return text, loads(text, source=f"<{topology} {robots}>")
 
 
-def calibrate(scenario: Scenario, runs: int | None = None) -> Thresholds:
-    """Each residual channel's band from fault-free runs of ``scenario``.
+def calibrate(scenario: Scenario, runs: int | None = None, recordings: Sequence[str | Path] = ()) -> Thresholds:
+    """Each residual channel's band from fault-free runs of ``scenario``: simulated, or recorded.
 
     Parameters
     ----------
     scenario : the scenario; its faults are left out, its links kept (they change the nominal residuals).
     runs : how many fault-free runs (default ``[diagnoser] calibration_runs``, seeds ``calibration_seed + i``).
+    recordings : recordings of fault-free runs of the real fleet (``fdi up``'s ``recording.mcap``) to calibrate
+        from instead of the simulator: what a robot fdi does not simulate (``plant = "ros2"``) really does.
 
     Returns
     -------
     Thresholds
         Mean and standard deviation per robot and channel; ``.save(path)`` writes ``fdi calibrate``'s file.
+
+    Raises
+    ------
+    RecordingError
+        A recording that cannot be read, of another fleet, with faults in it, or too short after the warm-up.
     """
+    if recordings:
+        return _calibrate_recordings(scenario, [Path(p) for p in recordings])
     from fdi.diagnoser.calibration import calibrate_scenario
 
     return calibrate_scenario(scenario, runs=runs)
+
+
+def _calibrate_recordings(scenario: Scenario, paths: list[Path]) -> Thresholds:
+    """Thresholds from recorded fault-free runs (:func:`calibrate`'s ``recordings``)."""
+    from fdi.diagnoser.thresholds import calibrate as from_samples
+    from fdi.diagnoser.thresholds import channel_samples, staleness
+    from fdi.errors import RecordingError, ThresholdsError
+    from fdi.recorder.reader import read_recording
+
+    d, ids, runs = scenario.diagnoser, scenario.ids, []
+    for path in paths:
+        rec = read_recording(path)
+        if rec.scenario.ids != ids:
+            raise RecordingError(f"{path}: a run of {', '.join(rec.scenario.ids[:5])}, not of {scenario.name}'s fleet")
+        if acting := [f for f in rec.faults if f.start < rec.scenario.duration]:
+            raise RecordingError(
+                f"{path}: not fault-free ({acting[0].kind} on {acting[0].edge} from t = {acting[0].start:g} s); "
+                "calibrate on runs of fdi up --no-faults"
+            )
+        if rec.summary and rec.summary.get("overloads"):
+            log.warning("%s: recorded in an overload (the fleet did not keep real time): its bands are wide", path)
+        residuals = rec.trace.residuals_in_order()
+        runs.append((channel_samples(residuals, ids, d.warmup, d.isum_window),
+                     staleness(residuals, ids, d.warmup, d.late_window)))  # fmt: skip
+    try:
+        return from_samples(runs, ids, d.warmup, scenario.name, (), d.isum_window)
+    except ThresholdsError as e:
+        raise RecordingError(f"{', '.join(map(str, paths))}: {e}") from None
 
 
 def thresholds_for(scenario: Scenario, thresholds: Thresholds | str | Path | None) -> Thresholds:

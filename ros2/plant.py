@@ -6,12 +6,16 @@ and the residuals run as for any robot, on a body fdi does not simulate. Topics
 (:class:`~fdi.base.scenario.RosTopics`, defaults in brackets):
 
 ``measurement`` (``/<r>/measured_pose``), ``geometry_msgs/PoseStamped``
-    the position sensor. A step due at wall time ``t0 + t`` takes the newest message
+    the position sensor. A step due at wall time ``t0 + t`` waits (:data:`MEASURE_WAIT`,
+    while the robot is talking) for a message of its tick, then takes the newest
     stamped no later than that (and not taken before): a step that runs late, or
     catches up after a pause of its process, still measures where the robot was at
-    its own time. A step with no such message runs on its prediction alone
-    (``measured`` false), as under a dropout. The stamps must be on fdi's clock (the
-    same machine, or clocks kept together by NTP or PTP).
+    its own time. Its age (due time minus stamp) goes to the filter, which compares it
+    with where the estimate was then (``UnicycleEkf.update_past``): a late measurement
+    is no evidence of a fault. One older than ``MEASUREMENT_MAX_AGE`` is not used, and
+    counts in the step's ``stale`` (a timing condition). A step with no message runs on
+    its prediction alone (``measured`` false), as under a dropout. The stamps must be
+    on fdi's clock (the same machine, or clocks kept together by NTP or PTP).
 ``cmd_vel`` (``/<r>/cmd_vel``), ``geometry_msgs/Twist``
     sent once per step. The model's input is ``u = [omega, a]`` (turn rate, forward
     acceleration) held over ``Te``; a robot takes a speed, so ``linear.x`` is the
@@ -43,13 +47,14 @@ from typing import Any
 import numpy as np
 
 import fdi.ros2.conventions as ros
+from fdi.agents.timing import INPUT_WAIT
 from fdi.base.path import Array
 from fdi.base.plants import RosTopics
 from fdi.base.scenario import Scenario
 from fdi.errors import ScenarioError, UserError
 from fdi.ros2.node import RosNode
 
-__all__ = ["RECENT", "STAMP_SLACK", "RosPlant", "ros2_plant"]
+__all__ = ["MEASURE_WAIT", "RECENT", "STAMP_SLACK", "RosPlant", "ros2_plant"]
 
 log = logging.getLogger("fdi.ros2")
 
@@ -57,6 +62,10 @@ log = logging.getLogger("fdi.ros2")
 RECENT = 100
 #: A measurement stamped up to this much after a step's due time still counts as that step's (s).
 STAMP_SLACK = 0.002
+#: How long a step waits for its measurement (one stamped within a tick of its due time) while the robot is
+#: talking (s): the same wait as for a neighbour's message (``fdi.agents.timing``), from the step's start or
+#: the last measurement's arrival, whichever is earlier, so a robot gone quiet costs no wait.
+MEASURE_WAIT = INPUT_WAIT
 
 
 class RosPlant:
@@ -74,10 +83,13 @@ class RosPlant:
         rclpy is missing, or no measurement came within ``wait`` (the message says where it listened).
     """
 
-    def __init__(self, robot: str, topics: RosTopics, wait: float) -> None:
+    def __init__(self, robot: str, topics: RosTopics, wait: float, te: float = 0.01) -> None:
         self.robot = robot
         self.topics = topics
+        self.te = te
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)  # a measurement came
+        self._heard = -math.inf  # when the newest measurement arrived (monotonic)
         self._first = threading.Event()  # a measurement came
         self._first_truth = threading.Event()
         #: Recent measurements, oldest first: (stamp on the wall clock, [x, y]).
@@ -85,7 +97,8 @@ class RosPlant:
         self._taken = -math.inf  # the stamp of the last measurement a step took
         self.t0: float | None = None
         self._truth: Array | None = None
-        self.counts = {"measurements": 0, "truths": 0, "commands": 0, "rejected": 0, "steps_unmeasured": 0}
+        self.counts = {"measurements": 0, "truths": 0, "commands": 0, "rejected": 0, "steps_unmeasured": 0,
+                       "steps_waited_out": 0, "ages_over_a_step": 0}  # fmt: skip
         self.node = RosNode(f"fdi_{robot}", f'robot {robot} (plant = "ros2")')
         try:
             self.node.subscribe(topics.measurement, ros.POSE_STAMPED, self._on_measurement)
@@ -117,7 +130,9 @@ class RosPlant:
             if self._recent and stamp <= self._recent[-1][0]:  # out of order, or stamped with no clock
                 stamp = time.time()
             self._recent.append((stamp, z))
+            self._heard = time.monotonic()
             self.counts["measurements"] += 1
+            self._arrived.notify_all()
         self._first.set()
 
     def _on_truth(self, msg: Any) -> None:
@@ -137,18 +152,34 @@ class RosPlant:
         """The run's start on the wall clock: a step at simulation time ``t`` is due at ``t0 + t``."""
         self.t0 = t0
 
-    def measure(self, t: float) -> Array | None:
+    def measure(self, t: float) -> tuple[Array, float] | None:
+        """The newest measurement stamped by the step's due time and not taken before, and its age (s).
+
+        The step waits for it (:data:`MEASURE_WAIT`) while the robot is talking: a measurement
+        of this step's tick that was held up on the way (the robot's process, or this one,
+        starved) is still taken at its own time, not an older one in its place.
+        """
         due = (self.t0 + t if self.t0 is not None else time.time()) + STAMP_SLACK
-        z = None
+        z, stamp_taken = None, 0.0
+        start = time.monotonic()
         with self._lock:
+            while not self._recent or self._recent[-1][0] < due - STAMP_SLACK - self.te:
+                wait = min(start, self._heard) + MEASURE_WAIT - time.monotonic()
+                if wait <= 0:
+                    self.counts["steps_waited_out"] += 1
+                    break
+                self._arrived.wait(min(wait, 0.05))
             for stamp, value in reversed(self._recent):
                 if stamp <= due:
                     if stamp > self._taken:
-                        z, self._taken = value, stamp
+                        z, self._taken, stamp_taken = value, stamp, stamp
                     break
         if z is None:
             self.counts["steps_unmeasured"] += 1
-        return z
+            return None
+        age = max(0.0, due - STAMP_SLACK - stamp_taken)
+        self.counts["ages_over_a_step"] += int(age > self.te)
+        return z, age
 
     def truth(self) -> Array | None:
         with self._lock:
@@ -177,4 +208,4 @@ def ros2_plant(scenario: Scenario, robot: str, clock: str, speed: float) -> RosP
             f"not --clock {clock} --speed {speed:g}"
         )
     # It must be there before the run: wait for its first measurement, within deploy's readiness timeout.
-    return RosPlant(robot, spec.ros2, wait=0.75 * scenario.deploy.ready_timeout)
+    return RosPlant(robot, spec.ros2, wait=0.75 * scenario.deploy.ready_timeout, te=scenario.te)

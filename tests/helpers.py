@@ -85,6 +85,19 @@ def fdi(
     return proc
 
 
+@contextlib.contextmanager
+def a_core_kept_busy() -> Iterator[int]:
+    """A process spinning on one of this machine's cores (the highest) while the block runs; its pid."""
+    core = max(os.sched_getaffinity(0))
+    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
+                            preexec_fn=lambda: os.sched_setaffinity(0, {core}))  # fmt: skip
+    try:
+        yield spin.pid
+    finally:
+        os.killpg(spin.pid, signal.SIGKILL)
+        spin.wait(10)
+
+
 def fleet_session(state: dict[str, Any]) -> Any:
     """A Zenoh session on a run's router; as deploy, with its credentials, when the run is secure (the default)."""
     from fdi.protocol.security import DEPLOY_USER, load_credentials

@@ -45,7 +45,9 @@ from .helpers import (
     FLEET,
     PAPER,
     ROOT,
+    a_core_kept_busy,
     assert_all_gone,
+    fdi,
     open_recording,
     recorded_step,
     robot_batches,
@@ -484,36 +486,52 @@ def test_fdi_export_rosbag2_of_a_live_run_has_every_topic_at_its_times(
     assert first["/m/estimate"].child_frame_id == "m/base_link"
 
 
-def robot_run(tmp: Path, env: dict[str, str], thresholds: Path, fault_at: float | None) -> dict[str, Any]:
-    """The paper's fleet for 10 s with s1 the tests' rclpy unicycle (a fault in it at ``fault_at``), no fdi fault."""
+def robot_run(tmp: Path, env: dict[str, str], thresholds: Path, fault_at: float | None) -> tuple[dict[str, Any], Path]:
+    """The paper's fleet for 10 s with s1 the tests' rclpy unicycle (a fault in it at ``fault_at``), no fdi fault,
+    on a machine with one of its cores kept busy: its summary and run folder."""
     scenario = scenario_file(tmp / "ros2.toml", duration=10.0, base=PAPER_ROS2)
     fault = ["--fault-at", str(fault_at), "--offset", "0.5"] if fault_at is not None else []
-    robot = ros_child(
-        [str(UNICYCLE), "--robot", "s1", "--initial", "-0.3", "0", "0", "0.5", "--seed", "4", *fault], env
-    )
-    try:
-        summary, _ = up([str(scenario), "--thresholds", str(thresholds)], env, tmp / "runs")
-    finally:
-        robot.stop()
-    return summary
+    with a_core_kept_busy():
+        robot = ros_child(
+            [str(UNICYCLE), "--robot", "s1", "--initial", "-0.3", "0", "0", "0.5", "--seed", "4", *fault], env
+        )
+        try:
+            return up([str(scenario), "--thresholds", str(thresholds)], env, tmp / "runs")
+        finally:
+            robot.stop()
+
+
+@pytest.fixture(scope="module")
+def fault_free_runs(tmp_path_factory: pytest.TempPathFactory, paper_thresholds_file: Path) -> list[tuple[Any, Path]]:
+    """Two fault-free runs of the fleet with the rclpy unicycle as s1, a core kept busy, the paper's thresholds."""
+    if not HAS_RCLPY:
+        pytest.skip("ROS 2's rclpy is not installed: pip install 'fdi-fleet[ros2]' (docs/ros2.md)")
+    return [robot_run(tmp_path_factory.mktemp("ros2-clean"), ros_env(), paper_thresholds_file, None) for _ in "ab"]
 
 
 @pytest.mark.multiprocess
 @needs_rclpy
-def test_a_ros2_robot_in_the_fleet_is_isolated_for_its_own_sensor_fault(
-    tmp_path: Path, paper_thresholds_file: Path
+def test_a_ros2_robot_without_a_fault_raises_no_alarm_on_a_busy_machine(fault_free_runs: list[Any]) -> None:
+    for summary, _ in fault_free_runs:
+        assert summary["complete"] and summary["isolated"] == [], summary["events"]
+        assert summary["alarms"] == [] and summary["false_alarms"] == []
+        assert not {e["kind"] for e in summary["events"]} & {"detected", "isolated", "ambiguous", "lost", "clock"}
+
+
+@pytest.mark.multiprocess
+@needs_rclpy
+def test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings(
+    tmp_path: Path, fault_free_runs: list[Any]
 ) -> None:
-    summary = robot_run(tmp_path, ros_env(), paper_thresholds_file, fault_at=6.0)
+    """``fdi calibrate --recordings`` of the two fault-free runs; the robot's own offset from 6 s, isolated at it
+    after the fault and not before, diagnosed with those thresholds."""
+    thresholds = tmp_path / "recorded.json"
+    recordings = [str(run_dir / "recording.mcap") for _, run_dir in fault_free_runs]
+    proc = fdi("calibrate", str(PAPER_ROS2), "--recordings", *recordings, "-o", str(thresholds))
+    assert "2 fault-free runs" in proc.stdout
+    summary, _ = robot_run(tmp_path, ros_env(), thresholds, fault_at=6.0)
     assert summary["isolated"] == ["s1"], summary["events"]
     assert summary["complete"]
     alarms = [e for e in summary["events"] if e["kind"] in ("alarm", "detected")]
     assert alarms and min(e["t"] for e in alarms) >= 6.0  # nothing before the robot's fault
     assert next(e for e in summary["events"] if e["kind"] == "isolated")["t"] < 6.5
-
-
-@pytest.mark.multiprocess
-@needs_rclpy
-def test_a_ros2_robot_without_a_fault_raises_no_alarm(tmp_path: Path, paper_thresholds_file: Path) -> None:
-    summary = robot_run(tmp_path, ros_env(), paper_thresholds_file, fault_at=None)
-    assert summary["complete"] and summary["isolated"] == []
-    assert summary["alarms"] == [] and summary["false_alarms"] == [] and summary["events"] == []

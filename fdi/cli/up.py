@@ -165,7 +165,7 @@ def main(args: argparse.Namespace) -> int:
         listen=args.listen,
         zenoh_config=optional_path(args.zenoh_config),
         secrets=optional_path(args.secrets),
-        robots_per_process=args.robots_per_process,
+        robots_per_process=k if isinstance(k, int) else None,
     )
     check_options(scenario, options, detach=args.detach, machine=machine)
     for warning in plan_warnings(scenario, options, machine):
