@@ -97,9 +97,11 @@ COVERED = {
     "ros2 bag info paper_bag/":
         "tests/test_ros2.py::test_fdi_export_rosbag2_of_a_live_run_has_every_topic_at_its_times (read by rosbags)",
     "python examples/ros2_unicycle.py --robot s1 --initial -0.3 0 0 0.5 --fault-at 15 --offset 0.5 &":
-        "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings (fault at 6 s of 10)",
+        "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings"
+        " (fault at 6 s of 10)",
     "fdi up scenarios/paper_ros2.toml":
-        "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings (at speed 1)",
+        "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings"
+        " (at speed 1)",
     "kill %1": "tests/test_ros2.py::robot_run (the robot's process group is ended)",
     # dask (docs/cluster.md): the two machines are played on loopback by the test.
     "pip install 'fdi-fleet[cluster]'": "the Makefile's install (.[test,ros2,cluster]), which every test runs in",
