@@ -8,17 +8,26 @@ are in ``test_overload_fleets.py``.
 
 from __future__ import annotations
 
+import json
+import threading
+import time
 from dataclasses import replace
 
 import pytest
+import zenoh
 
+from fdi.base.fleets import fleet_toml
+from fdi.base.loader import load, loads
+from fdi.diagnoser.channels import CHANNELS, ISUM
 from fdi.diagnoser.clocks import ClockWatch
 from fdi.diagnoser.decision import SHED_HOLD_S, Diagnoser
 from fdi.diagnoser.intake import Releases
+from fdi.diagnoser.process import DiagnoserShell
 from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Band, Thresholds
 from fdi.protocol.messages import Event, Residual
 
-from .helpers import res, unit_thresholds
+from .helpers import PAPER, res, unit_thresholds
 from .helpers import settings as diag_settings
 
 #: A star of 10: the hub m, and its followers r1 .. r9.
@@ -164,3 +173,28 @@ def test_the_intake_hands_on_a_slice_at_a_time_and_sheds_what_waited_too_long() 
     assert (len(judge), len(shed)) == (100, 0) and judge[0].k == 200
     assert held.next_at() == pytest.approx(13.0)
     assert len(held.drain()) == 500 - 300 and not held
+
+
+def test_a_diagnoser_far_behind_stops_within_two_seconds_and_counts_what_it_did_not_judge() -> None:
+    """The diagnoser's loop with 300,000 residuals due at once (a 3,000-robot fleet's second), judged one at a time
+    (a timing condition is open): stopped 0.3 s in, it returns its summary within 2 s, the rest counted as shed."""
+    fleet = loads(fleet_toml(load(PAPER).as_dict(), "star", 3000)).without_faults()
+    bands = {r: {c: Band(0.0, 2.0 if c == "nis" else 1.0) for c in (*CHANNELS, *ISUM)} for r in fleet.ids}
+    thresholds = Thresholds("synthetic", fleet.ids, bands, warmup=0.0, runs=1, isum_window=100)
+    conf = {"mode": "peer", "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}  # fmt: skip
+    with zenoh.open(zenoh.Config.from_json5(json.dumps(conf))) as session:
+        shell = DiagnoserShell(fleet, thresholds, session, "f", "realtime", 1.0)
+        now = time.time()
+        for k in range(100):  # every robot late: the scalar path, about 20 us a residual
+            shell.intake.held.put(now, [replace(res(r, k), lag_ms=1500.0) for r in fleet.ids])
+        threading.Timer(0.3, shell.stop.set).start()
+        began = time.monotonic()
+        summary = shell.run(timeout=60.0)
+        took = time.monotonic() - began
+        shell.close()
+    assert took < 2.0, took
+    assert summary["complete"] is False and "stopped at t =" in summary["incomplete_reason"]
+    judged = shell.core.received
+    shed = sum(summary["shed"].values())
+    assert shed > 0 and judged + shed == 300_000, (judged, shed)

@@ -38,6 +38,10 @@ SPLIT = MULTIHOST + "test_the_paper_fleet_split_over_three_network_namespaces"
 CLOCK = MULTIHOST + "test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so"
 ZENOH_CLI = MULTIHOST + "test_two_fdi_ups_on_loopback_over_tls_seen_by_zenoh_cli"
 CLUSTER = "tests/test_cluster.py::test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed"
+RECORDED_ROS2 = (
+    "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings"
+    " (two fault-free runs recorded, calibrated from, then the faulty run)"
+)
 #: Commands another test runs, with that test (file::function), and why not here.
 COVERED = {
     "make test": "the CI itself (.ci/run runs it on a fresh clone)",
@@ -58,6 +62,8 @@ COVERED = {
         "tests/test_experiments.py::test_compare_ranks_the_detectors_on_the_same_runs (24 runs, 9 s long)",
     "fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
     "fdi generate star 100 -o s100.toml": "tests/test_host_deploy.py (a generated 6-chain in hosts of 3)",
+    "fdi generate ring 100000 -o big.toml":
+        "tests/test_inputs.py::test_a_ring_of_100000_generates_and_loads_within_2_gb",
     "fdi up s100.toml --robots-per-process 100 --no-faults":
         "tests/test_host_deploy.py::test_lockstep_hosts_give_the_simulator (a 6-chain in hosts of 3)",
     "fdi generate star 500 -o s.toml": "tests/test_host_deploy.py (a generated 6-chain in hosts of 3)",
@@ -103,6 +109,9 @@ COVERED = {
         "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings"
         " (at speed 1)",
     "kill %1": "tests/test_ros2.py::robot_run (the robot's process group is ended)",
+    "fdi up scenarios/paper_ros2.toml --no-faults --runs-dir runs/clean": RECORDED_ROS2,
+    "fdi calibrate scenarios/paper_ros2.toml --recordings runs/clean/*/recording.mcap -o ros2.json": RECORDED_ROS2,
+    "fdi up scenarios/paper_ros2.toml --thresholds ros2.json": RECORDED_ROS2,
     # dask (docs/cluster.md): the two machines are played on loopback by the test.
     "pip install 'fdi-fleet[cluster]'": "the Makefile's install (.[test,ros2,cluster]), which every test runs in",
     "dask scheduler --host 10.0.0.1 --port 8786": CLUSTER,
