@@ -8,11 +8,11 @@ measured on this project's 2-core machine (docs/scale.md has the runs):
 ============  ==============================  ==============================
 process       one process per robot           robot hosts of K
 ============  ==============================  ==============================
-robot         4.5 % and 51 MB each            (in a host)
+robot         4 % and 51 MB each              (in a host)
 host          (none)                          20 % + 0.06 % a robot; 50 MB + 0.1 MB a robot
-diagnoser     5 % + 0.25 % a robot; 60 MB     10 % + 0.03 % a robot; 60 MB + 0.12 MB a robot
-recorder      3 % + 0.15 % a robot; 60 MB     5 % + 0.03 % a robot; 60 MB + 0.1 MB a robot
-router        2 % + 0.09 % a robot; 40 MB     2 % + 0.01 % a robot; 40 MB
+diagnoser     5 % + 0.2 % a robot; 60 MB      18 % + 0.01 % a robot; 60 MB + 0.12 MB a robot
+recorder      3 % + 0.13 % a robot; 60 MB     3.5 % + 0.03 % a robot; 60 MB + 0.1 MB a robot
+router        2 % + 0.12 % a robot; 40 MB     1 % + 0.013 % a robot; 40 MB
 fdi up        2 %; 70 MB                      2 %; 70 MB
 ============  ==============================  ==============================
 
@@ -52,18 +52,19 @@ class Cost:
 
 
 #: Measured costs (module docstring), by process and by how the robots run (one per process, or hosts).
-ROBOT: Final = Cost(0.045, 51.0)
+ROBOT: Final = Cost(0.04, 51.0)
 HOST: Final = Cost(0.20, 50.0, 0.0006, 0.1)
 SERVICES: Final = {
-    "one per process": {"diagnoser": Cost(0.05, 60.0, 0.0025, 0.12), "recorder": Cost(0.03, 60.0, 0.0015, 0.1),
-                        "router": Cost(0.02, 40.0, 0.0009), "fdi up": Cost(0.02, 70.0)},
-    "hosts": {"diagnoser": Cost(0.10, 60.0, 0.0003, 0.12), "recorder": Cost(0.05, 60.0, 0.0003, 0.1),
-              "router": Cost(0.02, 40.0, 0.0001), "fdi up": Cost(0.02, 70.0)},
+    "one per process": {"diagnoser": Cost(0.05, 60.0, 0.002, 0.12), "recorder": Cost(0.03, 60.0, 0.0013, 0.1),
+                        "router": Cost(0.02, 40.0, 0.0012), "fdi up": Cost(0.02, 70.0)},
+    "hosts": {"diagnoser": Cost(0.18, 60.0, 0.0001, 0.12), "recorder": Cost(0.035, 60.0, 0.0003, 0.1),
+              "router": Cost(0.01, 40.0, 0.00013), "fdi up": Cost(0.02, 70.0)},
 }  # fmt: skip
 #: The most of a core one host may use: beyond, its steps fall behind its clock (it is one thread).
 HOST_CORE_SHARE: Final = 0.6
-#: The share of the machine's cores a plan may use and still keep real time (the rest: the OS, the VM, jitter).
-CPU_SHARE: Final = 0.8
+#: The share of the machine's cores a plan may use and still keep real time (measured: a 750-star at 159 % of
+#: the two cores ran clean, a 2,000-star at an estimated 250 % did not).
+CPU_SHARE: Final = 0.95
 
 
 @dataclass(frozen=True, slots=True)
