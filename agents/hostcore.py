@@ -40,11 +40,7 @@ from fdi.agents.timing import StepTiming
 from fdi.base.fault import Fault
 from fdi.protocol.messages import Residual, State, Step, Truth
 
-__all__ = ["HOST_NOISE_BLOCK", "Edge", "EdgeInputs", "HostCore", "HostStep"]
-
-#: Steps of noise a host draws for one robot at a time: the same stream as the core's ``NOISE_BLOCK`` (a
-#: generator's draws do not depend on how they are cut), in a tenth of the memory (4.8 kB a robot, not 48).
-HOST_NOISE_BLOCK = NOISE_BLOCK // 10
+__all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,8 +194,8 @@ class HostCore:
                 raise ValueError(f"{p.id}: a host's robots come from one scenario (its tuning, gains and path)")
         self._p = first
         self._gens = [np.random.default_rng(robot_seed(seed, p.index)) for p in params]
-        self._block = np.empty((n, HOST_NOISE_BLOCK, 6))
-        self._used = np.full(n, HOST_NOISE_BLOCK)  # every robot draws its first block at its first step
+        self._block = np.empty((n, NOISE_BLOCK, 6))
+        self._used = np.full(n, NOISE_BLOCK)  # every robot draws its first block at its first step
         self._x = np.array([p.x0 for p in params], dtype=float)
         self._xh = self._x.copy()
         self._P = np.tile(np.eye(4) * first.tuning.p0, (n, 1, 1))
@@ -318,8 +314,8 @@ class HostCore:
     def _noise(self, rows: Array) -> Array:
         """Six N(0, 1) draws per stepping robot from its own generator (its core's blocks); zeros elsewhere."""
         out = np.zeros((len(self.params), 6))
-        for i in rows[self._used[rows] >= HOST_NOISE_BLOCK]:
-            self._block[i] = self._gens[i].standard_normal((HOST_NOISE_BLOCK, 6))
+        for i in rows[self._used[rows] >= NOISE_BLOCK]:
+            self._block[i] = self._gens[i].standard_normal((NOISE_BLOCK, 6))
             self._used[i] = 0
         out[rows] = self._block[rows, self._used[rows]]
         self._used[rows] += 1
