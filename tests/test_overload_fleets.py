@@ -9,6 +9,7 @@ The sizing refusals and ``--robots-per-process auto`` are checked without starti
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -33,8 +34,9 @@ def _overloaded(tmp_path: Path, topology: str, n: int) -> tuple[dict[str, Any], 
     # 8 s of a fleet that starts in about 10-30 s here (every process imports numpy and zenoh).
     scenario = scenario_file(tmp_path / "short.toml", {"deploy.ready_timeout": 120.0}, base=generated, duration=8.0)
     started = time.monotonic()
+    two = set(sorted(os.sched_getaffinity(0))[:2])  # this machine's two cores, on a bigger one too
     proc = fdi("up", str(scenario), "--json", "--no-plots", "--no-faults", "--runs-dir", str(tmp_path / "runs"),
-               check=False, timeout=400)  # fmt: skip
+               check=False, timeout=400, cpus=two)  # fmt: skip
     done = time.monotonic() - started
     (run_dir,) = run_dirs(tmp_path / "runs")
     assert_all_gone(run_dir)
