@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Final
 
-from fdi.base.scenario import DENSE_GRAPH_UP_TO, dense, graph_edges
+from fdi.base.scenario import graph_table
 from fdi.base.tomlout import dumps
 
 __all__ = ["TOPOLOGIES", "fleet_toml"]
@@ -81,11 +81,7 @@ def fleet_toml(base: dict[str, Any], topology: str, n: int, name: str | None = N
     doc: dict[str, Any] = {"name": name or f"{topology}{n}", "description": origin}
     # Everything but the fleet is the base's; its links name robots of the base fleet, so they go.
     doc |= {k: v for k, v in base.items() if k not in ("name", "description", "robots", "graph", "links", "faults")}
-    inputs = tuple(_GRAPHS[topology](n))
-    if n <= DENSE_GRAPH_UP_TO:
-        doc["graph"] = {"adjacency": [list(row) for row in dense(inputs)]}
-    else:  # a big fleet's file lists its edges, not its N x N matrix (1,000 robots: 999 pairs, not 10^6 values)
-        doc["graph"] = {"edges": [[src, dst] for src, dst in graph_edges(tuple(ids), inputs)]}
+    doc["graph"] = graph_table(tuple(ids), tuple(_GRAPHS[topology](n)))  # a big fleet's: its edges, not N x N
     robots = []
     for i, (rid, off) in enumerate(zip(ids, _offsets(topology, n), strict=True)):
         lag = 0.3 * i if topology in ("chain", "ring") else 0.3

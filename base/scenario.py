@@ -241,6 +241,14 @@ def dense(inputs: tuple[tuple[int, ...], ...]) -> tuple[tuple[int, ...], ...]:
     return tuple(rows)
 
 
+def graph_table(ids: tuple[str, ...], inputs: tuple[tuple[int, ...], ...]) -> dict[str, Any]:
+    """A scenario file's ``[graph]`` table: the adjacency matrix up to :data:`DENSE_GRAPH_UP_TO` robots, else the
+    edges (``[source, destination]``, destination in fleet order): a big fleet's file in N lines, not N^2."""
+    if len(ids) <= DENSE_GRAPH_UP_TO:
+        return {"adjacency": [list(row) for row in dense(inputs)]}
+    return {"edges": [list(edge) for edge in graph_edges(ids, inputs)]}
+
+
 def diagnoser_names(n: int) -> tuple[str, ...]:
     """The names of ``n`` diagnosers, in rank order (the lowest rank alive publishes)."""
     return (DIAGNOSER, *(f"{DIAGNOSER}-{i}" for i in range(2, n + 1)))
@@ -416,19 +424,12 @@ class Scenario:
             doc["description"] = self.description
         doc |= {"seed": self.seed, "duration": self.duration, "te": self.te, "coupling": self.coupling}
         doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning),
-                "controller": asdict(self.gains), "graph": self.graph_dict(),
+                "controller": asdict(self.gains), "graph": graph_table(self._ids, self.inputs),
                 "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy)}  # fmt: skip
         doc["robots"] = [_robot_dict(r) for r in self.robots]
         doc["faults"] = [f.as_dict() for f in self.faults]
         doc["links"] = [_link_dict(spec) for spec in self.links]
         return doc
-
-    def graph_dict(self) -> dict[str, Any]:
-        """The ``[graph]`` table: the adjacency matrix up to :data:`DENSE_GRAPH_UP_TO` robots, else the edges
-        (``[source, destination]``, destination in fleet order), which a big fleet's file holds in N lines, not N^2."""
-        if len(self.robots) <= DENSE_GRAPH_UP_TO:
-            return {"adjacency": [list(row) for row in self.adjacency]}
-        return {"edges": [list(edge) for edge in self.edges]}
 
     def to_toml(self) -> str:
         """The scenario as the text of a scenario file (every key explicit)."""

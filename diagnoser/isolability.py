@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from itertools import combinations
 
 from fdi.base.loader import from_dict
-from fdi.base.scenario import DENSE_GRAPH_UP_TO, Scenario
+from fdi.base.scenario import Scenario, graph_table
 from fdi.diagnoser.signatures import reachability
 
 __all__ = ["ANALYSED_UP_TO", "Analysis", "Edge", "analyse", "fewest_removals", "format_analysis", "isolable_scenario"]
@@ -210,9 +210,9 @@ def isolable_scenario(scenario: Scenario, analysis: Analysis) -> Scenario:
     doc["name"] = f"{scenario.name}-isolable"
     names = ", ".join(f"{a}->{b}" for a, b in sorted(dropped))
     doc["description"] = f"{scenario.name} without {names}: every single fault isolable (fdi isolability)"
-    a = without_edges(scenario.adjacency, analysis.remove)
-    doc["graph"] = {"adjacency": a} if len(ids) <= DENSE_GRAPH_UP_TO else {
-        "edges": [[ids[j], ids[i]] for j, i in edges_of(a)]}  # fmt: skip
+    remove = set(analysis.remove)
+    doc["graph"] = graph_table(ids, tuple(tuple(j for j in row if (j, i) not in remove)
+                                          for i, row in enumerate(scenario.inputs)))  # fmt: skip
     doc["links"] = [link for link in doc["links"] if (link["from"], link["to"]) not in dropped]
     return from_dict(doc, source=f"<{scenario.name} made isolable>")
 

@@ -20,6 +20,19 @@ def reachability(adjacency: Sequence[Sequence[int]]) -> tuple[Signature, ...]:
     return SignatureTable.from_adjacency([str(i) for i in range(len(adjacency))], adjacency).reference
 
 
+def _search(start: int, edges: Sequence[Sequence[int]], most: int | None = None) -> set[int]:
+    """The nodes reachable from ``start`` along ``edges`` (``edges[u]``: where ``u`` leads), ``start`` included;
+    with ``most``, the search stops once it has found that many."""
+    seen = {start}
+    stack = [start]
+    while stack and (most is None or len(seen) < most):
+        for i in edges[stack.pop()]:
+            if i not in seen:
+                seen.add(i)
+                stack.append(i)
+    return seen
+
+
 @dataclass(frozen=True, slots=True)
 class Hypothesis:
     """A fault location and class with the residual pattern it produces."""
@@ -86,17 +99,20 @@ class SignatureTable:
     inputs: tuple[tuple[str, ...], ...]
     _index: dict[str, int] = field(init=False, repr=False, compare=False)
     _outputs: tuple[tuple[int, ...], ...] = field(init=False, repr=False, compare=False)
+    _inputs_at: tuple[tuple[int, ...], ...] = field(init=False, repr=False, compare=False)
     _reach: dict[int, frozenset[int]] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if len(self.inputs) != len(self.robots):
             raise ValueError(f"the graph has {len(self.inputs)} rows for {len(self.robots)} robots")
         index = {r: i for i, r in enumerate(self.robots)}
+        inputs_at = tuple(tuple(index[src] for src in row) for row in self.inputs)
         outputs: list[list[int]] = [[] for _ in self.robots]
-        for i, row in enumerate(self.inputs):
+        for i, row in enumerate(inputs_at):
             for src in row:
-                outputs[index[src]].append(i)
+                outputs[src].append(i)
         object.__setattr__(self, "_index", index)
+        object.__setattr__(self, "_inputs_at", inputs_at)
         object.__setattr__(self, "_outputs", tuple(tuple(o) for o in outputs))
         object.__setattr__(self, "_reach", {})
 
@@ -126,14 +142,7 @@ class SignatureTable:
         """The indices a fault at robot ``j`` fires the reference residual of: a search of the graph, kept."""
         got = self._reach.get(j)
         if got is None:
-            seen = {j}
-            stack = [j]
-            while stack:
-                for i in self._outputs[stack.pop()]:
-                    if i not in seen:
-                        seen.add(i)
-                        stack.append(i)
-            got = self._reach[j] = frozenset(seen)
+            got = self._reach[j] = frozenset(_search(j, self._outputs))
         return got
 
     def reach(self, robot: str) -> frozenset[str]:
@@ -183,15 +192,7 @@ class SignatureTable:
 
     def _upstream_of(self, i: int) -> set[int]:
         """The robots whose fault reaches robot ``i`` (``i`` included): a search of the graph backwards."""
-        seen = {i}
-        stack = [i]
-        while stack:
-            for src in self.inputs[stack.pop()]:
-                j = self._index[src]
-                if j not in seen:
-                    seen.add(j)
-                    stack.append(j)
-        return seen
+        return _search(i, self._inputs_at)
 
     def as_dict(self) -> dict[str, list[int]]:
         """``{fault_robot: [0|1 per robot]}`` of the reference family (the paper's Table 1)."""
@@ -272,14 +273,7 @@ class SignatureTable:
         chain or a ring: no). Counted without keeping the reaches, and given up as soon as it is over."""
         left = per_robot * len(self.robots)
         for j in range(len(self.robots)):
-            seen = {j}
-            stack = [j]
-            while stack and left >= len(seen):
-                for i in self._outputs[stack.pop()]:
-                    if i not in seen:
-                        seen.add(i)
-                        stack.append(i)
-            left -= len(seen)
+            left -= len(_search(j, self._outputs, most=left + 1))
             if left < 0:
                 return False
         return True
