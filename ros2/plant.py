@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 import fdi.ros2.conventions as ros
-from fdi.agents.timing import INPUT_WAIT
+from fdi.agents.timing import INPUT_WAIT, input_wait
 from fdi.base.path import Array
 from fdi.base.plants import RosTopics
 from fdi.base.scenario import Scenario
@@ -63,8 +63,8 @@ RECENT = 100
 #: A measurement stamped up to this much after a step's due time still counts as that step's (s).
 STAMP_SLACK = 0.002
 #: How long a step waits for its measurement (one stamped within a tick of its due time) while the robot is
-#: talking (s): the same wait as for a neighbour's message (``fdi.agents.timing``), from the step's start or
-#: the last measurement's arrival, whichever is earlier, so a robot gone quiet costs no wait.
+#: talking (s): the wait for a neighbour's message (``fdi.agents.timing.input_wait``), so a robot gone quiet
+#: costs one wait, then none until it speaks again.
 MEASURE_WAIT = INPUT_WAIT
 
 
@@ -89,7 +89,8 @@ class RosPlant:
         self.te = te
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)  # a measurement came
-        self._heard = -math.inf  # when the newest measurement arrived (monotonic)
+        self._heard = -math.inf  # when the newest measurement arrived (wall clock)
+        self._quiet = False  # a step gave up waiting for it (fdi.agents.timing.input_wait); until the next one
         self._first = threading.Event()  # a measurement came
         self._first_truth = threading.Event()
         #: Recent measurements, oldest first: (stamp on the wall clock, [x, y]).
@@ -130,7 +131,7 @@ class RosPlant:
             if self._recent and stamp <= self._recent[-1][0]:  # out of order, or stamped with no clock
                 stamp = time.time()
             self._recent.append((stamp, z))
-            self._heard = time.monotonic()
+            self._heard, self._quiet = time.time(), False
             self.counts["measurements"] += 1
             self._arrived.notify_all()
         self._first.set()
@@ -161,14 +162,15 @@ class RosPlant:
         """
         due = (self.t0 + t if self.t0 is not None else time.time()) + STAMP_SLACK
         z, stamp_taken = None, 0.0
-        start = time.monotonic()
         with self._lock:
-            while not self._recent or self._recent[-1][0] < due - STAMP_SLACK - self.te:
-                wait = min(start, self._heard) + MEASURE_WAIT - time.monotonic()
-                if wait <= 0:
+            began = time.time()
+            while not self._quiet and (not self._recent or self._recent[-1][0] < due - STAMP_SLACK - self.te):
+                left, began = input_wait(time.time(), began, self._heard)  # the wait for a neighbour's message
+                if left is None:  # gone quiet: one wait, then none until it speaks again
+                    self._quiet = True
                     self.counts["steps_waited_out"] += 1
                     break
-                self._arrived.wait(min(wait, 0.05))
+                self._arrived.wait(left)
             for stamp, value in reversed(self._recent):
                 if stamp <= due:
                     if stamp > self._taken:
