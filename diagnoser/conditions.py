@@ -163,7 +163,7 @@ class TimingConditions:
         return self._masking.get(robot, 0) > 0
 
     def masked_robots(self) -> set[str]:
-        return {m for late in self.late.values() for m in late.masked}
+        return {m for m, n in self._masking.items() if n > 0}
 
     def check_overload(self, t: float, silent: Callable[[str], bool], shedding: bool = False) -> list[str] | None:
         """Extend or end the fleet's overload from how many robots are late or silent; the robots if it begins now.

@@ -116,10 +116,8 @@ class DiagnoserShell:
         self.stop = threading.Event()
         #: Each robot's batches: checked for order, counted, held for release (``fdi.diagnoser.intake``; ``cond``).
         self.intake = Intake(scenario, clock, speed)
-        self._pending = self.intake.held
         #: The run's robot hosts and their robots: a host's batch may carry its own robots only.
         self.hosts = scenario.hosts()
-        self.received, self.last_k = self.intake.received, self.intake.last_k
         self.reports: dict[str, dict[str, Any]] = {}
         self.incomplete: str | None = None
         self.injected: list[Fault] = []
@@ -290,24 +288,25 @@ class DiagnoserShell:
             rep = self.reports.get(r)
             if rep is None:
                 return False
-            if not rep.get("crashed") and self.last_k[r] < last and self.received[r] < int(rep["residuals"]):
+            taken = self.intake
+            if not rep.get("crashed") and taken.last_k[r] < last and taken.received[r] < int(rep["residuals"]):
                 return False
-        return not self._pending
+        return not self.intake.held
 
     def run(self, timeout: float) -> dict[str, Any]:
         """Diagnose until every robot has reported, the run is :data:`END_GRACE_S` past its end, or a stop; return
-        the summary. What waited too long here is shed (``fdi.diagnoser.release``), and a stop sheds the rest."""
+        the summary. What waited too long here is shed (``fdi.diagnoser.intake``), and a stop sheds the rest."""
         self.incomplete = None
         deadline = time.monotonic() + timeout
         while not self.stop.is_set():
             with self.cond:
                 now = time.time()
-                ready, old = self._pending.take(now)
+                ready, old = self.intake.held.take(now)
                 changes, self._clock_changes = self._clock_changes, []
                 if not ready and not old:
                     if self._finished() and not changes:
                         break
-                    due = self._pending.next_at()
+                    due = self.intake.held.next_at()
                     self.cond.wait(min(max(due - now, 0.0), BATCH_S) if due is not None else BATCH_S)
             for c in changes:  # before the residuals that came after it
                 self._judge_clock(c)
@@ -323,7 +322,7 @@ class DiagnoserShell:
                 log.error("%s", why)
                 break
         with self.cond:
-            left = self._pending.drain()
+            left = self.intake.held.drain()
         if left:  # stopped, or past the end: what is still held is not judged now (it would take as long again)
             self._publish(self.core.skip(left))
         short = [r for r, rep in self.reports.items() if rep.get("ended") is False and not rep.get("crashed")]
@@ -350,18 +349,19 @@ class DiagnoserShell:
 
     def _past_the_end(self, deadline: float, timeout: float) -> str | None:
         """Why the loop stops waiting for the fleet now (its time is up), or None."""
-        missing = [r for r in self.scenario.ids if r not in self.reports]
-        if time.monotonic() > deadline:
-            return f"timed out after {timeout:.0f} s; no final report from {', '.join(missing[:5]) or '-'}"
         end = self.t0 + self.scenario.duration / self.speed if self.t0 is not None else None
-        if self.clock == "realtime" and end is not None and time.time() > end + END_GRACE_S:
-            behind = f"{len(missing)} robots' reports ({', '.join(missing[:5])})" if missing else "residuals"
-            return (
-                f"the fleet ran more than {END_GRACE_S:g} s past the run's end on the wall clock; judged to "
-                f"t = {self.core.fleet_time():.2f} s of {self.scenario.duration:g} s, {behind} still on the way "
-                "(the machine is overloaded: fewer robots, --robots-per-process, or --speed)"
-            )
-        return None
+        timed_out = time.monotonic() > deadline
+        if not timed_out and not (self.clock == "realtime" and end is not None and time.time() > end + END_GRACE_S):
+            return None
+        missing = [r for r in self.scenario.ids if r not in self.reports]  # only once the time is up: O(robots)
+        if timed_out:
+            return f"timed out after {timeout:.0f} s; no final report from {', '.join(missing[:5]) or '-'}"
+        behind = f"{len(missing)} robots' reports ({', '.join(missing[:5])})" if missing else "residuals"
+        return (
+            f"the fleet ran more than {END_GRACE_S:g} s past the run's end on the wall clock; judged to "
+            f"t = {self.core.fleet_time():.2f} s of {self.scenario.duration:g} s, {behind} still on the way "
+            "(the machine is overloaded: fewer robots, --robots-per-process, or --speed)"
+        )
 
     def _judge_clock(self, change: ClockChange) -> None:
         """A robot's clock named off the fleet's, or back on it: the core reads its times so (sim seconds)."""
@@ -384,14 +384,17 @@ class DiagnoserShell:
             for edge, st in rep.get("edges", {}).items():
                 latency[edge] = st
         for r, st in self.intake.latency.items():
-            latency[f"{r}->diagnoser"] = st.summary() | {"received": self.received[r], "lost": self.intake.lost[r]}
+            latency[f"{r}->diagnoser"] = st.summary() | {
+                "received": self.intake.received[r],
+                "lost": self.intake.lost[r],
+            }
         s.update(run_fields(self.scenario))
         s.update(
             clock=self.clock,
             speed=self.speed,
             latency_ms=latency,
             messages={r: self.reports[r].get("sent", {}) for r in self.scenario.ids if r in self.reports},
-            diagnoser_received=dict(self.received),
+            diagnoser_received=dict(self.intake.received),
             rejected=self.rejects.counts(),
             # Every process's rejections: the diagnoser's own, and those each robot reported.
             rejected_by={"diagnoser": self.rejects.counts()}

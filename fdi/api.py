@@ -153,14 +153,14 @@ def _calibrate_recordings(scenario: Scenario, paths: list[Path]) -> Thresholds:
     """Thresholds from recorded fault-free runs (:func:`calibrate`'s ``recordings``)."""
     from fdi.diagnoser.thresholds import calibrate as from_samples
     from fdi.diagnoser.thresholds import channel_samples, staleness
-    from fdi.errors import RecordingError, ThresholdsError
+    from fdi.errors import RecordingError, ThresholdsError, listed
     from fdi.recorder.reader import read_recording
 
     d, ids, runs = scenario.diagnoser, scenario.ids, []
     for path in paths:
         rec = read_recording(path)
         if rec.scenario.ids != ids:
-            raise RecordingError(f"{path}: a run of {', '.join(rec.scenario.ids[:5])}, not of {scenario.name}'s fleet")
+            raise RecordingError(f"{path}: a run of {listed(rec.scenario.ids)}, not of {scenario.name}'s fleet")
         if acting := [f for f in rec.faults if f.start < rec.scenario.duration]:
             raise RecordingError(
                 f"{path}: not fault-free ({acting[0].kind} on {acting[0].edge} from t = {acting[0].start:g} s); "
