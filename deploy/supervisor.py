@@ -198,11 +198,12 @@ class Deployment:
             log.warning("interrupted: shutting down")
             return EXIT_INTERRUPTED
         self.console.finished()
-        with bus.cond:
-            overloads = [e for e in bus.events if e.kind == "overload"]
+        with bus.cond:  # the summary's spans: the events heard live may miss one that deploy's bus was late for
+            heard = [e.t for e in bus.events if e.kind == "overload"]
+            overloads = [span[0] for span in (bus.summary or {}).get("overloads", [])] or heard
         if overloads:
             self.console.note(
-                f"the fleet did not keep real time on this machine (overload at t = {overloads[0].t:.2f} s: its "
+                f"the fleet did not keep real time on this machine (overload at t = {overloads[0]:.2f} s: its "
                 "reference residuals were not judged meanwhile); give it more cores, fewer robots per core "
                 "(--robots-per-process), or run it slower (--speed)"
             )
