@@ -127,10 +127,10 @@ def test_a_fleet_too_small_to_generate_is_named(args: tuple[str, str], message: 
     )
 
 
-def test_a_fault_after_the_end_is_warned_of(tmp_path: Path) -> None:
+def test_a_fault_after_the_end_is_warned_of(tmp_path: Path, paper_thresholds_file: Path) -> None:
     short = tmp_path / "short.toml"
     short.write_text(load(PAPER).replace(duration=10.0).to_toml())  # the paper's offset starts at 15 s
-    proc = fdi("sim", str(short), "--json")
+    proc = fdi("sim", str(short), "--json", "--thresholds", str(paper_thresholds_file))
     assert "the offset fault on m starts at t = 15 s, at or after the run's end (duration = 10 s)" in proc.stderr
-    ok = fdi("sim", str(PAPER), "--json")
+    ok = fdi("sim", str(PAPER), "--json", "--thresholds", str(paper_thresholds_file))
     assert "after the run's end" not in ok.stderr
