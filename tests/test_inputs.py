@@ -18,6 +18,7 @@ import pytest
 
 from fdi.base.fleets import fleet_toml
 from fdi.base.loader import load, loads
+from fdi.cli import main as cli_main
 from fdi.diagnoser.signatures import DENSE_TABLE_UP_TO, SignatureTable
 from fdi.diagnoser.summary import summarize
 
@@ -76,6 +77,16 @@ def test_the_sparse_table_matches_as_the_dense_one(topology: str) -> None:
             assert m.candidates == tuple(dict.fromkeys(r for d, r in scored if d == best))
 
 
+def _fdi_here(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    """``fdi ARGS`` in this process (its CLI's ``main``, the error handling the command line has): exit code, stderr.
+
+    A traceback would escape ``main`` and fail the test; no process start per input.
+    """
+    capsys.readouterr()
+    code = cli_main(list(args))
+    return code, capsys.readouterr().err
+
+
 #: Each bad input, and what its one-line error must say.
 BAD_SCENARIOS = {
     "a self-loop": ('[graph]\nedges = [["m", "m"]]\n', r"graph\.edges\[0\]: expected two different robots"),
@@ -87,29 +98,33 @@ BAD_SCENARIOS = {
 
 
 @pytest.mark.parametrize("case", sorted(BAD_SCENARIOS))
-def test_a_bad_scenario_is_one_line_naming_its_key(tmp_path: Path, case: str) -> None:
+def test_a_bad_scenario_is_one_line_naming_its_key(
+    tmp_path: Path, case: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     text, message = BAD_SCENARIOS[case]
     robots = "" if case == "0 robots" else '[[robots]]\nid = "m"\n[[robots]]\nid = "s1"\n'
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "bad"\n' + text + robots)
-    proc = fdi("sim", str(bad), check=False)
-    assert proc.returncode == 2, proc.stderr
-    (line,) = proc.stderr.strip().splitlines()
+    code, stderr = _fdi_here(capsys, "sim", str(bad))
+    assert code == 2, stderr
+    (line,) = stderr.strip().splitlines()
     assert line.startswith(f"fdi: error: {bad}: ")
     assert re.search(message, line), line
 
 
 @pytest.mark.parametrize("command", ["diagnose", "plot", "export"])
-def test_random_bytes_as_a_recording_are_one_line(tmp_path: Path, command: str) -> None:
+def test_random_bytes_as_a_recording_are_one_line(
+    tmp_path: Path, command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(os.urandom(4096))
     magic = tmp_path / "magic.mcap"  # MCAP's magic, then noise: it gets past the first check
     magic.write_bytes(b"\x89MCAP0\r\n" + os.urandom(4096))
     for f in (junk, magic):
         args = [command, str(f), *(["-o", str(tmp_path / "out")] if command != "diagnose" else [])]
-        proc = fdi(*args, check=False)
-        assert proc.returncode == 2, proc.stderr
-        (line,) = proc.stderr.strip().splitlines()
+        code, stderr = _fdi_here(capsys, *args)
+        assert code == 2, stderr
+        (line,) = stderr.strip().splitlines()
         assert line.startswith(f"fdi: error: {f}: "), line
 
 
