@@ -38,8 +38,13 @@ tells them apart is the sender's own time: a skewed clock keeps its steps on sch
 clock, so the lag it reports for its newest step is small, and it is one robot's. A batch that
 points behind is put down to starvation, and counts toward no naming (:attr:`ClockWatch.starved`),
 when the sender's own lag exceeds the tolerance (its process is starved), when the fleet is in
-``overload``, or when :attr:`ClockWatch.crowd` robots (a quarter of the fleet, at least 3) point
-behind within :data:`RECENT_S` of each other (the machine, the router or the diagnoser is starved).
+``overload``, when :attr:`ClockWatch.crowd` robots (a quarter of the fleet, at least 3) point
+behind within :data:`RECENT_S` of each other (the machine, the router or the diagnoser is starved),
+or while the fleet is still in its warm-up (``settling``). Its start is when a machine is starved
+most: every process begins stepping at once and the router builds its routes, and a hub whose poses
+fan out to a hundred followers has its batches wait in the router before any robot is late enough
+for an overload (a 100-star at one process per robot once named its master's clock behind at
+t = 0.72 s so). A clock behind from the start is named once the warm-up is over.
 
 A robot whose clock jumps back mid-run really stops sending for as long: that
 reads as silence (``silent``, ``lost`` past ``lost_after``) until it speaks again.
@@ -148,13 +153,20 @@ class ClockWatch:
         return False
 
     def observe(
-        self, sender: str, send_time: float, arrived: float, lag: float = 0.0, overloaded: bool = False
+        self,
+        sender: str,
+        send_time: float,
+        arrived: float,
+        lag: float = 0.0,
+        overloaded: bool = False,
+        settling: bool = False,
     ) -> ClockChange | None:
         """Take one batch's stamp; the change of ``sender``'s naming it makes, if any.
 
         ``lag``: how late (wall-clock s) the sender's newest step started on its own clock, which it
-        reports; ``overloaded``: the diagnoser has declared the fleet's overload. Either, or a crowd of
-        robots behind at once, puts a batch that points behind down to starvation, not to a clock.
+        reports; ``overloaded``: the diagnoser has declared the fleet's overload; ``settling``: the fleet
+        is in its warm-up. Any of them, or a crowd of robots behind at once, puts a batch that points
+        behind down to starvation, not to a clock.
         """
         if sender not in self._known:
             return None
@@ -165,10 +177,12 @@ class ClockWatch:
         s.recent.append((arrived, sample))
         if sender not in self.robots:
             return None
-        if not s.named and sample < -self.tolerance and (lag > self.tolerance or overloaded or self._crowded(arrived)):
-            # Its own steps are late on its own clock (the process is starved), the fleet is overloaded, or
-            # many robots point behind together (the machine, the router or this diagnoser is starved): the
-            # stamps are right, the batches waited. A skewed clock keeps its own time and is one robot's.
+        starving = lag > self.tolerance or overloaded or settling
+        if not s.named and sample < -self.tolerance and (starving or self._crowded(arrived)):
+            # Its own steps are late on its own clock (the process is starved), the fleet is overloaded or
+            # starting, or many robots point behind together (the machine, the router or this diagnoser is
+            # starved): the stamps are right, the batches waited. A skewed clock keeps its own time and is
+            # one robot's.
             s.streak, s.streak_since = 0, None
             self.starved[sender] = self.starved.get(sender, 0) + 1
             return None

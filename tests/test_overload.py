@@ -148,7 +148,7 @@ def test_a_lone_robot_whose_batches_point_behind_is_a_clock_behind() -> None:
     assert [(c.robot, round(c.offset, 3)) for c in changes] == [("r3", -0.5)]
 
 
-@pytest.mark.parametrize("why", ["its own lag", "an overload", "a crowd"])
+@pytest.mark.parametrize("why", ["its own lag", "an overload", "a crowd", "the start"])
 def test_batches_that_point_behind_for_starvation_name_no_clock(why: str) -> None:
     w = ClockWatch(STAR10, TOL)
     late = {"a crowd": STAR10[:4]}.get(why, ("r3",))  # 4 of 10 at once: a quarter of the fleet, and 3 or more
@@ -157,9 +157,13 @@ def test_batches_that_point_behind_for_starvation_name_no_clock(why: str) -> Non
         for r in STAR10:
             behind = r in late
             lag = 0.8 if behind and why == "its own lag" else 0.001  # its steps start late on its own clock
-            change = w.observe(r, now - (0.6 if behind else 0.002), now, lag=lag, overloaded=why == "an overload")
+            change = w.observe(r, now - (0.6 if behind else 0.002), now, lag=lag, overloaded=why == "an overload",
+                               settling=why == "the start")  # fmt: skip
             assert change is None, (why, change)
     assert set(w.starved) == set(late) and all(n >= 15 for n in w.starved.values())
+    if why == "the start":  # a hub's batches that waited in the router as the fleet starts; then a real skew
+        changes = [w.observe("r3", 102.0 + 0.1 * i - 0.6, 102.0 + 0.1 * i, lag=0.001) for i in range(10)]
+        assert [round(c.offset, 1) for c in changes if c is not None] == [-0.6]
 
 
 def test_the_intake_hands_on_a_slice_at_a_time_and_sheds_what_waited_too_long() -> None:
