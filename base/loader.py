@@ -56,6 +56,9 @@ __all__ = [
     "shipped_table",
 ]
 
+#: The largest standard deviation ``[noise]`` takes (m): a thousand metres of sensor noise is no robot's.
+NOISE_MAX = 1000.0
+
 
 def shipped() -> dict[str, Path]:
     """The scenarios that ship with the package, by name (``paper``, ``star``, ...), in name order."""
@@ -139,10 +142,11 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
 
     nt = top.table("noise")
     d_noise = Noise()
+    most = NOISE_MAX  # beyond, squares overflow (R = measurement^2) before anything physical is left
     noise = Noise(
-        process=nt.number("process", d_noise.process),
-        measurement=nt.number("measurement", d_noise.measurement),
-        relative=nt.number("relative", d_noise.relative),
+        process=nt.number("process", d_noise.process, maximum=most),
+        measurement=nt.number("measurement", d_noise.measurement, maximum=most),
+        relative=nt.number("relative", d_noise.relative, maximum=most),
     )
     nt.finish()
 

@@ -75,7 +75,7 @@ def test_errors_name_the_problem(tmp_path: Path) -> None:
     assert "measurement = 0.02" in text  # an invalid file cannot be made through the loader: edit the text
     bad.write_text(text.replace("measurement = 0.02", "measurement = -1"))
     proc = fdi("sim", str(bad), check=False)
-    assert proc.returncode == 2 and "noise.measurement: expected a number >= 0, got -1" in proc.stderr
+    assert proc.returncode == 2 and "noise.measurement: expected a number >= 0 and <= 1000, got -1" in proc.stderr
     proc = fdi("sim", str(PAPER), "--thresholds", str(tmp_path / "missing.json"), check=False)
     assert proc.returncode == 2 and "cannot read thresholds" in proc.stderr
 

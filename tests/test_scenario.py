@@ -54,8 +54,8 @@ def test_default_graph_is_a_chain() -> None:
     [
         ("speed_of_light = 3\n", r"x\.toml: speed_of_light: unknown key"),
         ("[noise]\nmeasurment = 0.1\n", r"noise\.measurment: unknown key"),
-        ("[noise]\nmeasurement = -0.1\n", r"noise\.measurement: expected a number >= 0, got -0\.1"),
-        ("[noise]\nprocess = 'big'\n", r"noise\.process: expected a number >= 0, got 'big'"),
+        ("[noise]\nmeasurement = -0.1\n", r"noise\.measurement: expected a number >= 0 and <= 1000, got -0\.1"),
+        ("[noise]\nprocess = 'big'\n", r"noise\.process: expected a number >= 0 and <= 1000, got 'big'"),
         ("duration = -5\n", r"duration: expected a number > 0, got -5"),
         ("te = 0\n", r"te: expected a number > 0, got 0"),
         ("coupling = 'telepathy'\n", r"coupling: expected one of 'sensed', 'communicated', got 'telepathy'"),
@@ -166,7 +166,7 @@ def test_replace_sets_keys_by_name_and_checks_the_result() -> None:
         paper.replace({"diagnoser.detectr": "cusum"})
     with pytest.raises(ScenarioError, match=r"^faults\[1\]\.start: the scenario has 1 faults"):
         paper.replace({"faults[1].start": 6.0})
-    with pytest.raises(ScenarioError, match=r"noise\.measurement: expected a number >= 0, got -1"):
+    with pytest.raises(ScenarioError, match=r"noise\.measurement: expected a number >= 0 and <= 1000, got -1"):
         paper.replace({"noise.measurement": -1})
     with pytest.raises(ScenarioError, match=r"^faults\.\[0\]: not a scenario key"):
         paper.replace({"faults.[0]": 1})
