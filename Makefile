@@ -1,6 +1,7 @@
 # Two entry points: `make run` (the paper scenario, distributed, with diagnosis and plots)
 # and `make test` (linters, type checks, the whole test suite). Both create .venv first, with the
-# extras (ros2: rclpy, rosbags, docs/ros2.md; cluster: dask.distributed, docs/cluster.md) so their tests run too.
+# extras (ros2: rclpy, rosbags, docs/ros2.md; cluster: dask.distributed, docs/cluster.md; analysis: the Fault
+# Diagnosis Toolbox, fdi isolability --model) so their tests run too.
 # `make test-fast` is the minute-long loop (unit and in-process tests, on two workers); `make results`
 # regenerates docs/results.md from `fdi report` (about half an hour).
 VENV    ?= .venv
@@ -13,7 +14,7 @@ STAMP    = $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test,ros2,cluster]'
+	$(BIN)/pip install --quiet -e '.[test,ros2,cluster,analysis]'
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -61,6 +61,9 @@ COVERED = {
     "fdi compare scenarios/paper.toml --fault-on s1 --runs 4800":
         "tests/test_experiments.py::test_compare_ranks_the_detectors_on_the_same_runs (24 runs, 9 s long)",
     "fdi bench": "tests/test_bench.py::test_bench_prints_figures_with_same_run_baselines",
+    "fdi isolability paper --model":
+        "tests/test_structural.py::test_on_the_paper_chain_only_the_model_separates_the_faults_of_one_robot"
+        " (in-process; it needs the analysis extra, which the tour does not assume)",
     "fdi generate star 100 -o s100.toml": "tests/test_host_deploy.py (a generated 6-chain in hosts of 3)",
     "fdi generate ring 100000 -o big.toml":
         "tests/test_inputs.py::test_a_ring_of_100000_generates_and_loads_within_2_gb",
