@@ -11,14 +11,16 @@ step ``k - 1``), controller, residuals and plant.
 
 It models what the paper scenario needs; :func:`check_supported` names what it
 does not (link impairments, relative sensing noise, faults other than sensor
-offsets and actuator loss or bias). ``fdi mc`` (``fdi.experiments.mc``) judges batches, and calibration
+offsets and drifts and actuator loss or bias). A run may also carry faults of its own (``run_faults``):
+identification's calibration (``fdi.diagnoser.identify``) probes each robot and fault direction in
+one batch of paired runs so. ``fdi mc`` (``fdi.experiments.mc``) judges batches, and calibration
 (``fdi.diagnoser.calibration``) learns its bands from them.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -44,8 +46,8 @@ __all__ = [
 
 Array = np.ndarray
 
-#: Fault kinds the batch models (as ``fdi.agents.faults`` does): sensor offsets, actuator loss and bias.
-BATCHED_FAULTS = ("offset", "actuator_loss", "actuator_bias")
+#: Fault kinds the batch models (as ``fdi.agents.faults`` does): sensor offsets and drifts, actuator loss and bias.
+BATCHED_FAULTS = ("offset", "drift", "actuator_loss", "actuator_bias")
 
 
 def supported(scenario: Scenario) -> bool:
@@ -88,16 +90,27 @@ class _Robot:
 
 
 class Batch:
-    """Every run of the batch, stepped together; ``trajectories=True`` keeps each step's true state."""
+    """Every run of the batch, stepped together; ``trajectories=True`` keeps each step's true state.
 
-    def __init__(self, scenario: Scenario, seeds: list[int], trajectories: bool = False) -> None:
-        check_supported(scenario)
+    ``run_faults``: (run, fault) pairs, a fault that acts in that run only, beside the scenario's.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seeds: list[int],
+        trajectories: bool = False,
+        run_faults: tuple[tuple[int, Fault], ...] = (),
+    ) -> None:
+        check_supported(replace(scenario, faults=scenario.faults + tuple(f for _, f in run_faults)))
         self.scenario = scenario
         self.seeds = seeds
         self.n = len(seeds)
         self.params = robot_params(scenario)
         self.index = {p.id: i for i, p in enumerate(self.params)}
         self.robots = [self._robot(p) for p in self.params]
+        #: Per robot, its runs' own sensor and actuator faults as columns (:class:`_OwnFaults`).
+        self._own = [_OwnFaults.of([(i, f) for i, f in run_faults if f.robot == p.id]) for p in self.params]
         self._Q = [np.eye(4) * p.tuning.q for p in self.params]
         self.k = 0
         self.trajectories: list[Array] | None = [] if trajectories else None
@@ -138,7 +151,10 @@ class Batch:
         z = r.x[:, :2] + p.measurement_std * noise[:, :2]
         for f in p.faults:
             if f.is_sensor and f.active(t):
-                z[:, SENSOR_TARGETS[f.target]] += f.magnitude
+                z[:, SENSOR_TARGETS[f.target]] += f.magnitude * ((t - f.start) if f.kind == "drift" else 1.0)
+        own = self._own[p.index]
+        if own is not None:
+            own.sense(z, t)
         # EKF: predict with the last command (not at the very first step), then the position update.
         if k > 0:
             r.xh, r.P = ekf_predict(r.xh, r.P, r.u, te, self._Q[r.p.index])
@@ -148,7 +164,7 @@ class Batch:
         nominal = np.array(p.path.nominal_state(t, np.array(p.offset, dtype=float)))
         ref = r.xh - nominal
         ref[:, 2] = wrap(ref[:, 2])
-        applied = _actuate(u, t, p.faults)
+        applied = _actuate(u, t, p.faults) if own is None else own.actuate(_actuate(u, t, p.faults), t)
         r.out = (r.x, applied, r.xh, u)
         r.x = plant(r.x, applied, te) + p.process_std * noise[:, 2:]
         r.u = u
@@ -176,6 +192,47 @@ class Batch:
             acc += np.stack([a * c - v * omega * s, a * s + v * omega * c], axis=1)
         m = float(len(p.neighbours))
         return pos / m, vel / m, acc / m
+
+
+@dataclass(frozen=True, slots=True)
+class _OwnFaults:
+    """One robot's faults that act in one run each, as columns: the run, the channel, the size, the interval."""
+
+    run: Array
+    channel: Array
+    size: Array
+    start: Array
+    end: Array
+    sensor: Array  # True: on the measurement; False: on the input
+    ramp: Array  # a drift (sensor) or a loss (actuator)
+
+    @classmethod
+    def of(cls, faults: list[tuple[int, Fault]]) -> _OwnFaults | None:
+        if any(f.kind == "intermittent" for _, f in faults):
+            raise ScenarioError("a run's own fault cannot be intermittent")
+        if not faults:
+            return None
+        targets = {**SENSOR_TARGETS, **ACTUATOR_TARGETS}
+        col = [(i, targets[f.target], f.magnitude, f.start, f.end, f.is_sensor, f.kind in ("drift", "actuator_loss"))
+               for i, f in faults]  # fmt: skip
+        return cls(*(np.array(c) for c in zip(*col, strict=True)))
+
+    def sense(self, z: Array, t: float) -> None:
+        """Add the active sensor faults to the measurements ``z`` (N, 2) of their runs."""
+        on = self.sensor & (self.start <= t) & (t < self.end)
+        if on.any():
+            rows, c, m, s = self.run[on], self.channel[on], self.size[on], self.start[on]
+            z[rows, c] += m * np.where(self.ramp[on], t - s, 1.0)
+
+    def actuate(self, u: Array, t: float) -> Array:
+        """The inputs ``u`` (N, 2) after the active actuator faults of their runs (a copy if any acts)."""
+        on = ~self.sensor & (self.start <= t) & (t < self.end)
+        if not on.any():
+            return u
+        out = u.copy()
+        rows, c, m = self.run[on], self.channel[on], self.size[on]
+        out[rows, c] = np.where(self.ramp[on], out[rows, c] * (1.0 - m), out[rows, c] + m)
+        return out
 
 
 def _actuate(u: Array, t: float, faults: tuple[Fault, ...]) -> Array:

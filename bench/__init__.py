@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.bench.common import say
-from fdi.bench.core import bench_diagnoser_recorder, bench_fleet_judge, bench_sim, bench_step
+from fdi.bench.core import bench_diagnoser_recorder, bench_fleet_judge, bench_identify, bench_sim, bench_step
 from fdi.bench.fleet import bench_isolation, bench_latency, bench_scale, bench_scale_hosts
 from fdi.errors import UserError
 
@@ -67,6 +67,7 @@ BENCHES: dict[str, Callable[[bool], dict[str, Any]]] = {
     "sim_robot_steps_per_s": bench_sim,
     "diagnoser_msgs_per_s": bench_diagnoser_recorder,
     "diagnoser_judge_per_s": bench_fleet_judge,
+    "diagnoser_identify_per_s": bench_identify,
     "recorder_msgs_per_s": bench_diagnoser_recorder,
     "latency": bench_latency,
     "isolation_latency": bench_isolation,

@@ -16,7 +16,7 @@ import numpy as np
 
 from fdi.bench.common import PY, figure, paper
 
-__all__ = ["bench_diagnoser_recorder", "bench_fleet_judge", "bench_sim", "bench_step"]
+__all__ = ["bench_diagnoser_recorder", "bench_fleet_judge", "bench_identify", "bench_sim", "bench_step"]
 
 
 # --------------------------------------------------------------------------- step_us
@@ -281,3 +281,55 @@ def _as_hosts(batches: list[Any], hosts: tuple[tuple[str, ...], ...]) -> list[An
             floats = np.array([[v for name in HOST_FLOATS for v in np.atleast_1d(getattr(s, name))] for _, s in rows])
             out.append(HostSteps(f"host{h}", tuple(robots), ints, floats))
     return out
+
+
+# --------------------------------------------------------------------------- diagnoser_identify_per_s
+
+
+def bench_identify(quick: bool) -> dict[str, Any]:
+    """The diagnoser core on the paper's fault with identification, against the same core without it."""
+    from fdi.agents.sim import simulate
+    from fdi.base.loader import load
+    from fdi.diagnoser.calibration import calibrate_scenario
+    from fdi.diagnoser.decision import Diagnoser
+    from fdi.diagnoser.identify import Identifier
+    from fdi.diagnoser.signatures import SignatureTable
+
+    sc = replace(load("paper"), duration=20.0 if quick else 30.0)
+    th = calibrate_scenario(sc, runs=2, fork=True)
+    residuals = list(simulate(sc).residuals_in_order())
+    table = SignatureTable.from_inputs(sc.ids, sc.inputs)
+    made: list[Diagnoser] = []
+
+    def diagnose_all(identify: bool) -> None:
+        d = Diagnoser(table, th, sc.diagnoser, identifier=Identifier.of(sc, th.signatures) if identify else None)
+        for msg in residuals:
+            d.push(msg)
+        d.finish()
+        made.append(d)
+
+    with_it = min(timeit.repeat(partial(diagnose_all, True), number=1, repeat=3))
+    without = min(timeit.repeat(partial(diagnose_all, False), number=1, repeat=3))
+    said = [e for e in made[0].events if e.kind in ("identified", "unidentified")]
+    ident = Identifier.of(sc, th.signatures)
+    assert ident is not None
+    for msg in residuals:
+        ident.push(sc.ids.index(msg.robot), msg.k, msg.innov, msg.ref)
+    k = residuals[-1].k
+    fit_s = min(timeit.repeat(partial(ident.identify, "m", k - 100, k), number=1, repeat=5))
+    n = len(residuals)
+    return {
+        "diagnoser_identify_per_s": figure(
+            n / with_it,
+            n / without,
+            "residuals/s",
+            "fdi bench --only diagnoser_identify_per_s",
+            "the same core and residuals without identification",
+            per_residual_us=round((with_it - without) / n * 1e6, 2),
+            fit_ms=round(fit_s * 1e3, 1),
+            said=len(said),
+            answer=said[-1].text() if said else None,
+            note="a fit: every onset of the last 4 s before the alarm and 10 shapes over 3 s; 0.5 s apart while "
+            "an isolated robot's window fills",
+        )
+    }

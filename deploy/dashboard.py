@@ -231,9 +231,12 @@ class Dashboard:
         events = Text()
         for e in self.events:
             who = e.robot or "{" + ", ".join(e.candidates[:8]) + (", ..." if len(e.candidates) > 8 else "") + "}"
-            style = {"isolated": "bold red", "ambiguous": "yellow", "cleared": "green"}.get(e.kind, "")
-            events.append(f"t = {e.t:7.3f} s  {e.kind:<9} {who}" + (f"  {e.channel}" if e.channel else "") + "\n",
-                          style=style)  # fmt: skip
+            style = {"isolated": "bold red", "identified": "red", "ambiguous": "yellow", "cleared": "green"}.get(
+                e.kind, ""
+            )
+            size = f" {e.size[0]:.3g} [{e.size[1]:.3g}, {e.size[2]:.3g}]" if len(e.size) == 3 else ""
+            events.append(f"t = {e.t:7.3f} s  {e.kind:<9} {who}" + (f"  {e.channel}" if e.channel else "") + size
+                          + "\n", style=style)  # fmt: skip
         if not self.events:
             events.append("no diagnosis events yet\n", style="dim")
         bar = ProgressBar(total=self.duration, completed=min(self.t, self.duration), width=50)

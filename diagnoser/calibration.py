@@ -13,6 +13,7 @@ runs in a process pool.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import sys
@@ -35,6 +36,8 @@ from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.channels import CHANNELS, ISUM, WindowSums
 from fdi.diagnoser.glr import PROBE, GlrModel, fit, response
+from fdi.diagnoser.identify import DIRECTIONS, FIXED, PHASES, PROBES, Signatures, drives, fit_bank, window_steps
+from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Band, RunSamples, Staleness, Thresholds, calibrate, channel_samples, staleness
 from fdi.errors import ScenarioError
 
@@ -115,7 +118,13 @@ def calibrate_and_simulate(
             results = list(pending)
     d = scenario.diagnoser
     th = calibrate(results, scenario.ids, d.warmup, scenario.name, seeds, d.isum_window)
-    return (with_glr(th, scenario, seeds) if _wants_glr(scenario, glr) else th), trace
+    return _models(th, scenario, seeds, glr), trace
+
+
+def _models(th: Thresholds, scenario: Scenario, seeds: tuple[int, ...], glr: bool | None) -> Thresholds:
+    """``th`` with the ``glr`` models if wanted, and identification's signatures (:func:`signatures_of`)."""
+    th = with_glr(th, scenario, seeds) if _wants_glr(scenario, glr) else th
+    return replace(th, signatures=signatures_of(scenario, seeds[0]))
 
 
 def _wants_glr(scenario: Scenario, glr: bool | None) -> bool:
@@ -235,7 +244,104 @@ def calibrate_batch(
     # Links are unimpaired in a batch: no robot ever holds a stale input.
     th = Thresholds(clean.name, ids, bands, clean.diagnoser.warmup, len(seeds), tuple(seeds),
                     {r: Staleness() for r in ids}, window)  # fmt: skip
-    return with_glr(th, scenario, seeds) if _wants_glr(scenario, glr) else th
+    return _models(th, scenario, seeds, glr)
+
+
+#: The most robots the signatures' batch steps, and the most robot-runs (robots x runs): each group of robots that
+#: do not reach each other, each direction and each phase is a run, and every robot steps in every run. Measured
+#: here: a paper chain (3 x 97) in 2.3 s, a 5-ring (5 x 241) in 4.6 s, a 12-star (13 x 97) in 8 s. Beyond: none.
+IDENTIFY_UP_TO = 8
+IDENTIFY_BUDGET = 2000
+#: The signatures' onsets are measured this long after the warm-up (s), once the fleet has settled.
+SETTLE_S = 3.0
+#: Fault-free stretches the size spreads are measured on, every this many steps.
+STRETCH = 15
+STRETCHES = 40
+
+
+def signatures_of(scenario: Scenario, seed: int) -> dict[str, Signatures]:
+    """Each robot's bank of fault signatures (``fdi.diagnoser.identify``), from one batch of paired runs.
+
+    Run 0 is fault-free; every other run probes one robot in one fixed direction at one of
+    :data:`~fdi.diagnoser.identify.PHASES` onsets spread over the path's period, with the same seed, so
+    its difference from run 0 is the fault's response alone. The sizes' spreads are measured on run 0's
+    fault-free stretches. Link impairments and relative sensing noise are left out (the batch does not
+    model them): the signature is the robot's own loop's. Robots that do not reach each other share
+    their runs (a probe on one cannot move the other's residuals). None beyond :data:`IDENTIFY_UP_TO` robots
+    or :data:`IDENTIFY_BUDGET`.
+    """
+    clean = replace(scenario.without_faults(), links=(), noise=replace(scenario.noise, relative=0.0))
+    # What the signatures depend on, and nothing else: a run of the same fleet for longer, or under another
+    # detector, reuses them (a process calibrates the paper many times over in the tests).
+    d = type(clean.diagnoser)(warmup=clean.diagnoser.warmup)
+    same = replace(clean, name="", description="", duration=1.0, source="", deploy=type(clean.deploy)(), diagnoser=d)
+    return dict(_signatures(same, seed))
+
+
+@functools.lru_cache(maxsize=8)
+def _signatures(clean: Scenario, seed: int) -> dict[str, Signatures]:
+    """:func:`signatures_of` of a scenario stripped of what they do not depend on."""
+    ids, te = clean.ids, clean.te
+    groups = _apart(clean)
+    runs = 1 + len(groups) * len(FIXED) * (PHASES if clean.path.frequency > 0 else 1)
+    if len(ids) > IDENTIFY_UP_TO or runs * len(ids) > IDENTIFY_BUDGET:
+        log.info("identification: no signatures for %d robots: %d runs of them exceed %d robot-runs", len(ids),
+                 runs, IDENTIFY_BUDGET)  # fmt: skip
+        return {}
+    w, start = window_steps(te), round((clean.diagnoser.warmup + SETTLE_S) / te)
+    period = 2 * np.pi / clean.path.frequency if clean.path.frequency > 0 else np.inf
+    n_phases = PHASES if np.isfinite(period) else 1
+    onsets = [start + round(j * period / n_phases / te) if n_phases > 1 else start for j in range(n_phases)]
+    stretches = np.arange(start, start + STRETCH * STRETCHES, STRETCH)
+    steps = max(onsets[-1], int(stretches[-1])) + w + 1
+    cases = [(g, d, j) for g in range(len(groups)) for d in range(len(FIXED)) for j in range(n_phases)]
+    probes = [(1 + n, i, d, j) for n, (g, d, j) in enumerate(cases) for i in groups[g]]  # (run, robot, ...)
+    run_faults = tuple((run, Fault(ids[i], FIXED[d][0], FIXED[d][1], PROBES[d], onsets[j] * te))
+                       for run, i, d, j in probes)  # fmt: skip
+    batch = Batch(replace(clean, duration=steps * te), [seed] * (1 + len(cases)), run_faults=run_faults)
+    change = np.zeros((len(ids), n_phases, w, 6, len(FIXED)))
+    base = np.empty((steps, len(ids), 6))
+    table = np.array([(run, i, d, j, onsets[j]) for run, i, d, j in probes], dtype=np.int64)
+    of_robot = [table[table[:, 1] == i] for i in range(len(ids))]  # per robot: its runs, directions, phases, onsets
+    per_unit = 1.0 / np.array(PROBES)
+    for k in range(steps):
+        out = batch.step()
+        for i, r in enumerate(ids):
+            ref, innov, _ = out[r]
+            y = np.concatenate([innov, ref], axis=1)
+            base[k, i] = y[0]
+            rows = of_robot[i][(of_robot[i][:, 4] <= k) & (k < of_robot[i][:, 4] + w)]
+            if len(rows):
+                d = rows[:, 2]
+                change[i, rows[:, 3], k - rows[:, 4], :, d] = (y[rows[:, 0]] - y[0]) * per_unit[d][:, None]
+    phases = np.array([(o * te) % period if np.isfinite(period) else 0.0 for o in onsets])
+    params = robot_params(clean)
+    banks = {}
+    for i, r in enumerate(ids):
+        quiet = base[start:, i]
+        mean, scale = quiet.mean(axis=0), np.maximum(quiet.std(axis=0), 1e-9)
+        bank = Signatures(phases, float(period), change[i], mean, scale, np.ones(len(DIRECTIONS)))
+        windows = base[stretches[:, None] + np.arange(w)[None, :], i]
+        drive = drives(clean.path, params[i].offset, te, stretches.astype(float), w)
+        y = (windows - mean) / scale  # fault-free windows
+        s, f = fit_bank(bank, y, np.ones_like(y), stretches.astype(float), drive, te)
+        spread = np.std(s / np.maximum(f, 1e-300), axis=0) * np.sqrt(np.mean(f, axis=0))
+        banks[r] = replace(bank, kappa=np.maximum(spread, 1.0))  # never narrower than white noise
+    return banks
+
+
+def _apart(scenario: Scenario) -> list[list[int]]:
+    """The robots in groups of robots none of which reaches another (first fit, in fleet order)."""
+    table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
+    ids, groups = scenario.ids, list[list[int]]()
+    for i, r in enumerate(ids):
+        home = next((g for g in groups if all(r not in table.reach(ids[m]) and ids[m] not in table.reach(r)
+                                              for m in g)), None)  # fmt: skip
+        if home is None:
+            groups.append([i])
+        else:
+            home.append(i)
+    return groups
 
 
 def batched_samples(clean: Scenario, seeds: tuple[int, ...], warmup: bool = False) -> Iterator[Array]:

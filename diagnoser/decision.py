@@ -34,24 +34,24 @@ import numpy as np
 from fdi.base.scenario import DiagnoserSettings
 from fdi.diagnoser.channels import Alarming, family
 from fdi.diagnoser.clocks import clock_event
-from fdi.diagnoser.conditions import OVERLOAD, TimingConditions, link_sources
+from fdi.diagnoser.conditions import OVERLOAD, TimingConditions
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.episode import Episode
 from fdi.diagnoser.fleet import FleetJudge, ResidualRows, steps_heard
+from fdi.diagnoser.identify import Identifications, Identifier
 from fdi.diagnoser.order import Stream, Timer, Watermark, event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.silence import behind_the_fleet
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.diagnoser.timing_rules import SHED_HOLD_S, TimingRules
 from fdi.diagnoser.waiting import Waiting, WaitingSteps
 from fdi.protocol.messages import Event, HostSteps, Residual
 
 #: The smallest fleet the fleet path judges by default: below it, array operations cost more than they save.
 FLEET_PATH_MIN = 16
-#: An overload that steps were skipped in goes on until this long (s) after the newest step skipped.
-SHED_HOLD_S = 1.0
 
 
-class Diagnoser:
+class Diagnoser(TimingRules):
     """Detection and isolation over a fleet's residual streams.
 
     Parameters
@@ -69,6 +69,7 @@ class Diagnoser:
         (``fdi.diagnoser.fleet``; the ``cusum`` and ``isum`` detectors), with the
         same verdicts. False: one residual at a time, always; None (default): for
         fleets of ``FLEET_PATH_MIN`` robots and more.
+    identifier : names each isolated robot's fault (``fdi.diagnoser.identify``); None: nobody's.
     """
 
     def __init__(
@@ -80,6 +81,7 @@ class Diagnoser:
         own_silence: bool = True,
         timing_scale: float = 1.0,
         vectorised: bool | None = None,
+        identifier: Identifier | None = None,
     ) -> None:
         self.table = table
         self.settings = settings
@@ -116,6 +118,7 @@ class Diagnoser:
         self.events: list[Event] = []
         self.alarm_onsets: list[Event] = []
         self.received = 0
+        self._ids = Identifications(identifier) if identifier is not None else None
 
     # ---------------------------------------------------------------- input
 
@@ -274,6 +277,8 @@ class Diagnoser:
         ep = self._episode
         if ep is not None and not ep.decided:
             self._decide(ep, max(self._last_t, ep.start), new, force=True)
+        for event in self._ids.due(self._last_t, self._cursor[0], final=True) if self._ids is not None else ():
+            self._emit(new, event)
         return new
 
     # ---------------------------------------------------------------- order
@@ -316,6 +321,8 @@ class Diagnoser:
         scalar = None if self._episode is None and not alarming else np.isin(np.arange(n), alarming)
         if not fleet.judge(k, cols, scalar):
             return False
+        if self._ids is not None:
+            self._ids.identifier.push_step(k, cols.innov, cols.ref)
         if scalar is not None:
             if not scalar[0]:
                 self._release_settled(t, new)
@@ -358,6 +365,8 @@ class Diagnoser:
         self.scalar_residuals += 1
         mean_stale = self._streams[msg.robot].stale_mean(msg.t, msg.stale, self.settings.late_window)
         warm = msg.t >= self.settings.warmup  # judged after it; but a late step is a timing condition from step 0
+        if self._ids is not None:
+            self._ids.identifier.push(self._index[msg.robot], msg.k, msg.innov, msg.ref)
         self._track_lateness(msg, mean_stale, new, stale=warm)
         if not warm:
             return
@@ -383,60 +392,6 @@ class Diagnoser:
         self._release_settled(msg.t, new)
         self._tick(msg.t, new)
 
-    def _track_lateness(self, msg: Residual, mean_stale: float, new: list[Event], stale: bool = True) -> None:
-        """Open, extend or end the timing condition of ``msg``'s robot from its own sample (``stale``: its
-        inputs' staleness too, which calibration measured after the warm-up; its lag counts from step 0)."""
-        conditions = self._conditions
-        reason = conditions.reason(msg, mean_stale, self._streams[msg.robot].offset / self._scale)
-        if reason == "stale" and not stale:
-            reason = None
-        change = conditions.track(msg.robot, reason, msg.t)
-        if change == "open":
-            event = Event("late", msg.t, robot=msg.robot, channel=reason)
-            self._open_late(msg.robot, self.table.reach(msg.robot), event, new)
-            ins = self.table.in_neighbours(msg.robot)
-            sources = link_sources(msg.robot, msg.k, ins, self._streams, conditions) if reason == "stale" else None
-            if sources:
-                self._emit(new, Event("link", msg.t, robot=msg.robot, candidates=sources, channel="stale"))
-            conditions.late[msg.robot].upstream = sources == () and OVERLOAD not in conditions.late  # Late.upstream
-        if change is not None:
-            self._check_overload(msg.t, new)
-
-    def _open_late(self, source: str, masked: frozenset[str], event: Event, new: list[Event]) -> None:
-        """A timing condition begins at ``source``: ``masked``'s reference residuals are not judged meanwhile."""
-        self._conditions.open(source, masked)
-        self._emit(new, event)
-        ep = self._episode
-        if ep is not None and not ep.decided:
-            ep.unknown |= {self._index[m] for m in masked}  # reference bits
-
-    def _check_overload(self, t: float, new: list[Event]) -> None:
-        """Declare the fleet's overload, or mark its end, from how many robots are late or silent now."""
-        shedding = self._fleet_t - self._shed_t <= SHED_HOLD_S
-        troubled = self._conditions.check_overload(t, lambda r: self._streams[r].silent, shedding)
-        if troubled is not None:
-            event = Event("overload", t, candidates=tuple(troubled), channel="timing")
-            self._open_late(OVERLOAD, frozenset(self.robots), event, new)
-
-    def _release_settled(self, t: float, new: list[Event]) -> None:
-        def settled(robot: str, ended: float) -> bool:  # quiet for late_settle s since the condition ended
-            since = self._streams[robot].quiet_since
-            return since is not None and t - max(since, ended) >= self.settings.late_settle
-
-        for late in self._conditions.release(t, settled):
-            if late.source == OVERLOAD:  # silent still, now that the fleet keeps time: silent, or lost
-                self._emit(new, Event("resumed", t, channel="overload"))
-                silent, lost = self._conditions.after_overload(lambda r: self._streams[r].silent, self._index)
-                for r in silent:
-                    self._emit(new, Event("silent", t, robot=r))
-                for r in lost:
-                    self._schedule(t, "lost", r)
-            else:
-                self._emit(new, Event("resumed", t, robot=late.source, channel="late"))
-            for m in late.masked:
-                if not self._conditions.masked(m):
-                    self._detectors[m].reset_reference()
-
     def _fire(self, new: list[Event], robot: str, channel: str, t: float) -> None:
         onset = Event("alarm", t, robot=robot, channel=channel)
         self.alarm_onsets.append(onset)
@@ -454,6 +409,8 @@ class Diagnoser:
             self._emit(new, isolated)
 
     def _tick(self, t: float, new: list[Event]) -> None:
+        for event in self._ids.due(t, self._cursor[0]) if self._ids is not None else ():
+            self._emit(new, event)
         ep = self._episode
         if ep is None:
             return
@@ -484,6 +441,8 @@ class Diagnoser:
             event = replace(event, wall=self._clock())
         self.events.append(event)
         new.append(event)
+        if self._ids is not None and event.kind == "isolated" and event.robot and self._episode is not None:
+            self._ids.isolated(event.robot, self._episode.start, event.t, event.channel)
 
     # ---------------------------------------------------------------- reporting
 

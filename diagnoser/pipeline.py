@@ -13,6 +13,7 @@ from typing import Any
 from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
 from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.identify import Identifier
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
@@ -55,7 +56,7 @@ def diagnose(
         The diagnoser after the run, and the summary (``fdi sim --json``'s schema).
     """
     table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
-    d = Diagnoser(table, thresholds, scenario.diagnoser)
+    d = Diagnoser(table, thresholds, scenario.diagnoser, identifier=Identifier.of(scenario, thresholds.signatures))
     for msg in diagnoser_feed(scenario, residuals):
         d.push(msg)
     d.finish()

@@ -39,6 +39,7 @@ from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.clocks import ClockChange, ClockWatch
 from fdi.diagnoser.decision import Diagnoser
+from fdi.diagnoser.identify import Identifier
 from fdi.diagnoser.intake import Intake
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.silence import SilenceGrace
@@ -100,7 +101,8 @@ class DiagnoserShell:
             settings = replace(settings, silence=math.inf)
         self.table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
         scale = speed if clock == "realtime" else 1.0
-        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale)
+        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale,
+                              identifier=Identifier.of(scenario, thresholds.signatures))  # fmt: skip
         self.silence = SilenceGrace()
         #: The robots' clocks, from their stamps; the changes of their naming the main loop has yet to judge.
         crowd = max(settings.overload_min, math.ceil(settings.overload_share * len(scenario.ids)))
@@ -183,7 +185,8 @@ class DiagnoserShell:
             why = ahead_of_clock(newest, env.send_time, t0, self.speed, self.scenario.te)  # ahead of its own stamp
             if why is None:
                 with self.cond:
-                    change = self.clocks.observe(sender, env.send_time, arrived, lag, self._overloaded)
+                    settling = arrived - t0 < self.scenario.diagnoser.warmup / self.speed  # the fleet's start
+                    change = self.clocks.observe(sender, env.send_time, arrived, lag, self._overloaded, settling)
                     if change is not None:
                         self._clock_changes.append(change)
                 why = ahead_of_clock(newest, shifted, t0, self.speed, self.scenario.te)

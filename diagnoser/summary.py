@@ -6,7 +6,8 @@ family, structural), ``innovation_signature_table``, ``isolability`` (these thre
 ``signature_sizes`` counts what each fault fires where that is cheap), ``faults``
 (injected ground truth), ``events`` and ``alarms`` (in the diagnoser's defined
 order: simulation time, kind, fleet order), ``isolated``, ``false_alarms``,
-``detection_delay_s``, ``overloads`` (``[from, to]`` of each), plus whatever the caller adds (latency, timing,
+``detection_delay_s``, ``overloads`` (``[from, to]`` of each), ``identified`` (each isolated robot's fault as
+last identified: :func:`identified`), plus whatever the caller adds (latency, timing,
 counts, ``shed``: the steps a live diagnoser skipped per robot to keep up).
 """
 
@@ -22,7 +23,7 @@ from fdi.diagnoser.order import event_order
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.protocol.messages import Event, edge_name
 
-__all__ = ["AFTERMATH_S", "event_dict", "format_summary", "run_fields", "summarize"]
+__all__ = ["AFTERMATH_S", "event_dict", "format_summary", "identified", "identified_text", "run_fields", "summarize"]
 
 #: Seconds after a fault ends during which its after-effects still explain alarms.
 AFTERMATH_S = 5.0
@@ -40,6 +41,27 @@ def event_dict(e: Event) -> dict[str, Any]:
         out["channel"] = e.channel
     if e.wall:
         out["wall"] = e.wall
+    if e.onset is not None:
+        out["onset"] = round(e.onset, 6)
+    if e.size:
+        out["size"] = [round(v, 6) for v in e.size]
+    return out
+
+
+def identified(events: Iterable[Event]) -> list[dict[str, Any]]:
+    """Each robot's fault as it was last identified (``fdi.diagnoser.identify``), in the order first named:
+    ``{robot, kind, target, magnitude, low, high, onset, t}``; ``kind`` ``unidentified`` where no shape fitted,
+    ``magnitude`` (and its interval) None where the kind has none."""
+    last: dict[str, Event] = {}
+    for e in events:
+        if e.kind in ("identified", "unidentified") and e.robot:
+            last[e.robot] = e
+    out = []
+    for robot, e in last.items():
+        kind, _, target = (e.channel or "").partition(":") if e.kind == "identified" else ("unidentified", "", "")
+        magnitude, low, high = (round(v, 6) for v in e.size) if len(e.size) == 3 else (None, None, None)
+        out.append({"robot": robot, "kind": kind, "target": target, "magnitude": magnitude, "low": low,
+                    "high": high, "onset": e.onset, "t": round(e.t, 6)})  # fmt: skip
     return out
 
 
@@ -76,9 +98,19 @@ def summarize(
         "links": list(dict.fromkeys(edge_name(e.candidates, e.robot) for e in events if e.kind == "link")),
         "clocks": list(dict.fromkeys(e.robot for e in events if e.kind == "clock" and e.robot)),
         "overloads": overload_spans(events),
+        "identified": identified(events),
         "false_alarms": [event_dict(a) for a in false_alarms],
         "detection_delay_s": delays,
     }
+
+
+def identified_text(ident: dict[str, Any]) -> str:
+    """One identification as a line: ``s1: offset on x, 0.51 [0.47, 0.55] from t = 15.00 s``."""
+    what = ident["kind"] + (f" on {ident['target']}" if ident.get("target") else "")
+    if ident.get("magnitude") is not None:
+        what += f", {ident['magnitude']:.3g} [{ident['low']:.3g}, {ident['high']:.3g}]"
+    onset = f" from t = {ident['onset']:.2f} s" if ident.get("onset") is not None else ""
+    return f"{ident['robot']}: {what}{onset}"
 
 
 def overload_spans(events: Iterable[Event]) -> list[list[float | None]]:
@@ -154,6 +186,10 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
             if e["kind"] == "link":
                 who = edge_name(e.get("candidates", []), e.get("robot"))
             extra = f"  channel {e['channel']}" if "channel" in e else ""
+            if "size" in e:
+                extra += f"  size {e['size'][0]:.3g} [{e['size'][1]:.3g}, {e['size'][2]:.3g}]"
+            if "onset" in e:
+                extra += f"  onset {e['onset']:.2f} s"
             if "signature" in e and not big:
                 n = len(ids)
                 sig = e["signature"]
@@ -174,6 +210,8 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
         f"result: isolated {', '.join(summary['isolated']) or 'nothing'}"
         + (f" (injected on {', '.join(truth)})" if truth else "")
     )
+    for ident in summary.get("identified", []):
+        lines.append(f"identified: {identified_text(ident)}")
     cut = sorted({f"{f['from']}->{f['to']}" for f in summary["faults"] if "from" in f})
     if summary.get("links") or cut:
         lines.append(

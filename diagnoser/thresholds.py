@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from fdi.diagnoser.channels import CHANNELS, INNOVATION, ISUM, values, window_sums
 from fdi.diagnoser.glr import GlrModel
+from fdi.diagnoser.identify import Signatures
 from fdi.errors import ThresholdsError
 from fdi.protocol.messages import Residual
 
@@ -65,6 +66,8 @@ class Thresholds:
     isum_window: int = 0
     #: Per robot, the ``glr`` test's whitening filter and response (``fdi.diagnoser.glr``); empty: none calibrated.
     glr: Mapping[str, GlrModel] = field(default_factory=dict)
+    #: Per robot, identification's bank of fault signatures (``fdi.diagnoser.identify``); empty: none calibrated.
+    signatures: Mapping[str, Signatures] = field(default_factory=dict)
 
     def band(self, robot: str, channel: str) -> Band:
         return self.bands[robot][channel]
@@ -94,19 +97,23 @@ class Thresholds:
         return self.staleness.get(robot, Staleness())
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "format": FORMAT,
-            "scenario": self.scenario,
-            "robots": list(self.robots),
-            "warmup": self.warmup,
-            "runs": self.runs,
-            "seeds": list(self.seeds),
-            "channels": {
-                r: {c: {"mean": b.mean, "std": b.std} for c, b in chans.items()} for r, chans in self.bands.items()
-            },
-            "staleness": {r: {"max": self.stale(r).max, "mean_max": self.stale(r).mean_max} for r in self.robots},
-            "isum_window": self.isum_window,
-        } | ({"glr": {r: m.as_dict() for r, m in self.glr.items()}} if self.glr else {})
+        return (
+            {
+                "format": FORMAT,
+                "scenario": self.scenario,
+                "robots": list(self.robots),
+                "warmup": self.warmup,
+                "runs": self.runs,
+                "seeds": list(self.seeds),
+                "channels": {
+                    r: {c: {"mean": b.mean, "std": b.std} for c, b in chans.items()} for r, chans in self.bands.items()
+                },
+                "staleness": {r: {"max": self.stale(r).max, "mean_max": self.stale(r).mean_max} for r in self.robots},
+                "isum_window": self.isum_window,
+            }
+            | ({"glr": {r: m.as_dict() for r, m in self.glr.items()}} if self.glr else {})
+            | ({"signatures": {r: b.as_dict() for r, b in self.signatures.items()}} if self.signatures else {})
+        )
 
     def to_text(self) -> str:
         """The thresholds file's text (what :meth:`save` writes)."""
@@ -255,6 +262,10 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
     if not isinstance(glr_data, dict) or not set(glr_data) <= set(fleet):
         raise ThresholdsError(f"{p}: glr: expected a model per robot of {list(fleet)}")
     glr = {r: GlrModel.from_dict(entry, f"{p}: glr.{r}") for r, entry in glr_data.items()}
+    banks = data.get("signatures", {})
+    if not isinstance(banks, dict) or not set(banks) <= set(fleet):
+        raise ThresholdsError(f"{p}: signatures: expected a bank per robot of {list(fleet)}")
+    signatures = {r: Signatures.from_dict(entry, f"{p}: signatures.{r}") for r, entry in banks.items()}
     try:
         th = Thresholds(
             scenario=str(data["scenario"]),
@@ -266,6 +277,7 @@ def load(path: str | Path, robots: tuple[str, ...] | None = None) -> Thresholds:
             staleness=stale,
             isum_window=isum_window,
             glr=glr,
+            signatures=signatures,
         )
     except (KeyError, TypeError, ValueError) as e:
         raise ThresholdsError(f"{p}: missing or malformed entry {e}") from e

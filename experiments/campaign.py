@@ -13,7 +13,11 @@ thresholds calibrated once per topology and coupling. What is reported:
   graph, and every entry where the two disagree (the majority of runs against
   the structure);
 - the **confusion matrix** of each topology and coupling: the faulty robot against
-  the diagnosis (the robot isolated first, ``ambiguous`` or ``none``).
+  the diagnosis (the robot isolated first, ``ambiguous`` or ``none``);
+- the **identification** of each (``fdi.diagnoser.identify``): the injected kind and target against
+  the faulty robot's last identification (``unidentified``, or ``none`` if it was never named), the share
+  right, the share that took a sensor fault for an actuator's or the other way, the median error of
+  the magnitude, and the median time from the isolation to the first right identification.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from dataclasses import dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from fdi.base.fault import Fault
 from fdi.base.fleets import fleet_toml
@@ -117,7 +123,61 @@ def _run(args: tuple[Scenario, Thresholds, str, str, int]) -> dict[str, Any]:
     if decided:
         diagnosis = decided[0]["robot"] if decided[0]["kind"] == "isolated" else "ambiguous"
     return {"robot": robot, "kind": kind, "seed": seed, "reference": reference, "innovation": innovation,
-            "diagnosis": diagnosis, "false_alarms": len(summary["false_alarms"])}  # fmt: skip
+            "diagnosis": diagnosis, "false_alarms": len(summary["false_alarms"])} | _identification(
+        summary, robot, kind, decided)  # fmt: skip
+
+
+def _identification(summary: dict[str, Any], robot: str, kind: str, decided: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the faulty robot was identified as: its last answer, the magnitude, and how long after its
+    isolation the first right answer came (None: never)."""
+    said = [e for e in summary["events"] if e["kind"] in ("identified", "unidentified") and e.get("robot") == robot]
+    last = said[-1] if said else None
+    label = "none" if last is None else last["channel"] if last["kind"] == "identified" else "unidentified"
+    want = _label(kind)
+    isolated = next((e["t"] for e in decided if e["kind"] == "isolated" and e.get("robot") == robot), None)
+    right = next((e["t"] for e in said if e["kind"] == "identified" and e["channel"] == want), None)
+    after = round(right - isolated, 3) if right is not None and isolated is not None else None
+    size = last.get("size") if last is not None else None
+    return {"identified": label, "magnitude": size[0] if size else None, "identified_after_s": after}
+
+
+def _label(kind: str) -> str:
+    """The identification a fault of campaign ``kind`` should get: ``kind:target`` (``crash``: none, it is told
+    by its silence)."""
+    target = FAULTS[kind][0]
+    return "none" if kind in ("crash", "hang") else f"{kind}:{target}" if target else kind
+
+
+def _class(label: str) -> str:
+    kind = label.partition(":")[0]
+    return "actuator" if kind.startswith("actuator") else "other" if kind in ("none", "unidentified") else "sensor"
+
+
+def _identification_table(kinds: tuple[str, ...], runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The identification confusion matrix (injected label -> identified label -> runs) and its figures."""
+    confusion: dict[str, dict[str, int]] = {}
+    errors, delays, right, crossed, judged = [], [], 0, 0, 0
+    for run in runs:
+        want, got = _label(run["kind"]), run["identified"]
+        row = confusion.setdefault(want, {})
+        row[got] = row.get(got, 0) + 1
+        if want == "none":
+            continue
+        judged += 1
+        right += got == want
+        crossed += {_class(want), _class(got)} == {"sensor", "actuator"}
+        magnitude = FAULTS[run["kind"]][1]
+        if got == want and run["magnitude"] is not None and magnitude:
+            errors.append(abs(run["magnitude"] - magnitude) / magnitude)
+        if run["identified_after_s"] is not None:
+            delays.append(run["identified_after_s"])
+    return {
+        "identification": confusion,
+        "identified_right": round(right / judged, 3) if judged else None,
+        "sensor_actuator_confused": round(crossed / judged, 3) if judged else None,
+        "magnitude_error_median": round(float(np.median(errors)), 3) if errors else None,
+        "identified_after_s_median": round(float(np.median(delays)), 3) if delays else None,
+    }
 
 
 def _run_on(clean: Scenario, thresholds: Thresholds, job: tuple[str, str, int]) -> dict[str, Any]:
@@ -188,7 +248,7 @@ def _tabulate(
         "accuracy_by_kind": {k: round(v["correct"] / v["runs"], 3) for k, v in by_kind.items()},
         "false_alarms": sum(run["false_alarms"] for run in runs),
         "runs": len(runs),
-    }
+    } | _identification_table(kinds, runs)
 
 
 def format_campaign(c: dict[str, Any]) -> str:
@@ -214,7 +274,25 @@ def format_campaign(c: dict[str, Any]) -> str:
                          + (f"; and {more} more" if more > 0 else ""))  # fmt: skip
         else:
             lines.append("measured signature = the structural table for every kind")
+        lines += _format_identification(case)
     return "\n".join(lines)
+
+
+def _format_identification(case: dict[str, Any]) -> list[str]:
+    if case.get("identified_right") is None:
+        return []
+    lines = ["identification (rows: the injected fault; the faulty robot's last identification, runs):"]
+    for want, row in case["identification"].items():
+        lines.append(f"  {want:<20} " + ", ".join(f"{got} {n}" for got, n in sorted(row.items(), key=lambda x: -x[1])))
+    err, after = case["magnitude_error_median"], case["identified_after_s_median"]
+    lines.append(
+        f"identified right: {case['identified_right']:.0%}; sensor and actuator confused: "
+        f"{case['sensor_actuator_confused']:.0%}; magnitude error (median, when right): "
+        + (f"{err:.0%}" if err is not None else "-")
+        + "; from isolation to the right answer (median): "
+        + (f"{after:.1f} s" if after is not None else "-")
+    )
+    return lines
 
 
 def save(c: dict[str, Any], out: Path) -> Path:

@@ -102,6 +102,14 @@ def _bound_section(c: dict[str, Any]) -> list[str]:
     return [caption[0].upper() + caption[1:] + ".", "", _md_table(header, rows)]
 
 
+def _share(x: float | None) -> str:
+    return f"{x:.0%}" if x is not None else "-"
+
+
+def _seconds(x: float | None) -> str:
+    return f"{x:.1f} s" if x is not None else "-"
+
+
 def _md_table(header: list[str], rows: list[list[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -352,6 +360,12 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
                 ", ".join(f"{k} {v:.0%}" for k, v in case["accuracy_by_kind"].items()),
                 len(case["differences"]),
                 case["false_alarms"],
+                _share(case.get("identified_right")),
+                _share(case.get("sensor_actuator_confused")),
+                _share(case.get("magnitude_error_median")),
+                f"{case['identified_after_s_median']:.1f} s"
+                if case.get("identified_after_s_median") is not None
+                else "-",
             ]
         )
     sections += [
@@ -370,6 +384,10 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
                 "by kind",
                 "measured-vs-structural differences",
                 "false alarms",
+                "identified right",
+                "sensor/actuator confused",
+                "magnitude error (median)",
+                "isolation to identification (median)",
             ],
             camp_rows,
         ),

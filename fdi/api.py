@@ -261,7 +261,8 @@ def diagnose(
     Returns
     -------
     Diagnosis
-        ``.isolated``, ``.events``, ``.detection_delay_s``, ``.false_alarms``; ``.to_dict()`` is ``fdi sim --json``.
+        ``.isolated``, ``.identified``, ``.events``, ``.detection_delay_s``, ``.false_alarms``; ``.to_dict()`` is
+        ``fdi sim --json``.
     """
     from fdi.diagnoser.calibration import with_glr_if_needed
     from fdi.diagnoser.pipeline import diagnose as diagnose_stream

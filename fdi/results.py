@@ -117,6 +117,13 @@ class Diagnosis:
         return list(self.summary["isolated"])
 
     @property
+    def identified(self) -> list[dict[str, Any]]:
+        """Each isolated robot's fault as last identified: ``{robot, kind, target, magnitude, low, high, onset, t}``
+        (``kind`` ``unidentified`` where no known shape fitted; docs/detection.md#identification)."""
+        found: list[dict[str, Any]] = copy.deepcopy(self.summary.get("identified", []))
+        return found
+
+    @property
     def events(self) -> list[dict[str, Any]]:
         """The diagnosis events (``kind``, ``t``, ``robot`` or ``candidates``, ...), in the diagnoser's order."""
         events: list[dict[str, Any]] = copy.deepcopy(self.summary["events"])

@@ -94,6 +94,8 @@ RESIDUAL_FIELDS: Final = (
 
 _LEVELS: Final[dict[str, LogLevel]] = {
     "isolated": LogLevel.Error,
+    "identified": LogLevel.Error,
+    "unidentified": LogLevel.Error,
     "ambiguous": LogLevel.Error,
     "lost": LogLevel.Error,
     "detected": LogLevel.Warning,
@@ -205,6 +207,8 @@ def event_json(e: Event) -> dict[str, Any]:
         "signature": list(e.signature),
         "channel": e.channel,
         "wall": e.wall,
+        "onset": e.onset,
+        "size": list(e.size),
     }
 
 

@@ -31,6 +31,7 @@ from fdi.protocol.fields import (
     Mismatch,
     as_float,
     as_int,
+    as_opt_float,
     as_opt_str,
     as_str,
     choice,
@@ -127,6 +128,8 @@ _SPECS: Final[dict[str, _Spec]] = {
             ("signature", seq_of(as_int, "an array of ints")),
             ("channel", as_opt_str),
             ("wall", as_float),
+            ("onset", as_opt_float),
+            ("size", seq_of(as_float, "an array of floats")),
         ),
         _spec(
             "command",

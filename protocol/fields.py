@@ -18,7 +18,7 @@ from fdi.errors import ProtocolError, shown
 from fdi.protocol.messages import HOST_INTS, HOST_WIDTHS, HostSteps, Step, Steps
 
 __all__ = [
-    "STEP_ROW", "Check", "Mismatch", "as_bool", "as_float", "as_int", "as_opt_str", "as_str", "choice",
+    "STEP_ROW", "Check", "Mismatch", "as_bool", "as_float", "as_int", "as_opt_float", "as_opt_str", "as_str", "choice",
     "float_columns", "int_columns", "json_dict", "make_host_steps", "make_steps", "seq_of", "shown_value",
     "step_rows", "vec",
 ]  # fmt: skip
@@ -61,6 +61,10 @@ def as_str(v: object) -> str:
     if isinstance(v, str):
         return v
     raise Mismatch("a string")
+
+
+def as_opt_float(v: object) -> float | None:
+    return None if v is None else as_float(v)
 
 
 def as_opt_str(v: object) -> str | None:

@@ -255,6 +255,10 @@ def _event(e: Event, robots: tuple[str, ...]) -> str | None:
         return f"event at t = {e.t!r}"
     if not math.isfinite(e.wall):
         return f"event with wall = {e.wall!r}"
+    if e.onset is not None and not math.isfinite(e.onset):
+        return f"event with onset = {e.onset!r}"
+    if e.size and (len(e.size) != 3 or not all(math.isfinite(v) for v in e.size) or not e.size[1] <= e.size[2]):
+        return f"event with size {list(e.size)!r}: expected a finite magnitude, low <= high"
     if robots:
         named = ([e.robot] if e.robot is not None else []) + list(e.candidates)
         strangers = sorted({r for r in named if r not in robots})

@@ -22,7 +22,7 @@ from typing import Any, Final, Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 Vec2 = tuple[float, float]
 Vec4 = tuple[float, float, float, float]
@@ -288,6 +288,8 @@ EventKind = Literal[
     "detected",
     "isolated",
     "ambiguous",
+    "identified",
+    "unidentified",
     "cleared",
 ]
 EVENT_KINDS: Final = get_args(EventKind)
@@ -301,7 +303,12 @@ def edge_name(sources: Iterable[str], receiver: str | None) -> str:
 
 @dataclass(frozen=True, slots=True)
 class Event:
-    """A diagnosis event; ``t`` is simulation time, ``wall`` the wall clock (0 offline)."""
+    """A diagnosis event; ``t`` is simulation time, ``wall`` the wall clock (0 offline).
+
+    ``identified`` and ``unidentified`` (``fdi.diagnoser.identify``) carry the fault's ``onset``
+    (simulation s), and ``identified`` its ``size``: magnitude, low, high (the 95 % interval), in
+    the scenario's units, or none (``stuck``, ``dropout``). Its channel is ``kind:target``.
+    """
 
     kind: EventKind
     t: float
@@ -310,6 +317,8 @@ class Event:
     signature: tuple[int, ...] = ()
     channel: str | None = None
     wall: float = 0.0
+    onset: float | None = None
+    size: tuple[float, ...] = ()
 
     def text(self) -> str:
         """One line on the event, as ``fdi up`` prints it (the viewers' log lines too)."""
@@ -321,6 +330,10 @@ class Event:
             line += f" channel {self.channel}"
         if self.signature:
             line += f" signature {list(self.signature)}"
+        if self.onset is not None:
+            line += f" onset {self.onset:.2f} s"
+        if len(self.size) == 3:
+            line += f" size {self.size[0]:.3g} [{self.size[1]:.3g}, {self.size[2]:.3g}]"
         return line
 
 

@@ -83,6 +83,8 @@ QOS_DEPTH: Final = 100
 #: The level an event gives the robots it names.
 _EVENT_LEVELS: Final = {
     "isolated": ERROR,
+    "identified": ERROR,
+    "unidentified": ERROR,
     "ambiguous": WARN,
     "detected": WARN,
     "alarm": WARN,

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from fdi.diagnoser.channels import values as channel_values
 from fdi.foxglove_bridge.channels import Band
@@ -45,12 +45,28 @@ class RobotHealth:
     timing_why: str = ""
     last_event: str = ""
     step: Step | None = None
+    #: Its fault as last identified (``fdi.diagnoser.identify``): key-values of its status.
+    fault: dict[str, str] = field(default_factory=dict)
 
     def shown(self) -> tuple[int, str]:
         """The level and message of its status now."""
         if self.level == ERROR or self.timing is None:
             return self.level, self.why
         return STALE, self.timing_why
+
+
+def identified_values(e: Event) -> dict[str, str]:
+    """The key-values an ``identified`` (or ``unidentified``) event gives its robot's status: the fault's kind,
+    target, onset, and magnitude with its 95 % interval."""
+    if e.kind == "unidentified":
+        return {"fault kind": "unidentified", "fault channel": e.channel or ""}
+    kind, _, target = (e.channel or "").partition(":")
+    out = {"fault kind": kind, "fault target": target or "-"}
+    if e.onset is not None:
+        out["fault onset"] = f"{e.onset:.2f} s"
+    if len(e.size) == 3:
+        out["fault magnitude"] = f"{e.size[0]:.4g} (95 %: {e.size[1]:.4g} to {e.size[2]:.4g})"
+    return out
 
 
 class FleetHealth:
@@ -96,8 +112,10 @@ class FleetHealth:
         if e.kind == "isolated":
             by = f"signature {''.join(map(str, e.signature))}" if e.signature else f"its own {e.channel}"
             h.level, h.why = ERROR, f"isolated as the faulty robot {at} ({by})"
+        elif e.kind in ("identified", "unidentified"):
+            h.fault = identified_values(e)
         elif e.kind == "cleared":
-            h.level, h.why = OK, f"cleared {at}"
+            h.level, h.why, h.fault = OK, f"cleared {at}", {}
         elif h.level == ERROR:
             pass  # an isolation stands until it is cleared
         elif e.kind == "ambiguous":
@@ -133,5 +151,6 @@ class FleetHealth:
                     inside = "in" if not math.isfinite(v) or b.lo <= v <= b.hi else "OUT of"
                     text += f" ({inside} [{b.lo:+.4g}, {b.hi:+.4g}])"
                 values[c] = text
+        values |= h.fault
         values["last event"] = h.last_event or "none"
         return status(level, robot, why, values)

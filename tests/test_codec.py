@@ -251,12 +251,12 @@ def test_encode_rejects_what_decode_would_reject() -> None:
 
 
 def test_wrong_version_is_rejected() -> None:
-    with pytest.raises(ProtocolError, match=r"schema version 2 is not 3"):
+    with pytest.raises(ProtocolError, match=r"schema version 2 is not 4"):
         decode(_raw(v=2))  # the version with a message per topic instead of poses and batches
-    with pytest.raises(ProtocolError, match=r"schema version True is not 3"):
+    with pytest.raises(ProtocolError, match=r"schema version True is not 4"):
         decode(_raw(v=True))
-    with pytest.raises(ProtocolError, match=r"schema version 3.0 is not 3"):
-        decode(_raw(v=3.0))
+    with pytest.raises(ProtocolError, match=r"schema version 4.0 is not 4"):
+        decode(_raw(v=4.0))
 
 
 def test_unknown_type_is_rejected() -> None:
@@ -323,6 +323,8 @@ GOOD_BODIES: dict[str, dict[str, Any]] = {
         "signature": [],
         "channel": None,
         "wall": 0.0,
+        "onset": None,
+        "size": [],
     },
     "command": {"robot": "m", "action": "inject", "fault": {}},
     "summary": {"fleet": "f", "data": {}},
@@ -350,6 +352,8 @@ GOOD_BODIES: dict[str, dict[str, Any]] = {
         ("event", "signature", [1, 0.5], "field 'signature': expected an array of ints"),
         ("event", "signature", [True], "field 'signature': expected an array of ints"),
         ("event", "robot", 3, "field 'robot': expected a string or nil"),
+        ("event", "onset", "15 s", "field 'onset': expected a float"),
+        ("event", "size", [0.5, "wide"], "field 'size': expected an array of floats"),
         ("command", "action", "reboot", "field 'action': expected one of 'inject', 'clear', 'stop'"),
         ("command", "fault", [], "field 'fault': expected a map"),
         ("command", "fault", {"kind": b"\x00"}, "field 'fault': expected JSON-like data"),

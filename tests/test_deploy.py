@@ -67,6 +67,12 @@ def test_up_isolates_the_faulty_robot(tmp_path: Path, paper_thresholds_file: Pat
     iso = next(e for e in out["events"] if e["kind"] == "isolated")
     # Fault at 15 s: the local rule isolates at the faulty robot's own innovation alarm, at once.
     assert iso["robot"] == faulty and 15.0 <= iso["t"] <= 15.5
+    # ... and names it: an offset of 0.5 m in x from t = 15 s (fdi.diagnoser.identify), within a second.
+    named = next(e for e in out["events"] if e["kind"] == "identified")
+    assert named["robot"] == faulty and named["channel"] == "offset:x" and named["t"] - iso["t"] <= 1.0
+    (found,) = out["identified"]
+    assert (found["robot"], found["kind"], found["target"]) == (faulty, "offset", "x"), found
+    assert abs(found["magnitude"] - 0.5) < 0.1 and found["low"] < found["magnitude"] < found["high"]
     # ... and the verdict leaves the diagnoser milliseconds after its step was due (fdi bench measures it).
     latencies = isolation_latencies_ms(out)
     assert latencies and 0.0 < latencies[0] < 1000.0, latencies

@@ -199,8 +199,8 @@ def test_what_the_batch_does_not_model_is_refused_by_name(tmp_path: Path) -> Non
     paper = load(PAPER)
     with pytest.raises(ScenarioError, match=r"link impairments \(\[\[links\]\]\) are not batched"):
         check_supported(paper.replace(links=[{"from": "m", "to": "s1", "delay": 0.1}]))
-    with pytest.raises(ScenarioError, match=r"fault drift on m\.x is not batched"):
-        check_supported(paper.replace({"faults[0].kind": "drift"}))
+    with pytest.raises(ScenarioError, match=r"fault noise on m\.x is not batched"):
+        check_supported(paper.replace({"faults[0].kind": "noise"}))
 
 
 @pytest.mark.slow

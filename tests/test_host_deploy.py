@@ -86,6 +86,10 @@ def test_a_fault_on_a_robot_of_a_host_is_isolated_at_that_robot(tmp_path: Path, 
                  "--speed", "2")  # fmt: skip
     assert out["isolated"] == ["r4"] and out["false_alarms"] == []
     assert out["complete"] is True
+    # Named in a host as at one process per robot: the paper's 0.5 m offset in x (fdi.diagnoser.identify).
+    (found,) = out["identified"]  # type: ignore[misc]
+    assert (found["robot"], found["kind"], found["target"]) == ("r4", "offset", "x"), found
+    assert abs(found["magnitude"] - 0.5) < 0.15
     received = out["diagnoser_received"]
     assert isinstance(received, dict) and all(received[r] == 3000 for r in ("m", "r1", "r2", "r3", "r4", "r5"))
 

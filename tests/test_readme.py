@@ -150,7 +150,7 @@ SMALL_DEFAULTS = {
 #: benchmark (checked to name real figures; its numbers are reproduced by hand).
 LONG_BENCHES = (
     "diagnoser_judge_per_s", "isolation_latency", "scale_star", "scale_chain", "scale_star_hosts",
-    "scale_chain_hosts", "robot_cpu_pct_hosts", "start_s",
+    "scale_chain_hosts", "robot_cpu_pct_hosts", "start_s", "diagnoser_identify_per_s",
 )  # fmt: skip
 #: Subcommands that take no positional argument: their spans with options are commands too.
 NO_POSITIONAL = ("bench", "campaign", "margin", "report", "ps", "down", "logs", "scenarios")

@@ -443,6 +443,10 @@ def test_a_ros2_node_hears_the_isolation_on_diagnostics_within_a_second_and_ever
     error = next(a for a in arrays if a["status"][0]["level"] == ros.ERROR)["status"][0]
     assert error["name"] == "fdi: m" and error["message"].startswith("isolated as the faulty robot at t = 6.00 s")
     assert error["values"]["ref_x"].endswith("])")  # the residual against its band
+    # ... and, half a second on, what failed: the key-values of its identification (fdi.diagnoser.identify).
+    named = next(a["status"][0]["values"] for a in arrays if "fault kind" in a["status"][0]["values"])
+    assert (named["fault kind"], named["fault target"], named["fault onset"]) == ("offset", "x", "6.00 s"), named
+    assert named["fault magnitude"].startswith(("0.4", "0.5")) and "(95 %: " in named["fault magnitude"]
     # 2 Hz at least, to the end of the run (the listener hears it once discovery has matched them)
     span = levels[-1][1] - levels[0][1]
     assert len(levels) >= 2 * span - 1 and span > 5
