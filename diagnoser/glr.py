@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from fdi.diagnoser.autoregression import fit_var
 from fdi.errors import ThresholdsError
 
-__all__ = ["GlrModel", "GlrState", "fit", "response"]
+__all__ = ["GlrModel", "GlrState", "checked_arrays", "fit", "response"]
 
 Array = NDArray[np.float64]
 #: Lags of the whitening autoregression (0.2 s at te = 0.01 s), as the bound's.
@@ -86,20 +86,29 @@ class GlrModel:
     def from_dict(cls, data: Mapping[str, Any], where: str) -> GlrModel:
         """A model from a thresholds file's entry; ThresholdsError naming ``where`` if it is malformed."""
         shapes = {"mean": (2,), "coef": (None, 2, 2), "w_inv": (2, 2), "response": (None, 2, 2)}
-        arrays = {}
-        for key, shape in shapes.items():
-            try:
-                a = np.asarray(data[key], dtype=float)
-            except (KeyError, TypeError, ValueError) as e:
-                raise ThresholdsError(f"{where}.{key}: expected an array of numbers ({e!r})") from e
-            if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
-                raise ThresholdsError(f"{where}.{key}: expected shape {shape}, got {a.shape}")
-            if not np.isfinite(a).all():
-                raise ThresholdsError(f"{where}.{key}: expected finite numbers")
-            arrays[key] = a
+        arrays = checked_arrays(data, shapes, where)
         if len(arrays["response"]) < 1 or len(arrays["coef"]) < 1:
             raise ThresholdsError(f"{where}: expected at least one lag and one step of response")
         return cls(**arrays)
+
+
+def checked_arrays(
+    data: Mapping[str, Any], shapes: Mapping[str, tuple[int | None, ...]], where: str
+) -> dict[str, Array]:
+    """Each of ``shapes``' keys of a thresholds file's entry as a float array of that shape (None: any length),
+    finite; ThresholdsError naming ``where`` and the key otherwise."""
+    arrays = {}
+    for key, shape in shapes.items():
+        try:
+            a = np.asarray(data[key], dtype=float)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ThresholdsError(f"{where}.{key}: expected an array of numbers ({e!r})") from e
+        if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
+            raise ThresholdsError(f"{where}.{key}: expected shape {shape}, got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ThresholdsError(f"{where}.{key}: expected finite numbers")
+        arrays[key] = a
+    return arrays
 
 
 def fit(clean: Array, order: int = ORDER) -> tuple[Array, Array, Array]:

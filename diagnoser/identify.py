@@ -56,6 +56,7 @@ from numpy.typing import NDArray
 
 from fdi.base.path import Sinusoid
 from fdi.base.scenario import Scenario
+from fdi.diagnoser.glr import checked_arrays
 from fdi.errors import ThresholdsError
 from fdi.protocol.messages import Event
 
@@ -176,17 +177,9 @@ class Signatures:
         except (KeyError, TypeError, ValueError, binascii.Error) as e:
             raise ThresholdsError(f"{where}.response: expected its shape and base64 float32 data ({e!r})") from e
         shapes = {"phases": (None,), "mean": (6,), "scale": (6,), "kappa": (len(DIRECTIONS),)}
-        arrays = {}
-        for key, want in shapes.items():
-            try:
-                a = np.asarray(data[key], dtype=float)
-            except (KeyError, TypeError, ValueError) as e:
-                raise ThresholdsError(f"{where}.{key}: expected an array of numbers ({e!r})") from e
-            if a.ndim != len(want) or any(s is not None and s != n for s, n in zip(want, a.shape, strict=True)):
-                raise ThresholdsError(f"{where}.{key}: expected shape {want}, got {a.shape}")
-            arrays[key] = a
+        arrays = checked_arrays(data, shapes, where)
         ok = len(shape) == 4 and shape[0] == len(arrays["phases"]) >= 1 and shape[1] >= 2 and shape[2:] == (6, 6)
-        if not ok or not all(np.isfinite(a).all() for a in (response, *arrays.values())) or not period > 0:
+        if not ok or not np.isfinite(response).all() or not period > 0:
             raise ThresholdsError(f"{where}: expected a response (phases, steps >= 2, 6, 6) and finite numbers")
         if (arrays["scale"] <= 0).any() or (arrays["kappa"] <= 0).any():
             raise ThresholdsError(f"{where}: expected positive spreads")
@@ -337,14 +330,13 @@ class Identifier:
             fs, ff, fy, fvalid = self._fit(sig, fine_raw, fine, offset)
             fat, fd = self._best(fs, ff, sig)
             k0s, s, f, y, valid, at, d = fine, fs, ff, fy, fvalid, fat, fd
-        b_at = float(s[at, d] / f[at, d]) if f[at, d] > 0 else 0.0
+        b = float(s[at, d] / f[at, d]) if f[at, d] > 0 else 0.0
         excess = float(np.sum(y[at] ** 2) - np.sum(valid[at]))
-        explained = float(s[at, d]) * b_at / excess if excess > 0 else 0.0
+        explained = float(s[at, d]) * b / excess if excess > 0 else 0.0
         onset = float(k0s[at] * te)
         noisy = self._noise(sig, raw[:, :, :2], coarse)
         if noisy is not None and explained < EXPLAINED:
             return noisy
-        b = float(s[at, d] / f[at, d]) if f[at, d] > 0 else 0.0
         half = Z95 * float(sig.kappa[d]) / math.sqrt(max(float(f[at, d]), 1e-300))
         kind, target = DIRECTIONS[d]
         if explained < EXPLAINED or abs(b) <= half:
