@@ -19,15 +19,17 @@ little), averaged.
 
 **The fit** (Willsky and Jones' GLR with the noise taken white per channel). For every onset
 ``k0`` from :data:`BACK_S` before the first alarm to the alarm, and every direction, the
-weighted least squares size ``b = S / F`` with ``S = sum g'y``, ``F = sum g'g`` over the window
-since ``k0`` (channels scaled by their fault-free spread), and the energy it explains,
-``S^2 / F``. The largest wins: kind, target, onset and size at once. Four directions are not
-fixed shapes but the robot's own motion driven through a fixed one: a ``stuck`` sensor is an
-offset that cancels the motion since the onset (the offset's impulse response driven by minus
-the nominal motion), an ``actuator_loss`` a bias of minus the commanded input (the bias's
-impulse response driven by the nominal command). The residuals are not white, so the size's
-spread is not ``1 / sqrt(F)``: calibration measures the fit on fault-free stretches, and the
-interval is ``b +- 1.96 kappa / sqrt(F)`` with ``kappa`` the measured spread over the white one.
+weighted least squares size ``b = S / F`` with ``S = sum g'y``, ``F = sum g'g`` from ``k0`` to
+one window after the earliest onset (the same data for every onset: with a window of its own, a
+later onset would reach further into a growing response and win for it; channels scaled by their
+fault-free spread), and the energy it explains, ``S^2 / F``. The largest wins: kind, target,
+onset and size at once. Four directions are not fixed shapes but the robot's own motion driven
+through a fixed one: a ``stuck`` sensor is an offset that cancels the motion since the onset
+(the offset's impulse response driven by minus the nominal motion), an ``actuator_loss`` a bias
+of minus the commanded input (the bias's impulse response driven by the nominal command). The
+residuals are not white, so the size's spread is not ``1 / sqrt(F)``: calibration measures the
+fit on fault-free stretches, and the interval is ``b +- 1.96 kappa / sqrt(F)`` with ``kappa``
+the measured spread over the white one.
 
 Before the bank: ``dropout`` when most steps since the onset carried no measurement, ``noise``
 when an innovation's variance is :data:`NOISE_RATIO` times its fault-free one and the bank
@@ -45,6 +47,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import copy
 import functools
 import math
 from collections.abc import Mapping, Sequence
@@ -79,8 +82,9 @@ PHASES = 8
 PROBES = (0.1, 0.1, 0.05, 0.05, 0.1, 0.1)
 #: How long after the onset the signature is measured and fitted (s).
 IDENTIFY_S = 3.0
-#: How far before the first alarm the onset is looked for (s): an actuator fault fires late.
-BACK_S = 4.0
+#: How far before the first alarm the onset is looked for (s). Every onset is fitted on the same data, to one
+#: window after the earliest, so this leaves ``IDENTIFY_S - BACK_S`` of data after the alarm to the latest onset.
+BACK_S = 1.5
 #: Onsets tried, every this many steps.
 ONSET_STRIDE = 4
 #: The share of the energy above the fault-free level the best fit must explain to name a fault.
@@ -273,7 +277,7 @@ class Identifier:
         self.robots, self.signatures, self.path, self.offsets, self.te = robots, signatures, path, offsets, te
         self.window = max((b.window for b in signatures.values()), default=window_steps(te))
         self._back = round(BACK_S / te)
-        self._h = self._back + self.window + round(1.0 / te)
+        self._h = self._back + round((IDENTIFY_S + 2.0) / te)  # to the last fit, IDENTIFY_S + 1 s after the alarm
         self._buf = np.full((len(robots), self._h, 6), np.nan)
         self._k = np.full((len(robots), self._h), -1, dtype=np.int64)
 
@@ -284,6 +288,19 @@ class Identifier:
             return None
         offsets = {r.id: r.offset for r in scenario.robots}
         return cls(scenario.ids, signatures, scenario.path, offsets, scenario.te)
+
+    @property
+    def span(self) -> int:
+        """Steps of residuals kept per robot: from :data:`BACK_S` before an alarm to a full window and 1 s after."""
+        return self._h
+
+    def reading(self, buf: Array, k: Steps) -> Identifier:
+        """This identifier over another ring of residuals: ``buf`` ``(R, span, 6)`` (innovation, then reference)
+        and its steps ``k`` ``(R, span)``, slot ``step % span``, as :meth:`push_step` fills them (``fdi mc``
+        keeps one ring per run)."""
+        other = copy.copy(self)
+        other._buf, other._k = buf, k
+        return other
 
     def push(self, i: int, k: int, innov: Sequence[float], ref: Sequence[float]) -> None:
         """Robot ``i``'s residuals of step ``k``."""
@@ -309,7 +326,7 @@ class Identifier:
         """The bank's answer for ``robot`` whose first alarm was at step ``k_alarm``, with steps up to ``k_now``."""
         te, i = self.te, self.robots.index(robot)
         sig = self.signatures.get(robot)
-        lo = max(0, k_alarm - self._back, k_now - self._h + self.window)
+        lo = max(0, k_alarm - self._back, k_now - self._h + 1)  # the oldest step still in the ring
         k0s = np.arange(lo, max(lo, k_alarm) + 1, ONSET_STRIDE, dtype=np.int64)
         if sig is None:
             return Answer(None, "", k_alarm * te, None)
@@ -322,11 +339,14 @@ class Identifier:
         if (stuck := self._stuck(sig, raw, k0s, offset)) is not None:
             return stuck
         coarse = k0s
-        s, f, y, valid = self._fit(sig, raw, k0s, offset)
+        # Every onset is fitted on the same data, to one window after the earliest: a later onset's window would
+        # otherwise reach further into a growing response (a bias's, a drift's) and win for it.
+        end = min(k_now, int(k0s[0]) + self.window - 1)
+        s, f, y, valid = self._fit(sig, self._windows(i, k0s, end)[0], k0s, offset)
         at, d = self._best(s, f, sig)  # each size over its measured spread: the likelihood ratio with their noise
         if ONSET_STRIDE > 1:  # the onsets between the ones tried, beside the best
             fine = np.clip(k0s[at] + np.arange(1 - ONSET_STRIDE, ONSET_STRIDE), k0s[0], k0s[-1])
-            fine_raw, _ = self._windows(i, fine, k_now)
+            fine_raw, _ = self._windows(i, fine, end)
             fs, ff, fy, fvalid = self._fit(sig, fine_raw, fine, offset)
             fat, fd = self._best(fs, ff, sig)
             k0s, s, f, y, valid, at, d = fine, fs, ff, fy, fvalid, fat, fd

@@ -123,6 +123,9 @@ def compare(
         if on_step is not None:
             on_step(done, steps, what)
 
+    # Detection is compared, not identification: naming every variant's isolated robot of every faulty batch
+    # would take most of the time (measured: 2.6 times the whole of --quick). fdi mc and campaign identify.
+    thresholds = replace(thresholds, signatures={})
     scalar = scalar_speed(scenario)  # once: every batch below is compared with the same scalar run
     sized = [replace(scenario, faults=(Fault(fault.robot, "offset", fault.target, o, fault.start),)) for o in offsets]
     batches = [(scenario.without_faults(), clean_runs, 20_000), (scenario, faulty_runs, 30_000)]

@@ -170,8 +170,9 @@ def judge(
     reach: list[list[bool]],
     table: SignatureTable,
     settings: DiagnoserSettings,
-) -> None:
-    """One run's alarm onsets: false alarms, detection delays, and the first episode's verdict."""
+) -> set[str]:
+    """One run's alarm onsets: false alarms, detection delays, and the first episode's verdict (returned: the
+    robots it isolates, also of a fault-free run, whose identifications are false ones)."""
     result.alarm_onsets += len(events)
     index = {r: j for j, r in enumerate(ids)}
 
@@ -188,14 +189,15 @@ def judge(
             hits = [t for t, robot, _ in events if robot == j and t >= min(starts)]
             if hits:
                 result.detection_delays[r].append(round(min(hits) - min(starts), 6))
-    if not faults or not events:
-        return
+    if not events:
+        return set()
     if settings.decision == "local":
         verdict = _local_verdict(events, ids, table, settings)
     else:
         verdict = _table_verdict(events, ids, table, settings.decision_window)
-    if verdict and verdict == {f.robot for f in faults}:
+    if faults and verdict and verdict == {f.robot for f in faults}:
         result.isolated += 1
+    return verdict
 
 
 def _table_verdict(

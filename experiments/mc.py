@@ -16,20 +16,21 @@ alarm onsets after the warm-up, as the diagnoser's ``alarm`` events. Nothing
 per step is kept, so a batch of thousands of runs fits in memory.
 
 Limits (refused with a message, use ``fdi sim`` for them): link impairments,
-relative sensing noise, and faults other than sensor offsets and actuator loss or
-bias. Isolation is the first episode's verdict, with the scenario's decision rule:
+relative sensing noise, and faults other than sensor offsets and drifts and actuator
+loss or bias. Isolation is the first episode's verdict, with the scenario's decision rule:
 ``table``, the signature of the channels that fired within ``decision_window`` of
 the first alarm, matched against the table; ``local``, every robot whose
 innovation alarmed within ``decision_window_max`` of it, with the robot that
 explains the remaining reference alarms. A run counts as isolated when its verdict
-is exactly the set of faulty robots.
+is exactly the set of faulty robots. Every robot a verdict isolates is then identified
+(``fdi.experiments.batch_identify``), when the thresholds carry the signatures.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -40,6 +41,7 @@ from fdi.diagnoser.calibration import calibrate_batch
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
+from fdi.experiments.batch_identify import count, identify_runs
 from fdi.experiments.judge import BatchDetector, GlrOnce, judge
 
 if TYPE_CHECKING:
@@ -82,6 +84,11 @@ class BatchResult:
     reached: tuple[str, ...] = ()
     #: Steps of one run (``scenario.steps``).
     steps_per_run: int = 0
+    #: Identification (``fdi.experiments.batch_identify``): each robot's fault label (``none``: no fault) ->
+    #: what the robot was identified as -> robot-runs.
+    identified: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: The relative magnitude error of each right identification with a size.
+    magnitude_errors: list[float] = field(default_factory=list)
 
     @property
     def robot_hours(self) -> float:
@@ -105,6 +112,21 @@ class BatchResult:
             "robot_steps_per_s": round(speed),
             "scalar_robot_steps_per_s": round(self.scalar_robot_steps_per_s),
             "speedup": round(speed / self.scalar_robot_steps_per_s, 1) if self.scalar_robot_steps_per_s else None,
+        } | self.identification_figures()
+
+    def identification_figures(self) -> dict[str, Any]:
+        """The confusion of the identifications, the share right of the faulty robots', the false ones, the
+        median magnitude error."""
+        faulty = {want: row for want, row in self.identified.items() if want != "none"}
+        judged = sum(sum(row.values()) for row in faulty.values())
+        right = sum(row.get(want, 0) for want, row in faulty.items())
+        false = sum(n for got, n in self.identified.get("none", {}).items() if got != "unidentified")
+        errors = self.magnitude_errors
+        return {
+            "identification": self.identified,
+            "identified_right": round(right / judged, 4) if judged else None,
+            "false_identifications": false,
+            "magnitude_error_median": round(float(np.median(errors)), 4) if errors else None,
         }
 
 
@@ -265,13 +287,19 @@ def merge(parts: list[BatchResult]) -> BatchResult:
     """The shards' results of one detector setting as one, in the order given (seed order)."""
     first = parts[0]
     delays: dict[str, list[float]] = {r: [] for r in first.detection_delays}
+    identified: dict[str, dict[str, int]] = {}
     for part in parts:
         for r, found in part.detection_delays.items():
             delays[r] += found
+        for want, row in part.identified.items():
+            mine = identified.setdefault(want, {})
+            for got, n in row.items():
+                mine[got] = mine.get(got, 0) + n
     return BatchResult(
         sum(p.runs for p in parts), first.robots, first.duration_s, first.warmup_s,
         sum(p.false_alarms for p in parts), sum(p.isolated for p in parts), first.with_faults, delays,
-        sum(p.alarm_onsets for p in parts), 0.0, 0.0, first.reached, first.steps_per_run,
+        sum(p.alarm_onsets for p in parts), 0.0, 0.0, first.reached, first.steps_per_run, identified,
+        [e for p in parts for e in p.magnitude_errors],
     )  # fmt: skip
 
 
@@ -313,9 +341,19 @@ def run_shard(
             if onsets.any():
                 for run, robot, channel in zip(*np.nonzero(onsets), strict=True):
                     found[run].append((t, int(robot), det.family(int(channel))))
-    for result, found, settings in zip(results, events, variants, strict=True):
-        for run_events in found:
-            judge(result, run_events, faults, ids, reach, table, settings)
+    verdicts = [[judge(result, run_events, faults, ids, reach, table, settings) for run_events in found]
+                for result, found, settings in zip(results, events, variants, strict=True)]  # fmt: skip
+    # Each isolated robot identified once per run and episode start, for every variant that asks the same.
+    te = scenario.te
+    asks = {(run, robot, round(found[run][0][0] / te))
+            for found, verdict in zip(events, verdicts, strict=True) for run, isolated in enumerate(verdict)
+            for robot in isolated}  # fmt: skip
+    answers = identify_runs(scenario, thresholds, seeds, asks)
+    if thresholds.signatures:
+        for result, found, verdict in zip(results, events, verdicts, strict=True):
+            for run, isolated in enumerate(verdict):
+                k_alarm = round(found[run][0][0] / te) if found[run] else -1
+                count(result, faults, {robot: answers.get((run, robot, k_alarm)) for robot in isolated})
     return results
 
 
@@ -345,8 +383,23 @@ def format_mc(out: dict[str, Any]) -> str:
             f"{r} {d:.2f} s" if d is not None else f"{r} -" for r, d in out["detection_delay_s_median"].items()
         )
         lines.append(f"detection delay (median): {delays}; missed: {out['missed']}")
+    if out["identification"]:
+        lines.append(_format_identification(out))
     lines.append(
         f"speed: {out['robot_steps_per_s']:,} robot-steps/s, {out['speedup']}x the scalar simulator "
         f"({out['scalar_robot_steps_per_s']:,}/s, measured now); {out['wall_s']:.1f} s"
     )
     return "\n".join(lines)
+
+
+def _format_identification(out: dict[str, Any]) -> str:
+    """``identified (robot-runs): offset:x -> offset:x 97, unidentified 3; right 97.0 %, ...``"""
+    rows = "; ".join(f"{want} -> " + ", ".join(f"{got} {n}" for got, n in sorted(row.items(), key=lambda i: -i[1]))
+                     for want, row in out["identification"].items())  # fmt: skip
+    parts = [f"identified (robot-runs): {rows}"]
+    if out["identified_right"] is not None:
+        parts.append(f"right: {out['identified_right']:.1%} of the faulty robots")
+    if out["magnitude_error_median"] is not None:
+        parts.append(f"magnitude error {out['magnitude_error_median']:.1%} (median)")
+    parts.append(f"false identifications: {out['false_identifications']}")
+    return "; ".join(parts)

@@ -77,6 +77,17 @@ def test_a_known_shape_is_named_with_its_onset_and_an_interval_that_holds_its_si
     assert abs(answer.size[0] - 0.5) < 0.02 and abs(answer.onset - 6.0) <= 0.1  # a ramp's onset is vaguer
 
 
+def test_a_growing_response_is_fitted_from_its_onset_not_from_its_alarm() -> None:
+    """Every onset is fitted on the same data: a window of its own from the alarm would reach further into the
+    ramp, explain more of it and win, with a size too big for the onset it names (as it did)."""
+    n = np.arange(W + 200, dtype=float)
+    ramp = np.zeros((len(n), 6))
+    ramp[:, 5] = 0.5 * n * TE  # a 0.5 m/s^2 acceleration bias, for longer than a window
+    answer = _fed(ramp, 600, 600 + len(n)).identify("m", k_alarm=700, k_now=600 + len(n) - 1)
+    assert (answer.kind, answer.target) == ("actuator_bias", "a") and answer.size is not None
+    assert abs(answer.onset - 6.0) <= 0.1 and abs(answer.size[0] - 0.5) < 0.02, answer
+
+
 def test_a_shape_the_bank_does_not_know_is_unidentified_not_a_confident_wrong_name() -> None:
     n = np.arange(W)
     wobble = np.zeros((W, 6))
@@ -197,3 +208,39 @@ def test_the_campaign_counts_right_answers_crossed_classes_and_magnitude_errors(
     assert table["identified_right"] == 0.5 and table["sensor_actuator_confused"] == 0.25
     assert table["magnitude_error_median"] == pytest.approx(0.15)
     assert table["identified_after_s_median"] == pytest.approx(1.0)
+
+
+def test_fdi_mc_identifies_the_robots_its_verdicts_isolate_each_run_as_alone(
+    paper: Scenario, paper_thresholds: Thresholds
+) -> None:
+    """The batch's runs are stepped again for the identifier; a run's answer does not depend on the runs beside it."""
+    from fdi.experiments.batch_identify import identify_runs
+    from fdi.experiments.mc import run_shard
+
+    run = replace(paper, duration=22.0)
+    seeds = (10_000, 10_001, 10_002)
+    (result,) = run_shard(run, paper_thresholds, [run.diagnoser], seeds)
+    assert result.isolated == 3 and result.identified == {"offset:x": {"offset:x": 3}}
+    assert len(result.magnitude_errors) == 3 and max(result.magnitude_errors) < 0.1
+    out = result.identification_figures()
+    assert out["identified_right"] == 1.0 and out["false_identifications"] == 0
+    k_alarm = round(15.0 / run.te)
+    together = identify_runs(run, paper_thresholds, seeds, {(0, "m", k_alarm), (2, "m", k_alarm)})
+    alone = identify_runs(run, paper_thresholds, seeds[2:], {(0, "m", k_alarm)})
+    assert together[(2, "m", k_alarm)] == alone[(0, "m", k_alarm)] != together[(0, "m", k_alarm)]
+    assert identify_runs(run, replace(paper_thresholds, signatures={}), seeds, {(0, "m", k_alarm)}) == {}
+
+
+def test_fdi_mc_counts_a_fault_free_robots_identification_as_false_and_unidentified_as_not() -> None:
+    from fdi.diagnoser.identify import Answer
+    from fdi.experiments.batch_identify import count
+    from fdi.experiments.mc import BatchResult
+
+    result = BatchResult(2, 3, 30.0, 2.0, 1, 0, False, {}, 1, 0.0, 0.0)
+    count(result, (), {"s1": Answer("offset", "x", 12.0, (0.2, 0.1, 0.3))})
+    count(result, (), {"s2": Answer(None, "", 12.0, None)})
+    fault = Fault(robot="m", kind="actuator_bias", target="a", magnitude=0.3, start=15.0)
+    count(result, (fault,), {})  # the faulty robot was not isolated
+    out = result.identification_figures()
+    assert out["identification"] == {"none": {"offset:x": 1, "unidentified": 1}, "actuator_bias:a": {"none": 1}}
+    assert out["false_identifications"] == 1 and out["identified_right"] == 0.0
