@@ -25,9 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from fdi.agents.model import commanded, delivered, speed_within
 from fdi.agents.params import RobotParams, robot_params
 from fdi.agents.robot import NOISE_BLOCK, robot_seed
 from fdi.base.fault import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault
+from fdi.base.plants import Limits
 from fdi.base.scenario import Scenario
 from fdi.errors import ScenarioError
 
@@ -160,13 +162,15 @@ class Batch:
             r.xh, r.P = ekf_predict(r.xh, r.P, r.u, te, self._Q[r.p.index])
         r.xh, r.P, y, nis = ekf_correct(r.xh, r.P, z, p.tuning.r)
         ref_p, ref_v, ref_a = self._reference(r, t, previous)
-        u = control(r.xh, ref_p, ref_v, ref_a, p.gains.kp, p.gains.kd, p.gains.v_min)
+        g = p.gains
+        u = commanded(control(r.xh, ref_p, ref_v, ref_a, g.kp, g.kd, g.v_min), r.xh[:, 3], p.limits, te)
         nominal = np.array(p.path.nominal_state(t, np.array(p.offset, dtype=float)))
         ref = r.xh - nominal
         ref[:, 2] = wrap(ref[:, 2])
         applied = _actuate(u, t, p.faults) if own is None else own.actuate(_actuate(u, t, p.faults), t)
+        applied = delivered(applied, p.limits) if applied is not u else u
         r.out = (r.x, applied, r.xh, u)
-        r.x = plant(r.x, applied, te) + p.process_std * noise[:, 2:]
+        r.x = plant(r.x, applied, te, p.limits) + p.process_std * noise[:, 2:]
         r.u = u
         return ref, y, nis
 
@@ -262,7 +266,7 @@ def ekf_predict(xh: Array, P: Array, u: Array, te: float, Q: Array) -> tuple[Arr
     P[:, :, 0] += e02[:, None] * P[:, :, 2] + e03[:, None] * P[:, :, 3]
     P[:, :, 1] += e12[:, None] * P[:, :, 2] + e13[:, None] * P[:, :, 3]
     P += Q
-    return plant(xh, u, te), P
+    return euler(xh, u, te), P
 
 
 def ekf_correct(xh: Array, P: Array, z: Array, R: float) -> tuple[Array, Array, Array, Array]:
@@ -291,11 +295,16 @@ def ekf_correct(xh: Array, P: Array, z: Array, R: float) -> tuple[Array, Array, 
     return xh, P, y, nis
 
 
-def plant(x: Array, u: Array, te: float) -> Array:
-    """One Euler step of every row's unicycle (``fdi.agents.model.f``)."""
+def euler(x: Array, u: Array, te: float) -> Array:
+    """One Euler step of every row's unicycle (``fdi.agents.model.f``): the filter's model."""
     th, v = x[:, 2], x[:, 3]
     return np.stack([x[:, 0] + te * v * np.cos(th), x[:, 1] + te * v * np.sin(th), th + te * u[:, 0], v + te * u[:, 1]],
                     axis=1)  # fmt: skip
+
+
+def plant(x: Array, u: Array, te: float, limits: Limits) -> Array:
+    """Every row's body a step on: :func:`euler`, its speed within ``limits`` (``fdi.agents.model.speed_within``)."""
+    return speed_within(euler(x, u, te), limits)
 
 
 def wrap(a: Array) -> Array:

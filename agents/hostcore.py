@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from fdi.agents.batch import Array, control, ekf_correct, ekf_predict, plant, wrap
 from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
+from fdi.agents.model import commanded, delivered
 from fdi.agents.params import RobotParams
 from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
 from fdi.agents.timing import StepTiming
@@ -244,8 +245,8 @@ class HostCore:
         x, x_hat = np.array(truth.x, dtype=float), np.array(state.x_hat, dtype=float)
         u_applied, u = np.array(truth.u, dtype=float), np.array(state.u, dtype=float)
         for _ in range(truth.k, k):
-            x = plant(x[None], u_applied[None], p.te)[0]
-            x_hat = plant(x_hat[None], u[None], p.te)[0]
+            x = plant(x[None], u_applied[None], p.te, p.limits)[0]
+            x_hat = plant(x_hat[None], u[None], p.te, p.limits)[0]
         self._x[i], self._xh[i], self._u_prev[i] = x, x_hat, u
         self._P[i] = np.eye(4) * p.tuning.p0
         self._started[i] = False
@@ -292,11 +293,11 @@ class HostCore:
             )
         ref_p, ref_v, ref_a = self._reference(t, xh, inputs, stepped)
         g = p0.gains
-        u = control(xh, ref_p, ref_v, ref_a, g.kp, g.kd, g.v_min)
+        u = commanded(control(xh, ref_p, ref_v, ref_a, g.kp, g.kd, g.v_min), xh[:, 3], p0.limits, te)
         applied = u.copy()
         for i in self._faulty:
             if stepped[i]:
-                applied[i] = apply_actuator_faults(u[i], t, self.params[i].faults)
+                applied[i] = delivered(apply_actuator_faults(u[i], t, self.params[i].faults), p0.limits)
         nominal = np.array(p0.path.nominal_state(t, np.zeros(2)))
         nominal_all = np.tile(nominal, (n, 1))
         nominal_all[:, :2] += self._offset
@@ -306,7 +307,7 @@ class HostCore:
         err[:, 2] = wrap(err[:, 2])
         out = HostStep(k, t, stepped, x_true, applied, xh, u, ref, innov, nis, measured, err)
         # What moves: only the robots that stepped.
-        moved = plant(x_true, applied, te) + p0.process_std * noise[:, 2:]
+        moved = plant(x_true, applied, te, p0.limits) + p0.process_std * noise[:, 2:]
         self._x[rows] = moved[rows]
         self._xh[rows], self._P[rows], self._u_prev[rows] = xh[rows], P[rows], u[rows]
         return out

@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from fdi.base.path import Array
+from fdi.base.plants import Limits
 
 #: Output matrix: the robot measures its position only.
 C: Array = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
@@ -34,6 +35,58 @@ def f(t: float, x: Array, u: Array, te: float) -> Array:
             v + te * a,
         ]
     )
+
+
+def commanded(u: Array, v: Array | float, limits: Limits, te: float) -> Array:
+    """The controller's command ``u = [omega, a]`` (rows of any leading shape) cut to what the body can do.
+
+    The turn rate and the acceleration within the actuators' limits, the acceleration also within what
+    keeps the speed ``v`` (the estimate's) within its own: the filter predicts with the input the body
+    can follow. The simulator, the batch and the hosts call this, and :func:`delivered`, on their arrays
+    (one robot's in floats: numpy's calls on two numbers cost more than the maths, and cut the same).
+    """
+    top = (limits.max_speed - v) / te
+    bottom = (-limits.max_speed - v) / te
+    if u.ndim == 1:
+        omega, a = float(u[0]), float(u[1])
+        cut_a = _cut(_cut(a, float(bottom), float(top)), -limits.max_accel, limits.max_accel)
+        cut_omega = _cut(omega, -limits.max_turn_rate, limits.max_turn_rate)
+        return u if (cut_omega, cut_a) == (omega, a) else np.array([cut_omega, cut_a])
+    omega_rows = np.clip(u[..., 0], -limits.max_turn_rate, limits.max_turn_rate)
+    a_rows = np.clip(np.clip(u[..., 1], bottom, top), -limits.max_accel, limits.max_accel)
+    out: Array = np.stack([omega_rows, a_rows], axis=-1)
+    return out
+
+
+def delivered(u: Array, limits: Limits) -> Array:
+    """The input the actuators deliver when ``u`` is applied (a fault's may exceed the command's): cut to
+    their limits."""
+    w, a = limits.max_turn_rate, limits.max_accel
+    if u.ndim == 1:
+        cut = (_cut(float(u[0]), -w, w), _cut(float(u[1]), -a, a))
+        return u if cut == (float(u[0]), float(u[1])) else np.array(cut)
+    out: Array = np.stack([np.clip(u[..., 0], -w, w), np.clip(u[..., 1], -a, a)], axis=-1)
+    return out
+
+
+def speed_within(x: Array, limits: Limits) -> Array:
+    """The states ``x`` (rows of any leading shape) with the speed cut to the body's: the plant's last step."""
+    vmax = limits.max_speed
+    if x.ndim == 1:
+        v = float(x[3])
+        if not (v > vmax or v < -vmax):  # within (or NaN, kept as np.clip keeps it)
+            return x
+        out = np.array(x, dtype=float)
+        out[3] = vmax if v > vmax else -vmax
+        return out
+    rows = np.array(x, dtype=float)
+    rows[..., 3] = np.clip(rows[..., 3], -vmax, vmax)
+    return rows
+
+
+def _cut(value: float, low: float, high: float) -> float:
+    """``value`` within ``[low, high]``, as ``np.clip`` cuts it (NaN stays NaN)."""
+    return high if value > high else low if value < low else value
 
 
 def jacobian_f(x: Array, te: float) -> Array:

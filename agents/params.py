@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 from fdi.base.fault import Fault
 from fdi.base.path import Sinusoid
+from fdi.base.plants import Limits
 from fdi.base.scenario import EkfTuning, Gains, Scenario
 from fdi.protocol.messages import Vec2, Vec4
 
@@ -36,6 +37,7 @@ class RobotParams:
     neighbours: tuple[str, ...]
     neighbour_offsets: tuple[Vec2, ...]
     faults: tuple[Fault, ...] = ()
+    limits: Limits = Limits()
 
 
 def robot_params(scenario: Scenario) -> tuple[RobotParams, ...]:
@@ -61,6 +63,7 @@ def robot_params(scenario: Scenario) -> tuple[RobotParams, ...]:
                 neighbours=nbs,
                 neighbour_offsets=tuple(offsets[n] for n in nbs),
                 faults=tuple(f for f in scenario.faults if f.robot == r.id),
+                limits=scenario.limits,
             )
         )
     return tuple(out)

@@ -122,8 +122,8 @@ class RobotCore:
         x, x_hat = np.array(truth.x, dtype=float), np.array(state.x_hat, dtype=float)
         u_applied, u = np.array(truth.u, dtype=float), np.array(state.u, dtype=float)
         for j in range(truth.k, k):
-            x = model.f(j * p.te, x, u_applied, p.te)
-            x_hat = model.f(j * p.te, x_hat, u, p.te)
+            x = model.speed_within(model.f(j * p.te, x, u_applied, p.te), p.limits)
+            x_hat = model.speed_within(model.f(j * p.te, x_hat, u, p.te), p.limits)
         self._x = x
         self._u_prev = u
         self._ekf = UnicycleEkf(x_hat, p.tuning, p.te)
@@ -157,8 +157,8 @@ class RobotCore:
         if x_true is None:  # a body nobody simulates and that tells no truth: its truth is its estimate
             x_true = est.x_post
         ref = self._reference(t, est.x_post, inputs)
-        u = control(est.x_post, ref, p.gains)
-        u_applied = apply_actuator_faults(u, t, p.faults) if p.faults else u
+        u = model.commanded(control(est.x_post, ref, p.gains), est.x_post[3], p.limits, p.te)
+        u_applied = model.delivered(apply_actuator_faults(u, t, p.faults), p.limits) if p.faults else u
         out = StepOutput(
             truth=Truth(p.id, k, t, vec4(x_true), (float(u_applied[0]), float(u_applied[1]))),
             state=State(p.id, k, t, vec4(est.x_post), (float(u[0]), float(u[1]))),
@@ -185,7 +185,7 @@ class RobotCore:
         if self._plant is not None:
             self._plant.command(x_hat, u_applied, p.te)
             return
-        self._x = model.f(t, self._x, u_applied, p.te) + p.process_std * self._noise[2:]
+        self._x = model.speed_within(model.f(t, self._x, u_applied, p.te), p.limits) + p.process_std * self._noise[2:]
 
     def _standard_normals(self) -> Array:
         """Six N(0, 1) draws for one step (2 sensor, 4 plant), drawn in blocks for speed."""

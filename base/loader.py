@@ -27,7 +27,7 @@ from fdi.base.fault import (
     Fault,
 )
 from fdi.base.path import Sinusoid
-from fdi.base.plants import PLANTS, RosTopics, check_hosted
+from fdi.base.plants import PLANTS, Limits, RosTopics, check_hosted
 from fdi.base.scenario import (
     COUPLINGS,
     PAPER_TUNING,
@@ -169,6 +169,15 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     )
     ct.finish()
 
+    lt = top.table("plant")
+    d_limits = Limits()
+    limits = Limits(
+        max_speed=lt.number("max_speed", d_limits.max_speed, strict=True),
+        max_accel=lt.number("max_accel", d_limits.max_accel, strict=True),
+        max_turn_rate=lt.number("max_turn_rate", d_limits.max_turn_rate, strict=True),
+    )
+    lt.finish()
+
     robots = _robots(top)
     ids = tuple(r.id for r in robots)
     gt = top.table("graph")
@@ -200,6 +209,7 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         noise=noise,
         tuning=tuning,
         gains=gains,
+        limits=limits,
         faults=faults,
         links=links,
         diagnoser=diagnoser,

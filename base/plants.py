@@ -1,4 +1,5 @@
-"""Where a robot's body lives: simulated by its own process, or a robot on ROS 2 that fdi drives (docs/ros2.md)."""
+"""Where a robot's body lives: simulated by its own process, or a robot on ROS 2 that fdi drives (docs/ros2.md); and
+what a body can do (``[plant]``: its limits)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,24 @@ from typing import Final
 
 from fdi.errors import ScenarioError
 
-__all__ = ["PLANTS", "RosTopics", "check_hosted"]
+__all__ = ["PLANTS", "Limits", "RosTopics", "check_hosted"]
 
 #: Where a robot's body lives: simulated by its own process (``sim``), or a robot on ROS 2 (``ros2``).
 PLANTS: Final = ("sim", "ros2")
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """What the body can do (``[plant]``): its speed, and the acceleration and turn rate its actuators deliver.
+
+    The defaults fit a small wheeled robot (a Jackal-sized one: 2 m/s) and lie above everything the shipped
+    scenarios command (at most 1.7 m/s, 1.9 m/s^2 and 5.9 rad/s, in the start transient): their runs are
+    unchanged. A command beyond them is cut by the controller, an applied input by the plant.
+    """
+
+    max_speed: float = 2.0  # m/s
+    max_accel: float = 3.0  # m/s^2
+    max_turn_rate: float = 8.0  # rad/s
 
 
 @dataclass(frozen=True, slots=True)

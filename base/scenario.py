@@ -19,7 +19,7 @@ from fdi.base.fault import (
     Fault,
 )
 from fdi.base.path import Sinusoid
-from fdi.base.plants import RosTopics, check_hosted
+from fdi.base.plants import Limits, RosTopics, check_hosted
 from fdi.errors import ScenarioError, listed
 from fdi.protocol.links import LinkSpec
 from fdi.protocol.messages import Clock, Vec2, Vec4
@@ -281,6 +281,7 @@ class Scenario:
     noise: Noise = Noise()
     tuning: EkfTuning = EkfTuning()
     gains: Gains = Gains()
+    limits: Limits = Limits()
     faults: tuple[Fault, ...] = ()
     links: tuple[LinkSpec, ...] = ()
     diagnoser: DiagnoserSettings = DiagnoserSettings()
@@ -423,8 +424,8 @@ class Scenario:
         if self.description:
             doc["description"] = self.description
         doc |= {"seed": self.seed, "duration": self.duration, "te": self.te, "coupling": self.coupling}
-        doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning),
-                "controller": asdict(self.gains), "graph": graph_table(self._ids, self.inputs),
+        doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning), "controller":
+                asdict(self.gains), "plant": asdict(self.limits), "graph": graph_table(self._ids, self.inputs),
                 "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy)}  # fmt: skip
         doc["robots"] = [_robot_dict(r) for r in self.robots]
         doc["faults"] = [f.as_dict() for f in self.faults]

@@ -103,7 +103,7 @@ def test_deploy_sweep_measures_the_delay_on_real_processes(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("coupling", ["sensed", "communicated", "actuator faults"])
+@pytest.mark.parametrize("coupling", ["sensed", "communicated", "actuator faults", "limits that bite"])
 def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coupling: str) -> None:
     from dataclasses import replace
 
@@ -113,8 +113,13 @@ def test_the_batch_follows_the_scalar_simulator_run_for_run(tmp_path: Path, coup
     from fdi.base.fault import Fault
     from fdi.experiments.mc import Batch
 
-    path = scenario_file(tmp_path / "paper.toml", coupling="sensed" if coupling == "actuator faults" else coupling)
+    faulty = coupling in ("actuator faults", "limits that bite")
+    path = scenario_file(tmp_path / "paper.toml", coupling="sensed" if faulty else coupling)
     scenario = load(path)
+    if coupling == "limits that bite":  # the start's turns cut, and a 2 m/s^2 bias on s1 against the speed's limit
+        scenario = scenario.replace({"plant.max_turn_rate": 2.0, "plant.max_accel": 1.0, "plant.max_speed": 1.3,
+                                     "faults": [{"robot": "s1", "kind": "actuator_bias", "target": "a",
+                                                 "magnitude": 2.0, "start": 10.0}]})  # fmt: skip
     if coupling == "actuator faults":  # a loss on s1's acceleration, a bias on s2's turn rate that ends
         faults = (Fault("s1", "actuator_loss", "a", 0.8, 10.0), Fault("s2", "actuator_bias", "omega", 0.3, 12.0, 20.0))
         scenario = replace(scenario, faults=faults)

@@ -29,6 +29,13 @@ EVERY_FAULT: dict[str, Any] = {
 }
 
 
+#: A plant whose limits cut the start's turns and a 2 m/s^2 bias on s1 (``[plant]``, ``fdi.agents.model``).
+LIMITED: dict[str, Any] = {
+    "plant.max_turn_rate": 2.0, "plant.max_accel": 1.0, "plant.max_speed": 1.3,
+    "faults": [{"robot": "s1", "kind": "actuator_bias", "target": "a", "magnitude": 2.0, "start": 10.0}],
+}  # fmt: skip
+
+
 def _worst(a: Any, b: Any) -> float:
     """The largest difference of two traces (truth, estimate, both residual families), or inf if their steps differ."""
     worst = 0.0
@@ -47,8 +54,8 @@ def _worst(a: Any, b: Any) -> float:
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "changes"),
-    [("paper", {}), ("star", {}), ("delayed", {}), ("communicated", {}), ("paper", EVERY_FAULT)],
-    ids=["paper", "star", "delayed links", "communicated", "every fault"],
+    [("paper", {}), ("star", {}), ("delayed", {}), ("communicated", {}), ("paper", EVERY_FAULT), ("paper", LIMITED)],
+    ids=["paper", "star", "delayed links", "communicated", "every fault", "limits that bite"],
 )
 def test_a_host_steps_each_robot_as_its_own_core(name: str, changes: dict[str, Any]) -> None:
     scenario = load(name).replace(changes)
