@@ -329,7 +329,8 @@ def mc(
     Returns
     -------
     Result
-        ``fdi mc --json``'s object: false alarms per robot-hour, isolation, detection delays, speed.
+        ``fdi mc --json``'s object: false alarms per robot-hour, isolation, detection delays, identification
+        (``identification``, ``identified_right``, ``false_identifications``), speed.
     """
     from fdi.diagnoser.calibration import calibration_seeds
     from fdi.experiments.mc import calibrate_batch, check_supported, mc_summary, run_batch
