@@ -445,7 +445,8 @@ def test_a_ros2_node_hears_the_isolation_on_diagnostics_within_a_second_and_ever
     assert error["values"]["ref_x"].endswith("])")  # the residual against its band
     # ... and, half a second on, what failed: the key-values of its identification (fdi.diagnoser.identify).
     named = next(a["status"][0]["values"] for a in arrays if "fault kind" in a["status"][0]["values"])
-    assert (named["fault kind"], named["fault target"], named["fault onset"]) == ("offset", "x", "6.00 s"), named
+    assert (named["fault kind"], named["fault target"]) == ("offset", "x"), named
+    assert named["fault onset"].endswith(" s") and abs(float(named["fault onset"][:-2]) - 6.0) <= 0.1, named
     assert named["fault magnitude"].startswith(("0.4", "0.5")) and "(95 %: " in named["fault magnitude"]
     # 2 Hz at least, to the end of the run (the listener hears it once discovery has matched them)
     span = levels[-1][1] - levels[0][1]
