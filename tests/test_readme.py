@@ -55,6 +55,8 @@ COVERED = {
         "tests/test_experiments.py::test_the_delay_margin_matches_the_theory_of_a_late_message",
     "fdi campaign": "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
     "fdi campaign --quick": "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
+    "fdi campaign --topologies ring":
+        "tests/test_experiments.py::test_the_campaign_confusion_of_the_paper_offsets_is_diagonal",
     "fdi campaign --base ring5-isolable.toml --topologies own":
         "tests/test_isolability.py::test_the_campaign_of_the_advised_scenario_is_diagonal_where_the_ring_s_was_not"
         " (one coupling, one kind, one seed)",
