@@ -10,9 +10,10 @@ from __future__ import annotations
 import re
 import tomllib
 from collections.abc import Collection, Mapping
+from dataclasses import fields, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from fdi.base.fault import (
     ACTUATOR_KINDS,
@@ -55,6 +56,9 @@ __all__ = [
     "shipped",
     "shipped_table",
 ]
+
+#: A table of numbers only: ``[path]``, ``[noise]``, ``[ekf]``, ``[controller]``, ``[plant]``.
+_Numbers = TypeVar("_Numbers", Sinusoid, Noise, EkfTuning, Gains, Limits)
 
 #: The largest standard deviation ``[noise]`` takes (m): a thousand metres of sensor noise is no robot's.
 NOISE_MAX = 1000.0
@@ -131,52 +135,15 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         raise top.fail("te", f"a step no longer than duration ({duration:g} s)", te)
     coupling = top.string("coupling", _DEFAULT.coupling, choices=COUPLINGS)
 
-    pt = top.table("path")
-    d_path = Sinusoid()
-    path = Sinusoid(
-        speed=pt.number("speed", d_path.speed, minimum=None),
-        amplitude=pt.number("amplitude", d_path.amplitude, minimum=None),
-        frequency=pt.number("frequency", d_path.frequency, minimum=None),
-    )
-    pt.finish()
-
-    nt = top.table("noise")
-    d_noise = Noise()
+    path = _numbers(top.table("path"), Sinusoid(), minimum=None)
     most = NOISE_MAX  # beyond, squares overflow (R = measurement^2) before anything physical is left
-    noise = Noise(
-        process=nt.number("process", d_noise.process, maximum=most),
-        measurement=nt.number("measurement", d_noise.measurement, maximum=most),
-        relative=nt.number("relative", d_noise.relative, maximum=most),
-    )
-    nt.finish()
-
+    noise = _numbers(top.table("noise"), Noise(), maximum=most)
     et = top.table("ekf")
     preset = et.string("preset", "default", choices=("default", "paper"))
     base = PAPER_TUNING if preset == "paper" else EkfTuning(r=max(noise.measurement, 1e-6) ** 2)
-    tuning = EkfTuning(
-        q=et.number("q", base.q, strict=True),
-        r=et.number("r", base.r, strict=True),
-        p0=et.number("p0", base.p0, strict=True),
-    )
-    et.finish()
-
-    ct = top.table("controller")
-    d_gains = Gains()
-    gains = Gains(
-        kp=ct.number("kp", d_gains.kp, strict=True),
-        kd=ct.number("kd", d_gains.kd, strict=True),
-        v_min=ct.number("v_min", d_gains.v_min, strict=True),
-    )
-    ct.finish()
-
-    lt = top.table("plant")
-    d_limits = Limits()
-    limits = Limits(
-        max_speed=lt.number("max_speed", d_limits.max_speed, strict=True),
-        max_accel=lt.number("max_accel", d_limits.max_accel, strict=True),
-        max_turn_rate=lt.number("max_turn_rate", d_limits.max_turn_rate, strict=True),
-    )
-    lt.finish()
+    tuning = _numbers(et, base, strict=True)
+    gains = _numbers(top.table("controller"), Gains(), strict=True)
+    limits = _numbers(top.table("plant"), Limits(), strict=True)
 
     robots = _robots(top)
     ids = tuple(r.id for r in robots)
@@ -216,6 +183,14 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         deploy=deploy,
         source=source,
     )
+
+
+def _numbers(table: Table, defaults: _Numbers, **bounds: Any) -> _Numbers:
+    """Every field of the dataclass ``defaults`` read from ``table`` as a number within ``bounds`` (``Table.number``'s),
+    its default where the key is left out; any other key in the table is refused."""
+    values = {f.name: table.number(f.name, getattr(defaults, f.name), **bounds) for f in fields(defaults)}
+    table.finish()
+    return replace(defaults, **values)
 
 
 def edited(scenario: Scenario, changes: Mapping[str, Any]) -> Scenario:
