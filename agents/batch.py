@@ -63,6 +63,9 @@ def supported(scenario: Scenario) -> bool:
 
 def check_supported(scenario: Scenario) -> None:
     """Raise ScenarioError naming what the batch simulator does not model."""
+    if scenario.recovery:
+        raise ScenarioError("fdi mc: recovery ([recovery] enabled) is not batched: no diagnoser steps with the batch "
+                            "yet; use fdi sim --recover or fdi up --recover")  # fmt: skip
     if scenario.links:
         raise ScenarioError("fdi mc: link impairments ([[links]]) are not batched; use fdi sim or fdi sweep")
     if scenario.noise.relative > 0.0:

@@ -83,6 +83,20 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
         nis = float(nu @ self.SI @ nu)
         return EkfStep(x_prior, P_prior, self.x[:, 0].copy(), self.P.copy(), nu, self.S.copy(), nis)
 
+    def step_one(self, z_c: float, c: int, u_prev: Array) -> EkfStep:
+        """A step whose measurement is one position coordinate ``c`` only (the other sensor dropped)."""
+        self.F = model.jacobian_f(self.x[:, 0], self.te)
+        self.predict(u=u_prev)
+        x_prior, P_prior = self.x[:, 0].copy(), self.P.copy()
+        P = self.P
+        s = P[c, c] + self.R[c, c]
+        K = P[:, c : c + 1] / s
+        self.x = self.x + K * (z_c - self.x[c, 0])
+        I_KH = self._I.copy()
+        I_KH[:, c] -= K[:, 0]
+        self.P = I_KH @ P @ I_KH.T + K @ K.T * self.R[c, c]
+        return EkfStep(x_prior, P_prior, self.x[:, 0].copy(), self.P.copy(), None, None, float("nan"))
+
     def update_position(self, z: Array) -> None:
         """filterpy's ``update`` for ``z = C x + v``, ``v ~ N(0, R)``: the 2 x 2 innovation inverted in closed form.
 

@@ -264,6 +264,13 @@ class Agent:
                     self.core.inject(f)
                 # Tell the diagnoser: a fault injected at run time is ground truth too.
                 self._report_pub.put(encode(Report(self.robot, {"injected": f.as_dict()}), k, self.wall()))
+            elif cmd.action in ("accommodate", "restore"):  # the diagnoser's recovery (fdi.diagnoser.recovery)
+                try:
+                    self.core.recover(cmd, k * self.scenario.te)
+                except ValueError as e:
+                    log.error("rejected recovery command: %s", e)
+                    continue
+                log.warning("%s %s at t = %.2f s", cmd.action, cmd.fault, k * self.scenario.te)
             elif cmd.action == "clear":
                 log.info("clearing faults at t = %.2f s", k * self.scenario.te)
                 self.core.clear_faults()

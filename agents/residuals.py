@@ -30,9 +30,21 @@ def state_error(x_hat: Array, x_other: Array) -> Vec4:
 
 
 def residual(
-    robot: str, k: int, t: float, est: EkfStep, x_nominal: Array, x_true: Array, timing: StepTiming
+    robot: str,
+    k: int,
+    t: float,
+    est: EkfStep,
+    x_nominal: Array,
+    x_true: Array,
+    timing: StepTiming,
+    x_hat: Array | None = None,
 ) -> Residual:
-    """Both residual families for one step; ``x_true`` only feeds ``truth_err``, ``timing`` is copied."""
+    """Both residual families for one step; ``x_true`` only feeds ``truth_err``, ``timing`` is copied.
+
+    ``x_hat`` is the estimate the robot steers by, where it is not ``est``'s (a fault accommodated,
+    ``fdi.agents.accommodation``): the reference residual and ``truth_err`` are its, the innovation ``est``'s.
+    """
+    x_post = est.x_post if x_hat is None else x_hat
     if est.innovation is None:
         innov: Vec2 = (math.nan, math.nan)
     else:
@@ -41,11 +53,11 @@ def residual(
         robot=robot,
         k=k,
         t=t,
-        ref=state_error(est.x_post, x_nominal),
+        ref=state_error(x_post, x_nominal),
         innov=innov,
         nis=est.nis,
         measured=est.innovation is not None,
-        truth_err=state_error(est.x_post, x_true),
+        truth_err=state_error(x_post, x_true),
         age=timing.age,
         stale=timing.stale,
         age_ms=timing.age_ms,

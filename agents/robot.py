@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from fdi.agents import model
+from fdi.agents.accommodation import Accommodation, Accommodator
 from fdi.agents.consensus import NeighbourView, consensus_reference
 from fdi.agents.controller import control
 from fdi.agents.ekf import UnicycleEkf
@@ -30,7 +31,7 @@ from fdi.agents.residuals import residual, vec4
 from fdi.agents.timing import NO_TIMING, StepTiming
 from fdi.base.fault import Fault
 from fdi.base.path import Array, Reference
-from fdi.protocol.messages import Residual, State, Truth
+from fdi.protocol.messages import Command, Residual, State, Truth
 
 __all__ = ["MEASUREMENT_MAX_AGE", "NOISE_BLOCK", "ExternalPlant", "NeighbourMsg", "RobotCore", "StepOutput"]
 
@@ -88,8 +89,10 @@ class RobotCore:
         self._noise: Array = np.zeros(6)
         self._rng = np.random.default_rng(robot_seed(seed, params.index))
         self._x = np.array(params.x0, dtype=float)
-        self._u_prev = np.zeros(2)
+        self._u_prev = np.zeros(2)  # the controller's last input
+        self._u_sent = self._u_prev  # what it sent the actuators for it (another while it compensates a fault)
         self._ekf = UnicycleEkf(self._x, params.tuning, params.te)
+        self._accommodating: Accommodator | None = None
         self._sensor_memory = SensorFaultState(stuck={})
         self._block: Array = np.empty((0, 6))
         self._block_used = 0
@@ -125,8 +128,29 @@ class RobotCore:
             x = model.speed_within(model.f(j * p.te, x, u_applied, p.te), p.limits)
             x_hat = model.speed_within(model.f(j * p.te, x_hat, u, p.te), p.limits)
         self._x = x
-        self._u_prev = u
+        self._u_prev = self._u_sent = u
         self._ekf = UnicycleEkf(x_hat, p.tuning, p.te)
+        self._accommodating = None
+
+    def accommodate(self, action: Accommodation, t: float) -> None:
+        """From the next step, accommodate an identified fault (``fdi.agents.accommodation``); one at a time."""
+        self._accommodating = Accommodator(action, self._ekf, t)
+
+    def restore(self) -> None:
+        """Stop accommodating: the diagnostic filter steers again."""
+        self._accommodating = None
+
+    def recover(self, cmd: Command, t: float) -> None:
+        """Carry out the diagnoser's ``accommodate`` or ``restore`` (at ``t``, the last step's time); ValueError if
+        the accommodation is not one this robot can do."""
+        if cmd.action == "accommodate":
+            self.accommodate(Accommodation.of(cmd.fault), t)
+        elif cmd.action == "restore":
+            self.restore()
+
+    @property
+    def accommodating(self) -> Accommodation | None:
+        return self._accommodating.action if self._accommodating is not None else None
 
     def clear_faults(self) -> None:
         """Remove every fault from now on."""
@@ -153,19 +177,23 @@ class RobotCore:
         z_faulty = (
             apply_sensor_faults(z, t, p.faults, self._sensor_memory, self._rng) if p.faults and z is not None else z
         )
-        est = self._ekf.step(z_faulty, self._u_prev, age)
+        est = self._ekf.step(z_faulty, self._u_sent, age)  # the diagnostic filter: the residuals' innovations
+        acc = self._accommodating
+        x_hat = est.x_post if acc is None else acc.step(z_faulty, self._u_prev, t, age).x_post
         if x_true is None:  # a body nobody simulates and that tells no truth: its truth is its estimate
-            x_true = est.x_post
-        ref = self._reference(t, est.x_post, inputs)
-        u = model.commanded(control(est.x_post, ref, p.gains), est.x_post[3], p.limits, p.te)
-        u_applied = model.delivered(apply_actuator_faults(u, t, p.faults), p.limits) if p.faults else u
+            x_true = x_hat
+        ref = self._reference(t, x_hat, inputs)
+        u = model.commanded(control(x_hat, ref, p.gains), x_hat[3], p.limits, p.te)
+        u_sent = u if acc is None else acc.action.command(u, p.limits)
+        u_applied = model.delivered(apply_actuator_faults(u_sent, t, p.faults), p.limits) if p.faults else u_sent
+        nominal = p.path.nominal_state(t, self._offset)
         out = StepOutput(
             truth=Truth(p.id, k, t, vec4(x_true), (float(u_applied[0]), float(u_applied[1]))),
-            state=State(p.id, k, t, vec4(est.x_post), (float(u[0]), float(u[1]))),
-            residual=residual(p.id, k, t, est, p.path.nominal_state(t, self._offset), x_true, timing),
+            state=State(p.id, k, t, vec4(x_hat), (float(u[0]), float(u[1]))),
+            residual=residual(p.id, k, t, est, nominal, x_true, timing, x_hat),
         )
-        self._act(t, u_applied, est.x_post)
-        self._u_prev = u
+        self._act(t, u_applied, x_hat)
+        self._u_prev, self._u_sent = u, u_sent
         return out
 
     def _sense(self, t: float) -> tuple[Array | None, Array | None, float]:

@@ -10,7 +10,7 @@ message arrives before the tick that may use it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 from fdi.agents.faults import LinkFaults
 from fdi.agents.hostcore import EdgeInputs, HostCore
@@ -21,6 +21,7 @@ from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.errors import ScenarioError
 from fdi.protocol.links import Link, LinkModel
+from fdi.protocol.messages import Command
 
 #: Builds the link ``src -> dst`` of a run with the given seed.
 LinkFactory = Callable[[Scenario, str, str, int], Link]
@@ -42,7 +43,7 @@ def inboxes_for(scenario: Scenario, robot: str, seed: int, links: LinkFactory = 
 def simulate(
     scenario: Scenario,
     seed: int | None = None,
-    on_step: Callable[[int, dict[str, StepOutput]], None] | None = None,
+    on_step: Callable[[int, dict[str, StepOutput]], Iterable[Command] | None] | None = None,
     links: LinkFactory = scenario_link,
     robots_per_host: int | None = None,
 ) -> Trace:
@@ -52,6 +53,8 @@ def simulate(
     realtime run measured (``benchmarks/input_age.py``). With ``robots_per_host``
     the robots are stepped as robot hosts step them (``fdi.agents.hostcore``, that
     many per host) instead of one scalar core each: the same run, to rounding.
+    ``on_step`` sees every step's outputs; the recovery commands it returns
+    (``accommodate``, ``restore``: an online diagnoser's) act from the next step.
     """
     if skewed := [f.robot for f in scenario.faults if f.is_clock]:
         raise ScenarioError(
@@ -90,6 +93,8 @@ def simulate(
             for nb, box in boxes.items():
                 if nb in outputs:
                     box.offer(cores[rid].consumes(outputs[nb]))
-        if on_step is not None:
-            on_step(k, outputs)
+        for cmd in (on_step(k, outputs) or ()) if on_step is not None else ():
+            if hosts:
+                raise ScenarioError("recovery: robot hosts do not accommodate faults yet; run one core per robot")
+            cores[cmd.robot].recover(cmd, k * te)
     return trace

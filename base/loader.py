@@ -157,6 +157,9 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
 
     diagnoser = diagnoser_settings(top.table("diagnoser"))
     deploy = deploy_settings(top.table("deploy"))
+    rt = top.table("recovery")
+    recovery = rt.boolean("enabled", _DEFAULT.recovery)
+    rt.finish()
     top.finish()
     try:
         k = deploy.robots_per_process
@@ -181,6 +184,7 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         links=links,
         diagnoser=diagnoser,
         deploy=deploy,
+        recovery=recovery,
         source=source,
     )
 

@@ -286,6 +286,7 @@ class Scenario:
     links: tuple[LinkSpec, ...] = ()
     diagnoser: DiagnoserSettings = DiagnoserSettings()
     deploy: DeploySettings = DeploySettings()
+    recovery: bool = False  # ``[recovery] enabled``: the diagnoser acts on what it identifies (fdi.diagnoser.recovery)
     #: Where it was read from (messages name it; two scenarios that differ only there are equal).
     source: str = field(default="<memory>", compare=False)
     #: The robots' ids and each one's index, derived once (a lookup by id is O(1) at any fleet size).
@@ -426,7 +427,8 @@ class Scenario:
         doc |= {"seed": self.seed, "duration": self.duration, "te": self.te, "coupling": self.coupling}
         doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning), "controller":
                 asdict(self.gains), "plant": asdict(self.limits), "graph": graph_table(self._ids, self.inputs),
-                "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy)}  # fmt: skip
+                "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy),
+                "recovery": {"enabled": self.recovery}}  # fmt: skip
         doc["robots"] = [_robot_dict(r) for r in self.robots]
         doc["faults"] = [f.as_dict() for f in self.faults]
         doc["links"] = [_link_dict(spec) for spec in self.links]
@@ -493,8 +495,6 @@ def _robot_dict(r: RobotSpec) -> dict[str, object]:
 
 def _link_dict(spec: LinkSpec) -> dict[str, object]:
     """A link impairment as the keys of a scenario's ``[[links]]`` table."""
-    out: dict[str, object] = {"from": spec.src, "to": spec.dst, "delay": spec.delay, "jitter": spec.jitter,
-                              "loss": spec.loss, "start": spec.start}  # fmt: skip
-    if math.isfinite(spec.end):
-        out["end"] = spec.end
-    return out
+    end = {"end": spec.end} if math.isfinite(spec.end) else {}
+    return {"from": spec.src, "to": spec.dst, "delay": spec.delay, "jitter": spec.jitter, "loss": spec.loss,
+            "start": spec.start} | end  # fmt: skip

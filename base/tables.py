@@ -75,6 +75,13 @@ class Table:
             raise self.fail(name, f"a number{bound}", v)
         return float(v)
 
+    def boolean(self, name: str, default: bool) -> bool:
+        self.seen.add(name)
+        value = self.data.get(name, default)
+        if not isinstance(value, bool):
+            raise self.fail(name, "true or false", value)
+        return value
+
     def integer(self, name: str, default: int, *, minimum: int = 0, maximum: int | None = None) -> int:
         self.seen.add(name)
         v = self.data.get(name, default)

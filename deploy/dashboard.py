@@ -231,9 +231,13 @@ class Dashboard:
         events = Text()
         for e in self.events:
             who = e.robot or "{" + ", ".join(e.candidates[:8]) + (", ..." if len(e.candidates) > 8 else "") + "}"
-            style = {"isolated": "bold red", "identified": "red", "ambiguous": "yellow", "cleared": "green"}.get(
-                e.kind, ""
-            )
+            style = {
+                "isolated": "bold red",
+                "identified": "red",
+                "recovered": "cyan",
+                "ambiguous": "yellow",
+                "cleared": "green",
+            }.get(e.kind, "")
             size = f" {e.size[0]:.3g} [{e.size[1]:.3g}, {e.size[2]:.3g}]" if len(e.size) == 3 else ""
             events.append(f"t = {e.t:7.3f} s  {e.kind:<9} {who}" + (f"  {e.channel}" if e.channel else "") + size
                           + "\n", style=style)  # fmt: skip

@@ -84,6 +84,8 @@ class UpOptions:
     secrets: Path | None = None
     #: ``--robots-per-process``: robots per OS process (None: the scenario's ``[deploy] robots_per_process``).
     robots_per_process: int | None = None
+    #: ``--recover``: the fleet acts on its diagnosis (``[recovery] enabled`` as well).
+    recover: bool = False
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""
@@ -94,6 +96,8 @@ class UpOptions:
             args.append("--no-faults")
         elif self.fault_on:
             args += ["--fault-on", self.fault_on]
+        if self.recover:
+            args.append("--recover")
         return args
 
     def background_args(self, run_dir: Path) -> list[str]:
@@ -287,6 +291,9 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False, 
     skewed = [f.robot for f in scenario.faults if f.is_clock]
     if skewed and robots_per_process(scenario, options) > 1:
         raise UserError(f"--robots-per-process: clock_skew on {skewed[0]}, whose host's robots would share one clock")
+    if (scenario.recovery or options.recover) and robots_per_process(scenario, options) > 1:
+        raise UserError("--recover: robot hosts do not accommodate faults yet; run one process per robot "
+                        "(--robots-per-process 1)")  # fmt: skip
     if options.zenoh_config is not None:  # Zenoh's own check of the file, then of fdi's settings over it
         endpoint = options.connect or options.listen or "tcp/127.0.0.1:7447"
         router_config(endpoint.split(",")[0], base=options.zenoh_config)

@@ -95,7 +95,7 @@ def calibrate_and_simulate(
     two-core machine they share the cores instead of queueing. ``glr``: also the
     ``glr`` test's models (:func:`glr_models`; default: if the scenario's detector is ``glr``).
     """
-    clean = scenario.without_faults()
+    clean = replace(scenario.without_faults(), recovery=False)  # fault-free, and nothing acts
     seeds = calibration_seeds(scenario, runs)
     if supported(clean):
         # The batch gives the scalar runs' bands (to 2e-14) in a fifth of the time, in this process.
@@ -158,7 +158,7 @@ def glr_models(scenario: Scenario, seeds: tuple[int, ...]) -> dict[str, GlrModel
     innovation reads its own sensor against a prediction from its own commands, so
     the others' offsets do not reach it.
     """
-    clean = scenario.without_faults()
+    clean = replace(scenario.without_faults(), recovery=False)  # fault-free, and nothing acts
     d, te, ids = clean.diagnoser, clean.te, clean.ids
     start = round(d.warmup / te)
     onset = (start + clean.steps) // 2
@@ -210,7 +210,7 @@ def calibrate_batch(
     fleet calibrates in seconds, not minutes. ``over`` picks one (the tests compare them). ``glr``: as
     :func:`calibrate_and_simulate`'s.
     """
-    clean = scenario.without_faults()
+    clean = replace(scenario.without_faults(), recovery=False)  # fault-free, and nothing acts
     check_supported(clean)
     ids = clean.ids
     window = clean.diagnoser.isum_window

@@ -40,6 +40,7 @@ from fdi.diagnoser.episode import Episode
 from fdi.diagnoser.fleet import FleetJudge, ResidualRows, steps_heard
 from fdi.diagnoser.identify import Identifications, Identifier
 from fdi.diagnoser.order import Stream, Timer, Watermark, event_order
+from fdi.diagnoser.recovery import Recovery
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.silence import behind_the_fleet
 from fdi.diagnoser.thresholds import Thresholds
@@ -70,6 +71,7 @@ class Diagnoser(TimingRules):
         same verdicts. False: one residual at a time, always; None (default): for
         fleets of ``FLEET_PATH_MIN`` robots and more.
     identifier : names each isolated robot's fault (``fdi.diagnoser.identify``); None: nobody's.
+    recovery : acts on the identified faults (``fdi.diagnoser.recovery``: ``recovered`` events); None: on none.
     """
 
     def __init__(
@@ -82,6 +84,7 @@ class Diagnoser(TimingRules):
         timing_scale: float = 1.0,
         vectorised: bool | None = None,
         identifier: Identifier | None = None,
+        recovery: Recovery | None = None,
     ) -> None:
         self.table = table
         self.settings = settings
@@ -119,6 +122,7 @@ class Diagnoser(TimingRules):
         self.alarm_onsets: list[Event] = []
         self.received = 0
         self._ids = Identifications(identifier) if identifier is not None else None
+        self.recovery = recovery if self._ids is not None else None
 
     # ---------------------------------------------------------------- input
 
@@ -396,6 +400,8 @@ class Diagnoser(TimingRules):
         onset = Event("alarm", t, robot=robot, channel=channel)
         self.alarm_onsets.append(onset)
         self._emit(new, onset)
+        for event in self.recovery.alarmed(robot, channel, t) if self.recovery is not None else ():
+            self._emit(new, event)
         ep = self._episode
         if ep is None:
             masked = {self._index[m] for m in self._conditions.masked_robots()}
@@ -411,6 +417,8 @@ class Diagnoser(TimingRules):
     def _tick(self, t: float, new: list[Event]) -> None:
         for event in self._ids.due(t, self._cursor[0]) if self._ids is not None else ():
             self._emit(new, event)
+        if self._ids is not None and self._ids.agreed:
+            self._act(new)
         ep = self._episode
         if ep is None:
             return
@@ -425,6 +433,18 @@ class Diagnoser(TimingRules):
             elif t - ep.quiet_since >= self.settings.clear_after:
                 self._emit(new, ep.cleared(t, self.settings.decision == "local"))
                 self._episode = None
+                for event in self.recovery.cleared(t) if self.recovery is not None else ():
+                    self._emit(new, event)
+
+    def _act(self, new: list[Event]) -> None:
+        """The recovery's actions on the fits that agreed (``fdi.diagnoser.recovery``: its rules)."""
+        assert self._ids is not None
+        agreed, self._ids.agreed = self._ids.agreed, []
+        calm = not self._conditions and not self._silent
+        for robot, channel, answer, t in agreed:
+            if self.recovery is not None and (event := self.recovery.confirmed(robot, channel, answer, t, calm)):
+                self._ids.settle(robot)
+                self._emit(new, event)
 
     def _decide(self, ep: Episode, t: float, new: list[Event], force: bool = False) -> None:
         """The episode's decision by the scenario's rule (``force``: the run is over)."""

@@ -452,6 +452,13 @@ class Identifications:
     def __init__(self, identifier: Identifier) -> None:
         self.identifier = identifier
         self._watched: dict[str, _Watched] = {}
+        #: Fits that agreed with the one before: ``(robot, isolation channel, answer, t)``, for the recovery to read.
+        self.agreed: list[tuple[str, str | None, Answer, float]] = []
+
+    def settle(self, robot: str) -> None:
+        """Fit ``robot`` no more: what it was last identified as stands (its fault is being acted on)."""
+        if (w := self._watched.get(robot)) is not None:
+            w.until = -math.inf
 
     def isolated(self, robot: str, first_alarm: float, t: float, channel: str | None) -> None:
         """``robot`` is isolated at ``t`` in an episode whose first alarm was at ``first_alarm``: fitted from
@@ -471,6 +478,8 @@ class Identifications:
             w.next_t = math.inf if final else t + EVERY_S
             if not answer.same(w.said):
                 out.append(answer_event(robot, answer, t, w.channel))
+            elif answer.kind is not None and not final:
+                self.agreed.append((robot, w.channel, answer, t))
             w.said = answer
         return out
 

@@ -7,20 +7,22 @@ message at a time and closes with the same :func:`~fdi.diagnoser.summary.summari
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any
 
+from fdi.agents.robot import StepOutput
 from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.identify import Identifier
+from fdi.diagnoser.recovery import Recovery, command_of
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.links import DIAGNOSER, LinkModel
-from fdi.protocol.messages import Residual
+from fdi.protocol.messages import Command, Residual
 
-__all__ = ["diagnose", "diagnoser_feed"]
+__all__ = ["Online", "diagnose", "diagnoser_feed", "diagnoser_of"]
 
 
 def diagnoser_feed(scenario: Scenario, residuals: Iterable[Residual], seed: int | None = None) -> list[Residual]:
@@ -55,10 +57,40 @@ def diagnose(
     (Diagnoser, dict)
         The diagnoser after the run, and the summary (``fdi sim --json``'s schema).
     """
-    table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
-    d = Diagnoser(table, thresholds, scenario.diagnoser, identifier=Identifier.of(scenario, thresholds.signatures))
+    d = diagnoser_of(scenario, thresholds)
     for msg in diagnoser_feed(scenario, residuals):
         d.push(msg)
     d.finish()
     truth = scenario.faults if faults is None else faults
-    return d, summarize(table, truth, d.events, d.alarm_onsets) | run_fields(scenario)
+    return d, summarize(d.table, truth, d.events, d.alarm_onsets) | run_fields(scenario)
+
+
+def diagnoser_of(scenario: Scenario, thresholds: Thresholds) -> Diagnoser:
+    """The offline diagnoser of ``scenario``: its signature table, identification, and recovery if enabled."""
+    table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
+    identifier = Identifier.of(scenario, thresholds.signatures)
+    recovery = Recovery() if scenario.recovery else None
+    return Diagnoser(table, thresholds, scenario.diagnoser, identifier=identifier, recovery=recovery)
+
+
+class Online:
+    """A diagnoser stepped with the simulator (``fdi sim`` with recovery): each step's residuals as they arrive
+    over the robot -> diagnoser links, the recovery's commands back (``simulate``'s ``on_step``).
+
+    It pushes exactly what :func:`diagnose` pushes, in the same order, so the run's diagnosis after the fact
+    has the same events, ``recovered`` ones too.
+    """
+
+    def __init__(self, scenario: Scenario, thresholds: Thresholds) -> None:
+        self.diagnoser = diagnoser_of(scenario, thresholds)
+        self._links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
+
+    def __call__(self, k: int, outputs: Mapping[str, StepOutput]) -> list[Command]:
+        commands = []
+        for rid, out in outputs.items():
+            if self._links[rid].extra_delay(out.residual.t) is None:
+                continue
+            for event in self.diagnoser.push(out.residual):
+                if (cmd := command_of(event)) is not None:
+                    commands.append(cmd)
+        return commands

@@ -41,6 +41,7 @@ from fdi.diagnoser.clocks import ClockChange, ClockWatch
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.identify import Identifier
 from fdi.diagnoser.intake import Intake
+from fdi.diagnoser.recovery import Recovery, command_of
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.silence import SilenceGrace
 from fdi.diagnoser.standby import Roles
@@ -102,7 +103,8 @@ class DiagnoserShell:
         self.table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
         scale = speed if clock == "realtime" else 1.0
         self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale,
-                              identifier=Identifier.of(scenario, thresholds.signatures))  # fmt: skip
+                              identifier=Identifier.of(scenario, thresholds.signatures),
+                              recovery=Recovery() if scenario.recovery else None)  # fmt: skip
         self.silence = SilenceGrace()
         #: The robots' clocks, from their stamps; the changes of their naming the main loop has yet to judge.
         crowd = max(settings.overload_min, math.ceil(settings.overload_share * len(scenario.ids)))
@@ -284,6 +286,8 @@ class DiagnoserShell:
         for e in events:
             self._events_pub.put(encode(e, self._seq, time.time()))
             self._seq += 1
+            if (cmd := command_of(e)) is not None:  # the recovery acts: the robot is told on its command key
+                self.session.put(keys.command(self.fleet, cmd.robot), encode(cmd, 0, time.time()))
 
     def _finished(self) -> bool:
         last = self.scenario.steps - 1

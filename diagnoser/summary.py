@@ -7,7 +7,8 @@ family, structural), ``innovation_signature_table``, ``isolability`` (these thre
 (injected ground truth), ``events`` and ``alarms`` (in the diagnoser's defined
 order: simulation time, kind, fleet order), ``isolated``, ``false_alarms``,
 ``detection_delay_s``, ``overloads`` (``[from, to]`` of each), ``identified`` (each isolated robot's fault as
-last identified: :func:`identified`), plus whatever the caller adds (latency, timing,
+last identified: :func:`identified`), ``recovered`` (each action of the recovery: ``{robot, t, action}``,
+``fdi.diagnoser.recovery``), plus whatever the caller adds (latency, timing,
 counts, ``shed``: the steps a live diagnoser skipped per robot to keep up).
 """
 
@@ -99,6 +100,9 @@ def summarize(
         "clocks": list(dict.fromkeys(e.robot for e in events if e.kind == "clock" and e.robot)),
         "overloads": overload_spans(events),
         "identified": identified(events),
+        "recovered": [
+            {"robot": e.robot, "t": round(e.t, 6), "action": e.channel} for e in events if e.kind == "recovered"
+        ],
         "false_alarms": [event_dict(a) for a in false_alarms],
         "detection_delay_s": delays,
     }
@@ -212,6 +216,8 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
     )
     for ident in summary.get("identified", []):
         lines.append(f"identified: {identified_text(ident)}")
+    for action in summary.get("recovered", []):
+        lines.append(f"recovered: {action['robot']} {action['action']} at t = {action['t']:.2f} s")
     cut = sorted({f"{f['from']}->{f['to']}" for f in summary["faults"] if "from" in f})
     if summary.get("links") or cut:
         lines.append(

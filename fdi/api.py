@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.base.scenario import Scenario
+from fdi.base.trace import Trace
 from fdi.diagnoser.isolability import Analysis
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.experiments.cluster import Cluster, ClusterSpec
@@ -213,7 +214,14 @@ def simulate(scenario: Scenario, seed: int | None = None, thresholds: Thresholds
 
     sc = scenario if seed is None else scenario.with_seed(seed)
     started = time.perf_counter()
-    if thresholds is None:
+    trace: Trace | None
+    if sc.recovery:  # the diagnoser acts during the run: it is stepped with the simulator
+        from fdi.diagnoser.calibration import with_glr_if_needed
+        from fdi.diagnoser.pipeline import Online
+
+        th = with_glr_if_needed(thresholds_for(sc, thresholds), sc)
+        trace = run_sim(sc, on_step=Online(sc, th))
+    elif thresholds is None:
         th, trace = calibrate_and_simulate(sc)
         assert trace is not None
     else:

@@ -96,6 +96,7 @@ _LEVELS: Final[dict[str, LogLevel]] = {
     "isolated": LogLevel.Error,
     "identified": LogLevel.Error,
     "unidentified": LogLevel.Error,
+    "recovered": LogLevel.Warning,
     "ambiguous": LogLevel.Error,
     "lost": LogLevel.Error,
     "detected": LogLevel.Warning,

@@ -291,9 +291,11 @@ EventKind = Literal[
     "identified",
     "unidentified",
     "cleared",
+    "recovered",
 ]
 EVENT_KINDS: Final = get_args(EventKind)
-CommandAction = Literal["inject", "clear", "stop"]
+#: ``accommodate`` and ``restore`` come from the diagnoser's recovery (``fdi.diagnoser.recovery``), the rest deploy's.
+CommandAction = Literal["inject", "clear", "stop", "accommodate", "restore"]
 
 
 def edge_name(sources: Iterable[str], receiver: str | None) -> str:
@@ -308,6 +310,8 @@ class Event:
     ``identified`` and ``unidentified`` (``fdi.diagnoser.identify``) carry the fault's ``onset``
     (simulation s), and ``identified`` its ``size``: magnitude, low, high (the 95 % interval), in
     the scenario's units, or none (``stuck``, ``dropout``). Its channel is ``kind:target``.
+    ``recovered`` (``fdi.diagnoser.recovery``) is an action on its robot: channel ``accommodate kind:target``
+    (onset and size those acted on) or ``restore kind:target``.
     """
 
     kind: EventKind
@@ -339,9 +343,10 @@ class Event:
 
 @dataclass(frozen=True, slots=True)
 class Command:
-    """A run-time command to one robot: inject or clear a fault.
+    """A run-time command to one robot: inject or clear a fault, stop, or accommodate one (and restore).
 
-    ``fault`` holds the same keys as a ``[[faults]]`` table of a scenario.
+    ``fault`` holds the same keys as a ``[[faults]]`` table of a scenario; for ``accommodate`` the
+    identified fault (``kind``, ``target``, ``magnitude``, ``onset``: ``fdi.agents.accommodation``).
     """
 
     robot: str

@@ -8,7 +8,8 @@ then allows:
 - everybody (authenticated) to subscribe to the fleet's keys and receive what
   they subscribed to, and to declare its own liveliness token;
 - a robot to publish its pose, its steps, its report and progress;
-- the diagnoser to publish the diagnosis, the summary, flush requests, its report and progress;
+- the diagnoser to publish the diagnosis, the summary, flush requests, its report and progress, and the
+  recovery's commands to the robots (``fdi.diagnoser.recovery``);
 - the recorder to publish its report, and to answer ``history/*`` (what a
   restarted robot or diagnoser asks for);
 - a robot to ask ``history/<itself>``, the diagnoser ``history/diagnosis``;
@@ -132,7 +133,14 @@ def access_control(
         {"rules": ["deploy-put", "deploy-alive"], "subjects": [DEPLOY_USER]},
     ]
     own: dict[str, list[str]] = {
-        d: [keys.diagnosis(fleet), keys.flush(fleet), keys.summary(fleet), keys.progress(fleet), keys.report(fleet, d)]
+        d: [
+            keys.diagnosis(fleet),
+            keys.flush(fleet),
+            keys.summary(fleet),
+            keys.progress(fleet),
+            keys.report(fleet, d),
+            f"{f}/cmd/*",
+        ]  # the recovery's commands (fdi.diagnoser.recovery)
         for d in diagnosers
     }
     own |= {"recorder": [keys.report(fleet, "recorder"), keys.progress(fleet)], "router": []}

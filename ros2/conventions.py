@@ -85,6 +85,7 @@ _EVENT_LEVELS: Final = {
     "isolated": ERROR,
     "identified": ERROR,
     "unidentified": ERROR,
+    "recovered": ERROR,  # the fault is still there: the robot accommodates it
     "ambiguous": WARN,
     "detected": WARN,
     "alarm": WARN,

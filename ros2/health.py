@@ -114,6 +114,8 @@ class FleetHealth:
             h.level, h.why = ERROR, f"isolated as the faulty robot {at} ({by})"
         elif e.kind in ("identified", "unidentified"):
             h.fault = identified_values(e)
+        elif e.kind == "recovered":  # the recovery's action, beside the fault it acts on
+            h.fault = {**h.fault, "recovery": f"{e.channel} {at}"}
         elif e.kind == "cleared":
             h.level, h.why, h.fault = OK, f"cleared {at}", {}
         elif h.level == ERROR:

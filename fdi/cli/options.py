@@ -13,6 +13,7 @@ import contextlib
 import logging
 import sys
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -61,13 +62,17 @@ def flag(name: str | None) -> Iterator[None]:
         raise e.prefixed(name) from None
 
 
-def add_scenario(p: argparse.ArgumentParser, seed: bool = True, faults: bool = True) -> None:
-    """The scenario argument, ``--seed`` and the fault overrides."""
+def add_scenario(p: argparse.ArgumentParser, seed: bool = True, faults: bool = True, recover: bool = False) -> None:
+    """The scenario argument, ``--seed``, the fault overrides and (``recover``: ``fdi sim``, ``fdi up`` and its
+    services) ``--recover``."""
     p.add_argument("scenario", help=SCENARIO_HELP)
     if seed:
         p.add_argument("--seed", type=int, help="override the scenario's seed")
     if faults:
         add_faults(p)
+    if recover:
+        p.add_argument("--recover", action="store_true",
+                       help="the fleet acts on its diagnosis ([recovery] enabled): docs/recovery.md")  # fmt: skip
 
 
 def add_faults(p: argparse.ArgumentParser) -> None:
@@ -125,7 +130,7 @@ def add_clock(p: argparse.ArgumentParser) -> None:
 
 def add_service(p: argparse.ArgumentParser) -> None:
     """A service ``fdi up`` starts: its scenario (with the run's overrides), router and fleet."""
-    add_scenario(p)
+    add_scenario(p, recover=True)
     p.add_argument("--router", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     p.add_argument("--fleet", required=True, help="fleet name of the key expressions")
     p.add_argument("--robots-per-process", type=int, metavar="K", help="the run's robot hosts (override [deploy])")
@@ -144,6 +149,8 @@ def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario
     elif getattr(args, "fault_on", None):
         with flag("--fault-on"):
             s = s.with_faults_on(args.fault_on)
+    if getattr(args, "recover", False):
+        s = replace(s, recovery=True)
     if isinstance(k := getattr(args, "robots_per_process", None), int) and k:  # fdi up and its services: the hosts
         with flag("--robots-per-process"):
             s = s.with_robots_per_process(args.robots_per_process)

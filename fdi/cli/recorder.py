@@ -18,12 +18,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fdi.base.loader import scenario_path
+    from fdi.base.loader import loads, scenario_path
     from fdi.cli.options import scenario_of
     from fdi.recorder.process import main as recorder_main
 
     scenario = scenario_of(args)
     text = scenario_path(args.scenario).read_text()
+    if scenario.recovery and not loads(text).recovery:  # --recover: the recording's scenario says it acted
+        text = scenario.to_toml()
     return recorder_main(
         args.router, args.fleet, Path(args.output), text, scenario.seed, scenario.faults, resume=args.t0 is not None
     )

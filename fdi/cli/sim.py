@@ -15,7 +15,7 @@ EPILOG = "example: fdi sim paper --fault-on s1 --json"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from fdi.cli.options import add_detector, add_scenario
 
-    add_scenario(p)
+    add_scenario(p, recover=True)
     p.add_argument("--thresholds", metavar="FILE", help="thresholds from `fdi calibrate`")
     add_detector(p)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")

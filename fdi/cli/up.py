@@ -16,7 +16,7 @@ EPILOG = "examples: fdi up paper; fdi up paper --clock lockstep; fdi up -d paper
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from fdi.cli.options import add_clock, add_scenario
 
-    add_scenario(p)
+    add_scenario(p, recover=True)
     add_clock(p)
     p.add_argument("--thresholds", metavar="FILE", help="thresholds (default: calibrate first)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -166,6 +166,7 @@ def main(args: argparse.Namespace) -> int:
         zenoh_config=optional_path(args.zenoh_config),
         secrets=optional_path(args.secrets),
         robots_per_process=k if isinstance(k, int) else None,
+        recover=args.recover,
     )
     check_options(scenario, options, detach=args.detach, machine=machine)
     for warning in plan_warnings(scenario, options, machine):

@@ -1,0 +1,112 @@
+"""Recovery: which identified faults the fleet acts on, and when an action is undone.
+
+The diagnoser reports every identification it makes (``fdi.diagnoser.identify``); it
+*acts* on far fewer. The rule that acts is stricter than the rule that reports, so
+that no action is ever taken on a false alarm. An identified fault is accommodated
+(``fdi.agents.accommodation``) only when all of these hold:
+
+1. its robot was isolated by its own innovation (local evidence, not a pattern);
+2. two fits in a row, :data:`~fdi.diagnoser.identify.EVERY_S` apart, said the same
+   kind, target and size (the later size inside the earlier one's 95 % interval);
+3. its kind is one the identification names reliably (:data:`ACTED`) and the robot can
+   accommodate (:data:`~fdi.agents.accommodation.ACCOMMODATED`), and the size's 95 %
+   interval excludes 0 and is narrower than the size itself;
+4. no timing condition is active (no robot late, silent or lost, no overload): a
+   diagnosis made on starved evidence names no action;
+5. nothing is being accommodated on that robot already.
+
+Each action is a ``recovered`` event (channel ``accommodate kind:target``), sent to
+the robot as a command. It is undone (a ``recovered`` event ``restore kind:target``)
+when its fault is seen to end:
+
+- an accommodated ``offset``: at the robot's next innovation alarm. The robot's
+  innovations are its diagnostic filter's, which the accommodation leaves alone; it has
+  absorbed the offset, so the offset's end is a jump the other way, and an alarm.
+  Waiting for ``cleared`` would leave the correction on a sensor that no longer needs
+  it: every body off the path the other way, and the episode never quiet;
+- any other action: when the episode is ``cleared``.
+"""
+
+from __future__ import annotations
+
+from fdi.agents.accommodation import ACCOMMODATED, Accommodation
+from fdi.diagnoser.channels import family
+from fdi.diagnoser.identify import Answer
+from fdi.protocol.messages import Command, Event
+
+__all__ = ["ACTED", "Recovery", "command_of"]
+
+#: The kinds acted on. The campaign (docs/detection.md) names offsets, actuator biases, stuck sensors and noise
+#: right in 90 to 100 % of runs, drifts in half and actuator losses in a quarter; and a turn-rate bias on the
+#: paper's master comes out ``drift:y``, consistently (docs/recovery.md). Correcting a drift that is a turn-rate
+#: bias takes the body metres off the path: those two kinds are reported, never acted on.
+ACTED = ("offset", "stuck", "noise", "actuator_bias")
+
+
+class Recovery:
+    """The actions on a fleet: started on confirmed identifications, undone on ``cleared``."""
+
+    def __init__(self) -> None:
+        self._acting: dict[str, Accommodation] = {}
+        self._since: dict[str, float] = {}
+
+    @property
+    def acting(self) -> dict[str, Accommodation]:
+        """Per robot, the fault it accommodates now."""
+        return dict(self._acting)
+
+    def confirmed(self, robot: str, channel: str | None, answer: Answer, t: float, calm: bool) -> Event | None:
+        """A fit of isolated ``robot`` (isolated on ``channel``) agreed with the one before; ``calm``: no timing
+        condition is active. The ``recovered`` event of the action it starts, or None (rules 1 to 5)."""
+        action = _action(answer)
+        if action is None or not calm or robot in self._acting or not _innovation(channel):
+            return None
+        self._acting[robot], self._since[robot] = action, t
+        size = answer.size or ()
+        return Event("recovered", t, robot=robot, channel=f"accommodate {action.kind}:{action.target}",
+                     onset=action.onset, size=size)  # fmt: skip
+
+    def alarmed(self, robot: str, channel: str, t: float) -> list[Event]:
+        """An alarm of ``robot`` on ``channel`` began at ``t``: an accommodated offset's end undoes it."""
+        action = self._acting.get(robot)
+        if action is None or action.kind != "offset" or not _innovation(channel) or t <= self._since[robot]:
+            return []
+        return [self._restore(robot, t)]
+
+    def cleared(self, t: float) -> list[Event]:
+        """The episode is over: every action of it undone."""
+        return [self._restore(r, t) for r in list(self._acting)]
+
+    def _restore(self, robot: str, t: float) -> Event:
+        a = self._acting.pop(robot)
+        del self._since[robot]
+        return Event("recovered", t, robot=robot, channel=f"restore {a.kind}:{a.target}")
+
+
+def command_of(event: Event) -> Command | None:
+    """The command that carries out a ``recovered`` event at its robot; None for any other event."""
+    if event.kind != "recovered" or event.robot is None or not event.channel:
+        return None
+    verb, _, what = event.channel.partition(" ")
+    kind, _, target = what.partition(":")
+    if verb == "restore":
+        return Command(event.robot, "restore", {"kind": kind, "target": target})
+    magnitude = event.size[0] if event.size else 0.0
+    fault = {"kind": kind, "target": target, "magnitude": magnitude, "onset": event.onset or 0.0}
+    return Command(event.robot, "accommodate", fault)
+
+
+def _innovation(channel: str | None) -> bool:
+    return channel is not None and family(channel) == "innovation"
+
+
+def _action(answer: Answer) -> Accommodation | None:
+    """The accommodation of an identified fault, if it is one a robot can do and its size is sure enough."""
+    if answer.kind not in ACTED or answer.target not in ACCOMMODATED.get(answer.kind, ()):
+        return None
+    if answer.size is None:  # stuck: the channel is dropped, no size needed
+        return Accommodation(answer.kind, answer.target, 0.0, answer.onset) if answer.kind == "stuck" else None
+    m, low, high = answer.size
+    if not (low > 0.0 or high < 0.0) or high - low >= abs(m):
+        return None
+    return Accommodation(answer.kind, answer.target, m, answer.onset)

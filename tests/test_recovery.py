@@ -1,0 +1,173 @@
+"""Recovery: the fleet acts on its diagnosis (``fdi.diagnoser.recovery``, ``fdi.agents.accommodation``).
+
+The paper's fault is accommodated and every body goes back to the path, in ``fdi sim`` and in ``fdi up``;
+the rule that acts is stricter than the one that reports (no action without a fault, none on a kind the
+identification gets wrong); an action is undone when its fault ends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fdi.agents.accommodation import Accommodation
+from fdi.agents.sim import simulate as run_sim
+from fdi.api import diagnose, read_recording, simulate
+from fdi.base.fault import Fault
+from fdi.base.loader import loads
+from fdi.base.scenario import Scenario
+from fdi.base.trace import Trace
+from fdi.diagnoser.identify import Answer
+from fdi.diagnoser.recovery import Recovery, command_of
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.errors import ScenarioError
+from fdi.protocol.messages import Command
+from tests.helpers import fdi, up_json
+
+BIAS = Fault("m", "actuator_bias", "omega", 0.3, 12.0)
+
+
+def off_path(scenario: Scenario, trace: Trace, after: float) -> dict[str, float]:
+    """Each robot's largest distance (m) from its place on the path from ``after`` s to the end."""
+    out = {}
+    for spec in scenario.robots:
+        rt = trace.robots[spec.id]
+        t, x = rt.t(), rt.x()
+        nominal = np.array([scenario.path.nominal_state(tt, spec.offset)[:2] for tt in t])
+        out[spec.id] = float(np.hypot(*(x[:, :2] - nominal).T)[t >= after].max())
+    return out
+
+
+def recovered(scenario: Scenario, thresholds: Thresholds) -> tuple[Trace, dict[str, object]]:
+    run = simulate(replace(scenario, recovery=True), thresholds=thresholds)
+    return run.trace, diagnose(run).to_dict()
+
+
+def test_the_paper_fault_is_accommodated_and_every_body_is_back_on_the_path(
+    paper: Scenario, paper_thresholds: Thresholds
+) -> None:
+    trace, summary = recovered(paper, paper_thresholds)
+    assert summary["isolated"] == ["m"] and summary["false_alarms"] == []
+    (action,) = summary["recovered"]
+    assert action["robot"] == "m" and action["action"] == "accommodate offset:x" and 15.0 < action["t"] <= 16.5
+    worst = off_path(paper, trace, 22.0)  # 7 s after the fault
+    assert max(worst.values()) < 0.15, worst
+    without = off_path(paper, run_sim(paper), 22.0)
+    assert min(without.values()) > 0.4, without  # the paper's: every body stays about 0.5 m off
+
+
+def test_the_diagnosis_after_the_fact_has_the_events_the_run_acted_on(
+    paper: Scenario, paper_thresholds: Thresholds
+) -> None:
+    sc = replace(paper, recovery=True)
+    run = simulate(sc, thresholds=paper_thresholds)
+    again = diagnose(run).to_dict()  # offline, on the trace: the same pushes in the same order
+    online = [e for e in again["events"] if e["kind"] == "recovered"]
+    assert [e["channel"] for e in online] == ["accommodate offset:x"]
+    assert diagnose(simulate(sc, thresholds=paper_thresholds)).to_dict()["events"] == again["events"]
+
+
+def test_no_action_without_a_fault(paper: Scenario, paper_thresholds: Thresholds) -> None:
+    trace, summary = recovered(paper.without_faults(), paper_thresholds)
+    assert summary["recovered"] == [] and summary["false_alarms"] == []
+    np.testing.assert_array_equal(trace.robots["s2"].x(), run_sim(paper.without_faults()).robots["s2"].x())
+
+
+def test_an_action_is_undone_when_its_fault_ends(paper: Scenario, paper_thresholds: Thresholds) -> None:
+    ends = replace(paper, faults=(replace(paper.faults[0], end=21.0),))
+    trace, summary = recovered(ends, paper_thresholds)
+    actions = [(a["robot"], a["action"]) for a in summary["recovered"]]
+    assert actions == [("m", "accommodate offset:x"), ("m", "restore offset:x")], summary["events"]
+    assert 21.0 <= summary["recovered"][1]["t"] <= 21.5  # at the end's own innovation alarm, not at ``cleared``
+    worst = off_path(ends, trace, summary["recovered"][1]["t"] + 5.0)
+    assert max(worst.values()) < 0.15, worst
+
+
+def test_a_kind_the_identification_gets_wrong_is_reported_and_not_acted_on(
+    paper: Scenario, paper_thresholds: Thresholds
+) -> None:
+    # A turn-rate bias on m comes out as a drift in y (docs/recovery.md): correcting that drift would take the
+    # body metres off the path, so the recovery leaves it.
+    _, summary = recovered(replace(paper, faults=(BIAS,)), paper_thresholds)
+    assert summary["isolated"] == ["m"]
+    assert [i["kind"] for i in summary["identified"]] == ["drift"]
+    assert summary["recovered"] == []
+
+
+def test_a_compensated_actuator_bias_keeps_the_followers_on_the_path(paper: Scenario) -> None:
+    # The accommodation itself, given the right answer (what the identification does not yet say for this
+    # fault): m compensates 0.3 rad/s in its turn rate from 13 s.
+    sc = replace(paper, faults=(BIAS,))
+    act = Command("m", "accommodate", {"kind": "actuator_bias", "target": "omega", "magnitude": 0.3, "onset": 12.0})
+    trace = run_sim(sc, on_step=lambda k, _: [act] if k == 1300 else None)
+    worst, without = off_path(sc, trace, 20.0), off_path(sc, run_sim(sc), 20.0)
+    assert max(worst.values()) < 0.3 < min(without.values()), (worst, without)
+
+
+def test_the_rule_that_acts_is_stricter_than_the_one_that_reports() -> None:
+    rec = Recovery()
+    sure = Answer("offset", "x", 15.0, (0.5, 0.47, 0.53))
+    assert rec.confirmed("m", "isum_x", Answer("drift", "y", 12.3, (0.26, 0.24, 0.28)), 14.0, True) is None
+    assert rec.confirmed("m", "isum_x", Answer("offset", "x", 15.0, (0.05, -0.01, 0.11)), 16.0, True) is None
+    assert rec.confirmed("m", "isum_x", Answer("offset", "x", 15.0, (0.2, 0.05, 0.35)), 16.0, True) is None
+    assert rec.confirmed("m", "ref_x", sure, 16.0, True) is None  # a pattern, not the robot's own evidence
+    assert rec.confirmed("m", "isum_x", sure, 16.0, False) is None  # a timing condition is active
+    assert rec.confirmed("m", "isum_x", Answer(None, "", 15.0, None), 16.0, True) is None
+    event = rec.confirmed("m", "isum_x", sure, 16.0, True)
+    assert event is not None and event.channel == "accommodate offset:x"
+    assert rec.confirmed("m", "nis", sure, 16.5, True) is None  # one action per robot at a time
+    cmd = command_of(event)
+    assert cmd == Command("m", "accommodate", {"kind": "offset", "target": "x", "magnitude": 0.5, "onset": 15.0})
+    (undo,) = rec.cleared(25.0)
+    assert undo.channel == "restore offset:x"
+    assert command_of(undo) == Command("m", "restore", {"kind": "offset", "target": "x"})
+    assert rec.acting == {} and rec.cleared(26.0) == []
+
+
+def test_an_accommodation_names_what_is_wrong_with_it() -> None:
+    assert Accommodation.of({"kind": "stuck", "target": "y", "onset": 3.0}) == Accommodation("stuck", "y", 0.0, 3.0)
+    with pytest.raises(ValueError, match="cannot accommodate offset:omega"):
+        Accommodation.of({"kind": "offset", "target": "omega", "magnitude": 0.5, "onset": 1.0})
+    with pytest.raises(ValueError, match="magnitude and onset must be numbers"):
+        Accommodation.of({"kind": "offset", "target": "x", "magnitude": "big", "onset": 1.0})
+    with pytest.raises(ValueError, match="finite size and onset"):
+        Accommodation.of({"kind": "offset", "target": "x", "magnitude": float("nan"), "onset": 1.0})
+    with pytest.raises(ValueError, match="actuator_loss of 1 is not compensated"):
+        Accommodation.of({"kind": "actuator_loss", "target": "a", "magnitude": 1.0, "onset": 1.0})
+
+
+def test_recovery_is_read_from_the_scenario_and_refused_by_name(paper: Scenario) -> None:
+    base = 'name = "x"\n[[robots]]\nid = "m"\n'
+    assert not loads(base).recovery and loads(base + "[recovery]\nenabled = true\n").recovery
+    with pytest.raises(ScenarioError, match=r"recovery.enabled: expected true or false, got 'yes'"):
+        loads(base + '[recovery]\nenabled = "yes"\n')
+    with pytest.raises(ScenarioError, match=r"recovery.after: unknown key"):
+        loads(base + "[recovery]\nafter = 1\n")
+    on = replace(paper, recovery=True)
+    assert loads(on.to_toml()) == on
+
+
+@pytest.mark.multiprocess
+def test_up_recovers_the_paper_fault_over_zenoh(tmp_path: Path, paper_thresholds_file: Path) -> None:
+    out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, "--recover")
+    assert out["isolated"] == ["m"] and out["false_alarms"] == []
+    assert [(a["robot"], a["action"]) for a in out["recovered"]] == [("m", "accommodate offset:x")]
+    rec = read_recording(run_dir / "recording.mcap")
+    assert rec.scenario.recovery
+    worst = off_path(rec.scenario, rec.trace, 22.0)
+    assert max(worst.values()) < 0.15, worst
+
+
+def test_up_refuses_recovery_in_robot_hosts(tmp_path: Path) -> None:
+    proc = fdi("up", "paper", "--recover", "--robots-per-process", "3", "--runs-dir", str(tmp_path), check=False)
+    assert proc.returncode != 0 and "--recover: robot hosts do not accommodate faults yet" in proc.stderr
+
+
+def test_the_batch_refuses_recovery_by_name(paper: Scenario) -> None:
+    from fdi.agents.batch import check_supported
+
+    with pytest.raises(ScenarioError, match=r"recovery \(\[recovery\] enabled\) is not batched"):
+        check_supported(replace(paper, recovery=True))
