@@ -8,10 +8,12 @@ filter, beside the one it always runs:
   command sent to the actuators. Its innovations are what the robot reports, so the
   diagnoser still sees the fault, and sees it end;
 - the **control** filter takes the measurement corrected by the estimate (``offset``:
-  ``z_c - m``; ``drift``: ``z_c - m (t - onset)``) or without the faulty channel
-  (``stuck``, ``noise``: the other coordinate only, the model predicts the rest), and
-  predicts with the input that reaches the body once compensated. Its estimate is
-  the one the controller follows and the robot publishes.
+  ``z_c - m``; ``drift``: ``z_c - m (t - onset)``), weighs a noisy channel by its noise
+  (``noise``: ``R_cc + m^2``), or goes without the faulty channel (``stuck``: the other
+  coordinate only, the model predicts the rest, replayed from the onset on the steps the
+  robot kept, :data:`HISTORY_S`, so the reading it froze never steers it), and predicts
+  with the input that reaches the body once compensated. Its estimate is the one the
+  controller follows and the robot publishes.
 
 An actuator fault is compensated in the command, within the actuators' limits:
 ``actuator_bias`` ``u_c - m``, ``actuator_loss`` ``u_c / (1 - m)``.
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +37,7 @@ from fdi.base.fault import ACTUATOR_TARGETS, SENSOR_TARGETS
 from fdi.base.path import Array
 from fdi.base.plants import Limits
 
-__all__ = ["ACCOMMODATED", "Accommodation", "Accommodator"]
+__all__ = ["ACCOMMODATED", "HISTORY_S", "Accommodation", "Accommodator", "Kept"]
 
 #: The kinds a robot can accommodate, and on which targets.
 ACCOMMODATED: dict[str, tuple[str, ...]] = {
@@ -48,6 +50,21 @@ ACCOMMODATED: dict[str, tuple[str, ...]] = {
 }
 #: The largest loss compensated: beyond it the command would be multiplied past any actuator's range.
 MAX_LOSS = 0.9
+#: How much of its past a robot that may be told to accommodate keeps (s): from before a fault's onset to the
+#: diagnoser's last fit (``fdi.diagnoser.identify``: 1.5 s before the alarm to 4 s after), and some.
+HISTORY_S = 8.0
+
+
+@dataclass(frozen=True, slots=True)
+class Kept:
+    """One step of a robot's past, as its diagnostic filter saw it: the measurement it took (None: none), the
+    input it predicted with, and its posterior."""
+
+    k: int
+    z: Array | None
+    u: Array
+    x: Array
+    P: Array
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,14 +121,35 @@ class Accommodation:
 
 
 class Accommodator:
-    """A robot's control filter while it accommodates a fault: started from the diagnostic filter's state."""
+    """A robot's control filter while it accommodates a fault: started from the diagnostic filter's state (a
+    stuck sensor's: replayed from the onset over ``kept``, the robot's past, oldest first)."""
 
-    def __init__(self, action: Accommodation, diagnostic: UnicycleEkf, t: float) -> None:
+    def __init__(self, action: Accommodation, diagnostic: UnicycleEkf, t: float, kept: Sequence[Kept] = ()) -> None:
         self.action = action
         self.filter: UnicycleEkf = copy.deepcopy(diagnostic)
-        if not action.is_actuator:  # the estimate has followed the faulty sensor: take its error out
-            c = SENSOR_TARGETS[action.target]
+        if action.is_actuator:
+            return
+        c = SENSOR_TARGETS[action.target]
+        if action.kind == "noise":
+            self.filter.R = self.filter.R.copy()
+            self.filter.R[c, c] += action.magnitude**2
+        elif action.kind == "stuck":
+            self._replay(c, kept, round(action.onset / diagnostic.te))
+        else:  # the estimate has followed the faulty sensor: take its error out
             self.filter.x[c, 0] -= action.correction(t)
+
+    def _replay(self, c: int, kept: Sequence[Kept], k_onset: int) -> None:
+        """From the posterior before the onset, every step since again without channel ``c``."""
+        past = [step for step in kept if step.k >= k_onset - 1]
+        if not past:  # nothing kept from before the onset: go on from now
+            return
+        f = self.filter
+        f.x, f.P = past[0].x.reshape(4, 1).copy(), past[0].P.copy()
+        for step in past[1:]:
+            if step.z is None:
+                f.step(None, step.u)
+            else:
+                f.step_one(float(step.z[1 - c]), 1 - c, step.u)
 
     def step(self, z: Array | None, u_prev: Array, t: float, age: float) -> EkfStep:
         """The control filter's step on the raw measurement ``z``: corrected, or without the faulty channel."""
@@ -123,4 +161,6 @@ class Accommodator:
             fixed = np.array(z, dtype=float)
             fixed[c] -= a.correction(t)
             return self.filter.step(fixed, u_prev, age)
+        if a.kind == "noise":
+            return self.filter.step(z, u_prev, age)
         return self.filter.step_one(float(z[1 - c]), 1 - c, u_prev)

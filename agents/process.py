@@ -154,7 +154,7 @@ class Agent:
         self.wall = WallClock(f for f in scenario.faults if f.robot == robot)
         params = next(p for p in robot_params(scenario) if p.id == robot)
         self.plant = ros2_plant(scenario, robot, clock, speed)
-        self.core = RobotCore(params, scenario.seed, self.plant)
+        self.core = RobotCore(params, scenario.seed, self.plant, keep=scenario.recovery)
         self.rejects = RejectCounter(logger=log)
         self.bounds = RunBounds(scenario.te, scenario.steps, FRESH_S)  # what a neighbour's message can be
         self.cond = threading.Condition()

@@ -14,6 +14,7 @@ takes the command. The estimate, the control and the residuals are the same.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Protocol
@@ -21,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from fdi.agents import model
-from fdi.agents.accommodation import Accommodation, Accommodator
+from fdi.agents.accommodation import HISTORY_S, Accommodation, Accommodator, Kept
 from fdi.agents.consensus import NeighbourView, consensus_reference
 from fdi.agents.controller import control
 from fdi.agents.ekf import UnicycleEkf
@@ -81,9 +82,11 @@ class RobotCore:
     params : the robot's fixed description.
     seed : scenario seed; the robot draws from ``default_rng([seed, index])``.
     plant : a body it does not simulate; None: its plant and sensor are simulated here.
+    keep : keep the last :data:`~fdi.agents.accommodation.HISTORY_S` of its steps, which accommodating a
+        stuck sensor replays (a fleet that may recover).
     """
 
-    def __init__(self, params: RobotParams, seed: int, plant: ExternalPlant | None = None) -> None:
+    def __init__(self, params: RobotParams, seed: int, plant: ExternalPlant | None = None, keep: bool = False) -> None:
         self.params = params
         self._plant = plant
         self._noise: Array = np.zeros(6)
@@ -93,6 +96,8 @@ class RobotCore:
         self._u_sent = self._u_prev  # what it sent the actuators for it (another while it compensates a fault)
         self._ekf = UnicycleEkf(self._x, params.tuning, params.te)
         self._accommodating: Accommodator | None = None
+        #: The past a stuck sensor's accommodation replays (``keep``: the fleet may be told to recover).
+        self._kept: deque[Kept] | None = deque(maxlen=round(HISTORY_S / params.te)) if keep else None
         self._sensor_memory = SensorFaultState(stuck={})
         self._block: Array = np.empty((0, 6))
         self._block_used = 0
@@ -134,7 +139,7 @@ class RobotCore:
 
     def accommodate(self, action: Accommodation, t: float) -> None:
         """From the next step, accommodate an identified fault (``fdi.agents.accommodation``); one at a time."""
-        self._accommodating = Accommodator(action, self._ekf, t)
+        self._accommodating = Accommodator(action, self._ekf, t, self._kept or ())
 
     def restore(self) -> None:
         """Stop accommodating: the diagnostic filter steers again."""
@@ -178,6 +183,8 @@ class RobotCore:
             apply_sensor_faults(z, t, p.faults, self._sensor_memory, self._rng) if p.faults and z is not None else z
         )
         est = self._ekf.step(z_faulty, self._u_sent, age)  # the diagnostic filter: the residuals' innovations
+        if self._kept is not None:
+            self._kept.append(Kept(k, z_faulty, self._u_sent, est.x_post, est.P_post))
         acc = self._accommodating
         x_hat = est.x_post if acc is None else acc.step(z_faulty, self._u_prev, t, age).x_post
         if x_true is None:  # a body nobody simulates and that tells no truth: its truth is its estimate

@@ -63,7 +63,7 @@ def simulate(
         )
     seed = scenario.seed if seed is None else seed
     params = robot_params(scenario)
-    cores = {p.id: RobotCore(p, seed) for p in params}
+    cores = {p.id: RobotCore(p, seed, keep=scenario.recovery) for p in params}
     per = robots_per_host or 0
     hosts = [HostCore(params[i : i + per], seed) for i in range(0, len(params), per)] if per else []
     inboxes = {rid: inboxes_for(scenario, rid, seed, links) for rid in cores}

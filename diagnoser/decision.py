@@ -388,6 +388,8 @@ class Diagnoser(TimingRules):
             if onset:
                 alarming.add(r, st.channel)
                 self._fire(new, r, st.channel, msg.t)
+                for event in self.recovery.alarmed(r, st.channel, st.direction, msg.t) if self.recovery else ():
+                    self._emit(new, event)
             elif not st.alarm:
                 alarming.discard(r, st.channel)
             ep = self._episode
@@ -400,8 +402,6 @@ class Diagnoser(TimingRules):
         onset = Event("alarm", t, robot=robot, channel=channel)
         self.alarm_onsets.append(onset)
         self._emit(new, onset)
-        for event in self.recovery.alarmed(robot, channel, t) if self.recovery is not None else ():
-            self._emit(new, event)
         ep = self._episode
         if ep is None:
             masked = {self._index[m] for m in self._conditions.masked_robots()}

@@ -13,6 +13,7 @@ from typing import Any
 from fdi.agents.robot import StepOutput
 from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
+from fdi.diagnoser.calibration import with_glr_if_needed
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.identify import Identifier
 from fdi.diagnoser.recovery import Recovery, command_of
@@ -82,7 +83,9 @@ class Online:
     """
 
     def __init__(self, scenario: Scenario, thresholds: Thresholds) -> None:
-        self.diagnoser = diagnoser_of(scenario, thresholds)
+        #: The thresholds it judges by: ``thresholds``, with the ``glr`` models made if the detector needs them.
+        self.thresholds = with_glr_if_needed(thresholds, scenario)
+        self.diagnoser = diagnoser_of(scenario, self.thresholds)
         self._links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
 
     def __call__(self, k: int, outputs: Mapping[str, StepOutput]) -> list[Command]:

@@ -9,8 +9,8 @@ that no action is ever taken on a false alarm. An identified fault is accommodat
 2. two fits in a row, :data:`~fdi.diagnoser.identify.EVERY_S` apart, said the same
    kind, target and size (the later size inside the earlier one's 95 % interval);
 3. its kind is one the identification names reliably (:data:`ACTED`) and the robot can
-   accommodate (:data:`~fdi.agents.accommodation.ACCOMMODATED`), and the size's 95 %
-   interval excludes 0 and is narrower than the size itself;
+   accommodate (:data:`~fdi.agents.accommodation.ACCOMMODATED`); the size is at least
+   :data:`MIN_SIZE`, and its 95 % interval excludes 0 and is narrower than the size itself;
 4. no timing condition is active (no robot late, silent or lost, no overload): a
    diagnosis made on starved evidence names no action;
 5. nothing is being accommodated on that robot already.
@@ -19,28 +19,38 @@ Each action is a ``recovered`` event (channel ``accommodate kind:target``), sent
 the robot as a command. It is undone (a ``recovered`` event ``restore kind:target``)
 when its fault is seen to end:
 
-- an accommodated ``offset``: at the robot's next innovation alarm. The robot's
-  innovations are its diagnostic filter's, which the accommodation leaves alone; it has
-  absorbed the offset, so the offset's end is a jump the other way, and an alarm.
-  Waiting for ``cleared`` would leave the correction on a sensor that no longer needs
-  it: every body off the path the other way, and the episode never quiet;
+- an accommodated ``offset``: at the robot's next ``isum`` alarm on that coordinate, on
+  the side opposite the offset's, :data:`REVERSE_AFTER_S` or more after the action. The
+  robot's innovations are its diagnostic filter's, which the accommodation leaves alone;
+  it has absorbed the offset, so the offset's end is a jump the other way. Waiting for
+  ``cleared`` would leave the correction on a sensor that no longer needs it: every body
+  off the path the other way, and the episode never quiet;
 - any other action: when the episode is ``cleared``.
 """
 
 from __future__ import annotations
+
+import math
 
 from fdi.agents.accommodation import ACCOMMODATED, Accommodation
 from fdi.diagnoser.channels import family
 from fdi.diagnoser.identify import Answer
 from fdi.protocol.messages import Command, Event
 
-__all__ = ["ACTED", "Recovery", "command_of"]
+__all__ = ["ACTED", "MIN_SIZE", "REVERSE_AFTER_S", "Recovery", "command_of"]
 
 #: The kinds acted on. The campaign (docs/detection.md) names offsets, actuator biases, stuck sensors and noise
 #: right in 90 to 100 % of runs, drifts in half and actuator losses in a quarter; and a turn-rate bias on the
 #: paper's master comes out ``drift:y``, consistently (docs/recovery.md). Correcting a drift that is a turn-rate
 #: bias takes the body metres off the path: those two kinds are reported, never acted on.
 ACTED = ("offset", "stuck", "noise", "actuator_bias")
+#: The smallest size acted on, per kind (m, rad/s or m/s^2; a noise's std in m): twice the bank's probe, 2.5 times
+#: the sensor's noise. Small answers are where kinds are confused: in 20 runs of a 0.5 loss of m's acceleration,
+#: every wrong answer that would have been acted on was an offset or an actuator bias of 0.086 to 0.115.
+MIN_SIZE = {"offset": 0.2, "actuator_bias": 0.2, "noise": 0.05}
+#: An offset's own response has a reverse lobe in its first second (the filter overshoots back): an alarm on the
+#: other side that soon is not the offset's end (the episode's latch waits as long: ``decision_window``).
+REVERSE_AFTER_S = 1.0
 
 
 class Recovery:
@@ -66,10 +76,13 @@ class Recovery:
         return Event("recovered", t, robot=robot, channel=f"accommodate {action.kind}:{action.target}",
                      onset=action.onset, size=size)  # fmt: skip
 
-    def alarmed(self, robot: str, channel: str, t: float) -> list[Event]:
-        """An alarm of ``robot`` on ``channel`` began at ``t``: an accommodated offset's end undoes it."""
+    def alarmed(self, robot: str, channel: str, direction: int, t: float) -> list[Event]:
+        """An alarm of ``robot`` on ``channel`` began at ``t`` (``direction``: an ``isum`` side, else 0): the
+        reverse jump of an accommodated offset's end undoes it."""
         action = self._acting.get(robot)
-        if action is None or action.kind != "offset" or not _innovation(channel) or t <= self._since[robot]:
+        if action is None or action.kind != "offset" or channel != f"isum_{action.target}":
+            return []
+        if direction != -math.copysign(1.0, action.magnitude) or t < self._since[robot] + REVERSE_AFTER_S:
             return []
         return [self._restore(robot, t)]
 
@@ -107,6 +120,6 @@ def _action(answer: Answer) -> Accommodation | None:
     if answer.size is None:  # stuck: the channel is dropped, no size needed
         return Accommodation(answer.kind, answer.target, 0.0, answer.onset) if answer.kind == "stuck" else None
     m, low, high = answer.size
-    if not (low > 0.0 or high < 0.0) or high - low >= abs(m):
+    if abs(m) < MIN_SIZE[answer.kind] or not (low > 0.0 or high < 0.0) or high - low >= abs(m):
         return None
     return Accommodation(answer.kind, answer.target, m, answer.onset)

@@ -19,6 +19,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -56,13 +57,7 @@ Progress = Callable[[int, int, str], None]
 
 
 def scenarios() -> dict[str, str]:
-    """The scenarios that ship with fdi.
-
-    Returns
-    -------
-    dict
-        Name -> one line on what it is for; each name is a valid :func:`load` argument.
-    """
+    """The scenarios that ship with fdi: name (a valid :func:`load` argument) -> one line on what it is for."""
     from fdi.base.loader import load as load_file
     from fdi.base.loader import shipped
 
@@ -216,11 +211,10 @@ def simulate(scenario: Scenario, seed: int | None = None, thresholds: Thresholds
     started = time.perf_counter()
     trace: Trace | None
     if sc.recovery:  # the diagnoser acts during the run: it is stepped with the simulator
-        from fdi.diagnoser.calibration import with_glr_if_needed
         from fdi.diagnoser.pipeline import Online
 
-        th = with_glr_if_needed(thresholds_for(sc, thresholds), sc)
-        trace = run_sim(sc, on_step=Online(sc, th))
+        online = Online(sc, thresholds_for(sc, thresholds))
+        th, trace = online.thresholds, run_sim(sc, on_step=online)
     elif thresholds is None:
         th, trace = calibrate_and_simulate(sc)
         assert trace is not None
@@ -359,6 +353,18 @@ def mc(
     with _cluster(cluster, shards) as c:
         result = run_batch(scenario, th, runs, first_seed=first_seed, on_chunk=chunk, cluster=c)
     return Result("mc", mc_summary(scenario, result, first_seed))
+
+
+def containment(
+    scenario: Scenario, runs: int = 20, first_seed: int = 10_000, thresholds: Thresholds | str | Path | None = None
+) -> Result:
+    """How far each run's fault takes the fleet off its path, recovery off and on (``fdi mc --recover``): ``off``
+    and ``on`` (``contained``, ``back_s_median``, ``max_m_median``), the actions (``wrong_robot``, ``wrong_kind``)."""
+    from fdi.experiments.containment import containment as contain
+
+    sc = replace(scenario, recovery=False)
+    th = thresholds_for(sc, thresholds)
+    return Result("containment", contain(sc, th, list(range(first_seed, first_seed + runs))))
 
 
 def compare(

@@ -81,6 +81,10 @@ COVERED = {
     "fdi inject s1 --kind link_down --from m --duration 5":
         "tests/test_link_faults.py::test_a_link_fault_injected_at_run_time_is_a_link (with --start 15)",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
+    "fdi up paper --recover": "tests/test_recovery.py::test_up_recovers_the_paper_fault_over_zenoh",
+    "fdi mc paper --recover --no-faults --runs 480": "tests/test_recovery.py::test_no_action_without_a_fault (one run)",
+    "fdi mc paper --recover --runs 20":
+        "tests/test_recovery.py::test_fdi_mc_recover_measures_containment_off_and_on (2 runs, each three scalar ones)",
     # Fleets across machines: the namespace test, two hosts, a clock shifted on one of them, zenoh-cli watching.
     ".venv/bin/pytest tests/test_multihost.py -k namespaces": SPLIT,
     ".venv/bin/fdi up scenarios/paper.toml --fleet paper-1 --only m,diagnoser,recorder --listen tcp/0.0.0.0:7447"

@@ -171,3 +171,22 @@ def test_the_batch_refuses_recovery_by_name(paper: Scenario) -> None:
 
     with pytest.raises(ScenarioError, match=r"recovery \(\[recovery\] enabled\) is not batched"):
         check_supported(replace(paper, recovery=True))
+
+
+def test_a_stuck_sensor_is_dead_reckoned_from_its_onset(paper: Scenario, paper_thresholds: Thresholds) -> None:
+    # The control filter goes without x, replayed from before the onset: the frozen reading never steers it.
+    stuck = replace(paper, faults=(Fault("m", "stuck", "x", 0.0, 15.0),))
+    trace, summary = recovered(stuck, paper_thresholds)
+    assert [a["action"] for a in summary["recovered"]] == ["accommodate stuck:x"]
+    worst, without = off_path(stuck, trace, 15.0), off_path(stuck, run_sim(stuck), 15.0)
+    assert max(worst.values()) < 1.5 and min(without.values()) > 10.0, (worst, without)
+
+
+def test_fdi_mc_recover_measures_containment_off_and_on(paper: Scenario, paper_thresholds: Thresholds) -> None:
+    from fdi.api import containment
+
+    out = containment(paper, runs=2, thresholds=paper_thresholds).to_dict()
+    assert out["runs"] == 2 and out["actions"] == 2 and out["wrong_robot"] == out["wrong_kind"] == 0
+    assert out["on"]["late_m_max"] < 0.15 < 0.4 < out["off"]["late_m_max"]
+    assert out["off"]["contained"] == 0.0 and out["on"]["max_m_median"] < out["off"]["max_m_median"]
+    assert all(r["on"]["late_m"] < 0.15 for r in out["per_run"])

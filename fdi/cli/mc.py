@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from fdi.base.scenario import Scenario
 
 HELP = "Monte-Carlo: many runs at once, vectorised over runs; false alarms per robot-hour, isolation"
 DESCRIPTION = (
@@ -14,7 +18,8 @@ DESCRIPTION = (
 EPILOG = """examples:
   fdi mc paper --no-faults --runs 1200              # 25 robot-hours
   fdi mc paper --no-faults --runs 4800 --workers 2  # 100 robot-hours on 2 local dask workers, same numbers
-  fdi mc paper --no-faults --runs 4800 --workers 2 --resume   # after an interrupt: the shards left only"""
+  fdi mc paper --no-faults --runs 4800 --workers 2 --resume   # after an interrupt: the shards left only
+  fdi mc paper --recover --runs 20                  # containment, recovery off and on (docs/recovery.md)"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="OUT",
                    help="where a cluster run keeps its finished shards (default: RUNS_DIR/mc-<scenario>)")  # fmt: skip
     p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--recover", action="store_true",
+                   help="containment: each run with the recovery off and on, the diagnoser stepped with it (the "
+                        "scalar simulator on every core, not the batch; docs/recovery.md)")  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
@@ -45,6 +53,8 @@ def main(args: argparse.Namespace) -> int:
     from fdi.experiments.progress import Progress
 
     scenario = scenario_of(args)
+    if args.recover:
+        return _contain(args, scenario)
     cluster = cluster_of(args, args.resume)
     folder = Path(args.output) if args.output else Path(args.runs_dir) / f"mc-{scenario.name}"
     if not args.thresholds:
@@ -54,4 +64,19 @@ def main(args: argparse.Namespace) -> int:
         result = mc(scenario, args.runs, args.first_seed, args.thresholds, bar, cluster=cluster,
                     shards=folder / "shards")  # fmt: skip
     out(json.dumps(result.to_dict()) if args.json else format_mc(result.to_dict()))
+    return 0
+
+
+def _contain(args: argparse.Namespace, scenario: Scenario) -> int:
+    import json
+
+    from fdi.api import containment
+    from fdi.cli.options import out
+    from fdi.errors import UserError
+    from fdi.experiments.containment import format_containment
+
+    if args.workers or args.scheduler or args.resume:
+        raise UserError("--recover: runs on this machine's cores; --workers, --scheduler and --resume are the batch's")
+    result = containment(scenario, args.runs, args.first_seed, args.thresholds)
+    out(json.dumps(result.to_dict()) if args.json else format_containment(result.to_dict()))
     return 0

@@ -1,0 +1,156 @@
+"""Containment: how far a fault takes the fleet off its path, with the recovery on and off (``fdi mc --recover``).
+
+Each run is simulated twice with its seed: as it is, and with ``[recovery] enabled``, the
+diagnoser stepped with the simulator (``fdi.diagnoser.pipeline.Online``). The recovery acts
+only on what a diagnosis isolates, so the batch of ``fdi mc``, which steps no diagnoser, cannot
+carry it: these runs are the scalar simulator's, on a pool of processes.
+
+Per run and robot, the distance ``d(t)`` of the body from its place on the path (the nominal
+state plus its formation offset). Its *band* is the largest ``d`` of the same seed's fault-free
+run after the warmup: the robot's own fault-free error (its mean + 3 to 4 sigma; a band from
+``mean + 3 std`` of ten seconds is crossed by the fault-free run itself). Then:
+
+- ``max_m``: the largest ``d`` of any robot after the fault, ``late_m`` from :data:`LATE_S` after it;
+- ``back_s``: from the fault to the time after which every body stays within its band, to the
+  end; None when one is still outside it in the run's last :data:`HOLD_S` seconds (not contained);
+- the actions: each ``recovered`` event, and those on a robot with no fault (``wrong_robot``), or
+  on a kind and target other than the robot's fault (``wrong_kind``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from fdi.agents.sim import simulate
+from fdi.base.scenario import Scenario
+from fdi.base.trace import Trace
+from fdi.diagnoser.calibration import _context
+from fdi.diagnoser.pipeline import Online
+from fdi.diagnoser.summary import summarize
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.experiments.progress import Progress
+
+__all__ = ["HOLD_S", "LATE_S", "containment", "distances", "format_containment", "run_contained"]
+
+#: A run is contained if every body is within its band for at least this long before the end (s).
+HOLD_S = 2.0
+#: ``late_m``: the largest distance from this long after the fault to the end (the recovery issue's 7 s).
+LATE_S = 7.0
+
+
+def distances(scenario: Scenario, trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+    """Times ``(n,)`` and each robot's distance from its place on the path ``(n, robots)`` (m)."""
+    t = trace.robots[scenario.ids[0]].t()
+    path = scenario.path
+    w = path.frequency
+    out = np.empty((len(t), len(scenario.ids)))
+    for j, spec in enumerate(scenario.robots):
+        x = trace.robots[spec.id].x()
+        nominal = np.stack([path.speed * t + spec.offset[0], path.amplitude * np.sin(w * t) + spec.offset[1]], axis=1)
+        out[:, j] = np.hypot(*(x[:, :2] - nominal).T)
+    return t, out
+
+
+def _figures(scenario: Scenario, trace: Trace, t_fault: float, band: np.ndarray) -> dict[str, Any]:
+    t, d = distances(scenario, trace)
+    after = t >= t_fault
+    late = t >= t_fault + LATE_S
+    outside = np.nonzero(after & (d > band).any(axis=1))[0]
+    back_at = float(t[outside[-1]] + scenario.te) if len(outside) else t_fault
+    back = back_at - t_fault if back_at <= scenario.duration - HOLD_S else None
+    return {"max_m": round(float(d[after].max()), 4), "late_m": round(float(d[late].max()), 4) if late.any() else None,
+            "back_s": None if back is None else round(back, 3)}  # fmt: skip
+
+
+def run_contained(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
+    """One seed's run with the recovery off and on: its figures and the recovery's actions."""
+    scenario, thresholds, seed = args
+    sc = replace(scenario.with_seed(seed), recovery=False)
+    on = replace(sc, recovery=True)
+    online = Online(on, thresholds)
+    trace_on = simulate(on, on_step=online)
+    online.diagnoser.finish()
+    d = online.diagnoser
+    summary = summarize(d.table, on.faults, d.events, d.alarm_onsets)
+    faults = [f for f in on.faults if f.explains_alarms]
+    t_fault = min((f.start for f in faults), default=math.inf)
+    faulty = {f.robot: f"{f.kind}:{f.target}" for f in faults}
+    actions = [a for a in summary["recovered"] if a["action"].startswith("accommodate ")]
+    out: dict[str, Any] = {
+        "seed": seed,
+        "actions": [f"{a['robot']} {a['action']} at {a['t']:g} s" for a in summary["recovered"]],
+        "wrong_robot": sum(a["robot"] not in faulty for a in actions),
+        "wrong_kind": sum(a["robot"] in faulty and a["action"].split()[1] != faulty[a["robot"]] for a in actions),
+        "false_alarms": len(summary["false_alarms"]),
+    }
+    if math.isfinite(t_fault):
+        clean = sc.without_faults()
+        t, free = distances(clean, simulate(clean))
+        band = free[t >= sc.diagnoser.warmup].max(axis=0)
+        out["off"] = _figures(sc, simulate(sc), t_fault, band)
+        out["on"] = _figures(on, trace_on, t_fault, band)
+    return out
+
+
+def containment(
+    scenario: Scenario, thresholds: Thresholds, seeds: list[int], workers: int | None = None
+) -> dict[str, Any]:
+    """``fdi mc --recover``: every seed's :func:`run_contained`, and the share contained with and without."""
+    workers = workers or min(len(seeds), os.cpu_count() or 1)
+    jobs = [(scenario, thresholds, s) for s in seeds]
+    with Progress(len(seeds), "runs") as bar:
+        if workers <= 1:
+            runs = []
+            for job in jobs:
+                runs.append(run_contained(job))
+                bar(len(runs), len(jobs), f"seed {job[2]}")
+        else:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=_context()) as pool:
+                runs = []
+                for r in pool.map(run_contained, jobs):
+                    runs.append(r)
+                    bar(len(runs), len(jobs), f"seed {r['seed']}")
+    faulty = [r for r in runs if "on" in r]
+    out: dict[str, Any] = {
+        "scenario": scenario.name,
+        "runs": len(runs),
+        "faults": [f.as_dict() for f in scenario.faults],
+        "actions": sum(len(r["actions"]) for r in runs),
+        "wrong_robot": sum(r["wrong_robot"] for r in runs),
+        "wrong_kind": sum(r["wrong_kind"] for r in runs),
+        "false_alarms": sum(r["false_alarms"] for r in runs),
+    }
+    for side in ("off", "on"):
+        if not faulty:
+            break
+        backs = [r[side]["back_s"] for r in faulty]
+        within = [b for b in backs if b is not None]
+        out[side] = {
+            "contained": round(len(within) / len(faulty), 4),
+            "back_s_median": round(float(np.median(within)), 3) if within else None,
+            "max_m_median": round(float(np.median([r[side]["max_m"] for r in faulty])), 4),
+            "late_m_max": max((r[side]["late_m"] for r in faulty if r[side]["late_m"] is not None), default=None),
+        }
+    out["per_run"] = runs
+    return out
+
+
+def format_containment(out: dict[str, Any]) -> str:
+    """What ``fdi mc --recover`` prints."""
+    lines = [f"{out['runs']} runs of {out['scenario']}, recovery off and on (the scalar simulator, seed by seed)"]
+    for side, name in (("off", "without recovery"), ("on", "with recovery")):
+        if side in out:
+            s = out[side]
+            back = f"{s['back_s_median']:.2f} s" if s["back_s_median"] is not None else "-"
+            lines.append(f"{name}: contained {s['contained']:.0%} (every body back within its fault-free error, "
+                         f"and staying), back after {back} (median), largest distance {s['max_m_median']:.3f} m "
+                         f"(median), {s['late_m_max']:.3f} m from {LATE_S:g} s after the fault (worst)")  # fmt: skip
+    lines.append(f"actions: {out['actions']}, on a robot without a fault {out['wrong_robot']}, on the wrong kind "
+                 f"{out['wrong_kind']}; false alarms {out['false_alarms']}")  # fmt: skip
+    return "\n".join(lines)
