@@ -124,7 +124,7 @@ def calibrate_and_simulate(
 def _models(th: Thresholds, scenario: Scenario, seeds: tuple[int, ...], glr: bool | None) -> Thresholds:
     """``th`` with the ``glr`` models if wanted, and identification's signatures (:func:`signatures_of`)."""
     th = with_glr(th, scenario, seeds) if _wants_glr(scenario, glr) else th
-    return replace(th, signatures=signatures_of(scenario, seeds[0]))
+    return replace(th, signatures=signatures_of(replace(scenario, recovery=False), seeds[0]))
 
 
 def _wants_glr(scenario: Scenario, glr: bool | None) -> bool:
@@ -133,7 +133,7 @@ def _wants_glr(scenario: Scenario, glr: bool | None) -> bool:
 
 def with_glr(thresholds: Thresholds, scenario: Scenario, seeds: tuple[int, ...]) -> Thresholds:
     """``thresholds`` with the ``glr`` test's models of every robot (:func:`glr_models`)."""
-    return replace(thresholds, glr=glr_models(scenario, seeds))
+    return replace(thresholds, glr=glr_models(replace(scenario, recovery=False), seeds))
 
 
 def with_glr_if_needed(thresholds: Thresholds, scenario: Scenario) -> Thresholds:
