@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from fdi.agents.consensus import motion, wmsr
 from fdi.agents.model import commanded, delivered, speed_within
 from fdi.agents.params import RobotParams, robot_params
 from fdi.agents.robot import NOISE_BLOCK, robot_seed
@@ -187,6 +188,13 @@ class Batch:
             th, v = r.xh[:, 2], r.xh[:, 3]
             return r.xh[:, :2].copy(), v[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1), np.zeros((n, 2))
         own = np.array(p.offset, dtype=float)
+        if p.consensus.rule == "wmsr":
+            seen = [previous[self.index[nb]] for nb in p.neighbours]
+            values = np.stack([motion(*((x_t, u_t) if p.coupling == "sensed" else (x_h, u_c)))
+                               for x_t, u_t, x_h, u_c in seen], axis=1)  # fmt: skip
+            values[..., :2] += own - np.array(p.neighbour_offsets, dtype=float)
+            w = wmsr(values, motion(r.xh, r.u), p.consensus.f)
+            return w[:, :2], w[:, 2:4], w[:, 4:]
         pos, vel, acc = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2))
         for nb, off in zip(p.neighbours, p.neighbour_offsets, strict=True):
             x_t, u_t, x_h, u_c = previous[self.index[nb]]

@@ -13,6 +13,12 @@ follower tracks the mean over its in-neighbours ``j`` of
 where ``(x_j, u_j)`` is either the neighbour's sensed true state and applied input
 (``sensed`` coupling) or its published estimate and commanded input
 (``communicated`` coupling).
+
+Under ``[graph] consensus = "wmsr"`` (``fdi.base.graph``) the mean is W-MSR's instead
+(:func:`wmsr`): per coordinate, up to ``f`` of the values above the follower's own (its
+estimate, and its input for the acceleration) and ``f`` below it are dropped, the largest
+and the smallest, and the rest averaged. A faulty in-neighbour's value, the odd one out,
+never steers the follower while no more than ``f`` are faulty.
 """
 
 from __future__ import annotations
@@ -23,7 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fdi.base.graph import Consensus
 from fdi.base.path import Array, Reference
+
+#: The paper's rule: the mean of the in-neighbours' values.
+MEAN = Consensus()
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,10 +45,43 @@ class NeighbourView:
     offset: Array
 
 
-def consensus_reference(neighbours: Sequence[NeighbourView], own_offset: Array) -> Reference:
-    """The follower's reference from its in-neighbours (at least one)."""
+def motion(x: Array, u: Array) -> Array:
+    """Position, velocity and acceleration ``(..., 6)`` of states ``x`` ``(..., 4)`` under inputs ``u`` ``(..., 2)``."""
+    th, v, omega, a = x[..., 2], x[..., 3], u[..., 0], u[..., 1]
+    c, s = np.cos(th), np.sin(th)
+    return np.stack([x[..., 0], x[..., 1], v * c, v * s, a * c - v * omega * s, a * s + v * omega * c], axis=-1)
+
+
+def wmsr(values: Array, own: Array, f: int) -> Array:
+    """W-MSR's value of every coordinate: ``values`` ``(..., M, C)`` of ``M`` in-neighbours (NaN: not heard), the
+    follower's ``own`` ``(..., C)``. Up to ``f`` values above ``own`` (the largest) and ``f`` below (the smallest)
+    are dropped and the rest averaged; ``own`` where none is left."""
+    ordered = np.sort(values, axis=-2)  # NaN last
+    heard = np.isfinite(values).sum(axis=-2)
+    above = (values > own[..., None, :]).sum(axis=-2)
+    below = (values < own[..., None, :]).sum(axis=-2)
+    lo, hi = np.minimum(f, below), heard - np.minimum(f, above)
+    rank = np.arange(values.shape[-2])[:, None]
+    keep = (rank >= lo[..., None, :]) & (rank < hi[..., None, :])
+    kept = keep.sum(axis=-2)
+    total = np.where(keep, ordered, 0.0).sum(axis=-2)
+    out: Array = np.where(kept > 0, total / np.maximum(kept, 1), own)
+    return out
+
+
+def consensus_reference(
+    neighbours: Sequence[NeighbourView], own_offset: Array, rule: Consensus = MEAN, own: Array | None = None
+) -> Reference:
+    """The follower's reference from its in-neighbours (at least one); under W-MSR ``own`` is the follower's
+    :func:`motion` (from its estimate and its last input)."""
     if not neighbours:
         raise ValueError("a follower needs at least one in-neighbour")
+    if rule.rule == "wmsr":
+        assert own is not None, "W-MSR compares with the follower's own motion"
+        values = np.stack([motion(nb.x, nb.u) for nb in neighbours])
+        values[:, :2] += own_offset - np.stack([nb.offset for nb in neighbours])
+        m = wmsr(values, own, rule.f)
+        return Reference(p=m[:2], pdot=m[2:4], pddot=m[4:])
     p = np.zeros(2)
     pdot = np.zeros(2)
     pddot = np.zeros(2)

@@ -39,6 +39,7 @@ from fdi.agents.params import RobotParams
 from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
 from fdi.agents.timing import StepTiming
 from fdi.base.fault import Fault
+from fdi.errors import ScenarioError
 from fdi.protocol.messages import Residual, State, Step, Truth
 
 __all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]
@@ -189,6 +190,9 @@ class HostCore:
         self.ids = tuple(p.id for p in params)
         n = len(params)
         first = params[0]
+        if first.consensus.rule != "mean":
+            raise ScenarioError("graph.consensus: robot hosts take the mean of their robots' in-neighbours only; "
+                                "run W-MSR one process per robot (--robots-per-process 1)")  # fmt: skip
         for p in params:  # one scenario: every robot shares the tuning, gains, path and noise
             if (p.te, p.tuning, p.gains, p.path, p.coupling) != (first.te, first.tuning, first.gains, first.path,
                                                                   first.coupling):  # fmt: skip

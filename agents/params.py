@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from fdi.base.fault import Fault
+from fdi.base.graph import Consensus
 from fdi.base.path import Sinusoid
 from fdi.base.plants import Limits
 from fdi.base.scenario import EkfTuning, Gains, Scenario
@@ -38,6 +39,7 @@ class RobotParams:
     neighbour_offsets: tuple[Vec2, ...]
     faults: tuple[Fault, ...] = ()
     limits: Limits = Limits()
+    consensus: Consensus = Consensus()
 
 
 def robot_params(scenario: Scenario) -> tuple[RobotParams, ...]:
@@ -64,6 +66,7 @@ def robot_params(scenario: Scenario) -> tuple[RobotParams, ...]:
                 neighbour_offsets=tuple(offsets[n] for n in nbs),
                 faults=tuple(f for f in scenario.faults if f.robot == r.id),
                 limits=scenario.limits,
+                consensus=scenario.consensus,
             )
         )
     return tuple(out)

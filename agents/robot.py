@@ -23,7 +23,7 @@ import numpy as np
 
 from fdi.agents import model
 from fdi.agents.accommodation import HISTORY_S, Accommodation, Accommodator, Kept
-from fdi.agents.consensus import NeighbourView, consensus_reference
+from fdi.agents.consensus import NeighbourView, consensus_reference, motion
 from fdi.agents.controller import control
 from fdi.agents.ekf import UnicycleEkf
 from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
@@ -250,4 +250,7 @@ class RobotCore:
             v = x_hat[3]
             heading = np.array([np.cos(x_hat[2]), np.sin(x_hat[2])])
             return Reference(x_hat[:2].copy(), v * heading, np.zeros(2))
-        return consensus_reference(views, self._offset)
+        if p.consensus.rule == "mean":
+            return consensus_reference(views, self._offset)
+        own = motion(x_hat, self._u_prev)
+        return consensus_reference(views, self._offset, p.consensus, own)

@@ -27,6 +27,7 @@ from fdi.base.fault import (
     SENSOR_TARGETS,
     Fault,
 )
+from fdi.base.graph import CONSENSUS_RULES, Consensus, graph_edges
 from fdi.base.path import Sinusoid
 from fdi.base.plants import PLANTS, Limits, RosTopics, check_hosted
 from fdi.base.scenario import (
@@ -37,7 +38,6 @@ from fdi.base.scenario import (
     Noise,
     RobotSpec,
     Scenario,
-    graph_edges,
 )
 from fdi.base.settings import deploy_settings, diagnoser_settings
 from fdi.base.tables import Table
@@ -149,7 +149,9 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     ids = tuple(r.id for r in robots)
     gt = top.table("graph")
     inputs = _graph(gt, ids)
+    consensus = Consensus(gt.string("consensus", "mean", choices=CONSENSUS_RULES), gt.integer("f", 1, minimum=1))
     gt.finish()
+    _check_consensus(gt, consensus, ids, inputs)
 
     edges = frozenset(graph_edges(ids, inputs))
     faults = tuple(parse_fault(ft, ids, edges=edges) for ft in top.tables("faults"))
@@ -180,6 +182,7 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         tuning=tuning,
         gains=gains,
         limits=limits,
+        consensus=consensus,
         faults=faults,
         links=links,
         diagnoser=diagnoser,
@@ -187,6 +190,17 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         recovery=recovery,
         source=source,
     )
+
+
+def _check_consensus(
+    gt: Table, consensus: Consensus, ids: tuple[str, ...], inputs: tuple[tuple[int, ...], ...]
+) -> None:
+    """Under W-MSR every follower receives from 2f + 1 robots at least (a robot without in-neighbours leads)."""
+    short = next((i for i, row in enumerate(inputs) if 0 < len(row) < consensus.needs), None)
+    if short is not None:
+        raise gt.fail("consensus", f"a graph where every follower receives from {consensus.needs} robots at least "
+                      f"for wmsr with f = {consensus.f} ({ids[short]} receives from {len(inputs[short])}; "
+                      "fdi generate robust N makes one)", consensus.rule)  # fmt: skip
 
 
 def _numbers(table: Table, defaults: _Numbers, **bounds: Any) -> _Numbers:

@@ -18,6 +18,7 @@ from typing import Any, Final, Literal, cast, get_args
 from fdi.base.fault import (
     Fault,
 )
+from fdi.base.graph import Consensus, dense, graph_edges, graph_table
 from fdi.base.path import Sinusoid
 from fdi.base.plants import Limits, RosTopics, check_hosted
 from fdi.errors import ScenarioError, listed
@@ -211,42 +212,11 @@ class DeploySettings:
 
 # --------------------------------------------------------------------------- the scenario
 
-#: Up to this many robots a scenario file's graph is its adjacency matrix; beyond, the list of its edges.
-DENSE_GRAPH_UP_TO = 20
-
 #: What a robot host is called: ``host0``, ``host1``, ... in the order of the robots it runs.
 HOST_PREFIX = "host"
 
 #: The first diagnoser's name; the others of ``[deploy] diagnosers`` are ``diagnoser-2``, ``diagnoser-3``, ...
 DIAGNOSER = "diagnoser"
-
-
-def graph_edges(ids: tuple[str, ...], inputs: tuple[tuple[int, ...], ...]) -> tuple[tuple[str, str], ...]:
-    """The graph's directed edges as ``(from, to)`` pairs (``a_ij = 1``: ``j -> i``), by receiver in fleet order.
-
-    ``inputs[i]`` holds the indices ``j`` of robot ``i``'s in-neighbours (:attr:`Scenario.inputs`).
-    """
-    return tuple((ids[j], ids[i]) for i, row in enumerate(inputs) for j in row)
-
-
-def dense(inputs: tuple[tuple[int, ...], ...]) -> tuple[tuple[int, ...], ...]:
-    """The adjacency matrix of in-neighbour lists (``a_ij = 1`` when ``j`` is in ``inputs[i]``): N x N values."""
-    n = len(inputs)
-    rows = []
-    for row in inputs:
-        r = [0] * n
-        for j in row:
-            r[j] = 1
-        rows.append(tuple(r))
-    return tuple(rows)
-
-
-def graph_table(ids: tuple[str, ...], inputs: tuple[tuple[int, ...], ...]) -> dict[str, Any]:
-    """A scenario file's ``[graph]`` table: the adjacency matrix up to :data:`DENSE_GRAPH_UP_TO` robots, else the
-    edges (``[source, destination]``, destination in fleet order): a big fleet's file in N lines, not N^2."""
-    if len(ids) <= DENSE_GRAPH_UP_TO:
-        return {"adjacency": [list(row) for row in dense(inputs)]}
-    return {"edges": [list(edge) for edge in graph_edges(ids, inputs)]}
 
 
 def diagnoser_names(n: int) -> tuple[str, ...]:
@@ -282,6 +252,7 @@ class Scenario:
     tuning: EkfTuning = EkfTuning()
     gains: Gains = Gains()
     limits: Limits = Limits()
+    consensus: Consensus = Consensus()
     faults: tuple[Fault, ...] = ()
     links: tuple[LinkSpec, ...] = ()
     diagnoser: DiagnoserSettings = DiagnoserSettings()
@@ -426,7 +397,8 @@ class Scenario:
             doc["description"] = self.description
         doc |= {"seed": self.seed, "duration": self.duration, "te": self.te, "coupling": self.coupling}
         doc |= {"path": asdict(self.path), "noise": asdict(self.noise), "ekf": asdict(self.tuning), "controller":
-                asdict(self.gains), "plant": asdict(self.limits), "graph": graph_table(self._ids, self.inputs),
+                asdict(self.gains), "plant": asdict(self.limits),
+                "graph": graph_table(self._ids, self.inputs) | self.consensus.as_dict(),
                 "diagnoser": asdict(self.diagnoser), "deploy": asdict(self.deploy),
                 "recovery": {"enabled": self.recovery}}  # fmt: skip
         doc["robots"] = [_robot_dict(r) for r in self.robots]

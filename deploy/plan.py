@@ -291,6 +291,9 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False, 
     skewed = [f.robot for f in scenario.faults if f.is_clock]
     if skewed and robots_per_process(scenario, options) > 1:
         raise UserError(f"--robots-per-process: clock_skew on {skewed[0]}, whose host's robots would share one clock")
+    if scenario.consensus.rule != "mean" and robots_per_process(scenario, options) > 1:
+        raise UserError("--robots-per-process: robot hosts take the mean of the in-neighbours only, and "
+                        f"graph.consensus is {scenario.consensus.rule}")  # fmt: skip
     if (scenario.recovery or options.recover) and robots_per_process(scenario, options) > 1:
         raise UserError("--recover: robot hosts do not accommodate faults yet; run one process per robot "
                         "(--robots-per-process 1)")  # fmt: skip

@@ -214,7 +214,8 @@ def calibrate_batch(
     check_supported(clean)
     ids = clean.ids
     window = clean.diagnoser.isum_window
-    if (over or ("robots" if len(ids) > 2 * len(seeds) else "runs")) == "robots":  # measured: even at 10
+    hosted = len(ids) > 2 * len(seeds) and clean.consensus.rule == "mean"  # hosts take the mean only
+    if (over or ("robots" if hosted else "runs")) == "robots":  # measured: even at 10
         groups = [_hosted_samples(clean, seed) for seed in seeds]
     else:
         groups = [batched_samples(clean, seeds)]

@@ -30,8 +30,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from itertools import combinations
 
+from fdi.base.graph import graph_table
 from fdi.base.loader import from_dict
-from fdi.base.scenario import Scenario, graph_table
+from fdi.base.scenario import Scenario
 from fdi.diagnoser.signatures import reachability
 
 __all__ = ["ANALYSED_UP_TO", "Analysis", "Edge", "analyse", "fewest_removals", "format_analysis", "isolable_scenario"]

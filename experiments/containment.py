@@ -1,7 +1,9 @@
 """Containment: how far a fault takes the fleet off its path, with the recovery on and off (``fdi mc --recover``).
 
-Each run is simulated twice with its seed: as it is, and with ``[recovery] enabled``, the
-diagnoser stepped with the simulator (``fdi.diagnoser.pipeline.Online``). The recovery acts
+Each run is simulated with its seed as it is, and with ``[recovery] enabled``, the diagnoser
+stepped with the simulator (``fdi.diagnoser.pipeline.Online``); with ``--wmsr``, also under
+W-MSR resilient consensus (``[graph] consensus = "wmsr"``), without recovery. The first two
+take the in-neighbours' mean whatever the scenario says, so the three share the graph. The recovery acts
 only on what a diagnosis isolates, so the batch of ``fdi mc``, which steps no diagnoser, cannot
 carry it: these runs are the scalar simulator's, on a pool of processes.
 
@@ -28,12 +30,14 @@ from typing import Any
 import numpy as np
 
 from fdi.agents.sim import simulate
+from fdi.base.graph import Consensus
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.calibration import _context
 from fdi.diagnoser.pipeline import Online
 from fdi.diagnoser.summary import summarize
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.errors import UserError
 from fdi.experiments.progress import Progress
 
 __all__ = ["HOLD_S", "LATE_S", "containment", "distances", "format_containment", "run_contained"]
@@ -68,9 +72,10 @@ def _figures(scenario: Scenario, trace: Trace, t_fault: float, band: np.ndarray)
             "back_s": None if back is None else round(back, 3)}  # fmt: skip
 
 
-def run_contained(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
-    """One seed's run with the recovery off and on: its figures and the recovery's actions."""
-    scenario, thresholds, seed = args
+def run_contained(args: tuple[Scenario, Thresholds, int, int]) -> dict[str, Any]:
+    """One seed's run with the recovery off and on (and, ``f`` > 0, under W-MSR with that ``f``, without recovery):
+    its figures and the recovery's actions."""
+    scenario, thresholds, seed, f = args
     sc = replace(scenario.with_seed(seed), recovery=False)
     on = replace(sc, recovery=True)
     online = Online(on, thresholds)
@@ -95,15 +100,26 @@ def run_contained(args: tuple[Scenario, Thresholds, int]) -> dict[str, Any]:
         band = free[t >= sc.diagnoser.warmup].max(axis=0)
         out["off"] = _figures(sc, simulate(sc), t_fault, band)
         out["on"] = _figures(on, trace_on, t_fault, band)
+        if f:
+            w = replace(sc, consensus=Consensus("wmsr", f))
+            t, free = distances(w, simulate(w.without_faults()))
+            out["wmsr"] = _figures(w, simulate(w), t_fault, free[t >= sc.diagnoser.warmup].max(axis=0))
     return out
 
 
 def containment(
-    scenario: Scenario, thresholds: Thresholds, seeds: list[int], workers: int | None = None
+    scenario: Scenario, thresholds: Thresholds, seeds: list[int], workers: int | None = None, wmsr: int = 0
 ) -> dict[str, Any]:
-    """``fdi mc --recover``: every seed's :func:`run_contained`, and the share contained with and without."""
+    """``fdi mc --recover``: every seed's :func:`run_contained`, and the share contained with and without (and, with
+    ``wmsr`` = f > 0, under W-MSR: ``fdi mc --recover --wmsr``)."""
+    short = [r for r in scenario.ids if 0 < len(scenario.in_neighbours(r)) < 2 * wmsr + 1] if wmsr else []
+    if short:
+        raise UserError(
+            f"--wmsr: W-MSR with f = {wmsr} needs every follower to receive from {2 * wmsr + 1} robots; "
+            f"{short[0]} receives from {len(scenario.in_neighbours(short[0]))} (fdi generate robust N)"
+        )
     workers = workers or min(len(seeds), os.cpu_count() or 1)
-    jobs = [(scenario, thresholds, s) for s in seeds]
+    jobs = [(scenario, thresholds, s, wmsr) for s in seeds]
     with Progress(len(seeds), "runs") as bar:
         if workers <= 1:
             runs = []
@@ -126,8 +142,8 @@ def containment(
         "wrong_kind": sum(r["wrong_kind"] for r in runs),
         "false_alarms": sum(r["false_alarms"] for r in runs),
     }
-    for side in ("off", "on"):
-        if not faulty:
+    for side in ("off", "on", "wmsr"):
+        if not faulty or side not in faulty[0]:
             break
         backs = [r[side]["back_s"] for r in faulty]
         within = [b for b in backs if b is not None]
@@ -144,7 +160,7 @@ def containment(
 def format_containment(out: dict[str, Any]) -> str:
     """What ``fdi mc --recover`` prints."""
     lines = [f"{out['runs']} runs of {out['scenario']}, recovery off and on (the scalar simulator, seed by seed)"]
-    for side, name in (("off", "without recovery"), ("on", "with recovery")):
+    for side, name in (("off", "without recovery"), ("on", "with recovery"), ("wmsr", "W-MSR, no recovery")):
         if side in out:
             s = out[side]
             back = f"{s['back_s_median']:.2f} s" if s["back_s_median"] is not None else "-"

@@ -97,15 +97,12 @@ def generate(topology: str, robots: int, base: str | Path = "paper", name: str |
 
     Parameters
     ----------
-    topology : ``chain``, ``star``, ``tree`` or ``ring``.
+    topology : ``chain``, ``star``, ``tree``, ``ring`` or ``robust`` (W-MSR's, ``fdi.base.fleets``).
     robots : how many, the leader ``m`` included (the others are ``r1`` ... ``r<N-1>``).
     base : the scenario (file or shipped name) whose noise, tuning, faults and settings it takes.
     name : the new scenario's name (default ``<topology><robots>``).
 
-    Returns
-    -------
-    (str, Scenario)
-        The scenario file's text, and the scenario it loads to.
+    Returns the scenario file's text, and the scenario it loads to.
     """
     from fdi.base.fleets import fleet_toml
     from fdi.base.loader import loads
@@ -356,15 +353,20 @@ def mc(
 
 
 def containment(
-    scenario: Scenario, runs: int = 20, first_seed: int = 10_000, thresholds: Thresholds | str | Path | None = None
+    scenario: Scenario,
+    runs: int = 20,
+    first_seed: int = 10_000,
+    thresholds: Thresholds | str | Path | None = None,
+    wmsr: bool = False,
 ) -> Result:
-    """How far each run's fault takes the fleet off its path, recovery off and on (``fdi mc --recover``): ``off``
-    and ``on`` (``contained``, ``back_s_median``, ``max_m_median``), the actions (``wrong_robot``, ``wrong_kind``)."""
+    """How far each run's fault takes the fleet off its path, recovery off and on (and under W-MSR), ``fdi mc
+    --recover [--wmsr]``: ``off``, ``on``, ``wmsr`` (``contained``, ``back_s_median``, ``max_m_median``), actions."""
+    from fdi.base.graph import Consensus
     from fdi.experiments.containment import containment as contain
 
-    sc = replace(scenario, recovery=False)
-    th = thresholds_for(sc, thresholds)
-    return Result("containment", contain(sc, th, list(range(first_seed, first_seed + runs))))
+    sc = replace(scenario, recovery=False, consensus=Consensus())  # the mean; W-MSR is the third arm
+    th, f = thresholds_for(sc, thresholds), scenario.consensus.f if wmsr else 0
+    return Result("containment", contain(sc, th, list(range(first_seed, first_seed + runs)), wmsr=f))
 
 
 def compare(

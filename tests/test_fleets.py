@@ -20,11 +20,16 @@ PAPER = tomllib.loads((ROOT / "scenarios" / "paper.toml").read_text())
 @pytest.mark.parametrize("topology", TOPOLOGIES)
 @pytest.mark.parametrize("n", [2, 7, 23])
 def test_every_topology_loads_with_its_graph(topology: str, n: int) -> None:
+    if topology == "robust" and n < 4:
+        with pytest.raises(ValueError, match="at least 4 robots for a robust"):
+            fleet_toml(PAPER, topology, n)
+        return
     sc = loads(fleet_toml(PAPER, topology, n))
     assert sc.ids == ("m", *(f"r{i}" for i in range(1, n)))
     assert sc.name == f"{topology}{n}"
     reach = reachability(sc.adjacency)
-    assert reach[0] == (1,) * n  # the leader reaches everybody
+    leaders = 3 if topology == "robust" else 1
+    assert reach[0] == (1,) * 1 + (0,) * (leaders - 1) + (1,) * (n - leaders)  # the leader reaches every follower
     followers = [sum(row) for row in sc.adjacency]
     if topology == "chain":
         assert followers == [0] + [1] * (n - 1)
@@ -34,6 +39,8 @@ def test_every_topology_loads_with_its_graph(topology: str, n: int) -> None:
         assert all(reach[j] == tuple(int(i == j) for i in range(n)) for j in range(1, n))  # leaves fire alone
     elif topology == "tree":
         assert all(sc.adjacency[i][(i - 1) // 2] == 1 for i in range(1, n))
+    elif topology == "robust":  # W-MSR's: three leaders, every follower hears three robots, the fleet runs W-MSR
+        assert followers == [0, 0, 0] + [3] * (n - 3) and sc.consensus.rule == "wmsr" and sc.consensus.f == 1
     else:  # ring: every robot reaches every other, so no fault can be isolated from the graph alone
         assert all(r == (1,) * n for r in reach)
     # Everything but the robots and the graph is the base's.
@@ -48,7 +55,7 @@ def test_robots_start_apart() -> None:
 
 @pytest.mark.parametrize(
     ("topology", "n", "message"),
-    [("mesh", 5, "topology: expected one of chain, star, tree, ring, got 'mesh'"), ("ring", 1, "at least 2"),
+    [("mesh", 5, "topology: expected one of chain, star, tree, ring, robust, got 'mesh'"), ("ring", 1, "at least 2"),
      ("star", 0, "at least 1")],
 )  # fmt: skip
 def test_bad_requests_are_named(topology: str, n: int, message: str) -> None:

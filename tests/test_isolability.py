@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from fdi.base.fleets import fleet_toml
+from fdi.base.graph import dense
 from fdi.base.loader import load, loads
-from fdi.base.scenario import dense
 from fdi.diagnoser.isolability import _acyclic, analyse, edges_of, fewest_removals, patterns, without_edges
 
 from .helpers import PAPER, fdi

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recover", action="store_true",
                    help="containment: each run with the recovery off and on, the diagnoser stepped with it (the "
                         "scalar simulator on every core, not the batch; docs/recovery.md)")  # fmt: skip
+    p.add_argument("--wmsr", action="store_true",
+                   help="with --recover: each run under W-MSR resilient consensus too ([graph] f; the graph must be "
+                        "(2f+1)-robust: fdi generate robust N)")  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
@@ -55,6 +58,10 @@ def main(args: argparse.Namespace) -> int:
     scenario = scenario_of(args)
     if args.recover:
         return _contain(args, scenario)
+    if args.wmsr:
+        from fdi.errors import UserError
+
+        raise UserError("--wmsr: a comparison with the recovery; add --recover")
     cluster = cluster_of(args, args.resume)
     folder = Path(args.output) if args.output else Path(args.runs_dir) / f"mc-{scenario.name}"
     if not args.thresholds:
@@ -77,6 +84,6 @@ def _contain(args: argparse.Namespace, scenario: Scenario) -> int:
 
     if args.workers or args.scheduler or args.resume:
         raise UserError("--recover: runs on this machine's cores; --workers, --scheduler and --resume are the batch's")
-    result = containment(scenario, args.runs, args.first_seed, args.thresholds)
+    result = containment(scenario, args.runs, args.first_seed, args.thresholds, wmsr=args.wmsr)
     out(json.dumps(result.to_dict()) if args.json else format_containment(result.to_dict()))
     return 0
