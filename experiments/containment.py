@@ -12,7 +12,8 @@ state plus its formation offset). Its *band* is the largest ``d`` of the same se
 run after the warmup: the robot's own fault-free error (its mean + 3 to 4 sigma; a band from
 ``mean + 3 std`` of ten seconds is crossed by the fault-free run itself). Then:
 
-- ``max_m``: the largest ``d`` of any robot after the fault, ``late_m`` from :data:`LATE_S` after it;
+- ``max_m``: the largest ``d`` of any robot after the fault, ``late_m`` from :data:`LATE_S` after it,
+  ``late_healthy_m`` the same of the robots without a fault (what W-MSR protects);
 - ``back_s``: from the fault to the time after which every body stays within its band, to the
   end; None when one is still outside it in the run's last :data:`HOLD_S` seconds (not contained);
 - the actions: each ``recovered`` event, and those on a robot with no fault (``wrong_robot``), or
@@ -65,10 +66,14 @@ def _figures(scenario: Scenario, trace: Trace, t_fault: float, band: np.ndarray)
     t, d = distances(scenario, trace)
     after = t >= t_fault
     late = t >= t_fault + LATE_S
+    faulty = {f.robot for f in scenario.faults}
+    healthy = [j for j, r in enumerate(scenario.ids) if r not in faulty]
+    worst_healthy = float(d[late][:, healthy].max()) if late.any() and healthy else None
     outside = np.nonzero(after & (d > band).any(axis=1))[0]
     back_at = float(t[outside[-1]] + scenario.te) if len(outside) else t_fault
     back = back_at - t_fault if back_at <= scenario.duration - HOLD_S else None
     return {"max_m": round(float(d[after].max()), 4), "late_m": round(float(d[late].max()), 4) if late.any() else None,
+            "late_healthy_m": None if worst_healthy is None else round(worst_healthy, 4),
             "back_s": None if back is None else round(back, 3)}  # fmt: skip
 
 
@@ -152,6 +157,9 @@ def containment(
             "back_s_median": round(float(np.median(within)), 3) if within else None,
             "max_m_median": round(float(np.median([r[side]["max_m"] for r in faulty])), 4),
             "late_m_max": max((r[side]["late_m"] for r in faulty if r[side]["late_m"] is not None), default=None),
+            "late_healthy_m_max": max(
+                (r[side]["late_healthy_m"] for r in faulty if r[side]["late_healthy_m"] is not None), default=None
+            ),
         }
     out["per_run"] = runs
     return out
@@ -166,7 +174,8 @@ def format_containment(out: dict[str, Any]) -> str:
             back = f"{s['back_s_median']:.2f} s" if s["back_s_median"] is not None else "-"
             lines.append(f"{name}: contained {s['contained']:.0%} (every body back within its fault-free error, "
                          f"and staying), back after {back} (median), largest distance {s['max_m_median']:.3f} m "
-                         f"(median), {s['late_m_max']:.3f} m from {LATE_S:g} s after the fault (worst)")  # fmt: skip
+                         f"(median), {s['late_m_max']:.3f} m from {LATE_S:g} s after the fault (worst), "
+                         f"{s['late_healthy_m_max'] or 0.0:.3f} m the robots without a fault")  # fmt: skip
     lines.append(f"actions: {out['actions']}, on a robot without a fault {out['wrong_robot']}, on the wrong kind "
                  f"{out['wrong_kind']}; false alarms {out['false_alarms']}")  # fmt: skip
     return "\n".join(lines)
