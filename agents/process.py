@@ -447,7 +447,11 @@ class Agent:
             ended=ended,
             robot=self.robot,
             clock=self.clock,
-            **({"plant": dict(self.plant.counts)} if self.plant is not None else {}),
+            **(
+                {"plant": dict(self.plant.counts) | {"nonfinite": self.core.nonfinite}}
+                if self.plant is not None
+                else {}
+            ),
         )
         self._report_pub.put(encode(report, 0, self.wall()))
         log.info("%s: done, sent %s, timing %s", self.robot, self.sent, timing)

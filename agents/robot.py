@@ -96,6 +96,9 @@ class RobotCore:
         self._u_sent = self._u_prev  # what it sent the actuators for it (another while it compensates a fault)
         self._ekf = UnicycleEkf(self._x, params.tuning, params.te)
         self._accommodating: Accommodator | None = None
+        #: Measurements refused as non-finite (a body fdi does not simulate may send one): each is a step without
+        #: a measurement, so a sensor that sends nothing else is a ``dropout`` of this robot.
+        self.nonfinite = 0
         #: The past a stuck sensor's accommodation replays (``keep``: the fleet may be told to recover).
         self._kept: deque[Kept] | None = deque(maxlen=round(HISTORY_S / params.te)) if keep else None
         self._sensor_memory = SensorFaultState(stuck={})
@@ -177,6 +180,8 @@ class RobotCore:
         if silenced(t, p.faults):
             return None
         x_true, z, age = self._sense(t)
+        if z is not None and not (math.isfinite(z[0]) and math.isfinite(z[1])):
+            z, self.nonfinite = None, self.nonfinite + 1  # never into the filter: a step without a measurement
         if age > MEASUREMENT_MAX_AGE:  # too old to tell anything of now: a timing condition, never NIS evidence
             z, timing = None, replace(timing, stale=max(timing.stale, math.ceil(age / p.te)))
         z_faulty = (

@@ -190,3 +190,28 @@ def test_fdi_mc_recover_measures_containment_off_and_on(paper: Scenario, paper_t
     assert out["on"]["late_m_max"] < 0.15 < 0.4 < out["off"]["late_m_max"]
     assert out["off"]["contained"] == 0.0 and out["on"]["max_m_median"] < out["off"]["max_m_median"]
     assert all(r["on"]["late_m"] < 0.15 for r in out["per_run"])
+
+
+def test_a_non_finite_measurement_never_reaches_the_filter(paper: Scenario) -> None:
+    from fdi.agents.params import robot_params
+    from fdi.agents.robot import RobotCore
+
+    class Broken:  # a body fdi does not simulate, whose sensor sends NaN from step 100 on
+        def __init__(self) -> None:
+            self.k = 0
+
+        def measure(self, t: float) -> tuple[np.ndarray, float]:
+            self.k += 1
+            return (np.array([t, 0.0]) if self.k <= 100 else np.array([np.nan, np.inf])), 0.0
+
+        def truth(self) -> None:
+            return None
+
+        def command(self, x_hat: np.ndarray, u: np.ndarray, te: float) -> None:
+            pass
+
+    core = RobotCore(robot_params(paper)[0], 1, Broken())
+    outs = [core.step(k, {}) for k in range(300)]
+    assert core.nonfinite == 200
+    assert all(o is not None and np.all(np.isfinite(o.state.x_hat)) for o in outs)
+    assert [o.residual.measured for o in outs if o is not None].count(False) == 200  # a dropout: the robot's fault
