@@ -89,6 +89,8 @@ BACK_S = 1.5
 ONSET_STRIDE = 4
 #: The share of the energy above the fault-free level the best fit must explain to name a fault.
 EXPLAINED = 0.5
+#: A direction competes on the energy it explains once its size is this many squared spreads from 0 (5 sigma).
+SIGNIFICANT_Z2 = 25.0
 #: An innovation's variance over its fault-free one from which an unexplained change is ``noise``.
 NOISE_RATIO = 3.0
 #: An isolated robot is first fitted this long after its isolation, then every :data:`EVERY_S` while its window fills.
@@ -376,14 +378,20 @@ class Identifier:
 
     @staticmethod
     def _best(s: Array, f: Array, sig: Signatures) -> tuple[int, int]:
-        """The onset and direction of the largest size over its spread, among the plausible: a driven shape has
-        its own size, all of the motion for a stuck sensor (1), a share of the command for a loss (0 to 1)."""
+        """The onset and direction that explain the most energy, among the plausible ones :data:`SIGNIFICANT_Z2` or
+        more over their spread (else the largest size over its spread); a driven shape has its own size: all of the
+        motion for a stuck sensor (1), a share of the command for a loss (0 to 1). The size over its spread alone
+        favours a shape noise moves little: a turn-rate bias (its shape the response's to a cosine of 0.999) came
+        out a drift in y (0.80), whose kappa is 6.8 to its 9.0 on the paper's master."""
         b = s / np.maximum(f, 1e-300)
         driven_ok = np.concatenate([np.abs(b[:, 6:8] - 1.0) <= STUCK_SIZE_TOL,
                                     (b[:, 8:] > 0.0) & (b[:, 8:] <= 1.0 + STUCK_SIZE_TOL / 10)], axis=1)  # fmt: skip
         plausible = (f > 0) & np.concatenate([np.ones((len(s), len(FIXED)), dtype=bool), driven_ok], axis=1)
-        z2 = np.where(plausible, s * b, 0.0) / sig.kappa**2
-        at, d = np.unravel_index(int(np.argmax(z2)), z2.shape)
+        energy = np.where(plausible, s * b, 0.0)
+        z2 = energy / sig.kappa**2
+        sure = z2 >= SIGNIFICANT_Z2
+        score = np.where(sure, energy, 0.0) if sure.any() else z2
+        at, d = np.unravel_index(int(np.argmax(score)), score.shape)
         return int(at), int(d)
 
     def _stuck(self, sig: Signatures, raw: Array, k0s: Steps, offset: Sequence[float]) -> Answer | None:

@@ -8,7 +8,7 @@ that no action is ever taken on a false alarm. An identified fault is accommodat
 1. its robot was isolated by its own innovation (local evidence, not a pattern);
 2. two fits in a row, :data:`~fdi.diagnoser.identify.EVERY_S` apart, said the same
    kind, target and size (the later size inside the earlier one's 95 % interval);
-3. its kind is one the identification names reliably (:data:`ACTED`) and the robot can
+3. its kind and target are ones the identification names reliably (:data:`ACTED`) and the robot can
    accommodate (:data:`~fdi.agents.accommodation.ACCOMMODATED`); the size is at least
    :data:`MIN_SIZE`, and its 95 % interval excludes 0 and is narrower than the size itself;
 4. no timing condition is active (no robot late, silent or lost, no overload): a
@@ -39,11 +39,12 @@ from fdi.protocol.messages import Command, Event
 
 __all__ = ["ACTED", "MIN_SIZE", "REVERSE_AFTER_S", "Recovery", "command_of"]
 
-#: The kinds acted on. The campaign (docs/detection.md) names offsets, actuator biases, stuck sensors and noise
-#: right in 90 to 100 % of runs, drifts in half and actuator losses in a quarter; and a turn-rate bias on the
-#: paper's master comes out ``drift:y``, consistently (docs/recovery.md). Correcting a drift that is a turn-rate
-#: bias takes the body metres off the path: those two kinds are reported, never acted on.
-ACTED = ("offset", "stuck", "noise", "actuator_bias")
+#: The kinds (and targets) acted on. The campaign (docs/detection.md) names offsets, actuator biases, stuck sensors
+#: and noise right in 90 to 100 % of runs, drifts in half and actuator losses in a quarter. A 0.5 loss of the turn
+#: rate comes out a turn-rate bias of -0.7 rad/s, surely: compensating it took every body 3.5 m off the path where
+#: the loss alone takes them 0.9 m (docs/recovery.md). So a drift, a loss and a turn-rate bias are reported, never
+#: acted on; an acceleration bias is.
+ACTED = {"offset": ("x", "y"), "stuck": ("x", "y"), "noise": ("x", "y"), "actuator_bias": ("a",)}
 #: The smallest size acted on, per kind (m, rad/s or m/s^2; a noise's std in m): twice the bank's probe, 2.5 times
 #: the sensor's noise. Small answers are where kinds are confused: in 20 runs of a 0.5 loss of m's acceleration,
 #: every wrong answer that would have been acted on was an offset or an actuator bias of 0.086 to 0.115.
@@ -115,7 +116,7 @@ def _innovation(channel: str | None) -> bool:
 
 def _action(answer: Answer) -> Accommodation | None:
     """The accommodation of an identified fault, if it is one a robot can do and its size is sure enough."""
-    if answer.kind not in ACTED or answer.target not in ACCOMMODATED.get(answer.kind, ()):
+    if answer.kind is None or answer.target not in ACTED.get(answer.kind, ()) or answer.kind not in ACCOMMODATED:
         return None
     if answer.size is None:  # stuck: the channel is dropped, no size needed
         return Accommodation(answer.kind, answer.target, 0.0, answer.onset) if answer.kind == "stuck" else None

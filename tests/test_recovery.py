@@ -86,14 +86,12 @@ def test_an_action_is_undone_when_its_fault_ends(paper: Scenario, paper_threshol
     assert max(worst.values()) < 0.15, worst
 
 
-def test_a_kind_the_identification_gets_wrong_is_reported_and_not_acted_on(
-    paper: Scenario, paper_thresholds: Thresholds
-) -> None:
-    # A turn-rate bias on m comes out as a drift in y (docs/recovery.md): correcting that drift would take the
-    # body metres off the path, so the recovery leaves it.
+def test_a_turn_rate_fault_is_reported_and_not_acted_on(paper: Scenario, paper_thresholds: Thresholds) -> None:
+    # A 0.3 rad/s bias on m's turn rate is named right; but a 0.5 loss of it comes out a bias of -0.7 rad/s, and
+    # compensating that took every body 3.5 m off the path (docs/recovery.md): turn-rate faults are reported only.
     _, summary = recovered(replace(paper, faults=(BIAS,)), paper_thresholds)
     assert summary["isolated"] == ["m"]
-    assert [i["kind"] for i in summary["identified"]] == ["drift"]
+    assert [(i["kind"], i["target"]) for i in summary["identified"]] == [("actuator_bias", "omega")]
     assert summary["recovered"] == []
 
 
@@ -111,6 +109,7 @@ def test_the_rule_that_acts_is_stricter_than_the_one_that_reports() -> None:
     rec = Recovery()
     sure = Answer("offset", "x", 15.0, (0.5, 0.47, 0.53))
     assert rec.confirmed("m", "isum_x", Answer("drift", "y", 12.3, (0.26, 0.24, 0.28)), 14.0, True) is None
+    assert rec.confirmed("m", "isum_x", Answer("actuator_bias", "omega", 12.0, (0.3, 0.25, 0.35)), 14.0, True) is None
     assert rec.confirmed("m", "isum_x", Answer("offset", "x", 15.0, (0.05, -0.01, 0.11)), 16.0, True) is None
     assert rec.confirmed("m", "isum_x", Answer("offset", "x", 15.0, (0.2, 0.05, 0.35)), 16.0, True) is None
     assert rec.confirmed("m", "ref_x", sure, 16.0, True) is None  # a pattern, not the robot's own evidence
