@@ -7,7 +7,7 @@ message at a time and closes with the same :func:`~fdi.diagnoser.summary.summari
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from fdi.agents.robot import StepOutput
@@ -33,9 +33,14 @@ def diagnoser_feed(scenario: Scenario, residuals: Iterable[Residual], seed: int 
     diagnoser process draws it on arrival. Delay and jitter only change when a
     message arrives, which a watermark-ordered diagnosis does not see.
     """
-    seed = scenario.seed if seed is None else seed
+    arrives = _arrival(scenario, scenario.seed if seed is None else seed)
+    return [m for m in residuals if arrives(m)]
+
+
+def _arrival(scenario: Scenario, seed: int) -> Callable[[Residual], bool]:
+    """Whether each residual, taken in step order, survives its robot -> diagnoser link's loss."""
     links = {r: LinkModel(scenario.link(r, DIAGNOSER), seed, r, DIAGNOSER) for r in scenario.ids}
-    return [m for m in residuals if links[m.robot].extra_delay(m.t) is not None]
+    return lambda m: links[m.robot].extra_delay(m.t) is not None
 
 
 def diagnose(
@@ -86,12 +91,12 @@ class Online:
         #: The thresholds it judges by: ``thresholds``, with the ``glr`` models made if the detector needs them.
         self.thresholds = with_glr_if_needed(thresholds, scenario)
         self.diagnoser = diagnoser_of(scenario, self.thresholds)
-        self._links = {r: LinkModel(scenario.link(r, DIAGNOSER), scenario.seed, r, DIAGNOSER) for r in scenario.ids}
+        self._arrives = _arrival(scenario, scenario.seed)
 
     def __call__(self, k: int, outputs: Mapping[str, StepOutput]) -> list[Command]:
         commands = []
-        for rid, out in outputs.items():
-            if self._links[rid].extra_delay(out.residual.t) is None:
+        for out in outputs.values():
+            if not self._arrives(out.residual):
                 continue
             for event in self.diagnoser.push(out.residual):
                 if (cmd := command_of(event)) is not None:

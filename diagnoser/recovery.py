@@ -58,13 +58,12 @@ class Recovery:
     """The actions on a fleet: started on confirmed identifications, undone on ``cleared``."""
 
     def __init__(self) -> None:
-        self._acting: dict[str, Accommodation] = {}
-        self._since: dict[str, float] = {}
+        self._acting: dict[str, tuple[Accommodation, float]] = {}  # each robot's action, and when it was taken
 
     @property
     def acting(self) -> dict[str, Accommodation]:
         """Per robot, the fault it accommodates now."""
-        return dict(self._acting)
+        return {r: a for r, (a, _) in self._acting.items()}
 
     def confirmed(self, robot: str, channel: str | None, answer: Answer, t: float, calm: bool) -> Event | None:
         """A fit of isolated ``robot`` (isolated on ``channel``) agreed with the one before; ``calm``: no timing
@@ -72,7 +71,7 @@ class Recovery:
         action = _action(answer)
         if action is None or not calm or robot in self._acting or not _innovation(channel):
             return None
-        self._acting[robot], self._since[robot] = action, t
+        self._acting[robot] = (action, t)
         size = answer.size or ()
         return Event("recovered", t, robot=robot, channel=f"accommodate {action.kind}:{action.target}",
                      onset=action.onset, size=size)  # fmt: skip
@@ -80,10 +79,12 @@ class Recovery:
     def alarmed(self, robot: str, channel: str, direction: int, t: float) -> list[Event]:
         """An alarm of ``robot`` on ``channel`` began at ``t`` (``direction``: an ``isum`` side, else 0): the
         reverse jump of an accommodated offset's end undoes it."""
-        action = self._acting.get(robot)
-        if action is None or action.kind != "offset" or channel != f"isum_{action.target}":
+        if (acting := self._acting.get(robot)) is None:
             return []
-        if direction != -math.copysign(1.0, action.magnitude) or t < self._since[robot] + REVERSE_AFTER_S:
+        action, since = acting
+        if action.kind != "offset" or channel != f"isum_{action.target}":
+            return []
+        if direction != -math.copysign(1.0, action.magnitude) or t < since + REVERSE_AFTER_S:
             return []
         return [self._restore(robot, t)]
 
@@ -92,8 +93,7 @@ class Recovery:
         return [self._restore(r, t) for r in list(self._acting)]
 
     def _restore(self, robot: str, t: float) -> Event:
-        a = self._acting.pop(robot)
-        del self._since[robot]
+        a, _ = self._acting.pop(robot)
         return Event("recovered", t, robot=robot, channel=f"restore {a.kind}:{a.target}")
 
 

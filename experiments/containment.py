@@ -35,6 +35,7 @@ from fdi.base.graph import Consensus
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.calibration import _context
+from fdi.diagnoser.identify import nominal
 from fdi.diagnoser.pipeline import Online
 from fdi.diagnoser.summary import summarize
 from fdi.diagnoser.thresholds import Thresholds
@@ -52,13 +53,10 @@ LATE_S = 7.0
 def distances(scenario: Scenario, trace: Trace) -> tuple[np.ndarray, np.ndarray]:
     """Times ``(n,)`` and each robot's distance from its place on the path ``(n, robots)`` (m)."""
     t = trace.robots[scenario.ids[0]].t()
-    path = scenario.path
-    w = path.frequency
     out = np.empty((len(t), len(scenario.ids)))
     for j, spec in enumerate(scenario.robots):
         x = trace.robots[spec.id].x()
-        nominal = np.stack([path.speed * t + spec.offset[0], path.amplitude * np.sin(w * t) + spec.offset[1]], axis=1)
-        out[:, j] = np.hypot(*(x[:, :2] - nominal).T)
+        out[:, j] = np.hypot(*(x[:, :2] - nominal(scenario.path, spec.offset, t)[:, :2]).T)
     return t, out
 
 

@@ -24,6 +24,7 @@ from fdi.diagnoser.identify import Answer
 from fdi.diagnoser.recovery import Recovery, command_of
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError
+from fdi.experiments.containment import distances
 from fdi.protocol.messages import Command
 from tests.helpers import fdi, up_json
 
@@ -32,13 +33,8 @@ BIAS = Fault("m", "actuator_bias", "omega", 0.3, 12.0)
 
 def off_path(scenario: Scenario, trace: Trace, after: float) -> dict[str, float]:
     """Each robot's largest distance (m) from its place on the path from ``after`` s to the end."""
-    out = {}
-    for spec in scenario.robots:
-        rt = trace.robots[spec.id]
-        t, x = rt.t(), rt.x()
-        nominal = np.array([scenario.path.nominal_state(tt, spec.offset)[:2] for tt in t])
-        out[spec.id] = float(np.hypot(*(x[:, :2] - nominal).T)[t >= after].max())
-    return out
+    t, d = distances(scenario, trace)
+    return {r: float(d[t >= after, j].max()) for j, r in enumerate(scenario.ids)}
 
 
 def recovered(scenario: Scenario, thresholds: Thresholds) -> tuple[Trace, dict[str, object]]:
