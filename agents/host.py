@@ -20,6 +20,7 @@ the follower reads its leader's step ``k - 1`` straight from the host's arrays.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -203,18 +204,19 @@ class Host:
         for cmd in commands:
             i = self.index[cmd.robot]
             if cmd.action == "inject":
-                f = commanded_fault(cmd, cmd.robot, k, self.scenario)
+                refuse = functools.partial(self.rejects.refuse, keys.command(self.fleet, cmd.robot))
+                f = commanded_fault(cmd, cmd.robot, k, self.scenario, refuse)
                 if f is None:
                     continue
                 if f.is_clock:
-                    log.error("rejected fault command: clock_skew on %s, whose host's robots share one clock "
-                              "(give it a process of its own: deploy.robots_per_process = 1)", cmd.robot)  # fmt: skip
+                    refuse(f"fault: clock_skew on {cmd.robot}, whose host's robots share one clock (give it a "
+                           "process of its own: deploy.robots_per_process = 1)")  # fmt: skip
                     continue
                 if not f.is_link:
                     self.core.inject(i, f)
                 elif not self.edges.inject(i, f):
-                    log.error("rejected fault command: %s has no inbox of its own in this host (put the fault "
-                              "in the scenario's [[faults]] to give it one)", f.edge)  # fmt: skip
+                    refuse(f"fault: {f.edge} has no inbox of its own in this host (put the fault in the "
+                           "scenario's [[faults]] to give it one)")  # fmt: skip
                     continue
                 report = Report(cmd.robot, {"injected": f.as_dict()})
                 self._put_report(cmd.robot, encode(report, k, time.time()))

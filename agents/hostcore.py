@@ -124,6 +124,7 @@ class HostStep:
         residual = Residual(
             robot, k, t, _vec4(self.ref[i]), (float(self.innov[i, 0]), float(self.innov[i, 1])), float(self.nis[i]),
             bool(self.measured[i]), _vec4(self.truth_err[i]), timing.age, timing.stale, timing.age_ms, timing.lag_ms,
+            state.u,
         )  # fmt: skip
         return StepOutput(truth, state, residual)
 

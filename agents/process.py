@@ -50,6 +50,7 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -93,21 +94,25 @@ log = logging.getLogger("fdi.agent")
 LOCKSTEP_TIMEOUT_S = 20.0
 
 
-def commanded_fault(cmd: Command, robot: str, k: int, scenario: Scenario) -> Fault | None:
+def commanded_fault(
+    cmd: Command, robot: str, k: int, scenario: Scenario, refuse: Callable[[str], None] | None = None
+) -> Fault | None:
     """The fault an ``inject`` command asks ``robot`` for at step ``k`` (from now unless it says); None if invalid.
 
-    An invalid one is logged and dropped: a command is input like any other.
+    An invalid one is dropped and told to ``refuse`` (a receiver's :meth:`RejectCounter.refuse` for its command key:
+    counted with the payloads it rejected), or logged: a command is input like any other.
     """
+    refuse = refuse if refuse is not None else lambda why: log.error("refused fault command: %s", why)
     fault = dict(cmd.fault)
     fault.setdefault("to" if fault.get("kind") in LINK_KINDS else "robot", robot)
     fault.setdefault("start", k * scenario.te)
     try:
         f = parse_fault(fault, scenario.ids, f"command to {robot}", scenario.edges)
     except ScenarioError as e:
-        log.error("rejected fault command: %s", e)
+        refuse(f"fault: {e}")
         return None
     if f.robot != robot:  # a link fault acts at its receiver: the command goes to ``to``
-        log.error("rejected fault command: a fault on %s sent to %s", f.edge, robot)
+        refuse(f"fault: a fault on {f.edge} sent to {robot}")
         return None
     log.info("injecting %s at t = %.2f s", f, k * scenario.te)
     return f
@@ -247,16 +252,20 @@ class Agent:
 
     # ------------------------------------------------------------ main thread
 
+    def _refuse(self, why: str) -> None:
+        """A command this robot will not carry out: counted on its command key, with the payloads it rejected."""
+        self.rejects.refuse(keys.command(self.fleet, self.robot), why)
+
     def _apply_commands(self, k: int, commands: list[Command]) -> None:
         for cmd in commands:
             if cmd.action == "inject":
-                f = commanded_fault(cmd, self.robot, k, self.scenario)
+                f = commanded_fault(cmd, self.robot, k, self.scenario, self._refuse)
                 if f is None:
                     continue
                 if f.is_link:
                     self.edges[f.source].inbox.faults.add(f)
                 elif f.is_clock and self.clock != "realtime":
-                    log.error("rejected fault command: clock_skew needs the realtime clock")
+                    self._refuse("fault: clock_skew needs the realtime clock")
                     continue
                 elif f.is_clock:
                     self.wall.add(f)
@@ -268,7 +277,7 @@ class Agent:
                 try:
                     self.core.recover(cmd, k * self.scenario.te)
                 except ValueError as e:
-                    log.error("rejected recovery command: %s", e)
+                    self._refuse(f"{cmd.action}: {e}")
                     continue
                 log.warning("%s %s at t = %.2f s", cmd.action, cmd.fault, k * self.scenario.te)
             elif cmd.action == "clear":

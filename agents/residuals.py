@@ -38,8 +38,10 @@ def residual(
     x_true: Array,
     timing: StepTiming,
     x_hat: Array | None = None,
+    u: Vec2 = (math.nan, math.nan),
 ) -> Residual:
-    """Both residual families for one step; ``x_true`` only feeds ``truth_err``, ``timing`` is copied.
+    """Both residual families for one step; ``x_true`` only feeds ``truth_err``, ``timing`` and the command ``u``
+    the robot made (its state's) are copied.
 
     ``x_hat`` is the estimate the robot steers by, where it is not ``est``'s (a fault accommodated,
     ``fdi.agents.accommodation``): the reference residual and ``truth_err`` are its, the innovation ``est``'s.
@@ -62,6 +64,7 @@ def residual(
         stale=timing.stale,
         age_ms=timing.age_ms,
         lag_ms=timing.lag_ms,
+        u=u,
     )
 
 

@@ -199,10 +199,11 @@ class RobotCore:
         u_sent = u if acc is None else acc.action.command(u, p.limits)
         u_applied = model.delivered(apply_actuator_faults(u_sent, t, p.faults), p.limits) if p.faults else u_sent
         nominal = p.path.nominal_state(t, self._offset)
+        command = (float(u[0]), float(u[1]))
         out = StepOutput(
             truth=Truth(p.id, k, t, vec4(x_true), (float(u_applied[0]), float(u_applied[1]))),
-            state=State(p.id, k, t, vec4(x_hat), (float(u[0]), float(u[1]))),
-            residual=residual(p.id, k, t, est, nominal, x_true, timing, x_hat),
+            state=State(p.id, k, t, vec4(x_hat), command),
+            residual=residual(p.id, k, t, est, nominal, x_true, timing, x_hat, command),
         )
         self._act(t, u_applied, x_hat)
         self._u_prev, self._u_sent = u, u_sent

@@ -314,7 +314,7 @@ def bench_identify(quick: bool) -> dict[str, Any]:
     ident = Identifier.of(sc, th.signatures)
     assert ident is not None
     for msg in residuals:
-        ident.push(sc.ids.index(msg.robot), msg.k, msg.innov, msg.ref)
+        ident.push(sc.ids.index(msg.robot), msg.k, msg.innov, msg.ref, msg.u)
     k = residuals[-1].k
     fit_s = min(timeit.repeat(partial(ident.identify, "m", k - 100, k), number=1, repeat=5))
     n = len(residuals)

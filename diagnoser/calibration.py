@@ -35,8 +35,9 @@ from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.channels import CHANNELS, ISUM, WindowSums
+from fdi.diagnoser.drives import drives
 from fdi.diagnoser.glr import PROBE, GlrModel, fit, response
-from fdi.diagnoser.identify import DIRECTIONS, FIXED, PHASES, PROBES, Signatures, drives, fit_bank, window_steps
+from fdi.diagnoser.identify import DIRECTIONS, FIXED, PHASES, PROBES, Signatures, fit_bank, window_steps
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Band, RunSamples, Staleness, Thresholds, calibrate, channel_samples, staleness
 from fdi.errors import ScenarioError
@@ -302,6 +303,7 @@ def _signatures(clean: Scenario, seed: int) -> dict[str, Signatures]:
     batch = Batch(replace(clean, duration=steps * te), [seed] * (1 + len(cases)), run_faults=run_faults)
     change = np.zeros((len(ids), n_phases, w, 6, len(FIXED)))
     base = np.empty((steps, len(ids), 6))
+    command = np.empty((steps, len(ids), 2))  # the clean run's commands: a lost actuator's drive
     table = np.array([(run, i, d, j, onsets[j]) for run, i, d, j in probes], dtype=np.int64)
     of_robot = [table[table[:, 1] == i] for i in range(len(ids))]  # per robot: its runs, directions, phases, onsets
     per_unit = 1.0 / np.array(PROBES)
@@ -311,6 +313,7 @@ def _signatures(clean: Scenario, seed: int) -> dict[str, Signatures]:
             ref, innov, _ = out[r]
             y = np.concatenate([innov, ref], axis=1)
             base[k, i] = y[0]
+            command[k, i] = batch.robots[i].u[0]
             rows = of_robot[i][(of_robot[i][:, 4] <= k) & (k < of_robot[i][:, 4] + w)]
             if len(rows):
                 d = rows[:, 2]
@@ -323,7 +326,8 @@ def _signatures(clean: Scenario, seed: int) -> dict[str, Signatures]:
         mean, scale = quiet.mean(axis=0), np.maximum(quiet.std(axis=0), 1e-9)
         bank = Signatures(phases, float(period), change[i], mean, scale, np.ones(len(DIRECTIONS)))
         windows = base[stretches[:, None] + np.arange(w)[None, :], i]
-        drive = drives(clean.path, params[i].offset, te, stretches.astype(float), w)
+        made = command[stretches[:, None] + np.arange(-1, w - 1)[None, :], i]  # each step's, made a step before
+        drive = drives(clean.path, params[i].offset, te, stretches.astype(float), w, made)
         y = (windows - mean) / scale  # fault-free windows
         s, f = fit_bank(bank, y, np.ones_like(y), stretches.astype(float), drive, te)
         spread = np.std(s / np.maximum(f, 1e-300), axis=0) * np.sqrt(np.mean(f, axis=0))

@@ -326,7 +326,7 @@ class Diagnoser(TimingRules):
         if not fleet.judge(k, cols, scalar):
             return False
         if self._ids is not None:
-            self._ids.identifier.push_step(k, cols.innov, cols.ref)
+            self._ids.identifier.push_step(k, cols.innov, cols.ref, cols.u)
         if scalar is not None:
             if not scalar[0]:
                 self._release_settled(t, new)
@@ -370,7 +370,7 @@ class Diagnoser(TimingRules):
         mean_stale = self._streams[msg.robot].stale_mean(msg.t, msg.stale, self.settings.late_window)
         warm = msg.t >= self.settings.warmup  # judged after it; but a late step is a timing condition from step 0
         if self._ids is not None:
-            self._ids.identifier.push(self._index[msg.robot], msg.k, msg.innov, msg.ref)
+            self._ids.identifier.push(self._index[msg.robot], msg.k, msg.innov, msg.ref, msg.u)
         self._track_lateness(msg, mean_stale, new, stale=warm)
         if not warm:
             return

@@ -126,12 +126,15 @@ class Columns:
     measured: NDArray[np.bool_]
     stale: NDArray[np.int64]
     lag_ms: Array
+    u: Array  # (R, 2): each robot's command (NaN unknown)
 
     @classmethod
     def of(cls, msgs: list[Residual]) -> Columns:
         """The messages (in fleet order, one time) as columns."""
-        a = np.array([(*m.ref, *m.innov, m.nis, m.measured, m.stale, m.lag_ms) for m in msgs], dtype=float)
-        return cls(msgs[0].t, a[:, 0:4], a[:, 4:6], a[:, 6], a[:, 7] != 0.0, a[:, 8].astype(np.int64), a[:, 9])
+        a = np.array([(*m.ref, *m.innov, m.nis, m.measured, m.stale, m.lag_ms, *m.u) for m in msgs], dtype=float)
+        return cls(
+            msgs[0].t, a[:, 0:4], a[:, 4:6], a[:, 6], a[:, 7] != 0.0, a[:, 8].astype(np.int64), a[:, 9], a[:, 10:12]
+        )
 
     @classmethod
     def of_rows(cls, parts: list[ResidualRows], robots: int) -> Columns | None:
@@ -152,11 +155,11 @@ class Columns:
             return None
         return cls(
             float(t[0]), f[:, _REF : _REF + 4], f[:, _INNOV : _INNOV + 2], f[:, _NIS], ints[:, 4] == 1,
-            ints[:, 3], f[:, _LAG],
+            ints[:, 3], f[:, _LAG], f[:, _U : _U + 2],
         )  # fmt: skip
 
 
-_T, _REF, _INNOV, _NIS, _LAG = (HOST_AT[name] for name in ("t", "ref", "innov", "nis", "lag_ms"))
+_T, _REF, _INNOV, _NIS, _LAG, _U = (HOST_AT[name] for name in ("t", "ref", "innov", "nis", "lag_ms", "u"))
 
 
 class FleetJudge:

@@ -26,7 +26,8 @@ fault-free spread), and the energy it explains, ``S^2 / F``. The largest wins: k
 onset and size at once. Four directions are not fixed shapes but the robot's own motion driven
 through a fixed one: a ``stuck`` sensor is an offset that cancels the motion since the onset
 (the offset's impulse response driven by minus the nominal motion), an ``actuator_loss`` a bias
-of minus the commanded input (the bias's impulse response driven by the nominal command). The
+of minus the command (the bias's impulse response driven by the command the robot made, which each
+residual carries; ``fdi.diagnoser.drives``). The
 residuals are not white, so the size's spread is not ``1 / sqrt(F)``: calibration measures the
 fit on fault-free stretches, and the interval is ``b +- 1.96 kappa / sqrt(F)`` with ``kappa``
 the measured spread over the white one.
@@ -59,6 +60,7 @@ from numpy.typing import NDArray
 
 from fdi.base.path import Sinusoid
 from fdi.base.scenario import Scenario
+from fdi.diagnoser.drives import drives, nominal
 from fdi.diagnoser.glr import checked_arrays
 from fdi.errors import ThresholdsError
 from fdi.protocol.messages import Event
@@ -192,30 +194,6 @@ class Signatures:
         return cls(arrays["phases"], period, response, arrays["mean"], arrays["scale"], arrays["kappa"])
 
 
-def nominal(path: Sinusoid, offset: Sequence[float], t: Array) -> Array:
-    """The nominal state ``(..., 4)`` at times ``t`` (:meth:`Sinusoid.nominal_state` over arrays)."""
-    w, amp = path.frequency, path.amplitude
-    ydot = amp * w * np.cos(w * t)
-    return np.stack([path.speed * t + offset[0], amp * np.sin(w * t) + offset[1],
-                     np.arctan2(ydot, path.speed), np.hypot(path.speed, ydot)], axis=-1)  # fmt: skip
-
-
-def drives(path: Sinusoid, offset: Sequence[float], te: float, k0s: Array, window: int) -> Array:
-    """The driven directions' inputs from each onset ``k0``: ``(L, W, 4)``: minus the motion in x and y since it
-    (a stuck sensor's error), minus the nominal turn rate and acceleration (a lost actuator's, to first order:
-    a loss ``m`` takes ``m u`` off the input, and ``u`` is near the path's own while the robot keeps to it).
-
-    Measured: rebuilding the robot's whole command (its feedback too) from its estimate, as its controller
-    makes it, identified fewer faults: a follower's reference is its leader's, not the path's.
-    """
-    n = np.arange(window + 1)
-    state = nominal(path, offset, (k0s[:, None] + n[None, :]) * te)  # (L, W + 1, 4)
-    motion = state[:, :-1, :2] - state[:, :1, :2]
-    rates = np.diff(state[..., 2:4], axis=1) / te  # (L, W, 2): d theta / dt, dv / dt
-    rates[..., 0] = np.angle(np.exp(1j * rates[..., 0] * te)) / te  # theta wraps
-    return np.concatenate([-motion, -rates], axis=-1)
-
-
 def fit_bank(sig: Signatures, y: Array, valid: Array, k0s: Array, drive: Array, te: float) -> tuple[Array, Array]:
     """``S`` and ``F`` of every onset and direction: ``(L, 10)`` each.
 
@@ -281,6 +259,7 @@ class Identifier:
         self._back = round(BACK_S / te)
         self._h = self._back + round((IDENTIFY_S + 2.0) / te)  # to the last fit, IDENTIFY_S + 1 s after the alarm
         self._buf = np.full((len(robots), self._h, 6), np.nan)
+        self._u = np.full((len(robots), self._h, 2), np.nan)  # each step's command (Residual.u)
         self._k = np.full((len(robots), self._h), -1, dtype=np.int64)
 
     @classmethod
@@ -296,24 +275,27 @@ class Identifier:
         """Steps of residuals kept per robot: from :data:`BACK_S` before an alarm to a full window and 1 s after."""
         return self._h
 
-    def reading(self, buf: Array, k: Steps) -> Identifier:
-        """This identifier over another ring of residuals: ``buf`` ``(R, span, 6)`` (innovation, then reference)
-        and its steps ``k`` ``(R, span)``, slot ``step % span``, as :meth:`push_step` fills them (``fdi mc``
-        keeps one ring per run)."""
+    def reading(self, buf: Array, k: Steps, u: Array) -> Identifier:
+        """This identifier over another ring of residuals: ``buf`` ``(R, span, 6)`` (innovation, then reference),
+        the commands ``u`` ``(R, span, 2)`` and the steps ``k`` ``(R, span)``, slot ``step % span``, as
+        :meth:`push_step` fills them (``fdi mc`` keeps one ring per run)."""
         other = copy.copy(self)
-        other._buf, other._k = buf, k
+        other._buf, other._k, other._u = buf, k, u
         return other
 
-    def push(self, i: int, k: int, innov: Sequence[float], ref: Sequence[float]) -> None:
-        """Robot ``i``'s residuals of step ``k``."""
+    def push(
+        self, i: int, k: int, innov: Sequence[float], ref: Sequence[float], u: Sequence[float] = (math.nan, math.nan)
+    ) -> None:
+        """Robot ``i``'s residuals of step ``k`` and the command it made (NaN: unknown)."""
         slot = k % self._h
-        self._buf[i, slot, :2], self._buf[i, slot, 2:] = innov, ref
+        self._buf[i, slot, :2], self._buf[i, slot, 2:], self._u[i, slot] = innov, ref, u
         self._k[i, slot] = k
 
-    def push_step(self, k: int, innov: Array, ref: Array) -> None:
-        """Every robot's residuals of step ``k`` at once: ``(R, 2)`` and ``(R, 4)``."""
+    def push_step(self, k: int, innov: Array, ref: Array, u: Array | None = None) -> None:
+        """Every robot's residuals of step ``k`` at once: ``(R, 2)`` and ``(R, 4)``, and commands ``(R, 2)``."""
         slot = k % self._h
         self._buf[:, slot, :2], self._buf[:, slot, 2:] = innov, ref
+        self._u[:, slot] = np.nan if u is None else u
         self._k[:, slot] = k
 
     def _windows(self, i: int, k0s: Steps, k_now: int) -> tuple[Array, Steps]:
@@ -323,6 +305,15 @@ class Identifier:
         out = self._buf[i][slots]
         out[(self._k[i][slots] != steps) | (steps > k_now)] = np.nan
         return out, steps
+
+    def _commands(self, i: int, k0s: Steps) -> Array:
+        """The command each step of robot ``i``'s windows was predicted with (the one made a step before): ``(L, W,
+        2)``, NaN where unknown."""
+        steps = k0s[:, None] + np.arange(-1, self.window - 1)[None, :]
+        slots = steps % self._h
+        out: Array = self._u[i][slots]
+        out[self._k[i][slots] != steps] = np.nan
+        return out
 
     def identify(self, robot: str, k_alarm: int, k_now: int) -> Answer:
         """The bank's answer for ``robot`` whose first alarm was at step ``k_alarm``, with steps up to ``k_now``."""
@@ -344,12 +335,12 @@ class Identifier:
         # Every onset is fitted on the same data, to one window after the earliest: a later onset's window would
         # otherwise reach further into a growing response (a bias's, a drift's) and win for it.
         end = min(k_now, int(k0s[0]) + self.window - 1)
-        s, f, y, valid = self._fit(sig, self._windows(i, k0s, end)[0], k0s, offset)
+        s, f, y, valid = self._fit(sig, self._windows(i, k0s, end)[0], k0s, offset, self._commands(i, k0s))
         at, d = self._best(s, f, sig)  # each size over its measured spread: the likelihood ratio with their noise
         if ONSET_STRIDE > 1:  # the onsets between the ones tried, beside the best
             fine = np.clip(k0s[at] + np.arange(1 - ONSET_STRIDE, ONSET_STRIDE), k0s[0], k0s[-1])
             fine_raw, _ = self._windows(i, fine, end)
-            fs, ff, fy, fvalid = self._fit(sig, fine_raw, fine, offset)
+            fs, ff, fy, fvalid = self._fit(sig, fine_raw, fine, offset, self._commands(i, fine))
             fat, fd = self._best(fs, ff, sig)
             k0s, s, f, y, valid, at, d = fine, fs, ff, fy, fvalid, fat, fd
         b = float(s[at, d] / f[at, d]) if f[at, d] > 0 else 0.0
@@ -367,12 +358,15 @@ class Identifier:
             return Answer(kind, target, onset, None)
         return Answer(kind, target, onset, (b, b - half, b + half))
 
-    def _fit(self, sig: Signatures, raw: Array, k0s: Steps, offset: Sequence[float]) -> tuple[Array, ...]:
-        """The bank's ``S`` and ``F`` from each onset (:func:`fit_bank`), and the scaled windows and their mask."""
+    def _fit(
+        self, sig: Signatures, raw: Array, k0s: Steps, offset: Sequence[float], command: Array
+    ) -> tuple[Array, ...]:
+        """The bank's ``S`` and ``F`` from each onset (:func:`fit_bank`; ``command`` :meth:`_commands`), and the
+        scaled windows and their mask."""
         y = (raw - sig.mean) / sig.scale
         valid = np.isfinite(y).astype(float)
         y = np.where(valid > 0, y, 0.0)
-        drive = drives(self.path, offset, self.te, k0s.astype(float), self.window)
+        drive = drives(self.path, offset, self.te, k0s.astype(float), self.window, command)
         s, f = fit_bank(sig, y, valid, k0s.astype(float), drive, self.te)
         return s, f, y, valid
 

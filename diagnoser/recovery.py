@@ -41,9 +41,9 @@ __all__ = ["ACTED", "MIN_SIZE", "REVERSE_AFTER_S", "Recovery", "command_of"]
 
 #: The kinds (and targets) acted on. The campaign (docs/detection.md) names offsets, actuator biases, stuck sensors
 #: and noise right in 90 to 100 % of runs, drifts in half and actuator losses in a quarter. A 0.5 loss of the turn
-#: rate comes out a turn-rate bias of -0.7 rad/s, surely: compensating it took every body 3.5 m off the path where
-#: the loss alone takes them 0.9 m (docs/recovery.md). So a drift, a loss and a turn-rate bias are reported, never
-#: acted on; an acceleration bias is.
+#: rate still comes out a turn-rate bias of -0.6 rad/s at the first fit in 9 of 12 runs (the loss from the second
+#: on): acting on the turn rate's biases took such runs 3.7 m off the path where the loss alone takes them 0.9 m
+#: (docs/recovery.md). So a drift, a loss and a turn-rate bias are reported, never acted on; an acceleration bias is.
 ACTED = {"offset": ("x", "y"), "stuck": ("x", "y"), "noise": ("x", "y"), "actuator_bias": ("a",)}
 #: The smallest size acted on, per kind (m, rad/s or m/s^2; a noise's std in m): twice the bank's probe, 2.5 times
 #: the sensor's noise. Small answers are where kinds are confused: in 20 runs of a 0.5 loss of m's acceleration,

@@ -48,6 +48,7 @@ def identify_runs(
         due.setdefault(min(ask[2] + horizon, scenario.steps - 1), []).append(ask)
     ids, span = scenario.ids, identifier.span
     buf = np.full((len(runs), len(ids), span, 6), np.nan)
+    commands = np.full((len(runs), len(ids), span, 2), np.nan)
     steps = np.full((len(ids), span), -1, dtype=np.int64)
     batch = Batch(scenario, [seeds[run] for run in runs])
     answers: dict[Ask, Answer] = {}
@@ -56,10 +57,11 @@ def identify_runs(
         slot = k % span
         buf[:, :, slot, :2] = np.stack([out[r][1] for r in ids], axis=1)
         buf[:, :, slot, 2:] = np.stack([out[r][0] for r in ids], axis=1)
+        commands[:, :, slot] = np.stack([robot.u for robot in batch.robots], axis=1)  # fleet order, as ids
         steps[:, slot] = k
         for ask in due.get(k, ()):
             run, robot, k_alarm = ask
-            answers[ask] = identifier.reading(buf[row[run]], steps).identify(robot, k_alarm, k)
+            answers[ask] = identifier.reading(buf[row[run]], steps, commands[row[run]]).identify(robot, k_alarm, k)
     return answers
 
 

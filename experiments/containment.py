@@ -35,7 +35,7 @@ from fdi.base.graph import Consensus
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.calibration import _context
-from fdi.diagnoser.identify import nominal
+from fdi.diagnoser.drives import nominal
 from fdi.diagnoser.pipeline import Online
 from fdi.diagnoser.summary import summarize
 from fdi.diagnoser.thresholds import Thresholds

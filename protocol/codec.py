@@ -343,6 +343,13 @@ class RejectCounter:
         if n == 1 or n % self._every == 0:
             self._log.warning("rejected payload #%d on %s: %s", n, key, err)
 
+    def refuse(self, key: str, why: str) -> None:
+        """Count a command received on ``key`` that decoded but asks for what cannot be done; logged every time
+        (commands are few, and each names what was refused)."""
+        n = self._counts.get(key, 0) + 1
+        self._counts[key] = n
+        self._log.error("refused command #%d on %s: %s", n, key, why)
+
     def counts(self) -> dict[str, int]:
         """Rejections so far, per key (a copy)."""
         return dict(self._counts)

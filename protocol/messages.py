@@ -80,6 +80,11 @@ class Residual:
     ``lag_ms``
         wall-clock milliseconds the step started after its tick (0 in the
         simulator and lockstep).
+
+    ``u`` is the command ``[omega, a]`` the robot made this step (its :class:`State`'s, which its
+    filter predicts the next step with; NaN where unknown). It does not travel in a residual of
+    its own: a :class:`Step` carries it once, as the state's. Identification drives a lost
+    actuator's shape with it (``fdi.diagnoser.drives``).
     """
 
     robot: str
@@ -94,6 +99,7 @@ class Residual:
     stale: int = 0
     age_ms: float = 0.0
     lag_ms: float = 0.0
+    u: Vec2 = (math.nan, math.nan)
 
 
 #: The clocks a deployment runs on: paced by the wall clock, or step by step in lockstep.
@@ -148,7 +154,7 @@ class Step:
     def residual(self) -> Residual:
         return Residual(
             self.robot, self.k, self.t, self.ref, self.innov, self.nis, self.measured, self.truth_err,
-            self.age, self.stale, self.age_ms, self.lag_ms,
+            self.age, self.stale, self.age_ms, self.lag_ms, self.u,
         )  # fmt: skip
 
 

@@ -183,7 +183,9 @@ def test_ints_are_accepted_where_floats_are_expected() -> None:
 def test_a_step_carries_its_truth_state_and_residual() -> None:
     truth = Truth("s1", 7, 0.07, (1.0, 2.0, 0.3, 0.5), (0.1, 0.2))
     state = State("s1", 7, 0.07, (1.1, 2.1, 0.31, 0.49), (0.11, 0.21))
-    residual = Residual("s1", 7, 0.07, (0.1, 0.2, 0.0, 0.0), (0.01, -0.01), 1.5, True, (0.1,) * 4, 1, 0, 10.0, 0.5)
+    residual = Residual(
+        "s1", 7, 0.07, (0.1, 0.2, 0.0, 0.0), (0.01, -0.01), 1.5, True, (0.1,) * 4, 1, 0, 10.0, 0.5, u=state.u
+    )  # its command is its state's: a step carries it once
     step = Step.of(truth, state, residual)
     batch = decode(encode(Steps("s1", (step,)), 7, 1.0)).msg
     assert isinstance(batch, Steps) and batch.steps == (step,)

@@ -24,8 +24,8 @@ import pytest
 from fdi.agents.sim import simulate
 from fdi.bench.fleet import isolation_latencies_ms
 from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
-from fdi.protocol.codec import decode
-from fdi.protocol.messages import Steps
+from fdi.protocol.codec import decode, encode
+from fdi.protocol.messages import Command, Steps
 from fdi.recorder.reader import iter_messages, read_recording
 from fdi.recorder.scanner import has_footer
 
@@ -332,6 +332,9 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
             # Malformed payloads are rejected, counted and logged; nobody crashes.
             session.put(keys.steps(state["fleet"], "m"), b"\x93garbage")
             session.put(keys.command(state["fleet"], "s1"), b"\x81\xa1v\x07")
+            # One that decodes but asks what s1 cannot do (an accommodation without its onset): refused and counted.
+            refused = Command("s1", "accommodate", {"kind": "offset", "target": "x", "magnitude": 0.5})
+            session.put(keys.command(state["fleet"], "s1"), encode(refused, 0, time.time()))
             bad = fdi("inject", "s1", "--kind", "offset", "--runs-dir", str(runs), check=False)
             assert bad.returncode == 2 and "magnitude: required key is missing" in bad.stderr
             # Timed after the warmup (5 s): a fault during the warmup would be judged only from its aftermath.
@@ -385,7 +388,9 @@ def test_detached_ps_logs_inject_down(tmp_path: Path, paper_thresholds_file: Pat
     assert summary["rejected"] == {f"fdi/{state['fleet']}/m/steps": 1}
     s2_log = (run_dir / "logs" / "s2.log").read_text()
     assert s2_log.count("injecting Fault(robot='s2', kind='offset'") == 2, s2_log  # before and after the restart
-    assert "rejected payload #1 on fdi/" in (run_dir / "logs" / "s1.log").read_text()
+    s1_log = (run_dir / "logs" / "s1.log").read_text()
+    assert "rejected payload #1 on fdi/" in s1_log
+    assert f"refused command #2 on {keys.command(state['fleet'], 's1')}: accommodate: " in s1_log, s1_log
     assert has_footer(run_dir / "recording.mcap")
     assert not (run_dir / "plots").exists()  # --no-plots reaches the detached supervisor
 

@@ -50,8 +50,11 @@ def _identifier(bank: Signatures) -> Identifier:
     return Identifier(("m",), {"m": bank}, still, {"m": (0.0, 0.0)}, TE)
 
 
-def _fed(added: np.ndarray, onset: int, steps: int, measured: bool = True) -> Identifier:
-    """An identifier fed ``steps`` of white noise (the bank's spread) plus ``added`` (W, 6) from ``onset``."""
+def _fed(
+    added: np.ndarray, onset: int, steps: int, measured: bool = True, commands: np.ndarray | None = None
+) -> Identifier:
+    """An identifier fed ``steps`` of white noise (the bank's spread) plus ``added`` (W, 6) from ``onset``, and each
+    step's command (``commands`` (steps, 2); unknown without)."""
     bank = _bank()
     ident = _identifier(bank)
     rng = np.random.default_rng(7)  # the same noise for every test, whatever ran before
@@ -60,7 +63,7 @@ def _fed(added: np.ndarray, onset: int, steps: int, measured: bool = True) -> Id
         if onset <= k < onset + len(added):
             y = y + added[k - onset]
         innov = y[:2] if measured or k < onset else (math.nan, math.nan)
-        ident.push(0, k, innov, y[2:])
+        ident.push(0, k, innov, y[2:], (math.nan, math.nan) if commands is None else commands[k])
     return ident
 
 
@@ -86,6 +89,24 @@ def test_a_growing_response_is_fitted_from_its_onset_not_from_its_alarm() -> Non
     answer = _fed(ramp, 600, 600 + len(n)).identify("m", k_alarm=700, k_now=600 + len(n) - 1)
     assert (answer.kind, answer.target) == ("actuator_bias", "a") and answer.size is not None
     assert abs(answer.onset - 6.0) <= 0.1 and abs(answer.size[0] - 0.5) < 0.02, answer
+
+
+def test_a_lost_actuator_is_fitted_on_the_command_the_robot_made_not_the_paths() -> None:
+    """A loss of ``m`` takes ``m u`` off the command ``u`` the robot made, feedback and all. The robot here rests (the
+    path's command is 0), and only the command each residual carries shows a loss; without it the same residuals
+    are no loss at all (a turn-rate loss of 0.5 on the paper's master came out a bias of -0.74 that way)."""
+    steps, onset, loss = 900, 600, 0.4
+    commands = np.zeros((steps, 2))
+    commands[:, 0] = 2.0 * np.sin(2 * np.pi * 0.5 * np.arange(steps) * TE)  # a turn rate that changes sign
+    pulse = _bank().impulse()[0, :, 4, 4]  # the turn-rate bias's response to a unit pulse, in the heading
+    lost = -loss * commands[onset - 1 : onset - 1 + W, 0]  # what the filter's prediction missed, each step
+    added = np.zeros((W, 6))
+    added[:, 4] = np.convolve(pulse, lost)[:W]
+    known = _fed(added, onset, steps, commands=commands).identify("m", k_alarm=620, k_now=steps - 1)
+    assert (known.kind, known.target) == ("actuator_loss", "omega") and known.size is not None, known
+    assert abs(known.size[0] - loss) < 0.05 and abs(known.onset - onset * TE) <= 0.1
+    unknown = _fed(added, onset, steps).identify("m", k_alarm=620, k_now=steps - 1)
+    assert unknown.kind != "actuator_loss", unknown
 
 
 def test_a_shape_the_bank_does_not_know_is_unidentified_not_a_confident_wrong_name() -> None:
@@ -158,8 +179,9 @@ def _final(scenario: Scenario, thresholds: Thresholds, fault: Fault) -> tuple[di
         (Fault("s2", "stuck", "x", 0.0, 15.0), "stuck:x", None),
         (Fault("s1", "noise", "x", 0.2, 15.0, 20.0), "noise:x", 0.2),
         (Fault("m", "actuator_bias", "a", 0.3, 15.0), "actuator_bias:a", 0.3),
+        (Fault("m", "actuator_loss", "omega", 0.5, 15.0), "actuator_loss:omega", 0.5),  # a bias, when path-driven
     ],
-    ids=["offset-s1", "offset-y-m", "stuck-s2", "noise-s1", "bias-m"],
+    ids=["offset-s1", "offset-y-m", "stuck-s2", "noise-s1", "bias-m", "turn-loss-m"],
 )
 def test_the_papers_faults_are_named_by_the_diagnoser_core(
     paper: Scenario, paper_thresholds: Thresholds, fault: Fault, kind: str, size: float | None
@@ -171,7 +193,8 @@ def test_the_papers_faults_are_named_by_the_diagnoser_core(
     iso = next(e["t"] for e in out["events"] if e["kind"] == "isolated")
     first = next(e for e in said if e["kind"] == "identified" and e["channel"] == kind)
     assert first["t"] - iso <= 2.0  # named within 2 s of the isolation
-    assert abs(last["onset"] - fault.start) <= 1.0
+    # A loss shows only as the command it takes grows: its onset is found within 2 s (the first alarm is late)
+    assert abs(last["onset"] - fault.start) <= (2.0 if fault.kind == "actuator_loss" else 1.0)
     if size is None:
         assert last["magnitude"] is None
     else:
