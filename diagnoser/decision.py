@@ -407,6 +407,7 @@ class Diagnoser(TimingRules):
             masked = {self._index[m] for m in self._conditions.masked_robots()}
             ep = self._episode = Episode.opened(t, len(self.robots), masked)
             self._emit(new, Event("detected", t, robot=robot, channel=channel))
+        ep.first_alarm.setdefault(robot, t)
         if not ep.decided or self.settings.decision == "local":
             ep.mark(self.table, robot, channel)
         local = family(channel) == "innovation" or channel == "silence"
@@ -461,8 +462,11 @@ class Diagnoser(TimingRules):
             event = replace(event, wall=self._clock())
         self.events.append(event)
         new.append(event)
-        if self._ids is not None and event.kind == "isolated" and event.robot and self._episode is not None:
-            self._ids.isolated(event.robot, self._episode.start, event.t, event.channel)
+        if self._ids is not None and event.kind == "isolated" and event.robot and (ep := self._episode) is not None:
+            # Its onset is looked for before the first alarm it can have caused: the episode's, unless that was of a
+            # robot its fault does not reach (another fault's, maybe long before)
+            first = min((t for m, t in ep.first_alarm.items() if self.table.reaches(event.robot, m)), default=ep.start)
+            self._ids.isolated(event.robot, first, event.t, event.channel)
 
     # ---------------------------------------------------------------- reporting
 

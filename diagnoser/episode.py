@@ -74,6 +74,9 @@ class Episode:
     latched: dict[str, dict[str, int]] = field(default_factory=dict)
     #: ``local``: when each robot was isolated (its steps latch for ``decision_window`` s after).
     isolated_at: dict[str, float] = field(default_factory=dict)
+    #: Each robot's first alarm in the episode (s): identification looks for a fault's onset before the first of
+    #: the robots it reaches.
+    first_alarm: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def opened(cls, t: float, robots: int, unknown: set[int] | None = None) -> Episode:

@@ -98,6 +98,7 @@ _LEVELS: Final[dict[str, LogLevel]] = {
     "unidentified": LogLevel.Error,
     "recovered": LogLevel.Warning,
     "ambiguous": LogLevel.Error,
+    "explained": LogLevel.Info,  # a diagnoser shard's alarms, explained by another shard's isolation
     "lost": LogLevel.Error,
     "detected": LogLevel.Warning,
     "alarm": LogLevel.Warning,

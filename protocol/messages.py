@@ -294,6 +294,7 @@ EventKind = Literal[
     "detected",
     "isolated",
     "ambiguous",
+    "explained",
     "identified",
     "unidentified",
     "cleared",

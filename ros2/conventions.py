@@ -87,6 +87,7 @@ _EVENT_LEVELS: Final = {
     "unidentified": ERROR,
     "recovered": ERROR,  # the fault is still there: the robot accommodates it
     "ambiguous": WARN,
+    "explained": WARN,  # its fault reaches another diagnoser shard's robots (their alarms are its)
     "detected": WARN,
     "alarm": WARN,
     "silent": STALE,

@@ -1,0 +1,104 @@
+"""Diagnoser shards (``fdi.diagnoser.shards``): the fleet cut along its graph, each part judged by a diagnoser
+of its own, and their events merged into the one diagnosis a single diagnoser makes.
+
+The 40-robot tree of these tests is cut into 3 shards; its faults sit on both sides of the cut edges, and the
+master's reaches every shard. ``tests/test_deploy.py`` runs shards as processes (``fdi up --diagnoser-shards``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from fdi.agents.sim import simulate
+from fdi.api import generate
+from fdi.base.fault import Fault
+from fdi.base.scenario import Scenario
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.diagnoser.order import event_order
+from fdi.diagnoser.pipeline import diagnose
+from fdi.diagnoser.shards import ShardDiagnoser, ShardPlan, diagnose_sharded, merge, partition
+from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.messages import Event, Residual
+
+
+def _table(topology: str, robots: int) -> SignatureTable:
+    _, sc = generate(topology, robots)
+    return SignatureTable.from_inputs(sc.ids, sc.inputs)
+
+
+@pytest.mark.parametrize(("topology", "shards", "most_cut"), [("chain", 3, 2), ("tree", 3, 3), ("ring", 4, 4)])
+def test_a_fleet_is_cut_into_balanced_parts_along_its_graph(topology: str, shards: int, most_cut: int) -> None:
+    table = _table(topology, 40)
+    plan = ShardPlan.of(table, shards)
+    assert sorted(r for part in plan.parts for r in part) == sorted(table.robots)  # every robot, once
+    assert all(0.8 * 40 / shards <= len(part) <= 1.2 * 40 / shards + 1 for part in plan.parts), plan.parts
+    assert len(plan.cut) <= most_cut, plan.cut  # a stretch of a chain or ring per part; mostly whole subtrees
+    where = {r: plan.shard_of(r) for r in table.robots}
+    assert all(where[a] != where[b] for a, b in plan.cut)
+    every_edge = [(src, r) for r in table.robots for src in table.in_neighbours(r)]
+    assert sum(where[a] != where[b] for a, b in every_edge) == len(plan.cut)
+    with pytest.raises(ValueError, match="diagnoser_shards: expected 1 to 40"):
+        partition(table, 41)
+
+
+@pytest.fixture(scope="module")
+def tree() -> tuple[Scenario, Thresholds, list[Residual]]:
+    """The 40-tree, three offsets: the master's (shard 0, reaching every shard), r4's (shard 1, below the cut
+    r1 -> r4) and r2's (shard 2, below m -> r2); stepped as hosts step it, 25 s."""
+    _, sc = generate("tree", 40)
+    faults = (Fault("r4", "offset", "y", 0.5, 12.0), Fault("m", "offset", "x", 0.5, 15.0),
+              Fault("r2", "offset", "x", 0.5, 19.0))  # fmt: skip
+    sc = replace(sc, faults=faults, duration=25.0)
+    plan = ShardPlan.of(SignatureTable.from_inputs(sc.ids, sc.inputs), 3)
+    assert [plan.shard_of(r) for r in ("m", "r4", "r2")] == [0, 1, 2]
+    assert {("r1", "r4"), ("m", "r2")} <= set(plan.cut)
+    return sc, calibrate_scenario(sc), simulate(sc, robots_per_host=40).residuals_in_order()
+
+
+def test_sharded_events_equal_one_diagnosers_bitwise(tree: tuple[Scenario, Thresholds, list[Residual]]) -> None:
+    sc, th, residuals = tree
+    single, one = diagnose(sc, residuals, th)
+    shards, merged = diagnose_sharded(sc, residuals, th, 3)
+    ours = event_order(merge([d.events for d in shards], sc.ids), sc.ids)
+    assert ours == event_order(single.events, sc.ids)  # every field of every event, alarms included
+    assert merged["isolated"] == one["isolated"] == ["r4", "m", "r2"]
+    assert merged["false_alarms"] == one["false_alarms"] and merged["events"] == one["events"]
+    # The master's fault fires the reference residuals of shard 2's robots before r2's own fault: shard 2 says
+    # so, naming m. (Shard 1's episode was decided on r4's fault already: like one diagnoser's, it takes them in.)
+    explained = merged["shards"]["explained"]
+    assert not explained[0] and not explained[1], explained
+    assert [e["robot"] for e in explained[2]] == ["m"] and 15.0 < explained[2][0]["t"] < 19.0, explained
+    assert sum(len(d.table.robots) for d in shards) == 40 and len(shards) == 3
+
+
+def test_without_the_other_shards_verdicts_a_shard_blames_its_own_robots(
+    tree: tuple[Scenario, Thresholds, list[Residual]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What the exchange of verdicts is for: alone, a shard takes the alarms of a fault upstream of its cut for
+    a fault of its own most upstream robots."""
+    sc, th, residuals = tree
+    monkeypatch.setattr(ShardDiagnoser, "upstream", lambda self, event: None)
+    _, alone = diagnose_sharded(sc, residuals, th, 3)
+    starts = {f.robot: f.start for f in sc.faults}
+    verdicts = [e for e in alone["events"] if e["kind"] in ("isolated", "ambiguous")]
+    wrong = [e for e in verdicts if e["kind"] == "ambiguous" or e["t"] < starts.get(e["robot"], float("inf"))]
+    assert wrong and all(e.get("channel") is None for e in wrong), verdicts  # decided on reference alarms alone
+
+
+def test_the_merged_episode_opens_once_and_clears_when_every_shard_has() -> None:
+    a, b = Event("detected", 1.0, robot="m"), Event("detected", 2.0, robot="r2")
+    iso_a, iso_b = (
+        Event("isolated", 1.0, robot="m", channel="nis", candidates=("m",)),
+        Event("isolated", 2.0, robot="r2", channel="nis", candidates=("r2",)),
+    )
+    clear_a, clear_b = (
+        Event("cleared", 9.0, robot="m", candidates=("m",)),
+        Event("cleared", 7.0, robot="r2", candidates=("r2",)),
+    )
+    told = Event("explained", 3.0, robot="m", candidates=("r4",))
+    events = merge([[a, iso_a, clear_a], [b, iso_b, told, clear_b]], ("m", "r2", "r4"))
+    assert [e.kind for e in events] == ["detected", "isolated", "isolated", "cleared"]
+    assert events[0] is a and events[-1].t == 9.0 and events[-1].candidates == ("m", "r2") and events[-1].robot is None
