@@ -38,6 +38,7 @@ from fdi.base.scenario import (
     Noise,
     RobotSpec,
     Scenario,
+    check_shards,
 )
 from fdi.base.settings import deploy_settings, diagnoser_settings
 from fdi.base.tables import Table
@@ -164,6 +165,7 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     rt.finish()
     top.finish()
     try:
+        check_shards(deploy, len(ids))
         k = deploy.robots_per_process
         check_hosted(tuple(r.id for r in robots if r.plant == "ros2"), k if isinstance(k, int) else 1)
     except ScenarioError as e:

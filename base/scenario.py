@@ -18,7 +18,7 @@ from typing import Any, Final, Literal, cast, get_args
 from fdi.base.fault import (
     Fault,
 )
-from fdi.base.graph import Consensus, dense, graph_edges, graph_table
+from fdi.base.graph import Consensus, dense, graph_edges, graph_table, partition
 from fdi.base.path import Sinusoid
 from fdi.base.plants import Limits, RosTopics, check_hosted
 from fdi.errors import ScenarioError, listed
@@ -196,7 +196,8 @@ class DeploySettings:
     host (``fdi.agents.host``); 1 is one process per robot, ``"auto"`` lets ``fdi up``
     pick for the machine it runs on (``fdi.deploy.sizing``; anywhere else it is 1). ``diagnosers`` runs that
     many diagnosers, all judging everything, one publishing (``fdi.diagnoser.standby``);
-    ``routers = 2`` two meshed routers, every client listing both (``fdi.deploy.router``).
+    ``routers = 2`` two meshed routers, every client listing both (``fdi.deploy.router``). ``diagnoser_shards``
+    splits the fleet over that many diagnosers along its graph, each judging its part (``fdi.diagnoser.shards``).
     """
 
     clock: Clock = "realtime"
@@ -208,6 +209,7 @@ class DeploySettings:
     robots_per_process: int | Literal["auto"] = 1
     diagnosers: int = 1
     routers: int = 1
+    diagnoser_shards: int = 1
 
 
 # --------------------------------------------------------------------------- the scenario
@@ -222,6 +224,21 @@ DIAGNOSER = "diagnoser"
 def diagnoser_names(n: int) -> tuple[str, ...]:
     """The names of ``n`` diagnosers, in rank order (the lowest rank alive publishes)."""
     return (DIAGNOSER, *(f"{DIAGNOSER}-{i}" for i in range(2, n + 1)))
+
+
+def check_shards(deploy: DeploySettings, robots: int) -> None:
+    """``[deploy] diagnoser_shards``: 1 to the fleet's robots, and (not built yet) no standby beside shards."""
+    if isinstance(n := deploy.diagnoser_shards, bool) or not isinstance(n, int) or not 1 <= n <= robots:
+        raise ScenarioError(f"deploy.diagnoser_shards: expected 1 to {robots} (the fleet's robots), got {n!r}")
+    if n > 1 and deploy.diagnosers > 1:
+        raise ScenarioError(f"deploy.diagnoser_shards = {n} with deploy.diagnosers = {deploy.diagnosers}: a standby "
+                            "per shard is not built yet (one of the two)")  # fmt: skip
+
+
+def shard_names(n: int) -> tuple[str, ...]:
+    """The diagnosers of ``n`` shards: ``diagnoser`` (the first shard's, which merges the fleet's diagnosis), then
+    ``diagnoser-s2``, ``diagnoser-s3``, ..."""
+    return (DIAGNOSER, *(f"{DIAGNOSER}-s{i}" for i in range(2, n + 1)))
 
 
 def diagnoser_rank(name: str) -> int | None:
@@ -282,22 +299,27 @@ class Scenario:
         """The robot hosts at ``k`` robots per process (``[deploy] robots_per_process`` by default): each
         host's name and its robots, in scenario order; none at ``k = 1`` (one process per robot).
 
-        A fleet of ``n`` robots gets ``ceil(n / k)`` hosts of nearly equal size
-        (``host0``, ``host1``, ...), so no host runs a remainder alone.
+        A fleet of ``n`` robots gets ``ceil(n / k)`` hosts of nearly equal size (``host0``, ``host1``, ...), so no
+        host runs a remainder alone; with diagnoser shards, per shard (:meth:`shards`): a batch goes to one shard.
         """
         per = self.deploy.robots_per_process if k is None else k
-        ids = self.ids
         if not isinstance(per, int) or per <= 1:  # "auto" is fdi up's to resolve (it passes K on): none here
             return {}
-        k = per
-        count = -(-len(ids) // k)
-        size, extra = divmod(len(ids), count)
-        out, at = {}, 0
-        for j in range(count):
-            n = size + (1 if j < extra else 0)
-            out[f"{HOST_PREFIX}{j}"] = ids[at : at + n]
-            at += n
+        out: dict[str, tuple[str, ...]] = {}
+        for ids in self.shards():
+            count = -(-len(ids) // per)
+            size, extra = divmod(len(ids), count)
+            at = 0
+            for j in range(count):
+                n = size + (1 if j < extra else 0)
+                out[f"{HOST_PREFIX}{len(out)}"] = ids[at : at + n]
+                at += n
         return out
+
+    def shards(self) -> tuple[tuple[str, ...], ...]:
+        """The robots of each diagnoser shard (``[deploy] diagnoser_shards``, :func:`~fdi.base.graph.partition`)."""
+        n = self.deploy.diagnoser_shards
+        return partition(self._ids, self.inputs, n) if n > 1 else (self._ids,)
 
     @property
     def steps(self) -> int:
@@ -450,6 +472,12 @@ class Scenario:
             raise ScenarioError(f"deploy.robots_per_process: expected a whole number >= 1, got {k!r}")
         check_hosted(self.ros2_robots(), k)
         return replace(self, deploy=replace(self.deploy, robots_per_process=k))
+
+    def with_diagnoser_shards(self, n: int) -> Scenario:
+        """The scenario diagnosed by ``n`` shards (``[deploy] diagnoser_shards``)."""
+        deploy = replace(self.deploy, diagnoser_shards=n)
+        check_shards(deploy, len(self._ids))
+        return replace(self, deploy=deploy)
 
     def with_link(self, spec: LinkSpec) -> Scenario:
         """The scenario with ``spec`` replacing any impairment on the same link."""

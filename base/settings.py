@@ -87,6 +87,7 @@ def deploy_settings(dt: Table) -> DeploySettings:
         robots_per_process=_robots_per_process(dt, d.robots_per_process),
         diagnosers=dt.integer("diagnosers", d.diagnosers, minimum=1),
         routers=dt.integer("routers", d.routers, minimum=1, maximum=2),
+        diagnoser_shards=dt.integer("diagnoser_shards", d.diagnoser_shards, minimum=1),
     )
     dt.finish()
     return out

@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from fdi.base.scenario import HOST_PREFIX, Scenario, diagnoser_names
+from fdi.base.scenario import HOST_PREFIX, Scenario, diagnoser_names, shard_names
 from fdi.deploy.sizing import Estimate, Machine, estimate, refuse_if_too_big, warnings
 from fdi.errors import UserError
 from fdi.protocol.messages import Clock
@@ -86,6 +86,8 @@ class UpOptions:
     robots_per_process: int | None = None
     #: ``--recover``: the fleet acts on its diagnosis (``[recovery] enabled`` as well).
     recover: bool = False
+    #: ``--diagnoser-shards``: the fleet over that many diagnosers (None: the scenario's ``[deploy]``'s).
+    diagnoser_shards: int | None = None
 
     def scenario_args(self) -> list[str]:
         """The scenario and its overrides, as every service's command line repeats them."""
@@ -98,6 +100,8 @@ class UpOptions:
             args += ["--fault-on", self.fault_on]
         if self.recover:
             args.append("--recover")
+        if self.diagnoser_shards is not None:
+            args += ["--diagnoser-shards", str(self.diagnoser_shards)]
         return args
 
     def background_args(self, run_dir: Path) -> list[str]:
@@ -145,6 +149,13 @@ def hosts(scenario: Scenario, k: int) -> list[tuple[str, tuple[str, ...]]]:
     return list(scenario.hosts(k).items())
 
 
+def diagnosers_of(scenario: Scenario) -> tuple[str, ...]:
+    """The diagnoser services: one per shard (``[deploy] diagnoser_shards``), else the first and its standbys."""
+    if scenario.deploy.diagnoser_shards > 1:
+        return shard_names(scenario.deploy.diagnoser_shards)
+    return diagnoser_names(scenario.deploy.diagnosers)
+
+
 def router_names(n: int) -> tuple[str, ...]:
     """The routers of a deployment that runs ``n`` (1 or 2): ``router``, then ``router-2``."""
     return ("router", *(f"router-{i}" for i in range(2, n + 1)))
@@ -152,7 +163,7 @@ def router_names(n: int) -> tuple[str, ...]:
 
 def service_names(scenario: Scenario) -> tuple[str, ...]:
     """Every name ``--only`` and ``--except`` take: the services (each diagnoser and router), then the robots."""
-    extra = (*router_names(scenario.deploy.routers)[1:], *diagnoser_names(scenario.deploy.diagnosers)[1:])
+    extra = (*router_names(scenario.deploy.routers)[1:], *diagnosers_of(scenario)[1:])
     return (*SERVICES, *extra, *scenario.ids)
 
 
@@ -331,7 +342,7 @@ def plan_estimate(scenario: Scenario, options: UpOptions) -> Estimate:
     k = robots_per_process(scenario, options)
     robots = len(scenario.ids) if k > 1 else sum(1 for r in scenario.ids if r in here)
     speed = options.speed if options.clock == "realtime" else 1.0
-    diagnosers = sum(1 for d in diagnoser_names(scenario.deploy.diagnosers) if d in here)
+    diagnosers = sum(1 for d in diagnosers_of(scenario) if d in here)
     return estimate(max(robots, 1), k, speed, diagnosers, scenario.deploy.routers)
 
 
@@ -418,10 +429,12 @@ def plan(
     ]
     # Several diagnosers (``[deploy] diagnosers``): a standby is the first's recovery, so none is restarted (a
     # restarted first would take the role back with its statistics started afresh).
-    names = diagnoser_names(scenario.deploy.diagnosers)
+    # Shards (``[deploy] diagnoser_shards``): the first merges and writes the summary; none is restarted yet.
+    names = diagnosers_of(scenario)
     for name in names:
-        argv = _fdi("diagnoser", *args, *common, *clock, "--thresholds", str(thresholds),
-                    "-o", str(run_dir / "summary.json"), *(["--name", name] if len(names) > 1 else []))  # fmt: skip
+        summary = ["-o", str(run_dir / "summary.json")] if name == names[0] else []
+        argv = _fdi("diagnoser", *args, *common, *clock, "--thresholds", str(thresholds), *summary,
+                    *(["--name", name] if len(names) > 1 else []))  # fmt: skip
         out.append(Service(name, "diagnoser", argv, restart=restart if len(names) == 1 else "no", max_restarts=most))
     if options.foxglove is not None:
         out.append(

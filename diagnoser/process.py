@@ -12,6 +12,9 @@ residuals have lagged the fleet's by ``silence`` wall-clock seconds (``silence x
 speed`` of simulation time) *continuously for* a grace
 (``fdi.diagnoser.silence``).
 
+**Diagnoser shards** (``[deploy] diagnoser_shards``): each judges its part, from its robots' own keys; the
+first publishes the fleet's diagnosis, merged (``fdi.diagnoser.shard_link``).
+
 **Decisions within milliseconds.** Residuals are judged in step order, so a step is
 judged once every robot's step has come, and quiet steps come in batches. When a
 robot sends a step early because it is urgent (``fdi.protocol.messages.urgent_step``),
@@ -35,13 +38,13 @@ import zenoh
 
 from fdi.base.fault import Fault
 from fdi.base.loader import parse_fault
-from fdi.base.scenario import Scenario
+from fdi.base.scenario import DIAGNOSER, Scenario
 from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.clocks import ClockChange, ClockWatch
-from fdi.diagnoser.decision import Diagnoser
-from fdi.diagnoser.identify import Identifier
 from fdi.diagnoser.intake import Intake
 from fdi.diagnoser.recovery import Recovery, command_of
+from fdi.diagnoser.shard_link import ShardLink, notifier
+from fdi.diagnoser.shards import ShardDiagnoser, core_of
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.silence import SilenceGrace
 from fdi.diagnoser.standby import Roles
@@ -88,10 +91,10 @@ class DiagnoserShell:
         speed: float,
         name: str = "diagnoser",
     ) -> None:
-        self.scenario = scenario
-        self.name = name
-        #: Who publishes, when ``[deploy] diagnosers`` runs more than one (``fdi.diagnoser.standby``).
-        self.roles = Roles(name, connected=lambda: bool(session.info.routers_zid()))
+        self.scenario, self.name = scenario, name
+        #: Who publishes, when ``[deploy] diagnosers`` runs more than one (``fdi.diagnoser.standby``; a shard: none).
+        rank = name if scenario.deploy.diagnoser_shards == 1 else DIAGNOSER
+        self.roles = Roles(rank, connected=lambda: bool(session.info.routers_zid()))
         self.fleet = fleet
         self.clock = clock
         self.speed = speed
@@ -102,13 +105,15 @@ class DiagnoserShell:
             settings = replace(settings, silence=math.inf)
         self.table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
         scale = speed if clock == "realtime" else 1.0
-        self.core = Diagnoser(self.table, thresholds, settings, clock=time.time, own_silence=False, timing_scale=scale,
-                              identifier=Identifier.of(scenario, thresholds.signatures),
-                              recovery=Recovery() if scenario.recovery else None)  # fmt: skip
+        self.core = core_of(scenario, thresholds, settings, name, clock=time.time, own_silence=False,
+                            timing_scale=scale, recovery=Recovery() if scenario.recovery else None)  # fmt: skip
+        #: The robots this diagnoser judges (the fleet, or its shard's), and its hosts (a batch carries their robots).
+        self.ids, self._mine = self.core.robots, frozenset(self.core.robots)
         self.silence = SilenceGrace()
         #: The robots' clocks, from their stamps; the changes of their naming the main loop has yet to judge.
         crowd = max(settings.overload_min, math.ceil(settings.overload_share * len(scenario.ids)))
-        self.clocks = ClockWatch(scenario.ids, AHEAD_STEPS * scenario.te / speed, tuple(scenario.hosts()), crowd)
+        self.hosts = {h: rs for h, rs in scenario.hosts().items() if rs[0] in self._mine}
+        self.clocks = ClockWatch(self.ids, AHEAD_STEPS * scenario.te / speed, tuple(self.hosts), crowd)
         #: Whether the core has the fleet in overload (set by the main loop, read by the callbacks; ``cond``).
         self._overloaded = False
         self._clock_changes: list[ClockChange] = []
@@ -120,24 +125,26 @@ class DiagnoserShell:
         self.stop = threading.Event()
         #: Each robot's batches: checked for order, counted, held for release (``fdi.diagnoser.intake``; ``cond``).
         self.intake = Intake(scenario, clock, speed)
-        #: The run's robot hosts and their robots: a host's batch may carry its own robots only.
-        self.hosts = scenario.hosts()
         self.reports: dict[str, dict[str, Any]] = {}
         self.incomplete: str | None = None
         self.injected: list[Fault] = []
-        self._events_pub = session.declare_publisher(
-            keys.diagnosis(fleet), congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        self._events_pub = session.declare_publisher(keys.diagnosis(fleet),
+                                                     congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
         self._seq = 0
         #: The newest urgent step a robot sent, the newest step a Flush asked for, and the step of the newest
         #: residual judged (guarded by ``cond``): until a step after the urgent one is judged, every batch
         #: wakes the loop.
-        self._urgent = -1
-        self._flushed = -1
-        self._judged = -1
+        self._urgent = self._flushed = self._judged = -1
         self._flush_pub = session.declare_publisher(keys.flush(fleet), congestion_control=zenoh.CongestionControl.DROP)
+        self.link: ShardLink | None = None
+        steps = [keys.steps_all(fleet)]
+        if isinstance(self.core, ShardDiagnoser):  # its part's batches only, and the other shards' verdicts
+            steps = [keys.steps(fleet, who) for who in (self.hosts or self.ids)]
+            shards = scenario.deploy.diagnoser_shards
+            self.link = ShardLink(session, fleet, name, shards, self.core, scenario.ids, self.rejects, self.bounds,
+                                  scenario.te, notifier(self.cond))  # fmt: skip
         self._subs = [
-            session.declare_subscriber(keys.steps_all(fleet), self._on_steps),
+            *(session.declare_subscriber(key, self._on_steps) for key in steps),
             session.declare_subscriber(keys.report_all(fleet), self._on_report),
             session.declare_subscriber(keys.start(fleet), self._on_start),
         ]
@@ -269,13 +276,19 @@ class DiagnoserShell:
             self._seq = len(events)
         return len(events)
 
-    def _publish(self, events: list[Event]) -> None:
+    def _publish(self, events: list[Event], final: bool = False) -> None:
         """Log every event judged; publish those this diagnoser is to (all of them, but for a standby)."""
         for e in events:
             if e.kind == "alarm":
                 log.info("t = %7.3f s  alarm     %s %s", e.t, e.robot, e.channel)
             else:
                 log.warning("%s", e.text())
+        if self.link is not None:  # to the other shards; the fleet's events come back merged (the first shard)
+            events = self.link.told(events, final)
+        self._put(events)
+
+    def _put(self, events: list[Event]) -> None:
+        """Publish the fleet's ``events`` (a standby: those it is to), and the recovery's commands of them."""
         if self.standby:
             was = self.roles.publishing
             events = self.roles.to_publish(events, self.core.fleet_time())
@@ -291,7 +304,9 @@ class DiagnoserShell:
 
     def _finished(self) -> bool:
         last = self.scenario.steps - 1
-        for r in self.scenario.ids:
+        if self.link is not None and self.core.judged() < max(self.intake.last_k[r] for r in self.ids):
+            return False  # a shard holds steps until the other shards have judged the ones before
+        for r in self.ids:
             rep = self.reports.get(r)
             if rep is None:
                 return False
@@ -321,6 +336,8 @@ class DiagnoserShell:
                 self._publish(self.core.skip(old))
             if ready:
                 self._publish(self.core.push_many(ready))
+            if self.link is not None:
+                self._publish(self.link.turn())
             with self.cond:
                 self._judged, self._overloaded = self.core.judged(), self.core.overloaded
             self._check_silence()
@@ -345,7 +362,7 @@ class DiagnoserShell:
                 "had finished (interrupted, or its supervisor is gone)"
             )
             log.error("%s", self.incomplete)
-        self._publish(self.core.finish(judge=not (self.stop.is_set() or self.incomplete)))
+        self._publish(self.core.finish(judge=not (self.stop.is_set() or self.incomplete)), final=True)
         core = self.core
         partial = core.fleet.partial_steps if core.fleet is not None else 0
         log.info("judged %d residuals: %d steps of the whole fleet over arrays (%d of them beside an episode), "
@@ -390,7 +407,7 @@ class DiagnoserShell:
         for rep in self.reports.values():
             for edge, st in rep.get("edges", {}).items():
                 latency[edge] = st
-        for r, st in self.intake.latency.items():
+        for r, st in ((r, st) for r, st in self.intake.latency.items() if r in self._mine):
             latency[f"{r}->diagnoser"] = st.summary() | {
                 "received": self.intake.received[r],
                 "lost": self.intake.lost[r],
@@ -400,13 +417,13 @@ class DiagnoserShell:
             clock=self.clock,
             speed=self.speed,
             latency_ms=latency,
-            messages={r: self.reports[r].get("sent", {}) for r in self.scenario.ids if r in self.reports},
-            diagnoser_received=dict(self.intake.received),
+            messages={r: self.reports[r].get("sent", {}) for r in self.ids if r in self.reports},
+            diagnoser_received={r: self.intake.received[r] for r in self.ids},
             rejected=self.rejects.counts(),
             # Every process's rejections: the diagnoser's own, and those each robot reported.
             rejected_by={"diagnoser": self.rejects.counts()}
-            | {r: dict(rep.get("rejected", {})) for r, rep in self.reports.items() if r in self.scenario.ids},
-            timing={r: self.reports[r].get("timing", {}) for r in self.scenario.ids if r in self.reports},
+            | {r: dict(rep.get("rejected", {})) for r, rep in self.reports.items() if r in self._mine},
+            timing={r: self.reports[r].get("timing", {}) for r in self.ids if r in self.reports},
             dropped=self.core.dropped(),
             shed=self.core.shed(),
             clock_offsets_s=self.clocks.offsets_named(),
@@ -415,11 +432,22 @@ class DiagnoserShell:
         )
         if self.standby:
             s["diagnosers"] = self.roles.timeline(self.core.fleet_time())
+        s |= self.link.fields() if self.link is not None else {}  # a shard's own (merged_summary: the fleet's)
         if self.incomplete:
             s["incomplete_reason"] = self.incomplete
         return s
 
+    def merge_shards(self, own: dict[str, Any]) -> dict[str, Any] | None:
+        """A shard's end: its summary to the others; the first shard's the fleet's, merged of every shard's (once they
+        came, or their time was up), its last events published. None for a later shard."""
+        assert self.link is not None
+        rest, merged = self.link.finish(own, self.stop, self.table, self.scenario.faults + tuple(self.injected))
+        self._put(rest)
+        return merged
+
     def close(self) -> None:
+        if self.link is not None:
+            self.link.close()
         self._token.undeclare()
         for sub in self._subs:
             sub.undeclare()
@@ -449,10 +477,13 @@ def main(
         log.info("diagnoser ready: %d robots, detector %s", len(scenario.ids), scenario.diagnoser.detector)
         try:
             summary = shell.run(scenario.wall_limit(clock, speed))
-            if shell.standby and not shell.roles.last_word(shell.summary_heard):
-                log.info("summary: published by the active diagnoser, %s", shell.roles.active_name())
+            merged = shell.merge_shards(summary) if shell.link is not None else summary
+            if merged is None or (shell.standby and not shell.roles.last_word(shell.summary_heard)):
+                by = "the first shard" if merged is None else f"the active diagnoser, {shell.roles.active_name()}"
+                log.info("summary: published by %s", by)
                 shell.stop.wait(60.0)
                 return 0
+            summary = merged
             shell._publish([])  # a standby that took over at the end: what it held and nobody published
             if output is not None:
                 output.write_text(json.dumps(summary, indent=2) + "\n")

@@ -32,7 +32,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-from fdi.base.scenario import Scenario
+from fdi.base.graph import partition as graph_partition
+from fdi.base.scenario import DiagnoserSettings, Scenario, shard_names
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.episode import Episode
 from fdi.diagnoser.identify import Identifier
@@ -43,70 +44,31 @@ from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Event, Residual
 
-__all__ = ["ShardDiagnoser", "ShardPlan", "diagnose_sharded", "merge", "partition"]
+#: A shard's event of step ``k`` reaches the other shards' decisions from step ``k + LOOKAHEAD + 1`` on, offline as
+#: live: a shard judges up to this many steps ahead of the slowest other (``fdi.diagnoser.shard_link``). One
+#: step would make every step a round trip between the shards (48 s for a 20 s lockstep run of 12 robots in 3
+#: shards, 19 s with one diagnoser); a verdict that explains another shard's alarms comes a second or more before
+#: them, so a tenth of a second changes no decision there.
+LOOKAHEAD = 10
 
-#: How far a part's size may stray from its share of the fleet, to cut fewer edges.
-BALANCE = 0.2
-REFINE_PASSES = 4
+__all__ = [
+    "LOOKAHEAD",
+    "Fold",
+    "ShardDiagnoser",
+    "ShardPlan",
+    "core_of",
+    "diagnose_sharded",
+    "merge",
+    "partition",
+    "shard_core",
+]
 
 
 def partition(table: SignatureTable, shards: int) -> tuple[tuple[str, ...], ...]:
-    """The fleet's robots in ``shards`` parts of nearly equal size (each in fleet order), cut along the graph.
-
-    The robots are ordered depth first along the information flow, from each robot that hears no one (then
-    from any robot still unvisited, for a cycle), and that order is cut into consecutive runs: on a chain each
-    part is a stretch of it, on a tree mostly whole subtrees. Then a robot most of whose neighbours are in
-    another part moves there, while the parts stay within :data:`BALANCE` of their share (:func:`_refine`).
-    Linear in robots and edges, per pass.
-    """
-    n = len(table.robots)
-    if not 1 <= shards <= n:
-        raise ValueError(f"diagnoser_shards: expected 1 to {n} (the fleet's robots), got {shards}")
-    children: dict[str, list[str]] = {r: [] for r in table.robots}
-    for r in table.robots:
-        for src in table.in_neighbours(r):
-            children[src].append(r)
-    order: list[str] = []
-    seen: set[str] = set()
-    roots = [r for r in table.robots if not table.in_neighbours(r)]
-    for start in (*roots, *table.robots):
-        if start in seen:
-            continue
-        stack = [start]
-        seen.add(start)
-        while stack:
-            r = stack.pop()
-            order.append(r)
-            for c in reversed(children[r]):
-                if c not in seen:
-                    seen.add(c)
-                    stack.append(c)
-    cuts = [round(j * n / shards) for j in range(shards + 1)]
-    where = {r: j for j in range(shards) for r in order[cuts[j] : cuts[j + 1]]}
-    _refine(table, where, children, shards)
-    return tuple(tuple(r for r in table.robots if where[r] == j) for j in range(shards))
-
-
-def _refine(table: SignatureTable, where: dict[str, int], children: dict[str, list[str]], shards: int) -> None:
-    """Move robots to the part most of their graph neighbours are in while that cuts fewer edges and every part
-    stays within :data:`BALANCE` of its share (a few greedy passes over the robots, fleet order)."""
-    n = len(table.robots)
-    low, high = math.floor(n / shards * (1 - BALANCE)), math.ceil(n / shards * (1 + BALANCE))
-    size = [0] * shards
-    for j in where.values():
-        size[j] += 1
-    for _ in range(REFINE_PASSES):
-        moved = False
-        for r in table.robots:
-            links = [where[o] for o in (*table.in_neighbours(r), *children[r])]
-            if not links:
-                continue
-            here = where[r]
-            best = max(set(links), key=lambda j: (links.count(j), j == here))
-            if best != here and links.count(best) > links.count(here) and size[here] > low and size[best] < high:
-                where[r], size[here], size[best], moved = best, size[here] - 1, size[best] + 1, True
-        if not moved:
-            return
+    """The table's fleet in ``shards`` parts along its graph (:func:`fdi.base.graph.partition`)."""
+    index = {r: i for i, r in enumerate(table.robots)}
+    inputs = tuple(tuple(index[src] for src in table.in_neighbours(r)) for r in table.robots)
+    return graph_partition(table.robots, inputs, shards)
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,6 +113,23 @@ class ShardDiagnoser(Diagnoser):
         #: Robots another shard blames, and this shard's robots each one's fault reaches.
         self._covering: dict[str, frozenset[str]] = {}
         self._released: set[str] = set()  # of those, the ones whose shard has cleared
+        #: Steps up to this one are judged (live: the other shards have judged the step before; offline: all).
+        self.cap = math.inf
+
+    def release(self, cap: float) -> list[Event]:
+        """Judge up to step ``cap`` (once every other shard has told its verdicts of the steps before); the events."""
+        new: list[Event] = []
+        if cap > self.cap:
+            self.cap = cap
+            self._drain(self._watermark(), new)
+        return new
+
+    def _watermark(self) -> int:
+        return int(min(super()._watermark(), self.cap))
+
+    def judged_time(self) -> float:
+        """The time of the newest residual judged (every event up to it is out); -inf before the first."""
+        return self._last_t
 
     def upstream(self, event: Event) -> None:
         """Another shard's event: a verdict whose robots reach this shard explains its alarms; ``cleared`` ends it."""
@@ -186,49 +165,70 @@ class ShardDiagnoser(Diagnoser):
             self._release()
 
 
-def merge(shard_events: Sequence[Iterable[Event]], robots: tuple[str, ...]) -> list[Event]:
-    """The fleet's events from its shards' (module notes): one episode's ``detected`` and ``cleared``, in order."""
-    tagged = [(e, i) for i, events in enumerate(shard_events) for e in events if e.kind != "explained"]
-    ordered = event_order((e for e, _ in tagged), robots)
-    shard = {id(e): i for e, i in tagged}
-    out: list[Event] = []
-    open_: set[int] = set()
-    blamed: dict[str, None] = {}
-    verdicts: dict[str, None] = {}
-    for e in ordered:
-        i = shard[id(e)]
+class Fold:
+    """The fleet's events from its shards', one at a time in event order (module notes): a fleet-wide episode's first
+    ``detected``, and one ``cleared`` once every shard that opened one has cleared, naming everyone it blamed."""
+
+    def __init__(self) -> None:
+        self._open: set[int] = set()
+        self._blamed: dict[str, None] = {}
+        self._verdicts: dict[str, None] = {}
+
+    def add(self, event: Event, shard: int) -> Event | None:
+        """``shard``'s next event as the fleet's, or None (folded: a shard's own)."""
+        e = event
+        if e.kind == "explained":
+            return None
         if e.kind == "detected":
-            if not open_:
-                out.append(e)
-            open_.add(i)
-            continue
+            first = not self._open
+            self._open.add(shard)
+            return e if first else None
         if e.kind == "isolated" and e.robot:
-            (blamed if e.channel else verdicts).setdefault(e.robot)
+            (self._blamed if e.channel else self._verdicts).setdefault(e.robot)
         elif e.kind == "ambiguous":
-            verdicts.update(dict.fromkeys(e.candidates))
+            self._verdicts.update(dict.fromkeys(e.candidates))
         if e.kind != "cleared":
-            out.append(e)
-            continue
-        open_.discard(i)
-        if not open_:
-            who = tuple(dict.fromkeys((*blamed, *verdicts)))
-            out.append(replace(e, robot=who[0] if len(who) == 1 else None, candidates=who))
-            blamed, verdicts = {}, {}
-    return out
+            return e
+        self._open.discard(shard)
+        if self._open:
+            return None
+        who = tuple(dict.fromkeys((*self._blamed, *self._verdicts)))
+        self._blamed, self._verdicts = {}, {}
+        return replace(e, robot=who[0] if len(who) == 1 else None, candidates=who)
 
 
-def shard_diagnosers(scenario: Scenario, thresholds: Thresholds, plan: ShardPlan) -> list[ShardDiagnoser]:
-    """One offline :class:`ShardDiagnoser` per part of ``plan``, with the scenario's identification."""
+def merge(shard_events: Sequence[Iterable[Event]], robots: tuple[str, ...]) -> list[Event]:
+    """The fleet's events from its shards' (:class:`Fold`), in event order."""
+    tagged = [(e, i) for i, events in enumerate(shard_events) for e in events]
+    shard = {id(e): i for e, i in tagged}
+    fold = Fold()
+    return [f for e in event_order((e for e, _ in tagged), robots) if (f := fold.add(e, shard[id(e)])) is not None]
+
+
+def shard_core(
+    scenario: Scenario, thresholds: Thresholds, settings: DiagnoserSettings, part: Sequence[str], **kwargs: Any
+) -> ShardDiagnoser:
+    """The :class:`ShardDiagnoser` of ``part`` (``kwargs``: :class:`Diagnoser`'s), identifying its own robots."""
     fleet = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
-    identifier = Identifier.of(scenario, thresholds.signatures)
-    out = []
-    for part in plan.parts:
-        ids = None
-        if identifier is not None:
-            ids = Identifier(part, {r: s for r, s in identifier.signatures.items() if r in part}, identifier.path,
-                             identifier.offsets, identifier.te)  # fmt: skip
-        out.append(ShardDiagnoser(fleet, part, thresholds, scenario.diagnoser, identifier=ids))
-    return out
+    whole = Identifier.of(scenario, thresholds.signatures)
+    own = tuple(part)
+    ids = None
+    if whole is not None:
+        banks = {r: b for r, b in whole.signatures.items() if r in own}
+        ids = Identifier(own, banks, whole.path, whole.offsets, whole.te)
+    return ShardDiagnoser(fleet, own, thresholds, settings, identifier=ids, **kwargs)
+
+
+def core_of(
+    scenario: Scenario, thresholds: Thresholds, settings: DiagnoserSettings, name: str, **kwargs: Any
+) -> Diagnoser:
+    """The core of the diagnoser called ``name`` (``kwargs``: :class:`Diagnoser`'s): its shard's with ``[deploy]
+    diagnoser_shards`` (:func:`~fdi.base.scenario.shard_names`), else the whole fleet's."""
+    names = shard_names(scenario.deploy.diagnoser_shards)
+    if len(names) > 1:
+        return shard_core(scenario, thresholds, settings, scenario.shards()[names.index(name)], **kwargs)
+    table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
+    return Diagnoser(table, thresholds, settings, identifier=Identifier.of(scenario, thresholds.signatures), **kwargs)
 
 
 def diagnose_sharded(
@@ -239,28 +239,29 @@ def diagnose_sharded(
     each shard's ``explained`` events)."""
     fleet = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
     plan = shards if isinstance(shards, ShardPlan) else ShardPlan.of(fleet, shards)
-    ds = shard_diagnosers(scenario, thresholds, plan)
+    ds = [shard_core(scenario, thresholds, scenario.diagnoser, part) for part in plan.parts]
     where = {r: i for i, part in enumerate(plan.parts) for r in part}
     told = [0] * len(ds)
 
-    def exchange() -> None:
+    def exchange(k: float) -> None:
+        """Before step ``k``: the others are told each shard's events of the steps :data:`LOOKAHEAD` and more before."""
         for i, d in enumerate(ds):
-            for event in d.events[told[i] :]:
+            while told[i] < len(d.events) and round(d.events[told[i]].t / scenario.te) < k - LOOKAHEAD:
                 for j, other in enumerate(ds):
                     if j != i:
-                        other.upstream(event)
-            told[i] = len(d.events)
+                        other.upstream(d.events[told[i]])
+                told[i] += 1
 
     k = None
     for msg in diagnoser_feed(scenario, residuals):
         if msg.k != k:
-            exchange()
+            exchange(msg.k)
             k = msg.k
         ds[where[msg.robot]].push(msg)
-    exchange()
+    exchange(math.inf)
     for d in ds:
         d.finish()
-        exchange()
+        exchange(math.inf)
     events = merge([d.events for d in ds], scenario.ids)
     alarms = event_order((a for d in ds for a in d.alarm_onsets), scenario.ids)
     summary = summarize(fleet, scenario.faults, events, alarms) | run_fields(scenario)

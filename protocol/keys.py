@@ -13,9 +13,11 @@ Every key lives under ``fdi/<fleet>/``::
     fdi/<fleet>/report/<service>    a service's report (counts, latencies)
     fdi/<fleet>/alive/<service>     liveliness tokens
     fdi/<fleet>/history/<name>      the recorder's queryable: a robot's last steps, or the diagnosis
+    fdi/<fleet>/shard/<diagnoser>   a diagnoser shard's own events, progress and summary ([deploy] diagnoser_shards)
 
 Names may not be empty, contain ``/ * $ ? #`` or whitespace; a robot may not be
-called ``cmd``, ``alive``, ``report``, ``history`` or ``diagnosis`` (its keys would read as one of those).
+called ``cmd``, ``alive``, ``report``, ``history``, ``shard`` or ``diagnosis`` (its keys would read as one of
+those).
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ __all__ = [
     "recorded",
     "report",
     "report_all",
+    "shard",
+    "shard_all",
     "start",
     "steps",
     "steps_all",
@@ -60,12 +64,12 @@ ROBOT_TOPICS: Final = ("pose", "steps")
 #: Topics of the whole fleet under ``fdi/<fleet>/``.
 FLEET_TOPICS: Final = ("diagnosis", "summary", "progress", "start", "flush")
 #: Every topic :func:`parse` can return.
-TOPICS: Final = (*ROBOT_TOPICS, *FLEET_TOPICS, "cmd", "alive", "report", "history")
+TOPICS: Final = (*ROBOT_TOPICS, *FLEET_TOPICS, "cmd", "alive", "report", "history", "shard")
 #: ``history/<name>`` for the diagnosis events (any other name is a robot).
 HISTORY_DIAGNOSIS: Final = "diagnosis"
 
 _FORBIDDEN: Final = frozenset("/*$?#")
-RESERVED_ROBOTS: Final = frozenset({"cmd", "alive", "report", "history", HISTORY_DIAGNOSIS})
+RESERVED_ROBOTS: Final = frozenset({"cmd", "alive", "report", "history", "shard", HISTORY_DIAGNOSIS})
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +173,16 @@ def history_all(fleet: str) -> str:
     return f"{PREFIX}/{_fleet(fleet)}/history/*"
 
 
+def shard(fleet: str, diagnoser: str) -> str:
+    """``fdi/<fleet>/shard/<diagnoser>``: a diagnoser shard's own events, its progress and its summary, in order."""
+    return f"{PREFIX}/{_fleet(fleet)}/shard/{_name(diagnoser, 'diagnoser')}"
+
+
+def shard_all(fleet: str) -> str:
+    """``fdi/<fleet>/shard/*``: every diagnoser shard's (what each shard hears the others on)."""
+    return f"{PREFIX}/{_fleet(fleet)}/shard/*"
+
+
 def report_all(fleet: str) -> str:
     """``fdi/<fleet>/report/*``: every service's report."""
     return f"{PREFIX}/{_fleet(fleet)}/report/*"
@@ -243,6 +257,8 @@ def parse(key: str) -> KeyInfo:
             return KeyInfo(fleet, _name(b, "service"), "report")
         if a == "history":
             return KeyInfo(fleet, _name(b, "history"), "history")
+        if a == "shard":
+            return KeyInfo(fleet, _name(b, "diagnoser"), "shard")
         if b not in ROBOT_TOPICS:
             raise ProtocolError(f"unknown robot topic {b!r} (known: {', '.join(ROBOT_TOPICS)})")
         return KeyInfo(fleet, _robot(a), b)

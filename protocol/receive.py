@@ -42,6 +42,7 @@ TOPIC_TYPES: Final[dict[str, tuple[type, ...]]] = {
     "start": (Start,),
     "report": (Report,),
     "flush": (Flush,),
+    "shard": (Event, Progress, Summary),
 }
 
 
@@ -58,6 +59,10 @@ def check(key: str, msg: Message) -> KeyInfo:
     if not isinstance(msg, expected):
         wanted = " or ".join(t.__name__ for t in expected) or "no message"
         raise ProtocolError(f"key {key!r} carries {wanted}, got {type(msg).__name__}")
+    if info.topic == "shard":  # its events name robots; its progress names the shard
+        if isinstance(msg, Progress) and msg.service != info.robot:
+            raise ProtocolError(f"key {key!r} is diagnoser {info.robot!r}'s, got the progress of {msg.service!r}")
+        return info
     if isinstance(msg, HostSteps):
         if msg.host != info.robot:
             raise ProtocolError(f"key {key!r} is {info.robot!r}'s, got a batch of host {msg.host!r}")

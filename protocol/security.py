@@ -9,7 +9,8 @@ then allows:
   they subscribed to, and to declare its own liveliness token;
 - a robot to publish its pose, its steps, its report and progress;
 - the diagnoser to publish the diagnosis, the summary, flush requests, its report and progress, and the
-  recovery's commands to the robots (``fdi.diagnoser.recovery``);
+  recovery's commands to the robots (``fdi.diagnoser.recovery``); a diagnoser shard its own shard key, and
+  (but the first) neither the diagnosis, nor the summary, nor commands;
 - the recorder to publish its report, and to answer ``history/*`` (what a
   restarted robot or diagnoser asks for);
 - a robot to ask ``history/<itself>``, the diagnoser ``history/diagnosis``;
@@ -35,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import secrets
 from collections.abc import Mapping
 from pathlib import Path
@@ -57,6 +59,8 @@ __all__ = [
 
 #: The Zenoh user of ``fdi up`` itself and of ``fdi inject``.
 DEPLOY_USER = "deploy"
+#: A later diagnoser shard's name (``fdi.base.scenario.shard_names``): it publishes on its shard key only.
+_LATER_SHARD = re.compile(r"diagnoser-s[0-9]+")
 
 #: The services that may only read the fleet's keys.
 VIEWERS = ("foxglove", "ros2")
@@ -132,15 +136,11 @@ def access_control(
         {"rules": ["read", "receive"], "subjects": everyone},
         {"rules": ["deploy-put", "deploy-alive"], "subjects": [DEPLOY_USER]},
     ]
+    # A diagnoser shard's own key (``[deploy] diagnoser_shards``); the fleet's diagnosis, summary and the
+    # recovery's commands (fdi.diagnoser.recovery) are the first diagnoser's and its standbys', not a later shard's.
     own: dict[str, list[str]] = {
-        d: [
-            keys.diagnosis(fleet),
-            keys.flush(fleet),
-            keys.summary(fleet),
-            keys.progress(fleet),
-            keys.report(fleet, d),
-            f"{f}/cmd/*",
-        ]  # the recovery's commands (fdi.diagnoser.recovery)
+        d: [keys.shard(fleet, d), keys.flush(fleet), keys.progress(fleet), keys.report(fleet, d)]
+        + ([] if _LATER_SHARD.fullmatch(d) else [keys.diagnosis(fleet), keys.summary(fleet), f"{f}/cmd/*"])
         for d in diagnosers
     }
     own |= {"recorder": [keys.report(fleet, "recorder"), keys.progress(fleet)], "router": []}

@@ -2,12 +2,13 @@
 of its own, and their events merged into the one diagnosis a single diagnoser makes.
 
 The 40-robot tree of these tests is cut into 3 shards; its faults sit on both sides of the cut edges, and the
-master's reaches every shard. ``tests/test_deploy.py`` runs shards as processes (``fdi up --diagnoser-shards``).
+master's reaches every shard. The last test runs shards as processes (``fdi up --diagnoser-shards``), on a 12-tree.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -15,6 +16,7 @@ from fdi.agents.sim import simulate
 from fdi.api import generate
 from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
+from fdi.diagnoser import thresholds as th
 from fdi.diagnoser.calibration import calibrate_scenario
 from fdi.diagnoser.order import event_order
 from fdi.diagnoser.pipeline import diagnose
@@ -22,6 +24,9 @@ from fdi.diagnoser.shards import ShardDiagnoser, ShardPlan, diagnose_sharded, me
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.messages import Event, Residual
+from fdi.recorder.reader import read_recording
+
+from .helpers import offline, up_json
 
 
 def _table(topology: str, robots: int) -> SignatureTable:
@@ -102,3 +107,36 @@ def test_the_merged_episode_opens_once_and_clears_when_every_shard_has() -> None
     events = merge([[a, iso_a, clear_a], [b, iso_b, told, clear_b]], ("m", "r2", "r4"))
     assert [e.kind for e in events] == ["detected", "isolated", "isolated", "cleared"]
     assert events[0] is a and events[-1].t == 9.0 and events[-1].candidates == ("m", "r2") and events[-1].robot is None
+
+
+@pytest.mark.multiprocess
+def test_fdi_up_on_three_shards_in_lockstep_diagnoses_as_one_diagnoser(tmp_path: Path) -> None:
+    """Three shard processes, the robots in hosts of two (each host within its shard), secure mode: the fleet's
+    merged events equal one diagnoser's over the same recorded residuals, and shard 1 says m explains its alarms."""
+    _, sc = generate("tree", 12)
+    faults = (Fault("r2", "offset", "y", 0.5, 6.5), Fault("m", "offset", "x", 0.5, 8.0),
+              Fault("r5", "offset", "x", 0.5, 11.0))  # fmt: skip
+    sc = replace(sc, faults=faults, duration=14.0)
+    assert [r for part in sc.with_diagnoser_shards(3).shards() for r in part if r in ("m", "r4", "r2")] == [
+        "m",
+        "r4",
+        "r2",
+    ]  # m in the first shard, r4 below the cut r1 -> r4, r2 below m -> r2
+    path = tmp_path / "tree12.toml"
+    path.write_text(sc.to_toml())
+    thresholds = tmp_path / "tree12.thresholds.json"
+    calibrate_scenario(sc).save(thresholds)
+    runs = tmp_path / "runs"
+    out, run_dir = up_json(runs, thresholds, "--clock", "lockstep", "--diagnoser-shards", "3",
+                           "--robots-per-process", "2", scenario=path)  # fmt: skip
+    assert out["complete"] and out["isolated"] == ["r2", "m", "r5"], out["events"]
+    rec = read_recording(run_dir / "recording.mcap")
+    _, one = diagnose(rec.scenario, rec.trace.residuals_in_order(), th.load(thresholds))
+    assert offline(out["events"]) == one["events"] and offline(out["alarms"]) == one["alarms"]
+    shards = out["shards"]
+    assert list(shards) == ["diagnoser", "diagnoser-s2", "diagnoser-s3"]
+    assert [e["robot"] for e in shards["diagnoser-s2"]["explained"]] == ["m"], shards
+    assert sum(out["diagnoser_received"].values()) == 12 * sc.steps  # every residual, each judged by one shard
+    logs = {p.stem: p.read_text() for p in (run_dir / "logs").glob("diagnoser*.log")}
+    assert set(logs) == {"diagnoser", "diagnoser-s2", "diagnoser-s3"}
+    assert all("rejected payload" not in text for text in logs.values())

@@ -16,11 +16,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", help="write the summary JSON here")
     p.add_argument("--t0", type=float, help="wall-clock start of a running run: a restart, which asks the recorder")
     p.add_argument("--name", default="diagnoser",
-                   help="diagnoser, or diagnoser-N beside it: a standby ([deploy] diagnosers)")  # fmt: skip
+                   help="diagnoser, or diagnoser-N beside it: a standby ([deploy] diagnosers); diagnoser-sN: the Nth "
+                   "shard's ([deploy] diagnoser_shards)")  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
-    from fdi.base.scenario import diagnoser_rank
+    from fdi.base.scenario import diagnoser_rank, shard_names
     from fdi.cli.options import optional_path, pace_of, scenario_of, thresholds_of
     from fdi.diagnoser.process import main as diagnoser_main
     from fdi.errors import UserError
@@ -30,7 +31,10 @@ def main(args: argparse.Namespace) -> int:
     thresholds = thresholds_of(scenario, args.thresholds)
     if args.t0 is not None and clock != "realtime":
         raise UserError("--t0: the diagnoser can join a running clock only with --clock realtime")
-    if diagnoser_rank(args.name) is None:
+    shards = shard_names(scenario.deploy.diagnoser_shards)
+    if len(shards) > 1 and args.name not in shards:
+        raise UserError(f"--name: expected one of the shards' diagnosers, {', '.join(shards)}; got {args.name!r}")
+    if len(shards) == 1 and diagnoser_rank(args.name) is None:
         raise UserError(f"--name: expected diagnoser or diagnoser-N (N >= 2), got {args.name!r}")
     output = optional_path(args.output)
     return diagnoser_main(scenario, thresholds, args.router, args.fleet, clock, speed, output, t0=args.t0,

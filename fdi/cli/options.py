@@ -134,6 +134,7 @@ def add_service(p: argparse.ArgumentParser) -> None:
     p.add_argument("--router", required=True, metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     p.add_argument("--fleet", required=True, help="fleet name of the key expressions")
     p.add_argument("--robots-per-process", type=int, metavar="K", help="the run's robot hosts (override [deploy])")
+    p.add_argument("--diagnoser-shards", type=int, metavar="N", help="the run's diagnoser shards (override [deploy])")
 
 
 def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario:
@@ -154,6 +155,9 @@ def scenario_of(args: argparse.Namespace, source: str | None = None) -> Scenario
     if isinstance(k := getattr(args, "robots_per_process", None), int) and k:  # fdi up and its services: the hosts
         with flag("--robots-per-process"):
             s = s.with_robots_per_process(args.robots_per_process)
+    if isinstance(n := getattr(args, "diagnoser_shards", None), int):  # fdi up and its services
+        with flag("--diagnoser-shards"):
+            s = s.with_diagnoser_shards(n)
     if getattr(args, "detector", None):
         with flag("--detector"):
             s = s.with_detector(args.detector)

@@ -97,6 +97,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "machine runs best, from measured costs (printed). A plan whose memory cannot fit is refused before it "
         "starts, one that will not keep real time is warned of",
     )
+    p.add_argument(
+        "--diagnoser-shards",
+        type=int,
+        metavar="N",
+        help="split the fleet over N diagnosers along its graph, each judging its part and telling the others its "
+        "verdicts; the first merges the fleet's diagnosis (default: [deploy] diagnoser_shards, 1; docs/scale.md)",
+    )
     p.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     p.add_argument("--run-dir", help=argparse.SUPPRESS)
 
@@ -167,6 +174,7 @@ def main(args: argparse.Namespace) -> int:
         secrets=optional_path(args.secrets),
         robots_per_process=k if isinstance(k, int) else None,
         recover=args.recover,
+        diagnoser_shards=args.diagnoser_shards,
     )
     check_options(scenario, options, detach=args.detach, machine=machine)
     for warning in plan_warnings(scenario, options, machine):
