@@ -235,7 +235,7 @@ def merged_summary(
     """The fleet's summary: the merging shard's (``first``) with the diagnosis of the fleet's events (``fleet``,
     :func:`~fdi.diagnoser.summary.summarize`'s), every shard's counts by robot joined, their rejections by shard,
     complete only if every shard's was."""
-    out = first | fleet
+    out = {k: v for k, v in first.items() if k not in ("shard_robots", "explained")} | fleet
     for field in ("latency_ms", "messages", "diagnoser_received", "timing", "dropped", "shed", "clock_offsets_s"):
         joined: dict[str, Any] = {}
         for s in summaries.values():
