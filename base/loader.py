@@ -164,6 +164,11 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     recovery = rt.boolean("enabled", _DEFAULT.recovery)
     rt.finish()
     top.finish()
+    if deploy.diagnoser_shards > 1 and diagnoser.decision != "local":
+        raise ScenarioError(
+            f"{source}: deploy.diagnoser_shards = {deploy.diagnoser_shards} needs diagnoser.decision = "
+            f'"local" (a shard matches only its own part of the table), got {diagnoser.decision!r}'
+        )
     try:
         check_shards(deploy, len(ids))
         k = deploy.robots_per_process

@@ -42,6 +42,7 @@ from fdi.diagnoser.pipeline import diagnoser_feed
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.errors import ScenarioError
 from fdi.protocol.messages import Event, Residual
 
 #: A shard's event of step ``k`` reaches the other shards' decisions from step ``k + LOOKAHEAD + 1`` on, offline as
@@ -104,11 +105,20 @@ class ShardDiagnoser(Diagnoser):
     thresholds, settings, others : as :class:`Diagnoser`'s (the thresholds are the fleet's).
     """
 
-    def __init__(self, fleet: SignatureTable, robots: Sequence[str], *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        fleet: SignatureTable,
+        robots: Sequence[str],
+        thresholds: Thresholds,
+        settings: DiagnoserSettings,
+        **kwargs: Any,
+    ) -> None:
+        if settings.decision != "local":  # the table rule matches a whole pattern, of the whole fleet
+            raise ScenarioError(f'diagnoser shards need diagnoser.decision = "local", got {settings.decision!r}')
         mine = frozenset(robots)
         own = tuple(r for r in fleet.robots if r in mine)
         inputs = tuple(tuple(src for src in fleet.in_neighbours(r) if src in mine) for r in own)
-        super().__init__(SignatureTable(own, inputs), *args, **kwargs)
+        super().__init__(SignatureTable(own, inputs), thresholds, settings, **kwargs)
         self._fleet, self._mine = fleet, mine
         #: Robots another shard blames, and this shard's robots each one's fault reaches.
         self._covering: dict[str, frozenset[str]] = {}

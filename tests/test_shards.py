@@ -140,3 +140,30 @@ def test_fdi_up_on_three_shards_in_lockstep_diagnoses_as_one_diagnoser(tmp_path:
     logs = {p.stem: p.read_text() for p in (run_dir / "logs").glob("diagnoser*.log")}
     assert set(logs) == {"diagnoser", "diagnoser-s2", "diagnoser-s3"}
     assert all("rejected payload" not in text for text in logs.values())
+
+
+def test_a_scenario_refuses_shards_it_cannot_run_naming_the_keys() -> None:
+    from fdi.base.loader import loads
+    from fdi.errors import ScenarioError
+
+    _, sc = generate("tree", 12)
+    base = sc.to_toml()
+    assert (
+        loads(base.replace("diagnoser_shards = 1", "diagnoser_shards = 3")).shards()
+        == sc.with_diagnoser_shards(3).shards()
+    )
+    refused = {
+        "deploy.diagnoser_shards: expected 1 to 12": base.replace("diagnoser_shards = 1", "diagnoser_shards = 13"),
+        "with deploy.diagnosers = 2: a standby per shard": base.replace(
+            "diagnoser_shards = 1", "diagnoser_shards = 2"
+        ).replace("diagnosers = 1\n", "diagnosers = 2\n"),
+        'needs diagnoser.decision = "local"': base.replace("diagnoser_shards = 1", "diagnoser_shards = 2").replace(
+            'decision = "local"', 'decision = "table"'
+        ),
+    }
+    for why, text in refused.items():
+        with pytest.raises(ScenarioError, match=why):
+            loads(text)
+    hosts = sc.with_diagnoser_shards(3).with_robots_per_process(2).hosts()
+    parts = sc.with_diagnoser_shards(3).shards()
+    assert all(any(set(rs) <= set(p) for p in parts) for rs in hosts.values())  # a host's robots in one shard
