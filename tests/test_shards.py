@@ -52,11 +52,11 @@ def test_a_fleet_is_cut_into_balanced_parts_along_its_graph(topology: str, shard
 @pytest.fixture(scope="module")
 def tree() -> tuple[Scenario, Thresholds, list[Residual]]:
     """The 40-tree, three offsets: the master's (shard 0, reaching every shard), r4's (shard 1, below the cut
-    r1 -> r4) and r2's (shard 2, below m -> r2); stepped as hosts step it, 25 s."""
+    r1 -> r4) and r2's (shard 2, below m -> r2); stepped as hosts step it, 22 s."""
     _, sc = generate("tree", 40)
     faults = (Fault("r4", "offset", "y", 0.5, 12.0), Fault("m", "offset", "x", 0.5, 15.0),
               Fault("r2", "offset", "x", 0.5, 19.0))  # fmt: skip
-    sc = replace(sc, faults=faults, duration=25.0)
+    sc = replace(sc, faults=faults, duration=22.0)
     plan = ShardPlan.of(SignatureTable.from_inputs(sc.ids, sc.inputs), 3)
     assert [plan.shard_of(r) for r in ("m", "r4", "r2")] == [0, 1, 2]
     assert {("r1", "r4"), ("m", "r2")} <= set(plan.cut)
@@ -167,3 +167,15 @@ def test_a_scenario_refuses_shards_it_cannot_run_naming_the_keys() -> None:
     hosts = sc.with_diagnoser_shards(3).with_robots_per_process(2).hosts()
     parts = sc.with_diagnoser_shards(3).shards()
     assert all(any(set(rs) <= set(p) for p in parts) for rs in hosts.values())  # a host's robots in one shard
+
+
+def test_secure_mode_lets_a_later_shard_publish_its_shard_key_and_not_the_fleets_diagnosis() -> None:
+    from fdi.protocol import keys
+    from fdi.protocol.security import access_control
+
+    acl = access_control("f", ("m", "r1", "r2"), diagnosers=("diagnoser", "diagnoser-s2"))
+    puts = {r["id"]: set(r["key_exprs"]) for r in acl["rules"] if r["id"].endswith("-put")}
+    first, later = puts["diagnoser-put"], puts["diagnoser-s2-put"]
+    assert {keys.shard("f", "diagnoser"), keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"} <= first
+    assert keys.shard("f", "diagnoser-s2") in later and keys.shard("f", "diagnoser") not in later
+    assert not later & {keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"}
