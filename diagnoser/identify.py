@@ -301,17 +301,19 @@ class Identifier:
     def _windows(self, i: int, k0s: Steps, k_now: int) -> tuple[Array, Steps]:
         """Robot ``i``'s residuals from each onset: ``(L, W, 6)`` (NaN where missing) and the steps."""
         steps = k0s[:, None] + np.arange(self.window)[None, :]
-        slots = steps % self._h
-        out = self._buf[i][slots]
-        out[(self._k[i][slots] != steps) | (steps > k_now)] = np.nan
+        out = self._gather(self._buf, i, steps)
+        out[steps > k_now] = np.nan
         return out, steps
 
     def _commands(self, i: int, k0s: Steps) -> Array:
         """The command each step of robot ``i``'s windows was predicted with (the one made a step before): ``(L, W,
         2)``, NaN where unknown."""
-        steps = k0s[:, None] + np.arange(-1, self.window - 1)[None, :]
+        return self._gather(self._u, i, k0s[:, None] + np.arange(-1, self.window - 1)[None, :])
+
+    def _gather(self, ring: Array, i: int, steps: Steps) -> Array:
+        """Robot ``i``'s values of ``steps`` from one of the rings, NaN where its slot holds another step."""
         slots = steps % self._h
-        out: Array = self._u[i][slots]
+        out: Array = ring[i][slots]
         out[self._k[i][slots] != steps] = np.nan
         return out
 

@@ -31,8 +31,7 @@ import zenoh
 
 from fdi.base.fault import Fault
 from fdi.base.scenario import shard_names
-from fdi.diagnoser.order import event_order
-from fdi.diagnoser.shards import LOOKAHEAD, Fold, ShardDiagnoser
+from fdi.diagnoser.shards import LOOKAHEAD, Fold, ShardDiagnoser, explained_of
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import summarize
 from fdi.protocol import keys
@@ -75,9 +74,7 @@ class LiveMerge:
         if not ready:
             return []
         self._pending = [p for p in self._pending if p[0].t > limit]
-        shard = {id(e): i for e, i in ready}
-        ordered = event_order((e for e, _ in ready), self._robots)
-        return [f for e in ordered if (f := self._fold.add(e, shard[id(e)])) is not None]
+        return self._fold.ordered(ready, self._robots)
 
 
 class ShardLink:
@@ -211,9 +208,7 @@ class ShardLink:
 
     def fields(self) -> dict[str, Any]:
         """What a shard's summary says of the shard: its robots and what other shards' verdicts explained."""
-        explained = [{"t": e.t, "robot": e.robot, "explains": list(e.candidates)} for e in self.core.events
-                     if e.kind == "explained"]  # fmt: skip
-        return {"shard_robots": list(self.core.robots), "explained": explained}
+        return {"shard_robots": list(self.core.robots), "explained": explained_of(self.core.events)}
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -59,6 +59,7 @@ __all__ = [
     "ShardPlan",
     "core_of",
     "diagnose_sharded",
+    "explained_of",
     "merge",
     "partition",
     "shard_core",
@@ -160,7 +161,7 @@ class ShardDiagnoser(Diagnoser):
 
     def _decide(self, ep: Episode, t: float, new: list[Event], force: bool = False) -> None:
         """The reference alarms another shard's blamed robot reaches are ``explained`` by it, not decided here."""
-        if self.settings.decision == "local" and self._covering:
+        if self._covering:  # (a shard decides by the local rule only: __init__)
             for source, reach in self._covering.items():
                 bits = [i for i, r in enumerate(self.robots) if ep.reference[i] and r in reach]
                 if bits:
@@ -183,6 +184,12 @@ class Fold:
         self._open: set[int] = set()
         self._blamed: dict[str, None] = {}
         self._verdicts: dict[str, None] = {}
+
+    def ordered(self, tagged: Iterable[tuple[Event, int]], robots: tuple[str, ...]) -> list[Event]:
+        """``(event, shard)`` pairs, in event order, as the fleet's (:meth:`add` each)."""
+        pairs = list(tagged)
+        shard = {id(e): i for e, i in pairs}
+        return [f for e in event_order((e for e, _ in pairs), robots) if (f := self.add(e, shard[id(e)])) is not None]
 
     def add(self, event: Event, shard: int) -> Event | None:
         """``shard``'s next event as the fleet's, or None (folded: a shard's own)."""
@@ -209,10 +216,12 @@ class Fold:
 
 def merge(shard_events: Sequence[Iterable[Event]], robots: tuple[str, ...]) -> list[Event]:
     """The fleet's events from its shards' (:class:`Fold`), in event order."""
-    tagged = [(e, i) for i, events in enumerate(shard_events) for e in events]
-    shard = {id(e): i for e, i in tagged}
-    fold = Fold()
-    return [f for e in event_order((e for e, _ in tagged), robots) if (f := fold.add(e, shard[id(e)])) is not None]
+    return Fold().ordered(((e, i) for i, events in enumerate(shard_events) for e in events), robots)
+
+
+def explained_of(events: Iterable[Event]) -> list[dict[str, Any]]:
+    """A shard's ``explained`` events as its summary lists them: when, by which robot, which of its own robots."""
+    return [{"t": e.t, "robot": e.robot, "explains": list(e.candidates)} for e in events if e.kind == "explained"]
 
 
 def shard_core(
@@ -275,7 +284,5 @@ def diagnose_sharded(
     events = merge([d.events for d in ds], scenario.ids)
     alarms = event_order((a for d in ds for a in d.alarm_onsets), scenario.ids)
     summary = summarize(fleet, scenario.faults, events, alarms) | run_fields(scenario)
-    explained = [[{"t": e.t, "robot": e.robot, "explains": list(e.candidates)} for e in d.events
-                  if e.kind == "explained"] for d in ds]  # fmt: skip
-    summary["shards"] = plan.as_dict() | {"explained": explained}
+    summary["shards"] = plan.as_dict() | {"explained": [explained_of(d.events) for d in ds]}
     return ds, summary

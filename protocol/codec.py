@@ -336,19 +336,20 @@ class RejectCounter:
         self._log = logger if logger is not None else _log
         self._counts: dict[str, int] = {}
 
+    def _count(self, key: str) -> int:
+        n = self._counts[key] = self._counts.get(key, 0) + 1
+        return n
+
     def reject(self, key: str, err: ProtocolError) -> None:
         """Count one rejected payload received on ``key``."""
-        n = self._counts.get(key, 0) + 1
-        self._counts[key] = n
+        n = self._count(key)
         if n == 1 or n % self._every == 0:
             self._log.warning("rejected payload #%d on %s: %s", n, key, err)
 
     def refuse(self, key: str, why: str) -> None:
         """Count a command received on ``key`` that decoded but asks for what cannot be done; logged every time
         (commands are few, and each names what was refused)."""
-        n = self._counts.get(key, 0) + 1
-        self._counts[key] = n
-        self._log.error("refused command #%d on %s: %s", n, key, why)
+        self._log.error("refused command #%d on %s: %s", self._count(key), key, why)
 
     def counts(self) -> dict[str, int]:
         """Rejections so far, per key (a copy)."""
