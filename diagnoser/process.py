@@ -140,9 +140,8 @@ class DiagnoserShell:
         steps = [keys.steps_all(fleet)]
         if isinstance(self.core, ShardDiagnoser):  # its part's batches only, and the other shards' verdicts
             steps = [keys.steps(fleet, who) for who in (self.hosts or self.ids)]
-            shards = scenario.deploy.diagnoser_shards
-            self.link = ShardLink(session, fleet, name, shards, self.core, scenario.ids, self.rejects, self.bounds,
-                                  scenario.te, notifier(self.cond))  # fmt: skip
+            self.link = ShardLink(session, fleet, name, scenario.shards(), self.core, scenario.ids, self.rejects,
+                                  self.bounds, scenario.te, notifier(self.cond))  # fmt: skip
         self._subs = [
             *(session.declare_subscriber(key, self._on_steps) for key in steps),
             session.declare_subscriber(keys.report_all(fleet), self._on_report),

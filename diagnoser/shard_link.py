@@ -34,6 +34,7 @@ from fdi.base.scenario import shard_names
 from fdi.diagnoser.shards import LOOKAHEAD, Fold, ShardDiagnoser, explained_of
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import summarize
+from fdi.errors import ProtocolError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.meaning import RunBounds
@@ -85,7 +86,7 @@ class ShardLink:
         session: zenoh.Session,
         fleet: str,
         name: str,
-        shards: int,
+        parts: tuple[tuple[str, ...], ...],
         core: ShardDiagnoser,
         robots: tuple[str, ...],
         rejects: RejectCounter,
@@ -96,7 +97,8 @@ class ShardLink:
         self.fleet, self.name, self.core, self.robots, self.te = fleet, name, core, robots, te
         self._wake = wake  # the shell's loop, when another shard has judged further
         core.cap = 0  # nothing past step 0 before the other shards tell how far they are
-        self.names = shard_names(shards)
+        self.names = shard_names(len(parts))
+        self._parts = {n: frozenset(p) for n, p in zip(self.names, parts, strict=True)}  # whose robots a shard names
         self._rejects, self._bounds = rejects, bounds
         self._lock = threading.Lock()
         self._heard: list[Event] = []
@@ -119,6 +121,9 @@ class ShardLink:
         if env is None or sender == self.name or sender not in self._judged:
             return
         msg = env.msg
+        if (why := _beyond(msg, self._parts[sender])) is not None:  # by meaning: it speaks for its own robots only
+            self._rejects.reject(key, ProtocolError(why))
+            return
         with self._lock:
             if isinstance(msg, Event):
                 self._heard.append(msg)
@@ -212,6 +217,31 @@ class ShardLink:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+#: What a shard's summary holds that :func:`merged_summary` joins, and its type.
+_JOINED = {name: dict for name in ("latency_ms", "messages", "diagnoser_received", "timing", "dropped", "shed",
+                                   "clock_offsets_s", "rejected", "rejected_by")} | {
+    "crashed": list, "shard_robots": list, "explained": list}  # fmt: skip
+
+
+def _beyond(msg: object, part: frozenset[str]) -> str | None:
+    """Why a shard's message speaks beyond its part (an event naming another shard's robot, but the one an
+    ``explained`` names: its explanation), or is a summary :func:`merged_summary` cannot join; None if neither."""
+    if isinstance(msg, Event):
+        named = ([msg.robot] if msg.robot is not None and msg.kind != "explained" else []) + list(msg.candidates)
+        if strangers := sorted({r for r in named if r not in part}):
+            return f"a shard's {msg.kind} event about {', '.join(strangers)}, robots of another shard"
+    elif isinstance(msg, Summary):
+        for field, kind in _JOINED.items():
+            if not isinstance(msg.data.get(field, kind()), kind):
+                return f"a shard's summary: {field}: expected {kind.__name__}, got {type(msg.data[field]).__name__}"
+        counts = msg.data.get("rejected", {})
+        if isinstance(counts, dict) and not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in counts.values()
+        ):
+            return "a shard's summary: rejected: expected counts (whole numbers >= 0)"
+    return None
 
 
 def notifier(cond: threading.Condition) -> Callable[[], None]:

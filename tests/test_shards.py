@@ -179,3 +179,20 @@ def test_secure_mode_lets_a_later_shard_publish_its_shard_key_and_not_the_fleets
     assert {keys.shard("f", "diagnoser"), keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"} <= first
     assert keys.shard("f", "diagnoser-s2") in later and keys.shard("f", "diagnoser") not in later
     assert not later & {keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"}
+
+
+def test_a_shards_message_about_another_shards_robots_or_a_summary_that_cannot_be_joined_is_refused() -> None:
+    from fdi.diagnoser.shard_link import _beyond
+    from fdi.protocol.messages import Progress, Summary
+
+    part = frozenset({"r2", "r5"})
+    assert _beyond(Event("isolated", 9.0, robot="r2", channel="nis", candidates=("r2",)), part) is None
+    assert _beyond(Event("explained", 9.0, robot="m", candidates=("r2", "r5")), part) is None  # m: the explanation
+    assert "about m, robots of another shard" in str(
+        _beyond(Event("isolated", 9.0, robot="m", candidates=("m",)), part)
+    )
+    assert "about r4" in str(_beyond(Event("explained", 9.0, robot="m", candidates=("r4",)), part))
+    assert _beyond(Progress("diagnoser-s2", 1.0, 100, 0), part) is None
+    assert _beyond(Summary("f", {"rejected": {"fdi/f/m/steps": 2}, "crashed": []}), part) is None
+    assert "rejected: expected dict" in str(_beyond(Summary("f", {"rejected": [1]}), part))
+    assert "expected counts" in str(_beyond(Summary("f", {"rejected": {"k": -1}}), part))
