@@ -10,6 +10,8 @@
   shift of ``time.time``): its follower waits for each input and says so in its timing.
 - A split on two routers (``[deploy] routers = 2``; the second part connects to the list):
   the first router is killed mid-run, and the run completes with the same diagnosis.
+- A 10-tree on two diagnoser shards split over two parts, each shard beside its robots: one
+  diagnosis, the same as one diagnoser's over the recording.
 - The paper fleet over three Linux network namespaces joined by two veth pairs: the
   router alone in one, ``m``, the diagnoser and the recorder in the second, ``s1`` and
   ``s2`` in the third, in secure mode with one shared ``--secrets`` folder. It needs
@@ -39,10 +41,16 @@ from typing import Any
 
 import pytest
 
+from fdi.api import generate
+from fdi.base.fault import Fault
 from fdi.cli import main
 from fdi.deploy.plan import UpOptions, started_here
+from fdi.diagnoser import thresholds as th
+from fdi.diagnoser.calibration import calibrate_scenario
+from fdi.diagnoser.pipeline import diagnose
 from fdi.errors import UserError
 from fdi.protocol.transport import free_endpoint
+from fdi.recorder.reader import read_recording
 
 from .helpers import (
     PAPER,
@@ -441,6 +449,43 @@ def test_two_parts_with_a_router_each_outlive_either_host_s_router(tmp_path: Pat
         assert_all_gone(run_dir)
         state = json.loads((run_dir / "state.json").read_text())
         assert state["router"] == listen and {s["name"] for s in state["services"]} == names
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(180)
+def test_a_sharded_fleet_split_over_two_parts_each_with_its_own_shard(tmp_path: Path) -> None:
+    # A 10-tree on two diagnoser shards, each beside its robots in a part of its own, as two machines would run
+    # it (secure, one --secrets folder, lockstep): m's fault reaches the second shard over the cut m -> r2, and
+    # r4's is below the cut r1 -> r4. Both parts end with one diagnosis, the same as one diagnoser's.
+    _, sc = generate("tree", 10)
+    sc = replace(sc, faults=(Fault("m", "offset", "x", 0.5, 6.0), Fault("r4", "offset", "y", 0.5, 9.0)),
+                 duration=12.0)  # fmt: skip
+    first, second = sc.with_diagnoser_shards(2).shards()
+    assert "m" in first and {"r2", "r4"} <= set(second)
+    path, thresholds = tmp_path / "tree10.toml", tmp_path / "tree10.thresholds.json"
+    path.write_text(sc.to_toml())
+    calibrate_scenario(sc).save(thresholds)
+    endpoint = free_endpoint()
+    common = [*FDI, "up", str(path), "--clock", "lockstep", "--diagnoser-shards", "2", "--json", "--no-plots",
+              "--fleet", f"shards-{os.getpid()}", "--thresholds", str(thresholds), "--secrets",
+              str(tmp_path / "secrets")]  # fmt: skip
+    with processes() as started:
+        a = start(started, "a", [*common, "--only", ",".join(("router", "diagnoser", "recorder", *first)),
+                                 "--listen", endpoint, "--runs-dir", str(tmp_path / "a")])  # fmt: skip
+        a.wait_line("waiting up to", 60)
+        b = start(started, "b", [*common, "--only", ",".join(("diagnoser-s2", *second)), "--connect", endpoint,
+                                 "--runs-dir", str(tmp_path / "b")])  # fmt: skip
+        out, out_b = summary_of(a, 120), summary_of(b, 60)
+    assert out["complete"] and out["isolated"] == ["m", "r4"], out["events"]
+    assert offline(out_b["events"]) == offline(out["events"])
+    (run_a,) = run_dirs(tmp_path / "a")
+    rec = read_recording(run_a / "recording.mcap")
+    _, one = diagnose(rec.scenario, rec.trace.residuals_in_order(), th.load(thresholds))
+    assert offline(out["events"]) == one["events"]
+    assert [e["robot"] for e in out["shards"]["diagnoser-s2"]["explained"]] == ["m"], out["shards"]
+    assert sum(out["diagnoser_received"].values()) == 10 * sc.steps  # every residual, each judged by one shard
+    (run_b,) = run_dirs(tmp_path / "b")
+    assert "rejected payload" not in (run_b / "logs" / "diagnoser-s2.log").read_text()
 
 
 # ---------------------------------------------------------------------------- network namespaces

@@ -37,6 +37,7 @@ MULTIHOST = "tests/test_multihost.py::"
 SPLIT = MULTIHOST + "test_the_paper_fleet_split_over_three_network_namespaces"
 CLOCK = MULTIHOST + "test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so"
 ZENOH_CLI = MULTIHOST + "test_two_fdi_ups_on_loopback_over_tls_seen_by_zenoh_cli"
+SHARDED_SPLIT = MULTIHOST + "test_a_sharded_fleet_split_over_two_parts_each_with_its_own_shard"
 CLUSTER = "tests/test_cluster.py::test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed"
 RECORDED_ROS2 = (
     "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings"
@@ -95,6 +96,10 @@ COVERED = {
     " --secrets fleet-secrets": SPLIT,
     ".venv/bin/fdi up scenarios/paper.toml --fleet paper-1 --only s1,s2 --connect tcp/10.0.0.1:7447"
     " --secrets fleet-secrets": SPLIT,
+    ".venv/bin/fdi up tree10.toml --diagnoser-shards 2 --fleet t10 --only router,diagnoser,recorder,m,r1,r3,r7,r8"
+    " --listen tcp/0.0.0.0:7447 --secrets fleet-secrets": SHARDED_SPLIT,
+    ".venv/bin/fdi up tree10.toml --diagnoser-shards 2 --fleet t10 --only diagnoser-s2,r2,r4,r5,r6,r9 --connect"
+    " tcp/10.0.0.1:7447 --secrets fleet-secrets": SHARDED_SPLIT,
     "mkdir -p /tmp/skew && printf 'import os, time\\n_t = time.time\\ntime.time = lambda: _t() + "
     "float(os.environ[\"FDI_CLOCK_OFFSET\"])\\n' > /tmp/skew/sitecustomize.py":
         CLOCK,
