@@ -32,10 +32,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from fdi.agents.commands import commanded_fault
 from fdi.agents.host_edges import HostEdges, Published
 from fdi.agents.hostcore import EdgeInputs, HostCore, HostStep, HostTiming
 from fdi.agents.params import robot_params
-from fdi.agents.process import LOCKSTEP_TIMEOUT_S, commanded_fault
+from fdi.agents.process import LOCKSTEP_TIMEOUT_S
 from fdi.agents.resume import recorded_so_far
 from fdi.agents.timing import input_wait
 from fdi.base.scenario import Scenario

@@ -50,20 +50,18 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
 
 from fdi.agents.clock import WallClock
+from fdi.agents.commands import commanded_fault, fleet_offsets
 from fdi.agents.faults import LinkFaults
 from fdi.agents.inbox import Held, Inbox, step_timing
 from fdi.agents.params import robot_params
 from fdi.agents.resume import recorded_so_far
 from fdi.agents.robot import NeighbourMsg, RobotCore, StepOutput
 from fdi.agents.timing import StepTiming, input_wait
-from fdi.base.fault import LINK_KINDS, Fault
-from fdi.base.loader import parse_fault
 from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
@@ -92,30 +90,6 @@ log = logging.getLogger("fdi.agent")
 
 #: How long a lockstep step waits for a neighbour before the run is declared stuck.
 LOCKSTEP_TIMEOUT_S = 20.0
-
-
-def commanded_fault(
-    cmd: Command, robot: str, k: int, scenario: Scenario, refuse: Callable[[str], None] | None = None
-) -> Fault | None:
-    """The fault an ``inject`` command asks ``robot`` for at step ``k`` (from now unless it says); None if invalid.
-
-    An invalid one is dropped and told to ``refuse`` (a receiver's :meth:`RejectCounter.refuse` for its command key:
-    counted with the payloads it rejected), or logged: a command is input like any other.
-    """
-    refuse = refuse if refuse is not None else lambda why: log.error("refused fault command: %s", why)
-    fault = dict(cmd.fault)
-    fault.setdefault("to" if fault.get("kind") in LINK_KINDS else "robot", robot)
-    fault.setdefault("start", k * scenario.te)
-    try:
-        f = parse_fault(fault, scenario.ids, f"command to {robot}", scenario.edges)
-    except ScenarioError as e:
-        refuse(f"fault: {e}")
-        return None
-    if f.robot != robot:  # a link fault acts at its receiver: the command goes to ``to``
-        refuse(f"fault: a fault on {f.edge} sent to {robot}")
-        return None
-    log.info("injecting %s at t = %.2f s", f, k * scenario.te)
-    return f
 
 
 @dataclass(slots=True)
@@ -187,16 +161,26 @@ class Agent:
         self._steps_pub = session.declare_publisher(keys.steps(fleet, robot), congestion_control=cong)
         self._report_pub = session.declare_publisher(keys.report(fleet, robot), congestion_control=cong)
         self._subs = []
-        for nb in params.neighbours:
-            link = scenario.link(nb, robot)
-            model = LinkModel(link, scenario.seed, nb, robot)
-            self.edges[nb] = InEdge(Inbox(model, scenario.te, LinkFaults.of(scenario.faults, nb, robot)))
-            self._subs.append(session.declare_subscriber(keys.pose(fleet, nb), self._on_neighbour))
+        self._follow(params.neighbours)
         self._subs.append(session.declare_subscriber(keys.command(fleet, robot), self._on_command))
         self._subs.append(session.declare_subscriber(keys.start(fleet), self._on_start))
         self._subs.append(session.declare_subscriber(keys.flush(fleet), self._on_flush))
         # Declared last: once deploy sees this token, every subscription above exists.
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, robot))
+
+    def _follow(self, robots: tuple[str, ...]) -> None:
+        """Subscribe to the poses of the robots it does not hear yet (its in-neighbours; a route's new ones)."""
+        for nb in robots:
+            if nb not in self.edges:  # the edge first: its first message may come before declare returns
+                model = LinkModel(self.scenario.link(nb, self.robot), self.scenario.seed, nb, self.robot)
+                faults = LinkFaults.of(self.scenario.faults, nb, self.robot)
+                self.edges[nb] = InEdge(Inbox(model, self.scenario.te, faults))
+                self._subs.append(self.session.declare_subscriber(keys.pose(self.fleet, nb), self._on_neighbour))
+
+    @property
+    def followed(self) -> list[InEdge]:
+        """The edges of the robots it follows now (a lost robot's followers are re-routed: ``fdi.agents.commands``)."""
+        return [self.edges[nb] for nb in self.core.inputs]
 
     # ------------------------------------------------------------ callbacks (Zenoh threads)
 
@@ -273,12 +257,13 @@ class Agent:
                     self.core.inject(f)
                 # Tell the diagnoser: a fault injected at run time is ground truth too.
                 self._report_pub.put(encode(Report(self.robot, {"injected": f.as_dict()}), k, self.wall()))
-            elif cmd.action in ("accommodate", "restore"):  # the diagnoser's recovery (fdi.diagnoser.recovery)
+            elif cmd.action in ("accommodate", "restore", "route"):  # the diagnoser's recovery (fdi.diagnoser.recovery)
                 try:
-                    self.core.recover(cmd, k * self.scenario.te)
+                    self.core.recover(cmd, k * self.scenario.te, fleet_offsets(self.scenario))
                 except ValueError as e:
                     self._refuse(f"{cmd.action}: {e}")
                     continue
+                self._follow(self.core.inputs)
                 log.warning("%s %s at t = %.2f s", cmd.action, cmd.fault, k * self.scenario.te)
             elif cmd.action == "clear":
                 log.info("clearing faults at t = %.2f s", k * self.scenario.te)
@@ -318,11 +303,11 @@ class Agent:
             if self.clock == "lockstep":
                 deadline = time.monotonic() + LOCKSTEP_TIMEOUT_S
                 while not self.stop.is_set():
-                    if all(e.inbox.newest_k >= k - 1 for e in self.edges.values()):
+                    if all(e.inbox.newest_k >= k - 1 for e in self.followed):
                         break
                     left = deadline - time.monotonic()
                     if left <= 0:
-                        late = [nb for nb, e in self.edges.items() if e.inbox.newest_k < k - 1]
+                        late = [nb for nb in self.core.inputs if self.edges[nb].inbox.newest_k < k - 1]
                         raise TimeoutError(
                             f"lockstep step {k}: nothing from {', '.join(late)} for {LOCKSTEP_TIMEOUT_S:g} s"
                         )
@@ -331,12 +316,12 @@ class Agent:
                     return None
             else:
                 self._await_talking(k)
-            return [h for e in self.edges.values() if (h := e.inbox.at(k)) is not None]
+            return [h for e in self.followed if (h := e.inbox.at(k)) is not None]
 
     def _await_talking(self, k: int) -> None:
         """Realtime: wait for each in-neighbour's step ``k - 1`` while it is still talking (lock held)."""
         began = self.wall()
-        for e in self.edges.values():
+        for e in self.followed:
             while e.inbox.newest_k < k - 1 and not e.quiet and not self.stop.is_set():
                 left, began = input_wait(self.wall(), began, e.last_arrival)
                 if left is None:

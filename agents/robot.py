@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -23,6 +23,7 @@ import numpy as np
 
 from fdi.agents import model
 from fdi.agents.accommodation import HISTORY_S, Accommodation, Accommodator, Kept
+from fdi.agents.commands import route_of
 from fdi.agents.consensus import NeighbourView, consensus_reference, motion
 from fdi.agents.controller import control
 from fdi.agents.ekf import UnicycleEkf
@@ -108,6 +109,8 @@ class RobotCore:
         self._nb_offsets = {
             nb: np.array(o, dtype=float) for nb, o in zip(params.neighbours, params.neighbour_offsets, strict=True)
         }
+        #: The robots it follows: its in-neighbours, until the diagnoser re-routes it (none: the path).
+        self.inputs: tuple[str, ...] = params.neighbours
 
     @property
     def faults(self) -> tuple[Fault, ...]:
@@ -148,13 +151,22 @@ class RobotCore:
         """Stop accommodating: the diagnostic filter steers again."""
         self._accommodating = None
 
-    def recover(self, cmd: Command, t: float) -> None:
-        """Carry out the diagnoser's ``accommodate`` or ``restore`` (at ``t``, the last step's time); ValueError if
-        the accommodation is not one this robot can do."""
+    def route(self, inputs: Sequence[str], offsets: Mapping[str, Sequence[float]]) -> None:
+        """From the next step, follow ``inputs`` (their formation ``offsets``) instead of the robots it follows now;
+        none: the path, as a leader does (``fdi.diagnoser.recovery``: a lost robot's followers are re-routed)."""
+        self._nb_offsets.update({nb: np.array(offsets[nb], dtype=float) for nb in inputs})
+        self.inputs = tuple(inputs)
+
+    def recover(self, cmd: Command, t: float, offsets: Mapping[str, Sequence[float]] | None = None) -> None:
+        """Carry out the diagnoser's ``accommodate``, ``restore`` or ``route`` (at ``t``, the last step's time;
+        ``offsets``: every robot's formation offset, for a route); ValueError if it is not one this robot can do."""
         if cmd.action == "accommodate":
             self.accommodate(Accommodation.of(cmd.fault), t)
         elif cmd.action == "restore":
             self.restore()
+        elif cmd.action == "route":
+            inputs = route_of(cmd, self.params.id, offsets or {})
+            self.route(inputs, offsets or {})
 
     @property
     def accommodating(self) -> Accommodation | None:
@@ -239,11 +251,11 @@ class RobotCore:
 
     def _reference(self, t: float, x_hat: Array, inputs: Mapping[str, NeighbourMsg]) -> Reference:
         p = self.params
-        if not p.neighbours:
+        if not self.inputs:
             ref = p.path.at(t)
             return Reference(ref.p + self._offset, ref.pdot, ref.pddot)
         views = []
-        for nb in p.neighbours:
+        for nb in self.inputs:
             msg = inputs.get(nb)
             if msg is None:
                 continue

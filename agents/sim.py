@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 
+from fdi.agents.commands import fleet_offsets
 from fdi.agents.faults import LinkFaults
 from fdi.agents.hostcore import EdgeInputs, HostCore
 from fdi.agents.inbox import Inbox, step_timing
@@ -69,6 +70,7 @@ def simulate(
     inboxes = {rid: inboxes_for(scenario, rid, seed, links) for rid in cores}
     trace = Trace.empty(cores)
     te = scenario.te
+    offsets = fleet_offsets(scenario)
     for k in range(scenario.steps):
         outputs: dict[str, StepOutput] = {}
         if hosts:
@@ -81,7 +83,7 @@ def simulate(
                         outputs[rid] = step.output(i, rid, step_timing(k, mine, te))
         else:
             for rid, core in cores.items():
-                held = [h for box in inboxes[rid].values() if (h := box.at(k)) is not None]
+                held = [h for nb in core.inputs if (h := inboxes[rid][nb].at(k)) is not None]
                 out = core.step(k, {h.msg.robot: h.msg for h in held}, step_timing(k, held, te))
                 if out is not None:
                     outputs[rid] = out
@@ -96,5 +98,9 @@ def simulate(
         for cmd in (on_step(k, outputs) or ()) if on_step is not None else ():
             if hosts:
                 raise ScenarioError("recovery: robot hosts do not accommodate faults yet; run one core per robot")
-            cores[cmd.robot].recover(cmd, k * te)
+            core, boxes = cores[cmd.robot], inboxes[cmd.robot]
+            core.recover(cmd, k * te, offsets)
+            for nb in core.inputs:  # a route to a robot it did not follow: that link from now on
+                boxes.setdefault(nb, Inbox(links(scenario, nb, cmd.robot, seed), te,
+                                           LinkFaults.of(scenario.faults, nb, cmd.robot)))  # fmt: skip
     return trace

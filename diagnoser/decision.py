@@ -359,9 +359,19 @@ class Diagnoser(TimingRules):
             elif timer.kind == "lost" and current:
                 self._emit(new, Event("lost", timer.t, robot=timer.robot))
                 self._fire(new, timer.robot, "silence", timer.t)
+                self._reroute(timer.robot, timer.t, True, new)
             elif timer.kind == "resumed":
                 self._emit(new, Event("resumed", timer.t, robot=timer.robot, channel="silence"))
                 self._check_overload(timer.t, new)
+                self._reroute(timer.robot, timer.t, False, new)
+
+    def _reroute(self, robot: str, t: float, lost: bool, new: list[Event]) -> None:
+        """The recovery routes a lost robot's followers around it, or back (``fdi.diagnoser.recovery``); the signature
+        table follows the graph it leaves."""
+        if self.recovery is not None:
+            events, self.table = self.recovery.rerouted(robot, t, self.table, lost)
+            for event in events:
+                self._emit(new, event)
 
     # ---------------------------------------------------------------- evaluation
 

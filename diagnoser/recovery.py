@@ -26,6 +26,17 @@ when its fault is seen to end:
   ``cleared`` would leave the correction on a sensor that no longer needs it: every body
   off the path the other way, and the episode never quiet;
 - any other action: when the episode is ``cleared``.
+
+**Re-routing.** A robot declared ``lost`` (silent for ``lost_after`` s; never in an overload,
+where the diagnoser names no robot) leaves its followers with an input that no longer moves.
+Each of them is re-routed (``fdi.agents.commands``): the lost robot is replaced among what it
+follows by the lost robot's nearest healthy in-neighbours, searched upstream past robots lost
+too, and if there are none (the lost robot led), the follower tracks the path itself. Each is a
+``recovered`` event, channel ``route around LOST``, its ``candidates`` what the follower follows
+from then on, and the diagnoser's signature table follows the new graph; it keeps the lost
+robot's edge to the follower too, so that the follower's reference alarms while it settles on its
+new input (the lost robot's doing) are explained by it. When the lost robot is heard again
+(``resumed``), its followers are routed back (``route back LOST``).
 """
 
 from __future__ import annotations
@@ -35,6 +46,7 @@ import math
 from fdi.agents.accommodation import ACCOMMODATED, Accommodation
 from fdi.diagnoser.channels import family
 from fdi.diagnoser.identify import Answer
+from fdi.diagnoser.signatures import SignatureTable
 from fdi.protocol.messages import Command, Event
 
 __all__ = ["ACTED", "MIN_SIZE", "REVERSE_AFTER_S", "Recovery", "command_of"]
@@ -59,6 +71,9 @@ class Recovery:
 
     def __init__(self) -> None:
         self._acting: dict[str, tuple[Accommodation, float]] = {}  # each robot's action, and when it was taken
+        self._lost: set[str] = set()
+        #: Each re-routed follower: what it followed before the first loss it was routed around.
+        self._before: dict[str, tuple[str, ...]] = {}
 
     @property
     def acting(self) -> dict[str, Accommodation]:
@@ -88,6 +103,44 @@ class Recovery:
             return []
         return [self._restore(robot, t)]
 
+    def rerouted(self, robot: str, t: float, table: SignatureTable, lost: bool) -> tuple[list[Event], SignatureTable]:
+        """``robot`` is ``lost`` (or heard again): the ``recovered`` events that route its followers around it (or
+        back), and the signature table of the graph they leave."""
+        if lost:
+            self._lost.add(robot)
+        elif robot in self._lost:
+            self._lost.discard(robot)
+        else:
+            return [], table
+        rows = dict(zip(table.robots, table.inputs, strict=True))
+        index = {r: i for i, r in enumerate(table.robots)}
+        events = []
+        for f in table.robots:
+            if f in self._lost:
+                continue
+            if lost and robot in rows[f]:
+                self._before.setdefault(f, rows[f])
+                wanted, verb = rows[f], "around"
+            elif not lost and f in self._before and robot in self._before[f]:
+                wanted, verb = self._before[f], "back"
+            else:
+                continue
+            found = {r for src in wanted for r in self._healthy(src, rows, {f})} - {f}
+            follows = tuple(sorted(found, key=index.__getitem__))
+            if follows == self._before.get(f):
+                del self._before[f]
+            # The table keeps the lost robots' edges: what the follower did before the route is their doing still.
+            rows[f] = tuple(sorted(found | (set(wanted) & self._lost), key=index.__getitem__))
+            events.append(Event("recovered", t, robot=f, channel=f"route {verb} {robot}", candidates=follows))
+        return events, SignatureTable(table.robots, tuple(rows[r] for r in table.robots))
+
+    def _healthy(self, src: str, rows: dict[str, tuple[str, ...]], seen: set[str]) -> set[str]:
+        """``src`` if it is not lost, else its nearest healthy in-neighbours upstream (none past a lost leader)."""
+        if src not in self._lost:
+            return {src}
+        seen.add(src)
+        return {r for up in rows[src] if up not in seen for r in self._healthy(up, rows, seen)}
+
     def cleared(self, t: float) -> list[Event]:
         """The episode is over: every action of it undone."""
         return [self._restore(r, t) for r in list(self._acting)]
@@ -103,6 +156,8 @@ def command_of(event: Event) -> Command | None:
         return None
     verb, _, what = event.channel.partition(" ")
     kind, _, target = what.partition(":")
+    if verb == "route":
+        return Command(event.robot, "route", {"inputs": list(event.candidates)})
     if verb == "restore":
         return Command(event.robot, "restore", {"kind": kind, "target": target})
     magnitude = event.size[0] if event.size else 0.0

@@ -30,11 +30,19 @@ __all__ = ["AFTERMATH_S", "event_dict", "format_summary", "identified", "identif
 AFTERMATH_S = 5.0
 
 
+def recovered_entry(e: Event) -> dict[str, Any]:
+    """A ``recovered`` event as the summary lists it: ``{robot, t, action}``, and a route's ``follows``."""
+    out: dict[str, Any] = {"robot": e.robot, "t": round(e.t, 6), "action": e.channel}
+    if e.channel is not None and e.channel.startswith("route "):
+        out["follows"] = list(e.candidates)
+    return out
+
+
 def event_dict(e: Event) -> dict[str, Any]:
     out: dict[str, Any] = {"kind": e.kind, "t": round(e.t, 6)}
     if e.robot is not None:
         out["robot"] = e.robot
-    if e.candidates and (e.robot is None or e.kind == "link"):
+    if e.candidates and (e.robot is None or e.kind in ("link", "recovered")):
         out["candidates"] = list(e.candidates)
     if e.signature:
         out["signature"] = list(e.signature)
@@ -100,9 +108,7 @@ def summarize(
         "clocks": list(dict.fromkeys(e.robot for e in events if e.kind == "clock" and e.robot)),
         "overloads": overload_spans(events),
         "identified": identified(events),
-        "recovered": [
-            {"robot": e.robot, "t": round(e.t, 6), "action": e.channel} for e in events if e.kind == "recovered"
-        ],
+        "recovered": [recovered_entry(e) for e in events if e.kind == "recovered"],
         "false_alarms": [event_dict(a) for a in false_alarms],
         "detection_delay_s": delays,
     }
@@ -217,7 +223,8 @@ def format_summary(summary: dict[str, Any], scenario: Scenario) -> str:
     for ident in summary.get("identified", []):
         lines.append(f"identified: {identified_text(ident)}")
     for action in summary.get("recovered", []):
-        lines.append(f"recovered: {action['robot']} {action['action']} at t = {action['t']:.2f} s")
+        follows = f", follows {', '.join(action['follows']) or 'the path'}" if "follows" in action else ""
+        lines.append(f"recovered: {action['robot']} {action['action']}{follows} at t = {action['t']:.2f} s")
     cut = sorted({f"{f['from']}->{f['to']}" for f in summary["faults"] if "from" in f})
     if summary.get("links") or cut:
         lines.append(

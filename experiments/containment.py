@@ -51,11 +51,14 @@ LATE_S = 7.0
 
 
 def distances(scenario: Scenario, trace: Trace) -> tuple[np.ndarray, np.ndarray]:
-    """Times ``(n,)`` and each robot's distance from its place on the path ``(n, robots)`` (m)."""
-    t = trace.robots[scenario.ids[0]].t()
+    """Times ``(n,)`` and each robot's distance from its place on the path ``(n, robots)`` (m). A robot that stopped
+    stepping (a crash, a hang) is where its body last was."""
+    t = max((trace.robots[r].t() for r in scenario.ids), key=len)
     out = np.empty((len(t), len(scenario.ids)))
     for j, spec in enumerate(scenario.robots):
-        x = trace.robots[spec.id].x()
+        own = trace.robots[spec.id]
+        at = np.clip(np.searchsorted(own.t(), t + 1e-9, side="right") - 1, 0, None)
+        x = own.x()[at]
         out[:, j] = np.hypot(*(x[:, :2] - nominal(scenario.path, spec.offset, t)[:, :2]).T)
     return t, out
 

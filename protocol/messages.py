@@ -301,8 +301,9 @@ EventKind = Literal[
     "recovered",
 ]
 EVENT_KINDS: Final = get_args(EventKind)
-#: ``accommodate`` and ``restore`` come from the diagnoser's recovery (``fdi.diagnoser.recovery``), the rest deploy's.
-CommandAction = Literal["inject", "clear", "stop", "accommodate", "restore"]
+#: ``accommodate``, ``restore`` and ``route`` come from the diagnoser's recovery (``fdi.diagnoser.recovery``), the
+#: rest deploy's.
+CommandAction = Literal["inject", "clear", "stop", "accommodate", "restore", "route"]
 
 
 def edge_name(sources: Iterable[str], receiver: str | None) -> str:
@@ -318,7 +319,8 @@ class Event:
     (simulation s), and ``identified`` its ``size``: magnitude, low, high (the 95 % interval), in
     the scenario's units, or none (``stuck``, ``dropout``). Its channel is ``kind:target``.
     ``recovered`` (``fdi.diagnoser.recovery``) is an action on its robot: channel ``accommodate kind:target``
-    (onset and size those acted on) or ``restore kind:target``.
+    (onset and size those acted on) or ``restore kind:target``; or ``route around LOST`` / ``route back LOST``,
+    its ``candidates`` the robots it follows from then on (none: the path).
     """
 
     kind: EventKind
@@ -331,6 +333,12 @@ class Event:
     onset: float | None = None
     size: tuple[float, ...] = ()
 
+    def follows(self) -> str | None:
+        """What a re-routed robot follows from a ``route`` action on (``m, s1``; ``the path``); None for any other."""
+        if self.kind != "recovered" or not (self.channel or "").startswith("route "):
+            return None
+        return ", ".join(self.candidates) or "the path"
+
     def text(self) -> str:
         """One line on the event, as ``fdi up`` prints it (the viewers' log lines too)."""
         who = self.robot or "{" + ", ".join(self.candidates) + "}"
@@ -341,6 +349,8 @@ class Event:
             line += f" channel {self.channel}"
         if self.signature:
             line += f" signature {list(self.signature)}"
+        if (follows := self.follows()) is not None:
+            line += f" follows {follows}"
         if self.onset is not None:
             line += f" onset {self.onset:.2f} s"
         if len(self.size) == 3:
@@ -350,10 +360,11 @@ class Event:
 
 @dataclass(frozen=True, slots=True)
 class Command:
-    """A run-time command to one robot: inject or clear a fault, stop, or accommodate one (and restore).
+    """A run-time command to one robot: inject or clear a fault, stop, accommodate one (and restore), or route.
 
     ``fault`` holds the same keys as a ``[[faults]]`` table of a scenario; for ``accommodate`` the
-    identified fault (``kind``, ``target``, ``magnitude``, ``onset``: ``fdi.agents.accommodation``).
+    identified fault (``kind``, ``target``, ``magnitude``, ``onset``: ``fdi.agents.accommodation``); for
+    ``route`` the robots to follow, ``{"inputs": [...]}`` (none: the path; ``fdi.agents.commands``).
     """
 
     robot: str

@@ -115,7 +115,8 @@ class FleetHealth:
         elif e.kind in ("identified", "unidentified"):
             h.fault = identified_values(e)
         elif e.kind == "recovered":  # the recovery's action, beside the fault it acts on
-            h.fault = {**h.fault, "recovery": f"{e.channel} {at}"}
+            follows = f", follows {f}" if (f := e.follows()) is not None else ""
+            h.fault = {**h.fault, "recovery": f"{e.channel}{follows} {at}"}
         elif e.kind == "cleared":
             h.level, h.why, h.fault = OK, f"cleared {at}", {}
         elif h.level == ERROR:

@@ -22,8 +22,10 @@ import numpy as np
 import pytest
 
 from fdi.agents.sim import simulate
+from fdi.base.scenario import Scenario
 from fdi.bench.fleet import isolation_latencies_ms
 from fdi.deploy.processes import group_alive, pid_alive, wait_pid_exit
+from fdi.diagnoser.thresholds import Thresholds
 from fdi.protocol.codec import decode, encode
 from fdi.protocol.messages import Command, Steps
 from fdi.recorder.reader import iter_messages, read_recording
@@ -41,6 +43,7 @@ from .helpers import (
     offline,
     run_dirs,
     scenario_file,
+    sim_summary,
     supervisor_stopped_after,
     up_background,
     up_json,
@@ -181,15 +184,15 @@ def test_lockstep_matches_the_simulator_exactly(tmp_path: Path, paper_thresholds
     assert offline(out["alarms"]) == sim_out["alarms"]
 
 
-def test_link_delay_delays_the_downstream_alarm(tmp_path: Path) -> None:
+def test_link_delay_delays_the_downstream_alarm(tmp_path: Path, paper: Scenario, paper_thresholds: Thresholds) -> None:
+    # The undelayed fleet's delays are the simulator's (a realtime run equals it: test_up_isolates_the_faulty_robot);
+    # the delayed one calibrates its own thresholds, as a user's run of it would.
     delayed = scenario_file(tmp_path / "delayed.toml", links=[{"from": "m", "to": "s1", "delay": 0.1}])
     runs = tmp_path / "runs"
-    outs = {}
-    for name, scenario in (("base", PAPER), ("delayed", delayed)):
-        proc = fdi("up", str(scenario), "--json", "--speed", SPEED, "--runs-dir", str(runs / name), "--no-plots")
-        outs[name] = json.loads(proc.stdout)
-        (run_dir,) = run_dirs(runs / name)
-        assert_all_gone(run_dir)
+    out = json.loads(fdi("up", str(delayed), "--json", "--speed", SPEED, "--runs-dir", str(runs), "--no-plots").stdout)
+    (run_dir,) = run_dirs(runs)
+    assert_all_gone(run_dir)
+    outs = {"base": sim_summary((paper, paper_thresholds, paper.seed)), "delayed": out}
     d0, d1 = outs["base"]["detection_delay_s"], outs["delayed"]["detection_delay_s"]
     assert outs["delayed"]["isolated"] == ["m"] and outs["delayed"]["false_alarms"] == []
     shift = d1["s1"] - d0["s1"]

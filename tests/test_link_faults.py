@@ -139,7 +139,7 @@ def test_a_down_edge_in_a_star_of_ten_is_that_edge() -> None:
 
 
 def test_a_link_fault_commanded_at_run_time_goes_to_its_receiving_end(paper: Scenario) -> None:
-    from fdi.agents.process import commanded_fault
+    from fdi.agents.commands import commanded_fault
     from fdi.protocol.messages import Command
 
     down = {"kind": "link_down", "from": "m", "duration": 2.0}

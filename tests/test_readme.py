@@ -82,7 +82,8 @@ COVERED = {
     "fdi inject s1 --kind link_down --from m --duration 5":
         "tests/test_link_faults.py::test_a_link_fault_injected_at_run_time_is_a_link (with --start 15)",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
-    "fdi up paper --recover": "tests/test_recovery.py::test_up_recovers_the_paper_fault_over_zenoh",
+    "fdi up paper --recover":
+        "tests/test_recovery.py::test_up_recovers_the_paper_fault_and_routes_around_a_crash_over_zenoh",
     "fdi mc robust6.toml --recover --wmsr --runs 10":
         "tests/test_wmsr.py::test_fdi_mc_recover_wmsr_runs_the_three_arms_on_the_same_seeds (one seed)",
     "fdi mc robust6.toml --fault-on r3 --recover --wmsr --runs 10":

@@ -2,7 +2,8 @@
 
 The paper's fault is accommodated and every body goes back to the path, in ``fdi sim`` and in ``fdi up``;
 the rule that acts is stricter than the one that reports (no action without a fault, none on a kind the
-identification gets wrong); an action is undone when its fault ends.
+identification gets wrong); an action is undone when its fault ends. A lost robot's followers are
+re-routed to its nearest healthy in-neighbours, or to the path, and back when it is heard again.
 """
 
 from __future__ import annotations
@@ -17,18 +18,20 @@ from fdi.agents.accommodation import Accommodation
 from fdi.agents.sim import simulate as run_sim
 from fdi.api import diagnose, read_recording, simulate
 from fdi.base.fault import Fault
-from fdi.base.loader import loads
+from fdi.base.loader import load, loads
 from fdi.base.scenario import Scenario
 from fdi.base.trace import Trace
 from fdi.diagnoser.identify import Answer
 from fdi.diagnoser.recovery import Recovery, command_of
+from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError
 from fdi.experiments.containment import distances
-from fdi.protocol.messages import Command
-from tests.helpers import fdi, up_json
+from fdi.protocol.messages import Command, Event
+from tests.helpers import PAPER, fdi, up_json
 
 BIAS = Fault("m", "actuator_bias", "omega", 0.3, 12.0)
+CRASH = Fault("s1", "crash", "", 0.0, 19.0)
 
 
 def off_path(scenario: Scenario, trace: Trace, after: float) -> dict[str, float]:
@@ -122,6 +125,46 @@ def test_the_rule_that_acts_is_stricter_than_the_one_that_reports() -> None:
     assert rec.acting == {} and rec.cleared(26.0) == []
 
 
+def test_a_lost_robots_follower_is_re_routed_to_the_robot_the_lost_one_followed(
+    paper: Scenario, paper_thresholds: Thresholds
+) -> None:
+    sc = replace(paper, faults=(replace(CRASH, start=10.0),), duration=20.0)
+    trace, summary = recovered(sc, paper_thresholds)
+    assert summary["isolated"] == ["s1"] and summary["false_alarms"] == []
+    (route,) = summary["recovered"]
+    assert (route["robot"], route["action"], route["follows"]) == ("s2", "route around s1", ["m"])
+    assert 11.0 < route["t"] < 13.0  # lost (lost_after) 1.5 s after it went silent
+    worst, without = off_path(sc, trace, 16.0), off_path(sc, run_sim(sc), 16.0)
+    assert worst["s2"] < 0.3 and without["s2"] > 5.0, (worst, without)  # without: it chases s1's last pose
+
+
+def test_followers_route_past_lost_robots_to_the_path_and_back_when_one_is_heard_again() -> None:
+    # m -> s1 -> s2 -> s3, and s1 -> s4.
+    table = SignatureTable(("m", "s1", "s2", "s3", "s4"), ((), ("m",), ("s1",), ("s2",), ("s1",)))
+    rec = Recovery()
+    events, table = rec.rerouted("s1", 12.0, table, lost=True)
+    assert [(e.robot, e.channel, e.candidates) for e in events] == [
+        ("s2", "route around s1", ("m",)),
+        ("s4", "route around s1", ("m",)),
+    ]
+    assert command_of(events[0]) == Command("s2", "route", {"inputs": ["m"]})
+    assert "recovered s2 channel route around s1 follows m" in events[0].text()
+    # The lost robot's edges stay in the table: its followers' settling is its doing.
+    assert table.inputs == ((), ("m",), ("m", "s1"), ("s2",), ("m", "s1")) and table.reaches("s1", "s4")
+    events, table = rec.rerouted("s2", 13.0, table, lost=True)  # past s2 and s1, both lost, to m
+    assert [(e.robot, e.candidates) for e in events] == [("s3", ("m",))]
+    events, table = rec.rerouted("m", 14.0, table, lost=True)  # the leader: the followers track the path
+    assert [(e.robot, e.candidates) for e in events] == [("s3", ()), ("s4", ())]
+    assert events[0].follows() == "the path"
+    events, table = rec.rerouted("s1", 20.0, table, lost=False)  # s1 is heard again: s4 follows it again
+    assert [(e.robot, e.channel, e.candidates) for e in events] == [("s4", "route back s1", ("s1",))]
+    assert table.inputs[4] == ("s1",)
+    assert rec.rerouted("s3", 21.0, table, lost=False) == ([], table)  # never lost: nothing to undo
+    assert command_of(Event("recovered", 22.0, robot="s3", channel="route around m")) == Command(
+        "s3", "route", {"inputs": []}
+    )
+
+
 def test_an_accommodation_names_what_is_wrong_with_it() -> None:
     assert Accommodation.of({"kind": "stuck", "target": "y", "onset": 3.0}) == Accommodation("stuck", "y", 0.0, 3.0)
     with pytest.raises(ValueError, match="cannot accommodate offset:omega"):
@@ -146,14 +189,23 @@ def test_recovery_is_read_from_the_scenario_and_refused_by_name(paper: Scenario)
 
 
 @pytest.mark.multiprocess
-def test_up_recovers_the_paper_fault_over_zenoh(tmp_path: Path, paper_thresholds_file: Path) -> None:
-    out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, "--recover")
-    assert out["isolated"] == ["m"] and out["false_alarms"] == []
-    assert [(a["robot"], a["action"]) for a in out["recovered"]] == [("m", "accommodate offset:x")]
+def test_up_recovers_the_paper_fault_and_routes_around_a_crash_over_zenoh(
+    tmp_path: Path, paper_thresholds_file: Path
+) -> None:
+    # The paper's fault on m (accommodated), then s1 crashes at 19 s: s2 is told to follow m instead, and it
+    # subscribes to m's poses from then on. lost_after is wall-clock: 1 s is 3 s of the run at speed 3.
+    paper = load(PAPER)
+    sc = replace(paper, faults=(*paper.faults, CRASH), diagnoser=replace(paper.diagnoser, lost_after=1.0))
+    path = tmp_path / "crash.toml"
+    path.write_text(sc.to_toml())
+    out, run_dir = up_json(tmp_path / "runs", paper_thresholds_file, "--recover", scenario=path)
+    assert out["isolated"] == ["m", "s1"] and out["false_alarms"] == [] and out["crashed"] == ["s1"]
+    actions = [(a["robot"], a["action"], a.get("follows")) for a in out["recovered"]]
+    assert actions == [("m", "accommodate offset:x", None), ("s2", "route around s1", ["m"])], out["recovered"]
     rec = read_recording(run_dir / "recording.mcap")
     assert rec.scenario.recovery
-    worst = off_path(rec.scenario, rec.trace, 22.0)
-    assert max(worst.values()) < 0.15, worst
+    assert off_path(rec.scenario, rec.trace, 22.0)["m"] < 0.15
+    assert off_path(rec.scenario, rec.trace, 28.0)["s2"] < 0.3  # 6 s after the route
 
 
 def test_up_refuses_recovery_in_robot_hosts(tmp_path: Path) -> None:
