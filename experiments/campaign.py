@@ -39,6 +39,7 @@ from fdi.diagnoser.channels import family
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
+from fdi.experiments.containment import campaign_recovery, format_campaign_recovery, run_contained
 
 if TYPE_CHECKING:
     from fdi.experiments.cluster import Cluster
@@ -72,6 +73,9 @@ class CampaignSpec:
     kinds: tuple[str, ...] = tuple(FAULTS)
     seeds: tuple[int, ...] = (1, 2)
     workers: int = 2
+    #: Each run also with the recovery on (``fdi campaign --recover``): containment per kind
+    #: (``fdi.experiments.containment``).
+    recover: bool = False
 
     def __post_init__(self) -> None:
         checks = (("topologies", self.topologies, (*FLEETS, OWN)), ("couplings", self.couplings, COUPLINGS),
@@ -103,12 +107,13 @@ def _fault(robot: str, kind: str) -> Fault:
     return Fault(robot, kind, target, magnitude, ONSET_S, end if end is not None else float("inf"))
 
 
-def _run(args: tuple[Scenario, Thresholds, str, str, int]) -> dict[str, Any]:
+def _run(args: tuple[Scenario, Thresholds, str, str, int, bool]) -> dict[str, Any]:
     from fdi.agents.sim import simulate
     from fdi.diagnoser.pipeline import diagnose
 
-    clean, thresholds, robot, kind, seed = args
+    clean, thresholds, robot, kind, seed, recover = args
     scenario = replace(clean, faults=(_fault(robot, kind),)).with_seed(seed)
+    contained = {"recovery": run_contained((scenario, thresholds, seed, 0))} if recover else {}
     _, summary = diagnose(scenario, simulate(scenario).residuals_in_order(), thresholds)
     reference = {r: False for r in scenario.ids}
     innovation = {r: False for r in scenario.ids}
@@ -124,7 +129,7 @@ def _run(args: tuple[Scenario, Thresholds, str, str, int]) -> dict[str, Any]:
         diagnosis = decided[0]["robot"] if decided[0]["kind"] == "isolated" else "ambiguous"
     return {"robot": robot, "kind": kind, "seed": seed, "reference": reference, "innovation": innovation,
             "diagnosis": diagnosis, "false_alarms": len(summary["false_alarms"])} | _identification(
-        summary, robot, kind, decided)  # fmt: skip
+        summary, robot, kind, decided) | contained  # fmt: skip
 
 
 def _identification(summary: dict[str, Any], robot: str, kind: str, decided: list[dict[str, Any]]) -> dict[str, Any]:
@@ -180,9 +185,9 @@ def _identification_table(kinds: tuple[str, ...], runs: list[dict[str, Any]]) ->
     }
 
 
-def _run_on(clean: Scenario, thresholds: Thresholds, job: tuple[str, str, int]) -> dict[str, Any]:
+def _run_on(clean: Scenario, thresholds: Thresholds, recover: bool, job: tuple[str, str, int]) -> dict[str, Any]:
     """:func:`_run` as a cluster's shard: the scenario and thresholds sent once, the (robot, kind, seed) each."""
-    return _run((clean, thresholds, *job))
+    return _run((clean, thresholds, *job, recover))
 
 
 def run_campaign(spec: CampaignSpec, on_case: Any = None, cluster: Cluster | None = None) -> dict[str, Any]:
@@ -201,10 +206,10 @@ def run_campaign(spec: CampaignSpec, on_case: Any = None, cluster: Cluster | Non
         thresholds = calibrate_scenario(clean, fork=True)
         jobs = [(r, k, s) for r in clean.ids for k in spec.kinds for s in spec.seeds]
         if cluster is not None:
-            runs = cluster.map(_run_on, jobs, (clean, thresholds), name=f"campaign-{topology}-{coupling}")
+            runs = cluster.map(_run_on, jobs, (clean, thresholds, spec.recover), name=f"campaign-{topology}-{coupling}")
         else:
             with ProcessPoolExecutor(max_workers=spec.workers, mp_context=get_context("fork")) as pool:
-                runs = list(pool.map(_run, [(clean, thresholds, *job) for job in jobs]))
+                runs = list(pool.map(_run, [(clean, thresholds, *job, spec.recover) for job in jobs]))
         out["cases"].append(_tabulate(clean, topology, coupling, spec.kinds, runs))
         if on_case is not None:
             on_case(i + 1, len(cases), f"{topology} {coupling}: {len(runs)} runs")
@@ -237,18 +242,22 @@ def _tabulate(
         confusion[run["robot"]][run["diagnosis"]] += 1
         by_kind[run["kind"]]["runs"] += 1
         by_kind[run["kind"]]["correct"] += run["diagnosis"] == run["robot"]
-    return {
-        "topology": topology,
-        "coupling": coupling,
-        "robots": list(ids),
-        "structural": structural,
-        "measured": measured,
-        "differences": differences,
-        "confusion": confusion,
-        "accuracy_by_kind": {k: round(v["correct"] / v["runs"], 3) for k, v in by_kind.items()},
-        "false_alarms": sum(run["false_alarms"] for run in runs),
-        "runs": len(runs),
-    } | _identification_table(kinds, runs)
+    return (
+        {
+            "topology": topology,
+            "coupling": coupling,
+            "robots": list(ids),
+            "structural": structural,
+            "measured": measured,
+            "differences": differences,
+            "confusion": confusion,
+            "accuracy_by_kind": {k: round(v["correct"] / v["runs"], 3) for k, v in by_kind.items()},
+            "false_alarms": sum(run["false_alarms"] for run in runs),
+            "runs": len(runs),
+        }
+        | _identification_table(kinds, runs)
+        | (campaign_recovery(kinds, runs) if "recovery" in runs[0] else {})
+    )
 
 
 def format_campaign(c: dict[str, Any]) -> str:
@@ -274,7 +283,7 @@ def format_campaign(c: dict[str, Any]) -> str:
                          + (f"; and {more} more" if more > 0 else ""))  # fmt: skip
         else:
             lines.append("measured signature = the structural table for every kind")
-        lines += _format_identification(case)
+        lines += _format_identification(case) + format_campaign_recovery(case)
     return "\n".join(lines)
 
 

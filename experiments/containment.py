@@ -42,7 +42,8 @@ from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
 from fdi.experiments.progress import Progress
 
-__all__ = ["HOLD_S", "LATE_S", "containment", "distances", "format_containment", "run_contained"]
+__all__ = ["HOLD_S", "LATE_S", "campaign_recovery", "containment", "distances", "format_campaign_recovery",
+           "format_containment", "run_contained"]  # fmt: skip
 
 #: A run is contained if every body is within its band for at least this long before the end (s).
 HOLD_S = 2.0
@@ -180,3 +181,42 @@ def format_containment(out: dict[str, Any]) -> str:
     lines.append(f"actions: {out['actions']}, on a robot without a fault {out['wrong_robot']}, on the wrong kind "
                  f"{out['wrong_kind']}; false alarms {out['false_alarms']}")  # fmt: skip
     return "\n".join(lines)
+
+
+def campaign_recovery(kinds: tuple[str, ...], runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """``fdi campaign --recover``: per fault kind, each run's :func:`run_contained` (in ``run["recovery"]``) summed
+    with the recovery off and on: the share contained, the largest distance (median), the robots without a fault
+    from :data:`LATE_S` after it (worst), and the actions (on a robot without a fault: ``wrong_robot``)."""
+    table: dict[str, Any] = {}
+    for kind in kinds:
+        mine = [r["recovery"] for r in runs if r["kind"] == kind and "on" in r["recovery"]]
+        if not mine:
+            continue
+        row: dict[str, Any] = {"runs": len(mine)}
+        for side in ("off", "on"):
+            healthy = [m[side]["late_healthy_m"] for m in mine if m[side]["late_healthy_m"] is not None]
+            row[side] = {"contained": round(sum(m[side]["back_s"] is not None for m in mine) / len(mine), 3),
+                         "max_m_median": round(float(np.median([m[side]["max_m"] for m in mine])), 3),
+                         "late_healthy_m_max": round(max(healthy), 3) if healthy else None}  # fmt: skip
+        row |= {k: sum(len(m["actions"]) if k == "actions" else m[k] for m in mine)
+                for k in ("actions", "wrong_robot", "wrong_kind", "false_alarms")}  # fmt: skip
+        table[kind] = row
+    return {"recovery": table, "recovery_wrong_robot": sum(row["wrong_robot"] for row in table.values())}
+
+
+def format_campaign_recovery(case: dict[str, Any]) -> list[str]:
+    """The lines ``fdi campaign --recover`` adds to a case."""
+    if "recovery" not in case:
+        return []
+    lines = [f"recovery, off -> on (contained; largest distance, median; robots without a fault from {LATE_S:g} s "
+             "after it, worst; actions):"]  # fmt: skip
+    for kind, row in case["recovery"].items():
+        off, on = row["off"], row["on"]
+
+        def m(v: float | None) -> str:
+            return "-" if v is None else f"{v:.2f}"
+
+        lines.append(f"  {kind:<14} {off['contained']:.0%} -> {on['contained']:.0%}; {m(off['max_m_median'])} -> "
+                     f"{m(on['max_m_median'])} m; {m(off['late_healthy_m_max'])} -> {m(on['late_healthy_m_max'])} m; "
+                     f"{row['actions']} actions, {row['wrong_robot']} on a robot without a fault")  # fmt: skip
+    return lines

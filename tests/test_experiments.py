@@ -272,6 +272,22 @@ def test_the_campaign_confusion_of_the_paper_offsets_is_diagonal(tmp_path: Path)
 
 
 @pytest.mark.slow
+def test_the_campaign_with_recovery_contains_offsets_and_reroutes_around_crashes() -> None:
+    from fdi.experiments.campaign import CampaignSpec, format_campaign, run_campaign
+
+    spec = CampaignSpec(load(PAPER), topologies=("chain",), couplings=("sensed",), kinds=("offset", "crash"),
+                        seeds=(1,), recover=True)  # fmt: skip
+    (case,) = run_campaign(spec)["cases"]
+    offset, crash = case["recovery"]["offset"], case["recovery"]["crash"]
+    assert offset["runs"] == crash["runs"] == 3 and case["recovery_wrong_robot"] == 0
+    assert offset["off"]["contained"] == 0.0 and offset["on"]["contained"] == 1.0  # every body back on the path
+    # A crashed robot stays where it stopped; its followers are routed around it and come back to the path.
+    assert crash["on"]["late_healthy_m_max"] < 0.3 < 5.0 < crash["off"]["late_healthy_m_max"], crash
+    assert crash["actions"] == 2  # r1 around m, r2 around r1 (a crash of r2 leaves no follower)
+    assert "recovery, off -> on" in format_campaign({"cases": [case]})
+
+
+@pytest.mark.slow
 def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path) -> None:
     from fdi.experiments.report import ReportSpec, write_report
 

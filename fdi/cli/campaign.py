@@ -13,7 +13,8 @@ DESCRIPTION = (
 )
 EPILOG = (
     "example: fdi campaign --quick   (chain and star, one seed: a few minutes)\n"
-    "         fdi campaign --base ring5-isolable.toml --topologies own   (a scenario's own fleet)"
+    "         fdi campaign --base ring5-isolable.toml --topologies own   (a scenario's own fleet)\n"
+    "         fdi campaign --quick --recover   (and with the recovery on: what it contains, per kind)"
 )
 
 
@@ -28,6 +29,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kinds", metavar="K,K", help="a subset of the fault kinds")
     p.add_argument("--seeds", type=int, default=2, help="seeds per fault (default 2)")
     p.add_argument("--quick", action="store_true", help="chain and star only, one seed")
+    p.add_argument(
+        "--recover",
+        action="store_true",
+        help="each run also with the recovery on: containment per kind, off against on (docs/recovery.md)",
+    )
     p.add_argument("-o", "--output", metavar="DIR", help="default: RUNS_DIR/campaign")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
@@ -47,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
     from fdi.experiments.campaign import format_campaign
     from fdi.experiments.progress import Progress
 
-    options: dict[str, Any] = {"seeds": tuple(range(1, (1 if args.quick else args.seeds) + 1))}
+    options: dict[str, Any] = {"seeds": tuple(range(1, (1 if args.quick else args.seeds) + 1)), "recover": args.recover}
     if args.topologies or args.quick:
         options["topologies"] = tuple(args.topologies.split(",")) if args.topologies else ("chain", "star")
     if args.couplings:
