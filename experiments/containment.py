@@ -26,6 +26,7 @@ import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,7 +44,7 @@ from fdi.errors import UserError
 from fdi.experiments.progress import Progress
 
 __all__ = ["HOLD_S", "LATE_S", "campaign_recovery", "containment", "distances", "format_campaign_recovery",
-           "format_containment", "run_contained"]  # fmt: skip
+           "format_containment", "plot_containment", "run_contained"]  # fmt: skip
 
 #: A run is contained if every body is within its band for at least this long before the end (s).
 HOLD_S = 2.0
@@ -220,3 +221,37 @@ def format_campaign_recovery(case: dict[str, Any]) -> list[str]:
                      f"{m(on['max_m_median'])} m; {m(off['late_healthy_m_max'])} -> {m(on['late_healthy_m_max'])} m; "
                      f"{row['actions']} actions, {row['wrong_robot']} on a robot without a fault")  # fmt: skip
     return lines
+
+
+def plot_containment(scenario: Scenario, thresholds: Thresholds, out: Path) -> Path:
+    """``containment.png``: each robot's distance from its place on the path over time, the recovery off (dashed)
+    and on (solid), for ``scenario``'s own seed and faults."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    off = replace(scenario, recovery=False)
+    on = replace(scenario, recovery=True)
+    online = Online(on, thresholds)
+    traces = {"off": simulate(off), "on": simulate(on, on_step=online)}
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    top = 0.0
+    for j, robot in enumerate(scenario.ids):
+        for side, style in (("off", "--"), ("on", "-")):
+            t, d = distances(scenario, traces[side])
+            ax.plot(t, d[:, j], style, color=f"C{j}", label=f"{robot}, recovery {side}")
+            top = max(top, float(d[:, j].max()))
+    for f in scenario.faults:
+        ax.axvline(f.start, color="grey", lw=0.8)
+    if top > 3.0:  # a stuck sensor or a crash takes a body metres away: the 0.1 m that matter stay readable
+        ax.set_yscale("symlog", linthresh=1.0)
+    ax.set(title=f"{scenario.name}: distance from the path, recovery off and on", xlabel="t (s)", ylabel="m")
+    ax.set_ylim(bottom=0.0)
+    ax.legend(ncol=2, fontsize=8)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "containment.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -3,11 +3,12 @@
 The set: a delay sweep on m->s1 (real deployments by default, the simulator with
 ``--quick``), the false alarms of the default detector over many robot-hours
 (``fdi mc``), the detector comparison (``fdi compare``), the fault-injection
-campaign (``fdi campaign``) and the delay margin of consensus (``fdi margin``).
+campaign (``fdi campaign``), the delay margin of consensus (``fdi margin``) and what the
+recovery contains (``fdi mc --recover``, with a figure of the distance from the path).
 Each section gives the command that reproduces it, its table and its figure; the
 raw results sit beside ``index.md``. On a dask cluster (``--workers``, ``--scheduler``)
 the sweep, the Monte-Carlo batches, the comparison and the campaign run their shards
-there, to the same figures; the margin runs here.
+there, to the same figures; the margin and the recovery run here.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from fdi.base.loader import load
 from fdi.errors import UserError
 
 if TYPE_CHECKING:
+    from fdi.base.scenario import Scenario
+    from fdi.diagnoser.thresholds import Thresholds
     from fdi.experiments.cluster import Cluster
 
 __all__ = ["ReportSpec", "write_report"]
@@ -85,6 +88,11 @@ class ReportSpec:
         return {"thorough": (1200, 200), "quick": (200, 50), "tiny": (16, 8)}[self.size]
 
     @property
+    def recovery_runs(self) -> int:
+        """Seeds of the containment (each three scalar runs: fault-free, the recovery off, on)."""
+        return {"thorough": 20, "quick": 6, "tiny": 2}[self.size]
+
+    @property
     def campaign(self) -> tuple[tuple[str, ...], tuple[str, ...] | None, tuple[int, ...]]:
         """Topologies, kinds (None: all) and seeds of the campaign."""
         if self.size == "tiny":
@@ -100,6 +108,39 @@ def _bound_section(c: dict[str, Any]) -> list[str]:
 
     caption, header, rows = bound_rows(c)
     return [caption[0].upper() + caption[1:] + ".", "", _md_table(header, rows)]
+
+
+def _recovery_section(
+    scenario: Scenario, thresholds: Thresholds, runs: int, out: Path, link: Callable[[str], str]
+) -> list[str]:
+    """``fdi mc --recover``'s table on the report's scenario, and the distance from the path of its own seed."""
+    from fdi.experiments.containment import LATE_S, containment, plot_containment
+
+    c = containment(scenario, thresholds, list(range(10000, 10000 + runs)))
+    figure = plot_containment(scenario, thresholds, out / "recovery")
+    rows = [[name, _share(c[side]["contained"]), _seconds(c[side]["back_s_median"]),
+             _fmt(c[side]["max_m_median"], ".3f", " m"), _fmt(c[side]["late_m_max"], ".3f", " m")]
+            for side, name in (("off", "off"), ("on", "on")) if side in c]  # fmt: skip
+    return [
+        "## Recovery: what the fleet's own diagnosis contains",
+        "",
+        f"`fdi mc {scenario.source or scenario.name} --recover --runs {runs}`: each run with the recovery off and on "
+        f"(docs/recovery.md); {c['actions']} actions, {c['wrong_robot']} on a robot without a fault, "
+        f"{c['false_alarms']} false alarms.",
+        "",
+        _md_table(
+            [
+                "recovery",
+                "contained",
+                "back (median)",
+                "largest distance (median)",
+                f"from {LATE_S:g} s after the fault (worst)",
+            ],
+            rows,
+        ),
+        "",
+        f"![distance from the path, recovery off and on]({link('recovery/' + figure.name)})",
+    ]
 
 
 def _share(x: float | None) -> str:
@@ -151,7 +192,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
     ]
 
     # 1. Delay sweep
-    say("1/5 delay sweep")
+    say("1/6 delay sweep")
     edge = list(scenario.edges[:1])
     sweep_dir = out / "sweep"
     if sweep_dir.exists():
@@ -207,7 +248,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
     ]
 
     # 2. False alarms over many robot-hours
-    say("2/5 Monte-Carlo false alarms")
+    say("2/6 Monte-Carlo false alarms")
     thresholds = calibrate_batch(scenario, calibration_seeds(scenario), glr=True)  # the comparison has glr
     scalar = scalar_speed(scenario)
     clean = run_batch(scenario.without_faults(), thresholds, spec.mc_runs, scalar=scalar, cluster=cluster).as_dict()
@@ -252,7 +293,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
     ]
 
     # 3. Detector comparison
-    say("3/5 detector comparison")
+    say("3/6 detector comparison")
     c_runs, f_runs = spec.compare_runs
     comparison = (
         compare(scenario, thresholds, c_runs, f_runs, offsets=spec.compare_offsets, cluster=cluster)
@@ -304,7 +345,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
         ]
 
     # 4. Delay margin (its section goes after the campaign's)
-    say("4/5 delay margin")
+    say("4/6 delay margin")
     from fdi.experiments.margin import MarginSpec, measure_margin
 
     tiny = spec.size == "tiny"
@@ -343,7 +384,7 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
     ]
 
     # 5. Campaign
-    say("5/5 fault-injection campaign")
+    say("5/6 fault-injection campaign")
     topologies, kinds, camp_seeds = spec.campaign
     camp = CampaignSpec(scenario, topologies=topologies, seeds=camp_seeds)
     campaign = run_campaign(camp if kinds is None else replace(camp, kinds=kinds), cluster=cluster)
@@ -368,6 +409,10 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
                 else "-",
             ]
         )
+    # 6. Recovery (its section goes after the campaign's)
+    say("6/6 recovery: containment, off and on")
+    recovery_section = _recovery_section(scenario, thresholds, spec.recovery_runs, out, link)
+
     sections += [
         "",
         "## Fault-injection campaign",
@@ -394,6 +439,8 @@ def write_report(spec: ReportSpec, say: Callable[[str], None] = lambda s: None, 
         "",
         "",
         *margin_section,
+        "",
+        *recovery_section,
         "",
         f"Written in {time.monotonic() - started:.0f} s.",
     ]

@@ -296,12 +296,15 @@ def test_report_writes_every_section_with_its_command_and_figures(tmp_path: Path
     text = index.read_text()
     for heading in ("## Link delay on m->s1 (sim backend)", "## False alarms of the default detector",
                     "## Detectors compared on the same runs", "## Fault-injection campaign",
-                    "## Consensus under delay: the delay margin"):  # fmt: skip
+                    "## Consensus under delay: the delay margin",
+                    "## Recovery: what the fleet's own diagnosis contains"):  # fmt: skip
         assert heading in text
-    for command in ("`fdi sweep ", "`fdi mc ", "`fdi compare ", "`fdi campaign", "`fdi margin"):
+    for command in ("`fdi sweep ", "`fdi mc ", "`fdi compare ", "`fdi campaign", "`fdi margin", " --recover --runs 2`"):
         assert command in text
     assert "Lorden's delay at isum's false-alarm rate" in text and "| Lorden's delay |" in text
-    for figure in ("sweep/sweep.png", "compare.png"):
+    # The paper's offset, 4 s before the end: acted on, never on a robot without a fault, not contained yet.
+    assert "| off | 0% |" in text and "| on | 0% |" in text and "2 actions, 0 on a robot without a fault" in text
+    for figure in ("sweep/sweep.png", "compare.png", "recovery/containment.png"):
         assert f"]({figure})" in text and (index.parent / figure).stat().st_size > 10_000
     assert json.loads((index.parent / "campaign.json").read_text())["cases"][0]["topology"] == "chain"
     # The sweep's rows say what the table says: the fault reaches s1 later at 100 ms.
