@@ -72,8 +72,9 @@ class Recovery:
     def __init__(self) -> None:
         self._acting: dict[str, tuple[Accommodation, float]] = {}  # each robot's action, and when it was taken
         self._lost: set[str] = set()
-        #: Each re-routed follower: what it followed before the first loss it was routed around.
+        #: Each re-routed robot: what it followed before its first route, and what it follows now.
         self._before: dict[str, tuple[str, ...]] = {}
+        self._follows: dict[str, tuple[str, ...]] = {}
 
     @property
     def acting(self) -> dict[str, Accommodation]:
@@ -104,8 +105,8 @@ class Recovery:
         return [self._restore(robot, t)]
 
     def rerouted(self, robot: str, t: float, table: SignatureTable, lost: bool) -> tuple[list[Event], SignatureTable]:
-        """``robot`` is ``lost`` (or heard again): the ``recovered`` events that route its followers around it (or
-        back), and the signature table of the graph they leave."""
+        """``robot`` is ``lost`` (or heard again): the ``recovered`` events that route the robots it changes for
+        around it (or back), and the signature table of the graph they leave."""
         if lost:
             self._lost.add(robot)
         elif robot in self._lost:
@@ -116,30 +117,30 @@ class Recovery:
         index = {r: i for i, r in enumerate(table.robots)}
         events = []
         for f in table.robots:
-            if f in self._lost:
+            before = self._before.get(f, rows[f])  # what it followed before any route
+            if f in self._lost or (f not in self._before and not set(before) & self._lost):
                 continue
-            if lost and robot in rows[f]:
-                self._before.setdefault(f, rows[f])
-                wanted, verb = rows[f], "around"
-            elif not lost and f in self._before and robot in self._before[f]:
-                wanted, verb = self._before[f], "back"
-            else:
-                continue
-            found = {r for src in wanted for r in self._healthy(src, rows, {f})} - {f}
+            found = {r for src in before for r in self._healthy(src, rows, {f})} - {f}
             follows = tuple(sorted(found, key=index.__getitem__))
-            if follows == self._before.get(f):
-                del self._before[f]
+            if follows == self._follows.get(f, before):
+                continue
+            self._before[f], self._follows[f] = before, follows
+            if follows == before:
+                del self._before[f], self._follows[f]
             # The table keeps the lost robots' edges: what the follower did before the route is their doing still.
-            rows[f] = tuple(sorted(found | (set(wanted) & self._lost), key=index.__getitem__))
-            events.append(Event("recovered", t, robot=f, channel=f"route {verb} {robot}", candidates=follows))
+            rows[f] = tuple(sorted(found | (set(before) & self._lost), key=index.__getitem__))
+            gone = ",".join(r for r in before if r in self._lost)
+            what = f"around {robot}" if lost else f"around {gone}" if f == robot else f"back {robot}"
+            events.append(Event("recovered", t, robot=f, channel=f"route {what}", candidates=follows))
         return events, SignatureTable(table.robots, tuple(rows[r] for r in table.robots))
 
     def _healthy(self, src: str, rows: dict[str, tuple[str, ...]], seen: set[str]) -> set[str]:
-        """``src`` if it is not lost, else its nearest healthy in-neighbours upstream (none past a lost leader)."""
+        """``src`` if it is not lost, else its nearest healthy in-neighbours upstream, along what each robot followed
+        before any route (none past a lost leader)."""
         if src not in self._lost:
             return {src}
         seen.add(src)
-        return {r for up in rows[src] if up not in seen for r in self._healthy(up, rows, seen)}
+        return {r for up in self._before.get(src, rows[src]) if up not in seen for r in self._healthy(up, rows, seen)}
 
     def cleared(self, t: float) -> list[Event]:
         """The episode is over: every action of it undone."""

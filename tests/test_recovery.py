@@ -156,10 +156,18 @@ def test_followers_route_past_lost_robots_to_the_path_and_back_when_one_is_heard
     events, table = rec.rerouted("m", 14.0, table, lost=True)  # the leader: the followers track the path
     assert [(e.robot, e.candidates) for e in events] == [("s3", ()), ("s4", ())]
     assert events[0].follows() == "the path"
-    events, table = rec.rerouted("s1", 20.0, table, lost=False)  # s1 is heard again: s4 follows it again
-    assert [(e.robot, e.channel, e.candidates) for e in events] == [("s4", "route back s1", ("s1",))]
-    assert table.inputs[4] == ("s1",)
-    assert rec.rerouted("s3", 21.0, table, lost=False) == ([], table)  # never lost: nothing to undo
+    # s1 is heard again: s1, whose m was lost meanwhile, tracks the path; s4 follows it again, and so does s3 (s2,
+    # what it followed, is still lost).
+    events, table = rec.rerouted("s1", 20.0, table, lost=False)
+    assert [(e.robot, e.channel, e.candidates) for e in events] == [
+        ("s1", "route around m", ()),
+        ("s3", "route back s1", ("s1",)),
+        ("s4", "route back s1", ("s1",)),
+    ]
+    assert table.inputs[3:] == (("s1", "s2"), ("s1",))
+    events, table = rec.rerouted("m", 21.0, table, lost=False)  # and s1 back to m when m is
+    assert [(e.robot, e.channel, e.candidates) for e in events] == [("s1", "route back m", ("m",))]
+    assert rec.rerouted("s3", 22.0, table, lost=False) == ([], table)  # never lost: nothing to undo
     assert command_of(Event("recovered", 22.0, robot="s3", channel="route around m")) == Command(
         "s3", "route", {"inputs": []}
     )
