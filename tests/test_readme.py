@@ -38,6 +38,10 @@ SPLIT = MULTIHOST + "test_the_paper_fleet_split_over_three_network_namespaces"
 CLOCK = MULTIHOST + "test_followers_on_a_host_whose_clock_is_ahead_wait_and_say_so"
 ZENOH_CLI = MULTIHOST + "test_two_fdi_ups_on_loopback_over_tls_seen_by_zenoh_cli"
 SHARDED_SPLIT = MULTIHOST + "test_a_sharded_fleet_split_over_two_parts_each_with_its_own_shard"
+CAMPAIGN_RECOVER = (
+    "tests/test_experiments.py::test_the_campaign_with_recovery_contains_offsets_and_reroutes_around_crashes"
+    " (the sensed chain's offsets and crashes)"
+)
 CLUSTER = "tests/test_cluster.py::test_mc_on_a_scheduler_and_two_workers_prints_the_same_json_with_one_killed"
 RECORDED_ROS2 = (
     "tests/test_ros2.py::test_a_ros2_robot_is_isolated_for_its_own_fault_with_thresholds_from_its_recordings"
@@ -82,6 +86,8 @@ COVERED = {
     "fdi inject s1 --kind link_down --from m --duration 5":
         "tests/test_link_faults.py::test_a_link_fault_injected_at_run_time_is_a_link (with --start 15)",
     "fdi report": "tests/test_experiments.py::test_report_writes_every_section_with_its_command_and_figures",
+    "fdi campaign --recover": CAMPAIGN_RECOVER,
+    "fdi campaign --quick --recover": CAMPAIGN_RECOVER,
     "fdi up paper --recover":
         "tests/test_recovery.py::test_up_recovers_the_paper_fault_and_routes_around_a_crash_over_zenoh",
     "fdi mc robust6.toml --recover --wmsr --runs 10":
