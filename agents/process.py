@@ -56,18 +56,17 @@ import zenoh
 
 from fdi.agents.clock import WallClock
 from fdi.agents.commands import commanded_fault, fleet_offsets
-from fdi.agents.faults import LinkFaults
 from fdi.agents.inbox import Held, Inbox, step_timing
 from fdi.agents.params import robot_params
 from fdi.agents.resume import recorded_so_far
 from fdi.agents.robot import NeighbourMsg, RobotCore, StepOutput
+from fdi.agents.sim import edge_inbox
 from fdi.agents.timing import StepTiming, input_wait
 from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
-from fdi.protocol.links import LinkModel
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
 from fdi.protocol.messages import (
     Command,
@@ -172,9 +171,7 @@ class Agent:
         """Subscribe to the poses of the robots it does not hear yet (its in-neighbours; a route's new ones)."""
         for nb in robots:
             if nb not in self.edges:  # the edge first: its first message may come before declare returns
-                model = LinkModel(self.scenario.link(nb, self.robot), self.scenario.seed, nb, self.robot)
-                faults = LinkFaults.of(self.scenario.faults, nb, self.robot)
-                self.edges[nb] = InEdge(Inbox(model, self.scenario.te, faults))
+                self.edges[nb] = InEdge(edge_inbox(self.scenario, nb, self.robot, self.scenario.seed))
                 self._subs.append(self.session.declare_subscriber(keys.pose(self.fleet, nb), self._on_neighbour))
 
     @property

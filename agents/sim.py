@@ -33,12 +33,14 @@ def scenario_link(scenario: Scenario, src: str, dst: str, seed: int) -> Link:
     return LinkModel(scenario.link(src, dst), seed, src, dst)
 
 
+def edge_inbox(scenario: Scenario, src: str, dst: str, seed: int, links: LinkFactory = scenario_link) -> Inbox:
+    """The inbox of ``src -> dst`` at ``dst``, with that link's impairment and faults."""
+    return Inbox(links(scenario, src, dst, seed), scenario.te, LinkFaults.of(scenario.faults, src, dst))
+
+
 def inboxes_for(scenario: Scenario, robot: str, seed: int, links: LinkFactory = scenario_link) -> dict[str, Inbox]:
-    """One inbox per in-neighbour of ``robot``, with that link's impairment and faults."""
-    return {
-        nb: Inbox(links(scenario, nb, robot, seed), scenario.te, LinkFaults.of(scenario.faults, nb, robot))
-        for nb in scenario.in_neighbours(robot)
-    }
+    """One inbox per in-neighbour of ``robot`` (:func:`edge_inbox`)."""
+    return {nb: edge_inbox(scenario, nb, robot, seed, links) for nb in scenario.in_neighbours(robot)}
 
 
 def simulate(
@@ -101,6 +103,6 @@ def simulate(
             core, boxes = cores[cmd.robot], inboxes[cmd.robot]
             core.recover(cmd, k * te, offsets)
             for nb in core.inputs:  # a route to a robot it did not follow: that link from now on
-                boxes.setdefault(nb, Inbox(links(scenario, nb, cmd.robot, seed), te,
-                                           LinkFaults.of(scenario.faults, nb, cmd.robot)))  # fmt: skip
+                if nb not in boxes:
+                    boxes[nb] = edge_inbox(scenario, nb, cmd.robot, seed, links)
     return trace

@@ -33,7 +33,7 @@ AFTERMATH_S = 5.0
 def recovered_entry(e: Event) -> dict[str, Any]:
     """A ``recovered`` event as the summary lists it: ``{robot, t, action}``, and a route's ``follows``."""
     out: dict[str, Any] = {"robot": e.robot, "t": round(e.t, 6), "action": e.channel}
-    if e.channel is not None and e.channel.startswith("route "):
+    if e.follows() is not None:
         out["follows"] = list(e.candidates)
     return out
 

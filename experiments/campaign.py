@@ -39,7 +39,7 @@ from fdi.diagnoser.channels import family
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
-from fdi.experiments.containment import campaign_recovery, format_campaign_recovery, run_contained
+from fdi.experiments.containment import campaign_recovery, contained, format_campaign_recovery
 
 if TYPE_CHECKING:
     from fdi.experiments.cluster import Cluster
@@ -113,8 +113,10 @@ def _run(args: tuple[Scenario, Thresholds, str, str, int, bool]) -> dict[str, An
 
     clean, thresholds, robot, kind, seed, recover = args
     scenario = replace(clean, faults=(_fault(robot, kind),)).with_seed(seed)
-    contained = {"recovery": run_contained((scenario, thresholds, seed, 0))} if recover else {}
-    _, summary = diagnose(scenario, simulate(scenario).residuals_in_order(), thresholds)
+    trace = simulate(scenario)
+    # With --recover, the same run is the recovery's "off" arm (contained simulates it once more otherwise).
+    recovery = {"recovery": contained(scenario, thresholds, seed, off=trace)} if recover else {}
+    _, summary = diagnose(scenario, trace.residuals_in_order(), thresholds)
     reference = {r: False for r in scenario.ids}
     innovation = {r: False for r in scenario.ids}
     for a in summary["alarms"]:
@@ -129,7 +131,7 @@ def _run(args: tuple[Scenario, Thresholds, str, str, int, bool]) -> dict[str, An
         diagnosis = decided[0]["robot"] if decided[0]["kind"] == "isolated" else "ambiguous"
     return {"robot": robot, "kind": kind, "seed": seed, "reference": reference, "innovation": innovation,
             "diagnosis": diagnosis, "false_alarms": len(summary["false_alarms"])} | _identification(
-        summary, robot, kind, decided) | contained  # fmt: skip
+        summary, robot, kind, decided) | recovery  # fmt: skip
 
 
 def _identification(summary: dict[str, Any], robot: str, kind: str, decided: list[dict[str, Any]]) -> dict[str, Any]:

@@ -43,8 +43,18 @@ from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import UserError
 from fdi.experiments.progress import Progress
 
-__all__ = ["HOLD_S", "LATE_S", "campaign_recovery", "containment", "distances", "format_campaign_recovery",
-           "format_containment", "plot_containment", "run_contained"]  # fmt: skip
+__all__ = [
+    "HOLD_S",
+    "LATE_S",
+    "campaign_recovery",
+    "contained",
+    "containment",
+    "distances",
+    "format_campaign_recovery",
+    "format_containment",
+    "plot_containment",
+    "run_contained",
+]  # fmt: skip
 
 #: A run is contained if every body is within its band for at least this long before the end (s).
 HOLD_S = 2.0
@@ -82,8 +92,14 @@ def _figures(scenario: Scenario, trace: Trace, t_fault: float, band: np.ndarray)
 
 def run_contained(args: tuple[Scenario, Thresholds, int, int]) -> dict[str, Any]:
     """One seed's run with the recovery off and on (and, ``f`` > 0, under W-MSR with that ``f``, without recovery):
-    its figures and the recovery's actions."""
-    scenario, thresholds, seed, f = args
+    its figures and the recovery's actions (:func:`contained`)."""
+    return contained(*args)
+
+
+def contained(
+    scenario: Scenario, thresholds: Thresholds, seed: int, f: int = 0, off: Trace | None = None
+) -> dict[str, Any]:
+    """:func:`run_contained`; ``off``: the run with the recovery off, when the caller has simulated it already."""
     sc = replace(scenario.with_seed(seed), recovery=False)
     on = replace(sc, recovery=True)
     online = Online(on, thresholds)
@@ -106,7 +122,7 @@ def run_contained(args: tuple[Scenario, Thresholds, int, int]) -> dict[str, Any]
         clean = sc.without_faults()
         t, free = distances(clean, simulate(clean))
         band = free[t >= sc.diagnoser.warmup].max(axis=0)
-        out["off"] = _figures(sc, simulate(sc), t_fault, band)
+        out["off"] = _figures(sc, simulate(sc) if off is None else off, t_fault, band)
         out["on"] = _figures(on, trace_on, t_fault, band)
         if f:
             w = replace(sc, consensus=Consensus("wmsr", f))

@@ -118,9 +118,9 @@ def _recovery_section(
 
     c = containment(scenario, thresholds, list(range(10000, 10000 + runs)))
     figure = plot_containment(scenario, thresholds, out / "recovery")
-    rows = [[name, _share(c[side]["contained"]), _seconds(c[side]["back_s_median"]),
+    rows = [[side, _share(c[side]["contained"]), _seconds(c[side]["back_s_median"]),
              _fmt(c[side]["max_m_median"], ".3f", " m"), _fmt(c[side]["late_m_max"], ".3f", " m")]
-            for side, name in (("off", "off"), ("on", "on")) if side in c]  # fmt: skip
+            for side in ("off", "on") if side in c]  # fmt: skip
     return [
         "## Recovery: what the fleet's own diagnosis contains",
         "",
