@@ -57,6 +57,15 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
         self.R = np.eye(2) * tuning.r
         self._started = False
 
+    @classmethod
+    def resumed(cls, x: Array, P: Array, tuning: EkfTuning, te: float, started: bool = True) -> UnicycleEkf:
+        """A filter at estimate ``x`` with covariance ``P`` (a robot host's, over arrays), which has stepped before
+        (``started``: its next step predicts)."""
+        f = cls(x, tuning, te)
+        f.P = np.array(P, dtype=float)
+        f._started = started
+        return f
+
     def predict_x(self, u: Array = 0) -> None:  # type: ignore[assignment]
         """Propagate the estimate through the nonlinear model ``f``."""
         self.x = model.f(0.0, self.x[:, 0], np.asarray(u, dtype=float), self.te).reshape(4, 1)

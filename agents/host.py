@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from fdi.agents.commands import commanded_fault
+from fdi.agents.commands import commanded_fault, fleet_offsets
 from fdi.agents.host_edges import HostEdges, Published
 from fdi.agents.hostcore import EdgeInputs, HostCore, HostStep, HostTiming
 from fdi.agents.params import robot_params
@@ -95,7 +95,7 @@ class Host:
         self.scenario, self.name, self.fleet, self.clock, self.speed = scenario, name, fleet, clock, speed
         self.session = session
         params = [p for p in robot_params(scenario) if p.id in robots]
-        self.core = HostCore(params, scenario.seed)
+        self.core = HostCore(params, scenario.seed, keep=scenario.recovery)
         self.ids = self.core.ids
         self.index = {r: i for i, r in enumerate(self.ids)}
         self.robots = [_Robot(r) for r in self.ids]
@@ -121,23 +121,24 @@ class Host:
         n = len(self.ids)
         self._held = Published.none(n)
         followed_outside = {nb for r in scenario.ids if r not in self.index for nb in scenario.in_neighbours(r)}
-        self._publishes_pose = [r in followed_outside for r in self.ids]
+        # With recovery, a robot outside may be routed to any robot that has followers (a lost one's in-neighbour).
+        followed = {nb for r in scenario.ids for nb in scenario.in_neighbours(r)} if scenario.recovery else set()
+        self._publishes_pose = [r in followed_outside or r in followed for r in self.ids]
         cong = zenoh.CongestionControl.BLOCK
         self._pose_pubs = {
             i: session.declare_publisher(keys.pose(fleet, r), congestion_control=cong)
             for i, r in enumerate(self.ids)
             if self._publishes_pose[i]
         }
-        #: The robots whose step is needed as a Step: those that publish a pose, or feed an impaired link inside.
-        self._needs_step = {i for i in range(n) if self._publishes_pose[i] or i in self.edges.to_inboxes}
+        self._needs_step = self._stepped_as_steps()
         #: The host's batch: each step's columns (:meth:`HostStep.columns`), sent as one HostSteps.
         self._batch: list[tuple[np.ndarray, np.ndarray]] = []
         self._steps_pub = session.declare_publisher(keys.steps(fleet, name), congestion_control=cong)
         self._progress_pub = session.declare_publisher(keys.progress(fleet))
+        #: The pose subscription of each robot outside that its robots follow (a route may add one).
+        self._poses = {src: session.declare_subscriber(keys.pose(fleet, src), self._on_neighbour)
+                       for src in self.edges.from_outside}  # fmt: skip
         self._subs = [
-            session.declare_subscriber(keys.pose(fleet, src), self._on_neighbour) for src in self.edges.from_outside
-        ]
-        self._subs += [
             session.declare_subscriber(f"{keys.PREFIX}/{fleet}/cmd/*", self._on_command),
             session.declare_subscriber(keys.start(fleet), self._on_start),
             session.declare_subscriber(keys.flush(fleet), self._on_flush),
@@ -146,6 +147,20 @@ class Host:
         # last: once deploy sees it, every subscription above exists.
         self._tokens = [session.liveliness().declare_token(keys.liveliness(fleet, r)) for r in self.ids]
         self._tokens.append(session.liveliness().declare_token(keys.liveliness(fleet, name)))
+
+    def _stepped_as_steps(self) -> set[int]:
+        """The robots whose step is needed as a Step: those that publish a pose, or feed an impaired link inside."""
+        return {i for i in range(len(self.ids)) if self._publishes_pose[i] or i in self.edges.to_inboxes}
+
+    def _rewire(self) -> None:
+        """After a route: the host's in-edges again (those it keeps keep their inboxes), and a subscription to the
+        pose of each robot outside that it follows for the first time."""
+        with self.cond:
+            self.edges = HostEdges(self.scenario, self.core, before=self.edges)
+            self._needs_step = self._stepped_as_steps()
+        for src in self.edges.from_outside:
+            if src not in self._poses:
+                self._poses[src] = self.session.declare_subscriber(keys.pose(self.fleet, src), self._on_neighbour)
 
     @property
     def outside(self) -> list[str]:
@@ -221,6 +236,15 @@ class Host:
                     continue
                 report = Report(cmd.robot, {"injected": f.as_dict()})
                 self._put_report(cmd.robot, encode(report, k, time.time()))
+            elif cmd.action in ("accommodate", "restore", "route"):  # the diagnoser's recovery (fdi.diagnoser.recovery)
+                try:
+                    self.core.recover(i, cmd, k * self.scenario.te, fleet_offsets(self.scenario))
+                except ValueError as e:
+                    self.rejects.refuse(keys.command(self.fleet, cmd.robot), f"{cmd.action}: {e}")
+                    continue
+                if cmd.action == "route":
+                    self._rewire()
+                log.warning("%s: %s %s at t = %.2f s", cmd.robot, cmd.action, cmd.fault, k * self.scenario.te)
             elif cmd.action == "clear":
                 log.info("%s: clearing faults at t = %.2f s", cmd.robot, k * self.scenario.te)
                 self.core.clear_faults(i)
@@ -410,7 +434,7 @@ class Host:
     def close(self) -> None:
         for token in self._tokens:
             token.undeclare()
-        for sub in self._subs:
+        for sub in (*self._subs, *self._poses.values()):
             sub.undeclare()
 
 

@@ -43,11 +43,16 @@ class Published:
 
 
 class HostEdges:
-    """The in-edges of a host's robots, wired in one pass over :attr:`HostCore.edges`."""
+    """The in-edges of a host's robots, wired in one pass over :attr:`HostCore.edges`.
 
-    def __init__(self, scenario: Scenario, core: HostCore) -> None:
+    ``before``: the host's edges until its core was re-routed; an edge both have keeps its inbox (what it
+    holds, its link's draws and faults), and only a new one starts empty.
+    """
+
+    def __init__(self, scenario: Scenario, core: HostCore, before: HostEdges | None = None) -> None:
         self.core = core
         index = {r: i for i, r in enumerate(core.ids)}
+        kept: dict[tuple[str, int], InEdge] = before.by_pair if before is not None else {}
         #: The edges with an inbox (own or shared), and the inbox.
         self.inboxes: dict[int, InEdge] = {}
         direct: list[int] = []
@@ -68,9 +73,15 @@ class HostEdges:
             if not inside and plain and edge.src in shared:
                 self.inboxes[e] = shared[edge.src]
                 continue
-            self.inboxes[e] = InEdge(Inbox(LinkModel(link, scenario.seed, edge.src, dst), scenario.te, faults))
+            self.inboxes[e] = kept.get((edge.src, edge.dst)) or InEdge(
+                Inbox(LinkModel(link, scenario.seed, edge.src, dst), scenario.te, faults)
+            )
             if not inside and plain:
                 shared[edge.src] = self.inboxes[e]
+        #: Each edge's inbox by ``(src, dst)``: what a re-wiring keeps.
+        self.by_pair: dict[tuple[str, int], InEdge] = {
+            (core.edges[e].src, core.edges[e].dst): in_edge for e, in_edge in self.inboxes.items()
+        }
         self.direct = np.array(direct, dtype=int)
         self.direct_src = np.array([index[core.edges[e].src] for e in direct], dtype=int)
         self.direct_dst = np.array([core.edges[e].dst for e in direct], dtype=int)

@@ -16,6 +16,11 @@ remembers its value, a dropout skips the correction), actuator faults, relative
 sensing noise (drawn per in-neighbour), and crash and hang (a silenced robot does
 not step, draws nothing, and publishes nothing).
 
+The diagnoser's recovery acts here as on a robot's own core (:meth:`HostCore.recover`):
+an accommodated robot runs its control filter (``fdi.agents.accommodation``, a scalar
+filter beside the host's arrays, for that robot alone), and a routed one follows other
+robots, so the host's in-edges change (:attr:`HostCore.edges` is rebuilt).
+
 Inputs come per *edge*: every in-edge ``j -> i`` of the host's robots, in robot
 order then in-neighbour order (:attr:`HostCore.edges`), holds the neighbour's state
 and input as the follower uses them (its truth and applied input under sensed
@@ -26,13 +31,16 @@ coupling, its estimate and command under communicated), or nothing yet
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
+from fdi.agents.accommodation import HISTORY_S, Accommodation, Accommodator, Kept
 from fdi.agents.batch import Array, control, ekf_correct, ekf_predict, plant, wrap
+from fdi.agents.commands import route_of
+from fdi.agents.ekf import UnicycleEkf
 from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
 from fdi.agents.model import commanded, delivered
 from fdi.agents.params import RobotParams
@@ -40,7 +48,7 @@ from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
 from fdi.agents.timing import StepTiming
 from fdi.base.fault import Fault
 from fdi.errors import ScenarioError
-from fdi.protocol.messages import Residual, State, Step, Truth
+from fdi.protocol.messages import Command, Residual, State, Step, Truth
 
 __all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]
 
@@ -175,6 +183,33 @@ def _vec4(a: Array) -> tuple[float, float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]), float(a[3]))
 
 
+class _KeptRing:
+    """The host's robots' last :data:`~fdi.agents.accommodation.HISTORY_S` of steps, as each core keeps them
+    (:class:`~fdi.agents.accommodation.Kept`): one slot per step, over arrays."""
+
+    def __init__(self, n: int, steps: int) -> None:
+        self.k = np.full((steps, n), -1)
+        self.z = np.full((steps, n, 2), math.nan)
+        self.u = np.zeros((steps, n, 2))
+        self.x = np.zeros((steps, n, 4))
+        self.P = np.zeros((steps, n, 4, 4))
+
+    def add(self, k: int, stepped: Array, z: Array, u: Array, x: Array, P: Array) -> None:
+        """Step ``k`` of the robots that ``stepped`` (``z``: NaN without a measurement)."""
+        slot = k % len(self.k)
+        self.k[slot] = np.where(stepped, k, -1)
+        self.z[slot], self.u[slot], self.x[slot], self.P[slot] = z, u, x, P
+
+    def of(self, i: int) -> list[Kept]:
+        """Robot ``i``'s kept steps, oldest first."""
+        slots = sorted(np.flatnonzero(self.k[:, i] >= 0).tolist(), key=lambda s: self.k[s, i])
+        z = [None if math.isnan(self.z[s, i, 0]) else self.z[s, i].copy() for s in slots]
+        return [
+            Kept(int(self.k[s, i]), zs, self.u[s, i].copy(), self.x[s, i].copy(), self.P[s, i].copy())
+            for s, zs in zip(slots, z, strict=True)
+        ]
+
+
 class HostCore:
     """The deterministic state machine of a host's robots.
 
@@ -182,9 +217,10 @@ class HostCore:
     ----------
     params : the host's robots (each its :class:`RobotParams`), in fleet order.
     seed : the scenario's seed; robot ``p.index`` draws from ``default_rng([seed, index])``.
+    keep : keep each robot's recent past, which accommodating a stuck sensor replays (a fleet that may recover).
     """
 
-    def __init__(self, params: Sequence[RobotParams], seed: int) -> None:
+    def __init__(self, params: Sequence[RobotParams], seed: int, keep: bool = False) -> None:
         if not params:
             raise ValueError("a host needs at least one robot")
         self.params = list(params)
@@ -206,21 +242,31 @@ class HostCore:
         self._xh = self._x.copy()
         self._P = np.tile(np.eye(4) * first.tuning.p0, (n, 1, 1))
         self._Q = np.eye(4) * first.tuning.q
-        self._u_prev = np.zeros((n, 2))
+        self._u_prev = np.zeros((n, 2))  # the controllers' last inputs
+        self._u_sent = np.zeros((n, 2))  # what went to the actuators for them (another while compensating)
+        self._acc: dict[int, Accommodator] = {}
+        self._kept = _KeptRing(n, round(HISTORY_S / first.te)) if keep else None
         self._started = np.zeros(n, dtype=bool)  # a filter's first step only corrects
         self._offset = np.array([p.offset for p in params], dtype=float)
         self._memory = [SensorFaultState(stuck={}) for _ in params]
+        self._faulty = [i for i, p in enumerate(params) if p.faults]  # robots with faults, in host order
+        #: What each robot follows (its in-neighbours until a route) and their formation offsets.
+        self.inputs = [p.neighbours for p in params]
+        self._nb_offsets = [dict(zip(p.neighbours, p.neighbour_offsets, strict=True)) for p in params]
+        self._wire()
+
+    def _wire(self) -> None:
+        """The in-edges of what each robot follows: :attr:`edges`, robot order then input order."""
         self.edges = tuple(
-            Edge(nb, i, (float(off[0]), float(off[1])))
-            for i, p in enumerate(params)
-            for nb, off in zip(p.neighbours, p.neighbour_offsets, strict=True)
+            Edge(nb, i, (float(self._nb_offsets[i][nb][0]), float(self._nb_offsets[i][nb][1])))
+            for i in range(len(self.params))
+            for nb in self.inputs[i]
         )
         self._edge_dst = np.array([e.dst for e in self.edges], dtype=int)
         self._edge_off = np.array([e.src_offset for e in self.edges], dtype=float).reshape(-1, 2)
-        self._leaders = np.array([not p.neighbours for p in params])
-        self._faulty = [i for i, p in enumerate(params) if p.faults]  # robots with faults, in host order
+        self._leaders = np.array([not inputs for inputs in self.inputs])
         self._relative = [
-            i for i, p in enumerate(params) if p.neighbours and p.relative_std > 0.0 and p.coupling == "sensed"
+            i for i, p in enumerate(self.params) if self.inputs[i] and p.relative_std > 0.0 and p.coupling == "sensed"
         ]
 
     # ------------------------------------------------------------------ faults
@@ -252,9 +298,31 @@ class HostCore:
         for _ in range(truth.k, k):
             x = plant(x[None], u_applied[None], p.te, p.limits)[0]
             x_hat = plant(x_hat[None], u[None], p.te, p.limits)[0]
-        self._x[i], self._xh[i], self._u_prev[i] = x, x_hat, u
+        self._x[i], self._xh[i], self._u_prev[i], self._u_sent[i] = x, x_hat, u, u
         self._P[i] = np.eye(4) * p.tuning.p0
         self._started[i] = False
+        self._acc.pop(i, None)
+
+    # ------------------------------------------------------------------ recovery
+
+    def recover(self, i: int, cmd: Command, t: float, offsets: Mapping[str, Sequence[float]]) -> None:
+        """Robot ``i`` carries out the diagnoser's ``accommodate``, ``restore`` or ``route`` from the next step (as
+        :meth:`fdi.agents.robot.RobotCore.recover`); ValueError if it is not one the robot can do."""
+        if cmd.action == "accommodate":
+            action = Accommodation.of(cmd.fault)
+            p = self.params[i]
+            diagnostic = UnicycleEkf.resumed(self._xh[i], self._P[i], p.tuning, p.te, bool(self._started[i]))
+            self._acc[i] = Accommodator(action, diagnostic, t, self._kept.of(i) if self._kept is not None else ())
+        elif cmd.action == "restore":
+            self._acc.pop(i, None)
+        elif cmd.action == "route":
+            inputs = route_of(cmd, self.ids[i], offsets)
+            self._nb_offsets[i].update({nb: (float(offsets[nb][0]), float(offsets[nb][1])) for nb in inputs})
+            self.inputs[i] = inputs
+            self._wire()
+
+    def accommodating(self, i: int) -> Accommodation | None:
+        return self._acc[i].action if i in self._acc else None
 
     def is_silenced(self, i: int, k: int) -> bool:
         p = self.params[i]
@@ -287,7 +355,7 @@ class HostCore:
         xh, P = self._xh.copy(), self._P.copy()
         predict = rows[self._started[rows]]
         if len(predict):
-            xh[predict], P[predict] = ekf_predict(xh[predict], P[predict], self._u_prev[predict], te, self._Q)
+            xh[predict], P[predict] = ekf_predict(xh[predict], P[predict], self._u_sent[predict], te, self._Q)
         self._started[rows] = True
         innov = np.full((n, 2), math.nan)
         nis = np.full(n, math.nan)
@@ -296,26 +364,43 @@ class HostCore:
             xh[correct], P[correct], innov[correct], nis[correct] = ekf_correct(
                 xh[correct], P[correct], z[correct], p0.tuning.r
             )
-        ref_p, ref_v, ref_a = self._reference(t, xh, inputs, stepped)
+        if self._kept is not None:
+            self._kept.add(k, stepped, np.where(measured[:, None], z, math.nan), self._u_sent, xh, P)
+        xc = self._steered(t, xh, z, measured, stepped)
+        ref_p, ref_v, ref_a = self._reference(t, xc, inputs, stepped)
         g = p0.gains
-        u = commanded(control(xh, ref_p, ref_v, ref_a, g.kp, g.kd, g.v_min), xh[:, 3], p0.limits, te)
-        applied = u.copy()
+        u = commanded(control(xc, ref_p, ref_v, ref_a, g.kp, g.kd, g.v_min), xc[:, 3], p0.limits, te)
+        sent = u.copy()
+        for i, acc in self._acc.items():
+            sent[i] = acc.action.command(u[i], p0.limits)
+        applied = sent.copy()
         for i in self._faulty:
             if stepped[i]:
-                applied[i] = delivered(apply_actuator_faults(u[i], t, self.params[i].faults), p0.limits)
+                applied[i] = delivered(apply_actuator_faults(sent[i], t, self.params[i].faults), p0.limits)
         nominal = np.array(p0.path.nominal_state(t, np.zeros(2)))
         nominal_all = np.tile(nominal, (n, 1))
         nominal_all[:, :2] += self._offset
-        ref = xh - nominal_all
+        ref = xc - nominal_all
         ref[:, 2] = wrap(ref[:, 2])
-        err = xh - x_true
+        err = xc - x_true
         err[:, 2] = wrap(err[:, 2])
-        out = HostStep(k, t, stepped, x_true, applied, xh, u, ref, innov, nis, measured, err)
+        out = HostStep(k, t, stepped, x_true, applied, xc, u, ref, innov, nis, measured, err)
         # What moves: only the robots that stepped.
         moved = plant(x_true, applied, te, p0.limits) + p0.process_std * noise[:, 2:]
         self._x[rows] = moved[rows]
-        self._xh[rows], self._P[rows], self._u_prev[rows] = xh[rows], P[rows], u[rows]
+        self._xh[rows], self._P[rows], self._u_prev[rows], self._u_sent[rows] = xh[rows], P[rows], u[rows], sent[rows]
         return out
+
+    def _steered(self, t: float, xh: Array, z: Array, measured: Array, stepped: Array) -> Array:
+        """The estimates the robots steer by: the diagnostic filters' (``xh``), but an accommodated robot's
+        control filter's, stepped on its raw measurement (``fdi.agents.accommodation``)."""
+        if not self._acc:
+            return xh
+        xc = xh.copy()
+        for i, acc in self._acc.items():
+            if stepped[i]:
+                xc[i] = acc.step(z[i] if measured[i] else None, self._u_prev[i], t, 0.0).x_post
+        return xc
 
     def _noise(self, rows: Array) -> Array:
         """Six N(0, 1) draws per stepping robot from its own generator (its core's blocks); zeros elsewhere."""

@@ -57,7 +57,8 @@ def simulate(
     the robots are stepped as robot hosts step them (``fdi.agents.hostcore``, that
     many per host) instead of one scalar core each: the same run, to rounding.
     ``on_step`` sees every step's outputs; the recovery commands it returns
-    (``accommodate``, ``restore``: an online diagnoser's) act from the next step.
+    (``accommodate``, ``restore``, ``route``: an online diagnoser's) act from the next step,
+    on hosts as on scalar cores.
     """
     if skewed := [f.robot for f in scenario.faults if f.is_clock]:
         raise ScenarioError(
@@ -68,7 +69,8 @@ def simulate(
     params = robot_params(scenario)
     cores = {p.id: RobotCore(p, seed, keep=scenario.recovery) for p in params}
     per = robots_per_host or 0
-    hosts = [HostCore(params[i : i + per], seed) for i in range(0, len(params), per)] if per else []
+    hosts = [HostCore(params[i : i + per], seed, scenario.recovery) for i in range(0, len(params), per)] if per else []
+    host_of = {rid: (host, i) for host in hosts for i, rid in enumerate(host.ids)}
     inboxes = {rid: inboxes_for(scenario, rid, seed, links) for rid in cores}
     trace = Trace.empty(cores)
     te = scenario.te
@@ -98,11 +100,15 @@ def simulate(
                 if nb in outputs:
                     box.offer(cores[rid].consumes(outputs[nb]))
         for cmd in (on_step(k, outputs) or ()) if on_step is not None else ():
+            boxes = inboxes[cmd.robot]
             if hosts:
-                raise ScenarioError("recovery: robot hosts do not accommodate faults yet; run one core per robot")
-            core, boxes = cores[cmd.robot], inboxes[cmd.robot]
-            core.recover(cmd, k * te, offsets)
-            for nb in core.inputs:  # a route to a robot it did not follow: that link from now on
+                host, i = host_of[cmd.robot]
+                host.recover(i, cmd, k * te, offsets)
+                inputs = host.inputs[i]
+            else:
+                cores[cmd.robot].recover(cmd, k * te, offsets)
+                inputs = cores[cmd.robot].inputs
+            for nb in inputs:  # a route to a robot it did not follow: that link from now on
                 if nb not in boxes:
                     boxes[nb] = edge_inbox(scenario, nb, cmd.robot, seed, links)
     return trace

@@ -305,9 +305,6 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False, 
     if scenario.consensus.rule != "mean" and robots_per_process(scenario, options) > 1:
         raise UserError("--robots-per-process: robot hosts take the mean of the in-neighbours only, and "
                         f"graph.consensus is {scenario.consensus.rule}")  # fmt: skip
-    if (scenario.recovery or options.recover) and robots_per_process(scenario, options) > 1:
-        raise UserError("--recover: robot hosts do not accommodate faults yet; run one process per robot "
-                        "(--robots-per-process 1)")  # fmt: skip
     if options.zenoh_config is not None:  # Zenoh's own check of the file, then of fdi's settings over it
         endpoint = options.connect or options.listen or "tcp/127.0.0.1:7447"
         router_config(endpoint.split(",")[0], base=options.zenoh_config)

@@ -17,6 +17,7 @@ import pytest
 
 from fdi.agents.sim import simulate
 from fdi.base.loader import load
+from fdi.experiments.containment import distances
 from fdi.recorder.reader import read_recording
 
 from .helpers import assert_all_gone, fdi, offline, run_dirs, scenario_file
@@ -79,19 +80,31 @@ def test_lockstep_hosts_give_the_simulator(tmp_path: Path, chain6: tuple[Path, P
     assert "m->r1" in latency and latency["m->r1"]["lost"] > 0  # inside host0: through the same link model
 
 
-def test_a_fault_on_a_robot_of_a_host_is_isolated_at_that_robot(tmp_path: Path, chain6: tuple[Path, Path]) -> None:
-    """Realtime, secure: the fault moved to r4 (host1's second robot) is isolated at r4, and only there."""
+def test_a_fault_on_a_robot_of_a_host_is_isolated_and_accommodated_and_a_crash_routed_around(
+    tmp_path: Path, chain6: tuple[Path, Path]
+) -> None:
+    """Realtime, secure, with recovery: the paper's offset on r4 (host1's second robot) is isolated at r4 only and
+    accommodated there; r2 (host0) crashes at 20 s, and r3 (host1) is routed to r1, whose pose host0 publishes
+    for it. lost_after is wall-clock: 1 s is 2 s of the run at speed 2."""
     scenario, thresholds = chain6
-    out, _ = _up(tmp_path / "runs", scenario, thresholds, "--fault-on", "r4", "--robots-per-process", "3",
-                 "--speed", "2")  # fmt: skip
-    assert out["isolated"] == ["r4"] and out["false_alarms"] == []
+    faults = [{"robot": "r4", "kind": "offset", "target": "x", "magnitude": 0.5, "start": 15.0},
+              {"robot": "r2", "kind": "crash", "start": 20.0}]  # fmt: skip
+    crash = scenario_file(tmp_path / "crash.toml", {"faults": faults, "diagnoser.lost_after": 1.0}, base=scenario)
+    out, run_dir = _up(tmp_path / "runs", crash, thresholds, "--robots-per-process", "3", "--speed", "2", "--recover")
+    assert out["isolated"] == ["r4", "r2"] and out["false_alarms"] == [] and out["crashed"] == ["r2"]
     assert out["complete"] is True
     # Named in a host as at one process per robot: the paper's 0.5 m offset in x (fdi.diagnoser.identify).
     (found,) = out["identified"]  # type: ignore[misc]
     assert (found["robot"], found["kind"], found["target"]) == ("r4", "offset", "x"), found
     assert abs(found["magnitude"] - 0.5) < 0.15
+    actions = [(a["robot"], a["action"], a.get("follows")) for a in out["recovered"]]  # type: ignore[attr-defined]
+    assert actions == [("r4", "accommodate offset:x", None), ("r3", "route around r2", ["r1"])], out["recovered"]
     received = out["diagnoser_received"]
-    assert isinstance(received, dict) and all(received[r] == 3000 for r in ("m", "r1", "r2", "r3", "r4", "r5"))
+    assert isinstance(received, dict) and all(received[r] == 3000 for r in ("m", "r1", "r3", "r4", "r5"))
+    rec = read_recording(run_dir / "recording.mcap")
+    t, d = distances(rec.scenario, rec.trace)
+    late = {r: float(d[t >= 26.0, j].max()) for j, r in enumerate(rec.scenario.ids) if r != "r2"}
+    assert max(late.values()) < 0.3, late  # r4 corrected, r3 and r5 on r1's heels: without recovery 0.5 m and more
 
 
 def test_a_host_may_publish_its_own_robots_keys_only(tmp_path: Path) -> None:

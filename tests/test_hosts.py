@@ -13,6 +13,7 @@ from fdi.agents.params import robot_params
 from fdi.agents.sim import simulate
 from fdi.base.loader import load
 from fdi.base.scenario import Scenario
+from fdi.protocol.messages import Command
 
 #: Every fault kind at once, with relative sensing noise (drawn per in-neighbour from each robot's generator).
 EVERY_FAULT: dict[str, Any] = {
@@ -62,6 +63,36 @@ def test_a_host_steps_each_robot_as_its_own_core(name: str, changes: dict[str, A
     scalar = simulate(scenario)
     for per_host in (1, 2, len(scenario.ids)):
         assert _worst(simulate(scenario, robots_per_host=per_host), scalar) < 1e-9, per_host
+
+
+#: The diagnoser's recovery, scripted by step: a stuck x on m dead-reckoned (replayed from its onset), a bias
+#: compensated on s2, s2 routed around s1 (crashed) to m and back, m restored.
+RECOVERY = {
+    1600: Command("m", "accommodate", {"kind": "stuck", "target": "x", "magnitude": 0.0, "onset": 15.0}),
+    1700: Command("s2", "accommodate", {"kind": "actuator_bias", "target": "a", "magnitude": 0.2, "onset": 16.0}),
+    2000: Command("s2", "route", {"inputs": ["m"]}),
+    2300: Command("s2", "route", {"inputs": ["s1"]}),
+    2500: Command("m", "restore", {"kind": "stuck", "target": "x"}),
+}
+
+
+@pytest.mark.slow
+def test_a_host_recovers_each_robot_as_its_own_core() -> None:
+    scenario = load("paper").replace({
+        "recovery.enabled": True, "noise.relative": 0.01,
+        "faults": [{"robot": "m", "kind": "stuck", "target": "x", "start": 15.0},
+                   {"robot": "s2", "kind": "actuator_bias", "target": "a", "magnitude": 0.2, "start": 16.0},
+                   {"robot": "s1", "kind": "crash", "start": 19.0}],
+    })  # fmt: skip
+
+    def script(k: int, _: object) -> list[Command]:
+        return [RECOVERY[k]] if k in RECOVERY else []
+
+    scalar = simulate(scenario, on_step=script)
+    for per_host in (2, 3):
+        assert _worst(simulate(scenario, on_step=script, robots_per_host=per_host), scalar) < 1e-9, per_host
+    # and the script did act: s2 followed m while s1 was down
+    assert abs(scalar.robots["s2"].x()[2200, 0] - simulate(scenario).robots["s2"].x()[2200, 0]) > 0.1
 
 
 @pytest.mark.slow

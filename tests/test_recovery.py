@@ -28,7 +28,7 @@ from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError
 from fdi.experiments.containment import distances
 from fdi.protocol.messages import Command, Event
-from tests.helpers import PAPER, fdi, up_json
+from tests.helpers import PAPER, up_json
 
 BIAS = Fault("m", "actuator_bias", "omega", 0.3, 12.0)
 CRASH = Fault("s1", "crash", "", 0.0, 19.0)
@@ -214,11 +214,6 @@ def test_up_recovers_the_paper_fault_and_routes_around_a_crash_over_zenoh(
     assert rec.scenario.recovery
     assert off_path(rec.scenario, rec.trace, 22.0)["m"] < 0.15
     assert off_path(rec.scenario, rec.trace, 28.0)["s2"] < 0.3  # 6 s after the route
-
-
-def test_up_refuses_recovery_in_robot_hosts(tmp_path: Path) -> None:
-    proc = fdi("up", "paper", "--recover", "--robots-per-process", "3", "--runs-dir", str(tmp_path), check=False)
-    assert proc.returncode != 0 and "--recover: robot hosts do not accommodate faults yet" in proc.stderr
 
 
 def test_the_batch_refuses_recovery_by_name(paper: Scenario) -> None:
