@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from fdi.agents.accommodation import HISTORY_S, Accommodation, Accommodator, Kept
 from fdi.agents.batch import Array, control, ekf_correct, ekf_predict, plant, wrap
 from fdi.agents.commands import route_of
+from fdi.agents.consensus import motion, wmsr
 from fdi.agents.ekf import UnicycleEkf
 from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
 from fdi.agents.model import commanded, delivered
@@ -47,7 +48,6 @@ from fdi.agents.params import RobotParams
 from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
 from fdi.agents.timing import StepTiming
 from fdi.base.fault import Fault
-from fdi.errors import ScenarioError
 from fdi.protocol.messages import Command, Residual, State, Step, Truth
 
 __all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]
@@ -227,9 +227,6 @@ class HostCore:
         self.ids = tuple(p.id for p in params)
         n = len(params)
         first = params[0]
-        if first.consensus.rule != "mean":
-            raise ScenarioError("graph.consensus: robot hosts take the mean of their robots' in-neighbours only; "
-                                "run W-MSR one process per robot (--robots-per-process 1)")  # fmt: skip
         for p in params:  # one scenario: every robot shares the tuning, gains, path and noise
             if (p.te, p.tuning, p.gains, p.path, p.coupling) != (first.te, first.tuning, first.gains, first.path,
                                                                   first.coupling):  # fmt: skip
@@ -264,6 +261,7 @@ class HostCore:
         )
         self._edge_dst = np.array([e.dst for e in self.edges], dtype=int)
         self._edge_off = np.array([e.src_offset for e in self.edges], dtype=float).reshape(-1, 2)
+        self._edge_slot = np.array([j for inputs in self.inputs for j in range(len(inputs))], dtype=int)
         self._leaders = np.array([not inputs for inputs in self.inputs])
         self._relative = [
             i for i, p in enumerate(self.params) if self.inputs[i] and p.relative_std > 0.0 and p.coupling == "sensed"
@@ -428,16 +426,20 @@ class HostCore:
                 for i in (i for i in self._relative if stepped[i]):  # per in-neighbour, in the core's order
                     for j in np.flatnonzero(dst == i):
                         x[j, :2] += self._gens[i].normal(0.0, self.params[i].relative_std, 2)
-                th, v, omega, a = x[:, 2], x[:, 3], u[:, 0], u[:, 1]
-                c, s = np.cos(th), np.sin(th)
-                np.add.at(p, dst, x[:, :2] - self._edge_off[idx] + self._offset[dst])
-                np.add.at(pdot, dst, np.stack([v * c, v * s], axis=1))
-                np.add.at(pddot, dst, np.stack([a * c - v * omega * s, a * s + v * omega * c], axis=1))
                 np.add.at(count, dst, 1.0)
+                if self._p.consensus.rule == "wmsr":
+                    p, pdot, pddot = self._wmsr(xh, x, u, idx)
+                else:
+                    th, v, omega, a = x[:, 2], x[:, 3], u[:, 0], u[:, 1]
+                    c, s = np.cos(th), np.sin(th)
+                    np.add.at(p, dst, x[:, :2] - self._edge_off[idx] + self._offset[dst])
+                    np.add.at(pdot, dst, np.stack([v * c, v * s], axis=1))
+                    np.add.at(pddot, dst, np.stack([a * c - v * omega * s, a * s + v * omega * c], axis=1))
+                    heard = count > 0
+                    p[heard] /= count[heard, None]
+                    pdot[heard] /= count[heard, None]
+                    pddot[heard] /= count[heard, None]
         heard = count > 0
-        p[heard] /= count[heard, None]
-        pdot[heard] /= count[heard, None]
-        pddot[heard] /= count[heard, None]
         # A follower that has heard nobody yet (step 0) holds its course, without correction.
         alone = ~heard & ~self._leaders
         if alone.any():
@@ -451,3 +453,14 @@ class HostCore:
             pdot[self._leaders] = ref.pdot
             pddot[self._leaders] = ref.pddot
         return p, pdot, pddot
+
+    def _wmsr(self, xh: Array, x: Array, u: Array, idx: Array) -> tuple[Array, Array, Array]:
+        """W-MSR's reference of every robot (``fdi.agents.consensus.wmsr``) from what its heard edges ``idx`` hold
+        (``x``, ``u``): each robot's in-neighbours side by side, NaN where not heard, against its own motion."""
+        n, dst = len(self.params), self._edge_dst[idx]
+        values = np.full((n, max(len(i) for i in self.inputs), 6), math.nan)
+        mine = motion(x, u)
+        mine[:, :2] += self._offset[dst] - self._edge_off[idx]
+        values[dst, self._edge_slot[idx]] = mine
+        m = wmsr(values, motion(xh, self._u_prev), self._p.consensus.f)
+        return m[:, :2].copy(), m[:, 2:4].copy(), m[:, 4:].copy()

@@ -302,9 +302,6 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False, 
     skewed = [f.robot for f in scenario.faults if f.is_clock]
     if skewed and robots_per_process(scenario, options) > 1:
         raise UserError(f"--robots-per-process: clock_skew on {skewed[0]}, whose host's robots would share one clock")
-    if scenario.consensus.rule != "mean" and robots_per_process(scenario, options) > 1:
-        raise UserError("--robots-per-process: robot hosts take the mean of the in-neighbours only, and "
-                        f"graph.consensus is {scenario.consensus.rule}")  # fmt: skip
     if options.zenoh_config is not None:  # Zenoh's own check of the file, then of fdi's settings over it
         endpoint = options.connect or options.listen or "tcp/127.0.0.1:7447"
         router_config(endpoint.split(",")[0], base=options.zenoh_config)

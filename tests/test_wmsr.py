@@ -1,7 +1,7 @@
 """W-MSR resilient consensus (``[graph] consensus = "wmsr"``, ``fdi generate robust N``) beside fdi's recovery.
 
 The kernel drops the odd ones out and keeps the rest; a faulty leader's value never steers a follower of a
-robust graph; the scalar core and the batch step it alike; a graph W-MSR cannot run on is refused by name.
+robust graph; the scalar core, the batch and a robot host step it alike; a graph W-MSR cannot run on is refused by name.
 """
 
 from __future__ import annotations
@@ -15,8 +15,6 @@ import pytest
 
 from fdi.agents.batch import Batch
 from fdi.agents.consensus import wmsr
-from fdi.agents.hostcore import HostCore
-from fdi.agents.params import robot_params
 from fdi.agents.sim import simulate
 from fdi.base.fleets import fleet_toml
 from fdi.base.graph import Consensus
@@ -24,6 +22,7 @@ from fdi.base.loader import loads
 from fdi.base.scenario import Scenario
 from fdi.errors import ScenarioError, UserError
 from fdi.experiments.containment import containment, distances
+from fdi.protocol.messages import Command
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = tomllib.loads((ROOT / "scenarios" / "paper.toml").read_text())
@@ -68,6 +67,25 @@ def test_the_batch_steps_wmsr_as_the_scalar_core_does() -> None:
             assert np.abs(trace.robots[r].x() - traj[:, i, j]).max() < 1e-9, (seed, r)
 
 
+def test_a_host_steps_wmsr_as_the_scalar_core_does() -> None:
+    # r1's fault, relative sensing noise, and r4 routed to r2 alone at 20 s (a host re-wires its W-MSR inputs).
+    sc = robust(5).with_faults_on("r1").replace({"noise.relative": 0.01, "recovery.enabled": True})
+    route = Command("r4", "route", {"inputs": ["r2"]})
+
+    def script(k: int, _: object) -> list[Command]:
+        return [route] if k == 2000 else []
+
+    scalar = simulate(sc, on_step=script)
+    for per_host in (2, len(sc.ids)):
+        hosted = simulate(sc, on_step=script, robots_per_host=per_host)
+        for r in sc.ids:
+            for get in ("x", "x_hat"):
+                a, b = getattr(hosted.robots[r], get)(), getattr(scalar.robots[r], get)()
+                assert np.abs(a - b).max() < 1e-9, (per_host, r, get)
+    unrouted = simulate(sc).robots["r4"].x()
+    assert np.abs(scalar.robots["r4"].x()[2001:] - unrouted[2001:]).max() > 1e-3  # the route acted
+
+
 def test_a_graph_wmsr_cannot_run_on_is_refused_by_name() -> None:
     chain = dict(PAPER) | {"graph": PAPER["graph"] | {"consensus": "wmsr", "f": 1}}
     with pytest.raises(ScenarioError, match=r"graph.consensus: expected a graph where every follower receives from 3"
@@ -75,8 +93,6 @@ def test_a_graph_wmsr_cannot_run_on_is_refused_by_name() -> None:
         loads(tomllib_dumps(chain))
     with pytest.raises(ScenarioError, match=r"graph.consensus: expected one of 'mean', 'wmsr', got 'median'"):
         loads(tomllib_dumps(dict(PAPER) | {"graph": PAPER["graph"] | {"consensus": "median"}}))
-    with pytest.raises(ScenarioError, match="robot hosts take the mean"):
-        HostCore(robot_params(robust()), 1)
     with pytest.raises(UserError, match="--wmsr: W-MSR with f = 1 needs every follower to receive from 3 robots; s1"):
         containment(loads(tomllib_dumps(PAPER)), None, [1], wmsr=1)  # type: ignore[arg-type]
     sc = robust()
