@@ -60,6 +60,15 @@ __all__ = [
 HOLD_S = 2.0
 #: ``late_m``: the largest distance from this long after the fault to the end (the recovery issue's 7 s).
 LATE_S = 7.0
+#: A fleet this large is stepped as one robot host (``fdi.agents.hostcore``: the scalar cores' run to 1e-9, the
+#: recovery's actions included), at a fraction of the cost per robot-step.
+HOSTED_FROM = 10
+
+
+def _simulate(scenario: Scenario, on_step: Online | None = None) -> Trace:
+    """:func:`simulate`, in one host from :data:`HOSTED_FROM` robots on."""
+    hosted = len(scenario.ids) if len(scenario.ids) >= HOSTED_FROM else None
+    return simulate(scenario, on_step=on_step, robots_per_host=hosted)
 
 
 def distances(scenario: Scenario, trace: Trace) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +112,7 @@ def contained(
     sc = replace(scenario.with_seed(seed), recovery=False)
     on = replace(sc, recovery=True)
     online = Online(on, thresholds)
-    trace_on = simulate(on, on_step=online)
+    trace_on = _simulate(on, online)
     online.diagnoser.finish()
     d = online.diagnoser
     summary = summarize(d.table, on.faults, d.events, d.alarm_onsets)
@@ -120,14 +129,14 @@ def contained(
     }
     if math.isfinite(t_fault):
         clean = sc.without_faults()
-        t, free = distances(clean, simulate(clean))
+        t, free = distances(clean, _simulate(clean))
         band = free[t >= sc.diagnoser.warmup].max(axis=0)
-        out["off"] = _figures(sc, simulate(sc) if off is None else off, t_fault, band)
+        out["off"] = _figures(sc, _simulate(sc) if off is None else off, t_fault, band)
         out["on"] = _figures(on, trace_on, t_fault, band)
         if f:
             w = replace(sc, consensus=Consensus("wmsr", f))
-            t, free = distances(w, simulate(w.without_faults()))
-            out["wmsr"] = _figures(w, simulate(w), t_fault, free[t >= sc.diagnoser.warmup].max(axis=0))
+            t, free = distances(w, _simulate(w.without_faults()))
+            out["wmsr"] = _figures(w, _simulate(w), t_fault, free[t >= sc.diagnoser.warmup].max(axis=0))
     return out
 
 
