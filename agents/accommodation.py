@@ -31,11 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fdi.agents import model
 from fdi.agents.ekf import EkfStep, UnicycleEkf
 from fdi.base.fault import ACTUATOR_TARGETS, SENSOR_TARGETS
 from fdi.base.path import Array
 from fdi.base.plants import Limits
+from fdi.plants import unicycle
 
 __all__ = ["ACCOMMODATED", "HISTORY_S", "Accommodation", "Accommodator", "Kept"]
 
@@ -117,7 +117,7 @@ class Accommodation:
         out = np.array(u, dtype=float)
         c = ACTUATOR_TARGETS[self.target]
         out[c] = out[c] - self.magnitude if self.kind == "actuator_bias" else out[c] / (1.0 - self.magnitude)
-        return model.delivered(out, limits)
+        return unicycle.delivered(out, limits)
 
 
 class Accommodator:

@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 
 from fdi.agents.consensus import motion, wmsr
-from fdi.agents.model import commanded, delivered, speed_within
 from fdi.agents.params import RobotParams, robot_params
 from fdi.agents.robot import NOISE_BLOCK, robot_seed
 from fdi.base.fault import ACTUATOR_TARGETS, SENSOR_TARGETS, Fault
 from fdi.base.plants import Limits
 from fdi.base.scenario import Scenario
 from fdi.errors import ScenarioError
+from fdi.plants.unicycle import commanded, delivered, speed_within
 
 __all__ = [
     "BATCHED_FAULTS",
@@ -307,14 +307,14 @@ def ekf_correct(xh: Array, P: Array, z: Array, R: float) -> tuple[Array, Array, 
 
 
 def euler(x: Array, u: Array, te: float) -> Array:
-    """One Euler step of every row's unicycle (``fdi.agents.model.f``): the filter's model."""
+    """One Euler step of every row's unicycle (``fdi.plants.unicycle.f``): the filter's model."""
     th, v = x[:, 2], x[:, 3]
     return np.stack([x[:, 0] + te * v * np.cos(th), x[:, 1] + te * v * np.sin(th), th + te * u[:, 0], v + te * u[:, 1]],
                     axis=1)  # fmt: skip
 
 
 def plant(x: Array, u: Array, te: float, limits: Limits) -> Array:
-    """Every row's body a step on: :func:`euler`, its speed within ``limits`` (``fdi.agents.model.speed_within``)."""
+    """Every row's body a step on: :func:`euler`, its speed within ``limits`` (``fdi.plants.unicycle.speed_within``)."""
     return speed_within(euler(x, u, te), limits)
 
 

@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fdi.agents import model
 from fdi.agents.lean_filterpy import extended_kalman_filter
 from fdi.base.path import Array
 from fdi.base.scenario import EkfTuning
+from fdi.plants import unicycle
 
 __all__ = ["EkfStep", "UnicycleEkf"]
 
@@ -68,7 +68,7 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
 
     def predict_x(self, u: Array = 0) -> None:  # type: ignore[assignment]
         """Propagate the estimate through the nonlinear model ``f``."""
-        self.x = model.f(0.0, self.x[:, 0], np.asarray(u, dtype=float), self.te).reshape(4, 1)
+        self.x = unicycle.f(0.0, self.x[:, 0], np.asarray(u, dtype=float), self.te).reshape(4, 1)
 
     def step(self, z: Array | None, u_prev: Array, age: float = 0.0) -> EkfStep:
         """Predict with the previous input, then correct with ``z`` (if any), taken ``age`` s before the step's time
@@ -77,7 +77,7 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
         The very first call only corrects: the filter starts at the initial state.
         """
         if self._started:
-            self.F = model.jacobian_f(self.x[:, 0], self.te)
+            self.F = unicycle.jacobian_f(self.x[:, 0], self.te)
             self.predict(u=u_prev)
         self._started = True
         x_prior = self.x[:, 0].copy()
@@ -94,7 +94,7 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
 
     def step_one(self, z_c: float, c: int, u_prev: Array) -> EkfStep:
         """A step whose measurement is one position coordinate ``c`` only (the other sensor dropped)."""
-        self.F = model.jacobian_f(self.x[:, 0], self.te)
+        self.F = unicycle.jacobian_f(self.x[:, 0], self.te)
         self.predict(u=u_prev)
         x_prior, P_prior = self.x[:, 0].copy(), self.P.copy()
         P = self.P
@@ -131,22 +131,22 @@ class UnicycleEkf(ExtendedKalmanFilter):  # type: ignore[misc,valid-type]
 
     def update_past(self, z: Array, u: Array, age: float) -> None:
         """The update for a position taken ``age`` s before the step's time, the state moving with ``u``: the
-        filter compares it with where its estimate was then (:func:`~fdi.agents.model.h_past`).
+        filter compares it with where its estimate was then (:func:`~fdi.plants.unicycle.h_past`).
 
         Notes
         -----
-        ``H`` is :func:`~fdi.agents.model.jacobian_h_past` at the prior; ``S = H P H^T + R``,
+        ``H`` is :func:`~fdi.plants.unicycle.jacobian_h_past` at the prior; ``S = H P H^T + R``,
         ``K = P H^T S^-1``, ``y = z - h_past(x)``, Joseph form as :meth:`update_position`.
         The innovation is then the sensor's error at its own time, not the distance the
         robot moved since: a late measurement is no evidence of a fault.
         """
         P, x = self.P, self.x[:, 0]
-        H = model.jacobian_h_past(x, u, age)
+        H = unicycle.jacobian_h_past(x, u, age)
         S = H @ P @ H.T + self.R
         det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
         SI = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
         K = P @ H.T @ SI
-        y = z.reshape(2, 1) - model.h_past(x, u, age).reshape(2, 1)
+        y = z.reshape(2, 1) - unicycle.h_past(x, u, age).reshape(2, 1)
         self.x = self.x + K @ y
         I_KH = self._I - K @ H
         self.P = I_KH @ P @ I_KH.T + K @ self.R @ K.T

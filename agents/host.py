@@ -305,12 +305,11 @@ class Host:
     def _publish(self, step: HostStep, timing: HostTiming, lag: float) -> None:
         now = time.time()
         fresh = np.flatnonzero(step.stepped)
-        needs_step = self._needs_step
-        rows = step.rows() if needs_step else None
+        needed = [i for i in fresh.tolist() if i in self._needs_step]
+        rows = step.rows(needed) if needed else None
         self.ticks.add(fresh, lag, timing.stale)
-        for i in fresh.tolist():
-            if rows is None or i not in needs_step:
-                continue
+        for i in needed:
+            assert rows is not None
             robot = self.robots[i]
             s = rows.step(i, robot.id, timing.of(i, lag * 1e3))
             if (pub := self._pose_pubs.get(i)) is not None:
@@ -403,7 +402,8 @@ class Host:
     def _report_crashes(self, k: int) -> None:
         """A robot whose crash fault fired reports at once (as its own process would, dying): nothing more comes."""
         t = k * self.scenario.te
-        for i, robot in enumerate(self.robots):
+        for i in self.core.faulty:  # those with a fault only: a step of 500 robots checks a few
+            robot = self.robots[i]
             if not robot.crashed and any(f.kind == "crash" and f.start <= t for f in self.core.params[i].faults):
                 robot.crashed = True
                 log.warning("%s: simulated crash at t = %.2f s", robot.id, t)

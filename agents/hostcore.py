@@ -43,11 +43,11 @@ from fdi.agents.commands import route_of
 from fdi.agents.consensus import motion, wmsr
 from fdi.agents.ekf import UnicycleEkf
 from fdi.agents.faults import SensorFaultState, apply_actuator_faults, apply_sensor_faults, silenced
-from fdi.agents.model import commanded, delivered
 from fdi.agents.params import RobotParams
 from fdi.agents.robot import NOISE_BLOCK, NeighbourMsg, StepOutput, robot_seed
 from fdi.agents.timing import StepTiming
 from fdi.base.fault import Fault
+from fdi.plants.unicycle import commanded, delivered
 from fdi.protocol.messages import Command, Residual, State, Step, Truth
 
 __all__ = ["Edge", "EdgeInputs", "HostCore", "HostStep"]
@@ -147,11 +147,15 @@ class HostStep:
         ))  # fmt: skip
         return ints.astype(np.int64), floats
 
-    def rows(self) -> HostRows:
-        """The step's arrays as Python lists, converted once for all robots (to build their :class:`Step`)."""
-        return HostRows(self.k, self.t, *(a.tolist() for a in (
+    def rows(self, only: Sequence[int] | None = None) -> HostRows:
+        """The step's arrays as Python lists, converted once for all robots or ``only`` those (to build their
+        :class:`Step`: a host that publishes one pose of 500 robots converts one row, not 500)."""
+        at = slice(None) if only is None else list(only)
+        index = None if only is None else {i: j for j, i in enumerate(only)}
+        x, u_applied, x_hat, u, ref, innov, nis, measured, truth_err = (a[at].tolist() for a in (
             self.x, self.u_applied, self.x_hat, self.u, self.ref, self.innov, self.nis, self.measured, self.truth_err,
-        )))  # fmt: skip
+        ))  # fmt: skip
+        return HostRows(self.k, self.t, x, u_applied, x_hat, u, ref, innov, nis, measured, truth_err, index)
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,8 +174,11 @@ class HostRows:
     nis: list[float]
     measured: list[bool]
     truth_err: list[list[float]]
+    #: Robot ``i``'s row in the lists (None: row ``i``, every robot converted).
+    index: dict[int, int] | None = None
 
     def step(self, i: int, robot: str, timing: StepTiming) -> Step:
+        i = i if self.index is None else self.index[i]
         return Step(
             robot, self.k, self.t, tuple(self.x[i]), tuple(self.u_applied[i]), tuple(self.x_hat[i]),  # type: ignore[arg-type]
             tuple(self.u[i]), tuple(self.ref[i]), tuple(self.innov[i]), self.nis[i], self.measured[i],  # type: ignore[arg-type]
@@ -272,6 +279,11 @@ class HostCore:
     @property
     def faults(self) -> list[tuple[Fault, ...]]:
         return [p.faults for p in self.params]
+
+    @property
+    def faulty(self) -> tuple[int, ...]:
+        """The robots with a fault (injected too), in host order."""
+        return tuple(self._faulty)
 
     def inject(self, i: int, fault: Fault) -> None:
         """Add a fault to robot ``i`` at run time."""

@@ -65,6 +65,7 @@ from fdi.agents.timing import StepTiming, input_wait
 from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers
 from fdi.errors import EXIT_CRASHED, EXIT_OK, EXIT_STUCK, ProtocolError, ScenarioError
+from fdi.plants.ros2.plant import ros2_plant
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
 from fdi.protocol.meaning import FRESH_S, RunBounds, ahead_of_clock
@@ -83,7 +84,6 @@ from fdi.protocol.messages import (
 from fdi.protocol.receive import receive
 from fdi.protocol.stats import LatencyStats, TickStats
 from fdi.protocol.transport import client_config, open_session
-from fdi.ros2.plant import ros2_plant
 
 log = logging.getLogger("fdi.agent")
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 import math
 
 from fdi.agents.ekf import EkfStep
-from fdi.agents.model import wrap_angle
 from fdi.agents.timing import StepTiming
 from fdi.base.path import Array
+from fdi.plants.unicycle import wrap_angle
 from fdi.protocol.messages import Residual, Vec2, Vec4
 
 

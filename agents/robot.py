@@ -7,7 +7,7 @@ drift apart. It holds no clock and does no I/O: time is the step index ``k``.
 
 Its body is simulated here (plant and sensor noise from the robot's own generator),
 unless it is given an :class:`ExternalPlant`: a robot fdi does not simulate (a ROS 2
-robot, ``fdi.ros2.plant``), which hands over its newest measurement each step and
+robot, ``fdi.plants.ros2.plant``), which hands over its newest measurement each step and
 takes the command. The estimate, the control and the residuals are the same.
 """
 
@@ -21,7 +21,6 @@ from typing import Protocol
 
 import numpy as np
 
-from fdi.agents import model
 from fdi.agents.accommodation import HISTORY_S, Accommodation, Accommodator, Kept
 from fdi.agents.commands import route_of
 from fdi.agents.consensus import NeighbourView, consensus_reference, motion
@@ -33,6 +32,7 @@ from fdi.agents.residuals import residual, vec4
 from fdi.agents.timing import NO_TIMING, StepTiming
 from fdi.base.fault import Fault
 from fdi.base.path import Array, Reference
+from fdi.plants import unicycle
 from fdi.protocol.messages import Command, Residual, State, Truth
 
 __all__ = ["MEASUREMENT_MAX_AGE", "NOISE_BLOCK", "ExternalPlant", "NeighbourMsg", "RobotCore", "StepOutput"]
@@ -136,8 +136,8 @@ class RobotCore:
         x, x_hat = np.array(truth.x, dtype=float), np.array(state.x_hat, dtype=float)
         u_applied, u = np.array(truth.u, dtype=float), np.array(state.u, dtype=float)
         for j in range(truth.k, k):
-            x = model.speed_within(model.f(j * p.te, x, u_applied, p.te), p.limits)
-            x_hat = model.speed_within(model.f(j * p.te, x_hat, u, p.te), p.limits)
+            x = unicycle.speed_within(unicycle.f(j * p.te, x, u_applied, p.te), p.limits)
+            x_hat = unicycle.speed_within(unicycle.f(j * p.te, x_hat, u, p.te), p.limits)
         self._x = x
         self._u_prev = self._u_sent = u
         self._ekf = UnicycleEkf(x_hat, p.tuning, p.te)
@@ -207,9 +207,9 @@ class RobotCore:
         if x_true is None:  # a body nobody simulates and that tells no truth: its truth is its estimate
             x_true = x_hat
         ref = self._reference(t, x_hat, inputs)
-        u = model.commanded(control(x_hat, ref, p.gains), x_hat[3], p.limits, p.te)
+        u = unicycle.commanded(control(x_hat, ref, p.gains), x_hat[3], p.limits, p.te)
         u_sent = u if acc is None else acc.action.command(u, p.limits)
-        u_applied = model.delivered(apply_actuator_faults(u_sent, t, p.faults), p.limits) if p.faults else u_sent
+        u_applied = unicycle.delivered(apply_actuator_faults(u_sent, t, p.faults), p.limits) if p.faults else u_sent
         nominal = p.path.nominal_state(t, self._offset)
         command = (float(u[0]), float(u[1]))
         out = StepOutput(
@@ -230,7 +230,7 @@ class RobotCore:
                 return self._plant.truth(), None, 0.0
             return self._plant.truth(), measured[0], measured[1]
         self._noise = self._standard_normals()
-        return self._x, model.h(self._x) + self.params.measurement_std * self._noise[:2], 0.0
+        return self._x, unicycle.h(self._x) + self.params.measurement_std * self._noise[:2], 0.0
 
     def _act(self, t: float, u_applied: Array, x_hat: Array) -> None:
         """Apply the input: command the external body, or move the simulated one a step (with its disturbance)."""
@@ -238,7 +238,9 @@ class RobotCore:
         if self._plant is not None:
             self._plant.command(x_hat, u_applied, p.te)
             return
-        self._x = model.speed_within(model.f(t, self._x, u_applied, p.te), p.limits) + p.process_std * self._noise[2:]
+        self._x = (
+            unicycle.speed_within(unicycle.f(t, self._x, u_applied, p.te), p.limits) + p.process_std * self._noise[2:]
+        )
 
     def _standard_normals(self) -> Array:
         """Six N(0, 1) draws for one step (2 sensor, 4 plant), drawn in blocks for speed."""

@@ -24,16 +24,16 @@ __all__ = ["bench_diagnoser_recorder", "bench_fleet_judge", "bench_identify", "b
 BARE_EKF = r"""
 import sys, timeit, numpy as np
 from filterpy.kalman import ExtendedKalmanFilter  # the stock import: scipy's inv in update
-from fdi.agents import model
+from fdi.plants import unicycle
 ekf = ExtendedKalmanFilter(dim_x=4, dim_z=2)
 ekf.x = np.array([[0.0], [0.0], [0.0], [0.5]]); ekf.P = np.eye(4) * 0.1
 ekf.Q = np.eye(4) * 1e-4; ekf.R = np.eye(2) * 1e-3
 u = np.array([0.1, 0.0]); te = 0.01
 def step():
-    ekf.F = model.jacobian_f(ekf.x[:, 0], te)
-    ekf.x = model.f(0.0, ekf.x[:, 0], u, te).reshape(4, 1)
+    ekf.F = unicycle.jacobian_f(ekf.x[:, 0], te)
+    ekf.x = unicycle.f(0.0, ekf.x[:, 0], u, te).reshape(4, 1)
     ekf.predict()
-    ekf.update(ekf.x[:2, 0] + 0.001, model.jacobian_h, lambda x: model.h(x))
+    ekf.update(ekf.x[:2, 0] + 0.001, unicycle.jacobian_h, lambda x: unicycle.h(x))
 n = int(sys.argv[1])
 print(min(timeit.repeat(step, number=n, repeat=5)) / n * 1e6)
 """

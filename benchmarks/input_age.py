@@ -34,7 +34,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import fdi.agents.sim
-from fdi.agents import model
 from fdi.agents.inbox import Held, Inbox
 from fdi.agents.robot import NeighbourMsg
 from fdi.base.loader import load
@@ -45,6 +44,7 @@ from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.detectors import RobotDetector
 from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.plants import unicycle
 from fdi.protocol.messages import Truth
 
 Pattern = Callable[[int], int]  # sender's step -> extra steps late
@@ -78,7 +78,7 @@ class PredictingInbox(LateInbox):
             return held
         x, u = np.array(held.msg.x), np.array(held.msg.u)
         for _ in range(k - 1 - held.msg.k):
-            x = model.f(0.0, x, u, self.te)
+            x = unicycle.f(0.0, x, u, self.te)
         vec = (float(x[0]), float(x[1]), float(x[2]), float(x[3]))
         return replace(held, msg=replace(held.msg, x=vec))
 

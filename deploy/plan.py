@@ -321,7 +321,7 @@ def check_options(scenario: Scenario, options: UpOptions, detach: bool = False, 
             '(plant = "ros2"), which runs on the wall clock at speed 1 (--clock realtime --speed 1)'
         )
     if options.ros2 or scenario.ros2_robots():
-        from fdi.ros2.extra import require
+        from fdi.plants.ros2.extra import require
 
         require("--ros2" if options.ros2 else f'robot {scenario.ros2_robots()[0]} (plant = "ros2")')
     if options.thresholds is not None:

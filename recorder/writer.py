@@ -35,7 +35,9 @@ class RecordingWriter:
     chunk_size : uncompressed bytes after which a chunk is finished.
     max_chunk_age_ns : log-time span after which a chunk is finished even if
         small (None: only by size), so a quiet run still reaches the disk.
-    compression : chunk compression (zstd by default).
+    compression : chunk compression: lz4 by default. A host's columns of floats (the recorder's bulk) compress
+        1.49 times with lz4 at 485 MB/s and 1.72 times with mcap's zstd (level 3) at 99 MB/s; compressing was
+        54-60 % of the recorder's CPU on a 2,000-robot fleet with zstd (docs/scale.md, ``benchmarks/profile_fleet.py``).
 
     Notes
     -----
@@ -50,7 +52,7 @@ class RecordingWriter:
         *,
         chunk_size: int = CHUNK_SIZE,
         max_chunk_age_ns: int | None = MAX_CHUNK_AGE_NS,
-        compression: CompressionType = CompressionType.ZSTD,
+        compression: CompressionType = CompressionType.LZ4,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size: expected an int >= 1, got {chunk_size!r}")

@@ -2,7 +2,7 @@
 
 ``fdi up --ros2`` starts it as a service of its own (``fdi ros2``): a Zenoh client
 that subscribes to what the recorder records and publishes, through one rclpy node
-(``fdi_bridge``), the topics of ``fdi.ros2.conventions``: ``/diagnostics`` at
+(``fdi_bridge``), the topics of ``fdi.plants.ros2.conventions``: ``/diagnostics`` at
 :data:`DIAGNOSTICS_HZ` and at once on every change of a robot's level, the diagnosis
 events on ``/fdi/events``, and each robot's true pose and estimate every step.
 
@@ -26,9 +26,9 @@ import zenoh
 
 from fdi.base.service import install_stop_handlers
 from fdi.foxglove_bridge.channels import Band
+from fdi.plants.ros2.node import RosNode
 from fdi.protocol.tap import FleetTap
 from fdi.protocol.transport import client_config, open_session
-from fdi.ros2.node import RosNode
 from fdi.ros2.topics import FleetTopics, Out
 
 __all__ = ["BATCH_S", "DIAGNOSTICS_HZ", "DISCOVERY_S", "NICE", "NODE", "SERVICE", "RosBridge", "main"]

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 
 from fdi.diagnoser.channels import values as channel_values
 from fdi.foxglove_bridge.channels import Band
+from fdi.plants.ros2.conventions import ERROR, OK, STALE, WARN, Fields, status
 from fdi.protocol.messages import Event, Step
-from fdi.ros2.conventions import ERROR, OK, STALE, WARN, Fields, status
 
 __all__ = ["FleetHealth", "RobotHealth"]
 

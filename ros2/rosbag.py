@@ -1,6 +1,6 @@
 """``fdi export --rosbag2 DIR``: a recording rewritten as a rosbag2 (MCAP storage, CDR), at its own log times.
 
-The topics are the live bridge's (``fdi.ros2.conventions``): ``/diagnostics`` (every
+The topics are the live bridge's (``fdi.plants.ros2.conventions``): ``/diagnostics`` (every
 robot's status once a second of the recording and whenever a level changes),
 ``/fdi/events`` (each diagnosis event), and per robot ``/<r>/pose`` and
 ``/<r>/estimate`` (every step). A batch of steps was recorded at one time, so its
@@ -22,13 +22,13 @@ from typing import Any
 
 import numpy as np
 
-import fdi.ros2.conventions as ros
+import fdi.plants.ros2.conventions as ros
 from fdi.errors import RecordingError
 from fdi.foxglove_bridge.export import recording_bands
+from fdi.plants.ros2.extra import require_rosbags
 from fdi.protocol.codec import RejectCounter
 from fdi.protocol.receive import receive
 from fdi.recorder.reader import iter_messages, read_recording
-from fdi.ros2.extra import require_rosbags
 from fdi.ros2.topics import FleetTopics
 
 __all__ = ["DIAGNOSTICS_PERIOD_NS", "RosbagResult", "build", "export_rosbag2"]
@@ -56,7 +56,7 @@ class RosbagResult:
 
 
 def build(store: Any, msgtype: str, fields: Mapping[str, Any]) -> Any:
-    """A rosbags message of ``msgtype`` from plain fields (``fdi.ros2.conventions``), nested types included."""
+    """A rosbags message of ``msgtype`` from plain fields (``fdi.plants.ros2.conventions``), nested types included."""
     from rosbags.interfaces import Nodetype
 
     cls = store.types[msgtype]

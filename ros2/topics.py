@@ -2,7 +2,7 @@
 
 :class:`FleetTopics` takes each fleet message as it comes (with its time: the
 receive time live, the log time in an export) and returns what goes out on ROS 2,
-as ``(topic, type, fields)`` (``fdi.ros2.conventions``):
+as ``(topic, type, fields)`` (``fdi.plants.ros2.conventions``):
 
 - a batch of steps: every step's ``/<r>/pose`` and ``/<r>/estimate``, stamped with
   the step's due time ``t0 + t`` once the start signal gave ``t0`` (before it, the
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import fdi.ros2.conventions as ros
+import fdi.plants.ros2.conventions as ros
 from fdi.foxglove_bridge.channels import Band
 from fdi.protocol.messages import Event, HostSteps, Message, Start, Steps, batches
 from fdi.ros2.health import FleetHealth

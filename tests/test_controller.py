@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from fdi.agents import model
 from fdi.agents.consensus import NeighbourView, consensus_reference
 from fdi.agents.controller import control
 from fdi.base.path import Reference, Sinusoid
 from fdi.base.scenario import Gains
+from fdi.plants import unicycle
 
 
 @pytest.mark.parametrize(
@@ -33,7 +33,7 @@ def test_master_converges_to_the_path_from_offset_starts(x0: tuple[float, ...]) 
         t = k * te
         u = control(x, path.at(t), gains)
         errors.append(np.hypot(*(x[:2] - path.at(t).p)))
-        x = model.f(t, x, u, te)
+        x = unicycle.f(t, x, u, te)
     assert errors[-1] < 0.01
     assert max(errors[-500:]) < 0.02
 
@@ -51,7 +51,7 @@ def test_error_dynamics_are_critically_damped() -> None:
     for k in range(3000):
         t = k * te
         ref = Reference(np.array([t, 0.0]), np.array([1.0, 0.0]), np.zeros(2))
-        x = model.f(t, x, control(x, ref, Gains()), te)
+        x = unicycle.f(t, x, control(x, ref, Gains()), te)
     assert x[1] == pytest.approx((1 + 3.0) * math.exp(-3.0), abs=5e-3)
 
 

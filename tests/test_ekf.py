@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from fdi.agents import model
 from fdi.agents.ekf import UnicycleEkf
 from fdi.base.scenario import EkfTuning
+from fdi.plants import unicycle
 
 
 def plain_ekf(x0: np.ndarray, zs: np.ndarray, us: np.ndarray, tuning: EkfTuning, te: float):
@@ -51,9 +51,9 @@ def test_matches_plain_numpy_ekf() -> None:
     zs, us = [], []
     for _ in range(500):
         u = np.array([0.5 * math.sin(len(us) * 0.01), 0.1])
-        zs.append(model.h(x_true) + rng.normal(0, 0.02, 2))
+        zs.append(unicycle.h(x_true) + rng.normal(0, 0.02, 2))
         us.append(u)
-        x_true = model.f(0.0, x_true, u, te)
+        x_true = unicycle.f(0.0, x_true, u, te)
     zs_a, us_a = np.array(zs), np.array(us)
     x0 = np.array([0.05, -0.05, 0.25, 0.7])
     ref = plain_ekf(x0, zs_a, us_a, tuning, te)
@@ -84,8 +84,8 @@ def test_estimates_unmeasured_heading_and_speed() -> None:
     ekf = UnicycleEkf(np.array([0.0, 0.0, 0.0, 0.5]), EkfTuning(), te)
     u = np.zeros(2)
     for _ in range(1500):
-        step = ekf.step(model.h(x_true) + rng.normal(0, 0.02, 2), u)
-        x_true = model.f(0.0, x_true, u, te)
+        step = ekf.step(unicycle.h(x_true) + rng.normal(0, 0.02, 2), u)
+        x_true = unicycle.f(0.0, x_true, u, te)
     assert abs(step.x_post[2] - 0.7) < 0.05
     assert abs(step.x_post[3] - 1.2) < 0.05
 
@@ -97,12 +97,12 @@ def test_closed_form_update_equals_filterpys_general_update() -> None:
     for _ in range(50):
         u = rng.normal(0.0, 0.5, 2)
         for f in (ekf, general):
-            f.F = model.jacobian_f(f.x[:, 0], f.te)
+            f.F = unicycle.jacobian_f(f.x[:, 0], f.te)
             f.predict(u=u)
         z = ekf.x[:2, 0] + rng.normal(0.0, 0.05, 2)
         ekf.update_position(z)
         # filterpy's own, general update, with scipy's inverse
-        general.update(z.reshape(2, 1), HJacobian=model.jacobian_h, Hx=lambda x: model.h(x[:, 0]).reshape(2, 1))
+        general.update(z.reshape(2, 1), HJacobian=unicycle.jacobian_h, Hx=lambda x: unicycle.h(x[:, 0]).reshape(2, 1))
         for name in ("x", "P", "S", "SI", "K", "y"):
             np.testing.assert_allclose(getattr(ekf, name), getattr(general, name), rtol=1e-10, atol=1e-14)
 

@@ -30,7 +30,7 @@ EVERY_FAULT: dict[str, Any] = {
 }
 
 
-#: A plant whose limits cut the start's turns and a 2 m/s^2 bias on s1 (``[plant]``, ``fdi.agents.model``).
+#: A plant whose limits cut the start's turns and a 2 m/s^2 bias on s1 (``[plant]``, ``fdi.plants.unicycle``).
 LIMITED: dict[str, Any] = {
     "plant.max_turn_rate": 2.0, "plant.max_accel": 1.0, "plant.max_speed": 1.3,
     "faults": [{"robot": "s1", "kind": "actuator_bias", "target": "a", "magnitude": 2.0, "start": 10.0}],
@@ -117,10 +117,12 @@ def test_a_hosts_rows_build_the_steps_its_outputs_do() -> None:
     timing = StepTiming(1, 0, 10.0, 0.5)
     for k in range(0, scenario.steps, 7):
         step = host.step(k, inputs)
-        rows = step.rows()
+        rows, some = step.rows(), step.rows([2, 0])  # every robot, or those only (a host converts what it sends)
         for i, robot in enumerate(host.ids):
             out = step.output(i, robot, timing)
             built, reference = rows.step(i, robot, timing), Step.of(out.truth, out.state, out.residual)
+            if i in (0, 2):
+                assert repr(some.step(i, robot, timing)) == repr(reference), (k, robot)
             assert repr(built) == repr(reference), (k, robot)  # repr: NaN equals NaN, and float is not np.float64
             assert [type(getattr(built, f)) for f in Step.__slots__] == [
                 type(getattr(reference, f)) for f in Step.__slots__

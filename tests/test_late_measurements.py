@@ -15,11 +15,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fdi.agents import model
 from fdi.agents.params import robot_params
 from fdi.agents.robot import MEASUREMENT_MAX_AGE, RobotCore
 from fdi.base.loader import load
 from fdi.diagnoser.detectors import RobotDetector
+from fdi.plants import unicycle
 
 from .helpers import PAPER, res, unit_thresholds
 from .helpers import settings as diag_settings
@@ -51,7 +51,7 @@ class LateBody:
         return self.x.copy()
 
     def command(self, x_hat: np.ndarray, u: np.ndarray, te: float) -> None:
-        self.x = model.f(0.0, self.x, u, te)
+        self.x = unicycle.f(0.0, self.x, u, te)
         self.past.append(self.x[:2].copy())
 
 

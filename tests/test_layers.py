@@ -5,8 +5,8 @@ Layers, bottom to top (a module may import its own layer and those below):
     0  fdi.errors                      the exception vocabulary
     1  fdi.protocol                    keys, messages, codec, links, transport
     2  fdi.base                        scenario model and loader, service shell, trace
-    3  fdi.agents, fdi.ros2's extra,   the robot core, the simulator, the robot process (and the ROS 2 body
-       conventions, node, plant        it may drive)
+    3  fdi.agents, fdi.plants          the robot core, the simulator, the robot process, and the bodies they
+                                       step or drive (the unicycle, a robot on ROS 2)
     4  fdi.diagnoser                   detection, isolation, calibration, the diagnoser process
     5  fdi.recorder                    MCAP recordings
     6  fdi.deploy, fdi.foxglove_bridge fdi up and its tools; recordings and live runs for Foxglove and ROS 2
@@ -27,7 +27,7 @@ LAYERS = (
     ("fdi.errors",),
     ("fdi.protocol",),
     ("fdi.base",),
-    ("fdi.agents", "fdi.ros2.extra", "fdi.ros2.conventions", "fdi.ros2.node", "fdi.ros2.plant"),
+    ("fdi.agents", "fdi.plants"),
     ("fdi.diagnoser",),
     ("fdi.recorder",),
     ("fdi.deploy", "fdi.foxglove_bridge", "fdi.ros2"),
@@ -35,7 +35,8 @@ LAYERS = (
     ("fdi.cli", "fdi.api", "fdi.results", "fdi.plots", "fdi"),
 )
 PACKAGES = (
-    "agents", "base", "bench", "deploy", "diagnoser", "experiments", "foxglove_bridge", "protocol", "recorder", "ros2",
+    "agents", "base", "bench", "deploy", "diagnoser", "experiments", "foxglove_bridge", "plants", "protocol",
+    "recorder", "ros2",
 )  # fmt: skip
 
 

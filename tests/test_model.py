@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fdi.agents import model
+from fdi.plants import unicycle
 
 finite = st.floats(-10, 10, allow_nan=False)
 state = st.tuples(finite, finite, st.floats(-math.pi, math.pi), st.floats(-3, 3))
@@ -17,7 +17,7 @@ state = st.tuples(finite, finite, st.floats(-math.pi, math.pi), st.floats(-3, 3)
 def test_euler_step_matches_paper_equation_6() -> None:
     x = np.array([1.0, 2.0, math.pi / 2, 0.5])
     u = np.array([0.2, -1.0])
-    out = model.f(0.0, x, u, 0.01)
+    out = unicycle.f(0.0, x, u, 0.01)
     np.testing.assert_allclose(out, [1.0, 2.0 + 0.005, math.pi / 2 + 0.002, 0.5 - 0.01], atol=1e-12)
 
 
@@ -25,31 +25,31 @@ def test_euler_step_matches_paper_equation_6() -> None:
 def test_jacobian_matches_finite_differences(x: tuple[float, ...], te: float) -> None:
     x0 = np.array(x)
     u = np.array([0.3, -0.2])
-    J = model.jacobian_f(x0, te)
+    J = unicycle.jacobian_f(x0, te)
     eps = 1e-6
     num = np.empty((4, 4))
     for j in range(4):
         d = np.zeros(4)
         d[j] = eps
-        num[:, j] = (model.f(0.0, x0 + d, u, te) - model.f(0.0, x0 - d, u, te)) / (2 * eps)
+        num[:, j] = (unicycle.f(0.0, x0 + d, u, te) - unicycle.f(0.0, x0 - d, u, te)) / (2 * eps)
     np.testing.assert_allclose(J, num, atol=1e-7)
 
 
 def test_jacobian_has_te_in_last_column() -> None:
     # The paper prints cos(theta) / sin(theta) without Te there; DESIGN.md section 3.
-    J = model.jacobian_f(np.array([0.0, 0.0, 0.0, 1.0]), 0.01)
+    J = unicycle.jacobian_f(np.array([0.0, 0.0, 0.0, 1.0]), 0.01)
     assert J[0, 3] == 0.01
     assert J[1, 2] == 0.01
 
 
 def test_measurement_is_position() -> None:
-    np.testing.assert_array_equal(model.h(np.array([1.0, 2.0, 3.0, 4.0])), [1.0, 2.0])
-    np.testing.assert_array_equal(model.jacobian_h(np.zeros(4)), model.C)
+    np.testing.assert_array_equal(unicycle.h(np.array([1.0, 2.0, 3.0, 4.0])), [1.0, 2.0])
+    np.testing.assert_array_equal(unicycle.jacobian_h(np.zeros(4)), unicycle.C)
 
 
 @given(st.floats(-100, 100, allow_nan=False))
 def test_wrap_angle_range(a: float) -> None:
-    w = model.wrap_angle(a)
+    w = unicycle.wrap_angle(a)
     assert -math.pi < w <= math.pi
     assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9)
     assert math.isclose(math.sin(w), math.sin(a), abs_tol=1e-9)

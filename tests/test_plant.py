@@ -1,4 +1,4 @@
-"""The plant saturates (``[plant]``, ``fdi.agents.model.commanded``, ``delivered``, ``speed_within``).
+"""The plant saturates (``[plant]``, ``fdi.plants.unicycle.commanded``, ``delivered``, ``speed_within``).
 
 The limits are read and refused by name, they bound the body where they bite and change nothing where
 they do not (the shipped scenarios run as before), and they keep a diverging fleet finite. The batch and

@@ -32,12 +32,12 @@ from fdi.base.loader import load, loads
 from fdi.deploy.plan import UpOptions, check_options, plan, started_here
 from fdi.errors import ScenarioError, UserError
 from fdi.foxglove_bridge.channels import Band
+from fdi.plants.ros2 import conventions as ros
 from fdi.protocol import keys
 from fdi.protocol.codec import encode
 from fdi.protocol.messages import Event, Start
 from fdi.protocol.security import access_control, with_viewer
 from fdi.recorder.reader import iter_messages, read_recording
-from fdi.ros2 import conventions as ros
 from fdi.ros2.health import FleetHealth
 from fdi.ros2.topics import FleetTopics
 
@@ -241,7 +241,7 @@ def test_a_ros2_robot_refuses_a_pace_other_than_the_wall_clock() -> None:
 
 
 def test_without_the_extra_ros2_and_a_ros2_robot_say_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
-    from fdi.ros2.extra import require, require_rosbags
+    from fdi.plants.ros2.extra import require, require_rosbags
 
     for name in ("rclpy", "rosbags", "rosbags.rosbag2"):
         monkeypatch.setitem(sys.modules, name, None)  # import fails as if not installed
@@ -331,7 +331,7 @@ def test_plain_fields_build_rclpy_messages_with_bytes_levels_and_nested_sequence
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
 
-    from fdi.ros2.node import build
+    from fdi.plants.ros2.node import build
 
     fields = ros.diagnostic_array([ros.status(ros.ERROR, "m", "isolated", {"a": "1", "b": "2"})], 1_500_000_000)
     msg = build(DiagnosticArray, fields)

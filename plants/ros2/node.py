@@ -4,11 +4,11 @@
 without touching rclpy's global one), makes one node and spins it with a
 single-threaded executor in a daemon thread: subscription callbacks run there,
 publishing is done from any thread. :meth:`RosNode.publisher` takes plain fields
-(``fdi.ros2.conventions``) and builds the message (:func:`build`).
+(``fdi.plants.ros2.conventions``) and builds the message (:func:`build`).
 
 The domain is ROS's own: ``ROS_DOMAIN_ID`` (default 0), and discovery follows
 ``ROS_AUTOMATIC_DISCOVERY_RANGE`` (the tests set ``LOCALHOST``). Every topic is
-reliable and volatile, keeping the last :data:`~fdi.ros2.conventions.QOS_DEPTH`.
+reliable and volatile, keeping the last :data:`~fdi.plants.ros2.conventions.QOS_DEPTH`.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import threading
 from collections.abc import Callable, Mapping
 from typing import Any
 
-import fdi.ros2.conventions as ros
+import fdi.plants.ros2.conventions as ros
 from fdi.errors import UserError
-from fdi.ros2.extra import require
+from fdi.plants.ros2.extra import require
 
 __all__ = ["RosNode", "RosPublisher", "build", "message_class"]
 

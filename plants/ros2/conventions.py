@@ -2,7 +2,7 @@
 
 A message here is a plain dict of its fields (nested dicts for nested messages, lists
 for sequences), complete for its type, so the same conversion feeds rclpy live
-(``fdi.ros2.node.build``) and rosbags in an export (``fdi.ros2.rosbag``); neither
+(``fdi.plants.ros2.node.build``) and rosbags in an export (``fdi.ros2.rosbag``); neither
 is imported here.
 
 Topics (REP 105 frames: every pose is in ``map``; a robot's body is ``<r>/base_link``):

@@ -46,13 +46,13 @@ from typing import Any
 
 import numpy as np
 
-import fdi.ros2.conventions as ros
+import fdi.plants.ros2.conventions as ros
 from fdi.agents.timing import INPUT_WAIT, input_wait
 from fdi.base.path import Array
 from fdi.base.plants import RosTopics
 from fdi.base.scenario import Scenario
 from fdi.errors import ScenarioError, UserError
-from fdi.ros2.node import RosNode
+from fdi.plants.ros2.node import RosNode
 
 __all__ = ["MEASURE_WAIT", "RECENT", "STAMP_SLACK", "RosPlant", "ros2_plant"]
 
