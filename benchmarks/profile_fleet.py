@@ -6,7 +6,7 @@ time. Once it runs, each service (router, hosts, diagnoser, recorder) is sampled
 CPU read from ``/proc`` over the same seconds. Printed: per process, its CPU and the
 functions its samples end in (own time), the largest first; then the run's verdict.
 
-    .venv/bin/pip install py-spy      # not a dependency of fdi: a tool for this script
+    pip install py-spy      # into the .venv: not a dependency of fdi, a tool for this script
     .venv/bin/python benchmarks/profile_fleet.py star 2000 --per 500 --fault-on r1317
     .venv/bin/python benchmarks/profile_fleet.py chain 2000 --per 500
 
@@ -62,22 +62,26 @@ def _own_time(raw: Path, top: int) -> list[tuple[str, float]]:
     return [(name, round(100 * n / total, 1)) for name, n in own.most_common(top)]
 
 
-def profile(state: dict[str, Any], wait_s: float, sample_s: float, folder: Path, top: int) -> dict[str, Any]:
+def profile(
+    state: dict[str, Any], wait_s: float, sample_s: float, folder: Path, top: int, spy: bool = True
+) -> dict[str, Any]:
     """Each service's CPU over ``sample_s`` s, ``wait_s`` s after the run started, and py-spy's own time."""
     time.sleep(wait_s)
     pids = {s["name"]: s["pid"] for s in state["services"] if s.get("pid")}
-    spy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
+    exe = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
     spies = {}
     for name, pid in pids.items():
-        if name == "router":
+        if name == "router" or not spy:
             continue
-        cmd = [spy, "record", "--nonblocking", "--rate", "50", "-d", f"{sample_s:g}", "-p", str(pid), "-f", "raw", "-o"]
+        cmd = [exe, "record", "--nonblocking", "--rate", "50", "-d", f"{sample_s:g}", "-p", str(pid), "-f", "raw", "-o"]
         spies[name] = subprocess.Popen([*cmd, str(folder / f"{name}.txt")], stdout=subprocess.DEVNULL,
                                        stderr=subprocess.DEVNULL)  # fmt: skip
     before = {name: _cpu_s(pid) for name, pid in pids.items()}
     began = time.monotonic()
     for p in spies.values():
         p.wait(timeout=sample_s + 60)
+    if not spies:
+        time.sleep(sample_s)
     took = time.monotonic() - began
     out: dict[str, Any] = {}
     for name, pid in pids.items():
@@ -100,6 +104,7 @@ def main() -> None:
     ap.add_argument("--wait", type=float, default=6.0, help="seconds of the run before sampling (default 6)")
     ap.add_argument("--sample", type=float, default=6.0, help="seconds sampled (default 6)")
     ap.add_argument("--top", type=int, default=8, help="functions shown per process (default 8)")
+    ap.add_argument("--no-spy", action="store_true", help="CPU only, no py-spy (what sampling itself costs)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -114,7 +119,8 @@ def main() -> None:
         def sample() -> None:
             state = _state(runs, proc)
             if state:
-                result.update(profile(state, args.wait, args.sample, folder, args.top))
+                result.update(profile(state, args.wait, args.sample, folder, args.top, not args.no_spy))
+                result["hosts"] = {s["name"]: s["robots"] for s in state["services"] if s["kind"] == "host"}
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
@@ -125,6 +131,7 @@ def main() -> None:
             proc.communicate(timeout=30)
             raise
         sampler.join(timeout=60)
+    hosts = result.pop("hosts", {})
     for name, p in sorted(result.items()):
         print(f"{name}: {p['cpu_pct']} % of a core")
         for fn, share in p["own_time_pct"]:
@@ -132,6 +139,11 @@ def main() -> None:
     if not stdout.lstrip().startswith("{"):
         raise SystemExit(f"fdi up exited {proc.returncode}: {stderr[-2000:]}")
     summary = json.loads(stdout)
+    for host, robots in sorted(hosts.items()):  # a host's robots tick together: its first one's timing
+        timing = summary["timing"].get(robots[0], {})
+        print(
+            f"{host} ({robots[0]}..): " + ", ".join(f"{k} {v}" for k, v in timing.items() if "lag" in k or "late" in k)
+        )
     verdict = _judge(summary) | {"isolated": summary["isolated"], "false_alarms": len(summary["false_alarms"])}
     print(json.dumps(verdict | {"whole_run_cpu_pct": round(sum(p["cpu_pct"] or 0 for p in result.values()), 1)}))
 
