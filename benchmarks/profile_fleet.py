@@ -9,6 +9,7 @@ functions its samples end in (own time), the largest first; then the run's verdi
     pip install py-spy      # into the .venv: not a dependency of fdi, a tool for this script
     .venv/bin/python benchmarks/profile_fleet.py star 2000 --per 500 --fault-on r1317
     .venv/bin/python benchmarks/profile_fleet.py chain 2000 --per 500
+    .venv/bin/python benchmarks/profile_fleet.py star 5000 --per 500 --shards 2 --speed 0.2 --no-spy
 
 The router is a Rust process: py-spy cannot sample it, only its CPU is read.
 """
@@ -100,6 +101,8 @@ def main() -> None:
     ap.add_argument("robots", type=int)
     ap.add_argument("--per", default="auto", help="robots per host (default auto)")
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated (and wall) seconds (default 20)")
+    ap.add_argument("--shards", type=int, default=1, help="diagnoser shards (default 1: one diagnoser)")
+    ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     ap.add_argument("--fault-on", metavar="ROBOT", help="the paper's offset on this robot (default: no fault)")
     ap.add_argument("--wait", type=float, default=6.0, help="seconds of the run before sampling (default 6)")
     ap.add_argument("--sample", type=float, default=6.0, help="seconds sampled (default 6)")
@@ -113,6 +116,7 @@ def main() -> None:
         faults = ["--fault-on", args.fault_on] if args.fault_on else ["--no-faults"]
         cmd = [PY, "-m", "fdi.cli", "up", str(scenario), *faults, "--thresholds", str(thresholds), "--runs-dir",
                str(runs), "--no-plots", "--json", "--robots-per-process", str(args.per)]  # fmt: skip
+        cmd += ["--speed", f"{args.speed:g}", "--diagnoser-shards", str(args.shards)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         result: dict[str, Any] = {}
 
@@ -125,7 +129,7 @@ def main() -> None:
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
         try:
-            stdout, stderr = proc.communicate(timeout=args.seconds + 600)
+            stdout, stderr = proc.communicate(timeout=args.seconds / args.speed + 600)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, 15)
             proc.communicate(timeout=30)

@@ -102,9 +102,11 @@ def test_a_fault_on_a_robot_of_a_host_is_isolated_and_accommodated_and_a_crash_r
     received = out["diagnoser_received"]
     assert isinstance(received, dict) and all(received[r] == 3000 for r in ("m", "r1", "r3", "r4", "r5"))
     rec = read_recording(run_dir / "recording.mcap")
+    # Routed about 2 s after the crash (lost_after), r3 catches up with r1's place in 5 s: 1.4 m off at 24 s,
+    # 0.16-0.22 m (r3-r5) at 28 s in one run. Without the route they would follow r2's body, 8 m off by then.
     t, d = distances(rec.scenario, rec.trace)
-    late = {r: float(d[t >= 26.0, j].max()) for j, r in enumerate(rec.scenario.ids) if r != "r2"}
-    assert max(late.values()) < 0.3, late  # r4 corrected, r3 and r5 on r1's heels: without recovery 0.5 m and more
+    late = {r: float(d[t >= 28.0, j].max()) for j, r in enumerate(rec.scenario.ids)}
+    assert max(v for r, v in late.items() if r != "r2") < 0.4 < 5.0 < late["r2"], late
 
 
 def test_a_host_may_publish_its_own_robots_keys_only(tmp_path: Path) -> None:
