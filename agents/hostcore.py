@@ -269,6 +269,7 @@ class HostCore:
         self._edge_dst = np.array([e.dst for e in self.edges], dtype=int)
         self._edge_off = np.array([e.src_offset for e in self.edges], dtype=float).reshape(-1, 2)
         self._edge_slot = np.array([j for inputs in self.inputs for j in range(len(inputs))], dtype=int)
+        self._most_inputs = max(len(inputs) for inputs in self.inputs)  # W-MSR lays a robot's inputs side by side
         self._leaders = np.array([not inputs for inputs in self.inputs])
         self._relative = [
             i for i, p in enumerate(self.params) if self.inputs[i] and p.relative_std > 0.0 and p.coupling == "sensed"
@@ -330,9 +331,6 @@ class HostCore:
             self._nb_offsets[i].update({nb: (float(offsets[nb][0]), float(offsets[nb][1])) for nb in inputs})
             self.inputs[i] = inputs
             self._wire()
-
-    def accommodating(self, i: int) -> Accommodation | None:
-        return self._acc[i].action if i in self._acc else None
 
     def is_silenced(self, i: int, k: int) -> bool:
         p = self.params[i]
@@ -430,6 +428,7 @@ class HostCore:
         n = len(self.params)
         p, pdot, pddot = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2))
         count = np.zeros(n)
+        mean = self._p.consensus.rule != "wmsr"
         if self.edges:
             idx = np.flatnonzero(inputs.have)
             if len(idx):
@@ -439,19 +438,19 @@ class HostCore:
                     for j in np.flatnonzero(dst == i):
                         x[j, :2] += self._gens[i].normal(0.0, self.params[i].relative_std, 2)
                 np.add.at(count, dst, 1.0)
-                if self._p.consensus.rule == "wmsr":
-                    p, pdot, pddot = self._wmsr(xh, x, u, idx)
-                else:
+                if mean:
                     th, v, omega, a = x[:, 2], x[:, 3], u[:, 0], u[:, 1]
                     c, s = np.cos(th), np.sin(th)
                     np.add.at(p, dst, x[:, :2] - self._edge_off[idx] + self._offset[dst])
                     np.add.at(pdot, dst, np.stack([v * c, v * s], axis=1))
                     np.add.at(pddot, dst, np.stack([a * c - v * omega * s, a * s + v * omega * c], axis=1))
-                    heard = count > 0
-                    p[heard] /= count[heard, None]
-                    pdot[heard] /= count[heard, None]
-                    pddot[heard] /= count[heard, None]
+                else:
+                    p, pdot, pddot = self._wmsr(xh, x, u, idx)
         heard = count > 0
+        if mean:
+            p[heard] /= count[heard, None]
+            pdot[heard] /= count[heard, None]
+            pddot[heard] /= count[heard, None]
         # A follower that has heard nobody yet (step 0) holds its course, without correction.
         alone = ~heard & ~self._leaders
         if alone.any():
@@ -470,7 +469,7 @@ class HostCore:
         """W-MSR's reference of every robot (``fdi.agents.consensus.wmsr``) from what its heard edges ``idx`` hold
         (``x``, ``u``): each robot's in-neighbours side by side, NaN where not heard, against its own motion."""
         n, dst = len(self.params), self._edge_dst[idx]
-        values = np.full((n, max(len(i) for i in self.inputs), 6), math.nan)
+        values = np.full((n, self._most_inputs, 6), math.nan)
         mine = motion(x, u)
         mine[:, :2] += self._offset[dst] - self._edge_off[idx]
         values[dst, self._edge_slot[idx]] = mine

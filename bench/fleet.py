@@ -27,6 +27,8 @@ __all__ = [
     "bench_scale",
     "bench_scale_hosts",
     "isolation_latencies_ms",
+    "proc_stat",
+    "running_state",
     "up_once",
 ]
 
@@ -102,25 +104,35 @@ def up_once(
     return json.loads(stdout), samples
 
 
-def _sample(runs: Path, seconds: float, out: dict[str, Any], proc: subprocess.Popen[str]) -> None:
-    tck, page = os.sysconf("SC_CLK_TCK"), os.sysconf("SC_PAGE_SIZE")
+def running_state(runs: Path, proc: subprocess.Popen[str]) -> dict[str, Any]:
+    """The run's ``state.json`` (in ``runs``' latest run) once every service runs; {} if ``fdi up`` ended first."""
     state: dict[str, Any] = {}
     while state.get("status") != "running":
         if proc.poll() is not None:
-            return
+            return {}
         with contextlib.suppress(OSError, ValueError):  # not written yet, or half written
             state = json.loads((runs / "latest" / "state.json").read_text())
         time.sleep(0.1)
+    return state
+
+
+def proc_stat(pid: int) -> tuple[float, int]:
+    """A process's CPU seconds so far and its resident bytes, from ``/proc``; OSError once it is gone."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK"), int(f[21]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _sample(runs: Path, seconds: float, out: dict[str, Any], proc: subprocess.Popen[str]) -> None:
+    state = running_state(runs, proc)
+    if not state:
+        return
     pids = {s["name"]: s["pid"] for s in state["services"]}
 
     def stat() -> dict[str, tuple[float, int]]:
         got = {}
         for name, pid in pids.items():
-            try:
-                f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            got[name] = ((int(f[11]) + int(f[12])) / tck, int(f[21]) * page)
+            with contextlib.suppress(OSError):
+                got[name] = proc_stat(pid)
         return got
 
     time.sleep(2.0)  # past the start

@@ -30,25 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from fdi.bench.common import PY
-from fdi.bench.fleet import _fleet, _judge
-
-
-def _state(runs: Path, proc: subprocess.Popen[str]) -> dict[str, Any]:
-    """The run's state.json once every service runs ({} if ``fdi up`` ended first)."""
-    while proc.poll() is None:
-        try:
-            state: dict[str, Any] = json.loads((runs / "latest" / "state.json").read_text())
-        except (OSError, ValueError):  # not written yet, or half written
-            state = {}
-        if state.get("status") == "running":
-            return state
-        time.sleep(0.1)
-    return {}
-
-
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+from fdi.bench.fleet import _fleet, _judge, proc_stat, running_state
 
 
 def _own_time(raw: Path, top: int) -> list[tuple[str, float]]:
@@ -77,7 +59,7 @@ def profile(
         cmd = [exe, "record", "--nonblocking", "--rate", "50", "-d", f"{sample_s:g}", "-p", str(pid), "-f", "raw", "-o"]
         spies[name] = subprocess.Popen([*cmd, str(folder / f"{name}.txt")], stdout=subprocess.DEVNULL,
                                        stderr=subprocess.DEVNULL)  # fmt: skip
-    before = {name: _cpu_s(pid) for name, pid in pids.items()}
+    before = {name: proc_stat(pid)[0] for name, pid in pids.items()}
     began = time.monotonic()
     for p in spies.values():
         p.wait(timeout=sample_s + 60)
@@ -87,7 +69,7 @@ def profile(
     out: dict[str, Any] = {}
     for name, pid in pids.items():
         try:
-            cpu = round(100 * (_cpu_s(pid) - before[name]) / took, 1)
+            cpu = round(100 * (proc_stat(pid)[0] - before[name]) / took, 1)
         except OSError:
             cpu = None
         raw = folder / f"{name}.txt"
@@ -121,7 +103,7 @@ def main() -> None:
         result: dict[str, Any] = {}
 
         def sample() -> None:
-            state = _state(runs, proc)
+            state = running_state(runs, proc)
             if state:
                 result.update(profile(state, args.wait, args.sample, folder, args.top, not args.no_spy))
                 result["hosts"] = {s["name"]: s["robots"] for s in state["services"] if s["kind"] == "host"}
