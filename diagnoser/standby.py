@@ -27,6 +27,11 @@ machine can deliver the tokens' loss after both. A token lost across a change th
 is not back ``rejoin`` s after this diagnoser's last one counts as gone: its owner
 died while the link changed. A standby with no router at all never takes over.
 
+Either thread may come first, so a token lost on a link that has not changed (yet)
+counts as gone only ``grace`` s later, if the link still has not changed: on a busy
+machine the standby heard the primary's token go 0.1 s before its own link closed,
+and published for that 0.1 s. A real takeover waits ``grace`` s more for it.
+
 :class:`Roles` is this logic without Zenoh: the shell (``fdi.diagnoser.process``)
 feeds it the tokens and events it hears and asks it what to publish.
 """
@@ -61,6 +66,8 @@ class Roles:
         own link is lost with the link, not by its owner.
     rejoin : a token lost with the link counts as gone once this many seconds have
         passed since the link's last change without it coming back.
+    grace : a token lost on a steady link counts as gone this many seconds later, if
+        the link is still steady (its change may be told after the loss).
     clock : monotonic seconds (a test's own).
     """
 
@@ -70,20 +77,21 @@ class Roles:
         connected: Callable[[], bool] = lambda: True,
         settle: float = 1.0,
         rejoin: float = 3.0,
+        grace: float = 0.25,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if diagnoser_rank(name) is None:
             raise ValueError(f"a diagnoser's name is diagnoser or diagnoser-N (N >= 2), got {name!r}")
         self.name = name
         self._connected = connected
-        self._settle, self._rejoin, self._clock = settle, rejoin, clock
+        self._settle, self._rejoin, self._grace, self._clock = settle, rejoin, grace, clock
         self._lock = threading.Lock()
         self._alive: set[str] = {name}
         #: Transports of this process opened or closed so far, and when the last one did.
         self._epoch = 0
         self._changed = -float("inf")
-        #: A token's loss: whether it went with this process's link (else: its owner went).
-        self._gone: dict[str, tuple[int, bool]] = {}
+        #: A token's loss: the link's epoch then, whether it went with the link (else: its owner went), and when.
+        self._gone: dict[str, tuple[int, bool, float]] = {}
         self._heard: set[tuple[object, ...]] = set()
         self._heard_count = 0
         self._held: list[Event] = []
@@ -103,7 +111,8 @@ class Roles:
                 self._gone.pop(name, None)
             else:
                 self._alive.discard(name)
-                self._gone[name] = (self._epoch, self._clock() - self._changed < self._settle)
+                now = self._clock()
+                self._gone[name] = (self._epoch, now - self._changed < self._settle, now)
 
     def transport(self) -> None:
         """A transport of this process (its link to a router) opened or closed."""
@@ -124,10 +133,14 @@ class Roles:
             return self._lowest()
 
     def _lowest(self) -> str:
-        """The lowest-ranked diagnoser there (lock held): alive, or lost with this one's own link, lately."""
-        waiting = self._clock() - self._changed < self._rejoin
-        with_link = {n for n, (epoch, settling) in self._gone.items() if epoch != self._epoch or settling}
-        return min(self._alive | (with_link if waiting else set()), key=lambda n: diagnoser_rank(n) or 0)
+        """The lowest-ranked diagnoser there (lock held): alive, lost with this one's own link lately, or lost
+        too recently to tell."""
+        now = self._clock()
+        waiting = now - self._changed < self._rejoin
+        with_link = {n for n, (epoch, settling, _) in self._gone.items() if epoch != self._epoch or settling}
+        recent = {n for n, (_, _, at) in self._gone.items() if now - at < self._grace}
+        there = self._alive | recent | (with_link if waiting else set())
+        return min(there, key=lambda n: diagnoser_rank(n) or 0)
 
     @property
     def publishing(self) -> bool:

@@ -29,7 +29,8 @@ ISOLATED = Event("isolated", 15.0, robot="m", candidates=("m",), channel="innov_
 
 
 def test_the_lowest_ranked_diagnoser_alive_publishes_and_a_standby_takes_over_what_was_not_heard() -> None:
-    first, second = Roles("diagnoser"), Roles("diagnoser-2")
+    now = [100.0]
+    first, second = Roles("diagnoser"), Roles("diagnoser-2", clock=lambda: now[0])
     for roles in (first, second):
         roles.token("diagnoser", True)
         roles.token("diagnoser-2", True)
@@ -39,6 +40,8 @@ def test_the_lowest_ranked_diagnoser_alive_publishes_and_a_standby_takes_over_wh
     assert second.to_publish([ALARM, DETECTED], 15.0) == []  # held
     second.heard(ALARM)  # the first's ALARM arrived; its DETECTED was lost with it
     second.token("diagnoser", False)  # SIGKILL: its token goes
+    assert not second.active()  # not yet: the own link's change may be told after the token's loss
+    now[0] += 0.25
     assert second.active()
     assert second.to_publish([ISOLATED], 15.1) == [DETECTED, ISOLATED]  # nothing missing, nothing twice
     assert second.to_publish([], 15.2) == []
@@ -68,7 +71,8 @@ def test_a_standby_cut_off_from_its_router_does_not_take_over() -> None:
     assert not third.active() and third.active_name() == "diagnoser"
     third.token("diagnoser", True)  # it is back too
     now[0] += 2.0
-    third.token("diagnoser", False)  # and now it dies, on a steady link: gone
+    third.token("diagnoser", False)  # and now it dies, on a steady link: gone, once the grace has passed
+    now[0] += 0.25
     assert third.active()
 
 
@@ -106,6 +110,22 @@ def test_tokens_heard_going_just_after_the_own_link_changed_went_with_it() -> No
     third.token("diagnoser", True)
     now[0] += 10.0
     assert not third.active()
+
+
+def test_tokens_heard_going_just_before_the_own_link_changed_went_with_it() -> None:
+    """The busy-machine order seen in CI: the primary's token went 0.1 s before this process's link closed."""
+    now = [100.0]
+    second = Roles("diagnoser-2", grace=0.25, clock=lambda: now[0])
+    second.token("diagnoser", True)
+    second.token("diagnoser", False)  # the router died: its tokens go first ...
+    now[0] += 0.1
+    assert not second.active() and second.to_publish([ALARM], 10.0) == []
+    second.transport()  # ... then this process's link to it closes
+    now[0] += 0.002
+    second.transport()  # and opens on the other router
+    now[0] += 0.5
+    assert not second.active() and second.to_publish([], 10.5) == []
+    assert second.timeline(20.0) == [{"name": "diagnoser", "from": 10.0, "to": 20.0}]
 
 
 def test_a_bad_diagnoser_name_is_refused() -> None:
