@@ -217,36 +217,12 @@ class DeploySettings:
 #: What a robot host is called: ``host0``, ``host1``, ... in the order of the robots it runs.
 HOST_PREFIX = "host"
 
-#: The first diagnoser's name; the others of ``[deploy] diagnosers`` are ``diagnoser-2``, ``diagnoser-3``, ...
-DIAGNOSER = "diagnoser"
-
-
-def diagnoser_names(n: int) -> tuple[str, ...]:
-    """The names of ``n`` diagnosers, in rank order (the lowest rank alive publishes)."""
-    return (DIAGNOSER, *(f"{DIAGNOSER}-{i}" for i in range(2, n + 1)))
-
 
 def check_shards(deploy: DeploySettings, robots: int) -> None:
-    """``[deploy] diagnoser_shards``: 1 to the fleet's robots, and (not built yet) no standby beside shards."""
+    """``[deploy] diagnoser_shards``: 1 to the fleet's robots (each shard has ``[deploy] diagnosers``, standbys
+    included: ``fdi.protocol.diagnosers``)."""
     if isinstance(n := deploy.diagnoser_shards, bool) or not isinstance(n, int) or not 1 <= n <= robots:
         raise ScenarioError(f"deploy.diagnoser_shards: expected 1 to {robots} (the fleet's robots), got {n!r}")
-    if n > 1 and deploy.diagnosers > 1:
-        raise ScenarioError(f"deploy.diagnoser_shards = {n} with deploy.diagnosers = {deploy.diagnosers}: a standby "
-                            "per shard is not built yet (one of the two)")  # fmt: skip
-
-
-def shard_names(n: int) -> tuple[str, ...]:
-    """The diagnosers of ``n`` shards: ``diagnoser`` (the first shard's, which merges the fleet's diagnosis), then
-    ``diagnoser-s2``, ``diagnoser-s3``, ..."""
-    return (DIAGNOSER, *(f"{DIAGNOSER}-s{i}" for i in range(2, n + 1)))
-
-
-def diagnoser_rank(name: str) -> int | None:
-    """The rank of a diagnoser's name (``diagnoser`` is 1, ``diagnoser-2`` 2, ...); None for any other name."""
-    if name == DIAGNOSER:
-        return 1
-    head, _, tail = name.partition("-")
-    return int(tail) if head == DIAGNOSER and tail.isdigit() and int(tail) >= 2 else None
 
 
 @dataclass(frozen=True, slots=True)

@@ -45,10 +45,11 @@ from typing import Any
 
 from fdi.base.fault import Fault
 from fdi.base.loader import edited, parse_fault
-from fdi.base.scenario import Scenario, diagnoser_names, diagnoser_rank
+from fdi.base.scenario import Scenario
 from fdi.base.tables import Table
 from fdi.deploy.plan import router_names, service_names
 from fdi.errors import ScenarioError
+from fdi.protocol.diagnosers import diagnoser_names, diagnoser_rank
 from fdi.protocol.messages import edge_name
 from fdi.protocol.security import VIEWERS
 

@@ -27,11 +27,11 @@ from typing import Final
 
 import zenoh
 
-from fdi.base.scenario import diagnoser_rank
 from fdi.deploy.bus import BusView
 from fdi.deploy.plan import Service
 from fdi.errors import DeployError, Interrupted
 from fdi.protocol import keys
+from fdi.protocol.diagnosers import diagnoser_role
 
 __all__ = ["GONE_S", "JOIN_TIMEOUT", "LEAVE_S", "Parts"]
 
@@ -127,7 +127,7 @@ class Parts:
         with bus.cond:
             if self.starts or bus.summary is not None:
                 return
-            gone = not any(diagnoser_rank(name) is not None for name in bus.alive)  # a standby counts
+            gone = not any(diagnoser_role(name) is not None for name in bus.alive)  # a standby counts
         now = time.monotonic()
         self._gone_since = (self._gone_since or now) if gone else None
         if self._gone_since is not None and now - self._gone_since > GONE_S:

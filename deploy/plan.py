@@ -17,9 +17,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from fdi.base.scenario import HOST_PREFIX, Scenario, diagnoser_names, shard_names
+from fdi.base.scenario import HOST_PREFIX, Scenario
 from fdi.deploy.sizing import Estimate, Machine, estimate, refuse_if_too_big, warnings
 from fdi.errors import UserError
+from fdi.protocol.diagnosers import diagnoser_services
 from fdi.protocol.messages import Clock
 from fdi.protocol.security import VIEWERS
 
@@ -150,10 +151,9 @@ def hosts(scenario: Scenario, k: int) -> list[tuple[str, tuple[str, ...]]]:
 
 
 def diagnosers_of(scenario: Scenario) -> tuple[str, ...]:
-    """The diagnoser services: one per shard (``[deploy] diagnoser_shards``), else the first and its standbys."""
-    if scenario.deploy.diagnoser_shards > 1:
-        return shard_names(scenario.deploy.diagnoser_shards)
-    return diagnoser_names(scenario.deploy.diagnosers)
+    """The diagnoser services: each shard's (``[deploy] diagnoser_shards``, one shard by default), its first and its
+    standbys (``[deploy] diagnosers``; ``fdi.protocol.diagnosers``)."""
+    return diagnoser_services(scenario.deploy.diagnoser_shards, scenario.deploy.diagnosers)
 
 
 def router_names(n: int) -> tuple[str, ...]:

@@ -26,10 +26,20 @@ from fdi.deploy.exits import on_exit
 from fdi.deploy.plan import Service
 from fdi.deploy.processes import Child
 from fdi.errors import DeployError
+from fdi.protocol.diagnosers import diagnoser_role
 
 __all__ = ["Gap", "Running", "Services"]
 
 log = logging.getLogger("fdi.up")
+
+
+def _stands_in(dead: Service, other: Service) -> bool:
+    """Whether ``other`` goes on in ``dead``'s place: another router, or a diagnoser of the same shard (a later
+    shard's diagnoser judges other robots)."""
+    if dead.kind != other.kind:
+        return False
+    shard = [role[0] if (role := diagnoser_role(s.name)) is not None else s.name for s in (dead, other)]
+    return dead.kind != "diagnoser" or shard[0] == shard[1]
 
 
 @dataclass(slots=True)
@@ -147,7 +157,7 @@ class Services:
                 continue
             standby = svc.kind in ("diagnoser", "router") and (
                 any(
-                    o is not run and o.service.kind == svc.kind and o.child is not None and o.child.poll() is None
+                    o is not run and _stands_in(svc, o.service) and o.child is not None and o.child.poll() is None
                     for o in self.by_name.values()
                 )
                 or svc.kind in elsewhere

@@ -13,7 +13,8 @@ speed`` of simulation time) *continuously for* a grace
 (``fdi.diagnoser.silence``).
 
 **Diagnoser shards** (``[deploy] diagnoser_shards``): each judges its part, from its robots' own keys; the
-first publishes the fleet's diagnosis, merged (``fdi.diagnoser.shard_link``).
+first publishes the fleet's diagnosis, merged (``fdi.diagnoser.shard_link``). With ``[deploy] diagnosers``
+too, each shard has its standbys, and the roles are decided within a shard.
 
 **Decisions within milliseconds.** Residuals are judged in step order, so a step is
 judged once every robot's step has come, and quiet steps come in batches. When a
@@ -38,7 +39,7 @@ import zenoh
 
 from fdi.base.fault import Fault
 from fdi.base.loader import parse_fault
-from fdi.base.scenario import DIAGNOSER, Scenario
+from fdi.base.scenario import Scenario
 from fdi.base.service import install_stop_handlers, settle_memory
 from fdi.diagnoser.clocks import ClockChange, ClockWatch
 from fdi.diagnoser.intake import Intake
@@ -53,17 +54,9 @@ from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.diagnosers import diagnoser_role
 from fdi.protocol.meaning import AHEAD_STEPS, FRESH_S, RunBounds, ahead_of_clock, foreign_robots
-from fdi.protocol.messages import (
-    Event,
-    Flush,
-    HostSteps,
-    Report,
-    Start,
-    Steps,
-    Summary,
-    urgent_step,
-)
+from fdi.protocol.messages import Event, Flush, HostSteps, Report, Start, Steps, Summary, urgent_step
 from fdi.protocol.receive import receive
 from fdi.protocol.transport import client_config, open_session
 
@@ -92,9 +85,9 @@ class DiagnoserShell:
         name: str = "diagnoser",
     ) -> None:
         self.scenario, self.name = scenario, name
-        #: Who publishes, when ``[deploy] diagnosers`` runs more than one (``fdi.diagnoser.standby``; a shard: none).
-        rank = name if scenario.deploy.diagnoser_shards == 1 else DIAGNOSER
-        self.roles = Roles(rank, connected=lambda: bool(session.info.routers_zid()))
+        #: Who publishes, when ``[deploy] diagnosers`` runs more than one (``fdi.diagnoser.standby``): the fleet's
+        #: diagnosis here; a shard's own key in its link's ``gate``, fed the same tokens.
+        self.roles = Roles(name, connected=lambda: bool(session.info.routers_zid()))
         self.fleet = fleet
         self.clock = clock
         self.speed = speed
@@ -138,16 +131,18 @@ class DiagnoserShell:
         self._flush_pub = session.declare_publisher(keys.flush(fleet), congestion_control=zenoh.CongestionControl.DROP)
         self.link: ShardLink | None = None
         steps = [keys.steps_all(fleet)]
+        self.standby = scenario.deploy.diagnosers > 1
         if isinstance(self.core, ShardDiagnoser):  # its part's batches only, and the other shards' verdicts
             steps = [keys.steps(fleet, who) for who in (self.hosts or self.ids)]
-            self.link = ShardLink(session, fleet, name, scenario.shards(), self.core, scenario.ids, self.rejects,
-                                  self.bounds, scenario.te, notifier(self.cond))  # fmt: skip
+            shard = (diagnoser_role(name) or (name, 1))[0]
+            gate = Roles(name, connected=lambda: bool(session.info.routers_zid())) if self.standby else None
+            self.link = ShardLink(session, fleet, shard, scenario.shards(), self.core, scenario.ids, self.rejects,
+                                  self.bounds, scenario.te, notifier(self.cond), gate)  # fmt: skip
         self._subs = [
             *(session.declare_subscriber(key, self._on_steps) for key in steps),
             session.declare_subscriber(keys.report_all(fleet), self._on_report),
             session.declare_subscriber(keys.start(fleet), self._on_start),
         ]
-        self.standby = scenario.deploy.diagnosers > 1
         #: The summary another diagnoser published (a standby's end waits for it).
         self.summary_heard = threading.Event()
         if self.standby:  # hot: everything declared before the token that says it is there
@@ -156,11 +151,19 @@ class DiagnoserShell:
                 session.declare_subscriber(keys.summary(fleet), self._on_peer),
                 session.liveliness().declare_subscriber(keys.alive_all(fleet), self._on_alive, history=True),
             ]
-            self._transports = session.info.declare_transport_events_listener(lambda _: self.roles.transport())
+            self._transports = session.info.declare_transport_events_listener(lambda _: self._transport())
         self._token = session.liveliness().declare_token(keys.liveliness(fleet, name))
 
+    def _gates(self) -> tuple[Roles, ...]:
+        return (self.roles,) if self.link is None or self.link.gate is None else (self.roles, self.link.gate)
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self.roles.token(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+        for roles in self._gates():
+            roles.token(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+
+    def _transport(self) -> None:
+        for roles in self._gates():
+            roles.transport()
 
     def _on_peer(self, sample: zenoh.Sample) -> None:
         """An event or the summary another diagnoser published (this one's own come back too: harmless)."""
@@ -429,8 +432,8 @@ class DiagnoserShell:
             crashed=[r for r, rep in self.reports.items() if rep.get("crashed")],
             complete=self.incomplete is None,
         )
-        if self.standby:
-            s["diagnosers"] = self.roles.timeline(self.core.fleet_time())
+        if self.standby:  # who published: the fleet's diagnosis, or a later shard's key
+            s["diagnosers"] = self._gates()[-1].timeline(self.core.fleet_time())
         s |= self.link.fields() if self.link is not None else {}  # a shard's own (merged_summary: the fleet's)
         if self.incomplete:
             s["incomplete_reason"] = self.incomplete

@@ -16,6 +16,13 @@ shard's events, its own included, are released in event order once every shard h
 them, folded into the fleet's (:class:`~fdi.diagnoser.shards.Fold`), and published on
 ``fdi/<fleet>/diagnosis``, where deploy, the recorder and the viewers read them as one diagnoser's.
 At the end it waits for every shard's summary and merges them (:func:`merged_summary`).
+
+**A standby per shard** (``[deploy] diagnosers`` with shards: ``diagnoser-s2-2`` beside ``diagnoser-s2``). The
+shard key is the shard's, not the process's: both diagnosers of a shard judge its robots and hear the other
+shards, and only the active one (``fdi.diagnoser.standby``, within the shard) publishes on it. A standby hears
+its shard's key too, so on taking over it publishes the events it judged that its predecessor did not, then
+its progress, and at the end its summary unless its predecessor's came. The first shard's standby merges as
+its first does, and publishes the fleet's diagnosis only once it is active (``fdi.diagnoser.process``).
 """
 
 from __future__ import annotations
@@ -30,13 +37,14 @@ from typing import Any
 import zenoh
 
 from fdi.base.fault import Fault
-from fdi.base.scenario import shard_names
 from fdi.diagnoser.shards import LOOKAHEAD, Fold, ShardDiagnoser, explained_of
 from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.standby import Roles
 from fdi.diagnoser.summary import summarize
 from fdi.errors import ProtocolError
 from fdi.protocol import keys
 from fdi.protocol.codec import RejectCounter, encode
+from fdi.protocol.diagnosers import shard_names
 from fdi.protocol.meaning import RunBounds
 from fdi.protocol.messages import Event, Progress, Summary
 from fdi.protocol.receive import receive
@@ -93,8 +101,12 @@ class ShardLink:
         bounds: RunBounds,
         te: float,
         wake: Callable[[], None] = lambda: None,
+        gate: Roles | None = None,
     ) -> None:
+        """``name``: the shard's (its first diagnoser's); ``gate``: with standbys, whether this one publishes."""
         self.fleet, self.name, self.core, self.robots, self.te = fleet, name, core, robots, te
+        self.gate = gate
+        self._own_summary = threading.Event()  # the shard's summary, heard from another diagnoser of it
         self._wake = wake  # the shell's loop, when another shard has judged further
         core.cap = 0  # nothing past step 0 before the other shards tell how far they are
         self.names = shard_names(len(parts))
@@ -118,6 +130,11 @@ class ShardLink:
         key = str(sample.key_expr)
         env = receive(key, sample.payload.to_bytes(), self._rejects, self._bounds, self.robots)
         sender = keys.parse(key).robot
+        if env is not None and sender == self.name and self.gate is not None:  # this shard's, by whoever publishes
+            if isinstance(env.msg, Event):
+                self.gate.heard(env.msg)
+            elif isinstance(env.msg, Summary):
+                self._own_summary.set()
         if env is None or sender == self.name or sender not in self._judged:
             return
         msg = env.msg
@@ -167,11 +184,17 @@ class ShardLink:
 
     def told(self, events: list[Event], final: bool = False) -> list[Event]:
         """This shard's ``events`` published to the others, then its progress; the fleet's events now due (merging
-        shard), else none. ``final``: the run is over here (every later event of the others is due as it comes)."""
-        for e in events:
+        shard), else none. ``final``: the run is over here (every later event of the others is due as it comes). A
+        standby holds its events and publishes nothing until it takes over."""
+        was = self.gate is None or self.gate.publishing
+        sent = events if self.gate is None else self.gate.to_publish(events, self.core.judged_time())
+        if self.gate is not None and not was and self.gate.publishing and len(self.gate.served) > 1:
+            log.warning("%s takes over shard %s: %d events judged here and not heard published come first",
+                        self.gate.name, self.name, len(sent))  # fmt: skip
+        for e in sent:
             self._put(e)
         k = self.core.judged()
-        if k > self._last_k or final:
+        if (k > self._last_k or final) and (self.gate is None or self.gate.publishing):
             self._last_k = k
             self._put(Progress(self.name, self.core.judged_time(), k, 0))
         if self.merge is None:
@@ -192,7 +215,8 @@ class ShardLink:
     ) -> tuple[list[Event], dict[str, Any] | None]:
         """This shard's summary published; the merging shard waits (up to :data:`SUMMARIES_S`, or a stop) for the
         others' and returns the fleet's last events and summary (:func:`merged_summary`; a later shard: none)."""
-        self._put(Summary(self.fleet, summary))
+        if self.gate is None or self.gate.last_word(self._own_summary):
+            self._put(Summary(self.fleet, summary))
         if self.merge is None:
             return [], None
         deadline = time.monotonic() + SUMMARIES_S
@@ -222,7 +246,7 @@ class ShardLink:
 #: What a shard's summary holds that :func:`merged_summary` joins, and its type.
 _JOINED = {name: dict for name in ("latency_ms", "messages", "diagnoser_received", "timing", "dropped", "shed",
                                    "clock_offsets_s", "rejected", "rejected_by")} | {
-    "crashed": list, "shard_robots": list, "explained": list}  # fmt: skip
+    "crashed": list, "shard_robots": list, "explained": list, "diagnosers": list}  # fmt: skip
 
 
 def _beyond(msg: object, part: frozenset[str]) -> str | None:
@@ -281,5 +305,6 @@ def merged_summary(
     if reasons:
         out["incomplete_reason"] = "; ".join(reasons)
     out["shards"] = {name: {"robots": s.get("shard_robots", []), "explained": s.get("explained", [])}
+                     | ({"diagnosers": s["diagnosers"]} if "diagnosers" in s else {})  # who published, with standbys
                      for name, s in summaries.items()}  # fmt: skip
     return out

@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from fdi.base.graph import partition as graph_partition
-from fdi.base.scenario import DiagnoserSettings, Scenario, shard_names
+from fdi.base.scenario import DiagnoserSettings, Scenario
 from fdi.diagnoser.decision import Diagnoser
 from fdi.diagnoser.episode import Episode
 from fdi.diagnoser.identify import Identifier
@@ -43,6 +43,7 @@ from fdi.diagnoser.signatures import SignatureTable
 from fdi.diagnoser.summary import run_fields, summarize
 from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ScenarioError
+from fdi.protocol.diagnosers import diagnoser_role, shard_names
 from fdi.protocol.messages import Event, Residual
 
 #: A shard's event of step ``k`` reaches the other shards' decisions from step ``k + LOOKAHEAD + 1`` on, offline as
@@ -242,10 +243,10 @@ def core_of(
     scenario: Scenario, thresholds: Thresholds, settings: DiagnoserSettings, name: str, **kwargs: Any
 ) -> Diagnoser:
     """The core of the diagnoser called ``name`` (``kwargs``: :class:`Diagnoser`'s): its shard's with ``[deploy]
-    diagnoser_shards`` (:func:`~fdi.base.scenario.shard_names`), else the whole fleet's."""
+    diagnoser_shards`` (``fdi.protocol.diagnosers``: a standby judges its shard's), else the whole fleet's."""
     names = shard_names(scenario.deploy.diagnoser_shards)
-    if len(names) > 1:
-        return shard_core(scenario, thresholds, settings, scenario.shards()[names.index(name)], **kwargs)
+    if len(names) > 1 and (role := diagnoser_role(name)) is not None:
+        return shard_core(scenario, thresholds, settings, scenario.shards()[names.index(role[0])], **kwargs)
     table = SignatureTable.from_inputs(scenario.ids, scenario.inputs)
     return Diagnoser(table, thresholds, settings, identifier=Identifier.of(scenario, thresholds.signatures), **kwargs)
 

@@ -1,9 +1,11 @@
 """Several diagnosers, one voice: who publishes, decided over Zenoh liveliness, and a hand-over that loses nothing.
 
-``[deploy] diagnosers = 2`` runs ``diagnoser`` and ``diagnoser-2`` (``fdi.base.scenario.diagnoser_names``).
-Both subscribe to everything and judge everything: a standby is *hot*, so the
-hand-over changes nothing on the network. Only the **active** one publishes its
-events, the summary and its file. The roles follow the diagnosers' liveliness
+``[deploy] diagnosers = 2`` runs ``diagnoser`` and ``diagnoser-2`` (``fdi.protocol.diagnosers``); with
+``[deploy] diagnoser_shards`` each shard has its own (``diagnoser-s2`` and ``diagnoser-s2-2``), and the roles
+are decided within a shard: one diagnoser of each publishes, for its shard. Both
+subscribe to everything and judge everything: a standby is *hot*, so the hand-over
+changes nothing on the network. Only the **active** one publishes its events, the
+summary and its file. The roles follow the diagnosers' liveliness
 tokens (``fdi/<fleet>/alive/<name>``, one key each, as tokens on one key merge)
 and no timer of our own: the active one is the lowest-ranked diagnoser whose token
 is alive. A SIGKILL takes the token away within milliseconds (the router sees the
@@ -43,10 +45,15 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from fdi.base.scenario import diagnoser_rank
+from fdi.protocol.diagnosers import diagnoser_role
 from fdi.protocol.messages import Event
 
 __all__ = ["Roles", "event_identity"]
+
+
+def _rank(name: str) -> int:
+    role = diagnoser_role(name)
+    return role[1] if role is not None else 0
 
 
 def event_identity(e: Event) -> tuple[object, ...]:
@@ -80,9 +87,9 @@ class Roles:
         grace: float = 0.25,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        if diagnoser_rank(name) is None:
-            raise ValueError(f"a diagnoser's name is diagnoser or diagnoser-N (N >= 2), got {name!r}")
-        self.name = name
+        if (role := diagnoser_role(name)) is None:
+            raise ValueError(f"a diagnoser's name is diagnoser, diagnoser-sS, either with -N (N >= 2), got {name!r}")
+        self.name, self.shard = name, role[0]
         self._connected = connected
         self._settle, self._rejoin, self._grace, self._clock = settle, rejoin, grace, clock
         self._lock = threading.Lock()
@@ -103,8 +110,8 @@ class Roles:
 
     def token(self, name: str, alive: bool) -> None:
         """A diagnoser's liveliness token appeared (``alive``) or went."""
-        if diagnoser_rank(name) is None or name == self.name:
-            return
+        if (role := diagnoser_role(name)) is None or role[0] != self.shard or name == self.name:
+            return  # not a diagnoser of this one's shard
         with self._lock:
             if alive:
                 self._alive.add(name)
@@ -140,7 +147,7 @@ class Roles:
         with_link = {n for n, (epoch, settling, _) in self._gone.items() if epoch != self._epoch or settling}
         recent = {n for n, (_, _, at) in self._gone.items() if now - at < self._grace}
         there = self._alive | recent | (with_link if waiting else set())
-        return min(there, key=lambda n: diagnoser_rank(n) or 0)
+        return min(there, key=_rank)
 
     @property
     def publishing(self) -> bool:

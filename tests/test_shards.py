@@ -2,11 +2,13 @@
 of its own, and their events merged into the one diagnosis a single diagnoser makes.
 
 The 40-robot tree of these tests is cut into 3 shards; its faults sit on both sides of the cut edges, and the
-master's reaches every shard. The last test runs shards as processes (``fdi up --diagnoser-shards``), on a 12-tree.
+master's reaches every shard. One test runs shards as processes (``fdi up --diagnoser-shards``), with a standby
+each, on a 12-tree.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,17 +18,21 @@ from fdi.agents.sim import simulate
 from fdi.api import generate
 from fdi.base.fault import Fault
 from fdi.base.scenario import Scenario
+from fdi.deploy.plan import diagnosers_of
+from fdi.deploy.processes import wait_pid_exit
 from fdi.diagnoser import thresholds as th
 from fdi.diagnoser.calibration import calibrate_scenario
 from fdi.diagnoser.order import event_order
 from fdi.diagnoser.pipeline import diagnose
 from fdi.diagnoser.shards import ShardDiagnoser, ShardPlan, diagnose_sharded, merge, partition
 from fdi.diagnoser.signatures import SignatureTable
+from fdi.diagnoser.summary import event_dict
 from fdi.diagnoser.thresholds import Thresholds
+from fdi.protocol.diagnosers import diagnoser_role
 from fdi.protocol.messages import Event, Residual
 from fdi.recorder.reader import read_recording
 
-from .helpers import offline, up_json
+from .helpers import assert_all_gone, kill_as_it_runs, offline, supervisor_stopped_after, up_background
 
 
 def _table(topology: str, robots: int) -> SignatureTable:
@@ -110,35 +116,45 @@ def test_the_merged_episode_opens_once_and_clears_when_every_shard_has() -> None
 
 
 @pytest.mark.multiprocess
-def test_fdi_up_on_three_shards_in_lockstep_diagnoses_as_one_diagnoser(tmp_path: Path) -> None:
-    """Three shard processes, the robots in hosts of two (each host within its shard), secure mode: the fleet's
-    merged events equal one diagnoser's over the same recorded residuals, and shard 1 says m explains its alarms."""
+def test_fdi_up_on_three_shards_with_standbys_diagnoses_as_one_diagnoser_through_a_takeover(tmp_path: Path) -> None:
+    """Three shards of two diagnosers each, the robots in hosts of two (each host within its shard), secure mode,
+    lockstep. ``diagnoser-s2`` is killed mid-run and its standby takes its shard over: the fleet's merged events
+    still equal one diagnoser's over the same recorded residuals, each published once, and shard 2 (taken over)
+    says m explains its alarms."""
     _, sc = generate("tree", 12)
     faults = (Fault("r2", "offset", "y", 0.5, 6.5), Fault("m", "offset", "x", 0.5, 8.0),
               Fault("r5", "offset", "x", 0.5, 11.0))  # fmt: skip
-    sc = replace(sc, faults=faults, duration=14.0)
-    assert [r for part in sc.with_diagnoser_shards(3).shards() for r in part if r in ("m", "r4", "r2")] == [
-        "m",
-        "r4",
-        "r2",
-    ]  # m in the first shard, r4 below the cut r1 -> r4, r2 below m -> r2
+    sc = replace(sc, faults=faults, duration=14.0, deploy=replace(sc.deploy, diagnosers=2))
+    parts = sc.with_diagnoser_shards(3).shards()
+    assert [i for i, part in enumerate(parts) for r in part if r in ("m", "r4", "r2")] == [0, 1, 2]
+    # m in the first shard, r4 in the second below the cut r1 -> r4, r2 in the third below the cut m -> r2
     path = tmp_path / "tree12.toml"
     path.write_text(sc.to_toml())
     thresholds = tmp_path / "tree12.thresholds.json"
     calibrate_scenario(sc).save(thresholds)
-    runs = tmp_path / "runs"
-    out, run_dir = up_json(runs, thresholds, "--clock", "lockstep", "--diagnoser-shards", "3",
-                           "--robots-per-process", "2", scenario=path)  # fmt: skip
+    run_dir, state = up_background(tmp_path / "runs", path, "--clock", "lockstep", "--diagnoser-shards", "3",
+                                   "--robots-per-process", "2", "--thresholds", str(thresholds))  # fmt: skip
+    with supervisor_stopped_after(state["supervisor_pid"]):
+        kill_as_it_runs(run_dir, "m", [(7.0, "diagnoser-s2")])  # before m's fault reaches shard 2
+        assert wait_pid_exit(state["supervisor_pid"], 240), "the run did not end"
+    assert_all_gone(run_dir)
+    out = json.loads((run_dir / "summary.json").read_text())
     assert out["complete"] and out["isolated"] == ["r2", "m", "r5"], out["events"]
+    assert [f["service"] for f in out["failovers"]] == ["diagnoser-s2"]
     rec = read_recording(run_dir / "recording.mcap")
     _, one = diagnose(rec.scenario, rec.trace.residuals_in_order(), th.load(thresholds))
     assert offline(out["events"]) == one["events"] and offline(out["alarms"]) == one["alarms"]
+    published = offline([event_dict(e) for e in rec.events])  # what went out on the bus: each event once
+    assert [e for e in published if e["kind"] != "alarm"] == one["events"]
     shards = out["shards"]
     assert list(shards) == ["diagnoser", "diagnoser-s2", "diagnoser-s3"]
     assert [e["robot"] for e in shards["diagnoser-s2"]["explained"]] == ["m"], shards
+    assert [d["name"] for d in shards["diagnoser-s2"]["diagnosers"]] == ["diagnoser-s2", "diagnoser-s2-2"], shards
+    assert [d["name"] for d in shards["diagnoser-s3"]["diagnosers"]] == ["diagnoser-s3"], shards
     assert sum(out["diagnoser_received"].values()) == 12 * sc.steps  # every residual, each judged by one shard
     logs = {p.stem: p.read_text() for p in (run_dir / "logs").glob("diagnoser*.log")}
-    assert set(logs) == {"diagnoser", "diagnoser-s2", "diagnoser-s3"}
+    assert set(logs) == {"diagnoser", "diagnoser-2", "diagnoser-s2", "diagnoser-s2-2", "diagnoser-s3", "diagnoser-s3-2"}
+    assert "diagnoser-s2-2 takes over shard diagnoser-s2" in logs["diagnoser-s2-2"]
     assert all("rejected payload" not in text for text in logs.values())
 
 
@@ -154,9 +170,6 @@ def test_a_scenario_refuses_shards_it_cannot_run_naming_the_keys() -> None:
     )
     refused = {
         "deploy.diagnoser_shards: expected 1 to 12": base.replace("diagnoser_shards = 1", "diagnoser_shards = 13"),
-        "with deploy.diagnosers = 2: a standby per shard": base.replace(
-            "diagnoser_shards = 1", "diagnoser_shards = 2"
-        ).replace("diagnosers = 1\n", "diagnosers = 2\n"),
         'needs diagnoser.decision = "local"': base.replace("diagnoser_shards = 1", "diagnoser_shards = 2").replace(
             'decision = "local"', 'decision = "table"'
         ),
@@ -164,6 +177,12 @@ def test_a_scenario_refuses_shards_it_cannot_run_naming_the_keys() -> None:
     for why, text in refused.items():
         with pytest.raises(ScenarioError, match=why):
             loads(text)
+    both = loads(
+        base.replace("diagnoser_shards = 1", "diagnoser_shards = 2").replace("diagnosers = 1\n", "diagnosers = 2\n")
+    )
+    assert diagnosers_of(both) == ("diagnoser", "diagnoser-2", "diagnoser-s2", "diagnoser-s2-2")  # a standby per shard
+    assert [diagnoser_role(n) for n in diagnosers_of(both)] == [("diagnoser", 1), ("diagnoser", 2),
+                                                                ("diagnoser-s2", 1), ("diagnoser-s2", 2)]  # fmt: skip
     hosts = sc.with_diagnoser_shards(3).with_robots_per_process(2).hosts()
     parts = sc.with_diagnoser_shards(3).shards()
     assert all(any(set(rs) <= set(p) for p in parts) for rs in hosts.values())  # a host's robots in one shard
@@ -173,12 +192,19 @@ def test_secure_mode_lets_a_later_shard_publish_its_shard_key_and_not_the_fleets
     from fdi.protocol import keys
     from fdi.protocol.security import access_control
 
-    acl = access_control("f", ("m", "r1", "r2"), diagnosers=("diagnoser", "diagnoser-s2"))
+    acl = access_control("f", ("m", "r1", "r2"), diagnosers=("diagnoser", "diagnoser-2", "diagnoser-s2",
+                                                             "diagnoser-s2-2"))  # fmt: skip
     puts = {r["id"]: set(r["key_exprs"]) for r in acl["rules"] if r["id"].endswith("-put")}
-    first, later = puts["diagnoser-put"], puts["diagnoser-s2-put"]
-    assert {keys.shard("f", "diagnoser"), keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"} <= first
-    assert keys.shard("f", "diagnoser-s2") in later and keys.shard("f", "diagnoser") not in later
-    assert not later & {keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"}
+    for first, later in (("diagnoser", "diagnoser-s2"), ("diagnoser-2", "diagnoser-s2-2")):  # a standby as its first
+        assert {keys.shard("f", "diagnoser"), keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"} <= puts[
+            f"{first}-put"
+        ]
+        assert (
+            keys.shard("f", "diagnoser-s2") in puts[f"{later}-put"]
+            and keys.shard("f", "diagnoser") not in puts[f"{later}-put"]
+        )
+        assert not puts[f"{later}-put"] & {keys.diagnosis("f"), keys.summary("f"), "fdi/f/cmd/*"}
+    assert keys.shard("f", "diagnoser-s2-2") not in puts["diagnoser-s2-2-put"]  # the shard's key, not its own
 
 
 def test_a_shards_message_about_another_shards_robots_or_a_summary_that_cannot_be_joined_is_refused() -> None:

@@ -129,8 +129,29 @@ def test_tokens_heard_going_just_before_the_own_link_changed_went_with_it() -> N
 
 
 def test_a_bad_diagnoser_name_is_refused() -> None:
-    with pytest.raises(ValueError, match="diagnoser or diagnoser-N"):
-        Roles("diagnoser-1")
+    for bad in ("diagnoser-1", "diagnoser-s1", "diagnoser-s2-1", "diagnoser-x", "s1"):
+        with pytest.raises(ValueError, match="diagnoser, diagnoser-sS"):
+            Roles(bad)
+
+
+def test_a_shards_standby_takes_over_its_shard_only() -> None:
+    """With shards, each shard's diagnosers decide among themselves: another shard's token changes nothing."""
+    now = [100.0]
+    standby = Roles("diagnoser-s2-2", clock=lambda: now[0])
+    for name in ("diagnoser", "diagnoser-2", "diagnoser-s2", "diagnoser-s3"):
+        standby.token(name, True)
+    assert standby.active_name() == "diagnoser-s2" and not standby.active()
+    standby.token("diagnoser", False)  # the first shard's first: not this shard's
+    standby.token("diagnoser-s3", False)
+    now[0] += 1.0
+    assert not standby.active() and standby.to_publish([ALARM], 10.0) == []
+    standby.token("diagnoser-s2", False)
+    now[0] += 0.25
+    assert standby.active() and standby.to_publish([], 10.5) == [ALARM]
+    assert [d["name"] for d in standby.timeline(20.0)] == ["diagnoser-s2", "diagnoser-s2-2"]
+    first_standby = Roles("diagnoser-2", clock=lambda: now[0])  # the first shard's standby: diagnoser is its first
+    first_standby.token("diagnoser-s2", False)
+    assert first_standby.active()
 
 
 @pytest.mark.multiprocess

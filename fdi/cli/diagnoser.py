@@ -16,15 +16,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", help="write the summary JSON here")
     p.add_argument("--t0", type=float, help="wall-clock start of a running run: a restart, which asks the recorder")
     p.add_argument("--name", default="diagnoser",
-                   help="diagnoser, or diagnoser-N beside it: a standby ([deploy] diagnosers); diagnoser-sN: the Nth "
-                   "shard's ([deploy] diagnoser_shards)")  # fmt: skip
+                   help="diagnoser, or diagnoser-N beside it: a standby ([deploy] diagnosers); diagnoser-sS: the Sth "
+                   "shard's ([deploy] diagnoser_shards), diagnoser-sS-N its standby")  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
-    from fdi.base.scenario import diagnoser_rank, shard_names
     from fdi.cli.options import optional_path, pace_of, scenario_of, thresholds_of
     from fdi.diagnoser.process import main as diagnoser_main
     from fdi.errors import UserError
+    from fdi.protocol.diagnosers import diagnoser_role, shard_names
 
     scenario = scenario_of(args)
     clock, speed = pace_of(args, scenario)
@@ -32,10 +32,9 @@ def main(args: argparse.Namespace) -> int:
     if args.t0 is not None and clock != "realtime":
         raise UserError("--t0: the diagnoser can join a running clock only with --clock realtime")
     shards = shard_names(scenario.deploy.diagnoser_shards)
-    if len(shards) > 1 and args.name not in shards:
-        raise UserError(f"--name: expected one of the shards' diagnosers, {', '.join(shards)}; got {args.name!r}")
-    if len(shards) == 1 and diagnoser_rank(args.name) is None:
-        raise UserError(f"--name: expected diagnoser or diagnoser-N (N >= 2), got {args.name!r}")
+    if (role := diagnoser_role(args.name)) is None or role[0] not in shards:
+        standby = "diagnoser-N (N >= 2)" if len(shards) == 1 else "any of them with -N (N >= 2): a standby"
+        raise UserError(f"--name: expected {', '.join(shards)} or {standby}; got {args.name!r}")
     output = optional_path(args.output)
     return diagnoser_main(scenario, thresholds, args.router, args.fleet, clock, speed, output, t0=args.t0,
                           name=args.name)  # fmt: skip
