@@ -192,12 +192,13 @@ def _judge(out: dict[str, Any]) -> dict[str, Any]:
     return {
         "events": len(out["events"]),
         "event_kinds": sorted({e["kind"] for e in out["events"]}),
+        "first_at": {e["kind"]: e["t"] for e in reversed(out["events"])},  # each kind's first event (s)
         "lost": lost,
         "late_ticks_pct": round(100 * float(np.mean(late)), 3),
         "residuals_judged": sent,
         "complete": out.get("complete", True),
         "ok": not out["events"] and lost == 0 and out.get("complete", True),
-    }
+    } | ({"incomplete_reason": out["incomplete_reason"]} if out.get("incomplete_reason") else {})
 
 
 @functools.cache

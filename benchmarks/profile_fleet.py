@@ -90,6 +90,7 @@ def main() -> None:
     ap.add_argument("--sample", type=float, default=6.0, help="seconds sampled (default 6)")
     ap.add_argument("--top", type=int, default=8, help="functions shown per process (default 8)")
     ap.add_argument("--no-spy", action="store_true", help="CPU only, no py-spy (what sampling itself costs)")
+    ap.add_argument("--keep", metavar="DIR", help="copy the run's folder here (logs, summary; not the recording)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -117,6 +118,8 @@ def main() -> None:
             proc.communicate(timeout=30)
             raise
         sampler.join(timeout=60)
+        if args.keep:  # the run's folder, its logs and summary (not the recording: gigabytes at 5,000 robots)
+            shutil.copytree(runs, args.keep, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.mcap"))
     hosts = result.pop("hosts", {})
     for name, p in sorted(result.items()):
         print(f"{name}: {p['cpu_pct']} % of a core")
