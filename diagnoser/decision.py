@@ -111,6 +111,7 @@ class Diagnoser(TimingRules):
         self._timers: list[Timer] = []
         self._timer_seq = 0
         self._cursor: tuple[int, int] = (-1, -1)
+        self._drained = -1  # every step up to this one is judged, or was shed (skip) or had no residual
         self._last_t = -math.inf
         self._clock = clock
         self._own_silence = own_silence
@@ -223,8 +224,9 @@ class Diagnoser(TimingRules):
         return OVERLOAD in self._conditions.late
 
     def judged(self) -> int:
-        """The step of the newest residual judged (-1 before the first): every robot's earlier steps are judged."""
-        return self._cursor[0]
+        """The newest step this diagnoser is done with (-1 before the first): every robot's steps up to it are judged,
+        or were shed (:meth:`skip`). A shard tells the others so: one that shed its last steps still finishes."""
+        return max(self._cursor[0], self._drained)
 
     def fleet_time(self) -> float:
         """The simulation time of the newest residual from any robot."""
@@ -305,6 +307,7 @@ class Diagnoser(TimingRules):
         self._schedule(s.newest_t + self._lost_s, "lost", robot)
 
     def _drain(self, upto: int, new: list[Event]) -> None:
+        self._drained = max(self._drained, upto)
         for k, waiting in self._waiting.pop(upto):
             if not self._judge_fleet(k, waiting, new):
                 if self.fleet is not None:

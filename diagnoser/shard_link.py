@@ -186,22 +186,23 @@ class ShardLink:
         """This shard's ``events`` published to the others, then its progress; the fleet's events now due (merging
         shard), else none. ``final``: the run is over here (every later event of the others is due as it comes). A
         standby holds its events and publishes nothing until it takes over."""
+        k = self.core.judged()  # done with: judged, or shed (an overload)
+        t = max(k, 0) * self.te
         was = self.gate is None or self.gate.publishing
-        sent = events if self.gate is None else self.gate.to_publish(events, self.core.judged_time())
+        sent = events if self.gate is None else self.gate.to_publish(events, t)
         if self.gate is not None and not was and self.gate.publishing and len(self.gate.served) > 1:
             log.warning("%s takes over shard %s: %d events judged here and not heard published come first",
                         self.gate.name, self.name, len(sent))  # fmt: skip
         for e in sent:
             self._put(e)
-        k = self.core.judged()
         if (k > self._last_k or final) and (self.gate is None or self.gate.publishing):
             self._last_k = k
-            self._put(Progress(self.name, self.core.judged_time(), k, 0))
+            self._put(Progress(self.name, t, k, 0))
         if self.merge is None:
             return []
         with self._lock:
             self.merge.add(self.name, events)
-            self.merge.progressed(self.name, math.inf if final else self.core.judged_time())
+            self.merge.progressed(self.name, math.inf if final else t)
             due = self.merge.due()
         self.fleet_events += due
         return due

@@ -139,10 +139,6 @@ class ShardDiagnoser(Diagnoser):
     def _watermark(self) -> int:
         return int(min(super()._watermark(), self.cap))
 
-    def judged_time(self) -> float:
-        """The time of the newest residual judged (every event up to it is out); -inf before the first."""
-        return self._last_t
-
     def upstream(self, event: Event) -> None:
         """Another shard's event: a verdict whose robots reach this shard explains its alarms; ``cleared`` ends it."""
         if event.kind in ("isolated", "ambiguous"):

@@ -121,6 +121,18 @@ def test_steps_skipped_to_keep_up_are_counted_in_an_overload_that_ends() -> None
     assert {e.kind for e in d.events} <= {"overload", "resumed"}  # nobody silent for the skipped second
 
 
+def test_steps_shed_at_the_end_count_as_done() -> None:
+    """A diagnoser that sheds its last steps is done with them: a shard tells the others so and finishes (before,
+    ``judged`` stayed at the last step judged, and both shards of a 5,000-star ran 20 s past the end waiting)."""
+    d = star10()
+    d._own_silence = False  # as a live shell
+    stream = overloaded_stream(300, range(0))
+    d.push_many([m for m in stream if m.k < 200])
+    assert d.judged() == 199
+    d.skip([m for m in stream if m.k >= 200])
+    assert d.judged() == 299 and sum(d.shed().values()) == 100 * len(STAR10)
+
+
 def test_finish_without_judging_counts_what_waits() -> None:
     d = star10()
     d._own_silence = False  # as a live diagnoser: r9 is not declared silent here, so the others wait for it
