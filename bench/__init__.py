@@ -21,7 +21,8 @@ object: {name: {"figure", "baseline", "ratio", "unit", "command", "baseline_is",
   the machine's cores would hold (from the skeleton's measured CPU). ``detail``
   holds CPU and RSS per process, the late ticks at each N, and the target;
 - scale_star_hosts, scale_chain_hosts: the same with robot hosts of 250 robots,
-  against the largest clean fleet at one process per robot of this run;
+  against the largest clean fleet at one process per robot of this run (up to
+  2,000 robots; --quick: hosts of 100, up to 500);
 - robot_cpu_pct_hosts: CPU per robot in a host (the hosts' CPU over the robots, at
   the largest star tried), against a robot's CPU at one process per robot;
 - start_s: how long a 1,000-robot star in hosts of 250 takes to be ready (started with
@@ -35,6 +36,7 @@ object: {name: {"figure", "baseline", "ratio", "unit", "command", "baseline_is",
 - diagnoser_judge_per_s: residuals per second the diagnoser's core judges of a
   100-robot star (a quiet fleet step at once over arrays, ``fdi.diagnoser.fleet``),
   against its scalar path on the same residuals (the verdicts must be the same);
+  ``detail.per_shard_per_s``: each of two diagnoser shards' cores on its part;
 - recorder_msgs_per_s: batches per second the MCAP writer writes (all read back),
   against a bare file write of the same bytes;
 - sim_robot_steps_per_s: the in-process simulator against the robot cores alone.

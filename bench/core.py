@@ -216,8 +216,10 @@ def bench_diagnoser_recorder(quick: bool) -> dict[str, Any]:
 
 def bench_fleet_judge(quick: bool) -> dict[str, Any]:
     """Residuals/s a live diagnoser judges of a 100-robot star: from two hosts' batches (the fleet path on their
-    columns), from each robot's residuals (the fleet path on messages), against the scalar path."""
+    columns), from each robot's residuals (the fleet path on messages), against the scalar path; and each of two
+    diagnoser shards on its own part's host (``per_shard_per_s``)."""
     from fdi.diagnoser.decision import Diagnoser
+    from fdi.diagnoser.shards import ShardPlan, shard_core
     from fdi.diagnoser.signatures import SignatureTable
     from fdi.protocol.codec import decode
     from fdi.protocol.messages import Steps
@@ -245,6 +247,18 @@ def bench_fleet_judge(quick: bool) -> dict[str, Any]:
     ways = ("rows", "fleet", "scalar")
     times = {how: min(timeit.repeat(partial(judge, how), number=1, repeat=3)) for how in ways}
     got = {how: judge(how) for how in ways}
+    plan = ShardPlan.of(table, 2)  # each shard's part as one host, as fdi up --diagnoser-shards 2 makes them
+    shard_hosts = _as_hosts(batches, plan.parts)
+
+    def judge_shard(part: tuple[str, ...]) -> None:
+        d = shard_core(sc, th, sc.diagnoser, part, own_silence=False)
+        for host_batch in shard_hosts:
+            if (rows := d.rows_of(host_batch)) is not None:  # its own part's batches only
+                d.push_many([rows])
+        d.finish()
+
+    per_shard = {f"{len(part)} robots": round(len(part) * n_res / robots / min(
+        timeit.repeat(partial(judge_shard, part), number=1, repeat=3))) for part in plan.parts}  # fmt: skip
     return {
         "diagnoser_judge_per_s": figure(
             n_res / times["rows"],
@@ -258,9 +272,11 @@ def bench_fleet_judge(quick: bool) -> dict[str, Any]:
             steps=sc.steps,
             from_residuals_per_s=round(n_res / times["fleet"]),
             same_events=got["rows"].events == got["fleet"].events == got["scalar"].events,
+            per_shard_per_s=per_shard,
             target=200_000,
             note="judging only, from two hosts' batches decoded (the fleet path on their columns); "
-            "from_residuals_per_s: the same from a Residual per robot and step; decoding is diagnoser_msgs_per_s",
+            "from_residuals_per_s: the same from a Residual per robot and step; decoding is diagnoser_msgs_per_s; "
+            "per_shard_per_s: each of two shards' cores on its part's rows (residuals of its part/s)",
         )
     }
 

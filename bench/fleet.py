@@ -289,8 +289,8 @@ def bench_scale_hosts(quick: bool) -> dict[str, Any]:
     duration = 8.0 if quick else 30.0
     per = 100 if quick else PER_HOST
     sizes = {
-        "star": (100, 200, 300) if quick else (100, 250, 500, 750, 1000),
-        "chain": (100, 200, 300) if quick else (100, 250, 500, 750, 1000),
+        "star": (100, 300, 500) if quick else (100, 250, 500, 1000, 1500, 2000),
+        "chain": (100, 300, 500) if quick else (100, 250, 500, 1000, 1500, 2000),
     }
     out: dict[str, Any] = {}
     ready: dict[int, float] = {}
