@@ -26,7 +26,7 @@ from fdi.deploy.exits import on_exit
 from fdi.deploy.plan import Service
 from fdi.deploy.processes import Child
 from fdi.errors import DeployError
-from fdi.protocol.diagnosers import diagnoser_role
+from fdi.protocol.diagnosers import shard_of
 
 __all__ = ["Gap", "Running", "Services"]
 
@@ -36,10 +36,7 @@ log = logging.getLogger("fdi.up")
 def _stands_in(dead: Service, other: Service) -> bool:
     """Whether ``other`` goes on in ``dead``'s place: another router, or a diagnoser of the same shard (a later
     shard's diagnoser judges other robots)."""
-    if dead.kind != other.kind:
-        return False
-    shard = [role[0] if (role := diagnoser_role(s.name)) is not None else s.name for s in (dead, other)]
-    return dead.kind != "diagnoser" or shard[0] == shard[1]
+    return dead.kind == other.kind and (dead.kind != "diagnoser" or shard_of(dead.name) == shard_of(other.name))
 
 
 @dataclass(slots=True)

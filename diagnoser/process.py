@@ -54,7 +54,7 @@ from fdi.diagnoser.thresholds import Thresholds
 from fdi.errors import ProtocolError, ScenarioError
 from fdi.protocol import history, keys
 from fdi.protocol.codec import RejectCounter, encode
-from fdi.protocol.diagnosers import diagnoser_role
+from fdi.protocol.diagnosers import shard_of
 from fdi.protocol.meaning import AHEAD_STEPS, FRESH_S, RunBounds, ahead_of_clock, foreign_robots
 from fdi.protocol.messages import Event, Flush, HostSteps, Report, Start, Steps, Summary, urgent_step
 from fdi.protocol.receive import receive
@@ -134,10 +134,9 @@ class DiagnoserShell:
         self.standby = scenario.deploy.diagnosers > 1
         if isinstance(self.core, ShardDiagnoser):  # its part's batches only, and the other shards' verdicts
             steps = [keys.steps(fleet, who) for who in (self.hosts or self.ids)]
-            shard = (diagnoser_role(name) or (name, 1))[0]
             gate = Roles(name, connected=lambda: bool(session.info.routers_zid())) if self.standby else None
-            self.link = ShardLink(session, fleet, shard, scenario.shards(), self.core, scenario.ids, self.rejects,
-                                  self.bounds, scenario.te, notifier(self.cond), gate)  # fmt: skip
+            self.link = ShardLink(session, fleet, shard_of(name), scenario.shards(), self.core, scenario.ids,
+                                  self.rejects, self.bounds, scenario.te, notifier(self.cond), gate)  # fmt: skip
         self._subs = [
             *(session.declare_subscriber(key, self._on_steps) for key in steps),
             session.declare_subscriber(keys.report_all(fleet), self._on_report),

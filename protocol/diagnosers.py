@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["DIAGNOSER", "diagnoser_names", "diagnoser_rank", "diagnoser_role", "diagnoser_services", "shard_names"]
+__all__ = [
+    "DIAGNOSER", "diagnoser_names", "diagnoser_rank", "diagnoser_role", "diagnoser_services", "shard_names", "shard_of",
+]  # fmt: skip
 
 #: The first diagnoser's name (the first shard's).
 DIAGNOSER = "diagnoser"
@@ -49,10 +51,15 @@ def diagnoser_services(shards: int, per_shard: int) -> tuple[str, ...]:
 def diagnoser_role(name: str) -> tuple[str, int] | None:
     """A diagnoser's shard (its first's name) and rank in it (1: the first); None for a name no diagnoser has."""
     m = _ROLE.fullmatch(name)
-    if m is None or (m.group(2) is not None and int(m.group(2)) < 2):
-        return None
-    rank = 1 if m.group(3) is None else int(m.group(3))
-    return (m.group(1), rank) if m.group(3) is None or rank >= 2 else None
+    if m is None or any(n is not None and int(n) < 2 for n in (m.group(2), m.group(3))):
+        return None  # diagnoser-s1 is diagnoser, diagnoser-1 diagnoser itself: neither is a name
+    return m.group(1), int(m.group(3) or 1)
+
+
+def shard_of(name: str) -> str:
+    """The shard a diagnoser publishes for (:func:`diagnoser_role`); any other name is its own."""
+    role = diagnoser_role(name)
+    return role[0] if role is not None else name
 
 
 def diagnoser_rank(name: str) -> int | None:

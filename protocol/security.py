@@ -36,7 +36,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 import secrets
 from collections.abc import Mapping
 from pathlib import Path
@@ -44,7 +43,7 @@ from typing import Any
 
 from fdi.errors import UserError
 from fdi.protocol import keys
-from fdi.protocol.diagnosers import diagnoser_role
+from fdi.protocol.diagnosers import DIAGNOSER, shard_of
 
 __all__ = [
     "DEPLOY_USER",
@@ -60,15 +59,6 @@ __all__ = [
 
 #: The Zenoh user of ``fdi up`` itself and of ``fdi inject``.
 DEPLOY_USER = "deploy"
-#: A later diagnoser shard's diagnoser (``fdi.protocol.diagnosers``; a standby's too): its shard key only.
-_LATER_SHARD = re.compile(r"diagnoser-s[0-9]+(-[0-9]+)?")
-
-
-def _shard_of(diagnoser: str) -> str:
-    """The shard a diagnoser publishes for (its own name where it is none of the fleet's)."""
-    role = diagnoser_role(diagnoser)
-    return role[0] if role is not None else diagnoser
-
 
 #: The services that may only read the fleet's keys.
 VIEWERS = ("foxglove", "ros2")
@@ -147,8 +137,8 @@ def access_control(
     # A diagnoser shard's own key (``[deploy] diagnoser_shards``); the fleet's diagnosis, summary and the
     # recovery's commands (fdi.diagnoser.recovery) are the first diagnoser's and its standbys', not a later shard's.
     own: dict[str, list[str]] = {
-        d: [keys.shard(fleet, _shard_of(d)), keys.flush(fleet), keys.progress(fleet), keys.report(fleet, d)]
-        + ([] if _LATER_SHARD.fullmatch(d) else [keys.diagnosis(fleet), keys.summary(fleet), f"{f}/cmd/*"])
+        d: [keys.shard(fleet, shard_of(d)), keys.flush(fleet), keys.progress(fleet), keys.report(fleet, d)]
+        + ([] if shard_of(d) != DIAGNOSER else [keys.diagnosis(fleet), keys.summary(fleet), f"{f}/cmd/*"])
         for d in diagnosers
     }
     own |= {"recorder": [keys.report(fleet, "recorder"), keys.progress(fleet)], "router": []}
