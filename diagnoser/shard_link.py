@@ -188,14 +188,19 @@ class ShardLink:
         standby holds its events and publishes nothing until it takes over."""
         k = self.core.judged()  # done with: judged, or shed (an overload)
         t = max(k, 0) * self.te
-        was = self.gate is None or self.gate.publishing
-        sent = events if self.gate is None else self.gate.to_publish(events, t)
-        if self.gate is not None and not was and self.gate.publishing and len(self.gate.served) > 1:
-            log.warning("%s takes over shard %s: %d events judged here and not heard published come first",
-                        self.gate.name, self.name, len(sent))  # fmt: skip
+        progressed = k > self._last_k or final
+        sent = events
+        # A standby asks who publishes only once there is something to publish, as the shell does for the fleet's
+        # diagnosis: before the first step it may not have heard its first's token yet, and would note itself.
+        if self.gate is not None and (events or progressed):
+            was = self.gate.publishing
+            sent = self.gate.to_publish(events, t)
+            if not was and self.gate.publishing and len(self.gate.served) > 1:
+                log.warning("%s takes over shard %s: %d events judged here and not heard published come first",
+                            self.gate.name, self.name, len(sent))  # fmt: skip
         for e in sent:
             self._put(e)
-        if (k > self._last_k or final) and (self.gate is None or self.gate.publishing):
+        if progressed and (self.gate is None or self.gate.publishing):
             self._last_k = k
             self._put(Progress(self.name, t, k, 0))
         if self.merge is None:
