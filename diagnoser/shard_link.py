@@ -130,16 +130,17 @@ class ShardLink:
         key = str(sample.key_expr)
         env = receive(key, sample.payload.to_bytes(), self._rejects, self._bounds, self.robots)
         sender = keys.parse(key).robot
-        if env is not None and sender == self.name and self.gate is not None:  # this shard's, by whoever publishes
-            if isinstance(env.msg, Event):
-                self.gate.heard(env.msg)
-            elif isinstance(env.msg, Summary):
-                self._own_summary.set()
-        if env is None or sender == self.name or sender not in self._judged:
+        if env is None or (sender != self.name and sender not in self._judged):
             return
         msg = env.msg
         if (why := _beyond(msg, self._parts[sender])) is not None:  # by meaning: it speaks for its own robots only
             self._rejects.reject(key, ProtocolError(why))
+            return
+        if sender == self.name:  # this shard's own key, by whoever of it publishes: what a standby need not say
+            if self.gate is not None and isinstance(msg, Event):
+                self.gate.heard(msg)
+            elif self.gate is not None and isinstance(msg, Summary):
+                self._own_summary.set()
             return
         with self._lock:
             if isinstance(msg, Event):
